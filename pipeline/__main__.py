@@ -1,0 +1,7 @@
+"""``python -m pipeline``: the same entry point as the ``camnet`` script."""
+
+import sys
+
+from pipeline.cli import main
+
+sys.exit(main())

@@ -1,0 +1,227 @@
+"""One typed source of defaults: a frozen dataclass per stage, composed in ``CamnetConfig``.
+
+YAML files and ``--set section.key=value`` overrides replace defaults; unknown keys and
+wrongly typed values are refused with the file, the key path and the allowed keys.
+Every number that can change a result lives here, with its unit in its name.
+
+Each stage owns its section below; add fields with a one-line comment each.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from pipeline.errors import ConfigError
+
+__all__ = [
+    "CamnetConfig",
+    "SO2Config",
+    "from_mapping",
+    "to_mapping",
+    "apply_overrides",
+    "load_config",
+    "config_json_schema",
+]
+
+
+# --- so2: the SO(2) estimators (pipeline/so2.py, pipeline/baselines.py) -----------------
+
+
+@dataclass(frozen=True)
+class SO2Config:
+    """Options of the SO(2) estimators (paper Sec. 5-6, 8)."""
+
+    method: Literal["minimal-cycles", "tree", "fl", "spectral"] = "minimal-cycles"
+    # Spanning tree of Tree-algorithm / fundamental cycles (Sec. 6.0.0.1).
+    tree: Literal["bfs", "comb", "max-weight"] = "bfs"
+
+
+# --- the whole config -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CamnetConfig:
+    """Every stage's options; the effective config is written next to each result."""
+
+    so2: SO2Config = field(default_factory=SO2Config)
+
+
+# --- machinery ---------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(tp))
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it in canonical form."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if dataclasses.is_dataclass(tp):
+        return from_mapping(tp, value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config annotation {tp!r} at {where}")
+
+
+def from_mapping(cls: type, data: Any, where: str = "config") -> Any:
+    """Build the dataclass ``cls`` from a mapping, refusing unknown keys.
+
+    Parameters
+    ----------
+    cls : dataclass type
+    data : mapping or None
+        Keys are field names; missing keys keep their defaults.
+    where : str
+        Prefix of error messages: the file name and the key path so far.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key (the message lists the allowed keys) or a bad value.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping of keys, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key {unknown[0]!r}; allowed keys: {', '.join(names)}"
+        )
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_mapping(obj: Any) -> Any:
+    """A dataclass as plain dicts and lists (for YAML/JSON output)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_mapping(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [to_mapping(v) for v in obj]
+    return obj
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
+    """Apply ``section.key=value`` overrides (values parsed as YAML) to a mapping.
+
+    >>> apply_overrides({}, ["so2.method=tree"])
+    {'so2': {'method': 'tree'}}
+    """
+    data = dict(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        path, raw = item.split("=", 1)
+        keys = path.strip().split(".")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item!r}: value is not valid YAML ({exc})") from None
+        node = data
+        for k in keys[:-1]:
+            child = node.get(k)
+            child = dict(child) if isinstance(child, dict) else {}
+            node[k] = child
+            node = child
+        node[keys[-1]] = value
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides=()) -> CamnetConfig:
+    """Defaults, then the YAML file at ``path`` (if any), then ``--set`` overrides."""
+    data: dict = {}
+    where = "config"
+    if path is not None:
+        path = Path(path)
+        where = str(path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    data = apply_overrides(data, list(overrides))
+    return from_mapping(CamnetConfig, data, where)
+
+
+def config_json_schema(cls: type = CamnetConfig) -> dict:
+    """JSON Schema (draft 2020-12) of a config dataclass, derived from its fields."""
+
+    def schema_of(tp: Any) -> dict:
+        origin = typing.get_origin(tp)
+        args = typing.get_args(tp)
+        if origin in (typing.Union, types.UnionType):
+            return {"anyOf": [schema_of(a) for a in args]}
+        if tp is type(None):
+            return {"type": "null"}
+        if origin is Literal:
+            return {"enum": list(args)}
+        if origin is tuple:
+            if len(args) == 2 and args[1] is Ellipsis:
+                return {"type": "array", "items": schema_of(args[0])}
+            return {"type": "array", "prefixItems": [schema_of(a) for a in args],
+                    "minItems": len(args), "maxItems": len(args)}
+        if dataclasses.is_dataclass(tp):
+            hints = typing.get_type_hints(tp)
+            props = {}
+            for f in dataclasses.fields(tp):
+                props[f.name] = schema_of(hints[f.name])
+            return {"type": "object", "additionalProperties": False, "properties": props}
+        return {bool: {"type": "boolean"}, int: {"type": "integer"},
+                float: {"type": "number"}, str: {"type": "string"}}[tp]
+
+    schema = schema_of(cls)
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "camnet config (defaults in pipeline/config.py)"
+    return schema

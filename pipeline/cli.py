@@ -34,10 +34,16 @@ def build_parser() -> argparse.ArgumentParser:
         "(Borra et al., two-step SO(2) estimator).",
     )
     parser.add_argument("--version", action="version", version=f"camnet {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log output (-v INFO details, -vv DEBUG)")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
-                                title="commands (camnet COMMAND --help for each)")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="more log output (-v INFO details, -vv DEBUG)",
+    )
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", title="commands (camnet COMMAND --help for each)"
+    )
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_parser(sub)
     return parser
@@ -57,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"camnet {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_CODES.get(type(exc), 1)
     except KeyboardInterrupt:
-        print(f"camnet {args.command}: interrupted; rerun the same command to resume",
-              file=sys.stderr)
+        print(
+            f"camnet {args.command}: interrupted; rerun the same command to resume", file=sys.stderr
+        )
         return 130

@@ -136,9 +136,7 @@ def from_mapping(cls: type, data: Any, where: str = "config") -> Any:
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ConfigError(
-            f"{where}: unknown key {unknown[0]!r}; allowed keys: {', '.join(names)}"
-        )
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed keys: {', '.join(names)}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
     return cls(**kwargs)
 
@@ -210,16 +208,24 @@ def config_json_schema(cls: type = CamnetConfig) -> dict:
         if origin is tuple:
             if len(args) == 2 and args[1] is Ellipsis:
                 return {"type": "array", "items": schema_of(args[0])}
-            return {"type": "array", "prefixItems": [schema_of(a) for a in args],
-                    "minItems": len(args), "maxItems": len(args)}
+            return {
+                "type": "array",
+                "prefixItems": [schema_of(a) for a in args],
+                "minItems": len(args),
+                "maxItems": len(args),
+            }
         if dataclasses.is_dataclass(tp):
             hints = typing.get_type_hints(tp)
             props = {}
             for f in dataclasses.fields(tp):
                 props[f.name] = schema_of(hints[f.name])
             return {"type": "object", "additionalProperties": False, "properties": props}
-        return {bool: {"type": "boolean"}, int: {"type": "integer"},
-                float: {"type": "number"}, str: {"type": "string"}}[tp]
+        return {
+            bool: {"type": "boolean"},
+            int: {"type": "integer"},
+            float: {"type": "number"},
+            str: {"type": "string"},
+        }[tp]
 
     schema = schema_of(cls)
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"

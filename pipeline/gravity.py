@@ -107,9 +107,7 @@ def tilt_roll_from_down(down_cam: np.ndarray) -> tuple[float, float]:
     return float(np.arcsin(np.clip(d[2], -1.0, 1.0))), float(np.arctan2(d[0], d[1]))
 
 
-def align_relative_rotation(
-    R_u_from_v: np.ndarray, G_v: np.ndarray, G_u: np.ndarray
-) -> np.ndarray:
+def align_relative_rotation(R_u_from_v: np.ndarray, G_v: np.ndarray, G_u: np.ndarray) -> np.ndarray:
     """Gravity alignment ``M = G_u R_vu G_v^T`` = ``Rz(theta_v - theta_u)`` (CONVENTIONS.md).
 
     Parameters

@@ -15,8 +15,12 @@ SUITE_SEED = int(os.environ.get("CAMNET_TEST_SEED", "20261214"))
 
 
 def pytest_addoption(parser):
-    parser.addoption("--runslow", action="store_true", default=False,
-                     help="also run tests marked slow (rendering, end to end)")
+    parser.addoption(
+        "--runslow",
+        action="store_true",
+        default=False,
+        help="also run tests marked slow (rendering, end to end)",
+    )
 
 
 def pytest_collection_modifyitems(config, items):

@@ -36,7 +36,9 @@ def format_error(error: jsonschema.ValidationError, source: str) -> str:
     message = error.message
     if error.validator == "additionalProperties":
         allowed = sorted(error.schema.get("properties", {}))
-        extra = sorted(set(error.instance) - set(allowed)) if isinstance(error.instance, dict) else []
+        extra = (
+            sorted(set(error.instance) - set(allowed)) if isinstance(error.instance, dict) else []
+        )
         if extra:
             message = f"unknown key {extra[0]!r}; allowed keys: {', '.join(allowed)}"
     return f"{source}: at {where}: {message}"

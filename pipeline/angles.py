@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["wrap", "q", "TWO_PI"]
+__all__ = ["TWO_PI", "q", "wrap"]
 
 TWO_PI = 2.0 * np.pi
 

@@ -14,7 +14,7 @@ import sys
 from pipeline import __version__
 from pipeline.errors import EXIT_CODES, CamnetError
 
-__all__ = ["main", "build_parser", "COMMAND_MODULES"]
+__all__ = ["COMMAND_MODULES", "build_parser", "main"]
 
 #: Subcommand modules, in the order ``camnet --help`` lists them. Each defines
 #: ``add_parser(subparsers)``, which registers its parser with ``func=<callable(args)>``.

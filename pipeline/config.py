@@ -23,11 +23,11 @@ from pipeline.errors import ConfigError
 __all__ = [
     "CamnetConfig",
     "SO2Config",
-    "from_mapping",
-    "to_mapping",
     "apply_overrides",
-    "load_config",
     "config_json_schema",
+    "from_mapping",
+    "load_config",
+    "to_mapping",
 ]
 
 

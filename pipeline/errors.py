@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 __all__ = [
+    "EXIT_CODES",
     "CamnetError",
     "ConfigError",
-    "SchemaError",
-    "InputError",
     "DegenerateInputError",
+    "InputError",
     "NotConvergedError",
-    "EXIT_CODES",
+    "SchemaError",
 ]
 
 

@@ -16,11 +16,11 @@ from pipeline.rotation import rot_y, rot_z
 __all__ = [
     "C0_LEVEL_FROM_OPTICAL",
     "MIN_AXIS_ELEVATION_GAP_DEG",
-    "level_from_cam_from_tilt_roll",
-    "level_from_cam_from_down",
-    "down_from_level_from_cam",
-    "tilt_roll_from_down",
     "align_relative_rotation",
+    "down_from_level_from_cam",
+    "level_from_cam_from_down",
+    "level_from_cam_from_tilt_roll",
+    "tilt_roll_from_down",
 ]
 
 #: A level camera looking along +x: optical (x right, y down, z forward) to level.

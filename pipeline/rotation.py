@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rot_x", "rot_y", "rot_z", "geodesic_angle_rad"]
+__all__ = ["geodesic_angle_rad", "rot_x", "rot_y", "rot_z"]
 
 
 def rot_x(angle_rad: float) -> np.ndarray:

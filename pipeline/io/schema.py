@@ -6,7 +6,7 @@ Errors name the file, the key path inside it and, for unknown keys, the allowed 
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -14,13 +14,13 @@ import jsonschema
 
 from pipeline.errors import SchemaError
 
-__all__ = ["SCHEMA_DIR", "load_schema", "validate", "format_error"]
+__all__ = ["SCHEMA_DIR", "format_error", "load_schema", "validate"]
 
 #: ``data_schema/`` at the repository root (the package is installed editable).
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "data_schema"
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(name: str) -> dict:
     """The schema ``data_schema/<name>.schema.json``, checked to be a valid schema."""
     path = SCHEMA_DIR / f"{name}.schema.json"

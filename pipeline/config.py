@@ -22,7 +22,11 @@ from pipeline.errors import ConfigError
 
 __all__ = [
     "CamnetConfig",
+    "FeaturesConfig",
+    "MatchingConfig",
+    "ReportConfig",
     "SO2Config",
+    "VerifyConfig",
     "apply_overrides",
     "config_json_schema",
     "from_mapping",
@@ -43,6 +47,91 @@ class SO2Config:
     tree: Literal["bfs", "comb", "max-weight"] = "bfs"
 
 
+# --- front end: features, matching, verify, report (helper "frontend") ------------------
+
+
+@dataclass(frozen=True)
+class FeaturesConfig:
+    """Local features (pipeline/features.py); keypoints are undistorted before geometry."""
+
+    # Detector and descriptor: SIFT (default, float L2), ORB or AKAZE (binary, Hamming).
+    detector: Literal["sift", "orb", "akaze"] = "sift"
+    # Most keypoints kept per image, strongest first (0: no limit).
+    max_features: int = 4000
+    # SIFT: contrast threshold (OpenCV default 0.04; lower finds more on smooth renders).
+    sift_contrast_threshold: float = 0.02
+    # SIFT: edge threshold (OpenCV default 10).
+    sift_edge_threshold: float = 10.0
+    # SIFT: Gaussian sigma of the first octave, px (OpenCV default 1.6).
+    sift_sigma_px: float = 1.6
+    # SIFT: RootSIFT (L1 normalise, square root) before L2 matching (Arandjelovic 2012).
+    root_sift: bool = True
+    # ORB: pyramid scale factor between levels.
+    orb_scale_factor: float = 1.2
+    # ORB: number of pyramid levels.
+    orb_levels: int = 8
+    # AKAZE: detector response threshold.
+    akaze_threshold: float = 0.001
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Pair selection and descriptor matching (pipeline/matching.py)."""
+
+    # Lowe's ratio test: best / second-best descriptor distance below this.
+    ratio: float = 0.8
+    # Keep a match only if it is also the best match in the reverse direction.
+    mutual: bool = True
+    # Up to this many cameras every pair is matched; above, pairs come from retrieval.
+    all_pairs_max_cameras: int = 40
+    # Retrieval: candidate partners per image (top-k by bag-of-words similarity).
+    retrieval_top_k: int = 10
+    # Retrieval: visual words of the k-means vocabulary built on the dataset itself.
+    vocabulary_size: int = 256
+    # Retrieval: descriptors sampled (over all images) to build the vocabulary.
+    vocabulary_sample: int = 40000
+    # Retrieval: seed of the vocabulary's sampling and k-means initialisation.
+    vocabulary_seed: int = 0
+    # Pairs with fewer matches are not sent to two-view geometry (dropped, reason recorded).
+    min_matches: int = 20
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Edge verification before the SO(2) estimator (pipeline/verify.py)."""
+
+    # Fewest RANSAC inliers an edge needs.
+    min_inliers: int = 30
+    # Lowest inlier ratio (inliers / matches) an edge needs.
+    min_inlier_ratio: float = 0.2
+    # Lowest fraction of inliers triangulated in front of both cameras.
+    min_cheirality_ratio: float = 0.9
+    # Largest residual tilt of M = G_u R_vu G_v^T away from a rotation about z, deg ...
+    max_residual_tilt_deg: float = 2.0
+    # ... raised to this many combined gravity sigmas of the pair when gravity is inexact.
+    residual_tilt_sigma_factor: float = 5.0
+    # Largest standard deviation of eta an edge may have, deg.
+    max_eta_sigma_deg: float = 2.0
+    # Check that short cycles close near a multiple of 2 pi (required: see issue 5 traps).
+    cycle_check: bool = True
+    # Longest cycle (in edges) searched through each edge.
+    max_cycle_length: int = 6
+    # A cycle is inconsistent if |wrap(sum of signed etas)| exceeds this, deg ...
+    cycle_tolerance_deg: float = 2.0
+    # ... or this many standard deviations of the sum (from the edges' eta sigmas), if larger.
+    cycle_sigma_factor: float = 5.0
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Report, result files and plots (pipeline/report.py, pipeline/plots.py)."""
+
+    # Write the PNG plots (top-down map, measurement graph, error per camera).
+    plots: bool = True
+    # Dots per inch of the PNG plots.
+    plot_dpi: int = 110
+
+
 # --- the whole config -------------------------------------------------------------
 
 
@@ -51,6 +140,10 @@ class CamnetConfig:
     """Every stage's options; the effective config is written next to each result."""
 
     so2: SO2Config = field(default_factory=SO2Config)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
 
 # --- machinery ---------------------------------------------------------------------

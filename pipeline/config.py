@@ -24,6 +24,7 @@ __all__ = [
     "CamnetConfig",
     "FeaturesConfig",
     "MatchingConfig",
+    "MeasurementsConfig",
     "ReportConfig",
     "SO2Config",
     "VerifyConfig",
@@ -45,6 +46,25 @@ class SO2Config:
     method: Literal["minimal-cycles", "tree", "fl", "spectral"] = "minimal-cycles"
     # Spanning tree of Tree-algorithm / fundamental cycles (Sec. 6.0.0.1).
     tree: Literal["bfs", "comb", "max-weight"] = "bfs"
+
+
+# --- measurements: validating relative-yaw files (pipeline/measurements.py) -----------
+
+
+@dataclass(frozen=True)
+class MeasurementsConfig:
+    """Checks and merging applied when a measurement graph is built from a file."""
+
+    # Duplicate / reversed edges of one camera pair: merge them (weighted circular mean,
+    # weights add) or refuse the file.
+    duplicate_edges: Literal["combine", "error"] = "combine"
+    # Rounding slack: eta_rad within [-pi - slack, pi + slack] is accepted (then wrapped).
+    angle_slack_rad: float = 1e-9
+    # Merged edges whose members stray further than this from their mean get a warning note.
+    duplicate_spread_warn_deg: float = 10.0
+    # Members whose weighted mean resultant length is below this have no defined mean
+    # (e.g. two equal-weight edges 180 deg apart): refused as degenerate.
+    duplicate_min_resultant: float = 1e-6
 
 
 # --- front end: features, matching, verify, report (helper "frontend") ------------------
@@ -140,6 +160,7 @@ class CamnetConfig:
     """Every stage's options; the effective config is written next to each result."""
 
     so2: SO2Config = field(default_factory=SO2Config)
+    measurements: MeasurementsConfig = field(default_factory=MeasurementsConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import importlib
 import importlib.metadata
 import json
@@ -217,14 +218,15 @@ def write_csv(
 ) -> Path:
     """Write ``rows`` (dicts) as CSV with a header; ``columns`` fixes order (default: keys
     of the first row, then any new keys in order of appearance). Floats keep full precision;
-    missing values are empty cells."""
+    missing values are empty cells. A ``.gz`` suffix writes gzip-compressed CSV."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if columns is None:
         columns = []
         for r in rows:
             columns.extend(k for k in r if k not in columns)
-    with path.open("w", newline="") as fh:
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "wt", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
         w.writeheader()
         for r in rows:

@@ -1,0 +1,404 @@
+"""Read and write relative yaw measurements: ``measurements.json`` and CSV.
+
+JSON (``data_schema/measurements.schema.json``)::
+
+    {"cameras": ["c00", "c01", "c02"],          # optional: default order of appearance
+     "anchor": "c00",                           # optional: default the first camera
+     "edges": [{"source": "c00", "target": "c01", "eta_rad": 0.52, "weight": 1.0},
+               {"source": "c01", "target": "c02", "eta_deg": -30.0}]}
+
+CSV, for spreadsheets and other tools: a header line, then one edge per line::
+
+    source,target,eta_rad,weight
+    c00,c01,0.52,1.0
+
+The columns are ``source``, ``target``, ``eta_rad`` (or ``eta_deg``) and an optional
+``weight`` (an empty cell means 1), in any order; ``;`` or tab separators are accepted
+when the header uses them, lines starting with ``#`` and blank lines are skipped. A CSV
+has no camera list: the cameras are taken in order of appearance (source before
+target), and the anchor is the first of them.
+
+``eta`` is ``wrap(theta_source - theta_target + noise)`` (paper eq. 1, CONVENTIONS.md).
+Reading validates the structure (schema); :func:`load_measurements` then checks the
+values and builds the graph with :func:`pipeline.measurements.build_graph`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import math
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+
+from pipeline.config import MeasurementsConfig
+from pipeline.errors import InputError, SchemaError
+from pipeline.io.results import atomic_write_text
+from pipeline.io.schema import format_error, load_schema, validate
+from pipeline.measurements import GraphBuildInfo, MeasurementRecords, build_graph
+from pipeline.types import MeasurementGraph
+
+__all__ = [
+    "CSV_COLUMNS",
+    "load_measurements",
+    "measurements_from_csv_text",
+    "measurements_from_json",
+    "measurements_to_csv_text",
+    "measurements_to_json",
+    "read_measurements",
+    "write_measurements",
+]
+
+logger = logging.getLogger(__name__)
+
+#: CSV columns: required, one of the angle columns, optional.
+CSV_COLUMNS = ("source", "target", "eta_rad | eta_deg", "weight")
+_EDGE_KEYS = frozenset(("source", "target", "eta_rad", "eta_deg", "weight"))
+_SUFFIXES = (".json", ".csv")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _edge_ok(e) -> bool:
+    """Fast structural check of one JSON edge, equivalent to the schema's edge item."""
+    if type(e) is not dict or not e.keys() <= _EDGE_KEYS:
+        return False
+    s, t = e.get("source"), e.get("target")
+    if not (isinstance(s, str) and s and isinstance(t, str) and t):
+        return False
+    if ("eta_rad" in e) == ("eta_deg" in e):
+        return False
+    if not _is_number(e["eta_rad"] if "eta_rad" in e else e["eta_deg"]):
+        return False
+    return "weight" not in e or _is_number(e["weight"])
+
+
+def _edge_error(e, i: int, source: str) -> SchemaError:
+    """The schema's message for a bad edge ``edges[i]`` (one edge validated, not all)."""
+    where = f"{source}: at edges[{i}]"
+    if type(e) is dict and e.keys() <= _EDGE_KEYS:
+        if "eta_rad" in e and "eta_deg" in e:
+            return SchemaError(f"{where}: give eta_rad or eta_deg, not both")
+        if "eta_rad" not in e and "eta_deg" not in e and "source" in e and "target" in e:
+            return SchemaError(
+                f"{where}: no angle: give eta_rad (radians, [-pi, pi]) or eta_deg (degrees)"
+            )
+    item_schema = load_schema("measurements")["properties"]["edges"]["items"]
+    validator = jsonschema.Draft202012Validator(item_schema)
+    error = jsonschema.exceptions.best_match(validator.iter_errors(e))
+    if error is None:  # pragma: no cover - _edge_ok and the schema disagree
+        return SchemaError(f"{where}: not a valid edge")
+    error.path.appendleft(i)
+    error.path.appendleft("edges")
+    return SchemaError(format_error(error, source))
+
+
+def measurements_from_json(data, source: str = "measurements.json") -> MeasurementRecords:
+    """Records from parsed ``measurements.json`` content (validated against the schema).
+
+    The edges are checked by a fast structural test equivalent to the schema (a
+    full ``jsonschema`` pass costs ~0.1 ms per edge, too slow for 10^6 edges); a
+    failing edge is validated with the schema itself for the message.
+
+    Raises
+    ------
+    SchemaError
+        Naming the file and the key path (``edges[3].eta_rad``).
+    """
+    if isinstance(data, dict) and isinstance(data.get("edges"), list):
+        validate({**data, "edges": []}, "measurements", source)
+        edges = data["edges"]
+        for i, e in enumerate(edges):
+            if not _edge_ok(e):
+                raise _edge_error(e, i, source)
+    else:
+        validate(data, "measurements", source)
+        edges = []
+    units = {"eta_deg" if "eta_deg" in e else "eta_rad" for e in edges}
+    if len(units) > 1:
+        first_deg = next(i for i, e in enumerate(edges) if "eta_deg" in e)
+        first_rad = next(i for i, e in enumerate(edges) if "eta_rad" in e)
+        raise SchemaError(
+            f"{source}: edges mix eta_rad (edges[{first_rad}]) and eta_deg "
+            f"(edges[{first_deg}]): use one unit for all edges"
+        )
+    key = units.pop() if units else "eta_rad"
+    eta = np.fromiter((e[key] for e in edges), np.float64, len(edges))
+    if key == "eta_deg":
+        eta = np.deg2rad(eta)
+    return MeasurementRecords(
+        cameras=tuple(data["cameras"]) if "cameras" in data else None,
+        source=tuple(e["source"] for e in edges),
+        target=tuple(e["target"] for e in edges),
+        eta_rad=eta,
+        weight=np.fromiter((e.get("weight", 1.0) for e in edges), np.float64, len(edges)),
+        anchor=data.get("anchor"),
+        source_file=source,
+        angle_key=key,
+    )
+
+
+def _parse_float(text: str, column: str, line: int, source: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(f"{source}: line {line}: {column} {text!r} is not a number") from None
+
+
+def measurements_from_csv_text(text: str, source: str = "measurements.csv") -> MeasurementRecords:
+    """Records from CSV text ``source,target,eta_rad[,weight]`` with a header line.
+
+    Raises
+    ------
+    InputError
+        No header, an unknown or missing column, a line with the wrong number of
+        fields, a cell that is not a number; the message names the file and line.
+
+    Examples
+    --------
+    >>> r = measurements_from_csv_text("source,target,eta_rad\\nb,a,0.5\\na,c,-1\\n")
+    >>> r.cameras, r.source, r.target, r.eta_rad.tolist(), r.weight.tolist()
+    (None, ('b', 'a'), ('a', 'c'), [0.5, -1.0], [1.0, 1.0])
+    """
+    if text.startswith("\ufeff"):  # a byte order mark from a spreadsheet
+        text = text[1:]
+    rows = []
+    header = None
+    header_line = 0
+    delimiter = ","
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        stripped = raw.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        if header is None:
+            if "," not in stripped:
+                delimiter = ";" if ";" in stripped else ("\t" if "\t" in raw else ",")
+            header = [h.strip() for h in next(csv.reader([raw], delimiter=delimiter))]
+            header_line = lineno
+            continue
+        rows.append((lineno, raw))
+    if header is None:
+        raise InputError(f"{source}: empty file: no header line source,target,eta_rad[,weight]")
+    allowed = ("source", "target", "eta_rad", "eta_deg", "weight")
+    if len(header) >= 3 and all(_looks_numeric(h) for h in header[2:3]):
+        raise InputError(
+            f"{source}: line {header_line}: no header line; the first line must name the "
+            "columns: source,target,eta_rad[,weight]"
+        )
+    for h in header:
+        if h not in allowed:
+            raise InputError(
+                f"{source}: line {header_line}: unknown column {h!r}; allowed columns: "
+                "source, target, eta_rad or eta_deg, weight"
+            )
+    if len(set(header)) != len(header):
+        dup = next(h for h in header if header.count(h) > 1)
+        raise InputError(f"{source}: line {header_line}: column {dup!r} appears twice")
+    for h in ("source", "target"):
+        if h not in header:
+            raise InputError(f"{source}: line {header_line}: missing column {h!r}")
+    if ("eta_rad" in header) == ("eta_deg" in header):
+        what = "both eta_rad and eta_deg" if "eta_rad" in header else "no angle column"
+        raise InputError(
+            f"{source}: line {header_line}: {what}; give one of eta_rad (radians) or "
+            "eta_deg (degrees)"
+        )
+    key = "eta_rad" if "eta_rad" in header else "eta_deg"
+    col = {h: j for j, h in enumerate(header)}
+    n = len(rows)
+    src, tgt = [], []
+    eta = np.empty(n)
+    weight = np.ones(n)
+    lines = np.empty(n, dtype=np.int64)
+    reader = csv.reader((raw for _, raw in rows), delimiter=delimiter)
+    for k, ((lineno, _), fields) in enumerate(zip(rows, reader, strict=True)):
+        if len(fields) != len(header):
+            raise InputError(
+                f"{source}: line {lineno}: {len(fields)} fields, the header has "
+                f"{len(header)} ({delimiter.join(header)})"
+            )
+        s = fields[col["source"]].strip()
+        t = fields[col["target"]].strip()
+        for name, v in (("source", s), ("target", t)):
+            if not v:
+                raise InputError(f"{source}: line {lineno}: empty {name} camera id")
+        src.append(s)
+        tgt.append(t)
+        eta[k] = _parse_float(fields[col[key]].strip(), key, lineno, source)
+        if "weight" in col:
+            cell = fields[col["weight"]].strip()
+            if cell:
+                weight[k] = _parse_float(cell, "weight", lineno, source)
+        lines[k] = lineno
+    if key == "eta_deg":
+        eta = np.deg2rad(eta)
+    return MeasurementRecords(
+        cameras=None,
+        source=tuple(src),
+        target=tuple(tgt),
+        eta_rad=eta,
+        weight=weight,
+        anchor=None,
+        source_file=source,
+        lines=lines,
+        angle_key=key,
+    )
+
+
+def _looks_numeric(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _check_suffix(path: Path, flag: str = "measurements file") -> str:
+    suffix = path.suffix.lower()
+    if suffix not in _SUFFIXES:
+        raise InputError(
+            f"{path}: unknown {flag} format {path.suffix or '(no suffix)'!r}; "
+            f"use {' or '.join(_SUFFIXES)}"
+        )
+    return suffix
+
+
+def read_measurements(path: str | Path) -> MeasurementRecords:
+    """Parse a ``.json`` or ``.csv`` measurements file into unchecked records.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, unknown suffix, bad CSV.
+    SchemaError
+        JSON that is not valid JSON or not valid against the schema.
+    """
+    path = Path(path)
+    suffix = _check_suffix(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: measurements file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise InputError(f"{path}: cannot read measurements file ({reason})") from None
+    if suffix == ".csv":
+        return measurements_from_csv_text(text, str(path))
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SchemaError(
+            f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
+        ) from None
+    return measurements_from_json(data, str(path))
+
+
+def load_measurements(
+    path: str | Path,
+    config: MeasurementsConfig | None = None,
+    *,
+    anchor: str | None = None,
+) -> tuple[MeasurementGraph, GraphBuildInfo]:
+    """Read a measurements file and build the checked graph.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.json`` (``data_schema/measurements.schema.json``) or ``.csv``.
+    config : MeasurementsConfig, optional
+    anchor : str, optional
+        Overrides the file's anchor.
+
+    Returns
+    -------
+    graph : MeasurementGraph
+    info : GraphBuildInfo
+        ``info.notes``: merged duplicate/reversed edges, cameras without edges.
+    """
+    return build_graph(read_measurements(path), config, anchor=anchor)
+
+
+def measurements_to_json(graph: MeasurementGraph, *, comment: str | None = None) -> dict:
+    """The ``measurements.json`` content of ``graph`` (inverse of the reader).
+
+    >>> g = MeasurementGraph(("a", "b"), np.array([0], np.int32), np.array([1], np.int32),
+    ...                      np.array([0.25]), np.array([1.0]))
+    >>> measurements_to_json(g)
+    {'cameras': ['a', 'b'], 'anchor': 'a', 'edges': [{'source': 'a', 'target': 'b', \
+'eta_rad': 0.25, 'weight': 1.0}]}
+    """
+    ids = graph.camera_ids
+    data: dict = {}
+    if comment is not None:
+        data["comment"] = comment
+    data["cameras"] = list(ids)
+    data["anchor"] = ids[graph.anchor]
+    data["edges"] = [
+        {"source": ids[s], "target": ids[t], "eta_rad": e, "weight": w}
+        for s, t, e, w in zip(
+            graph.source.tolist(),
+            graph.target.tolist(),
+            graph.eta_rad.tolist(),
+            graph.weight.tolist(),
+            strict=True,
+        )
+    ]
+    return data
+
+
+def measurements_to_csv_text(graph: MeasurementGraph) -> str:
+    """CSV text ``source,target,eta_rad,weight`` (floats written to round-trip exactly).
+
+    A CSV has no camera list: cameras without edges, and an anchor that is not the
+    first camera to appear, are lost (a warning is logged).
+    """
+    ids = graph.camera_ids
+    appearing = dict.fromkeys(np.stack([graph.source, graph.target], axis=1).reshape(-1).tolist())
+    if len(appearing) != graph.num_cameras:
+        logger.warning(
+            "CSV output drops %d camera(s) without edges", graph.num_cameras - len(appearing)
+        )
+    if graph.num_edges and next(iter(appearing)) != graph.anchor:
+        logger.warning(
+            "CSV output cannot name the anchor %r: reading it back anchors the first camera",
+            ids[graph.anchor],
+        )
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(["source", "target", "eta_rad", "weight"])
+    for s, t, e, w in zip(
+        graph.source.tolist(),
+        graph.target.tolist(),
+        graph.eta_rad.tolist(),
+        graph.weight.tolist(),
+        strict=True,
+    ):
+        writer.writerow([ids[s], ids[t], repr(e), repr(w)])
+    return out.getvalue()
+
+
+def write_measurements(
+    path: str | Path, graph: MeasurementGraph, *, comment: str | None = None
+) -> Path:
+    """Write ``graph`` as ``.json`` or ``.csv`` (by suffix), atomically; returns the path.
+
+    The JSON is validated against the schema before it is written.
+    """
+    path = Path(path)
+    suffix = _check_suffix(path)
+    if suffix == ".csv":
+        atomic_write_text(path, measurements_to_csv_text(graph))
+        return path
+    data = measurements_to_json(graph, comment=comment)
+    for e in data["edges"]:
+        if not (math.isfinite(e["eta_rad"]) and math.isfinite(e["weight"])):
+            raise InputError(f"{path}: refusing to write a non-finite angle or weight: {e}")
+    measurements_from_json(data, str(path))
+    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    return path

@@ -1,0 +1,468 @@
+"""The result file ``result.json`` (``data_schema/result.schema.json``) and its converters.
+
+``camnet estimate`` and ``camnet calibrate`` both write it. In memory it is a
+:class:`YawResult` of frozen records; :func:`result_to_json` / :func:`result_from_json`
+convert both ways (a round-trip test guards the pair), :func:`write_result` writes it
+atomically (temporary file in the same folder, then rename) after validating it, and
+:func:`load_result` reads and validates it.
+
+Yaws follow CONVENTIONS.md: about world +z, counter-clockwise seen from above, 0 along
++x, radians in ``[-pi, pi)`` with each component's anchor at 0. Every angle is written
+in radians and degrees (``yaw_rad`` and ``yaw_deg``); the degrees are derived from the
+radians on writing and ignored on reading (the radians are the data).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pipeline.errors import InputError, SchemaError
+from pipeline.io.schema import validate
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "CameraResult",
+    "ComponentSummary",
+    "DroppedEdge",
+    "EdgeResult",
+    "ResultMetrics",
+    "YawResult",
+    "atomic_write_text",
+    "dumps_records",
+    "load_result",
+    "result_from_json",
+    "result_to_json",
+    "write_result",
+]
+
+SCHEMA_VERSION = 1
+
+#: Records per list (head and tail) that :func:`write_result` validates with jsonschema.
+_VALIDATE_ROWS = 500
+
+CameraStatus = Literal["estimated", "not_connected", "no_image", "no_matches", "rejected"]
+
+
+def _deg(x: float | None) -> float | None:
+    return None if x is None else math.degrees(x)
+
+
+def _deg_half_open(x_rad: float | None) -> float | None:
+    """Degrees of an angle in [-pi, pi), kept in [-180, 180) despite rounding."""
+    if x_rad is None:
+        return None
+    d = math.degrees(x_rad)
+    return -180.0 if d >= 180.0 else d
+
+
+@dataclass(frozen=True)
+class CameraResult:
+    """One camera of the result.
+
+    Attributes
+    ----------
+    id : str
+    yaw_rad : float or None
+        Estimated yaw in ``[-pi, pi)`` relative to the component's anchor; None when
+        the camera has no estimate (front-end statuses).
+    component : int or None
+        Index into :attr:`YawResult.components`.
+    status : {"estimated", "not_connected", "no_image", "no_matches", "rejected"}
+    reason : str or None
+    yaw_sigma_deg : float or None
+        Standard deviation of the yaw from step C, degrees.
+    true_yaw_rad : float or None
+        Ground truth relative to the component anchor's true yaw, ``[-pi, pi)``.
+    yaw_error_anchored_deg, yaw_error_aligned_deg : float or None
+        ``wrap(yaw - true_yaw)`` in degrees, anchored / after the best offset.
+    """
+
+    id: str
+    yaw_rad: float | None
+    component: int | None
+    status: CameraStatus = "estimated"
+    reason: str | None = None
+    yaw_sigma_deg: float | None = None
+    true_yaw_rad: float | None = None
+    yaw_error_anchored_deg: float | None = None
+    yaw_error_aligned_deg: float | None = None
+
+    @property
+    def yaw_deg(self) -> float | None:
+        """``yaw_rad`` in degrees, ``[-180, 180)``."""
+        return _deg_half_open(self.yaw_rad)
+
+
+@dataclass(frozen=True)
+class EdgeResult:
+    """One edge used by the estimator (one per camera pair).
+
+    Attributes
+    ----------
+    source, target : str
+        Camera ids of the orientation ``(s(e), t(e))``.
+    eta_rad : float
+        The measurement used, ``[-pi, pi)`` (paper eq. 1).
+    k : int or None
+        Estimated ``K_e`` (eq. 14-15); None for methods without an integer step.
+    residual_rad : float or None
+        ``wrap(theta_hat_s - theta_hat_t - eta_e)``.
+    weight : float or None
+        Weight used in step C.
+    component : int or None
+    inliers, inlier_ratio, residual_tilt_deg, eta_sigma_deg : optional
+        Front-end quality figures of the pair.
+    """
+
+    source: str
+    target: str
+    eta_rad: float
+    k: int | None
+    residual_rad: float | None
+    weight: float | None = None
+    component: int | None = None
+    inliers: int | None = None
+    inlier_ratio: float | None = None
+    residual_tilt_deg: float | None = None
+    eta_sigma_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class DroppedEdge:
+    """A measurement or candidate pair that was not used, with the reason."""
+
+    source: str
+    target: str
+    reason: str
+    stage: str | None = None
+    eta_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class ComponentSummary:
+    """A connected component of the measurement graph, estimated with its own anchor."""
+
+    id: int
+    anchor: str
+    num_cameras: int
+    num_edges: int
+    num_cycles: int | None = None
+
+
+@dataclass(frozen=True)
+class ResultMetrics:
+    """Quality figures (``metrics`` in the file); None means not computed.
+
+    ``W_rad2`` is paper eq. (3); ``theory_W_rad2`` the Sec. 5.3 value
+    ``sigma^2/N sum_v R_v,anchor`` for ``noise_sigma_rad``; the yaw errors follow
+    CONVENTIONS.md ("Errors against ground truth").
+    """
+
+    residual_rms_deg: float | None = None
+    residual_max_deg: float | None = None
+    W_rad2: float | None = None
+    e_K: float | None = None
+    k_class_correct: bool | None = None
+    theory_W_rad2: float | None = None
+    noise_sigma_rad: float | None = None
+    yaw_rms_anchored_deg: float | None = None
+    yaw_max_anchored_deg: float | None = None
+    yaw_rms_aligned_deg: float | None = None
+    yaw_max_aligned_deg: float | None = None
+    num_compared: int | None = None
+
+
+@dataclass(frozen=True)
+class YawResult:
+    """The content of ``result.json``.
+
+    Attributes
+    ----------
+    method : {"minimal-cycles", "tree", "fl", "spectral"}
+    anchor : str
+        Anchor (yaw 0) of component 0.
+    cameras : tuple of CameraResult
+        In input order.
+    edges : tuple of EdgeResult
+    dropped_edges : tuple of DroppedEdge
+    components : tuple of ComponentSummary
+    metrics : ResultMetrics
+    timing_s : dict of str to float
+        Wall time per stage, seconds.
+    config : dict
+        The effective config (``pipeline.config.to_mapping``).
+    notes : tuple of str
+    tree : str or None
+    input : str or None
+        Measurements file or dataset folder.
+    ground_truth : str or None
+    camnet_version : str or None
+    """
+
+    method: str
+    anchor: str
+    cameras: tuple[CameraResult, ...]
+    edges: tuple[EdgeResult, ...]
+    dropped_edges: tuple[DroppedEdge, ...] = ()
+    components: tuple[ComponentSummary, ...] = ()
+    metrics: ResultMetrics = field(default_factory=ResultMetrics)
+    timing_s: dict[str, float] = field(default_factory=dict)
+    config: dict[str, Any] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+    tree: str | None = None
+    input: str | None = None
+    ground_truth: str | None = None
+    camnet_version: str | None = None
+
+    def camera(self, camera_id: str) -> CameraResult:
+        """The camera ``camera_id``; KeyError naming a few known ids."""
+        for c in self.cameras:
+            if c.id == camera_id:
+                return c
+        known = ", ".join(c.id for c in self.cameras[:5])
+        raise KeyError(f"no camera {camera_id!r} in the result (cameras: {known}, ...)")
+
+    @property
+    def yaw_rad_by_id(self) -> dict[str, float | None]:
+        """Estimated yaw (radians) of each camera, by id."""
+        return {c.id: c.yaw_rad for c in self.cameras}
+
+
+def _drop_none(d: dict) -> dict:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def _camera_to_json(c: CameraResult) -> dict:
+    d = {
+        "id": c.id,
+        "yaw_rad": c.yaw_rad,
+        "yaw_deg": c.yaw_deg,
+        "component": c.component,
+        "status": c.status,
+    }
+    d.update(
+        _drop_none(
+            {
+                "reason": c.reason,
+                "yaw_sigma_deg": c.yaw_sigma_deg,
+                "true_yaw_rad": c.true_yaw_rad,
+                "true_yaw_deg": _deg_half_open(c.true_yaw_rad),
+                "yaw_error_anchored_deg": c.yaw_error_anchored_deg,
+                "yaw_error_aligned_deg": c.yaw_error_aligned_deg,
+            }
+        )
+    )
+    return d
+
+
+def _edge_to_json(e: EdgeResult) -> dict:
+    d = {"source": e.source, "target": e.target, "eta_rad": e.eta_rad}
+    d["eta_deg"] = _deg_half_open(e.eta_rad)
+    d.update(
+        _drop_none(
+            {
+                "weight": e.weight,
+                "component": e.component,
+            }
+        )
+    )
+    d["k"] = e.k
+    d["residual_rad"] = e.residual_rad
+    d["residual_deg"] = _deg(e.residual_rad)
+    d.update(
+        _drop_none(
+            {
+                "inliers": e.inliers,
+                "inlier_ratio": e.inlier_ratio,
+                "residual_tilt_deg": e.residual_tilt_deg,
+                "eta_sigma_deg": e.eta_sigma_deg,
+            }
+        )
+    )
+    return d
+
+
+def _dropped_to_json(e: DroppedEdge) -> dict:
+    d = {"source": e.source, "target": e.target, "reason": e.reason}
+    d.update(_drop_none({"stage": e.stage, "eta_rad": e.eta_rad}))
+    if e.eta_rad is not None:
+        d["eta_deg"] = _deg_half_open(e.eta_rad)
+    return d
+
+
+def result_to_json(result: YawResult) -> dict:
+    """Plain-data form of ``result`` (what :func:`write_result` writes).
+
+    Optional fields that are None are left out, except ``yaw_rad``/``yaw_deg``,
+    ``component``, ``k`` and ``residual_rad``, which the schema requires (as null).
+    """
+    data: dict = {"schema_version": SCHEMA_VERSION}
+    if result.camnet_version is not None:
+        data["camnet_version"] = result.camnet_version
+    data["method"] = result.method
+    data["tree"] = result.tree
+    data["anchor"] = result.anchor
+    data.update(_drop_none({"input": result.input, "ground_truth": result.ground_truth}))
+    data["components"] = [_drop_none(dataclasses.asdict(c)) for c in result.components]
+    data["metrics"] = _drop_none(dataclasses.asdict(result.metrics))
+    data["timing_s"] = {k: float(v) for k, v in result.timing_s.items()}
+    data["notes"] = list(result.notes)
+    data["cameras"] = [_camera_to_json(c) for c in result.cameras]
+    data["edges"] = [_edge_to_json(e) for e in result.edges]
+    data["dropped_edges"] = [_dropped_to_json(e) for e in result.dropped_edges]
+    data["config"] = result.config
+    return data
+
+
+def _pick(cls, d: dict):
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {k: v for k, v in d.items() if k in names}
+    return cls(**kwargs)
+
+
+def result_from_json(data: Any, source: str = "result.json") -> YawResult:
+    """Build a :class:`YawResult` from parsed ``result.json`` content.
+
+    Raises
+    ------
+    SchemaError
+        The content does not validate against ``data_schema/result.schema.json``.
+    """
+    validate(data, "result", source)
+    return YawResult(
+        method=data["method"],
+        anchor=data["anchor"],
+        cameras=tuple(_pick(CameraResult, c) for c in data["cameras"]),
+        edges=tuple(_pick(EdgeResult, e) for e in data["edges"]),
+        dropped_edges=tuple(_pick(DroppedEdge, e) for e in data.get("dropped_edges", [])),
+        components=tuple(_pick(ComponentSummary, c) for c in data.get("components", [])),
+        metrics=_pick(ResultMetrics, data["metrics"]),
+        timing_s=dict(data["timing_s"]),
+        config=data["config"],
+        notes=tuple(data.get("notes", [])),
+        tree=data.get("tree"),
+        input=data.get("input"),
+        ground_truth=data.get("ground_truth"),
+        camnet_version=data.get("camnet_version"),
+    )
+
+
+def dumps_records(data: dict) -> str:
+    """JSON text of a mapping, with each record of a top-level list on one line.
+
+    Readable by people and by ``git diff``, and a tenth of the size of ``indent=2``
+    output for 10^6 cameras.
+
+    >>> print(dumps_records({"a": 1, "rows": [{"x": 1}, {"x": 2}], "c": {"d": []}}), end="")
+    {
+     "a": 1,
+     "rows": [
+      {"x": 1},
+      {"x": 2}
+     ],
+     "c": {"d": []}
+    }
+    """
+    parts = []
+    for k, v in data.items():
+        key = json.dumps(k)
+        if isinstance(v, list) and v and all(isinstance(r, dict) for r in v):
+            rows = ",\n".join("  " + json.dumps(r, allow_nan=False) for r in v)
+            parts.append(f" {key}: [\n{rows}\n ]")
+        else:
+            parts.append(f" {key}: {json.dumps(v, allow_nan=False)}")
+    return "{\n" + ",\n".join(parts) + "\n}\n"
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically: a temporary file in the same folder, then
+    ``os.replace``. Readers never see a half-written file; an interrupted write
+    leaves the old file (if any) intact.
+
+    Raises
+    ------
+    InputError
+        The folder does not exist or is not writable.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"{path}: folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write in {folder} ({exc.strerror})") from None
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_result(path: str | Path, result: YawResult) -> Path:
+    """Validate ``result`` against the schema and write it to ``path`` atomically.
+
+    Raises
+    ------
+    SchemaError
+        The result does not validate (a bug in the caller: e.g. NaN, unknown status).
+
+    Notes
+    -----
+    Deviation: of lists longer than ``2 * _VALIDATE_ROWS`` records only the first and
+    last ``_VALIDATE_ROWS`` go through ``jsonschema`` (about 0.1 ms per record, i.e.
+    minutes for 10^6 cameras). The records are built from typed dataclasses, and
+    non-finite numbers anywhere are refused by the JSON encoder; :func:`load_result`
+    validates every record.
+    """
+    path = Path(path)
+    data = result_to_json(result)
+    sample = dict(data)
+    for key in ("cameras", "edges", "dropped_edges"):
+        rows = data[key]
+        if len(rows) > 2 * _VALIDATE_ROWS:
+            sample[key] = rows[:_VALIDATE_ROWS] + rows[-_VALIDATE_ROWS:]
+    validate(sample, "result", str(path))
+    try:
+        text = dumps_records(data)
+    except ValueError as exc:  # NaN or infinity somewhere
+        raise SchemaError(f"{path}: result holds a non-finite number ({exc})") from None
+    return atomic_write_text(path, text)
+
+
+def load_result(path: str | Path) -> YawResult:
+    """Read and validate ``result.json``.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file.
+    SchemaError
+        Not JSON, or not valid against the schema.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: result file not found") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read result file ({exc.strerror})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SchemaError(
+            f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
+        ) from None
+    return result_from_json(data, str(path))

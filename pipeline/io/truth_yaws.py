@@ -1,0 +1,113 @@
+"""True yaws for ``camnet estimate --ground-truth``: a minimal file, or ``ground_truth.yaml``.
+
+Two forms are accepted (JSON or YAML, by content; YAML is a superset of JSON):
+
+- ``camnet render``'s ``ground_truth.yaml`` (``data_schema/ground_truth.schema.json``:
+  full poses and overlapping pairs), read and checked by
+  :func:`pipeline.io.ground_truth.load_ground_truth`;
+- the minimal form ``data_schema/truth_yaws.schema.json``, for measurements that come
+  from elsewhere: ``cameras: [{id, yaw_rad | yaw_deg}]``.
+
+A file is read as the full form when it has ``pairs`` or a camera with more keys than
+``id`` and a yaw; otherwise as the minimal form. Only yaw differences matter: errors
+are computed with each component's anchor at 0 (CONVENTIONS.md).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import yaml
+
+from pipeline.angles import wrap
+from pipeline.errors import InputError, SchemaError
+from pipeline.io.schema import validate
+
+__all__ = ["load_truth_yaws", "truth_yaws_from_mapping", "write_truth_yaws"]
+
+_MINIMAL_KEYS = frozenset(("id", "yaw_rad", "yaw_deg"))
+
+
+def _is_full_form(data) -> bool:
+    if not isinstance(data, dict):
+        return False
+    if "pairs" in data or "anchor" in data:
+        return True
+    cams = data.get("cameras")
+    return isinstance(cams, list) and any(
+        isinstance(c, dict) and not c.keys() <= _MINIMAL_KEYS for c in cams
+    )
+
+
+def truth_yaws_from_mapping(data, source: str = "truth") -> dict[str, float]:
+    """True yaw in radians, ``[-pi, pi)``, by camera id, from the minimal form.
+
+    Raises
+    ------
+    SchemaError
+        Not valid against ``truth_yaws.schema.json`` (names file and key path).
+    InputError
+        A camera id given twice.
+
+    Examples
+    --------
+    >>> truth_yaws_from_mapping({"cameras": [{"id": "a", "yaw_deg": 90}, {"id": "b",
+    ...     "yaw_rad": 4.0}]})
+    {'a': 1.5707963267948966, 'b': -2.2831853071795862}
+    """
+    validate(data, "truth_yaws", source)
+    out: dict[str, float] = {}
+    for i, c in enumerate(data["cameras"]):
+        if c["id"] in out:
+            raise InputError(f"{source}: cameras[{i}]: camera id {c['id']!r} is given twice")
+        yaw = c["yaw_rad"] if "yaw_rad" in c else math.radians(c["yaw_deg"])
+        out[c["id"]] = wrap(float(yaw))
+    return out
+
+
+def load_truth_yaws(path: str | Path) -> dict[str, float]:
+    """Read true yaws (radians, ``[-pi, pi)``) by camera id from ``path``.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, duplicate ids, inconsistent full ground truth.
+    SchemaError
+        Not JSON/YAML, or valid against neither form.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: ground-truth file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise InputError(f"{path}: cannot read ground-truth file ({reason})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise SchemaError(f"{path}: not valid YAML or JSON ({exc})") from None
+    if _is_full_form(data):
+        from pipeline.io.ground_truth import ground_truth_from_mapping
+
+        return dict(ground_truth_from_mapping(data, source=path).yaw_rad_by_id)
+    return truth_yaws_from_mapping(data, str(path))
+
+
+def write_truth_yaws(path: str | Path, yaw_rad_by_id: dict[str, float], *, comment=None) -> Path:
+    """Write the minimal form (``yaw_rad``, YAML or JSON by suffix); returns the path."""
+    from pipeline.io.results import atomic_write_text
+
+    path = Path(path)
+    data: dict = {}
+    if comment is not None:
+        data["comment"] = comment
+    data["cameras"] = [{"id": k, "yaw_rad": float(wrap(v))} for k, v in yaw_rad_by_id.items()]
+    validate(data, "truth_yaws", str(path))
+    if path.suffix.lower() == ".json":
+        text = json.dumps(data, indent=1) + "\n"
+    else:
+        text = yaml.safe_dump(data, sort_keys=False)
+    return atomic_write_text(path, text)

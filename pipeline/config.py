@@ -27,6 +27,7 @@ __all__ = [
     "MeasurementsConfig",
     "ReportConfig",
     "SO2Config",
+    "TwoViewConfig",
     "VerifyConfig",
     "apply_overrides",
     "config_json_schema",
@@ -152,6 +153,40 @@ class ReportConfig:
     plot_dpi: int = 110
 
 
+# --- two_view: two-view geometry and yaw measurements (pipeline/two_view.py) ------------
+
+
+@dataclass(frozen=True)
+class TwoViewConfig:
+    """Options of the two-view routes (issue 5, stage 3; pipeline/two_view.py)."""
+
+    # Route: gravity-aware upright solver (default), OpenCV five-point, or eight-point (eq. 8).
+    route: Literal["upright", "five-point", "eight-point"] = "upright"
+    # RANSAC inlier threshold on the Sampson error, in pixels.
+    ransac_threshold_px: float = 1.5
+    # RANSAC confidence of having drawn one all-inlier sample.
+    ransac_confidence: float = 0.9999
+    # Hard caps on RANSAC iterations.
+    ransac_max_iterations: int = 2000
+    ransac_min_iterations: int = 20
+    # Seed of the RANSAC sampler (deterministic runs).
+    seed: int = 0
+    # Fewest matches to attempt a pair, and fewest final inliers to accept it.
+    min_matches: int = 15
+    min_inliers: int = 15
+    # Reject minimal-sample hypotheses whose parallax exceeds 90 deg (the +/-pi flip).
+    reject_backward_parallax: bool = True
+    # Gauss-Newton / Levenberg-Marquardt refinement on the Sampson error.
+    refine_max_iterations: int = 30
+    refine_tolerance: float = 1e-10  # stop when the relative cost decrease is below this
+    # Gravity noise (rad) below which gravity is treated as exact (upright model only).
+    exact_gravity_sigma_rad: float = 1e-9
+    # Inlier threshold inflation with inexact gravity: threshold += this * f_px * sigma_rad.
+    gravity_threshold_factor: float = 3.0
+    # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
+    min_pixel_sigma_px: float = 0.05
+
+
 # --- the whole config -------------------------------------------------------------
 
 
@@ -160,6 +195,7 @@ class CamnetConfig:
     """Every stage's options; the effective config is written next to each result."""
 
     so2: SO2Config = field(default_factory=SO2Config)
+    two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
     measurements: MeasurementsConfig = field(default_factory=MeasurementsConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)

@@ -1,0 +1,285 @@
+"""Stage 3: the relative pose of a matched pair and its yaw measurement (issue 5).
+
+One interface over three routes (``TwoViewConfig.route``):
+
+* ``"upright"`` (default): gravity-aware 3-point solver in RANSAC, Sampson refinement of
+  ``(eta, t)``, and with inexact gravity the full pose refined with the gravity prior
+  (:mod:`pipeline.upright`);
+* ``"five-point"``: OpenCV USAC/MAGSAC + ``recoverPose`` (:mod:`pipeline.essential`);
+* ``"eight-point"``: the normalised eight-point algorithm in RANSAC, the route the
+  paper names (Sec. 4, eq. 8, ref. [14]).
+
+Each route gives ``R_vu`` (``p_u = R_vu p_v + t_vu``, CONVENTIONS.md); the yaw
+measurement of the edge (s, t) = (v, u) is the yaw of the gravity-aligned
+``M = G_u R_vu G_v^T`` (paper eq. 9: ``M = R(eta_vu)``, ``eta_vu = theta_v - theta_u``).
+
+Its uncertainty ``eta_sigma_rad`` is first order: for the upright route with exact
+gravity ``var(eta)`` is the ``[0, 0]`` entry of ``sigma_px^2 (J^T J)^-1`` of the
+refinement; for the other routes the 5-DoF Sampson Jacobian is evaluated at the
+estimate on its inliers and ``var(eta) = j^T Cov(w) j`` with ``j`` the row of
+``G_u`` along up; the given gravity noise is added through the extraction
+(:func:`pipeline.upright.eta_gravity_sensitivity`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from pipeline.config import CamnetConfig, TwoViewConfig
+from pipeline.errors import ConfigError, InputError
+from pipeline.essential import (
+    essential_from_pose,
+    estimate_essential_eight_point,
+    estimate_essential_five_point,
+    fundamental_from_essential,
+    homogeneous,
+    sampson_error_px,
+)
+from pipeline.gravity import align_relative_rotation
+from pipeline.types import TwoViewInfo, TwoViewYaw
+from pipeline.upright import (
+    _safe_inverse,
+    estimate_upright,
+    eta_gravity_sensitivity,
+    pose_residuals_and_jacobian,
+)
+from pipeline.yaw import yaw_from_upright
+
+__all__ = ["ROUTES", "estimate_relative_yaw"]
+
+logger = logging.getLogger(__name__)
+
+ROUTES = ("upright", "five-point", "eight-point")
+
+#: Points per minimal sample of each route.
+_MIN_POINTS = {"upright": 3, "five-point": 5, "eight-point": 8}
+
+
+def _check_points(name: str, pts) -> np.ndarray:
+    a = np.asarray(pts)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise InputError(f"{name} must have shape (N, 2), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise InputError(f"{name} must be numeric, got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name} contains NaN or inf")
+    return a
+
+
+def _check_K(name: str, K) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise InputError(f"{name} must be a finite (3, 3) camera matrix, got shape {K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
+        raise InputError(f"{name} must have fx, fy > 0 and last row (0, 0, 1), got {K.tolist()}")
+    return K
+
+
+def _check_G(name: str, G) -> np.ndarray:
+    G = np.asarray(G, dtype=np.float64)
+    if G.shape != (3, 3) or not np.all(np.isfinite(G)):
+        raise InputError(f"{name} must be a finite (3, 3) rotation, got shape {G.shape}")
+    if not np.allclose(G @ G.T, np.eye(3), atol=1e-6) or np.linalg.det(G) < 0:
+        raise InputError(f"{name} is not a rotation matrix (G G^T != I or det < 0)")
+    return G
+
+
+def _check_sigma(name: str, value) -> float:
+    s = float(value)
+    if not math.isfinite(s) or s < 0:
+        raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
+    return s
+
+
+def _failure(route: str, n: int, decision: str, iterations: int = 0, score: float = math.nan):
+    info = TwoViewInfo(
+        route=route,
+        ok=False,
+        decision=decision,
+        inlier_mask=np.zeros(n, dtype=bool),
+        num_inliers=0,
+        inlier_ratio=0.0,
+        ransac_iterations=iterations,
+        score=score,
+    )
+    return None, info
+
+
+def _pose_eta_variance(R, t, xh_v, xh_u, K_v, K_u, G_u, min_sigma_px: float) -> float:
+    """``j^T Cov(w) j`` from the 5-DoF Sampson Gauss-Newton Hessian at (R, t)."""
+    r, J = pose_residuals_and_jacobian(R, t, xh_v, xh_u, K_v, K_u)
+    sigma2 = max(float(r @ r) / max(r.size - 5, 1), min_sigma_px**2)
+    cov = sigma2 * _safe_inverse(J.T @ J)
+    j = G_u[2, :]
+    return float(j @ cov[:3, :3] @ j)
+
+
+def estimate_relative_yaw(
+    pts_v_px,
+    pts_u_px,
+    K_v,
+    K_u,
+    G_v,
+    G_u,
+    config: TwoViewConfig | CamnetConfig,
+    *,
+    gravity_sigma_v_rad: float = 0.0,
+    gravity_sigma_u_rad: float = 0.0,
+) -> tuple[TwoViewYaw | None, TwoViewInfo]:
+    """Relative pose and yaw measurement ``eta_vu`` of one matched pair of views.
+
+    Parameters
+    ----------
+    pts_v_px, pts_u_px : (N, 2) float64
+        Undistorted pixel coordinates (``cv2.undistortPoints(..., P=K)``) of the
+        matched keypoints; row i of both is one match; v is the edge's source.
+    K_v, K_u : (3, 3)
+        Camera matrices (the ``P`` used to undistort).
+    G_v, G_u : (3, 3)
+        ``R_level_from_cam`` of each camera (``pipeline.gravity``).
+    config : TwoViewConfig or CamnetConfig
+        Route and thresholds (a ``CamnetConfig`` is read at ``.two_view``).
+    gravity_sigma_v_rad, gravity_sigma_u_rad : float, keyword-only
+        Per-axis standard deviation of each camera's gravity direction, radians.
+        Zero means exact (the upright model is then imposed exactly).
+
+    Returns
+    -------
+    model : TwoViewYaw or None
+        None when the pair fails (then ``info.decision`` says why).
+    info : TwoViewInfo
+
+    Raises
+    ------
+    InputError
+        On arrays of the wrong shape or values (NaN, a K or G that is not one).
+    ConfigError
+        On an unknown route.
+
+    Examples
+    --------
+    A level pair 0.3 rad apart in yaw, looking at a wall of points:
+
+    >>> from pipeline.gravity import level_from_cam_from_tilt_roll
+    >>> from pipeline.rotation import rot_z
+    >>> rng = np.random.default_rng(1)
+    >>> K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    >>> G = level_from_cam_from_tilt_roll(0.0, 0.0)
+    >>> X_v = rng.uniform([-3, -2, 6], [3, 2, 12], (60, 3))   # points in camera v
+    >>> R_vu = G.T @ rot_z(0.3) @ G                           # theta_v - theta_u = 0.3
+    >>> X_u = X_v @ R_vu.T + [0.5, 0.0, 0.1]
+    >>> px = lambda X: X[:, :2] / X[:, 2:] * 500 + [320, 240]
+    >>> model, info = estimate_relative_yaw(px(X_v), px(X_u), K, K, G, G, TwoViewConfig())
+    >>> info.ok, info.num_inliers, round(model.eta_rad, 9)
+    (True, 60, 0.3)
+    """
+    if isinstance(config, CamnetConfig):
+        config = config.two_view
+    route = config.route
+    if route not in ROUTES:
+        raise ConfigError(f"two_view.route {route!r} is not one of {', '.join(ROUTES)}")
+    pts_v = _check_points("pts_v_px", pts_v_px)
+    pts_u = _check_points("pts_u_px", pts_u_px)
+    if pts_v.shape != pts_u.shape:
+        raise InputError(
+            f"pts_v_px and pts_u_px must have the same shape, got {pts_v.shape} and {pts_u.shape}"
+        )
+    K_v, K_u = _check_K("K_v", K_v), _check_K("K_u", K_u)
+    G_v, G_u = _check_G("G_v", G_v), _check_G("G_u", G_u)
+    sv = _check_sigma("gravity_sigma_v_rad", gravity_sigma_v_rad)
+    su = _check_sigma("gravity_sigma_u_rad", gravity_sigma_u_rad)
+    n = pts_v.shape[0]
+    need = max(config.min_matches, _MIN_POINTS[route])
+    if n < need:
+        return _failure(route, n, f"too few matches: {n} < {need}")
+    rng = np.random.default_rng(config.seed)
+    xh_v, xh_u = homogeneous(pts_v), homogeneous(pts_u)
+    refine_iterations = 0
+
+    if route == "upright":
+        res = estimate_upright(
+            pts_v,
+            pts_u,
+            K_v,
+            K_u,
+            G_v,
+            G_u,
+            config,
+            gravity_sigma_v_rad=sv,
+            gravity_sigma_u_rad=su,
+            rng=rng,
+        )
+        if res.refinement is None:
+            return _failure(route, n, "degenerate: no upright hypothesis", res.ransac_iterations)
+        R, t = res.refinement.R_u_from_v, res.refinement.t_u_from_v
+        mask, iterations, score = res.inlier_mask, res.ransac_iterations, res.score
+        var_eta = res.eta_variance_rad2
+        refine_iterations = res.refinement.iterations
+    else:
+        if route == "five-point":
+            R, t, res = estimate_essential_five_point(
+                pts_v,
+                pts_u,
+                K_v,
+                K_u,
+                threshold_px=config.ransac_threshold_px,
+                confidence=config.ransac_confidence,
+                max_iterations=config.ransac_max_iterations,
+            )
+        else:
+            R, t, res = estimate_essential_eight_point(
+                pts_v,
+                pts_u,
+                K_v,
+                K_u,
+                threshold_px=config.ransac_threshold_px,
+                confidence=config.ransac_confidence,
+                max_iterations=config.ransac_max_iterations,
+                min_iterations=config.ransac_min_iterations,
+                rng=rng,
+            )
+        if R is None:
+            return _failure(route, n, "degenerate: no essential matrix", res.iterations)
+        mask, iterations, score = res.inlier_mask, res.iterations, res.score
+        var_eta = math.inf
+        if mask.sum() > 5:
+            var_eta = _pose_eta_variance(
+                R, t, xh_v[mask], xh_u[mask], K_v, K_u, G_u, config.min_pixel_sigma_px
+            )
+            gv, gu = eta_gravity_sensitivity(R, G_v, G_u)
+            var_eta += sv**2 * gv + su**2 * gu
+
+    num_inliers = int(mask.sum())
+    F = fundamental_from_essential(essential_from_pose(R, t), K_v, K_u)
+    r = sampson_error_px(F, xh_v[mask], xh_u[mask])
+    rms = float(np.sqrt(np.mean(r**2))) if num_inliers else math.nan
+    eta, tilt = yaw_from_upright(align_relative_rotation(R, G_v, G_u))
+    ok = num_inliers >= config.min_inliers
+    decision = "" if ok else f"too few inliers: {num_inliers} < {config.min_inliers}"
+    info = TwoViewInfo(
+        route=route,
+        ok=ok,
+        decision=decision,
+        inlier_mask=mask,
+        num_inliers=num_inliers,
+        inlier_ratio=num_inliers / n,
+        ransac_iterations=iterations,
+        score=float(score),
+        sampson_rms_px=rms,
+        refine_iterations=refine_iterations,
+    )
+    if not ok:
+        return None, info
+    model = TwoViewYaw(
+        R_u_from_v=np.asarray(R, dtype=np.float64),
+        t_u_from_v=np.asarray(t, dtype=np.float64).ravel(),
+        eta_rad=float(eta),
+        residual_tilt_rad=float(tilt),
+        eta_sigma_rad=float(math.sqrt(var_eta)) if math.isfinite(var_eta) else math.inf,
+    )
+    logger.debug("%s: %d/%d inliers, eta %.5f rad", route, num_inliers, n, eta)
+    return model, info

@@ -1,0 +1,628 @@
+"""Route 3: the gravity-aware (upright) relative pose, and the gravity-prior refinement.
+
+With both gravity vectors known, rotate each camera's bearings into its level frame
+(``b = G x``, CONVENTIONS.md). The level frames differ by a rotation about z only,
+``M = G_u R_vu G_v^T = Rz(eta)``, so with ``t_L = G_u t_vu`` the epipolar constraint
+of a match reads
+
+    b_u^T [t_L]_x Rz(eta) b_v = 0,   i.e.   t_L . (Rz(eta) b_v x b_u) = 0.       (U1)
+
+Three unknowns remain (eta and the unit t_L): three matches fix them. Stacking the
+three rows ``w_i(eta) = Rz(eta) b_v,i x b_u,i``, a solution exists iff
+
+    det [w_1; w_2; w_3](eta) = 0,                                                 (U2)
+
+and ``t_L`` spans the null space of that matrix. With ``x = tan(eta / 2)``,
+``(1 + x^2) Rz(eta) b = ((1 - x^2) b_x - 2x b_y, 2x b_x + (1 - x^2) b_y, (1 + x^2) b_z)``
+is quadratic in x, so (U2) times ``(1 + x^2)^3`` is a polynomial of degree 6 in x; its
+real roots are the candidate yaws (at most 4 are real: the factor ``1 + x^2`` divides
+it, [F], [S]). This is the constraint PoseLib's ``relpose_upright_3pt`` solves (with
+gravity along y); the derivation and the code here are our own.
+
+The minimal solver runs inside RANSAC (:func:`pipeline.essential.ransac`), then
+``(eta, t_L)`` is refined on all inliers by Levenberg-Marquardt on the pixel Sampson
+error with the analytic Jacobian (:func:`refine_upright`), and ``var(eta)`` is read off
+the Gauss-Newton Hessian ``sigma^2 (J^T J)^-1``.
+
+When the gravity vectors are known only to ``sigma_v``, ``sigma_u`` (rad, per axis),
+forcing (U1) turns gravity error into rotation error (issue 5: 0.2 deg of tilt/roll
+error degrades the upright route to about 0.3 deg of yaw, worse than five-point).
+:func:`refine_pose_gravity_prior` then refines the full relative rotation (3 DoF) and
+the translation direction (2 DoF) on the Sampson error, whitened by the pixel noise,
+with the gravity as a prior
+
+    r_g = P_u^T (R_vu d_v - d_u) / sqrt(sigma_v^2 + sigma_u^2)                     (U3)
+
+(``d`` the down vectors, ``P_u`` a basis of the plane orthogonal to ``d_u``): a MAP
+estimate that tends to the upright model as sigma -> 0 and to the free essential
+refinement as sigma grows.
+
+References
+----------
+.. [F] F. Fraundorfer, P. Tanskanen, M. Pollefeys, "A minimal case solution to the
+   calibrated relative pose problem for the case of two known orientation angles",
+   ECCV 2010 (the 3-point upright problem, up to 4 solutions).
+.. [S] C. Sweeney, J. Flynn, M. Turk, "Solving for relative pose with a partially known
+   rotation is a quadratic eigenvalue problem", 3DV 2014.
+.. [HZ] R. Hartley, A. Zisserman, *Multiple View Geometry*, 2nd ed., eq. (11.9).
+.. [1] D. Borra et al., "Autonomous calibration algorithms for planar networks of
+   cameras" (``../shared/paper.txt``), Sec. 4, eqs. (8)-(9): with exact tilt and roll
+   the relative rotation between level frames is ``R(eta_vu)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.polynomial import polynomial as P
+
+from pipeline.angles import wrap
+from pipeline.essential import (
+    homogeneous,
+    normalized_from_pixel,
+    ransac,
+    sampson_error_and_jacobian_px,
+    sampson_error_px,
+    skew,
+    triangulation_depths,
+)
+from pipeline.gravity import down_from_level_from_cam, level_from_cam_from_down
+from pipeline.rotation import rot_z
+from pipeline.yaw import yaw_from_upright
+
+__all__ = [
+    "UprightRefinement",
+    "estimate_upright",
+    "eta_gravity_sensitivity",
+    "exp_so3",
+    "gravity_prior_residuals_and_jacobian",
+    "pose_residuals_and_jacobian",
+    "refine_pose_gravity_prior",
+    "refine_upright",
+    "tangent_basis",
+    "upright_3pt",
+    "upright_essential",
+    "upright_residuals_and_jacobian",
+]
+
+logger = logging.getLogger(__name__)
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+# --- small helpers --------------------------------------------------------------------
+
+
+def tangent_basis(t: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal basis of the plane orthogonal to the unit vector ``t``."""
+    t = np.asarray(t, dtype=np.float64)
+    a = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = a - (a @ t) * t
+    b1 /= np.linalg.norm(b1)
+    return np.stack([b1, np.cross(t, b1)], axis=1)
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation ``exp([w]_x)``, shape (3, 3)."""
+    w = np.asarray(w, dtype=np.float64)
+    th = float(np.linalg.norm(w))
+    W = skew(w)
+    if th < 1e-12:
+        return np.eye(3) + W
+    return np.eye(3) + math.sin(th) / th * W + (1.0 - math.cos(th)) / th**2 * (W @ W)
+
+
+def _drot_z(eta: float) -> np.ndarray:
+    c, s = math.cos(eta), math.sin(eta)
+    return np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+
+
+# --- the minimal solver -----------------------------------------------------------------
+
+
+def upright_3pt(b_v: np.ndarray, b_u: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """All upright poses ``(eta, t_L)`` that satisfy (U1) for three matches.
+
+    Parameters
+    ----------
+    b_v, b_u : (3, 3)
+        Bearings (rows) of three matches in the level frames of cameras v and u
+        (any positive scale; ``b = G x``).
+
+    Returns
+    -------
+    list of (float, (3,) ndarray)
+        ``eta`` in ``[-pi, pi)`` with ``Rz(eta) = G_u R_vu G_v^T`` and unit ``t_L``
+        (sign arbitrary: fixed later by cheirality). Empty when (U2) has no real root.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-1, 1, (3, 3)) + [0, 0, 5]
+    >>> t = np.array([1.0, 0.2, 0.1]); R = rot_z(0.7)
+    >>> sols = upright_3pt(X, X @ R.T + t)
+    >>> any(abs(eta - 0.7) < 1e-9 for eta, _ in sols)
+    True
+    """
+    coeffs = []
+    for bv, bu in zip(b_v, b_u, strict=True):
+        # Components of (1 + x^2) Rz(eta) b_v as ascending coefficients in x.
+        px = np.array([bv[0], -2.0 * bv[1], -bv[0]])
+        py = np.array([bv[1], 2.0 * bv[0], -bv[1]])
+        pz = np.array([bv[2], 0.0, bv[2]])
+        coeffs.append((py * bu[2] - pz * bu[1], pz * bu[0] - px * bu[2], px * bu[1] - py * bu[0]))
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = coeffs
+    det = P.polysub(
+        P.polyadd(
+            P.polymul(a0, P.polysub(P.polymul(b1, c2), P.polymul(b2, c1))),
+            P.polymul(a2, P.polysub(P.polymul(b0, c1), P.polymul(b1, c0))),
+        ),
+        P.polymul(a1, P.polysub(P.polymul(b0, c2), P.polymul(b2, c0))),
+    )
+    scale = np.max(np.abs(det))
+    if not np.isfinite(scale) or scale == 0.0:
+        return []
+    det = P.polytrim(det / scale, 1e-12)
+    if det.size < 2:
+        return []
+    solutions = []
+    for x in P.polyroots(det):
+        if abs(x.imag) > 1e-6 * (1.0 + abs(x.real)):
+            continue
+        eta = wrap(2.0 * math.atan(x.real))
+        Rz = rot_z(eta)
+        W = np.cross(b_v @ Rz.T, b_u)
+        _, _, Vt = np.linalg.svd(W)
+        solutions.append((eta, Vt[-1]))
+    return solutions
+
+
+# --- models and their residuals ---------------------------------------------------------
+
+
+def upright_essential(eta: float, t_L: np.ndarray, G_v: np.ndarray, G_u: np.ndarray):
+    """``E_vu = G_u^T [t_L]_x Rz(eta) G_v`` on normalised optical coordinates."""
+    return G_u.T @ skew(t_L) @ rot_z(eta) @ G_v
+
+
+def upright_residuals_and_jacobian(
+    eta: float,
+    t_L: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel Sampson errors of the upright model and their Jacobian, (N,), (N, 3).
+
+    Parameters are ``(d eta, d1, d2)`` with ``t_L <- normalize(t_L + B (d1, d2))``,
+    ``B = tangent_basis(t_L)``.
+    """
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+    Rz = rot_z(eta)
+    B = tangent_basis(t_L)
+    E = G_u.T @ skew(t_L) @ Rz @ G_v
+    dE = np.stack(
+        [
+            G_u.T @ skew(t_L) @ _drot_z(eta) @ G_v,
+            G_u.T @ skew(B[:, 0]) @ Rz @ G_v,
+            G_u.T @ skew(B[:, 1]) @ Rz @ G_v,
+        ]
+    )
+    F = Ku_inv_T @ E @ Kv_inv
+    dF = np.einsum("ij,pjk,kl->pil", Ku_inv_T, dE, Kv_inv)
+    return sampson_error_and_jacobian_px(F, dF, xh_v_px, xh_u_px)
+
+
+def pose_residuals_and_jacobian(
+    R_u_from_v: np.ndarray,
+    t_u_from_v: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel Sampson errors of ``E = [t]_x R`` and their Jacobian, (N,), (N, 5).
+
+    Parameters are ``(w, d)``: ``R <- exp([w]_x) R`` (w in camera-u coordinates) and
+    ``t <- normalize(t + B d)``, ``B = tangent_basis(t)``; so
+    ``dE/dw_k = [t]_x [e_k]_x R`` and ``dE/dd_j = [B_j]_x R``.
+    """
+    R, t = R_u_from_v, t_u_from_v
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+    B = tangent_basis(t)
+    T = skew(t)
+    E = T @ R
+    dE = np.stack([T @ skew(e) @ R for e in np.eye(3)] + [skew(B[:, 0]) @ R, skew(B[:, 1]) @ R])
+    F = Ku_inv_T @ E @ Kv_inv
+    dF = np.einsum("ij,pjk,kl->pil", Ku_inv_T, dE, Kv_inv)
+    return sampson_error_and_jacobian_px(F, dF, xh_v_px, xh_u_px)
+
+
+def gravity_prior_residuals_and_jacobian(
+    R_u_from_v: np.ndarray, down_v: np.ndarray, down_u: np.ndarray, sigma_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The gravity prior (U3) and its Jacobian in the parameters of the pose, (2,), (2, 5).
+
+    ``d(exp([w]_x) R d_v) / dw = -[R d_v]_x``; the prior does not depend on t.
+    """
+    Pu = tangent_basis(down_u)
+    a = R_u_from_v @ down_v
+    r = Pu.T @ (a - down_u) / sigma_rad
+    J = np.zeros((2, 5))
+    J[:, :3] = Pu.T @ (-skew(a)) / sigma_rad
+    return r, J
+
+
+# --- Levenberg-Marquardt ---------------------------------------------------------------
+
+
+def _levenberg_marquardt(state, fn, retract, max_iterations: int, tolerance: float):
+    """Minimise ``|r|^2`` with ``fn(state) -> (r, J)`` and ``retract(state, delta)``.
+
+    Returns ``(state, r, J, iterations)`` at the last accepted state.
+    """
+    r, J = fn(state)
+    cost = float(r @ r)
+    lam = 1e-4
+    iterations = 0
+    for _ in range(max_iterations):
+        iterations += 1
+        H = J.T @ J
+        g = J.T @ r
+        accepted = False
+        for _ in range(10):
+            A = H + lam * np.diag(np.maximum(np.diag(H), 1e-12))
+            try:
+                delta = np.linalg.solve(A, -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            cand = retract(state, delta)
+            r2, J2 = fn(cand)
+            cost2 = float(r2 @ r2)
+            if np.isfinite(cost2) and cost2 <= cost:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            break
+        decrease = cost - cost2
+        state, r, J, cost = cand, r2, J2, cost2
+        lam = max(lam / 10.0, 1e-12)
+        if decrease <= tolerance * max(cost + decrease, 1e-300):
+            break
+    return state, r, J, iterations
+
+
+@dataclass(frozen=True)
+class UprightRefinement:
+    """Outcome of a refinement.
+
+    Attributes
+    ----------
+    R_u_from_v : (3, 3)
+    t_u_from_v : (3,) unit, camera-u coordinates
+    eta_rad : float
+        Yaw of the level-frame rotation (the refined parameter for the upright model,
+        ``yaw_from_upright(G_u R G_v^T)`` for the gravity-prior model).
+    covariance : (P, P)
+        Gauss-Newton covariance of the parameters (upright: ``(eta, d1, d2)``;
+        prior: ``(w, d)``), already scaled by the estimated pixel noise.
+    sigma_px : float
+        Pixel noise estimated from the residuals (``sqrt(rss / (n - P))``).
+    residuals_px : (n,)
+        Final Sampson errors of the points refined on.
+    iterations : int
+    """
+
+    R_u_from_v: np.ndarray
+    t_u_from_v: np.ndarray
+    eta_rad: float
+    covariance: np.ndarray
+    sigma_px: float
+    residuals_px: np.ndarray
+    iterations: int
+
+
+def _safe_inverse(H: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.full(H.shape, np.inf)
+
+
+def refine_upright(
+    eta: float,
+    t_L: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    *,
+    max_iterations: int,
+    tolerance: float,
+    min_sigma_px: float = 0.0,
+) -> UprightRefinement:
+    """Refine ``(eta, t_L)`` on the pixel Sampson error (LM, analytic Jacobian).
+
+    ``covariance = sigma^2 (J^T J)^-1`` with ``sigma^2 = rss / (n - 3)`` (floored at
+    ``min_sigma_px``): its ``[0, 0]`` entry is ``var(eta)`` in rad^2.
+    """
+
+    def fn(s):
+        return upright_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u, G_v, G_u)
+
+    def retract(s, d):
+        B = tangent_basis(s[1])
+        t = s[1] + B @ d[1:]
+        return (wrap(s[0] + d[0]), t / np.linalg.norm(t))
+
+    t_L = np.asarray(t_L, dtype=np.float64) / np.linalg.norm(t_L)
+    (eta, t_L), r, J, it = _levenberg_marquardt((eta, t_L), fn, retract, max_iterations, tolerance)
+    n = r.size
+    sigma = max(math.sqrt(float(r @ r) / max(n - 3, 1)), min_sigma_px)
+    cov = sigma**2 * _safe_inverse(J.T @ J)
+    R = G_u.T @ rot_z(eta) @ G_v
+    return UprightRefinement(R, G_u.T @ t_L, float(eta), cov, sigma, r, it)
+
+
+def refine_pose_gravity_prior(
+    R_u_from_v: np.ndarray,
+    t_u_from_v: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    gravity_sigma_rad: float,
+    *,
+    sigma_px: float,
+    max_iterations: int,
+    tolerance: float,
+    min_sigma_px: float = 0.0,
+    rounds: int = 3,
+) -> UprightRefinement:
+    """MAP refinement of the full relative pose with the gravity prior (U3).
+
+    Minimises ``sum (r_i / sigma_px)^2 + |r_g|^2`` over ``(R_vu, t_vu)`` (5 DoF). The
+    pixel noise is re-estimated from the Sampson residuals between ``rounds`` solves
+    (``sigma_px^2 = rss / (n - 5)``, floored at ``min_sigma_px``), starting from
+    ``sigma_px``. The covariance is the inverse Gauss-Newton Hessian of the whitened
+    problem.
+    """
+    d_v = down_from_level_from_cam(G_v)
+    d_u = down_from_level_from_cam(G_u)
+    sig_px = max(sigma_px, min_sigma_px)
+
+    def retract(s, d):
+        B = tangent_basis(s[1])
+        t = s[1] + B @ d[3:]
+        return (exp_so3(d[:3]) @ s[0], t / np.linalg.norm(t))
+
+    state = (
+        np.asarray(R_u_from_v, dtype=np.float64),
+        np.asarray(t_u_from_v) / np.linalg.norm(t_u_from_v),
+    )
+    total_it = 0
+    for _ in range(rounds):
+
+        def fn(s, sig_px=sig_px):
+            r, J = pose_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u)
+            rg, Jg = gravity_prior_residuals_and_jacobian(s[0], d_v, d_u, gravity_sigma_rad)
+            return np.concatenate([r / sig_px, rg]), np.vstack([J / sig_px, Jg])
+
+        state, rw, Jw, it = _levenberg_marquardt(state, fn, retract, max_iterations, tolerance)
+        total_it += it
+        r_px = rw[:-2] * sig_px
+        n = r_px.size
+        new_sig = max(math.sqrt(float(r_px @ r_px) / max(n - 5, 1)), min_sigma_px)
+        converged = abs(new_sig - sig_px) <= 0.01 * sig_px
+        sig_px = new_sig
+        if converged:
+            break
+    r, J = fn(state)
+    cov = _safe_inverse(J.T @ J)
+    R, t = state
+    eta, _ = yaw_from_upright(G_u @ R @ G_v.T)
+    return UprightRefinement(R, t, float(eta), cov, sig_px, r[:-2] * sig_px, total_it)
+
+
+def eta_gravity_sensitivity(
+    R_u_from_v: np.ndarray, G_v: np.ndarray, G_u: np.ndarray, step_rad: float = 1e-6
+) -> tuple[float, float]:
+    """Squared gradients of ``eta = yaw(G_u R G_v^T)`` w.r.t. each camera's gravity.
+
+    Central differences over two orthogonal small rotations of each down vector
+    (the error of a gravity vector is 2-D); ``var(eta) += sigma_v^2 g_v + sigma_u^2 g_u``
+    is then the first-order effect of independent gravity errors (per axis sigma).
+    A tilt error moves eta by about ``sigma * tan(pitch)`` (issue 5).
+    """
+    out = []
+    for which in (0, 1):
+        G = G_v if which == 0 else G_u
+        d = down_from_level_from_cam(G)
+        g2 = 0.0
+        for b in tangent_basis(d).T:
+            vals = []
+            for sgn in (1.0, -1.0):
+                dd = d + sgn * step_rad * b
+                Gp = level_from_cam_from_down(dd / np.linalg.norm(dd))
+                Gv, Gu = (Gp, G_u) if which == 0 else (G_v, Gp)
+                vals.append(yaw_from_upright(Gu @ R_u_from_v @ Gv.T)[0])
+            g2 += (wrap(vals[0] - vals[1]) / (2.0 * step_rad)) ** 2
+        out.append(g2)
+    return out[0], out[1]
+
+
+# --- the route --------------------------------------------------------------------------
+
+
+def _orient_translation(R, t, x_v, x_u, mask):
+    """Pick the sign of t that puts more inliers in front of both cameras."""
+    best_t, best_n = t, -1
+    for cand in (t, -t):
+        lv, lu = triangulation_depths(R, cand, x_v[mask], x_u[mask])
+        n = int(np.count_nonzero((lv > 0) & (lu > 0)))
+        if n > best_n:
+            best_t, best_n = cand, n
+    return best_t
+
+
+@dataclass(frozen=True)
+class UprightResult:
+    """What :func:`estimate_upright` returns (internal to pipeline.two_view)."""
+
+    refinement: UprightRefinement | None
+    inlier_mask: np.ndarray
+    ransac_iterations: int
+    score: float
+    eta_variance_rad2: float
+
+
+def estimate_upright(
+    pts_v_px: np.ndarray,
+    pts_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    config,
+    *,
+    gravity_sigma_v_rad: float = 0.0,
+    gravity_sigma_u_rad: float = 0.0,
+    rng: np.random.Generator,
+) -> UprightResult:
+    """Route 3: upright 3-point RANSAC, Sampson refinement, gravity prior if inexact.
+
+    Step 1: level bearings ``b = G x``; RANSAC with :func:`upright_3pt` (hypotheses
+    whose sample has a parallax above 90 deg rejected when
+    ``config.reject_backward_parallax``: this removes the twisted pair
+    ``(eta + pi, t_L = e_z)`` that fits a near-zero baseline equally well). Step 2:
+    :func:`refine_upright` on the inliers, inliers re-selected once. Step 3, only
+    when ``hypot(sigma_v, sigma_u) > config.exact_gravity_sigma_rad``:
+    :func:`refine_pose_gravity_prior` from the upright pose, inliers re-selected with
+    the plain threshold. The RANSAC threshold is inflated by
+    ``config.gravity_threshold_factor * f * sigma`` in that case so that gravity
+    error does not turn inliers into outliers.
+
+    Parameters
+    ----------
+    config : pipeline.config.TwoViewConfig
+    """
+    n = pts_v_px.shape[0]
+    x_v = normalized_from_pixel(pts_v_px, K_v)
+    x_u = normalized_from_pixel(pts_u_px, K_u)
+    xh_v, xh_u = homogeneous(pts_v_px), homogeneous(pts_u_px)
+    b_v, b_u = x_v @ G_v.T, x_u @ G_u.T
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+    sigma_g = math.hypot(gravity_sigma_v_rad, gravity_sigma_u_rad)
+    exact = sigma_g <= config.exact_gravity_sigma_rad
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    thr = config.ransac_threshold_px
+    thr_ransac = thr if exact else thr + config.gravity_threshold_factor * f_mean * sigma_g
+
+    def solver(idx):
+        sols = upright_3pt(b_v[idx], b_u[idx])
+        if config.reject_backward_parallax:
+            keep = []
+            for eta, t in sols:
+                if np.all(np.einsum("ni,ni->n", b_v[idx] @ rot_z(eta).T, b_u[idx]) > 0):
+                    keep.append((eta, t))
+            sols = keep
+        return sols
+
+    def residuals(model):
+        eta, t = model
+        F = Ku_inv_T @ upright_essential(eta, t, G_v, G_u) @ Kv_inv
+        return sampson_error_px(F, xh_v, xh_u)
+
+    res = ransac(
+        n,
+        3,
+        solver,
+        residuals,
+        threshold=thr_ransac,
+        confidence=config.ransac_confidence,
+        max_iterations=config.ransac_max_iterations,
+        min_iterations=config.ransac_min_iterations,
+        rng=rng,
+    )
+    if res.model is None or res.inlier_mask.sum() < 3:
+        return UprightResult(None, np.zeros(n, dtype=bool), res.iterations, res.score, math.inf)
+    mask = res.inlier_mask
+    eta, t_L = res.model
+    ref = None
+    for _ in range(3):
+        ref = refine_upright(
+            eta,
+            t_L,
+            xh_v[mask],
+            xh_u[mask],
+            K_v,
+            K_u,
+            G_v,
+            G_u,
+            max_iterations=config.refine_max_iterations,
+            tolerance=config.refine_tolerance,
+            min_sigma_px=config.min_pixel_sigma_px,
+        )
+        eta, t_L = ref.eta_rad, G_u @ ref.t_u_from_v
+        new_mask = np.abs(residuals((eta, t_L))) < thr_ransac
+        if new_mask.sum() < 3 or np.array_equal(new_mask, mask):
+            break
+        mask = new_mask
+    var_eta = float(ref.covariance[0, 0])
+    if not exact:
+        R0, t0 = ref.R_u_from_v, ref.t_u_from_v
+        sig0 = ref.sigma_px
+        for _ in range(3):
+            ref = refine_pose_gravity_prior(
+                R0,
+                t0,
+                xh_v[mask],
+                xh_u[mask],
+                K_v,
+                K_u,
+                G_v,
+                G_u,
+                sigma_g,
+                sigma_px=sig0,
+                max_iterations=config.refine_max_iterations,
+                tolerance=config.refine_tolerance,
+                min_sigma_px=config.min_pixel_sigma_px,
+            )
+            R0, t0, sig0 = ref.R_u_from_v, ref.t_u_from_v, ref.sigma_px
+            F = Ku_inv_T @ skew(t0) @ R0 @ Kv_inv
+            new_mask = np.abs(sampson_error_px(F, xh_v, xh_u)) < thr
+            if new_mask.sum() < 5 or np.array_equal(new_mask, mask):
+                break
+            mask = new_mask
+        # First-order var(eta): the pose covariance through d eta / d w = (G_u e_z... ) row
+        # 2 of G_u (a left rotation w in u coordinates turns M by (G_u w)_z), plus the
+        # gravity errors through the extraction (an approximation: it ignores their
+        # correlation with the prior).
+        j = G_u[2, :]
+        gv, gu = eta_gravity_sensitivity(ref.R_u_from_v, G_v, G_u)
+        var_eta = float(j @ ref.covariance[:3, :3] @ j) + (
+            gravity_sigma_v_rad**2 * gv + gravity_sigma_u_rad**2 * gu
+        )
+    t = _orient_translation(ref.R_u_from_v, ref.t_u_from_v, x_v, x_u, mask)
+    ref = UprightRefinement(
+        ref.R_u_from_v,
+        t,
+        ref.eta_rad,
+        ref.covariance,
+        ref.sigma_px,
+        ref.residuals_px,
+        ref.iterations,
+    )
+    return UprightResult(ref, mask, res.iterations, res.score, var_eta)

@@ -304,7 +304,7 @@ def build_graph(
     i, n = _first_bad(~np.isfinite(eta))
     if n:
         raise InputError(
-            f"{src}: {records.edge_label(i)}: {records.angle_key} is {eta[i]!r}, not a "
+            f"{src}: {records.edge_label(i)}: {records.angle_key} is {float(eta[i])!r}, not a "
             "finite angle"
             f"{_more(n, 'edges')}"
         )
@@ -335,7 +335,7 @@ def build_graph(
     i, n = _first_bad(~np.isfinite(w) | ~(w > 0))
     if n:
         raise InputError(
-            f"{src}: {records.edge_label(i)}: weight = {w[i]!r}; weights must be positive "
+            f"{src}: {records.edge_label(i)}: weight = {float(w[i])!r}; weights must be positive "
             f"finite numbers (inverse variances){_more(n, 'edges')}"
         )
     eta = wrap(eta)

@@ -85,6 +85,8 @@ class FeaturesConfig:
     sift_edge_threshold: float = 10.0
     # SIFT: Gaussian sigma of the first octave, px (OpenCV default 1.6).
     sift_sigma_px: float = 1.6
+    # SIFT: exact first-octave upscaling (OpenCV's default is 0.25 px off; features.py).
+    sift_precise_upscale: bool = True
     # SIFT: RootSIFT (L1 normalise, square root) before L2 matching (Arandjelovic 2012).
     root_sift: bool = True
     # ORB: pyramid scale factor between levels.

@@ -6,6 +6,13 @@ recorded (distorted) and undistorted with the camera's OpenCV model
 (``cv2.undistortPoints(..., P=K)``) before any geometry, so the two-view solvers see
 ideal pinhole pixels ``u = fx x/z + cx`` (CONVENTIONS.md, "Camera frame and pixels").
 
+Deviation: OpenCV's SIFT upsamples the first octave and, by default, maps the doubled
+image back with ``x / 2`` instead of ``(x - 0.5) / 2``, which puts every keypoint
++0.25 px off in u and v (measured here: +0.245, +0.251 px on Gaussian blobs). A shift
+common to both views tilts the gravity alignment, so ``sift_precise_upscale`` (default
+on) uses OpenCV's ``enable_precise_upscale``; ``tests/pipeline/test_features.py`` pins
+keypoint positions to 0.05 px.
+
 The paper (Sec. 7) takes the relative rotations from an essential matrix estimated on
 matched image points; this module produces those points.
 
@@ -152,6 +159,7 @@ def _make_detector(config: FeaturesConfig):
             contrastThreshold=config.sift_contrast_threshold,
             edgeThreshold=config.sift_edge_threshold,
             sigma=config.sift_sigma_px,
+            enable_precise_upscale=config.sift_precise_upscale,
         )
     if config.detector == "orb":
         return cv2.ORB_create(
@@ -160,7 +168,9 @@ def _make_detector(config: FeaturesConfig):
             nlevels=config.orb_levels,
         )
     if config.detector == "akaze":
-        return cv2.AKAZE_create(threshold=config.akaze_threshold)
+        # OpenCV 5 moved AKAZE to the contrib module xfeatures2d.
+        create = getattr(cv2, "AKAZE_create", None) or cv2.xfeatures2d.AKAZE_create
+        return create(threshold=config.akaze_threshold)
     raise ConfigError(
         f"features.detector: {config.detector!r} is not one of 'sift', 'orb', 'akaze'"
     )

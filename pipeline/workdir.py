@@ -196,6 +196,21 @@ class WorkDir:
     def config_exists(self) -> bool:
         return self.config_path.is_file()
 
+    # -- result -----------------------------------------------------------------
+
+    def save_result(self, result: dict) -> Path:
+        """Write ``OUT/result.json`` atomically (the caller validates it)."""
+        return atomic_write_text(self.result_path, _json_dumps(result))
+
+    def load_result(self) -> dict:
+        try:
+            return json.loads(self.result_path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{self.result_path} is missing: run the report stage") from None
+
+    def result_exists(self) -> bool:
+        return self.result_path.is_file()
+
     # -- text outputs -----------------------------------------------------------
 
     def save_report_md(self, text: str) -> Path:

@@ -66,6 +66,10 @@ class MeasurementsConfig:
     # Members whose weighted mean resultant length is below this have no defined mean
     # (e.g. two equal-weight edges 180 deg apart): refused as degenerate.
     duplicate_min_resultant: float = 1e-6
+    # What the weights of a measurements file mean for yaw_sigma_deg: "relative" (inverse
+    # variances up to a common scale: sigmas scaled by the a posteriori variance factor of
+    # their component, none on a tree) or "inverse_variance" (exact, in rad^-2).
+    weight_scale: Literal["relative", "inverse_variance"] = "relative"
 
 
 # --- front end: features, matching, verify, report (helper "frontend") ------------------

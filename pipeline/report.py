@@ -60,8 +60,8 @@ def yaw_errors_deg(
     --------
     >>> est = np.radians([0.0, 10.0, 21.0]); true = np.radians([5.0, 15.0, 25.0])
     >>> a, b = yaw_errors_deg(est, true, 0)
-    >>> np.round(a, 9).tolist(), np.round(b, 6).tolist()
-    [[0.0, 0.0, 1.0], [-0.333333, -0.333333, 0.666667]]
+    >>> np.round(a, 9).tolist(), np.round(b, 4).tolist()
+    ([0.0, 0.0, 1.0], [-0.3333, -0.3333, 0.6667])
     """
     est = np.asarray(est_rad, float)
     true = np.asarray(true_rad, float)

@@ -154,6 +154,7 @@ class ComponentSummary:
     num_cameras: int
     num_edges: int
     num_cycles: int | None = None
+    variance_factor: float | None = None
 
 
 @dataclass(frozen=True)

@@ -44,9 +44,40 @@ __all__ = [
 class SO2Config:
     """Options of the SO(2) estimators (paper Sec. 5-6, 8)."""
 
+    # Estimator: Algorithm 2, Algorithm 1, FL (Piovan et al., Sec. 8) or Singer's eigenvector.
     method: Literal["minimal-cycles", "tree", "fl", "spectral"] = "minimal-cycles"
-    # Spanning tree of Tree-algorithm / fundamental cycles (Sec. 6.0.0.1).
+    # Spanning tree (Sec. 6): BFS from the anchor, the comb of a row-major grid (Fig. 6),
+    # or the maximum-weight tree (weights = edge weights).
     tree: Literal["bfs", "comb", "max-weight"] = "bfs"
+    # Columns of the row-major grid for tree "comb" (count); None: inferred from the graph.
+    grid_cols: int | None = None
+    # Step C linear solver: sparse Cholesky-like LU ("direct"), pyamg smoothed aggregation +
+    # CG ("amg-cg"), or "auto" (direct up to direct_max_cameras cameras).
+    solver: Literal["auto", "direct", "amg-cg"] = "auto"
+    direct_max_cameras: int = 50000  # cameras (count)
+    # CG stops at ||b - L x|| <= cg_rtol * ||b|| (dimensionless); max iterations (count).
+    cg_rtol: float = 1e-10
+    cg_max_iterations: int = 300
+    # FL: cycle basis iterated on; step size kappa (None: fl_kappa_scale / lambda_max(R R^T)).
+    fl_cycles: Literal["fundamental", "minimal"] = "minimal"
+    fl_kappa: float | None = None
+    fl_kappa_scale: float = 1.0  # dimensionless; FL is stable for scale < 2
+    fl_tol_rad: float = 1e-12  # stop when max |wrap(R psi)| <= this (rad)
+    fl_max_iterations: int = 20000
+    # Spectral: dense eigh up to spectral_dense_max_cameras, else LOBPCG (AMG-preconditioned).
+    spectral_solver: Literal["auto", "dense", "lobpcg"] = "auto"
+    spectral_dense_max_cameras: int = 2000  # cameras (count)
+    spectral_tol: float = 1e-10  # LOBPCG residual tolerance (relative, dimensionless)
+    spectral_max_iterations: int = 500
+    # Per-camera yaw std: exact diag(L_w^-1), an effective-resistance sketch with
+    # yaw_std_probes random probes (relative error ~ sqrt(2 / probes) on the variance), or
+    # none; "auto": exact up to yaw_std_exact_max_cameras, sketch up to
+    # yaw_std_sketch_max_cameras, else none.
+    yaw_std: Literal["auto", "exact", "sketch", "none"] = "auto"
+    yaw_std_exact_max_cameras: int = 3000
+    yaw_std_sketch_max_cameras: int = 50000
+    yaw_std_probes: int = 64
+    yaw_std_seed: int = 0  # seed of the sketch's random probes
 
 
 # --- measurements: validating relative-yaw files (pipeline/measurements.py) -----------

@@ -1,0 +1,464 @@
+"""Cycle bases of the view graph as sparse integer matrices ``R`` (paper Sec. 2, 6, Lemma 6.1).
+
+A cycle ``h`` is stored as its row vector ``r_h``: ``+1`` on an edge crossed along its
+orientation, ``-1`` against it, 0 elsewhere (CONVENTIONS.md). ``R`` stacks ``M - N + 1`` such
+rows; ``R A = 0``. Two constructions, both from a spanning tree ``T``:
+
+- :func:`fundamental_cycles` (Sec. 6.0.0.1): row ``i`` closes the non-tree edge ``e_i``
+  through the tree.
+- :func:`minimal_cycles` (Sec. 6.0.0.2), for general graphs: repeatedly, among all cycles
+  made of tree edges, already chosen edges and exactly one new edge, take a shortest one.
+
+In both, row ``i`` crosses its own new edge ``e_i`` forwards (``r_i(e_i) = +1``) and uses
+only tree edges and ``e_1 .. e_{i-1}``, so the columns of the new edges, in selection order,
+form a unit lower-triangular block: ``R = [R_T | L]`` with ``L`` unit lower-triangular. That
+makes ``R`` a Z-basis of the cycle space (Lemma 6.1: ``R`` has full row rank and every integer
+cycle vector ``r`` equals ``c R`` with the integer ``c`` read off, by forward substitution,
+from ``r``'s entries on the new edges), and makes the sequential K assignment of Algorithm 2
+a unit lower-triangular solve (:func:`pipeline.so2.k_from_cycles`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import scipy.sparse as sp
+
+from pipeline.graph import Adjacency, adjacency
+from pipeline.trees import SpanningTree
+from pipeline.types import MeasurementGraph
+
+__all__ = ["CycleBasis", "fundamental_cycles", "minimal_cycles"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CycleBasis:
+    """A Z-basis of the cycle space, one row per non-tree edge.
+
+    Attributes
+    ----------
+    kind : str
+        ``"fundamental"`` or ``"minimal"``.
+    R : scipy.sparse.csr_matrix, shape (M - N + 1, M), int32
+        Cycle row vectors (+1 along, -1 against the edge orientation).
+    new_edge : (M - N + 1,) int64
+        ``e_i``, the edge row ``i`` adds to the tree and earlier rows; ``R[i, e_i] = +1``.
+    lengths : (M - N + 1,) int64
+        Number of edges of each cycle.
+    tree : SpanningTree
+        The tree the basis was built from.
+    """
+
+    kind: str
+    R: sp.csr_matrix
+    new_edge: np.ndarray
+    lengths: np.ndarray
+    tree: SpanningTree
+
+    @property
+    def num_cycles(self) -> int:
+        return int(self.new_edge.shape[0])
+
+    @property
+    def max_length(self) -> int:
+        """``||R||_inf``, the longest cycle (Remark 5.1: K is right if this < pi/eps_bar)."""
+        return int(self.lengths.max()) if self.lengths.size else 0
+
+
+# --- fundamental cycles (Sec. 6.0.0.1) ------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _fundamental_rows(source, target, parent, parent_edge, depth, candidates):
+    c = candidates.shape[0]
+    lengths = np.empty(c, dtype=np.int64)
+    for i in range(c):
+        a = source[candidates[i]]
+        b = target[candidates[i]]
+        n_len = 1
+        while depth[a] > depth[b]:
+            a = parent[a]
+            n_len += 1
+        while depth[b] > depth[a]:
+            b = parent[b]
+            n_len += 1
+        while a != b:
+            a = parent[a]
+            b = parent[b]
+            n_len += 2
+        lengths[i] = n_len
+    ptr = np.zeros(c + 1, dtype=np.int64)
+    for i in range(c):
+        ptr[i + 1] = ptr[i] + lengths[i]
+    cols = np.empty(ptr[c], dtype=np.int64)
+    vals = np.empty(ptr[c], dtype=np.int32)
+    for i in range(c):
+        e = candidates[i]
+        k = ptr[i]
+        cols[k] = e
+        vals[k] = 1
+        k += 1
+        # The cycle goes s -> t along e, then t -> s through the tree. Walking up from a
+        # node x on the t side crosses parent_edge[x] from x to its parent: +1 iff x is
+        # that edge's source. On the s side the walk goes down (parent to x): the sign flips.
+        a = source[e]
+        b = target[e]
+        while a != b:
+            if depth[a] >= depth[b]:
+                pe = parent_edge[a]
+                cols[k] = pe
+                vals[k] = -1 if source[pe] == a else 1
+                a = parent[a]
+            else:
+                pe = parent_edge[b]
+                cols[k] = pe
+                vals[k] = 1 if source[pe] == b else -1
+                b = parent[b]
+            k += 1
+    return ptr, cols, vals, lengths
+
+
+def fundamental_cycles(graph: MeasurementGraph, tree: SpanningTree) -> CycleBasis:
+    """The T-fundamental cycles (Sec. 6.0.0.1), rows in increasing non-tree edge index.
+
+    Memory is the total cycle length, which grows like ``N^{3/2}`` on grids with a BFS tree:
+    the Tree-algorithm itself never builds this matrix (it uses eq. 20 instead).
+
+    Examples
+    --------
+    The 3-ring 0 -> 1 -> 2 -> 0 with the tree {(0,1), (2,0)}: the cycle closes (1,2).
+
+    >>> from pipeline.trees import bfs_tree
+    >>> g = MeasurementGraph(tuple("abc"), np.array([0, 1, 2]), np.array([1, 2, 0]),
+    ...                      np.zeros(3), np.ones(3))
+    >>> basis = fundamental_cycles(g, bfs_tree(g))
+    >>> basis.R.toarray(), basis.new_edge.tolist()
+    (array([[1, 1, 1]], dtype=int32), [1])
+    """
+    candidates = np.flatnonzero(~tree.edge_mask).astype(np.int64)
+    ptr, cols, vals, lengths = _fundamental_rows(
+        np.asarray(graph.source, dtype=np.int64),
+        np.asarray(graph.target, dtype=np.int64),
+        tree.parent,
+        tree.parent_edge,
+        tree.depth,
+        candidates,
+    )
+    R = sp.csr_matrix((vals, cols, ptr), shape=(candidates.size, graph.num_edges))
+    R.sort_indices()
+    return CycleBasis("fundamental", R, candidates, lengths, tree)
+
+
+# --- T-minimal cycles (Sec. 6.0.0.2) ---------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _heap_push(heap, size, item):
+    if size == heap.shape[0]:
+        bigger = np.empty(2 * heap.shape[0] + 16, dtype=np.int64)
+        bigger[:size] = heap[:size]
+        heap = bigger
+    i = size
+    heap[i] = item
+    while i > 0:
+        p = (i - 1) >> 1
+        if heap[p] <= heap[i]:
+            break
+        heap[p], heap[i] = heap[i], heap[p]
+        i = p
+    return heap, size + 1
+
+
+@numba.njit(cache=True)
+def _heap_pop(heap, size):
+    top = heap[0]
+    size -= 1
+    heap[0] = heap[size]
+    i = 0
+    while True:
+        lo = 2 * i + 1
+        if lo >= size:
+            break
+        if lo + 1 < size and heap[lo + 1] < heap[lo]:
+            lo += 1
+        if heap[i] <= heap[lo]:
+            break
+        heap[i], heap[lo] = heap[lo], heap[i]
+        i = lo
+    return top, size
+
+
+@numba.njit(cache=True)
+def _bfs_ball(ptr, nbr, eid, in_h, root, radius, stamp, cur, dist, pred_e, pred_v, queue, goal):
+    """BFS in H from ``root`` to depth ``radius``; stops early when ``goal`` is reached.
+
+    Returns (number of nodes in ``queue``, distance of ``goal`` or -1).
+    """
+    stamp[root] = cur
+    dist[root] = 0
+    pred_e[root] = -1
+    queue[0] = root
+    head = 0
+    tail = 1
+    if root == goal:
+        return tail, 0
+    while head < tail:
+        x = queue[head]
+        head += 1
+        dx = dist[x]
+        if dx >= radius:
+            continue
+        for k in range(ptr[x], ptr[x + 1]):
+            e = eid[k]
+            if not in_h[e]:
+                continue
+            y = nbr[k]
+            if stamp[y] == cur:
+                continue
+            stamp[y] = cur
+            dist[y] = dx + 1
+            pred_e[y] = e
+            pred_v[y] = x
+            queue[tail] = y
+            tail += 1
+            if y == goal:
+                return tail, dx + 1
+    return tail, -1
+
+
+@numba.njit(cache=True)
+def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
+    m = source.shape[0]
+    big = np.int64(1) << 40
+    in_h = tree_mask.copy()
+    key = np.full(m, big, dtype=np.int64)
+    n_cand = 0
+    for e in range(m):
+        if not in_h[e]:
+            n_cand += 1
+    # BFS workspaces: two independent stamp sets for the two balls of an update.
+    stamp_a = np.zeros(n, dtype=np.int64)
+    dist_a = np.zeros(n, dtype=np.int64)
+    pe_a = np.zeros(n, dtype=np.int64)
+    pv_a = np.zeros(n, dtype=np.int64)
+    q_a = np.zeros(n, dtype=np.int64)
+    stamp_b = np.zeros(n, dtype=np.int64)
+    dist_b = np.zeros(n, dtype=np.int64)
+    pe_b = np.zeros(n, dtype=np.int64)
+    pv_b = np.zeros(n, dtype=np.int64)
+    q_b = np.zeros(n, dtype=np.int64)
+    cur_a = 0
+    cur_b = 0
+    heap = np.empty(max(16, 2 * n_cand), dtype=np.int64)
+    hsize = 0
+    # Output, in selection order.
+    new_edge = np.empty(n_cand, dtype=np.int64)
+    lengths = np.empty(n_cand, dtype=np.int64)
+    cap = 4 * n_cand + 16
+    cols = np.empty(cap, dtype=np.int64)
+    vals = np.empty(cap, dtype=np.int32)
+    nnz = 0
+    n_done = 0
+    level = 1
+    n_sweeps = 0
+    while n_done < n_cand:
+        # Pop the smallest valid key not above the level (lazy deletion of stale entries).
+        popped = -1
+        while hsize > 0:
+            item = heap[0]
+            k_item = item // m
+            f = item - k_item * m
+            if in_h[f] or key[f] != k_item:
+                item, hsize = _heap_pop(heap, hsize)
+                continue
+            if k_item > level:
+                break
+            item, hsize = _heap_pop(heap, hsize)
+            popped = f
+            break
+        if popped < 0:
+            # Sweep: exact lengths of all remaining candidates up to depth d (lambda <= d+1);
+            # double d until some candidate closes. The smallest found is the new level.
+            n_sweeps += 1
+            d = level
+            found_min = big
+            while found_min == big:
+                for f in range(m):
+                    if in_h[f]:
+                        continue
+                    cur_a += 1
+                    _, dd = _bfs_ball(
+                        ptr,
+                        nbr,
+                        eid,
+                        in_h,
+                        target[f],
+                        d,
+                        stamp_a,
+                        cur_a,
+                        dist_a,
+                        pe_a,
+                        pv_a,
+                        q_a,
+                        source[f],
+                    )
+                    if dd >= 0:
+                        lam = dd + 1
+                        key[f] = lam
+                        heap, hsize = _heap_push(heap, hsize, lam * m + f)
+                        if lam < found_min:
+                            found_min = lam
+                if found_min == big:
+                    d = 2 * d
+            level = found_min
+            continue
+        f = popped
+        lam = key[f]
+        # The shortest path t(f) -> s(f) in H; the cycle is s -> t along f, then that path.
+        cur_a += 1
+        _, dd = _bfs_ball(
+            ptr,
+            nbr,
+            eid,
+            in_h,
+            target[f],
+            lam - 1,
+            stamp_a,
+            cur_a,
+            dist_a,
+            pe_a,
+            pv_a,
+            q_a,
+            source[f],
+        )
+        if dd != lam - 1:
+            raise RuntimeError("minimal cycles: key out of date (internal error)")
+        if nnz + lam > cols.shape[0]:
+            grow = 2 * cols.shape[0] + lam
+            c2 = np.empty(grow, dtype=np.int64)
+            v2 = np.empty(grow, dtype=np.int32)
+            c2[:nnz] = cols[:nnz]
+            v2[:nnz] = vals[:nnz]
+            cols = c2
+            vals = v2
+        cols[nnz] = f
+        vals[nnz] = 1
+        nnz += 1
+        x = source[f]
+        tf = target[f]
+        while x != tf:
+            e = pe_a[x]
+            p = pv_a[x]
+            # The walk goes ... p -> x ... (towards s(f)): +1 iff p is e's source.
+            cols[nnz] = e
+            vals[nnz] = 1 if source[e] == p else -1
+            nnz += 1
+            x = p
+        new_edge[n_done] = f
+        lengths[n_done] = lam
+        n_done += 1
+        in_h[f] = True
+        # Update: a candidate g = (x, y) whose cycle now gets to length <= level passes
+        # through f with x within level-2 of one end of f and y within level-2 of the other.
+        r = level - 2
+        if r < 0:
+            continue
+        cur_a += 1
+        na, _ = _bfs_ball(
+            ptr, nbr, eid, in_h, source[f], r, stamp_a, cur_a, dist_a, pe_a, pv_a, q_a, -1
+        )
+        cur_b += 1
+        _, _ = _bfs_ball(
+            ptr, nbr, eid, in_h, target[f], r, stamp_b, cur_b, dist_b, pe_b, pv_b, q_b, -1
+        )
+        for ia in range(na):
+            xa = q_a[ia]
+            for k in range(ptr[xa], ptr[xa + 1]):
+                g = eid[k]
+                if in_h[g]:
+                    continue
+                y = nbr[k]
+                if stamp_b[y] != cur_b:
+                    continue
+                lam_g = dist_a[xa] + dist_b[y] + 2
+                if lam_g < key[g]:
+                    key[g] = lam_g
+                    heap, hsize = _heap_push(heap, hsize, lam_g * m + g)
+    ptr_out = np.zeros(n_cand + 1, dtype=np.int64)
+    for i in range(n_cand):
+        ptr_out[i + 1] = ptr_out[i] + lengths[i]
+    return ptr_out, cols[:nnz].copy(), vals[:nnz].copy(), new_edge, lengths, n_sweeps
+
+
+def minimal_cycles(
+    graph: MeasurementGraph, tree: SpanningTree, adj: Adjacency | None = None
+) -> CycleBasis:
+    """The T-minimal cycles (Sec. 6.0.0.2) of a general graph, in selection order.
+
+    Each step takes, among all cycles made of edges of ``H = T + {e_1..e_i}`` plus exactly
+    one edge ``g`` outside ``H``, one of least length ``lambda(g) = d_H(s_g, t_g) + 1``
+    (ties: smallest edge index), then adds ``g`` to ``H``. Exactly this greedy, computed
+    incrementally (compiled with numba):
+
+    - Keys. Every candidate ``g`` has a key ``key[g] >= lambda(g)``; a heap orders them.
+      Adding edges to ``H`` only shortens distances, so keys can only go stale upwards.
+    - Invariant at level ``L``: every candidate with ``lambda(g) <= L`` has
+      ``key[g] = lambda(g)``. So when the smallest key ``k <= L`` is popped, ``k`` is exact
+      and no candidate is shorter: the greedy choice.
+    - Keeping it. When ``f = (a, b)`` joins ``H``, a candidate ``g = (x, y)`` whose length
+      drops to ``lambda' <= L`` has a new shortest cycle through ``f``, of length
+      ``d(x, a) + d(b, y) + 2`` with both distances ``<= L - 2``: breadth-first balls of
+      radius ``L - 2`` around ``a`` and ``b`` find every such ``g`` with its exact new length
+      (other walks through them only give upper bounds).
+    - Advancing. When no key ``<= L`` is left, no candidate has ``lambda <= L``; a sweep
+      computes ``lambda`` exactly for every candidate up to a depth ``d`` (doubling ``d`` until
+      one closes) and the smallest is the next level.
+
+    Note that the selected lengths need not be non-decreasing: closing a long cycle can
+    create a short one next to it, which the greedy takes next (a plain sweep in rounds of
+    increasing length would miss that). Cost: one bounded BFS per candidate per level plus
+    two balls per selected edge, fast when cycles are short (grids, lattices, geometric
+    graphs); one level per distinct cycle length in the worst case.
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+        Connected; parallel edges allowed (they close cycles of length 2).
+    tree : SpanningTree
+    adj : Adjacency, optional
+        Precomputed :func:`pipeline.graph.adjacency` of ``graph``.
+
+    Examples
+    --------
+    Two triangles sharing the edge (1, 2). The BFS tree from 0 is {(0,1), (0,2), (1,3)};
+    edge (2,3) first closes a 4-cycle through the tree, then a triangle once (1,2) is chosen.
+
+    >>> from pipeline.trees import bfs_tree
+    >>> s, t = np.array([0, 0, 1, 1, 2]), np.array([1, 2, 2, 3, 3])
+    >>> g = MeasurementGraph(tuple("abcd"), s, t, np.zeros(5), np.ones(5))
+    >>> basis = minimal_cycles(g, bfs_tree(g))
+    >>> basis.new_edge.tolist(), basis.lengths.tolist()
+    ([2, 4], [3, 3])
+    >>> basis.R.toarray()
+    array([[ 1, -1,  1,  0,  0],
+           [ 0,  0,  1, -1,  1]], dtype=int32)
+    """
+    adj = adjacency(graph) if adj is None else adj
+    ptr, cols, vals, new_edge, lengths, n_sweeps = _minimal_cycles(
+        graph.num_cameras,
+        np.asarray(graph.source, dtype=np.int64),
+        np.asarray(graph.target, dtype=np.int64),
+        adj.ptr,
+        adj.nbr,
+        adj.eid,
+        np.asarray(tree.edge_mask, dtype=np.bool_),
+    )
+    R = sp.csr_matrix((vals, cols, ptr), shape=(new_edge.size, graph.num_edges))
+    R.sort_indices()
+    logger.debug("minimal cycles: %d cycles, %d sweeps", new_edge.size, n_sweeps)
+    return CycleBasis("minimal", R, new_edge, lengths, tree)

@@ -46,6 +46,8 @@ SCHEMA_VERSION = 1
 
 #: Records per list (head and tail) that :func:`write_result` validates with jsonschema.
 _VALIDATE_ROWS = 500
+#: Largest accepted difference between a ``_deg`` value and its ``_rad`` value (deg).
+_DEG_TOLERANCE = 1e-6
 
 CameraStatus = Literal["estimated", "not_connected", "no_image", "no_matches", "rejected"]
 
@@ -328,15 +330,39 @@ def _pick(cls, d: dict):
     return cls(**kwargs)
 
 
+def _check_degrees(data: dict, source: str) -> None:
+    """The derived ``_deg`` values must agree with the ``_rad`` ones (hand edits)."""
+    pairs = (
+        ("cameras", "yaw_rad", "yaw_deg"),
+        ("cameras", "true_yaw_rad", "true_yaw_deg"),
+        ("edges", "eta_rad", "eta_deg"),
+        ("edges", "residual_rad", "residual_deg"),
+    )
+    for key, rad, deg in pairs:
+        for i, row in enumerate(data.get(key, [])):
+            r, d = row.get(rad), row.get(deg)
+            if r is None or d is None:
+                if (r is None) != (d is None) and deg in row:
+                    raise SchemaError(f"{source}: at {key}[{i}]: {rad} is {r}, {deg} is {d}")
+                continue
+            if abs(math.remainder(d - math.degrees(r), 360.0)) > _DEG_TOLERANCE:
+                raise SchemaError(
+                    f"{source}: at {key}[{i}]: {deg} = {d:g} disagrees with {rad} = {r:g} "
+                    f"({math.degrees(r):g} deg)"
+                )
+
+
 def result_from_json(data: Any, source: str = "result.json") -> YawResult:
     """Build a :class:`YawResult` from parsed ``result.json`` content.
 
     Raises
     ------
     SchemaError
-        The content does not validate against ``data_schema/result.schema.json``.
+        The content does not validate against ``data_schema/result.schema.json``, or
+        a ``_deg`` value disagrees with its ``_rad`` value.
     """
     validate(data, "result", source)
+    _check_degrees(data, source)
     return YawResult(
         method=data["method"],
         anchor=data["anchor"],

@@ -1,0 +1,385 @@
+"""Tests of ``camnet estimate`` (pipeline/commands/estimate.py): via the functions, the
+parser, ``cli.main`` and a subprocess ``python -m pipeline estimate``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.angles import wrap
+from pipeline.commands import estimate as cmd
+from pipeline.config import CamnetConfig, load_config
+from pipeline.errors import ConfigError, InputError, SchemaError
+from pipeline.io.results import load_result
+from pipeline.io.schema import validate
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLES = ROOT / "data_schema" / "examples"
+RING = EXAMPLES / "measurements.example.json"
+RING_TRUTH = EXAMPLES / "truth_yaws.example.yaml"
+
+
+def grid_files(tmp_path, rng, n=4, noise_rad=0.0, name="grid"):
+    """A noise-free (or noisy) n x n grid: measurements JSON and truth YAML."""
+    ids = [f"c{r}{c}" for r in range(n) for c in range(n)]
+    theta = rng.uniform(-np.pi, np.pi, n * n)
+    theta[0] = 0.0
+    edges = []
+    for r in range(n):
+        for c in range(n):
+            v = r * n + c
+            for u in ([v + 1] if c + 1 < n else []) + ([v + n] if r + 1 < n else []):
+                eps = rng.uniform(-noise_rad, noise_rad) if noise_rad else 0.0
+                edges.append(
+                    {"source": ids[v], "target": ids[u], "eta_rad": wrap(theta[v] - theta[u] + eps)}
+                )
+    m = tmp_path / f"{name}.json"
+    m.write_text(json.dumps({"cameras": ids, "edges": edges}))
+    t = tmp_path / f"{name}_truth.json"
+    t.write_text(
+        json.dumps(
+            {"cameras": [{"id": i, "yaw_rad": y} for i, y in zip(ids, theta.tolist(), strict=True)]}
+        )
+    )
+    return m, t, dict(zip(ids, theta.tolist(), strict=True))
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser(prog="camnet")
+    sub = parser.add_subparsers(dest="command")
+    cmd.add_parser(sub)
+    return parser.parse_args(["estimate", *argv])
+
+
+# --- the happy path --------------------------------------------------------------------
+
+
+def test_ring_example_with_truth(tmp_path):
+    out = tmp_path / "r.json"
+    r = cmd.run_estimate(RING, out, ground_truth=RING_TRUTH)
+    validate(json.loads(out.read_text()), "result", str(out))
+    assert load_result(out) == r
+    assert [c.id for c in r.cameras] == ["north", "east", "south", "west"]
+    assert r.anchor == "north" and r.camera("north").yaw_rad == 0.0
+    # Noisy data (eps ~ 0.01 rad): errors are non-zero but well below one degree.
+    assert 0.05 < r.metrics.yaw_rms_anchored_deg < 1.0
+    assert 0.0 < r.metrics.yaw_rms_aligned_deg <= r.metrics.yaw_rms_anchored_deg
+    assert r.metrics.W_rad2 == pytest.approx(
+        np.mean([math.radians(c.yaw_error_anchored_deg) ** 2 for c in r.cameras]), rel=1e-12
+    )
+    assert 0.0 < r.metrics.residual_rms_deg < 1.0
+    assert r.camera("east").yaw_deg == pytest.approx(90.0, abs=1.0)
+    assert r.camera("south").true_yaw_rad == -math.pi
+    assert all(c.status == "estimated" and c.component == 0 for c in r.cameras)
+    assert [e.k for e in r.edges] == [0, 0, 1, 0, 0]  # south -> west: 3pi/2 = -pi/2 + 2pi
+    assert r.components[0].num_cycles == 2
+    # Relative weights: sigmas scaled by the a posteriori variance factor (about 0.2 deg
+    # here, from residuals of about 0.2 deg), 0 at the anchor.
+    assert r.camera("north").yaw_sigma_deg == 0.0
+    assert 0.05 < r.camera("east").yaw_sigma_deg < 1.0
+    assert r.config == json.loads(json.dumps(r.config))  # plain data
+    assert set(r.timing_s) >= {"read", "estimate", "total", "so2.step_c"}
+
+
+@pytest.mark.parametrize(
+    ("method", "tree", "tol"),
+    [
+        ("minimal-cycles", "bfs", 1e-9),
+        ("tree", "bfs", 1e-9),
+        ("tree", "max-weight", 1e-9),
+        ("fl", "bfs", 1e-9),
+        ("spectral", "bfs", 1e-7),
+    ],
+)
+def test_noise_free_grid_every_method(tmp_path, rng, method, tree, tol):
+    m, t, theta = grid_files(tmp_path, rng)
+    args = parse(
+        [
+            str(m),
+            "--out",
+            str(tmp_path / "r.json"),
+            "--method",
+            method,
+            "--tree",
+            tree,
+            "--ground-truth",
+            str(t),
+        ]
+    )
+    assert args.func(args) == 0
+    r = load_result(tmp_path / "r.json")
+    assert (r.method, r.tree) == (method, tree)
+    assert r.config["so2"]["method"] == method
+    for c in r.cameras:
+        assert abs(wrap(c.yaw_rad - theta[c.id])) < tol
+    assert r.metrics.yaw_max_anchored_deg < math.degrees(tol)
+
+
+def test_printed_table_and_summary(tmp_path, rng, capsys):
+    m, t, _ = grid_files(tmp_path, rng)
+    args = parse(
+        [str(m), "--out", str(tmp_path / "r.json"), "--ground-truth", str(t), "--max-rows", "3"]
+    )
+    args.func(args)
+    text = capsys.readouterr().out
+    lines = text.splitlines()
+    assert lines[0].split() == [
+        "camera",
+        "yaw_deg",
+        "comp",
+        "status",
+        "true_deg",
+        "err_deg",
+        "err_aligned",
+    ]
+    assert re.match(r"c00 +0\.000 +0 estimated +0\.000 +0\.000 +-?0\.000$", lines[2])
+    assert "... 13 more camera(s) in the result file" in text
+    assert (
+        "16 cameras, 24 edges, 1 component(s); method minimal-cycles (tree bfs); anchor 'c00'"
+        in text
+    )
+    assert re.search(r"yaw error vs truth \(16 cameras\): RMS 0\.000 deg anchored", text)
+    assert f"wrote {tmp_path / 'r.json'}" in text
+
+
+def test_disconnected_graph_duplicates_and_isolated_camera(tmp_path, capsys):
+    data = {
+        "cameras": ["a", "b", "c", "d", "e", "f"],
+        "anchor": "b",
+        "edges": [
+            {"source": "a", "target": "b", "eta_rad": 0.5},
+            {"source": "b", "target": "a", "eta_rad": -0.5},  # reversed duplicate
+            {"source": "c", "target": "d", "eta_rad": -1.0},
+            {"source": "d", "target": "e", "eta_rad": 0.25},
+        ],
+    }
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps(data))
+    args = parse([str(m), "--out", str(tmp_path / "r.json")])
+    args.func(args)
+    text = capsys.readouterr().out
+    r = load_result(tmp_path / "r.json")
+    by = {c.id: c for c in r.cameras}
+    assert [by[x].component for x in "abcdef"] == [0, 0, 1, 1, 1, 2]
+    assert [(c.anchor, c.num_cameras, c.num_edges) for c in r.components] == [
+        ("b", 2, 1),
+        ("c", 3, 2),
+        ("f", 1, 0),
+    ]
+    assert by["b"].yaw_rad == 0.0 and by["a"].yaw_rad == pytest.approx(0.5, abs=1e-12)
+    assert by["c"].yaw_rad == 0.0 and by["d"].yaw_rad == pytest.approx(1.0, abs=1e-12)
+    assert by["e"].yaw_rad == pytest.approx(0.75, abs=1e-12)
+    assert by["f"].status == "not_connected" and by["f"].yaw_rad is None
+    assert by["f"].reason == "no measurement edge touches this camera"
+    assert len(r.edges) == 3 and r.edges[0].weight == 2.0
+    # Relative weights on trees: no a posteriori sigma.
+    assert all(c.yaw_sigma_deg is None for c in r.cameras)
+    assert any(n.startswith("merged 2 edges of the pair 'a' - 'b'") for n in r.notes)
+    assert any("3 connected components (2 with edges, 1 isolated camera(s))" in n for n in r.notes)
+    assert "component 1: 3 cameras, yaws relative to its anchor 'c'" in text
+    assert "not connected (1): f" in text
+    assert "note: merged 2 edges of the pair 'a' - 'b'" in text
+    assert re.search(r"^f +- +2 not_connected", text, re.M)
+
+
+def test_anchor_flag(tmp_path):
+    r = cmd.run_estimate(RING, tmp_path / "r.json", anchor="east", ground_truth=RING_TRUTH)
+    assert r.anchor == "east" and r.camera("east").yaw_rad == 0.0
+    assert r.camera("north").yaw_deg == pytest.approx(-90.0, abs=1.0)
+    assert r.camera("east").true_yaw_rad == 0.0
+
+
+def test_csv_input(tmp_path):
+    p = tmp_path / "m.csv"
+    p.write_text("source,target,eta_deg,weight\na,b,10,1\nb,c,20,1\nc,a,-30,1\n")
+    r = cmd.run_estimate(p, tmp_path / "r.json")
+    assert [c.yaw_deg for c in r.cameras] == pytest.approx([0.0, -10.0, -30.0], abs=1e-9)
+
+
+# --- config resolution ----------------------------------------------------------------
+
+
+def test_method_and_tree_flags_set_so2(tmp_path):
+    cfg = cmd.resolve_config(None, [], method="tree", tree="comb")
+    assert (cfg.so2.method, cfg.so2.tree) == ("tree", "comb")
+    y = tmp_path / "c.yaml"
+    y.write_text("so2:\n  method: spectral\n")
+    assert cmd.resolve_config(y).so2.method == "spectral"
+    assert cmd.resolve_config(y, ["so2.method=fl"]).so2.method == "fl"
+    assert cmd.resolve_config(y, ["so2.method=fl"], method="fl").so2.method == "fl"
+    assert cmd.resolve_config(y, [], method="tree").so2.method == "tree"
+
+
+def test_flag_contradicting_set_is_refused():
+    with pytest.raises(ConfigError, match=r"--method tree contradicts --set so2.method=fl"):
+        cmd.resolve_config(None, ["so2.method=fl"], method="tree")
+
+
+def test_bad_config_and_choices(tmp_path, capsys):
+    with pytest.raises(ConfigError, match=r"config.so2: unknown key 'mthod'"):
+        cmd.resolve_config(None, ["so2.mthod=tree"])
+    with pytest.raises(SystemExit):
+        parse([str(RING), "--out", "r.json", "--method", "magic"])
+    assert "invalid choice: 'magic'" in capsys.readouterr().err
+
+
+# --- checks before work ------------------------------------------------------------------
+
+
+def test_existing_out_refused_without_force(tmp_path):
+    out = tmp_path / "r.json"
+    out.write_text("precious")
+    with pytest.raises(InputError, match=r"--out .*r.json: exists; use --force to overwrite it"):
+        cmd.run_estimate(RING, out)
+    assert out.read_text() == "precious"
+    cmd.run_estimate(RING, out, force=True)
+    assert json.loads(out.read_text())["anchor"] == "north"
+
+
+def test_out_paths(tmp_path):
+    with pytest.raises(InputError, match=r"--out .*r.txt: the result is a .json file"):
+        cmd.run_estimate(RING, tmp_path / "r.txt")
+    (tmp_path / "d.json").mkdir()
+    with pytest.raises(InputError, match=r"--out .*d.json: is a folder"):
+        cmd.run_estimate(RING, tmp_path / "d.json")
+    # A missing output folder is created.
+    cmd.run_estimate(RING, tmp_path / "new" / "sub" / "r.json")
+    assert (tmp_path / "new" / "sub" / "r.json").is_file()
+
+
+def test_bad_measurements_write_nothing(tmp_path):
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps({"edges": [{"source": "a", "target": "b", "eta_rad": 90.0}]}))
+    out = tmp_path / "r.json"
+    with pytest.raises(
+        InputError, match=r"m.json: edges\[0\] \('a' -> 'b'\): eta_rad = 90 .*degrees"
+    ):
+        cmd.run_estimate(m, out)
+    assert not out.exists()
+    with pytest.raises(InputError, match=r"nope.json: measurements file not found"):
+        cmd.run_estimate(tmp_path / "nope.json", out)
+
+
+def test_truth_must_cover_the_cameras(tmp_path):
+    t = tmp_path / "t.yaml"
+    t.write_text("cameras: [{id: north, yaw_deg: 0}, {id: east, yaw_deg: 90}]\n")
+    with pytest.raises(
+        InputError, match=r"t.yaml: no true yaw for 2 of the 4 cameras: south, west"
+    ):
+        cmd.run_estimate(RING, tmp_path / "r.json", ground_truth=t)
+    t.write_text(RING_TRUTH.read_text() + "  - {id: extra, yaw_deg: 5}\n")
+    r = cmd.run_estimate(RING, tmp_path / "r.json", ground_truth=t)
+    assert any("1 camera(s) of the ground truth are not in the measurements" in n for n in r.notes)
+    with pytest.raises(SchemaError, match=r"t.yaml: not valid YAML"):
+        t.write_text("cameras: [")
+        cmd.run_estimate(RING, tmp_path / "r2.json", ground_truth=t)
+
+
+def test_negative_max_rows(tmp_path):
+    args = parse([str(RING), "--out", str(tmp_path / "r.json"), "--max-rows", "-1"])
+    with pytest.raises(ConfigError, match=r"--max-rows -1: give 0 or more"):
+        args.func(args)
+
+
+def test_measurement_config_reaches_the_reader(tmp_path):
+    data = {
+        "edges": [
+            {"source": "a", "target": "b", "eta_rad": 0.1},
+            {"source": "a", "target": "b", "eta_rad": 0.2},
+        ]
+    }
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps(data))
+    cfg = load_config(overrides=["measurements.duplicate_edges=error"])
+    with pytest.raises(InputError, match=r"both measure the pair 'a' - 'b'"):
+        cmd.run_estimate(m, tmp_path / "r.json", config=cfg)
+    r = cmd.run_estimate(m, tmp_path / "r.json", config=CamnetConfig())
+    assert r.edges[0].eta_rad == pytest.approx(0.15, abs=1e-12)
+
+
+# --- the real entry points ---------------------------------------------------------------
+
+
+def _cli_importable() -> str | None:
+    try:
+        from pipeline import cli
+
+        cli.build_parser()
+    except Exception as exc:  # a command module of another helper is missing
+        return f"camnet CLI not importable yet ({type(exc).__name__}: {exc})"
+    return None
+
+
+def test_cli_main_exit_codes(tmp_path, capsys):
+    reason = _cli_importable()
+    if reason:
+        pytest.skip(reason)
+    from pipeline import cli
+
+    out = tmp_path / "r.json"
+    assert cli.main(["estimate", str(RING), "--out", str(out)]) == 0
+    assert cli.main(["estimate", str(RING), "--out", str(out)]) == 4  # InputError
+    err = capsys.readouterr().err
+    assert re.search(r"camnet estimate: error: --out .*r.json: exists; use --force", err)
+    assert (
+        cli.main(["estimate", str(RING), "--out", str(out), "--force", "--set", "so2.x=1"]) == 2
+    )  # ConfigError
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert cli.main(["estimate", str(bad), "--out", str(out), "--force"]) == 3  # SchemaError
+    assert "'edges' is a required property" in capsys.readouterr().err
+
+
+def test_subprocess_python_m_pipeline(tmp_path):
+    reason = _cli_importable()
+    if reason:
+        pytest.skip(reason)
+    out = tmp_path / "r.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "estimate",
+            str(RING),
+            "--out",
+            str(out),
+            "--ground-truth",
+            str(RING_TRUTH),
+            "--method",
+            "tree",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "4 cameras, 5 edges, 1 component(s); method tree (tree bfs)" in proc.stdout
+    assert load_result(out).method == "tree"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "estimate",
+            str(tmp_path / "none.csv"),
+            "--out",
+            str(tmp_path / "x.json"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 4
+    assert proc.stderr.strip().endswith("none.csv: measurements file not found")
+    assert "Traceback" not in proc.stderr

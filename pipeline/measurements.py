@@ -411,15 +411,18 @@ def build_graph(
             a, b = cameras[g_source[e]], cameras[g_target[e]]
             labels = [records.edge_label(int(k)).split(" (")[0] for k in members]
             rev = [labels[j] for j, k in enumerate(members) if reversed_input[k]]
+            shown = [
+                f"{lab} reversed" if reversed_input[k] else lab
+                for lab, k in zip(labels, members, strict=True)
+            ]
             spread_deg = float(np.rad2deg(spread[e]))
             level = "warning" if spread_deg > config.duplicate_spread_warn_deg else "info"
             msg = (
                 f"merged {members.size} edges of the pair {a!r} - {b!r} ("
-                + ", ".join(labels)
-                + f") into one edge {a!r} -> {b!r}"
-                + (f"; reversed, their eta negated: {', '.join(rev)}" if rev else "")
-                + f": eta_rad {g_eta[e]:.6g} (weighted circular mean), "
-                f"weight {g_weight[e]:.6g} (sum); spread {spread_deg:.3g} deg"
+                + ", ".join(shown)
+                + f") into one edge {a!r} -> {b!r}: eta_rad {g_eta[e]:.6g} (weighted "
+                + ("circular mean, reversed edges negated" if rev else "circular mean")
+                + f"), weight {g_weight[e]:.6g} (sum); spread {spread_deg:.3g} deg"
             )
             if level == "warning":
                 msg += (

@@ -191,7 +191,11 @@ def test_reversed_edge_is_negated_and_note_says_so():
     assert info.reversed_input.tolist() == [False, True]
     (note,) = info.notes
     assert note.kind == "merged_reversed"
-    assert "reversed, their eta negated: line 3" in str(note)
+    assert str(note) == (
+        "merged 2 edges of the pair 'a' - 'b' (line 2, line 3 reversed) into one edge "
+        "'a' -> 'b': eta_rad 0.2 (weighted circular mean, reversed edges negated), "
+        "weight 2 (sum); spread 5.73 deg"
+    )
 
 
 def test_merge_across_the_cut_at_pi():

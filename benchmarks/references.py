@@ -53,8 +53,10 @@ __all__ = [
     "gtsam_lm",
     "laplacian_reference_solve",
     "pycolmap_gravity",
+    "same_k_class",
     "shonan2",
     "tree_chain_init",
+    "tree_potential",
 ]
 
 logger = logging.getLogger(__name__)
@@ -64,42 +66,84 @@ def _anchored(theta: np.ndarray, anchor: int) -> np.ndarray:
     return wrap(np.asarray(theta, dtype=np.float64) - theta[anchor])
 
 
-def tree_chain_init(graph: MeasurementGraph) -> np.ndarray:
-    """Chain the measurements along a BFS tree from the anchor (paper eq. 20).
+def tree_potential(graph: MeasurementGraph, values: np.ndarray) -> np.ndarray:
+    """``x`` with ``x_anchor = 0`` and ``x_s - x_t = values_e`` on the edges of a BFS tree.
 
-    For a tree edge ``e = (s, t)`` reached from ``s``, ``theta_t = theta_s - eta_e``; reached
-    from ``t``, ``theta_s = theta_t + eta_e``.
+    The chaining of paper eq. 20 (there with ``values = eta``): a tree edge ``e = (s, t)``
+    reached from ``s`` gives ``x_t = x_s - values_e``, reached from ``t`` gives
+    ``x_s = x_t + values_e``. No wrapping.
 
     Parameters
     ----------
     graph : MeasurementGraph
         Connected.
+    values : (M,) float or int
+        One value per edge.
+
+    Returns
+    -------
+    (N,) array of the dtype of ``values``
+
+    Raises
+    ------
+    ValueError
+        If the graph is not connected.
+    """
+    n = graph.num_cameras
+    m = graph.num_edges
+    values = np.asarray(values)
+    s = graph.source.astype(np.int64)
+    t = graph.target.astype(np.int64)
+    adj = sp.csr_matrix(
+        (
+            np.concatenate([np.arange(m), np.arange(m)]) + 1,
+            (np.concatenate([s, t]), np.concatenate([t, s])),
+        ),
+        shape=(n, n),
+    )
+    order, pred = breadth_first_order(adj, graph.anchor, directed=False)
+    if order.shape[0] != n:
+        raise ValueError(f"graph is not connected: BFS reaches {order.shape[0]} of {n} cameras")
+    child = order[1:]
+    parent = pred[child]
+    e = np.asarray(adj[parent, child]).ravel() - 1  # an edge joining parent and child
+    inc = np.where(s[e] == parent, -values[e], values[e])
+    # BFS order puts each parent before its children; a plain loop over Python lists is
+    # O(N) and about 0.3 s per million cameras.
+    xs = [0] * n if values.dtype.kind in "iu" else [0.0] * n
+    for c, p, d in zip(child.tolist(), parent.tolist(), inc.tolist(), strict=True):
+        xs[c] = xs[p] + d
+    x = np.asarray(xs, dtype=values.dtype)
+    return x
+
+
+def tree_chain_init(graph: MeasurementGraph) -> np.ndarray:
+    """Chain the measurements along a BFS tree from the anchor (paper eq. 20), wrapped.
 
     Returns
     -------
     (N,) float64
-        Radians, anchor 0, wrapped to ``[-pi, pi)``.
+        Radians, anchor 0, in ``[-pi, pi)``.
     """
-    n = graph.num_cameras
-    m = graph.num_edges
-    s = graph.source.astype(np.int64)
-    t = graph.target.astype(np.int64)
-    # Signed adjacency: entry (u, w) holds the yaw increment theta_w - theta_u along e.
-    rows = np.concatenate([s, t])
-    cols = np.concatenate([t, s])
-    eid = np.concatenate([np.arange(m), np.arange(m)])
-    adj = sp.csr_matrix((eid + 1, (rows, cols)), shape=(n, n))
-    order, pred = breadth_first_order(adj, graph.anchor, directed=False)
-    if order.shape[0] != n:
-        raise ValueError(f"graph is not connected: BFS reaches {order.shape[0]} of {n} cameras")
-    theta = np.zeros(n)
-    child = order[1:]
-    parent = pred[child]
-    e = np.asarray(adj[parent, child]).ravel() - 1  # edge id of each tree edge
-    inc = np.where(s[e] == parent, -graph.eta_rad[e], graph.eta_rad[e])
-    for c, p, d in zip(child, parent, inc, strict=True):  # BFS order: parent before child
-        theta[c] = theta[p] + d
-    return wrap(theta)
+    return wrap(tree_potential(graph, np.asarray(graph.eta_rad, dtype=np.float64)))
+
+
+def same_k_class(graph: MeasurementGraph, k1: np.ndarray, k2: np.ndarray) -> bool:
+    """Whether ``R k1 = R k2`` for a cycle basis ``R``: ``k1 - k2 = A h`` for an integer ``h``.
+
+    By Proposition 2.2 (``ker R = Im A``) this needs no cycle basis: chain ``d = k1 - k2``
+    along a spanning tree and check every edge (Remark 5.1's condition for a right K).
+
+    >>> g = MeasurementGraph(tuple("abc"), np.array([0, 1, 2]), np.array([1, 2, 0]),
+    ...                      np.zeros(3), np.ones(3))
+    >>> same_k_class(g, np.array([1, -1, 0]), np.zeros(3, int))  # A h with h = (0, -1, 0)
+    True
+    >>> same_k_class(g, np.array([1, 0, 0]), np.zeros(3, int))  # the cycle sums to 1
+    False
+    """
+    d = np.asarray(k1, dtype=np.int64) - np.asarray(k2, dtype=np.int64)
+    h = tree_potential(graph, d)
+    return bool(np.array_equal(h[graph.source] - h[graph.target], d))
 
 
 def shonan2(

@@ -7,6 +7,7 @@ import argparse
 import json
 import math
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -383,3 +384,46 @@ def test_subprocess_python_m_pipeline(tmp_path):
     assert proc.returncode == 4
     assert proc.stderr.strip().endswith("none.csv: measurements file not found")
     assert "Traceback" not in proc.stderr
+
+
+# --- the README's example -----------------------------------------------------------------
+
+
+def _readme_section() -> str:
+    text = (ROOT / "README.md").read_text()
+    start = text.index("## Estimating yaws from relative measurements")
+    end = text.find("\n## ", start + 3)
+    return text[start : end if end > 0 else None]
+
+
+def test_readme_example_runs_and_prints_what_the_readme_shows(tmp_path, monkeypatch, capsys):
+    blocks = re.findall(r"```(\w*)\n(.*?)```", _readme_section(), re.S)
+    (example,) = [b for _, b in blocks if b.startswith("$ camnet estimate")]
+    command, *expected = example.rstrip("\n").splitlines()
+    argv = shlex.split(command)[3:]  # after "$ camnet estimate"
+    readme_out = argv[argv.index("--out") + 1]
+    out = tmp_path / "result.json"
+    argv[argv.index("--out") + 1] = str(out)
+    monkeypatch.chdir(ROOT)
+    args = parse(argv)
+    assert args.func(args) == 0
+    actual = capsys.readouterr().out.rstrip("\n").splitlines()
+    assert len(actual) == len(expected)
+    timing = re.compile(r"\(\d+\.\d+ s\)$")
+    for got, want in zip(actual, expected, strict=True):
+        got = timing.sub("(t s)", got.replace(str(out), readme_out))
+        assert got == timing.sub("(t s)", want)
+    validate(json.loads(out.read_text()), "result", str(out))
+
+
+def test_readme_json_snippet_is_a_valid_measurements_file():
+    (snippet,) = [
+        b
+        for lang, b in re.findall(r"```(\w*)\n(.*?)```", _readme_section(), re.S)
+        if lang == "json"
+    ]
+    from pipeline.io.measurements import measurements_from_json
+    from pipeline.measurements import build_graph
+
+    graph, _ = build_graph(measurements_from_json(json.loads(snippet), "README.md"))
+    assert graph.camera_ids == ("c00", "c01", "c10") and graph.num_edges == 2

@@ -15,11 +15,18 @@ Every candidate edge (a pair whose two-view geometry succeeded) passes, in order
    ``R eta = R eps + 2 pi R K`` with ``eta`` from eq. (1)); with small noise
    ``|wrap(r . eta)|`` stays small. The short cycles checked are every triangle and,
    for every edge, the shortest cycle through it (breadth-first, at most
-   ``max_cycle_length`` edges). A cycle is inconsistent when ``|wrap(r . eta)|`` exceeds
+   ``max_cycle_length`` edges), plus every quadrilateral. A cycle is inconsistent when ``|wrap(r . eta)|`` exceeds
    ``max(cycle_tolerance_deg, cycle_sigma_factor * sqrt(sum_e sigma_e^2))``. While any
-   cycle is inconsistent, the edge with the largest share of inconsistent cycles
-   through it (ties: more inconsistent cycles, larger eta sigma, fewer inliers) is
-   dropped and the cycles are recomputed.
+   cycle is inconsistent, the edge that best explains the inconsistent cycles is
+   dropped and the cycles are recomputed. If edge e alone is off by d, every cycle
+   through it is off by ``r_e d``; so each edge scores the largest number of its
+   inconsistent cycles whose signed errors ``r_e wrap(r . eta)`` agree (one
+   correction of eta_e would close them all), minus its consistent cycles (ties: the
+   larger fraction of its inconsistent cycles so explained, the larger share of
+   inconsistent cycles, then the larger summed closure error). Edges
+   the cycles cannot tell apart from the chosen one (equal score, share and error: for
+   example the two edges of a camera seen by two others only) are dropped with it:
+   keeping either could keep the wrong one.
 
 Every dropped edge carries its reason. An edge on no short cycle cannot be checked
 (a bridge, or only long cycles): it is kept and marked ``cycle_checked = False``.
@@ -129,7 +136,7 @@ class VerifyResult:
     num_cycles : int
         Short cycles checked in the final graph.
     cycle_rounds : int
-        Edges dropped by the cycle check (one per round).
+        Rounds of the cycle check (one edge, or one set of indistinguishable edges, each).
     """
 
     kept: np.ndarray
@@ -196,7 +203,12 @@ def short_cycles(
     active: np.ndarray,
     max_cycle_length: int,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Triangles and, per edge, a shortest cycle through it, among the active edges.
+    """Triangles, quadrilaterals and, per edge, a shortest cycle through it.
+
+    Only active edges are used. Triangles and quadrilaterals give every edge of a
+    meshed network several nearly independent cycles, so that one wrong edge is
+    outvoted by its neighbours' consistent cycles; the shortest cycle (up to
+    ``max_cycle_length`` edges) covers edges on no short cycle (e.g. on a ring).
 
     Parameters
     ----------
@@ -216,12 +228,11 @@ def short_cycles(
 
     Examples
     --------
-    A square 0-1-2-3 with the diagonal (0, 2): two triangles, no 4-cycle (the
-    shortest cycle through every edge is a triangle).
+    A square 0-1-2-3 with the diagonal (0, 2): two triangles and the square.
 
     >>> s, t = np.array([0, 1, 2, 3, 0]), np.array([1, 2, 3, 0, 2])
     >>> sorted(sorted(c[0].tolist()) for c in short_cycles(4, s, t, np.ones(5, bool), 6))
-    [[0, 1, 4], [2, 3, 4]]
+    [[0, 1, 2, 3], [0, 1, 4], [2, 3, 4]]
     """
     if max_cycle_length < 3:
         raise ValueError(f"verify.max_cycle_length must be >= 3, got {max_cycle_length}")
@@ -246,6 +257,14 @@ def short_cycles(
         # Triangles through e: common neighbours of its ends.
         for w in set(adj[s]).intersection(adj[t]):
             add([s, t, w])
+        if max_cycle_length >= 4:
+            # Quadrilaterals s -> t -> a -> b -> s.
+            for a in adj[t]:
+                if a == s:
+                    continue
+                for b in adj[a]:
+                    if b not in (s, t) and b in adj[s]:
+                        add([s, t, a, b])
         path = _shortest_path(adj, t, s, int(e), max_cycle_length - 1)
         if path is not None:
             add([s, *path[:-1]])
@@ -331,29 +350,64 @@ def verify_edges(edges: CandidateEdges, num_nodes: int, config: VerifyConfig) ->
         cycles = short_cycles(num_nodes, edges.source, edges.target, kept, config.max_cycle_length)
         total = np.zeros(m, np.int64)
         bad = np.zeros(m, np.int64)
+        bad_error = np.zeros(m)
         worst = np.full(m, np.nan)
+        # Per edge: the signed closure errors r_e * wrap(r . eta) of its bad cycles, and
+        # the cycle limits. If edge e alone is off by d, each of its cycles shows d.
+        signed: dict[int, list[tuple[float, float]]] = {}
         for cyc_edges, cyc_signs in cycles:
-            err = abs(cycle_closure_rad(cyc_edges, cyc_signs, eta))
+            closure = cycle_closure_rad(cyc_edges, cyc_signs, eta)
+            err = abs(closure)
             limit = max(tol_rad, config.cycle_sigma_factor * np.sqrt(sigma2[cyc_edges].sum()))
             total[cyc_edges] += 1
             worst[cyc_edges] = np.fmax(worst[cyc_edges], err)
             if err > limit:
                 bad[cyc_edges] += 1
+                bad_error[cyc_edges] += err
+                for e, r in zip(cyc_edges.tolist(), cyc_signs.tolist(), strict=True):
+                    signed.setdefault(e, []).append((r * closure, limit))
         if not bad.any():
             break
+        # explained[e]: the most bad cycles through e that one correction of eta_e would
+        # close (their signed errors agree); minus its consistent cycles, which speak for it.
+        explained = np.zeros(m)
+        for e, vals in signed.items():
+            d = np.array([v for v, _ in vals])
+            lim = np.array([w for _, w in vals])
+            agree = np.abs(wrap(d[:, None] - d[None, :])) <= lim[:, None] + lim[None, :]
+            explained[e] = agree.sum(axis=1).max()
+        score = explained - (total - bad)
         share = np.where(total > 0, bad / np.maximum(total, 1), 0.0)
-        # Largest share first, then more bad cycles, larger sigma, fewer inliers.
-        order = np.lexsort((edges.inliers, -sigma2, -bad, -share))
-        e = int(order[0])
-        reasons[e] = (
-            f"cycle consistency: {bad[e]} of {total[e]} short cycles through it do not "
-            f"close (worst {np.degrees(worst[e]):.2f} deg; tolerance "
-            f"{config.cycle_tolerance_deg} deg or {config.cycle_sigma_factor} sigma)"
+        # Coherence: the fraction of its bad cycles that one correction would close.
+        coherence = np.where(bad > 0, explained / np.maximum(bad, 1), 0.0)
+        order = np.lexsort((-bad_error, -share, -coherence, -score))
+        e0 = int(order[0])
+        # Edges the cycles cannot tell apart from the worst one (the same score,
+        # coherence, share and closure error: e.g. the two edges of a degree-2 camera).
+        tied = np.flatnonzero(
+            (score == score[e0])
+            & (coherence == coherence[e0])
+            & (share == share[e0])
+            & np.isclose(bad_error, bad_error[e0], rtol=1e-9, atol=1e-12)
         )
-        kept[e] = False
-        worst_at_drop[e] = float(worst[e])
+        for e in tied:
+            e = int(e)
+            note = (
+                ""
+                if len(tied) == 1
+                else (
+                    f"; the cycles cannot tell it from {len(tied) - 1} other edge(s), dropped too"
+                )
+            )
+            reasons[e] = (
+                f"cycle consistency: {bad[e]} of {total[e]} short cycles through it do not "
+                f"close (worst {np.degrees(worst[e]):.2f} deg; tolerance "
+                f"{config.cycle_tolerance_deg} deg or {config.cycle_sigma_factor} sigma){note}"
+            )
+            kept[e] = False
+            worst_at_drop[e] = float(worst[e])
+            logger.debug("verify: %s", reasons[e])
         rounds += 1
-        logger.debug("verify: %s", reasons[e])
     checked = kept & (total > 0)
     for e, w in worst_at_drop.items():
         worst[e] = w

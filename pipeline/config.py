@@ -66,6 +66,8 @@ class SO2Config:
     fl_max_iterations: int = 20000
     # Spectral: dense eigh up to spectral_dense_max_cameras, else LOBPCG (AMG-preconditioned).
     spectral_solver: Literal["auto", "dense", "lobpcg"] = "auto"
+    # Leading eigenvector of D^-1/2 H D^-1/2 (True) or of Singer's H as is (False).
+    spectral_normalized: bool = True
     spectral_dense_max_cameras: int = 2000  # cameras (count)
     spectral_tol: float = 1e-10  # LOBPCG residual tolerance (relative, dimensionless)
     spectral_max_iterations: int = 500

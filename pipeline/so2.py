@@ -226,10 +226,14 @@ class LaplacianSolver:
     """Solves ``L_w x = b`` with ``x_anchor = 0`` for one graph (the anchored Green matrix
     ``G`` of eq. 17, applied to right-hand sides ``b`` with zero sum).
 
-    ``"direct"``: sparse LU (symmetric mode, minimum-degree ordering) of the Laplacian with
-    the anchor's row and column removed. ``"amg-cg"``: pyamg smoothed aggregation on the full
-    singular Laplacian as CG preconditioner; the consistent system is solved and the anchor's
-    value subtracted. The setup is reused for all solves (step C, yaw standard deviations).
+    Grounding. With ``d`` the anchor's weighted degree, ``L' = L_w + d e_a e_a^T`` is symmetric
+    positive definite, and for ``1^T b = 0`` its solution has ``x_a = 0`` (``1^T L' x = d x_a =
+    1^T b``) and so solves ``L_w x = b``: the anchored solution, without removing a row.
+
+    ``"direct"``: sparse LU of ``L'`` (symmetric mode, minimum-degree ordering on
+    ``A^T + A``, no pivoting: a Cholesky in effect). ``"amg-cg"``: CG on ``L'`` preconditioned
+    by one V-cycle of pyamg smoothed aggregation, warm-started when an initial guess is given.
+    The factorisation or hierarchy is built once and reused (step C, yaw standard deviations).
     """
 
     def __init__(
@@ -248,18 +252,26 @@ class LaplacianSolver:
                 f"so2.solver: {config.solver!r} is not one of 'auto', 'direct', 'amg-cg'"
             )
         self.kind = kind
+        self._grounded = None
         self._lu = None
         self._ml = None
-        self._keep = None
+
+    def grounded(self) -> sp.csr_matrix:
+        """``L' = L_w + d e_a e_a^T`` (SPD for a connected graph with N >= 2)."""
+        if self._grounded is None:
+            lap = self.lap.tocsr(copy=True)
+            a = self.anchor
+            lo, hi = lap.indptr[a], lap.indptr[a + 1]
+            pos = lo + np.flatnonzero(lap.indices[lo:hi] == a)
+            d = float(lap.data[pos].sum()) if pos.size else 0.0
+            bump = sp.csr_matrix(([d if d > 0 else 1.0], ([a], [a])), shape=lap.shape)
+            self._grounded = (lap + bump).tocsr()
+        return self._grounded
 
     def _factor(self):
         if self._lu is None:
-            keep = np.ones(self.n, dtype=bool)
-            keep[self.anchor] = False
-            self._keep = keep
-            red = self.lap[keep][:, keep].tocsc()
             self._lu = spla.splu(
-                red,
+                self.grounded().tocsc(),
                 permc_spec="MMD_AT_PLUS_A",
                 diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True},
@@ -270,7 +282,7 @@ class LaplacianSolver:
         if self._ml is None:
             import pyamg
 
-            self._ml = pyamg.smoothed_aggregation_solver(self.lap, symmetry="hermitian")
+            self._ml = pyamg.smoothed_aggregation_solver(self.grounded(), symmetry="hermitian")
         return self._ml
 
     def solve(self, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int, float]:
@@ -281,7 +293,7 @@ class LaplacianSolver:
         rhs : (N,) or (N, k) float64
             Right-hand sides with zero column sums (``A^T W y`` always has).
         x0 : (N,) float64, optional
-            Initial guess for CG (ignored by the direct solver).
+            Initial guess for CG with a single right-hand side (ignored by the direct solver).
 
         Returns
         -------
@@ -302,15 +314,15 @@ class LaplacianSolver:
         cols = rhs.reshape(self.n, -1)
         out = np.zeros_like(cols)
         iters = 0
-        if self.kind == "direct" or self.n <= 2:
-            if self.n > 1:
-                lu = self._factor()
-                out[self._keep] = lu.solve(np.ascontiguousarray(cols[self._keep]))
+        if self.n == 1:
+            pass
+        elif self.kind == "direct":
+            out[:] = self._factor().solve(np.ascontiguousarray(cols))
         else:
             from pyamg.krylov import cg
 
-            ml = self._amg()
-            prec = ml.aspreconditioner(cycle="V")
+            mat = self.grounded()
+            prec = self._amg().aspreconditioner(cycle="V")
             for j in range(cols.shape[1]):
                 b = cols[:, j]
                 if not np.any(b):
@@ -322,16 +334,11 @@ class LaplacianSolver:
 
                 start = x0 if (x0 is not None and one) else None
                 x, _ = cg(
-                    self.lap,
-                    b,
-                    x0=start,
-                    tol=self.rtol,
-                    maxiter=self.maxiter,
-                    M=prec,
-                    callback=tick,
+                    mat, b, x0=start, tol=self.rtol, maxiter=self.maxiter, M=prec, callback=tick
                 )
-                out[:, j] = x - x[self.anchor]
+                out[:, j] = x
                 iters += count[0]
+        out -= out[self.anchor]
         res = cols - self.lap @ out
         norms = np.linalg.norm(cols, axis=0)
         rel = np.linalg.norm(res, axis=0) / np.where(norms > 0, norms, 1.0)
@@ -415,16 +422,19 @@ def yaw_std_rad(
                 graph, SO2Config(solver="direct"), None if solver is None else solver.lap
             )
         lu = exact._factor()
-        nk = n - 1
-        diag = np.empty(nk)
-        block = 512
-        for j0 in range(0, nk, block):
-            j1 = min(nk, j0 + block)
-            eye = np.zeros((nk, j1 - j0))
-            eye[np.arange(j0, j1), np.arange(j1 - j0)] = 1.0
-            diag[j0:j1] = lu.solve(eye)[np.arange(j0, j1), np.arange(j1 - j0)]
+        a = int(graph.anchor)
+        others = np.flatnonzero(np.arange(n) != a)
         var = np.zeros(n)
-        var[exact._keep] = diag
+        block = 512
+        for j0 in range(0, others.size, block):
+            cols = others[j0 : j0 + block]
+            # Columns e_v - e_a sum to zero, so L'^-1 gives G (e_v - e_a), whose v-th entry
+            # is G_vv (G's anchor row and column vanish, eq. 17).
+            rhs = np.zeros((n, cols.size))
+            rhs[cols, np.arange(cols.size)] = 1.0
+            rhs[a, :] = -1.0
+            x = lu.solve(rhs)
+            var[cols] = x[cols, np.arange(cols.size)] - x[a, :]
         return np.sqrt(np.maximum(var, 0.0)), "exact"
     if how == "sketch":
         solver = LaplacianSolver(graph, config) if solver is None else solver

@@ -40,15 +40,16 @@ from pipeline.io.ground_truth import ground_truth_camera, write_ground_truth
 from pipeline.types import CameraSet, GroundTruth, GroundTruthPair
 from synth.layout import STREAM_NOISE, STREAM_SENSOR, CameraPose, Layout, stream_rng
 from synth.render import Renderer, degrade_image, project_points
-from synth.scene import SynthScene, build_scene
+from synth.scene import build_scene
 
 __all__ = [
-    "DatasetResult",
-    "render_dataset",
-    "perturb_down",
-    "visible_ground_mask",
-    "overlap_pairs",
     "OUTPUT_FILES",
+    "DatasetResult",
+    "ground_samples",
+    "overlap_pairs",
+    "perturb_down",
+    "render_dataset",
+    "visible_ground_mask",
 ]
 
 logger = logging.getLogger(__name__)
@@ -103,12 +104,15 @@ def perturb_down(down: np.ndarray, sigma_rad: float, rng: np.random.Generator) -
     return math.cos(angle) * d + math.sin(angle) * axis_dir
 
 
-def _ground_samples(
-    scene: SynthScene, cams: tuple[CameraPose, ...], step_m: float, range_m: float
-) -> np.ndarray:
+def ground_samples(cams, step_m: float, range_m: float, bounds_m=None) -> np.ndarray:
+    """(P, 3) grid of ground points within ``range_m`` of the cameras' bounding box.
+
+    ``bounds_m`` (``[x_min, y_min, x_max, y_max]``, e.g. the scene's ground) clips it.
+    """
     xy = np.array([c.position_m[:2] for c in cams])
-    lo = np.maximum(xy.min(0) - range_m, scene.ground_bounds_m[:2])
-    hi = np.minimum(xy.max(0) + range_m, scene.ground_bounds_m[2:])
+    lo, hi = xy.min(0) - range_m, xy.max(0) + range_m
+    if bounds_m is not None:
+        lo, hi = np.maximum(lo, bounds_m[:2]), np.minimum(hi, bounds_m[2:])
     xs = np.arange(lo[0] + step_m / 2, hi[0], step_m)
     ys = np.arange(lo[1] + step_m / 2, hi[1], step_m)
     gx, gy = np.meshgrid(xs, ys)
@@ -116,7 +120,7 @@ def _ground_samples(
 
 
 def visible_ground_mask(
-    points_m: np.ndarray, camera: CameraPose, depth_m: np.ndarray, range_m: float
+    points_m: np.ndarray, camera: CameraPose, depth_m: np.ndarray | None, range_m: float
 ) -> np.ndarray:
     """Which ground samples the camera sees (inside the image, in range, not hidden).
 
@@ -124,7 +128,8 @@ def visible_ground_mask(
     ----------
     points_m : (P, 3) world points on the ground.
     camera : CameraPose
-    depth_m : (H, W) rendered depth of the camera (0 = nothing hit).
+    depth_m : (H, W) rendered depth of the camera (0 = nothing hit), or None to
+        ignore occlusion (geometry only, no rendering).
     range_m : float
 
     Returns
@@ -138,6 +143,8 @@ def visible_ground_mask(
     c = np.rint(np.nan_to_num(uv[:, 0], nan=-1.0)).astype(np.int64)
     r = np.rint(np.nan_to_num(uv[:, 1], nan=-1.0)).astype(np.int64)
     ok &= (c >= 0) & (c < k.width) & (r >= 0) & (r < k.height)
+    if depth_m is None:
+        return ok
     seen = np.zeros(len(points_m), bool)
     idx = np.flatnonzero(ok)
     d = depth_m[r[idx], c[idx]]
@@ -230,7 +237,7 @@ def render_dataset(
     t_scene = time.perf_counter() - t0
     noise_rng = stream_rng(layout.seed, STREAM_NOISE)
     sensor_rng = stream_rng(layout.seed, STREAM_SENSOR)
-    samples = _ground_samples(scene, cams, ro.overlap_step_m, ro.overlap_range_m)
+    samples = ground_samples(cams, ro.overlap_step_m, ro.overlap_range_m, scene.ground_bounds_m)
     masks = np.zeros((len(cams), len(samples)), bool)
     ext = "jpg" if ro.image_format == "jpeg" else "png"
     known = []

@@ -131,12 +131,20 @@ class SceneOptions:
         "No building stands within this distance of the cameras' bounding box, metres.",
         minimum=0,
     )
-    shading: Literal["lit", "flat"] = _opt(
-        "lit", "lit: one sun plus ambient light; flat: texture colours only (fastest)."
+    shading: Literal["baked", "lit", "flat"] = _opt(
+        "baked",
+        "baked: Lambert shading of the sun plus ambient light, computed per face and "
+        "rendered unlit (fast, exact for a directional light without shadows); lit: "
+        "pyrender's PBR lighting (about half the frame rate); flat: texture colours only.",
     )
     sun_elevation_deg: float = _opt(55.0, "Sun elevation above the horizon, degrees.")
     sun_azimuth_deg: float = _opt(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
-    sun_intensity: float = _opt(2.6, "Sun (directional light) intensity.", minimum=0)
+    sun_intensity: float = _opt(
+        1.7,
+        "Sun (directional light) irradiance; a face lit at angle a gets "
+        "ambient + sun_intensity cos(a) / pi.",
+        minimum=0,
+    )
     ambient: float = _opt(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
     sky_rgb: tuple[float, float, float] = _opt(
         (0.70, 0.78, 0.88), "Background (sky) colour, RGB in [0, 1]."
@@ -176,7 +184,7 @@ class RenderOptions:
         exclusiveMinimum=0,
     )
     overlap_range_m: float = _opt(
-        30.0,
+        15.0,
         "Ground farther than this from a camera does not count as seen (overlap).",
         exclusiveMinimum=0,
     )
@@ -312,8 +320,8 @@ def intrinsics_from_image_spec(spec: dict, where: str) -> CameraIntrinsics:
     return CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h)
 
 
-def _image_spec_filled(spec: dict) -> dict:
-    k = intrinsics_from_image_spec(spec, "image")
+def _image_spec_filled(spec: dict, where: str) -> dict:
+    k = intrinsics_from_image_spec(spec, where)
     out = dict(spec)
     out.setdefault("cx", k.cx)
     out.setdefault("cy", k.cy)
@@ -431,7 +439,7 @@ def effective_layout(data: dict, source: str = "layout") -> dict:
     out = copy.deepcopy(data)
     out.setdefault("name", Path(source).stem if source != "layout" else "layout")
     out.setdefault("seed", 0)
-    out["image"] = _image_spec_filled(out.get("image", DEFAULT_IMAGE))
+    out["image"] = _image_spec_filled(out.get("image", DEFAULT_IMAGE), f"{source}: image")
     out["scene"] = to_mapping(from_mapping(SceneOptions, out.get("scene"), f"{source}: scene"))
     out["render"] = to_mapping(from_mapping(RenderOptions, out.get("render"), f"{source}: render"))
     if "generator" in out:

@@ -148,12 +148,19 @@ class Renderer:
         self.options = options
         opts = scene.options
         self._scene = pr.Scene(bg_color=[*opts.sky_rgb, 1.0], ambient_light=[opts.ambient] * 3)
+        shade_of = None
+        if opts.shading == "baked":
+            sun = scene.sun_direction()
+
+            def shade_of(normals):
+                return baked_shade(normals, sun, opts.ambient, opts.sun_intensity)
+
         for tm in scene.meshes:
-            self._scene.add(self._pyrender_mesh(tm), name=tm.name)
+            self._scene.add(self._pyrender_mesh(tm, shade_of), name=tm.name)
         if opts.shading == "lit" and opts.sun_intensity > 0:
             sun = pr.DirectionalLight(color=np.ones(3), intensity=opts.sun_intensity)
             self._scene.add(sun, pose=self._light_pose(scene.sun_direction()))
-        self._flags = pr.RenderFlags.FLAT if opts.shading == "flat" else pr.RenderFlags.NONE
+        self._flags = pr.RenderFlags.NONE if opts.shading == "lit" else pr.RenderFlags.FLAT
         cam = pr.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=options.znear_m, zfar=options.zfar_m)
         self._camera_node = self._scene.add(cam, pose=np.eye(4), name="camnet_camera")
         self._scene.main_camera_node = self._camera_node
@@ -163,7 +170,7 @@ class Renderer:
         self._rest_s = 0.0
         self._setup_s = time.perf_counter() - t0
 
-    def _pyrender_mesh(self, tm):
+    def _pyrender_mesh(self, tm, shade_of=None):
         pr = self._pr
         mesh = tm.mesh
         normals = np.asarray(mesh.vertex_normals, dtype=np.float32)
@@ -186,9 +193,15 @@ class Renderer:
             roughnessFactor=1.0,
             alphaMode="OPAQUE",
         )
+        colors = None
+        if shade_of is not None:
+            shade = shade_of(normals.astype(np.float64)).astype(np.float32)
+            colors = np.repeat(shade[:, None], 4, axis=1)
+            colors[:, 3] = 1.0
         prim = pr.Primitive(
             positions=np.asarray(mesh.vertices, dtype=np.float32),
             normals=normals,
+            color_0=colors,
             texcoord_0=np.asarray(tm.uv, dtype=np.float32),
             indices=np.asarray(mesh.faces, dtype=np.uint32),
             material=material,
@@ -255,6 +268,29 @@ class Renderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def baked_shade(normals, towards_sun, ambient: float, sun_intensity: float) -> np.ndarray:
+    """Lambert shading of a directional light plus ambient: ``ambient + E cos(a) / pi``.
+
+    Parameters
+    ----------
+    normals : (V, 3) unit normals, world frame.
+    towards_sun : (3,) unit vector towards the sun.
+    ambient, sun_intensity : float
+
+    Returns
+    -------
+    (V,) float64 in [0, 1]: the factor multiplying the texture colour.
+
+    Examples
+    --------
+    >>> baked_shade(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]), np.array([0, 0, 1.0]),
+    ...             0.35, np.pi * 0.5).tolist()
+    [0.85, 0.35]
+    """
+    cos = np.clip(np.asarray(normals) @ np.asarray(towards_sun), 0.0, None)
+    return np.clip(ambient + sun_intensity * cos / np.pi, 0.0, 1.0)
 
 
 def degrade_image(image: np.ndarray, options: RenderOptions, rng: np.random.Generator):

@@ -221,7 +221,9 @@ class TwoViewConfig:
     # Gravity noise (rad) below which gravity is treated as exact (upright model only).
     exact_gravity_sigma_rad: float = 1e-9
     # Inlier threshold inflation with inexact gravity: threshold += this * f_px * sigma_rad.
-    gravity_threshold_factor: float = 3.0
+    gravity_threshold_factor: float = 1.0
+    # Smallest gravity sigma (rad) used in the prior when the other camera's is larger.
+    gravity_sigma_floor_rad: float = 1e-5
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = 0.05
 

@@ -55,6 +55,7 @@ __all__ = [
     "fundamental_from_essential",
     "hartley_normalization",
     "homogeneous",
+    "in_front_mask",
     "normalized_from_pixel",
     "pose_from_essential",
     "project_to_essential",
@@ -169,9 +170,9 @@ def ransac(
             score = float(np.minimum(r2, thr2).sum())
             if score < best_score:
                 best_score, best_model, best_mask = score, model, r2 < thr2
-                w = best_mask.mean()
-                needed = max(
-                    min_iterations, math.ceil(ransac_iterations(w, sample_size, confidence))
+                k = ransac_iterations(best_mask.mean(), sample_size, confidence)
+                needed = (
+                    max_iterations if not math.isfinite(k) else max(min_iterations, math.ceil(k))
                 )
     return RansacResult(best_model, best_mask, it, best_score)
 
@@ -337,6 +338,27 @@ def triangulation_depths(
     return lam_v, lam_u
 
 
+def in_front_mask(
+    R_u_from_v: np.ndarray,
+    t_u_from_v: np.ndarray,
+    x_v: np.ndarray,
+    x_u: np.ndarray,
+    noise_rad: float,
+) -> np.ndarray:
+    """Cheirality: matches that triangulate in front of both cameras, shape (N,) bool.
+
+    A match whose rays are parallel within ``noise_rad`` (a point too far for the sign
+    of its depth to be known, or a near-zero baseline) passes: its depth says nothing.
+    """
+    lv, lu = triangulation_depths(R_u_from_v, t_u_from_v, x_v, x_u)
+    a = x_v @ R_u_from_v.T
+    cos_par = np.einsum("ni,ni->n", a, x_u) / (
+        np.linalg.norm(a, axis=1) * np.linalg.norm(x_u, axis=1)
+    )
+    no_parallax = np.arccos(np.clip(cos_par, -1.0, 1.0)) < noise_rad
+    return ((lv > 0) & (lu > 0)) | no_parallax
+
+
 def pose_from_essential(
     E: np.ndarray, x_v: np.ndarray, x_u: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -433,6 +455,9 @@ def estimate_essential_eight_point(
         mask = new_mask
     mask = np.abs(residuals(E)) < threshold_px
     R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
+    # Inliers must also triangulate in front of both cameras (as recoverPose's mask).
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    mask &= in_front_mask(R, t, x_v, x_u, threshold_px / f_mean)
     return R, t, RansacResult(E, mask, res.iterations, res.score)
 
 
@@ -451,9 +476,14 @@ def estimate_essential_five_point(
 ) -> tuple[np.ndarray | None, np.ndarray | None, RansacResult]:
     """Route 2: ``cv2.findEssentialMat`` with ``cv2.USAC_MAGSAC`` and ``cv2.recoverPose``.
 
-    Both point sets are first mapped to normalised coordinates with their own K (the
-    cameras may differ), so OpenCV gets the identity camera matrix and a threshold of
-    ``threshold_px / mean focal length``.
+    OpenCV takes one camera matrix; u's pixels are re-expressed in v's camera,
+    ``p_u' = K_v K_u^-1 p_u`` (exact: the same rays), and ``K_v`` serves both views.
+
+    Deviation: the points are not handed over in normalised coordinates with an
+    identity K, the usual advice for two different cameras: MAGSAC's sigma-consensus
+    works on pixel-scale residuals, and with normalised coordinates (threshold
+    ``threshold_px / f``) its median eta error on the benchmark pairs was 0.17 deg
+    against 0.03 deg in pixels (measured with 40 pairs of ``benchmarks.two_view``).
 
     Deviation: plain ``cv2.RANSAC`` is not used: in OpenCV 5.1 it raises a
     ``solvePoly`` assertion on about a fifth of calls and has no final refinement
@@ -470,17 +500,17 @@ def estimate_essential_five_point(
     empty = RansacResult(None, np.zeros(n, dtype=bool), -1, 0.0)
     if n < 5:
         return None, None, empty
-    x_v = normalized_from_pixel(pts_v_px, K_v)[:, :2]
-    x_u = normalized_from_pixel(pts_u_px, K_u)[:, :2]
-    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    x_v = np.ascontiguousarray(pts_v_px, dtype=np.float64)
+    xh_u = homogeneous(pts_u_px) @ (K_v @ np.linalg.inv(K_u)).T
+    x_u = np.ascontiguousarray(xh_u[:, :2] / xh_u[:, 2:3])
     try:
         E, mask = cv2.findEssentialMat(
             x_v,
             x_u,
-            np.eye(3),
+            K_v,
             method=cv2.USAC_MAGSAC,
             prob=confidence,
-            threshold=threshold_px / f_mean,
+            threshold=threshold_px,
             maxIters=max_iterations,
         )
     except cv2.error as exc:  # a degenerate sample set is an expected failure
@@ -490,7 +520,7 @@ def estimate_essential_five_point(
         return None, None, empty
     E = E[:3]
     mask = mask.ravel().astype(np.uint8)
-    _, R, t, pose_mask = cv2.recoverPose(E, x_v, x_u, np.eye(3), mask=mask.copy())
+    _, R, t, pose_mask = cv2.recoverPose(E, x_v, x_u, K_v, mask=mask.copy())
     inliers = pose_mask.ravel() > 0
     t = t.ravel() / np.linalg.norm(t)
     return R, t, RansacResult(E, inliers, -1, float(inliers.sum()))

@@ -13,6 +13,13 @@ Each route gives ``R_vu`` (``p_u = R_vu p_v + t_vu``, CONVENTIONS.md); the yaw
 measurement of the edge (s, t) = (v, u) is the yaw of the gravity-aligned
 ``M = G_u R_vu G_v^T`` (paper eq. 9: ``M = R(eta_vu)``, ``eta_vu = theta_v - theta_u``).
 
+Deviation: for the upright route with inexact gravity (``gravity_sigma_*_rad > 0``)
+``eta_rad`` is not the alignment with the *given* ``G_v``, ``G_u`` but with the gravity
+re-estimated jointly with the pose (:func:`pipeline.upright.refine_pose_gravity_prior`),
+which the images correct in part; ``residual_tilt_rad`` still uses the given G's.
+On the benchmark pairs with 0.5 deg of gravity noise and noise-free pixels this cut
+the std of the eta error from 0.11 deg (given G's) to 0.03 deg.
+
 Its uncertainty ``eta_sigma_rad`` is first order: for the upright route with exact
 gravity ``var(eta)`` is the ``[0, 0]`` entry of ``sigma_px^2 (J^T J)^-1`` of the
 refinement; for the other routes the 5-DoF Sampson Jacobian is evaluated at the
@@ -258,6 +265,12 @@ def estimate_relative_yaw(
     r = sampson_error_px(F, xh_v[mask], xh_u[mask])
     rms = float(np.sqrt(np.mean(r**2))) if num_inliers else math.nan
     eta, tilt = yaw_from_upright(align_relative_rotation(R, G_v, G_u))
+    if route == "upright":
+        # With inexact gravity the refinement also estimates the gravity; eta is then
+        # the yaw between the level frames of the estimated gravity (the given G's
+        # still give the residual tilt, the quality signal). With exact gravity both
+        # are the same number.
+        eta = res.refinement.eta_rad
     ok = num_inliers >= config.min_inliers
     decision = "" if ok else f"too few inliers: {num_inliers} < {config.min_inliers}"
     info = TwoViewInfo(

@@ -52,6 +52,7 @@ References
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ from numpy.polynomial import polynomial as P
 from pipeline.angles import wrap
 from pipeline.essential import (
     homogeneous,
+    in_front_mask,
     normalized_from_pixel,
     ransac,
     sampson_error_and_jacobian_px,
@@ -245,17 +247,31 @@ def pose_residuals_and_jacobian(
 
 
 def gravity_prior_residuals_and_jacobian(
-    R_u_from_v: np.ndarray, down_v: np.ndarray, down_u: np.ndarray, sigma_rad: float
+    R_u_from_v: np.ndarray,
+    down_v_est: np.ndarray,
+    down_v: np.ndarray,
+    down_u: np.ndarray,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The gravity prior (U3) and its Jacobian in the parameters of the pose, (2,), (2, 5).
+    """The gravity priors (U3) and their Jacobian, shapes (4,), (4, 7).
 
-    ``d(exp([w]_x) R d_v) / dw = -[R d_v]_x``; the prior does not depend on t.
+    ``r = (P_v^T (d_v' - d_v) / sigma_v, P_u^T (R d_v' - d_u) / sigma_u)`` with ``d_v'``
+    the estimated down vector of v (``R d_v'`` is then u's) and ``P`` bases of the
+    planes orthogonal to the given ``d_v``, ``d_u``. Parameters ``(w, d, b)``: the pose's
+    5 (as :func:`pose_residuals_and_jacobian`) and ``d_v' <- normalize(d_v' + B' b)``,
+    ``B' = tangent_basis(d_v')``; ``d(exp([w]_x) a) / dw = -[a]_x``.
     """
-    Pu = tangent_basis(down_u)
-    a = R_u_from_v @ down_v
-    r = Pu.T @ (a - down_u) / sigma_rad
-    J = np.zeros((2, 5))
-    J[:, :3] = Pu.T @ (-skew(a)) / sigma_rad
+    Pv, Pu = tangent_basis(down_v), tangent_basis(down_u)
+    Bd = tangent_basis(down_v_est)
+    a = R_u_from_v @ down_v_est
+    r = np.concatenate(
+        [Pv.T @ (down_v_est - down_v) / sigma_v_rad, Pu.T @ (a - down_u) / sigma_u_rad]
+    )
+    J = np.zeros((4, 7))
+    J[:2, 5:] = Pv.T @ Bd / sigma_v_rad
+    J[2:, :3] = Pu.T @ (-skew(a)) / sigma_u_rad
+    J[2:, 5:] = Pu.T @ R_u_from_v @ Bd / sigma_u_rad
     return r, J
 
 
@@ -319,6 +335,8 @@ class UprightRefinement:
     residuals_px : (n,)
         Final Sampson errors of the points refined on.
     iterations : int
+    down_v_est : (3,) or None
+        The gravity prior model's estimate of v's down vector (None otherwise).
     """
 
     R_u_from_v: np.ndarray
@@ -328,6 +346,7 @@ class UprightRefinement:
     sigma_px: float
     residuals_px: np.ndarray
     iterations: int
+    down_v_est: np.ndarray | None = None
 
 
 def _safe_inverse(H: np.ndarray) -> np.ndarray:
@@ -374,6 +393,21 @@ def refine_upright(
     return UprightRefinement(R, G_u.T @ t_L, float(eta), cov, sigma, r, it)
 
 
+def _eta_of_state(R: np.ndarray, down_v_est: np.ndarray) -> float:
+    """Yaw between the level frames of the estimated gravity: ``d_v'`` and ``R d_v'``."""
+    Gv = level_from_cam_from_down(down_v_est / np.linalg.norm(down_v_est))
+    a = R @ down_v_est
+    Gu = level_from_cam_from_down(a / np.linalg.norm(a))
+    return yaw_from_upright(Gu @ R @ Gv.T)[0]
+
+
+def _retract_prior_state(s, d):
+    R, t, dv = s
+    t = t + tangent_basis(t) @ d[3:5]
+    dv = dv + tangent_basis(dv) @ d[5:7]
+    return (exp_so3(d[:3]) @ R, t / np.linalg.norm(t), dv / np.linalg.norm(dv))
+
+
 def refine_pose_gravity_prior(
     R_u_from_v: np.ndarray,
     t_u_from_v: np.ndarray,
@@ -383,57 +417,110 @@ def refine_pose_gravity_prior(
     K_u: np.ndarray,
     G_v: np.ndarray,
     G_u: np.ndarray,
-    gravity_sigma_rad: float,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
     *,
     sigma_px: float,
     max_iterations: int,
     tolerance: float,
     min_sigma_px: float = 0.0,
     rounds: int = 3,
+    cauchy_scale_px: float | None = None,
 ) -> UprightRefinement:
-    """MAP refinement of the full relative pose with the gravity prior (U3).
+    """MAP refinement of the relative pose and of the gravity, with the gravity priors.
 
-    Minimises ``sum (r_i / sigma_px)^2 + |r_g|^2`` over ``(R_vu, t_vu)`` (5 DoF). The
-    pixel noise is re-estimated from the Sampson residuals between ``rounds`` solves
-    (``sigma_px^2 = rss / (n - 5)``, floored at ``min_sigma_px``), starting from
-    ``sigma_px``. The covariance is the inverse Gauss-Newton Hessian of the whitened
-    problem.
+    Minimises ``sum rho(r_i / sigma_px) + |r_g|^2`` (:func:`gravity_prior_residuals_and_jacobian`)
+    over ``(R_vu, t_vu, d_v')`` (7 DoF): the relative pose and the gravity of v, u's
+    being ``R_vu d_v'``. ``eta`` is the yaw between the level frames of the estimated
+    gravity (:func:`pipeline.gravity.level_from_cam_from_down` of ``d_v'`` and
+    ``R d_v'``), a pure rotation about z, so a gravity error that the images can
+    correct does not reach eta.
+
+    Parameters
+    ----------
+    sigma_v_rad, sigma_u_rad : float
+        Per-axis standard deviations of the given gravity vectors (> 0).
+    sigma_px : float
+        Initial pixel noise; re-estimated from the Sampson residuals between
+        ``rounds`` solves (``rss / (n - 5)``, floored at ``min_sigma_px``).
+    cauchy_scale_px : float, optional
+        If given, ``rho`` is the Cauchy loss of that scale (iteratively reweighted,
+        for a start that may hold outliers) and ``sigma_px`` is kept fixed;
+        otherwise plain least squares.
+
+    Returns
+    -------
+    UprightRefinement
+        ``covariance`` is 7 x 7 (``(w, d, b)``); ``eta_rad`` as described.
     """
     d_v = down_from_level_from_cam(G_v)
     d_u = down_from_level_from_cam(G_u)
     sig_px = max(sigma_px, min_sigma_px)
-
-    def retract(s, d):
-        B = tangent_basis(s[1])
-        t = s[1] + B @ d[3:]
-        return (exp_so3(d[:3]) @ s[0], t / np.linalg.norm(t))
-
     state = (
         np.asarray(R_u_from_v, dtype=np.float64),
         np.asarray(t_u_from_v) / np.linalg.norm(t_u_from_v),
+        d_v.copy(),
     )
+    weights = np.ones(xh_v_px.shape[0])
+    if cauchy_scale_px is not None:
+        r0, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
+        weights = 1.0 / (1.0 + (r0 / cauchy_scale_px) ** 2)
     total_it = 0
-    for _ in range(rounds):
 
-        def fn(s, sig_px=sig_px):
+    def make_fn(sig_px, weights):
+        sw = np.sqrt(weights)[:, None]
+
+        def fn(s):
             r, J = pose_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u)
-            rg, Jg = gravity_prior_residuals_and_jacobian(s[0], d_v, d_u, gravity_sigma_rad)
-            return np.concatenate([r / sig_px, rg]), np.vstack([J / sig_px, Jg])
+            rg, Jg = gravity_prior_residuals_and_jacobian(
+                s[0], s[2], d_v, d_u, sigma_v_rad, sigma_u_rad
+            )
+            Jp = np.hstack([J, np.zeros((J.shape[0], 2))]) * sw / sig_px
+            return np.concatenate([r * sw[:, 0] / sig_px, rg]), np.vstack([Jp, Jg])
 
-        state, rw, Jw, it = _levenberg_marquardt(state, fn, retract, max_iterations, tolerance)
+        return fn
+
+    for _ in range(rounds):
+        fn = make_fn(sig_px, weights)
+        state, _, _, it = _levenberg_marquardt(
+            state, fn, _retract_prior_state, max_iterations, tolerance
+        )
         total_it += it
-        r_px = rw[:-2] * sig_px
+        r_px, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
+        if cauchy_scale_px is not None:
+            weights = 1.0 / (1.0 + (r_px / cauchy_scale_px) ** 2)
+            continue
         n = r_px.size
         new_sig = max(math.sqrt(float(r_px @ r_px) / max(n - 5, 1)), min_sigma_px)
         converged = abs(new_sig - sig_px) <= 0.01 * sig_px
         sig_px = new_sig
         if converged:
             break
+    fn = make_fn(sig_px, weights)
     r, J = fn(state)
     cov = _safe_inverse(J.T @ J)
-    R, t = state
-    eta, _ = yaw_from_upright(G_u @ R @ G_v.T)
-    return UprightRefinement(R, t, float(eta), cov, sig_px, r[:-2] * sig_px, total_it)
+    R, t, dv = state
+    r_px, _ = pose_residuals_and_jacobian(R, t, xh_v_px, xh_u_px, K_v, K_u)
+    return UprightRefinement(
+        R, t, float(_eta_of_state(R, dv)), cov, sig_px, r_px, total_it, down_v_est=dv
+    )
+
+
+def eta_variance_of_prior_state(ref: UprightRefinement, step: float = 1e-6) -> float:
+    """``g^T Cov g`` with ``g = d eta / d(w, d, b)`` of :func:`refine_pose_gravity_prior`.
+
+    ``g`` by central differences of the closed-form ``eta(R, d_v')`` along the
+    retraction (a cheap function, not a refined quantity).
+    """
+    state = (ref.R_u_from_v, ref.t_u_from_v, ref.down_v_est)
+    g = np.zeros(7)
+    for k in range(7):
+        d = np.zeros(7)
+        d[k] = step
+        sp = _retract_prior_state(state, d)
+        sm = _retract_prior_state(state, -d)
+        g[k] = wrap(_eta_of_state(sp[0], sp[2]) - _eta_of_state(sm[0], sm[2])) / (2 * step)
+    return float(g @ ref.covariance @ g)
 
 
 def eta_gravity_sensitivity(
@@ -475,6 +562,19 @@ def _orient_translation(R, t, x_v, x_u, mask):
         if n > best_n:
             best_t, best_n = cand, n
     return best_t
+
+
+def _select_inliers(R, t, epipolar_ok, x_v, x_u, noise_rad):
+    """Matches under the Sampson threshold that triangulate in front of both cameras.
+
+    A random match that happens to lie near its epipolar line usually triangulates
+    behind a camera; kept, one such match moved eta by 0.07 deg (3 sigma) in the
+    benchmark's pairs, so inliers must pass the cheirality test too.
+    """
+    if not epipolar_ok.any():
+        return epipolar_ok
+    t = _orient_translation(R, t, x_v, x_u, epipolar_ok)
+    return epipolar_ok & in_front_mask(R, t, x_v, x_u, noise_rad)
 
 
 @dataclass(frozen=True)
@@ -529,6 +629,7 @@ def estimate_upright(
     f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
     thr = config.ransac_threshold_px
     thr_ransac = thr if exact else thr + config.gravity_threshold_factor * f_mean * sigma_g
+    noise_rad = thr / f_mean  # rays closer than this have no known depth sign
 
     def solver(idx):
         sols = upright_3pt(b_v[idx], b_u[idx])
@@ -576,53 +677,77 @@ def estimate_upright(
             min_sigma_px=config.min_pixel_sigma_px,
         )
         eta, t_L = ref.eta_rad, G_u @ ref.t_u_from_v
-        new_mask = np.abs(residuals((eta, t_L))) < thr_ransac
+        new_mask = _select_inliers(
+            ref.R_u_from_v,
+            ref.t_u_from_v,
+            np.abs(residuals((eta, t_L))) < thr_ransac,
+            x_v,
+            x_u,
+            noise_rad,
+        )
         if new_mask.sum() < 3 or np.array_equal(new_mask, mask):
             break
         mask = new_mask
     var_eta = float(ref.covariance[0, 0])
     if not exact:
-        R0, t0 = ref.R_u_from_v, ref.t_u_from_v
-        sig0 = ref.sigma_px
+        # A zero sigma next to a non-zero one: floor it (a near-hard prior).
+        sv = max(gravity_sigma_v_rad, config.gravity_sigma_floor_rad)
+        su = max(gravity_sigma_u_rad, config.gravity_sigma_floor_rad)
+        common = dict(
+            max_iterations=config.refine_max_iterations,
+            tolerance=config.refine_tolerance,
+            min_sigma_px=config.min_pixel_sigma_px,
+        )
+        # Robust pass on all matches from the upright pose (its inliers were chosen
+        # with the inflated threshold), then least squares on the re-selected inliers.
+        ref = refine_pose_gravity_prior(
+            ref.R_u_from_v,
+            ref.t_u_from_v,
+            xh_v,
+            xh_u,
+            K_v,
+            K_u,
+            G_v,
+            G_u,
+            sv,
+            su,
+            sigma_px=ref.sigma_px,
+            cauchy_scale_px=thr,
+            **common,
+        )
+        mask = _select_inliers(
+            ref.R_u_from_v, ref.t_u_from_v, np.abs(ref.residuals_px) < thr, x_v, x_u, noise_rad
+        )
         for _ in range(3):
+            if mask.sum() < 8:
+                break
             ref = refine_pose_gravity_prior(
-                R0,
-                t0,
+                ref.R_u_from_v,
+                ref.t_u_from_v,
                 xh_v[mask],
                 xh_u[mask],
                 K_v,
                 K_u,
                 G_v,
                 G_u,
-                sigma_g,
-                sigma_px=sig0,
-                max_iterations=config.refine_max_iterations,
-                tolerance=config.refine_tolerance,
-                min_sigma_px=config.min_pixel_sigma_px,
+                sv,
+                su,
+                sigma_px=ref.sigma_px,
+                **common,
             )
-            R0, t0, sig0 = ref.R_u_from_v, ref.t_u_from_v, ref.sigma_px
-            F = Ku_inv_T @ skew(t0) @ R0 @ Kv_inv
-            new_mask = np.abs(sampson_error_px(F, xh_v, xh_u)) < thr
-            if new_mask.sum() < 5 or np.array_equal(new_mask, mask):
+            F = Ku_inv_T @ skew(ref.t_u_from_v) @ ref.R_u_from_v @ Kv_inv
+            new_mask = _select_inliers(
+                ref.R_u_from_v,
+                ref.t_u_from_v,
+                np.abs(sampson_error_px(F, xh_v, xh_u)) < thr,
+                x_v,
+                x_u,
+                noise_rad,
+            )
+            if new_mask.sum() < 8 or np.array_equal(new_mask, mask):
                 break
             mask = new_mask
-        # First-order var(eta): the pose covariance through d eta / d w = (G_u e_z... ) row
-        # 2 of G_u (a left rotation w in u coordinates turns M by (G_u w)_z), plus the
-        # gravity errors through the extraction (an approximation: it ignores their
-        # correlation with the prior).
-        j = G_u[2, :]
-        gv, gu = eta_gravity_sensitivity(ref.R_u_from_v, G_v, G_u)
-        var_eta = float(j @ ref.covariance[:3, :3] @ j) + (
-            gravity_sigma_v_rad**2 * gv + gravity_sigma_u_rad**2 * gu
-        )
+        var_eta = eta_variance_of_prior_state(ref)
     t = _orient_translation(ref.R_u_from_v, ref.t_u_from_v, x_v, x_u, mask)
-    ref = UprightRefinement(
-        ref.R_u_from_v,
-        t,
-        ref.eta_rad,
-        ref.covariance,
-        ref.sigma_px,
-        ref.residuals_px,
-        ref.iterations,
-    )
+    ref = dataclasses.replace(ref, t_u_from_v=t)
     return UprightResult(ref, mask, res.iterations, res.score, var_eta)

@@ -1,0 +1,471 @@
+"""``camnet bench two-view``: eta accuracy and time of the two-view routes (issue 5, stage 3).
+
+Synthetic pairs (no rendering), generated here so the tests and this benchmark share
+one generator (``tests/pipeline/two_view_data.py`` re-exports it): two cameras 640 x 480,
+f = 500 px, tilt 4-12 deg (looking down), roll +-3 deg, yaws 10-40 deg apart, a
+baseline of 0.5-3 m, 200 matches with 0.5 px of pixel noise and 20 % random
+outliers. The gravity handed to the estimator is the true one turned by
+N(0, sigma^2) per axis, sigma in ``--gravity-noise-deg`` (default 0, 0.1, 0.2, 0.5).
+
+Routes: ``upright`` (the default: the gravity prior weighted by the true sigma),
+``upright-hard`` (the same solver told that gravity is exact: no prior), ``five-point``,
+``eight-point`` and, if ``pycolmap`` imports (bench extra), ``pycolmap``
+(``estimate_calibrated_two_view_geometry``: LO-RANSAC five-point with Sampson
+refinement) whose ``cam2_from_cam1`` goes through the same gravity alignment. Every
+route sees the same pairs. Per (route, sigma): median, 90th percentile and max of
+``|wrap(eta - eta_true)|`` in degrees, failures, the RMS of ``error / eta_sigma``
+(1 for a calibrated uncertainty) and the mean time per pair; with pycolmap, the
+ratio of each route's median error and time to pycolmap's.
+
+Outputs in ``--out``: ``two_view.csv`` (one row per pair and route),
+``two_view_summary.csv`` and ``meta.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.angles import wrap
+from pipeline.config import TwoViewConfig
+from pipeline.gravity import (
+    down_from_level_from_cam,
+    level_from_cam_from_down,
+    level_from_cam_from_tilt_roll,
+)
+from pipeline.rotation import rot_z
+
+__all__ = [
+    "ROUTES",
+    "SyntheticPair",
+    "add_arguments",
+    "default_K",
+    "make_pair",
+    "perturb_gravity",
+    "random_pair",
+    "run",
+    "run_two_view",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Routes measured: name -> (TwoViewConfig route, pass the gravity sigma?).
+ROUTES = {
+    "upright": ("upright", True),
+    "upright-hard": ("upright", False),
+    "five-point": ("five-point", True),
+    "eight-point": ("eight-point", True),
+}
+
+DEFAULT_GRAVITY_NOISE_DEG = (0.0, 0.1, 0.2, 0.5)
+DEFAULT_TRIALS = 60
+
+
+# --- synthetic pairs -----------------------------------------------------------------
+
+
+def default_K(width_px: int = 640, height_px: int = 480, f_px: float = 500.0) -> np.ndarray:
+    """Pinhole K with the principal point at the image centre (pixel-centre convention)."""
+    return np.array(
+        [[f_px, 0.0, (width_px - 1) / 2.0], [0.0, f_px, (height_px - 1) / 2.0], [0.0, 0.0, 1.0]]
+    )
+
+
+@dataclass(frozen=True)
+class SyntheticPair:
+    """A generated pair; ``G_v``/``G_u`` are what the estimator is given (maybe noisy)."""
+
+    pts_v_px: np.ndarray
+    pts_u_px: np.ndarray
+    K_v: np.ndarray
+    K_u: np.ndarray
+    G_v: np.ndarray
+    G_u: np.ndarray
+    G_v_true: np.ndarray
+    G_u_true: np.ndarray
+    R_u_from_v: np.ndarray
+    t_u_from_v: np.ndarray
+    eta_true_rad: float
+    is_inlier: np.ndarray
+    pitch_v_rad: float
+
+
+def perturb_gravity(G: np.ndarray, sigma_rad: float, rng: np.random.Generator) -> np.ndarray:
+    """``G`` rebuilt from its down vector turned by N(0, sigma^2) about two orthogonal axes."""
+    if sigma_rad == 0.0:
+        return G
+    d = down_from_level_from_cam(G)
+    a = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = a - (a @ d) * d
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(d, b1)
+    w = rng.normal(0.0, sigma_rad, 2)
+    axis = w[0] * b1 + w[1] * b2
+    angle = np.linalg.norm(axis)
+    k = axis / angle
+    d2 = d * np.cos(angle) + np.cross(k, d) * np.sin(angle) + k * (k @ d) * (1 - np.cos(angle))
+    return level_from_cam_from_down(d2 / np.linalg.norm(d2))
+
+
+def _project(X_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return X_cam[:, :2] / X_cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+
+def make_pair(
+    rng: np.random.Generator,
+    *,
+    yaw_v_rad: float = 0.0,
+    yaw_u_rad: float = 0.4,
+    tilt_v_rad: float = np.radians(8.0),
+    roll_v_rad: float = np.radians(1.0),
+    tilt_u_rad: float = np.radians(6.0),
+    roll_u_rad: float = np.radians(-2.0),
+    baseline_m: np.ndarray | tuple = (1.0, 1.5, 0.05),
+    num_points: int = 200,
+    depth_m: tuple[float, float] = (4.0, 15.0),
+    pixel_noise_px: float = 0.5,
+    outlier_ratio: float = 0.2,
+    gravity_sigma_rad: float = 0.0,
+    width_px: int = 640,
+    height_px: int = 480,
+    f_px: float = 500.0,
+) -> SyntheticPair:
+    """A pair of cameras and ``num_points`` matches (``outlier_ratio`` of them random).
+
+    Camera v sits at the world origin at 1.5 m height, camera u at ``baseline_m``
+    (world coordinates) from it. Points are drawn in v's frustum at depths
+    ``depth_m`` and kept when they project inside u's image in front of it.
+    """
+    K = default_K(width_px, height_px, f_px)
+    Gv = level_from_cam_from_tilt_roll(tilt_v_rad, roll_v_rad)
+    Gu = level_from_cam_from_tilt_roll(tilt_u_rad, roll_u_rad)
+    Rv = rot_z(yaw_v_rad) @ Gv
+    Ru = rot_z(yaw_u_rad) @ Gu
+    gv = np.array([0.0, 0.0, 1.5])
+    gu = gv + np.asarray(baseline_m, dtype=np.float64)
+    R_vu = Ru.T @ Rv
+    t_vu = Ru.T @ (gv - gu)  # p_u = Ru^T (Rv p_v + gv - gu)
+    pts = []
+    size = np.array([width_px, height_px])
+    for _ in range(200):
+        uv = rng.uniform([0, 0], size, (4 * num_points, 2))
+        z = rng.uniform(*depth_m, 4 * num_points)
+        Xv = np.column_stack([(uv - K[:2, 2]) / [K[0, 0], K[1, 1]] * z[:, None], z])
+        Xu = Xv @ R_vu.T + t_vu
+        ok = Xu[:, 2] > 0.5
+        pu = _project(Xu, K)
+        ok &= np.all((pu >= 0) & (pu <= size - 1), axis=1)
+        pts.append(Xv[ok])
+        if sum(len(p) for p in pts) >= num_points:
+            break
+    Xv = np.concatenate(pts)[:num_points]
+    if len(Xv) < num_points:
+        raise ValueError("the two views do not overlap enough for num_points points")
+    Xu = Xv @ R_vu.T + t_vu
+    pv = _project(Xv, K) + rng.normal(0.0, pixel_noise_px, (num_points, 2))
+    pu = _project(Xu, K) + rng.normal(0.0, pixel_noise_px, (num_points, 2))
+    n_out = int(round(outlier_ratio * num_points))
+    is_inlier = np.ones(num_points, dtype=bool)
+    if n_out:
+        idx = rng.choice(num_points, n_out, replace=False)
+        pu[idx] = rng.uniform([0, 0], size - 1, (n_out, 2))
+        is_inlier[idx] = False
+    tn = np.linalg.norm(t_vu)
+    return SyntheticPair(
+        pts_v_px=pv,
+        pts_u_px=pu,
+        K_v=K,
+        K_u=K.copy(),
+        G_v=perturb_gravity(Gv, gravity_sigma_rad, rng),
+        G_u=perturb_gravity(Gu, gravity_sigma_rad, rng),
+        G_v_true=Gv,
+        G_u_true=Gu,
+        R_u_from_v=R_vu,
+        t_u_from_v=t_vu / tn if tn > 0 else t_vu,
+        eta_true_rad=float(wrap(yaw_v_rad - yaw_u_rad)),
+        is_inlier=is_inlier,
+        pitch_v_rad=float(tilt_v_rad),
+    )
+
+
+def random_pair(rng: np.random.Generator, *, gravity_sigma_rad: float, **kwargs) -> SyntheticPair:
+    """One benchmark pair with the geometry drawn as described in the module docstring."""
+    d_yaw = rng.uniform(np.radians(10.0), np.radians(40.0)) * rng.choice([-1.0, 1.0])
+    yaw_v = rng.uniform(-np.pi, np.pi)
+    base = rng.uniform(0.5, 3.0)
+    heading = rng.uniform(-np.pi, np.pi)
+    return make_pair(
+        rng,
+        yaw_v_rad=yaw_v,
+        yaw_u_rad=yaw_v - d_yaw,
+        tilt_v_rad=np.radians(rng.uniform(4.0, 12.0)),
+        roll_v_rad=np.radians(rng.uniform(-3.0, 3.0)),
+        tilt_u_rad=np.radians(rng.uniform(4.0, 12.0)),
+        roll_u_rad=np.radians(rng.uniform(-3.0, 3.0)),
+        baseline_m=(base * np.cos(heading), base * np.sin(heading), rng.uniform(-0.2, 0.2)),
+        gravity_sigma_rad=gravity_sigma_rad,
+        **kwargs,
+    )
+
+
+# --- routes ----------------------------------------------------------------------------
+
+
+def _pycolmap_eta(pair: SyntheticPair, threshold_px: float, seed: int):
+    """pycolmap's calibrated two-view geometry on the same pair: (eta_rad or None)."""
+    import pycolmap
+
+    from pipeline.gravity import align_relative_rotation
+    from pipeline.yaw import yaw_from_upright
+
+    def cam(K):
+        return pycolmap.Camera(
+            model="PINHOLE",
+            width=640,
+            height=480,
+            params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        )
+
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.compute_relative_pose = True
+    opts.ransac.max_error = threshold_px
+    opts.ransac.random_seed = seed
+    n = pair.pts_v_px.shape[0]
+    matches = np.column_stack([np.arange(n), np.arange(n)]).astype(np.uint32)
+    geo = pycolmap.estimate_calibrated_two_view_geometry(
+        cam(pair.K_v), pair.pts_v_px, cam(pair.K_u), pair.pts_u_px, matches, opts
+    )
+    if geo.inlier_matches is None or len(geo.inlier_matches) < 15:
+        return None
+    R = np.asarray(geo.cam2_from_cam1.rotation.matrix())
+    if not np.all(np.isfinite(R)) or abs(np.linalg.det(R) - 1.0) > 1e-6:
+        return None
+    return yaw_from_upright(align_relative_rotation(R, pair.G_v, pair.G_u))[0]
+
+
+def _have_pycolmap() -> str | None:
+    try:
+        import pycolmap  # noqa: F401
+    except Exception as exc:  # any import failure: the reference is optional
+        return f"pycolmap unavailable ({type(exc).__name__}: {exc})"
+    return None
+
+
+def run_two_view(
+    *,
+    out_dir: str | Path | None,
+    seed: int = 0,
+    trials: int = DEFAULT_TRIALS,
+    gravity_noise_deg=DEFAULT_GRAVITY_NOISE_DEG,
+    routes=None,
+    references: str = "auto",
+    config: TwoViewConfig | None = None,
+) -> tuple[list[dict], list[dict]]:
+    """Run the benchmark; returns ``(rows, summary)`` and writes CSVs if ``out_dir``.
+
+    Pair ``k`` at noise level ``i`` is drawn from ``default_rng([seed, i, k])``, so every
+    route sees the same pairs.
+    """
+    from pipeline.two_view import estimate_relative_yaw
+
+    config = config or TwoViewConfig()
+    routes = list(routes) if routes else list(ROUTES)
+    unknown = [r for r in routes if r not in ROUTES and r != "pycolmap"]
+    if unknown:
+        from pipeline.errors import ConfigError
+
+        raise ConfigError(
+            f"unknown route {unknown[0]!r}; choose from {', '.join(list(ROUTES) + ['pycolmap'])}"
+        )
+    if references != "none" and "pycolmap" not in routes:
+        why = _have_pycolmap()
+        if why is None:
+            routes.append("pycolmap")
+        else:
+            logger.warning("%s: reference skipped", why)
+    rows = []
+    t_start = time.perf_counter()
+    for i, sigma_deg in enumerate(gravity_noise_deg):
+        sigma = math.radians(sigma_deg)
+        for k in range(trials):
+            pair = random_pair(np.random.default_rng([seed, i, k]), gravity_sigma_rad=sigma)
+            for name in routes:
+                t0 = time.perf_counter()
+                eta_sigma = math.nan
+                if name == "pycolmap":
+                    eta = _pycolmap_eta(pair, config.ransac_threshold_px, seed + k)
+                    ok = eta is not None
+                else:
+                    route, pass_sigma = ROUTES[name]
+                    s = sigma if pass_sigma else 0.0
+                    model, info = estimate_relative_yaw(
+                        pair.pts_v_px,
+                        pair.pts_u_px,
+                        pair.K_v,
+                        pair.K_u,
+                        pair.G_v,
+                        pair.G_u,
+                        dataclasses.replace(config, route=route),
+                        gravity_sigma_v_rad=s,
+                        gravity_sigma_u_rad=s,
+                    )
+                    ok = model is not None
+                    eta = model.eta_rad if ok else None
+                    eta_sigma = model.eta_sigma_rad if ok else math.nan
+                dt = time.perf_counter() - t0
+                err = math.degrees(abs(wrap(eta - pair.eta_true_rad))) if ok else math.nan
+                rows.append(
+                    {
+                        "gravity_noise_deg": sigma_deg,
+                        "pair": k,
+                        "route": name,
+                        "ok": ok,
+                        "eta_error_deg": err,
+                        "eta_sigma_deg": math.degrees(eta_sigma),
+                        "time_ms": 1e3 * dt,
+                    }
+                )
+    wall = time.perf_counter() - t_start
+    summary = _summarise(rows, routes, gravity_noise_deg)
+    if out_dir is not None:
+        from benchmarks import _common
+
+        out = Path(out_dir)
+        _common.write_csv(out / "two_view.csv", rows)
+        _common.write_csv(out / "two_view_summary.csv", summary)
+        _common.write_meta(
+            out,
+            command=sys.argv,
+            seeds={"seed": seed, "pair": "default_rng([seed, i, k])"},
+            timings_s={"total": wall},
+            extra={
+                "trials": trials,
+                "gravity_noise_deg": list(gravity_noise_deg),
+                "routes": routes,
+                "config": dataclasses.asdict(config),
+            },
+        )
+    return rows, summary
+
+
+def _summarise(rows, routes, levels) -> list[dict]:
+    out = []
+    for s in levels:
+        ref = None
+        block = []
+        for name in routes:
+            sel = [r for r in rows if r["route"] == name and r["gravity_noise_deg"] == s]
+            err = np.array([r["eta_error_deg"] for r in sel if r["ok"]])
+            sig = np.array([r["eta_sigma_deg"] for r in sel if r["ok"]])
+            t = np.array([r["time_ms"] for r in sel])
+            z = err / sig if sig.size and np.all(np.isfinite(sig)) else np.array([math.nan])
+            rec = {
+                "gravity_noise_deg": s,
+                "route": name,
+                "pairs": len(sel),
+                "failed": int(sum(not r["ok"] for r in sel)),
+                "median_deg": float(np.median(err)) if err.size else math.nan,
+                "p90_deg": float(np.percentile(err, 90)) if err.size else math.nan,
+                "max_deg": float(err.max()) if err.size else math.nan,
+                "z_rms": float(np.sqrt(np.mean(z**2))) if err.size else math.nan,
+                "time_ms": float(t.mean()) if t.size else math.nan,
+            }
+            if name == "pycolmap":
+                ref = rec
+            block.append(rec)
+        for rec in block:
+            if ref is not None and ref["median_deg"] > 0:
+                rec["median_vs_pycolmap"] = rec["median_deg"] / ref["median_deg"]
+                rec["time_vs_pycolmap"] = rec["time_ms"] / ref["time_ms"]
+        out.extend(block)
+    return out
+
+
+_TABLE = (
+    "gravity_noise_deg",
+    "route",
+    "pairs",
+    "failed",
+    "median_deg",
+    "p90_deg",
+    "max_deg",
+    "z_rms",
+    "time_ms",
+    "median_vs_pycolmap",
+    "time_vs_pycolmap",
+)
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected numbers like 0,0.1,0.2") from None
+    if any(v < 0 or not math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"{text!r}: noise levels must be finite and >= 0")
+    return vals
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``camnet bench two-view`` (the common ``--out --seed --trials`` first)."""
+    parser.add_argument(
+        "--gravity-noise-deg",
+        type=_float_list,
+        default=DEFAULT_GRAVITY_NOISE_DEG,
+        metavar="a,b,...",
+        help="per-axis gravity noise levels in degrees (default 0,0.1,0.2,0.5)",
+    )
+    parser.add_argument(
+        "--routes",
+        default=None,
+        help="comma-separated subset of: " + ", ".join(list(ROUTES) + ["pycolmap"]),
+    )
+    parser.add_argument(
+        "--no-references",
+        action="store_true",
+        help="skip the pycolmap reference",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``camnet bench two-view`` from parsed arguments; prints the summary table."""
+    from benchmarks import _common
+    from pipeline.errors import ConfigError
+
+    trials = args.trials if args.trials is not None else DEFAULT_TRIALS
+    if trials < 1:
+        raise ConfigError(f"--trials {trials}: must be at least 1")
+    out = Path(args.out) if args.out else _common.default_out_dir("two_view")
+    routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
+    _, summary = run_two_view(
+        out_dir=out,
+        seed=args.seed,
+        trials=trials,
+        gravity_noise_deg=args.gravity_noise_deg,
+        routes=routes,
+        references="none" if args.no_references else "auto",
+    )
+    print(_common.format_table(summary, _TABLE))
+    print(f"wrote {out}")
+    return 0
+
+
+def _main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.two_view", description=__doc__)
+    parser.add_argument("--out", default=None, metavar="DIR")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--trials", type=int, default=None)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

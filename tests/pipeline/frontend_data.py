@@ -13,6 +13,7 @@ distortion is applied by rendering each distorted pixel at its undistorted ray.
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
@@ -30,8 +31,9 @@ ROOM_HEIGHT_M = 3.0
 TEXTURE_PX = 1024
 
 
-def face_textures(seed: int = 0) -> list[np.ndarray]:
-    """Six grey textures (float32, 0..255), multi-scale noise plus random blobs."""
+@functools.lru_cache(maxsize=4)
+def face_textures(seed: int = 0) -> tuple[np.ndarray, ...]:
+    """Six grey textures (float32, 0..255), multi-scale noise plus random blobs (cached)."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(6):
@@ -50,7 +52,7 @@ def face_textures(seed: int = 0) -> list[np.ndarray]:
                 cv2.rectangle(tex, c, (c[0] + r, c[1] + int(r * 1.7)), col, -1)
         tex = cv2.GaussianBlur(tex, (0, 0), 2.5)
         out.append(np.clip(tex, 0, 255).astype(np.float32))
-    return out
+    return tuple(out)
 
 
 def render_room(
@@ -58,7 +60,7 @@ def render_room(
     R_world_from_cam: np.ndarray,
     center_m: np.ndarray,
     size_px: tuple[int, int],
-    textures: list[np.ndarray],
+    textures,
     distortion=None,
 ) -> np.ndarray:
     """Grey uint8 image (H, W) of the room seen by one camera."""

@@ -1,0 +1,144 @@
+"""Local features: detectors, image loading, undistortion, pixel convention (pipeline/features.py)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.config import FeaturesConfig, load_config
+from pipeline.errors import ConfigError, InputError
+from pipeline.features import (
+    ImageFeatures,
+    descriptor_norm,
+    detect_features,
+    load_image,
+    undistort_points,
+)
+from tests.pipeline.frontend_data import face_textures, render_room
+
+K = np.array([[240.0, 0.0, 159.5], [0.0, 240.0, 119.5], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def room_image() -> np.ndarray:
+    from pipeline.gravity import level_from_cam_from_tilt_roll
+
+    G = level_from_cam_from_tilt_roll(np.radians(8.0), 0.0)
+    return render_room(K, G, np.array([0.0, 0.0, 1.5]), (320, 240), face_textures(0))
+
+
+def blobs(centres, shape=(120, 200), sigma_px=3.0) -> np.ndarray:
+    v, u = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
+    img = np.zeros(shape)
+    for cu, cv in centres:
+        img += 200.0 * np.exp(-((u - cu) ** 2 + (v - cv) ** 2) / (2 * sigma_px**2))
+    return img.astype(np.uint8)
+
+
+def test_keypoints_use_the_pixel_centre_convention(rng):
+    # CONVENTIONS.md: (0, 0) is the centre of the top-left pixel. Blobs at known sub-pixel
+    # centres are found there (OpenCV's default SIFT upscaling is 0.25 px off; see features.py).
+    centres = rng.uniform([30, 30], [170, 90], (12, 2))
+    errs = []
+    for c in centres:
+        f = detect_features(blobs([c]), FeaturesConfig())
+        d = np.linalg.norm(f.keypoints_px - c, axis=1)
+        errs.append(f.keypoints_px[np.argmin(d)] - c)
+    errs = np.array(errs)
+    assert np.abs(errs.mean(axis=0)).max() < 0.03
+    assert np.abs(errs).max() < 0.08
+    # The OpenCV default is measurably off: the option matters.
+    f = detect_features(blobs([centres[0]]), FeaturesConfig(sift_precise_upscale=False))
+    d = f.keypoints_px[np.argmin(np.linalg.norm(f.keypoints_px - centres[0], axis=1))]
+    assert 0.15 < (d - centres[0]).mean() < 0.35
+
+
+def test_sift_rootsift_descriptors(room_image):
+    f = detect_features(room_image, FeaturesConfig())
+    assert f.detector == "sift" and (f.width_px, f.height_px) == (320, 240)
+    assert 300 < f.num_keypoints <= 4000
+    assert f.keypoints_px.dtype == np.float64 and f.descriptors.dtype == np.float32
+    assert f.descriptors.shape == (f.num_keypoints, 128)
+    # RootSIFT: square roots of an L1-normalised vector have unit L2 norm.
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
+    plain = detect_features(room_image, FeaturesConfig(root_sift=False))
+    assert np.linalg.norm(plain.descriptors, axis=1).max() > 10.0
+    assert descriptor_norm("sift") == cv2.NORM_L2
+    # Inside the image.
+    assert (f.keypoints_px >= -0.5).all()
+    assert (f.keypoints_px[:, 0] <= 319.5).all() and (f.keypoints_px[:, 1] <= 239.5).all()
+
+
+@pytest.mark.parametrize(("detector", "dim"), [("orb", 32), ("akaze", 61)])
+def test_binary_detectors(room_image, detector, dim):
+    f = detect_features(room_image, FeaturesConfig(detector=detector))
+    assert f.detector == detector and f.descriptors.dtype == np.uint8
+    assert f.descriptors.shape == (f.num_keypoints, dim) and f.num_keypoints > 50
+    assert descriptor_norm(detector) == cv2.NORM_HAMMING
+
+
+def test_max_features_caps_strongest_first(room_image):
+    f = detect_features(room_image, FeaturesConfig(max_features=100))
+    assert 90 <= f.num_keypoints <= 100
+    g = detect_features(room_image, FeaturesConfig(max_features=0))
+    assert g.num_keypoints > f.num_keypoints
+
+
+def test_blank_image_gives_no_features():
+    f = detect_features(np.full((60, 80), 128, np.uint8), FeaturesConfig())
+    assert f.num_keypoints == 0 and f.descriptors.shape == (0, 128)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match=r"gray must be a \(H, W\) uint8 image"):
+        detect_features(np.zeros((4, 4, 3), np.uint8), FeaturesConfig())
+    with pytest.raises(ConfigError, match=r"features.detector: 'surf' is not one of 'sift'"):
+        load_config(overrides=["features.detector=surf"])
+    with pytest.raises(ValueError, match=r"descriptors must have shape \(2, D\)"):
+        ImageFeatures(np.zeros((2, 2)), np.zeros((3, 8)), "orb", 4, 4)
+
+
+def test_load_image_hash_and_errors(tmp_path, room_image):
+    p = tmp_path / "a.png"
+    cv2.imwrite(str(p), room_image)
+    img = load_image(p, camera_id="c1")
+    assert img.sha256 == hashlib.sha256(p.read_bytes()).hexdigest()
+    assert (img.width_px, img.height_px) == (320, 240)
+    np.testing.assert_array_equal(img.gray, room_image)
+    # JPEG and colour images load as grey.
+    j = tmp_path / "b.jpg"
+    cv2.imwrite(str(j), cv2.cvtColor(room_image, cv2.COLOR_GRAY2BGR))
+    assert load_image(j).gray.shape == (240, 320)
+    with pytest.raises(InputError, match=r"camera 'c1': image file .*missing.png does not exist"):
+        load_image(tmp_path / "missing.png", camera_id="c1")
+    bad = tmp_path / "corrupt.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 20)
+    with pytest.raises(InputError, match=r"camera 'c2': image file .*corrupt.png is corrupt"):
+        load_image(bad, camera_id="c2")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match=r"empty.png is corrupt or not an image .*\(0 bytes\)"):
+        load_image(empty, camera_id="c3")
+    with pytest.raises(InputError, match=r"camera 'c4': image file .* does not exist"):
+        load_image(tmp_path, camera_id="c4")  # a folder is not an image file
+
+
+def test_undistort_round_trip_and_identity(rng):
+    d = np.array([-0.25, 0.08, 0.001, -0.0015, -0.01])
+    X = np.column_stack([rng.uniform(-0.6, 0.6, (50, 2)), np.ones(50)])
+    ideal = X[:, :2] * K[0, 0] + K[:2, 2]
+    distorted, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, d)
+    out = undistort_points(distorted.reshape(-1, 2), K, d)
+    np.testing.assert_allclose(out, ideal, atol=1e-6)
+    # Distortion moves the points (two-sided: the test would catch a no-op).
+    assert np.abs(distorted.reshape(-1, 2) - ideal).max() > 5.0
+    # No distortion: the same points, as a copy.
+    p = rng.uniform(0, 300, (5, 2))
+    for none in (None, (), np.zeros(5)):
+        q = undistort_points(p, K, none)
+        np.testing.assert_array_equal(q, p)
+        assert q is not p
+    assert undistort_points(np.zeros((0, 2)), K, d).shape == (0, 2)

@@ -100,18 +100,21 @@ def render_room(
         if not sel.any():
             continue
         a, b = {0: (1, 2), 1: (0, 2), 2: (0, 1)}[axis]
-        pa = np.zeros(len(d), np.float32)
-        pb = np.zeros(len(d), np.float32)
-        pa[sel] = (hit[sel, a] + ROOM_HALF_M) * scale
-        pb[sel] = (hit[sel, b] + ROOM_HALF_M) * scale
+        # remap wants maps shorter than 2^15 per side: sample the face's pixels in rows.
+        n = int(sel.sum())
+        rows = -(-n // 1024)
+        pa = np.zeros(rows * 1024, np.float32)
+        pb = np.zeros(rows * 1024, np.float32)
+        pa[:n] = (hit[sel, a] + ROOM_HALF_M) * scale
+        pb[:n] = (hit[sel, b] + ROOM_HALF_M) * scale
         sampled = cv2.remap(
             textures[f],
-            pa.reshape(h, w),
-            pb.reshape(h, w),
+            pa.reshape(rows, 1024),
+            pb.reshape(rows, 1024),
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REFLECT,
         )
-        img[sel] = sampled.ravel()[sel]
+        img[sel] = sampled.ravel()[:n]
     return np.clip(img.reshape(h, w), 0, 255).astype(np.uint8)
 
 

@@ -1,0 +1,111 @@
+"""Pair selection and descriptor matching (pipeline/matching.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.config import FeaturesConfig, MatchingConfig
+from pipeline.features import ImageFeatures, detect_features
+from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.matching import bag_of_words, match_descriptors, select_pairs
+from pipeline.rotation import rot_z
+from tests.pipeline.frontend_data import face_textures, render_room
+
+K = np.array([[240.0, 0.0, 159.5], [0.0, 240.0, 119.5], [0.0, 0.0, 1.0]])
+YAWS_DEG = np.arange(0.0, 360.0, 30.0)
+
+
+@pytest.fixture(scope="module")
+def ring_features() -> list[ImageFeatures]:
+    """12 cameras at the room's centre, 30 deg apart in yaw."""
+    G = level_from_cam_from_tilt_roll(np.radians(8.0), 0.0)
+    tex = face_textures(0)
+    out = []
+    for i, y in enumerate(np.radians(YAWS_DEG)):
+        c = 0.3 * np.array([np.cos(y), np.sin(y), 0.0]) + [0.0, 0.0, 1.5]
+        img = render_room(K, rot_z(y) @ G, c, (320, 240), tex)
+        out.append(detect_features(img, FeaturesConfig(max_features=1500)))
+        assert out[-1].num_keypoints > 200, i
+    return out
+
+
+def test_ratio_and_mutual_checks_hand_worked():
+    a = np.array([[0, 0], [10, 0], [0, 10], [5, 5]], np.float32)
+    b = np.array([[0, 0.5], [10, 0.2], [0.1, 10], [0.12, 10]], np.float32)
+    cfg = MatchingConfig(ratio=0.8, mutual=False)
+    # a0 -> b0 (0.5 vs 10.0) and a1 -> b1 (0.2 vs 10.0) pass; a2 is 0.10 from b2 and 0.12
+    # from b3 (ratio 0.83) and a3 (5, 5) is 6.73 from b0 and 6.93 from b1 (0.97): rejected.
+    assert match_descriptors(a, b, "sift", cfg).tolist() == [[0, 0], [1, 1]]
+    # Mutual check: a 5th descriptor near b1 is b1's best match, so a1 -> b1 loses.
+    a5 = np.vstack([a, [[10, 0.21]]]).astype(np.float32)
+    assert match_descriptors(a5, b, "sift", cfg).tolist() == [[0, 0], [1, 1], [4, 1]]
+    mutual = match_descriptors(a5, b, "sift", MatchingConfig(ratio=0.8, mutual=True))
+    assert mutual.tolist() == [[0, 0], [4, 1]]
+    assert mutual.dtype == np.int32
+
+
+def test_hamming_matching_of_binary_descriptors(rng):
+    a = rng.integers(0, 256, (40, 32), dtype=np.uint8)
+    perm = rng.permutation(40)
+    b = a[perm].copy()
+    b[:, 0] ^= 1  # one bit off each
+    m = match_descriptors(a, b, "orb", MatchingConfig())
+    assert len(m) == 40
+    np.testing.assert_array_equal(perm[m[:, 1]], m[:, 0])
+
+
+def test_empty_and_bad_inputs():
+    z = np.zeros((0, 128), np.float32)
+    one = np.zeros((1, 128), np.float32)
+    assert match_descriptors(z, one, "sift", MatchingConfig()).shape == (0, 2)
+    assert match_descriptors(one, one, "sift", MatchingConfig()).shape == (0, 2)
+    with pytest.raises(ValueError, match=r"matching.ratio must be in \(0, 1\], got 1.5"):
+        match_descriptors(one, one, "sift", MatchingConfig(ratio=1.5))
+
+
+def test_matching_neighbours_in_the_room(ring_features):
+    f = ring_features
+    near = match_descriptors(f[0].descriptors, f[1].descriptors, "sift", MatchingConfig())
+    far = match_descriptors(f[0].descriptors, f[6].descriptors, "sift", MatchingConfig())
+    assert len(near) > 100  # 30 deg apart: much shared
+    assert len(far) < 30  # opposite walls: little, all chance
+    # Matches are one-to-one with the mutual check.
+    assert len(np.unique(near[:, 0])) == len(near) == len(np.unique(near[:, 1]))
+
+
+def test_all_pairs_below_the_threshold():
+    f = ImageFeatures(np.zeros((3, 2)), np.zeros((3, 128), np.float32), "sift", 4, 4)
+    empty = ImageFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.float32), "sift", 4, 4)
+    sel = select_pairs([f, None, f, empty, f, f], MatchingConfig(all_pairs_max_cameras=4))
+    assert sel.method == "all-pairs"
+    assert sel.pairs.tolist() == [[0, 2], [0, 4], [0, 5], [2, 4], [2, 5], [4, 5]]
+    assert np.isnan(sel.similarity).all()
+
+
+def test_retrieval_keeps_top_k_and_finds_neighbours(ring_features):
+    cfg = MatchingConfig(
+        all_pairs_max_cameras=5, retrieval_top_k=2, vocabulary_size=64, vocabulary_sample=8000
+    )
+    sel = select_pairs(list(ring_features), cfg)
+    n = len(ring_features)
+    assert sel.method == "retrieval"
+    # At most N k pairs (the symmetrised union), at least N k / 2; every image in >= k.
+    assert n * 2 // 2 <= len(sel.pairs) <= n * 2
+    assert (sel.pairs[:, 0] < sel.pairs[:, 1]).all()
+    deg = np.bincount(sel.pairs.ravel(), minlength=n)
+    assert (deg >= 2).all()
+    # Neighbours (30 deg apart, ring-adjacent) make up most of the selection.
+    gap = np.abs(sel.pairs[:, 0] - sel.pairs[:, 1]) % n
+    adjacent = np.minimum(gap, n - gap) == 1
+    assert adjacent.sum() >= 0.75 * n
+    assert np.all(np.isfinite(sel.similarity)) and (sel.similarity <= 1.0 + 1e-9).all()
+
+
+def test_bag_of_words_is_normalised_and_seeded(ring_features):
+    cfg = MatchingConfig(vocabulary_size=32, vocabulary_sample=4000)
+    h = bag_of_words([*ring_features[:4], None], cfg)
+    assert h.shape == (5, 32)
+    np.testing.assert_allclose(np.linalg.norm(h[:4], axis=1), 1.0)
+    assert not h[4].any()
+    np.testing.assert_array_equal(h, bag_of_words([*ring_features[:4], None], cfg))

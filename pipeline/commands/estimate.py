@@ -411,9 +411,9 @@ def run_estimate(
         notes += _check_truth(truth, graph, str(ground_truth))
     timing = {"read": time.perf_counter() - t0}
 
+    t0 = time.perf_counter()  # the import counts: numba and scipy load with so2
     from pipeline.so2 import estimate_network
 
-    t0 = time.perf_counter()
     estimate, *_ = _as_tuple(estimate_network(graph, config.so2))
     timing["estimate"] = time.perf_counter() - t0
 
@@ -439,7 +439,9 @@ def run_estimate(
             "total": time.perf_counter() - t_start,
         },
     )
+    t0 = time.perf_counter()
     write_result(out, result)
+    logger.info("estimate: wrote %s in %.3f s", out, time.perf_counter() - t0)
     logger.info(
         "estimate: %d cameras, %d edges, %d component(s), %s in %.3f s; wrote %s",
         graph.num_cameras,

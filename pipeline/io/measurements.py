@@ -102,9 +102,9 @@ def _edge_error(e, i: int, source: str) -> SchemaError:
 def measurements_from_json(data, source: str = "measurements.json") -> MeasurementRecords:
     """Records from parsed ``measurements.json`` content (validated against the schema).
 
-    The edges are checked by a fast structural test equivalent to the schema (a
-    full ``jsonschema`` pass costs ~0.1 ms per edge, too slow for 10^6 edges); a
-    failing edge is validated with the schema itself for the message.
+    The camera list and the edges are checked by a fast structural test equivalent
+    to the schema (a full ``jsonschema`` pass costs ~0.1 ms per item, too slow for
+    10^6 edges); a failing item is validated with the schema itself for the message.
 
     Raises
     ------
@@ -112,7 +112,11 @@ def measurements_from_json(data, source: str = "measurements.json") -> Measureme
         Naming the file and the key path (``edges[3].eta_rad``).
     """
     if isinstance(data, dict) and isinstance(data.get("edges"), list):
-        validate({**data, "edges": []}, "measurements", source)
+        cams = data.get("cameras")
+        if isinstance(cams, list) and all(type(c) is str and c for c in cams):
+            validate({**data, "edges": [], "cameras": []}, "measurements", source)
+        else:
+            validate({**data, "edges": []}, "measurements", source)
         edges = data["edges"]
         for i, e in enumerate(edges):
             if not _edge_ok(e):

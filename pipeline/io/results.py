@@ -17,14 +17,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import os
 import tempfile
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any, Literal
 
+import jsonschema
+
 from pipeline.errors import InputError, SchemaError
-from pipeline.io.schema import validate
+from pipeline.io.schema import format_error, load_schema, validate
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -44,8 +48,6 @@ __all__ = [
 
 SCHEMA_VERSION = 1
 
-#: Records per list (head and tail) that :func:`write_result` validates with jsonschema.
-_VALIDATE_ROWS = 500
 #: Largest accepted difference between a ``_deg`` value and its ``_rad`` value (deg).
 _DEG_TOLERANCE = 1e-6
 
@@ -238,6 +240,192 @@ class YawResult:
         return {c.id: c.yaw_rad for c in self.cameras}
 
 
+# --- fast validation of long record lists -------------------------------------------------
+
+_ANNOTATIONS = frozenset(("description", "title", "$schema", "$id", "$comment"))
+
+
+def _is_number(v) -> bool:
+    tv = type(v)
+    if tv is float or tv is int:
+        return True
+    return isinstance(v, numbers.Number) and not isinstance(v, bool)
+
+
+def _is_integer(v) -> bool:
+    tv = type(v)
+    if tv is int:
+        return True
+    if tv is float:
+        return v.is_integer()
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# The type semantics of jsonschema's default type checker (bool is not a number).
+_TYPES = {
+    "object": lambda v: isinstance(v, dict),
+    "array": lambda v: isinstance(v, list),
+    "string": lambda v: isinstance(v, str),
+    "boolean": lambda v: isinstance(v, bool),
+    "null": lambda v: v is None,
+    "number": _is_number,
+    "integer": _is_integer,
+}
+
+
+def _same_json(v, e) -> bool:
+    """JSON equality for enum/const: booleans never equal numbers (``True != 1``)."""
+    if isinstance(v, bool) or isinstance(e, bool):
+        return isinstance(v, bool) and isinstance(e, bool) and v == e
+    return v == e
+
+
+def _all_of(checks):
+    if not checks:
+        return lambda v: True
+    if len(checks) == 1:
+        return checks[0]
+
+    def check(v):
+        for c in checks:
+            if not c(v):
+                return False
+        return True
+
+    return check
+
+
+_SUPPORTED = frozenset(
+    (
+        "type",
+        "enum",
+        "const",
+        "minimum",
+        "maximum",
+        "exclusiveMinimum",
+        "minLength",
+        "required",
+        "properties",
+        "additionalProperties",
+        "items",
+    )
+)
+
+
+def compile_record_check(schema: dict):
+    """A fast predicate equivalent to validating against ``schema`` (a subset of 2020-12).
+
+    Supports the keywords the record schemas use (``type``, ``enum``, ``const``,
+    ``minimum``, ``maximum``, ``exclusiveMinimum``, ``minLength``, ``required``,
+    ``properties``, ``additionalProperties: false``, ``items``); any other keyword
+    raises ``NotImplementedError`` instead of being ignored. ``jsonschema`` needs
+    about 0.5 ms per record here, too slow for 10^6 cameras; this is ~20x faster.
+    A record that fails is re-validated with ``jsonschema`` for the message.
+
+    >>> ok = compile_record_check({"type": "object", "required": ["a"],
+    ...     "additionalProperties": False, "properties": {"a": {"type": "integer",
+    ...     "minimum": 0}}})
+    >>> ok({"a": 1}), ok({"a": -1}), ok({"a": True}), ok({"a": 1, "b": 2}), ok({})
+    (True, False, False, False, False)
+    """
+    unknown = set(schema) - _ANNOTATIONS - _SUPPORTED
+    if unknown:
+        raise NotImplementedError(f"compile_record_check: keyword(s) {sorted(unknown)}")
+    checks = []
+    if "type" in schema:
+        names = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+        tests = [_TYPES[n] for n in names]
+        if len(tests) == 1:
+            checks.append(tests[0])
+        elif names == ["number", "null"] or names == ["null", "number"]:
+            checks.append(lambda v: v is None or _is_number(v))
+        else:
+            checks.append(lambda v: any(f(v) for f in tests))
+    if "enum" in schema:
+        enums = list(schema["enum"])
+        checks.append(lambda v: any(_same_json(v, e) for e in enums))
+    if "const" in schema:
+        c = schema["const"]
+        checks.append(lambda v: _same_json(v, c))
+    if "minimum" in schema:
+        lo = schema["minimum"]
+        checks.append(lambda v: not _is_number(v) or v >= lo)
+    if "maximum" in schema:
+        hi = schema["maximum"]
+        checks.append(lambda v: not _is_number(v) or v <= hi)
+    if "exclusiveMinimum" in schema:
+        xlo = schema["exclusiveMinimum"]
+        checks.append(lambda v: not _is_number(v) or v > xlo)
+    if "minLength" in schema:
+        n = schema["minLength"]
+        checks.append(lambda v: not isinstance(v, str) or len(v) >= n)
+    required = tuple(schema.get("required", ()))
+    props = {k: compile_record_check(s) for k, s in schema.get("properties", {}).items()}
+    closed = schema.get("additionalProperties") is False
+    if "additionalProperties" in schema and not closed:
+        raise NotImplementedError("compile_record_check: additionalProperties schema")
+    if required or props or closed:
+        names_ok = frozenset(props)
+
+        def object_check(v):
+            if not isinstance(v, dict):
+                return True
+            for k in required:
+                if k not in v:
+                    return False
+            if closed and not v.keys() <= names_ok:
+                return False
+            for k, x in v.items():
+                f = props.get(k)
+                if f is not None and not f(x):
+                    return False
+            return True
+
+        checks.append(object_check)
+    if "items" in schema:
+        item = compile_record_check(schema["items"])
+        checks.append(lambda v: not isinstance(v, list) or all(item(x) for x in v))
+    return _all_of(checks)
+
+
+@cache
+def _record_checks(name: str, keys: tuple[str, ...]) -> dict:
+    schema = load_schema(name)
+    return {k: compile_record_check(schema["properties"][k]["items"]) for k in keys}
+
+
+def validate_records(data: Any, name: str, source: str, keys: tuple[str, ...]) -> None:
+    """Validate ``data`` against schema ``name`` quickly: the top level with the record
+    lists ``keys`` emptied goes through ``jsonschema``, each record through its compiled
+    check (:func:`compile_record_check`); a failing record through ``jsonschema``, for
+    the message (``source: at edges[3].k: ...``).
+
+    Raises
+    ------
+    SchemaError
+    """
+    if not isinstance(data, dict) or not all(isinstance(data.get(k, []), list) for k in keys):
+        validate(data, name, source)
+        return
+    validate({**data, **{k: [] for k in keys if k in data}}, name, source)
+    checks = _record_checks(name, keys)
+    for key in keys:
+        ok = checks[key]
+        for i, row in enumerate(data.get(key, [])):
+            if not ok(row):
+                item_schema = load_schema(name)["properties"][key]["items"]
+                validator = jsonschema.Draft202012Validator(item_schema)
+                error = jsonschema.exceptions.best_match(validator.iter_errors(row))
+                if error is None:  # the compiled check was stricter: jsonschema decides
+                    continue
+                error.path.appendleft(i)
+                error.path.appendleft(key)
+                raise SchemaError(format_error(error, source))
+
+
+_RECORD_KEYS = ("cameras", "edges", "dropped_edges", "components")
+
+
 def _drop_none(d: dict) -> dict:
     return {k: v for k, v in d.items() if v is not None}
 
@@ -361,7 +549,7 @@ def result_from_json(data: Any, source: str = "result.json") -> YawResult:
         The content does not validate against ``data_schema/result.schema.json``, or
         a ``_deg`` value disagrees with its ``_rad`` value.
     """
-    validate(data, "result", source)
+    validate_records(data, "result", source, _RECORD_KEYS)
     _check_degrees(data, source)
     return YawResult(
         method=data["method"],
@@ -381,6 +569,10 @@ def result_from_json(data: Any, source: str = "result.json") -> YawResult:
     )
 
 
+#: One encoder for every record (``json.dumps`` with options builds a new one per call).
+_ENCODER = json.JSONEncoder(allow_nan=False)
+
+
 def dumps_records(data: dict) -> str:
     """JSON text of a mapping, with each record of a top-level list on one line.
 
@@ -397,14 +589,15 @@ def dumps_records(data: dict) -> str:
      "c": {"d": []}
     }
     """
+    encode = _ENCODER.encode
     parts = []
     for k, v in data.items():
         key = json.dumps(k)
         if isinstance(v, list) and v and all(isinstance(r, dict) for r in v):
-            rows = ",\n".join("  " + json.dumps(r, allow_nan=False) for r in v)
+            rows = ",\n".join(["  " + encode(r) for r in v])
             parts.append(f" {key}: [\n{rows}\n ]")
         else:
-            parts.append(f" {key}: {json.dumps(v, allow_nan=False)}")
+            parts.append(f" {key}: {encode(v)}")
     return "{\n" + ",\n".join(parts) + "\n}\n"
 
 
@@ -445,23 +638,10 @@ def write_result(path: str | Path, result: YawResult) -> Path:
     ------
     SchemaError
         The result does not validate (a bug in the caller: e.g. NaN, unknown status).
-
-    Notes
-    -----
-    Deviation: of lists longer than ``2 * _VALIDATE_ROWS`` records only the first and
-    last ``_VALIDATE_ROWS`` go through ``jsonschema`` (about 0.1 ms per record, i.e.
-    minutes for 10^6 cameras). The records are built from typed dataclasses, and
-    non-finite numbers anywhere are refused by the JSON encoder; :func:`load_result`
-    validates every record.
     """
     path = Path(path)
     data = result_to_json(result)
-    sample = dict(data)
-    for key in ("cameras", "edges", "dropped_edges"):
-        rows = data[key]
-        if len(rows) > 2 * _VALIDATE_ROWS:
-            sample[key] = rows[:_VALIDATE_ROWS] + rows[-_VALIDATE_ROWS:]
-    validate(sample, "result", str(path))
+    validate_records(data, "result", str(path), _RECORD_KEYS)
     try:
         text = dumps_records(data)
     except ValueError as exc:  # NaN or infinity somewhere

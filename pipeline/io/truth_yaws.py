@@ -41,6 +41,18 @@ def _is_full_form(data) -> bool:
     )
 
 
+def _camera_ok(c) -> bool:
+    """Fast structural check of one minimal-form camera, equivalent to the schema."""
+    if type(c) is not dict or not c.keys() <= _MINIMAL_KEYS:
+        return False
+    if not (isinstance(c.get("id"), str) and c["id"]):
+        return False
+    if ("yaw_rad" in c) == ("yaw_deg" in c):
+        return False
+    v = c["yaw_rad"] if "yaw_rad" in c else c["yaw_deg"]
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def truth_yaws_from_mapping(data, source: str = "truth") -> dict[str, float]:
     """True yaw in radians, ``[-pi, pi)``, by camera id, from the minimal form.
 
@@ -57,7 +69,12 @@ def truth_yaws_from_mapping(data, source: str = "truth") -> dict[str, float]:
     ...     "yaw_rad": 4.0}]})
     {'a': 1.5707963267948966, 'b': -2.2831853071795862}
     """
-    validate(data, "truth_yaws", source)
+    cams = data.get("cameras") if isinstance(data, dict) else None
+    if isinstance(cams, list) and cams and all(_camera_ok(c) for c in cams):
+        # Each camera passed a check equivalent to the schema's (fast for 10^6 cameras).
+        validate({**data, "cameras": cams[:1]}, "truth_yaws", source)
+    else:
+        validate(data, "truth_yaws", source)
     out: dict[str, float] = {}
     for i, c in enumerate(data["cameras"]):
         if c["id"] in out:
@@ -85,10 +102,19 @@ def load_truth_yaws(path: str | Path) -> dict[str, float]:
     except (OSError, UnicodeDecodeError) as exc:
         reason = getattr(exc, "strerror", None) or str(exc)
         raise InputError(f"{path}: cannot read ground-truth file ({reason})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SchemaError(f"{path}: not valid YAML or JSON ({exc})") from None
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise SchemaError(
+                f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
+            ) from None
+    else:
+        try:
+            # The C loader when PyYAML has it: the pure-Python one needs ~1 ms per camera.
+            data = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        except yaml.YAMLError as exc:
+            raise SchemaError(f"{path}: not valid YAML ({exc})") from None
     if _is_full_form(data):
         from pipeline.io.ground_truth import ground_truth_from_mapping
 

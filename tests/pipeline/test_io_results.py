@@ -223,3 +223,66 @@ def test_camera_lookup():
     assert r.yaw_rad_by_id == {"a": 0.0, "b": -math.pi, "c": None, "d": None}
     with pytest.raises(KeyError, match=r"no camera 'z' in the result \(cameras: a, b, c, d"):
         r.camera("z")
+
+
+# --- the compiled record checks agree with jsonschema -------------------------------------
+
+_POOL = [
+    None,
+    True,
+    False,
+    0,
+    -1,
+    1,
+    0.5,
+    -0.5,
+    1.0,
+    2.5,
+    "",
+    "x",
+    "estimated",
+    "no_image",
+    [],
+    {},
+    [1],
+    {"a": 1},
+]
+
+
+@pytest.mark.parametrize("key", ["cameras", "edges", "dropped_edges", "components"])
+def test_compiled_checks_agree_with_jsonschema(key):
+    import jsonschema
+
+    from pipeline.io.schema import load_schema
+
+    item_schema = load_schema("result")["properties"][key]["items"]
+    ok = rio.compile_record_check(item_schema)
+    validator = jsonschema.Draft202012Validator(item_schema)
+    bases = rio.result_to_json(sample_result())[key]
+    variants = []
+    for base in bases:
+        variants.append(base)
+        for k in list(base) + list(item_schema["properties"]):
+            for v in _POOL:
+                variants.append({**base, k: v})
+            variants.append({kk: vv for kk, vv in base.items() if kk != k})
+        variants.append({**base, "unknown": 1})
+    variants += _POOL
+    seen = {True: 0, False: 0}
+    for v in variants:
+        expected = validator.is_valid(v)
+        assert ok(v) == expected, v
+        seen[expected] += 1
+    assert seen[True] > 10 and seen[False] > 50  # both outcomes exercised
+
+
+def test_compile_refuses_unsupported_keywords():
+    with pytest.raises(NotImplementedError, match=r"keyword\(s\) \['oneOf'\]"):
+        rio.compile_record_check({"oneOf": []})
+
+
+def test_bad_record_message_names_the_row(tmp_path):
+    data = rio.result_to_json(sample_result())
+    data["edges"][1]["k"] = 0.5
+    with pytest.raises(SchemaError, match=r"r.json: at edges\[1\].k: 0.5 is not of type"):
+        rio.result_from_json(data, "r.json")

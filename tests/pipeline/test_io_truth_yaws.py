@@ -61,7 +61,7 @@ def test_json_form_and_round_trip(tmp_path):
             InputError,
             r"t.yaml: cameras\[1\]: camera id 'a' is given twice",
         ),
-        ("cameras: [unclosed\n", SchemaError, r"t.yaml: not valid YAML or JSON"),
+        ("cameras: [unclosed\n", SchemaError, r"t.yaml: not valid YAML \("),
         # Extra keys make it the full ground_truth form, checked by its own schema.
         (
             "cameras: [{id: a, yaw_deg: 1, tilt_deg: 3}]\n",

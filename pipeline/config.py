@@ -215,6 +215,8 @@ class TwoViewConfig:
     min_inliers: int = 15
     # Reject minimal-sample hypotheses whose parallax exceeds 90 deg (the +/-pi flip).
     reject_backward_parallax: bool = True
+    # Polish the five-point pose on the Sampson error of its inliers (LM).
+    five_point_refine: bool = True
     # Gauss-Newton / Levenberg-Marquardt refinement on the Sampson error.
     refine_max_iterations: int = 30
     refine_tolerance: float = 1e-10  # stop when the relative cost decrease is below this

@@ -520,7 +520,20 @@ def estimate_essential_five_point(
         return None, None, empty
     E = E[:3]
     mask = mask.ravel().astype(np.uint8)
-    _, R, t, pose_mask = cv2.recoverPose(E, x_v, x_u, K_v, mask=mask.copy())
-    inliers = pose_mask.ravel() > 0
+    # recoverPose ignores, in its cheirality vote, points farther than distanceThresh
+    # baselines (default 50): with a short baseline that is nearly all of them and it
+    # picks the pose of E at random (the +-pi flip of issue 5's Known traps). All
+    # points vote here; those without parallax have a random depth sign but cancel.
+    _, R, t, _, _ = cv2.recoverPose(E, x_v, x_u, K_v, distanceThresh=1e12, mask=mask.copy())
     t = t.ravel() / np.linalg.norm(t)
+    # recoverPose's own mask drops every match it cannot triangulate in front, also
+    # those without parallax (far points, a near-zero baseline): keep those.
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    inliers = (mask > 0) & in_front_mask(
+        R,
+        t,
+        normalized_from_pixel(pts_v_px, K_v),
+        normalized_from_pixel(pts_u_px, K_u),
+        threshold_px / f_mean,
+    )
     return R, t, RansacResult(E, inliers, -1, float(inliers.sum()))

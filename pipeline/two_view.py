@@ -5,7 +5,8 @@ One interface over three routes (``TwoViewConfig.route``):
 * ``"upright"`` (default): gravity-aware 3-point solver in RANSAC, Sampson refinement of
   ``(eta, t)``, and with inexact gravity the full pose refined with the gravity prior
   (:mod:`pipeline.upright`);
-* ``"five-point"``: OpenCV USAC/MAGSAC + ``recoverPose`` (:mod:`pipeline.essential`);
+* ``"five-point"``: OpenCV USAC/MAGSAC + ``recoverPose`` (:mod:`pipeline.essential`),
+  then (``five_point_refine``) the pose polished on the Sampson error of its inliers;
 * ``"eight-point"``: the normalised eight-point algorithm in RANSAC, the route the
   paper names (Sec. 4, eq. 8, ref. [14]).
 
@@ -52,6 +53,7 @@ from pipeline.upright import (
     estimate_upright,
     eta_gravity_sensitivity,
     pose_residuals_and_jacobian,
+    refine_pose,
 )
 from pipeline.yaw import yaw_from_upright
 
@@ -252,6 +254,18 @@ def estimate_relative_yaw(
         if R is None:
             return _failure(route, n, "degenerate: no essential matrix", res.iterations)
         mask, iterations, score = res.inlier_mask, res.iterations, res.score
+        if route == "five-point" and config.five_point_refine and mask.sum() > 5:
+            ref = refine_pose(
+                R,
+                t,
+                xh_v[mask],
+                xh_u[mask],
+                K_v,
+                K_u,
+                max_iterations=config.refine_max_iterations,
+                tolerance=config.refine_tolerance,
+            )
+            R, t, refine_iterations = ref.R_u_from_v, ref.t_u_from_v, ref.iterations
         var_eta = math.inf
         if mask.sum() > 5:
             var_eta = _pose_eta_variance(

@@ -82,6 +82,7 @@ __all__ = [
     "exp_so3",
     "gravity_prior_residuals_and_jacobian",
     "pose_residuals_and_jacobian",
+    "refine_pose",
     "refine_pose_gravity_prior",
     "refine_upright",
     "tangent_basis",
@@ -391,6 +392,38 @@ def refine_upright(
     cov = sigma**2 * _safe_inverse(J.T @ J)
     R = G_u.T @ rot_z(eta) @ G_v
     return UprightRefinement(R, G_u.T @ t_L, float(eta), cov, sigma, r, it)
+
+
+def refine_pose(
+    R_u_from_v: np.ndarray,
+    t_u_from_v: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    *,
+    max_iterations: int,
+    tolerance: float,
+    min_sigma_px: float = 0.0,
+) -> UprightRefinement:
+    """Refine a relative pose (5 DoF) on the pixel Sampson error, no gravity (LM).
+
+    Used to polish the five-point route; ``covariance`` is ``sigma^2 (J^T J)^-1`` over
+    ``(w, d)`` of :func:`pose_residuals_and_jacobian`, ``eta_rad`` is NaN (no gravity).
+    """
+
+    def fn(s):
+        return pose_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u)
+
+    def retract(s, d):
+        t = s[1] + tangent_basis(s[1]) @ d[3:]
+        return (exp_so3(d[:3]) @ s[0], t / np.linalg.norm(t))
+
+    state = (np.asarray(R_u_from_v, dtype=np.float64), np.asarray(t_u_from_v, dtype=np.float64))
+    (R, t), r, J, it = _levenberg_marquardt(state, fn, retract, max_iterations, tolerance)
+    sigma = max(math.sqrt(float(r @ r) / max(r.size - 5, 1)), min_sigma_px)
+    cov = sigma**2 * _safe_inverse(J.T @ J)
+    return UprightRefinement(R, t, math.nan, cov, sigma, r, it)
 
 
 def _eta_of_state(R: np.ndarray, down_v_est: np.ndarray) -> float:

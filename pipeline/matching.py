@@ -94,6 +94,14 @@ def match_descriptors(
         raise ValueError(f"matching.ratio must be in (0, 1], got {config.ratio}")
     if len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), np.int32)
+    if detector == "sift":
+        out = _match_l2(
+            np.asarray(desc_a, np.float32),
+            np.asarray(desc_b, np.float32),
+            config.ratio,
+            config.mutual,
+        )
+        return out[np.argsort(out[:, 0], kind="stable")]
     matcher = cv2.BFMatcher(descriptor_norm(detector), crossCheck=False)
     knn = matcher.knnMatch(desc_a, desc_b, k=2)
     rows = []
@@ -112,6 +120,42 @@ def match_descriptors(
             best_a_of_b[m.queryIdx] = m.trainIdx
         out = out[best_a_of_b[out[:, 1]] == out[:, 0]]
     return out[np.argsort(out[:, 0], kind="stable")]
+
+
+def _match_l2(
+    a: np.ndarray, b: np.ndarray, ratio: float, mutual: bool, chunk: int = 4096
+) -> np.ndarray:
+    """Brute-force L2 ratio test (and mutual check) from one distance matrix per chunk.
+
+    Squared distances ``|a|^2 + |b|^2 - 2 a.b`` by one BLAS product give both
+    directions at once (the same result as OpenCV's ``BFMatcher`` knn + reverse match,
+    about four times faster here).
+    """
+    b2 = np.einsum("ij,ij->i", b, b)
+    col_best = np.full(len(b), np.inf, np.float32)
+    col_arg = np.full(len(b), -1, np.int64)
+    j1_all = np.empty(len(a), np.int64)
+    keep_all = np.empty(len(a), bool)
+    for s in range(0, len(a), chunk):
+        ac = a[s : s + chunk]
+        d = np.einsum("ij,ij->i", ac, ac)[:, None] + b2[None, :] - 2.0 * (ac @ b.T)
+        np.maximum(d, 0.0, out=d)
+        r = np.arange(len(ac))
+        j1 = np.argmin(d, axis=1)
+        d1 = d[r, j1].copy()
+        cmin = np.argmin(d, axis=0)
+        cval = d[cmin, np.arange(len(b))]
+        better = cval < col_best
+        col_best[better] = cval[better]
+        col_arg[better] = cmin[better] + s
+        d[r, j1] = np.inf
+        d2 = np.min(d, axis=1)
+        j1_all[s : s + chunk] = j1
+        keep_all[s : s + chunk] = np.sqrt(d1) < ratio * np.sqrt(d2)
+    idx = np.flatnonzero(keep_all)
+    if mutual:
+        idx = idx[col_arg[j1_all[idx]] == idx]
+    return np.stack([idx, j1_all[idx]], axis=1).astype(np.int32).reshape(-1, 2)
 
 
 def _as_float(desc: np.ndarray, detector: str) -> np.ndarray:

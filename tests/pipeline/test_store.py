@@ -1,0 +1,200 @@
+"""SQLite store and resumption (pipeline/store.py, pipeline/workdir.py, pipeline/stages.py)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import CamnetConfig, FeaturesConfig, to_mapping
+from pipeline.errors import InputError
+from pipeline.features import ImageFeatures
+from pipeline.stages import run_features, run_matching
+from pipeline.store import Store, settings_key
+from pipeline.workdir import WorkDir, atomic_write_text
+from tests.pipeline.frontend_data import make_room_dataset
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def feats(n: int, detector: str = "sift") -> ImageFeatures:
+    rng = np.random.default_rng(n)
+    if detector == "sift":
+        d = rng.random((n, 128)).astype(np.float32)
+    else:
+        d = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    return ImageFeatures(rng.random((n, 2)) * 100, d, detector, 100, 80)
+
+
+def test_round_trips_keep_dtype_and_values(tmp_path):
+    with Store(tmp_path / "s.sqlite") as s:
+        for det in ("sift", "orb"):
+            f = feats(7, det)
+            s.put_features(f"k-{det}", "abc", f, 0.1)
+            g = s.get_features(f"k-{det}")
+            assert g.detector == det and (g.width_px, g.height_px) == (100, 80)
+            assert g.descriptors.dtype == f.descriptors.dtype
+            np.testing.assert_array_equal(g.descriptors, f.descriptors)
+            np.testing.assert_array_equal(g.keypoints_px, f.keypoints_px)
+        m = np.array([[0, 3], [2, 1]], np.int32)
+        s.put_matches("m", m, 0.2)
+        np.testing.assert_array_equal(s.get_matches("m"), m)
+        s.put_two_view("t", {"ok": True, "eta_rad": 0.125, "R": [[1.0, 0.0]]}, 0.3)
+        assert s.get_two_view("t") == {"ok": True, "eta_rad": 0.125, "R": [[1.0, 0.0]]}
+        assert s.get_features("nope") is None and s.get_matches("nope") is None
+        assert (s.hits, s.misses) == (4, 2)
+        assert [s.count(t) for t in ("features", "matches", "two_view")] == [2, 1, 1]
+        with pytest.raises(ValueError, match="unknown table 'x'; known: features"):
+            s.count("x")
+    # Persisted across connections.
+    with Store(tmp_path / "s.sqlite") as s:
+        assert s.count("features") == 2
+
+
+def test_settings_key_depends_on_every_setting():
+    base = settings_key("features", image="ab", features=to_mapping(FeaturesConfig()))
+    assert base == settings_key("features", image="ab", features=to_mapping(FeaturesConfig()))
+    assert len(base) == 64
+    assert base != settings_key("features", image="ac", features=to_mapping(FeaturesConfig()))
+    other = to_mapping(FeaturesConfig(max_features=3999))
+    assert base != settings_key("features", image="ab", features=other)
+    assert base != settings_key("matches", image="ab", features=to_mapping(FeaturesConfig()))
+    # Arrays (K, G) key by value.
+    assert settings_key("t", K=np.eye(3)) == settings_key("t", K=np.eye(3).tolist())
+    assert settings_key("t", K=np.eye(3)) != settings_key("t", K=np.eye(3) * (1 + 1e-12))
+
+
+def test_corrupt_store_is_refused_with_advice(tmp_path):
+    p = tmp_path / "camnet.sqlite"
+    p.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(InputError, match=r"not a usable camnet store .*--force"):
+        Store(p)
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
+    p = tmp_path / "r.json"
+    atomic_write_text(p, "old")
+
+    def boom(*a):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write_text(p, "new")
+    assert p.read_text() == "old"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["r.json"]  # no temp left
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    d = tmp_path_factory.mktemp("room")
+    make_room_dataset(d, yaws_deg=[0, 25, 50, 75, 100])
+    return d
+
+
+def _workdir(tmp_path, room) -> WorkDir:
+    wd = WorkDir(tmp_path / "out")
+    wd.root.mkdir()
+    wd.save_json(
+        "inputs",
+        {"dataset_dir": str(room), "cameras": str(room / "cameras.yaml"), "ground_truth": None},
+    )
+    return wd
+
+
+def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -> int:
+    """Run ``stage`` in a child that SIGKILLs itself at the n-th call of ``Store.method``.
+
+    ``inside``: kill between the INSERT and the COMMIT of that call's transaction (a torn
+    transaction); otherwise right after the call returns (committed).
+    """
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(REPO)!r})
+        from pipeline import stages, store
+        from pipeline.config import CamnetConfig
+        from pipeline.workdir import WorkDir
+        calls = [0]
+        orig_put, orig_method = store.Store._put, store.Store.{method}
+        def put(self, sql, params):
+            if calls[0] == {n} - 1 and {inside!r}:
+                self._conn.execute("BEGIN IMMEDIATE")
+                self._conn.execute(sql, params)
+                os.kill(os.getpid(), signal.SIGKILL)
+            return orig_put(self, sql, params)
+        def method(self, *a, **k):
+            out = orig_method(self, *a, **k)
+            calls[0] += 1
+            if calls[0] == {n}:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return out
+        store.Store._put = put
+        store.Store.{method} = method
+        stages.run_{stage}(WorkDir({str(wd.root)!r}), CamnetConfig())
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    return proc.returncode
+
+
+@pytest.mark.parametrize("inside", [False, True])
+def test_killed_features_stage_resumes_without_recomputing(tmp_path, room, inside):
+    wd = _workdir(tmp_path, room)
+    rc = _kill_after(wd, "features", "put_features", 3, inside=inside)
+    assert rc == -signal.SIGKILL
+    assert not wd.json_exists("features")  # the stage never finished
+    # The database is intact; it holds the committed rows only.
+    con = sqlite3.connect(wd.store_path)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    stored = con.execute("SELECT COUNT(*) FROM features").fetchone()[0]
+    con.close()
+    assert stored == (2 if inside else 3)
+    report = run_features(wd, CamnetConfig())
+    assert (report["computed"], report["from_store"]) == (5 - stored, stored)
+    again = run_features(wd, CamnetConfig())
+    assert (again["computed"], again["from_store"]) == (0, 5)
+    assert [c["status"] for c in wd.load_json("features")["cameras"]] == ["ok"] * 5
+
+
+def test_killed_matching_stage_resumes(tmp_path, room):
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+    rc = _kill_after(wd, "matching", "put_matches", 4, inside=False)
+    assert rc == -signal.SIGKILL
+    report = run_matching(wd, CamnetConfig())
+    assert (report["computed"], report["from_store"]) == (10 - 4, 4)
+    pairs = wd.load_json("pairs")["pairs"]
+    assert len(pairs) == 10 and all(p["num_matches"] >= 0 for p in pairs)
+
+
+def test_changed_setting_recomputes_and_force_clears(tmp_path, room):
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+    cfg = CamnetConfig(features=FeaturesConfig(max_features=500))
+    r = run_features(wd, cfg)
+    assert (r["computed"], r["from_store"]) == (5, 0)
+    assert max(c["num_keypoints"] for c in wd.load_json("features")["cameras"]) <= 500
+    # Both settings are now stored side by side.
+    assert (run_features(wd, CamnetConfig())["computed"], run_features(wd, cfg)["computed"]) == (
+        0,
+        0,
+    )
+    # A changed image misses too: its content hash differs.
+    img = room / "images" / "cam_02.png"
+    original = img.read_bytes()
+    try:
+        import cv2
+
+        cv2.imwrite(str(img), 255 - cv2.imread(str(img), 0))
+        assert run_features(wd, cfg)["computed"] == 1
+    finally:
+        img.write_bytes(original)
+    wd.clear_outputs()
+    assert not wd.store_path.exists() and not wd.json_exists("features")
+    assert not wd.json_exists("inputs")  # inputs.json is written by each run

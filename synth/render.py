@@ -156,7 +156,7 @@ class Renderer:
                 return baked_shade(normals, sun, opts.ambient, opts.sun_intensity)
 
         for tm in scene.meshes:
-            self._scene.add(self._pyrender_mesh(tm, shade_of), name=tm.name)
+            self._scene.add(self._pyrender_mesh(tm, shade_of), name=tm.name)  # node name
         if opts.shading == "lit" and opts.sun_intensity > 0:
             sun = pr.DirectionalLight(color=np.ones(3), intensity=opts.sun_intensity)
             self._scene.add(sun, pose=self._light_pose(scene.sun_direction()))
@@ -251,6 +251,21 @@ class Renderer:
             self._rest_s += dt
         self._frames += 1
         return np.ascontiguousarray(color[:, :, :3]), depth
+
+    def set_visible(self, mesh_name: str, visible: bool) -> None:
+        """Show or hide the scene mesh called ``mesh_name`` (a ``TexturedMesh`` name).
+
+        Raises
+        ------
+        KeyError
+            No mesh of that name (the message lists the names).
+        """
+        nodes = [n for n in self._scene.mesh_nodes if n.name == mesh_name]
+        if not nodes:
+            names = sorted(n.name for n in self._scene.mesh_nodes)
+            raise KeyError(f"no mesh {mesh_name!r}; meshes: {', '.join(names)}")
+        for n in nodes:
+            n.mesh.is_visible = bool(visible)
 
     @property
     def stats(self) -> RenderStats:

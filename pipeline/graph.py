@@ -91,18 +91,20 @@ def check_graph(graph: MeasurementGraph) -> None:
     bad = np.flatnonzero(~np.isfinite(eta))
     if bad.size:
         e = int(bad[0])
-        raise InputError(f"edge {e}: eta_rad is {eta[e]!r}, expected a finite angle in radians")
+        raise InputError(
+            f"edge {e}: eta_rad is {float(eta[e])}, expected a finite angle in radians"
+        )
     bad = np.flatnonzero(np.abs(eta) > np.pi)
     if bad.size:
         e = int(bad[0])
         raise InputError(
-            f"edge {e}: eta_rad = {eta[e]!r} is outside [-pi, pi] (degrees given as radians?)"
+            f"edge {e}: eta_rad = {float(eta[e])} is outside [-pi, pi] (degrees given as radians?)"
         )
     w = np.asarray(graph.weight, dtype=np.float64)
     bad = np.flatnonzero(~(np.isfinite(w) & (w > 0)))
     if bad.size:
         e = int(bad[0])
-        raise InputError(f"edge {e}: weight {w[e]!r} must be finite and > 0")
+        raise InputError(f"edge {e}: weight {float(w[e])} must be finite and > 0")
 
 
 def incidence_matrix(graph: MeasurementGraph, dtype=np.float64) -> sp.csr_matrix:

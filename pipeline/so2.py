@@ -317,7 +317,10 @@ class LaplacianSolver:
         if self.n == 1:
             pass
         elif self.kind == "direct":
-            out[:] = self._factor().solve(np.ascontiguousarray(cols))
+            lu = self._factor()
+            # Column by column: SuperLU's multi-right-hand-side solve was 10x slower here.
+            for j in range(cols.shape[1]):
+                out[:, j] = lu.solve(np.ascontiguousarray(cols[:, j]))
         else:
             from pyamg.krylov import cg
 
@@ -423,18 +426,17 @@ def yaw_std_rad(
             )
         lu = exact._factor()
         a = int(graph.anchor)
-        others = np.flatnonzero(np.arange(n) != a)
         var = np.zeros(n)
-        block = 512
-        for j0 in range(0, others.size, block):
-            cols = others[j0 : j0 + block]
-            # Columns e_v - e_a sum to zero, so L'^-1 gives G (e_v - e_a), whose v-th entry
-            # is G_vv (G's anchor row and column vanish, eq. 17).
-            rhs = np.zeros((n, cols.size))
-            rhs[cols, np.arange(cols.size)] = 1.0
-            rhs[a, :] = -1.0
+        rhs = np.zeros(n)
+        for v in range(n):
+            if v == a:
+                continue
+            # e_v - e_a sums to zero, so L'^-1 gives G (e_v - e_a), whose v-th entry minus
+            # its anchor entry is G_vv (G's anchor row and column vanish, eq. 17).
+            rhs[v], rhs[a] = 1.0, -1.0
             x = lu.solve(rhs)
-            var[cols] = x[cols, np.arange(cols.size)] - x[a, :]
+            var[v] = x[v] - x[a]
+            rhs[v], rhs[a] = 0.0, 0.0
         return np.sqrt(np.maximum(var, 0.0)), "exact"
     if how == "sketch":
         solver = LaplacianSolver(graph, config) if solver is None else solver
@@ -462,7 +464,7 @@ def finish_estimate(
 ) -> tuple[YawEstimate, float | None]:
     """Wrap an unwrapped anchored solution (eq. 18) and lift ``K_hat`` to match it.
 
-    ``h = q(theta)``, ``yaw = theta - 2 pi h = wrap(theta)``, ``k = K_hat + A h``, so that
+    ``h = q(theta)``, ``yaw = theta - 2 pi h = wrap(theta)``, ``k = K_hat - A h``, so that
     ``yaw_s - yaw_t - eta - 2 pi k`` equals the least-squares residual of ``theta`` and
     ``K_hat``.
 
@@ -478,7 +480,7 @@ def finish_estimate(
     h = q(theta)
     yaw = wrap(theta)
     k_hat = np.asarray(k_hat, dtype=np.int64)
-    k = k_hat + h[s] - h[t]
+    k = k_hat - (h[s] - h[t])
     residual = theta[s] - theta[t] - np.asarray(graph.eta_rad) - TWO_PI * k_hat
     dof = graph.num_edges - graph.num_cameras + 1
     vf = float(np.sum(np.asarray(graph.weight) * residual**2) / dof) if dof > 0 else None

@@ -83,7 +83,7 @@ class YawEstimate:
     k : (M,) int64
         Integer lift consistent with ``yaw_rad``:
         ``yaw_s - yaw_t - eta_e - 2 pi k_e = residual_rad_e`` exactly (it equals the
-        algorithm's ``K_hat + A h`` for the ``h`` that wraps the output, eq. 18).
+        algorithm's ``K_hat - A h`` for the ``h`` that wraps the output, eq. 18).
     residual_rad : (M,) float64
         ``theta_hat_s - theta_hat_t - eta_e - 2 pi k_e`` (rad), the fitted noise with its
         sign flipped (``-eps_e`` for a perfect fit, eq. 11).

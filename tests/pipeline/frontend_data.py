@@ -184,3 +184,27 @@ def make_room_dataset(
     write_cameras(out / "cameras.yaml", cs)
     write_ground_truth(out / "ground_truth.yaml", gt)
     return cs, gt
+
+
+#: Yaws of the room dataset shared by the stage, report and CLI tests.
+ROOM_YAWS_DEG = (0.0, 25.0, 50.0, 75.0, 100.0, 125.0)
+
+
+@functools.lru_cache(maxsize=1)
+def calibrated_room():
+    """A room dataset calibrated once per test process: ``(dataset_dir, CalibrationRun)``.
+
+    Lives in a temporary folder removed at exit; tests must not modify it.
+    """
+    import atexit
+    import shutil
+    import tempfile
+
+    from pipeline.config import CamnetConfig
+    from pipeline.stages import run_calibrate
+
+    root = Path(tempfile.mkdtemp(prefix="camnet-room-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
+    make_room_dataset(root / "dataset", yaws_deg=ROOM_YAWS_DEG)
+    run = run_calibrate(root / "dataset", root / "out", CamnetConfig())
+    return root / "dataset", run

@@ -143,6 +143,7 @@ def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -
     return proc.returncode
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("inside", [False, True])
 def test_killed_features_stage_resumes_without_recomputing(tmp_path, room, inside):
     wd = _workdir(tmp_path, room)
@@ -162,6 +163,7 @@ def test_killed_features_stage_resumes_without_recomputing(tmp_path, room, insid
     assert [c["status"] for c in wd.load_json("features")["cameras"]] == ["ok"] * 5
 
 
+@pytest.mark.slow
 def test_killed_matching_stage_resumes(tmp_path, room):
     wd = _workdir(tmp_path, room)
     run_features(wd, CamnetConfig())

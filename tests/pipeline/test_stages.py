@@ -1,0 +1,203 @@
+"""Stage order, per-stage reports, resumption and bad input (pipeline/stages.py)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.angles import wrap
+from pipeline.config import CamnetConfig, ReportConfig
+from pipeline.errors import DegenerateInputError, InputError
+from pipeline.io.measurements import read_measurements
+from pipeline.io.schema import validate
+from pipeline.stages import cheirality_ratio, run_calibrate
+from pipeline.workdir import STAGES
+from tests.pipeline.frontend_data import ROOM_YAWS_DEG, calibrated_room, make_room_dataset
+
+#: Plots cost about a second per run; only test_full_run_on_the_room checks them.
+NO_PLOTS = CamnetConfig(report=ReportConfig(plots=False))
+
+
+def test_full_run_on_the_room():
+    dataset, run = calibrated_room()
+    wd, res = run.workdir, run.result
+    validate(res, "result", "result.json")
+    assert [c["status"] for c in res["cameras"]] == ["estimated"] * 6
+    m = res["metrics"]
+    assert m["num_compared"] == 6
+    # Two-sided: a real, small error (the room renders are 320 x 240 px, f = 240 px).
+    assert 0.005 < m["yaw_rms_aligned_deg"] < 0.3
+    assert m["yaw_max_aligned_deg"] < 0.5
+    # Yaws follow CONVENTIONS.md: anchored at cam_00, yaw_deg = degrees(yaw_rad).
+    for c, true in zip(res["cameras"], ROOM_YAWS_DEG, strict=True):
+        assert c["yaw_deg"] == pytest.approx(np.degrees(c["yaw_rad"]))
+        assert abs(wrap(np.radians(c["yaw_deg"] - true))) < np.radians(0.5)
+    # Every edge is oriented (s, t) = (v, u) with eta = theta_s - theta_t.
+    truth = {c["id"]: np.radians(t) for c, t in zip(res["cameras"], ROOM_YAWS_DEG, strict=True)}
+    for e in res["edges"]:
+        assert abs(wrap(e["eta_rad"] - (truth[e["source"]] - truth[e["target"]]))) < np.radians(1)
+        assert e["inliers"] >= 30 and e["weight"] > 0
+    assert len(res["edges"]) + len(res["dropped_edges"]) == 15
+    for stage in STAGES:
+        r = wd.load_stage_report(stage)
+        assert r["stage"] == stage and r["wall_s"] > 0 and isinstance(r["decisions"], list)
+    assert wd.load_stage_report("features")["num_cameras"] == 6
+    assert wd.load_stage_report("matching")["num_pairs"] == 15
+    assert wd.load_stage_report("matching")["pair_selection"] == "all-pairs"
+    # measurements.json is what camnet estimate reads.
+    recs = read_measurements(wd.measurements_path)
+    assert len(recs.source) == len(res["edges"])
+    cfg = yaml.safe_load(wd.config_path.read_text())
+    assert cfg["two_view"]["route"] == "upright" and cfg["features"]["detector"] == "sift"
+    for name in ("map", "graph", "errors"):
+        assert wd.plot_path(name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_rerun_reads_everything_from_the_store(tmp_path):
+    dataset, run = calibrated_room()
+    out = tmp_path / "out"
+    shutil.copytree(run.workdir.root, out)
+    again = run_calibrate(dataset, out, NO_PLOTS)
+    for stage in ("features", "matching", "two_view"):
+        r = again.workdir.load_stage_report(stage)
+        assert r["computed"] == 0 and r["from_store"] > 0, stage
+    assert [c["yaw_rad"] for c in again.result["cameras"]] == [
+        c["yaw_rad"] for c in run.result["cameras"]
+    ]
+    forced = run_calibrate(dataset, out, NO_PLOTS, force=True)
+    assert forced.workdir.load_stage_report("features")["computed"] == 6
+
+
+@pytest.mark.slow
+def test_bad_images_are_reported_and_the_rest_goes_on(tmp_path):
+    ds = tmp_path / "ds"
+    make_room_dataset(ds, yaws_deg=np.arange(0.0, 201.0, 25.0))
+    (ds / "images" / "cam_02.png").unlink()
+    (ds / "images" / "cam_05.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    img = cv2.imread(str(ds / "images" / "cam_07.png"), 0)
+    cv2.imwrite(str(ds / "images" / "cam_07.png"), cv2.resize(img, (300, 240)))
+    cv2.imwrite(str(ds / "images" / "stray.png"), img)
+    run = run_calibrate(ds, tmp_path / "out", NO_PLOTS)
+    cams = {c["id"]: c for c in run.result["cameras"]}
+    assert cams["cam_02"]["status"] == "no_image"
+    assert cams["cam_02"]["reason"].startswith("camera 'cam_02': image file ")
+    assert cams["cam_02"]["reason"].endswith("cam_02.png does not exist")
+    assert cams["cam_05"]["status"] == "no_image"
+    assert "cam_05.png is corrupt or not an image OpenCV can decode" in cams["cam_05"]["reason"]
+    assert cams["cam_07"]["status"] == "rejected"
+    assert cams["cam_07"]["reason"].endswith(
+        "cam_07.png is 300x240 px but its intrinsics say 320x240"
+    )
+    for cid in ("cam_00", "cam_01", "cam_03", "cam_04", "cam_06", "cam_08"):
+        assert cams[cid]["status"] == "estimated", cams[cid]
+        assert cams[cid]["yaw_rad"] is not None
+    for cid in ("cam_02", "cam_05", "cam_07"):
+        assert cams[cid]["yaw_rad"] is None and cams[cid]["yaw_deg"] is None
+    notes = "\n".join(run.result["notes"])
+    assert "stray.png has no camera in" in notes
+    md = run.workdir.load_report_md()
+    assert "cam_07.png is 300x240 px" in md and "stray.png has no camera" in md
+
+
+def test_no_matchable_pair_is_a_clear_error_after_the_report(tmp_path):
+    ds = tmp_path / "ds"
+    make_room_dataset(ds, yaws_deg=[0.0, 90.0, 180.0])
+    for p in (ds / "images").iterdir():
+        cv2.imwrite(str(p), np.full((240, 320), 120, np.uint8))
+    with pytest.raises(
+        DegenerateInputError, match=r"no pair of the 3 images could be matched and verified"
+    ):
+        run_calibrate(ds, tmp_path / "out", NO_PLOTS)
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert [c["status"] for c in res["cameras"]] == ["no_matches"] * 3
+    assert "no keypoints" in res["cameras"][1]["reason"]
+
+
+def test_views_that_share_nothing_are_no_matches(tmp_path):
+    # Opposite walls: every pair is dropped (reason recorded), no camera is estimated.
+    ds = tmp_path / "ds"
+    make_room_dataset(ds, yaws_deg=[0.0, 120.0, 240.0])
+    with pytest.raises(DegenerateInputError, match=r"no pair of the 3 images"):
+        run_calibrate(ds, tmp_path / "out", NO_PLOTS)
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert [c["status"] for c in res["cameras"]] == ["no_matches"] * 3
+    assert res["cameras"][0]["reason"] == (
+        "camera 'cam_00': no verified edge to any other camera (see dropped_edges)"
+    )
+    assert len(res["dropped_edges"]) == 3 and all(d["reason"] for d in res["dropped_edges"])
+
+
+def _edit_cameras(ds, edit):
+    data = yaml.safe_load((ds / "cameras.yaml").read_text())
+    edit(data["cameras"])
+    (ds / "cameras.yaml").write_text(yaml.safe_dump(data))
+
+
+@pytest.mark.parametrize(
+    ("edit", "error", "message"),
+    [
+        (
+            lambda c: c[1].update(image=c[0]["image"]),
+            InputError,
+            r"camera 'cam_01' \(cameras\[1\]\): image 'images/cam_00.png' is also the image of "
+            r"camera 'cam_00'",
+        ),
+        (
+            lambda c: c[2].update(gravity=[0.0, 0.0, 0.0]),
+            InputError,
+            r"camera 'cam_02' \(cameras\[2\]\): gravity \[0.0, 0.0, 0.0\] is zero",
+        ),
+        (
+            lambda c: c[0].update(gravity=[0.0, 0.0, 1.0]),
+            DegenerateInputError,
+            r"camera 'cam_00' .*within 5.0 deg of the vertical",
+        ),
+        (
+            lambda c: c[1]["intrinsics"].update(fx=2.4),
+            InputError,
+            r"camera 'cam_01' .*intrinsics.fx = 2.4 px gives a field of view",
+        ),
+    ],
+)
+def test_bad_cameras_file_refused_before_any_work(tmp_path, edit, error, message):
+    ds = tmp_path / "ds"
+    make_room_dataset(ds, yaws_deg=[0.0, 25.0, 50.0], write_images=False)
+    _edit_cameras(ds, edit)
+    with pytest.raises(error, match=message):
+        run_calibrate(ds, tmp_path / "out", CamnetConfig())
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_paths(tmp_path):
+    ds = tmp_path / "ds"
+    make_room_dataset(ds, yaws_deg=[0.0, 25.0], write_images=False)
+    with pytest.raises(InputError, match=r"dataset folder .*nope does not exist"):
+        run_calibrate(tmp_path / "nope", tmp_path / "out", CamnetConfig())
+    with pytest.raises(InputError, match=r"cameras file .*other.yaml does not exist"):
+        run_calibrate(ds, tmp_path / "out", CamnetConfig(), cameras=ds / "other.yaml")
+    with pytest.raises(InputError, match=r"ground-truth file .*gt.yaml does not exist"):
+        run_calibrate(ds, tmp_path / "out", CamnetConfig(), ground_truth=tmp_path / "gt.yaml")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("precious")
+    with pytest.raises(InputError, match=r"--out .*foreign is not empty and not a camnet"):
+        run_calibrate(ds, foreign, CamnetConfig())
+    assert (foreign / "thesis.tex").read_text() == "precious"
+
+
+def test_cheirality_ratio_signs():
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-2, -1, 4], [2, 1, 8], (40, 3))  # in front of camera v
+    R = np.eye(3)
+    t = np.array([-0.5, 0.0, 0.0])
+    Xu = X @ R.T + t
+    xv, xu = X / X[:, 2:], Xu / Xu[:, 2:]
+    assert cheirality_ratio(R, t, xv, xu) == 1.0
+    assert cheirality_ratio(R, -t, xv, xu) == 0.0
+    assert cheirality_ratio(R, t, xv[:0], xu[:0]) == 0.0

@@ -198,12 +198,108 @@ def truth_errors(
     return true_rel, err, aligned, metrics
 
 
+def k_and_theory_metrics(
+    graph: MeasurementGraph,
+    estimate: NetworkEstimate,
+    true_rel_rad: np.ndarray,
+    noise_sigma_rad: float | None = None,
+    k_hat: np.ndarray | None = None,
+) -> tuple[dict, list[str]]:
+    """e_K, the K-class check and the theory value E[W] against ground truth.
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+    estimate : NetworkEstimate
+    true_rel_rad : (N,) float64
+        Truth with each component's anchor at 0 (from :func:`truth_errors`).
+    noise_sigma_rad : float, optional
+        Noise standard deviation of a measurement of weight 1 (weights are inverse
+        variances up to this scale), for ``theory_W_rad2``.
+    k_hat : (M,) int, optional
+        The edges' integer lift; default ``estimate.k``.
+
+    Returns
+    -------
+    metrics : dict
+        ``e_K`` (CONVENTIONS.md, ``K_bar = q(A theta_bar + eps)`` with the noise implied
+        by the truth, ``eps = wrap(eta - A theta_bar)``), ``e_K_aligned`` and
+        ``k_class_correct`` (per component, :mod:`pipeline.metrics`), and
+        ``theory_W_rad2`` = ``sigma^2 / N sum_v R_v,anchor(v)`` (Sec. 5.3) over the
+        estimated cameras, ``R`` the effective resistance with resistors ``1 / w_e``,
+        read off the step C standard deviations (``R_v = yaw_std_v^2``); with unit
+        weights this is the paper's value.
+    notes : list of str
+        Why a figure could not be computed.
+    """
+    from pipeline.graph import subgraph
+    from pipeline.metrics import e_k, e_k_aligned, k_bar, k_class_equal
+
+    out: dict = {}
+    notes: list[str] = []
+    if graph.num_edges:
+        eps = wrap(graph.eta_rad - (true_rel_rad[graph.source] - true_rel_rad[graph.target]))
+        kb = k_bar(graph, true_rel_rad, eps)
+        k_hat = np.asarray(estimate.k if k_hat is None else k_hat, dtype=np.int64)
+        out["e_K"] = e_k(k_hat, kb)
+        comp = np.asarray(estimate.component, dtype=np.int64)
+        sq_sum, class_ok = 0.0, True
+        for c, anchor in enumerate(np.asarray(estimate.component_anchor).tolist()):
+            nodes = np.flatnonzero(comp == c)
+            if nodes.size < 2:
+                continue
+            sub, _, emap = subgraph(graph, nodes, int(anchor))
+            aligned, _ = e_k_aligned(sub, k_hat[emap], kb[emap])
+            sq_sum += aligned * emap.size
+            class_ok = class_ok and k_class_equal(sub, k_hat[emap], kb[emap])
+        out["e_K_aligned"] = sq_sum / graph.num_edges
+        out["k_class_correct"] = bool(class_ok)
+    if noise_sigma_rad is not None:
+        estimated = np.array([s == "estimated" for s in estimate.status], dtype=bool)
+        if estimate.yaw_std_rad is None:
+            notes.append("theory E[W] not computed: no yaw standard deviations (so2.yaw_std)")
+        elif estimated.any():
+            # yaw_std^2 = diag of the anchored weighted Laplacian's inverse = R_v,anchor
+            # with resistances 1/w_e; a weight-w measurement has variance sigma^2 / w.
+            r = np.asarray(estimate.yaw_std_rad, dtype=np.float64)[estimated] ** 2
+            out["theory_W_rad2"] = float(noise_sigma_rad**2 * np.sum(r) / r.size)
+            out["noise_sigma_rad"] = float(noise_sigma_rad)
+    return out, notes
+
+
 # --- building the result ---------------------------------------------------------------
 
 
 def _opt(x) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def _consistent_k(graph: MeasurementGraph, estimate: NetworkEstimate, res: np.ndarray):
+    """The integer lift with ``yaw_s - yaw_t - eta - 2 pi k = residual`` (schema's ``k``).
+
+    Deviation: ``k`` is recomputed from the written yaws and residuals instead of taken
+    from ``estimate.k``, so that the file is consistent whatever the estimator's lift
+    convention; a disagreement is logged as a warning (it means the estimator's ``k``
+    does not satisfy its documented identity).
+    """
+    yaw = np.nan_to_num(np.asarray(estimate.yaw_rad, dtype=np.float64))
+    s, t = graph.source, graph.target
+    lift = (yaw[s] - yaw[t] - graph.eta_rad - res) / (2 * np.pi)
+    k = np.rint(lift).astype(np.int64)
+    given = np.asarray(estimate.k, dtype=np.int64)
+    bad = np.flatnonzero(k != given)
+    if bad.size:
+        logger.warning(
+            "the estimator's k disagrees with yaw_s - yaw_t - eta - 2 pi k = residual on "
+            "%d of %d edges (first: edge %d, k %d instead of %d); writing the consistent k",
+            bad.size,
+            k.size,
+            int(bad[0]),
+            int(given[bad[0]]),
+            int(k[bad[0]]),
+        )
+    return k
 
 
 def build_result(
@@ -213,6 +309,7 @@ def build_result(
     *,
     build_info: GraphBuildInfo | None = None,
     truth_rad_by_id: dict[str, float] | None = None,
+    noise_sigma_rad: float | None = None,
     timing_s: dict[str, float] | None = None,
     notes: typing.Sequence[str] = (),
     input_path: str | None = None,
@@ -231,6 +328,8 @@ def build_result(
         Its notes (merged edges, isolated cameras) go into ``notes``.
     truth_rad_by_id : dict, optional
         True yaws (rad) by id: adds per-camera truth/errors and the metrics against it.
+    noise_sigma_rad : float, optional
+        Noise standard deviation of the truth, for the theory value E[W].
     timing_s, notes, input_path, ground_truth_path : optional
         Stage times (``estimate.timing_s`` is added with an ``so2.`` prefix), extra
         notes, and the paths recorded in the result.
@@ -280,8 +379,9 @@ def build_result(
                 yaw_error_aligned_deg=_opt(np.rad2deg(aligned[v])) if truth else None,
             )
         )
-    k = np.asarray(estimate.k).tolist()
     res = np.asarray(estimate.residual_rad, dtype=np.float64)
+    k_arr = _consistent_k(graph, estimate, res)
+    k = k_arr.tolist()
     edges = tuple(
         EdgeResult(
             source=ids[s],
@@ -321,15 +421,18 @@ def build_result(
         residual_rms_deg=float(np.rad2deg(np.sqrt(np.mean(finite**2)))) if finite.size else None,
         residual_max_deg=float(np.rad2deg(np.max(np.abs(finite)))) if finite.size else None,
     )
-    if truth:
-        metrics = ResultMetrics(
-            **{
-                **{f: getattr(truth_metrics, f) for f in ResultMetrics.__dataclass_fields__},
-                "residual_rms_deg": metrics.residual_rms_deg,
-                "residual_max_deg": metrics.residual_max_deg,
-            }
-        )
     all_notes = [str(n) for n in (build_info.notes if build_info else ())]
+    if truth:
+        k_metrics, k_notes = k_and_theory_metrics(
+            graph, estimate, true_rel, noise_sigma_rad, k_hat=k_arr
+        )
+        all_notes += k_notes
+        metrics = dataclasses.replace(
+            truth_metrics,
+            residual_rms_deg=metrics.residual_rms_deg,
+            residual_max_deg=metrics.residual_max_deg,
+            **k_metrics,
+        )
     if len(multi) > 1 or num_comp > len(multi):
         isolated = num_comp - len(multi)
         all_notes.append(
@@ -405,10 +508,10 @@ def run_estimate(
     truth = None
     notes: list[str] = []
     if ground_truth is not None:
-        from pipeline.io.truth_yaws import load_truth_yaws
+        from pipeline.io.truth_yaws import load_truth
 
-        truth = load_truth_yaws(ground_truth)
-        notes += _check_truth(truth, graph, str(ground_truth))
+        truth = load_truth(ground_truth)
+        notes += _check_truth(truth.yaw_rad_by_id, graph, str(ground_truth))
     timing = {"read": time.perf_counter() - t0}
 
     t0 = time.perf_counter()  # the import counts: numba and scipy load with so2
@@ -423,7 +526,8 @@ def run_estimate(
         estimate,
         config,
         build_info=build_info,
-        truth_rad_by_id=truth,
+        truth_rad_by_id=truth.yaw_rad_by_id if truth else None,
+        noise_sigma_rad=truth.noise_sigma_rad if truth else None,
         timing_s=timing,
         notes=notes,
         input_path=str(measurements),
@@ -521,6 +625,16 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
             f" anchored, {m.yaw_rms_aligned_deg:.3f} deg aligned; max "
             f"{m.yaw_max_anchored_deg:.3f} / {m.yaw_max_aligned_deg:.3f} deg; "
             f"W = {m.W_rad2:.3e} rad^2"
+        )
+    if m.k_class_correct is not None:
+        lines.append(
+            f"K class vs truth: {'correct' if m.k_class_correct else 'WRONG'}; "
+            f"e_K = {m.e_K:.4g}, aligned {m.e_K_aligned:.4g}"
+            + (
+                f"; theory E[W] = {m.theory_W_rad2:.3e} rad^2 (sigma {m.noise_sigma_rad:.4g} rad)"
+                if m.theory_W_rad2 is not None
+                else ""
+            )
         )
     total = result.timing_s.get("total")
     if out is not None:

@@ -174,6 +174,7 @@ class ResultMetrics:
     residual_max_deg: float | None = None
     W_rad2: float | None = None
     e_K: float | None = None
+    e_K_aligned: float | None = None
     k_class_correct: bool | None = None
     theory_W_rad2: float | None = None
     noise_sigma_rad: float | None = None

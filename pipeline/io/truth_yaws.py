@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -25,9 +26,34 @@ from pipeline.angles import wrap
 from pipeline.errors import InputError, SchemaError
 from pipeline.io.schema import validate
 
-__all__ = ["load_truth_yaws", "truth_yaws_from_mapping", "write_truth_yaws"]
+__all__ = [
+    "TruthYaws",
+    "load_truth",
+    "load_truth_yaws",
+    "truth_yaws_from_mapping",
+    "write_truth_yaws",
+]
 
 _MINIMAL_KEYS = frozenset(("id", "yaw_rad", "yaw_deg"))
+
+
+@dataclass(frozen=True)
+class TruthYaws:
+    """Ground truth for ``camnet estimate``.
+
+    Attributes
+    ----------
+    yaw_rad_by_id : dict of str to float
+        True yaw in ``[-pi, pi)`` (radians), by camera id, in file order.
+    noise_sigma_rad : float or None
+        Standard deviation of the measurement noise (minimal form's ``noise_sigma_rad``),
+        for the theory value E[W]; None when not given.
+    source : str
+    """
+
+    yaw_rad_by_id: dict
+    noise_sigma_rad: float | None = None
+    source: str = "truth"
 
 
 def _is_full_form(data) -> bool:
@@ -84,8 +110,8 @@ def truth_yaws_from_mapping(data, source: str = "truth") -> dict[str, float]:
     return out
 
 
-def load_truth_yaws(path: str | Path) -> dict[str, float]:
-    """Read true yaws (radians, ``[-pi, pi)``) by camera id from ``path``.
+def load_truth(path: str | Path) -> TruthYaws:
+    """Read ground truth (either form) from ``path``.
 
     Raises
     ------
@@ -118,11 +144,25 @@ def load_truth_yaws(path: str | Path) -> dict[str, float]:
     if _is_full_form(data):
         from pipeline.io.ground_truth import ground_truth_from_mapping
 
-        return dict(ground_truth_from_mapping(data, source=path).yaw_rad_by_id)
-    return truth_yaws_from_mapping(data, str(path))
+        gt = ground_truth_from_mapping(data, source=path)
+        return TruthYaws(dict(gt.yaw_rad_by_id), None, str(path))
+    yaws = truth_yaws_from_mapping(data, str(path))
+    sigma = data.get("noise_sigma_rad")
+    return TruthYaws(yaws, None if sigma is None else float(sigma), str(path))
 
 
-def write_truth_yaws(path: str | Path, yaw_rad_by_id: dict[str, float], *, comment=None) -> Path:
+def load_truth_yaws(path: str | Path) -> dict[str, float]:
+    """True yaws (radians, ``[-pi, pi)``) by camera id: ``load_truth(path).yaw_rad_by_id``."""
+    return load_truth(path).yaw_rad_by_id
+
+
+def write_truth_yaws(
+    path: str | Path,
+    yaw_rad_by_id: dict[str, float],
+    *,
+    comment: str | None = None,
+    noise_sigma_rad: float | None = None,
+) -> Path:
     """Write the minimal form (``yaw_rad``, YAML or JSON by suffix); returns the path."""
     from pipeline.io.results import atomic_write_text
 
@@ -130,6 +170,8 @@ def write_truth_yaws(path: str | Path, yaw_rad_by_id: dict[str, float], *, comme
     data: dict = {}
     if comment is not None:
         data["comment"] = comment
+    if noise_sigma_rad is not None:
+        data["noise_sigma_rad"] = float(noise_sigma_rad)
     data["cameras"] = [{"id": k, "yaw_rad": float(wrap(v))} for k, v in yaw_rad_by_id.items()]
     validate(data, "truth_yaws", str(path))
     if path.suffix.lower() == ".json":

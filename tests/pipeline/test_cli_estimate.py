@@ -339,6 +339,7 @@ def test_cli_main_exit_codes(tmp_path, capsys):
     assert "'edges' is a required property" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two fresh interpreters: ~5 s of imports and JIT
 def test_subprocess_python_m_pipeline(tmp_path):
     reason = _cli_importable()
     if reason:
@@ -427,3 +428,87 @@ def test_readme_json_snippet_is_a_valid_measurements_file():
 
     graph, _ = build_graph(measurements_from_json(json.loads(snippet), "README.md"))
     assert graph.camera_ids == ("c00", "c01", "c10") and graph.num_edges == 2
+
+
+# --- K class, e_K and the theory value against ground truth -------------------------------
+
+
+def test_k_identity_holds_in_the_result(tmp_path):
+    r = cmd.run_estimate(
+        ROOT / "configs/examples/measurements_grid4.json",
+        tmp_path / "r.json",
+        ground_truth=ROOT / "configs/examples/truth_grid4.json",
+    )
+    yaw = {c.id: c.yaw_rad for c in r.cameras}
+    for e in r.edges:
+        lhs = yaw[e.source] - yaw[e.target] - e.eta_rad - 2 * math.pi * e.k
+        assert abs(lhs - e.residual_rad) < 1e-9
+    assert r.metrics.k_class_correct is True
+    assert r.metrics.e_K == 0.0 and r.metrics.e_K_aligned == 0.0
+
+
+def test_theory_value_matches_pipeline_metrics(tmp_path, rng):
+    """On a 10 x 10 grid with eps uniform on +-pi/8, the written theory value is the
+    independent effective-resistance computation of pipeline.metrics, K is recovered."""
+    from pipeline.io.measurements import write_measurements
+    from pipeline.io.truth_yaws import write_truth_yaws
+    from pipeline.metrics import theory_w
+    from synth.measurements import make_measurements, square_grid
+
+    graph, truth = make_measurements(square_grid(n=10), rng=rng, eps_bar=np.pi / 8)
+    m = write_measurements(tmp_path / "m.json", graph)
+    t = write_truth_yaws(
+        tmp_path / "t.yaml",
+        dict(zip(graph.camera_ids, truth.theta_rad.tolist(), strict=True)),
+        noise_sigma_rad=truth.sigma_rad,
+    )
+    r = cmd.run_estimate(m, tmp_path / "r.json", ground_truth=t)
+    expected = theory_w(graph, truth.sigma_rad)
+    assert expected == pytest.approx((np.pi / 8) ** 2 / 3 * 2.0, rel=0.5)  # sum R / N ~ 2
+    assert r.metrics.theory_W_rad2 == pytest.approx(expected, rel=1e-9)
+    assert r.metrics.noise_sigma_rad == truth.sigma_rad
+    assert r.metrics.k_class_correct is True and r.metrics.e_K_aligned == 0.0
+    # One trial: W is of the order of the theory value (ratio 0.2 .. 5).
+    assert 0.2 < r.metrics.W_rad2 / expected < 5.0
+
+
+def test_wrong_k_class_is_reported(tmp_path):
+    # A 3-ring whose noise sums to 3.6 rad > pi around the cycle: no estimator can get
+    # the K class, and the result says so.
+    truth = {"a": 0.0, "b": 0.0, "c": 0.0}
+    eps = 1.2
+    data = {
+        "edges": [
+            {"source": "a", "target": "b", "eta_rad": eps},
+            {"source": "b", "target": "c", "eta_rad": eps},
+            {"source": "c", "target": "a", "eta_rad": eps},
+        ]
+    }
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps(data))
+    t = tmp_path / "t.json"
+    t.write_text(json.dumps({"cameras": [{"id": k, "yaw_rad": v} for k, v in truth.items()]}))
+    r = cmd.run_estimate(m, tmp_path / "r.json", ground_truth=t)
+    assert r.metrics.k_class_correct is False
+    assert r.metrics.e_K_aligned > 0.0
+    assert r.metrics.theory_W_rad2 is None  # no noise_sigma_rad in the truth
+
+
+def test_inconsistent_estimator_k_is_corrected_and_logged(tmp_path, caplog, monkeypatch):
+    import dataclasses
+
+    import pipeline.so2 as so2
+
+    real = so2.estimate_network
+
+    def flipped(graph, config=None):
+        net = real(graph, config)
+        return dataclasses.replace(net, k=-net.k)
+
+    monkeypatch.setattr(so2, "estimate_network", flipped)
+    r = cmd.run_estimate(RING, tmp_path / "r.json")
+    assert [e.k for e in r.edges] == [0, 0, 1, 0, 0]
+    assert (
+        "the estimator's k disagrees with yaw_s - yaw_t - eta - 2 pi k = residual on 1 of 5"
+        in caplog.text
+    )

@@ -1,0 +1,456 @@
+"""``camnet bench scale``: time and memory per stage up to a million cameras.
+
+Cases: square grids of ``100^2``, ``300^2``, ``1000^2`` cameras and random geometric graphs of
+``10^4``, ``10^5``, ``10^6`` cameras (mean degree about 6, connected), noise ``eps_e`` uniform on
+``[-pi/8, pi/8]``, ``theta`` uniform with the anchor at 0 (the paper's Sec. 8 protocol at scale).
+
+Each (case, estimator) runs in a fresh Python subprocess (:func:`benchmarks._common.run_case`)
+that builds the graph from the seed, runs the estimator, and then, on the same graph in the
+same process, one reference solve: the anchored weighted Laplacian (the step-C normal equations,
+paper eq. 16, with the true ``K_bar``) by pyamg smoothed aggregation + CG to a relative residual
+of 1e-10 (:func:`benchmarks.references.laplacian_reference_solve`). Every stage time is printed
+as a ratio to that reference. Peak memory is the child's ``ru_maxrss`` right after the estimator
+(it includes the interpreter, imports and the graph; the ``rss_graph_mb`` column is the same
+figure right after building the graph). A case that exceeds ``--budget-s`` is killed and
+reported as "did not finish"; larger cases of the same family are then skipped for that
+estimator.
+
+Outputs in ``--out``: ``scale.csv``, ``scale_time.png`` (end-to-end time vs N per estimator),
+``scale_ratio.png`` (time / reference) and ``meta.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import resource
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import _common
+from benchmarks import references as refs
+from pipeline.angles import wrap
+
+__all__ = [
+    "CAMNET_METHODS",
+    "CASES",
+    "SMOKE_CASES",
+    "add_arguments",
+    "measure_case",
+    "run",
+    "run_scale",
+]
+
+logger = logging.getLogger(__name__)
+
+#: case name -> (family, size): ``size`` is the grid side or the number of cameras.
+CASES = {
+    "grid-100": ("grid", 100),
+    "grid-300": ("grid", 300),
+    "grid-1000": ("grid", 1000),
+    "rgg-1e4": ("rgg", 10_000),
+    "rgg-1e5": ("rgg", 100_000),
+    "rgg-1e6": ("rgg", 1_000_000),
+}
+#: Tiny cases for smoke tests (``--sizes grid-20,rgg-500``); not run by default.
+SMOKE_CASES = {"grid-20": ("grid", 20), "rgg-500": ("rgg", 500)}
+_ALL_CASES = {**CASES, **SMOKE_CASES}
+
+#: camnet estimators measured here: name -> SO2Config keyword arguments.
+CAMNET_METHODS = {
+    "minimal-cycles": {"method": "minimal-cycles"},
+    "tree": {"method": "tree"},
+    "spectral": {"method": "spectral"},
+    "fl-minimal": {"method": "fl", "fl_cycles": "minimal"},
+}
+
+COLUMNS = (
+    "case",
+    "family",
+    "N",
+    "M",
+    "method",
+    "status",
+    "W",
+    "W_true_K",
+    "k_class_ok",
+    "tree_s",
+    "cycles_s",
+    "k_s",
+    "step_c_s",
+    "estimate_s",
+    "ref_s",
+    "ratio_tree",
+    "ratio_cycles",
+    "ratio_k",
+    "ratio_step_c",
+    "ratio_total",
+    "ref_setup_s",
+    "ref_solve_s",
+    "ref_iterations",
+    "ref_rel_residual",
+    "build_s",
+    "warmup_s",
+    "rss_graph_mb",
+    "peak_rss_mb",
+    "wall_s",
+    "note",
+)
+_TABLE = (
+    "case",
+    "N",
+    "method",
+    "status",
+    "W",
+    "k_class_ok",
+    "tree_s",
+    "cycles_s",
+    "k_s",
+    "step_c_s",
+    "estimate_s",
+    "ref_s",
+    "ratio_total",
+    "peak_rss_mb",
+)
+
+EPS_BAR_RAD = math.pi / 8
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _build(family: str, size: int, seed: int):
+    """The case's ``(graph, truth)``: grid side ``size`` or ``size`` RGG cameras."""
+    from synth.measurements import make_measurements, random_geometric, square_grid
+
+    rng = _common.trial_rng(seed, 0 if family == "grid" else 1, size)
+    if family == "grid":
+        topo = square_grid(n=size)
+    else:
+        topo = random_geometric(n=size, rng=rng, mean_degree=6.0)
+    return make_measurements(topo, rng=rng, eps_bar=EPS_BAR_RAD)
+
+
+def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
+    """Build one case's graph, run one estimator and the reference solve; return figures.
+
+    Runs inside the :func:`benchmarks._common.run_case` subprocess; all times in seconds.
+
+    Parameters
+    ----------
+    family : {"grid", "rgg"}
+    size : int
+        Grid side (``N = size^2``) or number of cameras of the random geometric graph.
+    method : str
+        A :data:`CAMNET_METHODS` name, a :data:`benchmarks.references.REFERENCE_SOLVERS`
+        name, or ``"reference"`` (the Laplacian solve alone, for its memory).
+    seed : int
+        Base seed of the graph (the same graph for every method).
+
+    Returns
+    -------
+    dict
+        N, M, W, k_class_ok, stage times, reference times, rss figures.
+    """
+    from benchmarks.paper import k_of_region, w_index
+    from pipeline.config import SO2Config
+    from pipeline.so2 import estimate_yaws
+
+    cfg = SO2Config(yaw_std="none", **CAMNET_METHODS.get(method, {}))
+    # Warm-up on a small graph of the same family: numba compilation and first-call costs
+    # are paid once per process, not per solve, and are reported apart (warmup_s).
+    t0 = time.perf_counter()
+    if method != "reference":
+        small, _ = _build(family, 8 if family == "grid" else 64, seed)
+        if method in CAMNET_METHODS:
+            estimate_yaws(small, cfg)
+        else:
+            refs.REFERENCE_SOLVERS[method][0](small)
+    warmup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    graph, truth = _build(family, size, seed)
+    build_s = time.perf_counter() - t0
+    out: dict = {
+        "N": graph.num_cameras,
+        "M": graph.num_edges,
+        "build_s": build_s,
+        "warmup_s": warmup_s,
+        "rss_graph_mb": _rss_mb(),
+    }
+    if method != "reference":
+        t1 = time.perf_counter()
+        k_hat = None
+        if method in CAMNET_METHODS:
+            est, info = estimate_yaws(graph, cfg)
+            theta_hat = np.asarray(est.yaw_rad)
+            k_hat = info.k_hat
+            for stage in ("tree", "cycles", "k", "step_c"):
+                if stage in info.timing_s:
+                    out[f"{stage}_s"] = float(info.timing_s[stage])
+            out["solver"] = info.solver
+            out["iterations"] = info.iterations
+        else:
+            theta_hat = refs.REFERENCE_SOLVERS[method][0](graph)
+        out["estimate_s"] = time.perf_counter() - t1
+        out["peak_rss_mb"] = _rss_mb()
+        out["W"] = w_index(theta_hat, truth.theta_rad)
+        kk = k_hat if k_hat is not None else k_of_region(graph, theta_hat)
+        out["k_class_ok"] = refs.same_k_class(graph, kk, truth.k_bar)
+    ref = refs.laplacian_reference_solve(graph, truth.k_bar)
+    out["W_true_K"] = w_index(wrap(ref.theta), truth.theta_rad)  # step C with K = K_bar
+    out.update(
+        {
+            "ref_s": ref.total_s,
+            "ref_setup_s": ref.setup_s,
+            "ref_solve_s": ref.solve_s,
+            "ref_iterations": ref.iterations,
+            "ref_rel_residual": ref.rel_residual,
+        }
+    )
+    if method == "reference":
+        out["peak_rss_mb"] = _rss_mb()
+    return out
+
+
+def _row(case: str, method: str, res: _common.CaseResult) -> dict:
+    family, _size = _ALL_CASES[case]
+    row: dict = {"case": case, "family": family, "method": method, "wall_s": res.wall_s}
+    if res.status == "timeout":
+        row.update(status="did not finish", note=res.error)
+        return row
+    if res.status == "error":
+        row.update(status="error", note=res.error.replace("\n", " | ")[-300:])
+        return row
+    row.update(res.value)
+    row["status"] = "ok"
+    row["peak_rss_mb"] = row.get("peak_rss_mb", (res.maxrss_bytes or 0) / 2**20)
+    ref = row.get("ref_s")
+    if ref:
+        for stage in ("tree", "cycles", "k", "step_c"):
+            if row.get(f"{stage}_s") is not None:
+                row[f"ratio_{stage}"] = row[f"{stage}_s"] / ref
+        if row.get("estimate_s") is not None:
+            row["ratio_total"] = row["estimate_s"] / ref
+    return row
+
+
+def run_scale(
+    *,
+    out_dir: str | Path,
+    cases: Sequence[str] = tuple(CASES),
+    methods: Sequence[str] | None = None,
+    seed: int = 0,
+    budget_s: float = 300.0,
+    command: Sequence[str] | str | None = None,
+    plots: bool = True,
+) -> list[dict]:
+    """Run every (case, method) in its own subprocess; write ``scale.csv``, plots, meta.
+
+    Parameters
+    ----------
+    out_dir : path
+    cases : sequence of str
+        Keys of :data:`CASES`, run in the given order.
+    methods : sequence of str, optional
+        Default: every camnet method, the installed references, and ``"reference"``.
+    seed : int
+    budget_s : float
+        Wall-time budget per (case, method) subprocess, seconds.
+    command : str or sequence, optional
+        Recorded in ``meta.json`` (default ``sys.argv``).
+    plots : bool
+
+    Returns
+    -------
+    list of dict
+        One row per (case, method), keys :data:`COLUMNS`.
+    """
+    from pipeline.errors import ConfigError
+
+    for c in cases:
+        if c not in _ALL_CASES:
+            raise ConfigError(f"--sizes: unknown case {c!r}; choose from {', '.join(_ALL_CASES)}")
+    if methods is None:
+        methods = ["reference", *CAMNET_METHODS, *refs.available_references()]
+    known = {"reference", *CAMNET_METHODS, *refs.REFERENCE_SOLVERS}
+    for m in methods:
+        if m not in known:
+            raise ConfigError(
+                f"--methods: unknown method {m!r}; choose from {', '.join(sorted(known))}"
+            )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    rows: list[dict] = []
+    failed: dict[tuple[str, str], str] = {}  # (family, method) -> first case that failed
+    for case in cases:
+        family, size = _ALL_CASES[case]
+        for m in methods:
+            if (family, m) in failed:
+                rows.append(
+                    {
+                        "case": case,
+                        "family": family,
+                        "method": m,
+                        "status": "skipped",
+                        "note": f"did not finish at {failed[(family, m)]}",
+                    }
+                )
+                continue
+            res = _common.run_case(
+                "benchmarks.scale:measure_case",
+                {"family": family, "size": size, "method": m, "seed": seed},
+                budget_s=budget_s,
+            )
+            row = _row(case, m, res)
+            rows.append(row)
+            if row["status"] != "ok":
+                failed[(family, m)] = case
+            logger.info("%s %s: %s (%.1f s)", case, m, row["status"], res.wall_s)
+        _common.write_csv(out / "scale.csv", rows, COLUMNS)  # keep partial results
+    files = {"csv": out / "scale.csv"}
+    if plots:
+        files.update(_plot(out, rows))
+    _common.write_meta(
+        out,
+        command=command if command is not None else sys.argv,
+        seeds={"base_seed": seed, "graph_seed": "default_rng([base_seed, 0 grid | 1 rgg, size])"},
+        timings_s={"total": time.perf_counter() - t_start},
+        extra={
+            "cases": {c: {"family": _ALL_CASES[c][0], "size": _ALL_CASES[c][1]} for c in cases},
+            "methods": list(methods),
+            "budget_s": budget_s,
+            "eps_bar_rad": EPS_BAR_RAD,
+            "reference": "anchored weighted Laplacian, pyamg smoothed_aggregation_solver "
+            "+ CG, tol 1e-10 (relative residual), set-up included",
+            "memory": "ru_maxrss of the fresh subprocess after the estimator (includes "
+            "interpreter, imports and the graph)",
+        },
+    )
+    return rows
+
+
+def _plot(out: Path, rows: list[dict]) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in rows if r.get("status") == "ok" and r.get("method") != "reference"]
+    methods = list(dict.fromkeys(r["method"] for r in ok))
+    files = {}
+    for key, fname, ylabel in (
+        ("estimate_s", "scale_time.png", "estimator wall time (s)"),
+        ("ratio_total", "scale_ratio.png", "estimator time / AMG+CG reference solve"),
+    ):
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
+        for ax, fam in zip(axes, ("grid", "rgg"), strict=True):
+            ser = []
+            for m in methods:
+                rs = [
+                    r
+                    for r in ok
+                    if r["family"] == fam and r["method"] == m and r.get(key) is not None
+                ]
+                if rs:
+                    ser.append(
+                        {
+                            "label": m,
+                            "x": [r["N"] for r in rs],
+                            "y": [r[key] for r in rs],
+                            "style": "o-",
+                        }
+                    )
+            if key == "estimate_s":
+                rs = [
+                    r
+                    for r in rows
+                    if r.get("status") == "ok" and r["family"] == fam and r["method"] == "reference"
+                ]
+                if rs:
+                    ser.append(
+                        {
+                            "label": "AMG+CG reference",
+                            "x": [r["N"] for r in rs],
+                            "y": [r["ref_s"] for r in rs],
+                            "style": "k--",
+                        }
+                    )
+            if ser:
+                _common.plot_lines(
+                    None,
+                    ser,
+                    xlabel="N (cameras)",
+                    ylabel=ylabel,
+                    title="square grids" if fam == "grid" else "random geometric graphs",
+                    logx=True,
+                    logy=True,
+                    ax=ax,
+                )
+        fig.tight_layout()
+        files[fname] = out / fname
+        fig.savefig(files[fname], dpi=120)
+        plt.close(fig)
+    return files
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``camnet bench scale`` (the common ``--out --seed --trials`` come first)."""
+    parser.add_argument(
+        "--sizes",
+        default=None,
+        help="comma-separated cases (default: the six of the issue): " + ", ".join(_ALL_CASES),
+    )
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help="comma-separated subset of: reference, "
+        + ", ".join(list(CAMNET_METHODS) + list(refs.REFERENCE_SOLVERS)),
+    )
+    parser.add_argument(
+        "--budget-s",
+        type=float,
+        default=300.0,
+        help="wall-time budget per case and estimator, seconds (default 300)",
+    )
+    parser.add_argument(
+        "--no-references",
+        action="store_true",
+        help="skip the optional reference libraries (gtsam, pycolmap)",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="write no PNG files")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``camnet bench scale`` from parsed arguments; prints the table."""
+    from pipeline.errors import ConfigError
+
+    if args.trials not in (None, 1):
+        raise ConfigError(f"--trials {args.trials}: bench scale runs one trial per case")
+    if args.budget_s <= 0:
+        raise ConfigError(f"--budget-s {args.budget_s}: must be positive")
+    cases = [c.strip() for c in args.sizes.split(",")] if args.sizes else list(CASES)
+    if args.methods:
+        methods = [m.strip() for m in args.methods.split(",")]
+    else:
+        methods = ["reference", *CAMNET_METHODS]
+        if not args.no_references:
+            methods += refs.available_references()
+    out = Path(args.out) if args.out else _common.default_out_dir("scale")
+    rows = run_scale(
+        out_dir=out,
+        cases=cases,
+        methods=methods,
+        seed=args.seed,
+        budget_s=args.budget_s,
+        plots=not args.no_plots,
+    )
+    print(_common.format_table(rows, _TABLE, floatfmt=".3g"))
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,132 @@
+"""Result, report and errors against truth (pipeline/report.py, pipeline/plots.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.angles import wrap
+from pipeline.report import camera_table, truth_errors, yaw_errors_deg
+from tests.pipeline.frontend_data import ROOM_YAWS_DEG, calibrated_room
+
+
+def test_yaw_errors_hand_worked():
+    # Estimates 0, 10, 21 deg; truth 5, 15, 25 deg: differences -5, -5, -4.
+    est, true = np.radians([0.0, 10.0, 21.0]), np.radians([5.0, 15.0, 25.0])
+    anchored, aligned = yaw_errors_deg(est, true, anchor=0)
+    np.testing.assert_allclose(anchored, [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(aligned, [-1 / 3, -1 / 3, 2 / 3], atol=1e-4)
+    # Anchored at camera 2 instead.
+    anchored, _ = yaw_errors_deg(est, true, anchor=2)
+    np.testing.assert_allclose(anchored, [-1.0, -1.0, 0.0], atol=1e-12)
+
+
+def test_yaw_errors_wrap_across_pi():
+    est = np.radians([179.0, -179.0])
+    true = np.radians([-179.5, 179.5])
+    anchored, aligned = yaw_errors_deg(est, true, anchor=0)
+    # Differences -1.5 and +1.5 deg (through +-180): not 358.5.
+    np.testing.assert_allclose(anchored, [0.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(aligned, [-1.5, 1.5], atol=1e-9)
+
+
+def test_truth_errors_per_component():
+    est = {
+        "cameras": [
+            {"yaw_rad": 0.0, "component": 0, "status": "estimated"},
+            {"yaw_rad": 0.5, "component": 0, "status": "estimated"},
+            {"yaw_rad": None, "component": None, "status": "no_image"},
+            {"yaw_rad": 0.0, "component": 1, "status": "estimated"},
+            {"yaw_rad": 1.0 + 0.01, "component": 1, "status": "estimated"},
+        ],
+        "components": [{"id": 0, "anchor": "a"}, {"id": 1, "anchor": "d"}],
+    }
+    ids = ("a", "b", "c", "d", "e")
+    truth = {"a": 1.0, "b": 1.5, "c": 0.0, "d": -2.0, "e": -1.0}
+    out = truth_errors(est, ids, truth)
+    assert set(out["anchored_deg"]) == {"a", "b", "d", "e"}
+    assert out["anchored_deg"]["e"] == pytest.approx(np.degrees(0.01))
+    assert out["anchored_deg"]["b"] == pytest.approx(0.0, abs=1e-12)
+    m = out["metrics"]
+    assert m["num_compared"] == 4
+    assert m["yaw_max_anchored_deg"] == pytest.approx(np.degrees(0.01))
+    assert m["yaw_rms_anchored_deg"] == pytest.approx(np.degrees(0.01) / 2)
+    assert m["W_rad2"] == pytest.approx(0.01**2 / 4)
+    assert m["yaw_max_aligned_deg"] == pytest.approx(np.degrees(0.005), rel=1e-4)
+
+
+def test_result_and_report_of_the_room():
+    _, run = calibrated_room()
+    res, wd = run.result, run.workdir
+    truth = dict(zip([c["id"] for c in res["cameras"]], np.radians(ROOM_YAWS_DEG), strict=True))
+    for c in res["cameras"]:
+        assert c["true_yaw_deg"] == pytest.approx(np.degrees(truth[c["id"]]))
+        diff = wrap(c["yaw_rad"] - c["true_yaw_rad"])
+        assert c["yaw_error_anchored_deg"] == pytest.approx(
+            np.degrees(wrap(diff - wrap(res["cameras"][0]["yaw_rad"] - truth["cam_00"]))), abs=1e-9
+        )
+        assert c["yaw_sigma_deg"] >= 0.0
+    assert res["cameras"][0]["yaw_sigma_deg"] == 0.0  # the anchor
+    m = res["metrics"]
+    aligned = np.array([c["yaw_error_aligned_deg"] for c in res["cameras"]])
+    assert m["yaw_rms_aligned_deg"] == pytest.approx(np.sqrt(np.mean(aligned**2)))
+    assert m["yaw_rms_anchored_deg"] >= m["yaw_rms_aligned_deg"] - 1e-12
+    for e in res["edges"]:
+        assert e["eta_deg"] == pytest.approx(np.degrees(e["eta_rad"]))
+        assert e["weight"] == pytest.approx(1.0 / np.radians(e["eta_sigma_deg"]) ** 2)
+        assert e["residual_rad"] is not None and abs(e["residual_deg"]) < 1.0
+    md = wd.load_report_md()
+    for heading in (
+        "# camnet calibration report",
+        "## Errors against ground truth",
+        "## Cameras",
+        "## Edges used",
+        "## Dropped pairs",
+        "## Plots",
+    ):
+        assert heading in md
+    assert f"{m['yaw_rms_aligned_deg']:.4f}" in md
+    assert "Per-edge eta error: median" in md
+    assert md.count("| `cam_") >= 6 + len(res["edges"])
+
+
+def test_camera_table_columns():
+    res = {
+        "cameras": [
+            {
+                "id": "a",
+                "status": "estimated",
+                "yaw_deg": 0.0,
+                "yaw_sigma_deg": 0.0,
+                "component": 0,
+                "true_yaw_deg": 10.0,
+                "yaw_error_aligned_deg": 0.01234,
+            },
+            {
+                "id": "bb",
+                "status": "no_image",
+                "yaw_deg": None,
+                "yaw_sigma_deg": None,
+                "component": None,
+                "true_yaw_deg": 20.0,
+            },
+        ]
+    }
+    lines = camera_table(res).splitlines()
+    assert lines[0].split() == [
+        "camera",
+        "status",
+        "yaw_deg",
+        "sigma_deg",
+        "comp",
+        "true_deg",
+        "err_aligned_deg",
+    ]
+    assert lines[1].split() == ["a", "estimated", "0.000", "0.0000", "0", "10.000", "0.0123"]
+    assert lines[2].split() == ["bb", "no_image", "-", "-", "-", "20.000", "-"]
+    no_truth = {
+        "cameras": [
+            {k: v for k, v in res["cameras"][0].items() if "true" not in k and "error" not in k}
+        ]
+    }
+    assert camera_table(no_truth).splitlines()[0].split()[-1] == "comp"

@@ -595,9 +595,9 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
         f"{len(result.cameras)} cameras, {n_edges} edges, {len(result.components)} "
         f"component(s); method {result.method} (tree {result.tree}); anchor {result.anchor!r}"
     )
-    multi = [c for c in result.components if c.num_cameras > 1]
-    if len(multi) > 1:
-        for c in multi[1:]:
+    multi = [c for c in result.components if c.num_cameras > 1 and c.id != 0]
+    if len(result.components) > 1:
+        for c in multi:
             lines.append(
                 f"  component {c.id}: {c.num_cameras} cameras, yaws relative to its anchor "
                 f"{c.anchor!r}"

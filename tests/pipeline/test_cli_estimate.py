@@ -512,3 +512,23 @@ def test_inconsistent_estimator_k_is_corrected_and_logged(tmp_path, caplog, monk
         "the estimator's k disagrees with yaw_s - yaw_t - eta - 2 pi k = residual on 1 of 5"
         in caplog.text
     )
+
+
+def test_isolated_anchor(tmp_path):
+    data = {
+        "cameras": ["a", "b", "c", "f"],
+        "anchor": "f",
+        "edges": [
+            {"source": "a", "target": "b", "eta_rad": 0.5},
+            {"source": "b", "target": "c", "eta_rad": 0.5},
+        ],
+    }
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps(data))
+    r = cmd.run_estimate(m, tmp_path / "r.json")
+    assert r.anchor == "f" and r.camera("f").status == "not_connected"
+    assert [(c.id, c.anchor, c.num_cameras) for c in r.components] == [(0, "f", 1), (1, "a", 3)]
+    assert r.camera("a").yaw_rad == 0.0 and r.camera("c").yaw_rad == pytest.approx(-1.0)
+    text = cmd.format_report(r)
+    assert "component 1: 3 cameras, yaws relative to its anchor 'a'" in text
+    assert "not connected (1): f" in text

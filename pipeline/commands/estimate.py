@@ -503,6 +503,10 @@ def run_estimate(
     config = config or CamnetConfig()
     out = Path(out)
     _check_out(out, force)
+    for flag, path in (("MEASUREMENTS", measurements), ("--ground-truth", ground_truth)):
+        if path is not None and Path(path).exists() and out.exists():
+            if out.resolve() == Path(path).resolve():
+                raise InputError(f"--out {out}: is the {flag} file; write the result elsewhere")
     t0 = time.perf_counter()
     graph, build_info = load_measurements(measurements, config.measurements, anchor=anchor)
     truth = None

@@ -39,10 +39,12 @@ __all__ = [
     "ResultMetrics",
     "YawResult",
     "atomic_write_text",
+    "compile_record_check",
     "dumps_records",
     "load_result",
     "result_from_json",
     "result_to_json",
+    "validate_records",
     "write_result",
 ]
 

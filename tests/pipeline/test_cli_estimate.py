@@ -256,6 +256,18 @@ def test_out_paths(tmp_path):
     assert (tmp_path / "new" / "sub" / "r.json").is_file()
 
 
+def test_out_must_not_be_an_input(tmp_path):
+    m = tmp_path / "m.json"
+    m.write_text(RING.read_text())
+    with pytest.raises(InputError, match=r"--out .*m.json: is the MEASUREMENTS file"):
+        cmd.run_estimate(m, m, force=True)
+    t = tmp_path / "t.json"
+    t.write_text("{}")
+    with pytest.raises(InputError, match=r"--out .*t.json: is the --ground-truth file"):
+        cmd.run_estimate(m, t, ground_truth=t, force=True)
+    assert m.read_text() == RING.read_text() and t.read_text() == "{}"
+
+
 def test_bad_measurements_write_nothing(tmp_path):
     m = tmp_path / "m.json"
     m.write_text(json.dumps({"edges": [{"source": "a", "target": "b", "eta_rad": 90.0}]}))

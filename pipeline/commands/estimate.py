@@ -89,7 +89,7 @@ def resolve_config(
         for item in overrides:
             path, _, given = item.partition("=")
             if path.strip() == f"so2.{key}" and given.strip() != value:
-                raise ConfigError(f"{flag} {value} contradicts --set {item}; give the method once")
+                raise ConfigError(f"{flag} {value} contradicts --set {item}; give so2.{key} once")
         extra.append(f"so2.{key}={value}")
     return load_config(config_path, [*overrides, *extra])
 

@@ -220,7 +220,9 @@ def test_method_and_tree_flags_set_so2(tmp_path):
 
 
 def test_flag_contradicting_set_is_refused():
-    with pytest.raises(ConfigError, match=r"--method tree contradicts --set so2.method=fl"):
+    with pytest.raises(
+        ConfigError, match=r"^--method tree contradicts --set so2.method=fl; give so2.method once$"
+    ):
         cmd.resolve_config(None, ["so2.method=fl"], method="tree")
 
 

@@ -314,3 +314,12 @@ def test_csv_writer_warns_about_lost_anchor(tmp_path, caplog):
     text = caplog.text
     assert "CSV output drops 1 camera(s) without edges" in text
     assert "cannot name the anchor 'b'" in text
+
+
+def test_nan_and_infinity_in_files(tmp_path):
+    p = write(tmp_path, "m.json", '{"edges": [{"source": "a", "target": "b", "eta_rad": NaN}]}')
+    with pytest.raises(InputError, match=r"m.json: edges\[0\] \('a' -> 'b'\): eta_rad is nan"):
+        mio.load_measurements(p)
+    p = write(tmp_path, "m.csv", "source,target,eta_rad,weight\na,b,0.1,1\nb,c,0.2,inf\n")
+    with pytest.raises(InputError, match=r"m.csv: line 3 \('b' -> 'c'\): weight = inf; weights"):
+        mio.load_measurements(p)

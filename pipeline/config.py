@@ -154,6 +154,13 @@ class MatchingConfig:
     vocabulary_seed: int = 0
     # Pairs with fewer matches are not sent to two-view geometry (dropped, reason recorded).
     min_matches: int = 20
+    # Prefilter before two-view geometry: a fundamental matrix by OpenCV's USAC/MAGSAC on
+    # the undistorted matches; pairs with fewer than verify.min_inliers inliers are dropped
+    # (a hopeless pair costs the gravity-aware RANSAC its full iteration budget). 0: off.
+    prefilter_threshold_px: float = 3.0
+    # Prefilter: RANSAC confidence and iteration cap.
+    prefilter_confidence: float = 0.999
+    prefilter_max_iterations: int = 1000
 
 
 @dataclass(frozen=True)

@@ -220,8 +220,8 @@ class TwoViewConfig:
     # Fewest matches to attempt a pair, and fewest final inliers to accept it.
     min_matches: int = 15
     min_inliers: int = 15
-    # Reject minimal-sample hypotheses whose parallax exceeds 90 deg (the +/-pi flip).
-    reject_backward_parallax: bool = True
+    # Keep an upright hypothesis only if its sample triangulates in front (the +/-pi flip).
+    sample_cheirality: bool = True
     # Polish the five-point pose on the Sampson error of its inliers (LM).
     five_point_refine: bool = True
     # Gauss-Newton / Levenberg-Marquardt refinement on the Sampson error.

@@ -129,6 +129,8 @@ def ransac(
     max_iterations: int,
     min_iterations: int,
     rng: np.random.Generator,
+    accept: Callable[[Any, np.ndarray], bool] | None = None,
+    local_optimize: Callable[[Any, np.ndarray], Any] | None = None,
 ) -> RansacResult:
     """MSAC-scored RANSAC with the adaptive stopping rule of [FB].
 
@@ -151,6 +153,15 @@ def ransac(
         ``max_iterations``.
     rng : numpy.random.Generator
         Draws the samples (deterministic given its seed).
+    accept : callable, optional
+        ``accept(model, indices) -> bool``, a check (e.g. cheirality of the sample)
+        run only on a hypothesis that would become the best, since it costs more
+        than scoring; a rejected hypothesis is skipped.
+    local_optimize : callable, optional
+        ``local_optimize(model, inlier_mask) -> model or None``, run on each new best
+        hypothesis (LO-RANSAC: O. Chum, J. Matas, J. Kittler, "Locally optimized
+        RANSAC", DAGM 2003); its result replaces the hypothesis if it scores better.
+        The stopping rule then sees the larger inlier ratio, so fewer samples run.
 
     Returns
     -------
@@ -168,8 +179,15 @@ def ransac(
         for model in solver(sample):
             r2 = np.square(residuals(model))
             score = float(np.minimum(r2, thr2).sum())
-            if score < best_score:
+            if score < best_score and (accept is None or accept(model, sample)):
                 best_score, best_model, best_mask = score, model, r2 < thr2
+                if local_optimize is not None:
+                    lo = local_optimize(best_model, best_mask)
+                    if lo is not None:
+                        r2 = np.square(residuals(lo))
+                        lo_score = float(np.minimum(r2, thr2).sum())
+                        if lo_score < best_score:
+                            best_score, best_model, best_mask = lo_score, lo, r2 < thr2
                 k = ransac_iterations(best_mask.mean(), sample_size, confidence)
                 needed = (
                     max_iterations if not math.isfinite(k) else max(min_iterations, math.ceil(k))
@@ -300,7 +318,8 @@ def eight_point(x_v: np.ndarray, x_u: np.ndarray) -> np.ndarray | None:
     b = x_u @ T_u.T
     # Row n: kron(b_n, a_n) . vec_rowmajor(E) = b_n^T E a_n.
     A = (b[:, :, None] * a[:, None, :]).reshape(-1, 9)
-    _, s, Vt = np.linalg.svd(A, full_matrices=True)
+    # Full U only when needed for the 9th right singular vector (8 rows): U is N x N.
+    _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < 9)
     if s[7] < 1e-12 * s[0]:
         return None  # rank < 8: the sample does not fix E
     En = Vt[-1].reshape(3, 3)
@@ -429,11 +448,15 @@ def estimate_essential_eight_point(
     def residuals(E):
         return sampson_error_px(Ku_inv_T @ E @ Kv_inv, xh_v, xh_u)
 
+    def local_optimize(E, mask):
+        return eight_point(x_v[mask], x_u[mask]) if mask.sum() > 8 else None
+
     res = ransac(
         len(x_v),
         8,
         solver,
         residuals,
+        local_optimize=local_optimize,
         threshold=threshold_px,
         confidence=confidence,
         max_iterations=max_iterations,

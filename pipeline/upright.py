@@ -58,7 +58,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.polynomial import polynomial as P
 
 from pipeline.angles import wrap
 from pipeline.essential import (
@@ -105,7 +104,19 @@ def tangent_basis(t: np.ndarray) -> np.ndarray:
     a = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     b1 = a - (a @ t) * t
     b1 /= np.linalg.norm(b1)
-    return np.stack([b1, np.cross(t, b1)], axis=1)
+    return np.stack([b1, _cross(t, b1)], axis=1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis (numpy.cross is slow on small arrays)."""
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
@@ -150,36 +161,45 @@ def upright_3pt(b_v: np.ndarray, b_u: np.ndarray) -> list[tuple[float, np.ndarra
     >>> any(abs(eta - 0.7) < 1e-9 for eta, _ in sols)
     True
     """
-    coeffs = []
-    for bv, bu in zip(b_v, b_u, strict=True):
-        # Components of (1 + x^2) Rz(eta) b_v as ascending coefficients in x.
-        px = np.array([bv[0], -2.0 * bv[1], -bv[0]])
-        py = np.array([bv[1], 2.0 * bv[0], -bv[1]])
-        pz = np.array([bv[2], 0.0, bv[2]])
-        coeffs.append((py * bu[2] - pz * bu[1], pz * bu[0] - px * bu[2], px * bu[1] - py * bu[0]))
-    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = coeffs
-    det = P.polysub(
-        P.polyadd(
-            P.polymul(a0, P.polysub(P.polymul(b1, c2), P.polymul(b2, c1))),
-            P.polymul(a2, P.polysub(P.polymul(b0, c1), P.polymul(b1, c0))),
-        ),
-        P.polymul(a1, P.polysub(P.polymul(b0, c2), P.polymul(b2, c0))),
+    bv, bu = np.asarray(b_v, dtype=np.float64), np.asarray(b_u, dtype=np.float64)
+    zero = np.zeros(3)
+    # Components of (1 + x^2) Rz(eta) b_v as ascending coefficients in x, (3 points, 3).
+    px = np.stack([bv[:, 0], -2.0 * bv[:, 1], -bv[:, 0]], axis=1)
+    py = np.stack([bv[:, 1], 2.0 * bv[:, 0], -bv[:, 1]], axis=1)
+    pz = np.stack([bv[:, 2], zero, bv[:, 2]], axis=1)
+    # Rows w_i = ((1 + x^2) Rz b_v,i) x b_u,i, each component a quadratic in x.
+    wx = py * bu[:, 2:3] - pz * bu[:, 1:2]
+    wy = pz * bu[:, 0:1] - px * bu[:, 2:3]
+    wz = px * bu[:, 1:2] - py * bu[:, 0:1]
+    a, b, c = (np.stack([wx[i], wy[i], wz[i]]) for i in range(3))
+    cv = np.convolve
+    det = (
+        cv(a[0], cv(b[1], c[2]) - cv(b[2], c[1]))
+        - cv(a[1], cv(b[0], c[2]) - cv(b[2], c[0]))
+        + cv(a[2], cv(b[0], c[1]) - cv(b[1], c[0]))
     )
     scale = np.max(np.abs(det))
     if not np.isfinite(scale) or scale == 0.0:
         return []
-    det = P.polytrim(det / scale, 1e-12)
-    if det.size < 2:
+    det = det / scale
+    nz = np.nonzero(np.abs(det) > 1e-12)[0]
+    if nz.size == 0 or nz[-1] < 1:
         return []
     solutions = []
-    for x in P.polyroots(det):
+    for x in np.roots(det[: nz[-1] + 1][::-1]):
         if abs(x.imag) > 1e-6 * (1.0 + abs(x.real)):
             continue
-        eta = wrap(2.0 * math.atan(x.real))
-        Rz = rot_z(eta)
-        W = np.cross(b_v @ Rz.T, b_u)
-        _, _, Vt = np.linalg.svd(W)
-        solutions.append((eta, Vt[-1]))
+        eta = 2.0 * math.atan(x.real)  # in (-pi, pi)
+        W = _cross(bv @ rot_z(eta).T, bu)
+        # t spans the null space of W (rank 2): the cross product of two rows, or the
+        # SVD when those two are nearly parallel.
+        t = _cross(W[0], W[1])
+        n = np.linalg.norm(t)
+        if n < 1e-9 * max(np.linalg.norm(W[0]) * np.linalg.norm(W[1]), 1e-300):
+            t = np.linalg.svd(W)[2][-1]
+        else:
+            t = t / n
+        solutions.append((eta, t))
     return solutions
 
 
@@ -636,11 +656,15 @@ def estimate_upright(
 ) -> UprightResult:
     """Route 3: upright 3-point RANSAC, Sampson refinement, gravity prior if inexact.
 
-    Step 1: level bearings ``b = G x``; RANSAC with :func:`upright_3pt` (hypotheses
-    whose sample has a parallax above 90 deg rejected when
-    ``config.reject_backward_parallax``: this removes the twisted pair
-    ``(eta + pi, t_L = e_z)`` that fits a near-zero baseline equally well). Step 2:
-    :func:`refine_upright` on the inliers, inliers re-selected once. Step 3, only
+    Step 1: level bearings ``b = G x``; RANSAC with :func:`upright_3pt`. With
+    ``config.sample_cheirality`` a hypothesis is kept only if, for one sign of
+    ``t_L``, its three sample points triangulate in front of both cameras (points
+    without parallax exempt, :func:`pipeline.essential.in_front_mask`): this removes
+    the twisted pair ``(eta + pi, t_L = e_z)``, which fits a near-zero baseline as
+    well as the truth (the +-pi flip of issue 5's Known traps) but puts the points
+    behind one camera, and still accepts cameras facing each other. Step 2:
+    :func:`refine_upright` on the inliers, inliers re-selected (Sampson threshold and
+    cheirality) until they settle. Step 3, only
     when ``hypot(sigma_v, sigma_u) > config.exact_gravity_sigma_rad``:
     :func:`refine_pose_gravity_prior` from the upright pose, inliers re-selected with
     the plain threshold. The RANSAC threshold is inflated by
@@ -665,14 +689,12 @@ def estimate_upright(
     noise_rad = thr / f_mean  # rays closer than this have no known depth sign
 
     def solver(idx):
-        sols = upright_3pt(b_v[idx], b_u[idx])
-        if config.reject_backward_parallax:
-            keep = []
-            for eta, t in sols:
-                if np.all(np.einsum("ni,ni->n", b_v[idx] @ rot_z(eta).T, b_u[idx]) > 0):
-                    keep.append((eta, t))
-            sols = keep
-        return sols
+        return upright_3pt(b_v[idx], b_u[idx])
+
+    def sample_in_front(model, idx):
+        eta, t = model
+        Rz = rot_z(eta)
+        return any(in_front_mask(Rz, tt, b_v[idx], b_u[idx], noise_rad).all() for tt in (t, -t))
 
     def residuals(model):
         eta, t = model
@@ -689,6 +711,7 @@ def estimate_upright(
         max_iterations=config.ransac_max_iterations,
         min_iterations=config.ransac_min_iterations,
         rng=rng,
+        accept=sample_in_front if config.sample_cheirality else None,
     )
     if res.model is None or res.inlier_mask.sum() < 3:
         return UprightResult(None, np.zeros(n, dtype=bool), res.iterations, res.score, math.inf)

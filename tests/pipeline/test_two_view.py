@@ -1,0 +1,301 @@
+"""Tests of pipeline/two_view.py: the common interface of the three two-view routes."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.angles import wrap
+from pipeline.config import CamnetConfig, TwoViewConfig
+from pipeline.errors import ConfigError, InputError
+from pipeline.essential import in_front_mask
+from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.rotation import rot_x, rot_z
+from pipeline.two_view import ROUTES, estimate_relative_yaw
+from pipeline.upright import upright_3pt
+from tests.pipeline.two_view_data import default_K, make_pair, perturb_gravity
+
+
+def _run(p, route="upright", sigma_rad=0.0, **cfg):
+    config = TwoViewConfig(route=route, **cfg)
+    return estimate_relative_yaw(
+        p.pts_v_px,
+        p.pts_u_px,
+        p.K_v,
+        p.K_u,
+        p.G_v,
+        p.G_u,
+        config,
+        gravity_sigma_v_rad=sigma_rad,
+        gravity_sigma_u_rad=sigma_rad,
+    )
+
+
+def _err_deg(model, p):
+    return math.degrees(abs(wrap(model.eta_rad - p.eta_true_rad)))
+
+
+# --- conventions ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_eta_exact_without_noise(rng, route):
+    p = make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.25, num_points=120)
+    model, info = _run(p, route)
+    assert info.ok and info.decision == ""
+    assert abs(wrap(model.eta_rad - p.eta_true_rad)) < 1e-9
+    np.testing.assert_allclose(model.R_u_from_v, p.R_u_from_v, atol=1e-9)
+    assert model.t_u_from_v @ p.t_u_from_v > 1 - 1e-9
+    assert model.residual_tilt_rad < 1e-8
+    assert np.all(info.inlier_mask[p.is_inlier])
+    assert info.inlier_ratio == pytest.approx(info.num_inliers / 120)
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_sign_convention_eta_is_theta_v_minus_theta_u(rng, route):
+    # theta_v = 0.5, theta_u = 0.2: eta_vu = +0.3 (edge (s, t) = (v, u), paper eq. 1).
+    p = make_pair(rng, yaw_v_rad=0.5, yaw_u_rad=0.2, pixel_noise_px=0.0, outlier_ratio=0.0)
+    assert p.eta_true_rad == pytest.approx(0.3)
+    model, _ = _run(p, route)
+    assert model.eta_rad == pytest.approx(0.3, abs=1e-9)
+    # The same pair as (u, v): the opposite measurement and the inverse rotation.
+    model_uv, _ = estimate_relative_yaw(
+        p.pts_u_px, p.pts_v_px, p.K_u, p.K_v, p.G_u, p.G_v, TwoViewConfig(route=route)
+    )
+    assert model_uv.eta_rad == pytest.approx(-0.3, abs=1e-9)
+    np.testing.assert_allclose(model_uv.R_u_from_v, model.R_u_from_v.T, atol=1e-9)
+
+
+def test_eta_wraps_across_pi(rng):
+    # theta_v = 3.0, theta_u = -3.0: theta_v - theta_u = 6.0, wrapped to 6 - 2 pi.
+    p = make_pair(rng, yaw_v_rad=3.0, yaw_u_rad=-3.0, pixel_noise_px=0.0, outlier_ratio=0.0)
+    model, _ = _run(p)
+    assert model.eta_rad == pytest.approx(-0.28318530717958623, abs=1e-9)
+
+
+def test_camnet_config_is_accepted(rng):
+    p = make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.0, num_points=40)
+    cfg = CamnetConfig(two_view=TwoViewConfig(route="eight-point"))
+    _, info = estimate_relative_yaw(p.pts_v_px, p.pts_u_px, p.K_v, p.K_u, p.G_v, p.G_u, cfg)
+    assert info.route == "eight-point"
+
+
+# --- noise bands ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("route", "lo", "hi"),
+    [
+        ("upright", 0.005, 0.06),
+        ("five-point", 0.005, 0.09),
+        ("eight-point", 0.005, 0.12),
+    ],
+)
+def test_noise_bands(rng, route, lo, hi):
+    """Median |eta error| with 0.5 px of noise and 20 % outliers lies in a two-sided band."""
+    errs = []
+    for _ in range(12):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
+        model, info = _run(p, route)
+        assert info.ok
+        assert (info.inlier_mask & ~p.is_inlier).sum() <= 2
+        # The algebraic eight-point fit is not the Sampson optimum: it loses more inliers.
+        assert info.inlier_mask[p.is_inlier].mean() > (0.6 if route == "eight-point" else 0.9)
+        assert 0.3 < info.sampson_rms_px < 0.8  # about sqrt(2) * 0.5 px, projected
+        errs.append(_err_deg(model, p))
+    assert lo < float(np.median(errs)) < hi
+
+
+def test_upright_eta_sigma_matches_the_errors(rng):
+    z = []
+    for _ in range(20):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
+        model, _ = _run(p)
+        assert 0 < model.eta_sigma_rad < math.radians(0.5)
+        z.append(wrap(model.eta_rad - p.eta_true_rad) / model.eta_sigma_rad)
+    assert 0.6 < float(np.sqrt(np.mean(np.square(z)))) < 1.5
+
+
+def test_gravity_prior_beats_hard_gravity_and_five_point(rng):
+    """Issue 5: with 0.5 deg of gravity noise, the default route must not lose to five-point."""
+    s = math.radians(0.5)
+    e_prior, e_hard, e_five, tilt = [], [], [], []
+    for _ in range(12):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2, gravity_sigma_rad=s)
+        m, _ = _run(p, sigma_rad=s)
+        e_prior.append(_err_deg(m, p))
+        tilt.append(math.degrees(m.residual_tilt_rad))
+        e_hard.append(_err_deg(_run(p, sigma_rad=0.0)[0], p))
+        e_five.append(_err_deg(_run(p, "five-point", sigma_rad=s)[0], p))
+    med = {
+        k: float(np.median(v))
+        for k, v in {"prior": e_prior, "hard": e_hard, "five": e_five}.items()
+    }
+    assert med["prior"] < 0.5 * med["hard"]
+    assert med["prior"] < med["five"]
+    # The given gravity disagrees with the images: the residual tilt shows it.
+    assert 0.1 < float(np.median(tilt)) < 2.0
+
+
+def test_eta_sigma_includes_gravity_noise(rng):
+    p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.0)
+    m0, _ = _run(p, "five-point", sigma_rad=0.0)
+    m1, _ = _run(p, "five-point", sigma_rad=math.radians(0.5))
+    # Five-point: var(eta) += sigma^2 (tan^2 pitch_v + tan^2 pitch_u); tilts 8 and 6 deg.
+    extra = math.radians(0.5) ** 2 * (
+        math.tan(math.radians(8)) ** 2 + math.tan(math.radians(6)) ** 2
+    )
+    assert m1.eta_sigma_rad**2 - m0.eta_sigma_rad**2 == pytest.approx(extra, rel=0.05)
+
+
+# --- the +-pi ambiguity and the tiny baseline ---------------------------------------------
+
+
+def test_pure_rotation_has_a_twisted_pair_that_cheirality_removes(rng):
+    """Zero baseline: (eta + pi, t = e_z) fits every match exactly; it puts points behind."""
+    X = rng.uniform([-2, -2, 4], [2, 2, 9], (3, 3))
+    eta = 0.4
+    sols = upright_3pt(X, X @ rot_z(eta).T)
+    # At t = 0 every row of (U2) vanishes at the true eta: a triple root, found only to
+    # about eps^(1/3); the twisted pair is a simple root.
+    assert any(abs(wrap(e - eta)) < 1e-4 for e, _ in sols)
+    twisted = [(e, t) for e, t in sols if abs(wrap(e - eta - np.pi)) < 1e-9]
+    assert len(twisted) == 1 and abs(abs(twisted[0][1][2]) - 1.0) < 1e-9
+    e, t = twisted[0]
+    for tt in (t, -t):
+        assert not in_front_mask(rot_z(e), tt, X, X @ rot_z(eta).T, 1e-3).all()
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_zero_baseline_does_not_flip(rng, route):
+    for _ in range(4):
+        p = make_pair(rng, baseline_m=(0.0, 0.0, 0.0), pixel_noise_px=0.5, outlier_ratio=0.2)
+        model, info = _run(p, route)
+        assert info.ok, info.decision
+        assert _err_deg(model, p) < 0.5
+
+
+def test_cameras_facing_each_other(rng):
+    """eta near pi with the scene between the cameras (parallax near 180 deg)."""
+    p = make_pair(
+        rng,
+        yaw_v_rad=0.0,
+        yaw_u_rad=np.pi - 0.1,
+        baseline_m=(14.0, 1.0, 0.0),
+        depth_m=(5.0, 9.0),
+        tilt_v_rad=0.02,
+        tilt_u_rad=0.03,
+    )
+    for route in ROUTES:
+        model, info = _run(p, route)
+        assert info.ok, (route, info.decision)
+        assert _err_deg(model, p) < 0.5
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="eight-point's eta_sigma is the Sampson-ML covariance "
+    "at its estimate; the algebraic eight-point error is larger than that",
+)
+def test_eight_point_eta_sigma_is_calibrated(rng):
+    z = []
+    for _ in range(12):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.0, num_points=100)
+        model, _ = _run(p, "eight-point", ransac_max_iterations=300)
+        z.append(wrap(model.eta_rad - p.eta_true_rad) / model.eta_sigma_rad)
+    assert float(np.sqrt(np.mean(np.square(z)))) < 1.3
+
+
+# --- expected failures are returned, bad input raises ----------------------------------
+
+
+def test_too_few_matches_is_a_decision(rng):
+    p = make_pair(rng, num_points=10, pixel_noise_px=0.0, outlier_ratio=0.0)
+    model, info = _run(p)
+    assert model is None and not info.ok
+    assert info.decision == "too few matches: 10 < 15"
+    assert info.inlier_mask.shape == (10,) and not info.inlier_mask.any()
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_random_matches_are_rejected(rng, route):
+    K = default_K()
+    pv = rng.uniform([0, 0], [639, 479], (60, 2))
+    pu = rng.uniform([0, 0], [639, 479], (60, 2))
+    G = level_from_cam_from_tilt_roll(0.1, 0.0)
+    model, info = estimate_relative_yaw(
+        pv, pu, K, K, G, G, TwoViewConfig(route=route, min_inliers=30, ransac_max_iterations=300)
+    )
+    assert model is None and not info.ok
+    assert info.decision.startswith(("too few inliers", "degenerate"))
+
+
+def test_bad_inputs_raise():
+    K = default_K()
+    G = level_from_cam_from_tilt_roll(0.1, 0.0)
+    pts = np.zeros((20, 2))
+    cfg = TwoViewConfig()
+    with pytest.raises(InputError, match=r"pts_v_px must have shape \(N, 2\), got \(20, 3\)"):
+        estimate_relative_yaw(np.zeros((20, 3)), pts, K, K, G, G, cfg)
+    with pytest.raises(InputError, match="pts_u_px contains NaN or inf"):
+        bad = pts.copy()
+        bad[3, 1] = np.nan
+        estimate_relative_yaw(pts, bad, K, K, G, G, cfg)
+    with pytest.raises(InputError, match=r"same shape, got \(20, 2\) and \(19, 2\)"):
+        estimate_relative_yaw(pts, pts[:19], K, K, G, G, cfg)
+    with pytest.raises(InputError, match="K_u must have fx, fy > 0"):
+        estimate_relative_yaw(pts, pts, K, -K, G, G, cfg)
+    with pytest.raises(InputError, match=r"K_v must be a finite \(3, 3\) camera matrix"):
+        estimate_relative_yaw(pts, pts, np.eye(2), K, G, G, cfg)
+    with pytest.raises(InputError, match="G_u is not a rotation matrix"):
+        estimate_relative_yaw(pts, pts, K, K, G, 2 * G, cfg)
+    with pytest.raises(InputError, match="gravity_sigma_u_rad must be a finite number >= 0"):
+        estimate_relative_yaw(pts, pts, K, K, G, G, cfg, gravity_sigma_u_rad=-0.1)
+    with pytest.raises(InputError, match="pts_v_px must be numeric"):
+        estimate_relative_yaw(np.full((20, 2), "a"), pts, K, K, G, G, cfg)
+    with pytest.raises(ConfigError, match="two_view.route 'seven-point' is not one of upright"):
+        estimate_relative_yaw(pts, pts, K, K, G, G, dataclasses.replace(cfg, route="seven-point"))
+
+
+def test_config_route_is_checked_on_load():
+    from pipeline.config import load_config
+
+    with pytest.raises(ConfigError, match="two_view.route: 'seven-point' is not one of"):
+        load_config(overrides=["two_view.route=seven-point"])
+    assert load_config(overrides=["two_view.route=five-point"]).two_view.route == "five-point"
+
+
+def test_one_gravity_exact_the_other_not(rng):
+    s = math.radians(0.3)
+    p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.1)
+    G_u_noisy = perturb_gravity(p.G_u, s, rng)
+    model, info = estimate_relative_yaw(
+        p.pts_v_px,
+        p.pts_u_px,
+        p.K_v,
+        p.K_u,
+        p.G_v,
+        G_u_noisy,
+        TwoViewConfig(),
+        gravity_sigma_v_rad=0.0,
+        gravity_sigma_u_rad=s,
+    )
+    assert info.ok and math.isfinite(model.eta_sigma_rad)
+    assert _err_deg(model, p) < 0.3
+
+
+def test_rolled_camera_frames(rng):
+    # A strongly rolled and tilted pair (20 deg roll): conventions still hold exactly.
+    p = make_pair(
+        rng,
+        roll_v_rad=math.radians(20),
+        tilt_u_rad=math.radians(15),
+        pixel_noise_px=0.0,
+        outlier_ratio=0.0,
+    )
+    model, _ = _run(p)
+    assert abs(wrap(model.eta_rad - p.eta_true_rad)) < 1e-9
+    assert rot_x(0.0).shape == (3, 3)

@@ -1,0 +1,280 @@
+"""Tests of pipeline/upright.py: the 3-point upright solver and the refiners (PoseLib's triad)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.angles import wrap
+from pipeline.essential import homogeneous
+from pipeline.gravity import down_from_level_from_cam, level_from_cam_from_tilt_roll
+from pipeline.rotation import geodesic_angle_rad, rot_z
+from pipeline.upright import (
+    _retract_prior_state,
+    eta_gravity_sensitivity,
+    eta_variance_of_prior_state,
+    exp_so3,
+    gravity_prior_residuals_and_jacobian,
+    pose_residuals_and_jacobian,
+    refine_pose,
+    refine_pose_gravity_prior,
+    refine_upright,
+    tangent_basis,
+    upright_3pt,
+    upright_residuals_and_jacobian,
+)
+from tests.pipeline.two_view_data import make_pair
+
+# --- helpers ---------------------------------------------------------------------------
+
+
+def test_tangent_basis_is_orthonormal(rng):
+    for _ in range(20):
+        t = rng.normal(size=3)
+        t /= np.linalg.norm(t)
+        B = tangent_basis(t)
+        np.testing.assert_allclose(B.T @ B, np.eye(2), atol=1e-14)
+        np.testing.assert_allclose(t @ B, 0.0, atol=1e-14)
+    # Also along the axes, where the helper switches its seed vector.
+    for t in np.eye(3):
+        np.testing.assert_allclose(tangent_basis(t).T @ tangent_basis(t), np.eye(2), atol=1e-15)
+
+
+def test_exp_so3_about_z_is_rot_z():
+    np.testing.assert_allclose(exp_so3([0.0, 0.0, 0.7]), rot_z(0.7), atol=1e-15)
+    np.testing.assert_allclose(exp_so3([0.0, 0.0, 0.0]), np.eye(3), atol=0)
+
+
+# --- the minimal solver ----------------------------------------------------------------
+
+
+def test_upright_3pt_hand_worked_case():
+    # Level frames, eta = 90 deg, t_L = (1, 0, 0); three points typed in.
+    X = np.array([[1.0, 0.5, 4.0], [-1.0, 0.2, 6.0], [0.3, -0.7, 5.0]])
+    R = rot_z(np.pi / 2)
+    sols = upright_3pt(X, X @ R.T + [1.0, 0.0, 0.0])
+    hits = [(eta, t) for eta, t in sols if abs(wrap(eta - np.pi / 2)) < 1e-10]
+    assert len(hits) == 1
+    assert abs(abs(hits[0][1] @ [1.0, 0.0, 0.0]) - 1.0) < 1e-10
+
+
+def test_upright_3pt_rate_of_containing_the_true_pose(rng):
+    """PoseLib counts how often the truth is among the solutions; we assert it."""
+    trials, hits, counts = 300, 0, []
+    for _ in range(trials):
+        eta = rng.uniform(-np.pi, np.pi)
+        t = rng.normal(size=3)
+        t /= np.linalg.norm(t)
+        X = rng.uniform([-2, -2, 3], [2, 2, 10], (3, 3))
+        sols = upright_3pt(X, X @ rot_z(eta).T + t)
+        counts.append(len(sols))
+        hits += any(
+            abs(wrap(e - eta)) < 1e-7 and min(np.linalg.norm(s - t), np.linalg.norm(s + t)) < 1e-6
+            for e, s in sols
+        )
+    assert hits / trials >= 0.995
+    # (U2) is sextic with the factor 1 + x^2: at most 4 real solutions, an even number.
+    assert max(counts) <= 4 and all(c % 2 == 0 for c in counts)
+
+
+def test_upright_3pt_solutions_satisfy_the_constraint(rng):
+    b_v = rng.normal(size=(3, 3))
+    b_u = rng.normal(size=(3, 3))  # not from any pose: whatever comes out must fit (U1)
+    for eta, t in upright_3pt(b_v, b_u):
+        res = np.einsum("ni,ni->n", np.cross(b_v @ rot_z(eta).T, b_u), np.tile(t, (3, 1)))
+        assert np.abs(res).max() < 1e-9
+        assert abs(np.linalg.norm(t) - 1.0) < 1e-12
+
+
+def test_upright_3pt_degenerate_input_gives_no_solution():
+    assert upright_3pt(np.zeros((3, 3)), np.zeros((3, 3))) == []
+
+
+# --- PoseLib's triad for the three refiners --------------------------------------------
+
+
+def _exact(rng, **kw):
+    return make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.0, num_points=60, **kw)
+
+
+def _fd_jacobian(fn, state, retract, n_params, h=1e-7):
+    cols = []
+    for k in range(n_params):
+        d = np.zeros(n_params)
+        d[k] = h
+        cols.append((fn(retract(state, d)) - fn(retract(state, -d))) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+def test_upright_triad(rng):
+    p = _exact(rng)
+    xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+    tL = p.G_u @ p.t_u_from_v
+    args = (xv, xu, p.K_v, p.K_u, p.G_v, p.G_u)
+    # 1. zero residual at the truth
+    r, J = upright_residuals_and_jacobian(p.eta_true_rad, tL, *args)
+    assert np.abs(r).max() < 1e-9
+    # 2. analytic Jacobian = finite differences (same retraction as the refiner)
+    eta0, t0 = p.eta_true_rad + 0.01, tL + [0.05, -0.02, 0.03]
+    t0 /= np.linalg.norm(t0)
+    _, J = upright_residuals_and_jacobian(eta0, t0, *args)
+
+    B0 = tangent_basis(t0)
+
+    def fn(s):
+        return upright_residuals_and_jacobian(s[0], s[1], *args)[0]
+
+    def retract_fixed_basis(s, d):  # the Jacobian is taken w.r.t. the basis at t0
+        t = t0 + B0 @ d[1:]
+        return (eta0 + d[0], t / np.linalg.norm(t))
+
+    Jn = _fd_jacobian(fn, (eta0, t0), retract_fixed_basis, 3)
+    np.testing.assert_allclose(J, Jn, rtol=1e-5, atol=1e-6)
+    # 3. convergence from a perturbed start
+    ref = refine_upright(eta0, t0, *args, max_iterations=30, tolerance=1e-14)
+    assert abs(wrap(ref.eta_rad - p.eta_true_rad)) < 1e-10
+    assert ref.t_u_from_v @ p.t_u_from_v > 1 - 1e-12
+    assert 1 <= ref.iterations <= 30
+
+
+def test_pose_triad(rng):
+    p = _exact(rng)
+    xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+    args = (xv, xu, p.K_v, p.K_u)
+    r, _ = pose_residuals_and_jacobian(p.R_u_from_v, p.t_u_from_v, *args)
+    assert np.abs(r).max() < 1e-9
+    R0 = exp_so3([0.01, -0.02, 0.015]) @ p.R_u_from_v
+    t0 = p.t_u_from_v + [0.05, 0.0, -0.04]
+    t0 /= np.linalg.norm(t0)
+    _, J = pose_residuals_and_jacobian(R0, t0, *args)
+    B0 = tangent_basis(t0)
+
+    def retract(s, d):
+        t = t0 + B0 @ d[3:]
+        return (exp_so3(d[:3]) @ R0, t / np.linalg.norm(t))
+
+    Jn = _fd_jacobian(
+        lambda s: pose_residuals_and_jacobian(s[0], s[1], *args)[0],
+        None,
+        lambda _, d: retract(None, d),
+        5,
+    )
+    np.testing.assert_allclose(J, Jn, rtol=1e-5, atol=1e-6)
+    ref = refine_pose(R0, t0, *args, max_iterations=30, tolerance=1e-14)
+    assert geodesic_angle_rad(ref.R_u_from_v.T @ p.R_u_from_v) < 1e-10
+    assert ref.t_u_from_v @ p.t_u_from_v > 1 - 1e-12
+
+
+def test_gravity_prior_triad(rng):
+    p = _exact(rng)
+    xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+    dv, du = down_from_level_from_cam(p.G_v), down_from_level_from_cam(p.G_u)
+    s_v, s_u = np.radians(0.2), np.radians(0.3)
+    # 1. zero residual at the truth (given gravity = true gravity here)
+    rg, _ = gravity_prior_residuals_and_jacobian(p.R_u_from_v, dv, dv, du, s_v, s_u)
+    assert np.abs(rg).max() < 1e-12
+    # 2. Jacobian against finite differences along the refiner's retraction
+    state = (
+        exp_so3([0.003, 0.001, -0.002]) @ p.R_u_from_v,
+        p.t_u_from_v,
+        (dv + [0.004, -0.003, 0.002]) / np.linalg.norm(dv + [0.004, -0.003, 0.002]),
+    )
+    _, Jg = gravity_prior_residuals_and_jacobian(state[0], state[2], dv, du, s_v, s_u)
+    Jn = _fd_jacobian(
+        lambda s: gravity_prior_residuals_and_jacobian(s[0], s[2], dv, du, s_v, s_u)[0],
+        state,
+        _retract_prior_state,
+        7,
+        h=1e-8,
+    )
+    np.testing.assert_allclose(Jg, Jn, rtol=1e-5, atol=1e-4)
+    # 3. convergence from a perturbed start to the truth (exact data, exact gravity)
+    ref = refine_pose_gravity_prior(
+        state[0],
+        p.t_u_from_v + [0.03, 0.0, 0.0],
+        xv,
+        xu,
+        p.K_v,
+        p.K_u,
+        p.G_v,
+        p.G_u,
+        s_v,
+        s_u,
+        sigma_px=0.5,
+        max_iterations=50,
+        tolerance=1e-15,
+        min_sigma_px=0.05,
+    )
+    assert abs(wrap(ref.eta_rad - p.eta_true_rad)) < 1e-9
+    assert geodesic_angle_rad(ref.R_u_from_v.T @ p.R_u_from_v) < 1e-9
+    assert ref.covariance.shape == (7, 7)
+    assert 0 < eta_variance_of_prior_state(ref) < np.radians(0.3) ** 2
+
+
+def test_gravity_prior_corrects_gravity_the_images_see(rng):
+    """With sharp images the estimated gravity moves toward the truth (relative part)."""
+    s = np.radians(0.5)
+    errs_given, errs_est = [], []
+    for _ in range(8):
+        p = make_pair(rng, pixel_noise_px=0.1, outlier_ratio=0.0, gravity_sigma_rad=s)
+        xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+        ref = refine_pose_gravity_prior(
+            p.R_u_from_v,
+            p.t_u_from_v,
+            xv,
+            xu,
+            p.K_v,
+            p.K_u,
+            p.G_v,
+            p.G_u,
+            s,
+            s,
+            sigma_px=0.1,
+            max_iterations=30,
+            tolerance=1e-12,
+        )
+        true_dv = down_from_level_from_cam(p.G_v_true)
+        errs_given.append(np.arccos(np.clip(down_from_level_from_cam(p.G_v) @ true_dv, -1, 1)))
+        errs_est.append(np.arccos(np.clip(ref.down_v_est @ true_dv, -1, 1)))
+    # Fusing two equally noisy vectors halves the variance: ~0.71 of the error.
+    ratio = np.sqrt(np.mean(np.square(errs_est)) / np.mean(np.square(errs_given)))
+    assert 0.4 < ratio < 0.95
+
+
+# --- uncertainty -------------------------------------------------------------------
+
+
+def test_upright_eta_sigma_is_calibrated(rng):
+    z = []
+    for _ in range(30):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.0, num_points=120)
+        xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+        ref = refine_upright(
+            p.eta_true_rad,
+            p.G_u @ p.t_u_from_v,
+            xv,
+            xu,
+            p.K_v,
+            p.K_u,
+            p.G_v,
+            p.G_u,
+            max_iterations=30,
+            tolerance=1e-12,
+        )
+        z.append(wrap(ref.eta_rad - p.eta_true_rad) / math.sqrt(ref.covariance[0, 0]))
+    z_rms = float(np.sqrt(np.mean(np.square(z))))
+    assert 0.6 < z_rms < 1.5
+
+
+@pytest.mark.parametrize("pitch_deg", [0.0, 10.0, 30.0])
+def test_eta_gravity_sensitivity_is_tan_squared_of_pitch(pitch_deg):
+    """A tilt/roll error moves eta by sigma * tan(pitch) (issue 5): both axes summed."""
+    G1 = level_from_cam_from_tilt_roll(np.radians(pitch_deg), 0.0)
+    G2 = level_from_cam_from_tilt_roll(np.radians(pitch_deg), np.radians(5.0))
+    R = G2.T @ rot_z(0.3) @ G1
+    gv, gu = eta_gravity_sensitivity(R, G1, G2)
+    expected = math.tan(math.radians(pitch_deg)) ** 2
+    assert gv == pytest.approx(expected, abs=1e-8)
+    assert gu == pytest.approx(expected, abs=1e-8)

@@ -417,13 +417,16 @@ def _report_md(workdir: WorkDir, result: dict, gt, plots: list[str]) -> str:
             "",
         ]
     drop = result["dropped_edges"]
-    few = [d for d in drop if d.get("stage") == "matching"]
-    other = [d for d in drop if d.get("stage") != "matching"]
+    early = ("matching", "prefilter")
+    few = [d for d in drop if d.get("stage") in early]
+    other = [d for d in drop if d.get("stage") not in early]
     lines += ["## Dropped pairs", ""]
     if few:
+        n_pre = sum(d.get("stage") == "prefilter" for d in few)
         lines += [
-            f"{len(few)} pair(s) had too few matches for two-view geometry "
-            "(listed in result.json, `dropped_edges`, stage `matching`).",
+            f"{len(few)} pair(s) never reached two-view geometry: {len(few) - n_pre} with too "
+            f"few matches, {n_pre} with too few fundamental-matrix inliers (listed in "
+            "result.json, `dropped_edges`, stages `matching` and `prefilter`).",
             "",
         ]
     if other:

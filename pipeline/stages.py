@@ -385,6 +385,43 @@ def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> di
     return out
 
 
+def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
+    return settings_key(
+        "prefilter",
+        matches=match_key,
+        K_v=cam_v.K,
+        K_u=cam_u.K,
+        dist_v=list(cam_v.distortion),
+        dist_u=list(cam_u.distortion),
+        threshold_px=mcfg.prefilter_threshold_px,
+        confidence=mcfg.prefilter_confidence,
+        max_iterations=mcfg.prefilter_max_iterations,
+    )
+
+
+def _prefilter_inliers(pts_v: np.ndarray, pts_u: np.ndarray, mcfg) -> int:
+    """Inliers of a fundamental matrix (OpenCV USAC/MAGSAC, seeded) on undistorted pixels.
+
+    A cheap upper bound on what the two-view routes can find: F has more freedom than
+    the calibrated (and gravity-aware) models, so a pair short of inliers here is short
+    there too, and is not worth the full RANSAC of the gravity-aware route.
+    """
+    import cv2
+
+    if len(pts_v) < 8:
+        return 0
+    cv2.setRNGSeed(0)
+    _, mask = cv2.findFundamentalMat(
+        pts_v,
+        pts_u,
+        cv2.USAC_MAGSAC,
+        mcfg.prefilter_threshold_px,
+        mcfg.prefilter_confidence,
+        mcfg.prefilter_max_iterations,
+    )
+    return 0 if mask is None else int(mask.sum())
+
+
 def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
     """Stage 3: relative yaw of every pair with enough matches (``pipeline.two_view``).
 
@@ -397,7 +434,10 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
     t0 = time.perf_counter()
     cams = load_camera_set(workdir)
     pairs_doc = workdir.load_json("pairs")
-    min_matches = config.matching.min_matches
+    mcfg = config.matching
+    min_matches = mcfg.min_matches
+    min_inliers = config.verify.min_inliers
+    prefilter_computed = 0
     records = []
     computed = cached = 0
     seconds = []
@@ -429,16 +469,40 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                 )
                 continue
             cv, cu = cams.cameras[a], cams.cameras[b]
-            key = _two_view_key(p["matches_key"], cv, cu, config.two_view)
-            payload = store.get_two_view(key)
-            if payload is None:
+
+            def matched(p=p, a=a, b=b):
                 m = store.get_matches(p["matches_key"])
                 if m is None:
                     raise InputError(
                         f"matches of pair {p['source']}-{p['target']} are "
                         f"missing from {store.path}: rerun or use --force"
                     )
-                pv, pu = pts(a)[m[:, 0]], pts(b)[m[:, 1]]
+                return m, pts(a)[m[:, 0]], pts(b)[m[:, 1]]
+
+            if mcfg.prefilter_threshold_px > 0:
+                pkey = _prefilter_key(p["matches_key"], cv, cu, mcfg)
+                pre = store.get_two_view(pkey)
+                if pre is None:
+                    _, pv, pu = matched()
+                    ts = time.perf_counter()
+                    pre = {"inliers": _prefilter_inliers(pv, pu, mcfg)}
+                    store.put_two_view(pkey, pre, time.perf_counter() - ts)
+                    prefilter_computed += 1
+                rec["prefilter_inliers"] = pre["inliers"]
+                if pre["inliers"] < min_inliers:
+                    rec.update(
+                        ok=False,
+                        stage="prefilter",
+                        decision=(
+                            f"prefilter: {pre['inliers']} fundamental-matrix inliers "
+                            f"< verify.min_inliers = {min_inliers}"
+                        ),
+                    )
+                    continue
+            key = _two_view_key(p["matches_key"], cv, cu, config.two_view)
+            payload = store.get_two_view(key)
+            if payload is None:
+                m, pv, pu = matched()
                 ts = time.perf_counter()
                 yaw, info = estimate_relative_yaw(
                     pv,
@@ -473,6 +537,8 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
         {
             "route": config.two_view.route,
             "num_pairs_tried": tried,
+            "num_pairs_prefiltered_out": sum(r.get("stage") == "prefilter" for r in records),
+            "prefilter_computed": prefilter_computed,
             "num_pairs_ok": n_ok,
             "computed": computed,
             "from_store": cached,
@@ -534,7 +600,7 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
                 "target": r["target"],
                 "a": r["a"],
                 "b": r["b"],
-                "stage": "matching",
+                "stage": r["stage"],
                 "reason": r["decision"],
             }
         )
@@ -594,7 +660,7 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
             "decisions": [
                 f"{d['source']}-{d['target']} ({d['stage']}): {d['reason']}"
                 for d in dropped
-                if d["stage"] != "matching"
+                if d["stage"] not in ("matching", "prefilter")
             ],
         },
     )

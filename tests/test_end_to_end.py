@@ -1,0 +1,55 @@
+"""End to end: render configs/grid_3x3.yaml at 640 x 480, calibrate it, compare with truth.
+
+Issue 5, "Accuracy and speed": every camera estimated, offset-aligned yaw error at most
+0.1 deg RMS and 0.3 deg max with the default (gravity-aware) route; tightened here to
+what the pipeline reaches with a margin (measured: see the bounds' comments).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.angles import wrap
+from pipeline.config import CamnetConfig
+from pipeline.io.ground_truth import load_ground_truth
+from pipeline.io.schema import validate
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: Measured on this machine: RMS 0.023 deg, max 0.036 deg (default config, seed 0).
+MAX_RMS_ALIGNED_DEG = 0.05
+MAX_MAX_ALIGNED_DEG = 0.1
+
+
+@pytest.mark.slow
+def test_grid_3x3_end_to_end(tmp_path, require_gl):
+    from pipeline.commands.render import run_render
+    from pipeline.stages import run_calibrate
+
+    run_render(REPO / "configs" / "grid_3x3.yaml", tmp_path / "ds")
+    run = run_calibrate(tmp_path / "ds", tmp_path / "out", CamnetConfig())
+    res = run.result
+    validate(res, "result", "result.json")
+    assert len(res["cameras"]) == 9
+    assert all(c["status"] == "estimated" for c in res["cameras"]), res["notes"]
+    m = res["metrics"]
+    assert m["num_compared"] == 9
+    # Two-sided: a real estimate has a small but nonzero error.
+    assert 0.002 < m["yaw_rms_aligned_deg"] <= MAX_RMS_ALIGNED_DEG
+    assert m["yaw_max_aligned_deg"] <= MAX_MAX_ALIGNED_DEG
+    # Independent check of the reported errors against the rendered truth.
+    gt = load_ground_truth(tmp_path / "ds" / "ground_truth.yaml")
+    est = np.array([c["yaw_rad"] for c in res["cameras"]])
+    true = np.array([gt.yaw_rad(c["id"]) for c in res["cameras"]])
+    d = wrap(est - true)
+    d = wrap(d - np.arctan2(np.sin(d).mean(), np.cos(d).mean()))
+    assert np.degrees(np.sqrt(np.mean(d**2))) == pytest.approx(m["yaw_rms_aligned_deg"], abs=1e-9)
+    # The grid's neighbours are matched: at least the 12 row/column neighbour edges.
+    assert len(res["edges"]) >= 12
+    # Nothing wrong survived verification: every used edge agrees with truth to 0.5 deg.
+    for e in res["edges"]:
+        true_eta = gt.yaw_rad(e["source"]) - gt.yaw_rad(e["target"])
+        assert abs(np.degrees(wrap(e["eta_rad"] - true_eta))) < 0.5

@@ -228,9 +228,9 @@ def test_run_paper_smoke(tmp_path):
         Sweep("zero", 0.0, (3,), 2),
     )
     res = run_paper(
-        out_dir=tmp_path, seed=5, sweeps=sweeps, methods=methods, command="test", plots=True
+        out_dir=tmp_path, seed=5, sweeps=sweeps, methods=methods, command="test", plots=False
     )
-    for kind in ("summary", "trials", "fig7", "fig8", "all", "meta"):
+    for kind in ("summary", "trials", "meta"):
         assert res.files[kind].exists(), kind
     with res.files["summary"].open() as fh:
         header = next(csv.reader(fh))
@@ -251,6 +251,32 @@ def test_run_paper_smoke(tmp_path):
     meta = json.loads(res.files["meta"].read_text())
     assert meta["command"] == "test" and meta["seeds"]["base_seed"] == 5
     assert set(meta["methods"]) == set(methods)
+
+
+@pytest.mark.slow
+def test_paper_figures_are_written(tmp_path):
+    from benchmarks.paper import Sweep, _plot
+
+    sweeps = (Sweep("pi8", 0.4, (3, 4), 1), Sweep("pi3", 1.0, (3,), 1))
+    summary = [
+        {
+            "sweep": sw.name,
+            "n": n,
+            "N": n * n,
+            "method": m,
+            "W_mean": 0.1 * n,
+            "W_se": 0.01,
+            "theory_W": 0.09 * n,
+            "eK_mean": 0.0,
+        }
+        for sw in sweeps
+        for n in sw.sizes
+        for m in ("tree-comb", "minimal-cycles", "fl-fundamental", "fl-minimal")
+    ]
+    files = _plot(tmp_path, summary, sweeps)
+    for kind in ("fig7", "fig8", "all"):
+        assert files[kind].stat().st_size > 10_000, kind  # a drawn PNG, not an empty file
+        assert files[kind].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_run_paper_same_measurements_for_every_method(tmp_path):
@@ -299,6 +325,7 @@ def test_measure_case_in_process():
     assert r["estimate_s"] >= r["tree_s"] + r["cycles_s"] + r["k_s"] + r["step_c_s"]
 
 
+@pytest.mark.slow
 def test_run_scale_smoke(tmp_path):
     from benchmarks.scale import COLUMNS, run_scale
 

@@ -138,3 +138,22 @@ def test_python_dash_m_calibrate(tmp_path):
     assert "6 of 6 cameras estimated" in proc.stdout
     cfg = (tmp_path / "out" / "config.yaml").read_text()
     assert "route: five-point" in cfg
+
+
+def test_readme_cameras_example_loads(tmp_path):
+    import math
+    import re
+    from pathlib import Path
+
+    import yaml
+
+    from pipeline.io.cameras import cameras_from_mapping
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = text.split("## Calibrating a camera network from images", 1)[1]
+    block = re.search(r"```yaml\n(.*?)```", section, re.S).group(1)
+    cams = cameras_from_mapping(yaml.safe_load(block), source=tmp_path / "cameras.yaml")
+    assert cams.ids == ("door", "till") and cams.anchor == "door"
+    assert cams["door"].gravity_sigma_rad == pytest.approx(math.radians(0.2))
+    assert cams["door"].distortion == (-0.11, 0.04, 0.0, 0.0, 0.0)
+    assert str(cams["till"].image) == str((tmp_path / "images" / "till.jpg").resolve())

@@ -14,8 +14,10 @@ Routes: ``upright`` (the default: the gravity prior weighted by the true sigma),
 refinement) whose ``cam2_from_cam1`` goes through the same gravity alignment. Every
 route sees the same pairs. Per (route, sigma): median, 90th percentile and max of
 ``|wrap(eta - eta_true)|`` in degrees, failures, the RMS of ``error / eta_sigma``
-(1 for a calibrated uncertainty) and the mean time per pair; with pycolmap, the
-ratio of each route's median error and time to pycolmap's.
+(1 for a calibrated uncertainty) and the mean wall and CPU time per pair (the CPU
+time of this process: robust to a loaded machine; pycolmap may use threads, its
+RANSAC is told to use one); with pycolmap, the ratio of each route's median error
+and CPU time to pycolmap's.
 
 Outputs in ``--out``: ``two_view.csv`` (one row per pair and route),
 ``two_view_summary.csv`` and ``meta.json``.
@@ -238,6 +240,7 @@ def _pycolmap_eta(pair: SyntheticPair, threshold_px: float, seed: int):
     opts.compute_relative_pose = True
     opts.ransac.max_error = threshold_px
     opts.ransac.random_seed = seed
+    opts.ransac.num_threads = 1
     n = pair.pts_v_px.shape[0]
     matches = np.column_stack([np.arange(n), np.arange(n)]).astype(np.uint32)
     geo = pycolmap.estimate_calibrated_two_view_geometry(
@@ -298,7 +301,7 @@ def run_two_view(
         for k in range(trials):
             pair = random_pair(np.random.default_rng([seed, i, k]), gravity_sigma_rad=sigma)
             for name in routes:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 eta_sigma = math.nan
                 if name == "pycolmap":
                     eta = _pycolmap_eta(pair, config.ransac_threshold_px, seed + k)
@@ -320,7 +323,7 @@ def run_two_view(
                     ok = model is not None
                     eta = model.eta_rad if ok else None
                     eta_sigma = model.eta_sigma_rad if ok else math.nan
-                dt = time.perf_counter() - t0
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
                 err = math.degrees(abs(wrap(eta - pair.eta_true_rad))) if ok else math.nan
                 rows.append(
                     {
@@ -331,6 +334,7 @@ def run_two_view(
                         "eta_error_deg": err,
                         "eta_sigma_deg": math.degrees(eta_sigma),
                         "time_ms": 1e3 * dt,
+                        "cpu_ms": 1e3 * dc,
                     }
                 )
     wall = time.perf_counter() - t_start
@@ -366,6 +370,7 @@ def _summarise(rows, routes, levels) -> list[dict]:
             err = np.array([r["eta_error_deg"] for r in sel if r["ok"]])
             sig = np.array([r["eta_sigma_deg"] for r in sel if r["ok"]])
             t = np.array([r["time_ms"] for r in sel])
+            c = np.array([r["cpu_ms"] for r in sel])
             z = err / sig if sig.size and np.all(np.isfinite(sig)) else np.array([math.nan])
             rec = {
                 "gravity_noise_deg": s,
@@ -377,6 +382,7 @@ def _summarise(rows, routes, levels) -> list[dict]:
                 "max_deg": float(err.max()) if err.size else math.nan,
                 "z_rms": float(np.sqrt(np.mean(z**2))) if err.size else math.nan,
                 "time_ms": float(t.mean()) if t.size else math.nan,
+                "cpu_ms": float(c.mean()) if c.size else math.nan,
             }
             if name == "pycolmap":
                 ref = rec
@@ -384,7 +390,7 @@ def _summarise(rows, routes, levels) -> list[dict]:
         for rec in block:
             if ref is not None and ref["median_deg"] > 0:
                 rec["median_vs_pycolmap"] = rec["median_deg"] / ref["median_deg"]
-                rec["time_vs_pycolmap"] = rec["time_ms"] / ref["time_ms"]
+                rec["time_vs_pycolmap"] = rec["cpu_ms"] / ref["cpu_ms"]
         out.extend(block)
     return out
 
@@ -399,6 +405,7 @@ _TABLE = (
     "max_deg",
     "z_rms",
     "time_ms",
+    "cpu_ms",
     "median_vs_pycolmap",
     "time_vs_pycolmap",
 )

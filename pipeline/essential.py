@@ -267,9 +267,9 @@ def sampson_error_and_jacobian_px(
     Ftx = xh_u_px @ F
     num = np.einsum("ni,ni->n", xh_u_px, Fx)
     den = np.maximum(Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2, 1e-300)
-    dFx = np.einsum("pij,nj->pni", dF, xh_v_px)
-    dFtx = np.einsum("pij,ni->pnj", dF, xh_u_px)
-    dnum = np.einsum("ni,pni->pn", xh_u_px, dFx)
+    dFx = np.matmul(dF, xh_v_px.T).transpose(0, 2, 1)  # (P, N, 3): dF x_v
+    dFtx = np.matmul(xh_u_px, dF)  # (P, N, 3): dF^T x_u
+    dnum = (dFx * xh_u_px).sum(axis=2)
     dden = 2.0 * (
         Fx[:, 0] * dFx[:, :, 0]
         + Fx[:, 1] * dFx[:, :, 1]

@@ -27,15 +27,18 @@ the Gauss-Newton Hessian ``sigma^2 (J^T J)^-1``.
 When the gravity vectors are known only to ``sigma_v``, ``sigma_u`` (rad, per axis),
 forcing (U1) turns gravity error into rotation error (issue 5: 0.2 deg of tilt/roll
 error degrades the upright route to about 0.3 deg of yaw, worse than five-point).
-:func:`refine_pose_gravity_prior` then refines the full relative rotation (3 DoF) and
-the translation direction (2 DoF) on the Sampson error, whitened by the pixel noise,
-with the gravity as a prior
+:func:`refine_pose_gravity_prior` then estimates the full relative pose (3 + 2 DoF)
+*and* the gravity (v's down vector ``d_v'``, 2 DoF; u's is ``R_vu d_v'``) on the
+Sampson error whitened by the pixel noise, with the given gravity as a prior:
 
-    r_g = P_u^T (R_vu d_v - d_u) / sqrt(sigma_v^2 + sigma_u^2)                     (U3)
+    r_v = P_v^T (d_v' - d_v) / sigma_v,   r_u = P_u^T (R_vu d_v' - d_u) / sigma_u   (U3)
 
-(``d`` the down vectors, ``P_u`` a basis of the plane orthogonal to ``d_u``): a MAP
-estimate that tends to the upright model as sigma -> 0 and to the free essential
-refinement as sigma grows.
+(``P`` bases of the planes orthogonal to the given down vectors). This MAP estimate
+tends to the upright model as sigma -> 0 and to the free essential refinement (plus
+a fused gravity) as sigma grows. ``eta`` is then the yaw between the level frames of
+the *estimated* gravity, a pure rotation about z, so the part of the gravity error
+that the images see (the relative tilt) does not reach eta; its variance is read off
+the inverse Gauss-Newton Hessian of the 7 parameters.
 
 References
 ----------
@@ -718,7 +721,8 @@ def estimate_upright(
     mask = res.inlier_mask
     eta, t_L = res.model
     ref = None
-    for _ in range(3):
+    # With inexact gravity one upright pass only seeds the gravity-prior refinement.
+    for _ in range(3 if exact else 1):
         ref = refine_upright(
             eta,
             t_L,

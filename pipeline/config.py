@@ -184,9 +184,16 @@ class VerifyConfig:
     # Longest cycle (in edges) searched through each edge.
     max_cycle_length: int = 6
     # A cycle is inconsistent if |wrap(sum of signed etas)| exceeds this, deg ...
-    cycle_tolerance_deg: float = 2.0
+    cycle_tolerance_deg: float = 0.5
     # ... or this many standard deviations of the sum (from the edges' eta sigmas), if larger.
     cycle_sigma_factor: float = 5.0
+    # After the SO(2) estimate, the edge with the largest |residual| / eta_sigma is dropped
+    # (and the estimate redone) while that ratio exceeds this ...
+    residual_sigma_factor: float = 5.0
+    # ... and its |residual| exceeds this, deg (sigmas of sharp pairs are optimistic).
+    residual_floor_deg: float = 0.1
+    # Most edges the residual check may drop (then it stops, with a note).
+    max_residual_drops: int = 20
 
 
 @dataclass(frozen=True)

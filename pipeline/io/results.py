@@ -283,21 +283,6 @@ def _same_json(v, e) -> bool:
     return v == e
 
 
-def _all_of(checks):
-    if not checks:
-        return lambda v: True
-    if len(checks) == 1:
-        return checks[0]
-
-    def check(v):
-        for c in checks:
-            if not c(v):
-                return False
-        return True
-
-    return check
-
-
 _SUPPORTED = frozenset(
     (
         "type",
@@ -313,6 +298,97 @@ _SUPPORTED = frozenset(
         "items",
     )
 )
+_NUM_TYPES = frozenset((int, float))
+_TYPE_EXPR = {
+    "object": "isinstance({x}, dict)",
+    "array": "isinstance({x}, list)",
+    "string": "isinstance({x}, str)",
+    "boolean": "isinstance({x}, bool)",
+    "null": "{x} is None",
+    "number": "(type({x}) in _NUM or _isnum({x}))",
+    "integer": "(type({x}) is int or _isint({x}))",
+}
+
+
+class _CodeGen:
+    """Generates one Python function per object/array schema node (see below)."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self.consts: dict[str, Any] = {}
+        self.count = 0
+
+    def const(self, value) -> str:
+        name = f"_c{len(self.consts)}"
+        self.consts[name] = value
+        return name
+
+    def expr(self, schema: dict, x: str) -> str:
+        """A boolean expression: does the value named ``x`` validate against ``schema``?"""
+        unknown = set(schema) - _ANNOTATIONS - _SUPPORTED
+        if unknown:
+            raise NotImplementedError(f"compile_record_check: keyword(s) {sorted(unknown)}")
+        if {"required", "properties", "additionalProperties", "items"} & set(schema):
+            return f"{self.function(schema)}({x})"
+        parts = []
+        if "type" in schema:
+            names = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+            parts.append("(" + " or ".join(_TYPE_EXPR[n].format(x=x) for n in names) + ")")
+        if "enum" in schema:
+            values = list(schema["enum"])
+            if all(isinstance(e, str) for e in values):
+                parts.append(f"(isinstance({x}, str) and {x} in {self.const(frozenset(values))})")
+            else:
+                parts.append(f"any(_same({x}, e) for e in {self.const(tuple(values))})")
+        if "const" in schema:
+            parts.append(f"_same({x}, {self.const(schema['const'])})")
+        for key, op in (("minimum", ">="), ("maximum", "<="), ("exclusiveMinimum", ">")):
+            if key in schema:
+                b = self.const(schema[key])
+                parts.append(
+                    f"({x} {op} {b} if type({x}) in _NUM else (not _isnum({x}) or {x} {op} {b}))"
+                )
+        if "minLength" in schema:
+            parts.append(f"(len({x}) >= {schema['minLength']} if isinstance({x}, str) else True)")
+        return " and ".join(parts) if parts else "True"
+
+    def function(self, schema: dict) -> str:
+        name = f"_f{self.count}"
+        self.count += 1
+        body = [f"def {name}(v):"]
+        leaf = {
+            k: v
+            for k, v in schema.items()
+            if k not in ("required", "properties", "additionalProperties", "items")
+        }
+        if set(leaf) - _ANNOTATIONS:
+            body.append(f"    if not ({self.expr(leaf, 'v')}):")
+            body.append("        return False")
+        props = schema.get("properties", {})
+        closed = schema.get("additionalProperties") is False
+        if "additionalProperties" in schema and not closed:
+            raise NotImplementedError("compile_record_check: additionalProperties schema")
+        if schema.get("required") or props or closed:
+            body.append("    if isinstance(v, dict):")
+            for k in schema.get("required", ()):
+                body.append(f"        if {k!r} not in v:")
+                body.append("            return False")
+            if closed:
+                body.append(f"        if not v.keys() <= {self.const(frozenset(props))}:")
+                body.append("            return False")
+            for k, sub in props.items():
+                body.append(f"        x = v.get({k!r}, _MISSING)")
+                body.append(f"        if x is not _MISSING and not ({self.expr(sub, 'x')}):")
+                body.append("            return False")
+        if "items" in schema:
+            item = self.expr(schema["items"], "x")
+            body.append("    if isinstance(v, list):")
+            body.append("        for x in v:")
+            body.append(f"            if not ({item}):")
+            body.append("                return False")
+        body.append("    return True")
+        self.lines += body + [""]
+        return name
 
 
 def compile_record_check(schema: dict):
@@ -321,9 +397,11 @@ def compile_record_check(schema: dict):
     Supports the keywords the record schemas use (``type``, ``enum``, ``const``,
     ``minimum``, ``maximum``, ``exclusiveMinimum``, ``minLength``, ``required``,
     ``properties``, ``additionalProperties: false``, ``items``); any other keyword
-    raises ``NotImplementedError`` instead of being ignored. ``jsonschema`` needs
-    about 0.5 ms per record here, too slow for 10^6 cameras; this is ~20x faster.
-    A record that fails is re-validated with ``jsonschema`` for the message.
+    raises ``NotImplementedError`` instead of being ignored. The schema is turned into
+    Python source (one function per object or array node, leaves inlined) and
+    compiled: ``jsonschema`` needs about 0.5 ms per record here, too slow for 10^6
+    cameras; this needs a few microseconds. A record that fails is re-validated with
+    ``jsonschema`` for the message.
 
     >>> ok = compile_record_check({"type": "object", "required": ["a"],
     ...     "additionalProperties": False, "properties": {"a": {"type": "integer",
@@ -331,64 +409,18 @@ def compile_record_check(schema: dict):
     >>> ok({"a": 1}), ok({"a": -1}), ok({"a": True}), ok({"a": 1, "b": 2}), ok({})
     (True, False, False, False, False)
     """
-    unknown = set(schema) - _ANNOTATIONS - _SUPPORTED
-    if unknown:
-        raise NotImplementedError(f"compile_record_check: keyword(s) {sorted(unknown)}")
-    checks = []
-    if "type" in schema:
-        names = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
-        tests = [_TYPES[n] for n in names]
-        if len(tests) == 1:
-            checks.append(tests[0])
-        elif names == ["number", "null"] or names == ["null", "number"]:
-            checks.append(lambda v: v is None or _is_number(v))
-        else:
-            checks.append(lambda v: any(f(v) for f in tests))
-    if "enum" in schema:
-        enums = list(schema["enum"])
-        checks.append(lambda v: any(_same_json(v, e) for e in enums))
-    if "const" in schema:
-        c = schema["const"]
-        checks.append(lambda v: _same_json(v, c))
-    if "minimum" in schema:
-        lo = schema["minimum"]
-        checks.append(lambda v: not _is_number(v) or v >= lo)
-    if "maximum" in schema:
-        hi = schema["maximum"]
-        checks.append(lambda v: not _is_number(v) or v <= hi)
-    if "exclusiveMinimum" in schema:
-        xlo = schema["exclusiveMinimum"]
-        checks.append(lambda v: not _is_number(v) or v > xlo)
-    if "minLength" in schema:
-        n = schema["minLength"]
-        checks.append(lambda v: not isinstance(v, str) or len(v) >= n)
-    required = tuple(schema.get("required", ()))
-    props = {k: compile_record_check(s) for k, s in schema.get("properties", {}).items()}
-    closed = schema.get("additionalProperties") is False
-    if "additionalProperties" in schema and not closed:
-        raise NotImplementedError("compile_record_check: additionalProperties schema")
-    if required or props or closed:
-        names_ok = frozenset(props)
-
-        def object_check(v):
-            if not isinstance(v, dict):
-                return True
-            for k in required:
-                if k not in v:
-                    return False
-            if closed and not v.keys() <= names_ok:
-                return False
-            for k, x in v.items():
-                f = props.get(k)
-                if f is not None and not f(x):
-                    return False
-            return True
-
-        checks.append(object_check)
-    if "items" in schema:
-        item = compile_record_check(schema["items"])
-        checks.append(lambda v: not isinstance(v, list) or all(item(x) for x in v))
-    return _all_of(checks)
+    gen = _CodeGen()
+    top = gen.function(schema)
+    namespace = {
+        "_NUM": _NUM_TYPES,
+        "_isnum": _is_number,
+        "_isint": _is_integer,
+        "_same": _same_json,
+        "_MISSING": object(),
+        **gen.consts,
+    }
+    exec(compile("\n".join(gen.lines), "<record check>", "exec"), namespace)  # noqa: S102
+    return namespace[top]
 
 
 @cache
@@ -515,10 +547,15 @@ def result_to_json(result: YawResult) -> dict:
     return data
 
 
+@cache
+def _field_names(cls) -> frozenset:
+    return frozenset(f.name for f in dataclasses.fields(cls))
+
+
 def _pick(cls, d: dict):
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {k: v for k, v in d.items() if k in names}
-    return cls(**kwargs)
+    """``cls`` from a validated record, dropping the derived keys (``yaw_deg`` ...)."""
+    names = _field_names(cls)
+    return cls(**{k: v for k, v in d.items() if k in names})
 
 
 def _check_degrees(data: dict, source: str) -> None:

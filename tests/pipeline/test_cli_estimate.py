@@ -546,3 +546,23 @@ def test_isolated_anchor(tmp_path):
     text = cmd.format_report(r)
     assert "component 1: 3 cameras, yaws relative to its anchor 'a'" in text
     assert "not connected (1): f" in text
+
+
+def test_yaw_sigma_with_inverse_variance_weights(tmp_path):
+    # Chain a - b - c, weights 4 rad^-2 (sigma 0.5 rad): Var(b) = 1/4, Var(c) = 1/2.
+    data = {
+        "edges": [
+            {"source": "a", "target": "b", "eta_rad": 0.1, "weight": 4.0},
+            {"source": "b", "target": "c", "eta_rad": 0.2, "weight": 4.0},
+        ]
+    }
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps(data))
+    cfg = cmd.resolve_config(None, ["measurements.weight_scale=inverse_variance"])
+    r = cmd.run_estimate(m, tmp_path / "r.json", config=cfg)
+    sig = [c.yaw_sigma_deg for c in r.cameras]
+    assert sig == pytest.approx([0.0, math.degrees(0.5), math.degrees(math.sqrt(0.5))], rel=1e-9)
+    # Relative weights on a tree have no redundancy to scale them with: no sigma.
+    r = cmd.run_estimate(m, tmp_path / "r.json", force=True)
+    assert [c.yaw_sigma_deg for c in r.cameras] == [None, None, None]
+    assert r.components[0].variance_factor is None

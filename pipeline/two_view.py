@@ -50,6 +50,7 @@ from pipeline.gravity import align_relative_rotation
 from pipeline.types import TwoViewInfo, TwoViewYaw
 from pipeline.upright import (
     _safe_inverse,
+    deleted_residuals_px,
     estimate_upright,
     eta_gravity_sensitivity,
     pose_residuals_and_jacobian,
@@ -255,17 +256,28 @@ def estimate_relative_yaw(
             return _failure(route, n, "degenerate: no essential matrix", res.iterations)
         mask, iterations, score = res.inlier_mask, res.iterations, res.score
         if route == "five-point" and config.five_point_refine and mask.sum() > 5:
-            ref = refine_pose(
-                R,
-                t,
-                xh_v[mask],
-                xh_u[mask],
-                K_v,
-                K_u,
-                max_iterations=config.refine_max_iterations,
-                tolerance=config.refine_tolerance,
-            )
-            R, t, refine_iterations = ref.R_u_from_v, ref.t_u_from_v, ref.iterations
+            for _ in range(3):
+                ref = refine_pose(
+                    R,
+                    t,
+                    xh_v[mask],
+                    xh_u[mask],
+                    K_v,
+                    K_u,
+                    max_iterations=config.refine_max_iterations,
+                    tolerance=config.refine_tolerance,
+                    min_sigma_px=config.min_pixel_sigma_px,
+                )
+                R, t = ref.R_u_from_v, ref.t_u_from_v
+                refine_iterations += ref.iterations
+                # Drop wrong matches that pulled the fit onto themselves (leverage).
+                _, J = pose_residuals_and_jacobian(R, t, xh_v[mask], xh_u[mask], K_v, K_u)
+                h = np.einsum("ni,ij,nj->n", J, ref.covariance, J) / ref.sigma_px**2
+                bad = deleted_residuals_px(ref.residuals_px, h) >= config.ransac_threshold_px
+                if not bad.any() or mask.sum() - bad.sum() <= 5:
+                    break
+                mask = mask.copy()
+                mask[np.flatnonzero(mask)[bad]] = False
         var_eta = math.inf
         if mask.sum() > 5:
             var_eta = _pose_eta_variance(

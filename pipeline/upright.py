@@ -79,6 +79,7 @@ from pipeline.yaw import yaw_from_upright
 
 __all__ = [
     "UprightRefinement",
+    "deleted_residuals_px",
     "estimate_upright",
     "eta_gravity_sensitivity",
     "exp_so3",
@@ -620,6 +621,21 @@ def _orient_translation(R, t, x_v, x_u, mask):
     return best_t
 
 
+def deleted_residuals_px(residuals_px: np.ndarray, leverage: np.ndarray) -> np.ndarray:
+    """Leave-one-out residuals ``|r_i| / (1 - h_i)`` of a least-squares fit, shape (N,).
+
+    ``h_i = J_i (J^T J)^-1 J_i^T`` is the leverage of point i (the diagonal of the hat
+    matrix, whitened as the fit was). A wrong match that happens to lie near its
+    epipolar line but has a large Jacobian (it triangulates very close, say) pulls
+    the fit onto itself: small ``r_i``, ``h_i`` near 1. Its residual had it been left
+    out, ``r_i / (1 - h_i)`` to first order, shows it (D. Belsley, E. Kuh, R. Welsch,
+    *Regression Diagnostics*, Wiley 1980, Sec. 2.1). In the benchmark one such match
+    (h = 0.79 against a median of 0.02, 0.9 px residual, 4.4 px deleted residual)
+    moved eta by 0.1 deg, five standard deviations.
+    """
+    return np.abs(residuals_px) / np.maximum(1.0 - leverage, 1e-12)
+
+
 def _select_inliers(R, t, epipolar_ok, x_v, x_u, noise_rad):
     """Matches under the Sampson threshold that triangulate in front of both cameras.
 
@@ -745,6 +761,11 @@ def estimate_upright(
             x_u,
             noise_rad,
         )
+        r_in, J_in = upright_residuals_and_jacobian(
+            eta, t_L, xh_v[mask], xh_u[mask], K_v, K_u, G_v, G_u
+        )
+        leverage = np.einsum("ni,ij,nj->n", J_in, ref.covariance, J_in) / ref.sigma_px**2
+        new_mask[np.flatnonzero(mask)[deleted_residuals_px(r_in, leverage) >= thr_ransac]] = False
         if new_mask.sum() < 3 or np.array_equal(new_mask, mask):
             break
         mask = new_mask
@@ -804,6 +825,12 @@ def estimate_upright(
                 x_u,
                 noise_rad,
             )
+            r_in, J_in = pose_residuals_and_jacobian(
+                ref.R_u_from_v, ref.t_u_from_v, xh_v[mask], xh_u[mask], K_v, K_u
+            )
+            Jp = np.hstack([J_in, np.zeros((J_in.shape[0], 2))]) / ref.sigma_px
+            leverage = np.einsum("ni,ij,nj->n", Jp, ref.covariance, Jp)
+            new_mask[np.flatnonzero(mask)[deleted_residuals_px(r_in, leverage) >= thr]] = False
             if new_mask.sum() < 8 or np.array_equal(new_mask, mask):
                 break
             mask = new_mask

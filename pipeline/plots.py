@@ -107,7 +107,7 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
     # --- graph ---
     fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=config.plot_dpi)
     for d in result["dropped_edges"]:
-        if d.get("stage") in ("verify", "cycle_consistency", "two_view"):
+        if d.get("stage") in ("verify", "cycle_consistency", "two_view", "residual"):
             a, b = pos[d["source"]], pos[d["target"]]
             ax.plot([a[0], b[0]], [a[1], b[1]], "--", color="0.75", lw=0.8, zorder=1)
     res = [

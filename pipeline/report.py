@@ -211,7 +211,8 @@ def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:
                 entry["yaw_error_aligned_deg"] = errs["aligned_deg"][c.id]
         cameras.append(entry)
     out_edges = []
-    for k, e in zip(edges["kept"], est["edges"], strict=True):
+    kept = est.get("kept_edges", edges["kept"])
+    for k, e in zip(kept, est["edges"], strict=True):
         sig = float(k["eta_sigma_rad"])
         entry = {
             "source": k["source"],
@@ -233,7 +234,7 @@ def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:
             entry["component"] = int(e["component"])
         out_edges.append(entry)
     dropped = []
-    for d in edges["dropped"]:
+    for d in edges["dropped"] + est.get("dropped_edges", []):
         entry = {
             "source": d["source"],
             "target": d["target"],
@@ -259,7 +260,7 @@ def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:
             timing[stage] = float(workdir.load_stage_report(stage)["wall_s"])
     for k, v in est.get("timing_s", {}).items():
         timing[f"estimate.{k}"] = float(v)
-    notes = []
+    notes = list(est.get("notes", []))
     feats = workdir.load_json("features")
     for p in feats.get("images_without_camera", []):
         notes.append(f"image {p} has no camera in {inputs['cameras']}; ignored")

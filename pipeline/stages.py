@@ -788,6 +788,63 @@ def _estimate_components(graph: MeasurementGraph, so2_config) -> dict:
     return _network_to_plain(net, graph)
 
 
+def _estimate_with_residual_check(cams: CameraSet, kept: list[dict], config: CamnetConfig):
+    """Drop, one at a time, the edge the SO(2) fit contradicts most, and re-estimate.
+
+    The filter step after the solve (STYLE.md sec. 3, after GLOMAP): while some edge has
+    ``|residual| > verify.residual_floor_deg`` and ``|residual| / eta_sigma >
+    verify.residual_sigma_factor``, the edge with the largest ratio is dropped (with its
+    reason) and the network re-estimated. Catches wrong edges whose cycles close within
+    the cycle tolerance but which the weighted fit cannot absorb.
+
+    Returns
+    -------
+    kept : list of dict
+        The edges that remain.
+    dropped : list of dict
+        Dropped edges (``stage = "residual"``) with their reasons.
+    notes : list of str
+    """
+    vcfg = config.verify
+    kept = list(kept)
+    dropped: list[dict] = []
+    notes: list[str] = []
+    floor = np.radians(vcfg.residual_floor_deg)
+    while kept:
+        est = _estimate_components(measurement_graph_from_edges(cams, kept), config.so2)
+        r = np.abs([e["residual_rad"] for e in est["edges"]])
+        sig = np.array([k["eta_sigma_rad"] for k in kept])
+        ratio = np.where(r > floor, r / np.maximum(sig, 1e-12), 0.0)
+        e = int(np.argmax(ratio))
+        if ratio[e] <= vcfg.residual_sigma_factor:
+            break
+        if len(dropped) >= vcfg.max_residual_drops:
+            notes.append(
+                f"residual check stopped after verify.max_residual_drops = "
+                f"{vcfg.max_residual_drops} edges; the largest remaining residual is "
+                f"{ratio[e]:.1f} eta sigmas"
+            )
+            break
+        k = kept.pop(e)
+        reason = (
+            f"SO(2) residual {np.degrees(r[e]):.3f} deg = {ratio[e]:.1f} eta sigmas after the "
+            f"estimate (> verify.residual_sigma_factor = {vcfg.residual_sigma_factor})"
+        )
+        dropped.append(
+            {
+                "source": k["source"],
+                "target": k["target"],
+                "a": k["a"],
+                "b": k["b"],
+                "stage": "residual",
+                "reason": reason,
+                "eta_rad": k["eta_rad"],
+            }
+        )
+        logger.debug("estimate: %s-%s: %s", k["source"], k["target"], reason)
+    return kept, dropped, notes
+
+
 def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
     """Stage 5: the SO(2) estimator on the verified graph, every component.
 
@@ -798,13 +855,17 @@ def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
     cams = load_camera_set(workdir)
     feats = workdir.load_json("features")["cameras"]
     edges = workdir.load_json("edges")
-    graph = measurement_graph_from_edges(cams, edges["kept"])
+    kept, res_dropped, notes = _estimate_with_residual_check(cams, edges["kept"], config)
+    graph = measurement_graph_from_edges(cams, kept)
     _write_measurements(
         workdir.measurements_path,
         graph,
         comment=(f"verified relative yaws of camnet calibrate ({config.two_view.route} route)"),
     )
     est = _estimate_components(graph, config.so2)
+    est["kept_edges"] = kept
+    est["dropped_edges"] = res_dropped
+    est["notes"] = notes
     cameras = []
     for i, c in enumerate(cams.cameras):
         e = est["cameras"][i]
@@ -828,9 +889,12 @@ def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
             "num_cameras": len(cameras),
             "num_estimated": n_est,
             "num_edges": graph.num_edges,
+            "num_dropped_by_residual": len(res_dropped),
             "num_components": len(est["components"]),
             "timing_s": est.get("timing_s", {}),
-            "decisions": [c["reason"] for c in cameras if c["status"] != "estimated"],
+            "decisions": [f"{d['source']}-{d['target']}: {d['reason']}" for d in res_dropped]
+            + [c["reason"] for c in cameras if c["status"] != "estimated"]
+            + notes,
         },
     )
     logger.info(

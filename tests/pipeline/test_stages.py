@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import cv2
@@ -201,3 +202,39 @@ def test_cheirality_ratio_signs():
     assert cheirality_ratio(R, t, xv, xu) == 1.0
     assert cheirality_ratio(R, -t, xv, xu) == 0.0
     assert cheirality_ratio(R, t, xv[:0], xu[:0]) == 0.0
+
+
+def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path):
+    from pipeline.stages import _estimate_with_residual_check
+
+    cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
+    th = np.radians([0.0, 20.0, 40.0, 60.0])
+    kept = []
+    for a in range(4):
+        for b in range(a + 1, 4):
+            eta = float(wrap(th[a] - th[b]))
+            if (a, b) == (1, 3):
+                eta += np.radians(0.4)  # under the 0.5 deg cycle tolerance
+            kept.append(
+                {
+                    "source": cs.ids[a],
+                    "target": cs.ids[b],
+                    "a": a,
+                    "b": b,
+                    "eta_rad": eta,
+                    "eta_sigma_rad": np.radians(0.01),
+                }
+            )
+    left, dropped, notes = _estimate_with_residual_check(cs, kept, CamnetConfig())
+    assert [(d["source"], d["target"]) for d in dropped] == [("cam_01", "cam_03")]
+    assert dropped[0]["stage"] == "residual"
+    assert re.match(
+        r"SO\(2\) residual 0\.\d+ deg = \d+\.\d eta sigmas after the estimate "
+        r"\(> verify.residual_sigma_factor = 5.0\)$",
+        dropped[0]["reason"],
+    )
+    assert len(left) == 5 and notes == []
+    # Consistent edges: nothing dropped.
+    kept[4]["eta_rad"] -= np.radians(0.4)
+    left, dropped, _ = _estimate_with_residual_check(cs, kept, CamnetConfig())
+    assert dropped == [] and len(left) == 6

@@ -1,0 +1,249 @@
+"""``camnet bench frontend``: the image front end over the shipped layouts (issue 5).
+
+For each layout (rendered once with ``camnet render`` into ``OUT/<layout>/dataset``),
+each gravity noise level (the cameras' down vectors tilted by an isotropic Gaussian of
+that many degrees per axis, seeded, and ``gravity_sigma_deg`` set to it) and each
+two-view route, ``camnet calibrate`` runs in a fresh subprocess (so its wall time and
+peak memory are its own), and the benchmark records:
+
+- per-pair eta error ``wrap(eta - (theta_s - theta_t))`` in degrees (median, 90th
+  percentile, max) over every pair the route accepted (``two_view.json``, before
+  verification) and over the edges used (after verification);
+- the final yaw error, offset-aligned RMS and max in degrees, and the cameras estimated;
+- the time per image of the features, per pair of matching and of two-view geometry
+  (from the stage reports), the whole run's wall time and peak resident memory.
+
+The features and matches of a layout are computed once: every later case starts from a
+copy of the first case's store (``camnet.sqlite``), so its features and matching times
+are those of the first case, and the run's wall time is mostly geometry and the rest.
+
+Writes ``frontend.csv``, ``frontend_summary.txt`` and ``meta.json`` into ``--out``
+(default ``benchmarks/results/frontend``). ``python -m benchmarks.frontend`` works too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["DEFAULT_LAYOUTS", "add_arguments", "run", "run_one_case"]
+
+logger = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_LAYOUTS = ("grid_3x3", "grid_5x5", "ring_12", "corridor_10", "plaza_random_20")
+DEFAULT_GRAVITY_NOISE_DEG = (0.0, 0.1, 0.2, 0.5)
+ROUTES = ("upright", "five-point", "eight-point")
+
+COLUMNS = [
+    "layout", "route", "gravity_noise_deg", "status", "cameras", "estimated",
+    "yaw_rms_aligned_deg", "yaw_max_aligned_deg", "yaw_rms_anchored_deg",
+    "pairs_ok", "pair_eta_median_deg", "pair_eta_p90_deg", "pair_eta_max_deg",
+    "edges_used", "edge_eta_median_deg", "edge_eta_p90_deg", "edge_eta_max_deg",
+    "features_s_per_image", "matching_s_per_pair", "geometry_s_per_pair",
+    "wall_s", "peak_rss_mb",
+]
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers a,b,..., got {text!r}") from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``camnet bench frontend`` (beside the common ``--out --seed --trials``)."""
+    parser.add_argument("--layouts", default=",".join(DEFAULT_LAYOUTS),
+                        help="comma-separated layouts of configs/ (default: "
+                             + ",".join(DEFAULT_LAYOUTS) + ")")
+    parser.add_argument("--gravity-noise-deg", type=_float_list,
+                        default=DEFAULT_GRAVITY_NOISE_DEG, metavar="a,b,...",
+                        help="gravity noise levels, deg per axis (default 0,0.1,0.2,0.5)")
+    parser.add_argument("--routes", default=",".join(ROUTES),
+                        help="comma-separated two-view routes (default: all three)")
+    parser.add_argument("--budget-s", type=float, default=900.0,
+                        help="wall-time budget of one calibration (default 900 s)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.KEY=VALUE",
+                        help="config override passed to every calibration (repeatable)")
+
+
+def _noisy_cameras(dataset: Path, out: Path, noise_deg: float, seed: int) -> Path:
+    """Write ``out/cameras.yaml``: the dataset's cameras with their gravity tilted."""
+    from pipeline.io.cameras import load_cameras, make_camera, write_cameras
+    from pipeline.types import CameraSet
+    from synth.dataset import perturb_down
+
+    cams = load_cameras(dataset / "cameras.yaml")
+    rng = np.random.default_rng([seed, int(round(noise_deg * 1000))])
+    sigma = math.radians(noise_deg)
+    new = []
+    for c in cams.cameras:
+        down = perturb_down(c.down_cam, sigma, rng)
+        new.append(make_camera(c.id, c.image, c.intrinsics, down_cam=down / np.linalg.norm(down),
+                               distortion=c.distortion, gravity_sigma_rad=sigma,
+                               height_m=c.height_m))
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "cameras.yaml"
+    write_cameras(path, CameraSet(cameras=tuple(new), anchor=cams.anchor, source=path))
+    return path
+
+
+def _eta_errors_deg(pairs, truth: dict) -> np.ndarray:
+    out = []
+    for p in pairs:
+        true = truth[p["source"]] - truth[p["target"]]
+        d = (p["eta_rad"] - true + math.pi) % (2 * math.pi) - math.pi
+        out.append(abs(math.degrees(d)))
+    return np.array(out)
+
+
+def _stats(x: np.ndarray) -> tuple:
+    if len(x) == 0:
+        return (None, None, None)
+    return (float(np.median(x)), float(np.percentile(x, 90)), float(np.max(x)))
+
+
+def run_one_case(*, dataset: str, cameras: str, out: str, route: str,
+                 overrides: list, store_from: str | None = None) -> dict:
+    """One calibration (called in a subprocess by :func:`run`); returns its figures."""
+    from pipeline.config import load_config
+    from pipeline.errors import CamnetError
+    from pipeline.io.ground_truth import load_ground_truth
+    from pipeline.stages import run_calibrate
+    from pipeline.workdir import WorkDir
+
+    logging.basicConfig(level=logging.WARNING)
+    out_p = Path(out)
+    if out_p.exists():
+        shutil.rmtree(out_p)
+    out_p.mkdir(parents=True)
+    if store_from:
+        shutil.copy2(store_from, WorkDir(out_p).store_path)
+        # Mark the folder as a camnet folder so the copied store is kept.
+        WorkDir(out_p).save_json("inputs", {})
+    config = load_config(None, [*overrides, f"two_view.route={route}", "report.plots=false"])
+    t0 = time.perf_counter()
+    status = "ok"
+    try:
+        run_calibrate(dataset, out_p, config, cameras=cameras,
+                      ground_truth=Path(dataset) / "ground_truth.yaml")
+    except CamnetError as exc:  # e.g. nothing matched: still report what was written
+        status = f"error: {exc}"
+    wall = time.perf_counter() - t0
+    wd = WorkDir(out_p)
+    truth = load_ground_truth(Path(dataset) / "ground_truth.yaml").yaw_rad_by_id
+    res = json.loads(wd.result_path.read_text()) if wd.result_exists() else None
+    tv = wd.load_json("two_view")["pairs"] if wd.json_exists("two_view") else []
+    pairs_ok = [p for p in tv if p.get("ok")]
+    pe = _stats(_eta_errors_deg(pairs_ok, truth))
+    ee = _stats(_eta_errors_deg(res["edges"], truth) if res else np.array([]))
+    m = res["metrics"] if res else {}
+
+    def rep(stage, key):
+        return wd.load_stage_report(stage).get(key) if wd.stage_report_exists(stage) else None
+
+    return {
+        "status": status,
+        "cameras": len(res["cameras"]) if res else None,
+        "estimated": sum(c["status"] == "estimated" for c in res["cameras"]) if res else 0,
+        "yaw_rms_aligned_deg": m.get("yaw_rms_aligned_deg"),
+        "yaw_max_aligned_deg": m.get("yaw_max_aligned_deg"),
+        "yaw_rms_anchored_deg": m.get("yaw_rms_anchored_deg"),
+        "pairs_ok": len(pairs_ok),
+        "pair_eta_median_deg": pe[0], "pair_eta_p90_deg": pe[1], "pair_eta_max_deg": pe[2],
+        "edges_used": len(res["edges"]) if res else 0,
+        "edge_eta_median_deg": ee[0], "edge_eta_p90_deg": ee[1], "edge_eta_max_deg": ee[2],
+        "features_s_per_image": rep("features", "seconds_per_image"),
+        "matching_s_per_pair": rep("matching", "seconds_per_pair"),
+        "geometry_s_per_pair": rep("two_view", "seconds_per_pair"),
+        "calibrate_s": wall,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``camnet bench frontend``; prints the summary table."""
+    from benchmarks import _common
+    from pipeline.commands.render import run_render
+    from pipeline.errors import ConfigError
+
+    out = Path(args.out) if getattr(args, "out", None) else _common.default_out_dir("frontend")
+    seed = int(getattr(args, "seed", 0) or 0)
+    layouts = [s.strip() for s in args.layouts.split(",") if s.strip()]
+    routes = [s.strip() for s in args.routes.split(",") if s.strip()]
+    for r in routes:
+        if r not in ROUTES:
+            raise ConfigError(f"--routes: {r!r} is not one of {', '.join(ROUTES)}")
+    for name in layouts:
+        if not (REPO / "configs" / f"{name}.yaml").is_file():
+            raise ConfigError(f"--layouts: no configs/{name}.yaml")
+    rows = []
+    t_all = time.perf_counter()
+    timings = {}
+    for name in layouts:
+        dataset = out / name / "dataset"
+        if not (dataset / "cameras.yaml").is_file():
+            t0 = time.perf_counter()
+            run_render(REPO / "configs" / f"{name}.yaml", dataset, force=True, progress=False)
+            timings[f"render.{name}"] = time.perf_counter() - t0
+        base_store = None
+        for noise in args.gravity_noise_deg:
+            cams = _noisy_cameras(dataset, out / name / f"cameras_g{noise:g}", noise, seed)
+            for route in routes:
+                case_out = out / name / f"{route}_g{noise:g}"
+                res = _common.run_case(
+                    "benchmarks.frontend:run_one_case",
+                    {"dataset": str(dataset), "cameras": str(cams), "out": str(case_out),
+                     "route": route, "overrides": list(args.overrides),
+                     "store_from": base_store},
+                    budget_s=args.budget_s,
+                )
+                row = {"layout": name, "route": route, "gravity_noise_deg": noise,
+                       "wall_s": res.wall_s,
+                       "peak_rss_mb": None if res.maxrss_bytes is None
+                       else res.maxrss_bytes / 2**20}
+                if res.status == "ok":
+                    row.update(res.value)
+                    if base_store is None:
+                        base_store = str(case_out / "camnet.sqlite")
+                else:
+                    row["status"] = f"{res.status}: {res.error}"
+                rows.append(row)
+                print(_common.format_table([row], COLUMNS[:8] + ["edge_eta_median_deg",
+                                                                  "wall_s"]).splitlines()[-1],
+                      flush=True)
+    timings["total"] = time.perf_counter() - t_all
+    _common.write_csv(out / "frontend.csv", rows, COLUMNS)
+    table = _common.format_table(rows, COLUMNS)
+    (out / "frontend_summary.txt").write_text(table + "\n")
+    _common.write_meta(out, command=sys.argv, seeds={"gravity_noise": seed},
+                       timings_s=timings,
+                       extra={"layouts": layouts, "routes": routes,
+                              "gravity_noise_deg": list(args.gravity_noise_deg),
+                              "overrides": list(args.overrides)})
+    print(table)
+    print(f"wrote {out / 'frontend.csv'}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.frontend",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--trials", type=int, default=None, help="unused (one run per case)")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

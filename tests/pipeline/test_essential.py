@@ -314,3 +314,38 @@ def test_points_shape_checked():
             confidence=0.99,
             max_iterations=10,
         )
+
+
+def test_ransac_accept_and_local_optimize(rng):
+    is_inlier = np.arange(100) % 2 == 0
+    mock = _MockModel(is_inlier)
+    # A check that refuses every good hypothesis: only the bad ones can win.
+    res = ransac(
+        100,
+        3,
+        mock.solver,
+        mock.residuals,
+        threshold=1.0,
+        confidence=0.99,
+        max_iterations=50,
+        min_iterations=1,
+        rng=rng,
+        accept=lambda model, idx: model != "good",
+    )
+    assert res.model == "bad" and res.iterations == 50 and not res.inlier_mask.any()
+    # Local optimisation turning the first hypothesis into the good model: the
+    # stopping rule then sees w = 0.5 at once, 35 samples (s = 3, p = 0.99).
+    mock = _MockModel(is_inlier)
+    res = ransac(
+        100,
+        3,
+        mock.solver,
+        mock.residuals,
+        threshold=1.0,
+        confidence=0.99,
+        max_iterations=1000,
+        min_iterations=1,
+        rng=rng,
+        local_optimize=lambda model, mask: "good",
+    )
+    assert res.model == "good" and res.iterations == 35

@@ -13,6 +13,7 @@ from pipeline.gravity import down_from_level_from_cam, level_from_cam_from_tilt_
 from pipeline.rotation import geodesic_angle_rad, rot_z
 from pipeline.upright import (
     _retract_prior_state,
+    deleted_residuals_px,
     eta_gravity_sensitivity,
     eta_variance_of_prior_state,
     exp_so3,
@@ -278,3 +279,52 @@ def test_eta_gravity_sensitivity_is_tan_squared_of_pitch(pitch_deg):
     expected = math.tan(math.radians(pitch_deg)) ** 2
     assert gv == pytest.approx(expected, abs=1e-8)
     assert gu == pytest.approx(expected, abs=1e-8)
+
+
+# --- influential matches -------------------------------------------------------------
+
+
+def test_deleted_residual_hand_worked():
+    # y = a x through (1, 1), (1, 1), (1, 1), (10, 20): a = 203 / 103, and the last
+    # point has leverage h = 100 / 103. Its residual 20 - 10 a = 0.29126; left out, the
+    # fit is a = 1 and it misses by 20 - 10 = 10 = r / (1 - h) exactly (linear LS).
+    x = np.array([1.0, 1.0, 1.0, 10.0])
+    y = np.array([1.0, 1.0, 1.0, 20.0])
+    a = (x @ y) / (x @ x)
+    r = y - a * x
+    h = x**2 / (x @ x)
+    d = deleted_residuals_px(r, h)
+    assert d[3] == pytest.approx(10.0, rel=1e-12)
+    # The three low-leverage points keep about their residual: 0.97 / (1 - 1/103).
+    assert d[0] == pytest.approx(abs(1 - 203 / 103) / (1 - 1 / 103), rel=1e-12)
+    assert r[3] == pytest.approx(20 - 2030 / 103, rel=1e-12)
+
+
+def test_high_leverage_wrong_match_is_dropped():
+    """Regression: benchmark pair (seed 0, level 2, pair 16), gravity noise 0.2 deg.
+
+    Match 54 is a wrong match 0.9 px from its epipolar line, in front of both cameras,
+    with leverage 0.79: kept, it moved eta by 0.1 deg (5 sigma).
+    """
+    from benchmarks.two_view import random_pair
+    from pipeline.config import TwoViewConfig
+    from pipeline.two_view import estimate_relative_yaw
+
+    s = math.radians(0.2)
+    p = random_pair(np.random.default_rng([0, 2, 16]), gravity_sigma_rad=s)
+    assert not p.is_inlier[54]
+    m, info = estimate_relative_yaw(
+        p.pts_v_px,
+        p.pts_u_px,
+        p.K_v,
+        p.K_u,
+        p.G_v,
+        p.G_u,
+        TwoViewConfig(),
+        gravity_sigma_v_rad=s,
+        gravity_sigma_u_rad=s,
+    )
+    assert not info.inlier_mask[54]
+    err = abs(wrap(m.eta_rad - p.eta_true_rad))
+    assert err < 3 * m.eta_sigma_rad
+    assert math.degrees(err) < 0.08

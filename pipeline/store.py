@@ -13,7 +13,10 @@ So a changed setting or a changed image misses the store and is recomputed, whil
 unchanged one is read back. Each ``put_*`` is one transaction: a run killed at any point
 leaves every row either fully written or absent (SQLite's journal rolls back a
 half-written transaction when the file is next opened), and the rerun recomputes only
-the absent rows. The database runs in WAL mode with ``synchronous=FULL``.
+the absent rows. The database runs in WAL mode with ``synchronous=NORMAL``: a commit is
+durable across a crash or kill of the process (what resumption needs); after a power cut
+the last commits may be lost, never the database's consistency, and a rerun recomputes
+them. (``FULL`` would fsync every row: 7.5 ms each here, seconds per run.)
 
 Arrays are stored as ``.npy`` bytes (dtype and shape preserved exactly).
 """
@@ -135,7 +138,7 @@ class Store:
         try:
             self._conn = sqlite3.connect(str(self.path), timeout=60.0, isolation_level=None)
             self._conn.execute("PRAGMA journal_mode=WAL")
-            self._conn.execute("PRAGMA synchronous=FULL")
+            self._conn.execute("PRAGMA synchronous=NORMAL")
             self._conn.executescript(_SCHEMA)
             check = self._conn.execute("PRAGMA quick_check").fetchone()[0]
         except sqlite3.DatabaseError as exc:

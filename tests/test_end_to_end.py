@@ -19,9 +19,10 @@ from pipeline.io.schema import validate
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: Measured on this machine: RMS 0.023 deg, max 0.036 deg (default config, seed 0).
-MAX_RMS_ALIGNED_DEG = 0.05
-MAX_MAX_ALIGNED_DEG = 0.1
+#: Measured on this machine: RMS 0.012 deg, max 0.020 deg (default config, layout seed 0;
+#: 0.023 / 0.036 with an earlier two-view stage). The bounds keep a 2.5-3x margin.
+MAX_RMS_ALIGNED_DEG = 0.03
+MAX_MAX_ALIGNED_DEG = 0.06
 
 
 @pytest.mark.slow

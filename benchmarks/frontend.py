@@ -18,7 +18,9 @@ copy of the first case's store (``camnet.sqlite``), so its features and matching
 are those of the first case, and the run's wall time is mostly geometry and the rest.
 
 Writes ``frontend.csv``, ``frontend_summary.txt`` and ``meta.json`` into ``--out``
-(default ``benchmarks/results/frontend``). ``python -m benchmarks.frontend`` works too.
+(default ``benchmarks/results/frontend``); the rendered datasets and the calibration
+folders go to ``--work`` (default ``out/bench-frontend``, not committed).
+``python -m benchmarks.frontend`` works too.
 """
 
 from __future__ import annotations
@@ -44,12 +46,28 @@ DEFAULT_GRAVITY_NOISE_DEG = (0.0, 0.1, 0.2, 0.5)
 ROUTES = ("upright", "five-point", "eight-point")
 
 COLUMNS = [
-    "layout", "route", "gravity_noise_deg", "status", "cameras", "estimated",
-    "yaw_rms_aligned_deg", "yaw_max_aligned_deg", "yaw_rms_anchored_deg",
-    "pairs_ok", "pair_eta_median_deg", "pair_eta_p90_deg", "pair_eta_max_deg",
-    "edges_used", "edge_eta_median_deg", "edge_eta_p90_deg", "edge_eta_max_deg",
-    "features_s_per_image", "matching_s_per_pair", "geometry_s_per_pair",
-    "wall_s", "peak_rss_mb",
+    "layout",
+    "route",
+    "gravity_noise_deg",
+    "status",
+    "cameras",
+    "estimated",
+    "yaw_rms_aligned_deg",
+    "yaw_max_aligned_deg",
+    "yaw_rms_anchored_deg",
+    "pairs_ok",
+    "pair_eta_median_deg",
+    "pair_eta_p90_deg",
+    "pair_eta_max_deg",
+    "edges_used",
+    "edge_eta_median_deg",
+    "edge_eta_p90_deg",
+    "edge_eta_max_deg",
+    "features_s_per_image",
+    "matching_s_per_pair",
+    "geometry_s_per_pair",
+    "wall_s",
+    "peak_rss_mb",
 ]
 
 
@@ -62,19 +80,43 @@ def _float_list(text: str) -> tuple[float, ...]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``camnet bench frontend`` (beside the common ``--out --seed --trials``)."""
-    parser.add_argument("--layouts", default=",".join(DEFAULT_LAYOUTS),
-                        help="comma-separated layouts of configs/ (default: "
-                             + ",".join(DEFAULT_LAYOUTS) + ")")
-    parser.add_argument("--gravity-noise-deg", type=_float_list,
-                        default=DEFAULT_GRAVITY_NOISE_DEG, metavar="a,b,...",
-                        help="gravity noise levels, deg per axis (default 0,0.1,0.2,0.5)")
-    parser.add_argument("--routes", default=",".join(ROUTES),
-                        help="comma-separated two-view routes (default: all three)")
-    parser.add_argument("--budget-s", type=float, default=900.0,
-                        help="wall-time budget of one calibration (default 900 s)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="SECTION.KEY=VALUE",
-                        help="config override passed to every calibration (repeatable)")
+    parser.add_argument(
+        "--layouts",
+        default=",".join(DEFAULT_LAYOUTS),
+        help="comma-separated layouts of configs/ (default: " + ",".join(DEFAULT_LAYOUTS) + ")",
+    )
+    parser.add_argument(
+        "--gravity-noise-deg",
+        type=_float_list,
+        default=DEFAULT_GRAVITY_NOISE_DEG,
+        metavar="a,b,...",
+        help="gravity noise levels, deg per axis (default 0,0.1,0.2,0.5)",
+    )
+    parser.add_argument(
+        "--routes",
+        default=",".join(ROUTES),
+        help="comma-separated two-view routes (default: all three)",
+    )
+    parser.add_argument(
+        "--work",
+        default=str(REPO / "out" / "bench-frontend"),
+        metavar="DIR",
+        help="rendered datasets and calibration folders (default out/bench-frontend)",
+    )
+    parser.add_argument(
+        "--budget-s",
+        type=float,
+        default=900.0,
+        help="wall-time budget of one calibration (default 900 s)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override passed to every calibration (repeatable)",
+    )
 
 
 def _noisy_cameras(dataset: Path, out: Path, noise_deg: float, seed: int) -> Path:
@@ -89,9 +131,17 @@ def _noisy_cameras(dataset: Path, out: Path, noise_deg: float, seed: int) -> Pat
     new = []
     for c in cams.cameras:
         down = perturb_down(c.down_cam, sigma, rng)
-        new.append(make_camera(c.id, c.image, c.intrinsics, down_cam=down / np.linalg.norm(down),
-                               distortion=c.distortion, gravity_sigma_rad=sigma,
-                               height_m=c.height_m))
+        new.append(
+            make_camera(
+                c.id,
+                c.image,
+                c.intrinsics,
+                down_cam=down / np.linalg.norm(down),
+                distortion=c.distortion,
+                gravity_sigma_rad=sigma,
+                height_m=c.height_m,
+            )
+        )
     out.mkdir(parents=True, exist_ok=True)
     path = out / "cameras.yaml"
     write_cameras(path, CameraSet(cameras=tuple(new), anchor=cams.anchor, source=path))
@@ -113,8 +163,15 @@ def _stats(x: np.ndarray) -> tuple:
     return (float(np.median(x)), float(np.percentile(x, 90)), float(np.max(x)))
 
 
-def run_one_case(*, dataset: str, cameras: str, out: str, route: str,
-                 overrides: list, store_from: str | None = None) -> dict:
+def run_one_case(
+    *,
+    dataset: str,
+    cameras: str,
+    out: str,
+    route: str,
+    overrides: list,
+    store_from: str | None = None,
+) -> dict:
     """One calibration (called in a subprocess by :func:`run`); returns its figures."""
     from pipeline.config import load_config
     from pipeline.errors import CamnetError
@@ -135,8 +192,13 @@ def run_one_case(*, dataset: str, cameras: str, out: str, route: str,
     t0 = time.perf_counter()
     status = "ok"
     try:
-        run_calibrate(dataset, out_p, config, cameras=cameras,
-                      ground_truth=Path(dataset) / "ground_truth.yaml")
+        run_calibrate(
+            dataset,
+            out_p,
+            config,
+            cameras=cameras,
+            ground_truth=Path(dataset) / "ground_truth.yaml",
+        )
     except CamnetError as exc:  # e.g. nothing matched: still report what was written
         status = f"error: {exc}"
     wall = time.perf_counter() - t0
@@ -160,9 +222,13 @@ def run_one_case(*, dataset: str, cameras: str, out: str, route: str,
         "yaw_max_aligned_deg": m.get("yaw_max_aligned_deg"),
         "yaw_rms_anchored_deg": m.get("yaw_rms_anchored_deg"),
         "pairs_ok": len(pairs_ok),
-        "pair_eta_median_deg": pe[0], "pair_eta_p90_deg": pe[1], "pair_eta_max_deg": pe[2],
+        "pair_eta_median_deg": pe[0],
+        "pair_eta_p90_deg": pe[1],
+        "pair_eta_max_deg": pe[2],
         "edges_used": len(res["edges"]) if res else 0,
-        "edge_eta_median_deg": ee[0], "edge_eta_p90_deg": ee[1], "edge_eta_max_deg": ee[2],
+        "edge_eta_median_deg": ee[0],
+        "edge_eta_p90_deg": ee[1],
+        "edge_eta_max_deg": ee[2],
         "features_s_per_image": rep("features", "seconds_per_image"),
         "matching_s_per_pair": rep("matching", "seconds_per_pair"),
         "geometry_s_per_pair": rep("two_view", "seconds_per_pair"),
@@ -186,31 +252,40 @@ def run(args: argparse.Namespace) -> int:
     for name in layouts:
         if not (REPO / "configs" / f"{name}.yaml").is_file():
             raise ConfigError(f"--layouts: no configs/{name}.yaml")
+    work = Path(args.work)
     rows = []
     t_all = time.perf_counter()
     timings = {}
     for name in layouts:
-        dataset = out / name / "dataset"
+        dataset = work / name / "dataset"
         if not (dataset / "cameras.yaml").is_file():
             t0 = time.perf_counter()
             run_render(REPO / "configs" / f"{name}.yaml", dataset, force=True, progress=False)
             timings[f"render.{name}"] = time.perf_counter() - t0
         base_store = None
         for noise in args.gravity_noise_deg:
-            cams = _noisy_cameras(dataset, out / name / f"cameras_g{noise:g}", noise, seed)
+            cams = _noisy_cameras(dataset, work / name / f"cameras_g{noise:g}", noise, seed)
             for route in routes:
-                case_out = out / name / f"{route}_g{noise:g}"
+                case_out = work / name / f"{route}_g{noise:g}"
                 res = _common.run_case(
                     "benchmarks.frontend:run_one_case",
-                    {"dataset": str(dataset), "cameras": str(cams), "out": str(case_out),
-                     "route": route, "overrides": list(args.overrides),
-                     "store_from": base_store},
+                    {
+                        "dataset": str(dataset),
+                        "cameras": str(cams),
+                        "out": str(case_out),
+                        "route": route,
+                        "overrides": list(args.overrides),
+                        "store_from": base_store,
+                    },
                     budget_s=args.budget_s,
                 )
-                row = {"layout": name, "route": route, "gravity_noise_deg": noise,
-                       "wall_s": res.wall_s,
-                       "peak_rss_mb": None if res.maxrss_bytes is None
-                       else res.maxrss_bytes / 2**20}
+                row = {
+                    "layout": name,
+                    "route": route,
+                    "gravity_noise_deg": noise,
+                    "wall_s": res.wall_s,
+                    "peak_rss_mb": None if res.maxrss_bytes is None else res.maxrss_bytes / 2**20,
+                }
                 if res.status == "ok":
                     row.update(res.value)
                     if base_store is None:
@@ -218,26 +293,37 @@ def run(args: argparse.Namespace) -> int:
                 else:
                     row["status"] = f"{res.status}: {res.error}"
                 rows.append(row)
-                print(_common.format_table([row], COLUMNS[:8] + ["edge_eta_median_deg",
-                                                                  "wall_s"]).splitlines()[-1],
-                      flush=True)
+                print(
+                    _common.format_table(
+                        [row], COLUMNS[:8] + ["edge_eta_median_deg", "wall_s"]
+                    ).splitlines()[-1],
+                    flush=True,
+                )
     timings["total"] = time.perf_counter() - t_all
     _common.write_csv(out / "frontend.csv", rows, COLUMNS)
     table = _common.format_table(rows, COLUMNS)
     (out / "frontend_summary.txt").write_text(table + "\n")
-    _common.write_meta(out, command=sys.argv, seeds={"gravity_noise": seed},
-                       timings_s=timings,
-                       extra={"layouts": layouts, "routes": routes,
-                              "gravity_noise_deg": list(args.gravity_noise_deg),
-                              "overrides": list(args.overrides)})
+    _common.write_meta(
+        out,
+        command=sys.argv,
+        seeds={"gravity_noise": seed},
+        timings_s=timings,
+        extra={
+            "layouts": layouts,
+            "routes": routes,
+            "gravity_noise_deg": list(args.gravity_noise_deg),
+            "overrides": list(args.overrides),
+        },
+    )
     print(table)
     print(f"wrote {out / 'frontend.csv'}")
     return 0
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.frontend",
-                                     description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.frontend", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("--out", default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--trials", type=int, default=None, help="unused (one run per case)")

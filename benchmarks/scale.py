@@ -9,7 +9,9 @@ that builds the graph from the seed, runs the estimator, and then, on the same g
 same process, one reference solve: the anchored weighted Laplacian (the step-C normal equations,
 paper eq. 16, with the true ``K_bar``) by pyamg smoothed aggregation + CG to a relative residual
 of 1e-10 (:func:`benchmarks.references.laplacian_reference_solve`). Every stage time is printed
-as a ratio to that reference. Peak memory is the child's ``ru_maxrss`` right after the estimator
+as a ratio to that reference (``ratio_*``, wall time), and the whole estimate also as a ratio
+of process CPU times (``ratio_cpu``, ``time.process_time``), which is the steadier figure on a
+shared machine where other jobs stretch wall times. Peak memory is the child's ``ru_maxrss`` right after the estimator
 (it includes the interpreter, imports and the graph; the ``rss_graph_mb`` column is the same
 figure right after building the graph). A case that exceeds ``--budget-s`` is killed and
 reported as "did not finish"; larger cases of the same family are then skipped for that
@@ -90,6 +92,9 @@ COLUMNS = (
     "ratio_k",
     "ratio_step_c",
     "ratio_total",
+    "estimate_cpu_s",
+    "ref_cpu_s",
+    "ratio_cpu",
     "ref_setup_s",
     "ref_solve_s",
     "ref_iterations",
@@ -115,6 +120,7 @@ _TABLE = (
     "estimate_s",
     "ref_s",
     "ratio_total",
+    "ratio_cpu",
     "peak_rss_mb",
 )
 
@@ -185,6 +191,7 @@ def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
     }
     if method != "reference":
         t1 = time.perf_counter()
+        c1 = time.process_time()
         k_hat = None
         if method in CAMNET_METHODS:
             est, info = estimate_yaws(graph, cfg)
@@ -198,11 +205,14 @@ def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
         else:
             theta_hat = refs.REFERENCE_SOLVERS[method][0](graph)
         out["estimate_s"] = time.perf_counter() - t1
+        out["estimate_cpu_s"] = time.process_time() - c1
         out["peak_rss_mb"] = _rss_mb()
         out["W"] = w_index(theta_hat, truth.theta_rad)
         kk = k_hat if k_hat is not None else k_of_region(graph, theta_hat)
         out["k_class_ok"] = refs.same_k_class(graph, kk, truth.k_bar)
+    c2 = time.process_time()
     ref = refs.laplacian_reference_solve(graph, truth.k_bar)
+    out["ref_cpu_s"] = time.process_time() - c2
     out["W_true_K"] = w_index(wrap(ref.theta), truth.theta_rad)  # step C with K = K_bar
     out.update(
         {
@@ -237,6 +247,8 @@ def _row(case: str, method: str, res: _common.CaseResult) -> dict:
                 row[f"ratio_{stage}"] = row[f"{stage}_s"] / ref
         if row.get("estimate_s") is not None:
             row["ratio_total"] = row["estimate_s"] / ref
+        if row.get("estimate_cpu_s") is not None and row.get("ref_cpu_s"):
+            row["ratio_cpu"] = row["estimate_cpu_s"] / row["ref_cpu_s"]
     return row
 
 

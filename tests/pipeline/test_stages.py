@@ -238,3 +238,31 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path):
     kept[4]["eta_rad"] -= np.radians(0.4)
     left, dropped, _ = _estimate_with_residual_check(cs, kept, CamnetConfig())
     assert dropped == [] and len(left) == 6
+
+
+@pytest.mark.slow
+def test_jpeg_images_and_a_hand_written_cameras_file(tmp_path):
+    # What a user writes: JPEG files, tilt/roll instead of a down vector, ids of their own.
+    src = tmp_path / "src"
+    make_room_dataset(src, yaws_deg=[0.0, 25.0, 50.0, 75.0])
+    ds = tmp_path / "shop"
+    (ds / "pics").mkdir(parents=True)
+    names = ["door", "till", "aisle", "back"]
+    for i, name in enumerate(names):
+        img = cv2.imread(str(src / "images" / f"cam_{i:02d}.png"))
+        cv2.imwrite(str(ds / "pics" / f"{name}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    intr = "{fx: 240.0, fy: 240.0, cx: 159.5, cy: 119.5, width: 320, height: 240}"
+    text = "cameras:\n" + "".join(
+        f"  - id: {n}\n    image: pics/{n}.jpg\n    intrinsics: {intr}\n"
+        f"    tilt_deg: 8.0\n    roll_deg: 0.0\n"
+        for n in names
+    )
+    (ds / "cams.yaml").write_text(text)
+    run = run_calibrate(ds, tmp_path / "out", NO_PLOTS, cameras=ds / "cams.yaml")
+    res = run.result
+    assert [c["id"] for c in res["cameras"]] == names and res["anchor"] == "door"
+    assert all(c["status"] == "estimated" for c in res["cameras"])
+    # Offset-aligned within 0.4 deg (JPEG at 320 x 240; the anchor's edge is the weakest).
+    d = np.array([c["yaw_deg"] for c in res["cameras"]]) - [0.0, 25.0, 50.0, 75.0]
+    assert np.abs(d - d.mean()).max() < 0.4
+    assert "metrics" in res and res["metrics"].get("num_compared") is None

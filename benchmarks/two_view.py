@@ -12,8 +12,8 @@ Routes: ``upright`` (the default: the gravity prior weighted by the true sigma),
 ``eight-point`` and, if ``pycolmap`` imports (bench extra), ``pycolmap``
 (``estimate_calibrated_two_view_geometry``: LO-RANSAC five-point with Sampson
 refinement) whose ``cam2_from_cam1`` goes through the same gravity alignment. Every
-route sees the same pairs. Per (route, sigma): median, 90th percentile and max of
-``|wrap(eta - eta_true)|`` in degrees, failures, the RMS of ``error / eta_sigma``
+route sees the same pairs. Per (route, sigma): median, RMS, 90th percentile and max
+of ``|wrap(eta - eta_true)|`` in degrees, failures, the RMS of ``error / eta_sigma``
 (1 for a calibrated uncertainty) and the mean wall and CPU time per pair (the CPU
 time of this process: robust to a loaded machine; pycolmap may use threads, its
 RANSAC is told to use one); with pycolmap, the ratio of each route's median error
@@ -378,6 +378,7 @@ def _summarise(rows, routes, levels) -> list[dict]:
                 "pairs": len(sel),
                 "failed": int(sum(not r["ok"] for r in sel)),
                 "median_deg": float(np.median(err)) if err.size else math.nan,
+                "rms_deg": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
                 "p90_deg": float(np.percentile(err, 90)) if err.size else math.nan,
                 "max_deg": float(err.max()) if err.size else math.nan,
                 "z_rms": float(np.sqrt(np.mean(z**2))) if err.size else math.nan,
@@ -401,6 +402,7 @@ _TABLE = (
     "pairs",
     "failed",
     "median_deg",
+    "rms_deg",
     "p90_deg",
     "max_deg",
     "z_rms",

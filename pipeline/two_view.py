@@ -23,10 +23,15 @@ the std of the eta error from 0.11 deg (given G's) to 0.03 deg.
 
 Its uncertainty ``eta_sigma_rad`` is first order: for the upright route with exact
 gravity ``var(eta)`` is the ``[0, 0]`` entry of ``sigma_px^2 (J^T J)^-1`` of the
-refinement; for the other routes the 5-DoF Sampson Jacobian is evaluated at the
-estimate on its inliers and ``var(eta) = j^T Cov(w) j`` with ``j`` the row of
-``G_u`` along up; the given gravity noise is added through the extraction
-(:func:`pipeline.upright.eta_gravity_sensitivity`).
+refinement, with inexact gravity ``g^T H^-1 g`` over the 7 parameters of the
+gravity-prior refinement (pose and gravity; ``g = d eta / d params``); for the other
+routes the 5-DoF Sampson Jacobian is evaluated at the estimate on its inliers and
+``var(eta) = j^T Cov(w) j`` with ``j`` the row of ``G_u`` along up, plus the given
+gravity noise through the extraction (``sigma^2 tan^2(pitch)`` per camera,
+:func:`pipeline.upright.eta_gravity_sensitivity`). On the benchmark pairs the RMS of
+``error / eta_sigma`` is 1.0-1.2 for the upright and five-point routes and 1.3-1.6
+for eight-point, whose algebraic estimate is not the Sampson optimum the covariance
+describes (an ``xfail`` test records it).
 """
 
 from __future__ import annotations

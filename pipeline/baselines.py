@@ -16,6 +16,7 @@ of the output (eq. 10): ``k = q(A theta_hat - eta)``, so ``residual = wrap(A the
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -226,13 +227,15 @@ def estimate_spectral(
 
     Solver (``config.spectral_solver``): dense ``eigh`` up to
     ``spectral_dense_max_cameras``, else LOBPCG for the largest eigenpair. For LOBPCG the
-    matrix is first gauge-transformed by the tree spread ``g`` of ``eta`` (eq. 20):
+    matrix is first gauge-transformed by ``g``, the Minimal cycles-algorithm's estimate:
     ``H' = E^* H E`` with ``E = diag(exp(i g))`` has the same eigenvalues and eigenvectors
-    ``E^* z``, and its phases are small (zero on tree edges), so it is close to the real
-    (normalised) weighted adjacency ``S``. LOBPCG starts from the noise-free eigenvector
-    (``D^1/2 1`` normalised, or ones) and is preconditioned by pyamg smoothed aggregation for
-    ``(lambda_S + delta) I - S`` (``delta = 1e-3 lambda_S``, ``lambda_S`` = 1 normalised, the
-    largest degree otherwise), applied to real and imaginary parts. The estimator is
+    ``E^* z``, and its phases are noise-sized, so it is close to the real (normalised)
+    weighted adjacency ``S``. LOBPCG starts from the noise-free eigenvector (``D^1/2 1``, or
+    ones) and is preconditioned by pyamg smoothed aggregation for ``(lambda_S + delta) I - S``
+    (``delta = 1e-3 lambda_S``, ``lambda_S`` = 1 normalised, the largest degree otherwise),
+    applied to real and imaginary parts. (With the tree spread of ``eta`` as gauge the
+    non-tree phases are whole fundamental-cycle misclosures and LOBPCG stalls on large
+    grids.) The estimator is
     unchanged: the same eigenvector, computed in a better basis.
 
     Returns
@@ -277,7 +280,14 @@ def estimate_spectral(
     converged = True
     gauge = np.zeros(n)
     if kind == "lobpcg" and n >= 3:
-        gauge = tree_spread(graph, tree, graph.eta_rad)
+        from pipeline.so2 import estimate_yaws
+
+        # Gauge: the Minimal cycles estimate, so that every phase of H' is noise-sized (a tree
+        # spread leaves whole fundamental-cycle misclosures on the non-tree edges).
+        first, _ = estimate_yaws(
+            graph, dataclasses.replace(config, method="minimal-cycles", yaw_std="none"), adj=adj
+        )
+        gauge = first.yaw_rad
     H = hermitian_measurement_matrix(graph, gauge if kind == "lobpcg" else None)
     Dm = sp.diags(scale)
     H = (Dm @ H @ Dm).tocsr()

@@ -146,7 +146,8 @@ def grid_with_holes(
     ----------
     n : int
     holes : tuple of (r0, c0, r1, c1)
-        Holes as fractions of the side, rows ``[r0 n, r1 n)`` and columns ``[c0 n, c1 n)``.
+        Holes as fractions of the side, rows ``[r0 n, r1 n)`` and columns ``[c0 n, c1 n)``
+        (each bound rounded half up).
         Holes must not touch the border (the grid stays connected); the faces around a hole
         are long cycles.
 
@@ -156,8 +157,8 @@ def grid_with_holes(
     """
     keep = np.ones((n, n), dtype=bool)
     for r0, c0, r1, c1 in holes:
-        ra, rb = int(round(r0 * n)), int(round(r1 * n))
-        ca, cb = int(round(c0 * n)), int(round(c1 * n))
+        ra, rb = int(np.floor(r0 * n + 0.5)), int(np.floor(r1 * n + 0.5))
+        ca, cb = int(np.floor(c0 * n + 0.5)), int(np.floor(c1 * n + 0.5))
         if ra < 1 or ca < 1 or rb > n - 1 or cb > n - 1:
             raise ValueError(f"hole {(r0, c0, r1, c1)} touches the border of a {n}-grid")
         keep[ra:rb, ca:cb] = False

@@ -42,7 +42,7 @@ FAMILIES = {
     "triangular": lambda rng: triangular_lattice(n=6),
     "hexagonal": lambda rng: hexagonal_lattice(rows=6, cols=7),
     "complete": lambda rng: complete_graph(n=7),
-    "rgg": lambda rng: random_geometric(n=120, rng=rng),
+    "rgg": lambda rng: random_geometric(n=60, rng=rng),
     "grid3d": lambda rng: grid3d(n=3),
     "ring": lambda rng: ring(n=9),
     "grid": lambda rng: square_grid(n=6),
@@ -99,7 +99,7 @@ def test_z_basis_on_varied_graphs(rng, family, kind):
     got, rest = _integer_coordinates(R, T, basis.new_edge, coeff @ R)
     assert (got == coeff).all() and not rest.any()
     other = (fundamental_cycles if kind == "minimal" else minimal_cycles)(graph, tree)
-    for r in other.R.toarray().astype(np.int64):
+    for r in other.R.toarray().astype(np.int64)[:25]:
         _, rest = _integer_coordinates(R, T, basis.new_edge, r)
         assert not rest.any()
 

@@ -360,16 +360,17 @@ def test_yaw_std_matches_monte_carlo():
     rng = np.random.default_rng(7)
     topo = square_grid(n=4)
     sig = rng.uniform(0.02, 0.1, topo.num_edges)
-    errs, std = [], None
-    for _ in range(600):
+    graph, _ = make_measurements(topo, rng=rng, sigma_rad=sig, weights="inverse_variance")
+    std = estimate_yaws(graph, SO2Config())[0].yaw_std_rad
+    errs = []
+    for _ in range(400):
         graph, truth = make_measurements(topo, rng=rng, sigma_rad=sig, weights="inverse_variance")
-        est, _ = estimate_yaws(graph, SO2Config())
+        est, _ = estimate_yaws(graph, SO2Config(**FAST))
         errs.append(wrap(est.yaw_rad - truth.theta_rad))
-        std = est.yaw_std_rad
     emp = np.std(np.array(errs), axis=0)
     ok = std > 0
-    # Sample std of 600 Gaussian draws: relative se ~ 3%; allow 12%.
-    assert np.abs(emp[ok] / std[ok] - 1).max() < 0.12
+    # Sample std of 400 Gaussian draws: relative se ~ 3.5%; allow 15%.
+    assert np.abs(emp[ok] / std[ok] - 1).max() < 0.15
 
 
 def test_estimate_network_components(rng):

@@ -299,3 +299,21 @@ def test_rolled_camera_frames(rng):
     model, _ = _run(p)
     assert abs(wrap(model.eta_rad - p.eta_true_rad)) < 1e-9
     assert rot_x(0.0).shape == (3, 3)
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_degenerate_inputs_are_decisions(rng, route):
+    K = default_K()
+    G = level_from_cam_from_tilt_roll(0.1, 0.0)
+    cfg = TwoViewConfig(route=route, ransac_max_iterations=200)
+    same = np.tile([[100.0, 200.0]], (30, 1))
+    model, info = estimate_relative_yaw(same, same, K, K, G, G, cfg)
+    assert model is None and info.decision.startswith("degenerate")
+    # Two identical images: no motion at all. E is undefined (the essential routes
+    # refuse), but the upright model is not: eta = 0.
+    pts = rng.uniform([0, 0], [639, 479], (30, 2))
+    model, info = estimate_relative_yaw(pts, pts, K, K, G, G, cfg)
+    if route == "upright":
+        assert info.ok and abs(model.eta_rad) < 1e-9
+    else:
+        assert model is None and info.decision == "degenerate: no essential matrix"

@@ -138,20 +138,26 @@ def _match_l2(
     keep_all = np.empty(len(a), bool)
     for s in range(0, len(a), chunk):
         ac = a[s : s + chunk]
-        d = np.einsum("ij,ij->i", ac, ac)[:, None] + b2[None, :] - 2.0 * (ac @ b.T)
-        np.maximum(d, 0.0, out=d)
+        a2 = np.einsum("ij,ij->i", ac, ac)
+        d = ac @ b.T
+        d *= -2.0
+        d += b2[None, :]  # squared distance minus |a_i|^2 (same order along each row)
         r = np.arange(len(ac))
         j1 = np.argmin(d, axis=1)
-        d1 = d[r, j1].copy()
+        d1 = d[r, j1]
+        d[r, j1] = np.inf
+        d2 = d.min(axis=1)
+        d[r, j1] = d1
+        d += a2[:, None]  # full squared distances, for the columns' best rows
         cmin = np.argmin(d, axis=0)
         cval = d[cmin, np.arange(len(b))]
         better = cval < col_best
         col_best[better] = cval[better]
         col_arg[better] = cmin[better] + s
-        d[r, j1] = np.inf
-        d2 = np.min(d, axis=1)
         j1_all[s : s + chunk] = j1
-        keep_all[s : s + chunk] = np.sqrt(d1) < ratio * np.sqrt(d2)
+        keep_all[s : s + chunk] = np.sqrt(np.maximum(d1 + a2, 0.0)) < ratio * np.sqrt(
+            np.maximum(d2 + a2, 0.0)
+        )
     idx = np.flatnonzero(keep_all)
     if mutual:
         idx = idx[col_arg[j1_all[idx]] == idx]

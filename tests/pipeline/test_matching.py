@@ -109,3 +109,28 @@ def test_bag_of_words_is_normalised_and_seeded(ring_features):
     np.testing.assert_allclose(np.linalg.norm(h[:4], axis=1), 1.0)
     assert not h[4].any()
     np.testing.assert_array_equal(h, bag_of_words([*ring_features[:4], None], cfg))
+
+
+def test_l2_matching_equals_opencv_bfmatcher(rng):
+    import cv2
+
+    a = rng.random((300, 128)).astype(np.float32)
+    b = np.vstack(
+        [
+            a[:150] + 0.05 * rng.random((150, 128)).astype(np.float32),
+            rng.random((200, 128)).astype(np.float32),
+        ]
+    )[rng.permutation(350)]
+    for ratio, mutual in ((0.8, True), (0.9, False)):
+        ours = match_descriptors(a, b, "sift", MatchingConfig(ratio=ratio, mutual=mutual))
+        bf = cv2.BFMatcher(cv2.NORM_L2)
+        ref = {
+            (m[0].queryIdx, m[0].trainIdx)
+            for m in bf.knnMatch(a, b, k=2)
+            if m[0].distance < ratio * m[1].distance
+        }
+        if mutual:
+            back = {m.queryIdx: m.trainIdx for m in bf.match(b, a)}
+            ref = {(i, j) for i, j in ref if back[j] == i}
+        assert set(map(tuple, ours.tolist())) == ref
+        assert 100 < len(ref) <= 300

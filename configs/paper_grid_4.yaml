@@ -11,5 +11,5 @@ generator:
   tilt_deg: [30.0, 40.0]
   roll_deg: [-4.0, 4.0]
   yaw_deg: 0.0
-  yaw_jitter_deg: 25.0
+  yaw_jitter_deg: 20.0
   position_jitter_m: 0.3

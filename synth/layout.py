@@ -176,6 +176,12 @@ class RenderOptions:
         "1 + e, e Gaussian with this standard deviation in percent (seeded).",
         minimum=0,
     )
+    max_anisotropy: float = _opt(
+        16.0,
+        "Anisotropic texture filtering (1 = off): keeps ground at grazing angles sharp.",
+        minimum=1,
+        maximum=16,
+    )
     znear_m: float = _opt(0.05, "Near clipping distance, metres.", exclusiveMinimum=0)
     zfar_m: float = _opt(600.0, "Far clipping distance, metres.", exclusiveMinimum=0)
     overlap_step_m: float = _opt(

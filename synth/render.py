@@ -125,6 +125,38 @@ class RenderStats:
         return n / self.frames_s if n > 0 and self.frames_s > 0 else float("nan")
 
 
+_TEXTURE_CLASS = None
+
+
+def _texture_class(pr):
+    """A pyrender ``Texture`` that also sets anisotropic filtering when uploaded.
+
+    pyrender sets trilinear mipmapping only, so ground seen at grazing angles blurs
+    to nothing (a known trap). ``GL_TEXTURE_MAX_ANISOTROPY`` (core in GL 4.6, the
+    ``EXT_texture_filter_anisotropic`` extension before) keeps it sharp along the
+    viewing direction. Where the driver lacks it, the call fails harmlessly.
+    """
+    global _TEXTURE_CLASS
+    if _TEXTURE_CLASS is None:
+        from OpenGL import GL
+
+        class AnisotropicTexture(pr.Texture):
+            max_anisotropy = 1.0
+
+            def _add_to_context(self):
+                super()._add_to_context()
+                if self.max_anisotropy > 1.0:
+                    try:
+                        GL.glBindTexture(self.tex_type, self._texid)
+                        GL.glTexParameterf(self.tex_type, 0x84FE, self.max_anisotropy)
+                        GL.glBindTexture(self.tex_type, 0)
+                    except GL.GLError:  # driver without anisotropic filtering
+                        logger.warning("anisotropic filtering unavailable")
+
+        _TEXTURE_CLASS = AnisotropicTexture
+    return _TEXTURE_CLASS
+
+
 class Renderer:
     """One pyrender offscreen renderer and scene, reused for every camera.
 
@@ -186,7 +218,8 @@ class Renderer:
             # GL_UNPACK_ALIGNMENT is 4: RGB rows of other lengths would upload sheared.
             source = np.dstack([source, np.full(source.shape[:2], 255, np.uint8)])
             channels = "RGBA"
-        texture = pr.Texture(source=source, source_channels=channels, sampler=sampler)
+        texture = _texture_class(pr)(source=source, source_channels=channels, sampler=sampler)
+        texture.max_anisotropy = float(self.options.max_anisotropy)
         material = pr.MetallicRoughnessMaterial(
             baseColorTexture=texture,
             metallicFactor=0.0,

@@ -145,13 +145,22 @@ def _value_noise(shape_hw, cells_hw, rng, channels=3) -> np.ndarray:
 
 
 def random_texture(
-    height_px: int, width_px: int, texel_m: float, rng: np.random.Generator, *, density_per_m2
+    height_px: int,
+    width_px: int,
+    texel_m: float,
+    rng: np.random.Generator,
+    *,
+    density_per_m2: float,
+    camo_m: float = 0.3,
+    camo_weight: float = 0.6,
 ) -> np.ndarray:
     """A non-periodic, multi-scale RGB texture, (height_px, width_px, 3) uint8.
 
-    Colour noise at wavelengths from ~16 m down to ~4 texels, then random filled
-    ellipses, rotated rectangles, polygons and strokes whose sizes are log-uniform
-    from 3 texels to ~1.5 m, with random colours, then a little per-texel grain.
+    Colour noise at wavelengths of 16, 4 and 1 m, mixed (``camo_weight``) with a
+    "camouflage" of sharp-edged colour bands cut from noise of wavelength ``camo_m``,
+    then random filled ellipses, rotated rectangles, polygons and strokes whose sizes
+    are log-uniform from 3 texels to ~1.5 m, with random colours, then a little
+    per-texel grain.
     Colours are kept in [20, 235] so lighting neither clips nor crushes them.
     """
     h, w = int(height_px), int(width_px)
@@ -163,9 +172,20 @@ def random_texture(
         cells = (ext_h / wavelength_m + 2, ext_w / wavelength_m + 2)
         low += weight * _value_noise(small, cells, rng)
     img = cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
-    fine_cells = (min(h / 4, ext_h / 0.25), min(w / 4, ext_w / 0.25))
-    img = 0.8 * img + 0.2 * _value_noise((h, w), fine_cells, rng)
-    img = np.clip(40.0 + 175.0 * img, 0, 255).astype(np.uint8)
+    # "Camouflage": a single-channel noise field cut into bands of random colours
+    # (a 256-entry lookup table), sharp-edged blobs at every position, nothing periodic.
+    camo_cells = (min(h / 6, ext_h / camo_m), min(w / 6, ext_w / camo_m))
+    field = _value_noise((h, w), camo_cells, rng, channels=1)[..., 0]
+    field = cv2.normalize(field, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    bands = np.repeat(rng.integers(30, 226, (256 // 24 + 1, 3)), 24, axis=0)[:256]
+    lut = bands.astype(np.uint8).reshape(256, 1, 3)
+    camo = cv2.LUT(cv2.merge([field, field, field]), lut)
+    del field
+    # 40 + 175 low-frequency colour, mixed with the camouflage, saturated to uint8.
+    img = cv2.addWeighted(
+        cv2.convertScaleAbs(img, alpha=175.0, beta=40.0), 1 - camo_weight, camo, camo_weight, 0.0
+    )
+    del camo
     area = ext_h * ext_w
     n_shapes = int(round(density_per_m2 * area))
     min_px, max_px = 3.0, max(4.0, 1.5 / texel_m)
@@ -214,8 +234,10 @@ def random_texture(
                 max(1, int(s * aspect[i] / 6)),
                 cv2.LINE_AA,
             )
-    grain = rng.normal(0.0, 6.0, (h, w, 1)).astype(np.float32)
-    return np.clip(img.astype(np.float32) + grain, 20, 235).astype(np.uint8)
+    # Per-texel grain, uniform in [-10, 10] grey levels (std 6), the same on R, G, B.
+    grain = rng.integers(0, 21, (h, w), dtype=np.uint8)
+    img = cv2.subtract(cv2.add(img, cv2.merge([grain, grain, grain])), (10.0, 10.0, 10.0, 0.0))
+    return np.clip(img, 20, 235, out=img)
 
 
 def _quad(x0, y0, x1, y1, uv_bounds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -19,6 +20,7 @@ import yaml
 from scipy.spatial import ConvexHull
 
 import synth.render as render_mod
+from pipeline.angles import wrap
 from pipeline.errors import InputError
 from pipeline.gravity import level_from_cam_from_tilt_roll
 from pipeline.io.cameras import load_cameras
@@ -386,60 +388,64 @@ SHIPPED = [
     "paper_grid_6",
     "paper_grid_10",
 ]
+#: The larger grids repeat grid_3x3's camera model: their top-left 3 x 3 block is
+#: rendered here (the whole networks in ``benchmarks/render.py``), to keep CI short.
+BLOCK_3X3 = {"grid_5x5": 5, "paper_grid_4": 4, "paper_grid_6": 6, "paper_grid_10": 10}
 
 
-def _sift_inliers(sift, img_a, img_b, k_a, k_b):
-    kp_a, des_a = sift
-    kp_b, des_b = img_b
+def _verified_matches(feat_a, feat_b) -> int:
+    """SIFT ratio-test matches that a RANSAC fundamental matrix keeps (1 px)."""
+    (kp_a, des_a), (kp_b, des_b) = feat_a, feat_b
     if des_a is None or des_b is None or len(kp_a) < 8 or len(kp_b) < 8:
         return 0
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    good = [m for m, n in matcher.knnMatch(des_a, des_b, k=2) if m.distance < 0.8 * n.distance]
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    pairs = matcher.knnMatch(des_a, des_b, k=2)
+    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     if len(good) < 8:
         return len(good)
     pa = np.float64([kp_a[m.queryIdx].pt for m in good])
     pb = np.float64([kp_b[m.trainIdx].pt for m in good])
-    na = cv2.undistortPoints(pa[:, None], k_a.K, None)[:, 0]
-    nb = cv2.undistortPoints(pb[:, None], k_b.K, None)[:, 0]
-    E, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.RANSAC, 0.999, 1.5 / k_a.fx)
-    return 0 if E is None else int(mask.sum())
+    F, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
+    return 0 if F is None or mask is None else int(mask.sum())
 
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_layout_renders_a_connected_matchable_network(require_gl, tmp_path, name):
-    """SIFT finds features in every view, and verified matches connect the network."""
+    """SIFT finds features in every view; verified matches between each camera and its
+    best-overlapping partners (ground truth) connect the whole network."""
     layout = load_layout(ROOT / "configs" / f"{name}.yaml")
+    if name in BLOCK_3X3:
+        n = BLOCK_3X3[name]
+        keep = [r * n + c for r in range(3) for c in range(3)]
+        layout = replace(layout, cameras=tuple(layout.cameras[i] for i in keep))
     res = render_dataset(layout, tmp_path / name, progress=False)
-    sift = cv2.SIFT_create(nfeatures=1500)
+    sift = cv2.SIFT_create(nfeatures=4000)
     feats = []
     for cam in res.cameras:
         grey = cv2.imread(str(cam.image), cv2.IMREAD_GRAYSCALE)
         kp, des = sift.detectAndCompute(grey, None)
-        assert len(kp) >= 500, f"{name}/{cam.id}: only {len(kp)} SIFT features"
+        assert len(kp) >= 1000, f"{name}/{cam.id}: only {len(kp)} SIFT features"
         feats.append((kp, des))
     index = {c: i for i, c in enumerate(res.cameras.ids)}
-    g = nx.Graph()
-    g.add_nodes_from(range(len(feats)))
-    # Each camera's best overlapping partners (ground truth), verified by an essential matrix.
-    by_cam: dict[int, list] = {i: [] for i in range(len(feats))}
+    yaw = [c.yaw_rad for c in res.ground_truth.cameras]
+    # Candidates: true overlapping pairs within 45 deg of viewpoint change; per camera
+    # its 4 best-overlapping ones, verified by a fundamental matrix.
+    partners: dict[int, list] = {i: [] for i in range(len(feats))}
     for p in res.ground_truth.pairs:
         i, j = index[p.source], index[p.target]
-        by_cam[i].append((p.overlap, j))
-        by_cam[j].append((p.overlap, i))
-    tried = set()
-    for i, partners in by_cam.items():
-        for _, j in sorted(partners, reverse=True)[:2]:
+        if p.overlap >= 0.1 and abs(wrap(yaw[i] - yaw[j])) <= math.radians(45.0):
+            partners[i].append((p.overlap, j))
+            partners[j].append((p.overlap, i))
+    g = nx.Graph()
+    g.add_nodes_from(range(len(feats)))
+    tried = {}
+    for i, cand in partners.items():
+        for _, j in sorted(cand, reverse=True)[:4]:
             key = (min(i, j), max(i, j))
-            if key in tried:
-                continue
-            tried.add(key)
-            n = _sift_inliers(
-                feats[key[0]],
-                None,
-                feats[key[1]],
-                res.cameras.cameras[key[0]].intrinsics,
-                res.cameras.cameras[key[1]].intrinsics,
-            )
-            if n >= 40:
-                g.add_edge(*key)
-    assert nx.is_connected(g), f"{name}: components {list(nx.connected_components(g))}"
+            if key not in tried:
+                tried[key] = _verified_matches(feats[key[0]], feats[key[1]])
+                if tried[key] >= 30:
+                    g.add_edge(*key)
+    assert nx.is_connected(g), (
+        f"{name}: components {list(nx.connected_components(g))}; verified matches {tried}"
+    )

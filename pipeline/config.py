@@ -224,6 +224,8 @@ class TwoViewConfig:
     ransac_min_iterations: int = 20
     # Seed of the RANSAC sampler (deterministic runs).
     seed: int = 0
+    # Upright route: minimal samples solved and scored together (vectorised).
+    ransac_batch_size: int = 8
     # Fewest matches to attempt a pair, and fewest final inliers to accept it.
     min_matches: int = 15
     min_inliers: int = 15

@@ -131,6 +131,9 @@ def ransac(
     rng: np.random.Generator,
     accept: Callable[[Any, np.ndarray], bool] | None = None,
     local_optimize: Callable[[Any, np.ndarray], Any] | None = None,
+    batch_size: int = 1,
+    batch_solver: Callable[[np.ndarray], tuple[list, np.ndarray]] | None = None,
+    batch_residuals: Callable[[list], np.ndarray] | None = None,
 ) -> RansacResult:
     """MSAC-scored RANSAC with the adaptive stopping rule of [FB].
 
@@ -162,11 +165,38 @@ def ransac(
         hypothesis (LO-RANSAC: O. Chum, J. Matas, J. Kittler, "Locally optimized
         RANSAC", DAGM 2003); its result replaces the hypothesis if it scores better.
         The stopping rule then sees the larger inlier ratio, so fewer samples run.
+    batch_size : int
+        Samples drawn, solved and scored together (vectorised solvers). The stopping
+        rule is checked between batches, so up to ``batch_size - 1`` more samples
+        than the rule asks for may run (never more than ``max_iterations``).
+    batch_solver : callable, optional
+        ``batch_solver(samples) -> (models, rows)`` for a (B, s) array of samples:
+        every model with the row of the sample it came from. Default: ``solver``
+        on each row.
+    batch_residuals : callable, optional
+        ``batch_residuals(models) -> (H, N)``. Default: ``residuals`` of each model.
 
     Returns
     -------
     RansacResult
     """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if batch_solver is None:
+
+        def batch_solver(samples):
+            models, rows = [], []
+            for row, sample in enumerate(samples):
+                got = list(solver(sample))
+                models.extend(got)
+                rows.extend([row] * len(got))
+            return models, np.asarray(rows, dtype=np.int64)
+
+    if batch_residuals is None:
+
+        def batch_residuals(models):
+            return np.stack([residuals(m) for m in models])
+
     best_model = None
     best_score = math.inf
     best_mask = np.zeros(num_points, dtype=bool)
@@ -174,24 +204,34 @@ def ransac(
     thr2 = threshold * threshold
     it = 0
     while it < min(needed, max_iterations):
-        it += 1
-        sample = rng.choice(num_points, size=sample_size, replace=False)
-        for model in solver(sample):
-            r2 = np.square(residuals(model))
-            score = float(np.minimum(r2, thr2).sum())
-            if score < best_score and (accept is None or accept(model, sample)):
-                best_score, best_model, best_mask = score, model, r2 < thr2
-                if local_optimize is not None:
-                    lo = local_optimize(best_model, best_mask)
-                    if lo is not None:
-                        r2 = np.square(residuals(lo))
-                        lo_score = float(np.minimum(r2, thr2).sum())
-                        if lo_score < best_score:
-                            best_score, best_model, best_mask = lo_score, lo, r2 < thr2
-                k = ransac_iterations(best_mask.mean(), sample_size, confidence)
-                needed = (
-                    max_iterations if not math.isfinite(k) else max(min_iterations, math.ceil(k))
-                )
+        b = min(batch_size, min(needed, max_iterations) - it)
+        it += b
+        if b == 1:
+            samples = rng.choice(num_points, size=sample_size, replace=False)[None, :]
+        else:  # b samples without replacement within each: the s smallest random keys
+            samples = np.argpartition(rng.random((b, num_points)), sample_size - 1, axis=1)
+            samples = samples[:, :sample_size]
+        models, rows = batch_solver(samples)
+        if len(models) == 0:
+            continue
+        r2_all = np.square(batch_residuals(models))
+        scores = np.minimum(r2_all, thr2).sum(axis=1)
+        for h in np.argsort(scores, kind="stable"):
+            if scores[h] >= best_score:
+                break
+            if accept is not None and not accept(models[h], samples[rows[h]]):
+                continue
+            best_score, best_model, best_mask = float(scores[h]), models[h], r2_all[h] < thr2
+            if local_optimize is not None:
+                lo = local_optimize(best_model, best_mask)
+                if lo is not None:
+                    r2 = np.square(residuals(lo))
+                    lo_score = float(np.minimum(r2, thr2).sum())
+                    if lo_score < best_score:
+                        best_score, best_model, best_mask = lo_score, lo, r2 < thr2
+            k = ransac_iterations(best_mask.mean(), sample_size, confidence)
+            needed = max_iterations if not math.isfinite(k) else max(min_iterations, math.ceil(k))
+            break
     return RansacResult(best_model, best_mask, it, best_score)
 
 

@@ -90,6 +90,7 @@ __all__ = [
     "refine_upright",
     "tangent_basis",
     "upright_3pt",
+    "upright_3pt_batch",
     "upright_essential",
     "upright_residuals_and_jacobian",
 ]
@@ -205,6 +206,97 @@ def upright_3pt(b_v: np.ndarray, b_u: np.ndarray) -> list[tuple[float, np.ndarra
             t = t / n
         solutions.append((eta, t))
     return solutions
+
+
+def _pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise product of polynomials (ascending coefficients), (B, na) x (B, nb)."""
+    out = np.zeros((a.shape[0], a.shape[1] + b.shape[1] - 1))
+    for i in range(a.shape[1]):
+        out[:, i : i + b.shape[1]] += a[:, i : i + 1] * b
+    return out
+
+
+def upright_3pt_batch(
+    b_v: np.ndarray, b_u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`upright_3pt` on B samples at once (vectorised; same constraint (U2)).
+
+    Parameters
+    ----------
+    b_v, b_u : (B, 3, 3)
+        Level-frame bearings of the three matches of each sample.
+
+    Returns
+    -------
+    eta : (H,) float
+    t_L : (H, 3) float, unit
+    rows : (H,) int
+        The sample each solution comes from. Samples whose sextic has a vanishing
+        leading coefficient (a root at eta = pi) are solved by :func:`upright_3pt`.
+    """
+    bv, bu = np.asarray(b_v, dtype=np.float64), np.asarray(b_u, dtype=np.float64)
+    zero = np.zeros(bv.shape[:2])
+    px = np.stack([bv[..., 0], -2.0 * bv[..., 1], -bv[..., 0]], axis=-1)  # (B, 3, 3)
+    py = np.stack([bv[..., 1], 2.0 * bv[..., 0], -bv[..., 1]], axis=-1)
+    pz = np.stack([bv[..., 2], zero, bv[..., 2]], axis=-1)
+    wx = py * bu[..., 2:3] - pz * bu[..., 1:2]
+    wy = pz * bu[..., 0:1] - px * bu[..., 2:3]
+    wz = px * bu[..., 1:2] - py * bu[..., 0:1]
+    M = np.stack([wx, wy, wz], axis=2)  # (B, point, component, coefficient)
+    a, b, c = M[:, 0], M[:, 1], M[:, 2]
+    det = (
+        _pmul(a[:, 0], _pmul(b[:, 1], c[:, 2]) - _pmul(b[:, 2], c[:, 1]))
+        - _pmul(a[:, 1], _pmul(b[:, 0], c[:, 2]) - _pmul(b[:, 2], c[:, 0]))
+        + _pmul(a[:, 2], _pmul(b[:, 0], c[:, 1]) - _pmul(b[:, 1], c[:, 0]))
+    )  # (B, 7), ascending
+    scale = np.abs(det).max(axis=1)
+    ok = np.isfinite(scale) & (scale > 0)
+    det = det / np.where(ok, scale, 1.0)[:, None]
+    regular = ok & (np.abs(det[:, 6]) > 1e-9)
+    etas, ts, rows = [], [], []
+    idx = np.flatnonzero(regular)
+    if idx.size:
+        mon = det[idx, :6] / det[idx, 6:7]  # monic: x^6 + sum mon_k x^k
+        C = np.zeros((idx.size, 6, 6))
+        C[:, 0, :] = -mon[:, ::-1]
+        C[:, np.arange(1, 6), np.arange(5)] = 1.0
+        x = np.linalg.eigvals(C)  # (n, 6)
+        real = np.abs(x.imag) <= 1e-6 * (1.0 + np.abs(x.real))
+        r_row, r_col = np.nonzero(real)
+        eta = 2.0 * np.arctan(x.real[r_row, r_col])
+        row = idx[r_row]
+        c_, s_ = np.cos(eta), np.sin(eta)
+        Rz = np.zeros((eta.size, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
+        W = _cross(np.einsum("hij,hpj->hpi", Rz, bv[row]), bu[row])  # (H, 3, 3)
+        t = _cross(W[:, 0], W[:, 1])
+        n = np.linalg.norm(t, axis=1)
+        weak = n < 1e-9 * np.maximum(
+            np.linalg.norm(W[:, 0], axis=1) * np.linalg.norm(W[:, 1], axis=1), 1e-300
+        )
+        if weak.any():
+            t[weak] = np.linalg.svd(W[weak])[2][:, -1]
+            n[weak] = 1.0
+        etas.append(eta)
+        ts.append(t / n[:, None])
+        rows.append(row)
+    for r in np.flatnonzero(ok & ~regular):
+        for eta1, t1 in upright_3pt(bv[r], bu[r]):
+            etas.append(np.array([eta1]))
+            ts.append(t1[None, :])
+            rows.append(np.array([r]))
+    if not etas:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    return np.concatenate(etas), np.concatenate(ts), np.concatenate(rows).astype(np.int64)
+
+
+def _sampson_batch_px(F: np.ndarray, xh_v_px: np.ndarray, xh_u_px: np.ndarray) -> np.ndarray:
+    """:func:`pipeline.essential.sampson_error_px` for H matrices at once, (H, N)."""
+    Fx = np.matmul(F, xh_v_px.T)  # (H, 3, N): F x_v
+    Ftx = np.matmul(xh_u_px, F)  # (H, N, 3): F^T x_u
+    num = np.einsum("ni,hin->hn", xh_u_px, Fx)
+    den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, :, 0] ** 2 + Ftx[:, :, 1] ** 2
+    return num / np.sqrt(np.maximum(den, 1e-300))
 
 
 # --- models and their residuals ---------------------------------------------------------
@@ -720,11 +812,33 @@ def estimate_upright(
         F = Ku_inv_T @ upright_essential(eta, t, G_v, G_u) @ Kv_inv
         return sampson_error_px(F, xh_v, xh_u)
 
+    A_v = Ku_inv_T @ G_u.T  # F = A_v [t]_x Rz(eta) B_v
+    B_v = G_v @ Kv_inv
+
+    def batch_solver(samples):
+        eta, t, rows = upright_3pt_batch(b_v[samples], b_u[samples])
+        return list(zip(eta.tolist(), t, strict=True)), rows
+
+    def batch_residuals(models):
+        eta = np.array([m[0] for m in models])
+        t = np.array([m[1] for m in models])
+        c_, s_ = np.cos(eta), np.sin(eta)
+        Rz = np.zeros((eta.size, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
+        T = np.zeros((eta.size, 3, 3))
+        T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+        T[:, 1, 0], T[:, 2, 0], T[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+        F = A_v @ T @ Rz @ B_v
+        return _sampson_batch_px(F, xh_v, xh_u)
+
     res = ransac(
         n,
         3,
         solver,
         residuals,
+        batch_size=config.ransac_batch_size,
+        batch_solver=batch_solver,
+        batch_residuals=batch_residuals,
         threshold=thr_ransac,
         confidence=config.ransac_confidence,
         max_iterations=config.ransac_max_iterations,

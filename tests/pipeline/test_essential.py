@@ -349,3 +349,40 @@ def test_ransac_accept_and_local_optimize(rng):
         local_optimize=lambda model, mask: "good",
     )
     assert res.model == "good" and res.iterations == 35
+
+
+def test_ransac_in_batches_keeps_the_stopping_rule(rng):
+    is_inlier = np.arange(200) % 2 == 0
+    mock = _MockModel(is_inlier)
+    res = ransac(
+        200,
+        3,
+        mock.solver,
+        mock.residuals,
+        threshold=1.0,
+        confidence=0.99,
+        max_iterations=10_000,
+        min_iterations=1,
+        rng=rng,
+        batch_size=8,
+    )
+    first_good = next(i for i, s in enumerate(mock.samples) if is_inlier[s].all()) + 1
+    # The rule (35 samples) is checked between batches of 8, and the last batch is
+    # cut to what the rule still asks for.
+    assert res.iterations == max(35, 8 * math.ceil(first_good / 8))
+    assert len(mock.samples) == res.iterations
+    assert all(len(set(s.tolist())) == 3 for s in mock.samples)
+    assert res.model == "good"
+    with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
+        ransac(
+            10,
+            3,
+            mock.solver,
+            mock.residuals,
+            threshold=1.0,
+            confidence=0.99,
+            max_iterations=5,
+            min_iterations=1,
+            rng=rng,
+            batch_size=0,
+        )

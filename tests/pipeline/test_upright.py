@@ -24,6 +24,7 @@ from pipeline.upright import (
     refine_upright,
     tangent_basis,
     upright_3pt,
+    upright_3pt_batch,
     upright_residuals_and_jacobian,
 )
 from tests.pipeline.two_view_data import make_pair
@@ -328,3 +329,17 @@ def test_high_leverage_wrong_match_is_dropped():
     err = abs(wrap(m.eta_rad - p.eta_true_rad))
     assert err < 3 * m.eta_sigma_rad
     assert math.degrees(err) < 0.08
+
+
+def test_upright_3pt_batch_matches_the_single_solver(rng):
+    b_v = rng.normal(size=(40, 3, 3))
+    b_u = rng.normal(size=(40, 3, 3))
+    eta, t, rows = upright_3pt_batch(b_v, b_u)
+    assert eta.shape == rows.shape and t.shape == (eta.size, 3)
+    for r in range(40):
+        single = sorted(e for e, _ in upright_3pt(b_v[r], b_u[r]))
+        batch = sorted(eta[rows == r].tolist())
+        np.testing.assert_allclose(batch, single, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1.0, atol=1e-12)
+    empty = upright_3pt_batch(np.zeros((2, 3, 3)), np.zeros((2, 3, 3)))
+    assert empty[0].size == 0 and empty[1].shape == (0, 3)

@@ -105,11 +105,16 @@ _EZ = np.array([0.0, 0.0, 1.0])
 
 def tangent_basis(t: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to the unit vector ``t``."""
-    t = np.asarray(t, dtype=np.float64)
-    a = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = a - (a @ t) * t
-    b1 /= np.linalg.norm(b1)
-    return np.stack([b1, _cross(t, b1)], axis=1)
+    x, y, z = (float(v) for v in t)
+    # Seed e_x (or e_y when t is near e_x), minus its component along t.
+    if abs(x) < 0.9:
+        b = (1.0 - x * x, -x * y, -x * z)
+    else:
+        b = (-y * x, 1.0 - y * y, -y * z)
+    n = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+    b1 = (b[0] / n, b[1] / n, b[2] / n)
+    b2 = (y * b1[2] - z * b1[1], z * b1[0] - x * b1[2], x * b1[1] - y * b1[0])
+    return np.array([[b1[0], b2[0]], [b1[1], b2[1]], [b1[2], b2[2]]])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -42,10 +42,12 @@ __all__ = [
     "CAMNET_METHODS",
     "CASES",
     "SMOKE_CASES",
+    "SPECTRAL_TOLERANCES",
     "add_arguments",
     "measure_case",
     "run",
     "run_scale",
+    "spectral_tolerance_study",
 ]
 
 logger = logging.getLogger(__name__)
@@ -412,6 +414,60 @@ def _plot(out: Path, rows: list[dict]) -> dict:
     return files
 
 
+SPECTRAL_TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10)
+
+
+def spectral_tolerance_study(
+    *, out_dir: str | Path, seed: int = 0, tolerances: Sequence[float] = SPECTRAL_TOLERANCES
+) -> list[dict]:
+    """At what LOBPCG tolerance does the sparse spectral estimate's W equal the dense one's?
+
+    On a 40 x 40 grid and a 1500-camera random geometric graph (eps_bar = pi/8), the dense
+    eigensolver (``spectral_solver = "dense"``) against LOBPCG at each ``spectral_tol``.
+    Writes ``spectral_tolerance.csv``; returns its rows (``W_dense``, ``W``, ``rel_diff``,
+    ``max_yaw_diff_rad``, iterations, time).
+    """
+    from benchmarks.paper import w_index
+    from pipeline.config import SO2Config
+    from pipeline.so2 import estimate_yaws
+    from synth.measurements import make_measurements, random_geometric, square_grid
+
+    rows = []
+    for name, family, size in (("grid-40", "grid", 40), ("rgg-1500", "rgg", 1500)):
+        rng = _common.trial_rng(seed, 2, size)
+        topo = square_grid(n=size) if family == "grid" else random_geometric(n=size, rng=rng)
+        graph, truth = make_measurements(topo, rng=rng, eps_bar=EPS_BAR_RAD)
+        dense, _ = estimate_yaws(
+            graph, SO2Config(method="spectral", spectral_solver="dense", yaw_std="none")
+        )
+        w_dense = w_index(dense.yaw_rad, truth.theta_rad)
+        for tol in tolerances:
+            t0 = time.perf_counter()
+            est, info = estimate_yaws(
+                graph,
+                SO2Config(
+                    method="spectral", spectral_solver="lobpcg", spectral_tol=tol, yaw_std="none"
+                ),
+            )
+            w = w_index(est.yaw_rad, truth.theta_rad)
+            rows.append(
+                {
+                    "case": name,
+                    "N": graph.num_cameras,
+                    "spectral_tol": tol,
+                    "W_dense": w_dense,
+                    "W": w,
+                    "rel_diff": abs(w - w_dense) / w_dense,
+                    "max_yaw_diff_rad": float(np.max(np.abs(wrap(est.yaw_rad - dense.yaw_rad)))),
+                    "iterations": info.iterations,
+                    "converged": info.converged,
+                    "time_s": time.perf_counter() - t0,
+                }
+            )
+    _common.write_csv(Path(out_dir) / "spectral_tolerance.csv", rows)
+    return rows
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``camnet bench scale`` (the common ``--out --seed --trials`` come first)."""
     parser.add_argument(
@@ -437,6 +493,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="skip the optional reference libraries (gtsam, pycolmap)",
     )
     parser.add_argument("--no-plots", action="store_true", help="write no PNG files")
+    parser.add_argument(
+        "--spectral-tolerance",
+        action="store_true",
+        help="instead: compare the LOBPCG spectral estimate with the dense one "
+        "at tolerances " + ", ".join(f"{t:g}" for t in SPECTRAL_TOLERANCES),
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -447,6 +509,27 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--trials {args.trials}: bench scale runs one trial per case")
     if args.budget_s <= 0:
         raise ConfigError(f"--budget-s {args.budget_s}: must be positive")
+    out = Path(args.out) if args.out else _common.default_out_dir("scale")
+    if args.spectral_tolerance:
+        rows = spectral_tolerance_study(out_dir=out, seed=args.seed)
+        print(
+            _common.format_table(
+                rows,
+                [
+                    "case",
+                    "N",
+                    "spectral_tol",
+                    "W_dense",
+                    "W",
+                    "rel_diff",
+                    "max_yaw_diff_rad",
+                    "iterations",
+                    "time_s",
+                ],
+            )
+        )
+        print(f"wrote {out / 'spectral_tolerance.csv'}")
+        return 0
     cases = [c.strip() for c in args.sizes.split(",")] if args.sizes else list(CASES)
     if args.methods:
         methods = [m.strip() for m in args.methods.split(",")]
@@ -454,7 +537,6 @@ def run(args: argparse.Namespace) -> int:
         methods = ["reference", *CAMNET_METHODS]
         if not args.no_references:
             methods += refs.available_references()
-    out = Path(args.out) if args.out else _common.default_out_dir("scale")
     rows = run_scale(
         out_dir=out,
         cases=cases,

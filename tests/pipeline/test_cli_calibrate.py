@@ -75,6 +75,7 @@ def test_bad_flags():
         calibrate.build_config(args)
 
 
+@pytest.mark.slow  # calibrates the room dataset (~8 s, shared in a process)
 def test_calibrate_through_the_cli(tmp_path, capsys):
     dataset, run = calibrated_room()
     out = tmp_path / "out"

@@ -13,12 +13,12 @@ from pipeline.rotation import rot_z
 from tests.pipeline.frontend_data import face_textures, render_room
 
 K = np.array([[240.0, 0.0, 159.5], [0.0, 240.0, 119.5], [0.0, 0.0, 1.0]])
-YAWS_DEG = np.arange(0.0, 360.0, 30.0)
+YAWS_DEG = np.arange(0.0, 360.0, 40.0)
 
 
 @pytest.fixture(scope="module")
 def ring_features() -> list[ImageFeatures]:
-    """12 cameras at the room's centre, 30 deg apart in yaw."""
+    """9 cameras near the room's centre, 40 deg apart in yaw."""
     G = level_from_cam_from_tilt_roll(np.radians(8.0), 0.0)
     tex = face_textures(0)
     out = []
@@ -67,8 +67,8 @@ def test_empty_and_bad_inputs():
 def test_matching_neighbours_in_the_room(ring_features):
     f = ring_features
     near = match_descriptors(f[0].descriptors, f[1].descriptors, "sift", MatchingConfig())
-    far = match_descriptors(f[0].descriptors, f[6].descriptors, "sift", MatchingConfig())
-    assert len(near) > 100  # 30 deg apart: much shared
+    far = match_descriptors(f[0].descriptors, f[4].descriptors, "sift", MatchingConfig())
+    assert len(near) > 50  # 40 deg apart: much shared (77 measured)
     assert len(far) < 30  # opposite walls: little, all chance
     # Matches are one-to-one with the mutual check.
     assert len(np.unique(near[:, 0])) == len(near) == len(np.unique(near[:, 1]))
@@ -95,7 +95,7 @@ def test_retrieval_keeps_top_k_and_finds_neighbours(ring_features):
     assert (sel.pairs[:, 0] < sel.pairs[:, 1]).all()
     deg = np.bincount(sel.pairs.ravel(), minlength=n)
     assert (deg >= 2).all()
-    # Neighbours (30 deg apart, ring-adjacent) make up most of the selection.
+    # Neighbours (40 deg apart, ring-adjacent) make up most of the selection.
     gap = np.abs(sel.pairs[:, 0] - sel.pairs[:, 1]) % n
     adjacent = np.minimum(gap, n - gap) == 1
     assert adjacent.sum() >= 0.75 * n

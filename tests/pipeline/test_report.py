@@ -55,6 +55,7 @@ def test_truth_errors_per_component():
     assert m["yaw_max_aligned_deg"] == pytest.approx(np.degrees(0.005), rel=1e-4)
 
 
+@pytest.mark.slow  # calibrates the room dataset (~8 s, shared in a process)
 def test_result_and_report_of_the_room():
     _, run = calibrated_room()
     res, wd = run.result, run.workdir

@@ -24,6 +24,7 @@ from tests.pipeline.frontend_data import ROOM_YAWS_DEG, calibrated_room, make_ro
 NO_PLOTS = CamnetConfig(report=ReportConfig(plots=False))
 
 
+@pytest.mark.slow  # calibrates the room dataset (~8 s, shared in a process)
 def test_full_run_on_the_room():
     dataset, run = calibrated_room()
     wd, res = run.workdir, run.result

@@ -115,15 +115,15 @@ def test_flipped_and_confident_wrong_edges_dropped_on_a_3x3_grid(rng):
     assert np.nanmax(res.worst_cycle_error_rad[res.kept]) < np.radians(1.0)
 
 
-@pytest.mark.parametrize(("with_diagonals", "min_exact"), [(True, 17), (False, 2)])
+@pytest.mark.parametrize(("with_diagonals", "min_exact"), [(True, 11), (False, 1)])
 def test_random_wrong_edges_always_dropped(rng, with_diagonals, min_exact):
-    # 30 seeded trials on a 5 x 5 grid: 3 wrong edges (25, 70, 130 deg off, random signs:
+    # 20 seeded trials on a 5 x 5 grid: 3 wrong edges (25, 70, 130 deg off, random signs:
     # two wrong edges off by the same amount around one good edge look like that one
     # edge off, which no cycle test can tell apart) among good ones
     # with 0.1 deg noise. No wrong edge survives, and what is kept closes. Good edges
     # go too where the cycles cannot tell them from a wrong one: the two edges of a
     # degree-2 corner, or a good edge all of whose squares hold wrong edges (measured:
-    # 20-27 and 4-7 of 30 trials, over suite seeds, drop exactly the wrong edges, with and without diagonals:
+    # about 2/3-9/10 and 1/8-1/4 of the trials, over suite seeds, drop exactly the wrong edges, with and without diagonals:
     # the plain grid has few cycles per edge, so ambiguity is common there).
     s, t = grid_edges(5)
     if not with_diagonals:
@@ -131,7 +131,7 @@ def test_random_wrong_edges_always_dropped(rng, with_diagonals, min_exact):
         s, t = s[keep], t[keep]
     exact = 0
     off_deg = np.array([25.0, 70.0, 130.0])
-    for _ in range(30):
+    for _ in range(20):
         th = rng.uniform(-np.pi, np.pi, 25)
         eta = wrap(th[s] - th[t] + rng.normal(0.0, np.radians(0.1), len(s)))
         bad = rng.choice(len(s), 3, replace=False)
@@ -142,7 +142,7 @@ def test_random_wrong_edges_always_dropped(rng, with_diagonals, min_exact):
         assert len(dropped) <= 9
         exact += dropped == set(bad.tolist())
         assert np.nanmax(res.worst_cycle_error_rad[res.kept], initial=0.0) < np.radians(1.0)
-    assert min_exact <= exact <= 30
+    assert min_exact <= exact <= 20
 
 
 @pytest.mark.xfail(

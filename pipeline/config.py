@@ -80,6 +80,9 @@ class SO2Config:
     yaw_std_sketch_max_cameras: int = 50000
     yaw_std_probes: int = 64
     yaw_std_seed: int = 0  # seed of the sketch's random probes
+    # BLAS threads inside the solvers (count); 1 avoids multi-threaded BLAS spin-waiting on a
+    # busy machine (pyamg's setup ran 7x slower with 2 threads there); None: library default.
+    blas_threads: int | None = 1
 
 
 # --- measurements: validating relative-yaw files (pipeline/measurements.py) -----------

@@ -47,10 +47,16 @@ Erratum: Algorithm 2, line 6. ``K`` with a bar on the left means ``K_hat_{e_i}``
 the cycle's own new edge; each cycle is oriented to cross ``e_i`` forwards
 (``r_i(e_i) = +1``), which makes the sequential assignment the forward substitution of a
 unit lower-triangular system. Test: ``test_k_from_cycles_solves_eq14``.
+
+Erratum: Example 5.1. With eq. (10)'s sign (``A theta - eta - 2 pi K in [-pi, pi)``), the
+region ``theta_2 - theta_3 >= pi`` of the 3-ring is ``K_23 = +1`` and ``< -pi`` is
+``K_23 = -1``; the example prints them the other way round (eq. 5 agrees with eq. 10).
+Test: ``test_example_3_1_regions_and_step_c``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 
@@ -77,6 +83,7 @@ from pipeline.types import MeasurementGraph, NetworkEstimate, SO2Info, YawEstima
 __all__ = [
     "METHODS",
     "LaplacianSolver",
+    "blas_limit",
     "estimate_network",
     "estimate_yaws",
     "finish_estimate",
@@ -497,6 +504,23 @@ def finish_estimate(
 
 # --- Entry points --------------------------------------------------------------------------
 
+_THREADPOOLS = []
+
+
+def blas_limit(config: SO2Config):
+    """Context manager capping BLAS threads at ``config.blas_threads`` (None: no cap).
+
+    On a machine shared by busy processes multi-threaded OpenBLAS spin-waits; pyamg's setup
+    (Arnoldi spectral-radius estimates on long vectors) ran 7x slower with 2 threads there.
+    """
+    if config.blas_threads is None:
+        return contextlib.nullcontext()
+    if not _THREADPOOLS:
+        from threadpoolctl import ThreadpoolController
+
+        _THREADPOOLS.append(ThreadpoolController())
+    return _THREADPOOLS[0].limit(limits=int(config.blas_threads), user_api="blas")
+
 
 def _check_connected(graph: MeasurementGraph) -> None:
     if graph.num_cameras == 0:
@@ -562,12 +586,19 @@ def estimate_yaws(
         )
     check_graph(graph)
     _check_connected(graph)
-    if config.method in ("fl", "spectral"):
-        from pipeline import baselines
+    with blas_limit(config):
+        if config.method in ("fl", "spectral"):
+            from pipeline import baselines
 
-        fn = baselines.estimate_fl if config.method == "fl" else baselines.estimate_spectral
-        return fn(graph, config, adj=adj)
+            fn = baselines.estimate_fl if config.method == "fl" else baselines.estimate_spectral
+            return fn(graph, config, adj=adj)
+        return _two_step(graph, config, adj)
 
+
+def _two_step(
+    graph: MeasurementGraph, config: SO2Config, adj: Adjacency | None
+) -> tuple[YawEstimate, SO2Info]:
+    """Algorithms 1 and 2 with step C, on a checked connected graph."""
     t_start = time.perf_counter()
     adj = adjacency(graph) if adj is None else adj
     tree = spanning_tree(graph, config.tree, grid_cols=config.grid_cols, adj=adj)

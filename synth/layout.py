@@ -109,7 +109,7 @@ class SceneOptions:
     )
     num_objects: int = _opt(40, "Boxes and pillars placed on the fine ground patch.", minimum=0)
     object_height_m: tuple[float, float] = _opt(
-        (0.3, 2.5), "Height range of boxes and pillars, metres [low, high]."
+        (0.3, 2.5), "Height range of boxes, metres [low, high]; pillars are twice as tall."
     )
     object_size_m: tuple[float, float] = _opt(
         (0.3, 1.5), "Footprint size range of boxes and pillars, metres [low, high]."

@@ -58,7 +58,7 @@ def gl_pose_from_cv(R_world_from_cam: np.ndarray, position_m: np.ndarray) -> np.
     --------
     >>> from pipeline.gravity import C0_LEVEL_FROM_OPTICAL
     >>> T = gl_pose_from_cv(C0_LEVEL_FROM_OPTICAL, np.zeros(3))
-    >>> (-T[:3, 2]).tolist()  # the GL camera looks down its -z: along world +x here
+    >>> (0.0 - T[:3, 2]).tolist()  # the GL camera looks down its -z: along world +x here
     [1.0, 0.0, 0.0]
     """
     T = np.eye(4)

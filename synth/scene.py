@@ -33,7 +33,7 @@ __all__ = ["SceneObject", "SynthScene", "TexturedMesh", "build_scene", "random_t
 logger = logging.getLogger(__name__)
 
 _ATLAS_CELLS = 8  # the object atlas is _ATLAS_CELLS x _ATLAS_CELLS cells
-_ATLAS_CELL_PX = 256
+_ATLAS_CELL_PX = 128
 
 
 @dataclass(frozen=True)
@@ -195,45 +195,49 @@ def random_texture(
     colours = rng.integers(20, 236, (n_shapes, 3))
     angles = rng.uniform(0, 180, n_shapes)
     aspect = rng.uniform(0.3, 1.0, n_shapes)
+    # Geometry of every shape computed up front (vectorised); the loop only draws.
+    t = np.radians(angles)
+    ct, st = np.cos(t), np.sin(t)
+    half_l, half_w = sizes / 2, sizes * aspect / 2
+    # Rotated rectangles: corners (n, 4, 2).
+    lx = np.array([-1.0, 1.0, 1.0, -1.0])[None] * half_l[:, None]
+    ly = np.array([-1.0, -1.0, 1.0, 1.0])[None] * half_w[:, None]
+    rects = np.stack(
+        [
+            xs[:, None] + lx * ct[:, None] - ly * st[:, None],
+            ys[:, None] + lx * st[:, None] + ly * ct[:, None],
+        ],
+        2,
+    )
+    rects = np.rint(rects).astype(np.int32)
+    # Polygons of 3-6 vertices at sorted random angles: (n, 6, 2), the first m used.
+    n_vert = rng.integers(3, 7, n_shapes)
+    pa = np.sort(rng.uniform(0, 2 * np.pi, (n_shapes, 6)), axis=1)
+    pr = half_l[:, None] * rng.uniform(0.4, 1.0, (n_shapes, 6))
+    polys = np.rint(
+        np.stack([xs[:, None] + pr * np.cos(pa), ys[:, None] + pr * np.sin(pa)], 2)
+    ).astype(np.int32)
+    # Strokes: end points and widths.
+    p0 = np.rint(np.stack([xs - ct * half_l, ys - st * half_l], 1)).astype(int).tolist()
+    p1 = np.rint(np.stack([xs + ct * half_l, ys + st * half_l], 1)).astype(int).tolist()
+    widths = np.maximum(1, (sizes * aspect / 6).astype(int)).tolist()
+    centres = np.stack([xs.astype(int), ys.astype(int)], 1).tolist()
+    axes = np.stack(
+        [np.maximum(1, half_l.astype(int)), np.maximum(1, half_w.astype(int))], 1
+    ).tolist()
+    cols = colours.tolist()
+    kinds_l, angles_l, n_vert_l = kinds.tolist(), angles.tolist(), n_vert.tolist()
     # Large shapes first so that small ones sit on top of them (detail at every scale).
-    order = np.argsort(-sizes)
-    for i in order:
-        x, y, s = float(xs[i]), float(ys[i]), float(sizes[i])
-        col = tuple(int(c) for c in colours[i])
-        k = kinds[i]
+    for i in np.argsort(-sizes).tolist():
+        k, col = kinds_l[i], cols[i]
         if k == 0:
-            cv2.ellipse(
-                img,
-                (int(x), int(y)),
-                (max(1, int(s / 2)), max(1, int(s * aspect[i] / 2))),
-                float(angles[i]),
-                0,
-                360,
-                col,
-                -1,
-                cv2.LINE_AA,
-            )
+            cv2.ellipse(img, centres[i], axes[i], angles_l[i], 0, 360, col, -1, cv2.LINE_AA)
         elif k == 1:
-            box = cv2.boxPoints(((x, y), (s, s * aspect[i]), float(angles[i])))
-            cv2.fillConvexPoly(img, np.round(box).astype(np.int32), col, cv2.LINE_AA)
+            cv2.fillConvexPoly(img, rects[i], col, cv2.LINE_AA)
         elif k == 2:
-            m = int(rng.integers(3, 7))
-            a = np.sort(rng.uniform(0, 2 * np.pi, m))
-            r = s / 2 * rng.uniform(0.4, 1.0, m)
-            pts = np.stack([x + r * np.cos(a), y + r * np.sin(a)], 1)
-            cv2.fillPoly(img, [np.round(pts).astype(np.int32)], col, cv2.LINE_AA)
+            cv2.fillPoly(img, [polys[i, : n_vert_l[i]]], col, cv2.LINE_AA)
         else:
-            t = math.radians(angles[i])
-            d = np.array([math.cos(t), math.sin(t)]) * s / 2
-            p0, p1 = np.round([x, y] - d).astype(int), np.round([x, y] + d).astype(int)
-            cv2.line(
-                img,
-                tuple(p0.tolist()),
-                tuple(p1.tolist()),
-                col,
-                max(1, int(s * aspect[i] / 6)),
-                cv2.LINE_AA,
-            )
+            cv2.line(img, p0[i], p1[i], col, widths[i], cv2.LINE_AA)
     # Per-texel grain, uniform in [-10, 10] grey levels (std 6), the same on R, G, B.
     grain = rng.integers(0, 21, (h, w), dtype=np.uint8)
     img = cv2.subtract(cv2.add(img, cv2.merge([grain, grain, grain])), (10.0, 10.0, 10.0, 0.0))
@@ -401,7 +405,7 @@ def build_scene(camera_positions_m, options: SceneOptions, seed: int) -> SynthSc
     far_texel = float(gext.max()) / options.far_texture_px
     fw, fh = (max(4, 4 * int(math.ceil(e / far_texel / 4))) for e in gext)
     # The far texture holds few texels per metre: cap its shape count (cost, not look).
-    far_density = min(options.shape_density_per_m2, 20000.0 / float(gext.prod()))
+    far_density = min(options.shape_density_per_m2, 3000.0 / float(gext.prod()))
     far_tex = random_texture(fh, fw, far_texel, rng, density_per_m2=far_density)
     gx0, gy0, gx1, gy1 = ground
     dx0, dy0, dx1, dy1 = detail
@@ -416,7 +420,7 @@ def build_scene(camera_positions_m, options: SceneOptions, seed: int) -> SynthSc
             _ATLAS_CELLS * _ATLAS_CELL_PX,
             0.01,
             rng,
-            density_per_m2=options.shape_density_per_m2 * 4,
+            density_per_m2=3000.0 / (_ATLAS_CELLS * _ATLAS_CELL_PX * 0.01) ** 2,
         )
         parts = []
         for obj in objects:

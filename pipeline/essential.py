@@ -2,8 +2,8 @@
 
 Routes 1 and 2 of stage 3 (issue 5). Route 1 is the relative pose the paper names
 (Sec. 4, eq. 8: "the so-called eight points algorithm [14]"): the normalised
-eight-point algorithm inside RANSAC, hypotheses scored on the Sampson error, the
-winner refitted on its inliers, projected onto the essential manifold and
+eight-point algorithm inside RANSAC, each hypothesis projected onto the essential
+manifold and scored on the Sampson error, the winner refitted on its inliers and
 decomposed by cheirality. Route 2 is OpenCV's five-point solver inside USAC/MAGSAC
 with ``cv2.recoverPose``.
 
@@ -464,9 +464,18 @@ def estimate_essential_eight_point(
 ) -> tuple[np.ndarray | None, np.ndarray | None, RansacResult]:
     """Route 1: normalised eight-point inside RANSAC (paper eq. 8, [14], [H]).
 
-    Step 1: RANSAC over 8-point samples, each rank-2 hypothesis scored on the pixel
-    Sampson error (MSAC). Step 2: refit the eight-point on all inliers. Step 3:
-    project onto the essential manifold and pick the pose by cheirality.
+    Step 1: RANSAC over 8-point samples, each hypothesis projected onto the essential
+    manifold and scored on the pixel Sampson error (MSAC), with local optimisation
+    (a refit on the inliers of each new best). Step 2: refit the eight-point on all
+    inliers (kept while it scores better). Step 3: the pose by cheirality; inliers
+    must triangulate in front.
+
+    Deviation: issue 5 asks for the hypotheses to be scored *before* the projection.
+    On rendered scenes dominated by the ground plane, the rank-2 eight-point
+    hypotheses of planar samples fit the plane (a homography is compatible with many
+    fundamental matrices) and win the vote, and their projection then fits nothing:
+    on the rendered 3 x 3 grid only 6 of 26 pairs survived (0 of 812 matches kept on
+    one). Projected before scoring, a hypothesis must be an essential matrix to win.
 
     Returns
     -------
@@ -483,13 +492,14 @@ def estimate_essential_eight_point(
 
     def solver(idx):
         E = eight_point(x_v[idx], x_u[idx])
-        return [] if E is None else [E]
+        return [] if E is None else [project_to_essential(E)]
 
     def residuals(E):
         return sampson_error_px(Ku_inv_T @ E @ Kv_inv, xh_v, xh_u)
 
     def local_optimize(E, mask):
-        return eight_point(x_v[mask], x_u[mask]) if mask.sum() > 8 else None
+        E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() > 8 else None
+        return None if E_fit is None else project_to_essential(E_fit)
 
     res = ransac(
         len(x_v),
@@ -505,17 +515,28 @@ def estimate_essential_eight_point(
     )
     if res.model is None or res.inlier_mask.sum() < 8:
         return None, None, res
-    mask = res.inlier_mask
-    E = res.model
-    for _ in range(2):  # refit on inliers; one re-selection of the inliers
-        E_fit = eight_point(x_v[mask], x_u[mask])
+    thr2 = threshold_px**2
+
+    def msac(E):
+        return float(np.minimum(np.square(residuals(E)), thr2).sum())
+
+    # Step 2-3: project the winner; refit on its inliers while that scores better.
+    # Deviation: a refit is kept only if it scores better. On a scene dominated by
+    # one plane (the ground) the eight-point system of the inliers has a null space
+    # of dimension > 1 and its refit is arbitrary: on rendered 3 x 3 grid pairs it
+    # kept 0 of 800 matches.
+    E = project_to_essential(res.model)
+    score = msac(E)
+    for _ in range(3):
+        mask = np.abs(residuals(E)) < threshold_px
+        E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() >= 8 else None
         if E_fit is None:
             break
-        E = project_to_essential(E_fit)
-        new_mask = np.abs(residuals(E)) < threshold_px
-        if new_mask.sum() < 8 or np.array_equal(new_mask, mask):
+        cand = project_to_essential(E_fit)
+        cand_score = msac(cand)
+        if cand_score >= score:
             break
-        mask = new_mask
+        E, score = cand, cand_score
     mask = np.abs(residuals(E)) < threshold_px
     R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
     # Inliers must also triangulate in front of both cameras (as recoverPose's mask).

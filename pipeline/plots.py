@@ -35,8 +35,9 @@ __all__ = ["camera_positions", "write_plots"]
 def camera_positions(result: dict, gt) -> tuple[dict[str, np.ndarray], bool]:
     """Top-down (x, y) position of each camera, and whether they are true positions."""
     ids = [c["id"] for c in result["cameras"]]
-    if gt is not None and all(i in gt.ids for i in ids):
-        return {i: np.asarray(gt[i].position_m[:2], float) for i in ids}, True
+    known = gt.position_m_by_id if gt is not None else None
+    if known is not None and all(i in known for i in ids):
+        return {i: np.asarray(known[i][:2], float) for i in ids}, True
     g = nx.Graph()
     g.add_nodes_from(ids)
     g.add_edges_from((e["source"], e["target"]) for e in result["edges"])

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,11 +26,14 @@ import numpy as np
 from pipeline import __version__
 from pipeline.angles import wrap
 from pipeline.config import CamnetConfig, to_mapping
+from pipeline.errors import CamnetError
 from pipeline.io.schema import validate
 from pipeline.workdir import STAGES, WorkDir
 
 __all__ = [
+    "Truth",
     "camera_table",
+    "load_truth_file",
     "truth_errors",
     "write_outputs",
     "yaw_errors_deg",
@@ -169,14 +173,57 @@ def _md_table(head: list[str], rows: list[list]) -> str:
     return "\n".join(out)
 
 
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth as the report uses it: true yaws, and positions when known.
+
+    Attributes
+    ----------
+    yaw_rad_by_id : dict of str to float
+        True yaw by camera id, radians.
+    position_m_by_id : dict of str to (3,) ndarray, or None
+        Camera centres (world, metres) from a full ``ground_truth.yaml``; None for the
+        minimal ``cameras: [{id, yaw_deg}]`` form (data_schema/truth_yaws.schema.json).
+    """
+
+    yaw_rad_by_id: dict
+    position_m_by_id: dict | None = None
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(self.yaw_rad_by_id)
+
+    def yaw_rad(self, camera_id: str) -> float:
+        return self.yaw_rad_by_id[camera_id]
+
+
+def load_truth_file(path: str | Path) -> Truth:
+    """Read ``ground_truth.yaml`` (full form) or a minimal true-yaw file.
+
+    Raises
+    ------
+    InputError, SchemaError
+        As ``pipeline.io.truth_yaws.load_truth`` (names the file).
+    """
+    from pipeline.io.ground_truth import load_ground_truth
+    from pipeline.io.truth_yaws import load_truth
+
+    yaws = load_truth(path).yaw_rad_by_id
+    positions = None
+    try:
+        gt = load_ground_truth(path)
+        positions = {c.id: np.asarray(c.position_m, float) for c in gt.cameras}
+    except CamnetError:
+        pass  # the minimal form has no positions
+    return Truth(dict(yaws), positions)
+
+
 def _load_truth(workdir: WorkDir):
     inputs = workdir.load_json("inputs")
     path = inputs.get("ground_truth")
     if not path:
         return None, None
-    from pipeline.io.ground_truth import load_ground_truth
-
-    return load_ground_truth(path), path
+    return load_truth_file(path), path
 
 
 def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:

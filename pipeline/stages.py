@@ -988,9 +988,9 @@ def run_calibrate(
     elif (dataset_dir / "ground_truth.yaml").is_file():
         ground_truth = dataset_dir / "ground_truth.yaml"
     if ground_truth is not None:
-        from pipeline.io.ground_truth import load_ground_truth
+        from pipeline.report import load_truth_file
 
-        load_ground_truth(ground_truth)  # validate up front
+        load_truth_file(ground_truth)  # validate up front
     wd = WorkDir(out)
     if wd.root.exists() and not wd.root.is_dir():
         raise InputError(f"--out {wd.root} exists and is not a folder")

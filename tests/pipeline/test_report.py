@@ -131,3 +131,53 @@ def test_camera_table_columns():
         ]
     }
     assert camera_table(no_truth).splitlines()[0].split()[-1] == "comp"
+
+
+def test_truth_in_both_forms(tmp_path):
+    from pipeline.errors import SchemaError
+    from pipeline.report import load_truth_file
+    from tests.pipeline.frontend_data import make_room_dataset
+
+    make_room_dataset(tmp_path, yaws_deg=[0.0, 30.0], write_images=False)
+    full = load_truth_file(tmp_path / "ground_truth.yaml")
+    assert full.ids == ("cam_00", "cam_01")
+    assert full.yaw_rad("cam_01") == pytest.approx(np.radians(30.0))
+    assert full.position_m_by_id["cam_00"].shape == (3,)
+    minimal = tmp_path / "truth.yaml"
+    minimal.write_text(
+        "cameras:\n  - {id: cam_00, yaw_deg: 0.0}\n  - {id: cam_01, yaw_deg: 30.0}\n"
+    )
+    m = load_truth_file(minimal)
+    assert m.yaw_rad_by_id == pytest.approx(full.yaw_rad_by_id) and m.position_m_by_id is None
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("cameras:\n  - {id: cam_00, heading: 3}\n")
+    with pytest.raises(SchemaError, match="bad.yaml"):
+        load_truth_file(bad)
+
+
+@pytest.mark.slow  # calibrates the room dataset (~8 s, shared in a process)
+def test_report_with_a_minimal_truth_file(tmp_path):
+    import json
+    import shutil
+
+    from pipeline.config import CamnetConfig
+    from pipeline.stages import run_report
+    from pipeline.workdir import WorkDir
+
+    _, run = calibrated_room()
+    out = tmp_path / "out"
+    shutil.copytree(run.workdir.root, out)
+    wd = WorkDir(out)
+    truth = tmp_path / "truth.yaml"
+    truth.write_text(
+        "cameras:\n"
+        + "".join(f"  - {{id: cam_{i:02d}, yaw_deg: {y}}}\n" for i, y in enumerate(ROOM_YAWS_DEG))
+    )
+    inputs = wd.load_json("inputs")
+    wd.save_json("inputs", {**inputs, "ground_truth": str(truth)})
+    run_report(wd, CamnetConfig())
+    res = json.loads(wd.result_path.read_text())
+    assert res["metrics"]["yaw_rms_aligned_deg"] == pytest.approx(
+        run.result["metrics"]["yaw_rms_aligned_deg"], abs=1e-9
+    )
+    assert wd.plot_path("map").is_file()

@@ -267,3 +267,26 @@ def test_jpeg_images_and_a_hand_written_cameras_file(tmp_path):
     d = np.array([c["yaw_deg"] for c in res["cameras"]]) - [0.0, 25.0, 50.0, 75.0]
     assert np.abs(d - d.mean()).max() < 0.4
     assert "metrics" in res and res["metrics"].get("num_compared") is None
+
+
+def test_prefilter_counts_fundamental_matrix_inliers():
+    from pipeline.config import MatchingConfig
+    from pipeline.stages import _prefilter_inliers
+
+    rng = np.random.default_rng(5)
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    X = rng.uniform([-3, -2, 5], [3, 2, 12], (80, 3))
+    R = cv2.Rodrigues(np.array([0.0, 0.2, 0.0]))[0]
+    Xu = X @ R.T + [0.6, 0.0, 0.1]
+
+    def px(P):
+        return (P[:, :2] / P[:, 2:]) * 500.0 + [320.0, 240.0]
+
+    pv, pu = px(X), px(Xu)
+    cfg = MatchingConfig()
+    assert _prefilter_inliers(pv, pu, cfg) == 80
+    junk = rng.uniform([0, 0], [640, 480], (80, 2))
+    assert _prefilter_inliers(pv, junk, cfg) < 30  # below verify.min_inliers
+    assert _prefilter_inliers(pv[:7], pu[:7], cfg) == 0
+    # Seeded: the same answer twice.
+    assert _prefilter_inliers(pv, junk, cfg) == _prefilter_inliers(pv, junk, cfg)

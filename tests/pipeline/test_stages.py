@@ -274,7 +274,6 @@ def test_prefilter_counts_fundamental_matrix_inliers():
     from pipeline.stages import _prefilter_inliers
 
     rng = np.random.default_rng(5)
-    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
     X = rng.uniform([-3, -2, 5], [3, 2, 12], (80, 3))
     R = cv2.Rodrigues(np.array([0.0, 0.2, 0.0]))[0]
     Xu = X @ R.T + [0.6, 0.0, 0.1]

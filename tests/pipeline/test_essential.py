@@ -386,3 +386,49 @@ def test_ransac_in_batches_keeps_the_stopping_rule(rng):
             rng=rng,
             batch_size=0,
         )
+
+
+def test_eight_point_on_a_plane_dominated_scene(rng):
+    """80 % of the matches on the ground plane (as in rendered scenes): hypotheses of
+    planar samples fit the plane before projection; projected, they must not win."""
+    from pipeline.gravity import level_from_cam_from_tilt_roll
+    from pipeline.rotation import rot_z
+
+    K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+    G = level_from_cam_from_tilt_roll(np.radians(8.0), 0.0)
+    R_vu = G.T @ rot_z(0.2) @ G
+    t_vu = np.array([-1.0, 0.05, 0.3])
+    n_plane, n_free = 240, 60
+    # Ground 1.5 m below camera v: level coordinates (forward, left, up) -> optical.
+    ground = (
+        np.column_stack(
+            [rng.uniform(5, 25, n_plane), rng.uniform(-6, 6, n_plane), np.full(n_plane, -1.5)]
+        )
+        @ G
+    )
+    free = np.column_stack(
+        [rng.uniform(-4, 4, n_free), rng.uniform(-3, 1, n_free), rng.uniform(6, 20, n_free)]
+    )
+    X_v = np.vstack([ground, free])
+    X_u = X_v @ R_vu.T + t_vu
+    keep = (X_v[:, 2] > 1) & (X_u[:, 2] > 1)
+    X_v, X_u = X_v[keep], X_u[keep]
+
+    def px(X):
+        return X[:, :2] / X[:, 2:] * 500.0 + [319.5, 239.5] + rng.normal(0, 0.5, (len(X), 2))
+
+    R, t, res = estimate_essential_eight_point(
+        px(X_v),
+        px(X_u),
+        K,
+        K,
+        threshold_px=1.5,
+        confidence=0.9999,
+        max_iterations=2000,
+        min_iterations=20,
+        rng=rng,
+    )
+    # Coarse bounds: the failure this pins kept no inlier at all. (The algebraic fit
+    # is poor on such a scene: 1.5 deg of rotation error where five-point has 0.2.)
+    assert res.inlier_mask.mean() > 0.5
+    assert np.degrees(geodesic_angle_rad(R.T @ R_vu)) < 3.0

@@ -11,7 +11,12 @@ peak memory are its own), and the benchmark records:
   verification) and over the edges used (after verification);
 - the final yaw error, offset-aligned RMS and max in degrees, and the cameras estimated;
 - the time per image of the features, per pair of matching and of two-view geometry
-  (from the stage reports), the whole run's wall time and peak resident memory.
+  (from the stage reports), the whole run's wall time and peak resident memory;
+- as the reference, when ``pycolmap`` imports (bench extra): its calibrated two-view
+  geometry (``estimate_calibrated_two_view_geometry``, 1.5 px, one thread) on the same
+  undistorted matches of every pair that reached geometry, eta by the same gravity
+  alignment, over its pairs with at least 30 inliers (once per noise level, with the
+  first route's case).
 
 The features and matches of a layout are computed once: every later case starts from a
 copy of the first case's store (``camnet.sqlite``), so its features and matching times
@@ -163,6 +168,77 @@ def _stats(x: np.ndarray) -> tuple:
     return (float(np.median(x)), float(np.percentile(x, 90)), float(np.max(x)))
 
 
+def _pycolmap_reference(wd, cams_path: str, truth: dict) -> dict:
+    """pycolmap's calibrated two-view geometry on the pairs that reached geometry.
+
+    Same undistorted matches, same (possibly noisy) gravity for the alignment, eta by
+    CONVENTIONS.md; returns the eta-error statistics and CPU time per pair, or a
+    ``pycolmap_status`` saying why not.
+    """
+    try:
+        import pycolmap
+    except Exception as exc:  # optional reference
+        return {"pycolmap_status": f"unavailable ({type(exc).__name__})"}
+    from pipeline.features import undistort_points
+    from pipeline.gravity import align_relative_rotation
+    from pipeline.io.cameras import load_cameras
+    from pipeline.store import Store
+    from pipeline.yaw import yaw_from_upright
+
+    cams = load_cameras(cams_path)
+    feats = wd.load_json("features")["cameras"]
+    pairs = {(p["a"], p["b"]): p for p in wd.load_json("pairs")["pairs"]}
+    tried = [r for r in wd.load_json("two_view")["pairs"] if r.get("stage") == "two_view"]
+
+    def cam(c):
+        k = c.intrinsics
+        return pycolmap.Camera(
+            model="PINHOLE", width=k.width, height=k.height, params=[k.fx, k.fy, k.cx, k.cy]
+        )
+
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.compute_relative_pose = True
+    opts.ransac.max_error = 1.5
+    opts.ransac.random_seed = 0
+    opts.ransac.num_threads = 1
+    errs, ours, cpu = [], [], 0.0
+    with Store(wd.store_path) as store:
+        for r in tried:
+            a, b = r["a"], r["b"]
+            m = store.get_matches(pairs[(a, b)]["matches_key"])
+            fa = store.get_features(feats[a]["features_key"])
+            fb = store.get_features(feats[b]["features_key"])
+            ca, cb = cams.cameras[a], cams.cameras[b]
+            pa = undistort_points(fa.keypoints_px, ca.K, ca.distortion)[m[:, 0]]
+            pb = undistort_points(fb.keypoints_px, cb.K, cb.distortion)[m[:, 1]]
+            idx = np.column_stack([np.arange(len(m)), np.arange(len(m))]).astype(np.uint32)
+            t0 = time.process_time()
+            geo = pycolmap.estimate_calibrated_two_view_geometry(
+                cam(ca), pa, cam(cb), pb, idx, opts
+            )
+            cpu += time.process_time() - t0
+            if geo.inlier_matches is None or len(geo.inlier_matches) < 30:
+                continue
+            R = np.asarray(geo.cam2_from_cam1.rotation.matrix())
+            eta = yaw_from_upright(align_relative_rotation(R, ca.G, cb.G))[0]
+            errs.append(
+                _eta_errors_deg(
+                    [{"source": r["source"], "target": r["target"], "eta_rad": eta}], truth
+                )[0]
+            )
+            if r.get("ok"):
+                ours.append(_eta_errors_deg([r], truth)[0])
+    st = _stats(np.array(errs))
+    return {
+        "pycolmap_status": "ok",
+        "pycolmap_pairs": len(errs),
+        "pycolmap_eta_median_deg": st[0],
+        "pycolmap_eta_p90_deg": st[1],
+        "pycolmap_eta_max_deg": st[2],
+        "pycolmap_cpu_s_per_pair": cpu / max(len(tried), 1),
+    }
+
+
 def run_one_case(
     *,
     dataset: str,
@@ -171,6 +247,7 @@ def run_one_case(
     route: str,
     overrides: list,
     store_from: str | None = None,
+    reference: bool = False,
 ) -> dict:
     """One calibration (called in a subprocess by :func:`run`); returns its figures."""
     from pipeline.config import load_config
@@ -214,7 +291,9 @@ def run_one_case(
     def rep(stage, key):
         return wd.load_stage_report(stage).get(key) if wd.stage_report_exists(stage) else None
 
+    ref = _pycolmap_reference(wd, cameras, truth) if reference and tv else {}
     return {
+        **ref,
         "status": status,
         "cameras": len(res["cameras"]) if res else None,
         "estimated": sum(c["status"] == "estimated" for c in res["cameras"]) if res else 0,

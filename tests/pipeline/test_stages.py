@@ -289,3 +289,33 @@ def test_prefilter_counts_fundamental_matrix_inliers():
     assert _prefilter_inliers(pv[:7], pu[:7], cfg) == 0
     # Seeded: the same answer twice.
     assert _prefilter_inliers(pv, junk, cfg) == _prefilter_inliers(pv, junk, cfg)
+
+
+@pytest.mark.slow  # uses the calibrated room (~8 s, shared in a process)
+@pytest.mark.parametrize("offset_deg", [180.0, 60.0])
+def test_confident_wrong_pair_is_dropped_by_the_cycles(tmp_path, offset_deg):
+    # Issue 5, "Known traps": a confident wrong pair (all inliers, tiny sigma) among good
+    # ones; it must be dropped, not averaged in.
+    from pipeline.stages import run_estimate, run_report, run_verify
+    from pipeline.workdir import WorkDir
+
+    _, run = calibrated_room()
+    shutil.copytree(run.workdir.root, tmp_path / "out")
+    wd = WorkDir(tmp_path / "out")
+    doc = wd.load_json("two_view")
+    target = next(
+        p
+        for p in doc["pairs"]
+        if (p["source"], p["target"]) == ("cam_02", "cam_03") and p.get("ok")
+    )
+    target["eta_rad"] = float(wrap(target["eta_rad"] + np.radians(offset_deg)))
+    target["eta_sigma_rad"] = np.radians(0.01)
+    target["inliers"] = 500
+    wd.save_json("two_view", doc)
+    for stage in (run_verify, run_estimate, run_report):
+        stage(wd, NO_PLOTS)
+    res = wd.load_result()
+    dropped = {(d["source"], d["target"]): d for d in res["dropped_edges"]}
+    assert dropped[("cam_02", "cam_03")]["stage"] == "cycle_consistency"
+    assert all(c["status"] == "estimated" for c in res["cameras"])
+    assert res["metrics"]["yaw_max_aligned_deg"] < 0.5

@@ -142,3 +142,22 @@ def test_undistort_round_trip_and_identity(rng):
         np.testing.assert_array_equal(q, p)
         assert q is not p
     assert undistort_points(np.zeros((0, 2)), K, d).shape == (0, 2)
+
+
+def test_unreadable_image_names_camera_and_file(tmp_path, monkeypatch, room_image):
+    # Root reads any file, so the permission error is simulated at the read.
+    from pathlib import Path
+
+    p = tmp_path / "locked.png"
+    cv2.imwrite(str(p), room_image)
+
+    def deny(self):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "read_bytes", deny)
+    with pytest.raises(
+        InputError,
+        match=r"camera 'c9': image file .*locked.png cannot be read "
+        r"\(Permission denied\)",
+    ):
+        load_image(p, camera_id="c9")

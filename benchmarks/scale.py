@@ -45,6 +45,7 @@ __all__ = [
     "SPECTRAL_TOLERANCES",
     "add_arguments",
     "measure_case",
+    "read_scale_csv",
     "run",
     "run_scale",
     "spectral_tolerance_study",
@@ -328,9 +329,24 @@ def run_scale(
                 failed[(family, m)] = case
             logger.info("%s %s: %s (%.1f s)", case, m, row["status"], res.wall_s)
         _common.write_csv(out / "scale.csv", rows, COLUMNS)  # keep partial results
-    files = {"csv": out / "scale.csv"}
+        _write_scale_meta(
+            out,
+            command,
+            seed,
+            cases,
+            methods,
+            budget_s,
+            t_start,
+            completed=[r["case"] for r in rows],
+        )
     if plots:
-        files.update(_plot(out, rows))
+        _plot(out, rows)
+    _write_scale_meta(out, command, seed, cases, methods, budget_s, t_start, completed=list(cases))
+    return rows
+
+
+def _write_scale_meta(out, command, seed, cases, methods, budget_s, t_start, completed):
+    done = list(dict.fromkeys(completed))
     _common.write_meta(
         out,
         command=command if command is not None else sys.argv,
@@ -338,6 +354,8 @@ def run_scale(
         timings_s={"total": time.perf_counter() - t_start},
         extra={
             "cases": {c: {"family": _ALL_CASES[c][0], "size": _ALL_CASES[c][1]} for c in cases},
+            "completed_cases": done,
+            "finished": len(done) == len(list(cases)),
             "methods": list(methods),
             "budget_s": budget_s,
             "eps_bar_rad": EPS_BAR_RAD,
@@ -347,6 +365,27 @@ def run_scale(
             "interpreter, imports and the graph)",
         },
     )
+
+
+def read_scale_csv(path: str | Path) -> list[dict]:
+    """Rows of a ``scale.csv`` with numbers and booleans parsed back (empty cells dropped)."""
+    import csv
+
+    rows = []
+    with Path(path).open() as fh:
+        for raw in csv.DictReader(fh):
+            row: dict = {}
+            for k, v in raw.items():
+                if v == "":
+                    continue
+                if v in ("True", "False"):
+                    row[k] = v == "True"
+                    continue
+                try:
+                    row[k] = int(v) if k in ("N", "M", "iterations", "ref_iterations") else float(v)
+                except ValueError:
+                    row[k] = v
+            rows.append(row)
     return rows
 
 
@@ -494,6 +533,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-plots", action="store_true", help="write no PNG files")
     parser.add_argument(
+        "--replot",
+        action="store_true",
+        help="instead: redraw the plots and reprint the table from OUT/scale.csv (a partial run)",
+    )
+    parser.add_argument(
         "--spectral-tolerance",
         action="store_true",
         help="instead: compare the LOBPCG spectral estimate with the dense one "
@@ -510,6 +554,11 @@ def run(args: argparse.Namespace) -> int:
     if args.budget_s <= 0:
         raise ConfigError(f"--budget-s {args.budget_s}: must be positive")
     out = Path(args.out) if args.out else _common.default_out_dir("scale")
+    if args.replot:
+        rows = read_scale_csv(out / "scale.csv")
+        _plot(out, rows)
+        print(_common.format_table(rows, _TABLE, floatfmt=".3g"))
+        return 0
     if args.spectral_tolerance:
         rows = spectral_tolerance_study(out_dir=out, seed=args.seed)
         print(

@@ -446,3 +446,43 @@ def test_cli_bench_errors_are_one_line(tmp_path, capsys, monkeypatch):
     args = p.parse_args(["bench"])
     with pytest.raises(ConfigError, match="bench: name a benchmark: paper, scale"):
         args.func(args)
+
+
+def test_read_scale_csv_round_trip(tmp_path):
+    from benchmarks.scale import COLUMNS, read_scale_csv
+
+    rows = [
+        {
+            "case": "grid-20",
+            "N": 400,
+            "method": "tree",
+            "status": "ok",
+            "W": 0.25,
+            "k_class_ok": False,
+            "note": None,
+        },
+        {
+            "case": "grid-100",
+            "method": "tree",
+            "status": "skipped",
+            "note": "did not finish at grid-20",
+        },
+    ]
+    _common.write_csv(tmp_path / "scale.csv", rows, COLUMNS)
+    back = read_scale_csv(tmp_path / "scale.csv")
+    assert back == [
+        {
+            "case": "grid-20",
+            "N": 400,
+            "method": "tree",
+            "status": "ok",
+            "W": 0.25,
+            "k_class_ok": False,
+        },
+        {
+            "case": "grid-100",
+            "method": "tree",
+            "status": "skipped",
+            "note": "did not finish at grid-20",
+        },
+    ]

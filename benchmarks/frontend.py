@@ -73,6 +73,11 @@ COLUMNS = [
     "geometry_s_per_pair",
     "wall_s",
     "peak_rss_mb",
+    "pycolmap_pairs",
+    "pycolmap_eta_median_deg",
+    "pycolmap_eta_p90_deg",
+    "pycolmap_eta_max_deg",
+    "pycolmap_cpu_s_per_pair",
 ]
 
 
@@ -113,6 +118,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=900.0,
         help="wall-time budget of one calibration (default 900 s)",
+    )
+    parser.add_argument(
+        "--no-references",
+        action="store_true",
+        help="skip pycolmap's two-view geometry on the same pairs",
     )
     parser.add_argument(
         "--set",
@@ -355,6 +365,7 @@ def run(args: argparse.Namespace) -> int:
                         "route": route,
                         "overrides": list(args.overrides),
                         "store_from": base_store,
+                        "reference": not args.no_references and route == routes[0],
                     },
                     budget_s=args.budget_s,
                 )

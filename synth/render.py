@@ -47,6 +47,9 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: Spacing of the scene-node origins (see ``Renderer.__init__``), metres.
+_NODE_ORIGIN_STEP_M = 0.01
+
 #: Optical (OpenCV: x right, y down, z forward) to OpenGL camera (x right, y up, z back).
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0])
 
@@ -187,8 +190,16 @@ class Renderer:
             def shade_of(normals):
                 return baked_shade(normals, sun, opts.ambient, opts.sun_intensity)
 
-        for tm in scene.meshes:
-            self._scene.add(self._pyrender_mesh(tm, shade_of), name=tm.name)  # node name
+        # pyrender draws opaque nodes sorted by the distance of their origin to the camera,
+        # ties in the order of a set (memory addresses): where two surfaces meet (an
+        # object on the ground) a pixel could then change from run to run. Each node
+        # gets its own origin, _NODE_ORIGIN_STEP_M apart below the ground (the vertices
+        # are stored relative to it), so the order is fixed and images byte-identical.
+        for i, tm in enumerate(scene.meshes):
+            origin = np.array([0.0, 0.0, -_NODE_ORIGIN_STEP_M * (i + 1)])
+            pose = np.eye(4)
+            pose[:3, 3] = origin
+            self._scene.add(self._pyrender_mesh(tm, shade_of, origin), name=tm.name, pose=pose)
         if opts.shading == "lit" and opts.sun_intensity > 0:
             sun = pr.DirectionalLight(color=np.ones(3), intensity=opts.sun_intensity)
             self._scene.add(sun, pose=self._light_pose(scene.sun_direction()))
@@ -202,7 +213,7 @@ class Renderer:
         self._rest_s = 0.0
         self._setup_s = time.perf_counter() - t0
 
-    def _pyrender_mesh(self, tm, shade_of=None):
+    def _pyrender_mesh(self, tm, shade_of=None, origin=None):
         pr = self._pr
         mesh = tm.mesh
         normals = np.asarray(mesh.vertex_normals, dtype=np.float32)
@@ -232,7 +243,7 @@ class Renderer:
             colors = np.repeat(shade[:, None], 4, axis=1)
             colors[:, 3] = 1.0
         prim = pr.Primitive(
-            positions=np.asarray(mesh.vertices, dtype=np.float32),
+            positions=np.asarray(mesh.vertices - (0.0 if origin is None else origin), np.float32),
             normals=normals,
             color_0=colors,
             texcoord_0=np.asarray(tm.uv, dtype=np.float32),

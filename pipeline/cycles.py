@@ -242,16 +242,17 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
         if not in_h[e]:
             n_cand += 1
     # BFS workspaces: two independent stamp sets for the two balls of an update.
+    # (int32 where the values allow: half the memory traffic of these random accesses.)
     stamp_a = np.zeros(n, dtype=np.int64)
-    dist_a = np.zeros(n, dtype=np.int64)
+    dist_a = np.zeros(n, dtype=np.int32)
     pe_a = np.zeros(n, dtype=np.int64)
-    pv_a = np.zeros(n, dtype=np.int64)
-    q_a = np.zeros(n, dtype=np.int64)
+    pv_a = np.zeros(n, dtype=np.int32)
+    q_a = np.zeros(n, dtype=np.int32)
     stamp_b = np.zeros(n, dtype=np.int64)
-    dist_b = np.zeros(n, dtype=np.int64)
+    dist_b = np.zeros(n, dtype=np.int32)
     pe_b = np.zeros(n, dtype=np.int64)
-    pv_b = np.zeros(n, dtype=np.int64)
-    q_b = np.zeros(n, dtype=np.int64)
+    pv_b = np.zeros(n, dtype=np.int32)
+    q_b = np.zeros(n, dtype=np.int32)
     cur_a = 0
     cur_b = 0
     heap = np.empty(max(16, 2 * n_cand), dtype=np.int64)

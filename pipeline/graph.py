@@ -204,16 +204,39 @@ def adjacency(graph: MeasurementGraph) -> Adjacency:
     >>> adj.nbr[adj.ptr[1]:adj.ptr[2]].tolist(), adj.eid[adj.ptr[1]:adj.ptr[2]].tolist()
     ([0, 2], [0, 1])
     """
-    n, m = graph.num_cameras, graph.num_edges
-    s = np.asarray(graph.source, dtype=np.int64)
-    t = np.asarray(graph.target, dtype=np.int64)
-    ends = np.concatenate([s, t])
-    others = np.concatenate([t, s])
-    eids = np.concatenate([np.arange(m, dtype=np.int64)] * 2)
-    order = np.lexsort((eids, ends))
+    ptr, nbr, eid = _adjacency_arrays(
+        graph.num_cameras,
+        np.asarray(graph.source, dtype=np.int64),
+        np.asarray(graph.target, dtype=np.int64),
+    )
+    return Adjacency(ptr=ptr, nbr=nbr, eid=eid)
+
+
+@numba.njit(cache=True)
+def _adjacency_arrays(n, source, target):
+    """Counting sort of the 2M edge ends by node, in edge order within each node."""
+    m = source.shape[0]
     ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(ends, minlength=n), out=ptr[1:])
-    return Adjacency(ptr=ptr, nbr=others[order], eid=eids[order])
+    for e in range(m):
+        ptr[source[e] + 1] += 1
+        ptr[target[e] + 1] += 1
+    for v in range(n):
+        ptr[v + 1] += ptr[v]
+    fill = ptr[:-1].copy()
+    nbr = np.empty(2 * m, dtype=np.int64)
+    eid = np.empty(2 * m, dtype=np.int64)
+    for e in range(m):
+        a = source[e]
+        b = target[e]
+        k = fill[a]
+        nbr[k] = b
+        eid[k] = e
+        fill[a] = k + 1
+        k = fill[b]
+        nbr[k] = a
+        eid[k] = e
+        fill[b] = k + 1
+    return ptr, nbr, eid
 
 
 def connected_components(graph: MeasurementGraph) -> tuple[int, np.ndarray]:

@@ -289,7 +289,21 @@ class LaplacianSolver:
         if self._ml is None:
             import pyamg
 
-            self._ml = pyamg.smoothed_aggregation_solver(self.grounded(), symmetry="hermitian")
+            # Point symmetric Gauss-Seidel smoothing (pyamg's default block variant was ~25%
+            # slower on grids at equal iterations). pyamg's setup draws its spectral-radius
+            # start vectors from NumPy's global generator: seed it for a reproducible
+            # hierarchy and restore the caller's state.
+            state = np.random.get_state()  # noqa: NPY002 (pyamg uses the legacy global)
+            np.random.seed(0)  # noqa: NPY002
+            try:
+                self._ml = pyamg.smoothed_aggregation_solver(
+                    self.grounded(),
+                    symmetry="hermitian",
+                    presmoother=("gauss_seidel", {"sweep": "symmetric"}),
+                    postsmoother=("gauss_seidel", {"sweep": "symmetric"}),
+                )
+            finally:
+                np.random.set_state(state)  # noqa: NPY002
         return self._ml
 
     def solve(self, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int, float]:
@@ -580,12 +594,23 @@ def estimate_yaws(
     ([0.0, 3.0, -3.0], [0, 1, 0], 3)
     """
     config = SO2Config() if config is None else config
+    _check_method(config)
+    check_graph(graph)
+    _check_connected(graph)
+    return _estimate_connected(graph, config, adj)
+
+
+def _check_method(config: SO2Config) -> None:
     if config.method not in METHODS:
         raise ConfigError(
             f"so2.method: {config.method!r} is not one of {', '.join(map(repr, METHODS))}"
         )
-    check_graph(graph)
-    _check_connected(graph)
+
+
+def _estimate_connected(
+    graph: MeasurementGraph, config: SO2Config, adj: Adjacency | None
+) -> tuple[YawEstimate, SO2Info]:
+    """:func:`estimate_yaws` on a graph already checked and known to be connected."""
     with blas_limit(config):
         if config.method in ("fl", "spectral"):
             from pipeline import baselines
@@ -696,6 +721,7 @@ def estimate_network(graph: MeasurementGraph, config: SO2Config | None = None) -
     """
     config = SO2Config() if config is None else config
     t0 = time.perf_counter()
+    _check_method(config)
     check_graph(graph)
     n, m = graph.num_cameras, graph.num_edges
     if n == 0:
@@ -728,7 +754,7 @@ def estimate_network(graph: MeasurementGraph, config: SO2Config | None = None) -
             sub, node_map, edge_map = graph, np.arange(n), np.arange(m)
         else:
             sub, node_map, edge_map = subgraph(graph, nodes, anchor)
-        est, info = estimate_yaws(sub, config)
+        est, info = _estimate_connected(sub, config, None)  # checked above, connected
         yaw[node_map] = est.yaw_rad
         if est.yaw_std_rad is None:
             have_std = False

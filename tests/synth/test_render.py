@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -280,8 +282,26 @@ def _digest(folder: Path) -> dict:
 def test_dataset_files_determinism_and_conventions(require_gl, tmp_path):
     layout = _small_layout(noise_sigma_grey=2.0)
     res = render_dataset(layout, tmp_path / "a", progress=False)
-    render_dataset(layout, tmp_path / "b", progress=False)
-    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")  # byte-identical
+    # Another process, through the CLI, from the effective layout written next to the
+    # images: byte-identical images (no hidden state, no draw-order or hash effects).
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "render",
+            str(tmp_path / "a" / "layout.yaml"),
+            "--out",
+            str(tmp_path / "b"),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "rendered 3 cameras of tiny (seed 11)" in proc.stdout
+    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     other = render_dataset(
         _small_layout(seed=12, noise_sigma_grey=2.0), tmp_path / "c", progress=False
     )
@@ -312,9 +332,7 @@ def test_dataset_files_determinism_and_conventions(require_gl, tmp_path):
     ids = {(p.source, p.target): p.overlap for p in gt.pairs}
     assert ("cam_00", "cam_01") in ids and 0.05 < ids[("cam_00", "cam_01")] < 1.0
     assert res.report["cameras"] == 3 and res.report["first_frame_s"] > 0
-    again = load_layout(out / "layout.yaml")  # the effective layout re-renders the same
-    render_dataset(again, tmp_path / "d", progress=False)
-    assert _digest(tmp_path / "d") == _digest(out)
+    assert load_layout(out / "layout.yaml").spec == layout.spec
     with pytest.raises(InputError, match=r"folder is not empty; pass --force"):
         render_dataset(layout, out, progress=False)
     (out / "images" / "stale.png").write_bytes(b"x")

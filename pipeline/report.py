@@ -304,7 +304,10 @@ def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:
     timing = {}
     for stage in STAGES:
         if stage != "report" and workdir.stage_report_exists(stage):
-            timing[stage] = float(workdir.load_stage_report(stage)["wall_s"])
+            rep = workdir.load_stage_report(stage)
+            timing[stage] = float(rep["wall_s"])
+            if "cpu_s" in rep:
+                timing[f"{stage}.cpu"] = float(rep["cpu_s"])
     for k, v in est.get("timing_s", {}).items():
         timing[f"estimate.{k}"] = float(v)
     notes = list(est.get("notes", []))
@@ -372,8 +375,11 @@ def _report_md(workdir: WorkDir, result: dict, gt, plots: list[str]) -> str:
         f"- edges used: {len(result['edges'])}; pairs dropped: {len(result['dropped_edges'])}",
         f"- residual RMS / max: {_fmt(m.get('residual_rms_deg'), 4)} / "
         f"{_fmt(m.get('residual_max_deg'), 4)} deg",
-        "- wall time per stage (s): "
-        + ", ".join(f"{s} {r['wall_s']:.2f}" for s, r in stage_reports.items()),
+        "- wall (CPU) time per stage, s: "
+        + ", ".join(
+            f"{s} {r['wall_s']:.2f} ({r.get('cpu_s', float('nan')):.2f})"
+            for s, r in stage_reports.items()
+        ),
         "",
     ]
     if gt is not None and m.get("num_compared"):

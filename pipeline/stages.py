@@ -85,8 +85,19 @@ def load_camera_set(workdir: WorkDir) -> CameraSet:
     return load_cameras(inputs["cameras"])
 
 
-def _finish(workdir: WorkDir, stage: str, t0: float, report: dict) -> dict:
-    report = {"stage": stage, "wall_s": round(time.perf_counter() - t0, 4), **report}
+def _start() -> tuple[float, float]:
+    """Wall and CPU clocks at the start of a stage."""
+    return time.perf_counter(), time.process_time()
+
+
+def _finish(workdir: WorkDir, stage: str, t0: tuple[float, float], report: dict) -> dict:
+    # CPU time beside wall time: on a shared machine the wall time mostly measures the load.
+    report = {
+        "stage": stage,
+        "wall_s": round(time.perf_counter() - t0[0], 4),
+        "cpu_s": round(time.process_time() - t0[1], 4),
+        **report,
+    }
     workdir.save_stage_report(stage, report)
     return report
 
@@ -118,7 +129,7 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
 
     Writes ``OUT/features.json`` and ``OUT/reports/features.json``; returns the report.
     """
-    t0 = time.perf_counter()
+    t0 = _start()
     cams = load_camera_set(workdir)
     fcfg = config.features
     entries = []
@@ -220,7 +231,7 @@ def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
 
     Writes ``OUT/pairs.json`` and ``OUT/reports/matching.json``; returns the report.
     """
-    t0 = time.perf_counter()
+    t0 = _start()
     mcfg = config.matching
     match_settings = {"ratio": mcfg.ratio, "mutual": mcfg.mutual}
     with Store(workdir.store_path) as store:
@@ -404,21 +415,28 @@ def _prefilter_inliers(pts_v: np.ndarray, pts_u: np.ndarray, mcfg) -> int:
 
     A cheap upper bound on what the two-view routes can find: F has more freedom than
     the calibrated (and gravity-aware) models, so a pair short of inliers here is short
-    there too, and is not worth the full RANSAC of the gravity-aware route.
+    there too, and is not worth the full RANSAC of the gravity-aware route. If OpenCV
+    fails on the input, every match counts (the pair is not filtered out).
     """
     import cv2
 
     if len(pts_v) < 8:
         return 0
     cv2.setRNGSeed(0)
-    _, mask = cv2.findFundamentalMat(
-        pts_v,
-        pts_u,
-        cv2.USAC_MAGSAC,
-        mcfg.prefilter_threshold_px,
-        mcfg.prefilter_confidence,
-        mcfg.prefilter_max_iterations,
-    )
+    try:
+        _, mask = cv2.findFundamentalMat(
+            pts_v,
+            pts_u,
+            cv2.USAC_MAGSAC,
+            mcfg.prefilter_threshold_px,
+            mcfg.prefilter_confidence,
+            mcfg.prefilter_max_iterations,
+        )
+    except cv2.error as exc:
+        # OpenCV 5.1's USAC asserts on some degenerate inputs (issue 5, "Known traps"):
+        # the prefilter cannot decide, so it lets the pair through to the two-view stage.
+        logger.debug("prefilter: OpenCV failed (%s); pair passed on", str(exc).splitlines()[-1])
+        return len(pts_v)
     return 0 if mask is None else int(mask.sum())
 
 
@@ -431,7 +449,7 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
     """
     from pipeline.two_view import estimate_relative_yaw
 
-    t0 = time.perf_counter()
+    t0 = _start()
     cams = load_camera_set(workdir)
     pairs_doc = workdir.load_json("pairs")
     mcfg = config.matching
@@ -570,7 +588,7 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
     Writes ``OUT/edges.json`` (kept edges; dropped edges with stage and reason) and
     ``OUT/reports/verify.json``.
     """
-    t0 = time.perf_counter()
+    t0 = _start()
     cams = load_camera_set(workdir)
     recs = [r for r in workdir.load_json("two_view")["pairs"] if r.get("stage") == "two_view"]
     early = [r for r in workdir.load_json("two_view")["pairs"] if r.get("stage") != "two_view"]
@@ -851,7 +869,7 @@ def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
     Writes ``OUT/estimate.json`` (per camera yaw, sigma, component, status, reason; per
     edge K and residual), ``OUT/measurements.json`` and ``OUT/reports/estimate.json``.
     """
-    t0 = time.perf_counter()
+    t0 = _start()
     cams = load_camera_set(workdir)
     feats = workdir.load_json("features")["cameras"]
     edges = workdir.load_json("edges")
@@ -915,7 +933,7 @@ def run_report(workdir: WorkDir, config: CamnetConfig) -> dict:
     """Stage 6: ``OUT/result.json``, ``OUT/report.md`` and the plots (``pipeline.report``)."""
     from pipeline.report import write_outputs
 
-    t0 = time.perf_counter()
+    t0 = _start()
     result = write_outputs(workdir, config)
     return _finish(
         workdir,

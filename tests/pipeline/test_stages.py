@@ -319,3 +319,15 @@ def test_confident_wrong_pair_is_dropped_by_the_cycles(tmp_path, offset_deg):
     assert dropped[("cam_02", "cam_03")]["stage"] == "cycle_consistency"
     assert all(c["status"] == "estimated" for c in res["cameras"])
     assert res["metrics"]["yaw_max_aligned_deg"] < 0.5
+
+
+def test_prefilter_lets_a_pair_through_when_opencv_fails(monkeypatch):
+    from pipeline.config import MatchingConfig
+    from pipeline.stages import _prefilter_inliers
+
+    def boom(*a, **k):
+        raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", boom)
+    pts = np.random.default_rng(0).uniform(0, 300, (40, 2))
+    assert _prefilter_inliers(pts, pts + 1.0, MatchingConfig()) == 40

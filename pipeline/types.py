@@ -260,7 +260,8 @@ class Camera:
     R_level_from_cam : (3, 3) float64
         ``G``, optical to level frame (CONVENTIONS.md, "Poses"); depends on gravity only.
     gravity_sigma_rad : float
-        Standard deviation of the gravity direction error, radians (0: exact).
+        Standard deviation of the gravity direction error per axis (isotropic, in the
+        plane orthogonal to gravity), radians (0: exact).
     height_m : float or None
         Height of the camera centre above the ground, metres, if known.
     """

@@ -326,12 +326,12 @@ def intrinsics_from_image_spec(spec: dict, where: str) -> CameraIntrinsics:
     return CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h)
 
 
-def _image_spec_filled(spec: dict, where: str) -> dict:
-    k = intrinsics_from_image_spec(spec, where)
-    out = dict(spec)
-    out.setdefault("cx", k.cx)
-    out.setdefault("cy", k.cy)
-    return out
+def _image_spec_checked(spec: dict, where: str) -> dict:
+    """The image format, checked. The principal point is not filled in when absent:
+    it derives from width and height, so ``--set image.width=...`` on an effective
+    layout must still move it (the true intrinsics are in ``cameras.yaml``)."""
+    intrinsics_from_image_spec(spec, where)
+    return dict(spec)
 
 
 def _draw(value, rng: np.random.Generator) -> float:
@@ -445,7 +445,7 @@ def effective_layout(data: dict, source: str = "layout") -> dict:
     out = copy.deepcopy(data)
     out.setdefault("name", Path(source).stem if source != "layout" else "layout")
     out.setdefault("seed", 0)
-    out["image"] = _image_spec_filled(out.get("image", DEFAULT_IMAGE), f"{source}: image")
+    out["image"] = _image_spec_checked(out.get("image", DEFAULT_IMAGE), f"{source}: image")
     out["scene"] = to_mapping(from_mapping(SceneOptions, out.get("scene"), f"{source}: scene"))
     out["render"] = to_mapping(from_mapping(RenderOptions, out.get("render"), f"{source}: render"))
     if "generator" in out:

@@ -241,7 +241,8 @@ def test_effective_layout_fills_defaults_and_reproduces_the_cameras(tmp_path):
     assert spec["seed"] == 7 and spec["name"] == "plaza_random_20"
     assert set(spec["scene"]) == set(SceneOptions.__dataclass_fields__)
     assert set(spec["render"]) == set(RenderOptions.__dataclass_fields__)
-    assert spec["image"]["cx"] == 319.5 and spec["generator"]["max_attempts"] == 1000
+    assert spec["image"] == {"width": 640, "height": 480, "hfov_deg": 70.0}  # cx derived
+    assert spec["generator"]["max_attempts"] == 1000
     path = tmp_path / "layout.yaml"
     path.write_text(yaml.safe_dump(spec))
     again = load_layout(path)  # no --seed: the recorded one

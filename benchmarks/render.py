@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import tempfile
 import time
@@ -44,9 +45,11 @@ COLUMNS = [
     "frames_timed",
     "frames_per_s",
     "ms_per_frame",
+    "cpu_ms_per_frame",
     "dataset_s",
     "peak_rss_mb",
     "case_wall_s",
+    "load_avg_1min",
     "min_features",
     "median_features",
     "verified_pairs",
@@ -140,10 +143,13 @@ def render_case(
     scene_s = time.perf_counter() - t0
     k0 = lay.cameras[0].intrinsics
     with Renderer(scene, lay.render, k0.width, k0.height) as r:
-        i = 0
+        r.render(lay.cameras[0])
+        cpu0 = time.process_time()
+        i = 1
         while r.stats.frames < frames + 1:
             r.render(lay.cameras[i % len(lay.cameras)])
             i += 1
+        cpu_s = time.process_time() - cpu0
         stats = r.stats
     out = {
         "layout": lay.name,
@@ -156,6 +162,9 @@ def render_case(
         "frames_timed": stats.frames - 1,
         "frames_per_s": stats.fps,
         "ms_per_frame": 1000.0 / stats.fps,
+        # CPU time of all threads (Mesa's llvmpipe renders on every core): robust to a
+        # loaded machine; an idle machine with c cores needs about cpu_ms / c per frame.
+        "cpu_ms_per_frame": 1000.0 * cpu_s / frames,
     }
     if dataset or check_matches:
         with tempfile.TemporaryDirectory(prefix="camnet-render-bench-") as tmp:
@@ -224,6 +233,7 @@ def run_render_bench(
                 "height": h,
                 "status": res.status,
                 "case_wall_s": res.wall_s,
+                "load_avg_1min": os.getloadavg()[0],
             }
             if res.value:
                 row.update(res.value)
@@ -295,9 +305,11 @@ def run(args: argparse.Namespace) -> int:
         "cameras",
         "status",
         "frames_per_s",
+        "cpu_ms_per_frame",
         "first_frame_s",
         "scene_build_s",
         "peak_rss_mb",
+        "load_avg_1min",
     ]
     if args.dataset or args.check_matches:
         cols.append("dataset_s")

@@ -107,12 +107,34 @@ class SceneOptions:
     shape_density_per_m2: float = _opt(
         6.0, "Random shapes drawn on the ground texture per square metre.", minimum=0
     )
+    camo_wavelength_m: float = _opt(
+        0.3,
+        "Wavelength of the noise cut into sharp-edged colour bands on the ground, metres.",
+        exclusiveMinimum=0,
+    )
+    camo_weight: float = _opt(
+        0.6,
+        "Weight of those colour bands against the smooth colour noise, in [0, 1].",
+        minimum=0,
+        maximum=1,
+    )
+    max_shape_m: float = _opt(
+        1.5,
+        "Largest random shape drawn on the ground, metres (the smallest: 3 texels).",
+        exclusiveMinimum=0,
+    )
     num_objects: int = _opt(40, "Boxes and pillars placed on the fine ground patch.", minimum=0)
     object_height_m: tuple[float, float] = _opt(
         (0.3, 2.5), "Height range of boxes, metres [low, high]; pillars are twice as tall."
     )
     object_size_m: tuple[float, float] = _opt(
         (0.3, 1.5), "Footprint size range of boxes and pillars, metres [low, high]."
+    )
+    pillar_fraction: float = _opt(
+        0.35,
+        "Fraction of the objects that are octagonal pillars (the rest: boxes).",
+        minimum=0,
+        maximum=1,
     )
     num_buildings: int = _opt(
         16, "Buildings placed around the cameras, outside keep_clear_m.", minimum=0
@@ -130,6 +152,11 @@ class SceneOptions:
         6.0,
         "No building stands within this distance of the cameras' bounding box, metres.",
         minimum=0,
+    )
+    building_ring_m: float = _opt(
+        30.0,
+        "Buildings stand within this distance outside the building_clear_m margin, metres.",
+        exclusiveMinimum=0,
     )
     shading: Literal["baked", "lit", "flat"] = _opt(
         "baked",

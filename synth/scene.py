@@ -153,13 +153,14 @@ def random_texture(
     density_per_m2: float,
     camo_m: float = 0.3,
     camo_weight: float = 0.6,
+    max_shape_m: float = 1.5,
 ) -> np.ndarray:
     """A non-periodic, multi-scale RGB texture, (height_px, width_px, 3) uint8.
 
     Colour noise at wavelengths of 16, 4 and 1 m, mixed (``camo_weight``) with a
     "camouflage" of sharp-edged colour bands cut from noise of wavelength ``camo_m``,
     then random filled ellipses, rotated rectangles, polygons and strokes whose sizes
-    are log-uniform from 3 texels to ~1.5 m, with random colours, then a little
+    are log-uniform from 3 texels to ``max_shape_m``, with random colours, then a little
     per-texel grain.
     Colours are kept in [20, 235] so lighting neither clips nor crushes them.
     """
@@ -188,7 +189,7 @@ def random_texture(
     del camo
     area = ext_h * ext_w
     n_shapes = int(round(density_per_m2 * area))
-    min_px, max_px = 3.0, max(4.0, 1.5 / texel_m)
+    min_px, max_px = 3.0, max(4.0, max_shape_m / texel_m)
     sizes = np.exp(rng.uniform(math.log(min_px), math.log(max_px), n_shapes))
     xs, ys = rng.uniform(0, w, n_shapes), rng.uniform(0, h, n_shapes)
     kinds = rng.integers(0, 4, n_shapes)
@@ -307,7 +308,7 @@ def _place_objects(cams_xy, opts: SceneOptions, detail, rng) -> list[SceneObject
             size = rng.uniform(*opts.object_size_m, 2)
             radius = float(np.hypot(*size) / 2)
             if clear_of_cameras(c, radius, opts.keep_clear_m) and clear_of_objects(c, radius):
-                pillar = rng.random() < 0.35
+                pillar = rng.random() < opts.pillar_fraction
                 if pillar:
                     size = np.full(2, min(size) * 0.7)
                 objs.append(
@@ -328,7 +329,7 @@ def _place_objects(cams_xy, opts: SceneOptions, detail, rng) -> list[SceneObject
         bx1 + opts.building_clear_m,
         by1 + opts.building_clear_m,
     )
-    outer_pad = 30.0
+    outer_pad = opts.building_ring_m
     for _ in range(opts.num_buildings):
         for _attempt in range(200):
             c = np.array(
@@ -398,7 +399,14 @@ def build_scene(camera_positions_m, options: SceneOptions, seed: int) -> SynthSc
         h_px,
         1000 * texel,
     )
-    tex = random_texture(h_px, w_px, texel, rng, density_per_m2=options.shape_density_per_m2)
+    look = {
+        "camo_m": options.camo_wavelength_m,
+        "camo_weight": options.camo_weight,
+        "max_shape_m": options.max_shape_m,
+    }
+    tex = random_texture(
+        h_px, w_px, texel, rng, density_per_m2=options.shape_density_per_m2, **look
+    )
     v, f, uv = _quad(*detail, detail)
     meshes = [TexturedMesh("ground_detail", trimesh.Trimesh(v, f, process=False), uv, tex)]
     gext = ground[2:] - ground[:2]
@@ -406,7 +414,7 @@ def build_scene(camera_positions_m, options: SceneOptions, seed: int) -> SynthSc
     fw, fh = (max(4, 4 * int(math.ceil(e / far_texel / 4))) for e in gext)
     # The far texture holds few texels per metre: cap its shape count (cost, not look).
     far_density = min(options.shape_density_per_m2, 3000.0 / float(gext.prod()))
-    far_tex = random_texture(fh, fw, far_texel, rng, density_per_m2=far_density)
+    far_tex = random_texture(fh, fw, far_texel, rng, density_per_m2=far_density, **look)
     gx0, gy0, gx1, gy1 = ground
     dx0, dy0, dx1, dy1 = detail
     frame = [(gx0, gy0, gx1, dy0), (gx0, dy1, gx1, gy1), (gx0, dy0, dx0, dy1), (dx1, dy0, gx1, dy1)]

@@ -383,6 +383,8 @@ def run(args: argparse.Namespace) -> int:
                 else:
                     row["status"] = f"{res.status}: {res.error}"
                 rows.append(row)
+                # Written after every case, so an interrupted benchmark keeps its rows.
+                _common.write_csv(out / "frontend.csv", rows, COLUMNS)
                 print(
                     _common.format_table(
                         [row], COLUMNS[:8] + ["edge_eta_median_deg", "wall_s"]

@@ -27,10 +27,10 @@ paper               code                             meaning
 Step C. Both algorithms minimise ``V_K(theta) = sum_e w_e (theta_s - theta_t - eta_e -
 2 pi K_e)^2`` with ``theta_anchor = 0`` (eq. 12, 16; weighted by ``graph.weight``; unit weights
 give the paper's eq. 16) and wrap the result (eq. 18). The normal equations are the weighted
-Laplacian ``L_w theta = A^T W (eta + 2 pi K)``, solved by a sparse LU of the anchored
-Laplacian (small graphs) or by pyamg smoothed-aggregation-preconditioned CG on the full
-(singular, consistent) Laplacian, warm-started from the tree spread of ``eta + 2 pi K``, with
-the anchor's value subtracted afterwards (large graphs).
+Laplacian ``L_w theta = A^T W (eta + 2 pi K)``; grounding the anchor (:class:`LaplacianSolver`)
+makes the matrix positive definite with the same solution, which is found by a sparse LU
+(up to ``SO2Config.direct_max_cameras``) or by CG preconditioned with one V-cycle of pyamg
+smoothed aggregation, warm-started from the tree spread of ``eta + 2 pi K`` (large graphs).
 
 Erratum: Sec. 6.1 prose. The prose computes ``r_{h_i} eta = theta_FE,s - theta_FE,t + eta_e``.
 For the cycle that crosses ``e_i`` forwards and returns through the tree, ``r_{h_i} eta =

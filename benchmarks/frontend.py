@@ -49,6 +49,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_LAYOUTS = ("grid_3x3", "grid_5x5", "ring_12", "corridor_10", "plaza_random_20")
 DEFAULT_GRAVITY_NOISE_DEG = (0.0, 0.1, 0.2, 0.5)
 ROUTES = ("upright", "five-point", "eight-point")
+STAGE_NAMES = ("features", "matching", "two_view", "verify", "estimate", "report")
 
 COLUMNS = [
     "layout",
@@ -118,6 +119,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=900.0,
         help="wall-time budget of one calibration (default 900 s)",
+    )
+    parser.add_argument(
+        "--collect",
+        action="store_true",
+        help="only gather the rows of the calibration folders already in --work "
+        "(after an interrupted run)",
     )
     parser.add_argument(
         "--no-references",
@@ -262,7 +269,6 @@ def run_one_case(
     """One calibration (called in a subprocess by :func:`run`); returns its figures."""
     from pipeline.config import load_config
     from pipeline.errors import CamnetError
-    from pipeline.io.ground_truth import load_ground_truth
     from pipeline.stages import run_calibrate
     from pipeline.workdir import WorkDir
 
@@ -289,7 +295,18 @@ def run_one_case(
     except CamnetError as exc:  # e.g. nothing matched: still report what was written
         status = f"error: {exc}"
     wall = time.perf_counter() - t0
-    wd = WorkDir(out_p)
+    figures = case_figures(out_p, dataset, cameras, reference=reference)
+    figures.update(status=status, calibrate_s=wall)
+    (out_p / "bench_case.json").write_text(json.dumps(figures, indent=1))
+    return figures
+
+
+def case_figures(out: str | Path, dataset: str, cameras: str, *, reference: bool) -> dict:
+    """The benchmark's figures of one calibration folder (see the module docstring)."""
+    from pipeline.io.ground_truth import load_ground_truth
+    from pipeline.workdir import WorkDir
+
+    wd = WorkDir(out)
     truth = load_ground_truth(Path(dataset) / "ground_truth.yaml").yaw_rad_by_id
     res = json.loads(wd.result_path.read_text()) if wd.result_exists() else None
     tv = wd.load_json("two_view")["pairs"] if wd.json_exists("two_view") else []
@@ -304,7 +321,7 @@ def run_one_case(
     ref = _pycolmap_reference(wd, cameras, truth) if reference and tv else {}
     return {
         **ref,
-        "status": status,
+        "status": "ok" if res else "no result",
         "cameras": len(res["cameras"]) if res else None,
         "estimated": sum(c["status"] == "estimated" for c in res["cameras"]) if res else 0,
         "yaw_rms_aligned_deg": m.get("yaw_rms_aligned_deg"),
@@ -321,8 +338,45 @@ def run_one_case(
         "features_s_per_image": rep("features", "seconds_per_image"),
         "matching_s_per_pair": rep("matching", "seconds_per_pair"),
         "geometry_s_per_pair": rep("two_view", "seconds_per_pair"),
-        "calibrate_s": wall,
+        "calibrate_s": sum(
+            wd.load_stage_report(st)["wall_s"] for st in STAGE_NAMES if wd.stage_report_exists(st)
+        ),
     }
+
+
+def collect(work: Path, layouts, routes, noises, *, references: bool) -> list[dict]:
+    """Rows from the calibration folders already in ``work`` (no calibration is run).
+
+    For folders written by an interrupted benchmark: ``wall_s`` is then the sum of the
+    stage wall times and the peak memory is unknown.
+    """
+    rows = []
+    for name in layouts:
+        dataset = work / name / "dataset"
+        for noise in noises:
+            for route in routes:
+                case = work / name / f"{route}_g{noise:g}"
+                if not (case / "result.json").is_file():
+                    continue
+                cams = work / name / f"cameras_g{noise:g}" / "cameras.yaml"
+                saved = case / "bench_case.json"
+                if saved.is_file():
+                    fig = json.loads(saved.read_text())
+                else:
+                    fig = case_figures(
+                        case, str(dataset), str(cams), reference=references and route == routes[0]
+                    )
+                rows.append(
+                    {
+                        "layout": name,
+                        "route": route,
+                        "gravity_noise_deg": noise,
+                        "wall_s": fig.get("calibrate_s"),
+                        "peak_rss_mb": None,
+                        **fig,
+                    }
+                )
+    return rows
 
 
 def run(args: argparse.Namespace) -> int:
@@ -342,6 +396,27 @@ def run(args: argparse.Namespace) -> int:
         if not (REPO / "configs" / f"{name}.yaml").is_file():
             raise ConfigError(f"--layouts: no configs/{name}.yaml")
     work = Path(args.work)
+    if args.collect:
+        rows = collect(
+            work, layouts, routes, args.gravity_noise_deg, references=not args.no_references
+        )
+        _common.write_csv(out / "frontend.csv", rows, COLUMNS)
+        table = _common.format_table(rows, COLUMNS)
+        (out / "frontend_summary.txt").write_text(table + "\n")
+        _common.write_meta(
+            out,
+            command=sys.argv,
+            seeds={"gravity_noise": seed},
+            timings_s={},
+            extra={
+                "collected_from": str(work),
+                "layouts": layouts,
+                "routes": routes,
+                "gravity_noise_deg": list(args.gravity_noise_deg),
+            },
+        )
+        print(table)
+        return 0
     rows = []
     t_all = time.perf_counter()
     timings = {}

@@ -62,7 +62,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "calibrate",
         help="estimate every camera's yaw from a folder of images and cameras.yaml",
-        description=__doc__.split("\n\n")[0],
+        description="Estimate every camera's yaw from a folder of images (one per camera) "
+        "and cameras.yaml; writes result.json, report.md and plots into OUT. An interrupted "
+        "run resumes from OUT's store; --force recomputes.",
     )
     p.add_argument(
         "dataset", metavar="DATASET_DIR", help="folder with cameras.yaml and the images it names"

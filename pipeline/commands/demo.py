@@ -81,7 +81,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "demo",
         help="render the default layout and calibrate it (start here)",
-        description=__doc__.split("\n\n")[0],
+        description="Render a layout (default configs/grid_3x3.yaml) into OUT/dataset and "
+        "calibrate it with camnet calibrate, printing the yaws and their errors against the "
+        "rendered ground truth.",
     )
     p.add_argument(
         "--out",

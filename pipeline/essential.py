@@ -2,8 +2,8 @@
 
 Routes 1 and 2 of stage 3 (issue 5). Route 1 is the relative pose the paper names
 (Sec. 4, eq. 8: "the so-called eight points algorithm [14]"): the normalised
-eight-point algorithm inside RANSAC, each hypothesis projected onto the essential
-manifold and scored on the Sampson error, the winner refitted on its inliers and
+eight-point algorithm inside RANSAC, hypotheses scored on the Sampson error, the
+winner projected onto the essential manifold, refitted on its inliers and
 decomposed by cheirality. Route 2 is OpenCV's five-point solver inside USAC/MAGSAC
 with ``cv2.recoverPose``.
 
@@ -464,25 +464,20 @@ def estimate_essential_eight_point(
 ) -> tuple[np.ndarray | None, np.ndarray | None, RansacResult]:
     """Route 1: normalised eight-point inside RANSAC (paper eq. 8, [14], [H]).
 
-    Step 1: RANSAC over 8-point samples, each hypothesis projected onto the essential
-    manifold and scored on the pixel Sampson error (MSAC), with local optimisation
-    (a refit on the inliers of each new best). Step 2: refit the eight-point on all
-    inliers (kept while it scores better). Step 3: the pose by cheirality; inliers
-    must triangulate in front.
-
-    Deviation: issue 5 asks for the hypotheses to be scored *before* the projection.
-    On rendered scenes dominated by the ground plane, the rank-2 eight-point
-    hypotheses of planar samples fit the plane (a homography is compatible with many
-    fundamental matrices) and win the vote, and their projection then fits nothing:
-    on the rendered 3 x 3 grid only 6 of 26 pairs survived (0 of 812 matches kept on
-    one). Projected before scoring, a hypothesis must be an essential matrix to win.
+    Step 1: RANSAC over 8-point samples, each rank-2 hypothesis scored on the pixel
+    Sampson error (MSAC), with local optimisation (a refit on the inliers of each
+    new best). Step 2: project the winner onto the essential manifold and refit on
+    its inliers. Step 3: the pose by cheirality; inliers must triangulate in front.
+    A second vote scores every hypothesis after projecting it; the pose keeping
+    more inliers wins (plane-dominated scenes, see the Deviation in the code).
 
     Returns
     -------
     R_u_from_v : (3, 3) or None
     t_u_from_v : (3,) unit, or None
     result : RansacResult
-        Its inlier mask is re-evaluated on the final (projected) E.
+        Its inlier mask is re-evaluated on the final (projected) E; ``iterations``
+        counts the samples of both votes.
     """
     _check_points(pts_v_px, pts_u_px)
     x_v = normalized_from_pixel(pts_v_px, K_v)
@@ -490,59 +485,77 @@ def estimate_essential_eight_point(
     xh_v, xh_u = homogeneous(pts_v_px), homogeneous(pts_u_px)
     Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
 
-    def solver(idx):
-        E = eight_point(x_v[idx], x_u[idx])
-        return [] if E is None else [project_to_essential(E)]
-
     def residuals(E):
         return sampson_error_px(Ku_inv_T @ E @ Kv_inv, xh_v, xh_u)
 
-    def local_optimize(E, mask):
-        E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() > 8 else None
-        return None if E_fit is None else project_to_essential(E_fit)
+    def run(project: bool):
+        def solver(idx):
+            E = eight_point(x_v[idx], x_u[idx])
+            return [] if E is None else [project_to_essential(E) if project else E]
 
-    res = ransac(
-        len(x_v),
-        8,
-        solver,
-        residuals,
-        local_optimize=local_optimize,
-        threshold=threshold_px,
-        confidence=confidence,
-        max_iterations=max_iterations,
-        min_iterations=min_iterations,
-        rng=rng,
-    )
-    if res.model is None or res.inlier_mask.sum() < 8:
-        return None, None, res
-    thr2 = threshold_px**2
+        def local_optimize(E, mask):
+            E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() > 8 else None
+            return project_to_essential(E_fit) if project and E_fit is not None else E_fit
 
-    def msac(E):
-        return float(np.minimum(np.square(residuals(E)), thr2).sum())
-
-    # Step 2-3: project the winner; refit on its inliers while that scores better.
-    # Deviation: a refit is kept only if it scores better. On a scene dominated by
-    # one plane (the ground) the eight-point system of the inliers has a null space
-    # of dimension > 1 and its refit is arbitrary: on rendered 3 x 3 grid pairs it
-    # kept 0 of 800 matches.
-    E = project_to_essential(res.model)
-    score = msac(E)
-    for _ in range(3):
+        res = ransac(
+            len(x_v),
+            8,
+            solver,
+            residuals,
+            local_optimize=local_optimize,
+            threshold=threshold_px,
+            confidence=confidence,
+            max_iterations=max_iterations,
+            min_iterations=min_iterations,
+            rng=rng,
+        )
+        if res.model is None or res.inlier_mask.sum() < 8:
+            return None
+        # Step 2: project the winner; refit on its inliers, re-select, repeat; a refit
+        # that loses more than a tenth of the inliers is refused (degenerate system).
+        E = project_to_essential(res.model)
         mask = np.abs(residuals(E)) < threshold_px
-        E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() >= 8 else None
-        if E_fit is None:
-            break
-        cand = project_to_essential(E_fit)
-        cand_score = msac(cand)
-        if cand_score >= score:
-            break
-        E, score = cand, cand_score
-    mask = np.abs(residuals(E)) < threshold_px
-    R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
-    # Inliers must also triangulate in front of both cameras (as recoverPose's mask).
+        for _ in range(3):
+            E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() >= 8 else None
+            if E_fit is None:
+                break
+            cand = project_to_essential(E_fit)
+            new_mask = np.abs(residuals(cand)) < threshold_px
+            if new_mask.sum() < 0.9 * mask.sum():
+                break
+            E, stop, mask = cand, np.array_equal(new_mask, mask), new_mask
+            if stop:
+                break
+        return E, mask, res
+
+    # Deviation: issue 5 asks for hypotheses scored before the projection. On scenes
+    # dominated by one plane (the ground) rank-2 hypotheses of planar samples fit the
+    # plane (a homography is compatible with many fundamental matrices), win the
+    # vote, and once projected fit little: on rendered 3 x 3 grid pairs 0 of 812
+    # matches were kept, and 6 of 26 pairs survived. Scoring projected hypotheses
+    # fixes that but costs accuracy on general scenes (eta RMS 0.22 against 0.12 deg
+    # on the benchmark pairs). So both votes run and the pose that keeps more
+    # inliers (projected, in front of both cameras) wins.
     f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
-    mask &= in_front_mask(R, t, x_v, x_u, threshold_px / f_mean)
-    return R, t, RansacResult(E, mask, res.iterations, res.score)
+    best = None
+    iterations = 0
+    for project in (False, True):
+        out = run(project)
+        if out is None:
+            iterations += max_iterations
+            continue
+        E, mask, res = out
+        iterations += res.iterations
+        R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
+        # Step 3: inliers must also triangulate in front of both cameras.
+        mask = mask & in_front_mask(R, t, x_v, x_u, threshold_px / f_mean)
+        if best is None or mask.sum() > best[3].sum():
+            best = (R, t, E, mask, res)
+    if best is None:
+        n = len(x_v)
+        return None, None, RansacResult(None, np.zeros(n, dtype=bool), iterations, math.inf)
+    R, t, E, mask, res = best
+    return R, t, RansacResult(E, mask, iterations, res.score)
 
 
 # --- route 2: five-point (OpenCV, USAC/MAGSAC) -----------------------------------------

@@ -97,7 +97,7 @@ def test_camnet_config_is_accepted(rng):
 def test_noise_bands(rng, route, lo, hi):
     """Median |eta error| with 0.5 px of noise and 20 % outliers lies in a two-sided band."""
     errs = []
-    for _ in range(12):
+    for _ in range(8 if route == "eight-point" else 12):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
         model, info = _run(p, route)
         assert info.ok

@@ -452,7 +452,7 @@ def run(args: argparse.Namespace) -> int:
     trials = args.trials if args.trials is not None else DEFAULT_TRIALS
     if trials < 1:
         raise ConfigError(f"--trials {trials}: must be at least 1")
-    out = Path(args.out) if args.out else _common.default_out_dir("two_view")
+    out = Path(args.out) if args.out else _common.default_out_dir("two-view")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
     _, summary = run_two_view(
         out_dir=out,

@@ -376,7 +376,9 @@ def verify_edges(edges: CandidateEdges, num_nodes: int, config: VerifyConfig) ->
             lim = np.array([w for _, w in vals])
             agree = np.abs(wrap(d[:, None] - d[None, :])) <= lim[:, None] + lim[None, :]
             explained[e] = agree.sum(axis=1).max()
-        score = explained - (total - bad)
+        # Only edges on an inconsistent cycle are candidates (others, and dropped edges,
+        # could otherwise outrank edges whose consistent cycles outnumber their bad ones).
+        score = np.where(bad > 0, explained - (total - bad), -np.inf)
         share = np.where(total > 0, bad / np.maximum(total, 1), 0.0)
         # Coherence: the fraction of its bad cycles that one correction would close.
         coherence = np.where(bad > 0, explained / np.maximum(bad, 1), 0.0)

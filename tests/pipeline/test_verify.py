@@ -277,3 +277,25 @@ def test_candidate_edges_checks_lengths():
             np.zeros(2),
             ("", ""),
         )
+
+
+def test_terminates_when_every_suspect_has_more_good_cycles_than_bad():
+    # Regression: (0,1) +0.3 deg and (3,4) -0.3 deg each close their triangles (under the
+    # 0.5 deg tolerance) but together break the square 0-1-4-3 (0.6 deg). Each suspect then
+    # has more consistent cycles than inconsistent ones; the loop once picked an edge on
+    # no inconsistent cycle and never ended.
+    s, t = grid_edges(3)
+    th = np.linspace(0.0, 1.2, 9)
+    eta = wrap(th[s] - th[t])
+    e01 = int(np.flatnonzero((s == 0) & (t == 1))[0])
+    e34 = int(np.flatnonzero((s == 3) & (t == 4))[0])
+    eta[e01] += np.radians(0.3)
+    eta[e34] -= np.radians(0.3)
+    res = verify_edges(candidates(s, t, eta, sigma=1e-5), 9, VerifyConfig())
+    dropped = set(np.flatnonzero(~res.kept).tolist())
+    # Below the tolerance in their triangles, the two errors cannot be told from one on
+    # another edge of the square: what goes is on the square, and little of it.
+    square = {e01, e34} | {int(np.flatnonzero((s == a) & (t == b))[0]) for a, b in ((0, 3), (1, 4))}
+    assert dropped and dropped <= square and len(dropped) <= 2
+    assert res.cycle_rounds <= 2
+    assert np.nanmax(res.worst_cycle_error_rad[res.kept]) <= np.radians(0.5)

@@ -84,6 +84,7 @@ SUMMARY_COLUMNS = (
     "M",
     "method",
     "trials",
+    "failed",
     "W_mean",
     "W_se",
     "W_median",
@@ -107,6 +108,7 @@ TRIAL_COLUMNS = (
     "eK",
     "k_class_ok",
     "time_s",
+    "failure",
 )
 _TABLE_COLUMNS = (
     "sweep",
@@ -390,7 +392,8 @@ def _method_list(methods: Sequence[str] | None, references: str) -> tuple[list[s
     return chosen, skipped
 
 
-def _summarise(rows: list[dict], sweep: Sweep, n: int, graph, method: str, th: float) -> dict:
+def _summarise(all_rows: list[dict], sweep: Sweep, n: int, graph, method: str, th: float) -> dict:
+    rows = [r for r in all_rows if not r.get("failure")] or all_rows
     w = np.array([r["W"] for r in rows])
     return {
         "sweep": sweep.name,
@@ -399,7 +402,8 @@ def _summarise(rows: list[dict], sweep: Sweep, n: int, graph, method: str, th: f
         "N": graph.num_cameras,
         "M": graph.num_edges,
         "method": method,
-        "trials": len(rows),
+        "trials": len(all_rows),
+        "failed": sum(1 for r in all_rows if r.get("failure")),
         "W_mean": float(w.mean()),
         "W_se": float(w.std(ddof=1) / math.sqrt(len(w))) if len(w) > 1 else float("nan"),
         "W_median": float(np.median(w)),
@@ -460,9 +464,13 @@ def run_paper(
     summary: list[dict] = []
     method_time: dict[str, float] = dict.fromkeys(chosen, 0.0)
     # Warm-up (numba compilation, library first calls) outside the timed trials.
-    warm_graph, _ = _grid_problem(3, math.pi / 8, _common.trial_rng(seed, -1))
+    warm_graph, _ = _grid_problem(3, math.pi / 8, _common.trial_rng(seed, 999_999))
     for m in chosen:
-        (_camnet_runner(m, 3) if m in CAMNET_METHODS else _reference_runner(m))(warm_graph)
+        try:
+            (_camnet_runner(m, 3) if m in CAMNET_METHODS else _reference_runner(m))(warm_graph)
+        except Exception:  # a reference library's failure is recorded per trial below
+            if m in CAMNET_METHODS:
+                raise
     for j, sweep in enumerate(sweeps):
         for n in sweep.sizes:
             runners = {
@@ -476,7 +484,14 @@ def run_paper(
                 graph, truth = _grid_problem(n, sweep.eps_bar_rad, _common.trial_rng(seed, j, n, k))
                 for m in chosen:
                     t0 = time.perf_counter()
-                    theta_hat, k_hat = runners[m](graph)
+                    failure = None
+                    try:
+                        theta_hat, k_hat = runners[m](graph)
+                    except Exception as exc:  # a reference library's own failure
+                        if m in CAMNET_METHODS:
+                            raise
+                        failure = f"{type(exc).__name__}: {exc}"
+                        logger.warning("%s failed on n=%d trial %d: %s", m, n, k, failure)
                     dt = time.perf_counter() - t0
                     method_time[m] += dt
                     row = {
@@ -489,13 +504,23 @@ def run_paper(
                         "method": m,
                         "time_s": dt,
                     }
-                    row.update(
-                        trial_metrics(graph, truth.theta_rad, truth.k_bar, theta_hat, k_hat)
-                    )
+                    if failure is None:
+                        row.update(
+                            trial_metrics(graph, truth.theta_rad, truth.k_bar, theta_hat, k_hat)
+                        )
+                    else:
+                        row.update(
+                            W=float("nan"),
+                            eK_raw=float("nan"),
+                            eK=float("nan"),
+                            k_class_ok=False,
+                            failure=failure,
+                        )
                     per_method[m].append(row)
                     trial_rows.append(row)
             for m in chosen:
                 summary.append(_summarise(per_method[m], sweep, n, graph, m, th))
+            _common.write_csv(out / "summary.csv", summary, SUMMARY_COLUMNS)  # partial results
             if progress:
                 logger.info(
                     "sweep %s n=%d done (%.0f s so far)",

@@ -486,3 +486,24 @@ def test_read_scale_csv_round_trip(tmp_path):
             "note": "did not finish at grid-20",
         },
     ]
+
+
+def test_run_paper_records_a_reference_failure_and_goes_on(tmp_path, monkeypatch):
+    from benchmarks import paper
+
+    def flaky(graph):
+        raise RuntimeError("Shonan::run did not converge for given max_p")
+
+    monkeypatch.setitem(refs.REFERENCE_SOLVERS, "shonan2", (flaky, "gtsam"))
+    monkeypatch.setattr(refs, "available_references", lambda: ["shonan2"])
+    res = paper.run_paper(
+        out_dir=tmp_path,
+        sweeps=(paper.Sweep("pi8", 0.3, (3,), 2),),
+        methods=["minimal-cycles", "shonan2"],
+        plots=False,
+    )
+    by = {r["method"]: r for r in res.summary}
+    assert by["shonan2"]["failed"] == 2 and by["shonan2"]["trials"] == 2
+    assert by["minimal-cycles"]["failed"] == 0 and by["minimal-cycles"]["k_class_ok"] == 2
+    fails = [r["failure"] for r in res.trials if r["method"] == "shonan2"]
+    assert fails == ["RuntimeError: Shonan::run did not converge for given max_p"] * 2

@@ -105,7 +105,7 @@ class SceneOptions:
         1024, "Side of the coarse far-ground texture, texels.", minimum=64, maximum=8192
     )
     shape_density_per_m2: float = _opt(
-        6.0, "Random shapes drawn on the ground texture per square metre.", minimum=0
+        12.0, "Random shapes drawn on the ground texture per square metre.", minimum=0
     )
     camo_wavelength_m: float = _opt(
         0.3,

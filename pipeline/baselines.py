@@ -106,7 +106,7 @@ def estimate_fl(
     tree = spanning_tree(graph, config.tree, grid_cols=config.grid_cols, adj=adj)
     t_tree = time.perf_counter()
     if config.fl_cycles == "minimal":
-        basis = minimal_cycles(graph, tree, adj)
+        basis = minimal_cycles(graph, tree, adj, exact_max_length=config.minimal_exact_max_length)
     elif config.fl_cycles == "fundamental":
         basis = fundamental_cycles(graph, tree)
     else:

@@ -51,6 +51,9 @@ class SO2Config:
     tree: Literal["bfs", "comb", "max-weight"] = "bfs"
     # Columns of the row-major grid for tree "comb" (count); None: inferred from the graph.
     grid_cols: int | None = None
+    # T-minimal cycles are the paper's exact greedy up to this length (edges); longer ones
+    # are chosen lazily (pipeline/cycles.py, Deviation), which keeps large sparse graphs fast.
+    minimal_exact_max_length: int = 12
     # Step C linear solver: sparse Cholesky-like LU ("direct"), pyamg smoothed aggregation +
     # CG ("amg-cg"), or "auto" (direct up to direct_max_cameras cameras).
     solver: Literal["auto", "direct", "amg-cg"] = "auto"

@@ -27,7 +27,7 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from pipeline.graph import Adjacency, adjacency
+from pipeline.graph import Adjacency, _bfs, adjacency
 from pipeline.trees import SpanningTree
 from pipeline.types import MeasurementGraph
 
@@ -232,7 +232,54 @@ def _bfs_ball(ptr, nbr, eid, in_h, root, radius, stamp, cur, dist, pred_e, pred_
 
 
 @numba.njit(cache=True)
-def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
+def _grow(cols, vals, nnz, extra):
+    size = 2 * cols.shape[0] + extra
+    c2 = np.empty(size, dtype=np.int64)
+    v2 = np.empty(size, dtype=np.int32)
+    c2[:nnz] = cols[:nnz]
+    v2[:nnz] = vals[:nnz]
+    return c2, v2
+
+
+@numba.njit(cache=True)
+def _tree_cycle_length(source, target, parent, depth, e):
+    a = source[e]
+    b = target[e]
+    ln = 1
+    while a != b:
+        if depth[a] >= depth[b]:
+            a = parent[a]
+        else:
+            b = parent[b]
+        ln += 1
+    return ln
+
+
+@numba.njit(cache=True)
+def _write_tree_row(source, parent, parent_edge, depth, target, e, cols, vals, nnz):
+    """Row of e closed through the tree: s -> t along e, then t -> s (as _fundamental_rows)."""
+    cols[nnz] = e
+    vals[nnz] = 1
+    nnz += 1
+    a = source[e]
+    b = target[e]
+    while a != b:
+        if depth[a] >= depth[b]:
+            pe = parent_edge[a]
+            cols[nnz] = pe
+            vals[nnz] = -1 if source[pe] == a else 1
+            a = parent[a]
+        else:
+            pe = parent_edge[b]
+            cols[nnz] = pe
+            vals[nnz] = 1 if source[pe] == b else -1
+            b = parent[b]
+        nnz += 1
+    return nnz
+
+
+@numba.njit(cache=True)
+def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask, exact_max, root):
     m = source.shape[0]
     big = np.int64(1) << 40
     in_h = tree_mask.copy()
@@ -267,6 +314,12 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
     n_done = 0
     level = 1
     n_sweeps = 0
+    tree_mode = False
+    t_parent = np.zeros(1, dtype=np.int64)
+    t_pe = np.zeros(1, dtype=np.int64)
+    t_depth = np.zeros(1, dtype=np.int64)
+    t_order = np.zeros(0, dtype=np.int64)
+    t_pos = 0
     while n_done < n_cand:
         # Pop the smallest valid key not above the level (lazy deletion of stale entries).
         popped = -1
@@ -282,15 +335,38 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
             item, hsize = _heap_pop(heap, hsize)
             popped = f
             break
-        if popped < 0:
+        if popped < 0 and level >= exact_max:
+            # Past exact_max (Deviation in minimal_cycles): close the remaining candidate with
+            # the shortest path in one BFS tree of H (built once), then keep updating so that
+            # cycles it makes short again are taken exactly first.
+            if not tree_mode:
+                tree_mode = True
+                _, t_parent, t_pe, t_depth = _bfs(ptr, nbr, eid, root, in_h)
+                rest = np.flatnonzero(~in_h)
+                t_len = np.empty(rest.shape[0], dtype=np.int64)
+                for i in range(rest.shape[0]):
+                    t_len[i] = _tree_cycle_length(source, target, t_parent, t_depth, rest[i])
+                t_order = rest[np.argsort(t_len, kind="mergesort")]
+                t_pos = 0
+            while in_h[t_order[t_pos]]:
+                t_pos += 1
+            f = t_order[t_pos]
+            t_pos += 1
+            lam = _tree_cycle_length(source, target, t_parent, t_depth, f)
+            if nnz + lam > cols.shape[0]:
+                cols, vals = _grow(cols, vals, nnz, lam)
+            nnz = _write_tree_row(source, t_parent, t_pe, t_depth, target, f, cols, vals, nnz)
+        elif popped < 0:
             # Sweep: exact lengths of all remaining candidates up to depth d (lambda <= d+1);
             # double d until some candidate closes. The smallest found is the new level.
             n_sweeps += 1
             d = level
             found_min = big
             while found_min == big:
-                for f in range(m):
-                    if in_h[f]:
+                if d + 1 > exact_max:
+                    d = exact_max - 1
+                for g in range(m):
+                    if in_h[g]:
                         continue
                     cur_a += 1
                     _, dd = _bfs_ball(
@@ -298,7 +374,7 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
                         nbr,
                         eid,
                         in_h,
-                        target[f],
+                        target[g],
                         d,
                         stamp_a,
                         cur_a,
@@ -306,60 +382,57 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
                         pe_a,
                         pv_a,
                         q_a,
-                        source[f],
+                        source[g],
                     )
                     if dd >= 0:
                         lam = dd + 1
-                        key[f] = lam
-                        heap, hsize = _heap_push(heap, hsize, lam * m + f)
+                        key[g] = lam
+                        heap, hsize = _heap_push(heap, hsize, lam * m + g)
                         if lam < found_min:
                             found_min = lam
                 if found_min == big:
+                    if d + 1 >= exact_max:
+                        break  # nothing closes within exact_max
                     d = 2 * d
-            level = found_min
+            level = found_min if found_min < big else exact_max
             continue
-        f = popped
-        lam = key[f]
-        # The shortest path t(f) -> s(f) in H; the cycle is s -> t along f, then that path.
-        cur_a += 1
-        _, dd = _bfs_ball(
-            ptr,
-            nbr,
-            eid,
-            in_h,
-            target[f],
-            lam - 1,
-            stamp_a,
-            cur_a,
-            dist_a,
-            pe_a,
-            pv_a,
-            q_a,
-            source[f],
-        )
-        if dd != lam - 1:
-            raise RuntimeError("minimal cycles: key out of date (internal error)")
-        if nnz + lam > cols.shape[0]:
-            grow = 2 * cols.shape[0] + lam
-            c2 = np.empty(grow, dtype=np.int64)
-            v2 = np.empty(grow, dtype=np.int32)
-            c2[:nnz] = cols[:nnz]
-            v2[:nnz] = vals[:nnz]
-            cols = c2
-            vals = v2
-        cols[nnz] = f
-        vals[nnz] = 1
-        nnz += 1
-        x = source[f]
-        tf = target[f]
-        while x != tf:
-            e = pe_a[x]
-            p = pv_a[x]
-            # The walk goes ... p -> x ... (towards s(f)): +1 iff p is e's source.
-            cols[nnz] = e
-            vals[nnz] = 1 if source[e] == p else -1
+        else:
+            f = popped
+            lam = key[f]
+            # The shortest path t(f) -> s(f) in H; the cycle is s -> t along f, then that path.
+            cur_a += 1
+            _, dd = _bfs_ball(
+                ptr,
+                nbr,
+                eid,
+                in_h,
+                target[f],
+                lam - 1,
+                stamp_a,
+                cur_a,
+                dist_a,
+                pe_a,
+                pv_a,
+                q_a,
+                source[f],
+            )
+            if dd != lam - 1:
+                raise RuntimeError("minimal cycles: key out of date (internal error)")
+            if nnz + lam > cols.shape[0]:
+                cols, vals = _grow(cols, vals, nnz, lam)
+            cols[nnz] = f
+            vals[nnz] = 1
             nnz += 1
-            x = p
+            x = source[f]
+            tf = target[f]
+            while x != tf:
+                e = pe_a[x]
+                p = pv_a[x]
+                # The walk goes ... p -> x ... (towards s(f)): +1 iff p is e's source.
+                cols[nnz] = e
+                vals[nnz] = 1 if source[e] == p else -1
+                nnz += 1
+                x = p
         new_edge[n_done] = f
         lengths[n_done] = lam
         n_done += 1
@@ -397,7 +470,11 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask):
 
 
 def minimal_cycles(
-    graph: MeasurementGraph, tree: SpanningTree, adj: Adjacency | None = None
+    graph: MeasurementGraph,
+    tree: SpanningTree,
+    adj: Adjacency | None = None,
+    *,
+    exact_max_length: int = 12,
 ) -> CycleBasis:
     """The T-minimal cycles (Sec. 6.0.0.2) of a general graph, in selection order.
 
@@ -420,6 +497,21 @@ def minimal_cycles(
       computes ``lambda`` exactly for every candidate up to a depth ``d`` (doubling ``d`` until
       one closes) and the smallest is the next level.
 
+    Deviation: beyond ``exact_max_length`` (``SO2Config.minimal_exact_max_length``). Once
+    no candidate closes a cycle of at most that length, the remaining candidate with the
+    shortest cycle through one breadth-first tree of ``H`` (built then, rooted at the anchor)
+    is closed through that tree; the updates go on, so any cycle this makes short again
+    (``<= exact_max_length``) is taken exactly before the next tree closure. Each row still
+    uses only edges of ``H`` and its own new edge, so the basis keeps its unit
+    lower-triangular structure (a Z-basis), but the long cycles are tree paths, not
+    shortest ones. Why: exact global minima at every long level need, per level, a
+    breadth-first search per remaining candidate whose balls cover most of the graph; random
+    geometric graphs have faces of length 100 and more around their sparse patches (77 s for
+    20 000 cameras with the exact rule throughout, 4 minutes for 100 000 even with a lazy
+    exact variant). Below the threshold the construction is exactly the paper's; cycles that
+    long carry no guarantee of Remark 5.1 for any useful noise level (``eps_bar * length >=
+    pi``). Test: ``tests/pipeline/test_cycles.py::test_long_cycles_past_the_exact_threshold``.
+
     Note that the selected lengths need not be non-decreasing: closing a long cycle can
     create a short one next to it, which the greedy takes next (a plain sweep in rounds of
     increasing length would miss that). Cost: one bounded BFS per candidate per level plus
@@ -433,6 +525,8 @@ def minimal_cycles(
     tree : SpanningTree
     adj : Adjacency, optional
         Precomputed :func:`pipeline.graph.adjacency` of ``graph``.
+    exact_max_length : int
+        Longest cycle length (edges) up to which the greedy is exact (Deviation above).
 
     Examples
     --------
@@ -458,6 +552,8 @@ def minimal_cycles(
         adj.nbr,
         adj.eid,
         np.asarray(tree.edge_mask, dtype=np.bool_),
+        int(exact_max_length),
+        int(tree.root),
     )
     R = sp.csr_matrix((vals, cols, ptr), shape=(new_edge.size, graph.num_edges))
     R.sort_indices()

@@ -634,7 +634,7 @@ def _two_step(
         cycles, max_len = None, None
         t_cycles = t_tree
     else:
-        basis = minimal_cycles(graph, tree, adj)
+        basis = minimal_cycles(graph, tree, adj, exact_max_length=config.minimal_exact_max_length)
         t_cycles = time.perf_counter()
         k_hat = k_from_cycles(graph, basis)
         cycles, max_len = "minimal", basis.max_length

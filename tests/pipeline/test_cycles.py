@@ -210,7 +210,7 @@ def test_minimal_cycles_equal_the_brute_force_greedy(seed):
             )
         )
     )
-    basis = minimal_cycles(graph, tree)
+    basis = minimal_cycles(graph, tree, exact_max_length=10_000)  # exact at every length
     chosen, lengths = _brute_force_minimal(graph, tree.edge_mask)
     assert basis.new_edge.tolist() == chosen
     assert basis.lengths.tolist() == lengths
@@ -234,3 +234,21 @@ def test_minimal_lengths_can_decrease_after_a_long_cycle():
     basis = minimal_cycles(g, tree)
     assert basis.new_edge.tolist() == [7, 8]
     assert basis.lengths.tolist() == [6, 4]
+
+
+def test_long_cycles_past_the_exact_threshold(rng):
+    # A grid with a large hole: its boundary is a long cycle. Past exact_max_length the
+    # remaining candidates close through a BFS tree of H (Deviation): still a Z-basis with the
+    # triangular structure, the short faces unchanged, the long one no shorter than exact.
+    topo = grid_with_holes(n=12, holes=((0.25, 0.25, 0.75, 0.75),))
+    graph = _graph(topo, rng)
+    tree = bfs_tree(graph)
+    exact = minimal_cycles(graph, tree, exact_max_length=10_000)
+    short = minimal_cycles(graph, tree, exact_max_length=4)
+    _check_z_basis(graph, exact)
+    _check_z_basis(graph, short)
+    assert np.sort(exact.lengths)[:-1].tolist() == [4] * (exact.num_cycles - 1)
+    assert np.sort(short.lengths)[:-1].tolist() == [4] * (short.num_cycles - 1)
+    hole = exact.lengths.max()
+    assert hole == 4 * 6 + 4  # perimeter of the 6 x 6 hole plus its corners: 28 edges
+    assert short.lengths.max() >= hole

@@ -114,6 +114,24 @@ def _version(dist: str) -> str | None:
         return None
 
 
+def _git_state() -> dict[str, Any]:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "pipeline", "synth", "benchmarks"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": rev or None, "dirty": bool(dirty)}
+
+
 def machine_metadata(packages: Iterable[str] = _DEFAULT_PACKAGES) -> dict[str, Any]:
     """The machine and software a benchmark ran on.
 
@@ -126,7 +144,8 @@ def machine_metadata(packages: Iterable[str] = _DEFAULT_PACKAGES) -> dict[str, A
     -------
     dict
         ``cpu``, ``cores_logical``, ``cores_available`` (the affinity mask), ``memory_total_gb``,
-        ``os``, ``python``, ``versions`` {dist: version or None}, ``utc`` (ISO time).
+        ``os``, ``python``, ``versions`` {dist: version or None}, ``git`` (commit of the
+        work tree and whether pipeline/synth/benchmarks had uncommitted changes), ``utc``.
     """
     try:
         available = len(os.sched_getaffinity(0))
@@ -148,6 +167,7 @@ def machine_metadata(packages: Iterable[str] = _DEFAULT_PACKAGES) -> dict[str, A
         "os": platform.platform(),
         "python": platform.python_version(),
         "versions": {p: _version(p) for p in packages},
+        "git": _git_state(),
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 

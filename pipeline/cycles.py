@@ -357,14 +357,13 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask, exact_max, root
                 cols, vals = _grow(cols, vals, nnz, lam)
             nnz = _write_tree_row(source, t_parent, t_pe, t_depth, target, f, cols, vals, nnz)
         elif popped < 0:
-            # Sweep: exact lengths of all remaining candidates up to depth d (lambda <= d+1);
-            # double d until some candidate closes. The smallest found is the new level.
+            # Sweep: exact lengths of all remaining candidates up to depth d (lambda <= d+1),
+            # d growing by half each time (1, 2, 3, 5, 8, 12, ...) up to exact_max - 1; then
+            # every candidate with lambda <= level = d + 1 has its exact key.
             n_sweeps += 1
-            d = level
-            found_min = big
-            while found_min == big:
-                if d + 1 > exact_max:
-                    d = exact_max - 1
+            found = False
+            while not found and level < exact_max:
+                d = min(max(level, (3 * (level - 1)) // 2), exact_max - 1)
                 for g in range(m):
                     if in_h[g]:
                         continue
@@ -385,16 +384,10 @@ def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask, exact_max, root
                         source[g],
                     )
                     if dd >= 0:
-                        lam = dd + 1
-                        key[g] = lam
-                        heap, hsize = _heap_push(heap, hsize, lam * m + g)
-                        if lam < found_min:
-                            found_min = lam
-                if found_min == big:
-                    if d + 1 >= exact_max:
-                        break  # nothing closes within exact_max
-                    d = 2 * d
-            level = found_min if found_min < big else exact_max
+                        key[g] = dd + 1
+                        heap, hsize = _heap_push(heap, hsize, (dd + 1) * m + g)
+                        found = True
+                level = d + 1
             continue
         else:
             f = popped
@@ -494,8 +487,10 @@ def minimal_cycles(
       radius ``L - 2`` around ``a`` and ``b`` find every such ``g`` with its exact new length
       (other walks through them only give upper bounds).
     - Advancing. When no key ``<= L`` is left, no candidate has ``lambda <= L``; a sweep
-      computes ``lambda`` exactly for every candidate up to a depth ``d`` (doubling ``d`` until
-      one closes) and the smallest is the next level.
+      computes ``lambda`` exactly for every candidate with ``lambda <= d + 1`` (one BFS of
+      depth ``d`` each), which re-establishes the invariant at the new level ``L = d + 1``.
+      ``d`` grows by about half per sweep (1, 2, 3, 4, 6, 9, ...), so there are few sweeps,
+      and the updates use radius ``L - 2`` in between.
 
     Deviation: beyond ``exact_max_length`` (``SO2Config.minimal_exact_max_length``). Once
     no candidate closes a cycle of at most that length, the remaining candidate with the

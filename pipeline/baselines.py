@@ -20,6 +20,7 @@ import dataclasses
 import logging
 import time
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -71,6 +72,40 @@ def fl_kappa(R: sp.csr_matrix, scale: float = 1.0) -> tuple[float, float]:
     return scale / lam, lam
 
 
+@numba.njit(cache=True)
+def _fl_iterate(ptr, cols, vals, psi, kappa, tol, max_iterations):
+    """FL steps ``psi <- psi - kappa R^T wrap(R psi)`` in place, from the CSR arrays of ``R``.
+
+    Stops when ``max |wrap(R psi)| <= tol`` or after ``max_iterations`` steps; returns
+    (steps taken, that maximum). Compiled because one step is two sparse products of a few
+    thousand entries: NumPy's per-call overhead was most of the time (0.8 s per 20 x 20 comb
+    trial). ``wrap`` is :func:`pipeline.angles.wrap`, written out for numba.
+    """
+    c = ptr.shape[0] - 1
+    r = np.empty(c)
+    two_pi = 2.0 * np.pi
+    err = 0.0
+    for it in range(max_iterations + 1):
+        err = 0.0
+        for i in range(c):
+            acc = 0.0
+            for k in range(ptr[i], ptr[i + 1]):
+                acc += vals[k] * psi[cols[k]]
+            w = acc - two_pi * np.floor((acc + np.pi) / two_pi)
+            if w >= np.pi:
+                w -= two_pi
+            r[i] = w
+            if abs(w) > err:
+                err = abs(w)
+        if err <= tol or it == max_iterations:
+            return it, err
+        for i in range(c):
+            step = kappa * r[i]
+            for k in range(ptr[i], ptr[i + 1]):
+                psi[cols[k]] -= step * vals[k]
+    return max_iterations, err
+
+
 def estimate_fl(
     graph: MeasurementGraph, config: SO2Config | None = None, *, adj: Adjacency | None = None
 ) -> tuple[YawEstimate, SO2Info]:
@@ -114,7 +149,6 @@ def estimate_fl(
             f"so2.fl_cycles: {config.fl_cycles!r} is not one of 'fundamental', 'minimal'"
         )
     R = basis.R.astype(np.float64)
-    RT = R.T.tocsr()
     t_cycles = time.perf_counter()
     if config.fl_kappa is not None:
         if not config.fl_kappa > 0:
@@ -127,16 +161,16 @@ def estimate_fl(
     err = 0.0
     converged = True
     if basis.num_cycles:
-        converged = False
-        for it in range(config.fl_max_iterations + 1):
-            r = wrap(R @ psi)
-            err = float(np.max(np.abs(r)))
-            if err <= config.fl_tol_rad:
-                converged = True
-                break
-            if it == config.fl_max_iterations:
-                break
-            psi -= kappa * (RT @ r)
+        it, err = _fl_iterate(
+            R.indptr.astype(np.int64),
+            R.indices.astype(np.int64),
+            R.data,
+            psi,
+            kappa,
+            float(config.fl_tol_rad),
+            int(config.fl_max_iterations),
+        )
+        converged = err <= config.fl_tol_rad
     if not converged:
         logger.warning(
             "FL stopped after %d iterations at max |wrap(R psi)| = %.3g rad (tol %.3g)",

@@ -84,6 +84,10 @@ COLUMNS = (
     "W",
     "W_true_K",
     "k_class_ok",
+    "cycles_max_length",
+    "cycles_long",
+    "cycles_eps_ge_pi",
+    "cycles_k_wrong",
     "tree_s",
     "cycles_s",
     "k_s",
@@ -115,7 +119,10 @@ _TABLE = (
     "method",
     "status",
     "W",
+    "W_true_K",
     "k_class_ok",
+    "cycles_eps_ge_pi",
+    "cycles_k_wrong",
     "tree_s",
     "cycles_s",
     "k_s",
@@ -144,6 +151,32 @@ def _build(family: str, size: int, seed: int):
     else:
         topo = random_geometric(n=size, rng=rng, mean_degree=6.0)
     return make_measurements(topo, rng=rng, eps_bar=EPS_BAR_RAD)
+
+
+def _cycle_diagnosis(graph, truth, cfg, k_hat: np.ndarray) -> dict:
+    """Why a K class is wrong: per cycle of the estimator's T-minimal basis (rebuilt, untimed).
+
+    ``cycles_eps_ge_pi`` counts the cycles whose noise sum ``|r_h eps|`` is at least pi: on
+    them the rounding of Algorithm 2 cannot find ``r_h K_bar`` (Remark 5.1), and neither can
+    any estimator that knows only ``eta`` (the cycle's misclosure is ``r_h eps`` mod 2 pi).
+    ``cycles_k_wrong`` counts the cycles with ``r_h K_hat != r_h K_bar``; when it is no larger
+    than ``cycles_eps_ge_pi`` the estimator is right on every cycle that can be right.
+    """
+    from pipeline.cycles import minimal_cycles
+    from pipeline.graph import adjacency
+    from pipeline.trees import spanning_tree
+
+    adj = adjacency(graph)
+    tree = spanning_tree(graph, cfg.tree, grid_cols=cfg.grid_cols, adj=adj)
+    basis = minimal_cycles(graph, tree, adj, exact_max_length=cfg.minimal_exact_max_length)
+    r_eps = basis.R @ np.asarray(truth.eps_rad, dtype=np.float64)
+    dk = basis.R @ (np.asarray(k_hat, dtype=np.int64) - np.asarray(truth.k_bar, dtype=np.int64))
+    return {
+        "cycles_max_length": basis.max_length,
+        "cycles_long": int(np.count_nonzero(basis.lengths > cfg.minimal_exact_max_length)),
+        "cycles_eps_ge_pi": int(np.count_nonzero(np.abs(r_eps) >= math.pi)),
+        "cycles_k_wrong": int(np.count_nonzero(dk)),
+    }
 
 
 def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
@@ -213,6 +246,8 @@ def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
         out["W"] = w_index(theta_hat, truth.theta_rad)
         kk = k_hat if k_hat is not None else k_of_region(graph, theta_hat)
         out["k_class_ok"] = refs.same_k_class(graph, kk, truth.k_bar)
+        if method == "minimal-cycles":
+            out.update(_cycle_diagnosis(graph, truth, cfg, kk))
     c2 = time.process_time()
     ref = refs.laplacian_reference_solve(graph, truth.k_bar)
     out["ref_cpu_s"] = time.process_time() - c2

@@ -340,11 +340,43 @@ def test_run_scale_smoke(tmp_path):
     r = rows[0]
     assert r["status"] == "ok", r.get("note")
     assert r["N"] == 400 and r["k_class_ok"] is True
+    # T-minimal cycles of a grid are its unit squares; none carries |r eps| >= pi at pi/8.
+    assert (r["cycles_max_length"], r["cycles_eps_ge_pi"], r["cycles_k_wrong"]) == (4, 0, 0)
     assert 0 < r["ratio_total"] and r["ratio_total"] == pytest.approx(r["estimate_s"] / r["ref_s"])
     assert 50 < r["peak_rss_mb"] < 4000
     with (tmp_path / "scale.csv").open() as fh:
         assert tuple(next(csv.reader(fh))) == COLUMNS
     assert (tmp_path / "scale_time.png").exists() and (tmp_path / "meta.json").exists()
+
+
+def test_cycle_diagnosis_counts_the_cycle_no_estimator_can_unwrap():
+    # A ring of 8 with eps = 0.45 rad on every edge: the one cycle's noise sum is 3.6 >= pi,
+    # so its misclosure wraps to 3.6 - 2 pi and the rounding picks the other K.
+    from benchmarks.scale import _cycle_diagnosis
+    from pipeline.config import SO2Config
+    from pipeline.so2 import estimate_yaws
+    from pipeline.types import MeasurementGraph
+    from synth.measurements import SyntheticTruth
+
+    n = 8
+    s = np.arange(n)
+    eps = np.full(n, 0.45)
+    g = MeasurementGraph(tuple(f"c{i}" for i in range(n)), s, (s + 1) % n, eps, np.ones(n))
+    truth = SyntheticTruth(np.zeros(n), eps, np.zeros(n, np.int64), 0.26)
+    cfg = SO2Config(yaw_std="none")
+    _, info = estimate_yaws(g, cfg)
+    d = _cycle_diagnosis(g, truth, cfg, info.k_hat)
+    assert d == {
+        "cycles_max_length": 8,
+        "cycles_long": 0,
+        "cycles_eps_ge_pi": 1,
+        "cycles_k_wrong": 1,
+    }
+    # With eps = 0.35 (sum 2.8 < pi) the same cycle is unwrapped right.
+    g2 = MeasurementGraph(g.camera_ids, g.source, g.target, np.full(n, 0.35), g.weight)
+    truth2 = SyntheticTruth(np.zeros(n), np.full(n, 0.35), np.zeros(n, np.int64), 0.2)
+    _, info2 = estimate_yaws(g2, cfg)
+    assert _cycle_diagnosis(g2, truth2, cfg, info2.k_hat)["cycles_k_wrong"] == 0
 
 
 def test_run_scale_rejects_unknown_case_and_method(tmp_path):

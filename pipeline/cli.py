@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--verbose",
         action="count",
         default=0,
-        help="more log output (-v INFO details, -vv DEBUG)",
+        help="more log output (default: INFO, stage summaries; -v: DEBUG, every solve)",
     )
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", title="commands (camnet COMMAND --help for each)"

@@ -669,7 +669,7 @@ def _two_step(
             "total": t_end - t_start,
         },
     )
-    logger.info(
+    logger.debug(
         "%s: %d cameras, %d edges, %d cycles (longest %s), step C %s in %.3f s",
         config.method,
         graph.num_cameras,
@@ -769,7 +769,7 @@ def estimate_network(graph: MeasurementGraph, config: SO2Config | None = None) -
                 timing[key] = timing.get(key, 0.0) + val
     timing["total"] = time.perf_counter() - t0
     n_single = int(np.sum(sizes == 1))
-    logger.info(
+    logger.debug(
         "%d cameras in %d components (%d not connected); anchor %r",
         n,
         count,

@@ -74,52 +74,62 @@ class CycleBasis:
 
 
 @numba.njit(cache=True)
+def _tree_cycle_length(source, target, parent, depth, e):
+    a = source[e]
+    b = target[e]
+    ln = 1
+    while a != b:
+        if depth[a] >= depth[b]:
+            a = parent[a]
+        else:
+            b = parent[b]
+        ln += 1
+    return ln
+
+
+@numba.njit(cache=True)
+def _write_tree_row(source, parent, parent_edge, depth, target, e, cols, vals, nnz):
+    """Write the row of ``e`` closed through the tree at ``cols/vals[nnz:]``; return the end.
+
+    The cycle goes s -> t along e, then t -> s through the tree. Walking up from a node x on
+    the t side crosses parent_edge[x] from x to its parent: +1 iff x is that edge's source.
+    On the s side the walk goes down (parent to x): the sign flips.
+    """
+    cols[nnz] = e
+    vals[nnz] = 1
+    nnz += 1
+    a = source[e]
+    b = target[e]
+    while a != b:
+        if depth[a] >= depth[b]:
+            pe = parent_edge[a]
+            cols[nnz] = pe
+            vals[nnz] = -1 if source[pe] == a else 1
+            a = parent[a]
+        else:
+            pe = parent_edge[b]
+            cols[nnz] = pe
+            vals[nnz] = 1 if source[pe] == b else -1
+            b = parent[b]
+        nnz += 1
+    return nnz
+
+
+@numba.njit(cache=True)
 def _fundamental_rows(source, target, parent, parent_edge, depth, candidates):
     c = candidates.shape[0]
     lengths = np.empty(c, dtype=np.int64)
     for i in range(c):
-        a = source[candidates[i]]
-        b = target[candidates[i]]
-        n_len = 1
-        while depth[a] > depth[b]:
-            a = parent[a]
-            n_len += 1
-        while depth[b] > depth[a]:
-            b = parent[b]
-            n_len += 1
-        while a != b:
-            a = parent[a]
-            b = parent[b]
-            n_len += 2
-        lengths[i] = n_len
+        lengths[i] = _tree_cycle_length(source, target, parent, depth, candidates[i])
     ptr = np.zeros(c + 1, dtype=np.int64)
     for i in range(c):
         ptr[i + 1] = ptr[i] + lengths[i]
     cols = np.empty(ptr[c], dtype=np.int64)
     vals = np.empty(ptr[c], dtype=np.int32)
     for i in range(c):
-        e = candidates[i]
-        k = ptr[i]
-        cols[k] = e
-        vals[k] = 1
-        k += 1
-        # The cycle goes s -> t along e, then t -> s through the tree. Walking up from a
-        # node x on the t side crosses parent_edge[x] from x to its parent: +1 iff x is
-        # that edge's source. On the s side the walk goes down (parent to x): the sign flips.
-        a = source[e]
-        b = target[e]
-        while a != b:
-            if depth[a] >= depth[b]:
-                pe = parent_edge[a]
-                cols[k] = pe
-                vals[k] = -1 if source[pe] == a else 1
-                a = parent[a]
-            else:
-                pe = parent_edge[b]
-                cols[k] = pe
-                vals[k] = 1 if source[pe] == b else -1
-                b = parent[b]
-            k += 1
+        _write_tree_row(
+            source, parent, parent_edge, depth, target, candidates[i], cols, vals, ptr[i]
+        )
     return ptr, cols, vals, lengths
 
 
@@ -239,43 +249,6 @@ def _grow(cols, vals, nnz, extra):
     c2[:nnz] = cols[:nnz]
     v2[:nnz] = vals[:nnz]
     return c2, v2
-
-
-@numba.njit(cache=True)
-def _tree_cycle_length(source, target, parent, depth, e):
-    a = source[e]
-    b = target[e]
-    ln = 1
-    while a != b:
-        if depth[a] >= depth[b]:
-            a = parent[a]
-        else:
-            b = parent[b]
-        ln += 1
-    return ln
-
-
-@numba.njit(cache=True)
-def _write_tree_row(source, parent, parent_edge, depth, target, e, cols, vals, nnz):
-    """Row of e closed through the tree: s -> t along e, then t -> s (as _fundamental_rows)."""
-    cols[nnz] = e
-    vals[nnz] = 1
-    nnz += 1
-    a = source[e]
-    b = target[e]
-    while a != b:
-        if depth[a] >= depth[b]:
-            pe = parent_edge[a]
-            cols[nnz] = pe
-            vals[nnz] = -1 if source[pe] == a else 1
-            a = parent[a]
-        else:
-            pe = parent_edge[b]
-            cols[nnz] = pe
-            vals[nnz] = 1 if source[pe] == b else -1
-            b = parent[b]
-        nnz += 1
-    return nnz
 
 
 @numba.njit(cache=True)

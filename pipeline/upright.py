@@ -327,7 +327,6 @@ def upright_residuals_and_jacobian(
     Parameters are ``(d eta, d1, d2)`` with ``t_L <- normalize(t_L + B (d1, d2))``,
     ``B = tangent_basis(t_L)``.
     """
-    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
     Rz = rot_z(eta)
     B = tangent_basis(t_L)
     E = G_u.T @ skew(t_L) @ Rz @ G_v
@@ -338,6 +337,12 @@ def upright_residuals_and_jacobian(
             G_u.T @ skew(B[:, 1]) @ Rz @ G_v,
         ]
     )
+    return _pixel_sampson(E, dE, xh_v_px, xh_u_px, K_v, K_u)
+
+
+def _pixel_sampson(E, dE, xh_v_px, xh_u_px, K_v, K_u):
+    """Sampson errors (px) of ``F = K_u^-T E K_v^-1`` and their Jacobian from ``dE/dp``."""
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
     F = Ku_inv_T @ E @ Kv_inv
     dF = np.einsum("ij,pjk,kl->pil", Ku_inv_T, dE, Kv_inv)
     return sampson_error_and_jacobian_px(F, dF, xh_v_px, xh_u_px)
@@ -358,14 +363,11 @@ def pose_residuals_and_jacobian(
     ``dE/dw_k = [t]_x [e_k]_x R`` and ``dE/dd_j = [B_j]_x R``.
     """
     R, t = R_u_from_v, t_u_from_v
-    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
     B = tangent_basis(t)
     T = skew(t)
     E = T @ R
     dE = np.stack([T @ skew(e) @ R for e in np.eye(3)] + [skew(B[:, 0]) @ R, skew(B[:, 1]) @ R])
-    F = Ku_inv_T @ E @ Kv_inv
-    dF = np.einsum("ij,pjk,kl->pil", Ku_inv_T, dE, Kv_inv)
-    return sampson_error_and_jacobian_px(F, dF, xh_v_px, xh_u_px)
+    return _pixel_sampson(E, dE, xh_v_px, xh_u_px, K_v, K_u)
 
 
 def gravity_prior_residuals_and_jacobian(

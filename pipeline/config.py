@@ -19,6 +19,7 @@ from typing import Any, Literal
 import yaml
 
 from pipeline.errors import ConfigError
+from pipeline.io.yaml_file import load_yaml_file
 
 __all__ = [
     "CamnetConfig",
@@ -400,12 +401,7 @@ def load_config(path: str | Path | None = None, overrides=()) -> CamnetConfig:
     if path is not None:
         path = Path(path)
         where = str(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        data = load_yaml_file(path, "config", unreadable=ConfigError, invalid=ConfigError) or {}
     data = apply_overrides(data, list(overrides))
     return from_mapping(CamnetConfig, data, where)
 

@@ -27,13 +27,13 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import yaml
 
 from pipeline.angles import wrap
 from pipeline.config import apply_overrides, from_mapping, to_mapping
 from pipeline.errors import ConfigError, DegenerateInputError, SchemaError
 from pipeline.gravity import level_from_cam_from_tilt_roll
 from pipeline.io.schema import validate
+from pipeline.io.yaml_file import load_yaml_file
 from pipeline.rotation import rot_z
 from pipeline.types import CameraIntrinsics
 
@@ -584,14 +584,7 @@ def load_layout(path: str | Path, overrides=(), *, seed: int | None = None) -> L
         Not YAML, or not valid against the layout schema.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read layout ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SchemaError(f"{path}: not valid YAML ({exc})") from None
+    data = load_yaml_file(path, "layout", unreadable=ConfigError)
     if not isinstance(data, dict):
         raise SchemaError(f"{path}: a layout is a mapping of keys, got {type(data).__name__}")
     data = apply_overrides(data, list(overrides))

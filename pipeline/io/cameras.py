@@ -35,6 +35,7 @@ from pipeline.gravity import (
     level_from_cam_from_tilt_roll,
 )
 from pipeline.io.schema import validate
+from pipeline.io.yaml_file import load_yaml_file
 from pipeline.types import Camera, CameraIntrinsics, CameraSet
 
 __all__ = [
@@ -299,15 +300,7 @@ def load_cameras(path: str | Path) -> CameraSet:
         A camera looks (almost) straight up or down.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read cameras file ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SchemaError(f"{path}: not valid YAML ({exc})") from None
-    return cameras_from_mapping(data, source=path)
+    return cameras_from_mapping(load_yaml_file(path, "cameras file"), source=path)
 
 
 def _relative(image: Path, base: Path) -> str:

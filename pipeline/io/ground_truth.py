@@ -26,9 +26,10 @@ import numpy as np
 import yaml
 
 from pipeline.angles import wrap
-from pipeline.errors import InputError, SchemaError
+from pipeline.errors import InputError
 from pipeline.gravity import level_from_cam_from_tilt_roll
 from pipeline.io.schema import validate
+from pipeline.io.yaml_file import load_yaml_file
 from pipeline.rotation import rot_z
 from pipeline.types import GroundTruth, GroundTruthCamera, GroundTruthPair
 
@@ -148,15 +149,7 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
         Not YAML, or not valid against ``data_schema/ground_truth.schema.json``.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ground truth file ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SchemaError(f"{path}: not valid YAML ({exc})") from None
-    return ground_truth_from_mapping(data, source=path)
+    return ground_truth_from_mapping(load_yaml_file(path, "ground truth file"), source=path)
 
 
 def ground_truth_to_mapping(ground_truth: GroundTruth, anchor: str | None = None) -> dict:

@@ -222,6 +222,10 @@ def test_unreadable_and_non_yaml_files(tmp_path):
     bad.write_text("cameras: [unclosed\n")
     with pytest.raises(SchemaError, match=r"bad\.yaml: not valid YAML"):
         load_cameras(bad)
+    binary = tmp_path / "image.yaml"  # e.g. a PNG given as the cameras file
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(SchemaError, match=r"image\.yaml: cameras file is not UTF-8 text"):
+        load_cameras(binary)
 
 
 def test_write_load_round_trip_is_exact(tmp_path, rng):

@@ -139,6 +139,9 @@ class FeaturesConfig:
     orb_levels: int = 8
     # AKAZE: detector response threshold.
     akaze_threshold: float = 0.001
+    # Threads detecting features of images in parallel (0: one per CPU); does not change
+    # the features (and is not part of their store key).
+    workers: int = 0
 
 
 @dataclass(frozen=True)
@@ -149,6 +152,11 @@ class MatchingConfig:
     ratio: float = 0.8
     # Keep a match only if it is also the best match in the reverse direction.
     mutual: bool = True
+    # SIFT matcher, both exact brute force with the same matches (matching.py): "blas"
+    # (blocked BLAS product and a compiled scan; 15x faster) or "opencv" (cv2.BFMatcher).
+    matcher: Literal["blas", "opencv"] = "blas"
+    # Threads matching pairs in parallel (0: one per CPU); does not change the matches.
+    workers: int = 0
     # Up to this many cameras every pair is matched; above, pairs come from retrieval.
     all_pairs_max_cameras: int = 40
     # Retrieval: candidate partners per image (top-k by bag-of-words similarity).

@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.config import FeaturesConfig
+from pipeline.config import FeaturesConfig, to_mapping
 from pipeline.errors import ConfigError, InputError
 
 __all__ = [
@@ -44,6 +44,7 @@ __all__ = [
     "LoadedImage",
     "descriptor_norm",
     "detect_features",
+    "feature_settings",
     "load_image",
     "undistort_points",
 ]
@@ -149,6 +150,24 @@ def load_image(path: str | Path, *, camera_id: str = "?") -> LoadedImage:
         width_px=int(gray.shape[1]),
         height_px=int(gray.shape[0]),
     )
+
+
+#: ``FeaturesConfig`` fields that do not change the features (kept out of their store key).
+_NOT_IN_KEY = ("workers",)
+
+
+def feature_settings(config: FeaturesConfig) -> dict:
+    """The settings that decide an image's features: part of the features' store key.
+
+    Every ``FeaturesConfig`` field except the thread count ``workers``.
+
+    Examples
+    --------
+    >>> s = feature_settings(FeaturesConfig())
+    >>> s["detector"], s["max_features"], "workers" in s
+    ('sift', 4000, False)
+    """
+    return {k: v for k, v in to_mapping(config).items() if k not in _NOT_IN_KEY}
 
 
 def _make_detector(config: FeaturesConfig):

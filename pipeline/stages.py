@@ -18,7 +18,10 @@ effective config, and runs every stage.
 from __future__ import annotations
 
 import logging
+import os
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,9 +31,15 @@ from tqdm import tqdm
 from pipeline import __version__
 from pipeline.config import CamnetConfig, to_mapping
 from pipeline.errors import DegenerateInputError, InputError
-from pipeline.features import ImageFeatures, detect_features, load_image, undistort_points
+from pipeline.features import (
+    ImageFeatures,
+    detect_features,
+    feature_settings,
+    load_image,
+    undistort_points,
+)
 from pipeline.io.cameras import load_cameras
-from pipeline.matching import match_descriptors, select_pairs
+from pipeline.matching import match_pairs, match_settings, select_pairs
 from pipeline.store import Store, settings_key
 from pipeline.types import CameraSet, MeasurementGraph
 from pipeline.verify import CandidateEdges, verify_edges
@@ -119,6 +128,27 @@ def _unreferenced_images(camera_set: CameraSet) -> list[str]:
     return extra
 
 
+def _workers(n: int) -> int:
+    """Thread count of a ``workers`` setting (0: one per CPU)."""
+    if n < 0:
+        raise ValueError(f"workers must be >= 0 (0: one per CPU), got {n}")
+    return n or os.cpu_count() or 1
+
+
+def _timed_detect(gray: np.ndarray, fcfg) -> tuple[ImageFeatures, float, float]:
+    t0, c0 = time.perf_counter(), time.thread_time()
+    f = detect_features(gray, fcfg)
+    return f, time.perf_counter() - t0, time.thread_time() - c0
+
+
+def _load(cam):
+    """``load_image`` of a camera, or the InputError it raised (handled in order)."""
+    try:
+        return load_image(cam.image, camera_id=cam.id)
+    except InputError as exc:
+        return exc
+
+
 def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
     """Stage 1: read each camera's image, check it, detect (or load) its features.
 
@@ -126,53 +156,78 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
     one whose image size differs from its intrinsics gets ``rejected``; both carry a
     reason naming the camera and the file, and the run carries on with the rest.
     Images in the cameras' folders that no camera names are listed with a warning.
+    Images are decoded and their features detected in ``features.workers`` threads
+    (OpenCV releases the GIL); the store is written from this thread.
 
     Writes ``OUT/features.json`` and ``OUT/reports/features.json``; returns the report.
     """
     t0 = _start()
     cams = load_camera_set(workdir)
     fcfg = config.features
+    workers = _workers(fcfg.workers)
     entries = []
     computed = cached = 0
     seconds = []
-    with Store(workdir.store_path) as store:
-        for cam in _progress(cams.cameras, len(cams.cameras), "features"):
-            entry = {"id": cam.id, "image": str(cam.image), "status": "ok", "reason": ""}
-            entries.append(entry)
-            try:
-                img = load_image(cam.image, camera_id=cam.id)
-            except InputError as exc:
-                entry.update(status="no_image", reason=str(exc))
-                logger.warning("%s", exc)
-                continue
-            k = cam.intrinsics
-            if (img.width_px, img.height_px) != (k.width, k.height):
-                entry.update(
-                    status="rejected",
-                    reason=(
-                        f"camera {cam.id!r}: image {cam.image} is {img.width_px}x"
-                        f"{img.height_px} px but its intrinsics say {k.width}x{k.height}"
-                    ),
-                )
-                logger.warning("%s", entry["reason"])
-                continue
-            key = settings_key("features", image=img.sha256, features=to_mapping(fcfg))
-            feats = store.get_features(key)
-            if feats is None:
-                ts = time.perf_counter()
-                feats = detect_features(img.gray, fcfg)
-                dt = time.perf_counter() - ts
-                store.put_features(key, img.sha256, feats, dt)
+    cpu_seconds = []
+    n = len(cams.cameras)
+    bar = _progress(range(n), n, "features")
+    with Store(workdir.store_path) as store, ThreadPoolExecutor(workers) as pool:
+        loads: deque = deque()
+        detects: deque = deque()  # (entry, key, sha256, future) in camera order
+
+        def store_done(block: bool) -> None:
+            nonlocal computed
+            while detects and (block or detects[0][3].done() or len(detects) > workers):
+                entry, key, sha, fut = detects.popleft()
+                feats, dt, dc = fut.result()
+                store.put_features(key, sha, feats, dt)
                 seconds.append(dt)
+                cpu_seconds.append(dc)
                 computed += 1
-            else:
-                cached += 1
-            entry.update(sha256=img.sha256, features_key=key, num_keypoints=feats.num_keypoints)
-            if feats.num_keypoints == 0:
-                entry.update(
-                    status="no_matches", reason=f"camera {cam.id!r}: no keypoints in {cam.image}"
-                )
-                logger.warning("%s", entry["reason"])
+                _feature_status(entry, feats)
+                bar.update(1)
+
+        try:
+            for i, cam in enumerate(cams.cameras):
+                while len(loads) < workers and i + len(loads) < n:
+                    loads.append(pool.submit(_load, cams.cameras[i + len(loads)]))
+                img = loads.popleft().result()
+                entry = {"id": cam.id, "image": str(cam.image), "status": "ok", "reason": ""}
+                entries.append(entry)
+                if isinstance(img, InputError):
+                    entry.update(status="no_image", reason=str(img))
+                    logger.warning("%s", img)
+                    bar.update(1)
+                    continue
+                k = cam.intrinsics
+                if (img.width_px, img.height_px) != (k.width, k.height):
+                    entry.update(
+                        status="rejected",
+                        reason=(
+                            f"camera {cam.id!r}: image {cam.image} is {img.width_px}x"
+                            f"{img.height_px} px but its intrinsics say {k.width}x{k.height}"
+                        ),
+                    )
+                    logger.warning("%s", entry["reason"])
+                    bar.update(1)
+                    continue
+                key = settings_key("features", image=img.sha256, features=feature_settings(fcfg))
+                entry.update(sha256=img.sha256, features_key=key)
+                feats = store.get_features(key)
+                if feats is None:
+                    detects.append(
+                        (entry, key, img.sha256, pool.submit(_timed_detect, img.gray, fcfg))
+                    )
+                else:
+                    cached += 1
+                    _feature_status(entry, feats)
+                    bar.update(1)
+                store_done(block=False)
+            store_done(block=True)
+        finally:
+            for fut in [*loads, *(d[3] for d in detects)]:
+                fut.cancel()
+            bar.close()
     extra = _unreferenced_images(cams)
     for p in extra:
         logger.warning("image %s has no camera in %s; ignored", p, cams.source)
@@ -190,7 +245,9 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
             "computed": computed,
             "from_store": cached,
             "detector": fcfg.detector,
+            "workers": workers,
             "seconds_per_image": float(np.mean(seconds)) if seconds else None,
+            "cpu_seconds_per_image": float(np.mean(cpu_seconds)) if cpu_seconds else None,
             "keypoints_median": float(
                 np.median([e.get("num_keypoints", 0) for e in entries if e["status"] == "ok"])
             )
@@ -207,6 +264,16 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
         cached,
     )
     return report
+
+
+def _feature_status(entry: dict, feats: ImageFeatures) -> None:
+    """Record the keypoint count; a camera without keypoints gets ``no_matches``."""
+    entry["num_keypoints"] = feats.num_keypoints
+    if feats.num_keypoints == 0:
+        entry.update(
+            status="no_matches", reason=f"camera {entry['id']!r}: no keypoints in {entry['image']}"
+        )
+        logger.warning("%s", entry["reason"])
 
 
 def _load_features(workdir: WorkDir, store: Store) -> tuple[list[dict], list]:
@@ -229,39 +296,48 @@ def _load_features(workdir: WorkDir, store: Store) -> tuple[list[dict], list]:
 def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
     """Stage 2: select candidate pairs and match them (ratio test, mutual check).
 
+    Pairs missing from the store are matched in ``matching.workers`` threads
+    (``pipeline.matching.match_pairs``) and stored in pair order as they finish. The
+    matches' store key holds both feature keys and ``match_settings`` (ratio, mutual,
+    matcher, code version), so a changed matcher setting recomputes.
+
     Writes ``OUT/pairs.json`` and ``OUT/reports/matching.json``; returns the report.
     """
     t0 = _start()
     mcfg = config.matching
-    match_settings = {"ratio": mcfg.ratio, "mutual": mcfg.mutual}
+    settings = match_settings(mcfg)
     with Store(workdir.store_path) as store:
         entries, feats = _load_features(workdir, store)
         ts = time.perf_counter()
         sel = select_pairs(feats, mcfg)
         select_s = time.perf_counter() - ts
-        pairs = []
-        computed = cached = 0
-        seconds = []
-        for p, (a, b) in enumerate(_progress(sel.pairs, len(sel.pairs), "matching")):
-            a, b = int(a), int(b)
-            key = settings_key(
+        keys = [
+            settings_key(
                 "matches",
-                a=entries[a]["features_key"],
-                b=entries[b]["features_key"],
-                matching=match_settings,
+                a=entries[int(a)]["features_key"],
+                b=entries[int(b)]["features_key"],
+                matching=settings,
             )
+            for a, b in sel.pairs
+        ]
+        counts: list[int | None] = [None] * len(keys)
+        for p, key in enumerate(keys):
             m = store.get_matches(key)
-            if m is None:
-                ts = time.perf_counter()
-                m = match_descriptors(
-                    feats[a].descriptors, feats[b].descriptors, feats[a].detector, mcfg
-                )
-                dt = time.perf_counter() - ts
-                store.put_matches(key, m, dt)
-                seconds.append(dt)
-                computed += 1
-            else:
-                cached += 1
+            if m is not None:
+                counts[p] = len(m)
+        todo = [p for p, c in enumerate(counts) if c is None]
+        cached = len(keys) - len(todo)
+        seconds, cpu_seconds = [], []
+        results = match_pairs(feats, sel.pairs[todo], mcfg)
+        for p, (m, dt, dc) in zip(todo, _progress(results, len(todo), "matching"), strict=True):
+            store.put_matches(keys[p], m, dt)
+            counts[p] = len(m)
+            seconds.append(dt)
+            cpu_seconds.append(dc)
+        computed = len(todo)
+        pairs = []
+        for p, (a, b) in enumerate(sel.pairs):
+            a, b = int(a), int(b)
             sim = float(sel.similarity[p])
             pairs.append(
                 {
@@ -269,8 +345,8 @@ def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
                     "b": b,
                     "source": entries[a]["id"],
                     "target": entries[b]["id"],
-                    "num_matches": len(m),
-                    "matches_key": key,
+                    "num_matches": counts[p],
+                    "matches_key": keys[p],
                     "similarity": None if np.isnan(sim) else sim,
                 }
             )
@@ -282,12 +358,15 @@ def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
         t0,
         {
             "pair_selection": sel.method,
+            "matcher": mcfg.matcher,
+            "workers": _workers(mcfg.workers),
             "num_pairs": len(pairs),
             "num_pairs_with_min_matches": enough,
             "computed": computed,
             "from_store": cached,
             "selection_s": round(select_s, 4),
             "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
+            "cpu_seconds_per_pair": float(np.mean(cpu_seconds)) if cpu_seconds else None,
             "decisions": [],
         },
     )

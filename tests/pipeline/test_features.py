@@ -161,3 +161,30 @@ def test_unreadable_image_names_camera_and_file(tmp_path, monkeypatch, room_imag
         r"\(Permission denied\)",
     ):
         load_image(p, camera_id="c9")
+
+
+def test_detection_in_threads_is_deterministic(room_image):
+    # The features stage detects images in parallel threads: the result must not
+    # depend on that (nor on which thread runs first).
+    from concurrent.futures import ThreadPoolExecutor
+
+    cfg = FeaturesConfig(max_features=800)
+    imgs = [room_image, np.ascontiguousarray(room_image[:, ::-1]), room_image]
+    seq = [detect_features(g, cfg) for g in imgs]
+    with ThreadPoolExecutor(3) as pool:
+        par = list(pool.map(lambda g: detect_features(g, cfg), imgs))
+    for a, b in zip(seq, par, strict=True):
+        assert a.num_keypoints > 300
+        np.testing.assert_array_equal(a.keypoints_px, b.keypoints_px)
+        np.testing.assert_array_equal(a.descriptors, b.descriptors)
+
+
+def test_feature_settings_leave_out_only_the_thread_count():
+    import dataclasses
+
+    from pipeline.features import feature_settings
+
+    s = feature_settings(FeaturesConfig(workers=3))
+    assert set(s) == {f.name for f in dataclasses.fields(FeaturesConfig)} - {"workers"}
+    assert s == feature_settings(FeaturesConfig())
+    assert s != feature_settings(FeaturesConfig(max_features=10))

@@ -8,7 +8,14 @@ import pytest
 from pipeline.config import FeaturesConfig, MatchingConfig
 from pipeline.features import ImageFeatures, detect_features
 from pipeline.gravity import level_from_cam_from_tilt_roll
-from pipeline.matching import bag_of_words, match_descriptors, select_pairs
+from pipeline.matching import (
+    MATCHER_VERSION,
+    bag_of_words,
+    match_descriptors,
+    match_pairs,
+    match_settings,
+    select_pairs,
+)
 from pipeline.rotation import rot_z
 from tests.pipeline.frontend_data import face_textures, render_room
 
@@ -134,3 +141,106 @@ def test_l2_matching_equals_opencv_bfmatcher(rng):
             ref = {(i, j) for i, j in ref if back[j] == i}
         assert set(map(tuple, ours.tolist())) == ref
         assert 100 < len(ref) <= 300
+
+
+def test_blas_and_opencv_matchers_agree_on_rendered_views(ring_features):
+    from pipeline.stages import _prefilter_inliers
+
+    f0, f1 = ring_features[0], ring_features[1]
+    cfg = MatchingConfig()
+    ours = match_descriptors(f0.descriptors, f1.descriptors, "sift", cfg)
+    ref = match_descriptors(
+        f0.descriptors, f1.descriptors, "sift", MatchingConfig(matcher="opencv")
+    )
+    a, b = set(map(tuple, ours.tolist())), set(map(tuple, ref.tolist()))
+    # Both exact: they may differ only at float-rounding ties (none measured here).
+    assert len(a) > 50
+    assert len(a ^ b) <= 0.01 * len(b)
+    # The pair's geometry sees the same support.
+    n_ours = _prefilter_inliers(f0.keypoints_px[ours[:, 0]], f1.keypoints_px[ours[:, 1]], cfg)
+    n_ref = _prefilter_inliers(f0.keypoints_px[ref[:, 0]], f1.keypoints_px[ref[:, 1]], cfg)
+    assert 30 < n_ref and abs(n_ours - n_ref) <= 0.02 * n_ref
+
+
+def test_blocks_of_rows_give_the_same_matches(ring_features, monkeypatch):
+    import pipeline.matching as matching
+
+    f0, f1 = ring_features[0], ring_features[1]
+    whole = match_descriptors(f0.descriptors, f1.descriptors, "sift", MatchingConfig())
+    nb = f1.num_keypoints
+    # 7 rows per block: many blocks and (unless 7 divides Na) a ragged last one.
+    monkeypatch.setattr(matching, "_CHUNK_ELEMENTS", 7 * nb + 3)
+    assert f0.num_keypoints % 7 != 0
+    blocked = match_descriptors(f0.descriptors, f1.descriptors, "sift", MatchingConfig())
+    np.testing.assert_array_equal(blocked, whole)
+    assert len(whole) > 50
+
+
+def test_mutual_check_across_blocks_keeps_the_first_of_tied_rows(monkeypatch):
+    import pipeline.matching as matching
+
+    # a0 and a2 are the same descriptor, both nearest to b0: b0's best row is the first
+    # (numpy's argmin convention), so only (0, 0) survives the mutual check, whether or
+    # not the two rows fall into the same block.
+    a = np.array([[0, 0], [10, 10], [0, 0]], np.float32)
+    b = np.array([[0, 0.5], [10, 10.5], [20, 0]], np.float32)
+    cfg = MatchingConfig(ratio=0.8, mutual=True)
+    expected = [[0, 0], [1, 1]]
+    assert match_descriptors(a, b, "sift", cfg).tolist() == expected
+    monkeypatch.setattr(matching, "_CHUNK_ELEMENTS", 3)  # one row per block
+    assert match_descriptors(a, b, "sift", cfg).tolist() == expected
+    no_mutual = MatchingConfig(ratio=0.8, mutual=False)
+    assert match_descriptors(a, b, "sift", no_mutual).tolist() == [[0, 0], [1, 1], [2, 0]]
+
+
+def test_match_pairs_in_threads_equals_one_thread(ring_features):
+    pairs = np.array([[0, 1], [0, 2], [1, 2], [3, 4], [0, 8]])
+    one = list(match_pairs(ring_features, pairs, MatchingConfig(workers=1)))
+    two = list(match_pairs(ring_features, pairs, MatchingConfig(workers=2)))
+    assert len(one) == len(two) == 5
+    for (m1, w1, c1), (m2, _, _), (a, b) in zip(one, two, pairs, strict=True):
+        np.testing.assert_array_equal(m1, m2)
+        ref = match_descriptors(
+            ring_features[a].descriptors, ring_features[b].descriptors, "sift", MatchingConfig()
+        )
+        np.testing.assert_array_equal(m1, ref)
+        assert w1 > 0 and c1 >= 0
+    assert list(match_pairs(ring_features, np.zeros((0, 2), int), MatchingConfig())) == []
+
+
+def test_match_settings_name_every_setting_that_changes_matches():
+    import dataclasses
+
+    s = match_settings(MatchingConfig())
+    assert s == {"ratio": 0.8, "mutual": True, "matcher": "blas", "version": MATCHER_VERSION}
+    # Every other field decides which pairs are matched or what happens to them later,
+    # never a pair's matches; a new field must be placed on one side or the other.
+    elsewhere = {
+        "workers",
+        "all_pairs_max_cameras",
+        "retrieval_top_k",
+        "vocabulary_size",
+        "vocabulary_sample",
+        "vocabulary_seed",
+        "min_matches",
+        "prefilter_threshold_px",
+        "prefilter_confidence",
+        "prefilter_max_iterations",
+    }
+    fields = {f.name for f in dataclasses.fields(MatchingConfig)}
+    assert fields == (set(s) - {"version"}) | elsewhere
+    assert match_settings(MatchingConfig(matcher="opencv"))["matcher"] == "opencv"
+    assert match_settings(MatchingConfig(workers=1)) == s
+
+
+def test_bad_matcher_settings():
+    one = np.zeros((2, 128), np.float32)
+    with pytest.raises(ValueError, match=r"matching.matcher: 'flann' is not one of 'blas', "):
+        match_descriptors(one, one, "sift", MatchingConfig(matcher="flann"))
+    with pytest.raises(ValueError, match=r"matching.workers must be >= 0 .*got -1"):
+        list(match_pairs([None], np.zeros((0, 2), int), MatchingConfig(workers=-1)))
+    from pipeline.config import load_config
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="matcher"):
+        load_config(None, ["matching.matcher=flann"])

@@ -200,3 +200,33 @@ def test_changed_setting_recomputes_and_force_clears(tmp_path, room):
     wd.clear_outputs()
     assert not wd.store_path.exists() and not wd.json_exists("features")
     assert not wd.json_exists("inputs")  # inputs.json is written by each run
+
+
+def test_matcher_setting_is_in_the_matches_key_and_workers_are_not(tmp_path, room):
+    from pipeline.config import MatchingConfig
+
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+    # The thread count changes neither the features nor their key.
+    r = run_features(wd, CamnetConfig(features=FeaturesConfig(workers=1)))
+    assert (r["computed"], r["from_store"], r["workers"]) == (0, 5, 1)
+    first = run_matching(wd, CamnetConfig())
+    assert (first["computed"], first["matcher"]) == (10, "blas")
+    blas_pairs = wd.load_json("pairs")["pairs"]
+    counts = [p["num_matches"] for p in blas_pairs]
+    keys = {p["matches_key"] for p in blas_pairs}
+    one = run_matching(wd, CamnetConfig(matching=MatchingConfig(workers=1)))
+    assert (one["computed"], one["from_store"], one["workers"]) == (0, 10, 1)
+    # Another matcher is another key: recomputed, stored beside the first, same matches.
+    cv = run_matching(wd, CamnetConfig(matching=MatchingConfig(matcher="opencv")))
+    assert (cv["computed"], cv["from_store"], cv["matcher"]) == (10, 0, "opencv")
+    pairs = wd.load_json("pairs")["pairs"]
+    assert not keys & {p["matches_key"] for p in pairs}
+    with Store(wd.store_path) as s:
+        assert s.count("matches") == 20
+        for p, q in zip(blas_pairs, pairs, strict=True):
+            np.testing.assert_array_equal(
+                s.get_matches(p["matches_key"]), s.get_matches(q["matches_key"])
+            )
+    assert [p["num_matches"] for p in pairs] == counts
+    assert sum(counts) > 100

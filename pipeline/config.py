@@ -182,7 +182,9 @@ class MatchingConfig:
 class VerifyConfig:
     """Edge verification before the SO(2) estimator (pipeline/verify.py)."""
 
-    # Fewest RANSAC inliers an edge needs.
+    # Fewest RANSAC inliers an edge of camnet calibrate needs, checked twice: by the
+    # fundamental-matrix prefilter before two-view geometry (skips hopeless pairs) and on
+    # the route's own inliers. Stricter than two_view.min_inliers (the estimator's floor).
     min_inliers: int = 30
     # Lowest inlier ratio (inliers / matches) an edge needs.
     min_inlier_ratio: float = 0.2
@@ -241,8 +243,13 @@ class TwoViewConfig:
     seed: int = 0
     # Upright route: minimal samples solved and scored together (vectorised).
     ransac_batch_size: int = 8
-    # Fewest matches to attempt a pair, and fewest final inliers to accept it.
+    # Fewest matches to attempt a pair.
     min_matches: int = 15
+    # Fewest final inliers for estimate_relative_yaw to return a yaw at all (info.ok): the
+    # two-view estimator's own floor, for every caller (API, bench two-view). camnet
+    # calibrate gates its edges by the stricter verify.min_inliers (fundamental-matrix
+    # prefilter, then verify), so a pair with 15-29 inliers gets a yaw here and is dropped
+    # in verify, with that reason.
     min_inliers: int = 15
     # Keep an upright hypothesis only if its sample triangulates in front (the +/-pi flip).
     sample_cheirality: bool = True

@@ -39,6 +39,7 @@ from pipeline.features import (
     undistort_points,
 )
 from pipeline.io.cameras import load_cameras
+from pipeline.io.measurements import write_measurements
 from pipeline.matching import match_pairs, match_settings, select_pairs
 from pipeline.store import Store, settings_key
 from pipeline.types import CameraSet, MeasurementGraph
@@ -793,29 +794,6 @@ def measurement_graph_from_edges(camera_set: CameraSet, kept: list[dict]) -> Mea
     )
 
 
-def _write_measurements(path: Path, graph: MeasurementGraph, comment: str) -> None:
-    """``OUT/measurements.json`` (data_schema/measurements.schema.json), atomically."""
-    import json
-
-    from pipeline.io.schema import validate
-    from pipeline.workdir import atomic_write_text
-
-    ids = graph.camera_ids
-    doc = {
-        "comment": comment,
-        "cameras": list(ids),
-        "anchor": ids[graph.anchor],
-        "edges": [
-            {"source": ids[s], "target": ids[t], "eta_rad": float(e), "weight": float(w)}
-            for s, t, e, w in zip(
-                graph.source, graph.target, graph.eta_rad, graph.weight, strict=True
-            )
-        ],
-    }
-    validate(doc, "measurements", str(path))
-    atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
-
-
 def _network_to_plain(net, graph: MeasurementGraph) -> dict:
     """A ``NetworkEstimate`` as plain data; isolated cameras get component None."""
     ids = graph.camera_ids
@@ -954,10 +932,10 @@ def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
     edges = workdir.load_json("edges")
     kept, res_dropped, notes = _estimate_with_residual_check(cams, edges["kept"], config)
     graph = measurement_graph_from_edges(cams, kept)
-    _write_measurements(
+    write_measurements(
         workdir.measurements_path,
         graph,
-        comment=(f"verified relative yaws of camnet calibrate ({config.two_view.route} route)"),
+        comment=f"verified relative yaws of camnet calibrate ({config.two_view.route} route)",
     )
     est = _estimate_components(graph, config.so2)
     est["kept_edges"] = kept

@@ -121,6 +121,29 @@ def _project(X_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return X_cam[:, :2] / X_cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
 
 
+def _ground_points(rng, n, R_v, g_v, K, R_vu, t_vu, size, depth_m) -> np.ndarray:
+    """``n`` points of the ground z = 0 seen by v (depths ``depth_m``) and by u, in v's frame."""
+    out = []
+    for _ in range(200):
+        uv = rng.uniform([0, 0], size, (8 * n, 2))
+        rays = np.column_stack([(uv - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(8 * n)])
+        down = (rays @ R_v.T)[:, 2]  # world z of each ray (per unit optical depth)
+        with np.errstate(divide="ignore"):
+            z = np.where(down < 0, -g_v[2] / down, -1.0)  # optical depth of the hit
+        ok = (z >= depth_m[0]) & (z <= depth_m[1])
+        Xv = rays[ok] * z[ok, None]
+        Xu = Xv @ R_vu.T + t_vu
+        pu = _project(Xu, K)
+        keep = (Xu[:, 2] > 0.5) & np.all((pu >= 0) & (pu <= size - 1), axis=1)
+        out.append(Xv[keep])
+        if sum(len(p) for p in out) >= n:
+            break
+    X = np.concatenate(out)[:n]
+    if len(X) < n:
+        raise ValueError("the two views do not share enough ground for the ground points")
+    return X
+
+
 def make_pair(
     rng: np.random.Generator,
     *,
@@ -139,12 +162,17 @@ def make_pair(
     width_px: int = 640,
     height_px: int = 480,
     f_px: float = 500.0,
+    ground_fraction: float = 0.0,
 ) -> SyntheticPair:
     """A pair of cameras and ``num_points`` matches (``outlier_ratio`` of them random).
 
     Camera v sits at the world origin at 1.5 m height, camera u at ``baseline_m``
     (world coordinates) from it. Points are drawn in v's frustum at depths
     ``depth_m`` and kept when they project inside u's image in front of it.
+    A share ``ground_fraction`` of them lies on the ground plane (world z = 0, 1.5 m
+    below v), as in the rendered scenes (a dominant plane: 25-95 % of the verified
+    matches of a rendered 3 x 3 grid pair); with 0 the draws are those of the
+    earlier generator, point for point.
     """
     K = default_K(width_px, height_px, f_px)
     Gv = level_from_cam_from_tilt_roll(tilt_v_rad, roll_v_rad)
@@ -168,7 +196,12 @@ def make_pair(
         pts.append(Xv[ok])
         if sum(len(p) for p in pts) >= num_points:
             break
-    Xv = np.concatenate(pts)[:num_points]
+    n_ground = int(round(ground_fraction * num_points))
+    Xv = np.concatenate(pts)[: num_points - n_ground]
+    if n_ground:
+        Xv = np.concatenate(
+            [Xv, _ground_points(rng, n_ground, Rv, gv, K, R_vu, t_vu, size, depth_m)]
+        )
     if len(Xv) < num_points:
         raise ValueError("the two views do not overlap enough for num_points points")
     Xu = Xv @ R_vu.T + t_vu

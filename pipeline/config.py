@@ -255,6 +255,25 @@ class TwoViewConfig:
     sample_cheirality: bool = True
     # Polish the five-point pose on the Sampson error of its inliers (LM).
     five_point_refine: bool = True
+    # Eight-point route: score each hypothesis as its rank-2 estimate ("rank2", issue 5's
+    # wording) or after projecting it onto the essential space ("essential"); either way
+    # the winners seed a refined essential matrix (pipeline.essential, eight-point route).
+    eight_point_score: Literal["rank2", "essential"] = "rank2"
+    # Eight-point samples solved and scored together (vectorised).
+    eight_point_batch_size: int = 128
+    # Eight-point RANSAC bail-out test: size of the preview subset (0: off), bound in sigmas.
+    eight_point_preview_points: int = 64
+    eight_point_preview_z: float = 3.0
+    # Local optimisation of each new best eight-point hypothesis: rounds of (LM on the
+    # Sampson error of its inliers, re-select), and LM iterations per round.
+    eight_point_lo_rounds: int = 2
+    eight_point_lo_max_iterations: int = 10
+    # Least-squares eight-point refits of the RANSAC winner on its inliers.
+    eight_point_refit_rounds: int = 3
+    # Polish the eight-point pose on the Sampson error of its inliers (LM), re-selecting
+    # the inliers among all matches between rounds (Hartley-Zisserman Algorithm 11.4).
+    eight_point_refine: bool = True
+    eight_point_refine_rounds: int = 5
     # Gauss-Newton / Levenberg-Marquardt refinement on the Sampson error.
     refine_max_iterations: int = 30
     refine_tolerance: float = 1e-10  # stop when the relative cost decrease is below this

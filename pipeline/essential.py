@@ -2,9 +2,11 @@
 
 Routes 1 and 2 of stage 3 (issue 5). Route 1 is the relative pose the paper names
 (Sec. 4, eq. 8: "the so-called eight points algorithm [14]"): the normalised
-eight-point algorithm inside RANSAC, hypotheses scored on the Sampson error, the
-winner projected onto the essential manifold, refitted on its inliers and
-decomposed by cheirality. Route 2 is OpenCV's five-point solver inside USAC/MAGSAC
+eight-point algorithm inside RANSAC (vectorised, a batch of samples at a time),
+hypotheses scored on the Sampson error, each new best one projected onto the
+essential manifold and locally optimised on the Sampson error of its inliers, the
+winner refitted on its inliers and decomposed by cheirality (then refined in
+:mod:`pipeline.two_view`). Route 2 is OpenCV's five-point solver inside USAC/MAGSAC
 with ``cv2.recoverPose``.
 
 References
@@ -49,6 +51,7 @@ import numpy as np
 __all__ = [
     "RansacResult",
     "eight_point",
+    "eight_point_batch",
     "essential_from_pose",
     "estimate_essential_eight_point",
     "estimate_essential_five_point",
@@ -62,6 +65,7 @@ __all__ = [
     "ransac",
     "ransac_iterations",
     "sampson_error_and_jacobian_px",
+    "sampson_error_batch_px",
     "sampson_error_px",
     "skew",
     "triangulation_depths",
@@ -134,6 +138,10 @@ def ransac(
     batch_size: int = 1,
     batch_solver: Callable[[np.ndarray], tuple[list, np.ndarray]] | None = None,
     batch_residuals: Callable[[list], np.ndarray] | None = None,
+    sampler: Callable[[int], np.ndarray] | None = None,
+    preview_residuals: Callable[[Any], np.ndarray] | None = None,
+    preview_z: float = 3.0,
+    track_local: bool = False,
 ) -> RansacResult:
     """MSAC-scored RANSAC with the adaptive stopping rule of [FB].
 
@@ -175,6 +183,28 @@ def ransac(
         on each row.
     batch_residuals : callable, optional
         ``batch_residuals(models) -> (H, N)``. Default: ``residuals`` of each model.
+    sampler : callable, optional
+        ``sampler(b) -> (b, s)`` int array of samples (distinct indices per row),
+        drawn from ``rng`` by the caller. Default: the ``s`` smallest of ``N``
+        uniform keys per row (exact, but O(N) per sample).
+    preview_residuals : callable, optional
+        ``preview_residuals(models) -> (H, m)``: the residuals of a batch's models on
+        a fixed random subset of m points. Once a best model exists (inlier ratio
+        ``w``), a model is scored on all N points only if its subset inlier count is
+        at least ``m w - preview_z sqrt(m w (1 - w))``: a bail-out test in the
+        spirit of D. Capel, "An effective bail-out test for RANSAC consensus
+        scoring", BMVC 2005 (binomial bound; a model as good as the best is dropped
+        with probability about 0.1 % at ``preview_z = 3``). Saves most of the
+        scoring of bad hypotheses when N is large.
+    preview_z : float
+        Standard deviations of the bail-out bound.
+    track_local : bool
+        Keep two tracks: a hypothesis that beats the best *hypothesis* so far is
+        handed to ``local_optimize``, and the result is the best *optimised* model
+        (whose inlier ratio drives the stopping rule; the bail-out test compares with
+        the best hypothesis). For hypotheses that are not valid models themselves
+        (rank-2 estimates of an essential matrix) or that score lower than what they
+        converge to. Requires ``local_optimize``.
 
     Returns
     -------
@@ -182,6 +212,8 @@ def ransac(
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if track_local and local_optimize is None:
+        raise ValueError("track_local=True needs a local_optimize")
     if batch_solver is None:
 
         def batch_solver(samples):
@@ -200,35 +232,60 @@ def ransac(
     best_model = None
     best_score = math.inf
     best_mask = np.zeros(num_points, dtype=bool)
+    # The hypotheses' own track (with track_local the best model is a refined one).
+    hyp_score, hyp_mask = math.inf, best_mask
     needed = max_iterations
     thr2 = threshold * threshold
     it = 0
     while it < min(needed, max_iterations):
         b = min(batch_size, min(needed, max_iterations) - it)
         it += b
-        if b == 1:
+        if sampler is not None:
+            samples = sampler(b)
+        elif b == 1:
             samples = rng.choice(num_points, size=sample_size, replace=False)[None, :]
         else:  # b samples without replacement within each: the s smallest random keys
             samples = np.argpartition(rng.random((b, num_points)), sample_size - 1, axis=1)
             samples = samples[:, :sample_size]
         models, rows = batch_solver(samples)
+        if len(models) > 0 and preview_residuals is not None and math.isfinite(hyp_score):
+            r2_preview = np.square(preview_residuals(models))  # (H, m)
+            hits = (r2_preview < thr2).sum(axis=1)
+            m, w = r2_preview.shape[1], float(hyp_mask.mean())
+            keep = np.flatnonzero(hits >= m * w - preview_z * math.sqrt(m * w * (1.0 - w)))
+            models = models[keep] if isinstance(models, np.ndarray) else [models[i] for i in keep]
+            rows = rows[keep]
         if len(models) == 0:
             continue
         r2_all = np.square(batch_residuals(models))
         scores = np.minimum(r2_all, thr2).sum(axis=1)
         for h in np.argsort(scores, kind="stable"):
-            if scores[h] >= best_score:
+            if scores[h] >= (hyp_score if track_local else best_score):
                 break
             if accept is not None and not accept(models[h], samples[rows[h]]):
                 continue
-            best_score, best_model, best_mask = float(scores[h]), models[h], r2_all[h] < thr2
-            if local_optimize is not None:
+            if track_local:
+                hyp_score, hyp_mask = float(scores[h]), r2_all[h] < thr2
+                lo = local_optimize(models[h], hyp_mask)
+                if lo is None:
+                    break
+                r2 = np.square(residuals(lo))
+                lo_score = float(np.minimum(r2, thr2).sum())
+                if lo_score >= best_score:
+                    break
+                best_score, best_model, best_mask = lo_score, lo, r2 < thr2
+            else:
+                best_score, best_model, best_mask = float(scores[h]), models[h], r2_all[h] < thr2
+                hyp_mask = best_mask
+            if local_optimize is not None and not track_local:
                 lo = local_optimize(best_model, best_mask)
                 if lo is not None:
                     r2 = np.square(residuals(lo))
                     lo_score = float(np.minimum(r2, thr2).sum())
                     if lo_score < best_score:
                         best_score, best_model, best_mask = lo_score, lo, r2 < thr2
+            if not track_local:
+                hyp_score = best_score
             k = ransac_iterations(best_mask.mean(), sample_size, confidence)
             needed = max_iterations if not math.isfinite(k) else max(min_iterations, math.ceil(k))
             break
@@ -336,17 +393,22 @@ def hartley_normalization(x: np.ndarray) -> np.ndarray:
     return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
 
 
-def eight_point(x_v: np.ndarray, x_u: np.ndarray) -> np.ndarray | None:
-    """Normalised eight-point estimate of E (rank 2, not yet projected), or None.
+def eight_point(x_v: np.ndarray, x_u: np.ndarray, *, essential: bool = False) -> np.ndarray | None:
+    """Normalised eight-point estimate of E, or None.
 
     Solves ``x_u^T E x_v = 0`` in the least-squares sense on Hartley-normalised
-    coordinates ([14] Sec. 5.2 with [H]), enforces rank 2 by zeroing the smallest
-    singular value and undoes the normalisation: ``E = T_u^T E_n T_v``.
+    coordinates ([14] Sec. 5.2 with [H]). With ``essential=False``: enforces rank 2
+    by zeroing the smallest singular value and undoes the normalisation,
+    ``E = T_u^T E_n T_v`` (not yet projected). With ``essential=True``: undoes the
+    normalisation and projects onto the essential space (:func:`project_to_essential`,
+    [14] Algorithm 5.1 step 2), as :func:`eight_point_batch` does.
 
     Parameters
     ----------
     x_v, x_u : (N, 3), N >= 8
         Normalised image coordinates (z = 1).
+    essential : bool, keyword-only
+        Return the projection onto the essential space instead of the rank-2 fit.
 
     Returns
     -------
@@ -363,6 +425,9 @@ def eight_point(x_v: np.ndarray, x_u: np.ndarray) -> np.ndarray | None:
     if s[7] < 1e-12 * s[0]:
         return None  # rank < 8: the sample does not fix E
     En = Vt[-1].reshape(3, 3)
+    if essential:
+        E = project_to_essential(T_u.T @ En @ T_v)
+        return E / np.linalg.norm(E)
     U, S, Vt2 = np.linalg.svd(En)
     En = U @ np.diag([S[0], S[1], 0.0]) @ Vt2
     E = T_u.T @ En @ T_v
@@ -373,6 +438,125 @@ def project_to_essential(E: np.ndarray) -> np.ndarray:
     """Nearest essential matrix: singular values (1, 1, 0) ([14] Thm. 5.9)."""
     U, _, Vt = np.linalg.svd(E)
     return U @ np.diag([1.0, 1.0, 0.0]) @ Vt
+
+
+def sampson_error_batch_px(F: np.ndarray, xh_v_px: np.ndarray, xh_u_px: np.ndarray) -> np.ndarray:
+    """:func:`sampson_error_px` of H matrices at once, shape (H, N), px.
+
+    Parameters
+    ----------
+    F : (H, 3, 3)
+    xh_v_px, xh_u_px : (N, 3)
+        Homogeneous pixel coordinates (last entry 1).
+    """
+    Fx = np.matmul(F, xh_v_px.T)  # (H, 3, N): F x_v
+    Ftx = np.matmul(xh_u_px, F)  # (H, N, 3): F^T x_u
+    num = np.einsum("ni,hin->hn", xh_u_px, Fx)
+    den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, :, 0] ** 2 + Ftx[:, :, 1] ** 2
+    return num / np.sqrt(np.maximum(den, 1e-300))
+
+
+def _null_vectors_8x9(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Null vectors of a stack of 8 x 9 matrices by Gauss-Jordan elimination.
+
+    Partial pivoting down the first 8 columns; the 9th coordinate of the null vector
+    is then free and set to 1. About ten times faster than a batched SVD on these
+    small matrices (numpy loops over LAPACK calls, this loops over 8 columns). An
+    exact null vector exists for 8 rows, so no least squares is involved.
+
+    Parameters
+    ----------
+    A : (B, 8, 9)
+
+    Returns
+    -------
+    v : (B, 9)
+        Unit null vectors (rows where ``ok`` is False hold garbage).
+    ok : (B,) bool
+        False where a pivot is below ``1e-10`` times its row's scale: the first 8
+        columns are (near) singular, so the sample does not fix E up to scale with
+        a nonzero last entry (a degenerate sample, or one with ``E_33 = 0``).
+    """
+    M = A / np.linalg.norm(A, axis=2, keepdims=True)
+    B = M.shape[0]
+    ok = np.ones(B, dtype=bool)
+    ar = np.arange(B)
+    for k in range(8):
+        piv = k + np.argmax(np.abs(M[:, k:, k]), axis=1)
+        row_k = M[ar, piv].copy()
+        M[ar, piv] = M[:, k]
+        p = row_k[:, k]
+        ok &= np.abs(p) > 1e-10
+        row_k /= np.where(ok, p, 1.0)[:, None]
+        M[:, k] = row_k
+        M -= M[:, :, k : k + 1] * row_k[:, None, :]
+        M[:, k] = row_k
+    v = np.concatenate([-M[:, :, 8], np.ones((B, 1))], axis=1)
+    return v / np.linalg.norm(v, axis=1, keepdims=True), ok
+
+
+def eight_point_batch(
+    x_v: np.ndarray, x_u: np.ndarray, samples: np.ndarray, *, essential: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised eight-point estimates of E for many 8-point samples at once.
+
+    The same algorithm as :func:`eight_point` ([14] Sec. 5.2 with [H]), vectorised:
+    per sample, Hartley-normalise both views, solve the 8 x 9 system, then either
+    enforce rank 2 in the normalised coordinates and undo the normalisation
+    (``essential=False``: the fundamental-matrix estimate of [H]) or undo it and
+    project onto the essential space (``essential=True``: singular values (1, 1, 0),
+    step 2 of the eight-point algorithm of [14], Algorithm 5.1).
+
+    Parameters
+    ----------
+    x_v, x_u : (N, 3)
+        Normalised image coordinates (z = 1).
+    samples : (B, 8) int
+        Row indices into ``x_v`` / ``x_u``.
+    essential : bool
+        Project onto the essential space (True) or stop at rank 2 (False).
+
+    Returns
+    -------
+    E : (H, 3, 3)
+        Unit Frobenius norm, H <= B (degenerate samples are dropped).
+    rows : (H,) int64
+        The row of ``samples`` each estimate came from.
+    """
+    a = x_v[samples]  # (B, 8, 3)
+    b = x_u[samples]
+    T_v = _hartley_batch(a)
+    T_u = _hartley_batch(b)
+    an = np.matmul(a, T_v.transpose(0, 2, 1))
+    bn = np.matmul(b, T_u.transpose(0, 2, 1))
+    A = (bn[:, :, :, None] * an[:, :, None, :]).reshape(a.shape[0], 8, 9)
+    v, ok = _null_vectors_8x9(A)
+    rows = np.flatnonzero(ok)
+    En = v[rows].reshape(-1, 3, 3)
+    T_v, T_u = T_v[rows], T_u[rows]
+    if essential:
+        E = np.matmul(np.matmul(T_u.transpose(0, 2, 1), En), T_v)
+        U, _, Vt = np.linalg.svd(E)
+        E = np.matmul(U[:, :, :2], Vt[:, :2, :])  # U diag(1, 1, 0) V^T
+    else:
+        U, S, Vt = np.linalg.svd(En)
+        En = np.matmul(U[:, :, :2] * S[:, None, :2], Vt[:, :2, :])
+        E = np.matmul(np.matmul(T_u.transpose(0, 2, 1), En), T_v)
+    E /= np.linalg.norm(E, axis=(1, 2), keepdims=True)
+    return E, rows.astype(np.int64)
+
+
+def _hartley_batch(x: np.ndarray) -> np.ndarray:
+    """:func:`hartley_normalization` of each (8, 3) block of a (B, 8, 3) stack."""
+    c = x[:, :, :2].mean(axis=1)  # (B, 2)
+    d = np.linalg.norm(x[:, :, :2] - c[:, None, :], axis=2).mean(axis=1)
+    s = np.where(d > 0, math.sqrt(2.0) / np.where(d > 0, d, 1.0), 1.0)
+    T = np.zeros((x.shape[0], 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = s
+    T[:, 0, 2] = -s * c[:, 0]
+    T[:, 1, 2] = -s * c[:, 1]
+    T[:, 2, 2] = 1.0
+    return T
 
 
 def triangulation_depths(
@@ -450,6 +634,24 @@ def _check_points(pts_v_px: np.ndarray, pts_u_px: np.ndarray) -> None:
         )
 
 
+def _distinct_samples(rng: np.random.Generator, n: int, s: int, b: int) -> np.ndarray:
+    """``b`` uniform samples of ``s`` distinct indices out of ``n``, shape (b, s).
+
+    Rejection: draw with replacement, redraw the rows holding a repeat (uniform over
+    the ordered s-tuples of distinct indices). O(b s) instead of the O(b n) of
+    sorting random keys; for ``n < 2 s`` (many repeats) the keys are used.
+    """
+    if n < 2 * s:
+        return np.argpartition(rng.random((b, n)), s - 1, axis=1)[:, :s]
+    S = rng.integers(0, n, size=(b, s))
+    while True:
+        srt = np.sort(S, axis=1)
+        dup = np.flatnonzero((srt[:, 1:] == srt[:, :-1]).any(axis=1))
+        if dup.size == 0:
+            return S
+        S[dup] = rng.integers(0, n, size=(dup.size, s))
+
+
 def estimate_essential_eight_point(
     pts_v_px: np.ndarray,
     pts_u_px: np.ndarray,
@@ -461,101 +663,189 @@ def estimate_essential_eight_point(
     max_iterations: int,
     min_iterations: int,
     rng: np.random.Generator,
+    score: str = "rank2",
+    batch_size: int = 128,
+    preview_points: int = 64,
+    preview_z: float = 3.0,
+    refit_rounds: int = 3,
+    lo_max_iterations: int = 10,
+    lo_tolerance: float = 1e-10,
+    track_local: bool = True,
+    lo_rounds: int = 2,
 ) -> tuple[np.ndarray | None, np.ndarray | None, RansacResult]:
     """Route 1: normalised eight-point inside RANSAC (paper eq. 8, [14], [H]).
 
-    Step 1: RANSAC over 8-point samples, each rank-2 hypothesis scored on the pixel
-    Sampson error (MSAC), with local optimisation (a refit on the inliers of each
-    new best). Step 2: project the winner onto the essential manifold and refit on
-    its inliers. Step 3: the pose by cheirality; inliers must triangulate in front.
-    A second vote scores every hypothesis after projecting it; the pose keeping
-    more inliers wins (plane-dominated scenes, see the Deviation in the code).
+    Step 1: RANSAC over 8-point samples (:func:`eight_point_batch`, ``batch_size``
+    at a time), each hypothesis scored on the pixel Sampson error ([HZ] eq. 11.9,
+    MSAC) before it is projected onto the essential space (``score="rank2"``, as
+    issue 5 words the route; ``"essential"`` scores the projection), with the
+    adaptive stopping rule of [FB] capped at ``max_iterations`` and a bail-out test
+    on ``preview_points`` points (see :func:`ransac`). Each hypothesis that beats the
+    best hypothesis so far is locally optimised (LO-RANSAC): projected, its pose
+    taken by cheirality and refined on the Sampson error of its inliers
+    (:func:`pipeline.upright.refine_pose`, at most ``lo_max_iterations`` LM steps),
+    inliers re-selected, ``lo_rounds`` times. The RANSAC result is the best
+    *optimised* model (``track_local``); its inlier ratio drives the stopping rule.
+    Step 2: the winner refitted by least-squares eight-point on its inliers,
+    re-selected, up to ``refit_rounds`` times while the MSAC score improves (rarely,
+    on plane-dominated pairs: see below). Step 3: the pose by cheirality; inliers
+    must triangulate in front of both cameras. The full nonlinear refinement of
+    ``(R, t)`` on the Sampson error of all inliers ([HZ] Algorithm 11.4 steps (iv)
+    and (v)) follows in :mod:`pipeline.two_view`.
+
+    Why two tracks: on scenes dominated by one plane (the rendered ground: 25-95 % of
+    a pair's inliers) a sample with 7 or 8 points on the plane gives a rank-2 matrix
+    of the family ``[e']_x H`` compatible with the plane's homography H ([HZ]
+    Sec. 13.3; O. Chum, T. Werner, J. Matas, "Two-view geometry estimation
+    unaffected by a dominant plane", CVPR 2005): it fits every point of the plane,
+    so it outscores every valid essential matrix, and its projection fits little.
+    Kept as the result (as before) it failed or gave a wrong pose on most rendered
+    pairs (15 of 26 failed on a 3 x 3 grid); as a seed of the local optimisation
+    it is harmless, because the optimised model competes on its own score.
+
+    Deviation: the local optimisation is nonlinear, not the least-squares
+    eight-point refit of Chum et al.'s LO-RANSAC: with most inliers on one plane the
+    linear system over the inliers has three small singular values and its solution
+    is poor (on a rendered pair with 581 inliers, 83 % on the ground, the refit of
+    a 283-inlier hypothesis kept 283 or fewer), so the stopping rule never saw the
+    true inlier ratio and RANSAC ran to its cap of 2000 samples; refined on the
+    Sampson error the same hypothesis gathered all 581 (then 128 samples, one batch).
+
+    Parameters
+    ----------
+    pts_v_px, pts_u_px : (N, 2)
+        Undistorted pixel coordinates of the matches, row i of both one match.
+    K_v, K_u : (3, 3)
+    threshold_px : float
+        Inlier threshold on the pixel Sampson error.
+    confidence, max_iterations, min_iterations, rng
+        The stopping rule and the sampler of :func:`ransac`.
+    score : {"essential", "rank2"}
+        Which form of each hypothesis is scored (see the Deviation).
+    batch_size, preview_points, preview_z
+        Samples solved together; bail-out subset size (0: none; also none when
+        ``N < 2 preview_points``) and bound.
+    refit_rounds : int
+        Least-squares eight-point refits of step 2.
+    lo_rounds, lo_max_iterations, lo_tolerance
+        Rounds (refine, re-select) of the local optimisation, Levenberg-Marquardt
+        iterations and relative cost decrease of each.
+    track_local : bool
+        Two tracks in :func:`ransac` (see above); False keeps the best hypothesis
+        itself when it outscores its optimised model (the earlier behaviour).
 
     Returns
     -------
     R_u_from_v : (3, 3) or None
     t_u_from_v : (3,) unit, or None
     result : RansacResult
-        Its inlier mask is re-evaluated on the final (projected) E; ``iterations``
-        counts the samples of both votes.
+        Its model is the final (projected) E, its inlier mask is evaluated on it
+        (Sampson threshold and cheirality), ``score`` is the MSAC score of the
+        RANSAC winner.
     """
     _check_points(pts_v_px, pts_u_px)
+    if score not in ("essential", "rank2"):
+        raise ValueError(f"score must be 'essential' or 'rank2', got {score!r}")
+    n = pts_v_px.shape[0]
+    if n < 8:
+        return None, None, RansacResult(None, np.zeros(n, dtype=bool), 0, math.inf)
     x_v = normalized_from_pixel(pts_v_px, K_v)
     x_u = normalized_from_pixel(pts_u_px, K_u)
     xh_v, xh_u = homogeneous(pts_v_px), homogeneous(pts_u_px)
     Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+    thr2 = threshold_px * threshold_px
+    essential = score == "essential"
 
     def residuals(E):
         return sampson_error_px(Ku_inv_T @ E @ Kv_inv, xh_v, xh_u)
 
-    def run(project: bool):
-        def solver(idx):
-            E = eight_point(x_v[idx], x_u[idx])
-            return [] if E is None else [project_to_essential(E) if project else E]
+    def batch_residuals(Es):
+        return sampson_error_batch_px(np.matmul(np.matmul(Ku_inv_T, Es), Kv_inv), xh_v, xh_u)
 
-        def local_optimize(E, mask):
-            E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() > 8 else None
-            return project_to_essential(E_fit) if project and E_fit is not None else E_fit
+    preview = None
+    if preview_points > 0 and n >= 2 * preview_points:
+        sub = rng.choice(n, size=preview_points, replace=False)
+        xh_v_sub, xh_u_sub = xh_v[sub], xh_u[sub]
 
-        res = ransac(
-            len(x_v),
-            8,
-            solver,
-            residuals,
-            local_optimize=local_optimize,
-            threshold=threshold_px,
-            confidence=confidence,
-            max_iterations=max_iterations,
-            min_iterations=min_iterations,
-            rng=rng,
-        )
-        if res.model is None or res.inlier_mask.sum() < 8:
-            return None
-        # Step 2: project the winner; refit on its inliers, re-select, repeat; a refit
-        # that loses more than a tenth of the inliers is refused (degenerate system).
-        E = project_to_essential(res.model)
-        mask = np.abs(residuals(E)) < threshold_px
-        for _ in range(3):
-            E_fit = eight_point(x_v[mask], x_u[mask]) if mask.sum() >= 8 else None
+        def preview(Es):
+            F = np.matmul(np.matmul(Ku_inv_T, Es), Kv_inv)
+            return sampson_error_batch_px(F, xh_v_sub, xh_u_sub)
+
+    def msac(E):
+        r2 = np.square(residuals(E))
+        return float(np.minimum(r2, thr2).sum()), r2 < thr2
+
+    def refit(E):
+        """Least-squares eight-point refits on the inliers while the score improves."""
+        best, best_mask = msac(E)
+        for _ in range(refit_rounds):
+            if best_mask.sum() <= 8:
+                break
+            E_fit = eight_point(x_v[best_mask], x_u[best_mask], essential=True)
             if E_fit is None:
                 break
-            cand = project_to_essential(E_fit)
-            new_mask = np.abs(residuals(cand)) < threshold_px
-            if new_mask.sum() < 0.9 * mask.sum():
+            cand, cand_mask = msac(E_fit)
+            if cand >= best:
                 break
-            E, stop, mask = cand, np.array_equal(new_mask, mask), new_mask
-            if stop:
-                break
-        return E, mask, res
+            E, best, best_mask = E_fit, cand, cand_mask
+        return E, best_mask
 
-    # Deviation: issue 5 asks for hypotheses scored before the projection. On scenes
-    # dominated by one plane (the ground) rank-2 hypotheses of planar samples fit the
-    # plane (a homography is compatible with many fundamental matrices), win the
-    # vote, and once projected fit little: on rendered 3 x 3 grid pairs 0 of 812
-    # matches were kept, and 6 of 26 pairs survived. Scoring projected hypotheses
-    # fixes that but costs accuracy on general scenes (eta RMS 0.22 against 0.12 deg
-    # on the benchmark pairs). So both votes run and the pose that keeps more
-    # inliers (projected, in front of both cameras) wins.
+    from pipeline.upright import refine_pose  # lazy: pipeline.upright imports this module
+
+    def local_optimize(E, mask):
+        """The hypothesis's pose refined on the Sampson error of its inliers."""
+        E = project_to_essential(E)
+        for k in range(lo_rounds):
+            if k > 0:
+                mask = np.square(residuals(E)) < thr2
+            if mask.sum() < 8:
+                return None
+            R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
+            ref = refine_pose(
+                R,
+                t,
+                xh_v[mask],
+                xh_u[mask],
+                K_v,
+                K_u,
+                max_iterations=lo_max_iterations,
+                tolerance=lo_tolerance,
+            )
+            E = essential_from_pose(ref.R_u_from_v, ref.t_u_from_v)
+        return E / np.linalg.norm(E)
+
+    res = ransac(
+        n,
+        8,
+        lambda idx: [],  # unused: batch_solver solves every sample
+        residuals,
+        threshold=threshold_px,
+        confidence=confidence,
+        max_iterations=max_iterations,
+        min_iterations=min_iterations,
+        rng=rng,
+        local_optimize=local_optimize,
+        batch_size=batch_size,
+        batch_solver=lambda samples: eight_point_batch(x_v, x_u, samples, essential=essential),
+        batch_residuals=batch_residuals,
+        sampler=lambda b: _distinct_samples(rng, n, 8, b),
+        preview_residuals=preview,
+        preview_z=preview_z,
+        track_local=track_local,
+    )
+    fail = RansacResult(None, np.zeros(n, dtype=bool), res.iterations, res.score)
+    if res.model is None:
+        return None, None, fail
+    # Step 2: the winner on the essential space, refitted on its inliers.
+    E = project_to_essential(res.model)
+    E, mask = refit(E / np.linalg.norm(E))
+    if mask.sum() < 8:
+        return None, None, fail
+    # Step 3: the pose; inliers must also triangulate in front of both cameras.
+    R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
     f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
-    best = None
-    iterations = 0
-    for project in (False, True):
-        out = run(project)
-        if out is None:
-            iterations += max_iterations
-            continue
-        E, mask, res = out
-        iterations += res.iterations
-        R, t, _ = pose_from_essential(E, x_v[mask], x_u[mask])
-        # Step 3: inliers must also triangulate in front of both cameras.
-        mask = mask & in_front_mask(R, t, x_v, x_u, threshold_px / f_mean)
-        if best is None or mask.sum() > best[3].sum():
-            best = (R, t, E, mask, res)
-    if best is None:
-        n = len(x_v)
-        return None, None, RansacResult(None, np.zeros(n, dtype=bool), iterations, math.inf)
-    R, t, E, mask, res = best
-    return R, t, RansacResult(E, mask, iterations, res.score)
+    mask = mask & in_front_mask(R, t, x_v, x_u, threshold_px / f_mean)
+    return R, t, RansacResult(E, mask, res.iterations, res.score)
 
 
 # --- route 2: five-point (OpenCV, USAC/MAGSAC) -----------------------------------------

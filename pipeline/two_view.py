@@ -8,7 +8,9 @@ One interface over three routes (``TwoViewConfig.route``):
 * ``"five-point"``: OpenCV USAC/MAGSAC + ``recoverPose`` (:mod:`pipeline.essential`),
   then (``five_point_refine``) the pose polished on the Sampson error of its inliers;
 * ``"eight-point"``: the normalised eight-point algorithm in RANSAC, the route the
-  paper names (Sec. 4, eq. 8, ref. [14]).
+  paper names (Sec. 4, eq. 8, ref. [14]) (:mod:`pipeline.essential`), then
+  (``eight_point_refine``) the pose refined on the Sampson error of its inliers, the
+  inliers re-selected between rounds (Hartley-Zisserman Algorithm 11.4).
 
 Each route gives ``R_vu`` (``p_u = R_vu p_v + t_vu``, CONVENTIONS.md); the yaw
 measurement of the edge (s, t) = (v, u) is the yaw of the gravity-aligned
@@ -29,9 +31,10 @@ routes the 5-DoF Sampson Jacobian is evaluated at the estimate on its inliers an
 ``var(eta) = j^T Cov(w) j`` with ``j`` the row of ``G_u`` along up, plus the given
 gravity noise through the extraction (``sigma^2 tan^2(pitch)`` per camera,
 :func:`pipeline.upright.eta_gravity_sensitivity`). On the benchmark pairs the RMS of
-``error / eta_sigma`` is 1.0-1.2 for the upright and five-point routes and 1.3-1.6
-for eight-point, whose algebraic estimate is not the Sampson optimum the covariance
-describes (an ``xfail`` test records it).
+``error / eta_sigma`` is 1.0-1.2 for the upright and five-point routes; for
+eight-point it was 1.3-1.6 while that route stopped at the algebraic fit, which is
+not the Sampson optimum the covariance describes, and is 0.6-1.2 since its
+refinement (``test_eight_point_eta_sigma_is_calibrated``).
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ from pipeline.essential import (
     estimate_essential_five_point,
     fundamental_from_essential,
     homogeneous,
+    in_front_mask,
     sampson_error_px,
 )
 from pipeline.gravity import align_relative_rotation
@@ -131,6 +135,56 @@ def _pose_eta_variance(R, t, xh_v, xh_u, K_v, K_u, G_u, min_sigma_px: float) -> 
     cov = sigma2 * _safe_inverse(J.T @ J)
     j = G_u[2, :]
     return float(j @ cov[:3, :3] @ j)
+
+
+def _refine_with_reselection(R, t, mask, xh_v, xh_u, K_v, K_u, config: TwoViewConfig):
+    """Eight-point route, last step: ``(R, t)`` polished on the Sampson error ([HZ]).
+
+    Hartley and Zisserman's Algorithm 11.4 (*Multiple View Geometry*, 2nd ed.,
+    Sec. 11.6), steps (iv) and (v): re-estimate the model from all its inliers by
+    minimising the Sampson error ([HZ] eq. 11.9; Levenberg-Marquardt over the 5 DoF
+    of ``(R, t)``, :func:`pipeline.upright.refine_pose`), then re-select the inliers
+    among all matches (Sampson error below ``ransac_threshold_px`` and in front of
+    both cameras) and repeat until the set is stable, at most
+    ``eight_point_refine_rounds`` times. The algebraic eight-point fit is not the
+    Sampson optimum: on plane-dominated pairs it is off by 0.2-0.9 deg of rotation
+    and its inlier set misses up to a fifth of the true inliers, which the
+    re-selection brings back. A match whose leave-one-out residual (leverage,
+    :func:`pipeline.upright.deleted_residuals_px`) exceeds the threshold is dropped
+    for good, as on the five-point route.
+
+    Returns ``(R, t, mask, iterations)``.
+    """
+    thr = config.ransac_threshold_px
+    x_v = xh_v @ np.linalg.inv(K_v).T
+    x_u = xh_u @ np.linalg.inv(K_u).T
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    banned = np.zeros(mask.shape, dtype=bool)
+    total = 0
+    for _ in range(config.eight_point_refine_rounds):
+        ref = refine_pose(
+            R,
+            t,
+            xh_v[mask],
+            xh_u[mask],
+            K_v,
+            K_u,
+            max_iterations=config.refine_max_iterations,
+            tolerance=config.refine_tolerance,
+            min_sigma_px=config.min_pixel_sigma_px,
+        )
+        R, t = ref.R_u_from_v, ref.t_u_from_v
+        total += ref.iterations
+        _, J = pose_residuals_and_jacobian(R, t, xh_v[mask], xh_u[mask], K_v, K_u)
+        h = np.einsum("ni,ij,nj->n", J, ref.covariance, J) / ref.sigma_px**2
+        banned[np.flatnonzero(mask)[deleted_residuals_px(ref.residuals_px, h) >= thr]] = True
+        F = fundamental_from_essential(essential_from_pose(R, t), K_v, K_u)
+        new = (np.abs(sampson_error_px(F, xh_v, xh_u)) < thr) & ~banned
+        new &= in_front_mask(R, t, x_v, x_u, thr / f_mean)
+        if new.sum() <= 5 or np.array_equal(new, mask):
+            break
+        mask = new
+    return R, t, mask, total
 
 
 def estimate_relative_yaw(
@@ -256,6 +310,14 @@ def estimate_relative_yaw(
                 max_iterations=config.ransac_max_iterations,
                 min_iterations=config.ransac_min_iterations,
                 rng=rng,
+                score=config.eight_point_score,
+                batch_size=config.eight_point_batch_size,
+                preview_points=config.eight_point_preview_points,
+                preview_z=config.eight_point_preview_z,
+                refit_rounds=config.eight_point_refit_rounds,
+                lo_max_iterations=config.eight_point_lo_max_iterations,
+                lo_tolerance=config.refine_tolerance,
+                lo_rounds=config.eight_point_lo_rounds,
             )
         if R is None:
             return _failure(route, n, "degenerate: no essential matrix", res.iterations)
@@ -283,6 +345,9 @@ def estimate_relative_yaw(
                     break
                 mask = mask.copy()
                 mask[np.flatnonzero(mask)[bad]] = False
+        if route == "eight-point" and config.eight_point_refine and mask.sum() > 5:
+            R, t, mask, it = _refine_with_reselection(R, t, mask, xh_v, xh_u, K_v, K_u, config)
+            refine_iterations += it
         var_eta = math.inf
         if mask.sum() > 5:
             var_eta = _pose_eta_variance(

@@ -259,9 +259,11 @@ def test_robust_routes_exact_with_outliers(rng, route):
     else:
         R, t, res = estimate_essential_five_point(p.pts_v_px, p.pts_u_px, p.K_v, p.K_u, **kw)
         assert res.iterations == -1
-    # OpenCV's own polishing stops near 1e-7 rad on exact data (the two-view interface
-    # polishes further, see test_two_view); our eight-point is exact to rounding.
-    tol = 1e-9 if route == "eight" else 2e-6
+    # OpenCV's own polishing stops near 1e-7 rad on exact data; our eight-point's local
+    # optimisation is a least-squares fit that includes the odd random match lying
+    # within the threshold of its epipolar line (1e-4 rad measured). The two-view
+    # interface polishes both to rounding (test_two_view.test_eta_exact_without_noise).
+    tol = 1e-3 if route == "eight" else 2e-6
     assert geodesic_angle_rad(R.T @ p.R_u_from_v) < tol
     assert t @ p.t_u_from_v > 1 - tol
     # Every true inlier found, at most a couple of lucky outliers kept.

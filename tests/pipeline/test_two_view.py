@@ -195,18 +195,16 @@ def test_cameras_facing_each_other(rng):
         assert _err_deg(model, p) < 0.5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="eight-point's eta_sigma is the Sampson-ML covariance "
-    "at its estimate; the algebraic eight-point error is larger than that",
-)
 def test_eight_point_eta_sigma_is_calibrated(rng):
+    # Refined on the Sampson error, the eight-point estimate is the optimum whose
+    # covariance eta_sigma describes (it was an xfail while the route stopped at the
+    # algebraic fit: RMS z 1.3-1.6).
     z = []
     for _ in range(12):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.0, num_points=100)
         model, _ = _run(p, "eight-point", ransac_max_iterations=300)
         z.append(wrap(model.eta_rad - p.eta_true_rad) / model.eta_sigma_rad)
-    assert float(np.sqrt(np.mean(np.square(z)))) < 1.3
+    assert 0.5 < float(np.sqrt(np.mean(np.square(z)))) < 1.4
 
 
 # --- expected failures are returned, bad input raises ----------------------------------

@@ -11,7 +11,9 @@ peak memory are its own), and the benchmark records:
   verification) and over the edges used (after verification);
 - the final yaw error, offset-aligned RMS and max in degrees, and the cameras estimated;
 - the time per image of the features, per pair of matching and of two-view geometry
-  (from the stage reports), the whole run's wall time and peak resident memory;
+  (from the stage reports), the CPU time of the features, matching and two-view stages
+  and of all stages (``cpu_s``; on a shared machine the wall times mostly measure the
+  load), the whole run's wall time and peak resident memory;
 - as the reference, when ``pycolmap`` imports (bench extra): its calibrated two-view
   geometry (``estimate_calibrated_two_view_geometry``, 1.5 px, one thread) on the same
   undistorted matches of every pair that reached geometry, eta by the same gravity
@@ -21,6 +23,12 @@ peak memory are its own), and the benchmark records:
 The features and matches of a layout are computed once: every later case starts from a
 copy of the first case's store (``camnet.sqlite``), so its features and matching times
 are those of the first case, and the run's wall time is mostly geometry and the rest.
+
+``--matcher-study CASE`` instead times the SIFT matchers on the features and matches
+stored in a calibration folder (e.g. ``out/bench-frontend/grid_5x5/upright_g0``): the
+exact ``blas`` and ``opencv`` matchers, OpenCV FLANN kd-trees (the index built once per
+image, both directions queried) and pre-emptive top-k matching (Wu 2013), and writes
+``matcher_study.csv`` (the figures quoted in ``pipeline/matching.py``).
 
 Writes ``frontend.csv``, ``frontend_summary.txt`` and ``meta.json`` into ``--out``
 (default ``benchmarks/results/frontend``); the rendered datasets and the calibration
@@ -72,6 +80,10 @@ COLUMNS = [
     "features_s_per_image",
     "matching_s_per_pair",
     "geometry_s_per_pair",
+    "features_cpu_s",
+    "matching_cpu_s",
+    "two_view_cpu_s",
+    "cpu_s",
     "wall_s",
     "peak_rss_mb",
     "pycolmap_pairs",
@@ -130,6 +142,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-references",
         action="store_true",
         help="skip pycolmap's two-view geometry on the same pairs",
+    )
+    parser.add_argument(
+        "--matcher-study",
+        default=None,
+        metavar="CASE",
+        help="time the SIFT matchers (blas, opencv, FLANN, pre-emptive top-k) on the "
+        "features and matches stored in calibration folder CASE, instead of calibrating",
     )
     parser.add_argument(
         "--set",
@@ -338,6 +357,12 @@ def case_figures(out: str | Path, dataset: str, cameras: str, *, reference: bool
         "features_s_per_image": rep("features", "seconds_per_image"),
         "matching_s_per_pair": rep("matching", "seconds_per_pair"),
         "geometry_s_per_pair": rep("two_view", "seconds_per_pair"),
+        "features_cpu_s": rep("features", "cpu_s"),
+        "matching_cpu_s": rep("matching", "cpu_s"),
+        "two_view_cpu_s": rep("two_view", "cpu_s"),
+        "cpu_s": sum(
+            wd.load_stage_report(st)["cpu_s"] for st in STAGE_NAMES if wd.stage_report_exists(st)
+        ),
         "calibrate_s": sum(
             wd.load_stage_report(st)["wall_s"] for st in STAGE_NAMES if wd.stage_report_exists(st)
         ),
@@ -379,6 +404,161 @@ def collect(work: Path, layouts, routes, noises, *, references: bool) -> list[di
     return rows
 
 
+STUDY_COLUMNS = [
+    "method",
+    "setting",
+    "pairs",
+    "cpu_ms_per_pair",
+    "index_cpu_ms_per_image",
+    "matches",
+    "shared_with_exact",
+    "verified_min",
+    "verified_max",
+    "dropped_min",
+    "dropped_max",
+    "dropped_skipped_at_verified_min",
+]
+
+
+def matcher_study(case: str | Path, *, timing_pairs: int = 12) -> list[dict]:
+    """Rows of ``matcher_study.csv`` for one calibration folder (see the module docstring).
+
+    Timing: CPU time (``time.process_time``) per pair with one BLAS and one OpenCV
+    thread, over the ``timing_pairs`` pairs with most matches; ``shared_with_exact`` is
+    the fraction of the exact matches a method also returns. Pre-emptive rows: matches
+    among the top-k features of both images (by detector response, the stored order, or
+    by keypoint scale, re-detected), over the pairs that verified and over those the
+    prefilter dropped, and how many dropped pairs a threshold at the verified minimum
+    would skip.
+    """
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    from pipeline.config import MatchingConfig, load_config
+    from pipeline.features import _make_detector, load_image
+    from pipeline.matching import match_descriptors
+    from pipeline.store import Store
+    from pipeline.workdir import WorkDir
+
+    wd = WorkDir(case)
+    config = load_config(wd.root / "config.yaml", [])
+    ratio = config.matching.ratio
+    entries = wd.load_json("features")["cameras"]
+    pairs = wd.load_json("pairs")["pairs"]
+    tv = {(r["a"], r["b"]): r for r in wd.load_json("two_view")["pairs"]}
+    kept = {(k["a"], k["b"]) for k in wd.load_json("edges")["kept"]}
+    with Store(wd.store_path) as store:
+        feats = [store.get_features(e["features_key"]) for e in entries]
+        exact = {(p["a"], p["b"]): store.get_matches(p["matches_key"]) for p in pairs}
+    timed = sorted(pairs, key=lambda p: -p["num_matches"])[:timing_pairs]
+    rows = []
+    old_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            for matcher in ("blas", "opencv"):
+                cfg = MatchingConfig(ratio=ratio, matcher=matcher)
+                match_descriptors(feats[0].descriptors[:8], feats[1].descriptors[:8], "sift", cfg)
+                cpu, shared, n = 0.0, 0, 0
+                for p in timed:
+                    da, db = feats[p["a"]].descriptors, feats[p["b"]].descriptors
+                    t0 = time.process_time()
+                    m = match_descriptors(da, db, "sift", cfg)
+                    cpu += time.process_time() - t0
+                    ref = set(map(tuple, exact[(p["a"], p["b"])].tolist()))
+                    shared += len(ref & set(map(tuple, m.tolist())))
+                    n += len(ref)
+                rows.append(
+                    {
+                        "method": matcher,
+                        "setting": "exact",
+                        "pairs": len(timed),
+                        "cpu_ms_per_pair": 1e3 * cpu / len(timed),
+                        "matches": n,
+                        "shared_with_exact": shared / max(n, 1),
+                    }
+                )
+            for trees, checks in ((1, 32), (4, 32), (4, 64), (4, 128)):
+                t0 = time.process_time()
+                index = {}
+                for i in sorted({p[k] for p in timed for k in ("a", "b")}):
+                    index[i] = cv2.flann_Index(
+                        feats[i].descriptors, {"algorithm": 1, "trees": trees}
+                    )
+                build = (time.process_time() - t0) / len(index)
+                cpu, shared, n = 0.0, 0, 0
+                for p in timed:
+                    a, b = p["a"], p["b"]
+                    t0 = time.process_time()
+                    j, d = index[b].knnSearch(feats[a].descriptors, 2, params={"checks": checks})
+                    back, _ = index[a].knnSearch(feats[b].descriptors, 1, params={"checks": checks})
+                    ok = np.sqrt(d[:, 0]) < ratio * np.sqrt(d[:, 1])
+                    i = np.flatnonzero(ok)
+                    i = i[back[j[i, 0], 0] == i]
+                    cpu += time.process_time() - t0
+                    ref = set(map(tuple, exact[(a, b)].tolist()))
+                    shared += len(ref & set(zip(i.tolist(), j[i, 0].tolist(), strict=True)))
+                    n += len(ref)
+                rows.append(
+                    {
+                        "method": "flann-kdtree",
+                        "setting": f"trees={trees} checks={checks}",
+                        "pairs": len(timed),
+                        "cpu_ms_per_pair": 1e3 * cpu / len(timed),
+                        "index_cpu_ms_per_image": 1e3 * build,
+                        "matches": n,
+                        "shared_with_exact": shared / max(n, 1),
+                    }
+                )
+            # Pre-emptive matching: keypoint scales are not stored, so re-detect them
+            # (same detector and order as pipeline.features.detect_features).
+            fcfg = config.features
+            sizes = []
+            for e, f in zip(entries, feats, strict=True):
+                kps = _make_detector(fcfg).detect(load_image(e["image"]).gray, None)
+                resp = np.array([k.response for k in kps])
+                order = np.argsort(-resp, kind="stable")[: f.num_keypoints]
+                sizes.append(np.array([kps[i].size for i in order]))
+            verified = [k for k in exact if k in kept]
+            dropped = [k for k in exact if tv.get(k, {}).get("stage") == "prefilter"]
+            for k_top in (200, 500, 1000):
+                for r in (0.7, 0.8):
+                    for by in ("response", "scale"):
+                        cfg = MatchingConfig(ratio=r)
+                        counts = {}
+                        for a, b in exact:
+                            if by == "scale":
+                                ia = np.argsort(-sizes[a], kind="stable")[:k_top]
+                                ib = np.argsort(-sizes[b], kind="stable")[:k_top]
+                            else:
+                                ia = np.arange(min(k_top, feats[a].num_keypoints))
+                                ib = np.arange(min(k_top, feats[b].num_keypoints))
+                            counts[(a, b)] = len(
+                                match_descriptors(
+                                    feats[a].descriptors[ia], feats[b].descriptors[ib], "sift", cfg
+                                )
+                            )
+                        v = np.array([counts[k] for k in verified])
+                        d = np.array([counts[k] for k in dropped])
+                        rows.append(
+                            {
+                                "method": "pre-emptive",
+                                "setting": f"top {k_top} by {by}, ratio {r}",
+                                "pairs": len(counts),
+                                "verified_min": int(v.min()) if len(v) else None,
+                                "verified_max": int(v.max()) if len(v) else None,
+                                "dropped_min": int(d.min()) if len(d) else None,
+                                "dropped_max": int(d.max()) if len(d) else None,
+                                "dropped_skipped_at_verified_min": int((d < v.min()).sum())
+                                if len(v) and len(d)
+                                else None,
+                            }
+                        )
+    finally:
+        cv2.setNumThreads(old_threads)
+    return rows
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``camnet bench frontend``; prints the summary table."""
     from benchmarks import _common
@@ -396,6 +576,13 @@ def run(args: argparse.Namespace) -> int:
         if not (REPO / "configs" / f"{name}.yaml").is_file():
             raise ConfigError(f"--layouts: no configs/{name}.yaml")
     work = Path(args.work)
+    if args.matcher_study:
+        rows = matcher_study(args.matcher_study)
+        _common.write_csv(out / "matcher_study.csv", rows, STUDY_COLUMNS)
+        table = _common.format_table(rows, STUDY_COLUMNS)
+        (out / "matcher_study.txt").write_text(table + "\n")
+        print(table)
+        return 0
     if args.collect:
         rows = collect(
             work, layouts, routes, args.gravity_noise_deg, references=not args.no_references

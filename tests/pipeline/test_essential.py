@@ -9,7 +9,10 @@ import pytest
 
 from pipeline.essential import (
     RansacResult,
+    _distinct_samples,
+    _null_vectors_8x9,
     eight_point,
+    eight_point_batch,
     essential_from_pose,
     estimate_essential_eight_point,
     estimate_essential_five_point,
@@ -23,12 +26,32 @@ from pipeline.essential import (
     ransac,
     ransac_iterations,
     sampson_error_and_jacobian_px,
+    sampson_error_batch_px,
     sampson_error_px,
     skew,
     triangulation_depths,
 )
 from pipeline.rotation import geodesic_angle_rad
 from tests.pipeline.two_view_data import make_pair
+
+#: Settings of the two robust routes in these tests (the two-view defaults).
+_ROBUST = {"threshold_px": 1.5, "confidence": 0.9999, "max_iterations": 2000}
+
+
+def _eight(p, rng, **kw):
+    """Route 1 on a SyntheticPair; keywords override ``_ROBUST``."""
+    kw = _ROBUST | {"min_iterations": 20} | kw
+    return estimate_essential_eight_point(p.pts_v_px, p.pts_u_px, p.K_v, p.K_u, rng=rng, **kw)
+
+
+def _five(p, **kw):
+    """Route 2 on a SyntheticPair; keywords override ``_ROBUST``."""
+    return estimate_essential_five_point(p.pts_v_px, p.pts_u_px, p.K_v, p.K_u, **(_ROBUST | kw))
+
+
+def _rot_err_deg(R, p) -> float:
+    return math.degrees(geodesic_angle_rad(R.T @ p.R_u_from_v))
+
 
 # --- the iteration count, worked by hand ----------------------------------------------
 
@@ -66,55 +89,48 @@ class _MockModel:
     def __init__(self, is_inlier: np.ndarray):
         self.is_inlier = is_inlier
         self.samples: list[np.ndarray] = []
+        self.scored = 0  # models scored on all points
 
     def solver(self, idx):
         self.samples.append(np.array(idx))
         return ["good" if self.is_inlier[idx].all() else "bad"]
 
     def residuals(self, model):
+        self.scored += 1
         if model == "good":
             return np.where(self.is_inlier, 0.0, 10.0)
         return np.full(self.is_inlier.size, 10.0)
 
+    def run(self, s, rng, **kw):
+        """:func:`ransac` on this mock; keywords override the defaults below."""
+        kw = {"threshold": 1.0, "confidence": 0.99, "max_iterations": 10_000} | kw
+        kw.setdefault("min_iterations", 1)
+        return ransac(self.is_inlier.size, s, self.solver, self.residuals, rng=rng, **kw)
+
+    def first_good(self) -> int:
+        """1-based number of the first all-inlier sample."""
+        return next(i for i, s in enumerate(self.samples) if self.is_inlier[s].all()) + 1
+
+
+def _half_inliers(n: int = 200) -> _MockModel:
+    return _MockModel(np.arange(n) % 2 == 0)
+
 
 def test_ransac_stops_at_the_hand_worked_count(rng):
     # 50 % inliers, s = 3, p = 0.99: 35 samples once the all-inlier sample is found.
-    is_inlier = np.arange(200) % 2 == 0
-    mock = _MockModel(is_inlier)
-    res = ransac(
-        200,
-        3,
-        mock.solver,
-        mock.residuals,
-        threshold=1.0,
-        confidence=0.99,
-        max_iterations=10_000,
-        min_iterations=1,
-        rng=rng,
-    )
-    first_good = next(i for i, s in enumerate(mock.samples) if is_inlier[s].all()) + 1
-    assert res.iterations == max(35, first_good)
+    mock = _half_inliers()
+    res = mock.run(3, rng)
+    assert res.iterations == max(35, mock.first_good())
     assert len(mock.samples) == res.iterations
     assert res.model == "good"
-    np.testing.assert_array_equal(res.inlier_mask, is_inlier)
+    np.testing.assert_array_equal(res.inlier_mask, mock.is_inlier)
     # MSAC score: 100 outliers, each truncated at threshold^2 = 1.
     assert res.score == pytest.approx(100.0)
 
 
 def test_ransac_min_and_max_iterations(rng):
-    is_inlier = np.ones(50, dtype=bool)
-    mock = _MockModel(is_inlier)
-    res = ransac(
-        50,
-        3,
-        mock.solver,
-        mock.residuals,
-        threshold=1.0,
-        confidence=0.99,
-        max_iterations=100,
-        min_iterations=7,
-        rng=rng,
-    )
+    mock = _MockModel(np.ones(50, dtype=bool))
+    res = mock.run(3, rng, max_iterations=100, min_iterations=7)
     assert res.iterations == 7  # all inliers: k = 0, min_iterations rule
     none = ransac(
         50,
@@ -133,18 +149,121 @@ def test_ransac_min_and_max_iterations(rng):
 
 def test_ransac_samples_are_distinct_indices(rng):
     mock = _MockModel(np.ones(10, dtype=bool))
-    ransac(
-        10,
-        8,
-        mock.solver,
-        mock.residuals,
-        threshold=1.0,
-        confidence=0.99,
-        max_iterations=5,
-        min_iterations=5,
-        rng=rng,
-    )
+    mock.run(8, rng, max_iterations=5, min_iterations=5)
     assert all(len(set(s.tolist())) == 8 for s in mock.samples)
+
+
+def test_ransac_accept_and_local_optimize(rng):
+    mock = _half_inliers(100)
+    # A check that refuses every good hypothesis: only the bad ones can win.
+    res = mock.run(3, rng, max_iterations=50, accept=lambda model, idx: model != "good")
+    assert res.model == "bad" and res.iterations == 50 and not res.inlier_mask.any()
+    # Local optimisation turning the first hypothesis into the good model: the
+    # stopping rule then sees w = 0.5 at once, 35 samples (s = 3, p = 0.99).
+    mock = _half_inliers(100)
+    res = mock.run(3, rng, max_iterations=1000, local_optimize=lambda model, mask: "good")
+    assert res.model == "good" and res.iterations == 35
+
+
+def test_ransac_in_batches_keeps_the_stopping_rule(rng):
+    mock = _half_inliers()
+    res = mock.run(3, rng, batch_size=8)
+    # The rule (35 samples) is checked between batches of 8, and the last batch is
+    # cut to what the rule still asks for.
+    assert res.iterations == max(35, 8 * math.ceil(mock.first_good() / 8))
+    assert len(mock.samples) == res.iterations
+    assert all(len(set(s.tolist())) == 3 for s in mock.samples)
+    assert res.model == "good"
+    with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
+        mock.run(3, rng, max_iterations=5, batch_size=0)
+
+
+class _PlaneMock(_MockModel):
+    """Hypotheses of samples holding an outlier are 'plane': they fit 60 % of the points
+    (more than the truth, like a rank-2 matrix fitting a dominant plane) but are no
+    valid model; locally optimised, a 'plane' hypothesis becomes the good model."""
+
+    def solver(self, idx):
+        self.samples.append(np.array(idx))
+        return ["good" if self.is_inlier[idx].all() else "plane"]
+
+    def residuals(self, model):
+        if model == "plane":
+            self.scored += 1
+            return np.where(np.arange(self.is_inlier.size) % 5 < 3, 0.0, 10.0)
+        return super().residuals(model)
+
+
+def test_ransac_track_local_returns_only_optimised_models(rng):
+    lo_calls = []
+
+    def lo(model, mask):
+        lo_calls.append(model)
+        return "good"
+
+    def sampler(b):  # first a sample with an outlier (a 'plane' hypothesis), then inliers
+        first = not mock.samples
+        return np.array([[0, 1, 2]] if first else [[0, 2, 4]] * b)
+
+    # One track: the plane hypothesis (60 % fit) outscores its optimised model (50 %),
+    # so it is kept, and the stopping rule sees w = 0.6: log(0.01) / log(1 - 0.216)
+    # = 18.9, 19 samples.
+    mock = _PlaneMock(np.arange(200) % 2 == 0)
+    one = mock.run(3, rng, local_optimize=lo, sampler=sampler)
+    assert one.model == "plane" and one.inlier_mask.mean() == pytest.approx(0.6)
+    assert one.iterations == 19
+    # Two tracks: the result is the optimised model and the stopping rule sees its
+    # inlier ratio (w = 0.5: 35 samples for s = 3, p = 0.99).
+    mock = _PlaneMock(np.arange(200) % 2 == 0)
+    lo_calls.clear()
+    two = mock.run(3, rng, local_optimize=lo, track_local=True, sampler=sampler)
+    assert two.model == "good"
+    np.testing.assert_array_equal(two.inlier_mask, mock.is_inlier)
+    assert two.score == pytest.approx(100.0)  # the optimised model's score
+    assert two.iterations == 35
+    # Only hypotheses beating the best hypothesis so far are optimised: the first one
+    # (the good hypotheses fit 50 %, less than the plane's 60 %).
+    assert lo_calls == ["plane"]
+    with pytest.raises(ValueError, match="track_local=True needs a local_optimize"):
+        mock.run(3, rng, track_local=True)
+
+
+def test_ransac_preview_skips_hopeless_hypotheses(rng):
+    """The bail-out test scores on all points only the hypotheses that look as good as
+    the best on the preview subset; the result is unchanged."""
+    n, m = 400, 40
+    is_inlier = np.arange(n) % 2 == 0
+
+    def batch_solver_for(mock):
+        def batch_solver(samples):
+            models = [mock.solver(s)[0] for s in samples]
+            return models, np.arange(len(models))
+
+        return batch_solver
+
+    def preview(models):  # the residuals on points 0..m-1
+        return np.stack([np.where(is_inlier[:m] & (mo == "good"), 0.0, 10.0) for mo in models])
+
+    runs = {}
+    for name, pv in (("plain", None), ("preview", preview)):
+        mock = _MockModel(is_inlier)
+        res = mock.run(
+            3,
+            np.random.default_rng(5),
+            confidence=0.999,
+            batch_size=16,
+            batch_solver=batch_solver_for(mock),
+            preview_residuals=pv,
+        )
+        runs[name] = (res, mock.scored, len(mock.samples))
+    (plain, scored_plain, drawn_plain), (prev, scored_prev, drawn_prev) = runs.values()
+    assert prev.model == plain.model == "good" and prev.iterations == plain.iterations
+    np.testing.assert_array_equal(prev.inlier_mask, plain.inlier_mask)
+    assert drawn_prev == drawn_plain == plain.iterations
+    # Without preview every model is scored; with it, after the first good one only
+    # good ones (about 1 in 8 at w = 0.5, s = 3).
+    assert scored_plain == plain.iterations
+    assert scored_prev < 0.5 * scored_plain
 
 
 # --- geometry primitives -------------------------------------------------------------
@@ -226,19 +345,30 @@ def _exact_pair(rng, **kw):
     return make_pair(rng, **kw)
 
 
+def _normalized(p):
+    return normalized_from_pixel(p.pts_v_px, p.K_v), normalized_from_pixel(p.pts_u_px, p.K_u)
+
+
+def _same_up_to_sign(a, b) -> float:
+    return min(np.abs(a - b).max(), np.abs(a + b).max())
+
+
 def test_eight_point_recovers_exact_essential(rng):
     p = _exact_pair(rng)
-    x_v = normalized_from_pixel(p.pts_v_px, p.K_v)
-    x_u = normalized_from_pixel(p.pts_u_px, p.K_u)
+    x_v, x_u = _normalized(p)
     E = eight_point(x_v[:8], x_u[:8])
     E_true = essential_from_pose(p.R_u_from_v, p.t_u_from_v)
     E_true /= np.linalg.norm(E_true)
-    assert min(np.abs(E - E_true).max(), np.abs(E + E_true).max()) < 1e-9
+    assert _same_up_to_sign(E, E_true) < 1e-9
+    # Projected onto the essential space, exact data stay exact.
+    assert _same_up_to_sign(eight_point(x_v[:8], x_u[:8], essential=True), E_true) < 1e-9
     Ep = project_to_essential(E)
     np.testing.assert_allclose(np.linalg.svd(Ep, compute_uv=False), [1, 1, 0], atol=1e-12)
     R, t, n_front = pose_from_essential(Ep, x_v, x_u)
     assert n_front == 40
-    assert geodesic_angle_rad(R.T @ p.R_u_from_v) < 1e-9
+    # (Eight exact points: the conditioning of the 8 x 9 system varies with the draw;
+    # up to 2e-8 rad seen over ten suite seeds.)
+    assert geodesic_angle_rad(R.T @ p.R_u_from_v) < 1e-7
     np.testing.assert_allclose(t, p.t_u_from_v, atol=1e-9)
 
 
@@ -247,28 +377,126 @@ def test_eight_point_degenerate_sample_returns_none():
     assert eight_point(x, x) is None
 
 
+def test_null_vectors_match_svd(rng):
+    A = rng.normal(size=(50, 8, 9))
+    v, ok = _null_vectors_8x9(A)
+    assert ok.all()
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, rtol=1e-12)
+    assert np.abs(np.einsum("bij,bj->bi", A, v)).max() < 1e-12
+    v_svd = np.linalg.svd(A)[2][:, -1]
+    assert max(_same_up_to_sign(a, b) for a, b in zip(v, v_svd, strict=True)) < 1e-10
+    # Two equal rows: rank 7, no unique null vector.
+    A[3, 5] = A[3, 2]
+    assert _null_vectors_8x9(A)[1].tolist() == [i != 3 for i in range(50)]
+
+
+@pytest.mark.parametrize("essential", [False, True])
+def test_eight_point_batch_equals_one_at_a_time(rng, essential):
+    p = make_pair(rng, num_points=60, outlier_ratio=0.0)  # 0.5 px of noise
+    x_v, x_u = _normalized(p)
+    samples = _distinct_samples(rng, 60, 8, 20)
+    E, rows = eight_point_batch(x_v, x_u, samples, essential=essential)
+    assert E.shape == (20, 3, 3) and rows.tolist() == list(range(20))
+    for k in range(20):
+        one = eight_point(x_v[samples[k]], x_u[samples[k]], essential=essential)
+        assert _same_up_to_sign(E[k], one) < 1e-8
+        sv = np.linalg.svd(E[k], compute_uv=False)
+        assert sv[2] < 1e-12 and (not essential or sv[0] == pytest.approx(sv[1]))
+    # A degenerate sample (one point eight times) is dropped, the others kept in order.
+    samples[4] = 7
+    E2, rows2 = eight_point_batch(x_v, x_u, samples, essential=essential)
+    assert rows2.tolist() == [r for r in range(20) if r != 4]
+    np.testing.assert_allclose(E2[4:], E[5:], atol=1e-12)
+
+
+def test_sampson_batch_equals_one_at_a_time(rng):
+    F = rng.normal(size=(5, 3, 3))
+    xv = homogeneous(rng.uniform(0, 640, (30, 2)))
+    xu = homogeneous(rng.uniform(0, 640, (30, 2)))
+    r = sampson_error_batch_px(F, xv, xu)
+    assert r.shape == (5, 30)
+    for k in range(5):
+        np.testing.assert_allclose(r[k], sampson_error_px(F[k], xv, xu), rtol=1e-12)
+
+
+@pytest.mark.parametrize("n", [12, 100])  # the key sort (n < 16) and the rejection path
+def test_distinct_samples_are_uniform(rng, n):
+    S = _distinct_samples(rng, n, 8, 4000)
+    assert S.shape == (4000, 8) and S.min() >= 0 and S.max() < n
+    assert all(len(set(row)) == 8 for row in S.tolist())
+    # Each index appears 4000 * 8 / n times on average; binomial 5-sigma band.
+    counts = np.bincount(S.ravel(), minlength=n)
+    mean = 32000 / n
+    assert np.abs(counts - mean).max() < 5 * math.sqrt(mean)
+
+
 @pytest.mark.parametrize("route", ["eight", "five"])
 def test_robust_routes_exact_with_outliers(rng, route):
     p = make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.3, num_points=150)
-    kw = {"threshold_px": 1.0, "confidence": 0.9999, "max_iterations": 3000}
+    kw = {"threshold_px": 1.0, "max_iterations": 3000}
     if route == "eight":
-        R, t, res = estimate_essential_eight_point(
-            p.pts_v_px, p.pts_u_px, p.K_v, p.K_u, min_iterations=20, rng=rng, **kw
-        )
+        R, t, res = _eight(p, rng, **kw)
         assert res.iterations > 0
     else:
-        R, t, res = estimate_essential_five_point(p.pts_v_px, p.pts_u_px, p.K_v, p.K_u, **kw)
+        R, t, res = _five(p, **kw)
         assert res.iterations == -1
-    # OpenCV's own polishing stops near 1e-7 rad on exact data; our eight-point's local
-    # optimisation is a least-squares fit that includes the odd random match lying
-    # within the threshold of its epipolar line (1e-4 rad measured). The two-view
-    # interface polishes both to rounding (test_two_view.test_eta_exact_without_noise).
-    tol = 1e-3 if route == "eight" else 2e-6
+    # Both final fits are least squares over inliers that may include the odd random
+    # match lying within the threshold of its epipolar line: 1e-4 rad measured for
+    # either route (OpenCV's own polishing stops near 1e-7 rad without one). The
+    # two-view interface drops such matches by their leverage and polishes to
+    # rounding (test_two_view.test_eta_exact_without_noise).
+    tol = 1e-3
     assert geodesic_angle_rad(R.T @ p.R_u_from_v) < tol
     assert t @ p.t_u_from_v > 1 - tol
     # Every true inlier found, at most a couple of lucky outliers kept.
     assert np.all(res.inlier_mask[p.is_inlier])
     assert (res.inlier_mask & ~p.is_inlier).sum() <= 2
+
+
+@pytest.mark.parametrize("score", ["rank2", "essential"])
+def test_eight_point_exact_without_outliers(rng, score):
+    p = make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.0, num_points=150)
+    R, t, res = _eight(p, rng, score=score)
+    # Rounding of the local optimisation's LM steps: up to 1.2e-6 deg seen.
+    assert _rot_err_deg(R, p) < 1e-5 and t @ p.t_u_from_v > 1 - 1e-12
+    assert res.inlier_mask.all()
+    # All inliers: the stopping rule asks for min_iterations, run in one batch of 128.
+    assert res.iterations == 128
+
+
+def test_eight_point_noisy_general_scene(rng):
+    """Non-planar points, 0.5 px of noise, 20 % outliers: all inliers found and the
+    rotation as good as five-point's before the two-view refinement (measured over 30
+    pairs: median 0.066 deg, max 0.21; five-point 0.074, 0.21)."""
+    errs = []
+    for _ in range(6):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
+        R, t, res = _eight(p, rng)
+        assert res.inlier_mask[p.is_inlier].mean() > 0.95
+        assert (res.inlier_mask & ~p.is_inlier).sum() <= 2
+        errs.append(_rot_err_deg(R, p))
+    assert 0.01 < float(np.median(errs)) < 0.12 and max(errs) < 0.5
+
+
+def test_eight_point_bad_score_raises():
+    with pytest.raises(ValueError, match="score must be 'essential' or 'rank2', got 'raw'"):
+        estimate_essential_eight_point(
+            np.zeros((10, 2)),
+            np.zeros((10, 2)),
+            np.eye(3),
+            np.eye(3),
+            rng=None,
+            score="raw",
+            **(_ROBUST | {"min_iterations": 1}),
+        )
+
+
+def test_eight_point_too_few_points_returns_none(rng):
+    pts = np.zeros((7, 2))
+    R, t, res = estimate_essential_eight_point(
+        pts, pts, np.eye(3), np.eye(3), rng=rng, min_iterations=1, **_ROBUST
+    )
+    assert R is None and t is None and res.model is None and res.inlier_mask.shape == (7,)
 
 
 def test_five_point_short_baseline_does_not_flip(rng):
@@ -318,119 +546,28 @@ def test_points_shape_checked():
         )
 
 
-def test_ransac_accept_and_local_optimize(rng):
-    is_inlier = np.arange(100) % 2 == 0
-    mock = _MockModel(is_inlier)
-    # A check that refuses every good hypothesis: only the bad ones can win.
-    res = ransac(
-        100,
-        3,
-        mock.solver,
-        mock.residuals,
-        threshold=1.0,
-        confidence=0.99,
-        max_iterations=50,
-        min_iterations=1,
-        rng=rng,
-        accept=lambda model, idx: model != "good",
-    )
-    assert res.model == "bad" and res.iterations == 50 and not res.inlier_mask.any()
-    # Local optimisation turning the first hypothesis into the good model: the
-    # stopping rule then sees w = 0.5 at once, 35 samples (s = 3, p = 0.99).
-    mock = _MockModel(is_inlier)
-    res = ransac(
-        100,
-        3,
-        mock.solver,
-        mock.residuals,
-        threshold=1.0,
-        confidence=0.99,
-        max_iterations=1000,
-        min_iterations=1,
-        rng=rng,
-        local_optimize=lambda model, mask: "good",
-    )
-    assert res.model == "good" and res.iterations == 35
-
-
-def test_ransac_in_batches_keeps_the_stopping_rule(rng):
-    is_inlier = np.arange(200) % 2 == 0
-    mock = _MockModel(is_inlier)
-    res = ransac(
-        200,
-        3,
-        mock.solver,
-        mock.residuals,
-        threshold=1.0,
-        confidence=0.99,
-        max_iterations=10_000,
-        min_iterations=1,
-        rng=rng,
-        batch_size=8,
-    )
-    first_good = next(i for i, s in enumerate(mock.samples) if is_inlier[s].all()) + 1
-    # The rule (35 samples) is checked between batches of 8, and the last batch is
-    # cut to what the rule still asks for.
-    assert res.iterations == max(35, 8 * math.ceil(first_good / 8))
-    assert len(mock.samples) == res.iterations
-    assert all(len(set(s.tolist())) == 3 for s in mock.samples)
-    assert res.model == "good"
-    with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
-        ransac(
-            10,
-            3,
-            mock.solver,
-            mock.residuals,
-            threshold=1.0,
-            confidence=0.99,
-            max_iterations=5,
-            min_iterations=1,
-            rng=rng,
-            batch_size=0,
+@pytest.mark.parametrize("score", ["rank2", "essential"])
+def test_eight_point_on_a_plane_dominated_scene(rng, score):
+    """80 % of the matches on the ground plane (as in rendered scenes). Rank-2
+    hypotheses of planar samples fit the whole plane and outscore the truth; as seeds
+    of the local optimisation they must not end as the result (they did: the pose
+    then kept no inlier at all, or the algebraic fit was 1.5 deg off)."""
+    errs = []
+    for _ in range(6):
+        p = make_pair(
+            rng,
+            ground_fraction=0.8,
+            tilt_v_rad=math.radians(20.0),
+            tilt_u_rad=math.radians(18.0),
+            pixel_noise_px=0.5,
+            outlier_ratio=0.2,
         )
-
-
-def test_eight_point_on_a_plane_dominated_scene(rng):
-    """80 % of the matches on the ground plane (as in rendered scenes): hypotheses of
-    planar samples fit the plane before projection; projected, they must not win."""
-    from pipeline.gravity import level_from_cam_from_tilt_roll
-    from pipeline.rotation import rot_z
-
-    K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
-    G = level_from_cam_from_tilt_roll(np.radians(8.0), 0.0)
-    R_vu = G.T @ rot_z(0.2) @ G
-    t_vu = np.array([-1.0, 0.05, 0.3])
-    n_plane, n_free = 240, 60
-    # Ground 1.5 m below camera v: level coordinates (forward, left, up) -> optical.
-    ground = (
-        np.column_stack(
-            [rng.uniform(5, 25, n_plane), rng.uniform(-6, 6, n_plane), np.full(n_plane, -1.5)]
-        )
-        @ G
-    )
-    free = np.column_stack(
-        [rng.uniform(-4, 4, n_free), rng.uniform(-3, 1, n_free), rng.uniform(6, 20, n_free)]
-    )
-    X_v = np.vstack([ground, free])
-    X_u = X_v @ R_vu.T + t_vu
-    keep = (X_v[:, 2] > 1) & (X_u[:, 2] > 1)
-    X_v, X_u = X_v[keep], X_u[keep]
-
-    def px(X):
-        return X[:, :2] / X[:, 2:] * 500.0 + [319.5, 239.5] + rng.normal(0, 0.5, (len(X), 2))
-
-    R, t, res = estimate_essential_eight_point(
-        px(X_v),
-        px(X_u),
-        K,
-        K,
-        threshold_px=1.5,
-        confidence=0.9999,
-        max_iterations=2000,
-        min_iterations=20,
-        rng=rng,
-    )
-    # Coarse bounds: the failure this pins kept no inlier at all. (The algebraic fit
-    # is poor on such a scene: 1.5 deg of rotation error where five-point has 0.2.)
-    assert res.inlier_mask.mean() > 0.5
-    assert np.degrees(geodesic_angle_rad(R.T @ R_vu)) < 3.0
+        R, t, res = _eight(p, rng, score=score)
+        assert res.inlier_mask[p.is_inlier].mean() > 0.8
+        errs.append(_rot_err_deg(R, p))
+    # Measured over 30 such pairs: median 0.092 deg, max 0.27 (five-point 0.107, 0.19).
+    # The stopping rule may end RANSAC while the local optimisation is still 1.5-2.5
+    # deg off (about 1 pair in 30, with 85-95 % of the inliers); the two-view
+    # refinement, re-selecting the inliers, then takes it to five-point's optimum
+    # (test_two_view.test_eight_point_plane_dominated_scenes).
+    assert 0.01 < float(np.median(errs)) < 0.35 and max(errs) < 3.0

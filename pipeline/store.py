@@ -4,8 +4,11 @@ One file (``OUT/camnet.sqlite``) holds three tables: ``features`` (per image),
 ``matches`` (per image pair) and ``two_view`` (per pair and geometry setting). Every
 row is keyed by a SHA-256 of what determines it:
 
-- features: the image file's content hash and the ``features`` config section;
-- matches: the two feature keys (in order) and the ``matching`` config section;
+- features: the image file's content hash and the ``features`` config section
+  (``pipeline.features.feature_settings``: all of it but the thread count);
+- matches: the two feature keys (in order) and ``pipeline.matching.match_settings``
+  (ratio, mutual check, matcher and the matching code's version; the other ``matching``
+  settings choose or filter pairs and do not change a pair's matches);
 - two-view: the match key, both cameras' intrinsics, distortion, gravity and gravity
   sigma, and the ``two_view`` config section.
 

@@ -13,7 +13,7 @@ from pipeline.config import CamnetConfig, TwoViewConfig
 from pipeline.errors import ConfigError, InputError
 from pipeline.essential import in_front_mask
 from pipeline.gravity import level_from_cam_from_tilt_roll
-from pipeline.rotation import rot_x, rot_z
+from pipeline.rotation import geodesic_angle_rad, rot_x, rot_z
 from pipeline.two_view import ROUTES, estimate_relative_yaw
 from pipeline.upright import upright_3pt
 from tests.pipeline.two_view_data import default_K, make_pair, perturb_gravity
@@ -91,22 +91,81 @@ def test_camnet_config_is_accepted(rng):
     [
         ("upright", 0.005, 0.06),
         ("five-point", 0.005, 0.09),
-        ("eight-point", 0.005, 0.12),
+        ("eight-point", 0.005, 0.09),
     ],
 )
 def test_noise_bands(rng, route, lo, hi):
     """Median |eta error| with 0.5 px of noise and 20 % outliers lies in a two-sided band."""
     errs = []
-    for _ in range(8 if route == "eight-point" else 12):
+    for _ in range(12):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
         model, info = _run(p, route)
         assert info.ok
         assert (info.inlier_mask & ~p.is_inlier).sum() <= 2
-        # The algebraic eight-point fit is not the Sampson optimum: it loses more inliers.
-        assert info.inlier_mask[p.is_inlier].mean() > (0.6 if route == "eight-point" else 0.9)
+        # (Before its Sampson refinement the eight-point route kept only 60 %.)
+        assert info.inlier_mask[p.is_inlier].mean() > 0.9
         assert 0.3 < info.sampson_rms_px < 0.8  # about sqrt(2) * 0.5 px, projected
         errs.append(_err_deg(model, p))
     assert lo < float(np.median(errs)) < hi
+
+
+def _rot_err_deg(model, p) -> float:
+    return math.degrees(geodesic_angle_rad(model.R_u_from_v.T @ p.R_u_from_v))
+
+
+def test_eight_point_recovers_the_rotation(rng):
+    """Non-planar points, 0.5 px of noise, 20 % outliers: the eight-point route ends at
+    the Sampson optimum, the five-point route's (both refined the same way), so its
+    rotation error is that of the data (measured over 36 pairs: median 0.05 deg,
+    max 0.11; it was 0.2-0.9 deg on rendered pairs at the algebraic fit)."""
+    errs, gaps = [], []
+    for _ in range(10):
+        p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
+        m8, _ = _run(p, "eight-point")
+        m5, _ = _run(p, "five-point")
+        errs.append(_rot_err_deg(m8, p))
+        gaps.append(math.degrees(geodesic_angle_rad(m8.R_u_from_v.T @ m5.R_u_from_v)))
+    assert 0.01 < float(np.median(errs)) < 0.1 and max(errs) < 0.25
+    # Same optimum: equal to 1e-5 deg on (nearly) every pair.
+    assert sum(g < 1e-5 for g in gaps) >= 9 and max(gaps) < 0.05
+
+
+def test_eight_point_plane_dominated_scenes(rng):
+    """The rendered scenes' degeneracy: most matches on the ground plane (world z = 0).
+
+    With 80 % on the plane the route finds every inlier and the rotation to the
+    noise level. With every match on the plane the essential matrix is fixed only by
+    the calibrated constraint, and a plane admits two (the two decompositions of its
+    homography): now and then the route (as the five-point one) returns the other,
+    a rotation some 5-60 deg off that puts the inliers in front. Such a pose is not
+    level: its residual tilt exceeds the verify stage's default limit
+    (``verify.max_residual_tilt_deg`` = 2 deg), so the edge is dropped there. Measured
+    over 60 pure-plane pairs: 35 within 0.5 deg (five-point: 30), 22 off by more than
+    1 deg with a residual tilt above 2 deg (five-point: 28), one 1.03 deg off with a
+    tilt of 0.89 deg.
+    """
+    from pipeline.config import VerifyConfig
+
+    max_tilt_deg = VerifyConfig().max_residual_tilt_deg
+    tilt = {"tilt_v_rad": math.radians(20.0), "tilt_u_rad": math.radians(18.0)}
+    errs = []
+    for _ in range(6):
+        p = make_pair(rng, ground_fraction=0.8, pixel_noise_px=0.5, outlier_ratio=0.2, **tilt)
+        model, info = _run(p, "eight-point")
+        assert info.inlier_mask[p.is_inlier].mean() > 0.95
+        errs.append(_rot_err_deg(model, p))
+    assert 0.01 < float(np.median(errs)) < 0.2 and max(errs) < 0.5
+    good = 0
+    for _ in range(12):
+        p = make_pair(rng, ground_fraction=1.0, pixel_noise_px=0.5, outlier_ratio=0.2, **tilt)
+        model, info = _run(p, "eight-point")
+        if model is None:
+            continue
+        err = _rot_err_deg(model, p)
+        good += err < 0.5
+        if err > 2.0:
+            assert math.degrees(model.residual_tilt_rad) > max_tilt_deg
+    assert good >= 3  # binomial(12, 0.58): fewer with probability 0.4 %
 
 
 def test_upright_eta_sigma_matches_the_errors(rng):

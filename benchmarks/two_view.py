@@ -50,10 +50,12 @@ __all__ = [
     "SyntheticPair",
     "add_arguments",
     "default_K",
+    "load_rendered_pairs",
     "make_pair",
     "perturb_gravity",
     "random_pair",
     "run",
+    "run_rendered",
     "run_two_view",
 ]
 
@@ -304,8 +306,12 @@ def run_two_view(
     routes=None,
     references: str = "auto",
     config: TwoViewConfig | None = None,
+    ground_fraction: float = 0.0,
 ) -> tuple[list[dict], list[dict]]:
     """Run the benchmark; returns ``(rows, summary)`` and writes CSVs if ``out_dir``.
+
+    ``ground_fraction`` puts that share of each pair's points on the ground plane
+    (:func:`make_pair`): the dominant plane of the rendered scenes.
 
     Pair ``k`` at noise level ``i`` is drawn from ``default_rng([seed, i, k])``, so every
     route sees the same pairs.
@@ -332,7 +338,11 @@ def run_two_view(
     for i, sigma_deg in enumerate(gravity_noise_deg):
         sigma = math.radians(sigma_deg)
         for k in range(trials):
-            pair = random_pair(np.random.default_rng([seed, i, k]), gravity_sigma_rad=sigma)
+            pair = random_pair(
+                np.random.default_rng([seed, i, k]),
+                gravity_sigma_rad=sigma,
+                ground_fraction=ground_fraction,
+            )
             for name in routes:
                 t0, c0 = time.perf_counter(), time.process_time()
                 eta_sigma = math.nan
@@ -387,9 +397,172 @@ def run_two_view(
                 "trials": trials,
                 "gravity_noise_deg": list(gravity_noise_deg),
                 "routes": routes,
+                "ground_fraction": ground_fraction,
                 "config": dataclasses.asdict(config),
             },
         )
+    return rows, summary
+
+
+# --- rendered pairs (the matches of a `camnet calibrate` output folder) -----------------
+
+
+def load_rendered_pairs(out_dir: str | Path, ground_truth: str | Path | None = None) -> list[dict]:
+    """Every matched pair of a ``camnet calibrate`` OUT folder, with its true pose.
+
+    Reads the features and matches from ``OUT``'s store (undistorted as stage 3 does),
+    the true poses from ``ground_truth`` (default: the one named in ``OUT/inputs.json``).
+    Per pair: the points, cameras, given gravity, the true ``R_vu``, ``t_vu`` (unit),
+    ``eta``, the true inliers (Sampson error under the true pose below 1.5 px) and,
+    for each match, whether it triangulates (with the true poses) on the ground
+    plane z = 0 (within 3 cm).
+    """
+    from pipeline.essential import (
+        essential_from_pose,
+        fundamental_from_essential,
+        homogeneous,
+        normalized_from_pixel,
+        sampson_error_px,
+        triangulation_depths,
+    )
+    from pipeline.features import undistort_points
+    from pipeline.io.cameras import load_cameras
+    from pipeline.io.ground_truth import load_ground_truth
+    from pipeline.store import Store
+    from pipeline.workdir import WorkDir
+
+    wd = WorkDir(out_dir)
+    inputs = wd.load_json("inputs")
+    cams = load_cameras(inputs["cameras"])
+    truth = {c.id: c for c in load_ground_truth(ground_truth or inputs["ground_truth"]).cameras}
+    feature_keys = [
+        e["features_key"] if e["status"] == "ok" else None
+        for e in wd.load_json("features")["cameras"]
+    ]
+    pairs = []
+    with Store(wd.store_path) as store:
+        feats = {}
+
+        def pts(i):
+            if i not in feats:
+                c = cams.cameras[i]
+                kp = store.get_features(feature_keys[i]).keypoints_px
+                feats[i] = undistort_points(kp, c.K, c.distortion)
+            return feats[i]
+
+        for p in wd.load_json("pairs")["pairs"]:
+            m = store.get_matches(p["matches_key"]) if p["num_matches"] >= 8 else None
+            if m is None:
+                continue
+            a, b = p["a"], p["b"]
+            cv, cu = cams.cameras[a], cams.cameras[b]
+            tv, tu = truth[cv.id], truth[cu.id]
+            pv, pu = pts(a)[m[:, 0]], pts(b)[m[:, 1]]
+            R_vu = tu.R_world_from_cam.T @ tv.R_world_from_cam
+            t_vu_m = tu.R_world_from_cam.T @ (tv.position_m - tu.position_m)
+            t_vu = t_vu_m / np.linalg.norm(t_vu_m)
+            F = fundamental_from_essential(essential_from_pose(R_vu, t_vu), cv.K, cu.K)
+            is_inlier = np.abs(sampson_error_px(F, homogeneous(pv), homogeneous(pu))) < 1.5
+            x_v = normalized_from_pixel(pv, cv.K)
+            lam_v, _ = triangulation_depths(R_vu, t_vu_m, x_v, normalized_from_pixel(pu, cu.K))
+            X_w = (x_v * lam_v[:, None]) @ tv.R_world_from_cam.T + tv.position_m
+            pairs.append(
+                {
+                    "pair": f"{cv.id}-{cu.id}",
+                    "pts_v_px": pv,
+                    "pts_u_px": pu,
+                    "K_v": cv.K,
+                    "K_u": cu.K,
+                    "G_v": cv.R_level_from_cam,
+                    "G_u": cu.R_level_from_cam,
+                    "R_u_from_v": R_vu,
+                    "eta_true_rad": float(wrap(tv.yaw_rad - tu.yaw_rad)),
+                    "is_inlier": is_inlier,
+                    "on_ground": np.abs(X_w[:, 2]) < 0.03,
+                }
+            )
+    return pairs
+
+
+def run_rendered(
+    out_dir: str | Path,
+    *,
+    ground_truth: str | Path | None = None,
+    routes=("eight-point", "five-point", "upright"),
+    min_true_inliers: int = 15,
+    config: TwoViewConfig | None = None,
+    csv_out: str | Path | None = None,
+) -> tuple[list[dict], list[dict]]:
+    """The routes on the real matches of rendered pairs: per pair and route, inliers
+    (found, and how many of the true ones), iterations, rotation and eta errors and
+    CPU time; only pairs with at least ``min_true_inliers`` true inliers."""
+    from pipeline.rotation import geodesic_angle_rad
+    from pipeline.two_view import estimate_relative_yaw
+
+    config = config or TwoViewConfig()
+    rows = []
+    for pr in load_rendered_pairs(out_dir, ground_truth):
+        tin = pr["is_inlier"]
+        if tin.sum() < min_true_inliers:
+            continue
+        for name in routes:
+            c0 = time.process_time()
+            model, info = estimate_relative_yaw(
+                pr["pts_v_px"],
+                pr["pts_u_px"],
+                pr["K_v"],
+                pr["K_u"],
+                pr["G_v"],
+                pr["G_u"],
+                dataclasses.replace(config, route=name),
+            )
+            cpu = time.process_time() - c0
+            ok = model is not None
+            rows.append(
+                {
+                    "pair": pr["pair"],
+                    "route": name,
+                    "matches": len(tin),
+                    "true_inliers": int(tin.sum()),
+                    "ground_fraction": float(pr["on_ground"][tin].mean()),
+                    "ok": ok,
+                    "inliers": info.num_inliers,
+                    "true_inliers_found": int((info.inlier_mask & tin).sum()),
+                    "iterations": info.ransac_iterations,
+                    "rotation_error_deg": math.degrees(
+                        geodesic_angle_rad(model.R_u_from_v.T @ pr["R_u_from_v"])
+                    )
+                    if ok
+                    else math.nan,
+                    "eta_error_deg": math.degrees(abs(wrap(model.eta_rad - pr["eta_true_rad"])))
+                    if ok
+                    else math.nan,
+                    "cpu_ms": 1e3 * cpu,
+                }
+            )
+    summary = []
+    for name in routes:
+        sel = [r for r in rows if r["route"] == name]
+        err = np.array([r["eta_error_deg"] for r in sel if r["ok"]])
+        cpu = np.array([r["cpu_ms"] for r in sel])
+        summary.append(
+            {
+                "route": name,
+                "pairs": len(sel),
+                "failed": sum(not r["ok"] for r in sel),
+                "eta_over_1deg": int((err > 1.0).sum()),
+                "median_deg": float(np.median(err)) if err.size else math.nan,
+                "p90_deg": float(np.percentile(err, 90)) if err.size else math.nan,
+                "max_deg": float(err.max()) if err.size else math.nan,
+                "cpu_ms_mean": float(cpu.mean()) if cpu.size else math.nan,
+                "cpu_ms_max": float(cpu.max()) if cpu.size else math.nan,
+                "iterations_mean": float(np.mean([r["iterations"] for r in sel])),
+            }
+        )
+    if csv_out is not None:
+        from benchmarks import _common
+
+        _common.write_csv(Path(csv_out), rows)
     return rows, summary
 
 
@@ -446,6 +619,20 @@ _TABLE = (
 )
 
 
+_RENDERED_TABLE = (
+    "route",
+    "pairs",
+    "failed",
+    "eta_over_1deg",
+    "median_deg",
+    "p90_deg",
+    "max_deg",
+    "cpu_ms_mean",
+    "cpu_ms_max",
+    "iterations_mean",
+)
+
+
 def _float_list(text: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(v) for v in text.split(","))
@@ -475,6 +662,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the pycolmap reference",
     )
+    parser.add_argument(
+        "--ground-fraction",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="share of each synthetic pair's points on the ground plane (default 0)",
+    )
+    parser.add_argument(
+        "--rendered",
+        default=None,
+        metavar="CALIBRATE_OUT",
+        help="instead of synthetic pairs: the routes on the matches stored in a "
+        "`camnet calibrate` output folder, against its ground truth",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -487,6 +688,19 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--trials {trials}: must be at least 1")
     out = Path(args.out) if args.out else _common.default_out_dir("two-view")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
+    if args.rendered:
+        name = Path(args.rendered).name
+        _, summary = run_rendered(
+            args.rendered,
+            routes=routes or ("eight-point", "five-point", "upright"),
+            csv_out=out / f"rendered_{name}.csv",
+        )
+        print(_common.format_table(summary, _RENDERED_TABLE))
+        _common.write_csv(out / f"rendered_{name}_summary.csv", summary)
+        print(f"wrote {out}")
+        return 0
+    if not 0.0 <= args.ground_fraction <= 1.0:
+        raise ConfigError(f"--ground-fraction {args.ground_fraction}: must be in [0, 1]")
     _, summary = run_two_view(
         out_dir=out,
         seed=args.seed,
@@ -494,6 +708,7 @@ def run(args: argparse.Namespace) -> int:
         gravity_noise_deg=args.gravity_noise_deg,
         routes=routes,
         references="none" if args.no_references else "auto",
+        ground_fraction=args.ground_fraction,
     )
     print(_common.format_table(summary, _TABLE))
     print(f"wrote {out}")

@@ -374,3 +374,47 @@ def test_degenerate_inputs_are_decisions(rng, route):
         assert info.ok and abs(model.eta_rad) < 1e-9
     else:
         assert model is None and info.decision == "degenerate: no essential matrix"
+
+
+# --- the synthetic generator's dominant plane (benchmarks.two_view.make_pair) ------------
+
+
+def _homography_residuals_px(pv, pu, fit) -> np.ndarray:
+    """Residuals (px) of all matches under the DLT homography fitted to rows ``fit``."""
+    A = []
+    for (x, y), (u, v) in zip(pv[fit], pu[fit], strict=True):
+        A.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
+        A.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
+    H = np.linalg.svd(np.array(A))[2][-1].reshape(3, 3)
+    q = np.column_stack([pv, np.ones(len(pv))]) @ H.T
+    return np.linalg.norm(q[:, :2] / q[:, 2:] - pu, axis=1)
+
+
+def test_make_pair_ground_points_lie_on_one_plane(rng):
+    from benchmarks.two_view import run_two_view
+
+    # ground_fraction = 0 draws the same points as before the option existed.
+    a = make_pair(np.random.default_rng(3), num_points=50)
+    b = make_pair(np.random.default_rng(3), num_points=50, ground_fraction=0.0)
+    np.testing.assert_array_equal(a.pts_v_px, b.pts_v_px)
+    # Noise-free matches of a plane are related by one homography; general ones are not.
+    kw = {"num_points": 60, "pixel_noise_px": 0.0, "outlier_ratio": 0.0}
+    kw |= {"tilt_v_rad": 0.35, "tilt_u_rad": 0.3}
+    for gf, planar in ((1.0, True), (0.0, False)):
+        p = make_pair(rng, ground_fraction=gf, **kw)
+        err = _homography_residuals_px(p.pts_v_px, p.pts_u_px, slice(None)).max()
+        assert (err < 1e-6) if planar else (err > 1.0)
+    # 80 %: the first 12 of 60 points are off the plane, the last 48 on it.
+    p = make_pair(rng, ground_fraction=0.8, **kw)
+    res = _homography_residuals_px(p.pts_v_px, p.pts_u_px, slice(12, None))
+    assert res[12:].max() < 1e-6 and np.all(res[:12] > 1e-3)
+    rows, summary = run_two_view(
+        out_dir=None,
+        trials=2,
+        gravity_noise_deg=(0.0,),
+        routes=["eight-point"],
+        references="none",
+        ground_fraction=0.8,
+    )
+    assert len(rows) == 2 and summary[0]["route"] == "eight-point"
+    assert summary[0]["failed"] == 0 and summary[0]["median_deg"] < 0.5

@@ -28,13 +28,20 @@ import scipy.sparse.linalg as spla
 from pipeline.angles import q, wrap
 from pipeline.config import SO2Config
 from pipeline.cycles import fundamental_cycles, minimal_cycles
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, DegenerateInputError
 from pipeline.graph import Adjacency, adjacency, check_graph
-from pipeline.so2 import LaplacianSolver, finish_estimate, tree_spread, yaw_std_rad
+from pipeline.so2 import LaplacianSolver, blas_limit, finish_estimate, tree_spread, yaw_std_rad
 from pipeline.trees import bfs_tree, spanning_tree
 from pipeline.types import MeasurementGraph, SO2Info, YawEstimate
 
-__all__ = ["estimate_fl", "estimate_spectral", "fl_kappa", "hermitian_measurement_matrix"]
+__all__ = [
+    "LeadingEigenpair",
+    "estimate_fl",
+    "estimate_spectral",
+    "fl_kappa",
+    "hermitian_measurement_matrix",
+    "leading_eigenpair",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -243,42 +250,346 @@ def hermitian_measurement_matrix(
     return H
 
 
+@dataclasses.dataclass(frozen=True)
+class LeadingEigenpair:
+    """The leading eigenpair of the spectral method's matrix (:func:`leading_eigenpair`).
+
+    Attributes
+    ----------
+    eigenvalue : float
+        Largest eigenvalue of ``D^-1/2 H D^-1/2`` (normalised) or ``H``.
+    vector : (N,) complex128
+        Its eigenvector in the original basis (gauge undone), unit norm.
+    ritz_values : (k,) float64
+        The ``k`` largest Ritz values (``k = spectral_block_size``; the ``min(N, 4)``
+        largest eigenvalues for the dense solver), descending: ``eigenvalue - ritz_values[1]``
+        is the gap that sets the eigenvector's conditioning.
+    solver : str
+        ``"dense"`` or ``"lobpcg"``.
+    gauge : str
+        ``"none"`` or ``"minimal-cycles"`` (the basis LOBPCG worked in).
+    iterations : int
+        LOBPCG iterations (0 for the dense solver).
+    rel_residual : float
+        ``||M z - lambda z|| / (|lambda| ||z||)``, recomputed from ``z`` after the solve.
+    converged : bool
+        ``rel_residual <= spectral_tol`` (always True for the dense solver).
+    ipr_n : float
+        Localisation: ``N sum |z_v|^4 / (sum |z_v|^2)^2`` (1 for a vector spread evenly,
+        ``N`` for one camera; the noise-free normalised eigenvector ``D^1/2 1`` gives
+        ``N sum d^2 / (sum d)^2``, close to 1).
+    """
+
+    eigenvalue: float
+    vector: np.ndarray
+    ritz_values: np.ndarray
+    solver: str
+    gauge: str
+    iterations: int
+    rel_residual: float
+    converged: bool
+    ipr_n: float
+
+
+def _svqb(S: np.ndarray, HS: np.ndarray, drop: float) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormalise the columns of ``S`` (and apply the same map to ``HS = A S``).
+
+    SVQB (Stathopoulos and Wu, SIAM J. Sci. Comput. 23(6), 2002): columns scaled to unit
+    norm, then ``S V diag(w)^-1/2`` from the eigen-decomposition ``V diag(w) V^*`` of the
+    Gram matrix; directions with ``w < drop max(w)`` (nearly dependent columns) are dropped.
+    """
+    d = np.linalg.norm(S, axis=0)
+    d[d == 0] = 1.0
+    G = (S.conj().T @ S) / np.outer(d, d)
+    w, V = np.linalg.eigh((G + G.conj().T) / 2)
+    keep = w > drop * w[-1]
+    T = (V[:, keep] / np.sqrt(w[keep])) / d[:, None]
+    return S @ T, HS @ T
+
+
+def _lobpcg_largest(
+    A: sp.csr_matrix,
+    X: np.ndarray,
+    precondition,
+    tol: float,
+    max_iterations: int,
+) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """LOBPCG (Knyazev, SIAM J. Sci. Comput. 23(2), 2001) for the ``k`` largest eigenpairs
+    of the Hermitian ``A``, in the orthonormal-basis form of Hetmaniuk and Lehoucq
+    (J. Comput. Phys. 218, 2006): each step does Rayleigh-Ritz on ``[X, Q]``, ``Q`` the
+    preconditioned residuals ``T R`` and the previous step's directions ``P``, normalised,
+    orthogonalised against ``X`` twice and orthonormalised by :func:`_svqb`; the new ``P``
+    is the ``Q`` part of the new ``X`` (no cancellation). Stops when
+    ``||A x_1 - lambda_1 x_1|| / |lambda_1| <= tol`` for the leading column, confirmed on
+    products ``A X`` recomputed from ``X``.
+
+    Deviation from :func:`scipy.sparse.linalg.lobpcg`: that stops on the absolute residual
+    of every column, and spends about 0.24 s per iteration on 10^6 cameras outside the
+    matrix and preconditioner products (measured); this one about a third of that.
+
+    Returns
+    -------
+    ritz_values : (k,) float64, descending
+    X : (n, k) complex128, orthonormal columns
+    iterations : int
+    rel_residual : float
+        Of the leading column, from a fresh ``A x``.
+    """
+    k = X.shape[1]
+    X, HX = _svqb(X, A @ X, 1e-12)
+    if X.shape[1] < k:
+        raise DegenerateInputError("spectral: LOBPCG start vectors are linearly dependent")
+    theta, C = np.linalg.eigh(X.conj().T @ HX)
+    C = C[:, ::-1]
+    X, HX, theta = X @ C, HX @ C, theta[::-1]
+    P = HP = None
+    it = 0
+    since_fresh = 0
+    while True:
+        R = HX - X * theta
+        rel = float(np.linalg.norm(R[:, 0]) / abs(theta[0]))
+        if rel <= tol or it >= max_iterations or since_fresh >= 50:
+            # Fresh products (the updated ones drift by rounding); the test is on these.
+            HX = A @ X
+            theta = np.real(np.einsum("ij,ij->j", X.conj(), HX))
+            R = HX - X * theta
+            rel = float(np.linalg.norm(R[:, 0]) / abs(theta[0]))
+            since_fresh = 0
+            if rel <= tol or it >= max_iterations:
+                break
+        it += 1
+        since_fresh += 1
+        W = precondition(R)
+        Q = W if P is None else np.hstack([W, P])
+        nq = np.linalg.norm(Q, axis=0)
+        nq[nq == 0] = 1.0
+        Q = Q / nq
+        # H Q: fresh for the residual part, carried along for P (by the same maps as Q).
+        HQp = None if P is None else HP / nq[k:]
+        for _ in range(2):
+            C = X.conj().T @ Q
+            Q -= X @ C
+            if HQp is not None:
+                HQp -= HX @ C[:, k:]
+        HQ = A @ Q if P is None else np.hstack([A @ Q[:, :k], HQp])
+        Q, HQ = _svqb(Q, HQ, 1e-12)
+        C = X.conj().T @ Q
+        Q, HQ = Q - X @ C, HQ - HX @ C
+        S, HS = np.hstack([X, Q]), np.hstack([HX, HQ])
+        G = S.conj().T @ HS
+        vals, V = np.linalg.eigh((G + G.conj().T) / 2)
+        V = V[:, ::-1][:, :k]
+        P, HP = Q @ V[k:], HQ @ V[k:]
+        X, HX = X @ V[:k] + P, HX @ V[:k] + HP
+        theta = vals[::-1][:k]
+    return theta, X, it, rel
+
+
+def leading_eigenpair(
+    graph: MeasurementGraph, config: SO2Config | None = None, *, adj: Adjacency | None = None
+) -> LeadingEigenpair:
+    """The leading eigenpair that :func:`estimate_spectral` takes its phases from.
+
+    Matrix: ``D^-1/2 H D^-1/2`` (``config.spectral_normalized``, default) or ``H``
+    (:func:`hermitian_measurement_matrix`). Solver: ``config.spectral_solver``; ``"auto"`` is
+    dense ``eigh`` up to ``spectral_dense_max_cameras``, else :func:`_lobpcg_largest` on
+    ``spectral_block_size`` vectors to the relative eigen-residual ``spectral_tol``.
+
+    LOBPCG's preconditioner approximates ``(sigma I - M)^-1`` with ``sigma = (1 +
+    spectral_amg_shift) lambda_bound`` (``lambda_bound`` = 1 normalised, the largest degree
+    otherwise; ``sigma I - M`` is then Hermitian positive definite) by one V-cycle of pyamg
+    smoothed aggregation (energy-minimising prolongation, Gauss-Seidel forward before and
+    backward after, so the cycle is symmetric), built on the complex matrix itself with
+    near-null candidate ``D^1/2 1``. Start: ``D^1/2 1`` (ones unnormalised; the noise-free
+    eigenvector up to the unknown phases), further block columns random
+    (``spectral_seed``).
+
+    ``config.spectral_gauge = "minimal-cycles"`` instead works with ``E^* M E``,
+    ``E = diag(exp(i g))``, ``g`` the Minimal cycles-algorithm's estimate: a diagonal unitary
+    similarity, so the same eigenvalues and the eigenvectors ``E^* z`` (the same estimator;
+    the vector is mapped back). Its phases are then noise-sized, the start ``D^1/2 1`` *is*
+    the Minimal cycles estimate, and the preconditioner is built on the real ``|E^* M E|``
+    (applied to real and imaginary parts). It took 2.4x fewer iterations on the 10^6 grid
+    (96 against 231), but it makes the spectral method run the other estimator first, and
+    where the eigenvector is too small for its phases to be determined in double precision
+    (below) LOBPCG leaves them near the start, i.e. near the other estimate.
+
+    Numerical note, measured (``benchmarks/results/README.md``, spectral section): with
+    uniform noise on ``[-pi/8, pi/8]`` the leading eigenvector of a large grid or random
+    geometric graph localises (``ipr_n`` 5 on a 100^2 grid, 190 on 300^2, 660 on 1000^2);
+    half its entries are then below 1e-9 (300^2) or 1e-15 (1000^2) of ``1 / sqrt(N)``, and
+    their phases are fixed by the last digits of the solve: LOBPCG at relative residual
+    1e-10 and an ARPACK shift-invert reference agree on the eigenvalue and to 1 - 1e-14 on
+    ``|<z_ref, z>|``, yet their W differ (0.96 against 0.20 on 300^2).
+
+    Returns
+    -------
+    LeadingEigenpair
+    """
+    config = SO2Config(method="spectral") if config is None else config
+    with blas_limit(config):  # also when called directly, not through estimate_yaws
+        return _leading_eigenpair(graph, config, adj)
+
+
+def _leading_eigenpair(
+    graph: MeasurementGraph, config: SO2Config, adj: Adjacency | None
+) -> LeadingEigenpair:
+    n = graph.num_cameras
+    kind = config.spectral_solver
+    if kind == "auto":
+        kind = "dense" if n <= config.spectral_dense_max_cameras else "lobpcg"
+    if kind not in ("dense", "lobpcg"):
+        raise ConfigError(
+            f"so2.spectral_solver: {config.spectral_solver!r} is not one of "
+            "'auto', 'dense', 'lobpcg'"
+        )
+    if config.spectral_gauge not in ("none", "minimal-cycles"):
+        raise ConfigError(
+            f"so2.spectral_gauge: {config.spectral_gauge!r} is not one of 'none', 'minimal-cycles'"
+        )
+    k = int(config.spectral_block_size)
+    if k < 1:
+        raise ConfigError(f"so2.spectral_block_size must be >= 1, got {k}")
+    if not config.spectral_tol > 0:
+        raise ConfigError(f"so2.spectral_tol must be > 0, got {config.spectral_tol!r}")
+    if not config.spectral_amg_shift > 0:
+        raise ConfigError(f"so2.spectral_amg_shift must be > 0, got {config.spectral_amg_shift!r}")
+    if kind == "lobpcg" and n < 4 * k:
+        kind = "dense"  # LOBPCG's 3k-column basis needs more cameras than that
+    w = np.asarray(graph.weight, dtype=np.float64)
+    deg = np.bincount(graph.source, weights=w, minlength=n) + np.bincount(
+        graph.target, weights=w, minlength=n
+    )
+    scale = 1.0 / np.sqrt(deg) if config.spectral_normalized else np.ones(n)
+    gauge = None
+    gauge_kind = "none"
+    if kind == "lobpcg" and config.spectral_gauge == "minimal-cycles":
+        from pipeline.so2 import estimate_yaws
+
+        first, _ = estimate_yaws(
+            graph, dataclasses.replace(config, method="minimal-cycles", yaw_std="none"), adj=adj
+        )
+        gauge = first.yaw_rad
+        gauge_kind = "minimal-cycles"
+    H = hermitian_measurement_matrix(graph, gauge)
+    Dm = sp.diags(scale)
+    H = (Dm @ H @ Dm).tocsr()
+    iters = 0
+    if kind == "dense":
+        import scipy.linalg as sla
+
+        # The top min(N, 4) eigenpairs only (LAPACK's MRRR, ~3x faster than all of them).
+        vals, vecs = sla.eigh(H.toarray(), subset_by_index=[max(0, n - 4), n - 1], driver="evr")
+        lam, z = float(vals[-1]), vecs[:, -1]
+        ritz = vals[::-1].copy()
+    else:
+        import pyamg
+
+        lam_bound = 1.0 if config.spectral_normalized else float(deg.max())
+        sigma = (1.0 + config.spectral_amg_shift) * lam_bound
+        x0 = 1.0 / scale
+        smoothers = {
+            "smooth": "energy",
+            "presmoother": ("gauss_seidel", {"sweep": "forward"}),
+            "postsmoother": ("gauss_seidel", {"sweep": "backward"}),
+        }
+        if gauge is None:
+            P = (sp.identity(n, format="csr") * sigma - H).tocsr()
+            ml = pyamg.smoothed_aggregation_solver(
+                P, B=x0.astype(np.complex128).reshape(-1, 1), symmetry="hermitian", **smoothers
+            )
+            pc = ml.aspreconditioner(cycle="V")
+
+            def precondition(R):
+                return np.column_stack([pc @ R[:, j] for j in range(R.shape[1])])
+
+        else:
+            P = (sp.identity(n, format="csr") * sigma - abs(H)).tocsr()
+            ml = pyamg.smoothed_aggregation_solver(
+                P, B=x0.reshape(-1, 1), symmetry="hermitian", **smoothers
+            )
+            pc = ml.aspreconditioner(cycle="V")
+
+            def precondition(R):
+                return np.column_stack(
+                    [pc @ R[:, j].real + 1j * (pc @ R[:, j].imag) for j in range(R.shape[1])]
+                )
+
+        X = np.empty((n, k), dtype=np.complex128)
+        X[:, 0] = x0
+        if k > 1:
+            rs = np.random.default_rng(config.spectral_seed)
+            X[:, 1:] = rs.standard_normal((n, k - 1)) + 1j * rs.standard_normal((n, k - 1))
+        ritz, V, iters, _ = _lobpcg_largest(
+            H, X, precondition, config.spectral_tol, config.spectral_max_iterations
+        )
+        lam, z = float(ritz[0]), V[:, 0]
+    z = z / np.linalg.norm(z)
+    rel = float(np.linalg.norm(H @ z - lam * z) / abs(lam)) if lam else 0.0
+    converged = kind == "dense" or rel <= config.spectral_tol
+    if not converged:
+        logger.warning(
+            "spectral: LOBPCG stopped after %d iterations at relative eigen-residual %.3g "
+            "(so2.spectral_tol %.3g)",
+            iters,
+            rel,
+            config.spectral_tol,
+        )
+    if gauge is not None:
+        z = np.exp(1j * gauge) * z
+    a2 = np.abs(z) ** 2
+    ipr_n = float(n * np.sum(a2**2) / np.sum(a2) ** 2)
+    logger.info(
+        "spectral (%s, gauge %s): lambda %.10g, %d iterations, relative residual %.2g, "
+        "N * IPR %.3g, %d of %d cameras with |z_v| < 1e-12 / sqrt(N)",
+        kind,
+        gauge_kind,
+        lam,
+        iters,
+        rel,
+        ipr_n,
+        int(np.sum(np.abs(z) * np.sqrt(n) < 1e-12)),
+        n,
+    )
+    return LeadingEigenpair(
+        eigenvalue=lam,
+        vector=z,
+        ritz_values=np.asarray(ritz, dtype=np.float64),
+        solver=kind,
+        gauge=gauge_kind,
+        iterations=int(iters),
+        rel_residual=rel,
+        converged=bool(converged),
+        ipr_n=ipr_n,
+    )
+
+
 def estimate_spectral(
     graph: MeasurementGraph, config: SO2Config | None = None, *, adj: Adjacency | None = None
 ) -> tuple[YawEstimate, SO2Info]:
     """Singer's spectral synchronisation: ``theta_v = arg z_v - arg z_anchor`` for the leading
     eigenvector ``z`` of the weighted Hermitian matrix ``H`` (:func:`hermitian_measurement_matrix`),
-    degree-normalised by default.
+    degree-normalised by default; ``z`` from :func:`leading_eigenpair` (solvers, gauge,
+    and why its phases are not all determined on large noisy graphs).
 
     Deviation: with ``config.spectral_normalized`` (default) the eigenvector is that of
     ``D^-1/2 H D^-1/2`` (``D`` = weighted degrees), whose noise-free leading eigenvector is
     ``D^1/2 exp(i theta)``, spread over every camera. Singer's ``H`` as is (set it False)
     has the Perron vector of the weighted adjacency in its modulus, which on irregular graphs
     localises on dense clusters: at weakly attached cameras its entries are so small that
-    their phases are rounding noise (a noise-free random geometric graph of 300 cameras gave
-    errors of 8e-4 rad). On regular graphs the two coincide. Test:
+    LOBPCG leaves their phases at rounding noise (a noise-free random geometric graph of 300
+    cameras gave errors of 8e-4 rad; LAPACK's MRRR, the dense path, resolves such tails to
+    full relative accuracy). On regular graphs the two coincide. Test:
     ``tests/pipeline/test_baselines.py::test_spectral_normalisation_matters``.
-
-    Solver (``config.spectral_solver``): dense ``eigh`` up to
-    ``spectral_dense_max_cameras``, else LOBPCG for the largest eigenpair. For LOBPCG the
-    matrix is first gauge-transformed by ``g``, the Minimal cycles-algorithm's estimate:
-    ``H' = E^* H E`` with ``E = diag(exp(i g))`` has the same eigenvalues and eigenvectors
-    ``E^* z``, and its phases are noise-sized, so it is close to the real (normalised)
-    weighted adjacency ``S``. LOBPCG starts from the noise-free eigenvector (``D^1/2 1``, or
-    ones) and is preconditioned by pyamg smoothed aggregation for ``(lambda_S + delta) I - S``
-    (``delta = 1e-3 lambda_S``, ``lambda_S`` = 1 normalised, the largest degree otherwise),
-    applied to real and imaginary parts. (With the tree spread of ``eta`` as gauge the
-    non-tree phases are whole fundamental-cycle misclosures and LOBPCG stalls on large
-    grids.) The estimator is
-    unchanged: the same eigenvector, computed in a better basis.
 
     Returns
     -------
     estimate : YawEstimate
     info : SO2Info
         ``k_hat`` is None; the estimate's ``k`` is the region of the output (module notes);
-        ``iterations`` are LOBPCG's, ``solver_residual`` the relative eigen-residual
-        ``||H z - lambda z|| / (|lambda| ||z||)``.
+        ``solver`` is ``"spectral-dense"`` or ``"spectral-lobpcg"`` (``"...(gauge=minimal-cycles)"``
+        with that gauge), ``iterations`` are LOBPCG's, ``solver_residual`` the relative
+        eigen-residual ``||M z - lambda z|| / (|lambda| ||z||)``.
 
     Examples
     --------
@@ -295,87 +606,21 @@ def estimate_spectral(
     t0 = time.perf_counter()
     n = graph.num_cameras
     adj = adjacency(graph) if adj is None else adj
-    kind = config.spectral_solver
-    if kind == "auto":
-        kind = "dense" if n <= config.spectral_dense_max_cameras else "lobpcg"
-    if kind not in ("dense", "lobpcg"):
-        raise ConfigError(
-            f"so2.spectral_solver: {config.spectral_solver!r} is not one of "
-            "'auto', 'dense', 'lobpcg'"
-        )
     tree = bfs_tree(graph, adj)
     t_tree = time.perf_counter()
-    w = np.asarray(graph.weight, dtype=np.float64)
-    deg = np.bincount(graph.source, weights=w, minlength=n) + np.bincount(
-        graph.target, weights=w, minlength=n
-    )
-    scale = 1.0 / np.sqrt(deg) if config.spectral_normalized else np.ones(n)
-    iters = 0
-    converged = True
-    gauge = np.zeros(n)
-    if kind == "lobpcg" and n >= 3:
-        from pipeline.so2 import estimate_yaws
-
-        # Gauge: the Minimal cycles estimate, so that every phase of H' is noise-sized (a tree
-        # spread leaves whole fundamental-cycle misclosures on the non-tree edges).
-        first, _ = estimate_yaws(
-            graph, dataclasses.replace(config, method="minimal-cycles", yaw_std="none"), adj=adj
-        )
-        gauge = first.yaw_rad
-    H = hermitian_measurement_matrix(graph, gauge if kind == "lobpcg" else None)
-    Dm = sp.diags(scale)
-    H = (Dm @ H @ Dm).tocsr()
-    if kind == "dense" or n < 3:
-        vals, vecs = np.linalg.eigh(H.toarray())
-        lam, z = float(vals[-1]), vecs[:, -1]
-    else:
-        import pyamg
-
-        S = abs(H)
-        lam_s = 1.0 if config.spectral_normalized else float(deg.max())
-        P = (sp.identity(n, format="csr") * (1.001 * lam_s) - S).tocsr()
-        x0 = (1.0 / scale).reshape(-1, 1)
-        ml = pyamg.smoothed_aggregation_solver(P, B=x0, symmetry="hermitian")
-        prec_real = ml.aspreconditioner(cycle="V")
-
-        def prec(x):
-            x = np.asarray(x)
-            if x.ndim == 1:
-                return prec_real @ x.real + 1j * (prec_real @ x.imag)
-            out = np.empty_like(x)
-            for j in range(x.shape[1]):
-                out[:, j] = prec_real @ x[:, j].real + 1j * (prec_real @ x[:, j].imag)
-            return out
-
-        M = spla.LinearOperator((n, n), matvec=prec, matmat=prec, dtype=np.complex128)
-        X = (x0 / np.linalg.norm(x0)).astype(np.complex128)
-        lams, vecs, hist = spla.lobpcg(
-            H,
-            X,
-            M=M,
-            largest=True,
-            tol=config.spectral_tol * lam_s,
-            maxiter=config.spectral_max_iterations,
-            retResidualNormsHistory=True,
-        )
-        lam, z = float(lams[0]), vecs[:, 0]
-        iters = len(hist)
-    Hz = H @ z
-    rel = float(np.linalg.norm(Hz - lam * z) / (abs(lam) * np.linalg.norm(z))) if lam else 0.0
-    if kind == "lobpcg":
-        converged = rel <= 10 * config.spectral_tol
-        if not converged:
-            logger.warning(
-                "LOBPCG stopped at eigen-residual %.3g (tol %.3g)", rel, config.spectral_tol
-            )
+    eig = leading_eigenpair(graph, config, adj=adj)
+    z = eig.vector
     t_eig = time.perf_counter()
-    theta = wrap(np.angle(z) - np.angle(z[graph.anchor]) + gauge - gauge[graph.anchor])
+    theta = wrap(np.angle(z) - np.angle(z[graph.anchor]))
     k_hat = _region_k(graph, theta)
     solver = LaplacianSolver(graph, config)
     std, _ = yaw_std_rad(graph, config, solver)
     t_std = time.perf_counter()
     est, vf = finish_estimate(graph, theta, k_hat, "spectral", std)
     t_end = time.perf_counter()
+    name = f"spectral-{eig.solver}"
+    if eig.gauge != "none":
+        name += f"(gauge={eig.gauge})"
     info = SO2Info(
         method="spectral",
         tree=tree.kind,
@@ -384,10 +629,10 @@ def estimate_spectral(
         tree_edge_mask=tree.edge_mask,
         num_cycles=graph.num_edges - n + 1,
         max_cycle_length=None,
-        solver=f"spectral-{kind}",
-        iterations=int(iters),
-        converged=bool(converged),
-        solver_residual=rel,
+        solver=name,
+        iterations=eig.iterations,
+        converged=eig.converged,
+        solver_residual=eig.rel_residual,
         variance_factor=vf,
         timing_s={
             "tree": t_tree - t0,

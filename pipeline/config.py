@@ -73,8 +73,18 @@ class SO2Config:
     # Leading eigenvector of D^-1/2 H D^-1/2 (True) or of Singer's H as is (False).
     spectral_normalized: bool = True
     spectral_dense_max_cameras: int = 2000  # cameras (count)
-    spectral_tol: float = 1e-10  # LOBPCG residual tolerance (relative, dimensionless)
-    spectral_max_iterations: int = 500
+    # LOBPCG stops at ||M z - lambda z|| / |lambda| <= spectral_tol (unit z, dimensionless):
+    # 1e-13 (rounding floor ~2e-14) gives the exact eigenvector's W to 0.1 % on a 300^2
+    # grid (1e-12: 1 % off, 1e-10: 5x), its phases sit in entries ~1e-12 (results README).
+    spectral_tol: float = 1e-13
+    spectral_max_iterations: int = 1000  # LOBPCG iterations (count)
+    spectral_block_size: int = 1  # LOBPCG block (vectors); 1 was fastest here (results README)
+    spectral_seed: int = 0  # seed of the random block columns beyond the first
+    # LOBPCG basis: the measurements as given ("none"), or gauge-transformed by the Minimal
+    # cycles estimate (the same eigenproblem, fewer iterations, but runs that estimator first).
+    spectral_gauge: Literal["none", "minimal-cycles"] = "none"
+    # AMG preconditioner of (1 + shift) lambda_bound I - M (dimensionless, > 0).
+    spectral_amg_shift: float = 1e-3
     # Per-camera yaw std: exact diag(L_w^-1), an effective-resistance sketch with
     # yaw_std_probes random probes (relative error ~ sqrt(2 / probes) on the variance), or
     # none; "auto": exact up to yaw_std_exact_max_cameras, sketch up to

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from pipeline.angles import wrap
 from pipeline.baselines import (
+    _lobpcg_largest,
     estimate_fl,
     estimate_spectral,
     fl_kappa,
     hermitian_measurement_matrix,
+    leading_eigenpair,
 )
 from pipeline.config import SO2Config
 from pipeline.cycles import minimal_cycles
@@ -39,10 +44,9 @@ def test_noise_free_recovery(rng, family):
         est, info = estimate_fl(graph, SO2Config(method="fl", fl_cycles=cycles, **FAST))
         assert np.abs(wrap(est.yaw_rad - truth.theta_rad)).max() < 1e-9
         assert info.converged and (est.k == truth.k_bar).all()
-    for solver in ("dense", "lobpcg"):
-        est, info = estimate_spectral(
-            graph, SO2Config(method="spectral", spectral_solver=solver, **FAST)
-        )
+    for solver, gauge in (("dense", "none"), ("lobpcg", "none"), ("lobpcg", "minimal-cycles")):
+        cfg = SO2Config(method="spectral", spectral_solver=solver, spectral_gauge=gauge, **FAST)
+        est, info = estimate_spectral(graph, cfg)
         assert np.abs(wrap(est.yaw_rad - truth.theta_rad)).max() < 1e-7, solver
         assert est.yaw_rad[2] == 0.0 and info.converged
 
@@ -139,8 +143,10 @@ def test_hermitian_matrix_convention():
 
 def test_spectral_normalisation_matters():
     # A dense cluster (K_25) with a 20-camera tail: the Perron vector of H decays along the
-    # tail like 24^-k, so with Singer's H as is the tail's phases are rounding noise; the
-    # degree-normalised matrix recovers them (Deviation note in estimate_spectral).
+    # tail like 24^-k (entries down to 1e-28), so with Singer's H as is the sparse solver
+    # leaves the tail's phases at rounding noise; the degree-normalised matrix is recovered
+    # (Deviation note in estimate_spectral). LAPACK's MRRR (the dense path) resolves even
+    # the raw tail to full relative accuracy here.
     k = complete_graph(n=25)
     tail = np.arange(25, 45)
     s = np.concatenate([k.source, [24], tail[:-1]]).astype(np.int32)
@@ -151,23 +157,104 @@ def test_spectral_normalisation_matters():
     g = MeasurementGraph(
         tuple(map(str, range(45))), s, t, wrap(theta[s] - theta[t]), np.ones(s.size)
     )
-    norm, _ = estimate_spectral(g, SO2Config(method="spectral", **FAST))
-    raw, _ = estimate_spectral(g, SO2Config(method="spectral", spectral_normalized=False, **FAST))
-    assert np.abs(wrap(norm.yaw_rad - theta)).max() < 1e-9
-    assert np.abs(wrap(raw.yaw_rad - theta)).max() > 1e-3
+    for solver in ("dense", "lobpcg"):
+        cfg = SO2Config(method="spectral", spectral_solver=solver, **FAST)
+        norm, info = estimate_spectral(g, cfg)
+        raw, info_raw = estimate_spectral(g, dataclasses.replace(cfg, spectral_normalized=False))
+        assert info.converged and info_raw.converged
+        assert np.abs(wrap(norm.yaw_rad - theta)).max() < 1e-9
+        err_raw = np.abs(wrap(raw.yaw_rad - theta)).max()
+        assert err_raw < 1e-9 if solver == "dense" else err_raw > 1e-3
 
 
-def test_spectral_lobpcg_equals_dense_on_noisy_graphs(rng):
-    for topo in (square_grid(n=12), random_geometric(n=200, rng=rng)):
-        graph, _ = make_measurements(topo, rng=rng, eps_bar=np.pi / 8, flip_fraction=0.5)
-        dense, _ = estimate_spectral(
-            graph, SO2Config(method="spectral", spectral_solver="dense", **FAST)
+def test_lobpcg_largest_against_eigh(rng):
+    # A random sparse Hermitian matrix with complex entries: the k largest eigenpairs.
+    n = 300
+    a = sp.random(n, n, density=0.03, random_state=np.random.default_rng(5))
+    phase = sp.random(n, n, density=0.03, random_state=np.random.default_rng(5))
+    a = a.multiply(np.exp(1j * 2 * np.pi * phase.toarray()))
+    A = sp.csr_matrix(a + a.conj().T)
+    vals, vecs = np.linalg.eigh(A.toarray())
+    for k in (1, 3):
+        X = rng.standard_normal((n, k)) + 1j * rng.standard_normal((n, k))
+        theta, V, it, rel = _lobpcg_largest(A, X, lambda R: R, 1e-12, 2000)
+        assert rel <= 1e-12 and 5 < it < 2000
+        assert np.allclose(theta, vals[::-1][:k], atol=1e-10)
+        assert abs(np.vdot(vecs[:, -1], V[:, 0])) == pytest.approx(1.0, abs=1e-12)
+        assert np.allclose(V.conj().T @ V, np.eye(k), atol=1e-12)
+    # Iterating past convergence (tol below the rounding floor) must not lose the vector.
+    theta, V, it, rel = _lobpcg_largest(A, X[:, :1], lambda R: R, 1e-30, 150)
+    assert it == 150 and rel < 1e-13 and theta[0] == pytest.approx(vals[-1], abs=1e-12)
+
+
+def test_spectral_sparse_equals_dense_above_dense_threshold(rng):
+    # "auto" with spectral_dense_max_cameras = 100: these graphs take the sparse path.
+    # At the default spectral_tol 1e-13 the yaws equal the dense eigenvector's to 1e-7 rad
+    # (these vectors are not localised: every entry is far above the rounding level).
+    for topo in (square_grid(n=22), random_geometric(n=450, rng=rng)):
+        graph, truth = make_measurements(topo, rng=rng, eps_bar=np.pi / 8, flip_fraction=0.5)
+        dense_cfg = SO2Config(method="spectral", spectral_solver="dense", **FAST)
+        sparse_cfg = SO2Config(method="spectral", spectral_dense_max_cameras=100, **FAST)
+        dense, info_d = estimate_spectral(graph, dense_cfg)
+        lob, info = estimate_spectral(graph, sparse_cfg)
+        assert info_d.solver == "spectral-dense" and info.solver == "spectral-lobpcg"
+        assert info.converged and 5 < info.iterations < 1000
+        assert 0 < info.solver_residual <= 1e-13
+        assert np.abs(wrap(dense.yaw_rad - lob.yaw_rad)).max() < 1e-7
+        e_d = leading_eigenpair(graph, dense_cfg)
+        e_s = leading_eigenpair(graph, sparse_cfg)
+        assert e_s.eigenvalue == pytest.approx(e_d.eigenvalue, abs=1e-12)
+        assert abs(np.vdot(e_d.vector, e_s.vector)) == pytest.approx(1.0, abs=1e-12)
+        w_d = np.mean(wrap(dense.yaw_rad - truth.theta_rad) ** 2)
+        w_s = np.mean(wrap(lob.yaw_rad - truth.theta_rad) ** 2)
+        assert w_s == pytest.approx(w_d, rel=1e-6)
+        # A loose tolerance stops early: a different vector (the sparse W is then wrong).
+        loose, info_l = estimate_spectral(
+            graph, SO2Config(method="spectral", spectral_solver="lobpcg", spectral_tol=1e-2)
         )
-        lob, info = estimate_spectral(
-            graph, SO2Config(method="spectral", spectral_solver="lobpcg", **FAST)
-        )
-        assert info.converged and info.iterations > 2
-        assert np.abs(wrap(dense.yaw_rad - lob.yaw_rad)).max() < 1e-6
+        assert info_l.converged and info_l.iterations < info.iterations
+        assert np.abs(wrap(dense.yaw_rad - loose.yaw_rad)).max() > 1e-4
+
+
+def test_spectral_gauge_is_the_same_eigenproblem(rng):
+    # E^* M E with E = diag(exp(i g)): the same eigenvalue, and the vector mapped back
+    # is the same one; only the iterations change.
+    graph, _ = make_measurements(square_grid(n=25), rng=rng, eps_bar=np.pi / 8)
+    base = SO2Config(method="spectral", spectral_solver="lobpcg", **FAST)
+    e0 = leading_eigenpair(graph, base)
+    e1 = leading_eigenpair(
+        graph, SO2Config(**{**base.__dict__, "spectral_gauge": "minimal-cycles"})
+    )
+    assert (e0.gauge, e1.gauge) == ("none", "minimal-cycles")
+    assert e1.eigenvalue == pytest.approx(e0.eigenvalue, abs=1e-12)
+    assert abs(np.vdot(e0.vector, e1.vector)) == pytest.approx(1.0, abs=1e-12)
+    assert e0.converged and e1.converged and e1.iterations < e0.iterations
+
+
+def test_spectral_noise_free_large_graph_sparse(rng):
+    # Noise-free: the leading eigenvector is D^1/2 exp(i theta) (eigenvalue 1), recovered
+    # to rounding by the sparse path with either gauge, on 3600 cameras.
+    graph, truth = make_measurements(square_grid(n=60), rng=rng, eps_bar=0.0, flip_fraction=0.3)
+    deg = np.bincount(graph.source, minlength=3600) + np.bincount(graph.target, minlength=3600)
+    for gauge in ("none", "minimal-cycles"):
+        cfg = SO2Config(method="spectral", spectral_gauge=gauge, **FAST)
+        est, info = estimate_spectral(graph, cfg)
+        assert info.solver.startswith("spectral-lobpcg") and info.converged
+        assert np.abs(wrap(est.yaw_rad - truth.theta_rad)).max() < 1e-9
+        eig = leading_eigenpair(graph, cfg)
+        assert eig.eigenvalue == pytest.approx(1.0, abs=1e-12)
+        # Hand-worked localisation of D^1/2 1: N sum d^2 / (sum d)^2.
+        assert eig.ipr_n == pytest.approx(3600 * np.sum(deg**2.0) / np.sum(deg) ** 2, rel=1e-9)
+        assert 1.0 < eig.ipr_n < 1.02
+
+
+def test_spectral_not_converged_is_reported(rng, caplog):
+    graph, _ = make_measurements(square_grid(n=25), rng=rng, eps_bar=np.pi / 8)
+    cfg = SO2Config(method="spectral", spectral_solver="lobpcg", spectral_max_iterations=3, **FAST)
+    with caplog.at_level("WARNING", logger="pipeline.baselines"):
+        _, info = estimate_spectral(graph, cfg)
+    assert not info.converged and info.iterations == 3 and info.solver_residual > 1e-6
+    assert "LOBPCG stopped after 3 iterations" in caplog.text
 
 
 def test_spectral_uses_weights(rng):
@@ -192,3 +279,11 @@ def test_spectral_bad_solver():
     )
     with pytest.raises(ConfigError, match="so2.spectral_solver: 'arpack' is not one of"):
         estimate_spectral(g, SO2Config(method="spectral", spectral_solver="arpack"))
+    for key, value, match in (
+        ("spectral_gauge", "tree", "so2.spectral_gauge: 'tree' is not one of 'none', 'minimal"),
+        ("spectral_block_size", 0, "so2.spectral_block_size must be >= 1, got 0"),
+        ("spectral_tol", 0.0, r"so2.spectral_tol must be > 0, got 0.0"),
+        ("spectral_amg_shift", -1.0, r"so2.spectral_amg_shift must be > 0, got -1.0"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            estimate_spectral(g, SO2Config(method="spectral", **{key: value}))

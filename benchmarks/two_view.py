@@ -689,6 +689,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else _common.default_out_dir("two-view")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
     if args.rendered:
+        from pipeline.two_view import ROUTES as TWO_VIEW_ROUTES
+
+        bad = [r for r in routes or () if r not in TWO_VIEW_ROUTES]
+        if bad:
+            raise ConfigError(
+                f"--rendered: route {bad[0]!r} is not one of {', '.join(TWO_VIEW_ROUTES)}"
+            )
         name = Path(args.rendered).name
         _, summary = run_rendered(
             args.rendered,

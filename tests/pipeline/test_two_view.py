@@ -116,8 +116,8 @@ def _rot_err_deg(model, p) -> float:
 def test_eight_point_recovers_the_rotation(rng):
     """Non-planar points, 0.5 px of noise, 20 % outliers: the eight-point route ends at
     the Sampson optimum, the five-point route's (both refined the same way), so its
-    rotation error is that of the data (measured over 36 pairs: median 0.05 deg,
-    max 0.11; it was 0.2-0.9 deg on rendered pairs at the algebraic fit)."""
+    rotation error is that of the data (measured over 3 x 12 pairs: medians 0.036-0.066
+    deg, max 0.114; it was 0.2-0.9 deg on rendered pairs at the algebraic fit)."""
     errs, gaps = [], []
     for _ in range(10):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)

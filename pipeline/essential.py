@@ -203,12 +203,13 @@ def ransac(
         handed to ``local_optimize``, and the result is the best *optimised* model
         (whose inlier ratio drives the stopping rule; the bail-out test compares with
         the best hypothesis). For hypotheses that are not valid models themselves
-        (rank-2 estimates of an essential matrix) or that score lower than what they
-        converge to. Requires ``local_optimize``.
+        (rank-2 estimates of an essential matrix, which can fit a dominant plane
+        better than any essential matrix fits the scene). Requires ``local_optimize``.
 
     Returns
     -------
     RansacResult
+        With ``track_local`` its model, mask and score are the best optimised model's.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")

@@ -50,6 +50,7 @@ __all__ = [
     "format_table",
     "machine_metadata",
     "plot_lines",
+    "read_csv",
     "run_case",
     "trial_rng",
     "write_csv",
@@ -252,6 +253,33 @@ def write_csv(
         for r in rows:
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in columns})
     return path
+
+
+def read_csv(path: str | Path, int_columns: Iterable[str] = ()) -> list[dict]:
+    """Rows written by :func:`write_csv`, numbers and booleans parsed back.
+
+    Empty cells are dropped; ``int_columns`` are parsed as int, other numbers as float,
+    ``True``/``False`` as bool, anything else kept as text. A ``.gz`` suffix reads gzip.
+    """
+    path = Path(path)
+    ints = set(int_columns)
+    opener = gzip.open if path.suffix == ".gz" else open
+    rows = []
+    with opener(path, "rt", newline="") as fh:
+        for raw in csv.DictReader(fh):
+            row: dict = {}
+            for k, v in raw.items():
+                if v == "":
+                    continue
+                if v in ("True", "False"):
+                    row[k] = v == "True"
+                    continue
+                try:
+                    row[k] = int(v) if k in ints else float(v)
+                except ValueError:
+                    row[k] = v
+            rows.append(row)
+    return rows
 
 
 def _fmt(v: Any, floatfmt: str) -> str:

@@ -148,7 +148,7 @@ def _refine_with_reselection(R, t, mask, xh_v, xh_u, K_v, K_u, config: TwoViewCo
     both cameras) and repeat until the set is stable, at most
     ``eight_point_refine_rounds`` times. The algebraic eight-point fit is not the
     Sampson optimum: on plane-dominated pairs it is off by 0.2-0.9 deg of rotation
-    and its inlier set misses up to a fifth of the true inliers, which the
+    and its inlier set misses up to a third of the true inliers, which the
     re-selection brings back. A match whose leave-one-out residual (leverage,
     :func:`pipeline.upright.deleted_residuals_px`) exceeds the threshold is dropped
     for good, as on the five-point route.

@@ -26,6 +26,11 @@ spectral, references) the ``K`` of the region holding the estimate, ``q(A theta_
 Outputs in ``--out``: ``summary.csv`` (one row per sweep, ``n`` and method), ``trials.csv.gz``
 (one row per trial and method), ``fig7.png``, ``fig8.png``, ``all_methods.png`` and
 ``meta.json``.
+
+``--merge DIR DIR ...`` joins runs made with the same sweeps and seed but different methods
+(say the camnet estimators and, separately, the slower reference libraries) into one folder,
+as if made by one run: the trials draw the same measurements in both (seeds depend on sweep,
+``n`` and trial only).
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ __all__ = [
     "Sweep",
     "add_arguments",
     "k_of_region",
+    "merge_paper_runs",
     "run",
     "run_paper",
     "theory_w",
@@ -110,6 +116,7 @@ TRIAL_COLUMNS = (
     "time_s",
     "failure",
 )
+_INT_COLUMNS = ("n", "N", "M", "trials", "failed", "k_class_ok", "trial")
 _TABLE_COLUMNS = (
     "sweep",
     "n",
@@ -563,6 +570,85 @@ def run_paper(
     return PaperResult(summary, trial_rows, files, skipped)
 
 
+def merge_paper_runs(out_dir: str | Path, sources: Sequence[str | Path]) -> PaperResult:
+    """Join ``camnet bench paper`` runs of different methods into ``out_dir`` (see module).
+
+    The runs must have the same base seed, sweeps, sizes and trial counts (checked from their
+    ``meta.json``) and no method in common. Writes ``summary.csv``, ``trials.csv.gz``, the
+    figures and a ``meta.json`` that records each source's command and timings.
+
+    Raises
+    ------
+    ConfigError
+        A source folder lacks the files, or the runs do not match.
+    """
+    import json
+
+    from pipeline.errors import ConfigError
+
+    out = Path(out_dir)
+    metas, summary, trials = [], [], []
+    for src in map(Path, sources):
+        try:
+            meta = json.loads((src / "meta.json").read_text())
+            rows = _common.read_csv(src / "summary.csv", int_columns=_INT_COLUMNS)
+            trial_rows = _common.read_csv(src / "trials.csv.gz", int_columns=_INT_COLUMNS)
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"--merge {src}: not a bench paper folder ({exc})") from None
+        if metas:
+            for key in ("sweeps",):
+                if meta.get(key) != metas[0].get(key):
+                    raise ConfigError(f"--merge {src}: its {key} differ from {sources[0]}'s")
+            if meta["seeds"].get("base_seed") != metas[0]["seeds"].get("base_seed"):
+                raise ConfigError(f"--merge {src}: its base seed differs from {sources[0]}'s")
+        common = {r["method"] for r in rows} & {r["method"] for r in summary}
+        if common:
+            raise ConfigError(f"--merge {src}: method(s) {', '.join(sorted(common))} twice")
+        metas.append(meta)
+        summary += rows
+        trials += trial_rows
+    if not metas:
+        raise ConfigError("--merge: no folders given")
+    sweeps = [
+        Sweep(s["name"], s["eps_bar_rad"], tuple(s["sizes"]), s["trials"])
+        for s in metas[0]["sweeps"]
+    ]
+    order = {m: i for i, m in enumerate(list(CAMNET_METHODS) + list(refs.REFERENCE_SOLVERS))}
+    sweep_pos = {s.name: i for i, s in enumerate(sweeps)}
+    summary.sort(key=lambda r: (sweep_pos[r["sweep"]], r["n"], order.get(r["method"], 99)))
+    files = {
+        "summary": _common.write_csv(out / "summary.csv", summary, SUMMARY_COLUMNS),
+        "trials": _common.write_csv(out / "trials.csv.gz", trials, TRIAL_COLUMNS),
+    }
+    files.update(_plot(out, summary, sweeps))
+    methods: dict = {}
+    skipped: dict = {}
+    for m in metas:
+        methods.update(m.get("methods", {}))
+        skipped.update(m.get("skipped", {}))
+    files["meta"] = _common.write_meta(
+        out,
+        command=sys.argv,
+        seeds=metas[0]["seeds"],
+        timings_s={
+            f"{src}:{k}": v
+            for src, m in zip(map(str, sources), metas, strict=True)
+            for k, v in m["timings_s"].items()
+        },
+        extra={
+            "sweeps": metas[0]["sweeps"],
+            "methods": methods,
+            "skipped": {m: why for m, why in skipped.items() if m not in methods},
+            "protocol": metas[0].get("protocol"),
+            "merged_from": [
+                {"folder": str(src), "command": m["command"], "machine": m.get("machine")}
+                for src, m in zip(sources, metas, strict=True)
+            ],
+        },
+    )
+    return PaperResult(summary, trials, files, {})
+
+
 # --- figures ---------------------------------------------------------------------------
 
 _STYLE = {
@@ -732,12 +818,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="skip the optional reference libraries (gtsam, pycolmap)",
     )
     parser.add_argument("--no-plots", action="store_true", help="write no PNG files")
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="instead: join earlier runs of other methods (same sweeps and seed) into --out",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``camnet bench paper`` from parsed arguments; prints the summary table."""
     from pipeline.errors import ConfigError
 
+    if args.merge:
+        if not args.out:
+            raise ConfigError("--merge needs --out (the folder to write)")
+        res = merge_paper_runs(args.out, args.merge)
+        print(_common.format_table(res.summary, _TABLE_COLUMNS))
+        print(f"wrote {args.out}")
+        return 0
     trials = args.trials
     if trials is not None and trials < 1:
         raise ConfigError(f"--trials {trials}: must be at least 1")

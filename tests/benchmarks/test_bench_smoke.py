@@ -14,6 +14,7 @@ import importlib.util
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -277,6 +278,33 @@ def test_paper_figures_are_written(tmp_path):
     for kind in ("fig7", "fig8", "all"):
         assert files[kind].stat().st_size > 10_000, kind  # a drawn PNG, not an empty file
         assert files[kind].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_merge_paper_runs_equals_one_run(tmp_path):
+    from benchmarks.paper import Sweep, merge_paper_runs, run_paper
+    from pipeline.errors import ConfigError
+
+    sw = (Sweep("pi8", math.pi / 8, (3, 4), 3), Sweep("pi3", math.pi / 3, (3,), 2))
+    kw = {"seed": 4, "sweeps": sw, "plots": False}
+    one = run_paper(out_dir=tmp_path / "one", methods=["tree-comb", "spectral"], **kw)
+    run_paper(out_dir=tmp_path / "a", methods=["spectral"], **kw)
+    run_paper(out_dir=tmp_path / "b", methods=["tree-comb"], **kw)
+    merged = merge_paper_runs(tmp_path / "m", [tmp_path / "a", tmp_path / "b"])
+    keys = ("sweep", "n", "method", "trials", "W_mean", "W_se", "eK_mean", "k_class_ok")
+    assert [tuple(r[k] for k in keys) for r in merged.summary] == [
+        tuple(r[k] for k in keys) for r in one.summary
+    ]
+    assert sorted(r["W"] for r in merged.trials) == sorted(r["W"] for r in one.trials)
+    assert (tmp_path / "m" / "fig7.png").exists()
+    meta = json.loads((tmp_path / "m" / "meta.json").read_text())
+    assert [Path(f["folder"]).name for f in meta["merged_from"]] == ["a", "b"]
+    with pytest.raises(ConfigError, match=r"method\(s\) spectral twice"):
+        merge_paper_runs(tmp_path / "x", [tmp_path / "a", tmp_path / "one"])
+    run_paper(out_dir=tmp_path / "c", methods=["minimal-cycles"], **{**kw, "seed": 5})
+    with pytest.raises(ConfigError, match=r"c: its base seed differs"):
+        merge_paper_runs(tmp_path / "x", [tmp_path / "a", tmp_path / "c"])
+    with pytest.raises(ConfigError, match=r"nothing: not a bench paper folder"):
+        merge_paper_runs(tmp_path / "x", [tmp_path / "nothing"])
 
 
 def test_run_paper_same_measurements_for_every_method(tmp_path):

@@ -291,6 +291,30 @@ class LeadingEigenpair:
     ipr_n: float
 
 
+def _hm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a^* b`` by one BLAS ``zgemm`` (no conjugated copy of the long ``a``)."""
+    from scipy.linalg.blas import zgemm
+
+    return zgemm(1.0, a, b, trans_a=2)
+
+
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a b`` for a long column-major ``a`` and a small ``b`` (column-major result)."""
+    from scipy.linalg.blas import zgemm
+
+    return zgemm(1.0, a, np.asfortranarray(b, dtype=np.complex128))
+
+
+def _cols(*blocks: np.ndarray) -> np.ndarray:
+    """Column-major ``hstack`` of ``(n, j)`` blocks."""
+    out = np.empty((blocks[0].shape[0], sum(b.shape[1] for b in blocks)), np.complex128, "F")
+    j = 0
+    for b in blocks:
+        out[:, j : j + b.shape[1]] = b
+        j += b.shape[1]
+    return out
+
+
 def _svqb(S: np.ndarray, HS: np.ndarray, drop: float) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormalise the columns of ``S`` (and apply the same map to ``HS = A S``).
 
@@ -298,13 +322,126 @@ def _svqb(S: np.ndarray, HS: np.ndarray, drop: float) -> tuple[np.ndarray, np.nd
     norm, then ``S V diag(w)^-1/2`` from the eigen-decomposition ``V diag(w) V^*`` of the
     Gram matrix; directions with ``w < drop max(w)`` (nearly dependent columns) are dropped.
     """
-    d = np.linalg.norm(S, axis=0)
+    G = _hm(S, S)
+    d = np.sqrt(np.maximum(np.real(np.diag(G)), 0.0))
     d[d == 0] = 1.0
-    G = (S.conj().T @ S) / np.outer(d, d)
+    G = G / np.outer(d, d)
     w, V = np.linalg.eigh((G + G.conj().T) / 2)
     keep = w > drop * w[-1]
     T = (V[:, keep] / np.sqrt(w[keep])) / d[:, None]
-    return S @ T, HS @ T
+    return _mm(S, T), _mm(HS, T)
+
+
+@numba.njit(cache=True)
+def _k1_residual(x, hx):  # pragma: no cover - compiled
+    """Rayleigh quotient ``theta = Re(x^* hx) / (x^* x)``, ``r = hx - theta x``, ``||r||``."""
+    xx = 0.0
+    xhx = 0.0
+    for i in range(x.size):
+        xx += x[i].real * x[i].real + x[i].imag * x[i].imag
+        xhx += (x[i].conjugate() * hx[i]).real
+    theta = xhx / xx
+    r = np.empty_like(x)
+    rr = 0.0
+    for i in range(x.size):
+        r[i] = hx[i] - theta * x[i]
+        rr += r[i].real * r[i].real + r[i].imag * r[i].imag
+    return theta, r, np.sqrt(rr), np.sqrt(xx)
+
+
+@numba.njit(cache=True)
+def _k1_gram(x, w, p, hx, hw, hp, m):  # pragma: no cover - compiled
+    """The ``m x m`` Gram matrices ``S^* S`` and ``S^* A S`` of ``S = [x, w, p][:m]``."""
+    gb = np.zeros((3, 3), np.complex128)
+    ga = np.zeros((3, 3), np.complex128)
+    for i in range(x.size):
+        v0, v1, v2 = x[i], w[i], p[i]
+        a0, a1, a2 = hx[i], hw[i], hp[i]
+        c0, c1, c2 = v0.conjugate(), v1.conjugate(), v2.conjugate()
+        gb[0, 0] += c0 * v0
+        gb[0, 1] += c0 * v1
+        gb[1, 1] += c1 * v1
+        ga[0, 0] += c0 * a0
+        ga[0, 1] += c0 * a1
+        ga[1, 1] += c1 * a1
+        if m == 3:
+            gb[0, 2] += c0 * v2
+            gb[1, 2] += c1 * v2
+            gb[2, 2] += c2 * v2
+            ga[0, 2] += c0 * a2
+            ga[1, 2] += c1 * a2
+            ga[2, 2] += c2 * a2
+    for a in range(3):
+        for b in range(a):
+            gb[a, b] = gb[b, a].conjugate()
+            ga[a, b] = ga[b, a].conjugate()
+    return gb[:m, :m], ga[:m, :m]
+
+
+@numba.njit(cache=True)
+def _k1_update(x, w, p, hx, hw, hp, c0, c1, c2):  # pragma: no cover - compiled
+    """In place: ``p <- c1 w + c2 p``, ``x <- c0 x + p`` (and the same for the products)."""
+    for i in range(x.size):
+        pi = c1 * w[i] + c2 * p[i]
+        hpi = c1 * hw[i] + c2 * hp[i]
+        p[i] = pi
+        hp[i] = hpi
+        x[i] = c0 * x[i] + pi
+        hx[i] = c0 * hx[i] + hpi
+
+
+def _lobpcg_single(
+    A: sp.csr_matrix, x: np.ndarray, precondition, tol: float, max_iterations: int
+) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """:func:`_lobpcg_largest` for one vector, in Knyazev's original form: Rayleigh-Ritz
+    on ``[x, w, p]`` through their ``3 x 3`` Gram matrices (normalised and with nearly
+    dependent directions dropped, as :func:`_svqb`), the long vectors touched by fused
+    compiled loops (two passes per step besides the matrix and preconditioner products;
+    the block form's dense products cost 0.3 s per step on 10^6 cameras here).
+    """
+    x = np.ascontiguousarray(x[:, 0], dtype=np.complex128)
+    x /= np.linalg.norm(x)
+    hx = np.ascontiguousarray(A @ x, dtype=np.complex128)
+    p = np.zeros_like(x)
+    hp = np.zeros_like(x)
+    have_p = False
+    it = 0
+    since_fresh = 0
+    while True:
+        theta, r, rn, xn = _k1_residual(x, hx)
+        rel = rn / (abs(theta) * xn)
+        if rel <= tol or it >= max_iterations or since_fresh >= 50:
+            # Fresh product (the updated one drifts by rounding); the test is on this one.
+            scale = 1.0 / np.linalg.norm(x)
+            x *= scale
+            hx = np.ascontiguousarray(A @ x, dtype=np.complex128)
+            theta, r, rn, xn = _k1_residual(x, hx)
+            rel = rn / (abs(theta) * xn)
+            since_fresh = 0
+            if rel <= tol or it >= max_iterations:
+                break
+        it += 1
+        since_fresh += 1
+        w = np.ascontiguousarray(precondition(r.reshape(-1, 1))[:, 0])
+        hw = np.ascontiguousarray(A @ w, dtype=np.complex128)
+        m = 3 if have_p else 2
+        gb, ga = _k1_gram(x, w, p, hx, hw, hp, m)
+        d = np.sqrt(np.maximum(np.real(np.diag(gb)), 0.0))
+        d[d == 0] = 1.0
+        gbn = gb / np.outer(d, d)
+        gan = ga / np.outer(d, d)
+        wv, V = np.linalg.eigh((gbn + gbn.conj().T) / 2)
+        keep = wv > 1e-12 * wv[-1]
+        T = V[:, keep] / np.sqrt(wv[keep])
+        small = T.conj().T @ gan @ T
+        _, Y = np.linalg.eigh((small + small.conj().T) / 2)
+        c = (T @ Y[:, -1]) / d
+        c = c / np.sqrt(max(np.real(c.conj() @ gb @ c), 1e-300))
+        c2 = c[2] if m == 3 else 0.0
+        _k1_update(x, w, p, hx, hw, hp, c[0], c[1], c2)
+        have_p = True
+    x /= np.linalg.norm(x)
+    return np.array([theta]), x.reshape(-1, 1), it, float(rel)
 
 
 def _lobpcg_largest(
@@ -324,8 +461,10 @@ def _lobpcg_largest(
     products ``A X`` recomputed from ``X``.
 
     Deviation from :func:`scipy.sparse.linalg.lobpcg`: that stops on the absolute residual
-    of every column, and spends about 0.24 s per iteration on 10^6 cameras outside the
-    matrix and preconditioner products (measured); this one about a third of that.
+    of every column; here the leading column's relative residual decides (the other columns
+    only speed it up). Used for ``spectral_block_size > 1``; one vector goes through
+    :func:`_lobpcg_single` (per step on 10^6 cameras besides the matrix and preconditioner
+    products: scipy 0.24 s, this block form 0.3 s, the single form 0.04 s, measured).
 
     Returns
     -------
@@ -336,12 +475,13 @@ def _lobpcg_largest(
         Of the leading column, from a fresh ``A x``.
     """
     k = X.shape[1]
-    X, HX = _svqb(X, A @ X, 1e-12)
+    X = np.asfortranarray(X, dtype=np.complex128)
+    X, HX = _svqb(X, _cols(A @ X), 1e-12)
     if X.shape[1] < k:
         raise DegenerateInputError("spectral: LOBPCG start vectors are linearly dependent")
-    theta, C = np.linalg.eigh(X.conj().T @ HX)
+    theta, C = np.linalg.eigh(_hm(X, HX))
     C = C[:, ::-1]
-    X, HX, theta = X @ C, HX @ C, theta[::-1]
+    X, HX, theta = _mm(X, C), _mm(HX, C), theta[::-1]
     P = HP = None
     it = 0
     since_fresh = 0
@@ -350,7 +490,7 @@ def _lobpcg_largest(
         rel = float(np.linalg.norm(R[:, 0]) / abs(theta[0]))
         if rel <= tol or it >= max_iterations or since_fresh >= 50:
             # Fresh products (the updated ones drift by rounding); the test is on these.
-            HX = A @ X
+            HX = _cols(A @ X)
             theta = np.real(np.einsum("ij,ij->j", X.conj(), HX))
             R = HX - X * theta
             rel = float(np.linalg.norm(R[:, 0]) / abs(theta[0]))
@@ -359,28 +499,27 @@ def _lobpcg_largest(
                 break
         it += 1
         since_fresh += 1
-        W = precondition(R)
-        Q = W if P is None else np.hstack([W, P])
+        Q = precondition(R) if P is None else _cols(precondition(R), P)
         nq = np.linalg.norm(Q, axis=0)
         nq[nq == 0] = 1.0
-        Q = Q / nq
+        Q /= nq
+        C = _hm(X, Q)
+        Q -= _mm(X, C)
         # H Q: fresh for the residual part, carried along for P (by the same maps as Q).
-        HQp = None if P is None else HP / nq[k:]
-        for _ in range(2):
-            C = X.conj().T @ Q
-            Q -= X @ C
-            if HQp is not None:
-                HQp -= HX @ C[:, k:]
-        HQ = A @ Q if P is None else np.hstack([A @ Q[:, :k], HQp])
+        if P is None:
+            HQ = _cols(A @ Q)
+        else:
+            HQ = _cols(A @ Q[:, :k], HP / nq[k:] - _mm(HX, C[:, k:]))
         Q, HQ = _svqb(Q, HQ, 1e-12)
-        C = X.conj().T @ Q
-        Q, HQ = Q - X @ C, HQ - HX @ C
-        S, HS = np.hstack([X, Q]), np.hstack([HX, HQ])
-        G = S.conj().T @ HS
+        C = _hm(X, Q)
+        Q -= _mm(X, C)
+        HQ -= _mm(HX, C)
+        S, HS = _cols(X, Q), _cols(HX, HQ)
+        G = _hm(S, HS)
         vals, V = np.linalg.eigh((G + G.conj().T) / 2)
         V = V[:, ::-1][:, :k]
-        P, HP = Q @ V[k:], HQ @ V[k:]
-        X, HX = X @ V[:k] + P, HX @ V[:k] + HP
+        P, HP = _mm(Q, V[k:]), _mm(HQ, V[k:])
+        X, HX = _mm(X, V[:k]) + P, _mm(HX, V[:k]) + HP
         theta = vals[::-1][:k]
     return theta, X, it, rel
 
@@ -392,8 +531,9 @@ def leading_eigenpair(
 
     Matrix: ``D^-1/2 H D^-1/2`` (``config.spectral_normalized``, default) or ``H``
     (:func:`hermitian_measurement_matrix`). Solver: ``config.spectral_solver``; ``"auto"`` is
-    dense ``eigh`` up to ``spectral_dense_max_cameras``, else :func:`_lobpcg_largest` on
-    ``spectral_block_size`` vectors to the relative eigen-residual ``spectral_tol``.
+    dense ``eigh`` up to ``spectral_dense_max_cameras``, else LOBPCG (:func:`_lobpcg_single`,
+    or :func:`_lobpcg_largest` on ``spectral_block_size > 1`` vectors) to the relative
+    eigen-residual ``spectral_tol``.
 
     LOBPCG's preconditioner approximates ``(sigma I - M)^-1`` with ``sigma = (1 +
     spectral_amg_shift) lambda_bound`` (``lambda_bound`` = 1 normalised, the largest degree
@@ -501,7 +641,10 @@ def _leading_eigenpair(
             pc = ml.aspreconditioner(cycle="V")
 
             def precondition(R):
-                return np.column_stack([pc @ R[:, j] for j in range(R.shape[1])])
+                out = np.empty(R.shape, np.complex128, "F")
+                for j in range(R.shape[1]):
+                    out[:, j] = pc @ R[:, j]
+                return out
 
         else:
             P = (sp.identity(n, format="csr") * sigma - abs(H)).tocsr()
@@ -511,16 +654,19 @@ def _leading_eigenpair(
             pc = ml.aspreconditioner(cycle="V")
 
             def precondition(R):
-                return np.column_stack(
-                    [pc @ R[:, j].real + 1j * (pc @ R[:, j].imag) for j in range(R.shape[1])]
-                )
+                out = np.empty(R.shape, np.complex128, "F")
+                for j in range(R.shape[1]):
+                    out[:, j] = pc @ np.ascontiguousarray(R[:, j].real)
+                    out[:, j] += 1j * (pc @ np.ascontiguousarray(R[:, j].imag))
+                return out
 
-        X = np.empty((n, k), dtype=np.complex128)
+        X = np.empty((n, k), dtype=np.complex128, order="F")
         X[:, 0] = x0
         if k > 1:
             rs = np.random.default_rng(config.spectral_seed)
             X[:, 1:] = rs.standard_normal((n, k - 1)) + 1j * rs.standard_normal((n, k - 1))
-        ritz, V, iters, _ = _lobpcg_largest(
+        solve = _lobpcg_single if k == 1 else _lobpcg_largest
+        ritz, V, iters, _ = solve(
             H, X, precondition, config.spectral_tol, config.spectral_max_iterations
         )
         lam, z = float(ritz[0]), V[:, 0]

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 from pipeline.angles import wrap
 from pipeline.baselines import (
     _lobpcg_largest,
+    _lobpcg_single,
     estimate_fl,
     estimate_spectral,
     fl_kappa,
@@ -182,9 +183,15 @@ def test_lobpcg_largest_against_eigh(rng):
         assert np.allclose(theta, vals[::-1][:k], atol=1e-10)
         assert abs(np.vdot(vecs[:, -1], V[:, 0])) == pytest.approx(1.0, abs=1e-12)
         assert np.allclose(V.conj().T @ V, np.eye(k), atol=1e-12)
+    # The single-vector form (Gram matrices, compiled loops): the same pair.
+    x = rng.standard_normal((n, 1)) + 1j * rng.standard_normal((n, 1))
+    theta, V, it, rel = _lobpcg_single(A, x, lambda R: R, 1e-12, 2000)
+    assert rel <= 1e-12 and 5 < it < 2000 and theta[0] == pytest.approx(vals[-1], abs=1e-10)
+    assert abs(np.vdot(vecs[:, -1], V[:, 0])) == pytest.approx(1.0, abs=1e-12)
     # Iterating past convergence (tol below the rounding floor) must not lose the vector.
-    theta, V, it, rel = _lobpcg_largest(A, X[:, :1], lambda R: R, 1e-30, 150)
-    assert it == 150 and rel < 1e-13 and theta[0] == pytest.approx(vals[-1], abs=1e-12)
+    for solve in (_lobpcg_largest, _lobpcg_single):
+        theta, V, it, rel = solve(A, x, lambda R: R, 1e-30, 150)
+        assert it == 150 and rel < 1e-13 and theta[0] == pytest.approx(vals[-1], abs=1e-12)
 
 
 def test_spectral_sparse_equals_dense_above_dense_threshold(rng):

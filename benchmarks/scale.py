@@ -42,7 +42,10 @@ __all__ = [
     "CAMNET_METHODS",
     "CASES",
     "SMOKE_CASES",
+    "SPECTRAL_LOCALISATION_DIVISORS",
+    "SPECTRAL_LOCALISATION_SIDES",
     "SPECTRAL_TOLERANCES",
+    "SPECTRAL_TOLERANCE_CASES",
     "add_arguments",
     "measure_case",
     "read_scale_csv",
@@ -111,6 +114,10 @@ COLUMNS = (
     "rss_graph_mb",
     "peak_rss_mb",
     "wall_s",
+    "solver",
+    "iterations",
+    "converged",
+    "solver_residual",
     "note",
 )
 _TABLE = (
@@ -238,6 +245,8 @@ def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
                     out[f"{stage}_s"] = float(info.timing_s[stage])
             out["solver"] = info.solver
             out["iterations"] = info.iterations
+            out["converged"] = info.converged
+            out["solver_residual"] = info.solver_residual
         else:
             theta_hat = refs.REFERENCE_SOLVERS[method][0](graph)
         out["estimate_s"] = time.perf_counter() - t1
@@ -404,24 +413,7 @@ def _write_scale_meta(out, command, seed, cases, methods, budget_s, t_start, com
 
 def read_scale_csv(path: str | Path) -> list[dict]:
     """Rows of a ``scale.csv`` with numbers and booleans parsed back (empty cells dropped)."""
-    import csv
-
-    rows = []
-    with Path(path).open() as fh:
-        for raw in csv.DictReader(fh):
-            row: dict = {}
-            for k, v in raw.items():
-                if v == "":
-                    continue
-                if v in ("True", "False"):
-                    row[k] = v == "True"
-                    continue
-                try:
-                    row[k] = int(v) if k in ("N", "M", "iterations", "ref_iterations") else float(v)
-                except ValueError:
-                    row[k] = v
-            rows.append(row)
-    return rows
+    return _common.read_csv(path, int_columns=("N", "M", "iterations", "ref_iterations"))
 
 
 def _plot(out: Path, rows: list[dict]) -> dict:
@@ -488,58 +480,162 @@ def _plot(out: Path, rows: list[dict]) -> dict:
     return files
 
 
-SPECTRAL_TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10)
+SPECTRAL_TOLERANCES = (1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12, 1e-13)
+#: Tolerance study cases: name -> (family, size, reference eigensolver).
+SPECTRAL_TOLERANCE_CASES = {
+    "grid-40": ("grid", 40, "dense"),
+    "rgg-1500": ("rgg", 1500, "dense"),
+    "grid-100": ("grid", 100, "arpack-shift-invert"),
+    "grid-300": ("grid", 300, "arpack-shift-invert"),
+}
+#: Localisation study: grid sides and noise bounds eps_bar = pi / divisor.
+SPECTRAL_LOCALISATION_SIDES = (50, 100, 200, 300)
+SPECTRAL_LOCALISATION_DIVISORS = (8, 16, 32)
+
+
+def _reference_eigenvector(graph, kind: str) -> tuple[float, np.ndarray, float]:
+    """The exact leading eigenpair of the normalised ``H``: ``(lambda, z, rel_residual)``.
+
+    ``"dense"``: :func:`pipeline.baselines.leading_eigenpair` with the dense solver (LAPACK
+    MRRR). ``"arpack-shift-invert"``: ARPACK Lanczos on ``(M - I)^-1`` by a sparse LU (the
+    normalised spectrum lies in ``[-1, 1]``, so the eigenvalues nearest 1 are the largest),
+    a different algorithm from LOBPCG; residuals ~1e-16.
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from pipeline.baselines import hermitian_measurement_matrix, leading_eigenpair
+    from pipeline.config import SO2Config
+
+    if kind == "dense":
+        e = leading_eigenpair(graph, SO2Config(method="spectral", spectral_solver="dense"))
+        return e.eigenvalue, e.vector, e.rel_residual
+    n = graph.num_cameras
+    deg = np.bincount(graph.source, minlength=n) + np.bincount(graph.target, minlength=n)
+    d = sp.diags(1.0 / np.sqrt(deg.astype(np.float64)))
+    H = (d @ hermitian_measurement_matrix(graph) @ d).tocsc()
+    lu = spla.splu((H - sp.identity(n, format="csc")).tocsc())
+    op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.complex128)
+    vals, vecs = spla.eigsh(H, k=2, sigma=1.0, which="LM", OPinv=op, tol=1e-14)
+    j = int(np.argmax(vals))
+    z = vecs[:, j] / np.linalg.norm(vecs[:, j])
+    lam = float(vals[j])
+    return lam, z, float(np.linalg.norm(H @ z - lam * z) / abs(lam))
 
 
 def spectral_tolerance_study(
-    *, out_dir: str | Path, seed: int = 0, tolerances: Sequence[float] = SPECTRAL_TOLERANCES
-) -> list[dict]:
-    """At what LOBPCG tolerance does the sparse spectral estimate's W equal the dense one's?
+    *,
+    out_dir: str | Path,
+    seed: int = 0,
+    tolerances: Sequence[float] = SPECTRAL_TOLERANCES,
+    cases: Sequence[str] = tuple(SPECTRAL_TOLERANCE_CASES),
+    sides: Sequence[int] = SPECTRAL_LOCALISATION_SIDES,
+    divisors: Sequence[int] = SPECTRAL_LOCALISATION_DIVISORS,
+) -> tuple[list[dict], list[dict]]:
+    """At what tolerance does the sparse spectral W equal the exact eigenvector's, and why
+    does that get harder with N? (eps_bar = pi/8 unless stated.)
 
-    On a 40 x 40 grid and a 1500-camera random geometric graph (eps_bar = pi/8), the dense
-    eigensolver (``spectral_solver = "dense"``) against LOBPCG at each ``spectral_tol``.
-    Writes ``spectral_tolerance.csv``; returns its rows (``W_dense``, ``W``, ``rel_diff``,
-    ``max_yaw_diff_rad``, iterations, time).
+    Tolerance part, per case of :data:`SPECTRAL_TOLERANCE_CASES`: the exact leading
+    eigenvector (dense MRRR up to 1500 cameras, ARPACK shift-invert on the 100^2 and
+    300^2 grids, :func:`_reference_eigenvector`) against LOBPCG
+    (``so2.spectral_solver = "lobpcg"``, default gauge) at each ``spectral_tol``, and at the
+    default tolerance with ``spectral_gauge = "minimal-cycles"``: eigenvalue difference,
+    ``|<z_ref, z>|``, W of both, ``max |theta - theta_ref|``, iterations, CPU time.
+
+    Localisation part, per grid side and ``eps_bar = pi / divisor``: the sparse eigenvector
+    at the default tolerance: ``N * IPR`` (1 spread evenly, N on one camera), the share of
+    cameras with ``|z_v| sqrt(N) < 1e-12`` (entries whose phases the last digits decide),
+    that of the anchor, W of the spectral method and of the Minimal cycles-algorithm.
+
+    Writes ``spectral_tolerance.csv`` and ``spectral_localisation.csv``; returns both lists
+    of rows.
     """
+    import dataclasses
+
     from benchmarks.paper import w_index
+    from pipeline.baselines import leading_eigenpair
     from pipeline.config import SO2Config
     from pipeline.so2 import estimate_yaws
     from synth.measurements import make_measurements, random_geometric, square_grid
 
+    def theta_of(z, graph):
+        return wrap(np.angle(z) - np.angle(z[graph.anchor]))
+
+    base = SO2Config(method="spectral", spectral_solver="lobpcg", yaw_std="none")
     rows = []
-    for name, family, size in (("grid-40", "grid", 40), ("rgg-1500", "rgg", 1500)):
+    for name in cases:
+        family, size, ref_kind = SPECTRAL_TOLERANCE_CASES[name]
         rng = _common.trial_rng(seed, 2, size)
         topo = square_grid(n=size) if family == "grid" else random_geometric(n=size, rng=rng)
         graph, truth = make_measurements(topo, rng=rng, eps_bar=EPS_BAR_RAD)
-        dense, _ = estimate_yaws(
-            graph, SO2Config(method="spectral", spectral_solver="dense", yaw_std="none")
-        )
-        w_dense = w_index(dense.yaw_rad, truth.theta_rad)
-        for tol in tolerances:
-            t0 = time.perf_counter()
-            est, info = estimate_yaws(
-                graph,
-                SO2Config(
-                    method="spectral", spectral_solver="lobpcg", spectral_tol=tol, yaw_std="none"
-                ),
-            )
-            w = w_index(est.yaw_rad, truth.theta_rad)
+        c0 = time.process_time()
+        lam_ref, z_ref, res_ref = _reference_eigenvector(graph, ref_kind)
+        ref_cpu = time.process_time() - c0
+        th_ref = theta_of(z_ref, graph)
+        w_ref = w_index(th_ref, truth.theta_rad)
+        runs = [(tol, "none") for tol in tolerances] + [(base.spectral_tol, "minimal-cycles")]
+        for tol, gauge in runs:
+            cfg = dataclasses.replace(base, spectral_tol=tol, spectral_gauge=gauge)
+            c0 = time.process_time()
+            e = leading_eigenpair(graph, cfg)
+            cpu = time.process_time() - c0
+            th = theta_of(e.vector, graph)
+            w = w_index(th, truth.theta_rad)
             rows.append(
                 {
                     "case": name,
                     "N": graph.num_cameras,
+                    "reference": ref_kind,
+                    "ref_rel_residual": res_ref,
+                    "ref_cpu_s": ref_cpu,
+                    "gauge": gauge,
                     "spectral_tol": tol,
-                    "W_dense": w_dense,
+                    "rel_residual": e.rel_residual,
+                    "converged": e.converged,
+                    "iterations": e.iterations,
+                    "lambda_diff": e.eigenvalue - lam_ref,
+                    "overlap": float(abs(np.vdot(z_ref, e.vector))),
+                    "W_ref": w_ref,
                     "W": w,
-                    "rel_diff": abs(w - w_dense) / w_dense,
-                    "max_yaw_diff_rad": float(np.max(np.abs(wrap(est.yaw_rad - dense.yaw_rad)))),
-                    "iterations": info.iterations,
-                    "converged": info.converged,
-                    "time_s": time.perf_counter() - t0,
+                    "rel_diff": abs(w - w_ref) / w_ref,
+                    "max_yaw_diff_rad": float(np.max(np.abs(wrap(th - th_ref)))),
+                    "ipr_n_ref": float(graph.num_cameras * np.sum(np.abs(z_ref) ** 4)),
+                    "cpu_s": cpu,
                 }
             )
+            logger.info("spectral tolerance %s tol %g gauge %s: W %.4g", name, tol, gauge, w)
+    loc = []
+    for div in divisors:
+        for side in sides:
+            rng = _common.trial_rng(seed, 3, side, div)
+            graph, truth = make_measurements(square_grid(n=side), rng=rng, eps_bar=np.pi / div)
+            n = graph.num_cameras
+            c0 = time.process_time()
+            e = leading_eigenpair(graph, base)
+            cpu = time.process_time() - c0
+            a = np.abs(e.vector) * np.sqrt(n)
+            mc, _ = estimate_yaws(graph, SO2Config(yaw_std="none"))
+            loc.append(
+                {
+                    "case": f"grid-{side}",
+                    "N": n,
+                    "eps_bar": f"pi/{div}",
+                    "ipr_n": e.ipr_n,
+                    "frac_below_1e-12": float(np.mean(a < 1e-12)),
+                    "median_abs_z_sqrtN": float(np.median(a)),
+                    "anchor_abs_z_sqrtN": float(a[graph.anchor]),
+                    "W_spectral": w_index(theta_of(e.vector, graph), truth.theta_rad),
+                    "W_minimal_cycles": w_index(mc.yaw_rad, truth.theta_rad),
+                    "lambda": e.eigenvalue,
+                    "iterations": e.iterations,
+                    "rel_residual": e.rel_residual,
+                    "cpu_s": cpu,
+                }
+            )
+            logger.info("spectral localisation grid-%d pi/%d: N*IPR %.3g", side, div, e.ipr_n)
     _common.write_csv(Path(out_dir) / "spectral_tolerance.csv", rows)
-    return rows
+    _common.write_csv(Path(out_dir) / "spectral_localisation.csv", loc)
+    return rows, loc
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -575,8 +671,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--spectral-tolerance",
         action="store_true",
-        help="instead: compare the LOBPCG spectral estimate with the dense one "
-        "at tolerances " + ", ".join(f"{t:g}" for t in SPECTRAL_TOLERANCES),
+        help="instead: compare the LOBPCG spectral estimate with the exact eigenvector "
+        "at tolerances " + ", ".join(f"{t:g}" for t in SPECTRAL_TOLERANCES) + ", and measure "
+        "the eigenvector's localisation on grids",
     )
 
 
@@ -595,24 +692,45 @@ def run(args: argparse.Namespace) -> int:
         print(_common.format_table(rows, _TABLE, floatfmt=".3g"))
         return 0
     if args.spectral_tolerance:
-        rows = spectral_tolerance_study(out_dir=out, seed=args.seed)
+        rows, loc = spectral_tolerance_study(out_dir=out, seed=args.seed)
         print(
             _common.format_table(
                 rows,
                 [
                     "case",
                     "N",
+                    "gauge",
                     "spectral_tol",
-                    "W_dense",
+                    "iterations",
+                    "rel_residual",
+                    "lambda_diff",
+                    "overlap",
+                    "W_ref",
                     "W",
                     "rel_diff",
                     "max_yaw_diff_rad",
-                    "iterations",
-                    "time_s",
+                    "cpu_s",
                 ],
             )
         )
-        print(f"wrote {out / 'spectral_tolerance.csv'}")
+        print(
+            _common.format_table(
+                loc,
+                [
+                    "case",
+                    "N",
+                    "eps_bar",
+                    "ipr_n",
+                    "frac_below_1e-12",
+                    "anchor_abs_z_sqrtN",
+                    "W_spectral",
+                    "W_minimal_cycles",
+                    "iterations",
+                    "cpu_s",
+                ],
+            )
+        )
+        print(f"wrote {out / 'spectral_tolerance.csv'}, {out / 'spectral_localisation.csv'}")
         return 0
     cases = [c.strip() for c in args.sizes.split(",")] if args.sizes else list(CASES)
     if args.methods:

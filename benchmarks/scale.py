@@ -531,6 +531,7 @@ def spectral_tolerance_study(
     cases: Sequence[str] = tuple(SPECTRAL_TOLERANCE_CASES),
     sides: Sequence[int] = SPECTRAL_LOCALISATION_SIDES,
     divisors: Sequence[int] = SPECTRAL_LOCALISATION_DIVISORS,
+    trials: int = 3,
 ) -> tuple[list[dict], list[dict]]:
     """At what tolerance does the sparse spectral W equal the exact eigenvector's, and why
     does that get harder with N? (eps_bar = pi/8 unless stated.)
@@ -542,8 +543,8 @@ def spectral_tolerance_study(
     default tolerance with ``spectral_gauge = "minimal-cycles"``: eigenvalue difference,
     ``|<z_ref, z>|``, W of both, ``max |theta - theta_ref|``, iterations, CPU time.
 
-    Localisation part, per grid side and ``eps_bar = pi / divisor``: the sparse eigenvector
-    at the default tolerance: ``N * IPR`` (1 spread evenly, N on one camera), the share of
+    Localisation part, per grid side, ``eps_bar = pi / divisor`` and trial (``trials``
+    graphs each; single graphs vary a lot): the sparse eigenvector at the default tolerance: ``N * IPR`` (1 spread evenly, N on one camera), the share of
     cameras with ``|z_v| sqrt(N) < 1e-12`` (entries whose phases the last digits decide),
     that of the anchor, W of the spectral method and of the Minimal cycles-algorithm.
 
@@ -551,6 +552,7 @@ def spectral_tolerance_study(
     of rows.
     """
     import dataclasses
+    import itertools
 
     from benchmarks.paper import w_index
     from pipeline.baselines import leading_eigenpair
@@ -605,34 +607,34 @@ def spectral_tolerance_study(
             )
             logger.info("spectral tolerance %s tol %g gauge %s: W %.4g", name, tol, gauge, w)
     loc = []
-    for div in divisors:
-        for side in sides:
-            rng = _common.trial_rng(seed, 3, side, div)
-            graph, truth = make_measurements(square_grid(n=side), rng=rng, eps_bar=np.pi / div)
-            n = graph.num_cameras
-            c0 = time.process_time()
-            e = leading_eigenpair(graph, base)
-            cpu = time.process_time() - c0
-            a = np.abs(e.vector) * np.sqrt(n)
-            mc, _ = estimate_yaws(graph, SO2Config(yaw_std="none"))
-            loc.append(
-                {
-                    "case": f"grid-{side}",
-                    "N": n,
-                    "eps_bar": f"pi/{div}",
-                    "ipr_n": e.ipr_n,
-                    "frac_below_1e-12": float(np.mean(a < 1e-12)),
-                    "median_abs_z_sqrtN": float(np.median(a)),
-                    "anchor_abs_z_sqrtN": float(a[graph.anchor]),
-                    "W_spectral": w_index(theta_of(e.vector, graph), truth.theta_rad),
-                    "W_minimal_cycles": w_index(mc.yaw_rad, truth.theta_rad),
-                    "lambda": e.eigenvalue,
-                    "iterations": e.iterations,
-                    "rel_residual": e.rel_residual,
-                    "cpu_s": cpu,
-                }
-            )
-            logger.info("spectral localisation grid-%d pi/%d: N*IPR %.3g", side, div, e.ipr_n)
+    for div, side, trial in itertools.product(divisors, sides, range(trials)):
+        rng = _common.trial_rng(seed, 3, side, div, trial)
+        graph, truth = make_measurements(square_grid(n=side), rng=rng, eps_bar=np.pi / div)
+        n = graph.num_cameras
+        c0 = time.process_time()
+        e = leading_eigenpair(graph, base)
+        cpu = time.process_time() - c0
+        a = np.abs(e.vector) * np.sqrt(n)
+        mc, _ = estimate_yaws(graph, SO2Config(yaw_std="none"))
+        loc.append(
+            {
+                "case": f"grid-{side}",
+                "N": n,
+                "eps_bar": f"pi/{div}",
+                "trial": trial,
+                "ipr_n": e.ipr_n,
+                "frac_below_1e-12": float(np.mean(a < 1e-12)),
+                "median_abs_z_sqrtN": float(np.median(a)),
+                "anchor_abs_z_sqrtN": float(a[graph.anchor]),
+                "W_spectral": w_index(theta_of(e.vector, graph), truth.theta_rad),
+                "W_minimal_cycles": w_index(mc.yaw_rad, truth.theta_rad),
+                "lambda": e.eigenvalue,
+                "iterations": e.iterations,
+                "rel_residual": e.rel_residual,
+                "cpu_s": cpu,
+            }
+        )
+        logger.info("spectral localisation grid-%d pi/%d: N*IPR %.3g", side, div, e.ipr_n)
     _common.write_csv(Path(out_dir) / "spectral_tolerance.csv", rows)
     _common.write_csv(Path(out_dir) / "spectral_localisation.csv", loc)
     return rows, loc
@@ -720,6 +722,7 @@ def run(args: argparse.Namespace) -> int:
                     "case",
                     "N",
                     "eps_bar",
+                    "trial",
                     "ipr_n",
                     "frac_below_1e-12",
                     "anchor_abs_z_sqrtN",

@@ -77,7 +77,7 @@ class SO2Config:
     # 1e-13 (rounding floor ~2e-14) gives the exact eigenvector's W to 0.1 % on a 300^2
     # grid (1e-12: 1 % off, 1e-10: 5x), its phases sit in entries ~1e-12 (results README).
     spectral_tol: float = 1e-13
-    spectral_max_iterations: int = 1000  # LOBPCG iterations (count)
+    spectral_max_iterations: int = 2000  # LOBPCG iterations (count); 761 seen at 200^2, pi/32
     spectral_block_size: int = 1  # LOBPCG block (vectors); 1 was fastest here (results README)
     spectral_seed: int = 0  # seed of the random block columns beyond the first
     # LOBPCG basis: the measurements as given ("none"), or gauge-transformed by the Minimal

@@ -49,6 +49,7 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "PURE_ROTATION_TOL_RAD",
     "RansacResult",
     "eight_point",
     "eight_point_batch",
@@ -62,6 +63,7 @@ __all__ = [
     "normalized_from_pixel",
     "pose_from_essential",
     "project_to_essential",
+    "pure_rotation_fit",
     "ransac",
     "ransac_iterations",
     "sampson_error_and_jacobian_px",
@@ -627,6 +629,62 @@ def pose_from_essential(
     return best
 
 
+#: Largest angle (rad) between ``x_u`` and ``R x_v`` at which matches count as related
+#: by a pure rotation *exactly*: 5e-7 px at f = 500, far below any pixel noise or the
+#: float32 rounding of keypoints (about 2e-5 px), far above double rounding (1e-15).
+PURE_ROTATION_TOL_RAD = 1e-9
+
+
+def pure_rotation_fit(x_v: np.ndarray, x_u: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rotation best aligning the rays of v to those of u, and its worst misfit.
+
+    Wahba's problem on unit bearings (``R = U diag(1, 1, det) V^T`` from the SVD of
+    ``sum f_u f_v^T``). When every match fits it exactly (zero baseline, or two
+    identical images), ``x_u^T [t]_x R x_v = 0`` holds for *every* t: the matches fix
+    no essential matrix (the linear system of the eight-point algorithm has rank 6)
+    and any E a solver returns is one arbitrary member of that family, decomposed
+    into R or its twisted pair (R rotated by pi about t) at random.
+
+    Parameters
+    ----------
+    x_v, x_u : (N, 3)
+        Normalised image coordinates (z = 1) or bearings.
+
+    Returns
+    -------
+    R_u_from_v : (3, 3)
+    max_angle_rad : float
+        Largest angle between ``x_u`` and ``R x_v`` (atan2 of the cross and dot
+        products: exact near 0, unlike an arccos).
+
+    Examples
+    --------
+    >>> from pipeline.rotation import rot_z
+    >>> x_v = np.array([[0.1, 0.2, 1.0], [-0.3, 0.1, 1.0], [0.2, -0.2, 1.0]])
+    >>> R, worst = pure_rotation_fit(x_v, x_v @ rot_z(0.2).T)
+    >>> bool(np.allclose(R, rot_z(0.2))), worst < 1e-15
+    (True, True)
+    """
+    f_v = x_v / np.linalg.norm(x_v, axis=1, keepdims=True)
+    f_u = x_u / np.linalg.norm(x_u, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(f_u.T @ f_v)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    a = f_v @ R.T
+    ang = np.arctan2(np.linalg.norm(np.cross(a, f_u), axis=1), np.einsum("ni,ni->n", a, f_u))
+    return R, float(ang.max()) if ang.size else 0.0
+
+
+def _no_essential_matrix(x_v, x_u, mask, tol_rad: float) -> bool:
+    """True when the inliers ``mask`` fit one rotation within ``tol_rad`` (no E)."""
+    if mask.sum() < 5:
+        return False  # too few to decide: the inlier count fails the pair anyway
+    worst = pure_rotation_fit(x_v[mask], x_u[mask])[1]
+    if worst < tol_rad:
+        logger.debug("%d inliers fit a pure rotation to %.1e rad: no E", mask.sum(), worst)
+        return True
+    return False
+
+
 def _check_points(pts_v_px: np.ndarray, pts_u_px: np.ndarray) -> None:
     if pts_v_px.ndim != 2 or pts_v_px.shape[1] != 2 or pts_v_px.shape != pts_u_px.shape:
         raise ValueError(
@@ -861,6 +919,7 @@ def estimate_essential_five_point(
     threshold_px: float,
     confidence: float,
     max_iterations: int,
+    pure_rotation_tol_rad: float = PURE_ROTATION_TOL_RAD,
 ) -> tuple[np.ndarray | None, np.ndarray | None, RansacResult]:
     """Route 2: ``cv2.findEssentialMat`` with ``cv2.USAC_MAGSAC`` and ``cv2.recoverPose``.
 
@@ -876,6 +935,17 @@ def estimate_essential_five_point(
     Deviation: plain ``cv2.RANSAC`` is not used: in OpenCV 5.1 it raises a
     ``solvePoly`` assertion on about a fifth of calls and has no final refinement
     (issue 5, Known traps); USAC/MAGSAC has neither problem.
+
+    Matches that fit a pure rotation exactly (all of OpenCV's inliers within
+    ``pure_rotation_tol_rad``, :func:`pure_rotation_fit`) fix no essential matrix:
+    None, as the eight-point route returns for them. Without this check two
+    identical images gave, over 100 draws of 30 points, no E (67), an E of
+    singular values (1e18, 1e18, 1) decomposed to the twisted pose, 180 deg off,
+    with no inlier in front (21), or the identity (12): three outcomes, two of them
+    wrong, none of them saying why. Limitation: with wrong matches among exact
+    pure-rotation ones, OpenCV's inliers take in the odd wrong match that a free t
+    puts on its epipolar line, the check stays out and the route returns the
+    rotation (right, in 38 of 40 draws) with a t fitted to those matches.
 
     Returns
     -------
@@ -908,6 +978,10 @@ def estimate_essential_five_point(
         return None, None, empty
     E = E[:3]
     mask = mask.ravel().astype(np.uint8)
+    x_v_n = normalized_from_pixel(pts_v_px, K_v)
+    x_u_n = normalized_from_pixel(pts_u_px, K_u)
+    if _no_essential_matrix(x_v_n, x_u_n, mask > 0, pure_rotation_tol_rad):
+        return None, None, empty
     # recoverPose ignores, in its cheirality vote, points farther than distanceThresh
     # baselines (default 50): with a short baseline that is nearly all of them and it
     # picks the pose of E at random (the +-pi flip of issue 5's Known traps). All
@@ -917,11 +991,5 @@ def estimate_essential_five_point(
     # recoverPose's own mask drops every match it cannot triangulate in front, also
     # those without parallax (far points, a near-zero baseline): keep those.
     f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
-    inliers = (mask > 0) & in_front_mask(
-        R,
-        t,
-        normalized_from_pixel(pts_v_px, K_v),
-        normalized_from_pixel(pts_u_px, K_u),
-        threshold_px / f_mean,
-    )
+    inliers = (mask > 0) & in_front_mask(R, t, x_v_n, x_u_n, threshold_px / f_mean)
     return R, t, RansacResult(E, inliers, -1, float(inliers.sum()))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.essential import (
+    PURE_ROTATION_TOL_RAD,
     RansacResult,
     _distinct_samples,
     _null_vectors_8x9,
@@ -23,6 +24,7 @@ from pipeline.essential import (
     normalized_from_pixel,
     pose_from_essential,
     project_to_essential,
+    pure_rotation_fit,
     ransac,
     ransac_iterations,
     sampson_error_and_jacobian_px,
@@ -31,8 +33,8 @@ from pipeline.essential import (
     skew,
     triangulation_depths,
 )
-from pipeline.rotation import geodesic_angle_rad
-from tests.pipeline.two_view_data import make_pair
+from pipeline.rotation import geodesic_angle_rad, rot_x, rot_z
+from tests.pipeline.two_view_data import default_K, make_pair
 
 #: Settings of the two robust routes in these tests (the two-view defaults).
 _ROBUST = {"threshold_px": 1.5, "confidence": 0.9999, "max_iterations": 2000}
@@ -515,6 +517,48 @@ def test_five_point_short_baseline_does_not_flip(rng):
         )
         assert np.degrees(geodesic_angle_rad(R.T @ p.R_u_from_v)) < 2.0
         assert res.inlier_mask.sum() >= 0.9 * p.is_inlier.sum()
+
+
+def test_pure_rotation_fit_hand_worked(rng):
+    R_true = rot_z(0.7) @ rot_x(-0.2)
+    x_v = np.column_stack([rng.uniform(-0.5, 0.5, (20, 2)), np.ones(20)])
+    x_u = x_v @ R_true.T
+    x_u /= x_u[:, 2:]  # normalised coordinates of the same rays
+    R, worst = pure_rotation_fit(x_v, x_u)
+    np.testing.assert_allclose(R, R_true, atol=1e-14)
+    assert worst < 1e-14  # atan2, not arccos: no 1.5e-8 floor
+    # One ray turned by 1e-6 rad: the misfit reads it, less the share the fit absorbs
+    # (0.78-1.0e-6 over the suite seeds).
+    x_u[3] = rot_x(1e-6) @ x_u[3]
+    assert 0.5e-6 < pure_rotation_fit(x_v, x_u)[1] < 1.01e-6
+    # A translation of 0.5 m, points at depths 4-9 m: parallax up to asin(0.5 / 4) = 0.125.
+    X = x_v * rng.uniform(4, 9, (20, 1))
+    assert 0.01 < pure_rotation_fit(x_v, X @ R_true.T + [0.5, 0.0, 0.0])[1] < 0.25
+    assert PURE_ROTATION_TOL_RAD == 1e-9
+
+
+def test_exact_pure_rotation_fixes_no_essential_matrix(rng):
+    """Identical images or a noise-free zero baseline: ``x_u^T [t]_x R x_v = 0`` for
+    every t, so no E is fixed and both routes return None. Before the check, OpenCV's
+    solver on identical images gave no E, the twisted pose (180 deg off, no inlier in
+    front) or the identity, by the draw (test_two_view's degenerate-input test failed
+    at suite seeds 3-6)."""
+    K = default_K()
+    for _ in range(12):
+        pts = rng.uniform([0, 0], [639, 479], (30, 2))
+        R, t, res = estimate_essential_five_point(pts, pts, K, K, **_ROBUST)
+        assert R is None and t is None and res.model is None and not res.inlier_mask.any()
+    for _ in range(3):
+        p = make_pair(rng, baseline_m=(0, 0, 0), pixel_noise_px=0.0, outlier_ratio=0.0)
+        assert _five(p)[0] is None and _eight(p, rng)[0] is None
+    # A hair of noise (1e-4 px, 2e-7 rad): the check stays out and the rotation is
+    # found, not its twisted pair (t fits the noise and OpenCV's E is unpolished:
+    # median 3e-5 deg over 200 draws, largest 1.2e-3 deg over those and 16 suite
+    # seeds; test_two_view.test_zero_baseline_does_not_flip has 0.5 px).
+    for _ in range(3):
+        p = make_pair(rng, baseline_m=(0, 0, 0), pixel_noise_px=1e-4, outlier_ratio=0.0)
+        R, _, res = _five(p)
+        assert res.inlier_mask.all() and _rot_err_deg(R, p) < 0.01
 
 
 def test_five_point_too_few_points_returns_none():

@@ -445,8 +445,10 @@ def test_robust_routes_exact_with_outliers(rng, route):
     # Both final fits are least squares over inliers that may include the odd random
     # match lying within the threshold of its epipolar line: 1e-4 rad measured for
     # either route (OpenCV's own polishing stops near 1e-7 rad without one). The
-    # two-view interface drops such matches by their leverage and polishes to
-    # rounding (test_two_view.test_eta_exact_without_noise).
+    # two-view interface drops a wrong match that pulled its fit (leverage) and
+    # polishes to rounding (test_two_view.test_eta_exact_without_noise); one that lies
+    # within the threshold of its true epipolar line it keeps, as any route must
+    # (test_two_view.test_wrong_match_on_its_epipolar_line_is_an_inlier).
     tol = 1e-3
     assert geodesic_angle_rad(R.T @ p.R_u_from_v) < tol
     assert t @ p.t_u_from_v > 1 - tol

@@ -11,8 +11,14 @@ import pytest
 from pipeline.angles import wrap
 from pipeline.config import CamnetConfig, TwoViewConfig
 from pipeline.errors import ConfigError, InputError
-from pipeline.essential import in_front_mask
-from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.essential import (
+    essential_from_pose,
+    fundamental_from_essential,
+    homogeneous,
+    in_front_mask,
+    sampson_error_px,
+)
+from pipeline.gravity import align_relative_rotation, level_from_cam_from_tilt_roll
 from pipeline.rotation import geodesic_angle_rad, rot_x, rot_z
 from pipeline.two_view import ROUTES, estimate_relative_yaw
 from pipeline.upright import upright_3pt
@@ -41,17 +47,86 @@ def _err_deg(model, p):
 # --- conventions ---------------------------------------------------------------------
 
 
+def _true_sampson_px(p) -> np.ndarray:
+    """Sampson error (px) of every match under the pair's true geometry."""
+    F = fundamental_from_essential(essential_from_pose(p.R_u_from_v, p.t_u_from_v), p.K_v, p.K_u)
+    return np.abs(sampson_error_px(F, homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)))
+
+
+def _separable_pair(rng, margin: float = 2.0, **kwargs):
+    """``make_pair(rng, **kwargs)`` redrawn until no outlier fits the true geometry.
+
+    A random wrong match that lands within the inlier threshold of its true epipolar
+    line is an inlier by every route's definition (nothing tells it from a good match
+    with noise), and the refinement then fits it: with 30 outliers and 1.5 px this
+    happens on 22 % of the draws (measured over 400; it failed the exact test at
+    suite seeds 1 and 8, outliers 0.14 px and 1.06 px off their lines, eta off by
+    2e-5 and 2e-4 rad). Exactness is claimed for outliers the threshold separates:
+    each at least ``margin`` thresholds from its epipolar line (Sampson error);
+    with the default 2, 37 % of the draws are redrawn.
+    """
+    thr = TwoViewConfig().ransac_threshold_px
+    for _ in range(50):
+        p = make_pair(rng, **kwargs)
+        if np.all(_true_sampson_px(p)[~p.is_inlier] >= margin * thr):
+            return p
+    raise AssertionError("no separable draw in 50")
+
+
 @pytest.mark.parametrize("route", ROUTES)
 def test_eta_exact_without_noise(rng, route):
-    p = make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.25, num_points=120)
+    p = _separable_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.25, num_points=120)
     model, info = _run(p, route)
     assert info.ok and info.decision == ""
     assert abs(wrap(model.eta_rad - p.eta_true_rad)) < 1e-9
     np.testing.assert_allclose(model.R_u_from_v, p.R_u_from_v, atol=1e-9)
     assert model.t_u_from_v @ p.t_u_from_v > 1 - 1e-9
-    assert model.residual_tilt_rad < 1e-8
-    assert np.all(info.inlier_mask[p.is_inlier])
-    assert info.inlier_ratio == pytest.approx(info.num_inliers / 120)
+    # M = G_u R G_v^T is Rz(eta) to rounding. residual_tilt_rad reads it through
+    # geodesic_angle_rad, an arccos of the trace whose resolution near 0 is
+    # sqrt(2 ulp(1)) = 1.5e-8 rad per ulp (seen: 2.1e-8 and 3.0e-8 for eight-point).
+    M = align_relative_rotation(model.R_u_from_v, p.G_v, p.G_u)
+    np.testing.assert_allclose(M, rot_z(model.eta_rad), atol=1e-12)
+    assert model.residual_tilt_rad < 1e-7
+    np.testing.assert_array_equal(info.inlier_mask, p.is_inlier)
+    assert info.inlier_ratio == pytest.approx(90 / 120)
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_wrong_match_on_its_epipolar_line_is_an_inlier(rng, route):
+    """What ``_separable_pair`` excludes: a wrong match the geometry cannot reject.
+
+    Outlier k moved onto its true epipolar line, at the image of the same ray of v at
+    another depth (in front of both cameras): zero Sampson error, so every route
+    keeps it and the estimate stays exact. Moved 1 px off the line (within the
+    1.5 px threshold) it is still kept, and the noise-free fit is now off by a
+    little, not exactly right (the seed-1 and seed-8 failures of the exact test).
+    """
+    p = _separable_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.25, num_points=120)
+    k = int(np.flatnonzero(~p.is_inlier)[0])
+    ray = np.append((p.pts_v_px[k] - p.K_v[:2, 2]) / np.diag(p.K_v)[:2], 1.0)
+    for depth in (5.0, 6.0, 7.0, 9.0, 12.0):
+        # t is unit length: this is the point at depth * |t_true| on the same ray.
+        X_u = p.R_u_from_v @ (depth * ray) + p.t_u_from_v
+        q = p.K_u @ X_u
+        if X_u[2] > 0.5 and np.all((q[:2] / q[2] >= 0) & (q[:2] / q[2] <= [639, 479])):
+            break
+    else:
+        pytest.skip("no depth of the ray projects into u")  # not met with the suite seeds
+    on_line = dataclasses.replace(p, pts_u_px=p.pts_u_px.copy())
+    on_line.pts_u_px[k] = q[:2] / q[2]
+    assert _true_sampson_px(on_line)[k] < 1e-9
+    model, info = _run(on_line, route)
+    assert info.inlier_mask[k] and info.num_inliers == 91
+    assert abs(wrap(model.eta_rad - p.eta_true_rad)) < 1e-9
+    # 1 px along the normal of its epipolar line in u.
+    F = fundamental_from_essential(essential_from_pose(p.R_u_from_v, p.t_u_from_v), p.K_v, p.K_u)
+    line = F @ np.append(p.pts_v_px[k], 1.0)
+    off = dataclasses.replace(p, pts_u_px=on_line.pts_u_px.copy())
+    off.pts_u_px[k] += line[:2] / np.linalg.norm(line[:2])
+    assert 0.4 < _true_sampson_px(off)[k] < 1.0  # Sampson: about 1 px / sqrt(2)
+    model, info = _run(off, route)
+    assert info.inlier_mask[k] and info.num_inliers == 91
+    assert 1e-9 < abs(wrap(model.eta_rad - p.eta_true_rad)) < 1e-3
 
 
 @pytest.mark.parametrize("route", ROUTES)

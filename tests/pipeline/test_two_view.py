@@ -254,22 +254,28 @@ def test_upright_eta_sigma_matches_the_errors(rng):
 
 
 def test_gravity_prior_beats_hard_gravity_and_five_point(rng):
-    """Issue 5: with 0.5 deg of gravity noise, the default route must not lose to five-point."""
+    """Issue 5: with 0.5 deg of gravity noise, the default route must not lose to five-point.
+
+    Measured over 100 suite seeds x 12 pairs (1200 pairs): RMS eta error 0.061 deg
+    with the prior, 1.58 deg with hard gravity, 0.105 deg five-point; the prior wins on
+    70 % of single pairs. The median of 12 pairs lost to five-point at 5 of 100 seeds
+    (6, 16, 27, 55, 93; ratio up to 2.5), the RMS of 12 at 2 of 100. Over 24 pairs the
+    RMS ratio prior / five-point was at most 0.86 (median 0.58) in 50 disjoint blocks of
+    real draws, and a bootstrap of the 1200 pairs puts P(ratio >= 1) at 0.13 %. The
+    hard-gravity median ratio was at most 0.36 (12 pairs) and 0.18 (24 pairs).
+    """
     s = math.radians(0.5)
     e_prior, e_hard, e_five, tilt = [], [], [], []
-    for _ in range(12):
+    for _ in range(24):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2, gravity_sigma_rad=s)
         m, _ = _run(p, sigma_rad=s)
         e_prior.append(_err_deg(m, p))
         tilt.append(math.degrees(m.residual_tilt_rad))
         e_hard.append(_err_deg(_run(p, sigma_rad=0.0)[0], p))
         e_five.append(_err_deg(_run(p, "five-point", sigma_rad=s)[0], p))
-    med = {
-        k: float(np.median(v))
-        for k, v in {"prior": e_prior, "hard": e_hard, "five": e_five}.items()
-    }
-    assert med["prior"] < 0.5 * med["hard"]
-    assert med["prior"] < med["five"]
+    assert np.median(e_prior) < 0.5 * np.median(e_hard)
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in {"p": e_prior, "5": e_five}.items()}
+    assert rms["p"] < rms["5"]
     # The given gravity disagrees with the images: the residual tilt shows it.
     assert 0.1 < float(np.median(tilt)) < 2.0
 

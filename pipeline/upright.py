@@ -69,6 +69,7 @@ from pipeline.essential import (
     normalized_from_pixel,
     ransac,
     sampson_error_and_jacobian_px,
+    sampson_error_batch_px,
     sampson_error_px,
     skew,
     triangulation_depths,
@@ -293,15 +294,6 @@ def upright_3pt_batch(
     if not etas:
         return np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     return np.concatenate(etas), np.concatenate(ts), np.concatenate(rows).astype(np.int64)
-
-
-def _sampson_batch_px(F: np.ndarray, xh_v_px: np.ndarray, xh_u_px: np.ndarray) -> np.ndarray:
-    """:func:`pipeline.essential.sampson_error_px` for H matrices at once, (H, N)."""
-    Fx = np.matmul(F, xh_v_px.T)  # (H, 3, N): F x_v
-    Ftx = np.matmul(xh_u_px, F)  # (H, N, 3): F^T x_u
-    num = np.einsum("ni,hin->hn", xh_u_px, Fx)
-    den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, :, 0] ** 2 + Ftx[:, :, 1] ** 2
-    return num / np.sqrt(np.maximum(den, 1e-300))
 
 
 # --- models and their residuals ---------------------------------------------------------
@@ -836,7 +828,7 @@ def estimate_upright(
         T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
         T[:, 1, 0], T[:, 2, 0], T[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
         F = A_v @ T @ Rz @ B_v
-        return _sampson_batch_px(F, xh_v, xh_u)
+        return sampson_error_batch_px(F, xh_v, xh_u)
 
     res = ransac(
         n,

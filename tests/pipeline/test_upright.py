@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 
 from pipeline.angles import wrap
-from pipeline.essential import homogeneous
+from pipeline.essential import (
+    fundamental_from_essential,
+    homogeneous,
+    sampson_error_batch_px,
+    sampson_error_px,
+)
 from pipeline.gravity import down_from_level_from_cam, level_from_cam_from_tilt_roll
 from pipeline.rotation import geodesic_angle_rad, rot_z
 from pipeline.upright import (
@@ -25,6 +30,7 @@ from pipeline.upright import (
     tangent_basis,
     upright_3pt,
     upright_3pt_batch,
+    upright_essential,
     upright_residuals_and_jacobian,
 )
 from tests.pipeline.two_view_data import make_pair
@@ -343,3 +349,35 @@ def test_upright_3pt_batch_matches_the_single_solver(rng):
     np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1.0, atol=1e-12)
     empty = upright_3pt_batch(np.zeros((2, 3, 3)), np.zeros((2, 3, 3)))
     assert empty[0].size == 0 and empty[1].shape == (0, 3)
+
+
+def test_upright_batch_residuals_are_the_public_sampson_batch(rng):
+    """The upright RANSAC scores its hypotheses with ``sampson_error_batch_px`` (it had
+    a private copy, equal bit for bit): on upright models it is the per-model Sampson
+    error of ``upright_essential``, and the routes' residual at the true pose is 0."""
+    p = make_pair(rng, pixel_noise_px=0.0, outlier_ratio=0.0, num_points=50)
+    xh_v, xh_u = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+    eta = rng.uniform(-np.pi, np.pi, 6)
+    t = rng.normal(size=(6, 3))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    F = np.stack(
+        [
+            fundamental_from_essential(upright_essential(e, tt, p.G_v, p.G_u), p.K_v, p.K_u)
+            for e, tt in zip(eta, t, strict=True)
+        ]
+    )
+    batch = sampson_error_batch_px(F, xh_v, xh_u)
+    assert batch.shape == (6, 50)
+    for h in range(6):  # equal to rounding (the products run in another order)
+        np.testing.assert_allclose(
+            batch[h], sampson_error_px(F[h], xh_v, xh_u), rtol=1e-12, atol=1e-9
+        )
+    t_L = p.G_u @ p.t_u_from_v  # the translation in u's level frame
+    F_true = fundamental_from_essential(
+        upright_essential(p.eta_true_rad, t_L, p.G_v, p.G_u), p.K_v, p.K_u
+    )
+    assert np.abs(sampson_error_batch_px(F_true[None], xh_v, xh_u)).max() < 1e-9
+    r, _ = upright_residuals_and_jacobian(
+        p.eta_true_rad, t_L, xh_v, xh_u, p.K_v, p.K_u, p.G_v, p.G_u
+    )
+    assert np.abs(r).max() < 1e-9

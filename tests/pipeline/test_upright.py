@@ -15,7 +15,7 @@ from pipeline.essential import (
     sampson_error_px,
 )
 from pipeline.gravity import down_from_level_from_cam, level_from_cam_from_tilt_roll
-from pipeline.rotation import geodesic_angle_rad, rot_z
+from pipeline.rotation import rot_z
 from pipeline.upright import (
     _retract_prior_state,
     deleted_residuals_px,
@@ -34,6 +34,17 @@ from pipeline.upright import (
     upright_residuals_and_jacobian,
 )
 from tests.pipeline.two_view_data import make_pair
+
+
+def _rotation_gap_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle between two rotations, exact near 0: ``||R_a - R_b||_F / sqrt 2 = 2 sin(a/2)``.
+
+    ``geodesic_angle_rad`` takes an arccos of the trace, whose resolution near 0 is
+    ``sqrt(2 ulp(1))`` = 1.5e-8 rad per ulp: a rotation right to 1e-16 reads as
+    1.5e-8, 2.1e-8 or 3.0e-8 (the triad tests below failed so at suite seeds 10, 12).
+    """
+    return float(np.linalg.norm(R_a - R_b) / math.sqrt(2.0))
+
 
 # --- helpers ---------------------------------------------------------------------------
 
@@ -171,7 +182,7 @@ def test_pose_triad(rng):
     )
     np.testing.assert_allclose(J, Jn, rtol=1e-5, atol=1e-6)
     ref = refine_pose(R0, t0, *args, max_iterations=30, tolerance=1e-14)
-    assert geodesic_angle_rad(ref.R_u_from_v.T @ p.R_u_from_v) < 1e-10
+    assert _rotation_gap_rad(ref.R_u_from_v, p.R_u_from_v) < 1e-10
     assert ref.t_u_from_v @ p.t_u_from_v > 1 - 1e-12
 
 
@@ -216,16 +227,21 @@ def test_gravity_prior_triad(rng):
         min_sigma_px=0.05,
     )
     assert abs(wrap(ref.eta_rad - p.eta_true_rad)) < 1e-9
-    assert geodesic_angle_rad(ref.R_u_from_v.T @ p.R_u_from_v) < 1e-9
+    assert _rotation_gap_rad(ref.R_u_from_v, p.R_u_from_v) < 1e-9
     assert ref.covariance.shape == (7, 7)
     assert 0 < eta_variance_of_prior_state(ref) < np.radians(0.3) ** 2
 
 
 def test_gravity_prior_corrects_gravity_the_images_see(rng):
-    """With sharp images the estimated gravity moves toward the truth (relative part)."""
+    """With sharp images the estimated gravity moves toward the truth (relative part).
+
+    The RMS ratio over 8 pairs left (0.4, 0.95) at 19 of 200 suite seeds (2, 3, 13,
+    ...; up to 1.15); pooled it is 0.71, as predicted. Over 48 pairs it lay in
+    0.59-0.89 at 200 of 200 seeds (5th-95th percentile 0.62-0.80).
+    """
     s = np.radians(0.5)
     errs_given, errs_est = [], []
-    for _ in range(8):
+    for _ in range(48):
         p = make_pair(rng, pixel_noise_px=0.1, outlier_ratio=0.0, gravity_sigma_rad=s)
         xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
         ref = refine_pose_gravity_prior(

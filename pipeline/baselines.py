@@ -379,6 +379,44 @@ def _k1_gram(x, w, p, hx, hw, hp, m):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def _k1_orth_w(x, w):  # pragma: no cover - compiled
+    """In place: ``w <- w - x (x^* w) / (x^* x)``."""
+    xx = 0.0
+    xw = 0.0j
+    for i in range(x.size):
+        xx += x[i].real * x[i].real + x[i].imag * x[i].imag
+        xw += x[i].conjugate() * w[i]
+    c = xw / xx
+    for i in range(x.size):
+        w[i] -= c * x[i]
+
+
+@numba.njit(cache=True)
+def _k1_orth_p(x, w, p, hx, hw, hp):  # pragma: no cover - compiled
+    """In place: ``p`` minus its parts along ``x`` and ``w`` (``hp`` by the same map);
+    returns ``||p||`` before and after (``x`` and ``w`` nearly orthogonal)."""
+    xx = 0.0
+    ww = 0.0
+    pp = 0.0
+    xp = 0.0j
+    wp = 0.0j
+    for i in range(x.size):
+        xx += x[i].real * x[i].real + x[i].imag * x[i].imag
+        ww += w[i].real * w[i].real + w[i].imag * w[i].imag
+        pp += p[i].real * p[i].real + p[i].imag * p[i].imag
+        xp += x[i].conjugate() * p[i]
+        wp += w[i].conjugate() * p[i]
+    a = xp / xx
+    b = wp / ww
+    pp2 = 0.0
+    for i in range(x.size):
+        p[i] -= a * x[i] + b * w[i]
+        hp[i] -= a * hx[i] + b * hw[i]
+        pp2 += p[i].real * p[i].real + p[i].imag * p[i].imag
+    return np.sqrt(pp), np.sqrt(pp2)
+
+
+@numba.njit(cache=True)
 def _k1_update(x, w, p, hx, hw, hp, c0, c1, c2):  # pragma: no cover - compiled
     """In place: ``p <- c1 w + c2 p``, ``x <- c0 x + p`` (and the same for the products)."""
     for i in range(x.size):
@@ -418,12 +456,20 @@ def _lobpcg_single(
             theta, r, rn, xn = _k1_residual(x, hx)
             rel = rn / (abs(theta) * xn)
             since_fresh = 0
+            have_p = False  # restart: hp has drifted like hx
             if rel <= tol or it >= max_iterations:
                 break
         it += 1
         since_fresh += 1
         w = np.ascontiguousarray(precondition(r.reshape(-1, 1))[:, 0])
+        # Explicit orthogonalisation keeps the 3 x 3 problem well conditioned near
+        # convergence (without it the residual stalled near 1e-12 on the 10^6 grid).
+        _k1_orth_w(x, w)
         hw = np.ascontiguousarray(A @ w, dtype=np.complex128)
+        if have_p:
+            before, after = _k1_orth_p(x, w, p, hx, hw, hp)
+            # A direction that was almost all along x and w: its product is rounding noise.
+            have_p = after > 1e-6 * before
         m = 3 if have_p else 2
         gb, ga = _k1_gram(x, w, p, hx, hw, hp, m)
         d = np.sqrt(np.maximum(np.real(np.diag(gb)), 0.0))

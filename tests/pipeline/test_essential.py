@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pipeline.config import VerifyConfig
 from pipeline.essential import (
     PURE_ROTATION_TOL_RAD,
     RansacResult,
@@ -33,7 +34,9 @@ from pipeline.essential import (
     skew,
     triangulation_depths,
 )
+from pipeline.gravity import align_relative_rotation
 from pipeline.rotation import geodesic_angle_rad, rot_x, rot_z
+from pipeline.yaw import yaw_from_upright
 from tests.pipeline.two_view_data import default_K, make_pair
 
 #: Settings of the two robust routes in these tests (the two-view defaults).
@@ -597,9 +600,24 @@ def test_eight_point_on_a_plane_dominated_scene(rng, score):
     """80 % of the matches on the ground plane (as in rendered scenes). Rank-2
     hypotheses of planar samples fit the whole plane and outscore the truth; as seeds
     of the local optimisation they must not end as the result (they did: the pose
-    then kept no inlier at all, or the algebraic fit was 1.5 deg off)."""
-    errs = []
-    for _ in range(6):
+    then kept no inlier at all, or the algebraic fit was 1.5 deg off).
+
+    Measured over 1200 such pairs per score (200 suite seeds x 6): median rotation
+    error 0.115 deg (rank2) and 0.18 (essential). Two ways to end further off, which
+    the two-view stage handles: (1) the stopping rule ends RANSAC while the local
+    optimisation is 1-4.6 deg off with 56-99 % of the inliers (about 1 pair in 30;
+    the two-view refinement, re-selecting the inliers, takes it to five-point's
+    optimum: test_two_view.test_eight_point_plane_dominated_scenes); (2) the pose of
+    the other decomposition of the plane's homography, about 60 deg off, fitting the
+    plane's matches only (recall 0.78-0.83): 9 of 1200 pairs with rank2, 1 with
+    essential (five-point's full route: 1 in 300). It is not level (its residual
+    tilt equals its error), so the verify stage drops it. The 6-pair version of
+    this test (median < 0.35 deg, every pair within 3 deg, recall > 0.8) failed at
+    about 1 seed in 10; over 12 pairs the bounds below fail with probability about
+    1e-4 by a bootstrap of those pairs.
+    """
+    errs, big = [], 0
+    for _ in range(12):
         p = make_pair(
             rng,
             ground_fraction=0.8,
@@ -609,11 +627,12 @@ def test_eight_point_on_a_plane_dominated_scene(rng, score):
             outlier_ratio=0.2,
         )
         R, t, res = _eight(p, rng, score=score)
-        assert res.inlier_mask[p.is_inlier].mean() > 0.8
-        errs.append(_rot_err_deg(R, p))
-    # Measured over 30 such pairs: median 0.092 deg, max 0.27 (five-point 0.107, 0.19).
-    # The stopping rule may end RANSAC while the local optimisation is still 1.5-2.5
-    # deg off (about 1 pair in 30, with 85-95 % of the inliers); the two-view
-    # refinement, re-selecting the inliers, then takes it to five-point's optimum
-    # (test_two_view.test_eight_point_plane_dominated_scenes).
-    assert 0.01 < float(np.median(errs)) < 0.35 and max(errs) < 3.0
+        assert res.inlier_mask[p.is_inlier].mean() > 0.4  # lowest seen 0.556
+        err = _rot_err_deg(R, p)
+        if err > 10.0:  # (2): not level
+            tilt = math.degrees(yaw_from_upright(align_relative_rotation(R, p.G_v, p.G_u))[1])
+            assert tilt > VerifyConfig().max_residual_tilt_deg
+        big += err > 3.0
+        errs.append(err)
+    # 12-pair median: 0.029-0.69 deg over bootstrap draws (0.1 % quantile 0.05).
+    assert 0.01 < float(np.median(errs)) < 1.0 and big <= 2

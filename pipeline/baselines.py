@@ -595,18 +595,21 @@ def leading_eigenpair(
     similarity, so the same eigenvalues and the eigenvectors ``E^* z`` (the same estimator;
     the vector is mapped back). Its phases are then noise-sized, the start ``D^1/2 1`` *is*
     the Minimal cycles estimate, and the preconditioner is built on the real ``|E^* M E|``
-    (applied to real and imaginary parts). It took 2.4x fewer iterations on the 10^6 grid
-    (96 against 231), but it makes the spectral method run the other estimator first, and
-    where the eigenvector is too small for its phases to be determined in double precision
-    (below) LOBPCG leaves them near the start, i.e. near the other estimate.
+    (applied to real and imaginary parts). It took 2.8x fewer iterations on the 10^6 grid
+    (83 against 236, 35 s against 69 s of CPU with the Minimal cycles run included), but
+    it makes the spectral method run the other estimator first, so it is not the default.
 
     Numerical note, measured (``benchmarks/results/README.md``, spectral section): with
-    uniform noise on ``[-pi/8, pi/8]`` the leading eigenvector of a large grid or random
-    geometric graph localises (``ipr_n`` 5 on a 100^2 grid, 190 on 300^2, 660 on 1000^2);
-    half its entries are then below 1e-9 (300^2) or 1e-15 (1000^2) of ``1 / sqrt(N)``, and
-    their phases are fixed by the last digits of the solve: LOBPCG at relative residual
-    1e-10 and an ARPACK shift-invert reference agree on the eigenvalue and to 1 - 1e-14 on
-    ``|<z_ref, z>|``, yet their W differ (0.96 against 0.20 on 300^2).
+    uniform noise on ``[-pi/8, pi/8]`` the leading eigenvector of a large grid localises
+    (``ipr_n`` about 3 at 50^2, 10 at 100^2, 50 at 200^2, 30-330 at 300^2, 657 at
+    1000^2; at pi/32 it stays near 1). Most of its entries are then tiny (on the 1000^2
+    grid 83 % of the cameras have ``|z_v| sqrt(N) < 1e-6``), and their phases are fixed by
+    the last digits of the solve, not by the data: two solves converged to 1e-13 (both
+    gauges) agree on the eigenvalue to 1e-12 and on ``|<z, z'>|`` to 1e-13, but their
+    phases differ by a median 1.2 rad at the 68 % of cameras with ``|z_v| sqrt(N) < 1e-9``
+    and their W are 3.3 and 2.5. Already at 300^2, LOBPCG at residual 1e-10 and an ARPACK
+    shift-invert reference agree on the eigenvalue and on ``|<z_ref, z>|`` to 1e-14, yet
+    their W are 0.96 and 0.20.
 
     Returns
     -------

@@ -161,27 +161,37 @@ def test_camnet_config_is_accepted(rng):
 # --- noise bands ---------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    ("route", "lo", "hi"),
-    [
-        ("upright", 0.005, 0.06),
-        ("five-point", 0.005, 0.09),
-        ("eight-point", 0.005, 0.09),
-    ],
-)
-def test_noise_bands(rng, route, lo, hi):
-    """Median |eta error| with 0.5 px of noise and 20 % outliers lies in a two-sided band."""
+@pytest.mark.parametrize("route", ROUTES)
+def test_noise_bands(rng, route):
+    """Median |eta error| with 0.5 px of noise and 20 % outliers lies in a two-sided band.
+
+    Measured over 100 suite seeds x 12 pairs per route: pooled median 0.035 deg
+    (upright), 0.037 (five-point), 0.038 (eight-point); the median of 12 pairs lay in
+    0.011-0.073 deg for every route. The upright band was 0.005-0.06, tighter than the
+    others' for no measured reason: it failed at 4 of 100 seeds (medians up to
+    0.073); with exact gravity the upright route is no more precise in eta than the
+    refined five-point one on these pairs. One band for all: 0.005-0.09.
+
+    A random wrong match within the threshold of its true epipolar line is an inlier
+    for every route (``_separable_pair``): 0.12-0.16 per pair are kept (750 pairs;
+    3 on 1 pair in 250, which failed the earlier "at most 2" at seeds 74 and 82).
+    Asserted instead: each kept one fits the true geometry within 1.5 thresholds
+    (the threshold plus the estimate's own error; largest seen 1.71 px), and at most
+    4 per pair (Poisson(0.16): 1e-6).
+    """
+    thr = TwoViewConfig().ransac_threshold_px
     errs = []
     for _ in range(12):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
         model, info = _run(p, route)
         assert info.ok
-        assert (info.inlier_mask & ~p.is_inlier).sum() <= 2
+        kept = info.inlier_mask & ~p.is_inlier
+        assert kept.sum() <= 4 and np.all(_true_sampson_px(p)[kept] < 1.5 * thr)
         # (Before its Sampson refinement the eight-point route kept only 60 %.)
         assert info.inlier_mask[p.is_inlier].mean() > 0.9
         assert 0.3 < info.sampson_rms_px < 0.8  # about sqrt(2) * 0.5 px, projected
         errs.append(_err_deg(model, p))
-    assert lo < float(np.median(errs)) < hi
+    assert 0.005 < float(np.median(errs)) < 0.09
 
 
 def _rot_err_deg(model, p) -> float:
@@ -191,18 +201,31 @@ def _rot_err_deg(model, p) -> float:
 def test_eight_point_recovers_the_rotation(rng):
     """Non-planar points, 0.5 px of noise, 20 % outliers: the eight-point route ends at
     the Sampson optimum, the five-point route's (both refined the same way), so its
-    rotation error is that of the data (measured over 3 x 12 pairs: medians 0.036-0.066
-    deg, max 0.114; it was 0.2-0.9 deg on rendered pairs at the algebraic fit)."""
-    errs, gaps = [], []
+    rotation error is that of the data (measured over 100 suite seeds x 10 pairs:
+    medians of 10 in 0.036-0.092 deg, largest error 0.19; it was 0.2-0.9 deg on
+    rendered pairs at the algebraic fit).
+
+    Same optimum: over 300 pairs the two routes ended with the same inlier set on 286,
+    and then within 2.4e-6 deg of each other; on the other 14 the sets differed by one
+    or two matches at the threshold (once 16) and the rotations by 0.01-0.08 deg. So
+    the gap is asserted per pair with equal sets, not as a count of small gaps (at
+    least 9 of 10 below 1e-5 deg failed at 6 of 100 seeds, e.g. 10 and 13; a gap
+    below 0.05 deg at 1, seed 21 with 0.06). At least 6 of 10 equal sets: binomial
+    (10, 0.047) gives 5 or more differing with probability 6e-5.
+    """
+    errs, gaps, same = [], [], 0
     for _ in range(10):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.2)
-        m8, _ = _run(p, "eight-point")
-        m5, _ = _run(p, "five-point")
+        m8, i8 = _run(p, "eight-point")
+        m5, i5 = _run(p, "five-point")
         errs.append(_rot_err_deg(m8, p))
-        gaps.append(math.degrees(geodesic_angle_rad(m8.R_u_from_v.T @ m5.R_u_from_v)))
+        gap = math.degrees(geodesic_angle_rad(m8.R_u_from_v.T @ m5.R_u_from_v))
+        if np.array_equal(i8.inlier_mask, i5.inlier_mask):
+            same += 1
+            assert gap < 1e-5
+        gaps.append(gap)
     assert 0.01 < float(np.median(errs)) < 0.1 and max(errs) < 0.25
-    # Same optimum: equal to 1e-5 deg on (nearly) every pair.
-    assert sum(g < 1e-5 for g in gaps) >= 9 and max(gaps) < 0.05
+    assert same >= 6 and max(gaps) < 0.15
 
 
 def test_eight_point_plane_dominated_scenes(rng):
@@ -339,8 +362,13 @@ def test_eight_point_eta_sigma_is_calibrated(rng):
     # Refined on the Sampson error, the eight-point estimate is the optimum whose
     # covariance eta_sigma describes (it was an xfail while the route stopped at the
     # algebraic fit: RMS z 1.3-1.6).
+    # Over 100 suite seeds x 12 pairs the pooled RMS z was 1.035, but the RMS of 12
+    # left (0.5, 1.4) at 5 seeds (e.g. 9: 1.42; up to 1.70): for exactly calibrated
+    # normal z it is sqrt(chi2_12 / 12), above 1.4 with probability 2.4 %. Over 60
+    # pairs, with RMS z 1.035, the band is left with probability about 1e-4
+    # (chi-square, Wilson-Hilferty); band unchanged.
     z = []
-    for _ in range(12):
+    for _ in range(60):
         p = make_pair(rng, pixel_noise_px=0.5, outlier_ratio=0.0, num_points=100)
         model, _ = _run(p, "eight-point", ransac_max_iterations=300)
         z.append(wrap(model.eta_rad - p.eta_true_rad) / model.eta_sigma_rad)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import resource
 import sys
 import time
@@ -548,8 +549,8 @@ def spectral_tolerance_study(
     cameras with ``|z_v| sqrt(N) < 1e-12`` (entries whose phases the last digits decide),
     that of the anchor, W of the spectral method and of the Minimal cycles-algorithm.
 
-    Writes ``spectral_tolerance.csv`` and ``spectral_localisation.csv``; returns both lists
-    of rows.
+    Writes ``spectral_tolerance.csv``, ``spectral_localisation.csv`` and ``meta.json``;
+    returns both lists of rows.
     """
     import dataclasses
     import itertools
@@ -563,6 +564,7 @@ def spectral_tolerance_study(
     def theta_of(z, graph):
         return wrap(np.angle(z) - np.angle(z[graph.anchor]))
 
+    t_start = time.perf_counter()
     base = SO2Config(method="spectral", spectral_solver="lobpcg", yaw_std="none")
     rows = []
     for name in cases:
@@ -637,6 +639,24 @@ def spectral_tolerance_study(
         logger.info("spectral localisation grid-%d pi/%d: N*IPR %.3g", side, div, e.ipr_n)
     _common.write_csv(Path(out_dir) / "spectral_tolerance.csv", rows)
     _common.write_csv(Path(out_dir) / "spectral_localisation.csv", loc)
+    _common.write_meta(
+        out_dir,
+        command=sys.argv,
+        seeds={
+            "base_seed": seed,
+            "tolerance_graphs": "default_rng([base_seed, 2, size])",
+            "localisation_graphs": "default_rng([base_seed, 3, side, divisor, trial])",
+        },
+        timings_s={"total": time.perf_counter() - t_start},
+        extra={
+            "cases": {c: list(SPECTRAL_TOLERANCE_CASES[c]) for c in cases},
+            "tolerances": list(tolerances),
+            "sides": list(sides),
+            "eps_bar_divisors": list(divisors),
+            "trials": trials,
+            "load_average_end": list(os.getloadavg()),
+        },
+    )
     return rows, loc
 
 

@@ -606,7 +606,7 @@ def leading_eigenpair(
     grid 83 % of the cameras have ``|z_v| sqrt(N) < 1e-6``), and their phases are fixed by
     the last digits of the solve, not by the data: two solves converged to 1e-13 (both
     gauges) agree on the eigenvalue to 1e-12 and on ``|<z, z'>|`` to 1e-13, but their
-    phases differ by a median 1.2 rad at the 68 % of cameras with ``|z_v| sqrt(N) < 1e-9``
+    phases differ by a median 1.1 rad at the 70 % of cameras with ``|z_v| sqrt(N) < 1e-9``
     and their W are 3.3 and 2.5. Already at 300^2, LOBPCG at residual 1e-10 and an ARPACK
     shift-invert reference agree on the eigenvalue and on ``|<z_ref, z>|`` to 1e-14, yet
     their W are 0.96 and 0.20.

@@ -437,7 +437,7 @@ def _lobpcg_single(
     compiled loops (two passes per step besides the matrix and preconditioner products;
     the block form's dense products cost 0.3 s per step on 10^6 cameras here).
     """
-    x = np.ascontiguousarray(x[:, 0], dtype=np.complex128)
+    x = np.array(x[:, 0], dtype=np.complex128)  # a copy: updated in place below
     x /= np.linalg.norm(x)
     hx = np.ascontiguousarray(A @ x, dtype=np.complex128)
     p = np.zeros_like(x)

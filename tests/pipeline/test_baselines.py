@@ -185,7 +185,9 @@ def test_lobpcg_largest_against_eigh(rng):
         assert np.allclose(V.conj().T @ V, np.eye(k), atol=1e-12)
     # The single-vector form (Gram matrices, compiled loops): the same pair.
     x = rng.standard_normal((n, 1)) + 1j * rng.standard_normal((n, 1))
+    x_in = x.copy()
     theta, V, it, rel = _lobpcg_single(A, x, lambda R: R, 1e-12, 2000)
+    assert np.array_equal(x, x_in)  # the start is not overwritten
     assert rel <= 1e-12 and 5 < it < 2000 and theta[0] == pytest.approx(vals[-1], abs=1e-10)
     assert abs(np.vdot(vecs[:, -1], V[:, 0])) == pytest.approx(1.0, abs=1e-12)
     # Iterating past convergence (tol below the rounding floor) must not lose the vector.

@@ -586,7 +586,8 @@ def leading_eigenpair(
     otherwise; ``sigma I - M`` is then Hermitian positive definite) by one V-cycle of pyamg
     smoothed aggregation (energy-minimising prolongation, Gauss-Seidel forward before and
     backward after, so the cycle is symmetric), built on the complex matrix itself with
-    near-null candidate ``D^1/2 1``. Start: ``D^1/2 1`` (ones unnormalised; the noise-free
+    near-null candidate ``D^1/2 1`` relaxed by ``spectral_amg_candidate_sweeps`` symmetric
+    Gauss-Seidel sweeps on ``sigma I - M`` (which gives it the local phases of ``M``). Start: ``D^1/2 1`` (ones unnormalised; the noise-free
     eigenvector up to the unknown phases), further block columns random
     (``spectral_seed``).
 
@@ -641,6 +642,11 @@ def _leading_eigenpair(
         raise ConfigError(f"so2.spectral_block_size must be >= 1, got {k}")
     if not config.spectral_tol > 0:
         raise ConfigError(f"so2.spectral_tol must be > 0, got {config.spectral_tol!r}")
+    if config.spectral_amg_candidate_sweeps < 0:
+        raise ConfigError(
+            "so2.spectral_amg_candidate_sweeps must be >= 0, got "
+            f"{config.spectral_amg_candidate_sweeps!r}"
+        )
     if not config.spectral_amg_shift > 0:
         raise ConfigError(f"so2.spectral_amg_shift must be > 0, got {config.spectral_amg_shift!r}")
     if kind == "lobpcg" and n < 4 * k:
@@ -677,10 +683,12 @@ def _leading_eigenpair(
         lam_bound = 1.0 if config.spectral_normalized else float(deg.max())
         sigma = (1.0 + config.spectral_amg_shift) * lam_bound
         x0 = 1.0 / scale
+        sweeps = {"sweep": "symmetric", "iterations": int(config.spectral_amg_candidate_sweeps)}
         smoothers = {
             "smooth": "energy",
             "presmoother": ("gauss_seidel", {"sweep": "forward"}),
             "postsmoother": ("gauss_seidel", {"sweep": "backward"}),
+            "improve_candidates": (("block_gauss_seidel", sweeps), None),
         }
         if gauge is None:
             P = (sp.identity(n, format="csr") * sigma - H).tocsr()

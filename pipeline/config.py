@@ -85,6 +85,9 @@ class SO2Config:
     spectral_gauge: Literal["none", "minimal-cycles"] = "none"
     # AMG preconditioner of (1 + shift) lambda_bound I - M (dimensionless, > 0).
     spectral_amg_shift: float = 1e-3
+    # Gauss-Seidel sweeps relaxing the AMG near-null candidate D^1/2 1 towards the phases of
+    # M (count; pyamg's default 4 took 236 LOBPCG iterations on the 10^6 grid, 32 took 139).
+    spectral_amg_candidate_sweeps: int = 32
     # Per-camera yaw std: exact diag(L_w^-1), an effective-resistance sketch with
     # yaw_std_probes random probes (relative error ~ sqrt(2 / probes) on the variance), or
     # none; "auto": exact up to yaw_std_exact_max_cameras, sketch up to

@@ -293,6 +293,7 @@ def test_spectral_bad_solver():
         ("spectral_block_size", 0, "so2.spectral_block_size must be >= 1, got 0"),
         ("spectral_tol", 0.0, r"so2.spectral_tol must be > 0, got 0.0"),
         ("spectral_amg_shift", -1.0, r"so2.spectral_amg_shift must be > 0, got -1.0"),
+        ("spectral_amg_candidate_sweeps", -2, "so2.spectral_amg_candidate_sweeps must be >= 0"),
     ):
         with pytest.raises(ConfigError, match=match):
             estimate_spectral(g, SO2Config(method="spectral", **{key: value}))

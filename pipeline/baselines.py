@@ -596,9 +596,9 @@ def leading_eigenpair(
     similarity, so the same eigenvalues and the eigenvectors ``E^* z`` (the same estimator;
     the vector is mapped back). Its phases are then noise-sized, the start ``D^1/2 1`` *is*
     the Minimal cycles estimate, and the preconditioner is built on the real ``|E^* M E|``
-    (applied to real and imaginary parts). It took 2.8x fewer iterations on the 10^6 grid
-    (83 against 236, 35 s against 69 s of CPU with the Minimal cycles run included), but
-    it makes the spectral method run the other estimator first, so it is not the default.
+    (applied to real and imaginary parts). On the 10^6 grid it took 86 iterations against
+    139, and the same CPU time (39 s each, its Minimal cycles run included); it is not the
+    default because it makes the spectral method run the other estimator first.
 
     Numerical note, measured (``benchmarks/results/README.md``, spectral section): with
     uniform noise on ``[-pi/8, pi/8]`` the leading eigenvector of a large grid localises
@@ -608,7 +608,7 @@ def leading_eigenpair(
     the last digits of the solve, not by the data: two solves converged to 1e-13 (both
     gauges) agree on the eigenvalue to 1e-12 and on ``|<z, z'>|`` to 1e-13, but their
     phases differ by a median 1.1 rad at the 70 % of cameras with ``|z_v| sqrt(N) < 1e-9``
-    and their W are 3.3 and 2.5. Already at 300^2, LOBPCG at residual 1e-10 and an ARPACK
+    and their W are 3.4 and 5.1. Already at 300^2, LOBPCG at residual 1e-10 and an ARPACK
     shift-invert reference agree on the eigenvalue and on ``|<z_ref, z>|`` to 1e-14, yet
     their W are 0.96 and 0.20.
 

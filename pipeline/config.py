@@ -81,7 +81,7 @@ class SO2Config:
     spectral_block_size: int = 1  # LOBPCG block (vectors); 1 was fastest here (results README)
     spectral_seed: int = 0  # seed of the random block columns beyond the first
     # LOBPCG basis: the measurements as given ("none"), or gauge-transformed by the Minimal
-    # cycles estimate (the same eigenproblem, fewer iterations, but runs that estimator first).
+    # cycles estimate (the same eigenproblem, fewer iterations, runs that estimator first).
     spectral_gauge: Literal["none", "minimal-cycles"] = "none"
     # AMG preconditioner of (1 + shift) lambda_bound I - M (dimensionless, > 0).
     spectral_amg_shift: float = 1e-3

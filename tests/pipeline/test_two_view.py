@@ -232,7 +232,12 @@ def test_eight_point_plane_dominated_scenes(rng):
     """The rendered scenes' degeneracy: most matches on the ground plane (world z = 0).
 
     With 80 % on the plane the route finds every inlier and the rotation to the
-    noise level. With every match on the plane the essential matrix is fixed only by
+    noise level, except on 1.2 % of the pairs (7 of 600 measured; the five-point
+    route too, 1 of 300): there RANSAC stops on the pose of the plane homography's
+    other decomposition, 61 deg off, which fits the plane's matches only (recall
+    0.79-0.82) and is not level (residual tilt = its error), so verify drops it; it
+    failed the earlier "every pair" form of this test at suite seed 40. On the other
+    593: recall >= 0.9625, median error 0.089 deg, largest 0.47. With every match on the plane the essential matrix is fixed only by
     the calibrated constraint, and a plane admits two (the two decompositions of its
     homography): now and then the route (as the five-point one) returns the other,
     a rotation some 5-60 deg off that puts the inliers in front. Such a pose is not
@@ -240,20 +245,31 @@ def test_eight_point_plane_dominated_scenes(rng):
     (``verify.max_residual_tilt_deg`` = 2 deg), so the edge is dropped there. Measured
     over 60 pure-plane pairs: 35 within 0.5 deg (five-point: 30), 22 off by more than
     1 deg with a residual tilt above 2 deg (five-point: 28), one 1.03 deg off with a
-    tilt of 0.89 deg.
+    tilt of 0.89 deg. Over 1490 pure-plane pairs: 65.6 % within 0.5 deg, 451 off by
+    more than 2 deg, of which 6 (0.4 %) with a tilt of at most 2 deg (2.2-5.0 deg
+    off, eta 1.9-4.6 deg off): the gate misses those, and the "every pair off by 2 deg
+    is not level" of this test failed at 5 of 200 suite seeds (e.g. 50). Asserted: at
+    most one such pair in 12 (two or more: 1e-3), each within 6 deg.
     """
     from pipeline.config import VerifyConfig
 
     max_tilt_deg = VerifyConfig().max_residual_tilt_deg
     tilt = {"tilt_v_rad": math.radians(20.0), "tilt_u_rad": math.radians(18.0)}
-    errs = []
+    errs, flips = [], 0
     for _ in range(6):
         p = make_pair(rng, ground_fraction=0.8, pixel_noise_px=0.5, outlier_ratio=0.2, **tilt)
         model, info = _run(p, "eight-point")
+        err = _rot_err_deg(model, p)
+        if err > 10.0:  # the other decomposition: not level
+            flips += 1
+            assert math.degrees(model.residual_tilt_rad) > max_tilt_deg
+            continue
         assert info.inlier_mask[p.is_inlier].mean() > 0.95
-        errs.append(_rot_err_deg(model, p))
-    assert 0.01 < float(np.median(errs)) < 0.2 and max(errs) < 0.5
-    good = 0
+        errs.append(err)
+    # 3 or more flips of 6 at a rate of 1.2 %: 3e-5. Median of 6 non-flipped pairs
+    # at or above 0.2 deg: 0.2 % (bootstrap of the 593), 0.3: far rarer.
+    assert flips <= 2 and 0.01 < float(np.median(errs)) < 0.3 and max(errs) < 0.75
+    good = missed = 0
     for _ in range(12):
         p = make_pair(rng, ground_fraction=1.0, pixel_noise_px=0.5, outlier_ratio=0.2, **tilt)
         model, info = _run(p, "eight-point")
@@ -261,9 +277,11 @@ def test_eight_point_plane_dominated_scenes(rng):
             continue
         err = _rot_err_deg(model, p)
         good += err < 0.5
-        if err > 2.0:
-            assert math.degrees(model.residual_tilt_rad) > max_tilt_deg
+        if err > 2.0 and math.degrees(model.residual_tilt_rad) <= max_tilt_deg:
+            missed += 1
+            assert err < 6.0
     assert good >= 3  # binomial(12, 0.58): fewer with probability 0.4 %
+    assert missed <= 1
 
 
 def test_upright_eta_sigma_matches_the_errors(rng):

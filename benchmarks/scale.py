@@ -517,7 +517,8 @@ def _reference_eigenvector(graph, kind: str) -> tuple[float, np.ndarray, float]:
     H = (d @ hermitian_measurement_matrix(graph) @ d).tocsc()
     lu = spla.splu((H - sp.identity(n, format="csc")).tocsc())
     op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.complex128)
-    vals, vecs = spla.eigsh(H, k=2, sigma=1.0, which="LM", OPinv=op, tol=1e-14)
+    v0 = np.full(n, 1.0 / np.sqrt(n), dtype=np.complex128)  # ARPACK's default start is random
+    vals, vecs = spla.eigsh(H, k=2, sigma=1.0, which="LM", OPinv=op, tol=1e-14, v0=v0)
     j = int(np.argmax(vals))
     z = vecs[:, j] / np.linalg.norm(vecs[:, j])
     lam = float(vals[j])

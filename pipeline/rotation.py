@@ -26,6 +26,18 @@ def rot_z(angle_rad: float) -> np.ndarray:
 
 
 def geodesic_angle_rad(R: np.ndarray) -> float:
-    """Rotation angle of ``R`` (its geodesic distance to the identity), in [0, pi]."""
-    cos_angle = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.arccos(cos_angle))
+    """Rotation angle of ``R`` (its geodesic distance to the identity), in [0, pi].
+
+    ``atan2(|axis part|, cos part)`` from ``R - R^T = 2 sin(a) [u]_x`` and
+    ``trace R = 1 + 2 cos(a)``: exact near 0 and near pi, where ``arccos`` of the trace alone
+    cannot show angles below ~1.5e-8 rad (its slope is infinite at 1).
+
+    >>> geodesic_angle_rad(rot_z(1e-12))
+    1e-12
+    >>> round(geodesic_angle_rad(rot_x(3.0)), 12)
+    3.0
+    """
+    R = np.asarray(R, dtype=np.float64)
+    sin_part = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    cos_part = 0.5 * (np.trace(R) - 1.0)
+    return float(np.arctan2(sin_part, cos_part))

@@ -49,6 +49,7 @@ __all__ = [
     "SPECTRAL_TOLERANCE_CASES",
     "add_arguments",
     "measure_case",
+    "merge_scale_runs",
     "read_scale_csv",
     "run",
     "run_scale",
@@ -120,6 +121,7 @@ COLUMNS = (
     "converged",
     "solver_residual",
     "note",
+    "source",
 )
 _TABLE = (
     "case",
@@ -417,6 +419,57 @@ def read_scale_csv(path: str | Path) -> list[dict]:
     return _common.read_csv(path, int_columns=("N", "M", "iterations", "ref_iterations"))
 
 
+def merge_scale_runs(out_dir: str | Path, sources: Sequence[str | Path]) -> list[dict]:
+    """Join the ``scale.csv`` of several runs (folders) into ``out_dir``, then plot.
+
+    A (case, method) row of a later source replaces an earlier one, so a re-run of some
+    estimators updates an older, fuller run. Every row's ``source`` names its folder, and
+    ``meta.json`` records each source's command and machine. The graphs are the same in
+    every run with the same base seed (checked).
+
+    Raises
+    ------
+    ConfigError
+        A source has no ``scale.csv`` or another base seed.
+    """
+    import json
+
+    from pipeline.errors import ConfigError
+
+    out = Path(out_dir)
+    by_key: dict = {}
+    merged_from = []
+    seeds = None
+    for src in map(Path, sources):
+        try:
+            rows = read_scale_csv(src / "scale.csv")
+        except OSError as exc:
+            raise ConfigError(f"--merge {src}: no scale.csv ({exc.strerror})") from None
+        meta_path = src / "meta.json"
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        seed = meta.get("seeds", {}).get("base_seed")
+        if seeds is not None and seed is not None and seed != seeds:
+            raise ConfigError(f"--merge {src}: base seed {seed}, not {seeds} as before")
+        seeds = seed if seeds is None else seeds
+        merged_from.append(
+            {"folder": str(src), "command": meta.get("command"), "machine": meta.get("machine")}
+        )
+        for r in rows:
+            r["source"] = r.get("source") or str(src)
+            by_key[(r["case"], r["method"])] = r
+    rows = sorted(by_key.values(), key=lambda r: (r["family"], _ALL_CASES[r["case"]][1]))
+    _common.write_csv(out / "scale.csv", rows, COLUMNS)
+    _plot(out, rows)
+    _common.write_meta(
+        out,
+        command=sys.argv,
+        seeds={"base_seed": seeds},
+        timings_s={},
+        extra={"merged_from": merged_from, "eps_bar_rad": EPS_BAR_RAD},
+    )
+    return rows
+
+
 def _plot(out: Path, rows: list[dict]) -> dict:
     import matplotlib
 
@@ -687,6 +740,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-plots", action="store_true", help="write no PNG files")
     parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="instead: join the scale.csv of these runs into --out (a later run's rows "
+        "replace an earlier one's for the same case and estimator) and plot",
+    )
+    parser.add_argument(
         "--replot",
         action="store_true",
         help="instead: redraw the plots and reprint the table from OUT/scale.csv (a partial run)",
@@ -709,6 +770,13 @@ def run(args: argparse.Namespace) -> int:
     if args.budget_s <= 0:
         raise ConfigError(f"--budget-s {args.budget_s}: must be positive")
     out = Path(args.out) if args.out else _common.default_out_dir("scale")
+    if args.merge:
+        if not args.out:
+            raise ConfigError("--merge needs --out (the folder to write)")
+        rows = merge_scale_runs(out, args.merge)
+        print(_common.format_table(rows, _TABLE, floatfmt=".3g"))
+        print(f"wrote {out}")
+        return 0
     if args.replot:
         rows = read_scale_csv(out / "scale.csv")
         _plot(out, rows)

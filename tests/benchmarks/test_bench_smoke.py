@@ -407,6 +407,44 @@ def test_cycle_diagnosis_counts_the_cycle_no_estimator_can_unwrap():
     assert _cycle_diagnosis(g2, truth2, cfg, info2.k_hat)["cycles_k_wrong"] == 0
 
 
+def test_merge_scale_runs_later_rows_replace_earlier(tmp_path):
+    from benchmarks import _common
+    from benchmarks.scale import COLUMNS, merge_scale_runs, read_scale_csv
+    from pipeline.errors import ConfigError
+
+    def run_dir(name, rows, seed=0):
+        d = tmp_path / name
+        _common.write_csv(d / "scale.csv", rows, COLUMNS)
+        (d / "meta.json").write_text(json.dumps({"command": name, "seeds": {"base_seed": seed}}))
+        return d
+
+    base = {"family": "grid", "N": 400, "status": "ok", "estimate_s": 0.1, "ref_s": 0.2}
+    a = run_dir(
+        "a",
+        [
+            {**base, "case": "grid-20", "method": "minimal-cycles", "W": 0.5},
+            {**base, "case": "grid-20", "method": "shonan2", "W": 0.7},
+            {**base, "case": "grid-100", "family": "grid", "method": "minimal-cycles", "W": 0.4},
+        ],
+    )
+    b = run_dir("b", [{**base, "case": "grid-20", "method": "minimal-cycles", "W": 0.25}])
+    rows = merge_scale_runs(tmp_path / "m", [a, b])
+    got = {(r["case"], r["method"]): (r["W"], Path(r["source"]).name) for r in rows}
+    assert got == {
+        ("grid-20", "minimal-cycles"): (0.25, "b"),
+        ("grid-20", "shonan2"): (0.7, "a"),
+        ("grid-100", "minimal-cycles"): (0.4, "a"),
+    }
+    assert [r["case"] for r in rows] == ["grid-20", "grid-20", "grid-100"]  # case order
+    assert len(read_scale_csv(tmp_path / "m" / "scale.csv")) == 3
+    meta = json.loads((tmp_path / "m" / "meta.json").read_text())
+    assert [m["command"] for m in meta["merged_from"]] == ["a", "b"]
+    with pytest.raises(ConfigError, match=r"c: base seed 3, not 0"):
+        merge_scale_runs(tmp_path / "x", [a, run_dir("c", [], seed=3)])
+    with pytest.raises(ConfigError, match=r"nothing: no scale.csv"):
+        merge_scale_runs(tmp_path / "x", [tmp_path / "nothing"])
+
+
 def test_run_scale_rejects_unknown_case_and_method(tmp_path):
     from benchmarks.scale import run_scale
 

@@ -27,21 +27,23 @@ Matching
     float rounding at exact ties (tests/pipeline/test_matching.py).
 
     Measured (4000 RootSIFT features per image, rendered 640 x 480 views of
-    configs/grid_5x5.yaml, CPU time per pair on one core, load average ~4): the BLAS
-    product alone 48 ms; ``"blas"`` 60-64 ms; the former numpy version (the whole
-    4000 x 4000 matrix at once and six passes over it) 125-135 ms, 230 ms of CPU per
-    pair in the stage with multi-threaded BLAS; ``cv2.BFMatcher`` knn + reverse match
-    950 ms (one OpenCV thread). The 25-camera matching stage (300 pairs) went from
-    69 s to 22 s of CPU time.
+    configs/grid_5x5.yaml; ``camnet bench frontend --matcher-study``, CPU time per pair
+    on one thread, benchmarks/results/frontend/README.md): ``"blas"`` 47-72 ms
+    (the BLAS product alone 48 ms of it at the lower figure), ``"opencv"`` 780-1075 ms
+    in the same runs, i.e. 15x. The former numpy version (the whole 4000 x 4000
+    matrix at once and six passes over it) took 125-135 ms where ``"blas"`` took
+    60-64 ms. The 25-camera matching stage (300 pairs) went from 57.4 s wall / 69 s CPU
+    to 13.7 s wall / 23 s CPU (two threads) on a quiet machine, with the same matches.
 
     Rejected, with figures:
 
     - Approximate nearest neighbours, OpenCV FLANN kd-trees (``cv2.flann_Index``,
-      index built once per image, both directions queried): 4 trees and 32 checks took
-      110 ms per pair for the two queries (+25 ms per index) and lost 13% of the exact
-      matches (770 of 887 shared); 64 checks 215 ms and 6% lost. At 8000 features per
-      image: 258 ms against 225 ms for the exact matcher. Slower and worse at every
-      setting tried, so not offered.
+      index built once per image, both directions queried), same runs as above: 1 tree
+      and 32 checks 99 ms per pair (+9 ms per index), 30% of the exact matches lost;
+      4 trees and 32 / 64 / 128 checks 139 / 243 / 429 ms (+28 ms per index), 15 / 7 /
+      3% lost, against 72 ms for the exact ``"blas"``. At 8000 features per image (2x
+      upscaled views): 258 ms for 4 trees and 32 checks against 225 ms exact. Slower
+      and worse at every setting tried, so not offered.
     - Pre-emptive matching (Wu, VisualSFM [3]_: match the top-k features first, skip
       pairs with few matches): on the grid_5x5 renders the top-k matches hardly
       separate the 101 pairs that verify from the 194 the prefilter drops. Matches

@@ -19,8 +19,9 @@ from pipeline.io.schema import validate
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: Measured on this machine: RMS 0.012 deg, max 0.020 deg (default config, layout seed 0;
-#: 0.023 / 0.036 with an earlier two-view stage). The bounds keep a 2.5-3x margin.
+#: Measured on this machine: RMS 0.0073 deg, max 0.0154 deg (default config, layout seed
+#: 0, commit cda5ec6; 0.012 / 0.020 and 0.023 / 0.036 with earlier two-view stages). The
+#: bounds keep a 4x margin.
 MAX_RMS_ALIGNED_DEG = 0.03
 MAX_MAX_ALIGNED_DEG = 0.06
 

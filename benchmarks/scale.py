@@ -167,10 +167,11 @@ def _cycle_diagnosis(graph, truth, cfg, k_hat: np.ndarray) -> dict:
     """Why a K class is wrong: per cycle of the estimator's T-minimal basis (rebuilt, untimed).
 
     ``cycles_eps_ge_pi`` counts the cycles whose noise sum ``|r_h eps|`` is at least pi: on
-    them the rounding of Algorithm 2 cannot find ``r_h K_bar`` (Remark 5.1), and neither can
-    any estimator that knows only ``eta`` (the cycle's misclosure is ``r_h eps`` mod 2 pi).
-    ``cycles_k_wrong`` counts the cycles with ``r_h K_hat != r_h K_bar``; when it is no larger
-    than ``cycles_eps_ge_pi`` the estimator is right on every cycle that can be right.
+    them the rounding of Algorithm 2 cannot find ``r_h K_bar`` (Remark 5.1; the cycle's
+    misclosure is ``r_h eps`` mod 2 pi, which rounds to the other integer). A method that
+    weighs all cycles jointly can still be right there (GTSAM's fastSync keeps the K class on
+    RGG 10^4). ``cycles_k_wrong`` counts the cycles with ``r_h K_hat != r_h K_bar``; when the
+    two are equal the rounding went wrong only where Remark 5.1 says it must.
     """
     from pipeline.cycles import minimal_cycles
     from pipeline.graph import adjacency

@@ -377,7 +377,7 @@ def test_run_scale_smoke(tmp_path):
     assert (tmp_path / "scale_time.png").exists() and (tmp_path / "meta.json").exists()
 
 
-def test_cycle_diagnosis_counts_the_cycle_no_estimator_can_unwrap():
+def test_cycle_diagnosis_counts_the_cycle_the_rounding_cannot_unwrap():
     # A ring of 8 with eps = 0.45 rad on every edge: the one cycle's noise sum is 3.6 >= pi,
     # so its misclosure wraps to 3.6 - 2 pi and the rounding picks the other K.
     from benchmarks.scale import _cycle_diagnosis

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse import csgraph
 
 from pipeline.errors import InputError
 from pipeline.types import MeasurementGraph
@@ -260,15 +259,46 @@ def connected_components(graph: MeasurementGraph) -> tuple[int, np.ndarray]:
     n = graph.num_cameras
     if n == 0:
         return 0, np.zeros(0, dtype=np.int32)
-    mat = sp.coo_matrix(
-        (np.ones(graph.num_edges), (graph.source, graph.target)), shape=(n, n)
-    ).tocsr()
-    count, raw = csgraph.connected_components(mat, directed=False)
-    # Renumber by first appearance so that labels do not depend on scipy's internals.
-    _, first = np.unique(raw, return_index=True)
-    rank = np.empty(count, dtype=np.int32)
-    rank[np.argsort(first, kind="stable")] = np.arange(count, dtype=np.int32)
-    return int(count), rank[raw]
+    # Union-find over the edge arrays (compiled): no sparse matrix to build, which was most
+    # of the time of a whole estimate on small graphs (0.24 of 1.5 ms for 9 cameras).
+    labels = _component_labels(
+        n, np.asarray(graph.source, dtype=np.int64), np.asarray(graph.target, dtype=np.int64)
+    )
+    return int(labels.max()) + 1, labels
+
+
+@numba.njit(cache=True)
+def _find(parent, x):
+    root = x
+    while parent[root] != root:
+        root = parent[root]
+    while parent[x] != root:  # path compression
+        parent[x], x = root, parent[x]
+    return root
+
+
+@numba.njit(cache=True)
+def _component_labels(n, source, target):
+    """Component labels numbered by first appearance (lowest node index first)."""
+    parent = np.arange(n)
+    for e in range(source.shape[0]):
+        a = _find(parent, source[e])
+        b = _find(parent, target[e])
+        if a != b:
+            if a < b:
+                parent[b] = a
+            else:
+                parent[a] = b
+    labels = np.full(n, -1, dtype=np.int32)
+    root_label = np.full(n, -1, dtype=np.int32)
+    count = 0
+    for v in range(n):
+        r = _find(parent, v)
+        if root_label[r] < 0:
+            root_label[r] = count
+            count += 1
+        labels[v] = root_label[r]
+    return labels
 
 
 def subgraph(

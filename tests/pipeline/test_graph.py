@@ -175,3 +175,24 @@ def test_to_networkx_view():
         "weight": 2.0,
     }
     assert nx.is_connected(nxg)
+
+
+def test_connected_components_agree_with_scipy(rng):
+    # Random sparse graphs with many components, isolated nodes and parallel edges: the same
+    # partition as scipy's, labelled by first appearance.
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as scipy_components
+
+    for n, m in ((1, 0), (7, 3), (50, 30), (400, 380), (400, 900)):
+        s = rng.integers(0, n, m)
+        t = (s + 1 + rng.integers(0, max(n - 1, 1), m)) % n if n > 1 else s
+        g = MeasurementGraph(tuple(map(str, range(n))), s, t, np.zeros(m), np.ones(m))
+        count, labels = connected_components(g)
+        ref_count, ref = scipy_components(coo_matrix((np.ones(m), (s, t)), shape=(n, n)))
+        assert count == ref_count
+        # same partition: a bijection between the two labellings
+        pairs = set(zip(labels.tolist(), ref.tolist(), strict=True))
+        assert len(pairs) == count
+        # first appearance: the first node of label k comes before the first of label k+1
+        first = [int(np.flatnonzero(labels == k)[0]) for k in range(count)]
+        assert first == sorted(first) and labels[0] == 0

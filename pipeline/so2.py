@@ -62,6 +62,7 @@ import time
 
 import numba
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -229,6 +230,25 @@ def k_from_cycles(graph: MeasurementGraph, basis: CycleBasis) -> np.ndarray:
 # --- Step C: anchored weighted least squares (eq. 16-18) --------------------------------
 
 
+#: Up to this many cameras the "direct" solver factors the grounded Laplacian densely
+#: (LAPACK Cholesky): the same solution to rounding, without SuperLU's and scipy.sparse's
+#: per-call costs (0.4 of 1.5 ms of a whole 9-camera estimate); the dense cost, N^3 / 3
+#: flops, is still below them at this size.
+_DENSE_CHOLESKY_MAX_CAMERAS = 64
+
+
+class _DenseCholesky:
+    """Cholesky factor of the grounded ``L' = L_w + d e_a e_a^T`` with SuperLU's ``solve``."""
+
+    def __init__(self, lap: np.ndarray, anchor: int):
+        d = lap[anchor, anchor]
+        lap[anchor, anchor] += d if d > 0 else 1.0
+        self._c = scipy.linalg.cho_factor(lap, lower=True, check_finite=False)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        return scipy.linalg.cho_solve(self._c, rhs, check_finite=False)
+
+
 class LaplacianSolver:
     """Solves ``L_w x = b`` with ``x_anchor = 0`` for one graph (the anchored Green matrix
     ``G`` of eq. 17, applied to right-hand sides ``b`` with zero sum).
@@ -238,7 +258,8 @@ class LaplacianSolver:
     1^T b``) and so solves ``L_w x = b``: the anchored solution, without removing a row.
 
     ``"direct"``: sparse LU of ``L'`` (symmetric mode, minimum-degree ordering on
-    ``A^T + A``, no pivoting: a Cholesky in effect). ``"amg-cg"``: CG on ``L'`` preconditioned
+    ``A^T + A``, no pivoting: a Cholesky in effect); a dense Cholesky up to
+    ``_DENSE_CHOLESKY_MAX_CAMERAS`` cameras. ``"amg-cg"``: CG on ``L'`` preconditioned
     by one V-cycle of pyamg smoothed aggregation, warm-started when an initial guess is given.
     The factorisation or hierarchy is built once and reused (step C, yaw standard deviations).
     """
@@ -276,6 +297,8 @@ class LaplacianSolver:
         return self._grounded
 
     def _factor(self):
+        if self._lu is None and self.n <= _DENSE_CHOLESKY_MAX_CAMERAS:
+            self._lu = _DenseCholesky(self.lap.toarray(), self.anchor)
         if self._lu is None:
             self._lu = spla.splu(
                 self.grounded().tocsc(),

@@ -464,3 +464,28 @@ def test_laplacian_solver_grounding(rng):
     assert x[graph.anchor] == 0.0 and iters == 0 and rel < 1e-12
     L = laplacian(graph).toarray()
     assert np.abs(L @ x - b).max() < 1e-12
+
+
+@pytest.mark.parametrize("n_side", [3, 8, 9])  # 9, 64 cameras: dense Cholesky; 81: SuperLU
+def test_direct_solver_dense_and_sparse_paths_agree_with_the_green_matrix(n_side, rng):
+    from pipeline import so2
+
+    graph, _ = make_measurements(square_grid(n=n_side), rng=rng, eps_bar=0.3, anchor=2)
+    graph = MeasurementGraph(
+        graph.camera_ids,
+        graph.source,
+        graph.target,
+        graph.eta_rad,
+        rng.uniform(0.5, 2.0, graph.num_edges),
+        graph.anchor,
+    )
+    G, A, w = _green(graph, weighted=True)
+    y = rng.normal(size=graph.num_edges)
+    b = A.T @ (w * y)
+    x, _, rel = LaplacianSolver(graph, SO2Config(solver="direct")).solve(b)
+    np.testing.assert_allclose(x, G @ b, atol=1e-11)
+    assert x[graph.anchor] == 0.0 and rel < 1e-12
+    std, how = yaw_std_rad(graph, SO2Config(yaw_std="exact"))
+    np.testing.assert_allclose(std, np.sqrt(np.diag(G)), atol=1e-12)
+    dense = graph.num_cameras <= so2._DENSE_CHOLESKY_MAX_CAMERAS
+    assert isinstance(LaplacianSolver(graph, SO2Config())._factor(), so2._DenseCholesky) == dense

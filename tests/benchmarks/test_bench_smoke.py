@@ -605,3 +605,17 @@ def test_run_paper_records_a_reference_failure_and_goes_on(tmp_path, monkeypatch
     assert by["minimal-cycles"]["failed"] == 0 and by["minimal-cycles"]["k_class_ok"] == 2
     fails = [r["failure"] for r in res.trials if r["method"] == "shonan2"]
     assert fails == ["RuntimeError: Shonan::run did not converge for given max_p"] * 2
+
+
+def test_small_grids_timing_rows():
+    from benchmarks.small_grids import time_small_grids
+
+    rows = time_small_grids((3, 4), draws=2, methods=["minimal-cycles", "tree-comb"])
+    assert [(r["n"], r["method"]) for r in rows] == [
+        (3, "minimal-cycles"),
+        (3, "tree-comb"),
+        (4, "minimal-cycles"),
+        (4, "tree-comb"),
+    ]
+    assert all(r["median_ms"] > 0 for r in rows)
+    assert [r["ratio"] for r in rows if r["method"] == "minimal-cycles"] == [1.0, 1.0]

@@ -77,6 +77,30 @@ ROUTES = ("upright", "five-point", "eight-point")
 _MIN_POINTS = {"upright": 3, "five-point": 5, "eight-point": 8}
 
 
+def _refine_with_leverage(R, t, mask, xh_v, xh_u, K_v, K_u, config):
+    """Refine ``(R, t)`` on the Sampson error of the ``mask`` matches (:func:`refine_pose`).
+
+    Returns ``(R, t, iterations, deleted)``: ``deleted`` (px) are the leave-one-out residuals
+    of those matches (their residual divided by ``1 - leverage``), which expose wrong matches
+    that pulled the fit onto themselves.
+    """
+    ref = refine_pose(
+        R,
+        t,
+        xh_v[mask],
+        xh_u[mask],
+        K_v,
+        K_u,
+        max_iterations=config.refine_max_iterations,
+        tolerance=config.refine_tolerance,
+        min_sigma_px=config.min_pixel_sigma_px,
+    )
+    R, t = ref.R_u_from_v, ref.t_u_from_v
+    _, J = pose_residuals_and_jacobian(R, t, xh_v[mask], xh_u[mask], K_v, K_u)
+    h = np.einsum("ni,ij,nj->n", J, ref.covariance, J) / ref.sigma_px**2
+    return R, t, ref.iterations, deleted_residuals_px(ref.residuals_px, h)
+
+
 def _check_points(name: str, pts) -> np.ndarray:
     a = np.asarray(pts)
     if a.ndim != 2 or a.shape[1] != 2:
@@ -162,22 +186,9 @@ def _refine_with_reselection(R, t, mask, xh_v, xh_u, K_v, K_u, config: TwoViewCo
     banned = np.zeros(mask.shape, dtype=bool)
     total = 0
     for _ in range(config.eight_point_refine_rounds):
-        ref = refine_pose(
-            R,
-            t,
-            xh_v[mask],
-            xh_u[mask],
-            K_v,
-            K_u,
-            max_iterations=config.refine_max_iterations,
-            tolerance=config.refine_tolerance,
-            min_sigma_px=config.min_pixel_sigma_px,
-        )
-        R, t = ref.R_u_from_v, ref.t_u_from_v
-        total += ref.iterations
-        _, J = pose_residuals_and_jacobian(R, t, xh_v[mask], xh_u[mask], K_v, K_u)
-        h = np.einsum("ni,ij,nj->n", J, ref.covariance, J) / ref.sigma_px**2
-        banned[np.flatnonzero(mask)[deleted_residuals_px(ref.residuals_px, h) >= thr]] = True
+        R, t, its, deleted = _refine_with_leverage(R, t, mask, xh_v, xh_u, K_v, K_u, config)
+        total += its
+        banned[np.flatnonzero(mask)[deleted >= thr]] = True
         F = fundamental_from_essential(essential_from_pose(R, t), K_v, K_u)
         new = (np.abs(sampson_error_px(F, xh_v, xh_u)) < thr) & ~banned
         new &= in_front_mask(R, t, x_v, x_u, thr / f_mean)
@@ -324,23 +335,10 @@ def estimate_relative_yaw(
         mask, iterations, score = res.inlier_mask, res.iterations, res.score
         if route == "five-point" and config.five_point_refine and mask.sum() > 5:
             for _ in range(3):
-                ref = refine_pose(
-                    R,
-                    t,
-                    xh_v[mask],
-                    xh_u[mask],
-                    K_v,
-                    K_u,
-                    max_iterations=config.refine_max_iterations,
-                    tolerance=config.refine_tolerance,
-                    min_sigma_px=config.min_pixel_sigma_px,
-                )
-                R, t = ref.R_u_from_v, ref.t_u_from_v
-                refine_iterations += ref.iterations
+                R, t, its, deleted = _refine_with_leverage(R, t, mask, xh_v, xh_u, K_v, K_u, config)
+                refine_iterations += its
                 # Drop wrong matches that pulled the fit onto themselves (leverage).
-                _, J = pose_residuals_and_jacobian(R, t, xh_v[mask], xh_u[mask], K_v, K_u)
-                h = np.einsum("ni,ij,nj->n", J, ref.covariance, J) / ref.sigma_px**2
-                bad = deleted_residuals_px(ref.residuals_px, h) >= config.ransac_threshold_px
+                bad = deleted >= config.ransac_threshold_px
                 if not bad.any() or mask.sum() - bad.sum() <= 5:
                     break
                 mask = mask.copy()

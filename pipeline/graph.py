@@ -269,6 +269,7 @@ def connected_components(graph: MeasurementGraph) -> tuple[int, np.ndarray]:
 
 @numba.njit(cache=True)
 def _find(parent, x):
+    """Union-find root of ``x`` with path compression (also used by pipeline.trees)."""
     root = x
     while parent[root] != root:
         root = parent[root]

@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from pipeline.errors import ConfigError, DegenerateInputError
-from pipeline.graph import Adjacency, adjacency, bfs_order
+from pipeline.graph import Adjacency, _find, adjacency, bfs_order
 from pipeline.types import MeasurementGraph
 
 __all__ = [
@@ -111,18 +111,6 @@ def bfs_tree(graph: MeasurementGraph, adj: Adjacency | None = None) -> SpanningT
     mask = np.zeros(graph.num_edges, dtype=np.bool_)
     mask[parent_edge[parent_edge >= 0]] = True
     return _rooted("bfs", graph, adj, mask)
-
-
-@numba.njit(cache=True)
-def _find(uf, x):
-    root = x
-    while uf[root] != root:
-        root = uf[root]
-    while uf[x] != root:  # path compression
-        nxt = uf[x]
-        uf[x] = root
-        x = nxt
-    return root
 
 
 @numba.njit(cache=True)

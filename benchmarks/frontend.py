@@ -587,22 +587,8 @@ def run(args: argparse.Namespace) -> int:
         rows = collect(
             work, layouts, routes, args.gravity_noise_deg, references=not args.no_references
         )
-        _common.write_csv(out / "frontend.csv", rows, COLUMNS)
-        table = _common.format_table(rows, COLUMNS)
-        (out / "frontend_summary.txt").write_text(table + "\n")
-        _common.write_meta(
-            out,
-            command=sys.argv,
-            seeds={"gravity_noise": seed},
-            timings_s={},
-            extra={
-                "collected_from": str(work),
-                "layouts": layouts,
-                "routes": routes,
-                "gravity_noise_deg": list(args.gravity_noise_deg),
-            },
-        )
-        print(table)
+        extra = {"collected_from": str(work)}
+        _write_outputs(out, rows, layouts, routes, args.gravity_noise_deg, seed, {}, extra)
         return 0
     rows = []
     t_all = time.perf_counter()
@@ -654,6 +640,16 @@ def run(args: argparse.Namespace) -> int:
                     flush=True,
                 )
     timings["total"] = time.perf_counter() - t_all
+    extra = {"overrides": list(args.overrides)}
+    _write_outputs(out, rows, layouts, routes, args.gravity_noise_deg, seed, timings, extra)
+    print(f"wrote {out / 'frontend.csv'}")
+    return 0
+
+
+def _write_outputs(out, rows, layouts, routes, noise_deg, seed, timings, extra) -> None:
+    """``frontend.csv``, ``frontend_summary.txt`` and ``meta.json``; prints the table."""
+    from benchmarks import _common
+
     _common.write_csv(out / "frontend.csv", rows, COLUMNS)
     table = _common.format_table(rows, COLUMNS)
     (out / "frontend_summary.txt").write_text(table + "\n")
@@ -663,15 +659,13 @@ def run(args: argparse.Namespace) -> int:
         seeds={"gravity_noise": seed},
         timings_s=timings,
         extra={
+            **extra,
             "layouts": layouts,
             "routes": routes,
-            "gravity_noise_deg": list(args.gravity_noise_deg),
-            "overrides": list(args.overrides),
+            "gravity_noise_deg": list(noise_deg),
         },
     )
     print(table)
-    print(f"wrote {out / 'frontend.csv'}")
-    return 0
 
 
 def main(argv=None) -> int:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -471,14 +473,7 @@ def test_direct_solver_dense_and_sparse_paths_agree_with_the_green_matrix(n_side
     from pipeline import so2
 
     graph, _ = make_measurements(square_grid(n=n_side), rng=rng, eps_bar=0.3, anchor=2)
-    graph = MeasurementGraph(
-        graph.camera_ids,
-        graph.source,
-        graph.target,
-        graph.eta_rad,
-        rng.uniform(0.5, 2.0, graph.num_edges),
-        graph.anchor,
-    )
+    graph = dataclasses.replace(graph, weight=rng.uniform(0.5, 2.0, graph.num_edges))
     G, A, w = _green(graph, weighted=True)
     y = rng.normal(size=graph.num_edges)
     b = A.T @ (w * y)

@@ -28,7 +28,7 @@ are those of the first case, and the run's wall time is mostly geometry and the 
 stored in a calibration folder (e.g. ``out/bench-frontend/grid_5x5/upright_g0``): the
 exact ``blas`` and ``opencv`` matchers, OpenCV FLANN kd-trees (the index built once per
 image, both directions queried) and pre-emptive top-k matching (Wu 2013), and writes
-``matcher_study.csv`` (the figures quoted in ``pipeline/matching.py``).
+``matcher_study.csv`` (the figures quoted in ``pipeline/frontend/matching.py``).
 
 Writes ``frontend.csv``, ``frontend_summary.txt`` and ``meta.json`` into ``--out``
 (default ``benchmarks/results/frontend``); the rendered datasets and the calibration
@@ -163,7 +163,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _noisy_cameras(dataset: Path, out: Path, noise_deg: float, seed: int) -> Path:
     """Write ``out/cameras.yaml``: the dataset's cameras with their gravity tilted."""
     from pipeline.io.cameras import load_cameras, make_camera, write_cameras
-    from pipeline.types import CameraSet
+    from pipeline.scene.cameras import CameraSet
     from synth.dataset import perturb_down
 
     cams = load_cameras(dataset / "cameras.yaml")
@@ -215,11 +215,11 @@ def _pycolmap_reference(wd, cams_path: str, truth: dict) -> dict:
         import pycolmap
     except Exception as exc:  # optional reference
         return {"pycolmap_status": f"unavailable ({type(exc).__name__})"}
-    from pipeline.features import undistort_points
-    from pipeline.gravity import align_relative_rotation
+    from pipeline.frontend.features import undistort_points
+    from pipeline.frontend.store import Store
+    from pipeline.geometry.gravity import align_relative_rotation
+    from pipeline.geometry.yaw import yaw_from_upright
     from pipeline.io.cameras import load_cameras
-    from pipeline.store import Store
-    from pipeline.yaw import yaw_from_upright
 
     cams = load_cameras(cams_path)
     feats = wd.load_json("features")["cameras"]
@@ -288,8 +288,8 @@ def run_one_case(
     """One calibration (called in a subprocess by :func:`run`); returns its figures."""
     from pipeline.config import load_config
     from pipeline.errors import CamnetError
-    from pipeline.stages import run_calibrate
-    from pipeline.workdir import WorkDir
+    from pipeline.stages.run import run_calibrate
+    from pipeline.stages.workdir import WorkDir
 
     logging.basicConfig(level=logging.WARNING)
     out_p = Path(out)
@@ -323,7 +323,7 @@ def run_one_case(
 def case_figures(out: str | Path, dataset: str, cameras: str, *, reference: bool) -> dict:
     """The benchmark's figures of one calibration folder (see the module docstring)."""
     from pipeline.io.ground_truth import load_ground_truth
-    from pipeline.workdir import WorkDir
+    from pipeline.stages.workdir import WorkDir
 
     wd = WorkDir(out)
     truth = load_ground_truth(Path(dataset) / "ground_truth.yaml").yaw_rad_by_id
@@ -435,10 +435,10 @@ def matcher_study(case: str | Path, *, timing_pairs: int = 12) -> list[dict]:
     from threadpoolctl import threadpool_limits
 
     from pipeline.config import MatchingConfig, load_config
-    from pipeline.features import _make_detector, load_image
-    from pipeline.matching import match_descriptors
-    from pipeline.store import Store
-    from pipeline.workdir import WorkDir
+    from pipeline.frontend.features import load_image, make_detector
+    from pipeline.frontend.matching import match_descriptors
+    from pipeline.frontend.store import Store
+    from pipeline.stages.workdir import WorkDir
 
     wd = WorkDir(case)
     config = load_config(wd.root / "config.yaml", [])
@@ -511,11 +511,11 @@ def matcher_study(case: str | Path, *, timing_pairs: int = 12) -> list[dict]:
                     }
                 )
             # Pre-emptive matching: keypoint scales are not stored, so re-detect them
-            # (same detector and order as pipeline.features.detect_features).
+            # (same detector and order as pipeline.frontend.features.detect_features).
             fcfg = config.features
             sizes = []
             for e, f in zip(entries, feats, strict=True):
-                kps = _make_detector(fcfg).detect(load_image(e["image"]).gray, None)
+                kps = make_detector(fcfg).detect(load_image(e["image"]).gray, None)
                 resp = np.array([k.response for k in kps])
                 order = np.argsort(-resp, kind="stable")[: f.num_keypoints]
                 sizes.append(np.array([kps[i].size for i in order]))
@@ -562,7 +562,7 @@ def matcher_study(case: str | Path, *, timing_pairs: int = 12) -> list[dict]:
 def run(args: argparse.Namespace) -> int:
     """Run ``camnet bench frontend``; prints the summary table."""
     from benchmarks import _common
-    from pipeline.commands.render import run_render
+    from pipeline.cli.render import run_render
     from pipeline.errors import ConfigError
 
     out = Path(args.out) if getattr(args, "out", None) else _common.default_out_dir("frontend")

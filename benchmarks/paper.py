@@ -48,7 +48,7 @@ import numpy as np
 
 from benchmarks import _common
 from benchmarks import references as refs
-from pipeline.angles import q, wrap
+from pipeline.geometry.angles import q, wrap
 
 __all__ = [
     "CAMNET_METHODS",
@@ -186,18 +186,18 @@ class PaperResult:
 # --- the measurements and the methods ------------------------------------------------
 
 
-def _grid_problem(n: int, eps_bar_rad: float, rng: np.random.Generator):
+def grid_problem(n: int, eps_bar_rad: float, rng: np.random.Generator):
     """One trial's ``(graph, truth)`` on the ``n x n`` grid (row-major ids, anchor 0).
 
     Edges run right and down, oriented from the lower to the higher index; draws in the
-    order theta, then noise (:func:`synth.measurements.make_measurements`).
+    order theta, then noise (:func:`synth.graphs.make_measurements`).
     """
-    from synth.measurements import make_measurements, square_grid
+    from synth.graphs import make_measurements, square_grid
 
     return make_measurements(square_grid(n=n), rng=rng, eps_bar=eps_bar_rad)
 
 
-def _camnet_runner(name: str, n: int) -> Callable:
+def camnet_runner(name: str, n: int) -> Callable:
     """A callable ``graph -> (theta_hat, K_hat or None)`` for a camnet method.
 
     ``n`` is the grid side, given to the comb tree as ``so2.grid_cols``. The Minimal
@@ -206,7 +206,7 @@ def _camnet_runner(name: str, n: int) -> Callable:
     computed (``yaw_std = "none"``): they are not part of the paper's estimators.
     """
     from pipeline.config import SO2Config
-    from pipeline.so2 import estimate_yaws
+    from pipeline.so2.estimate import estimate_yaws
 
     common = {"tree": "comb", "grid_cols": n, "yaw_std": "none"}
     configs = {
@@ -226,7 +226,7 @@ def _camnet_runner(name: str, n: int) -> Callable:
     return solve
 
 
-def _reference_runner(name: str) -> Callable:
+def reference_runner(name: str) -> Callable:
     fn = refs.REFERENCE_SOLVERS[name][0]
     return lambda graph: (fn(graph), None)
 
@@ -308,7 +308,7 @@ def align_k(graph, k: np.ndarray, theta_unwrapped: np.ndarray, theta_bar: np.nda
     nearest the truth. A correct estimate then has ``K + A g = K_bar`` exactly, so
     ``||K_bar - (K + A g)||^2`` counts only real errors (the raw comparison does not).
 
-    >>> from pipeline.types import MeasurementGraph
+    >>> from pipeline.graph.measurement_graph import MeasurementGraph
     >>> g = MeasurementGraph(("a", "b"), np.array([0]), np.array([1]), np.array([3.0]),
     ...                      np.ones(1))
     >>> # truth (0, -3 + 2 pi): K_bar = q(3 + 3 - 2 pi) = 0; an estimate (0, -3) has K = 0
@@ -471,24 +471,24 @@ def run_paper(
     summary: list[dict] = []
     method_time: dict[str, float] = dict.fromkeys(chosen, 0.0)
     # Warm-up (numba compilation, library first calls) outside the timed trials.
-    warm_graph, _ = _grid_problem(3, math.pi / 8, _common.trial_rng(seed, 999_999))
+    warm_graph, _ = grid_problem(3, math.pi / 8, _common.trial_rng(seed, 999_999))
     for m in chosen:
         try:
-            (_camnet_runner(m, 3) if m in CAMNET_METHODS else _reference_runner(m))(warm_graph)
+            (camnet_runner(m, 3) if m in CAMNET_METHODS else reference_runner(m))(warm_graph)
         except Exception:  # a reference library's failure is recorded per trial below
             if m in CAMNET_METHODS:
                 raise
     for j, sweep in enumerate(sweeps):
         for n in sweep.sizes:
             runners = {
-                m: (_camnet_runner(m, n) if m in CAMNET_METHODS else _reference_runner(m))
+                m: (camnet_runner(m, n) if m in CAMNET_METHODS else reference_runner(m))
                 for m in chosen
             }
             th = theory_w(n, sweep.eps_bar_rad)
             per_method: dict[str, list[dict]] = {m: [] for m in chosen}
             graph = None
             for k in range(sweep.trials):
-                graph, truth = _grid_problem(n, sweep.eps_bar_rad, _common.trial_rng(seed, j, n, k))
+                graph, truth = grid_problem(n, sweep.eps_bar_rad, _common.trial_rng(seed, j, n, k))
                 for m in chosen:
                     t0 = time.perf_counter()
                     failure = None

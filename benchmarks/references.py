@@ -42,8 +42,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
 
-from pipeline.angles import wrap
-from pipeline.types import MeasurementGraph
+from pipeline.geometry.angles import wrap
+from pipeline.graph.measurement_graph import MeasurementGraph
 
 __all__ = [
     "REFERENCE_SOLVERS",

@@ -81,7 +81,7 @@ def _check_matches(result, min_inliers=30) -> dict:
     import networkx as nx
     import numpy as np
 
-    from pipeline.angles import wrap
+    from pipeline.geometry.angles import wrap
 
     sift = cv2.SIFT_create(nfeatures=4000)
     feats = []

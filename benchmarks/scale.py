@@ -37,7 +37,7 @@ import numpy as np
 
 from benchmarks import _common
 from benchmarks import references as refs
-from pipeline.angles import wrap
+from pipeline.geometry.angles import wrap
 
 __all__ = [
     "CAMNET_METHODS",
@@ -153,7 +153,7 @@ def _rss_mb() -> float:
 
 def _build(family: str, size: int, seed: int):
     """The case's ``(graph, truth)``: grid side ``size`` or ``size`` RGG cameras."""
-    from synth.measurements import make_measurements, random_geometric, square_grid
+    from synth.graphs import make_measurements, random_geometric, square_grid
 
     rng = _common.trial_rng(seed, 0 if family == "grid" else 1, size)
     if family == "grid":
@@ -173,9 +173,9 @@ def _cycle_diagnosis(graph, truth, cfg, k_hat: np.ndarray) -> dict:
     RGG 10^4). ``cycles_k_wrong`` counts the cycles with ``r_h K_hat != r_h K_bar``; when the
     two are equal the rounding went wrong only where Remark 5.1 says it must.
     """
-    from pipeline.cycles import minimal_cycles
-    from pipeline.graph import adjacency
-    from pipeline.trees import spanning_tree
+    from pipeline.graph.arrays import adjacency
+    from pipeline.graph.cycles import minimal_cycles
+    from pipeline.graph.trees import spanning_tree
 
     adj = adjacency(graph)
     tree = spanning_tree(graph, cfg.tree, grid_cols=cfg.grid_cols, adj=adj)
@@ -213,7 +213,7 @@ def measure_case(*, family: str, size: int, method: str, seed: int = 0) -> dict:
     """
     from benchmarks.paper import k_of_region, w_index
     from pipeline.config import SO2Config
-    from pipeline.so2 import estimate_yaws
+    from pipeline.so2.estimate import estimate_yaws
 
     cfg = SO2Config(yaw_std="none", **CAMNET_METHODS.get(method, {}))
     # Warm-up on a small graph of the same family: numba compilation and first-call costs
@@ -551,7 +551,7 @@ SPECTRAL_LOCALISATION_DIVISORS = (8, 16, 32)
 def _reference_eigenvector(graph, kind: str) -> tuple[float, np.ndarray, float]:
     """The exact leading eigenpair of the normalised ``H``: ``(lambda, z, rel_residual)``.
 
-    ``"dense"``: :func:`pipeline.baselines.leading_eigenpair` with the dense solver (LAPACK
+    ``"dense"``: :func:`pipeline.so2.spectral.leading_eigenpair` with the dense solver (LAPACK
     MRRR). ``"arpack-shift-invert"``: ARPACK Lanczos on ``(M - I)^-1`` by a sparse LU (the
     normalised spectrum lies in ``[-1, 1]``, so the eigenvalues nearest 1 are the largest),
     a different algorithm from LOBPCG; residuals ~1e-16.
@@ -559,8 +559,8 @@ def _reference_eigenvector(graph, kind: str) -> tuple[float, np.ndarray, float]:
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    from pipeline.baselines import hermitian_measurement_matrix, leading_eigenpair
     from pipeline.config import SO2Config
+    from pipeline.so2.spectral import hermitian_measurement_matrix, leading_eigenpair
 
     if kind == "dense":
         e = leading_eigenpair(graph, SO2Config(method="spectral", spectral_solver="dense"))
@@ -611,10 +611,10 @@ def spectral_tolerance_study(
     import itertools
 
     from benchmarks.paper import w_index
-    from pipeline.baselines import leading_eigenpair
     from pipeline.config import SO2Config
-    from pipeline.so2 import estimate_yaws
-    from synth.measurements import make_measurements, random_geometric, square_grid
+    from pipeline.so2.estimate import estimate_yaws
+    from pipeline.so2.spectral import leading_eigenpair
+    from synth.graphs import make_measurements, random_geometric, square_grid
 
     def theta_of(z, graph):
         return wrap(np.angle(z) - np.angle(z[graph.anchor]))

@@ -16,7 +16,7 @@ import time
 
 from benchmarks import _common
 from benchmarks import references as refs
-from benchmarks.paper import _camnet_runner, _grid_problem, _reference_runner
+from benchmarks.paper import camnet_runner, grid_problem, reference_runner
 
 __all__ = ["time_small_grids"]
 
@@ -29,14 +29,14 @@ def time_small_grids(
     rows = []
     for n in sizes:
         graphs = [
-            _grid_problem(n, math.pi / 8, _common.trial_rng(seed, 0, n, k))[0] for k in range(draws)
+            grid_problem(n, math.pi / 8, _common.trial_rng(seed, 0, n, k))[0] for k in range(draws)
         ]
         medians = {}
         for m in methods:
             run = (
-                _camnet_runner(m, n)
+                camnet_runner(m, n)
                 if m in ("minimal-cycles", "tree-comb")
-                else (_reference_runner(m))
+                else (reference_runner(m))
             )
             run(graphs[0])
             times = []

@@ -36,14 +36,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.angles import wrap
 from pipeline.config import TwoViewConfig
-from pipeline.gravity import (
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import (
     down_from_level_from_cam,
     level_from_cam_from_down,
     level_from_cam_from_tilt_roll,
 )
-from pipeline.rotation import rot_z
+from pipeline.geometry.rotation import rot_z
 
 __all__ = [
     "ROUTES",
@@ -260,8 +260,8 @@ def _pycolmap_eta(pair: SyntheticPair, threshold_px: float, seed: int):
     """pycolmap's calibrated two-view geometry on the same pair: (eta_rad or None)."""
     import pycolmap
 
-    from pipeline.gravity import align_relative_rotation
-    from pipeline.yaw import yaw_from_upright
+    from pipeline.geometry.gravity import align_relative_rotation
+    from pipeline.geometry.yaw import yaw_from_upright
 
     def cam(K):
         return pycolmap.Camera(
@@ -316,7 +316,7 @@ def run_two_view(
     Pair ``k`` at noise level ``i`` is drawn from ``default_rng([seed, i, k])``, so every
     route sees the same pairs.
     """
-    from pipeline.two_view import estimate_relative_yaw
+    from pipeline.two_view.route import estimate_relative_yaw
 
     config = config or TwoViewConfig()
     routes = list(routes) if routes else list(ROUTES)
@@ -417,7 +417,12 @@ def load_rendered_pairs(out_dir: str | Path, ground_truth: str | Path | None = N
     for each match, whether it triangulates (with the true poses) on the ground
     plane z = 0 (within 3 cm).
     """
-    from pipeline.essential import (
+    from pipeline.frontend.features import undistort_points
+    from pipeline.frontend.store import Store
+    from pipeline.io.cameras import load_cameras
+    from pipeline.io.ground_truth import load_ground_truth
+    from pipeline.stages.workdir import WorkDir
+    from pipeline.two_view.epipolar import (
         essential_from_pose,
         fundamental_from_essential,
         homogeneous,
@@ -425,11 +430,6 @@ def load_rendered_pairs(out_dir: str | Path, ground_truth: str | Path | None = N
         sampson_error_px,
         triangulation_depths,
     )
-    from pipeline.features import undistort_points
-    from pipeline.io.cameras import load_cameras
-    from pipeline.io.ground_truth import load_ground_truth
-    from pipeline.store import Store
-    from pipeline.workdir import WorkDir
 
     wd = WorkDir(out_dir)
     inputs = wd.load_json("inputs")
@@ -496,8 +496,8 @@ def run_rendered(
     """The routes on the real matches of rendered pairs: per pair and route, inliers
     (found, and how many of the true ones), iterations, rotation and eta errors and
     CPU time; only pairs with at least ``min_true_inliers`` true inliers."""
-    from pipeline.rotation import geodesic_angle_rad
-    from pipeline.two_view import estimate_relative_yaw
+    from pipeline.geometry.rotation import geodesic_angle_rad
+    from pipeline.two_view.route import estimate_relative_yaw
 
     config = config or TwoViewConfig()
     rows = []
@@ -689,7 +689,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else _common.default_out_dir("two-view")
     routes = [r.strip() for r in args.routes.split(",")] if args.routes else None
     if args.rendered:
-        from pipeline.two_view import ROUTES as TWO_VIEW_ROUTES
+        from pipeline.two_view.route import ROUTES as TWO_VIEW_ROUTES
 
         bad = [r for r in routes or () if r not in TWO_VIEW_ROUTES]
         if bad:

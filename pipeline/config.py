@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 
-# --- so2: the SO(2) estimators (pipeline/so2.py, pipeline/baselines.py) -----------------
+# --- so2: the SO(2) estimators (pipeline/so2/, pipeline/so2/fl.py and pipeline/so2/spectral.py) -----------------
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class SO2Config:
     # Columns of the row-major grid for tree "comb" (count); None: inferred from the graph.
     grid_cols: int | None = None
     # T-minimal cycles are the paper's exact greedy up to this length (edges); longer ones
-    # are chosen lazily (pipeline/cycles.py, Deviation), which keeps large sparse graphs fast.
+    # are chosen lazily (pipeline/graph/cycles.py, Deviation), which keeps large sparse graphs fast.
     minimal_exact_max_length: int = 12
     # Step C linear solver: sparse Cholesky-like LU ("direct"), pyamg smoothed aggregation +
     # CG ("amg-cg"), or "auto" (direct up to direct_max_cameras cameras).
@@ -102,7 +102,7 @@ class SO2Config:
     blas_threads: int | None = 1
 
 
-# --- measurements: validating relative-yaw files (pipeline/measurements.py) -----------
+# --- measurements: validating relative-yaw files (pipeline/graph/build.py) -----------
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ class MeasurementsConfig:
 
 @dataclass(frozen=True)
 class FeaturesConfig:
-    """Local features (pipeline/features.py); keypoints are undistorted before geometry."""
+    """Local features (pipeline/frontend/features.py); keypoints are undistorted before geometry."""
 
     # Detector and descriptor: SIFT (default, float L2), ORB or AKAZE (binary, Hamming).
     detector: Literal["sift", "orb", "akaze"] = "sift"
@@ -159,7 +159,7 @@ class FeaturesConfig:
 
 @dataclass(frozen=True)
 class MatchingConfig:
-    """Pair selection and descriptor matching (pipeline/matching.py)."""
+    """Pair selection and descriptor matching (pipeline/frontend/matching.py)."""
 
     # Lowe's ratio test: best / second-best descriptor distance below this.
     ratio: float = 0.8
@@ -193,7 +193,7 @@ class MatchingConfig:
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    """Edge verification before the SO(2) estimator (pipeline/verify.py)."""
+    """Edge verification before the SO(2) estimator (pipeline/verify/edges.py)."""
 
     # Fewest RANSAC inliers an edge of camnet calibrate needs, checked twice: by the
     # fundamental-matrix prefilter before two-view geometry (skips hopeless pairs) and on
@@ -228,7 +228,7 @@ class VerifyConfig:
 
 @dataclass(frozen=True)
 class ReportConfig:
-    """Report, result files and plots (pipeline/report.py, pipeline/plots.py)."""
+    """Report, result files and plots (pipeline/io/report.py, pipeline/io/plots.py)."""
 
     # Write the PNG plots (top-down map, measurement graph, error per camera).
     plots: bool = True
@@ -236,12 +236,12 @@ class ReportConfig:
     plot_dpi: int = 110
 
 
-# --- two_view: two-view geometry and yaw measurements (pipeline/two_view.py) ------------
+# --- two_view: two-view geometry and yaw measurements (pipeline/two_view/route.py) ------------
 
 
 @dataclass(frozen=True)
 class TwoViewConfig:
-    """Options of the two-view routes (issue 5, stage 3; pipeline/two_view.py)."""
+    """Options of the two-view routes (issue 5, stage 3; pipeline/two_view/route.py)."""
 
     # Route: gravity-aware upright solver (default), OpenCV five-point, or eight-point (eq. 8).
     route: Literal["upright", "five-point", "eight-point"] = "upright"
@@ -270,7 +270,7 @@ class TwoViewConfig:
     five_point_refine: bool = True
     # Eight-point route: score each hypothesis as its rank-2 estimate ("rank2", issue 5's
     # wording) or after projecting it onto the essential space ("essential"); either way
-    # the winners seed a refined essential matrix (pipeline.essential, eight-point route).
+    # the winners seed a refined essential matrix (pipeline.two_view.essential, eight-point route).
     eight_point_score: Literal["rank2", "essential"] = "rank2"
     # Eight-point samples solved and scored together (vectorised).
     eight_point_batch_size: int = 128
@@ -317,13 +317,6 @@ class CamnetConfig:
 
 
 # --- machinery ---------------------------------------------------------------------
-
-
-def _type_name(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(tp))
-    return getattr(tp, "__name__", str(tp))
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:

@@ -34,10 +34,11 @@ import yaml
 from tqdm import tqdm
 
 from pipeline.errors import InputError
-from pipeline.gravity import down_from_level_from_cam
+from pipeline.geometry.gravity import down_from_level_from_cam
 from pipeline.io.cameras import make_camera, write_cameras
 from pipeline.io.ground_truth import ground_truth_camera, write_ground_truth
-from pipeline.types import CameraSet, GroundTruth, GroundTruthPair
+from pipeline.scene.cameras import CameraSet
+from pipeline.scene.ground_truth import GroundTruth, GroundTruthPair
 from synth.layout import STREAM_NOISE, STREAM_SENSOR, CameraPose, Layout, stream_rng
 from synth.render import Renderer, degrade_image, project_points
 from synth.scene import build_scene

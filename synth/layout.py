@@ -28,14 +28,14 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.angles import wrap
 from pipeline.config import apply_overrides, from_mapping, to_mapping
 from pipeline.errors import ConfigError, DegenerateInputError, SchemaError
-from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
 from pipeline.io.schema import validate
 from pipeline.io.yaml_file import load_yaml_file
-from pipeline.rotation import rot_z
-from pipeline.types import CameraIntrinsics
+from pipeline.scene.cameras import CameraIntrinsics
 
 __all__ = [
     "STREAM_LAYOUT",

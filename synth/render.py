@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.types import CameraIntrinsics
+from pipeline.scene.cameras import CameraIntrinsics
 from synth._gl import import_pyrender
 from synth.layout import CameraPose, RenderOptions
 from synth.scene import SynthScene
@@ -59,7 +59,7 @@ def gl_pose_from_cv(R_world_from_cam: np.ndarray, position_m: np.ndarray) -> np.
 
     Examples
     --------
-    >>> from pipeline.gravity import C0_LEVEL_FROM_OPTICAL
+    >>> from pipeline.geometry.gravity import C0_LEVEL_FROM_OPTICAL
     >>> T = gl_pose_from_cv(C0_LEVEL_FROM_OPTICAL, np.zeros(3))
     >>> (0.0 - T[:3, 2]).tolist()  # the GL camera looks down its -z: along world +x here
     [1.0, 0.0, 0.0]

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from pipeline.cli import COMMAND_MODULES, build_parser, main
+from pipeline.cli.main import COMMAND_MODULES, build_parser, main
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:

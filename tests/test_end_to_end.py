@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
 from pipeline.config import CamnetConfig
+from pipeline.geometry.angles import wrap
 from pipeline.io.ground_truth import load_ground_truth
 from pipeline.io.schema import validate
 
@@ -28,8 +28,8 @@ MAX_MAX_ALIGNED_DEG = 0.06
 
 @pytest.mark.slow
 def test_grid_3x3_end_to_end(tmp_path, require_gl):
-    from pipeline.commands.render import run_render
-    from pipeline.stages import run_calibrate
+    from pipeline.cli.render import run_render
+    from pipeline.stages.run import run_calibrate
 
     run_render(REPO / "configs" / "grid_3x3.yaml", tmp_path / "ds")
     run = run_calibrate(tmp_path / "ds", tmp_path / "out", CamnetConfig())

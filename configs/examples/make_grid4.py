@@ -3,7 +3,7 @@
 A 4 x 4 grid of cameras (row-major ids ``c<row><col>``), true yaws uniform in
 [-pi, pi) with the anchor ``c00`` at 0, and noise uniform in [-5, 5] deg on every
 measurement ``eta = wrap(theta_s - theta_t + eps)`` (paper eq. 1), drawn by
-``synth.measurements``. One pair is measured a second time from the other side, to show how
+``synth.graphs``. One pair is measured a second time from the other side, to show how
 ``camnet estimate`` merges duplicate and reversed edges. Seeded: the output is the
 same on every run::
 
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.angles import wrap
-from synth.measurements import make_measurements, square_grid
+from pipeline.geometry.angles import wrap
+from synth.graphs import make_measurements, square_grid
 
 SEED = 20261214
 N = 4

@@ -29,14 +29,14 @@ import numpy as np
 import yaml
 
 from pipeline.errors import DegenerateInputError, InputError, SchemaError
-from pipeline.gravity import (
+from pipeline.geometry.gravity import (
     down_from_level_from_cam,
     level_from_cam_from_down,
     level_from_cam_from_tilt_roll,
 )
 from pipeline.io.schema import validate
 from pipeline.io.yaml_file import load_yaml_file
-from pipeline.types import Camera, CameraIntrinsics, CameraSet
+from pipeline.scene.cameras import Camera, CameraIntrinsics, CameraSet
 
 __all__ = [
     "GRAVITY_NORM_TOLERANCE",

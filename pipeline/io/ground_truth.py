@@ -25,13 +25,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.angles import wrap
 from pipeline.errors import InputError
-from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
 from pipeline.io.schema import validate
 from pipeline.io.yaml_file import load_yaml_file
-from pipeline.rotation import rot_z
-from pipeline.types import GroundTruth, GroundTruthCamera, GroundTruthPair
+from pipeline.scene.ground_truth import GroundTruth, GroundTruthCamera, GroundTruthPair
 
 __all__ = [
     "POSE_TOLERANCE",

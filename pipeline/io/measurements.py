@@ -20,7 +20,7 @@ target), and the anchor is the first of them.
 
 ``eta`` is ``wrap(theta_source - theta_target + noise)`` (paper eq. 1, CONVENTIONS.md).
 Reading validates the structure (schema); :func:`load_measurements` then checks the
-values and builds the graph with :func:`pipeline.measurements.build_graph`.
+values and builds the graph with :func:`pipeline.graph.build.build_graph`.
 """
 
 from __future__ import annotations
@@ -37,10 +37,10 @@ import numpy as np
 
 from pipeline.config import MeasurementsConfig
 from pipeline.errors import InputError, SchemaError
+from pipeline.graph.build import GraphBuildInfo, MeasurementRecords, build_graph
+from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io.results import atomic_write_text
 from pipeline.io.schema import format_error, load_schema, validate
-from pipeline.measurements import GraphBuildInfo, MeasurementRecords, build_graph
-from pipeline.types import MeasurementGraph
 
 __all__ = [
     "CSV_COLUMNS",

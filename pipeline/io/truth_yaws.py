@@ -22,8 +22,8 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.angles import wrap
 from pipeline.errors import InputError, SchemaError
+from pipeline.geometry.angles import wrap
 from pipeline.io.schema import validate
 
 __all__ = [

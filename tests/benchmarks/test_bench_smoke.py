@@ -21,9 +21,9 @@ import pytest
 
 from benchmarks import _common
 from benchmarks import references as refs
-from pipeline.angles import wrap
 from pipeline.errors import ConfigError
-from pipeline.types import MeasurementGraph
+from pipeline.geometry.angles import wrap
+from pipeline.graph.measurement_graph import MeasurementGraph
 
 
 def _grid(n: int, rng: np.random.Generator, eps_bar: float = 0.0, flip: bool = True):
@@ -382,9 +382,9 @@ def test_cycle_diagnosis_counts_the_cycle_the_rounding_cannot_unwrap():
     # so its misclosure wraps to 3.6 - 2 pi and the rounding picks the other K.
     from benchmarks.scale import _cycle_diagnosis
     from pipeline.config import SO2Config
-    from pipeline.so2 import estimate_yaws
-    from pipeline.types import MeasurementGraph
-    from synth.measurements import SyntheticTruth
+    from pipeline.graph.measurement_graph import MeasurementGraph
+    from pipeline.so2.estimate import estimate_yaws
+    from synth.graphs import SyntheticTruth
 
     n = 8
     s = np.arange(n)
@@ -478,7 +478,7 @@ def test_run_scale_reports_did_not_finish_and_skips_larger(tmp_path, monkeypatch
 
 
 def _bench_parser():
-    from pipeline.commands import bench
+    from pipeline.cli import bench
 
     p = argparse.ArgumentParser(prog="camnet")
     bench.add_parser(p.add_subparsers(dest="command"))
@@ -522,7 +522,7 @@ def test_cli_bench_paper_runs_and_prints_table(tmp_path, capsys):
 
 
 def test_cli_bench_errors_are_one_line(tmp_path, capsys, monkeypatch):
-    from pipeline.commands import bench
+    from pipeline.cli import bench
 
     p = _bench_parser()
     args = p.parse_args(["bench", "paper", "--trials", "0", "--out", str(tmp_path)])

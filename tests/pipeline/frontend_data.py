@@ -20,11 +20,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
 from pipeline.io.cameras import make_camera, write_cameras
 from pipeline.io.ground_truth import ground_truth_camera, write_ground_truth
-from pipeline.rotation import rot_z
-from pipeline.types import CameraIntrinsics, CameraSet, GroundTruth
+from pipeline.scene.cameras import CameraIntrinsics, CameraSet
+from pipeline.scene.ground_truth import GroundTruth
 
 ROOM_HALF_M = 5.0
 ROOM_HEIGHT_M = 3.0
@@ -201,7 +202,7 @@ def calibrated_room():
     import tempfile
 
     from pipeline.config import CamnetConfig
-    from pipeline.stages import run_calibrate
+    from pipeline.stages.run import run_calibrate
 
     root = Path(tempfile.mkdtemp(prefix="camnet-room-"))
     atexit.register(shutil.rmtree, root, ignore_errors=True)

@@ -1,6 +1,6 @@
 """Graph families on which every SO(2) method must recover noise-free yaws exactly."""
 
-from synth.measurements import (
+from synth.graphs import (
     complete_graph,
     grid3d,
     grid_with_holes,
@@ -11,7 +11,7 @@ from synth.measurements import (
     triangular_lattice,
 )
 
-#: name -> callable(rng) returning a graph topology of ``synth.measurements``.
+#: name -> callable(rng) returning a graph topology of ``synth.graphs``.
 FAMILIES = {
     "grid": lambda rng: square_grid(n=8),
     "grid-holes": lambda rng: grid_with_holes(n=10),

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pipeline.angles import TWO_PI, q, wrap
+from pipeline.geometry.angles import TWO_PI, q, wrap
 
 
 @pytest.mark.parametrize(

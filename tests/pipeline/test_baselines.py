@@ -8,23 +8,22 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from pipeline.angles import wrap
-from pipeline.baselines import (
+from pipeline.config import SO2Config
+from pipeline.errors import ConfigError
+from pipeline.geometry.angles import wrap
+from pipeline.graph.cycles import minimal_cycles
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.graph.trees import bfs_tree
+from pipeline.so2.estimate import estimate_yaws
+from pipeline.so2.fl import estimate_fl, fl_kappa
+from pipeline.so2.spectral import (
     _lobpcg_largest,
     _lobpcg_single,
-    estimate_fl,
     estimate_spectral,
-    fl_kappa,
     hermitian_measurement_matrix,
     leading_eigenpair,
 )
-from pipeline.config import SO2Config
-from pipeline.cycles import minimal_cycles
-from pipeline.errors import ConfigError
-from pipeline.so2 import estimate_yaws
-from pipeline.trees import bfs_tree
-from pipeline.types import MeasurementGraph
-from synth.measurements import (
+from synth.graphs import (
     complete_graph,
     make_measurements,
     random_geometric,
@@ -260,7 +259,7 @@ def test_spectral_noise_free_large_graph_sparse(rng):
 def test_spectral_not_converged_is_reported(rng, caplog):
     graph, _ = make_measurements(square_grid(n=25), rng=rng, eps_bar=np.pi / 8)
     cfg = SO2Config(method="spectral", spectral_solver="lobpcg", spectral_max_iterations=3, **FAST)
-    with caplog.at_level("WARNING", logger="pipeline.baselines"):
+    with caplog.at_level("WARNING", logger="pipeline.so2.spectral"):
         _, info = estimate_spectral(graph, cfg)
     assert not info.converged and info.iterations == 3 and info.solver_residual > 1e-6
     assert "LOBPCG stopped after 3 iterations" in caplog.text

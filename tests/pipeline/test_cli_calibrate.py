@@ -1,4 +1,4 @@
-"""``camnet calibrate`` and ``camnet demo`` command lines (pipeline/commands/)."""
+"""``camnet calibrate`` and ``camnet demo`` command lines (pipeline/cli/)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from pipeline import cli
-from pipeline.commands import calibrate, demo
+from pipeline.cli import calibrate, demo
+from pipeline.cli import main as cli
 from pipeline.errors import ConfigError
 from tests.pipeline.frontend_data import calibrated_room
 

@@ -1,4 +1,4 @@
-"""Tests of ``camnet estimate`` (pipeline/commands/estimate.py): via the functions, the
+"""Tests of ``camnet estimate`` (pipeline/cli/estimate.py): via the functions, the
 parser, ``cli.main`` and a subprocess ``python -m pipeline estimate``."""
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
-from pipeline.commands import estimate as cmd
+from pipeline.cli import estimate as cmd
 from pipeline.config import CamnetConfig, load_config
 from pipeline.errors import ConfigError, InputError, SchemaError
+from pipeline.geometry.angles import wrap
 from pipeline.io.results import load_result
 from pipeline.io.schema import validate
 
@@ -323,21 +323,8 @@ def test_measurement_config_reaches_the_reader(tmp_path):
 # --- the real entry points ---------------------------------------------------------------
 
 
-def _cli_importable() -> str | None:
-    try:
-        from pipeline import cli
-
-        cli.build_parser()
-    except Exception as exc:  # a command module of another helper is missing
-        return f"camnet CLI not importable yet ({type(exc).__name__}: {exc})"
-    return None
-
-
 def test_cli_main_exit_codes(tmp_path, capsys):
-    reason = _cli_importable()
-    if reason:
-        pytest.skip(reason)
-    from pipeline import cli
+    from pipeline.cli import main as cli
 
     out = tmp_path / "r.json"
     assert cli.main(["estimate", str(RING), "--out", str(out)]) == 0
@@ -355,9 +342,6 @@ def test_cli_main_exit_codes(tmp_path, capsys):
 
 @pytest.mark.slow  # two fresh interpreters: ~5 s of imports and JIT
 def test_subprocess_python_m_pipeline(tmp_path):
-    reason = _cli_importable()
-    if reason:
-        pytest.skip(reason)
     out = tmp_path / "r.json"
     proc = subprocess.run(
         [
@@ -437,8 +421,8 @@ def test_readme_json_snippet_is_a_valid_measurements_file():
         for lang, b in re.findall(r"```(\w*)\n(.*?)```", _readme_section(), re.S)
         if lang == "json"
     ]
+    from pipeline.graph.build import build_graph
     from pipeline.io.measurements import measurements_from_json
-    from pipeline.measurements import build_graph
 
     graph, _ = build_graph(measurements_from_json(json.loads(snippet), "README.md"))
     assert graph.camera_ids == ("c00", "c01", "c10") and graph.num_edges == 2
@@ -463,11 +447,11 @@ def test_k_identity_holds_in_the_result(tmp_path):
 
 def test_theory_value_matches_pipeline_metrics(tmp_path, rng):
     """On a 10 x 10 grid with eps uniform on +-pi/8, the written theory value is the
-    independent effective-resistance computation of pipeline.metrics, K is recovered."""
+    independent effective-resistance computation of pipeline.so2.metrics, K is recovered."""
     from pipeline.io.measurements import write_measurements
     from pipeline.io.truth_yaws import write_truth_yaws
-    from pipeline.metrics import theory_w
-    from synth.measurements import make_measurements, square_grid
+    from pipeline.so2.metrics import theory_w
+    from synth.graphs import make_measurements, square_grid
 
     graph, truth = make_measurements(square_grid(n=10), rng=rng, eps_bar=np.pi / 8)
     m = write_measurements(tmp_path / "m.json", graph)
@@ -511,7 +495,7 @@ def test_wrong_k_class_is_reported(tmp_path):
 def test_inconsistent_estimator_k_is_corrected_and_logged(tmp_path, caplog, monkeypatch):
     import dataclasses
 
-    import pipeline.so2 as so2
+    import pipeline.so2.estimate as so2
 
     real = so2.estimate_network
 

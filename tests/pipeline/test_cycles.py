@@ -8,11 +8,11 @@ from collections import deque
 import numpy as np
 import pytest
 
-from pipeline.cycles import fundamental_cycles, minimal_cycles
-from pipeline.graph import incidence_matrix
-from pipeline.trees import bfs_tree, comb_tree, max_weight_tree
-from pipeline.types import MeasurementGraph
-from synth.measurements import (
+from pipeline.graph.arrays import incidence_matrix
+from pipeline.graph.cycles import fundamental_cycles, minimal_cycles
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.graph.trees import bfs_tree, comb_tree, max_weight_tree
+from synth.graphs import (
     complete_graph,
     grid3d,
     grid_with_holes,
@@ -227,8 +227,8 @@ def test_minimal_lengths_can_decrease_after_a_long_cycle():
     t = np.array([b for _, b in edges], dtype=np.int32)
     g = MeasurementGraph(tuple(str(i) for i in range(8)), s, t, np.zeros(9), np.ones(9))
     mask = np.array([True] * 7 + [False, False])
-    from pipeline.graph import adjacency
-    from pipeline.trees import _rooted
+    from pipeline.graph.arrays import adjacency
+    from pipeline.graph.trees import _rooted
 
     tree = _rooted("given", g, adjacency(g), mask)
     basis = minimal_cycles(g, tree)

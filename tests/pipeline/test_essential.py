@@ -1,4 +1,4 @@
-"""Tests of pipeline/essential.py: the RANSAC loop, Sampson error, eight- and five-point."""
+"""Tests of pipeline/two_view/essential.py: the RANSAC loop, Sampson error, eight- and five-point."""
 
 from __future__ import annotations
 
@@ -8,16 +8,15 @@ import numpy as np
 import pytest
 
 from pipeline.config import VerifyConfig
-from pipeline.essential import (
+from pipeline.geometry.gravity import align_relative_rotation
+from pipeline.geometry.rotation import geodesic_angle_rad, rot_x, rot_z
+from pipeline.geometry.yaw import yaw_from_upright
+from pipeline.two_view.epipolar import (
     PURE_ROTATION_TOL_RAD,
-    RansacResult,
-    _distinct_samples,
     _null_vectors_8x9,
     eight_point,
     eight_point_batch,
     essential_from_pose,
-    estimate_essential_eight_point,
-    estimate_essential_five_point,
     fundamental_from_essential,
     hartley_normalization,
     homogeneous,
@@ -26,17 +25,18 @@ from pipeline.essential import (
     pose_from_essential,
     project_to_essential,
     pure_rotation_fit,
-    ransac,
-    ransac_iterations,
     sampson_error_and_jacobian_px,
     sampson_error_batch_px,
     sampson_error_px,
     skew,
     triangulation_depths,
 )
-from pipeline.gravity import align_relative_rotation
-from pipeline.rotation import geodesic_angle_rad, rot_x, rot_z
-from pipeline.yaw import yaw_from_upright
+from pipeline.two_view.essential import (
+    _distinct_samples,
+    estimate_essential_eight_point,
+    estimate_essential_five_point,
+)
+from pipeline.two_view.ransac import RansacResult, ransac, ransac_iterations
 from tests.pipeline.two_view_data import default_K, make_pair
 
 #: Settings of the two robust routes in these tests (the two-view defaults).

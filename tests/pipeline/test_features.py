@@ -1,4 +1,4 @@
-"""Local features: detectors, image loading, undistortion, pixel convention (pipeline/features.py)."""
+"""Local features: detectors, image loading, undistortion, pixel convention (pipeline/frontend/features.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.config import FeaturesConfig, load_config
 from pipeline.errors import ConfigError, InputError
-from pipeline.features import (
+from pipeline.frontend.features import (
     ImageFeatures,
     descriptor_norm,
     detect_features,
@@ -24,7 +24,7 @@ K = np.array([[240.0, 0.0, 159.5], [0.0, 240.0, 119.5], [0.0, 0.0, 1.0]])
 
 @pytest.fixture(scope="module")
 def room_image() -> np.ndarray:
-    from pipeline.gravity import level_from_cam_from_tilt_roll
+    from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
 
     G = level_from_cam_from_tilt_roll(np.radians(8.0), 0.0)
     return render_room(K, G, np.array([0.0, 0.0, 1.5]), (320, 240), face_textures(0))
@@ -182,7 +182,7 @@ def test_detection_in_threads_is_deterministic(room_image):
 def test_feature_settings_leave_out_only_the_thread_count():
     import dataclasses
 
-    from pipeline.features import feature_settings
+    from pipeline.frontend.features import feature_settings
 
     s = feature_settings(FeaturesConfig(workers=3))
     assert set(s) == {f.name for f in dataclasses.fields(FeaturesConfig)} - {"workers"}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.graph import (
+from pipeline.graph.arrays import (
     adjacency,
     bfs_order,
     check_graph,
@@ -18,8 +18,8 @@ from pipeline.graph import (
     subgraph,
     to_networkx,
 )
-from pipeline.types import MeasurementGraph
-from synth.measurements import make_measurements, random_geometric
+from pipeline.graph.measurement_graph import MeasurementGraph
+from synth.graphs import make_measurements, random_geometric
 
 
 def _g(s, t, n=None, eta=None, w=None, anchor=0):

@@ -1,10 +1,10 @@
-"""Pins CONVENTIONS.md "Poses" and "Gravity input" (pipeline/gravity.py)."""
+"""Pins CONVENTIONS.md "Poses" and "Gravity input" (pipeline/geometry/gravity.py)."""
 
 import numpy as np
 import pytest
 
 from pipeline.errors import DegenerateInputError, InputError
-from pipeline.gravity import (
+from pipeline.geometry.gravity import (
     C0_LEVEL_FROM_OPTICAL,
     align_relative_rotation,
     down_from_level_from_cam,
@@ -12,8 +12,8 @@ from pipeline.gravity import (
     level_from_cam_from_tilt_roll,
     tilt_roll_from_down,
 )
-from pipeline.rotation import rot_z
-from pipeline.yaw import yaw_from_upright
+from pipeline.geometry.rotation import rot_z
+from pipeline.geometry.yaw import yaw_from_upright
 
 
 def test_level_camera_axes():

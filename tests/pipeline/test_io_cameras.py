@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from pipeline.errors import DegenerateInputError, InputError, SchemaError
+from pipeline.geometry.rotation import rot_y, rot_z
 from pipeline.io.cameras import (
     cameras_from_mapping,
     load_cameras,
@@ -19,8 +20,7 @@ from pipeline.io.cameras import (
     write_cameras,
 )
 from pipeline.io.schema import SCHEMA_DIR, validate
-from pipeline.rotation import rot_y, rot_z
-from pipeline.types import CameraIntrinsics, CameraSet
+from pipeline.scene.cameras import CameraIntrinsics, CameraSet
 
 INTR = {"fx": 500.0, "fy": 500.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480}
 

@@ -17,7 +17,7 @@ from pipeline.io.ground_truth import (
     write_ground_truth,
 )
 from pipeline.io.schema import SCHEMA_DIR, validate
-from pipeline.types import GroundTruth, GroundTruthPair
+from pipeline.scene.ground_truth import GroundTruth, GroundTruthPair
 
 
 def _gt():

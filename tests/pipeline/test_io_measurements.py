@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from pipeline.errors import InputError, SchemaError
+from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io import measurements as mio
 from pipeline.io.schema import validate
-from pipeline.types import MeasurementGraph
 
 
 def write(tmp_path, name, text):
@@ -293,7 +293,7 @@ def test_csv_round_trip(tmp_path, rng):
     assert back.lines.tolist() == list(range(2, g.num_edges + 2))
     np.testing.assert_array_equal(back.eta_rad, g.eta_rad)  # repr floats: exact
     np.testing.assert_array_equal(back.weight, g.weight)
-    from pipeline.measurements import build_graph
+    from pipeline.graph.build import build_graph
 
     g2, _ = build_graph(back)
     # Duplicates in the random graph are merged on reading: compare with the merged input.

@@ -1,4 +1,4 @@
-"""Pair selection and descriptor matching (pipeline/matching.py)."""
+"""Pair selection and descriptor matching (pipeline/frontend/matching.py)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from pipeline.config import FeaturesConfig, MatchingConfig
-from pipeline.features import ImageFeatures, detect_features
-from pipeline.gravity import level_from_cam_from_tilt_roll
-from pipeline.matching import (
+from pipeline.frontend.features import ImageFeatures, detect_features
+from pipeline.frontend.matching import (
     MATCHER_VERSION,
     bag_of_words,
     match_descriptors,
@@ -16,7 +15,8 @@ from pipeline.matching import (
     match_settings,
     select_pairs,
 )
-from pipeline.rotation import rot_z
+from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
 from tests.pipeline.frontend_data import face_textures, render_room
 
 K = np.array([[240.0, 0.0, 159.5], [0.0, 240.0, 119.5], [0.0, 0.0, 1.0]])
@@ -144,7 +144,7 @@ def test_l2_matching_equals_opencv_bfmatcher(rng):
 
 
 def test_blas_and_opencv_matchers_agree_on_rendered_views(ring_features):
-    from pipeline.stages import _prefilter_inliers
+    from pipeline.frontend.prefilter import prefilter_inliers as _prefilter_inliers
 
     f0, f1 = ring_features[0], ring_features[1]
     cfg = MatchingConfig()
@@ -163,7 +163,7 @@ def test_blas_and_opencv_matchers_agree_on_rendered_views(ring_features):
 
 
 def test_blocks_of_rows_give_the_same_matches(ring_features, monkeypatch):
-    import pipeline.matching as matching
+    import pipeline.frontend.matching as matching
 
     f0, f1 = ring_features[0], ring_features[1]
     whole = match_descriptors(f0.descriptors, f1.descriptors, "sift", MatchingConfig())
@@ -177,7 +177,7 @@ def test_blocks_of_rows_give_the_same_matches(ring_features, monkeypatch):
 
 
 def test_mutual_check_across_blocks_keeps_the_first_of_tied_rows(monkeypatch):
-    import pipeline.matching as matching
+    import pipeline.frontend.matching as matching
 
     # a0 and a2 are the same descriptor, both nearest to b0: b0's best row is the first
     # (numpy's argmin convention), so only (0, 0) survives the mutual check, whether or

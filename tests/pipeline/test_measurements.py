@@ -1,4 +1,4 @@
-"""Tests of pipeline/measurements.py: checks, wrapping, merging of duplicate edges."""
+"""Tests of pipeline/graph/build.py: checks, wrapping, merging of duplicate edges."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
 from pipeline.config import MeasurementsConfig
 from pipeline.errors import DegenerateInputError, InputError
-from pipeline.measurements import MeasurementRecords, build_graph, records_from_graph
+from pipeline.geometry.angles import wrap
+from pipeline.graph.build import MeasurementRecords, build_graph, records_from_graph
 
 
 def rec(edges, cameras=("a", "b", "c"), anchor=None, lines=None, angle_key="eta_rad"):

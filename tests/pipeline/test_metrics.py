@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 
 from pipeline.config import SO2Config
-from pipeline.cycles import fundamental_cycles, minimal_cycles
-from pipeline.graph import incidence_matrix
-from pipeline.metrics import (
+from pipeline.graph.arrays import incidence_matrix
+from pipeline.graph.cycles import fundamental_cycles, minimal_cycles
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.graph.trees import bfs_tree
+from pipeline.so2.estimate import estimate_yaws
+from pipeline.so2.metrics import (
     e_k,
     e_k_aligned,
     k_bar,
@@ -19,10 +22,7 @@ from pipeline.metrics import (
     w_index,
     yaw_errors,
 )
-from pipeline.so2 import estimate_yaws
-from pipeline.trees import bfs_tree
-from pipeline.types import MeasurementGraph
-from synth.measurements import make_measurements, random_geometric, ring, square_grid
+from synth.graphs import make_measurements, random_geometric, ring, square_grid
 
 
 def _g(s, t, n, anchor=0, w=None):

@@ -1,12 +1,12 @@
-"""Result, report and errors against truth (pipeline/report.py, pipeline/plots.py)."""
+"""Result, report and errors against truth (pipeline/io/report.py, pipeline/io/plots.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
-from pipeline.report import camera_table, truth_errors, yaw_errors_deg
+from pipeline.geometry.angles import wrap
+from pipeline.io.report import camera_table, truth_errors, yaw_errors_deg
 from tests.pipeline.frontend_data import ROOM_YAWS_DEG, calibrated_room
 
 
@@ -135,7 +135,7 @@ def test_camera_table_columns():
 
 def test_truth_in_both_forms(tmp_path):
     from pipeline.errors import SchemaError
-    from pipeline.report import load_truth_file
+    from pipeline.io.report import load_truth_file
     from tests.pipeline.frontend_data import make_room_dataset
 
     make_room_dataset(tmp_path, yaws_deg=[0.0, 30.0], write_images=False)
@@ -161,8 +161,8 @@ def test_report_with_a_minimal_truth_file(tmp_path):
     import shutil
 
     from pipeline.config import CamnetConfig
-    from pipeline.stages import run_report
-    from pipeline.workdir import WorkDir
+    from pipeline.stages.report import run_report
+    from pipeline.stages.workdir import WorkDir
 
     _, run = calibrated_room()
     out = tmp_path / "out"

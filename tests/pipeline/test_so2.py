@@ -7,24 +7,19 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.angles import TWO_PI, q, wrap
 from pipeline.config import SO2Config
-from pipeline.cycles import fundamental_cycles, minimal_cycles
 from pipeline.errors import ConfigError, DegenerateInputError, InputError
-from pipeline.graph import incidence_matrix, laplacian
-from pipeline.metrics import k_class_equal, theory_w, w_index
-from pipeline.so2 import (
-    LaplacianSolver,
-    estimate_network,
-    estimate_yaws,
-    k_from_cycles,
-    k_tree_algorithm,
-    tree_spread,
-    yaw_std_rad,
-)
-from pipeline.trees import bfs_tree, comb_tree
-from pipeline.types import MeasurementGraph
-from synth.measurements import (
+from pipeline.geometry.angles import TWO_PI, q, wrap
+from pipeline.graph.arrays import incidence_matrix, laplacian
+from pipeline.graph.cycles import fundamental_cycles, minimal_cycles
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.graph.spread import tree_spread
+from pipeline.graph.trees import bfs_tree, comb_tree
+from pipeline.so2.estimate import estimate_network, estimate_yaws
+from pipeline.so2.metrics import k_class_equal, theory_w, w_index
+from pipeline.so2.step_c import LaplacianSolver, yaw_std_rad
+from pipeline.so2.two_step import k_from_cycles, k_tree_algorithm
+from synth.graphs import (
     make_measurements,
     random_geometric,
     square_grid,
@@ -113,7 +108,7 @@ def test_example_3_1_regions_and_step_c():
         ("1", "2", "3"), np.array([0, 1, 2]), np.array([1, 2, 0]), np.zeros(3), np.ones(3)
     )
     solver = LaplacianSolver(g, SO2Config())
-    from pipeline.so2 import solve_step_c
+    from pipeline.so2.step_c import solve_step_c
 
     for k23, expected in (
         (0, (0.0, 0.0)),
@@ -470,7 +465,7 @@ def test_laplacian_solver_grounding(rng):
 
 @pytest.mark.parametrize("n_side", [3, 8, 9])  # 9, 64 cameras: dense Cholesky; 81: SuperLU
 def test_direct_solver_dense_and_sparse_paths_agree_with_the_green_matrix(n_side, rng):
-    from pipeline import so2
+    from pipeline.so2 import step_c as so2
 
     graph, _ = make_measurements(square_grid(n=n_side), rng=rng, eps_bar=0.3, anchor=2)
     graph = dataclasses.replace(graph, weight=rng.uniform(0.5, 2.0, graph.num_edges))

@@ -1,4 +1,4 @@
-"""Stage order, per-stage reports, resumption and bad input (pipeline/stages.py)."""
+"""Stage order, per-stage reports, resumption and bad input (pipeline/stages/)."""
 
 from __future__ import annotations
 
@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.angles import wrap
 from pipeline.config import CamnetConfig, ReportConfig
 from pipeline.errors import DegenerateInputError, InputError
+from pipeline.geometry.angles import wrap
 from pipeline.io.measurements import read_measurements
 from pipeline.io.schema import validate
-from pipeline.stages import cheirality_ratio, run_calibrate
-from pipeline.workdir import STAGES
+from pipeline.stages.run import run_calibrate
+from pipeline.stages.workdir import STAGES
+from pipeline.two_view.cheirality import cheirality_ratio
 from tests.pipeline.frontend_data import ROOM_YAWS_DEG, calibrated_room, make_room_dataset
 
 #: Plots cost about a second per run; only test_full_run_on_the_room checks them.
@@ -206,7 +207,7 @@ def test_cheirality_ratio_signs():
 
 
 def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path):
-    from pipeline.stages import _estimate_with_residual_check
+    from pipeline.stages.estimate import _estimate_with_residual_check
 
     cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
     th = np.radians([0.0, 20.0, 40.0, 60.0])
@@ -271,7 +272,7 @@ def test_jpeg_images_and_a_hand_written_cameras_file(tmp_path):
 
 def test_prefilter_counts_fundamental_matrix_inliers():
     from pipeline.config import MatchingConfig
-    from pipeline.stages import _prefilter_inliers
+    from pipeline.frontend.prefilter import prefilter_inliers as _prefilter_inliers
 
     rng = np.random.default_rng(5)
     X = rng.uniform([-3, -2, 5], [3, 2, 12], (80, 3))
@@ -296,8 +297,10 @@ def test_prefilter_counts_fundamental_matrix_inliers():
 def test_confident_wrong_pair_is_dropped_by_the_cycles(tmp_path, offset_deg):
     # Issue 5, "Known traps": a confident wrong pair (all inliers, tiny sigma) among good
     # ones; it must be dropped, not averaged in.
-    from pipeline.stages import run_estimate, run_report, run_verify
-    from pipeline.workdir import WorkDir
+    from pipeline.stages.estimate import run_estimate
+    from pipeline.stages.report import run_report
+    from pipeline.stages.verify import run_verify
+    from pipeline.stages.workdir import WorkDir
 
     _, run = calibrated_room()
     shutil.copytree(run.workdir.root, tmp_path / "out")
@@ -323,7 +326,7 @@ def test_confident_wrong_pair_is_dropped_by_the_cycles(tmp_path, offset_deg):
 
 def test_prefilter_lets_a_pair_through_when_opencv_fails(monkeypatch):
     from pipeline.config import MatchingConfig
-    from pipeline.stages import _prefilter_inliers
+    from pipeline.frontend.prefilter import prefilter_inliers as _prefilter_inliers
 
     def boom(*a, **k):
         raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")

@@ -1,4 +1,4 @@
-"""SQLite store and resumption (pipeline/store.py, pipeline/workdir.py, pipeline/stages.py)."""
+"""SQLite store and resumption (pipeline/frontend/store.py, pipeline/stages/workdir.py, pipeline/stages/)."""
 
 from __future__ import annotations
 
@@ -15,10 +15,11 @@ import pytest
 
 from pipeline.config import CamnetConfig, FeaturesConfig, to_mapping
 from pipeline.errors import InputError
-from pipeline.features import ImageFeatures
-from pipeline.stages import run_features, run_matching
-from pipeline.store import Store, settings_key
-from pipeline.workdir import WorkDir, atomic_write_text
+from pipeline.frontend.features import ImageFeatures
+from pipeline.frontend.store import Store, settings_key
+from pipeline.stages.features import run_features
+from pipeline.stages.matching import run_matching
+from pipeline.stages.workdir import WorkDir, atomic_write_text
 from tests.pipeline.frontend_data import make_room_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -118,9 +119,11 @@ def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -
     script = textwrap.dedent(f"""
         import os, signal, sys
         sys.path.insert(0, {str(REPO)!r})
-        from pipeline import stages, store
+        from pipeline.frontend import store
+        from pipeline.stages import features, matching, two_view
+        stages = {'features': features, 'matching': matching, 'two_view': two_view}
         from pipeline.config import CamnetConfig
-        from pipeline.workdir import WorkDir
+        from pipeline.stages.workdir import WorkDir
         calls = [0]
         orig_put, orig_method = store.Store._put, store.Store.{method}
         def put(self, sql, params):
@@ -137,7 +140,7 @@ def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -
             return out
         store.Store._put = put
         store.Store.{method} = method
-        stages.run_{stage}(WorkDir({str(wd.root)!r}), CamnetConfig())
+        getattr(stages[{stage!r}], 'run_{stage}')(WorkDir({str(wd.root)!r}), CamnetConfig())
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     return proc.returncode

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ConfigError, DegenerateInputError
-from pipeline.trees import bfs_tree, comb_tree, max_weight_tree, spanning_tree
-from pipeline.types import MeasurementGraph
-from synth.measurements import make_measurements, random_geometric, square_grid
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.graph.trees import bfs_tree, comb_tree, max_weight_tree, spanning_tree
+from synth.graphs import make_measurements, random_geometric, square_grid
 
 
 def _check_tree(graph, tree):

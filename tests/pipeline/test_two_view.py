@@ -1,4 +1,4 @@
-"""Tests of pipeline/two_view.py: the common interface of the three two-view routes."""
+"""Tests of pipeline/two_view/route.py: the common interface of the three two-view routes."""
 
 from __future__ import annotations
 
@@ -8,20 +8,20 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
 from pipeline.config import CamnetConfig, TwoViewConfig
 from pipeline.errors import ConfigError, InputError
-from pipeline.essential import (
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import align_relative_rotation, level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import geodesic_angle_rad, rot_x, rot_z
+from pipeline.two_view.epipolar import (
     essential_from_pose,
     fundamental_from_essential,
     homogeneous,
     in_front_mask,
     sampson_error_px,
 )
-from pipeline.gravity import align_relative_rotation, level_from_cam_from_tilt_roll
-from pipeline.rotation import geodesic_angle_rad, rot_x, rot_z
-from pipeline.two_view import ROUTES, estimate_relative_yaw
-from pipeline.upright import upright_3pt
+from pipeline.two_view.route import ROUTES, estimate_relative_yaw
+from pipeline.two_view.upright import upright_3pt
 from tests.pipeline.two_view_data import default_K, make_pair, perturb_gravity
 
 

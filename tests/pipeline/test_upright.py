@@ -1,4 +1,4 @@
-"""Tests of pipeline/upright.py: the 3-point upright solver and the refiners (PoseLib's triad)."""
+"""Tests of pipeline/two_view/upright.py: the 3-point upright solver and the refiners (PoseLib's triad)."""
 
 from __future__ import annotations
 
@@ -7,27 +7,29 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
-from pipeline.essential import (
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import down_from_level_from_cam, level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
+from pipeline.two_view.epipolar import (
     fundamental_from_essential,
     homogeneous,
     sampson_error_batch_px,
     sampson_error_px,
 )
-from pipeline.gravity import down_from_level_from_cam, level_from_cam_from_tilt_roll
-from pipeline.rotation import rot_z
-from pipeline.upright import (
-    _retract_prior_state,
+from pipeline.two_view.refine import (
     deleted_residuals_px,
-    eta_gravity_sensitivity,
-    eta_variance_of_prior_state,
     exp_so3,
-    gravity_prior_residuals_and_jacobian,
     pose_residuals_and_jacobian,
     refine_pose,
+    tangent_basis,
+)
+from pipeline.two_view.upright import (
+    _retract_prior_state,
+    eta_gravity_sensitivity,
+    eta_variance_of_prior_state,
+    gravity_prior_residuals_and_jacobian,
     refine_pose_gravity_prior,
     refine_upright,
-    tangent_basis,
     upright_3pt,
     upright_3pt_batch,
     upright_essential,
@@ -331,7 +333,7 @@ def test_high_leverage_wrong_match_is_dropped():
     """
     from benchmarks.two_view import random_pair
     from pipeline.config import TwoViewConfig
-    from pipeline.two_view import estimate_relative_yaw
+    from pipeline.two_view.route import estimate_relative_yaw
 
     s = math.radians(0.2)
     p = random_pair(np.random.default_rng([0, 2, 16]), gravity_sigma_rad=s)

@@ -1,4 +1,4 @@
-"""Edge verification: local checks and cycle consistency (pipeline/verify.py)."""
+"""Edge verification: local checks and cycle consistency (pipeline/verify/edges.py)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import re
 import numpy as np
 import pytest
 
-from pipeline.angles import wrap
 from pipeline.config import VerifyConfig
-from pipeline.verify import CandidateEdges, cycle_closure_rad, short_cycles, verify_edges
+from pipeline.geometry.angles import wrap
+from pipeline.verify.edges import CandidateEdges, cycle_closure_rad, short_cycles, verify_edges
 
 
 def grid_edges(n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from pipeline.rotation import geodesic_angle_rad, rot_x, rot_y, rot_z
-from pipeline.yaw import upright_from_yaw, yaw_from_upright
+from pipeline.geometry.rotation import geodesic_angle_rad, rot_x, rot_y, rot_z
+from pipeline.geometry.yaw import upright_from_yaw, yaw_from_upright
 
 
 def test_round_trip(rng):

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.angles import wrap
 from pipeline.errors import ConfigError, DegenerateInputError, InputError, SchemaError
+from pipeline.geometry.angles import wrap
 from pipeline.io.schema import SCHEMA_DIR, validate
 from synth.dataset import ground_samples, visible_ground_mask
 from synth.layout import (
@@ -440,7 +440,7 @@ def test_bad_layout_files(tmp_path):
 
 
 def test_render_command_parses_and_refuses_a_non_empty_folder(tmp_path):
-    from pipeline.commands.render import add_parser, run_render_command
+    from pipeline.cli.render import add_parser, run_render_command
 
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers())

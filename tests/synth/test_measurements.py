@@ -7,7 +7,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from synth.measurements import (
+from synth.graphs import (
     TOPOLOGIES,
     complete_graph,
     grid3d,

@@ -22,14 +22,14 @@ import yaml
 from scipy.spatial import ConvexHull
 
 import synth.render as render_mod
-from pipeline.angles import wrap
 from pipeline.errors import InputError
-from pipeline.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
 from pipeline.io.cameras import load_cameras
 from pipeline.io.ground_truth import load_ground_truth
 from pipeline.io.schema import validate
-from pipeline.rotation import rot_z
-from pipeline.types import CameraIntrinsics
+from pipeline.scene.cameras import CameraIntrinsics
 from synth.dataset import perturb_down, render_dataset
 from synth.layout import CameraPose, RenderOptions, SceneOptions, layout_from_mapping, load_layout
 from synth.render import Renderer, degrade_image, project_points

@@ -1,0 +1,261 @@
+"""Embedded SQLite store of the front end's expensive results (issue 5, "Store and resumption").
+
+One file (``OUT/camnet.sqlite``) holds three tables: ``features`` (per image),
+``matches`` (per image pair) and ``two_view`` (per pair and geometry setting). Every
+row is keyed by a SHA-256 of what determines it:
+
+- features: the image file's content hash and the ``features`` config section
+  (``pipeline.frontend.features.feature_settings``: all of it but the thread count);
+- matches: the two feature keys (in order) and ``pipeline.frontend.matching.match_settings``
+  (ratio, mutual check, matcher and the matching code's version; the other ``matching``
+  settings choose or filter pairs and do not change a pair's matches);
+- two-view: the match key, both cameras' intrinsics, distortion, gravity and gravity
+  sigma, and the ``two_view`` config section.
+
+So a changed setting or a changed image misses the store and is recomputed, while an
+unchanged one is read back. Each ``put_*`` is one transaction: a run killed at any point
+leaves every row either fully written or absent (SQLite's journal rolls back a
+half-written transaction when the file is next opened), and the rerun recomputes only
+the absent rows. The database runs in WAL mode with ``synchronous=NORMAL``: a commit is
+durable across a crash or kill of the process (what resumption needs); after a power cut
+the last commits may be lost, never the database's consistency, and a rerun recomputes
+them. (``FULL`` would fsync every row: 7.5 ms each here, seconds per run.)
+
+Arrays are stored as ``.npy`` bytes (dtype and shape preserved exactly).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.frontend.features import ImageFeatures
+
+__all__ = ["STORE_VERSION", "Store", "settings_key"]
+
+logger = logging.getLogger(__name__)
+
+#: Bumped when what is stored changes meaning: old rows then miss and are recomputed.
+STORE_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS features (
+    key TEXT PRIMARY KEY,
+    image_sha256 TEXT NOT NULL,
+    detector TEXT NOT NULL,
+    width_px INTEGER NOT NULL,
+    height_px INTEGER NOT NULL,
+    keypoints BLOB NOT NULL,
+    descriptors BLOB NOT NULL,
+    seconds REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS matches (
+    key TEXT PRIMARY KEY,
+    matches BLOB NOT NULL,
+    seconds REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS two_view (
+    key TEXT PRIMARY KEY,
+    payload TEXT NOT NULL,
+    seconds REAL NOT NULL
+);
+"""
+
+
+def _canonical(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return [_canonical(v) for v in obj.tolist()]
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items())}
+    if isinstance(obj, (np.floating, float)):
+        return repr(float(obj))
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    return obj
+
+
+def settings_key(kind: str, **parts: Any) -> str:
+    """SHA-256 hex key of ``kind`` and the named parts (floats keyed by their repr).
+
+    Examples
+    --------
+    >>> settings_key("x", a=1.0) == settings_key("x", a=1.0)
+    True
+    >>> settings_key("x", a=1.0) == settings_key("x", a=1.0 + 1e-15)
+    False
+    """
+    text = json.dumps(
+        {"kind": kind, "version": STORE_VERSION, "parts": _canonical(parts)},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _to_npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _from_npy(b: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+class Store:
+    """The SQLite store of one output folder.
+
+    Parameters
+    ----------
+    path : str or Path
+        Database file; created (with its tables) if missing.
+
+    Raises
+    ------
+    InputError
+        If the file exists but is not a camnet store (e.g. corrupt); the message
+        says to delete it or rerun with ``--force``.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as d, Store(Path(d) / "s.sqlite") as s:
+    ...     s.put_matches("k", np.array([[0, 1]], np.int32), 0.1)
+    ...     s.get_matches("k").tolist(), s.get_matches("missing")
+    ([[0, 1]], None)
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._conn = sqlite3.connect(str(self.path), timeout=60.0, isolation_level=None)
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=NORMAL")
+            self._conn.executescript(_SCHEMA)
+            check = self._conn.execute("PRAGMA quick_check").fetchone()[0]
+        except sqlite3.DatabaseError as exc:
+            raise InputError(
+                f"{self.path}: not a usable camnet store ({exc}); delete it or rerun with --force"
+            ) from None
+        if check != "ok":
+            raise InputError(
+                f"{self.path}: store failed its integrity check ({check}); "
+                "delete it or rerun with --force"
+            )
+        self.hits = 0
+        self.misses = 0
+
+    # -- lifecycle --------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the connection (checkpointing the WAL into the main file)."""
+        if self._conn is not None:
+            try:
+                self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            finally:
+                self._conn.close()
+                self._conn = None
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _put(self, sql: str, params: tuple) -> None:
+        conn = self._conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute(sql, params)
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def _get(self, sql: str, key: str):
+        row = self._conn.execute(sql, (key,)).fetchone()
+        if row is None:
+            self.misses += 1
+        else:
+            self.hits += 1
+        return row
+
+    def count(self, table: str) -> int:
+        """Number of rows of ``table`` (``features``, ``matches`` or ``two_view``)."""
+        if table not in ("features", "matches", "two_view"):
+            raise ValueError(f"unknown table {table!r}; known: features, matches, two_view")
+        return int(self._conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
+
+    # -- features ---------------------------------------------------------------
+
+    def put_features(self, key: str, image_sha256: str, f: ImageFeatures, seconds: float):
+        """Store the features of one image (one transaction)."""
+        self._put(
+            "INSERT OR REPLACE INTO features VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                key,
+                image_sha256,
+                f.detector,
+                int(f.width_px),
+                int(f.height_px),
+                _to_npy(np.asarray(f.keypoints_px, np.float64)),
+                _to_npy(np.asarray(f.descriptors)),
+                float(seconds),
+            ),
+        )
+
+    def get_features(self, key: str) -> ImageFeatures | None:
+        """The features stored under ``key``, or None."""
+        row = self._get(
+            "SELECT detector, width_px, height_px, keypoints, descriptors "
+            "FROM features WHERE key = ?",
+            key,
+        )
+        if row is None:
+            return None
+        return ImageFeatures(
+            keypoints_px=_from_npy(row[3]),
+            descriptors=_from_npy(row[4]),
+            detector=row[0],
+            width_px=int(row[1]),
+            height_px=int(row[2]),
+        )
+
+    # -- matches ----------------------------------------------------------------
+
+    def put_matches(self, key: str, matches: np.ndarray, seconds: float) -> None:
+        """Store the (K, 2) int32 match indices of one pair (one transaction)."""
+        self._put(
+            "INSERT OR REPLACE INTO matches VALUES (?, ?, ?)",
+            (key, _to_npy(np.asarray(matches, np.int32).reshape(-1, 2)), float(seconds)),
+        )
+
+    def get_matches(self, key: str) -> np.ndarray | None:
+        """The matches stored under ``key``, or None."""
+        row = self._get("SELECT matches FROM matches WHERE key = ?", key)
+        return None if row is None else _from_npy(row[0])
+
+    # -- two-view ---------------------------------------------------------------
+
+    def put_two_view(self, key: str, payload: dict, seconds: float) -> None:
+        """Store one pair's two-view result, a JSON-serialisable dict (one transaction)."""
+        self._put(
+            "INSERT OR REPLACE INTO two_view VALUES (?, ?, ?)",
+            (key, json.dumps(payload, sort_keys=True), float(seconds)),
+        )
+
+    def get_two_view(self, key: str) -> dict | None:
+        """The two-view result stored under ``key``, or None."""
+        row = self._get("SELECT payload FROM two_view WHERE key = ?", key)
+        return None if row is None else json.loads(row[0])

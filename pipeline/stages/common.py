@@ -1,0 +1,80 @@
+"""Helpers every stage uses: timing and the stage report, progress bars, worker counts, the
+camera set and the stored features.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+from tqdm import tqdm
+
+from pipeline.errors import InputError
+from pipeline.frontend.features import (
+    ImageFeatures,
+)
+from pipeline.frontend.store import Store
+from pipeline.io.cameras import load_cameras
+from pipeline.scene.cameras import CameraSet
+from pipeline.stages.workdir import WorkDir
+
+__all__ = [
+    "finish_stage",
+    "load_camera_set",
+    "load_features",
+    "progress",
+    "stage_clock",
+    "worker_count",
+]
+
+
+logger = logging.getLogger(__name__)
+
+
+def progress(iterable, total: int, desc: str):
+    return tqdm(iterable, total=total, desc=f"camnet {desc}", unit="it", leave=False, disable=None)
+
+
+def load_camera_set(workdir: WorkDir) -> CameraSet:
+    """The cameras named in ``OUT/inputs.json``."""
+    inputs = workdir.load_json("inputs")
+    return load_cameras(inputs["cameras"])
+
+
+def stage_clock() -> tuple[float, float]:
+    """Wall and CPU clocks at the start of a stage."""
+    return time.perf_counter(), time.process_time()
+
+
+def finish_stage(workdir: WorkDir, stage: str, t0: tuple[float, float], report: dict) -> dict:
+    # CPU time beside wall time: on a shared machine the wall time mostly measures the load.
+    report = {
+        "stage": stage,
+        "wall_s": round(time.perf_counter() - t0[0], 4),
+        "cpu_s": round(time.process_time() - t0[1], 4),
+        **report,
+    }
+    workdir.save_stage_report(stage, report)
+    return report
+
+
+def worker_count(n: int) -> int:
+    """Thread count of a ``workers`` setting (0: one per CPU)."""
+    if n < 0:
+        raise ValueError(f"workers must be >= 0 (0: one per CPU), got {n}")
+    return n or os.cpu_count() or 1
+
+
+def load_features(workdir: WorkDir, store: Store) -> tuple[list[dict], list]:
+    entries = workdir.load_json("features")["cameras"]
+    feats: list[ImageFeatures | None] = []
+    for e in entries:
+        f = store.get_features(e["features_key"]) if e["status"] == "ok" else None
+        if e["status"] == "ok" and f is None:
+            raise InputError(
+                f"features of camera {e['id']!r} are missing from {store.path}: rerun "
+                "the features stage (camnet calibrate resumes) or use --force"
+            )
+        feats.append(f)
+    return entries, feats

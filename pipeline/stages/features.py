@@ -1,0 +1,200 @@
+"""Stage ``features``: detect and store keypoints and descriptors for every camera's image."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import CamnetConfig
+from pipeline.errors import InputError
+from pipeline.frontend.features import (
+    ImageFeatures,
+    detect_features,
+    feature_settings,
+    load_image,
+)
+from pipeline.frontend.store import Store, settings_key
+from pipeline.scene.cameras import CameraSet
+from pipeline.stages.common import (
+    finish_stage,
+    load_camera_set,
+    progress,
+    stage_clock,
+    worker_count,
+)
+from pipeline.stages.workdir import WorkDir
+
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "run_features",
+]
+
+
+logger = logging.getLogger(__name__)
+
+
+#: File suffixes treated as images when looking for images that no camera names.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".pgm", ".ppm")
+
+
+# --- stage 1: features ----------------------------------------------------------
+
+
+def _unreferenced_images(camera_set: CameraSet) -> list[str]:
+    """Image files in the cameras' image folders that no camera names."""
+    named = {Path(c.image).resolve() for c in camera_set.cameras}
+    folders = {Path(c.image).resolve().parent for c in camera_set.cameras}
+    extra = []
+    for d in sorted(folders):
+        if not d.is_dir():
+            continue
+        for p in sorted(d.iterdir()):
+            if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() not in named:
+                extra.append(str(p))
+    return extra
+
+
+def _timed_detect(gray: np.ndarray, fcfg) -> tuple[ImageFeatures, float, float]:
+    t0, c0 = time.perf_counter(), time.thread_time()
+    f = detect_features(gray, fcfg)
+    return f, time.perf_counter() - t0, time.thread_time() - c0
+
+
+def _load(cam):
+    """``load_image`` of a camera, or the InputError it raised (handled in order)."""
+    try:
+        return load_image(cam.image, camera_id=cam.id)
+    except InputError as exc:
+        return exc
+
+
+def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
+    """Stage 1: read each camera's image, check it, detect (or load) its features.
+
+    A camera whose image is missing, unreadable or corrupt gets status ``no_image``;
+    one whose image size differs from its intrinsics gets ``rejected``; both carry a
+    reason naming the camera and the file, and the run carries on with the rest.
+    Images in the cameras' folders that no camera names are listed with a warning.
+    Images are decoded and their features detected in ``features.workers`` threads
+    (OpenCV releases the GIL); the store is written from this thread.
+
+    Writes ``OUT/features.json`` and ``OUT/reports/features.json``; returns the report.
+    """
+    t0 = stage_clock()
+    cams = load_camera_set(workdir)
+    fcfg = config.features
+    workers = worker_count(fcfg.workers)
+    entries = []
+    computed = cached = 0
+    seconds = []
+    cpu_seconds = []
+    n = len(cams.cameras)
+    bar = progress(range(n), n, "features")
+    with Store(workdir.store_path) as store, ThreadPoolExecutor(workers) as pool:
+        loads: deque = deque()
+        detects: deque = deque()  # (entry, key, sha256, future) in camera order
+
+        def store_done(block: bool) -> None:
+            nonlocal computed
+            while detects and (block or detects[0][3].done() or len(detects) > workers):
+                entry, key, sha, fut = detects.popleft()
+                feats, dt, dc = fut.result()
+                store.put_features(key, sha, feats, dt)
+                seconds.append(dt)
+                cpu_seconds.append(dc)
+                computed += 1
+                _feature_status(entry, feats)
+                bar.update(1)
+
+        try:
+            for i, cam in enumerate(cams.cameras):
+                while len(loads) < workers and i + len(loads) < n:
+                    loads.append(pool.submit(_load, cams.cameras[i + len(loads)]))
+                img = loads.popleft().result()
+                entry = {"id": cam.id, "image": str(cam.image), "status": "ok", "reason": ""}
+                entries.append(entry)
+                if isinstance(img, InputError):
+                    entry.update(status="no_image", reason=str(img))
+                    logger.warning("%s", img)
+                    bar.update(1)
+                    continue
+                k = cam.intrinsics
+                if (img.width_px, img.height_px) != (k.width, k.height):
+                    entry.update(
+                        status="rejected",
+                        reason=(
+                            f"camera {cam.id!r}: image {cam.image} is {img.width_px}x"
+                            f"{img.height_px} px but its intrinsics say {k.width}x{k.height}"
+                        ),
+                    )
+                    logger.warning("%s", entry["reason"])
+                    bar.update(1)
+                    continue
+                key = settings_key("features", image=img.sha256, features=feature_settings(fcfg))
+                entry.update(sha256=img.sha256, features_key=key)
+                feats = store.get_features(key)
+                if feats is None:
+                    detects.append(
+                        (entry, key, img.sha256, pool.submit(_timed_detect, img.gray, fcfg))
+                    )
+                else:
+                    cached += 1
+                    _feature_status(entry, feats)
+                    bar.update(1)
+                store_done(block=False)
+            store_done(block=True)
+        finally:
+            for fut in [*loads, *(d[3] for d in detects)]:
+                fut.cancel()
+            bar.close()
+    extra = _unreferenced_images(cams)
+    for p in extra:
+        logger.warning("image %s has no camera in %s; ignored", p, cams.source)
+    workdir.save_json("features", {"cameras": entries, "images_without_camera": extra})
+    ok = sum(e["status"] == "ok" for e in entries)
+    decisions = [e["reason"] for e in entries if e["reason"]]
+    decisions += [f"image {p} has no camera in {cams.source}; ignored" for p in extra]
+    report = finish_stage(
+        workdir,
+        "features",
+        t0,
+        {
+            "num_cameras": len(entries),
+            "num_with_features": ok,
+            "computed": computed,
+            "from_store": cached,
+            "detector": fcfg.detector,
+            "workers": workers,
+            "seconds_per_image": float(np.mean(seconds)) if seconds else None,
+            "cpu_seconds_per_image": float(np.mean(cpu_seconds)) if cpu_seconds else None,
+            "keypoints_median": float(
+                np.median([e.get("num_keypoints", 0) for e in entries if e["status"] == "ok"])
+            )
+            if ok
+            else 0.0,
+            "decisions": decisions,
+        },
+    )
+    logger.info(
+        "features: %d of %d cameras usable (%d computed, %d from the store)",
+        ok,
+        len(entries),
+        computed,
+        cached,
+    )
+    return report
+
+
+def _feature_status(entry: dict, feats: ImageFeatures) -> None:
+    """Record the keypoint count; a camera without keypoints gets ``no_matches``."""
+    entry["num_keypoints"] = feats.num_keypoints
+    if feats.num_keypoints == 0:
+        entry.update(
+            status="no_matches", reason=f"camera {entry['id']!r}: no keypoints in {entry['image']}"
+        )
+        logger.warning("%s", entry["reason"])

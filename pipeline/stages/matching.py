@@ -1,0 +1,113 @@
+"""Stage ``matching``: select candidate pairs and match their descriptors."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from pipeline.config import CamnetConfig
+from pipeline.frontend.matching import match_pairs, match_settings, select_pairs
+from pipeline.frontend.store import Store, settings_key
+from pipeline.stages.common import finish_stage, load_features, progress, stage_clock, worker_count
+from pipeline.stages.workdir import WorkDir
+
+__all__ = [
+    "run_matching",
+]
+
+
+logger = logging.getLogger(__name__)
+
+
+# --- stage 2: matching ----------------------------------------------------------
+
+
+def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
+    """Stage 2: select candidate pairs and match them (ratio test, mutual check).
+
+    Pairs missing from the store are matched in ``matching.workers`` threads
+    (``pipeline.frontend.matching.match_pairs``) and stored in pair order as they finish. The
+    matches' store key holds both feature keys and ``match_settings`` (ratio, mutual,
+    matcher, code version), so a changed matcher setting recomputes.
+
+    Writes ``OUT/pairs.json`` and ``OUT/reports/matching.json``; returns the report.
+    """
+    t0 = stage_clock()
+    mcfg = config.matching
+    settings = match_settings(mcfg)
+    with Store(workdir.store_path) as store:
+        entries, feats = load_features(workdir, store)
+        ts = time.perf_counter()
+        sel = select_pairs(feats, mcfg)
+        select_s = time.perf_counter() - ts
+        keys = [
+            settings_key(
+                "matches",
+                a=entries[int(a)]["features_key"],
+                b=entries[int(b)]["features_key"],
+                matching=settings,
+            )
+            for a, b in sel.pairs
+        ]
+        counts: list[int | None] = [None] * len(keys)
+        for p, key in enumerate(keys):
+            m = store.get_matches(key)
+            if m is not None:
+                counts[p] = len(m)
+        todo = [p for p, c in enumerate(counts) if c is None]
+        cached = len(keys) - len(todo)
+        seconds, cpu_seconds = [], []
+        results = match_pairs(feats, sel.pairs[todo], mcfg)
+        for p, (m, dt, dc) in zip(todo, progress(results, len(todo), "matching"), strict=True):
+            store.put_matches(keys[p], m, dt)
+            counts[p] = len(m)
+            seconds.append(dt)
+            cpu_seconds.append(dc)
+        computed = len(todo)
+        pairs = []
+        for p, (a, b) in enumerate(sel.pairs):
+            a, b = int(a), int(b)
+            sim = float(sel.similarity[p])
+            pairs.append(
+                {
+                    "a": a,
+                    "b": b,
+                    "source": entries[a]["id"],
+                    "target": entries[b]["id"],
+                    "num_matches": counts[p],
+                    "matches_key": keys[p],
+                    "similarity": None if np.isnan(sim) else sim,
+                }
+            )
+    workdir.save_json("pairs", {"method": sel.method, "pairs": pairs})
+    enough = sum(p["num_matches"] >= mcfg.min_matches for p in pairs)
+    report = finish_stage(
+        workdir,
+        "matching",
+        t0,
+        {
+            "pair_selection": sel.method,
+            "matcher": mcfg.matcher,
+            "workers": worker_count(mcfg.workers),
+            "num_pairs": len(pairs),
+            "num_pairs_with_min_matches": enough,
+            "computed": computed,
+            "from_store": cached,
+            "selection_s": round(select_s, 4),
+            "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
+            "cpu_seconds_per_pair": float(np.mean(cpu_seconds)) if cpu_seconds else None,
+            "decisions": [],
+        },
+    )
+    logger.info(
+        "matching: %d pairs (%s), %d with at least %d matches (%d computed, %d from the store)",
+        len(pairs),
+        sel.method,
+        enough,
+        mcfg.min_matches,
+        computed,
+        cached,
+    )
+    return report

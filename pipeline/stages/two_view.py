@@ -1,0 +1,234 @@
+"""Stage ``two_view``: relative yaw of every matched pair (prefilter, then the two-view route)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from pipeline.config import CamnetConfig, to_mapping
+from pipeline.errors import InputError
+from pipeline.frontend.features import (
+    undistort_points,
+)
+from pipeline.frontend.prefilter import prefilter_inliers
+from pipeline.frontend.store import Store, settings_key
+from pipeline.stages.common import (
+    finish_stage,
+    load_camera_set,
+    load_features,
+    progress,
+    stage_clock,
+)
+from pipeline.stages.workdir import WorkDir
+from pipeline.two_view.cheirality import cheirality_ratio
+
+__all__ = [
+    "run_two_view",
+]
+
+
+logger = logging.getLogger(__name__)
+
+
+def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
+    return settings_key(
+        "two_view",
+        matches=match_key,
+        K_v=cam_v.K,
+        K_u=cam_u.K,
+        dist_v=list(cam_v.distortion),
+        dist_u=list(cam_u.distortion),
+        G_v=cam_v.R_level_from_cam,
+        G_u=cam_u.R_level_from_cam,
+        sigma_v=cam_v.gravity_sigma_rad,
+        sigma_u=cam_u.gravity_sigma_rad,
+        two_view=to_mapping(two_view_cfg),
+    )
+
+
+def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> dict:
+    """Plain-data record of one pair's ``estimate_relative_yaw`` output (TwoViewInfo)."""
+    ok = bool(info.ok) and yaw is not None
+    out = {
+        "ok": ok,
+        "decision": "" if ok else (info.decision or "two-view geometry failed"),
+        "num_matches": num_matches,
+        "route": info.route,
+        "inliers": int(info.num_inliers),
+        "inlier_ratio": float(info.inlier_ratio),
+        "iterations": int(info.ransac_iterations),
+        "sampson_rms_px": None
+        if not np.isfinite(info.sampson_rms_px)
+        else float(info.sampson_rms_px),
+    }
+    if not ok:
+        return out
+    mask = np.asarray(info.inlier_mask, bool)
+    R = np.asarray(yaw.R_u_from_v, float)
+    t = np.asarray(yaw.t_u_from_v, float).reshape(3)
+    hv = np.column_stack([pts_v[mask], np.ones(mask.sum())]) @ np.linalg.inv(K_v).T
+    hu = np.column_stack([pts_u[mask], np.ones(mask.sum())]) @ np.linalg.inv(K_u).T
+    out.update(
+        eta_rad=float(yaw.eta_rad),
+        eta_sigma_rad=float(yaw.eta_sigma_rad),
+        residual_tilt_rad=float(yaw.residual_tilt_rad),
+        cheirality_ratio=cheirality_ratio(R, t, hv, hu),
+        R_u_from_v=R.tolist(),
+        t_u_from_v=t.tolist(),
+    )
+    return out
+
+
+def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
+    return settings_key(
+        "prefilter",
+        matches=match_key,
+        K_v=cam_v.K,
+        K_u=cam_u.K,
+        dist_v=list(cam_v.distortion),
+        dist_u=list(cam_u.distortion),
+        threshold_px=mcfg.prefilter_threshold_px,
+        confidence=mcfg.prefilter_confidence,
+        max_iterations=mcfg.prefilter_max_iterations,
+    )
+
+
+def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
+    """Stage 3: relative yaw of every pair with enough matches (``pipeline.two_view.route``).
+
+    Keypoints are undistorted with each camera's model before geometry. The pair
+    ``(a, b)`` is the edge ``(s, t) = (v, u) = (a, b)``: ``eta = theta_a - theta_b``.
+    Writes ``OUT/two_view.json`` and ``OUT/reports/two_view.json``.
+    """
+    from pipeline.two_view.route import estimate_relative_yaw
+
+    t0 = stage_clock()
+    cams = load_camera_set(workdir)
+    pairs_doc = workdir.load_json("pairs")
+    mcfg = config.matching
+    min_matches = mcfg.min_matches
+    min_inliers = config.verify.min_inliers
+    prefilter_computed = 0
+    records = []
+    computed = cached = 0
+    seconds = []
+    with Store(workdir.store_path) as store:
+        entries, feats = load_features(workdir, store)
+        undist: dict[int, np.ndarray] = {}
+
+        def pts(i: int) -> np.ndarray:
+            if i not in undist:
+                c = cams.cameras[i]
+                undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
+            return undist[i]
+
+        for p in progress(pairs_doc["pairs"], len(pairs_doc["pairs"]), "two-view"):
+            a, b = p["a"], p["b"]
+            rec = {
+                "a": a,
+                "b": b,
+                "source": p["source"],
+                "target": p["target"],
+                "num_matches": p["num_matches"],
+            }
+            records.append(rec)
+            if p["num_matches"] < min_matches:
+                rec.update(
+                    ok=False,
+                    stage="matching",
+                    decision=(f"{p['num_matches']} matches < matching.min_matches = {min_matches}"),
+                )
+                continue
+            cv, cu = cams.cameras[a], cams.cameras[b]
+
+            def matched(p=p, a=a, b=b):
+                m = store.get_matches(p["matches_key"])
+                if m is None:
+                    raise InputError(
+                        f"matches of pair {p['source']}-{p['target']} are "
+                        f"missing from {store.path}: rerun or use --force"
+                    )
+                return m, pts(a)[m[:, 0]], pts(b)[m[:, 1]]
+
+            if mcfg.prefilter_threshold_px > 0:
+                pkey = _prefilter_key(p["matches_key"], cv, cu, mcfg)
+                pre = store.get_two_view(pkey)
+                if pre is None:
+                    _, pv, pu = matched()
+                    ts = time.perf_counter()
+                    pre = {"inliers": prefilter_inliers(pv, pu, mcfg)}
+                    store.put_two_view(pkey, pre, time.perf_counter() - ts)
+                    prefilter_computed += 1
+                rec["prefilter_inliers"] = pre["inliers"]
+                if pre["inliers"] < min_inliers:
+                    rec.update(
+                        ok=False,
+                        stage="prefilter",
+                        decision=(
+                            f"prefilter: {pre['inliers']} fundamental-matrix inliers "
+                            f"< verify.min_inliers = {min_inliers}"
+                        ),
+                    )
+                    continue
+            key = _two_view_key(p["matches_key"], cv, cu, config.two_view)
+            payload = store.get_two_view(key)
+            if payload is None:
+                m, pv, pu = matched()
+                ts = time.perf_counter()
+                yaw, info = estimate_relative_yaw(
+                    pv,
+                    pu,
+                    cv.K,
+                    cu.K,
+                    cv.R_level_from_cam,
+                    cu.R_level_from_cam,
+                    config.two_view,
+                    gravity_sigma_v_rad=cv.gravity_sigma_rad,
+                    gravity_sigma_u_rad=cu.gravity_sigma_rad,
+                )
+                payload = _two_view_payload(yaw, info, pv, pu, cv.K, cu.K, len(m))
+                dt = time.perf_counter() - ts
+                payload["seconds"] = dt
+                store.put_two_view(key, payload, dt)
+                seconds.append(dt)
+                computed += 1
+            else:
+                cached += 1
+            rec.update(payload, stage="two_view")
+            rec.setdefault(
+                "gravity_sigma_rad", float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
+            )
+    workdir.save_json("two_view", {"route": config.two_view.route, "pairs": records})
+    n_ok = sum(bool(r.get("ok")) for r in records)
+    tried = sum(r.get("stage") == "two_view" for r in records)
+    report = finish_stage(
+        workdir,
+        "two_view",
+        t0,
+        {
+            "route": config.two_view.route,
+            "num_pairs_tried": tried,
+            "num_pairs_prefiltered_out": sum(r.get("stage") == "prefilter" for r in records),
+            "prefilter_computed": prefilter_computed,
+            "num_pairs_ok": n_ok,
+            "computed": computed,
+            "from_store": cached,
+            "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
+            "decisions": [
+                f"{r['source']}-{r['target']}: {r['decision']}"
+                for r in records
+                if r.get("stage") == "two_view" and not r.get("ok")
+            ],
+        },
+    )
+    logger.info(
+        "two-view (%s): %d of %d pairs gave a relative yaw (%d computed, %d from the store)",
+        config.two_view.route,
+        n_ok,
+        tried,
+        computed,
+        cached,
+    )
+    return report

@@ -1,0 +1,134 @@
+"""Stage ``verify``: drop edges that fail the inlier, cheirality, tilt and cycle checks."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from pipeline.config import CamnetConfig
+from pipeline.stages.common import finish_stage, load_camera_set, stage_clock
+from pipeline.stages.workdir import WorkDir
+from pipeline.verify.edges import CandidateEdges, verify_edges
+
+__all__ = [
+    "run_verify",
+]
+
+
+logger = logging.getLogger(__name__)
+
+
+# --- stage 4: verification --------------------------------------------------------
+
+
+def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
+    """Stage 4: local edge checks and cycle consistency (``pipeline.verify.edges``).
+
+    Writes ``OUT/edges.json`` (kept edges; dropped edges with stage and reason) and
+    ``OUT/reports/verify.json``.
+    """
+    t0 = stage_clock()
+    cams = load_camera_set(workdir)
+    recs = [r for r in workdir.load_json("two_view")["pairs"] if r.get("stage") == "two_view"]
+    early = [r for r in workdir.load_json("two_view")["pairs"] if r.get("stage") != "two_view"]
+    nan = float("nan")
+
+    def col(name, default=nan):
+        return np.array([r.get(name, default) for r in recs], dtype=np.float64)
+
+    cand = CandidateEdges(
+        source=np.array([r["a"] for r in recs], np.int64),
+        target=np.array([r["b"] for r in recs], np.int64),
+        eta_rad=col("eta_rad"),
+        eta_sigma_rad=col("eta_sigma_rad"),
+        inliers=np.array([r.get("inliers", 0) for r in recs], np.int64),
+        inlier_ratio=col("inlier_ratio", 0.0),
+        residual_tilt_rad=col("residual_tilt_rad"),
+        cheirality_ratio=col("cheirality_ratio", 0.0),
+        gravity_sigma_rad=col("gravity_sigma_rad", 0.0),
+        failure=tuple("" if r.get("ok") else (r.get("decision") or "failed") for r in recs),
+    )
+    res = verify_edges(cand, len(cams.cameras), config.verify)
+    kept, dropped = [], []
+    for r in early:
+        dropped.append(
+            {
+                "source": r["source"],
+                "target": r["target"],
+                "a": r["a"],
+                "b": r["b"],
+                "stage": r["stage"],
+                "reason": r["decision"],
+            }
+        )
+    for i, r in enumerate(recs):
+        if res.kept[i]:
+            w = float(res.worst_cycle_error_rad[i])
+            kept.append(
+                {
+                    "source": r["source"],
+                    "target": r["target"],
+                    "a": r["a"],
+                    "b": r["b"],
+                    "eta_rad": r["eta_rad"],
+                    "eta_sigma_rad": r["eta_sigma_rad"],
+                    "inliers": r["inliers"],
+                    "inlier_ratio": r["inlier_ratio"],
+                    "num_matches": r["num_matches"],
+                    "residual_tilt_rad": r["residual_tilt_rad"],
+                    "cheirality_ratio": r["cheirality_ratio"],
+                    "cycle_checked": bool(res.cycle_checked[i]),
+                    "worst_cycle_error_rad": None if np.isnan(w) else w,
+                }
+            )
+        else:
+            stage = (
+                "two_view"
+                if cand.failure[i]
+                else ("cycle_consistency" if res.reasons[i].startswith("cycle") else "verify")
+            )
+            d = {
+                "source": r["source"],
+                "target": r["target"],
+                "a": r["a"],
+                "b": r["b"],
+                "stage": stage,
+                "reason": res.reasons[i],
+            }
+            if r.get("eta_rad") is not None and np.isfinite(r.get("eta_rad", nan)):
+                d["eta_rad"] = r["eta_rad"]
+            dropped.append(d)
+    workdir.save_json("edges", {"kept": kept, "dropped": dropped, "num_cycles": res.num_cycles})
+    by_stage: dict[str, int] = {}
+    for d in dropped:
+        by_stage[d["stage"]] = by_stage.get(d["stage"], 0) + 1
+    report = finish_stage(
+        workdir,
+        "verify",
+        t0,
+        {
+            "num_candidates": len(recs),
+            "num_kept": len(kept),
+            "num_dropped": len(dropped),
+            "dropped_by_stage": by_stage,
+            "num_cycles": res.num_cycles,
+            "cycle_rounds": res.cycle_rounds,
+            "num_kept_unchecked_by_cycles": int(sum(not k["cycle_checked"] for k in kept)),
+            "decisions": [
+                f"{d['source']}-{d['target']} ({d['stage']}): {d['reason']}"
+                for d in dropped
+                if d["stage"] not in ("matching", "prefilter")
+            ],
+        },
+    )
+    logger.info(
+        "verify: kept %d of %d edges; dropped %d by the local checks, %d by cycle "
+        "consistency (%d short cycles)",
+        len(kept),
+        len(recs),
+        by_stage.get("verify", 0) + by_stage.get("two_view", 0),
+        by_stage.get("cycle_consistency", 0),
+        res.num_cycles,
+    )
+    return report

@@ -1,0 +1,773 @@
+"""Route 3: the gravity-aware (upright) relative pose, and the gravity-prior refinement.
+
+With both gravity vectors known, rotate each camera's bearings into its level frame
+(``b = G x``, CONVENTIONS.md). The level frames differ by a rotation about z only,
+``M = G_u R_vu G_v^T = Rz(eta)``, so with ``t_L = G_u t_vu`` the epipolar constraint
+of a match reads
+
+    b_u^T [t_L]_x Rz(eta) b_v = 0,   i.e.   t_L . (Rz(eta) b_v x b_u) = 0.       (U1)
+
+Three unknowns remain (eta and the unit t_L): three matches fix them. Stacking the
+three rows ``w_i(eta) = Rz(eta) b_v,i x b_u,i``, a solution exists iff
+
+    det [w_1; w_2; w_3](eta) = 0,                                                 (U2)
+
+and ``t_L`` spans the null space of that matrix. With ``x = tan(eta / 2)``,
+``(1 + x^2) Rz(eta) b = ((1 - x^2) b_x - 2x b_y, 2x b_x + (1 - x^2) b_y, (1 + x^2) b_z)``
+is quadratic in x, so (U2) times ``(1 + x^2)^3`` is a polynomial of degree 6 in x; its
+real roots are the candidate yaws (at most 4 are real: the factor ``1 + x^2`` divides
+it, [F], [S]). This is the constraint PoseLib's ``relpose_upright_3pt`` solves (with
+gravity along y); the derivation and the code here are our own.
+
+The minimal solver runs inside RANSAC (:func:`pipeline.two_view.ransac.ransac`), then
+``(eta, t_L)`` is refined on all inliers by Levenberg-Marquardt on the pixel Sampson
+error with the analytic Jacobian (:func:`refine_upright`), and ``var(eta)`` is read off
+the Gauss-Newton Hessian ``sigma^2 (J^T J)^-1``.
+
+When the gravity vectors are known only to ``sigma_v``, ``sigma_u`` (rad, per axis),
+forcing (U1) turns gravity error into rotation error (issue 5: 0.2 deg of tilt/roll
+error degrades the upright route to about 0.3 deg of yaw, worse than five-point).
+:func:`refine_pose_gravity_prior` then estimates the full relative pose (3 + 2 DoF)
+*and* the gravity (v's down vector ``d_v'``, 2 DoF; u's is ``R_vu d_v'``) on the
+Sampson error whitened by the pixel noise, with the given gravity as a prior:
+
+    r_v = P_v^T (d_v' - d_v) / sigma_v,   r_u = P_u^T (R_vu d_v' - d_u) / sigma_u   (U3)
+
+(``P`` bases of the planes orthogonal to the given down vectors). This MAP estimate
+tends to the upright model as sigma -> 0 and to the free essential refinement (plus
+a fused gravity) as sigma grows. ``eta`` is then the yaw between the level frames of
+the *estimated* gravity, a pure rotation about z, so the part of the gravity error
+that the images see (the relative tilt) does not reach eta; its variance is read off
+the inverse Gauss-Newton Hessian of the 7 parameters.
+
+References
+----------
+.. [F] F. Fraundorfer, P. Tanskanen, M. Pollefeys, "A minimal case solution to the
+   calibrated relative pose problem for the case of two known orientation angles",
+   ECCV 2010 (the 3-point upright problem, up to 4 solutions).
+.. [S] C. Sweeney, J. Flynn, M. Turk, "Solving for relative pose with a partially known
+   rotation is a quadratic eigenvalue problem", 3DV 2014.
+.. [HZ] R. Hartley, A. Zisserman, *Multiple View Geometry*, 2nd ed., eq. (11.9).
+.. [1] D. Borra et al., "Autonomous calibration algorithms for planar networks of
+   cameras" (``../shared/paper.txt``), Sec. 4, eqs. (8)-(9): with exact tilt and roll
+   the relative rotation between level frames is ``R(eta_vu)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.geometry.angles import wrap
+from pipeline.geometry.gravity import down_from_level_from_cam, level_from_cam_from_down
+from pipeline.geometry.rotation import rot_z
+from pipeline.geometry.yaw import yaw_from_upright
+from pipeline.two_view.epipolar import (
+    homogeneous,
+    in_front_mask,
+    normalized_from_pixel,
+    sampson_error_batch_px,
+    sampson_error_px,
+    skew,
+    triangulation_depths,
+)
+from pipeline.two_view.ransac import ransac
+from pipeline.two_view.refine import (
+    UprightRefinement,
+    deleted_residuals_px,
+    exp_so3,
+    levenberg_marquardt,
+    pixel_sampson,
+    pose_residuals_and_jacobian,
+    safe_inverse,
+    tangent_basis,
+)
+
+__all__ = [
+    "estimate_upright",
+    "eta_gravity_sensitivity",
+    "gravity_prior_residuals_and_jacobian",
+    "refine_pose_gravity_prior",
+    "refine_upright",
+    "upright_3pt",
+    "upright_3pt_batch",
+    "upright_essential",
+    "upright_residuals_and_jacobian",
+]
+
+
+logger = logging.getLogger(__name__)
+
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis (numpy.cross is slow on small arrays)."""
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )
+
+
+def _drot_z(eta: float) -> np.ndarray:
+    c, s = math.cos(eta), math.sin(eta)
+    return np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+
+
+# --- the minimal solver -----------------------------------------------------------------
+
+
+def upright_3pt(b_v: np.ndarray, b_u: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """All upright poses ``(eta, t_L)`` that satisfy (U1) for three matches.
+
+    Parameters
+    ----------
+    b_v, b_u : (3, 3)
+        Bearings (rows) of three matches in the level frames of cameras v and u
+        (any positive scale; ``b = G x``).
+
+    Returns
+    -------
+    list of (float, (3,) ndarray)
+        ``eta`` in ``[-pi, pi)`` with ``Rz(eta) = G_u R_vu G_v^T`` and unit ``t_L``
+        (sign arbitrary: fixed later by cheirality). Empty when (U2) has no real root.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-1, 1, (3, 3)) + [0, 0, 5]
+    >>> t = np.array([1.0, 0.2, 0.1]); R = rot_z(0.7)
+    >>> sols = upright_3pt(X, X @ R.T + t)
+    >>> any(abs(eta - 0.7) < 1e-9 for eta, _ in sols)
+    True
+    """
+    bv, bu = np.asarray(b_v, dtype=np.float64), np.asarray(b_u, dtype=np.float64)
+    zero = np.zeros(3)
+    # Components of (1 + x^2) Rz(eta) b_v as ascending coefficients in x, (3 points, 3).
+    px = np.stack([bv[:, 0], -2.0 * bv[:, 1], -bv[:, 0]], axis=1)
+    py = np.stack([bv[:, 1], 2.0 * bv[:, 0], -bv[:, 1]], axis=1)
+    pz = np.stack([bv[:, 2], zero, bv[:, 2]], axis=1)
+    # Rows w_i = ((1 + x^2) Rz b_v,i) x b_u,i, each component a quadratic in x.
+    wx = py * bu[:, 2:3] - pz * bu[:, 1:2]
+    wy = pz * bu[:, 0:1] - px * bu[:, 2:3]
+    wz = px * bu[:, 1:2] - py * bu[:, 0:1]
+    a, b, c = (np.stack([wx[i], wy[i], wz[i]]) for i in range(3))
+    cv = np.convolve
+    det = (
+        cv(a[0], cv(b[1], c[2]) - cv(b[2], c[1]))
+        - cv(a[1], cv(b[0], c[2]) - cv(b[2], c[0]))
+        + cv(a[2], cv(b[0], c[1]) - cv(b[1], c[0]))
+    )
+    scale = np.max(np.abs(det))
+    if not np.isfinite(scale) or scale == 0.0:
+        return []
+    det = det / scale
+    nz = np.nonzero(np.abs(det) > 1e-12)[0]
+    if nz.size == 0 or nz[-1] < 1:
+        return []
+    solutions = []
+    for x in np.roots(det[: nz[-1] + 1][::-1]):
+        if abs(x.imag) > 1e-6 * (1.0 + abs(x.real)):
+            continue
+        eta = 2.0 * math.atan(x.real)  # in (-pi, pi)
+        W = _cross(bv @ rot_z(eta).T, bu)
+        # t spans the null space of W (rank 2): the cross product of two rows, or the
+        # SVD when those two are nearly parallel.
+        t = _cross(W[0], W[1])
+        n = np.linalg.norm(t)
+        if n < 1e-9 * max(np.linalg.norm(W[0]) * np.linalg.norm(W[1]), 1e-300):
+            t = np.linalg.svd(W)[2][-1]
+        else:
+            t = t / n
+        solutions.append((eta, t))
+    return solutions
+
+
+def _pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise product of polynomials (ascending coefficients), (B, na) x (B, nb)."""
+    out = np.zeros((a.shape[0], a.shape[1] + b.shape[1] - 1))
+    for i in range(a.shape[1]):
+        out[:, i : i + b.shape[1]] += a[:, i : i + 1] * b
+    return out
+
+
+def upright_3pt_batch(
+    b_v: np.ndarray, b_u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`upright_3pt` on B samples at once (vectorised; same constraint (U2)).
+
+    Parameters
+    ----------
+    b_v, b_u : (B, 3, 3)
+        Level-frame bearings of the three matches of each sample.
+
+    Returns
+    -------
+    eta : (H,) float
+    t_L : (H, 3) float, unit
+    rows : (H,) int
+        The sample each solution comes from. Samples whose sextic has a vanishing
+        leading coefficient (a root at eta = pi) are solved by :func:`upright_3pt`.
+    """
+    bv, bu = np.asarray(b_v, dtype=np.float64), np.asarray(b_u, dtype=np.float64)
+    zero = np.zeros(bv.shape[:2])
+    px = np.stack([bv[..., 0], -2.0 * bv[..., 1], -bv[..., 0]], axis=-1)  # (B, 3, 3)
+    py = np.stack([bv[..., 1], 2.0 * bv[..., 0], -bv[..., 1]], axis=-1)
+    pz = np.stack([bv[..., 2], zero, bv[..., 2]], axis=-1)
+    wx = py * bu[..., 2:3] - pz * bu[..., 1:2]
+    wy = pz * bu[..., 0:1] - px * bu[..., 2:3]
+    wz = px * bu[..., 1:2] - py * bu[..., 0:1]
+    M = np.stack([wx, wy, wz], axis=2)  # (B, point, component, coefficient)
+    a, b, c = M[:, 0], M[:, 1], M[:, 2]
+    det = (
+        _pmul(a[:, 0], _pmul(b[:, 1], c[:, 2]) - _pmul(b[:, 2], c[:, 1]))
+        - _pmul(a[:, 1], _pmul(b[:, 0], c[:, 2]) - _pmul(b[:, 2], c[:, 0]))
+        + _pmul(a[:, 2], _pmul(b[:, 0], c[:, 1]) - _pmul(b[:, 1], c[:, 0]))
+    )  # (B, 7), ascending
+    scale = np.abs(det).max(axis=1)
+    ok = np.isfinite(scale) & (scale > 0)
+    det = det / np.where(ok, scale, 1.0)[:, None]
+    regular = ok & (np.abs(det[:, 6]) > 1e-9)
+    etas, ts, rows = [], [], []
+    idx = np.flatnonzero(regular)
+    if idx.size:
+        mon = det[idx, :6] / det[idx, 6:7]  # monic: x^6 + sum mon_k x^k
+        C = np.zeros((idx.size, 6, 6))
+        C[:, 0, :] = -mon[:, ::-1]
+        C[:, np.arange(1, 6), np.arange(5)] = 1.0
+        x = np.linalg.eigvals(C)  # (n, 6)
+        real = np.abs(x.imag) <= 1e-6 * (1.0 + np.abs(x.real))
+        r_row, r_col = np.nonzero(real)
+        eta = 2.0 * np.arctan(x.real[r_row, r_col])
+        row = idx[r_row]
+        c_, s_ = np.cos(eta), np.sin(eta)
+        Rz = np.zeros((eta.size, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
+        W = _cross(np.einsum("hij,hpj->hpi", Rz, bv[row]), bu[row])  # (H, 3, 3)
+        t = _cross(W[:, 0], W[:, 1])
+        n = np.linalg.norm(t, axis=1)
+        weak = n < 1e-9 * np.maximum(
+            np.linalg.norm(W[:, 0], axis=1) * np.linalg.norm(W[:, 1], axis=1), 1e-300
+        )
+        if weak.any():
+            t[weak] = np.linalg.svd(W[weak])[2][:, -1]
+            n[weak] = 1.0
+        etas.append(eta)
+        ts.append(t / n[:, None])
+        rows.append(row)
+    for r in np.flatnonzero(ok & ~regular):
+        for eta1, t1 in upright_3pt(bv[r], bu[r]):
+            etas.append(np.array([eta1]))
+            ts.append(t1[None, :])
+            rows.append(np.array([r]))
+    if not etas:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    return np.concatenate(etas), np.concatenate(ts), np.concatenate(rows).astype(np.int64)
+
+
+# --- models and their residuals ---------------------------------------------------------
+
+
+def upright_essential(eta: float, t_L: np.ndarray, G_v: np.ndarray, G_u: np.ndarray):
+    """``E_vu = G_u^T [t_L]_x Rz(eta) G_v`` on normalised optical coordinates."""
+    return G_u.T @ skew(t_L) @ rot_z(eta) @ G_v
+
+
+def upright_residuals_and_jacobian(
+    eta: float,
+    t_L: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel Sampson errors of the upright model and their Jacobian, (N,), (N, 3).
+
+    Parameters are ``(d eta, d1, d2)`` with ``t_L <- normalize(t_L + B (d1, d2))``,
+    ``B = tangent_basis(t_L)``.
+    """
+    Rz = rot_z(eta)
+    B = tangent_basis(t_L)
+    E = G_u.T @ skew(t_L) @ Rz @ G_v
+    dE = np.stack(
+        [
+            G_u.T @ skew(t_L) @ _drot_z(eta) @ G_v,
+            G_u.T @ skew(B[:, 0]) @ Rz @ G_v,
+            G_u.T @ skew(B[:, 1]) @ Rz @ G_v,
+        ]
+    )
+    return pixel_sampson(E, dE, xh_v_px, xh_u_px, K_v, K_u)
+
+
+def gravity_prior_residuals_and_jacobian(
+    R_u_from_v: np.ndarray,
+    down_v_est: np.ndarray,
+    down_v: np.ndarray,
+    down_u: np.ndarray,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The gravity priors (U3) and their Jacobian, shapes (4,), (4, 7).
+
+    ``r = (P_v^T (d_v' - d_v) / sigma_v, P_u^T (R d_v' - d_u) / sigma_u)`` with ``d_v'``
+    the estimated down vector of v (``R d_v'`` is then u's) and ``P`` bases of the
+    planes orthogonal to the given ``d_v``, ``d_u``. Parameters ``(w, d, b)``: the pose's
+    5 (as :func:`pose_residuals_and_jacobian`) and ``d_v' <- normalize(d_v' + B' b)``,
+    ``B' = tangent_basis(d_v')``; ``d(exp([w]_x) a) / dw = -[a]_x``.
+    """
+    Pv, Pu = tangent_basis(down_v), tangent_basis(down_u)
+    Bd = tangent_basis(down_v_est)
+    a = R_u_from_v @ down_v_est
+    r = np.concatenate(
+        [Pv.T @ (down_v_est - down_v) / sigma_v_rad, Pu.T @ (a - down_u) / sigma_u_rad]
+    )
+    J = np.zeros((4, 7))
+    J[:2, 5:] = Pv.T @ Bd / sigma_v_rad
+    J[2:, :3] = Pu.T @ (-skew(a)) / sigma_u_rad
+    J[2:, 5:] = Pu.T @ R_u_from_v @ Bd / sigma_u_rad
+    return r, J
+
+
+def refine_upright(
+    eta: float,
+    t_L: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    *,
+    max_iterations: int,
+    tolerance: float,
+    min_sigma_px: float = 0.0,
+) -> UprightRefinement:
+    """Refine ``(eta, t_L)`` on the pixel Sampson error (LM, analytic Jacobian).
+
+    ``covariance = sigma^2 (J^T J)^-1`` with ``sigma^2 = rss / (n - 3)`` (floored at
+    ``min_sigma_px``): its ``[0, 0]`` entry is ``var(eta)`` in rad^2.
+    """
+
+    def fn(s):
+        return upright_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u, G_v, G_u)
+
+    def retract(s, d):
+        B = tangent_basis(s[1])
+        t = s[1] + B @ d[1:]
+        return (wrap(s[0] + d[0]), t / np.linalg.norm(t))
+
+    t_L = np.asarray(t_L, dtype=np.float64) / np.linalg.norm(t_L)
+    (eta, t_L), r, J, it = levenberg_marquardt((eta, t_L), fn, retract, max_iterations, tolerance)
+    n = r.size
+    sigma = max(math.sqrt(float(r @ r) / max(n - 3, 1)), min_sigma_px)
+    cov = sigma**2 * safe_inverse(J.T @ J)
+    R = G_u.T @ rot_z(eta) @ G_v
+    return UprightRefinement(R, G_u.T @ t_L, float(eta), cov, sigma, r, it)
+
+
+def _eta_of_state(R: np.ndarray, down_v_est: np.ndarray) -> float:
+    """Yaw between the level frames of the estimated gravity: ``d_v'`` and ``R d_v'``."""
+    Gv = level_from_cam_from_down(down_v_est / np.linalg.norm(down_v_est))
+    a = R @ down_v_est
+    Gu = level_from_cam_from_down(a / np.linalg.norm(a))
+    return yaw_from_upright(Gu @ R @ Gv.T)[0]
+
+
+def _retract_prior_state(s, d):
+    R, t, dv = s
+    t = t + tangent_basis(t) @ d[3:5]
+    dv = dv + tangent_basis(dv) @ d[5:7]
+    return (exp_so3(d[:3]) @ R, t / np.linalg.norm(t), dv / np.linalg.norm(dv))
+
+
+def refine_pose_gravity_prior(
+    R_u_from_v: np.ndarray,
+    t_u_from_v: np.ndarray,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
+    *,
+    sigma_px: float,
+    max_iterations: int,
+    tolerance: float,
+    min_sigma_px: float = 0.0,
+    rounds: int = 3,
+    cauchy_scale_px: float | None = None,
+) -> UprightRefinement:
+    """MAP refinement of the relative pose and of the gravity, with the gravity priors.
+
+    Minimises ``sum rho(r_i / sigma_px) + |r_g|^2`` (:func:`gravity_prior_residuals_and_jacobian`)
+    over ``(R_vu, t_vu, d_v')`` (7 DoF): the relative pose and the gravity of v, u's
+    being ``R_vu d_v'``. ``eta`` is the yaw between the level frames of the estimated
+    gravity (:func:`pipeline.geometry.gravity.level_from_cam_from_down` of ``d_v'`` and
+    ``R d_v'``), a pure rotation about z, so a gravity error that the images can
+    correct does not reach eta.
+
+    Parameters
+    ----------
+    sigma_v_rad, sigma_u_rad : float
+        Per-axis standard deviations of the given gravity vectors (> 0).
+    sigma_px : float
+        Initial pixel noise; re-estimated from the Sampson residuals between
+        ``rounds`` solves (``rss / (n - 5)``, floored at ``min_sigma_px``).
+    cauchy_scale_px : float, optional
+        If given, ``rho`` is the Cauchy loss of that scale (iteratively reweighted,
+        for a start that may hold outliers) and ``sigma_px`` is kept fixed;
+        otherwise plain least squares.
+
+    Returns
+    -------
+    UprightRefinement
+        ``covariance`` is 7 x 7 (``(w, d, b)``); ``eta_rad`` as described.
+    """
+    d_v = down_from_level_from_cam(G_v)
+    d_u = down_from_level_from_cam(G_u)
+    sig_px = max(sigma_px, min_sigma_px)
+    state = (
+        np.asarray(R_u_from_v, dtype=np.float64),
+        np.asarray(t_u_from_v) / np.linalg.norm(t_u_from_v),
+        d_v.copy(),
+    )
+    weights = np.ones(xh_v_px.shape[0])
+    if cauchy_scale_px is not None:
+        r0, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
+        weights = 1.0 / (1.0 + (r0 / cauchy_scale_px) ** 2)
+    total_it = 0
+
+    def make_fn(sig_px, weights):
+        sw = np.sqrt(weights)[:, None]
+
+        def fn(s):
+            r, J = pose_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u)
+            rg, Jg = gravity_prior_residuals_and_jacobian(
+                s[0], s[2], d_v, d_u, sigma_v_rad, sigma_u_rad
+            )
+            Jp = np.hstack([J, np.zeros((J.shape[0], 2))]) * sw / sig_px
+            return np.concatenate([r * sw[:, 0] / sig_px, rg]), np.vstack([Jp, Jg])
+
+        return fn
+
+    for _ in range(rounds):
+        fn = make_fn(sig_px, weights)
+        state, _, _, it = levenberg_marquardt(
+            state, fn, _retract_prior_state, max_iterations, tolerance
+        )
+        total_it += it
+        r_px, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
+        if cauchy_scale_px is not None:
+            weights = 1.0 / (1.0 + (r_px / cauchy_scale_px) ** 2)
+            continue
+        n = r_px.size
+        new_sig = max(math.sqrt(float(r_px @ r_px) / max(n - 5, 1)), min_sigma_px)
+        converged = abs(new_sig - sig_px) <= 0.01 * sig_px
+        sig_px = new_sig
+        if converged:
+            break
+    fn = make_fn(sig_px, weights)
+    r, J = fn(state)
+    cov = safe_inverse(J.T @ J)
+    R, t, dv = state
+    r_px, _ = pose_residuals_and_jacobian(R, t, xh_v_px, xh_u_px, K_v, K_u)
+    return UprightRefinement(
+        R, t, float(_eta_of_state(R, dv)), cov, sig_px, r_px, total_it, down_v_est=dv
+    )
+
+
+def eta_variance_of_prior_state(ref: UprightRefinement, step: float = 1e-6) -> float:
+    """``g^T Cov g`` with ``g = d eta / d(w, d, b)`` of :func:`refine_pose_gravity_prior`.
+
+    ``g`` by central differences of the closed-form ``eta(R, d_v')`` along the
+    retraction (a cheap function, not a refined quantity).
+    """
+    state = (ref.R_u_from_v, ref.t_u_from_v, ref.down_v_est)
+    g = np.zeros(7)
+    for k in range(7):
+        d = np.zeros(7)
+        d[k] = step
+        sp = _retract_prior_state(state, d)
+        sm = _retract_prior_state(state, -d)
+        g[k] = wrap(_eta_of_state(sp[0], sp[2]) - _eta_of_state(sm[0], sm[2])) / (2 * step)
+    return float(g @ ref.covariance @ g)
+
+
+def eta_gravity_sensitivity(
+    R_u_from_v: np.ndarray, G_v: np.ndarray, G_u: np.ndarray, step_rad: float = 1e-6
+) -> tuple[float, float]:
+    """Squared gradients of ``eta = yaw(G_u R G_v^T)`` w.r.t. each camera's gravity.
+
+    Central differences over two orthogonal small rotations of each down vector
+    (the error of a gravity vector is 2-D); ``var(eta) += sigma_v^2 g_v + sigma_u^2 g_u``
+    is then the first-order effect of independent gravity errors (per axis sigma).
+    A tilt error moves eta by about ``sigma * tan(pitch)`` (issue 5).
+    """
+    out = []
+    for which in (0, 1):
+        G = G_v if which == 0 else G_u
+        d = down_from_level_from_cam(G)
+        g2 = 0.0
+        for b in tangent_basis(d).T:
+            vals = []
+            for sgn in (1.0, -1.0):
+                dd = d + sgn * step_rad * b
+                Gp = level_from_cam_from_down(dd / np.linalg.norm(dd))
+                Gv, Gu = (Gp, G_u) if which == 0 else (G_v, Gp)
+                vals.append(yaw_from_upright(Gu @ R_u_from_v @ Gv.T)[0])
+            g2 += (wrap(vals[0] - vals[1]) / (2.0 * step_rad)) ** 2
+        out.append(g2)
+    return out[0], out[1]
+
+
+# --- the route --------------------------------------------------------------------------
+
+
+def _orient_translation(R, t, x_v, x_u, mask):
+    """Pick the sign of t that puts more inliers in front of both cameras."""
+    best_t, best_n = t, -1
+    for cand in (t, -t):
+        lv, lu = triangulation_depths(R, cand, x_v[mask], x_u[mask])
+        n = int(np.count_nonzero((lv > 0) & (lu > 0)))
+        if n > best_n:
+            best_t, best_n = cand, n
+    return best_t
+
+
+def _select_inliers(R, t, epipolar_ok, x_v, x_u, noise_rad):
+    """Matches under the Sampson threshold that triangulate in front of both cameras.
+
+    A random match that happens to lie near its epipolar line usually triangulates
+    behind a camera; kept, one such match moved eta by 0.07 deg (3 sigma) in the
+    benchmark's pairs, so inliers must pass the cheirality test too.
+    """
+    if not epipolar_ok.any():
+        return epipolar_ok
+    t = _orient_translation(R, t, x_v, x_u, epipolar_ok)
+    return epipolar_ok & in_front_mask(R, t, x_v, x_u, noise_rad)
+
+
+@dataclass(frozen=True)
+class UprightResult:
+    """What :func:`estimate_upright` returns (internal to pipeline.two_view.route)."""
+
+    refinement: UprightRefinement | None
+    inlier_mask: np.ndarray
+    ransac_iterations: int
+    score: float
+    eta_variance_rad2: float
+
+
+def estimate_upright(
+    pts_v_px: np.ndarray,
+    pts_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    config,
+    *,
+    gravity_sigma_v_rad: float = 0.0,
+    gravity_sigma_u_rad: float = 0.0,
+    rng: np.random.Generator,
+) -> UprightResult:
+    """Route 3: upright 3-point RANSAC, Sampson refinement, gravity prior if inexact.
+
+    Step 1: level bearings ``b = G x``; RANSAC with :func:`upright_3pt`. With
+    ``config.sample_cheirality`` a hypothesis is kept only if, for one sign of
+    ``t_L``, its three sample points triangulate in front of both cameras (points
+    without parallax exempt, :func:`pipeline.two_view.epipolar.in_front_mask`): this removes
+    the twisted pair ``(eta + pi, t_L = e_z)``, which fits a near-zero baseline as
+    well as the truth (the +-pi flip of issue 5's Known traps) but puts the points
+    behind one camera, and still accepts cameras facing each other. Step 2:
+    :func:`refine_upright` on the inliers, inliers re-selected (Sampson threshold and
+    cheirality) until they settle. Step 3, only
+    when ``hypot(sigma_v, sigma_u) > config.exact_gravity_sigma_rad``:
+    :func:`refine_pose_gravity_prior` from the upright pose, inliers re-selected with
+    the plain threshold. The RANSAC threshold is inflated by
+    ``config.gravity_threshold_factor * f * sigma`` in that case so that gravity
+    error does not turn inliers into outliers.
+
+    Parameters
+    ----------
+    config : pipeline.config.TwoViewConfig
+    """
+    n = pts_v_px.shape[0]
+    x_v = normalized_from_pixel(pts_v_px, K_v)
+    x_u = normalized_from_pixel(pts_u_px, K_u)
+    xh_v, xh_u = homogeneous(pts_v_px), homogeneous(pts_u_px)
+    b_v, b_u = x_v @ G_v.T, x_u @ G_u.T
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+    sigma_g = math.hypot(gravity_sigma_v_rad, gravity_sigma_u_rad)
+    exact = sigma_g <= config.exact_gravity_sigma_rad
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    thr = config.ransac_threshold_px
+    thr_ransac = thr if exact else thr + config.gravity_threshold_factor * f_mean * sigma_g
+    noise_rad = thr / f_mean  # rays closer than this have no known depth sign
+
+    def solver(idx):
+        return upright_3pt(b_v[idx], b_u[idx])
+
+    def sample_in_front(model, idx):
+        eta, t = model
+        Rz = rot_z(eta)
+        return any(in_front_mask(Rz, tt, b_v[idx], b_u[idx], noise_rad).all() for tt in (t, -t))
+
+    def residuals(model):
+        eta, t = model
+        F = Ku_inv_T @ upright_essential(eta, t, G_v, G_u) @ Kv_inv
+        return sampson_error_px(F, xh_v, xh_u)
+
+    A_v = Ku_inv_T @ G_u.T  # F = A_v [t]_x Rz(eta) B_v
+    B_v = G_v @ Kv_inv
+
+    def batch_solver(samples):
+        eta, t, rows = upright_3pt_batch(b_v[samples], b_u[samples])
+        return list(zip(eta.tolist(), t, strict=True)), rows
+
+    def batch_residuals(models):
+        eta = np.array([m[0] for m in models])
+        t = np.array([m[1] for m in models])
+        c_, s_ = np.cos(eta), np.sin(eta)
+        Rz = np.zeros((eta.size, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
+        T = np.zeros((eta.size, 3, 3))
+        T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+        T[:, 1, 0], T[:, 2, 0], T[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+        F = A_v @ T @ Rz @ B_v
+        return sampson_error_batch_px(F, xh_v, xh_u)
+
+    res = ransac(
+        n,
+        3,
+        solver,
+        residuals,
+        batch_size=config.ransac_batch_size,
+        batch_solver=batch_solver,
+        batch_residuals=batch_residuals,
+        threshold=thr_ransac,
+        confidence=config.ransac_confidence,
+        max_iterations=config.ransac_max_iterations,
+        min_iterations=config.ransac_min_iterations,
+        rng=rng,
+        accept=sample_in_front if config.sample_cheirality else None,
+    )
+    if res.model is None or res.inlier_mask.sum() < 3:
+        return UprightResult(None, np.zeros(n, dtype=bool), res.iterations, res.score, math.inf)
+    mask = res.inlier_mask
+    eta, t_L = res.model
+    ref = None
+    # With inexact gravity one upright pass only seeds the gravity-prior refinement.
+    for _ in range(3 if exact else 1):
+        ref = refine_upright(
+            eta,
+            t_L,
+            xh_v[mask],
+            xh_u[mask],
+            K_v,
+            K_u,
+            G_v,
+            G_u,
+            max_iterations=config.refine_max_iterations,
+            tolerance=config.refine_tolerance,
+            min_sigma_px=config.min_pixel_sigma_px,
+        )
+        eta, t_L = ref.eta_rad, G_u @ ref.t_u_from_v
+        new_mask = _select_inliers(
+            ref.R_u_from_v,
+            ref.t_u_from_v,
+            np.abs(residuals((eta, t_L))) < thr_ransac,
+            x_v,
+            x_u,
+            noise_rad,
+        )
+        r_in, J_in = upright_residuals_and_jacobian(
+            eta, t_L, xh_v[mask], xh_u[mask], K_v, K_u, G_v, G_u
+        )
+        leverage = np.einsum("ni,ij,nj->n", J_in, ref.covariance, J_in) / ref.sigma_px**2
+        new_mask[np.flatnonzero(mask)[deleted_residuals_px(r_in, leverage) >= thr_ransac]] = False
+        if new_mask.sum() < 3 or np.array_equal(new_mask, mask):
+            break
+        mask = new_mask
+    var_eta = float(ref.covariance[0, 0])
+    if not exact:
+        # A zero sigma next to a non-zero one: floor it (a near-hard prior).
+        sv = max(gravity_sigma_v_rad, config.gravity_sigma_floor_rad)
+        su = max(gravity_sigma_u_rad, config.gravity_sigma_floor_rad)
+        common = dict(
+            max_iterations=config.refine_max_iterations,
+            tolerance=config.refine_tolerance,
+            min_sigma_px=config.min_pixel_sigma_px,
+        )
+        # Robust pass on all matches from the upright pose (its inliers were chosen
+        # with the inflated threshold), then least squares on the re-selected inliers.
+        ref = refine_pose_gravity_prior(
+            ref.R_u_from_v,
+            ref.t_u_from_v,
+            xh_v,
+            xh_u,
+            K_v,
+            K_u,
+            G_v,
+            G_u,
+            sv,
+            su,
+            sigma_px=ref.sigma_px,
+            cauchy_scale_px=thr,
+            **common,
+        )
+        mask = _select_inliers(
+            ref.R_u_from_v, ref.t_u_from_v, np.abs(ref.residuals_px) < thr, x_v, x_u, noise_rad
+        )
+        for _ in range(3):
+            if mask.sum() < 8:
+                break
+            ref = refine_pose_gravity_prior(
+                ref.R_u_from_v,
+                ref.t_u_from_v,
+                xh_v[mask],
+                xh_u[mask],
+                K_v,
+                K_u,
+                G_v,
+                G_u,
+                sv,
+                su,
+                sigma_px=ref.sigma_px,
+                **common,
+            )
+            F = Ku_inv_T @ skew(ref.t_u_from_v) @ ref.R_u_from_v @ Kv_inv
+            new_mask = _select_inliers(
+                ref.R_u_from_v,
+                ref.t_u_from_v,
+                np.abs(sampson_error_px(F, xh_v, xh_u)) < thr,
+                x_v,
+                x_u,
+                noise_rad,
+            )
+            r_in, J_in = pose_residuals_and_jacobian(
+                ref.R_u_from_v, ref.t_u_from_v, xh_v[mask], xh_u[mask], K_v, K_u
+            )
+            Jp = np.hstack([J_in, np.zeros((J_in.shape[0], 2))]) / ref.sigma_px
+            leverage = np.einsum("ni,ij,nj->n", Jp, ref.covariance, Jp)
+            new_mask[np.flatnonzero(mask)[deleted_residuals_px(r_in, leverage) >= thr]] = False
+            if new_mask.sum() < 8 or np.array_equal(new_mask, mask):
+                break
+            mask = new_mask
+        var_eta = eta_variance_of_prior_state(ref)
+    t = _orient_translation(ref.R_u_from_v, ref.t_u_from_v, x_v, x_u, mask)
+    ref = dataclasses.replace(ref, t_u_from_v=t)
+    return UprightResult(ref, mask, res.iterations, res.score, var_eta)

@@ -39,6 +39,7 @@ from pipeline.io.cameras import make_camera, write_cameras
 from pipeline.io.ground_truth import ground_truth_camera, write_ground_truth
 from pipeline.types import CameraSet, GroundTruth, GroundTruthPair
 from synth.layout import STREAM_NOISE, STREAM_SENSOR, CameraPose, Layout, stream_rng
+from synth.object_scene import ObjectSceneOptions, build_object_scene, facing_mask
 from synth.render import Renderer, degrade_image, project_points
 from synth.scene import build_scene
 
@@ -233,11 +234,17 @@ def render_dataset(
     ro = layout.render
     cams = layout.cameras
     t0 = time.perf_counter()
-    scene = build_scene(np.array([c.position_m for c in cams]), layout.scene, layout.seed)
+    if isinstance(layout.scene, ObjectSceneOptions):
+        # Overlap on the object's surface (facing samples), at any range.
+        scene = build_object_scene(layout.scene, layout.seed)
+        samples, normals, range_m = scene.surface_points_m, scene.surface_normals, math.inf
+    else:
+        scene = build_scene(np.array([c.position_m for c in cams]), layout.scene, layout.seed)
+        samples = ground_samples(cams, ro.overlap_step_m, ro.overlap_range_m, scene.ground_bounds_m)
+        normals, range_m = None, ro.overlap_range_m
     t_scene = time.perf_counter() - t0
     noise_rng = stream_rng(layout.seed, STREAM_NOISE)
     sensor_rng = stream_rng(layout.seed, STREAM_SENSOR)
-    samples = ground_samples(cams, ro.overlap_step_m, ro.overlap_range_m, scene.ground_bounds_m)
     masks = np.zeros((len(cams), len(samples)), bool)
     ext = "jpg" if ro.image_format == "jpeg" else "png"
     known = []
@@ -250,7 +257,9 @@ def render_dataset(
         ):
             color, depth = renderer.render(cam)
             t1 = time.perf_counter()
-            masks[i] = visible_ground_mask(samples, cam, depth, ro.overlap_range_m)
+            masks[i] = visible_ground_mask(samples, cam, depth, range_m)
+            if normals is not None:
+                masks[i] &= facing_mask(samples, normals, cam.position_m)
             image = degrade_image(color, ro, noise_rng)
             path = out_dir / "images" / f"{cam.id}.{ext}"
             _write_image(path, image, ro.image_format, ro.jpeg_quality)

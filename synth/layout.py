@@ -302,7 +302,8 @@ class Layout:
     name : str
     seed : int
     cameras : tuple of CameraPose
-    scene : SceneOptions
+    scene : SceneOptions or synth.object_scene.ObjectSceneOptions
+        The ground scene (``synth/scene.py``, the default) or the object scene.
     render : RenderOptions
     spec : dict
         The effective layout (every default filled in, seed included).
@@ -313,7 +314,7 @@ class Layout:
     name: str
     seed: int
     cameras: tuple[CameraPose, ...]
-    scene: SceneOptions
+    scene: SceneOptions  # or ObjectSceneOptions (synth/object_scene.py)
     render: RenderOptions
     spec: dict
     source: str = "layout"
@@ -463,6 +464,22 @@ def _generate(gen: dict, rng: np.random.Generator, where: str) -> list[dict]:
     return cams
 
 
+def _scene_options(data, where: str):
+    """``SceneOptions`` (``type: ground``, the default; the key is dropped, so the
+    effective layout of a ground scene is unchanged) or, for ``type: object``,
+    ``synth.object_scene.ObjectSceneOptions`` (imported here: it builds on this module).
+    """
+    if isinstance(data, dict) and data.get("type") == "object":
+        from synth.object_scene import ObjectSceneOptions, check_object_scene_options
+
+        return check_object_scene_options(from_mapping(ObjectSceneOptions, data, where), where)
+    if isinstance(data, dict) and "type" in data:
+        if data["type"] != "ground":
+            raise ConfigError(f"{where}.type: {data['type']!r}; allowed: ground, object")
+        data = {k: v for k, v in data.items() if k != "type"}
+    return from_mapping(SceneOptions, data, where)
+
+
 def effective_layout(data: dict, source: str = "layout") -> dict:
     """``data`` (validated) with every default filled in: it reproduces the same dataset.
 
@@ -473,7 +490,7 @@ def effective_layout(data: dict, source: str = "layout") -> dict:
     out.setdefault("name", Path(source).stem if source != "layout" else "layout")
     out.setdefault("seed", 0)
     out["image"] = _image_spec_checked(out.get("image", DEFAULT_IMAGE), f"{source}: image")
-    out["scene"] = to_mapping(from_mapping(SceneOptions, out.get("scene"), f"{source}: scene"))
+    out["scene"] = to_mapping(_scene_options(out.get("scene"), f"{source}: scene"))
     out["render"] = to_mapping(from_mapping(RenderOptions, out.get("render"), f"{source}: render"))
     if "generator" in out:
         gen = out["generator"]
@@ -517,9 +534,10 @@ def layout_from_mapping(data, source: str = "layout", *, seed: int | None = None
     if seed is not None:
         data = {**data, "seed": int(seed)}
     spec = effective_layout(data, source)
-    scene = from_mapping(SceneOptions, spec["scene"], f"{source}: scene")
+    scene = _scene_options(spec["scene"], f"{source}: scene")
     render = from_mapping(RenderOptions, spec["render"], f"{source}: render")
-    for name in ("object_height_m", "object_size_m", "building_height_m", "building_size_m"):
+    ranges = ("object_height_m", "object_size_m", "building_height_m", "building_size_m")
+    for name in ranges if isinstance(scene, SceneOptions) else ():
         lo, hi = getattr(scene, name)
         if not 0 < lo <= hi:
             raise ConfigError(f"{source}: scene.{name} must be [low, high] with 0 < low <= high")

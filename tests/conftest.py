@@ -61,3 +61,15 @@ def require_gl():
     reason = offscreen_gl_reason()
     if reason:
         pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def object_ring_small(tmp_path_factory):
+    """The first 8 cameras of configs/object_ring_48.yaml, rendered and calibrated once
+    per session (tests/synth/object_ring_data.py); skips without offscreen GL."""
+    reason = offscreen_gl_reason()
+    if reason:
+        pytest.skip(reason)
+    from tests.synth.object_ring_data import small_object_ring
+
+    return small_object_ring(tmp_path_factory.mktemp("object_ring"))

@@ -24,6 +24,7 @@ from synth.layout import (
     load_layout,
     options_schema,
 )
+from synth.object_scene import GROUND_TYPE_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
@@ -37,6 +38,7 @@ EXPECTED_COUNTS = {
     "paper_grid_4": 16,
     "paper_grid_6": 36,
     "paper_grid_10": 100,
+    "object_ring_48": 48,
 }
 
 
@@ -274,6 +276,8 @@ def test_options_schema_matches_the_dataclasses():
     schema = json.loads((SCHEMA_DIR / "layout.schema.json").read_text())
     for name, cls in (("scene", SceneOptions), ("render", RenderOptions)):
         expected = options_schema(cls, schema["$defs"][name]["description"])
+        if name == "scene":  # the scene kind (synth/object_scene.py), not a field
+            expected["properties"] = {"type": GROUND_TYPE_SCHEMA, **expected["properties"]}
         assert schema["$defs"][name] == expected, (
             f"data_schema/layout.schema.json $defs.{name} is out of date with "
             f"synth.layout.{cls.__name__}; expected:\n{json.dumps(expected, indent=2)}"

@@ -221,7 +221,9 @@ def test_object_ring_dataset_truth(require_gl, object_ring_small):
 def test_object_ring_two_view_sigmas_cover_their_errors(require_gl, object_ring_small):
     """What calibrated sigmas would give: no |z| above 5, std of z below 2.
 
-    Measured on the first 8 cameras (28 pairs): see configs/README.md.
+    Measured on the first 8 cameras (28 two-view pairs): std of z 48.8, 10 pairs with
+    |z| > 5 (e.g. cam_02-cam_03, true -5.71 deg, measured +2.95 deg, sigma 0.20 deg,
+    z = 44); verification keeps 16 edges (std of z 1.47), yaw RMS 1.01 deg aligned.
     """
     edges = edge_z_scores(object_ring_small.out_dir, object_ring_small.ground_truth)
     s = summarize_z(edges)

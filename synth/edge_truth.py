@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.angles import wrap
-from pipeline.types import GroundTruth
+from pipeline.geometry.angles import wrap
+from pipeline.scene.ground_truth import GroundTruth
 
 __all__ = ["EdgeZ", "ZSummary", "edge_z_scores", "summarize_z"]
 

@@ -50,6 +50,7 @@ __all__ = [
     "intrinsics_from_image_spec",
     "layout_from_mapping",
     "load_layout",
+    "option",
     "options_schema",
     "stream_rng",
 ]
@@ -71,7 +72,7 @@ def stream_rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(stream)])
 
 
-def _opt(default, description: str, **limits):
+def option(default, description: str, **limits):
     """A dataclass field carrying its schema description and limits in its metadata."""
     kw = {"default_factory": (lambda: default)} if isinstance(default, tuple) else {}
     if not kw:
@@ -83,97 +84,97 @@ def _opt(default, description: str, **limits):
 class SceneOptions:
     """Procedural scene (``synth/scene.py``); lengths in metres."""
 
-    ground_margin_m: float = _opt(
+    ground_margin_m: float = option(
         60.0, "The ground extends this far beyond the cameras' bounding box, metres.", minimum=1
     )
-    detail_margin_m: float = _opt(
+    detail_margin_m: float = option(
         16.0,
         "The finely textured ground patch extends this far beyond the cameras, metres; "
         "farther ground has a coarser texture.",
         minimum=1,
     )
-    ground_texel_m: float = _opt(
+    ground_texel_m: float = option(
         0.012,
         "Texel size of the fine ground texture, metres (grows if the patch needs more "
         "than max_texture_px texels).",
         exclusiveMinimum=0,
     )
-    max_texture_px: int = _opt(
+    max_texture_px: int = option(
         4096, "Largest side of the fine ground texture, texels.", minimum=256, maximum=8192
     )
-    far_texture_px: int = _opt(
+    far_texture_px: int = option(
         1024, "Side of the coarse far-ground texture, texels.", minimum=64, maximum=8192
     )
-    shape_density_per_m2: float = _opt(
+    shape_density_per_m2: float = option(
         12.0, "Random shapes drawn on the ground texture per square metre.", minimum=0
     )
-    camo_wavelength_m: float = _opt(
+    camo_wavelength_m: float = option(
         0.3,
         "Wavelength of the noise cut into sharp-edged colour bands on the ground, metres.",
         exclusiveMinimum=0,
     )
-    camo_weight: float = _opt(
+    camo_weight: float = option(
         0.6,
         "Weight of those colour bands against the smooth colour noise, in [0, 1].",
         minimum=0,
         maximum=1,
     )
-    max_shape_m: float = _opt(
+    max_shape_m: float = option(
         1.5,
         "Largest random shape drawn on the ground, metres (the smallest: 3 texels).",
         exclusiveMinimum=0,
     )
-    num_objects: int = _opt(40, "Boxes and pillars placed on the fine ground patch.", minimum=0)
-    object_height_m: tuple[float, float] = _opt(
+    num_objects: int = option(40, "Boxes and pillars placed on the fine ground patch.", minimum=0)
+    object_height_m: tuple[float, float] = option(
         (0.3, 2.5), "Height range of boxes, metres [low, high]; pillars are twice as tall."
     )
-    object_size_m: tuple[float, float] = _opt(
+    object_size_m: tuple[float, float] = option(
         (0.3, 1.5), "Footprint size range of boxes and pillars, metres [low, high]."
     )
-    pillar_fraction: float = _opt(
+    pillar_fraction: float = option(
         0.35,
         "Fraction of the objects that are octagonal pillars (the rest: boxes).",
         minimum=0,
         maximum=1,
     )
-    num_buildings: int = _opt(
+    num_buildings: int = option(
         16, "Buildings placed around the cameras, outside keep_clear_m.", minimum=0
     )
-    building_height_m: tuple[float, float] = _opt(
+    building_height_m: tuple[float, float] = option(
         (4.0, 14.0), "Height range of buildings, metres [low, high]."
     )
-    building_size_m: tuple[float, float] = _opt(
+    building_size_m: tuple[float, float] = option(
         (3.0, 9.0), "Footprint size range of buildings, metres [low, high]."
     )
-    keep_clear_m: float = _opt(
+    keep_clear_m: float = option(
         2.5, "No object stands within this horizontal distance of a camera, metres.", minimum=0
     )
-    building_clear_m: float = _opt(
+    building_clear_m: float = option(
         6.0,
         "No building stands within this distance of the cameras' bounding box, metres.",
         minimum=0,
     )
-    building_ring_m: float = _opt(
+    building_ring_m: float = option(
         30.0,
         "Buildings stand within this distance outside the building_clear_m margin, metres.",
         exclusiveMinimum=0,
     )
-    shading: Literal["baked", "lit", "flat"] = _opt(
+    shading: Literal["baked", "lit", "flat"] = option(
         "baked",
         "baked: Lambert shading of the sun plus ambient light, computed per face and "
         "rendered unlit (fast, exact for a directional light without shadows); lit: "
         "pyrender's PBR lighting (about half the frame rate); flat: texture colours only.",
     )
-    sun_elevation_deg: float = _opt(55.0, "Sun elevation above the horizon, degrees.")
-    sun_azimuth_deg: float = _opt(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
-    sun_intensity: float = _opt(
+    sun_elevation_deg: float = option(55.0, "Sun elevation above the horizon, degrees.")
+    sun_azimuth_deg: float = option(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
+    sun_intensity: float = option(
         1.7,
         "Sun (directional light) irradiance; a face lit at angle a gets "
         "ambient + sun_intensity cos(a) / pi.",
         minimum=0,
     )
-    ambient: float = _opt(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
-    sky_rgb: tuple[float, float, float] = _opt(
+    ambient: float = option(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
+    sky_rgb: tuple[float, float, float] = option(
         (0.70, 0.78, 0.88), "Background (sky) colour, RGB in [0, 1]."
     )
 
@@ -182,46 +183,46 @@ class SceneOptions:
 class RenderOptions:
     """Rendering, image degradations, and errors in what the cameras "know"."""
 
-    image_format: Literal["png", "jpeg"] = _opt("png", "Image file format.")
-    jpeg_quality: int = _opt(
+    image_format: Literal["png", "jpeg"] = option("png", "Image file format.")
+    jpeg_quality: int = option(
         92, "JPEG quality (1-100), for image_format jpeg.", minimum=1, maximum=100
     )
-    noise_sigma_grey: float = _opt(
+    noise_sigma_grey: float = option(
         0.0, "Gaussian image noise, standard deviation in grey levels (0-255).", minimum=0
     )
-    blur_sigma_px: float = _opt(0.0, "Gaussian blur, standard deviation in pixels.", minimum=0)
-    gravity_noise_deg: float = _opt(
+    blur_sigma_px: float = option(0.0, "Gaussian blur, standard deviation in pixels.", minimum=0)
+    gravity_noise_deg: float = option(
         0.0,
         "Error of the gravity written to cameras.yaml: an isotropic Gaussian tilt of the "
         "true down vector with this standard deviation per axis, degrees (seeded). Also "
         "written as gravity_sigma_deg.",
         minimum=0,
     )
-    intrinsics_error_pct: float = _opt(
+    intrinsics_error_pct: float = option(
         0.0,
         "Error of the focal length written to cameras.yaml: fx and fy are both scaled by "
         "1 + e, e Gaussian with this standard deviation in percent (seeded).",
         minimum=0,
     )
-    max_anisotropy: float = _opt(
+    max_anisotropy: float = option(
         16.0,
         "Anisotropic texture filtering (1 = off): keeps ground at grazing angles sharp.",
         minimum=1,
         maximum=16,
     )
-    znear_m: float = _opt(0.05, "Near clipping distance, metres.", exclusiveMinimum=0)
-    zfar_m: float = _opt(600.0, "Far clipping distance, metres.", exclusiveMinimum=0)
-    overlap_step_m: float = _opt(
+    znear_m: float = option(0.05, "Near clipping distance, metres.", exclusiveMinimum=0)
+    zfar_m: float = option(600.0, "Far clipping distance, metres.", exclusiveMinimum=0)
+    overlap_step_m: float = option(
         0.25,
         "Ground sampling step for the true overlap of two views, metres.",
         exclusiveMinimum=0,
     )
-    overlap_range_m: float = _opt(
+    overlap_range_m: float = option(
         15.0,
         "Ground farther than this from a camera does not count as seen (overlap).",
         exclusiveMinimum=0,
     )
-    min_overlap: float = _opt(
+    min_overlap: float = option(
         0.02,
         "Pairs whose overlap is below this are not listed in ground_truth.yaml.",
         minimum=0,

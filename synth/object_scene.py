@@ -33,7 +33,7 @@ import numpy as np
 import trimesh
 
 from pipeline.errors import ConfigError
-from synth.layout import STREAM_SCENE, _opt, stream_rng
+from synth.layout import STREAM_SCENE, option, stream_rng
 from synth.scene import TexturedMesh, random_texture
 
 __all__ = [
@@ -62,76 +62,76 @@ _MAX_TEXTURE_PX = 4096
 class ObjectSceneOptions:
     """One compact textured object on a plain ground (``synth/object_scene.py``)."""
 
-    type: Literal["object"] = _opt("object", "Scene kind: object (this one).")
-    shape: Literal["cylinder", "box"] = _opt(
+    type: Literal["object"] = option("object", "Scene kind: object (this one).")
+    shape: Literal["cylinder", "box"] = option(
         "cylinder", "The object: an upright elliptic cylinder or a box."
     )
-    center_m: tuple[float, float] = _opt(
+    center_m: tuple[float, float] = option(
         (0.0, 0.0), "Centre of the object's footprint [x, y], metres."
     )
-    footprint_m: tuple[float, float] = _opt(
+    footprint_m: tuple[float, float] = option(
         (1.0, 1.0),
         "Footprint extent along the object's own x and y axes, metres (cylinder: the "
         "axes of its ellipse; box: its sides).",
     )
-    height_m: float = _opt(1.2, "Height of the object, metres.", exclusiveMinimum=0)
-    base_m: float = _opt(0.0, "Height of the object's bottom above the ground, metres.")
-    yaw_deg: float = _opt(0.0, "Rotation of the footprint about +z, degrees.")
-    sides: int = _opt(64, "Facets of the cylinder (a box has 4).", minimum=8, maximum=1024)
-    texel_m: float = _opt(
+    height_m: float = option(1.2, "Height of the object, metres.", exclusiveMinimum=0)
+    base_m: float = option(0.0, "Height of the object's bottom above the ground, metres.")
+    yaw_deg: float = option(0.0, "Rotation of the footprint about +z, degrees.")
+    sides: int = option(64, "Facets of the cylinder (a box has 4).", minimum=8, maximum=1024)
+    texel_m: float = option(
         0.002,
         "Texel size of the object's texture, metres (grows if a side would need more "
         "than 4096 texels).",
         exclusiveMinimum=0,
     )
-    shape_density_per_m2: float = _opt(
+    shape_density_per_m2: float = option(
         2000.0, "Random shapes drawn on the object's texture per square metre.", minimum=0
     )
-    camo_wavelength_m: float = _opt(
+    camo_wavelength_m: float = option(
         0.05,
         "Wavelength of the noise cut into sharp-edged colour bands on the object, metres.",
         exclusiveMinimum=0,
     )
-    camo_weight: float = _opt(
+    camo_weight: float = option(
         0.6,
         "Weight of those colour bands against the smooth colour noise, in [0, 1].",
         minimum=0,
         maximum=1,
     )
-    max_shape_m: float = _opt(
+    max_shape_m: float = option(
         0.25,
         "Largest random shape drawn on the object, metres (the smallest: 3 texels).",
         exclusiveMinimum=0,
     )
-    ground: Literal["plain", "none"] = _opt(
+    ground: Literal["plain", "none"] = option(
         "plain", "plain: an untextured ground plane of ground_rgb; none: no ground."
     )
-    ground_rgb: tuple[float, float, float] = _opt(
+    ground_rgb: tuple[float, float, float] = option(
         (0.45, 0.45, 0.43), "Colour of the plain ground, RGB in [0, 1]."
     )
-    ground_extent_m: float = _opt(
+    ground_extent_m: float = option(
         400.0, "Half side of the plain ground square about the object, metres.", minimum=1
     )
-    surface_step_m: float = _opt(
+    surface_step_m: float = option(
         0.02,
         "Sampling step of the object's surface for the true overlap of two views, metres.",
         exclusiveMinimum=0,
     )
-    shading: Literal["baked", "lit", "flat"] = _opt(
+    shading: Literal["baked", "lit", "flat"] = option(
         "baked",
         "baked: Lambert shading of the sun plus ambient light, computed per vertex and "
         "rendered unlit; lit: pyrender's PBR lighting; flat: texture colours only.",
     )
-    sun_elevation_deg: float = _opt(55.0, "Sun elevation above the horizon, degrees.")
-    sun_azimuth_deg: float = _opt(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
-    sun_intensity: float = _opt(
+    sun_elevation_deg: float = option(55.0, "Sun elevation above the horizon, degrees.")
+    sun_azimuth_deg: float = option(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
+    sun_intensity: float = option(
         1.7,
         "Sun (directional light) irradiance; a face lit at angle a gets "
         "ambient + sun_intensity cos(a) / pi.",
         minimum=0,
     )
-    ambient: float = _opt(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
-    sky_rgb: tuple[float, float, float] = _opt(
+    ambient: float = option(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
+    sky_rgb: tuple[float, float, float] = option(
         (0.70, 0.78, 0.88), "Background (sky) colour, RGB in [0, 1]."
     )
 

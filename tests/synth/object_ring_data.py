@@ -16,7 +16,7 @@ from pathlib import Path
 
 from pipeline.config import CamnetConfig
 from pipeline.io.ground_truth import load_ground_truth
-from pipeline.types import GroundTruth
+from pipeline.scene.ground_truth import GroundTruth
 from synth.dataset import render_dataset
 from synth.layout import load_layout
 
@@ -53,7 +53,7 @@ def small_object_ring(base_dir: str | Path, count: int = 8) -> ObjectRing:
     count : int
         Consecutive cameras kept (7.5 deg apart on the ring).
     """
-    from pipeline.stages import run_calibrate
+    from pipeline.stages.run import run_calibrate
 
     base_dir = Path(base_dir)
     layout = load_layout(OBJECT_RING_LAYOUT)

@@ -79,9 +79,10 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
             )
         if c["status"] == "estimated" and c["yaw_rad"] is not None:
             y = c["yaw_rad"]
-            if gt is not None and c.get("true_yaw_rad") is not None:
-                # Draw the estimate in the truth's frame: remove the aligned error only.
-                y = c["true_yaw_rad"] + math.radians(c.get("yaw_error_aligned_deg", 0.0))
+            if gt is not None and c["id"] in gt.ids and "yaw_error_aligned_deg" in c:
+                # Draw the estimate in the truth's frame: remove the aligned error only
+                # (the result's true_yaw_rad is relative to the anchor: use the truth's).
+                y = gt.yaw_rad(c["id"]) + math.radians(c["yaw_error_aligned_deg"])
             ax.annotate(
                 "",
                 xy=p + L * np.array([math.cos(y), math.sin(y)]),

@@ -38,6 +38,7 @@ __all__ = [
     "EdgeResult",
     "ResultMetrics",
     "YawResult",
+    "atomic_write_bytes",
     "atomic_write_text",
     "compile_record_check",
     "dumps_records",
@@ -641,15 +642,23 @@ def dumps_records(data: dict) -> str:
     return "{\n" + ",\n".join(parts) + "\n}\n"
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically: a temporary file in the same folder, then
-    ``os.replace``. Readers never see a half-written file; an interrupted write
-    leaves the old file (if any) intact.
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, flushed
+    and fsynced, then ``os.replace``. Readers never see a half-written file; an
+    interrupted write leaves the old file (if any) intact.
 
     Raises
     ------
     InputError
         The folder does not exist or is not writable.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     p = atomic_write_bytes(Path(d) / "a.txt", b"hi")
+    ...     p.read_bytes(), sorted(x.name for x in Path(d).iterdir())
+    (b'hi', ['a.txt'])
     """
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
@@ -660,8 +669,8 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     except OSError as exc:
         raise InputError(f"{path}: cannot write in {folder} ({exc.strerror})") from None
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -669,6 +678,11 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_write_bytes`)."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def write_result(path: str | Path, result: YawResult) -> Path:

@@ -1,5 +1,5 @@
-"""Helpers every stage uses: timing and the stage report, progress bars, worker counts, the
-camera set and the stored features.
+"""Helpers every stage uses: timing and the stage report, progress bars, worker counts and
+the stored features.
 """
 
 from __future__ import annotations
@@ -15,13 +15,11 @@ from pipeline.frontend.features import (
     ImageFeatures,
 )
 from pipeline.frontend.store import Store
-from pipeline.io.cameras import load_cameras
-from pipeline.scene.cameras import CameraSet
+from pipeline.stages.records import FeaturesOutput
 from pipeline.stages.workdir import WorkDir
 
 __all__ = [
     "finish_stage",
-    "load_camera_set",
     "load_features",
     "progress",
     "stage_clock",
@@ -34,12 +32,6 @@ logger = logging.getLogger(__name__)
 
 def progress(iterable, total: int, desc: str):
     return tqdm(iterable, total=total, desc=f"camnet {desc}", unit="it", leave=False, disable=None)
-
-
-def load_camera_set(workdir: WorkDir) -> CameraSet:
-    """The cameras named in ``OUT/inputs.json``."""
-    inputs = workdir.load_json("inputs")
-    return load_cameras(inputs["cameras"])
 
 
 def stage_clock() -> tuple[float, float]:
@@ -66,15 +58,15 @@ def worker_count(n: int) -> int:
     return n or os.cpu_count() or 1
 
 
-def load_features(workdir: WorkDir, store: Store) -> tuple[list[dict], list]:
-    entries = workdir.load_json("features")["cameras"]
+def load_features(features: FeaturesOutput, store: Store) -> list[ImageFeatures | None]:
+    """The stored keypoints and descriptors of each camera (None when not ``ok``)."""
     feats: list[ImageFeatures | None] = []
-    for e in entries:
-        f = store.get_features(e["features_key"]) if e["status"] == "ok" else None
-        if e["status"] == "ok" and f is None:
+    for e in features.cameras:
+        f = store.get_features(e.features_key) if e.status == "ok" else None
+        if e.status == "ok" and f is None:
             raise InputError(
-                f"features of camera {e['id']!r} are missing from {store.path}: rerun "
+                f"features of camera {e.id!r} are missing from {store.path}: rerun "
                 "the features stage (camnet calibrate resumes) or use --force"
             )
         feats.append(f)
-    return entries, feats
+    return feats

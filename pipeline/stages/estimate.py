@@ -5,17 +5,28 @@ check.
 from __future__ import annotations
 
 import logging
+import typing
 
 import numpy as np
 
-from pipeline.config import CamnetConfig
+from pipeline.config import SO2Config, VerifyConfig
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io.measurements import write_measurements
+from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
-from pipeline.stages.common import finish_stage, load_camera_set, stage_clock
+from pipeline.so2.types import NetworkEstimate
+from pipeline.stages.common import finish_stage, stage_clock
+from pipeline.stages.records import (
+    DroppedPair,
+    EdgesOutput,
+    EstimateOutput,
+    FeaturesOutput,
+    KeptEdge,
+)
 from pipeline.stages.workdir import WorkDir
 
 __all__ = [
+    "inverse_variance_weights",
     "measurement_graph_from_edges",
     "run_estimate",
 ]
@@ -27,93 +38,37 @@ logger = logging.getLogger(__name__)
 # --- stage 5: the SO(2) estimator ----------------------------------------------------
 
 
-def measurement_graph_from_edges(camera_set: CameraSet, kept: list[dict]) -> MeasurementGraph:
+def inverse_variance_weights(eta_sigma_rad: np.ndarray) -> np.ndarray:
+    """Step C weights ``1 / sigma^2`` (rad^-2) of measurements with standard deviations
+    ``eta_sigma_rad`` (floored at 1e-9 rad): the paper's weighted least squares
+    (eq. 16-18) with exact inverse variances. The one place weights come from sigmas.
+
+    >>> inverse_variance_weights(np.array([0.1, 0.0])).tolist()
+    [99.99999999999999, 1e+18]
+    """
+    return 1.0 / np.maximum(np.asarray(eta_sigma_rad, np.float64), 1e-9) ** 2
+
+
+def measurement_graph_from_edges(
+    camera_set: CameraSet, kept: typing.Sequence[KeptEdge]
+) -> MeasurementGraph:
     """The verified edges as a ``MeasurementGraph`` over all cameras.
 
-    Weights are inverse variances ``1 / eta_sigma^2`` (rad^-2), the paper's weighted
-    least squares of step C (eq. 16-18).
+    Weights are :func:`inverse_variance_weights` of the edges' ``eta_sigma_rad``.
     """
-    sigma = np.array([k["eta_sigma_rad"] for k in kept], np.float64)
     return MeasurementGraph(
         camera_ids=camera_set.ids,
-        source=np.array([k["a"] for k in kept], np.int32),
-        target=np.array([k["b"] for k in kept], np.int32),
-        eta_rad=np.array([k["eta_rad"] for k in kept], np.float64),
-        weight=1.0 / np.maximum(sigma, 1e-9) ** 2,
+        source=np.array([k.a for k in kept], np.int32),
+        target=np.array([k.b for k in kept], np.int32),
+        eta_rad=np.array([k.eta_rad for k in kept], np.float64),
+        weight=inverse_variance_weights(np.array([k.eta_sigma_rad for k in kept], np.float64)),
         anchor=camera_set.anchor_index,
     )
 
 
-def _network_to_plain(net, graph: MeasurementGraph) -> dict:
-    """A ``NetworkEstimate`` as plain data; isolated cameras get component None."""
-    ids = graph.camera_ids
-    comp = np.asarray(net.component)
-    src = np.asarray(graph.source)
-    comp_edges = (
-        np.bincount(comp[src], minlength=net.num_components)
-        if len(src)
-        else (np.zeros(net.num_components, int))
-    )
-    comp_size = np.bincount(comp, minlength=net.num_components)
-    cams = []
-    for i in range(graph.num_cameras):
-        y = float(net.yaw_rad[i])
-        sd = None if net.yaw_std_rad is None else float(net.yaw_std_rad[i])
-        connected = net.status[i] == "estimated"
-        cams.append(
-            {
-                "yaw_rad": y if connected and np.isfinite(y) else None,
-                "yaw_sigma_rad": sd if connected and sd is not None and np.isfinite(sd) else None,
-                "component": int(comp[i]) if connected else None,
-                "status": str(net.status[i]),
-                "reason": "",
-            }
-        )
-    edges = [
-        {
-            "k": int(net.k[e]),
-            "residual_rad": float(net.residual_rad[e]),
-            "component": int(comp[src[e]]),
-        }
-        for e in range(graph.num_edges)
-    ]
-    components = [
-        {
-            "id": c,
-            "anchor": ids[int(net.component_anchor[c])],
-            "num_cameras": int(comp_size[c]),
-            "num_edges": int(comp_edges[c]),
-            "num_cycles": int(comp_edges[c] - comp_size[c] + 1),
-        }
-        for c in range(net.num_components)
-        if comp_edges[c] > 0
-    ]
-    timing = {k: float(v) for k, v in net.timing_s.items()}
-    return {"cameras": cams, "edges": edges, "components": components, "timing_s": timing}
-
-
-def _estimate_components(graph: MeasurementGraph, so2_config) -> dict:
-    """``estimate_network`` on the graph, as plain data (per camera, per edge, components)."""
-    from pipeline.so2.estimate import estimate_network
-
-    n = graph.num_cameras
-    if graph.num_edges == 0:
-        cams = [
-            {
-                "yaw_rad": None,
-                "yaw_sigma_rad": None,
-                "component": None,
-                "status": "not_connected",
-                "reason": "",
-            }
-            for _ in range(n)
-        ]
-        return {"cameras": cams, "edges": [], "components": [], "timing_s": {}}
-    net = estimate_network(graph, so2_config)
-    return _network_to_plain(net, graph)
-
-
-def _estimate_with_residual_check(cams: CameraSet, kept: list[dict], config: CamnetConfig):
+def _estimate_with_residual_check(
+    cams: CameraSet, kept: typing.Sequence[KeptEdge], so2: SO2Config, vcfg: VerifyConfig
+):
     """Drop, one at a time, the edge the SO(2) fit contradicts most, and re-estimate.
 
     The filter step after the solve (STYLE.md sec. 3, after GLOMAP): while some edge has
@@ -124,21 +79,29 @@ def _estimate_with_residual_check(cams: CameraSet, kept: list[dict], config: Cam
 
     Returns
     -------
-    kept : list of dict
+    kept : list of KeptEdge
         The edges that remain.
-    dropped : list of dict
+    dropped : list of DroppedPair
         Dropped edges (``stage = "residual"``) with their reasons.
     notes : list of str
+    graph : MeasurementGraph
+        The graph of ``kept``.
+    network : NetworkEstimate
+        Its estimate: the last solve of the loop, not repeated.
     """
-    vcfg = config.verify
+    from pipeline.so2.estimate import estimate_network
+
     kept = list(kept)
-    dropped: list[dict] = []
+    dropped: list[DroppedPair] = []
     notes: list[str] = []
     floor = np.radians(vcfg.residual_floor_deg)
-    while kept:
-        est = _estimate_components(measurement_graph_from_edges(cams, kept), config.so2)
-        r = np.abs([e["residual_rad"] for e in est["edges"]])
-        sig = np.array([k["eta_sigma_rad"] for k in kept])
+    while True:
+        graph = measurement_graph_from_edges(cams, kept)
+        net: NetworkEstimate = estimate_network(graph, so2)
+        if not kept:
+            break
+        r = np.abs(np.asarray(net.residual_rad, np.float64))
+        sig = np.array([k.eta_sigma_rad for k in kept])
         ratio = np.where(r > floor, r / np.maximum(sig, 1e-12), 0.0)
         e = int(np.argmax(ratio))
         if ratio[e] <= vcfg.residual_sigma_factor:
@@ -156,78 +119,98 @@ def _estimate_with_residual_check(cams: CameraSet, kept: list[dict], config: Cam
             f"estimate (> verify.residual_sigma_factor = {vcfg.residual_sigma_factor})"
         )
         dropped.append(
-            {
-                "source": k["source"],
-                "target": k["target"],
-                "a": k["a"],
-                "b": k["b"],
-                "stage": "residual",
-                "reason": reason,
-                "eta_rad": k["eta_rad"],
-            }
+            DroppedPair(k.source, k.target, k.a, k.b, "residual", reason, eta_rad=k.eta_rad)
         )
-        logger.debug("estimate: %s-%s: %s", k["source"], k["target"], reason)
-    return kept, dropped, notes
+        logger.debug("estimate: %s-%s: %s", k.source, k.target, reason)
+    return kept, dropped, notes, graph, net
 
 
-def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
+def _variance_factors(net: NetworkEstimate) -> tuple[float | None, ...]:
+    """Per component: the ``variance_factor`` of its ``SO2Info`` (None for isolated cameras)."""
+    sizes = np.bincount(np.asarray(net.component), minlength=net.num_components)
+    multi = [c for c in range(net.num_components) if sizes[c] > 1]
+    vf: list[float | None] = [None] * net.num_components
+    for c, info in zip(multi, net.infos, strict=False):
+        vf[c] = None if info.variance_factor is None else float(info.variance_factor)
+    return tuple(vf)
+
+
+def run_estimate(
+    workdir: WorkDir,
+    config: SO2Config,
+    cams: CameraSet,
+    features: FeaturesOutput,
+    edges: EdgesOutput,
+    *,
+    verify: VerifyConfig,
+    route: str,
+) -> EstimateOutput:
     """Stage 5: the SO(2) estimator on the verified graph, every component.
 
-    Writes ``OUT/estimate.json`` (per camera yaw, sigma, component, status, reason; per
-    edge K and residual), ``OUT/measurements.json`` and ``OUT/reports/estimate.json``.
+    Besides its own section it reads ``verify`` (the residual check's settings) and the
+    two-view ``route`` (for the measurements file's comment). Writes
+    ``OUT/estimate.json`` (per camera yaw, sigma, component, status, reason; per edge K
+    and residual), ``OUT/measurements.json`` and ``OUT/reports/estimate.json``; returns
+    the record.
     """
     t0 = stage_clock()
-    cams = load_camera_set(workdir)
-    feats = workdir.load_json("features")["cameras"]
-    edges = workdir.load_json("edges")
-    kept, res_dropped, notes = _estimate_with_residual_check(cams, edges["kept"], config)
-    graph = measurement_graph_from_edges(cams, kept)
+    kept, res_dropped, notes, graph, net = _estimate_with_residual_check(
+        cams, edges.kept, config, verify
+    )
     write_measurements(
         workdir.measurements_path,
         graph,
-        comment=f"verified relative yaws of camnet calibrate ({config.two_view.route} route)",
+        comment=f"verified relative yaws of camnet calibrate ({route} route)",
     )
-    est = _estimate_components(graph, config.so2)
-    est["kept_edges"] = kept
-    est["dropped_edges"] = res_dropped
-    est["notes"] = notes
-    cameras = []
+    status, reasons = [], []
     for i, c in enumerate(cams.cameras):
-        e = est["cameras"][i]
-        status, reason = e["status"], e.get("reason", "")
-        f = feats[i]
-        if f["status"] != "ok":
-            status, reason = f["status"], f["reason"]
-        elif status == "not_connected":
-            status = "no_matches"
+        s, reason = str(net.status[i]), ""
+        f = features.cameras[i]
+        if f.status != "ok":
+            s, reason = f.status, f.reason
+        elif s == "not_connected":
+            s = "no_matches"
             reason = f"camera {c.id!r}: no verified edge to any other camera (see dropped_edges)"
-        cameras.append({**e, "id": c.id, "status": status, "reason": reason})
-    est["cameras"] = cameras
-    workdir.save_json("estimate", est)
-    n_est = sum(c["status"] == "estimated" for c in cameras)
-    report = finish_stage(
+        status.append(s)
+        reasons.append(reason)
+    output = EstimateOutput(
+        graph=graph,
+        network=net,
+        variance_factor=_variance_factors(net),
+        kept=tuple(kept),
+        dropped=tuple(res_dropped),
+        camera_status=tuple(status),
+        camera_reason=tuple(reasons),
+        notes=tuple(notes),
+    )
+    save_work_file(workdir, output)
+    n_est = sum(s == "estimated" for s in status)
+    # Components with edges (isolated cameras are components of their own).
+    edge_comp = np.asarray(net.component)[graph.source]
+    n_comp = int(np.count_nonzero(np.bincount(edge_comp, minlength=net.num_components)))
+    finish_stage(
         workdir,
         "estimate",
         t0,
         {
-            "method": config.so2.method,
-            "num_cameras": len(cameras),
+            "method": config.method,
+            "num_cameras": len(status),
             "num_estimated": n_est,
             "num_edges": graph.num_edges,
             "num_dropped_by_residual": len(res_dropped),
-            "num_components": len(est["components"]),
-            "timing_s": est.get("timing_s", {}),
-            "decisions": [f"{d['source']}-{d['target']}: {d['reason']}" for d in res_dropped]
-            + [c["reason"] for c in cameras if c["status"] != "estimated"]
+            "num_components": n_comp,
+            "timing_s": {k: float(v) for k, v in net.timing_s.items()},
+            "decisions": [f"{d.source}-{d.target}: {d.reason}" for d in res_dropped]
+            + [r for s, r in zip(status, reasons, strict=True) if s != "estimated"]
             + notes,
         },
     )
     logger.info(
         "estimate (%s): %d of %d cameras estimated in %d component(s) from %d edges",
-        config.so2.method,
+        config.method,
         n_est,
-        len(cameras),
-        len(est["components"]),
+        len(status),
+        n_comp,
         graph.num_edges,
     )
-    return report
+    return output

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import CamnetConfig
+from pipeline.config import FeaturesConfig
 from pipeline.errors import InputError
 from pipeline.frontend.features import (
     ImageFeatures,
@@ -19,14 +19,15 @@ from pipeline.frontend.features import (
     load_image,
 )
 from pipeline.frontend.store import Store, settings_key
+from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import (
     finish_stage,
-    load_camera_set,
     progress,
     stage_clock,
     worker_count,
 )
+from pipeline.stages.records import CameraFeatures, FeaturesOutput
 from pipeline.stages.workdir import WorkDir
 
 __all__ = [
@@ -73,7 +74,7 @@ def _load(cam):
         return exc
 
 
-def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
+def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> FeaturesOutput:
     """Stage 1: read each camera's image, check it, detect (or load) its features.
 
     A camera whose image is missing, unreadable or corrupt gets status ``no_image``;
@@ -83,11 +84,10 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
     Images are decoded and their features detected in ``features.workers`` threads
     (OpenCV releases the GIL); the store is written from this thread.
 
-    Writes ``OUT/features.json`` and ``OUT/reports/features.json``; returns the report.
+    Writes ``OUT/features.json`` and ``OUT/reports/features.json``; returns the record.
     """
     t0 = stage_clock()
-    cams = load_camera_set(workdir)
-    fcfg = config.features
+    fcfg = config
     workers = worker_count(fcfg.workers)
     entries = []
     computed = cached = 0
@@ -155,11 +155,12 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
     extra = _unreferenced_images(cams)
     for p in extra:
         logger.warning("image %s has no camera in %s; ignored", p, cams.source)
-    workdir.save_json("features", {"cameras": entries, "images_without_camera": extra})
+    output = FeaturesOutput(tuple(CameraFeatures(**e) for e in entries), tuple(extra))
+    save_work_file(workdir, output)
     ok = sum(e["status"] == "ok" for e in entries)
     decisions = [e["reason"] for e in entries if e["reason"]]
     decisions += [f"image {p} has no camera in {cams.source}; ignored" for p in extra]
-    report = finish_stage(
+    finish_stage(
         workdir,
         "features",
         t0,
@@ -187,7 +188,7 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
         computed,
         cached,
     )
-    return report
+    return output
 
 
 def _feature_status(entry: dict, feats: ImageFeatures) -> None:

@@ -7,10 +7,12 @@ import time
 
 import numpy as np
 
-from pipeline.config import CamnetConfig
+from pipeline.config import MatchingConfig
 from pipeline.frontend.matching import match_pairs, match_settings, select_pairs
 from pipeline.frontend.store import Store, settings_key
+from pipeline.io.work_files import save_work_file
 from pipeline.stages.common import finish_stage, load_features, progress, stage_clock, worker_count
+from pipeline.stages.records import FeaturesOutput, MatchedPair, PairsOutput
 from pipeline.stages.workdir import WorkDir
 
 __all__ = [
@@ -24,7 +26,7 @@ logger = logging.getLogger(__name__)
 # --- stage 2: matching ----------------------------------------------------------
 
 
-def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
+def run_matching(workdir: WorkDir, config: MatchingConfig, features: FeaturesOutput) -> PairsOutput:
     """Stage 2: select candidate pairs and match them (ratio test, mutual check).
 
     Pairs missing from the store are matched in ``matching.workers`` threads
@@ -32,21 +34,22 @@ def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
     matches' store key holds both feature keys and ``match_settings`` (ratio, mutual,
     matcher, code version), so a changed matcher setting recomputes.
 
-    Writes ``OUT/pairs.json`` and ``OUT/reports/matching.json``; returns the report.
+    Writes ``OUT/pairs.json`` and ``OUT/reports/matching.json``; returns the record.
     """
     t0 = stage_clock()
-    mcfg = config.matching
+    mcfg = config
     settings = match_settings(mcfg)
     with Store(workdir.store_path) as store:
-        entries, feats = load_features(workdir, store)
+        entries = features.cameras
+        feats = load_features(features, store)
         ts = time.perf_counter()
         sel = select_pairs(feats, mcfg)
         select_s = time.perf_counter() - ts
         keys = [
             settings_key(
                 "matches",
-                a=entries[int(a)]["features_key"],
-                b=entries[int(b)]["features_key"],
+                a=entries[int(a)].features_key,
+                b=entries[int(b)].features_key,
                 matching=settings,
             )
             for a, b in sel.pairs
@@ -71,19 +74,20 @@ def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
             a, b = int(a), int(b)
             sim = float(sel.similarity[p])
             pairs.append(
-                {
-                    "a": a,
-                    "b": b,
-                    "source": entries[a]["id"],
-                    "target": entries[b]["id"],
-                    "num_matches": counts[p],
-                    "matches_key": keys[p],
-                    "similarity": None if np.isnan(sim) else sim,
-                }
+                MatchedPair(
+                    a=a,
+                    b=b,
+                    source=entries[a].id,
+                    target=entries[b].id,
+                    num_matches=counts[p],
+                    matches_key=keys[p],
+                    similarity=None if np.isnan(sim) else sim,
+                )
             )
-    workdir.save_json("pairs", {"method": sel.method, "pairs": pairs})
-    enough = sum(p["num_matches"] >= mcfg.min_matches for p in pairs)
-    report = finish_stage(
+    output = PairsOutput(sel.method, tuple(pairs))
+    save_work_file(workdir, output)
+    enough = sum(p.num_matches >= mcfg.min_matches for p in pairs)
+    finish_stage(
         workdir,
         "matching",
         t0,
@@ -110,4 +114,4 @@ def run_matching(workdir: WorkDir, config: CamnetConfig) -> dict:
         computed,
         cached,
     )
-    return report
+    return output

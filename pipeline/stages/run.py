@@ -1,22 +1,47 @@
-"""Run order of ``camnet calibrate``: one ``run_<stage>(workdir, config)`` per stage.
+"""Run order of ``camnet calibrate``, and the pattern every stage follows.
 
 Stages, in order (``pipeline.stages.workdir.STAGES``)::
 
     features -> matching -> two_view -> verify -> estimate -> report
 
-Each stage reads what the previous ones wrote into the work folder (through
-``WorkDir``), writes its own outputs atomically, and writes ``OUT/reports/<stage>.json``
-with its wall time, counts and decisions; it logs one INFO summary and shows a tqdm
-progress bar (on a terminal). The expensive results (features, matches, two-view
-geometry) live in the SQLite store (``pipeline/frontend/store.py``), keyed by image content and
-settings, so rerunning after an interruption recomputes only what is missing.
+``run_calibrate`` reads and validates the inputs once (the cameras file is parsed here
+and the ``CameraSet`` passed on; the ground truth too), records them in
+``OUT/inputs.json`` (:class:`~pipeline.stages.records.RunInputs`) with the effective
+config, and calls the stages in order, handing each one its own config section and the
+records it reads. Nothing is re-read from the work folder within a run. The expensive
+results (features, matches, two-view geometry) live in the SQLite store
+(``pipeline/frontend/store.py``), keyed by image content and settings, so rerunning after
+an interruption recomputes only what is missing.
 
-``run_calibrate`` validates the inputs, records them in ``OUT/inputs.json`` with the
-effective config, and runs every stage.
+The stage pattern
+-----------------
+A stage is a function in its own module ``pipeline/stages/<stage>.py``::
+
+    def run_<stage>(workdir, config.<section>, *records_it_reads, **borrowed) -> <Stage>Output
+
+- it receives its own config section (``config.features`` ...); a value it borrows
+  from another section is a named keyword (``min_inliers=config.verify.min_inliers``),
+  so the signature lists everything the stage reads;
+- it returns a frozen record defined in ``pipeline/stages/records.py`` and writes it
+  with ``pipeline.io.work_files.save_work_file`` (validated against its schema), plus
+  ``OUT/reports/<stage>.json`` through ``finish_stage`` (wall and CPU time, counts,
+  decisions); it logs one INFO summary;
+- a later stage takes that record as an argument; a test or a rerun of one stage loads
+  it with ``load_work_file(workdir, "<file>")``.
+
+To add a stage ``refine`` after ``estimate``: (1) a frozen ``RefineOutput`` in
+``records.py``; (2) ``refine_to_json`` / ``refine_from_json`` in ``pipeline/io/work_files.py``
+and an entry in its ``WORK_FILES``; (3) ``data_schema/work_refine.schema.json`` and an
+example in ``data_schema/examples/``; (4) ``"refine"`` in ``workdir.STAGES`` and the
+file in ``workdir._PRODUCED_BY``; (5) ``pipeline/stages/refine.py`` with
+``run_refine(workdir, config.refine, cameras, estimate, ...) -> RefineOutput``; (6) one
+call below, in order, and its record handed to ``run_report`` if the result shows it;
+(7) a case in ``tests/pipeline/test_io_work_files.py`` (round trip, schema of a real run).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass
@@ -26,13 +51,17 @@ from pipeline import __version__
 from pipeline.config import CamnetConfig
 from pipeline.errors import DegenerateInputError, InputError
 from pipeline.io.cameras import load_cameras
+from pipeline.io.report import load_truth_file
+from pipeline.io.results import result_to_json
+from pipeline.io.work_files import save_work_file
 from pipeline.stages.estimate import run_estimate
 from pipeline.stages.features import run_features
 from pipeline.stages.matching import run_matching
+from pipeline.stages.records import RunInputs
 from pipeline.stages.report import run_report
 from pipeline.stages.two_view import run_two_view
 from pipeline.stages.verify import run_verify
-from pipeline.stages.workdir import STAGES, WorkDir
+from pipeline.stages.workdir import WorkDir
 
 __all__ = [
     "CalibrationRun",
@@ -51,7 +80,8 @@ class CalibrationRun:
     ----------
     workdir : WorkDir
     result : dict
-        The content of ``OUT/result.json``.
+        The content of ``OUT/result.json`` (``result_to_json`` of the report's
+        ``YawResult``).
     stage_seconds : dict of str to float
         Wall time per stage.
     """
@@ -59,16 +89,6 @@ class CalibrationRun:
     workdir: WorkDir
     result: dict
     stage_seconds: dict
-
-
-_RUNNERS = {
-    "features": run_features,
-    "matching": run_matching,
-    "two_view": run_two_view,
-    "verify": run_verify,
-    "estimate": run_estimate,
-    "report": run_report,
-}
 
 
 def run_calibrate(
@@ -119,10 +139,7 @@ def run_calibrate(
             raise InputError(f"ground-truth file {ground_truth} does not exist")
     elif (dataset_dir / "ground_truth.yaml").is_file():
         ground_truth = dataset_dir / "ground_truth.yaml"
-    if ground_truth is not None:
-        from pipeline.io.report import load_truth_file
-
-        load_truth_file(ground_truth)  # validate up front
+    truth = load_truth_file(ground_truth) if ground_truth is not None else None
     wd = WorkDir(out)
     if wd.root.exists() and not wd.root.is_dir():
         raise InputError(f"--out {wd.root} exists and is not a folder")
@@ -134,26 +151,73 @@ def run_calibrate(
     if force:
         wd.clear_outputs()
     wd.root.mkdir(parents=True, exist_ok=True)
-    wd.save_json(
-        "inputs",
-        {
-            "dataset_dir": str(dataset_dir.resolve()),
-            "cameras": str(cameras.resolve()),
-            "ground_truth": None if ground_truth is None else str(Path(ground_truth).resolve()),
-            "num_cameras": len(cam_set.cameras),
-            "camnet_version": __version__,
-        },
+    inputs = RunInputs(
+        dataset_dir=str(dataset_dir.resolve()),
+        cameras=str(cameras.resolve()),
+        ground_truth=None if ground_truth is None else str(Path(ground_truth).resolve()),
+        num_cameras=len(cam_set.cameras),
+        camnet_version=__version__,
     )
+    save_work_file(wd, inputs)
     wd.save_config(config)
-    seconds = {}
-    for stage in STAGES:
-        ts = time.perf_counter()
-        _RUNNERS[stage](wd, config)
-        seconds[stage] = time.perf_counter() - ts
-    result = wd.load_result()
-    if not any(c["status"] == "estimated" for c in result["cameras"]) or not result["edges"]:
+    clock = _StageClock()
+    with clock("features"):
+        features = run_features(wd, config.features, cam_set)
+    with clock("matching"):
+        pairs = run_matching(wd, config.matching, features)
+    with clock("two_view"):
+        two_view = run_two_view(
+            wd,
+            config.two_view,
+            cam_set,
+            features,
+            pairs,
+            matching=config.matching,
+            min_inliers=config.verify.min_inliers,
+        )
+    with clock("verify"):
+        edges = run_verify(wd, config.verify, cam_set, two_view)
+    with clock("estimate"):
+        estimate = run_estimate(
+            wd,
+            config.so2,
+            cam_set,
+            features,
+            edges,
+            verify=config.verify,
+            route=config.two_view.route,
+        )
+    with clock("report"):
+        result = run_report(
+            wd,
+            config.report,
+            inputs,
+            features,
+            edges,
+            estimate,
+            truth=truth,
+            run_config=config,
+            timing_s=dict(clock.timing_s),
+        )
+    result_json = result_to_json(result)
+    if not any(c.status == "estimated" for c in result.cameras) or not result.edges:
         raise DegenerateInputError(
             f"no pair of the {len(cam_set.cameras)} images could be matched and verified, "
             f"so no yaw could be estimated; see {wd.report_md_path} for each pair's reason"
         )
-    return CalibrationRun(wd, result, seconds)
+    seconds = {k: v for k, v in clock.timing_s.items() if not k.endswith(".cpu")}
+    return CalibrationRun(wd, result_json, seconds)
+
+
+class _StageClock:
+    """Wall and CPU seconds per stage (``timing_s``: ``<stage>`` and ``<stage>.cpu``)."""
+
+    def __init__(self):
+        self.timing_s: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        t0, c0 = time.perf_counter(), time.process_time()
+        yield
+        self.timing_s[stage] = time.perf_counter() - t0
+        self.timing_s[f"{stage}.cpu"] = time.process_time() - c0

@@ -7,20 +7,22 @@ import time
 
 import numpy as np
 
-from pipeline.config import CamnetConfig, to_mapping
+from pipeline.config import MatchingConfig, TwoViewConfig, to_mapping
 from pipeline.errors import InputError
 from pipeline.frontend.features import (
     undistort_points,
 )
 from pipeline.frontend.prefilter import prefilter_inliers
 from pipeline.frontend.store import Store, settings_key
+from pipeline.io.work_files import save_work_file
+from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import (
     finish_stage,
-    load_camera_set,
     load_features,
     progress,
     stage_clock,
 )
+from pipeline.stages.records import FeaturesOutput, PairGeometry, PairsOutput, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
 from pipeline.two_view.cheirality import cheirality_ratio
 
@@ -95,27 +97,35 @@ def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
     )
 
 
-def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
+def run_two_view(
+    workdir: WorkDir,
+    config: TwoViewConfig,
+    cams: CameraSet,
+    features: FeaturesOutput,
+    pairs: PairsOutput,
+    *,
+    matching: MatchingConfig,
+    min_inliers: int,
+) -> TwoViewOutput:
     """Stage 3: relative yaw of every pair with enough matches (``pipeline.two_view.route``).
 
     Keypoints are undistorted with each camera's model before geometry. The pair
     ``(a, b)`` is the edge ``(s, t) = (v, u) = (a, b)``: ``eta = theta_a - theta_b``.
-    Writes ``OUT/two_view.json`` and ``OUT/reports/two_view.json``.
+    Besides its own section it reads ``matching`` (``min_matches`` and the prefilter
+    settings) and ``min_inliers`` (``verify.min_inliers``, the prefilter's bar).
+    Writes ``OUT/two_view.json`` and ``OUT/reports/two_view.json``; returns the record.
     """
     from pipeline.two_view.route import estimate_relative_yaw
 
     t0 = stage_clock()
-    cams = load_camera_set(workdir)
-    pairs_doc = workdir.load_json("pairs")
-    mcfg = config.matching
+    mcfg = matching
     min_matches = mcfg.min_matches
-    min_inliers = config.verify.min_inliers
     prefilter_computed = 0
     records = []
     computed = cached = 0
     seconds = []
     with Store(workdir.store_path) as store:
-        entries, feats = load_features(workdir, store)
+        feats = load_features(features, store)
         undist: dict[int, np.ndarray] = {}
 
         def pts(i: int) -> np.ndarray:
@@ -124,36 +134,36 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                 undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
             return undist[i]
 
-        for p in progress(pairs_doc["pairs"], len(pairs_doc["pairs"]), "two-view"):
-            a, b = p["a"], p["b"]
+        for p in progress(pairs.pairs, len(pairs.pairs), "two-view"):
+            a, b = p.a, p.b
             rec = {
                 "a": a,
                 "b": b,
-                "source": p["source"],
-                "target": p["target"],
-                "num_matches": p["num_matches"],
+                "source": p.source,
+                "target": p.target,
+                "num_matches": p.num_matches,
             }
             records.append(rec)
-            if p["num_matches"] < min_matches:
+            if p.num_matches < min_matches:
                 rec.update(
                     ok=False,
                     stage="matching",
-                    decision=(f"{p['num_matches']} matches < matching.min_matches = {min_matches}"),
+                    decision=(f"{p.num_matches} matches < matching.min_matches = {min_matches}"),
                 )
                 continue
             cv, cu = cams.cameras[a], cams.cameras[b]
 
             def matched(p=p, a=a, b=b):
-                m = store.get_matches(p["matches_key"])
+                m = store.get_matches(p.matches_key)
                 if m is None:
                     raise InputError(
-                        f"matches of pair {p['source']}-{p['target']} are "
+                        f"matches of pair {p.source}-{p.target} are "
                         f"missing from {store.path}: rerun or use --force"
                     )
                 return m, pts(a)[m[:, 0]], pts(b)[m[:, 1]]
 
             if mcfg.prefilter_threshold_px > 0:
-                pkey = _prefilter_key(p["matches_key"], cv, cu, mcfg)
+                pkey = _prefilter_key(p.matches_key, cv, cu, mcfg)
                 pre = store.get_two_view(pkey)
                 if pre is None:
                     _, pv, pu = matched()
@@ -172,7 +182,7 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                         ),
                     )
                     continue
-            key = _two_view_key(p["matches_key"], cv, cu, config.two_view)
+            key = _two_view_key(p.matches_key, cv, cu, config)
             payload = store.get_two_view(key)
             if payload is None:
                 m, pv, pu = matched()
@@ -184,7 +194,7 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                     cu.K,
                     cv.R_level_from_cam,
                     cu.R_level_from_cam,
-                    config.two_view,
+                    config,
                     gravity_sigma_v_rad=cv.gravity_sigma_rad,
                     gravity_sigma_u_rad=cu.gravity_sigma_rad,
                 )
@@ -200,15 +210,16 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
             rec.setdefault(
                 "gravity_sigma_rad", float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
             )
-    workdir.save_json("two_view", {"route": config.two_view.route, "pairs": records})
+    output = TwoViewOutput(config.route, tuple(_pair_geometry(r) for r in records))
+    save_work_file(workdir, output)
     n_ok = sum(bool(r.get("ok")) for r in records)
     tried = sum(r.get("stage") == "two_view" for r in records)
-    report = finish_stage(
+    finish_stage(
         workdir,
         "two_view",
         t0,
         {
-            "route": config.two_view.route,
+            "route": config.route,
             "num_pairs_tried": tried,
             "num_pairs_prefiltered_out": sum(r.get("stage") == "prefilter" for r in records),
             "prefilter_computed": prefilter_computed,
@@ -225,10 +236,20 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
     )
     logger.info(
         "two-view (%s): %d of %d pairs gave a relative yaw (%d computed, %d from the store)",
-        config.two_view.route,
+        config.route,
         n_ok,
         tried,
         computed,
         cached,
     )
-    return report
+    return output
+
+
+def _pair_geometry(rec: dict) -> PairGeometry:
+    """The record of one pair (the store's payload holds the pose as lists)."""
+    rec = dict(rec)
+    if rec.get("R_u_from_v") is not None:
+        rec["R_u_from_v"] = tuple(tuple(float(x) for x in r) for r in rec["R_u_from_v"])
+    if rec.get("t_u_from_v") is not None:
+        rec["t_u_from_v"] = tuple(float(x) for x in rec["t_u_from_v"])
+    return PairGeometry(**rec)

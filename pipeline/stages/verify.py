@@ -6,8 +6,11 @@ import logging
 
 import numpy as np
 
-from pipeline.config import CamnetConfig
-from pipeline.stages.common import finish_stage, load_camera_set, stage_clock
+from pipeline.config import VerifyConfig
+from pipeline.io.work_files import save_work_file
+from pipeline.scene.cameras import CameraSet
+from pipeline.stages.common import finish_stage, stage_clock
+from pipeline.stages.records import DroppedPair, EdgesOutput, KeptEdge, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
 from pipeline.verify.edges import CandidateEdges, verify_edges
 
@@ -22,65 +25,58 @@ logger = logging.getLogger(__name__)
 # --- stage 4: verification --------------------------------------------------------
 
 
-def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
+def run_verify(
+    workdir: WorkDir, config: VerifyConfig, cams: CameraSet, two_view: TwoViewOutput
+) -> EdgesOutput:
     """Stage 4: local edge checks and cycle consistency (``pipeline.verify.edges``).
 
     Writes ``OUT/edges.json`` (kept edges; dropped edges with stage and reason) and
-    ``OUT/reports/verify.json``.
+    ``OUT/reports/verify.json``; returns the record.
     """
     t0 = stage_clock()
-    cams = load_camera_set(workdir)
-    recs = [r for r in workdir.load_json("two_view")["pairs"] if r.get("stage") == "two_view"]
-    early = [r for r in workdir.load_json("two_view")["pairs"] if r.get("stage") != "two_view"]
+    recs = [r for r in two_view.pairs if r.stage == "two_view"]
+    early = [r for r in two_view.pairs if r.stage != "two_view"]
     nan = float("nan")
 
     def col(name, default=nan):
-        return np.array([r.get(name, default) for r in recs], dtype=np.float64)
+        values = (getattr(r, name) for r in recs)
+        return np.array([default if v is None else v for v in values], dtype=np.float64)
 
     cand = CandidateEdges(
-        source=np.array([r["a"] for r in recs], np.int64),
-        target=np.array([r["b"] for r in recs], np.int64),
+        source=np.array([r.a for r in recs], np.int64),
+        target=np.array([r.b for r in recs], np.int64),
         eta_rad=col("eta_rad"),
         eta_sigma_rad=col("eta_sigma_rad"),
-        inliers=np.array([r.get("inliers", 0) for r in recs], np.int64),
+        inliers=np.array([r.inliers or 0 for r in recs], np.int64),
         inlier_ratio=col("inlier_ratio", 0.0),
         residual_tilt_rad=col("residual_tilt_rad"),
         cheirality_ratio=col("cheirality_ratio", 0.0),
         gravity_sigma_rad=col("gravity_sigma_rad", 0.0),
-        failure=tuple("" if r.get("ok") else (r.get("decision") or "failed") for r in recs),
+        failure=tuple("" if r.ok else (r.decision or "failed") for r in recs),
     )
-    res = verify_edges(cand, len(cams.cameras), config.verify)
+    res = verify_edges(cand, len(cams.cameras), config)
     kept, dropped = [], []
     for r in early:
-        dropped.append(
-            {
-                "source": r["source"],
-                "target": r["target"],
-                "a": r["a"],
-                "b": r["b"],
-                "stage": r["stage"],
-                "reason": r["decision"],
-            }
-        )
+        dropped.append(DroppedPair(r.source, r.target, r.a, r.b, r.stage, r.decision))
     for i, r in enumerate(recs):
         if res.kept[i]:
             w = float(res.worst_cycle_error_rad[i])
             kept.append(
-                {
-                    "source": r["source"],
-                    "target": r["target"],
-                    "a": r["a"],
-                    "b": r["b"],
-                    "eta_rad": r["eta_rad"],
-                    "eta_sigma_rad": r["eta_sigma_rad"],
-                    "inliers": r["inliers"],
-                    "inlier_ratio": r["inlier_ratio"],
-                    "num_matches": r["num_matches"],
-                    "residual_tilt_rad": r["residual_tilt_rad"],
-                    "cheirality_ratio": r["cheirality_ratio"],
-                    "cycle_checked": bool(res.cycle_checked[i]),
-                    "worst_cycle_error_rad": None if np.isnan(w) else w,
-                }
+                KeptEdge(
+                    source=r.source,
+                    target=r.target,
+                    a=r.a,
+                    b=r.b,
+                    eta_rad=r.eta_rad,
+                    eta_sigma_rad=r.eta_sigma_rad,
+                    inliers=r.inliers,
+                    inlier_ratio=r.inlier_ratio,
+                    num_matches=r.num_matches,
+                    residual_tilt_rad=r.residual_tilt_rad,
+                    cheirality_ratio=r.cheirality_ratio,
+                    cycle_checked=bool(res.cycle_checked[i]),
+                    worst_cycle_error_rad=None if np.isnan(w) else w,
+                )
             )
         else:
             stage = (
@@ -88,22 +84,16 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
                 if cand.failure[i]
                 else ("cycle_consistency" if res.reasons[i].startswith("cycle") else "verify")
             )
-            d = {
-                "source": r["source"],
-                "target": r["target"],
-                "a": r["a"],
-                "b": r["b"],
-                "stage": stage,
-                "reason": res.reasons[i],
-            }
-            if r.get("eta_rad") is not None and np.isfinite(r.get("eta_rad", nan)):
-                d["eta_rad"] = r["eta_rad"]
-            dropped.append(d)
-    workdir.save_json("edges", {"kept": kept, "dropped": dropped, "num_cycles": res.num_cycles})
+            eta = r.eta_rad if r.eta_rad is not None and np.isfinite(r.eta_rad) else None
+            dropped.append(
+                DroppedPair(r.source, r.target, r.a, r.b, stage, res.reasons[i], eta_rad=eta)
+            )
+    output = EdgesOutput(tuple(kept), tuple(dropped), res.num_cycles)
+    save_work_file(workdir, output)
     by_stage: dict[str, int] = {}
     for d in dropped:
-        by_stage[d["stage"]] = by_stage.get(d["stage"], 0) + 1
-    report = finish_stage(
+        by_stage[d.stage] = by_stage.get(d.stage, 0) + 1
+    finish_stage(
         workdir,
         "verify",
         t0,
@@ -114,11 +104,11 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
             "dropped_by_stage": by_stage,
             "num_cycles": res.num_cycles,
             "cycle_rounds": res.cycle_rounds,
-            "num_kept_unchecked_by_cycles": int(sum(not k["cycle_checked"] for k in kept)),
+            "num_kept_unchecked_by_cycles": int(sum(not k.cycle_checked for k in kept)),
             "decisions": [
-                f"{d['source']}-{d['target']} ({d['stage']}): {d['reason']}"
+                f"{d.source}-{d.target} ({d.stage}): {d.reason}"
                 for d in dropped
-                if d["stage"] not in ("matching", "prefilter")
+                if d.stage not in ("matching", "prefilter")
             ],
         },
     )
@@ -131,4 +121,4 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
         by_stage.get("cycle_consistency", 0),
         res.num_cycles,
     )
-    return report
+    return output

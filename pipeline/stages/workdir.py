@@ -25,8 +25,6 @@ fsynced, then renamed over the target, so an interrupted run never leaves a torn
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -34,45 +32,22 @@ import yaml
 
 from pipeline.config import CamnetConfig, to_mapping
 from pipeline.errors import InputError
+from pipeline.io.results import atomic_write_bytes
 
-__all__ = ["STAGES", "WorkDir", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["STAGES", "WorkDir"]
 
 #: Stage names in run order; each has ``OUT/reports/<name>.json``.
 STAGES = ("features", "matching", "two_view", "verify", "estimate", "report")
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder, rename).
-
-    Examples
-    --------
-    >>> import tempfile
-    >>> with tempfile.TemporaryDirectory() as d:
-    ...     p = atomic_write_bytes(Path(d) / "a.txt", b"hi")
-    ...     p.read_bytes(), sorted(x.name for x in Path(d).iterdir())
-    (b'hi', ['a.txt'])
-    """
-    path = Path(path)
+def _write_bytes(path: Path, data: bytes) -> Path:
+    """``pipeline.io.results.atomic_write_bytes``, creating the folder (``reports/`` ...)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    return atomic_write_bytes(path, data)
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
+def _write_text(path: Path, text: str) -> Path:
+    return _write_bytes(path, text.encode("utf-8"))
 
 
 def _json_dumps(obj: Any) -> str:
@@ -142,7 +117,7 @@ class WorkDir:
 
     def save_json(self, name: str, data: Any) -> Path:
         """Write ``OUT/<name>.json`` atomically."""
-        return atomic_write_text(self.path(name), _json_dumps(data))
+        return _write_text(self.path(name), _json_dumps(data))
 
     def load_json(self, name: str) -> Any:
         """Read ``OUT/<name>.json``; InputError naming the stage to run if missing."""
@@ -164,7 +139,7 @@ class WorkDir:
 
     def save_stage_report(self, stage: str, report: dict) -> Path:
         """Write ``OUT/reports/<stage>.json`` (wall time, counts, decisions)."""
-        return atomic_write_text(self.stage_report_path(stage), _json_dumps(report))
+        return _write_text(self.stage_report_path(stage), _json_dumps(report))
 
     def load_stage_report(self, stage: str) -> dict:
         p = self.stage_report_path(stage)
@@ -184,13 +159,13 @@ class WorkDir:
             "# Effective camnet config of this run (defaults + config file + --set).\n"
             + yaml.safe_dump(to_mapping(config), sort_keys=False)
         )
-        return atomic_write_text(self.config_path, text)
+        return _write_text(self.config_path, text)
 
     # -- result -----------------------------------------------------------------
 
     def save_result(self, result: dict) -> Path:
         """Write ``OUT/result.json`` atomically (the caller validates it)."""
-        return atomic_write_text(self.result_path, _json_dumps(result))
+        return _write_text(self.result_path, _json_dumps(result))
 
     def load_result(self) -> dict:
         try:
@@ -204,7 +179,7 @@ class WorkDir:
     # -- text outputs -----------------------------------------------------------
 
     def save_report_md(self, text: str) -> Path:
-        return atomic_write_text(self.report_md_path, text)
+        return _write_text(self.report_md_path, text)
 
     def load_report_md(self) -> str:
         return self.report_md_path.read_text()
@@ -214,7 +189,7 @@ class WorkDir:
 
     def save_plot(self, name: str, png: bytes) -> Path:
         """Write ``OUT/plots/<name>.png`` atomically."""
-        return atomic_write_bytes(self.plot_path(name), png)
+        return _write_bytes(self.plot_path(name), png)
 
     # -- clearing ---------------------------------------------------------------
 

@@ -6,6 +6,8 @@ import logging
 
 import numpy as np
 
+from pipeline.two_view.epipolar import triangulation_depths
+
 __all__ = [
     "cheirality_ratio",
 ]
@@ -42,17 +44,8 @@ def cheirality_ratio(
     """
     if len(x_v) == 0:
         return 0.0
-    a = x_v @ np.asarray(R_u_from_v).T
-    b = x_u
-    t = np.asarray(t_u_from_v).reshape(3)
-    aa = np.einsum("ni,ni->n", a, a)
-    bb = np.einsum("ni,ni->n", b, b)
-    ab = np.einsum("ni,ni->n", a, b)
-    at = a @ t
-    bt = b @ t
-    det = aa * bb - ab * ab
-    ok = np.abs(det) > 1e-15
-    det = np.where(ok, det, 1.0)
-    lam_v = (-at * bb + ab * bt) / det
-    lam_u = (aa * bt - ab * at) / det
-    return float(np.mean(ok & (lam_v > 0) & (lam_u > 0)))
+    # The one triangulation-depth computation (the routes' in_front_mask uses it too).
+    lam_v, lam_u = triangulation_depths(
+        np.asarray(R_u_from_v, float), np.asarray(t_u_from_v, float).reshape(3), x_v, x_u
+    )
+    return float(np.mean((lam_v > 0) & (lam_u > 0)))

@@ -1,0 +1,415 @@
+"""The one builder of ``result.json`` and the one comparison with ground truth.
+
+``camnet estimate`` (``pipeline.stages.estimate_file``) and ``camnet calibrate``
+(the report stage) both turn a :class:`~pipeline.graph.measurement_graph.MeasurementGraph`
+and its :class:`~pipeline.so2.types.NetworkEstimate` into a
+:class:`~pipeline.io.results.YawResult` with :func:`build_result`; calibrate adds the
+front-end statuses, the edges' quality figures and the dropped pairs. Errors against
+truth follow CONVENTIONS.md ("Errors against ground truth"): both sides with each
+component's anchor at 0, anchored and offset-aligned, ``W`` of paper eq. (3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import typing
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.config import CamnetConfig, to_mapping
+from pipeline.geometry.angles import wrap
+from pipeline.graph.build import GraphBuildInfo
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.io.results import (
+    CameraResult,
+    ComponentSummary,
+    DroppedEdge,
+    EdgeResult,
+    ResultMetrics,
+    YawResult,
+)
+from pipeline.so2.types import NetworkEstimate
+
+__all__ = [
+    "build_result",
+    "k_and_theory_metrics",
+    "truth_errors",
+]
+
+logger = logging.getLogger(__name__)
+
+
+# --- errors against ground truth -------------------------------------------------------
+
+
+def truth_errors(
+    graph: MeasurementGraph, estimate: NetworkEstimate, truth_rad_by_id: dict[str, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, ResultMetrics]:
+    """Per-camera errors against ground truth, per component with its own anchor.
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+    estimate : NetworkEstimate
+        ``yaw_rad`` relative to each component's anchor (NaN if not connected).
+    truth_rad_by_id : dict
+        True yaw (rad) by camera id. A camera without a true yaw, or whose component's
+        anchor has none, is not compared (NaN errors and ``true_rel_rad``).
+
+    Returns
+    -------
+    true_rel_rad : (N,) float64
+        ``wrap(theta_v - theta_anchor(v))``: truth with the component anchor at 0.
+        The one comparison with truth of ``camnet estimate`` and ``camnet calibrate``.
+    err_anchored_rad, err_aligned_rad : (N,) float64
+        ``wrap(theta_hat_v - true_rel_v)``, and the same after removing the component's
+        circular-mean offset (CONVENTIONS.md, "Errors against ground truth"); NaN for
+        cameras that are not estimated.
+    metrics : ResultMetrics
+        ``W_rad2`` (paper eq. 3, over the estimated cameras, anchors included with
+        their zero error) and RMS/max of both errors in degrees.
+
+    Examples
+    --------
+    >>> from pipeline.graph.measurement_graph import MeasurementGraph
+    >>> g = MeasurementGraph(("a", "b", "c"), np.array([0, 1], np.int32),
+    ...     np.array([1, 2], np.int32), np.zeros(2), np.ones(2))
+    >>> est = NetworkEstimate(yaw_rad=np.array([0.0, 0.1, 0.3]), yaw_std_rad=None,
+    ...     component=np.zeros(3, np.int32), status=("estimated",) * 3,
+    ...     component_anchor=np.array([0]), k=np.zeros(2, np.int64),
+    ...     residual_rad=np.zeros(2), method="tree", infos=(), timing_s={})
+    >>> t, ea, eb, m = truth_errors(g, est, {"a": 1.0, "b": 1.0, "c": 1.2})
+    >>> np.round(np.rad2deg(ea), 4).tolist()   # errors 0, 0.1, 0.1 rad
+    [0.0, 5.7296, 5.7296]
+    >>> round(m.W_rad2, 6)                     # (0 + 0.01 + 0.01) / 3
+    0.006667
+    """
+    n = graph.num_cameras
+    nan = float("nan")
+    truth = np.array([truth_rad_by_id.get(c, nan) for c in graph.camera_ids], dtype=np.float64)
+    comp = np.asarray(estimate.component, dtype=np.int64)
+    anchors = np.asarray(estimate.component_anchor, dtype=np.int64)
+    true_rel = wrap(truth - truth[anchors[comp]])
+    estimated = np.array([s == "estimated" for s in estimate.status], dtype=bool)
+    estimated &= np.isfinite(true_rel)
+    err = np.full(n, np.nan)
+    err[estimated] = wrap(estimate.yaw_rad[estimated] - true_rel[estimated])
+    aligned = np.full(n, np.nan)
+    if estimated.any():
+        c_est = comp[estimated]
+        sin_sum = np.bincount(c_est, np.sin(err[estimated]), minlength=anchors.size)
+        cos_sum = np.bincount(c_est, np.cos(err[estimated]), minlength=anchors.size)
+        offset = np.arctan2(sin_sum, cos_sum)
+        aligned[estimated] = wrap(err[estimated] - offset[c_est])
+    e = err[estimated]
+    a = aligned[estimated]
+    if e.size:
+        metrics = ResultMetrics(
+            W_rad2=float(np.mean(e**2)),
+            yaw_rms_anchored_deg=float(np.rad2deg(np.sqrt(np.mean(e**2)))),
+            yaw_max_anchored_deg=float(np.rad2deg(np.max(np.abs(e)))),
+            yaw_rms_aligned_deg=float(np.rad2deg(np.sqrt(np.mean(a**2)))),
+            yaw_max_aligned_deg=float(np.rad2deg(np.max(np.abs(a)))),
+            num_compared=int(e.size),
+        )
+    else:
+        metrics = ResultMetrics(num_compared=0)
+    return true_rel, err, aligned, metrics
+
+
+def k_and_theory_metrics(
+    graph: MeasurementGraph,
+    estimate: NetworkEstimate,
+    true_rel_rad: np.ndarray,
+    noise_sigma_rad: float | None = None,
+    k_hat: np.ndarray | None = None,
+) -> tuple[dict, list[str]]:
+    """e_K, the K-class check and the theory value E[W] against ground truth.
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+    estimate : NetworkEstimate
+    true_rel_rad : (N,) float64
+        Truth with each component's anchor at 0 (from :func:`truth_errors`).
+    noise_sigma_rad : float, optional
+        Noise standard deviation of a measurement of weight 1 (weights are inverse
+        variances up to this scale), for ``theory_W_rad2``.
+    k_hat : (M,) int, optional
+        The edges' integer lift; default ``estimate.k``.
+
+    Returns
+    -------
+    metrics : dict
+        ``e_K`` (CONVENTIONS.md, ``K_bar = q(A theta_bar + eps)`` with the noise implied
+        by the truth, ``eps = wrap(eta - A theta_bar)``), ``e_K_aligned`` and
+        ``k_class_correct`` (per component, :mod:`pipeline.so2.metrics`), and
+        ``theory_W_rad2`` = ``sigma^2 / N sum_v R_v,anchor(v)`` (Sec. 5.3) over the
+        estimated cameras, ``R`` the effective resistance with resistors ``1 / w_e``,
+        read off the step C standard deviations (``R_v = yaw_std_v^2``); with unit
+        weights this is the paper's value.
+    notes : list of str
+        Why a figure could not be computed.
+    """
+    from pipeline.graph.arrays import subgraph
+    from pipeline.so2.metrics import e_k, e_k_aligned, k_bar, k_class_equal
+
+    out: dict = {}
+    notes: list[str] = []
+    if graph.num_edges:
+        eps = wrap(graph.eta_rad - (true_rel_rad[graph.source] - true_rel_rad[graph.target]))
+        kb = k_bar(graph, true_rel_rad, eps)
+        k_hat = np.asarray(estimate.k if k_hat is None else k_hat, dtype=np.int64)
+        out["e_K"] = e_k(k_hat, kb)
+        comp = np.asarray(estimate.component, dtype=np.int64)
+        sq_sum, class_ok = 0.0, True
+        for c, anchor in enumerate(np.asarray(estimate.component_anchor).tolist()):
+            nodes = np.flatnonzero(comp == c)
+            if nodes.size < 2:
+                continue
+            sub, _, emap = subgraph(graph, nodes, int(anchor))
+            aligned, _ = e_k_aligned(sub, k_hat[emap], kb[emap])
+            sq_sum += aligned * emap.size
+            class_ok = class_ok and k_class_equal(sub, k_hat[emap], kb[emap])
+        out["e_K_aligned"] = sq_sum / graph.num_edges
+        out["k_class_correct"] = bool(class_ok)
+    if noise_sigma_rad is not None:
+        estimated = np.array([s == "estimated" for s in estimate.status], dtype=bool)
+        if estimate.yaw_std_rad is None:
+            notes.append("theory E[W] not computed: no yaw standard deviations (so2.yaw_std)")
+        elif estimated.any():
+            # yaw_std^2 = diag of the anchored weighted Laplacian's inverse = R_v,anchor
+            # with resistances 1/w_e; a weight-w measurement has variance sigma^2 / w.
+            r = np.asarray(estimate.yaw_std_rad, dtype=np.float64)[estimated] ** 2
+            out["theory_W_rad2"] = float(noise_sigma_rad**2 * np.sum(r) / r.size)
+            out["noise_sigma_rad"] = float(noise_sigma_rad)
+    return out, notes
+
+
+# --- building the result ---------------------------------------------------------------
+
+
+def _opt(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _consistent_k(graph: MeasurementGraph, estimate: NetworkEstimate, res: np.ndarray):
+    """The integer lift with ``yaw_s - yaw_t - eta - 2 pi k = residual`` (schema's ``k``).
+
+    Deviation: ``k`` is recomputed from the written yaws and residuals instead of taken
+    from ``estimate.k``, so that the file is consistent whatever the estimator's lift
+    convention; a disagreement is logged as a warning (it means the estimator's ``k``
+    does not satisfy its documented identity).
+    """
+    yaw = np.nan_to_num(np.asarray(estimate.yaw_rad, dtype=np.float64))
+    s, t = graph.source, graph.target
+    lift = (yaw[s] - yaw[t] - graph.eta_rad - res) / (2 * np.pi)
+    k = np.rint(lift).astype(np.int64)
+    given = np.asarray(estimate.k, dtype=np.int64)
+    bad = np.flatnonzero(k != given)
+    if bad.size:
+        logger.warning(
+            "the estimator's k disagrees with yaw_s - yaw_t - eta - 2 pi k = residual on "
+            "%d of %d edges (first: edge %d, k %d instead of %d); writing the consistent k",
+            bad.size,
+            k.size,
+            int(bad[0]),
+            int(given[bad[0]]),
+            int(k[bad[0]]),
+        )
+    return k
+
+
+def build_result(
+    graph: MeasurementGraph,
+    estimate: NetworkEstimate,
+    config: CamnetConfig,
+    *,
+    build_info: GraphBuildInfo | None = None,
+    truth_rad_by_id: dict[str, float] | None = None,
+    noise_sigma_rad: float | None = None,
+    timing_s: dict[str, float] | None = None,
+    notes: typing.Sequence[str] = (),
+    input_path: str | None = None,
+    ground_truth_path: str | None = None,
+    camera_status: typing.Sequence[str] | None = None,
+    camera_reason: typing.Sequence[str] | None = None,
+    edge_details: typing.Sequence[dict] | None = None,
+    dropped_edges: typing.Sequence[DroppedEdge] = (),
+    variance_factor: typing.Sequence[float | None] | None = None,
+    weight_scale: str | None = None,
+) -> YawResult:
+    """The :class:`~pipeline.io.results.YawResult` of an estimate (what is written).
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+    estimate : NetworkEstimate
+        From :func:`pipeline.so2.estimate.estimate_network`.
+    config : CamnetConfig
+        The effective config (written into the result).
+    build_info : GraphBuildInfo, optional
+        Its notes (merged edges, isolated cameras) go into ``notes``.
+    truth_rad_by_id : dict, optional
+        True yaws (rad) by id: adds per-camera truth/errors and the metrics against it.
+    noise_sigma_rad : float, optional
+        Noise standard deviation of the truth, for the theory value E[W].
+    timing_s, notes, input_path, ground_truth_path : optional
+        Stage times (``estimate.timing_s`` is added with an ``so2.`` prefix), extra
+        notes, and the paths recorded in the result.
+    camera_status, camera_reason : sequence of str, optional
+        Per camera, replace ``estimate.status`` and the default reason (the front-end
+        statuses of ``camnet calibrate``: ``no_image``, ``no_matches`` ...).
+    edge_details : sequence of dict, optional
+        Per edge, extra :class:`~pipeline.io.results.EdgeResult` fields (``inliers``,
+        ``inlier_ratio``, ``residual_tilt_deg``, ``eta_sigma_deg``).
+    dropped_edges : sequence of DroppedEdge
+    variance_factor : sequence of float or None, optional
+        Per component; default from ``estimate.infos`` (one per component with >= 2
+        cameras).
+    weight_scale : {"relative", "inverse_variance"}, optional
+        How to read the weights (default ``config.measurements.weight_scale``): relative
+        weights scale the yaw sigmas by the square root of the variance factor.
+
+    Notes
+    -----
+    The errors against truth (:func:`truth_errors`) cover the cameras with a true yaw;
+    e_K and the K class (:func:`k_and_theory_metrics`) need a true yaw for every camera.
+    """
+    ids = graph.camera_ids
+    comp = np.asarray(estimate.component, dtype=np.int64)
+    anchors = np.asarray(estimate.component_anchor, dtype=np.int64)
+    num_comp = int(anchors.size)
+    edge_comp = comp[graph.source]
+    cams_per = np.bincount(comp, minlength=num_comp)
+    edges_per = np.bincount(edge_comp, minlength=num_comp)
+
+    truth = truth_rad_by_id is not None
+    if truth:
+        true_rel, err, aligned, truth_metrics = truth_errors(graph, estimate, truth_rad_by_id)
+    # Per-component variance factors (infos: one per component with >= 2 cameras).
+    multi = [c for c in range(num_comp) if cams_per[c] > 1]
+    vf = np.full(num_comp, np.nan)
+    if variance_factor is not None:
+        vf[:] = [np.nan if v is None else v for v in variance_factor]
+    else:
+        for c, info in zip(multi, estimate.infos, strict=False):
+            if info.variance_factor is not None:
+                vf[c] = info.variance_factor
+    std = estimate.yaw_std_rad
+    if std is not None:
+        std = np.asarray(std, dtype=np.float64)
+        if (weight_scale or config.measurements.weight_scale) == "relative":
+            # Deviation: weights are inverse variances only up to a common scale here,
+            # so the sigmas get the a posteriori unit-weight variance (NaN on a tree).
+            std = std * np.sqrt(vf[comp])
+    cameras = []
+    yaw = estimate.yaw_rad.tolist()
+    for v in range(graph.num_cameras):
+        status = estimate.status[v] if camera_status is None else camera_status[v]
+        est_ok = status == "estimated"
+        reason = (camera_reason[v] or None) if camera_reason is not None else None
+        if status == "not_connected" and reason is None:
+            reason = "no measurement edge touches this camera"
+        cameras.append(
+            CameraResult(
+                id=ids[v],
+                yaw_rad=yaw[v] if est_ok else None,
+                component=int(comp[v]),
+                status=status,
+                reason=reason,
+                yaw_sigma_deg=(_opt(np.rad2deg(std[v])) if (std is not None and est_ok) else None),
+                true_yaw_rad=_opt(true_rel[v]) if truth else None,
+                yaw_error_anchored_deg=_opt(np.rad2deg(err[v])) if truth else None,
+                yaw_error_aligned_deg=_opt(np.rad2deg(aligned[v])) if truth else None,
+            )
+        )
+    res = np.asarray(estimate.residual_rad, dtype=np.float64)
+    k_arr = _consistent_k(graph, estimate, res)
+    k = k_arr.tolist()
+    edges = tuple(
+        EdgeResult(
+            source=ids[s],
+            target=ids[t],
+            eta_rad=e,
+            k=int(kk),
+            residual_rad=r,
+            weight=w,
+            component=c,
+        )
+        for s, t, e, kk, r, w, c in zip(
+            graph.source.tolist(),
+            graph.target.tolist(),
+            graph.eta_rad.tolist(),
+            k,
+            res.tolist(),
+            graph.weight.tolist(),
+            edge_comp.tolist(),
+            strict=True,
+        )
+    )
+    if edge_details is not None:
+        edges = tuple(dataclasses.replace(e, **d) for e, d in zip(edges, edge_details, strict=True))
+    components = []
+    for c in range(num_comp):
+        num_cycles = int(edges_per[c] - cams_per[c] + 1) if cams_per[c] > 1 else 0
+        components.append(
+            ComponentSummary(
+                id=c,
+                anchor=ids[int(anchors[c])],
+                num_cameras=int(cams_per[c]),
+                num_edges=int(edges_per[c]),
+                num_cycles=num_cycles,
+                variance_factor=_opt(vf[c]),
+            )
+        )
+    finite = res[np.isfinite(res)]
+    metrics = ResultMetrics(
+        residual_rms_deg=float(np.rad2deg(np.sqrt(np.mean(finite**2)))) if finite.size else None,
+        residual_max_deg=float(np.rad2deg(np.max(np.abs(finite)))) if finite.size else None,
+    )
+    all_notes = [str(n) for n in (build_info.notes if build_info else ())]
+    if truth:
+        k_metrics: dict = {}
+        if np.isfinite(true_rel).all():
+            k_metrics, k_notes = k_and_theory_metrics(
+                graph, estimate, true_rel, noise_sigma_rad, k_hat=k_arr
+            )
+            all_notes += k_notes
+        metrics = dataclasses.replace(
+            truth_metrics,
+            residual_rms_deg=metrics.residual_rms_deg,
+            residual_max_deg=metrics.residual_max_deg,
+            **k_metrics,
+        )
+    if len(multi) > 1 or num_comp > len(multi):
+        isolated = num_comp - len(multi)
+        all_notes.append(
+            f"{num_comp} connected components ({len(multi)} with edges"
+            + (f", {isolated} isolated camera(s)" if isolated else "")
+            + "), each with its own anchor: yaws of different components are not comparable"
+        )
+    all_notes.extend(notes)
+    timing = dict(timing_s or {})
+    for key, value in estimate.timing_s.items():
+        timing[f"so2.{key}"] = float(value)
+    return YawResult(
+        method=config.so2.method,
+        tree=config.so2.tree,
+        anchor=ids[graph.anchor],
+        cameras=tuple(cameras),
+        edges=edges,
+        dropped_edges=tuple(dropped_edges),
+        components=tuple(components),
+        metrics=metrics,
+        timing_s=timing,
+        config=to_mapping(config),
+        notes=tuple(all_notes),
+        input=input_path,
+        ground_truth=ground_truth_path,
+        camnet_version=__version__,
+    )

@@ -1,0 +1,155 @@
+"""The run of ``camnet estimate``: a measurements file to a result file.
+
+Read and check everything before any work (the output path, the measurements, the
+ground truth), estimate every component (``pipeline.so2.estimate.estimate_network``),
+build the result with the builder ``camnet calibrate`` uses too
+(``pipeline.io.result_builder.build_result``) and write it atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+from pipeline.config import CamnetConfig
+from pipeline.errors import InputError
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.io.measurements import load_measurements
+from pipeline.io.result_builder import build_result
+from pipeline.io.results import YawResult, write_result
+
+__all__ = [
+    "estimate_file",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def _check_out(out: Path, force: bool) -> None:
+    if out.suffix.lower() != ".json":
+        raise InputError(f"--out {out}: the result is a .json file")
+    if out.is_dir():
+        raise InputError(f"--out {out}: is a folder; give the result file's path")
+    if out.exists() and not force:
+        raise InputError(f"--out {out}: exists; use --force to overwrite it")
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"--out {out}: {parent} is not a folder")
+
+
+def _check_truth(truth_rad: dict[str, float], graph: MeasurementGraph, source: str) -> list[str]:
+    """Every camera needs a true yaw; extra truth cameras are noted, not refused."""
+    missing = [c for c in graph.camera_ids if c not in truth_rad]
+    if missing:
+        shown = ", ".join(missing[:5]) + (
+            f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        )
+        raise InputError(
+            f"{source}: no true yaw for {len(missing)} of the {graph.num_cameras} cameras: {shown}"
+        )
+    extra = len(truth_rad) - graph.num_cameras
+    if extra > 0:
+        return [f"{source}: {extra} camera(s) of the ground truth are not in the measurements"]
+    return []
+
+
+def estimate_file(
+    measurements: str | Path,
+    out: str | Path,
+    *,
+    config: CamnetConfig | None = None,
+    anchor: str | None = None,
+    ground_truth: str | Path | None = None,
+    force: bool = False,
+) -> YawResult:
+    """Read, check, estimate and write: the whole ``camnet estimate`` (without printing).
+
+    Parameters
+    ----------
+    measurements : path
+        ``.json`` (``data_schema/measurements.schema.json``) or ``.csv``.
+    out : path
+        The result file (``.json``); refused if it exists, unless ``force``.
+    config : CamnetConfig, optional
+        Effective config (defaults if None); ``so2`` selects the estimator.
+    anchor : str, optional
+        Anchor camera id (overrides the file's).
+    ground_truth : path, optional
+        True yaws (``truth_yaws`` or ``ground_truth`` schema) for errors and metrics.
+    force : bool
+
+    Returns
+    -------
+    YawResult
+        What was written to ``out``.
+
+    Raises
+    ------
+    CamnetError
+        Any bad input, before the estimation starts.
+    """
+    t_start = time.perf_counter()
+    config = config or CamnetConfig()
+    out = Path(out)
+    _check_out(out, force)
+    for flag, path in (("MEASUREMENTS", measurements), ("--ground-truth", ground_truth)):
+        if path is not None and Path(path).exists() and out.exists():
+            if out.resolve() == Path(path).resolve():
+                raise InputError(f"--out {out}: is the {flag} file; write the result elsewhere")
+    t0 = time.perf_counter()
+    graph, build_info = load_measurements(measurements, config.measurements, anchor=anchor)
+    truth = None
+    notes: list[str] = []
+    if ground_truth is not None:
+        from pipeline.io.truth_yaws import load_truth
+
+        truth = load_truth(ground_truth)
+        notes += _check_truth(truth.yaw_rad_by_id, graph, str(ground_truth))
+    timing = {"read": time.perf_counter() - t0}
+
+    t0 = time.perf_counter()  # the import counts: numba and scipy load with so2
+    from pipeline.so2.estimate import estimate_network
+
+    estimate = estimate_network(graph, config.so2)
+    timing["estimate"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    result = build_result(
+        graph,
+        estimate,
+        config,
+        build_info=build_info,
+        truth_rad_by_id=truth.yaw_rad_by_id if truth else None,
+        noise_sigma_rad=truth.noise_sigma_rad if truth else None,
+        timing_s=timing,
+        notes=notes,
+        input_path=str(measurements),
+        ground_truth_path=str(ground_truth) if ground_truth is not None else None,
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # "total" covers reading, checking, estimating and building, not the write itself.
+    result = dataclasses.replace(
+        result,
+        timing_s={
+            **result.timing_s,
+            "build_result": time.perf_counter() - t0,
+            "total": time.perf_counter() - t_start,
+        },
+    )
+    t0 = time.perf_counter()
+    write_result(out, result)
+    logger.info("estimate: wrote %s in %.3f s", out, time.perf_counter() - t0)
+    logger.info(
+        "estimate: %d cameras, %d edges, %d component(s), %s in %.3f s; wrote %s",
+        graph.num_cameras,
+        graph.num_edges,
+        len(result.components),
+        config.so2.method,
+        time.perf_counter() - t_start,
+        out,
+    )
+    return result

@@ -1,0 +1,222 @@
+"""What each stage of ``camnet calibrate`` hands to the next: one frozen record per stage.
+
+A stage ``run_<stage>`` returns its record; ``pipeline.stages.run`` passes it to the
+stages that need it (in memory: nothing is re-read or re-parsed within a run), and the
+stage writes it to the work folder through ``pipeline.io.work_files`` (``to_json`` /
+``from_json`` and ``data_schema/work_<file>.schema.json``), so a later run or a test
+can load it back. The JSON keys are the field names.
+
+=========================  =====================  ==========================================
+record                     work-folder file       produced by
+=========================  =====================  ==========================================
+:class:`RunInputs`         ``inputs.json``        ``run_calibrate`` (``stages/run.py``)
+:class:`FeaturesOutput`    ``features.json``      ``run_features``
+:class:`PairsOutput`       ``pairs.json``         ``run_matching``
+:class:`TwoViewOutput`     ``two_view.json``      ``run_two_view``
+:class:`EdgesOutput`       ``edges.json``         ``run_verify``
+:class:`EstimateOutput`    ``estimate.json``      ``run_estimate``
+``YawResult``              ``result.json``        ``run_report`` (``pipeline/io/results.py``)
+=========================  =====================  ==========================================
+
+Pair ``(a, b)`` indices are camera indices of the cameras file; the pair is the edge
+``(s, t) = (v, u) = (a, b)`` with ``eta = theta_a - theta_b`` (CONVENTIONS.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.so2.types import NetworkEstimate
+
+__all__ = [
+    "CameraFeatures",
+    "DroppedPair",
+    "EdgesOutput",
+    "EstimateOutput",
+    "FeaturesOutput",
+    "KeptEdge",
+    "MatchedPair",
+    "PairGeometry",
+    "PairsOutput",
+    "RunInputs",
+    "TwoViewOutput",
+]
+
+
+@dataclass(frozen=True)
+class RunInputs:
+    """What was calibrated (``OUT/inputs.json``); paths are absolute."""
+
+    dataset_dir: str
+    cameras: str
+    ground_truth: str | None
+    num_cameras: int
+    camnet_version: str
+
+
+@dataclass(frozen=True)
+class CameraFeatures:
+    """One camera's image and features.
+
+    ``status`` is ``ok``, ``no_image`` (missing or unreadable), ``rejected`` (size
+    differs from the intrinsics) or ``no_matches`` (no keypoints), with a ``reason``
+    naming the camera and the file when not ``ok``. ``features_key`` is the store key
+    of the keypoints and descriptors.
+    """
+
+    id: str
+    image: str
+    status: str
+    reason: str = ""
+    sha256: str | None = None
+    features_key: str | None = None
+    num_keypoints: int | None = None
+
+
+@dataclass(frozen=True)
+class FeaturesOutput:
+    """Stage ``features``: one entry per camera in file order, and stray images."""
+
+    cameras: tuple[CameraFeatures, ...]
+    images_without_camera: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class MatchedPair:
+    """One candidate pair and its match count (``matches_key``: the store key)."""
+
+    a: int
+    b: int
+    source: str
+    target: str
+    num_matches: int
+    matches_key: str
+    similarity: float | None = None
+
+
+@dataclass(frozen=True)
+class PairsOutput:
+    """Stage ``matching``: the pair selection (``all-pairs`` or retrieval) and its pairs."""
+
+    method: str
+    pairs: tuple[MatchedPair, ...]
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """One pair after the two-view stage.
+
+    ``stage`` says how far it got: ``matching`` (too few matches), ``prefilter`` (too
+    few fundamental-matrix inliers) or ``two_view`` (the route ran; ``ok`` says whether
+    it gave a relative yaw, ``decision`` why not). Angles in radians; ``R_u_from_v`` and
+    ``t_u_from_v`` map camera-v optical coordinates to camera-u ones;
+    ``cheirality_ratio`` is the share of the inliers triangulated in front of both
+    cameras; ``gravity_sigma_rad`` the combined gravity uncertainty of the two cameras.
+    """
+
+    a: int
+    b: int
+    source: str
+    target: str
+    num_matches: int
+    stage: str
+    ok: bool
+    decision: str
+    prefilter_inliers: int | None = None
+    route: str | None = None
+    inliers: int | None = None
+    inlier_ratio: float | None = None
+    iterations: int | None = None
+    sampson_rms_px: float | None = None
+    eta_rad: float | None = None
+    eta_sigma_rad: float | None = None
+    residual_tilt_rad: float | None = None
+    cheirality_ratio: float | None = None
+    R_u_from_v: tuple[tuple[float, ...], ...] | None = None
+    t_u_from_v: tuple[float, ...] | None = None
+    seconds: float | None = None
+    gravity_sigma_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class TwoViewOutput:
+    """Stage ``two_view``: the route used and one record per selected pair."""
+
+    route: str
+    pairs: tuple[PairGeometry, ...]
+
+
+@dataclass(frozen=True)
+class KeptEdge:
+    """A verified edge: the measurement ``eta_rad`` (paper eq. 1) and its quality figures."""
+
+    source: str
+    target: str
+    a: int
+    b: int
+    eta_rad: float
+    eta_sigma_rad: float
+    inliers: int
+    inlier_ratio: float
+    num_matches: int
+    residual_tilt_rad: float
+    cheirality_ratio: float
+    cycle_checked: bool
+    worst_cycle_error_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class DroppedPair:
+    """A pair that gives no edge: the stage that dropped it and why."""
+
+    source: str
+    target: str
+    a: int
+    b: int
+    stage: str
+    reason: str
+    eta_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class EdgesOutput:
+    """Stage ``verify``: kept edges, dropped pairs, and the short cycles checked."""
+
+    kept: tuple[KeptEdge, ...]
+    dropped: tuple[DroppedPair, ...]
+    num_cycles: int
+
+
+@dataclass(frozen=True)
+class EstimateOutput:
+    """Stage ``estimate``: the SO(2) estimate of the verified graph after the residual check.
+
+    Attributes
+    ----------
+    graph : MeasurementGraph
+        The edges used (``kept``, in order) over every camera; weights ``1 / sigma^2``
+        (``pipeline.stages.estimate.measurement_graph_from_edges``).
+    network : NetworkEstimate
+        ``estimate_network(graph)``; ``infos`` is empty when loaded from the file (the
+        per-component ``variance_factor`` keeps what the result needs of it).
+    variance_factor : tuple of float or None
+        Per component of ``network``: the a posteriori variance of unit weight.
+    kept : tuple of KeptEdge
+        The edges of ``graph`` with their front-end figures.
+    dropped : tuple of DroppedPair
+        Edges dropped by the residual check (stage ``residual``).
+    camera_status, camera_reason : tuple of str
+        Per camera: ``network.status``, or the front-end status (``no_image`` ...) and
+        its reason; ``no_matches`` for a camera with features but no verified edge.
+    notes : tuple of str
+    """
+
+    graph: MeasurementGraph
+    network: NetworkEstimate
+    variance_factor: tuple[float | None, ...]
+    kept: tuple[KeptEdge, ...]
+    dropped: tuple[DroppedPair, ...]
+    camera_status: tuple[str, ...]
+    camera_reason: tuple[str, ...]
+    notes: tuple[str, ...] = ()

@@ -145,7 +145,8 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
         ax.set_ylabel("yaw error, offset-aligned (deg)")
         ax.axhline(0.0, color="k", lw=0.6)
     else:
-        val = [c["yaw_sigma_deg"] if c["yaw_sigma_deg"] is not None else np.nan for c in cams]
+        val = [c.get("yaw_sigma_deg") for c in cams]
+        val = [np.nan if v is None else v for v in val]
         ax.bar(x, np.nan_to_num(val), color="C1")
         ax.set_ylabel("yaw sigma (deg)")
     ax.set_xticks(x, ids, rotation=90, fontsize=7)

@@ -203,7 +203,7 @@ def report_md(result: dict, gt, plots: list[str]) -> str:
             f"`{c['id']}`",
             c["status"],
             _fmt(c["yaw_deg"]),
-            _fmt(c["yaw_sigma_deg"], 4),
+            _fmt(c.get("yaw_sigma_deg"), 4),
             _fmt(c["component"]),
         ]
         if truth:

@@ -53,7 +53,7 @@ from pipeline.errors import DegenerateInputError, InputError
 from pipeline.io.cameras import load_cameras
 from pipeline.io.report import load_truth_file
 from pipeline.io.results import result_to_json
-from pipeline.io.work_files import save_work_file
+from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.stages.estimate import run_estimate
 from pipeline.stages.features import run_features
 from pipeline.stages.matching import run_matching
@@ -61,11 +61,12 @@ from pipeline.stages.records import RunInputs
 from pipeline.stages.report import run_report
 from pipeline.stages.two_view import run_two_view
 from pipeline.stages.verify import run_verify
-from pipeline.stages.workdir import WorkDir
+from pipeline.stages.workdir import STAGES, WorkDir
 
 __all__ = [
     "CalibrationRun",
     "run_calibrate",
+    "run_stage",
 ]
 
 
@@ -207,6 +208,60 @@ def run_calibrate(
         )
     seconds = {k: v for k, v in clock.timing_s.items() if not k.endswith(".cpu")}
     return CalibrationRun(wd, result_json, seconds)
+
+
+def run_stage(workdir: WorkDir, stage: str, config: CamnetConfig):
+    """Run one stage on an existing work folder, its inputs loaded from the folder.
+
+    For reruns and tests: the cameras file named in ``OUT/inputs.json`` is read once
+    and the records the stage reads are loaded (``load_work_file``); the ground truth
+    too for ``report``. Returns the stage's record.
+    """
+    inputs = load_work_file(workdir, "inputs")
+    cam_set = load_cameras(inputs.cameras)
+
+    def rec(name):
+        return load_work_file(workdir, name)
+
+    if stage == "features":
+        return run_features(workdir, config.features, cam_set)
+    if stage == "matching":
+        return run_matching(workdir, config.matching, rec("features"))
+    if stage == "two_view":
+        return run_two_view(
+            workdir,
+            config.two_view,
+            cam_set,
+            rec("features"),
+            rec("pairs"),
+            matching=config.matching,
+            min_inliers=config.verify.min_inliers,
+        )
+    if stage == "verify":
+        return run_verify(workdir, config.verify, cam_set, rec("two_view"))
+    if stage == "estimate":
+        return run_estimate(
+            workdir,
+            config.so2,
+            cam_set,
+            rec("features"),
+            rec("edges"),
+            verify=config.verify,
+            route=config.two_view.route,
+        )
+    if stage == "report":
+        truth = load_truth_file(inputs.ground_truth) if inputs.ground_truth else None
+        return run_report(
+            workdir,
+            config.report,
+            inputs,
+            rec("features"),
+            rec("edges"),
+            rec("estimate"),
+            truth=truth,
+            run_config=config,
+        )
+    raise ValueError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
 
 
 class _StageClock:

@@ -21,6 +21,7 @@ from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.geometry.angles import wrap
 from pipeline.io.results import load_result
 from pipeline.io.schema import validate
+from pipeline.stages.estimate_file import estimate_file
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "data_schema" / "examples"
@@ -65,7 +66,7 @@ def parse(argv):
 
 def test_ring_example_with_truth(tmp_path):
     out = tmp_path / "r.json"
-    r = cmd.run_estimate(RING, out, ground_truth=RING_TRUTH)
+    r = estimate_file(RING, out, ground_truth=RING_TRUTH)
     validate(json.loads(out.read_text()), "result", str(out))
     assert load_result(out) == r
     assert [c.id for c in r.cameras] == ["north", "east", "south", "west"]
@@ -192,7 +193,7 @@ def test_disconnected_graph_duplicates_and_isolated_camera(tmp_path, capsys):
 
 
 def test_anchor_flag(tmp_path):
-    r = cmd.run_estimate(RING, tmp_path / "r.json", anchor="east", ground_truth=RING_TRUTH)
+    r = estimate_file(RING, tmp_path / "r.json", anchor="east", ground_truth=RING_TRUTH)
     assert r.anchor == "east" and r.camera("east").yaw_rad == 0.0
     assert r.camera("north").yaw_deg == pytest.approx(-90.0, abs=1.0)
     assert r.camera("east").true_yaw_rad == 0.0
@@ -201,7 +202,7 @@ def test_anchor_flag(tmp_path):
 def test_csv_input(tmp_path):
     p = tmp_path / "m.csv"
     p.write_text("source,target,eta_deg,weight\na,b,10,1\nb,c,20,1\nc,a,-30,1\n")
-    r = cmd.run_estimate(p, tmp_path / "r.json")
+    r = estimate_file(p, tmp_path / "r.json")
     assert [c.yaw_deg for c in r.cameras] == pytest.approx([0.0, -10.0, -30.0], abs=1e-9)
 
 
@@ -241,20 +242,20 @@ def test_existing_out_refused_without_force(tmp_path):
     out = tmp_path / "r.json"
     out.write_text("precious")
     with pytest.raises(InputError, match=r"--out .*r.json: exists; use --force to overwrite it"):
-        cmd.run_estimate(RING, out)
+        estimate_file(RING, out)
     assert out.read_text() == "precious"
-    cmd.run_estimate(RING, out, force=True)
+    estimate_file(RING, out, force=True)
     assert json.loads(out.read_text())["anchor"] == "north"
 
 
 def test_out_paths(tmp_path):
     with pytest.raises(InputError, match=r"--out .*r.txt: the result is a .json file"):
-        cmd.run_estimate(RING, tmp_path / "r.txt")
+        estimate_file(RING, tmp_path / "r.txt")
     (tmp_path / "d.json").mkdir()
     with pytest.raises(InputError, match=r"--out .*d.json: is a folder"):
-        cmd.run_estimate(RING, tmp_path / "d.json")
+        estimate_file(RING, tmp_path / "d.json")
     # A missing output folder is created.
-    cmd.run_estimate(RING, tmp_path / "new" / "sub" / "r.json")
+    estimate_file(RING, tmp_path / "new" / "sub" / "r.json")
     assert (tmp_path / "new" / "sub" / "r.json").is_file()
 
 
@@ -262,11 +263,11 @@ def test_out_must_not_be_an_input(tmp_path):
     m = tmp_path / "m.json"
     m.write_text(RING.read_text())
     with pytest.raises(InputError, match=r"--out .*m.json: is the MEASUREMENTS file"):
-        cmd.run_estimate(m, m, force=True)
+        estimate_file(m, m, force=True)
     t = tmp_path / "t.json"
     t.write_text("{}")
     with pytest.raises(InputError, match=r"--out .*t.json: is the --ground-truth file"):
-        cmd.run_estimate(m, t, ground_truth=t, force=True)
+        estimate_file(m, t, ground_truth=t, force=True)
     assert m.read_text() == RING.read_text() and t.read_text() == "{}"
 
 
@@ -277,10 +278,10 @@ def test_bad_measurements_write_nothing(tmp_path):
     with pytest.raises(
         InputError, match=r"m.json: edges\[0\] \('a' -> 'b'\): eta_rad = 90 .*degrees"
     ):
-        cmd.run_estimate(m, out)
+        estimate_file(m, out)
     assert not out.exists()
     with pytest.raises(InputError, match=r"nope.json: measurements file not found"):
-        cmd.run_estimate(tmp_path / "nope.json", out)
+        estimate_file(tmp_path / "nope.json", out)
 
 
 def test_truth_must_cover_the_cameras(tmp_path):
@@ -289,13 +290,13 @@ def test_truth_must_cover_the_cameras(tmp_path):
     with pytest.raises(
         InputError, match=r"t.yaml: no true yaw for 2 of the 4 cameras: south, west"
     ):
-        cmd.run_estimate(RING, tmp_path / "r.json", ground_truth=t)
+        estimate_file(RING, tmp_path / "r.json", ground_truth=t)
     t.write_text(RING_TRUTH.read_text() + "  - {id: extra, yaw_deg: 5}\n")
-    r = cmd.run_estimate(RING, tmp_path / "r.json", ground_truth=t)
+    r = estimate_file(RING, tmp_path / "r.json", ground_truth=t)
     assert any("1 camera(s) of the ground truth are not in the measurements" in n for n in r.notes)
     with pytest.raises(SchemaError, match=r"t.yaml: not valid YAML"):
         t.write_text("cameras: [")
-        cmd.run_estimate(RING, tmp_path / "r2.json", ground_truth=t)
+        estimate_file(RING, tmp_path / "r2.json", ground_truth=t)
 
 
 def test_negative_max_rows(tmp_path):
@@ -315,8 +316,8 @@ def test_measurement_config_reaches_the_reader(tmp_path):
     m.write_text(json.dumps(data))
     cfg = load_config(overrides=["measurements.duplicate_edges=error"])
     with pytest.raises(InputError, match=r"both measure the pair 'a' - 'b'"):
-        cmd.run_estimate(m, tmp_path / "r.json", config=cfg)
-    r = cmd.run_estimate(m, tmp_path / "r.json", config=CamnetConfig())
+        estimate_file(m, tmp_path / "r.json", config=cfg)
+    r = estimate_file(m, tmp_path / "r.json", config=CamnetConfig())
     assert r.edges[0].eta_rad == pytest.approx(0.15, abs=1e-12)
 
 
@@ -432,7 +433,7 @@ def test_readme_json_snippet_is_a_valid_measurements_file():
 
 
 def test_k_identity_holds_in_the_result(tmp_path):
-    r = cmd.run_estimate(
+    r = estimate_file(
         ROOT / "configs/examples/measurements_grid4.json",
         tmp_path / "r.json",
         ground_truth=ROOT / "configs/examples/truth_grid4.json",
@@ -460,7 +461,7 @@ def test_theory_value_matches_pipeline_metrics(tmp_path, rng):
         dict(zip(graph.camera_ids, truth.theta_rad.tolist(), strict=True)),
         noise_sigma_rad=truth.sigma_rad,
     )
-    r = cmd.run_estimate(m, tmp_path / "r.json", ground_truth=t)
+    r = estimate_file(m, tmp_path / "r.json", ground_truth=t)
     expected = theory_w(graph, truth.sigma_rad)
     assert expected == pytest.approx((np.pi / 8) ** 2 / 3 * 2.0, rel=0.5)  # sum R / N ~ 2
     assert r.metrics.theory_W_rad2 == pytest.approx(expected, rel=1e-9)
@@ -486,7 +487,7 @@ def test_wrong_k_class_is_reported(tmp_path):
     m.write_text(json.dumps(data))
     t = tmp_path / "t.json"
     t.write_text(json.dumps({"cameras": [{"id": k, "yaw_rad": v} for k, v in truth.items()]}))
-    r = cmd.run_estimate(m, tmp_path / "r.json", ground_truth=t)
+    r = estimate_file(m, tmp_path / "r.json", ground_truth=t)
     assert r.metrics.k_class_correct is False
     assert r.metrics.e_K_aligned > 0.0
     assert r.metrics.theory_W_rad2 is None  # no noise_sigma_rad in the truth
@@ -504,7 +505,7 @@ def test_inconsistent_estimator_k_is_corrected_and_logged(tmp_path, caplog, monk
         return dataclasses.replace(net, k=-net.k)
 
     monkeypatch.setattr(so2, "estimate_network", flipped)
-    r = cmd.run_estimate(RING, tmp_path / "r.json")
+    r = estimate_file(RING, tmp_path / "r.json")
     assert [e.k for e in r.edges] == [0, 0, 1, 0, 0]
     assert (
         "the estimator's k disagrees with yaw_s - yaw_t - eta - 2 pi k = residual on 1 of 5"
@@ -523,7 +524,7 @@ def test_isolated_anchor(tmp_path):
     }
     m = tmp_path / "m.json"
     m.write_text(json.dumps(data))
-    r = cmd.run_estimate(m, tmp_path / "r.json")
+    r = estimate_file(m, tmp_path / "r.json")
     assert r.anchor == "f" and r.camera("f").status == "not_connected"
     assert [(c.id, c.anchor, c.num_cameras) for c in r.components] == [(0, "f", 1), (1, "a", 3)]
     assert r.camera("a").yaw_rad == 0.0 and r.camera("c").yaw_rad == pytest.approx(-1.0)
@@ -543,10 +544,10 @@ def test_yaw_sigma_with_inverse_variance_weights(tmp_path):
     m = tmp_path / "m.json"
     m.write_text(json.dumps(data))
     cfg = cmd.resolve_config(None, ["measurements.weight_scale=inverse_variance"])
-    r = cmd.run_estimate(m, tmp_path / "r.json", config=cfg)
+    r = estimate_file(m, tmp_path / "r.json", config=cfg)
     sig = [c.yaw_sigma_deg for c in r.cameras]
     assert sig == pytest.approx([0.0, math.degrees(0.5), math.degrees(math.sqrt(0.5))], rel=1e-9)
     # Relative weights on a tree have no redundancy to scale them with: no sigma.
-    r = cmd.run_estimate(m, tmp_path / "r.json", force=True)
+    r = estimate_file(m, tmp_path / "r.json", force=True)
     assert [c.yaw_sigma_deg for c in r.cameras] == [None, None, None]
     assert r.components[0].variance_factor is None

@@ -6,53 +6,84 @@ import numpy as np
 import pytest
 
 from pipeline.geometry.angles import wrap
-from pipeline.io.report import camera_table, truth_errors, yaw_errors_deg
+from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.io.report import camera_table
+from pipeline.io.result_builder import truth_errors
+from pipeline.so2.types import NetworkEstimate
 from tests.pipeline.frontend_data import ROOM_YAWS_DEG, calibrated_room
+
+
+def _estimate(yaw_rad, component, anchors, status=None):
+    """A NetworkEstimate of given yaws (edges do not matter to the truth comparison)."""
+    n = len(yaw_rad)
+    ids = tuple("abcdefgh"[:n])
+    graph = MeasurementGraph(
+        ids, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0)
+    )
+    net = NetworkEstimate(
+        yaw_rad=np.array([np.nan if y is None else y for y in yaw_rad], float),
+        yaw_std_rad=None,
+        component=np.array(component, np.int32),
+        status=tuple(status or ["estimated"] * n),
+        component_anchor=np.array(anchors, np.int64),
+        k=np.zeros(0, np.int64),
+        residual_rad=np.zeros(0),
+        method="tree",
+        infos=(),
+        timing_s={},
+    )
+    return graph, net
 
 
 def test_yaw_errors_hand_worked():
     # Estimates 0, 10, 21 deg; truth 5, 15, 25 deg: differences -5, -5, -4.
-    est, true = np.radians([0.0, 10.0, 21.0]), np.radians([5.0, 15.0, 25.0])
-    anchored, aligned = yaw_errors_deg(est, true, anchor=0)
-    np.testing.assert_allclose(anchored, [0.0, 0.0, 1.0], atol=1e-12)
-    np.testing.assert_allclose(aligned, [-1 / 3, -1 / 3, 2 / 3], atol=1e-4)
-    # Anchored at camera 2 instead.
-    anchored, _ = yaw_errors_deg(est, true, anchor=2)
-    np.testing.assert_allclose(anchored, [-1.0, -1.0, 0.0], atol=1e-12)
+    g, est = _estimate(np.radians([0.0, 10.0, 21.0]), [0, 0, 0], [0])
+    truth = dict(zip(g.camera_ids, np.radians([5.0, 15.0, 25.0]), strict=True))
+    true_rel, anchored, aligned, m = truth_errors(g, est, truth)
+    np.testing.assert_allclose(np.degrees(true_rel), [0.0, 10.0, 20.0], atol=1e-12)
+    np.testing.assert_allclose(np.degrees(anchored), [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(np.degrees(aligned), [-1 / 3, -1 / 3, 2 / 3], atol=1e-4)
+    # Anchored at camera 2 instead: the estimate is 0 there.
+    g, est = _estimate(np.radians([-21.0, -11.0, 0.0]), [0, 0, 0], [2])
+    _, anchored, _, _ = truth_errors(g, est, truth)
+    np.testing.assert_allclose(np.degrees(anchored), [-1.0, -1.0, 0.0], atol=1e-12)
 
 
 def test_yaw_errors_wrap_across_pi():
-    est = np.radians([179.0, -179.0])
-    true = np.radians([-179.5, 179.5])
-    anchored, aligned = yaw_errors_deg(est, true, anchor=0)
-    # Differences -1.5 and +1.5 deg (through +-180): not 358.5.
-    np.testing.assert_allclose(anchored, [0.0, 3.0], atol=1e-9)
-    np.testing.assert_allclose(aligned, [-1.5, 1.5], atol=1e-9)
+    # Truth -179.5 and 179.5 deg (1 deg apart through +-180); estimate 0 and -2 deg.
+    g, est = _estimate(np.radians([0.0, -2.0]), [0, 0], [0])
+    truth = dict(zip(g.camera_ids, np.radians([-179.5, 179.5]), strict=True))
+    true_rel, anchored, aligned, _ = truth_errors(g, est, truth)
+    np.testing.assert_allclose(np.degrees(true_rel), [0.0, -1.0], atol=1e-9)
+    # Errors 0 and -1 deg: not 358.
+    np.testing.assert_allclose(np.degrees(anchored), [0.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(np.degrees(aligned), [0.5, -0.5], atol=1e-9)
 
 
 def test_truth_errors_per_component():
-    est = {
-        "cameras": [
-            {"yaw_rad": 0.0, "component": 0, "status": "estimated"},
-            {"yaw_rad": 0.5, "component": 0, "status": "estimated"},
-            {"yaw_rad": None, "component": None, "status": "no_image"},
-            {"yaw_rad": 0.0, "component": 1, "status": "estimated"},
-            {"yaw_rad": 1.0 + 0.01, "component": 1, "status": "estimated"},
-        ],
-        "components": [{"id": 0, "anchor": "a"}, {"id": 1, "anchor": "d"}],
-    }
-    ids = ("a", "b", "c", "d", "e")
+    # Two components anchored at a and d; c is not estimated; f has no true yaw.
+    g, est = _estimate(
+        [0.0, 0.5, None, 0.0, 1.0 + 0.01, 0.3],
+        [0, 0, 2, 1, 1, 1],
+        [0, 3, 2],
+        status=["estimated", "estimated", "not_connected", "estimated", "estimated", "estimated"],
+    )
     truth = {"a": 1.0, "b": 1.5, "c": 0.0, "d": -2.0, "e": -1.0}
-    out = truth_errors(est, ids, truth)
-    assert set(out["anchored_deg"]) == {"a", "b", "d", "e"}
-    assert out["anchored_deg"]["e"] == pytest.approx(np.degrees(0.01))
-    assert out["anchored_deg"]["b"] == pytest.approx(0.0, abs=1e-12)
-    m = out["metrics"]
-    assert m["num_compared"] == 4
-    assert m["yaw_max_anchored_deg"] == pytest.approx(np.degrees(0.01))
-    assert m["yaw_rms_anchored_deg"] == pytest.approx(np.degrees(0.01) / 2)
-    assert m["W_rad2"] == pytest.approx(0.01**2 / 4)
-    assert m["yaw_max_aligned_deg"] == pytest.approx(np.degrees(0.005), rel=1e-4)
+    true_rel, anchored, aligned, m = truth_errors(g, est, truth)
+    compared = [c for c, x in zip(g.camera_ids, anchored, strict=True) if np.isfinite(x)]
+    assert compared == ["a", "b", "d", "e"]
+    assert np.isnan(true_rel[5]) and np.isnan(aligned[2])
+    assert anchored[4] == pytest.approx(0.01)
+    assert anchored[1] == pytest.approx(0.0, abs=1e-12)
+    assert m.num_compared == 4
+    assert m.yaw_max_anchored_deg == pytest.approx(np.degrees(0.01))
+    assert m.yaw_rms_anchored_deg == pytest.approx(np.degrees(0.01) / 2)
+    assert m.W_rad2 == pytest.approx(0.01**2 / 4)
+    assert m.yaw_max_aligned_deg == pytest.approx(np.degrees(0.005), rel=1e-4)
+    # Without the true yaw of an anchor, its component is not compared.
+    del truth["d"]
+    _, anchored, _, m = truth_errors(g, est, truth)
+    assert m.num_compared == 2 and np.isnan(anchored[3:]).all()
 
 
 @pytest.mark.slow  # calibrates the room dataset (~8 s, shared in a process)
@@ -61,10 +92,13 @@ def test_result_and_report_of_the_room():
     res, wd = run.result, run.workdir
     truth = dict(zip([c["id"] for c in res["cameras"]], np.radians(ROOM_YAWS_DEG), strict=True))
     for c in res["cameras"]:
-        assert c["true_yaw_deg"] == pytest.approx(np.degrees(truth[c["id"]]))
+        # Truth relative to the anchor's (data_schema/result.schema.json, CONVENTIONS.md).
+        assert c["true_yaw_deg"] == pytest.approx(
+            np.degrees(wrap(truth[c["id"]] - truth["cam_00"])), abs=1e-9
+        )
         diff = wrap(c["yaw_rad"] - c["true_yaw_rad"])
         assert c["yaw_error_anchored_deg"] == pytest.approx(
-            np.degrees(wrap(diff - wrap(res["cameras"][0]["yaw_rad"] - truth["cam_00"]))), abs=1e-9
+            np.degrees(wrap(diff - wrap(res["cameras"][0]["yaw_rad"] - 0.0))), abs=1e-9
         )
         assert c["yaw_sigma_deg"] >= 0.0
     assert res["cameras"][0]["yaw_sigma_deg"] == 0.0  # the anchor
@@ -161,7 +195,7 @@ def test_report_with_a_minimal_truth_file(tmp_path):
     import shutil
 
     from pipeline.config import CamnetConfig
-    from pipeline.stages.report import run_report
+    from pipeline.stages.run import run_stage
     from pipeline.stages.workdir import WorkDir
 
     _, run = calibrated_room()
@@ -175,7 +209,7 @@ def test_report_with_a_minimal_truth_file(tmp_path):
     )
     inputs = wd.load_json("inputs")
     wd.save_json("inputs", {**inputs, "ground_truth": str(truth)})
-    run_report(wd, CamnetConfig())
+    run_stage(wd, "report", CamnetConfig())
     res = json.loads(wd.result_path.read_text())
     assert res["metrics"]["yaw_rms_aligned_deg"] == pytest.approx(
         run.result["metrics"]["yaw_rms_aligned_deg"], abs=1e-9

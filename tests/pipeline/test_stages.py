@@ -206,8 +206,12 @@ def test_cheirality_ratio_signs():
     assert cheirality_ratio(R, t, xv[:0], xu[:0]) == 0.0
 
 
-def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path):
+def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch):
+    import dataclasses
+
+    import pipeline.so2.estimate as so2_estimate
     from pipeline.stages.estimate import _estimate_with_residual_check
+    from pipeline.stages.records import KeptEdge
 
     cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
     th = np.radians([0.0, 20.0, 40.0, 60.0])
@@ -218,27 +222,43 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path):
             if (a, b) == (1, 3):
                 eta += np.radians(0.4)  # under the 0.5 deg cycle tolerance
             kept.append(
-                {
-                    "source": cs.ids[a],
-                    "target": cs.ids[b],
-                    "a": a,
-                    "b": b,
-                    "eta_rad": eta,
-                    "eta_sigma_rad": np.radians(0.01),
-                }
+                KeptEdge(
+                    source=cs.ids[a],
+                    target=cs.ids[b],
+                    a=a,
+                    b=b,
+                    eta_rad=eta,
+                    eta_sigma_rad=float(np.radians(0.01)),
+                    inliers=100,
+                    inlier_ratio=1.0,
+                    num_matches=100,
+                    residual_tilt_rad=0.0,
+                    cheirality_ratio=1.0,
+                    cycle_checked=True,
+                )
             )
-    left, dropped, notes = _estimate_with_residual_check(cs, kept, CamnetConfig())
-    assert [(d["source"], d["target"]) for d in dropped] == [("cam_01", "cam_03")]
-    assert dropped[0]["stage"] == "residual"
+    calls = []
+    solve = so2_estimate.estimate_network
+    monkeypatch.setattr(
+        so2_estimate, "estimate_network", lambda g, c: calls.append(g) or solve(g, c)
+    )
+    cfg = CamnetConfig()
+    left, dropped, notes, graph, net = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)
+    assert [(d.source, d.target) for d in dropped] == [("cam_01", "cam_03")]
+    assert dropped[0].stage == "residual"
     assert re.match(
         r"SO\(2\) residual 0\.\d+ deg = \d+\.\d eta sigmas after the estimate "
         r"\(> verify.residual_sigma_factor = 5.0\)$",
-        dropped[0]["reason"],
+        dropped[0].reason,
     )
     assert len(left) == 5 and notes == []
+    # One solve per drop plus the one that passed: that last solve is the estimate
+    # returned (not repeated), and it is the estimate of the returned graph.
+    assert len(calls) == 2 and calls[-1] is graph and graph.num_edges == 5
+    np.testing.assert_array_equal(net.yaw_rad, solve(graph, cfg.so2).yaw_rad)
     # Consistent edges: nothing dropped.
-    kept[4]["eta_rad"] -= np.radians(0.4)
-    left, dropped, _ = _estimate_with_residual_check(cs, kept, CamnetConfig())
+    kept[4] = dataclasses.replace(kept[4], eta_rad=kept[4].eta_rad - np.radians(0.4))
+    left, dropped, _, _, _ = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)
     assert dropped == [] and len(left) == 6
 
 
@@ -297,9 +317,7 @@ def test_prefilter_counts_fundamental_matrix_inliers():
 def test_confident_wrong_pair_is_dropped_by_the_cycles(tmp_path, offset_deg):
     # Issue 5, "Known traps": a confident wrong pair (all inliers, tiny sigma) among good
     # ones; it must be dropped, not averaged in.
-    from pipeline.stages.estimate import run_estimate
-    from pipeline.stages.report import run_report
-    from pipeline.stages.verify import run_verify
+    from pipeline.stages.run import run_stage
     from pipeline.stages.workdir import WorkDir
 
     _, run = calibrated_room()
@@ -315,8 +333,8 @@ def test_confident_wrong_pair_is_dropped_by_the_cycles(tmp_path, offset_deg):
     target["eta_sigma_rad"] = np.radians(0.01)
     target["inliers"] = 500
     wd.save_json("two_view", doc)
-    for stage in (run_verify, run_estimate, run_report):
-        stage(wd, NO_PLOTS)
+    for stage in ("verify", "estimate", "report"):
+        run_stage(wd, stage, NO_PLOTS)
     res = wd.load_result()
     dropped = {(d["source"], d["target"]): d for d in res["dropped_edges"]}
     assert dropped[("cam_02", "cam_03")]["stage"] == "cycle_consistency"

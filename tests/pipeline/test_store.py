@@ -17,9 +17,9 @@ from pipeline.config import CamnetConfig, FeaturesConfig, to_mapping
 from pipeline.errors import InputError
 from pipeline.frontend.features import ImageFeatures
 from pipeline.frontend.store import Store, settings_key
-from pipeline.stages.features import run_features
-from pipeline.stages.matching import run_matching
-from pipeline.stages.workdir import WorkDir, atomic_write_text
+from pipeline.io.results import atomic_write_text
+from pipeline.stages.run import run_stage
+from pipeline.stages.workdir import WorkDir
 from tests.pipeline.frontend_data import make_room_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -105,9 +105,26 @@ def _workdir(tmp_path, room) -> WorkDir:
     wd.root.mkdir()
     wd.save_json(
         "inputs",
-        {"dataset_dir": str(room), "cameras": str(room / "cameras.yaml"), "ground_truth": None},
+        {
+            "dataset_dir": str(room),
+            "cameras": str(room / "cameras.yaml"),
+            "ground_truth": None,
+            "num_cameras": 5,
+            "camnet_version": "test",
+        },
     )
     return wd
+
+
+def run_features(wd: WorkDir, config: CamnetConfig) -> dict:
+    """The features stage on ``wd``; its report (``OUT/reports/features.json``)."""
+    run_stage(wd, "features", config)
+    return wd.load_stage_report("features")
+
+
+def run_matching(wd: WorkDir, config: CamnetConfig) -> dict:
+    run_stage(wd, "matching", config)
+    return wd.load_stage_report("matching")
 
 
 def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -> int:
@@ -120,8 +137,7 @@ def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -
         import os, signal, sys
         sys.path.insert(0, {str(REPO)!r})
         from pipeline.frontend import store
-        from pipeline.stages import features, matching, two_view
-        stages = {'features': features, 'matching': matching, 'two_view': two_view}
+        from pipeline.stages.run import run_stage
         from pipeline.config import CamnetConfig
         from pipeline.stages.workdir import WorkDir
         calls = [0]
@@ -140,7 +156,7 @@ def _kill_after(wd: WorkDir, stage: str, method: str, n: int, *, inside: bool) -
             return out
         store.Store._put = put
         store.Store.{method} = method
-        getattr(stages[{stage!r}], 'run_{stage}')(WorkDir({str(wd.root)!r}), CamnetConfig())
+        run_stage(WorkDir({str(wd.root)!r}), {stage!r}, CamnetConfig())
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     return proc.returncode

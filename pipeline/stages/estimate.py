@@ -43,8 +43,8 @@ def inverse_variance_weights(eta_sigma_rad: np.ndarray) -> np.ndarray:
     ``eta_sigma_rad`` (floored at 1e-9 rad): the paper's weighted least squares
     (eq. 16-18) with exact inverse variances. The one place weights come from sigmas.
 
-    >>> inverse_variance_weights(np.array([0.1, 0.0])).tolist()
-    [99.99999999999999, 1e+18]
+    >>> inverse_variance_weights(np.array([0.5, 0.0])).tolist()
+    [4.0, 1e+18]
     """
     return 1.0 / np.maximum(np.asarray(eta_sigma_rad, np.float64), 1e-9) ** 2
 

@@ -44,7 +44,7 @@ def inverse_variance_weights(eta_sigma_rad: np.ndarray) -> np.ndarray:
     (eq. 16-18) with exact inverse variances. The one place weights come from sigmas.
 
     >>> inverse_variance_weights(np.array([0.5, 0.0])).tolist()
-    [4.0, 1e+18]
+    [4.0, 9.999999999999999e+17]
     """
     return 1.0 / np.maximum(np.asarray(eta_sigma_rad, np.float64), 1e-9) ** 2
 

@@ -79,9 +79,10 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
             )
         if c["status"] == "estimated" and c["yaw_rad"] is not None:
             y = c["yaw_rad"]
-            if gt is not None and c.get("true_yaw_rad") is not None:
-                # Draw the estimate in the truth's frame: remove the aligned error only.
-                y = c["true_yaw_rad"] + math.radians(c.get("yaw_error_aligned_deg", 0.0))
+            if gt is not None and c["id"] in gt.ids and "yaw_error_aligned_deg" in c:
+                # Draw the estimate in the truth's frame: remove the aligned error only
+                # (the result's true_yaw_rad is relative to the anchor: use the truth's).
+                y = gt.yaw_rad(c["id"]) + math.radians(c["yaw_error_aligned_deg"])
             ax.annotate(
                 "",
                 xy=p + L * np.array([math.cos(y), math.sin(y)]),
@@ -144,7 +145,8 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
         ax.set_ylabel("yaw error, offset-aligned (deg)")
         ax.axhline(0.0, color="k", lw=0.6)
     else:
-        val = [c["yaw_sigma_deg"] if c["yaw_sigma_deg"] is not None else np.nan for c in cams]
+        val = [c.get("yaw_sigma_deg") for c in cams]
+        val = [np.nan if v is None else v for v in val]
         ax.bar(x, np.nan_to_num(val), color="C1")
         ax.set_ylabel("yaw sigma (deg)")
     ax.set_xticks(x, ids, rotation=90, fontsize=7)

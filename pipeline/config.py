@@ -4,12 +4,19 @@ YAML files and ``--set section.key=value`` overrides replace defaults; unknown k
 wrongly typed values are refused with the file, the key path and the allowed keys.
 Every number that can change a result lives here, with its unit in its name.
 
+Every numeric field declares its allowed range next to it (``ranged(default, ge=..,
+lt=..)``, kept in the field's metadata); ``from_mapping`` and each section's
+``__post_init__`` check it, so every config file, ``--set`` override and direct
+construction is checked once, before any work. A float must be finite (NaN and
+infinity are refused) unless its field says ``finite=False``.
+
 Each stage owns its section below; add fields with a one-line comment each.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -22,10 +29,14 @@ from pipeline.errors import ConfigError
 from pipeline.io.yaml_file import load_yaml_file
 
 __all__ = [
+    "MAX_PLOT_DPI",
+    "MAX_WORKERS",
+    "MIN_PLOT_DPI",
     "CamnetConfig",
     "FeaturesConfig",
     "MatchingConfig",
     "MeasurementsConfig",
+    "Range",
     "ReportConfig",
     "SO2Config",
     "TwoViewConfig",
@@ -34,15 +45,109 @@ __all__ = [
     "config_json_schema",
     "from_mapping",
     "load_config",
+    "ranged",
     "to_mapping",
 ]
+
+#: Most threads a ``workers`` or ``blas_threads`` setting may ask for.
+MAX_WORKERS = 256
+#: Plot resolution range: below, the text is unreadable; above, a plot costs gigabytes.
+MIN_PLOT_DPI = 20
+MAX_PLOT_DPI = 600
+
+
+@dataclass(frozen=True)
+class Range:
+    """Allowed values of a numeric config field: an interval, each end open or closed.
+
+    Attributes
+    ----------
+    lo, hi : float or None
+        The ends (None: unbounded on that side).
+    lo_open, hi_open : bool
+        Whether the end itself is excluded.
+    finite : bool
+        Refuse NaN and infinity (floats).
+
+    Examples
+    --------
+    >>> r = Range(lo=0.0, hi=1.0, lo_open=True)
+    >>> str(r), r.contains(1.0), r.contains(0.0), r.contains(float("nan"))
+    ('(0, 1]', True, False, False)
+    """
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    finite: bool = True
+
+    def contains(self, value: float) -> bool:
+        """Whether ``value`` lies in the range (None, for an optional field, always does)."""
+        if value is None:
+            return True
+        if isinstance(value, float) and math.isnan(value):
+            return not self.finite
+        if self.finite and not math.isfinite(value):
+            return False
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return False
+        if self.hi is not None and (value >= self.hi if self.hi_open else value > self.hi):
+            return False
+        return True
+
+    def __str__(self) -> str:
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        left = "(" if self.lo_open or self.lo is None else "["
+        right = ")" if self.hi_open or self.hi is None else "]"
+        return f"{left}{lo}, {hi}{right}"
+
+
+_FINITE = Range()
+
+
+def ranged(default, *, ge=None, gt=None, le=None, lt=None, finite: bool = True):
+    """A dataclass field with ``default`` whose values must lie in the given range.
+
+    ``ge``/``gt`` give the lower end (closed/open), ``le``/``lt`` the upper end.
+    """
+    if ge is not None and gt is not None or le is not None and lt is not None:
+        raise TypeError("give at most one of ge/gt and one of le/lt")
+    r = Range(
+        lo=ge if gt is None else gt,
+        hi=le if lt is None else lt,
+        lo_open=gt is not None,
+        hi_open=lt is not None,
+        finite=finite,
+    )
+    return field(default=default, metadata={"range": r})
+
+
+def _check_value(f: dataclasses.Field, value: Any, where: str) -> None:
+    """ConfigError naming ``where``, the value and the allowed range if out of range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    r = f.metadata.get("range", _FINITE if isinstance(value, float) else None)
+    if r is not None and not r.contains(value):
+        kind = "an integer" if isinstance(value, int) else "a number"
+        raise ConfigError(f"{where} = {value!r} is out of range: expected {kind} in {r}")
+
+
+class _CheckedSection:
+    """Mixin: check every field's range on construction (also ``dataclasses.replace``)."""
+
+    def __post_init__(self) -> None:
+        section = _SECTION_NAMES.get(type(self), type(self).__name__)
+        for f in dataclasses.fields(self):
+            _check_value(f, getattr(self, f.name), f"{section}.{f.name}")
 
 
 # --- so2: the SO(2) estimators (pipeline/so2/, pipeline/so2/fl.py and pipeline/so2/spectral.py) -----------------
 
 
 @dataclass(frozen=True)
-class SO2Config:
+class SO2Config(_CheckedSection):
     """Options of the SO(2) estimators (paper Sec. 5-6, 8)."""
 
     # Estimator: Algorithm 2, Algorithm 1, FL (Piovan et al., Sec. 8) or Singer's eigenvector.
@@ -51,74 +156,76 @@ class SO2Config:
     # or the maximum-weight tree (weights = edge weights).
     tree: Literal["bfs", "comb", "max-weight"] = "bfs"
     # Columns of the row-major grid for tree "comb" (count); None: inferred from the graph.
-    grid_cols: int | None = None
+    grid_cols: int | None = ranged(None, ge=1)
     # T-minimal cycles are the paper's exact greedy up to this length (edges); longer ones
     # are chosen lazily (pipeline/graph/cycles.py, Deviation), which keeps large sparse graphs fast.
-    minimal_exact_max_length: int = 12
+    minimal_exact_max_length: int = ranged(12, ge=3)
     # Step C linear solver: sparse Cholesky-like LU ("direct"), pyamg smoothed aggregation +
     # CG ("amg-cg"), or "auto" (direct up to direct_max_cameras cameras).
     solver: Literal["auto", "direct", "amg-cg"] = "auto"
-    direct_max_cameras: int = 50000  # cameras (count)
+    direct_max_cameras: int = ranged(50000, ge=0)  # cameras (count)
     # CG stops at ||b - L x|| <= cg_rtol * ||b|| (dimensionless); max iterations (count).
-    cg_rtol: float = 1e-10
-    cg_max_iterations: int = 300
+    cg_rtol: float = ranged(1e-10, gt=0, lt=1)
+    cg_max_iterations: int = ranged(300, ge=1)
     # FL: cycle basis iterated on; step size kappa (None: fl_kappa_scale / lambda_max(R R^T)).
     fl_cycles: Literal["fundamental", "minimal"] = "minimal"
-    fl_kappa: float | None = None
-    fl_kappa_scale: float = 1.0  # dimensionless; FL is stable for scale < 2
-    fl_tol_rad: float = 1e-12  # stop when max |wrap(R psi)| <= this (rad)
-    fl_max_iterations: int = 20000
+    fl_kappa: float | None = ranged(None, gt=0)
+    fl_kappa_scale: float = ranged(1.0, gt=0)  # dimensionless; FL is stable for scale < 2
+    fl_tol_rad: float = ranged(1e-12, gt=0)  # stop when max |wrap(R psi)| <= this (rad)
+    fl_max_iterations: int = ranged(20000, ge=1)
     # Spectral: dense eigh up to spectral_dense_max_cameras, else LOBPCG (AMG-preconditioned).
     spectral_solver: Literal["auto", "dense", "lobpcg"] = "auto"
     # Leading eigenvector of D^-1/2 H D^-1/2 (True) or of Singer's H as is (False).
     spectral_normalized: bool = True
-    spectral_dense_max_cameras: int = 2000  # cameras (count)
+    spectral_dense_max_cameras: int = ranged(2000, ge=0)  # cameras (count)
     # LOBPCG stops at ||M z - lambda z|| / |lambda| <= spectral_tol (unit z, dimensionless):
     # 1e-13 (rounding floor ~2e-14) gives the exact eigenvector's W to 0.1 % on a 300^2
     # grid (1e-12: 1 % off, 1e-10: 5x), its phases sit in entries ~1e-12 (results README).
-    spectral_tol: float = 1e-13
-    spectral_max_iterations: int = 2000  # LOBPCG iterations (count); 761 seen at 200^2, pi/32
-    spectral_block_size: int = 1  # LOBPCG block (vectors); 1 was fastest here (results README)
-    spectral_seed: int = 0  # seed of the random block columns beyond the first
+    spectral_tol: float = ranged(1e-13, gt=0, lt=1)
+    # LOBPCG iterations (count); 761 seen at 200^2, pi/32.
+    spectral_max_iterations: int = ranged(2000, ge=1)
+    # LOBPCG block (vectors); 1 was fastest here (results README).
+    spectral_block_size: int = ranged(1, ge=1)
+    spectral_seed: int = ranged(0, ge=0)  # seed of the random block columns beyond the first
     # LOBPCG basis: the measurements as given ("none"), or gauge-transformed by the Minimal
     # cycles estimate (the same eigenproblem, fewer iterations, runs that estimator first).
     spectral_gauge: Literal["none", "minimal-cycles"] = "none"
     # AMG preconditioner of (1 + shift) lambda_bound I - M (dimensionless, > 0).
-    spectral_amg_shift: float = 1e-3
+    spectral_amg_shift: float = ranged(1e-3, gt=0)
     # Gauss-Seidel sweeps relaxing the AMG near-null candidate D^1/2 1 towards the phases of
     # M (count; pyamg's default 4 took 236 LOBPCG iterations on the 10^6 grid, 32 took 139).
-    spectral_amg_candidate_sweeps: int = 32
+    spectral_amg_candidate_sweeps: int = ranged(32, ge=0)
     # Per-camera yaw std: exact diag(L_w^-1), an effective-resistance sketch with
     # yaw_std_probes random probes (relative error ~ sqrt(2 / probes) on the variance), or
     # none; "auto": exact up to yaw_std_exact_max_cameras, sketch up to
     # yaw_std_sketch_max_cameras, else none.
     yaw_std: Literal["auto", "exact", "sketch", "none"] = "auto"
-    yaw_std_exact_max_cameras: int = 3000
-    yaw_std_sketch_max_cameras: int = 50000
-    yaw_std_probes: int = 64
-    yaw_std_seed: int = 0  # seed of the sketch's random probes
+    yaw_std_exact_max_cameras: int = ranged(3000, ge=0)
+    yaw_std_sketch_max_cameras: int = ranged(50000, ge=0)
+    yaw_std_probes: int = ranged(64, ge=1)
+    yaw_std_seed: int = ranged(0, ge=0)  # seed of the sketch's random probes
     # BLAS threads inside the solvers (count); 1 avoids multi-threaded BLAS spin-waiting on a
     # busy machine (pyamg's setup ran 7x slower with 2 threads there); None: library default.
-    blas_threads: int | None = 1
+    blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)
 
 
 # --- measurements: validating relative-yaw files (pipeline/graph/build.py) -----------
 
 
 @dataclass(frozen=True)
-class MeasurementsConfig:
+class MeasurementsConfig(_CheckedSection):
     """Checks and merging applied when a measurement graph is built from a file."""
 
     # Duplicate / reversed edges of one camera pair: merge them (weighted circular mean,
     # weights add) or refuse the file.
     duplicate_edges: Literal["combine", "error"] = "combine"
     # Rounding slack: eta_rad within [-pi - slack, pi + slack] is accepted (then wrapped).
-    angle_slack_rad: float = 1e-9
+    angle_slack_rad: float = ranged(1e-9, ge=0, lt=math.pi)
     # Merged edges whose members stray further than this from their mean get a warning note.
-    duplicate_spread_warn_deg: float = 10.0
+    duplicate_spread_warn_deg: float = ranged(10.0, ge=0, le=180)
     # Members whose weighted mean resultant length is below this have no defined mean
     # (e.g. two equal-weight edges 180 deg apart): refused as degenerate.
-    duplicate_min_resultant: float = 1e-6
+    duplicate_min_resultant: float = ranged(1e-6, ge=0, le=1)
     # What the weights of a measurements file mean for yaw_sigma_deg: "relative" (inverse
     # variances up to a common scale: sigmas scaled by the a posteriori variance factor of
     # their component, none on a tree) or "inverse_variance" (exact, in rad^-2).
@@ -129,141 +236,141 @@ class MeasurementsConfig:
 
 
 @dataclass(frozen=True)
-class FeaturesConfig:
+class FeaturesConfig(_CheckedSection):
     """Local features (pipeline/frontend/features.py); keypoints are undistorted before geometry."""
 
     # Detector and descriptor: SIFT (default, float L2), ORB or AKAZE (binary, Hamming).
     detector: Literal["sift", "orb", "akaze"] = "sift"
     # Most keypoints kept per image, strongest first (0: no limit).
-    max_features: int = 4000
+    max_features: int = ranged(4000, ge=0)
     # SIFT: contrast threshold (OpenCV default 0.04; lower finds more on smooth renders).
-    sift_contrast_threshold: float = 0.02
+    sift_contrast_threshold: float = ranged(0.02, ge=0)
     # SIFT: edge threshold (OpenCV default 10).
-    sift_edge_threshold: float = 10.0
+    sift_edge_threshold: float = ranged(10.0, gt=0)
     # SIFT: Gaussian sigma of the first octave, px (OpenCV default 1.6).
-    sift_sigma_px: float = 1.6
+    sift_sigma_px: float = ranged(1.6, gt=0)
     # SIFT: exact first-octave upscaling (OpenCV's default is 0.25 px off; features.py).
     sift_precise_upscale: bool = True
     # SIFT: RootSIFT (L1 normalise, square root) before L2 matching (Arandjelovic 2012).
     root_sift: bool = True
     # ORB: pyramid scale factor between levels.
-    orb_scale_factor: float = 1.2
+    orb_scale_factor: float = ranged(1.2, gt=1)
     # ORB: number of pyramid levels.
-    orb_levels: int = 8
+    orb_levels: int = ranged(8, ge=1)
     # AKAZE: detector response threshold.
-    akaze_threshold: float = 0.001
+    akaze_threshold: float = ranged(0.001, gt=0)
     # Threads detecting features of images in parallel (0: one per CPU); does not change
     # the features (and is not part of their store key).
-    workers: int = 0
+    workers: int = ranged(0, ge=0, le=MAX_WORKERS)
 
 
 @dataclass(frozen=True)
-class MatchingConfig:
+class MatchingConfig(_CheckedSection):
     """Pair selection and descriptor matching (pipeline/frontend/matching.py)."""
 
     # Lowe's ratio test: best / second-best descriptor distance below this.
-    ratio: float = 0.8
+    ratio: float = ranged(0.8, gt=0, le=1)
     # Keep a match only if it is also the best match in the reverse direction.
     mutual: bool = True
     # SIFT matcher, both exact brute force with the same matches (matching.py): "blas"
     # (blocked BLAS product and a compiled scan; 15x faster) or "opencv" (cv2.BFMatcher).
     matcher: Literal["blas", "opencv"] = "blas"
     # Threads matching pairs in parallel (0: one per CPU); does not change the matches.
-    workers: int = 0
+    workers: int = ranged(0, ge=0, le=MAX_WORKERS)
     # Up to this many cameras every pair is matched; above, pairs come from retrieval.
-    all_pairs_max_cameras: int = 40
+    all_pairs_max_cameras: int = ranged(40, ge=0)
     # Retrieval: candidate partners per image (top-k by bag-of-words similarity).
-    retrieval_top_k: int = 10
+    retrieval_top_k: int = ranged(10, ge=1)
     # Retrieval: visual words of the k-means vocabulary built on the dataset itself.
-    vocabulary_size: int = 256
+    vocabulary_size: int = ranged(256, ge=2)
     # Retrieval: descriptors sampled (over all images) to build the vocabulary.
-    vocabulary_sample: int = 40000
+    vocabulary_sample: int = ranged(40000, ge=1)
     # Retrieval: seed of the vocabulary's sampling and k-means initialisation.
-    vocabulary_seed: int = 0
+    vocabulary_seed: int = ranged(0, ge=0)
     # Pairs with fewer matches are not sent to two-view geometry (dropped, reason recorded).
-    min_matches: int = 20
+    min_matches: int = ranged(20, ge=0)
     # Prefilter before two-view geometry: a fundamental matrix by OpenCV's USAC/MAGSAC on
     # the undistorted matches; pairs with fewer than verify.min_inliers inliers are dropped
     # (a hopeless pair costs the gravity-aware RANSAC its full iteration budget). 0: off.
-    prefilter_threshold_px: float = 3.0
+    prefilter_threshold_px: float = ranged(3.0, ge=0)
     # Prefilter: RANSAC confidence and iteration cap.
-    prefilter_confidence: float = 0.999
-    prefilter_max_iterations: int = 1000
+    prefilter_confidence: float = ranged(0.999, gt=0, lt=1)
+    prefilter_max_iterations: int = ranged(1000, ge=1)
 
 
 @dataclass(frozen=True)
-class VerifyConfig:
+class VerifyConfig(_CheckedSection):
     """Edge verification before the SO(2) estimator (pipeline/verify/edges.py)."""
 
     # Fewest RANSAC inliers an edge of camnet calibrate needs, checked twice: by the
     # fundamental-matrix prefilter before two-view geometry (skips hopeless pairs) and on
     # the route's own inliers. Stricter than two_view.min_inliers (the estimator's floor).
-    min_inliers: int = 30
+    min_inliers: int = ranged(30, ge=0)
     # Lowest inlier ratio (inliers / matches) an edge needs.
-    min_inlier_ratio: float = 0.2
+    min_inlier_ratio: float = ranged(0.2, ge=0, le=1)
     # Lowest fraction of inliers triangulated in front of both cameras.
-    min_cheirality_ratio: float = 0.9
+    min_cheirality_ratio: float = ranged(0.9, ge=0, le=1)
     # Largest residual tilt of M = G_u R_vu G_v^T away from a rotation about z, deg ...
-    max_residual_tilt_deg: float = 2.0
+    max_residual_tilt_deg: float = ranged(2.0, ge=0, le=180)
     # ... raised to this many combined gravity sigmas of the pair when gravity is inexact.
-    residual_tilt_sigma_factor: float = 5.0
+    residual_tilt_sigma_factor: float = ranged(5.0, ge=0)
     # Largest standard deviation of eta an edge may have, deg.
-    max_eta_sigma_deg: float = 2.0
+    max_eta_sigma_deg: float = ranged(2.0, gt=0)
     # Check that short cycles close near a multiple of 2 pi (required: see issue 5 traps).
     cycle_check: bool = True
     # Longest cycle (in edges) searched through each edge.
-    max_cycle_length: int = 6
+    max_cycle_length: int = ranged(6, ge=3)
     # A cycle is inconsistent if |wrap(sum of signed etas)| exceeds this, deg ...
-    cycle_tolerance_deg: float = 0.5
+    cycle_tolerance_deg: float = ranged(0.5, ge=0, lt=180)
     # ... or this many standard deviations of the sum (from the edges' eta sigmas), if larger.
-    cycle_sigma_factor: float = 5.0
+    cycle_sigma_factor: float = ranged(5.0, ge=0)
     # After the SO(2) estimate, the edge with the largest |residual| / eta_sigma is dropped
     # (and the estimate redone) while that ratio exceeds this ...
-    residual_sigma_factor: float = 5.0
+    residual_sigma_factor: float = ranged(5.0, gt=0)
     # ... and its |residual| exceeds this, deg (sigmas of sharp pairs are optimistic).
-    residual_floor_deg: float = 0.1
+    residual_floor_deg: float = ranged(0.1, ge=0)
     # Most edges the residual check may drop (then it stops, with a note).
-    max_residual_drops: int = 20
+    max_residual_drops: int = ranged(20, ge=0)
 
 
 @dataclass(frozen=True)
-class ReportConfig:
+class ReportConfig(_CheckedSection):
     """Report, result files and plots (pipeline/io/report.py, pipeline/io/plots.py)."""
 
     # Write the PNG plots (top-down map, measurement graph, error per camera).
     plots: bool = True
     # Dots per inch of the PNG plots.
-    plot_dpi: int = 110
+    plot_dpi: int = ranged(110, ge=MIN_PLOT_DPI, le=MAX_PLOT_DPI)
 
 
 # --- two_view: two-view geometry and yaw measurements (pipeline/two_view/route.py) ------------
 
 
 @dataclass(frozen=True)
-class TwoViewConfig:
+class TwoViewConfig(_CheckedSection):
     """Options of the two-view routes (issue 5, stage 3; pipeline/two_view/route.py)."""
 
     # Route: gravity-aware upright solver (default), OpenCV five-point, or eight-point (eq. 8).
     route: Literal["upright", "five-point", "eight-point"] = "upright"
     # RANSAC inlier threshold on the Sampson error, in pixels.
-    ransac_threshold_px: float = 1.5
+    ransac_threshold_px: float = ranged(1.5, gt=0)
     # RANSAC confidence of having drawn one all-inlier sample.
-    ransac_confidence: float = 0.9999
+    ransac_confidence: float = ranged(0.9999, gt=0, lt=1)
     # Hard caps on RANSAC iterations.
-    ransac_max_iterations: int = 2000
-    ransac_min_iterations: int = 20
+    ransac_max_iterations: int = ranged(2000, ge=1)
+    ransac_min_iterations: int = ranged(20, ge=0)
     # Seed of the RANSAC sampler (deterministic runs).
-    seed: int = 0
+    seed: int = ranged(0, ge=0)
     # Upright route: minimal samples solved and scored together (vectorised).
-    ransac_batch_size: int = 8
+    ransac_batch_size: int = ranged(8, ge=1)
     # Fewest matches to attempt a pair.
-    min_matches: int = 15
+    min_matches: int = ranged(15, ge=0)
     # Fewest final inliers for estimate_relative_yaw to return a yaw at all (info.ok): the
     # two-view estimator's own floor, for every caller (API, bench two-view). camnet
     # calibrate gates its edges by the stricter verify.min_inliers (fundamental-matrix
     # prefilter, then verify), so a pair with 15-29 inliers gets a yaw here and is dropped
     # in verify, with that reason.
-    min_inliers: int = 15
+    min_inliers: int = ranged(15, ge=0)
     # Keep an upright hypothesis only if its sample triangulates in front (the +/-pi flip).
     sample_cheirality: bool = True
     # Polish the five-point pose on the Sampson error of its inliers (LM).
@@ -273,31 +380,32 @@ class TwoViewConfig:
     # the winners seed a refined essential matrix (pipeline.two_view.essential, eight-point route).
     eight_point_score: Literal["rank2", "essential"] = "rank2"
     # Eight-point samples solved and scored together (vectorised).
-    eight_point_batch_size: int = 128
+    eight_point_batch_size: int = ranged(128, ge=1)
     # Eight-point RANSAC bail-out test: size of the preview subset (0: off), bound in sigmas.
-    eight_point_preview_points: int = 64
-    eight_point_preview_z: float = 3.0
+    eight_point_preview_points: int = ranged(64, ge=0)
+    eight_point_preview_z: float = ranged(3.0, gt=0)
     # Local optimisation of each new best eight-point hypothesis: rounds of (LM on the
     # Sampson error of its inliers, re-select), and LM iterations per round.
-    eight_point_lo_rounds: int = 2
-    eight_point_lo_max_iterations: int = 10
+    eight_point_lo_rounds: int = ranged(2, ge=0)
+    eight_point_lo_max_iterations: int = ranged(10, ge=0)
     # Least-squares eight-point refits of the RANSAC winner on its inliers.
-    eight_point_refit_rounds: int = 3
+    eight_point_refit_rounds: int = ranged(3, ge=0)
     # Polish the eight-point pose on the Sampson error of its inliers (LM), re-selecting
     # the inliers among all matches between rounds (Hartley-Zisserman Algorithm 11.4).
     eight_point_refine: bool = True
-    eight_point_refine_rounds: int = 5
+    eight_point_refine_rounds: int = ranged(5, ge=0)
     # Gauss-Newton / Levenberg-Marquardt refinement on the Sampson error.
-    refine_max_iterations: int = 30
-    refine_tolerance: float = 1e-10  # stop when the relative cost decrease is below this
+    refine_max_iterations: int = ranged(30, ge=0)
+    # Stop when the relative cost decrease is below this.
+    refine_tolerance: float = ranged(1e-10, ge=0, lt=1)
     # Gravity noise (rad) below which gravity is treated as exact (upright model only).
-    exact_gravity_sigma_rad: float = 1e-9
+    exact_gravity_sigma_rad: float = ranged(1e-9, ge=0)
     # Inlier threshold inflation with inexact gravity: threshold += this * f_px * sigma_rad.
-    gravity_threshold_factor: float = 1.0
+    gravity_threshold_factor: float = ranged(1.0, ge=0)
     # Smallest gravity sigma (rad) used in the prior when the other camera's is larger.
-    gravity_sigma_floor_rad: float = 1e-5
+    gravity_sigma_floor_rad: float = ranged(1e-5, gt=0)
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
-    min_pixel_sigma_px: float = 0.05
+    min_pixel_sigma_px: float = ranged(0.05, gt=0)
 
 
 # --- the whole config -------------------------------------------------------------
@@ -314,6 +422,12 @@ class CamnetConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     report: ReportConfig = field(default_factory=ReportConfig)
+
+
+#: Section name of each config dataclass (for messages).
+_SECTION_NAMES = {
+    typing.get_type_hints(CamnetConfig)[f.name]: f.name for f in dataclasses.fields(CamnetConfig)
+}
 
 
 # --- machinery ---------------------------------------------------------------------
@@ -396,6 +510,9 @@ def from_mapping(cls: type, data: Any, where: str = "config") -> Any:
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed keys: {', '.join(names)}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k, v in kwargs.items():
+        _check_value(fields[k], v, f"{where}.{k}")
     return cls(**kwargs)
 
 
@@ -471,7 +588,7 @@ def config_json_schema(cls: type = CamnetConfig) -> dict:
             hints = typing.get_type_hints(tp)
             props = {}
             for f in dataclasses.fields(tp):
-                props[f.name] = schema_of(hints[f.name])
+                props[f.name] = _with_range(schema_of(hints[f.name]), f.metadata.get("range"))
             return {"type": "object", "additionalProperties": False, "properties": props}
         return {
             bool: {"type": "boolean"},
@@ -479,6 +596,20 @@ def config_json_schema(cls: type = CamnetConfig) -> dict:
             float: {"type": "number"},
             str: {"type": "string"},
         }[tp]
+
+    def _with_range(sub: dict, r: Range | None) -> dict:
+        if r is None:
+            return sub
+        bounds = {}
+        if r.lo is not None:
+            bounds["exclusiveMinimum" if r.lo_open else "minimum"] = r.lo
+        if r.hi is not None:
+            bounds["exclusiveMaximum" if r.hi_open else "maximum"] = r.hi
+        if "anyOf" in sub:  # an optional number: the bounds apply to the number
+            return {
+                "anyOf": [{**a, **bounds} if a != {"type": "null"} else a for a in sub["anyOf"]]
+            }
+        return {**sub, **bounds}
 
     schema = schema_of(cls)
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"

@@ -147,15 +147,12 @@ def match_settings(config: MatchingConfig) -> dict:
 
 
 def _check(config: MatchingConfig) -> None:
-    if not 0.0 < config.ratio <= 1.0:
-        raise ValueError(f"matching.ratio must be in (0, 1], got {config.ratio}")
+    # Ranges (ratio, workers, retrieval_top_k) are checked when the config is built.
     if config.matcher not in _MATCHERS:
         raise ValueError(
             f"matching.matcher: {config.matcher!r} is not one of "
             + ", ".join(repr(m) for m in _MATCHERS)
         )
-    if config.workers < 0:
-        raise ValueError(f"matching.workers must be >= 0 (0: one per CPU), got {config.workers}")
 
 
 def match_descriptors(
@@ -434,8 +431,6 @@ def select_pairs(features: list[ImageFeatures | None], config: MatchingConfig) -
         ia, ib = np.triu_indices(len(usable), k=1)
         pairs = np.stack([usable[ia], usable[ib]], axis=1).astype(np.int32).reshape(-1, 2)
         return PairSelection(pairs, "all-pairs", np.full(len(pairs), np.nan))
-    if config.retrieval_top_k < 1:
-        raise ValueError(f"matching.retrieval_top_k must be >= 1, got {config.retrieval_top_k}")
     hist = bag_of_words(features, config)
     sub = hist[usable]
     sim = sub @ sub.T

@@ -143,9 +143,7 @@ def estimate_fl(
         )
     R = basis.R.astype(np.float64)
     t_cycles = time.perf_counter()
-    if config.fl_kappa is not None:
-        if not config.fl_kappa > 0:
-            raise ConfigError(f"so2.fl_kappa must be > 0, got {config.fl_kappa!r}")
+    if config.fl_kappa is not None:  # > 0: checked when the config is built
         kappa = float(config.fl_kappa)
     else:
         kappa, _ = fl_kappa(basis.R, config.fl_kappa_scale)

@@ -464,18 +464,7 @@ def _leading_eigenpair(
         raise ConfigError(
             f"so2.spectral_gauge: {config.spectral_gauge!r} is not one of 'none', 'minimal-cycles'"
         )
-    k = int(config.spectral_block_size)
-    if k < 1:
-        raise ConfigError(f"so2.spectral_block_size must be >= 1, got {k}")
-    if not config.spectral_tol > 0:
-        raise ConfigError(f"so2.spectral_tol must be > 0, got {config.spectral_tol!r}")
-    if config.spectral_amg_candidate_sweeps < 0:
-        raise ConfigError(
-            "so2.spectral_amg_candidate_sweeps must be >= 0, got "
-            f"{config.spectral_amg_candidate_sweeps!r}"
-        )
-    if not config.spectral_amg_shift > 0:
-        raise ConfigError(f"so2.spectral_amg_shift must be > 0, got {config.spectral_amg_shift!r}")
+    k = int(config.spectral_block_size)  # ranges: checked when the config is built
     if kind == "lobpcg" and n < 4 * k:
         kind = "dense"  # LOBPCG's 3k-column basis needs more cameras than that
     w = np.asarray(graph.weight, dtype=np.float64)

@@ -60,9 +60,7 @@ def finish_stage(workdir: WorkDir, stage: str, t0: tuple[float, float], report: 
 
 
 def worker_count(n: int) -> int:
-    """Thread count of a ``workers`` setting (0: one per CPU)."""
-    if n < 0:
-        raise ValueError(f"workers must be >= 0 (0: one per CPU), got {n}")
+    """Thread count of a ``workers`` setting (0: one per CPU; the config checks >= 0)."""
     return n or os.cpu_count() or 1
 
 

@@ -117,7 +117,7 @@ def test_fl_not_converged_and_bad_kappa(rng):
     graph, _ = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
     _, info = estimate_fl(graph, SO2Config(method="fl", fl_max_iterations=3, **FAST))
     assert not info.converged and info.iterations == 3 and info.solver_residual > 1e-6
-    with pytest.raises(ConfigError, match="so2.fl_kappa must be > 0"):
+    with pytest.raises(ConfigError, match=r"so2.fl_kappa = -1.0 is out of range: .* \(0, inf\)"):
         estimate_fl(graph, SO2Config(method="fl", fl_kappa=-1.0))
     with pytest.raises(ConfigError, match="so2.fl_cycles: 'short' is not one of"):
         estimate_fl(graph, SO2Config(method="fl", fl_cycles="short"))
@@ -289,10 +289,10 @@ def test_spectral_bad_solver():
         estimate_spectral(g, SO2Config(method="spectral", spectral_solver="arpack"))
     for key, value, match in (
         ("spectral_gauge", "tree", "so2.spectral_gauge: 'tree' is not one of 'none', 'minimal"),
-        ("spectral_block_size", 0, "so2.spectral_block_size must be >= 1, got 0"),
-        ("spectral_tol", 0.0, r"so2.spectral_tol must be > 0, got 0.0"),
-        ("spectral_amg_shift", -1.0, r"so2.spectral_amg_shift must be > 0, got -1.0"),
-        ("spectral_amg_candidate_sweeps", -2, "so2.spectral_amg_candidate_sweeps must be >= 0"),
+        ("spectral_block_size", 0, r"so2.spectral_block_size = 0 is out of range: .* \[1, inf\)"),
+        ("spectral_tol", 0.0, r"so2.spectral_tol = 0.0 is out of range: .* \(0, 1\)"),
+        ("spectral_amg_shift", -1.0, r"so2.spectral_amg_shift = -1.0 is out of range"),
+        ("spectral_amg_candidate_sweeps", -2, "so2.spectral_amg_candidate_sweeps = -2 is out of"),
     ):
         with pytest.raises(ConfigError, match=match):
             estimate_spectral(g, SO2Config(method="spectral", **{key: value}))

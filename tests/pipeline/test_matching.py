@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import FeaturesConfig, MatchingConfig
+from pipeline.errors import ConfigError
 from pipeline.frontend.features import ImageFeatures, detect_features
 from pipeline.frontend.matching import (
     MATCHER_VERSION,
@@ -67,7 +68,7 @@ def test_empty_and_bad_inputs():
     one = np.zeros((1, 128), np.float32)
     assert match_descriptors(z, one, "sift", MatchingConfig()).shape == (0, 2)
     assert match_descriptors(one, one, "sift", MatchingConfig()).shape == (0, 2)
-    with pytest.raises(ValueError, match=r"matching.ratio must be in \(0, 1\], got 1.5"):
+    with pytest.raises(ConfigError, match=r"matching.ratio = 1.5 is out of range: .* \(0, 1\]"):
         match_descriptors(one, one, "sift", MatchingConfig(ratio=1.5))
 
 
@@ -237,10 +238,9 @@ def test_bad_matcher_settings():
     one = np.zeros((2, 128), np.float32)
     with pytest.raises(ValueError, match=r"matching.matcher: 'flann' is not one of 'blas', "):
         match_descriptors(one, one, "sift", MatchingConfig(matcher="flann"))
-    with pytest.raises(ValueError, match=r"matching.workers must be >= 0 .*got -1"):
+    with pytest.raises(ConfigError, match=r"matching.workers = -1 is out of range"):
         list(match_pairs([None], np.zeros((0, 2), int), MatchingConfig(workers=-1)))
     from pipeline.config import load_config
-    from pipeline.errors import ConfigError
 
     with pytest.raises(ConfigError, match="matcher"):
         load_config(None, ["matching.matcher=flann"])

@@ -131,7 +131,8 @@ def load_image(path: str | Path, *, camera_id: str = "?") -> LoadedImage:
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"camera {camera_id!r}: image file {path} does not exist")
+        what = "is a broken symlink or a symlink loop" if path.is_symlink() else "does not exist"
+        raise InputError(f"camera {camera_id!r}: image file {path} {what}")
     try:
         data = path.read_bytes()
     except OSError as exc:

@@ -13,9 +13,11 @@ File layout (``data_schema/cameras.schema.json``)::
         gravity_sigma_deg: 0.5            # optional, default 0 (exact)
         height_m: 3.0                     # optional
 
-Loading validates the schema first, then the values: the gravity vector (zero, far
-from unit length, or along the optical axis), the focal length, duplicate ids, two
-cameras sharing one image, an unknown anchor. Every error names the file and camera.
+Loading validates the schema first, then the values: every number finite (NaN and
+infinity refused in tilt, roll, gravity sigma, distortion, height and intrinsics), the
+gravity vector (zero, far from unit length, or along the optical axis), the gravity
+sigma (``[0, MAX_GRAVITY_SIGMA_DEG]``), the focal length, duplicate ids, two cameras
+sharing one image, an unknown anchor. Every error names the file and camera.
 Frames and signs: CONVENTIONS.md ("Camera frame and pixels", "Poses").
 """
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +43,14 @@ from pipeline.scene.cameras import Camera, CameraIntrinsics, CameraSet
 
 __all__ = [
     "GRAVITY_NORM_TOLERANCE",
+    "MAX_GRAVITY_SIGMA_DEG",
     "MAX_HFOV_DEG",
     "MIN_HFOV_DEG",
     "cameras_from_mapping",
     "cameras_to_mapping",
     "load_cameras",
     "make_camera",
+    "resolve_path",
     "write_cameras",
 ]
 
@@ -60,7 +65,48 @@ GRAVITY_NORM_TOLERANCE = 0.05
 MIN_HFOV_DEG = 0.5
 MAX_HFOV_DEG = 170.0
 
+#: Largest gravity sigma accepted: beyond it the gravity input carries no information.
+MAX_GRAVITY_SIGMA_DEG = 45.0
+
 _DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
+
+
+def _check_numbers(entry: dict, where: str) -> None:
+    """InputError naming the camera and key of the first non-finite or out-of-range number."""
+    for key in ("tilt_deg", "roll_deg", "gravity_sigma_deg", "height_m"):
+        v = entry.get(key)
+        if v is not None and not math.isfinite(float(v)):
+            raise InputError(f"{where}: {key} = {v!r} is not a finite number")
+    for i, v in enumerate(entry.get("distortion", ())):
+        if not math.isfinite(float(v)):
+            raise InputError(
+                f"{where}: distortion[{i}] = {v!r} is not a finite number "
+                "(OpenCV order k1 k2 p1 p2 [k3 ...])"
+            )
+    for key, v in entry.get("intrinsics", {}).items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise InputError(f"{where}: intrinsics.{key} = {v!r} is not a finite number")
+    sigma = float(entry.get("gravity_sigma_deg", 0.0))
+    if not 0.0 <= sigma <= MAX_GRAVITY_SIGMA_DEG:
+        raise InputError(
+            f"{where}: gravity_sigma_deg = {sigma!r} is out of range: expected "
+            f"[0, {MAX_GRAVITY_SIGMA_DEG:g}] deg"
+        )
+    h = entry.get("height_m")
+    if h is not None and not float(h) > 0.0:
+        raise InputError(f"{where}: height_m = {h!r} must be positive (metres above the ground)")
+
+
+def resolve_path(image: str | Path) -> Path:
+    """``image`` resolved through symlinks; a symlink loop stays as given (absolute).
+
+    The features stage then reports the unreadable image for its camera, as for any
+    other unreadable file, instead of a traceback here.
+    """
+    try:
+        return Path(image).resolve()
+    except (OSError, RuntimeError):  # RuntimeError: "Symlink loop" (Python < 3.13)
+        return Path(os.path.abspath(image))
 
 
 def make_camera(
@@ -228,6 +274,7 @@ def cameras_from_mapping(data, source: str | Path = "cameras.yaml") -> CameraSet
         if cid in seen_ids:
             raise InputError(f"{where}: id {cid!r} is used twice (also cameras[{seen_ids[cid]}])")
         seen_ids[cid] = i
+        _check_numbers(entry, where)
         intr = entry["intrinsics"]
         k = CameraIntrinsics(
             fx=float(intr["fx"]),
@@ -245,7 +292,7 @@ def cameras_from_mapping(data, source: str | Path = "cameras.yaml") -> CameraSet
                 f"{', '.join(map(str, _DISTORTION_LENGTHS))}"
             )
         image = Path(entry["image"])
-        image = (image if image.is_absolute() else base / image).resolve()
+        image = resolve_path(image if image.is_absolute() else base / image)
         if image in seen_images:
             raise InputError(
                 f"{where}: image {entry['image']!r} is also the image of camera "

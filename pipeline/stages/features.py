@@ -6,7 +6,6 @@ import logging
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +18,7 @@ from pipeline.frontend.features import (
     load_image,
 )
 from pipeline.frontend.store import Store, settings_key
+from pipeline.io.cameras import resolve_path
 from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import (
     finish_stage,
@@ -47,14 +47,14 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".p
 
 def _unreferenced_images(camera_set: CameraSet) -> list[str]:
     """Image files in the cameras' image folders that no camera names."""
-    named = {Path(c.image).resolve() for c in camera_set.cameras}
-    folders = {Path(c.image).resolve().parent for c in camera_set.cameras}
+    named = {resolve_path(c.image) for c in camera_set.cameras}
+    folders = {resolve_path(c.image).parent for c in camera_set.cameras}
     extra = []
     for d in sorted(folders):
         if not d.is_dir():
             continue
         for p in sorted(d.iterdir()):
-            if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() not in named:
+            if p.suffix.lower() in IMAGE_SUFFIXES and resolve_path(p) not in named:
                 extra.append(str(p))
     return extra
 

@@ -281,3 +281,83 @@ def test_make_camera_needs_exactly_one_gravity_form():
         make_camera("x", "x.png", k)
     with pytest.raises(InputError, match=r"camera 'x': give either"):
         make_camera("x", "x.png", k, down_cam=[0, 1, 0], tilt_rad=0.1, roll_rad=0.0)
+
+
+# --- non-finite and out-of-range per-camera numbers (issue 10, item 3) -----------------
+
+NAN = float("nan")
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (
+            lambda d: d["cameras"][0].update(tilt_deg=NAN),
+            r"camera 'a' \(cameras\[0\]\): tilt_deg = nan",
+        ),
+        (lambda d: d["cameras"][0].update(roll_deg=float("inf")), r"camera 'a'.*roll_deg = inf"),
+        (
+            lambda d: d["cameras"][1].update(gravity_sigma_deg=NAN),
+            r"camera 'b' \(cameras\[1\]\): gravity_sigma_deg = nan is not a finite number",
+        ),
+        (
+            lambda d: d["cameras"][1].update(gravity_sigma_deg=90.0),
+            r"camera 'b'.*gravity_sigma_deg = 90\.0 is out of range: expected \[0, 45\] deg",
+        ),
+        (
+            lambda d: d["cameras"][0].update(distortion=[NAN, 0.0, 0.0, 0.0]),
+            r"camera 'a'.*distortion\[0\] = nan is not a finite number",
+        ),
+        (
+            lambda d: d["cameras"][1].update(distortion=[0.0, 0.0, 0.0, float("-inf")]),
+            r"camera 'b'.*distortion\[3\] = -inf",
+        ),
+        (
+            lambda d: d["cameras"][0]["intrinsics"].update(fx=NAN),
+            r"camera 'a'.*intrinsics\.fx = nan",
+        ),
+        (
+            lambda d: d["cameras"][0]["intrinsics"].update(cy=NAN),
+            r"camera 'a'.*intrinsics\.cy = nan",
+        ),
+        (lambda d: d["cameras"][1].update(height_m=NAN), r"camera 'b'.*height_m = nan"),
+        (lambda d: d["cameras"][1].update(height_m=-2.0), r"camera 'b'.*height_m = -2\.0 must be"),
+        (
+            lambda d: d["cameras"][1].update(gravity=[0.0, NAN, 0.0]),
+            r"camera 'b'.*gravity .* not finite",
+        ),
+    ],
+)
+def test_non_finite_per_camera_values_are_refused_naming_the_camera(tmp_path, mutate, match):
+    doc = _doc()
+    mutate(doc)
+    path = tmp_path / "cams.yaml"
+    path.write_text(yaml.safe_dump(doc))  # NaN and infinity as YAML's .nan / .inf
+    with pytest.raises(InputError, match=r"cams\.yaml: " + match):
+        load_cameras(path)
+
+
+def test_nan_tilt_stops_calibrate_before_any_work_with_one_line(tmp_path, capsys):
+    """QA: a NaN tilt on one camera used to abort after matching with an unnamed G_u error."""
+    from pipeline.cli.main import main
+
+    doc = _doc()
+    doc["cameras"][0]["tilt_deg"] = NAN
+    (tmp_path / "cameras.yaml").write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out"
+    assert main(["calibrate", str(tmp_path), "--out", str(out)]) == 4
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "camera 'a' (cameras[0]): tilt_deg = nan" in err
+    assert not out.exists()
+
+
+def test_an_image_that_is_a_symlink_loop_is_left_out_with_a_reason(tmp_path):
+    from pipeline.frontend.features import load_image
+    from pipeline.io.cameras import resolve_path
+
+    (tmp_path / "a.png").symlink_to(tmp_path / "b.png")
+    (tmp_path / "b.png").symlink_to(tmp_path / "a.png")
+    cams = cameras_from_mapping(_doc(), source=tmp_path / "cameras.yaml")  # no traceback
+    assert cams["a"].image == tmp_path / "a.png" == resolve_path(tmp_path / "a.png")
+    with pytest.raises(InputError, match=r"camera 'a': image file .*a\.png is a broken symlink"):
+        load_image(cams["a"].image, camera_id="a")

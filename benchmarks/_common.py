@@ -16,13 +16,16 @@ Public API (small on purpose; other benchmark modules may use it):
   (``getrusage(RUSAGE_SELF).ru_maxrss`` of the child, which sees native allocations that
   ``tracemalloc`` misses).
 - :func:`trial_rng` -- the generator of one trial, seeded from ``(seed, *keys)``.
-- :func:`default_out_dir` -- ``benchmarks/results/<name>``.
+- :func:`default_out_dir` -- a fresh ``./bench-out/<name>-<UTC timestamp>/`` of the current
+  directory: a run without ``--out`` never writes into the committed ``benchmarks/results/``
+  (regenerating those is an explicit ``--out benchmarks/results/<name>``).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import datetime
 import gzip
 import importlib
 import importlib.metadata
@@ -77,9 +80,26 @@ _DEFAULT_PACKAGES = (
 )
 
 
-def default_out_dir(name: str) -> Path:
-    """The default output folder of benchmark ``name``: ``benchmarks/results/<name>``."""
-    return RESULTS_DIR / name
+def default_out_dir(name: str, *, now: datetime.datetime | None = None) -> Path:
+    """The output folder of benchmark ``name`` run without ``--out``: a fresh folder.
+
+    ``./bench-out/<name>-<UTC timestamp>/`` of the current directory (``-2``, ``-3``, ...
+    appended if that exists), never ``benchmarks/results/``: the committed results change
+    only by an explicit ``--out benchmarks/results/<name>``.
+
+    >>> t = datetime.datetime(2026, 1, 2, 3, 4, 5, tzinfo=datetime.timezone.utc)
+    >>> default_out_dir("paper", now=t).relative_to(Path.cwd()).as_posix()
+    'bench-out/paper-20260102T030405Z'
+    """
+    now = now or datetime.datetime.now(datetime.timezone.utc)
+    stamp = now.astimezone(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    base = Path.cwd() / "bench-out"
+    out = base / f"{name}-{stamp}"
+    n = 2
+    while out.exists():
+        out = base / f"{name}-{stamp}-{n}"
+        n += 1
+    return out
 
 
 def trial_rng(seed: int, *keys: int) -> np.random.Generator:

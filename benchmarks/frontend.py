@@ -31,7 +31,7 @@ image, both directions queried) and pre-emptive top-k matching (Wu 2013), and wr
 ``matcher_study.csv`` (the figures quoted in ``pipeline/frontend/matching.py``).
 
 Writes ``frontend.csv``, ``frontend_summary.txt`` and ``meta.json`` into ``--out``
-(default ``benchmarks/results/frontend``); the rendered datasets and the calibration
+(default a fresh ``./bench-out/frontend-<UTC time>/``); the rendered datasets and the calibration
 folders go to ``--work`` (default ``out/bench-frontend``, not committed).
 ``python -m benchmarks.frontend`` works too.
 """

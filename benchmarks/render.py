@@ -12,7 +12,7 @@ overlap, PNG files); with ``--check-matches`` (640 x 480 only), SIFT features pe
 and whether verified matches between true neighbours (within 45 deg of heading)
 connect the whole network.
 
-Outputs in ``--out`` (default ``benchmarks/results/render``): ``render.csv`` and
+Outputs in ``--out`` (default a fresh ``./bench-out/render-<UTC time>/``): ``render.csv`` and
 ``meta.json``. Also runnable as ``python -m benchmarks.render``.
 """
 

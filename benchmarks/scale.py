@@ -770,6 +770,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--trials {args.trials}: bench scale runs one trial per case")
     if args.budget_s <= 0:
         raise ConfigError(f"--budget-s {args.budget_s}: must be positive")
+    if args.replot and not args.out:
+        raise ConfigError("--replot needs --out (the folder holding scale.csv)")
     out = Path(args.out) if args.out else _common.default_out_dir("scale")
     if args.merge:
         if not args.out:

@@ -9,7 +9,10 @@
   whose views overlap, with the overlap fraction;
 - ``layout.yaml``: the effective layout (every default and the seed filled in), which
   renders the same dataset again;
-- ``render_report.json``: timings and counts.
+- ``render_report.json``: timings and counts;
+- ``camnet-manifest.json`` (``pipeline.stages.workdir.Manifest``): every file written
+  here, so that ``--force`` deletes these and never a file of the user's (a photo put
+  in ``DIR/images`` stays).
 
 Overlap of two views (``ground_truth.yaml`` pairs): the ground (z = 0) is sampled on a
 grid of step ``overlap_step_m``; a sample is seen by a camera when it projects inside
@@ -23,7 +26,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -39,6 +41,7 @@ from pipeline.io.cameras import make_camera, write_cameras
 from pipeline.io.ground_truth import ground_truth_camera, write_ground_truth
 from pipeline.scene.cameras import CameraSet
 from pipeline.scene.ground_truth import GroundTruth, GroundTruthPair
+from pipeline.stages.workdir import Manifest
 from synth.layout import STREAM_NOISE, STREAM_SENSOR, CameraPose, Layout, stream_rng
 from synth.render import Renderer, degrade_image, project_points
 from synth.scene import build_scene
@@ -176,18 +179,34 @@ def overlap_pairs(ids, masks: np.ndarray, min_overlap: float) -> tuple[GroundTru
     return tuple(pairs)
 
 
-def _prepare_out_dir(out_dir: Path, force: bool) -> None:
+def _prepare_out_dir(out_dir: Path, force: bool, targets: list[Path]) -> Manifest:
+    """Check ``out_dir``, clear what an earlier render recorded (``force``), record ``targets``.
+
+    Only files in the folder's manifest are deleted, so a stale image of an earlier
+    render cannot linger and a file of the user's is never touched. In a folder without
+    a manifest, ``force`` refuses to overwrite a file at one of ``targets`` unless the
+    folder is an older render (it holds ``render_report.json``).
+    """
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {out_dir}: exists and is not a folder")
+    manifest = Manifest(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()):
         if not force:
             raise InputError(f"--out {out_dir}: folder is not empty; pass --force to overwrite it")
-        # Only what a render writes is removed, so stale images cannot linger.
-        if (out_dir / "images").is_dir():
-            shutil.rmtree(out_dir / "images")
-        for name in OUTPUT_FILES:
-            (out_dir / name).unlink(missing_ok=True)
-    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+        if manifest.exists():
+            manifest.delete_recorded()
+        elif not (out_dir / "render_report.json").is_file():
+            clash = next((p for p in targets if p.exists()), None)
+            if clash is not None:
+                raise InputError(
+                    f"--out {out_dir} holds {clash.relative_to(out_dir)}, which camnet did not "
+                    "write; --force would overwrite it: move it or choose another folder"
+                )
+    try:
+        (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {out_dir}: cannot create the folder ({exc.strerror})") from None
+    return manifest.record(*targets)
 
 
 def _write_image(path: Path, rgb: np.ndarray, fmt: str, quality: int) -> None:
@@ -214,8 +233,8 @@ def render_dataset(
     out_dir : str or Path
         Created if missing; must be empty unless ``force``.
     force : bool
-        Overwrite a non-empty folder (removes its ``images/`` and the files in
-        :data:`OUTPUT_FILES`, nothing else).
+        Overwrite a non-empty folder: removes the files an earlier render recorded in
+        the folder's manifest, nothing else.
     progress : bool, optional
         Show a tqdm progress bar (default: when there are more than 8 cameras).
 
@@ -230,9 +249,12 @@ def render_dataset(
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    _prepare_out_dir(out_dir, force)
     ro = layout.render
     cams = layout.cameras
+    ext = "jpg" if ro.image_format == "jpeg" else "png"
+    targets = [out_dir / name for name in OUTPUT_FILES]
+    targets += [out_dir / "images" / f"{cam.id}.{ext}" for cam in cams]
+    _prepare_out_dir(out_dir, force, targets)
     t0 = time.perf_counter()
     scene = build_scene(np.array([c.position_m for c in cams]), layout.scene, layout.seed)
     t_scene = time.perf_counter() - t0
@@ -240,7 +262,6 @@ def render_dataset(
     sensor_rng = stream_rng(layout.seed, STREAM_SENSOR)
     samples = ground_samples(cams, ro.overlap_step_m, ro.overlap_range_m, scene.ground_bounds_m)
     masks = np.zeros((len(cams), len(samples)), bool)
-    ext = "jpg" if ro.image_format == "jpeg" else "png"
     known = []
     t_write = 0.0
     k0 = cams[0].intrinsics

@@ -3,8 +3,10 @@
 Each benchmark lives in ``benchmarks/<module>.py`` and offers ``add_arguments(parser)`` and
 ``run(args) -> int``; this command only wires them in. The modules are imported lazily, when
 the subcommand runs or its ``--help`` is built, so a missing one gives a one-line error
-instead of breaking ``camnet``. Common options: ``--out DIR`` (default
-``benchmarks/results/<name>``), ``--seed``, ``--trials``.
+instead of breaking ``camnet``. Common options: ``--out DIR`` (default: a fresh
+``./bench-out/<name>-<UTC timestamp>/`` of the current directory, never the committed
+``benchmarks/results/``; regenerate those with an explicit ``--out benchmarks/results/<name>``),
+``--seed``, ``--trials``.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ def add_parser(subparsers) -> None:
             "--out",
             default=None,
             metavar="DIR",
-            help=f"output folder (default benchmarks/results/{name})",
+            help=f"output folder (default: a fresh ./bench-out/{name}-<UTC time>/; the "
+            f"committed results are rewritten only by --out benchmarks/results/{name})",
         )
         sp.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
         sp.add_argument(

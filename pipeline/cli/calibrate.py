@@ -13,13 +13,21 @@ names, so ``--solver five-point`` equals ``--set two_view.route=five-point``.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import typing
 from pathlib import Path
 
 from pipeline.config import CamnetConfig, SO2Config, TwoViewConfig, load_config
+from pipeline.errors import InputError
 
-__all__ = ["add_parser", "build_config", "format_summary", "run_calibrate_command"]
+__all__ = [
+    "add_parser",
+    "build_config",
+    "check_path_text",
+    "format_summary",
+    "run_calibrate_command",
+]
 
 METHODS = typing.get_args(typing.get_type_hints(SO2Config)["method"])
 SOLVERS = typing.get_args(typing.get_type_hints(TwoViewConfig)["route"])
@@ -123,10 +131,39 @@ def format_summary(result: dict, out: Path, seconds: float) -> str:
     return "\n".join(lines)
 
 
+def check_path_text(path: str | os.PathLike | None, flag: str) -> None:
+    """InputError if ``path`` is not valid UTF-8 (result.json and report.md name it).
+
+    A name with a byte that is not UTF-8 reaches Python as a lone surrogate; found
+    here, before any work, instead of when the report is written at the end.
+    """
+    if path is None:
+        return
+    text = os.fsdecode(path)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        bad = exc.object[exc.start].encode("utf-8", "surrogateescape")
+        raise InputError(
+            f"{flag} {os.fsencode(text)!r}: the path is not valid UTF-8 (byte {bad!r} at "
+            f"character {exc.start}); rename it"
+        ) from None
+
+
 def run_calibrate_command(args: argparse.Namespace) -> int:
     """Handler of ``camnet calibrate``: validate, run every stage, print the summary."""
     from pipeline.stages.run import run_calibrate
 
+    for value, flag in (
+        (args.dataset, "DATASET_DIR"),
+        (args.out, "--out"),
+        (args.cameras, "--cameras"),
+        (args.ground_truth, "--ground-truth"),
+        (args.config, "--config"),
+    ):
+        check_path_text(value, flag)
+    if args.dataset:
+        check_path_text(Path(args.dataset).resolve(), "DATASET_DIR")
     config = build_config(args)
     t0 = time.perf_counter()
     run = run_calibrate(

@@ -2,6 +2,12 @@
 
 Commands stay thin: they parse arguments, validate inputs up front, and call a
 ``run_*`` function that tests call directly. Only here is logging configured.
+
+Every error ends as one line ``camnet COMMAND: error: ...`` and an exit code
+(``pipeline.errors.EXIT_CODES``): CamnetError by its class; a filesystem error not
+mapped where it happened (OSError: read-only mount, full disk, permissions) names its
+path and exits 4 like InputError; an input nested too deeply to parse
+(RecursionError) exits 3 like SchemaError.
 """
 
 from __future__ import annotations
@@ -9,10 +15,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from pipeline import __version__
-from pipeline.errors import EXIT_CODES, CamnetError
+from pipeline.errors import EXIT_CODES, CamnetError, InputError, SchemaError
 
 __all__ = ["COMMAND_MODULES", "build_parser", "main"]
 
@@ -62,6 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     except CamnetError as exc:
         print(f"camnet {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_CODES.get(type(exc), 1)
+    except OSError as exc:
+        where = f"{os.fsdecode(exc.filename)}: " if exc.filename is not None else ""
+        print(f"camnet {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_CODES[InputError]
+    except RecursionError:
+        print(
+            f"camnet {args.command}: error: an input is nested too deeply to read "
+            "(a JSON or YAML file with thousands of nested levels?)",
+            file=sys.stderr,
+        )
+        return EXIT_CODES[SchemaError]
     except KeyboardInterrupt:
         print(
             f"camnet {args.command}: interrupted; rerun the same command to resume", file=sys.stderr

@@ -109,7 +109,21 @@ def _to_npy(a: np.ndarray) -> bytes:
 
 
 def _from_npy(b: bytes) -> np.ndarray:
+    if not isinstance(b, bytes):
+        raise TypeError(f"expected .npy bytes, got {type(b).__name__}")
     return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def _matches_array(a: np.ndarray) -> np.ndarray:
+    if a.ndim != 2 or a.shape[1] != 2 or a.dtype != np.int32:
+        raise ValueError(f"matches must be (K, 2) int32, got {a.shape} {a.dtype}")
+    return a
+
+
+def _payload_dict(p: Any) -> dict:
+    if not isinstance(p, dict):
+        raise TypeError(f"two-view payload must be a JSON object, got {type(p).__name__}")
+    return p
 
 
 class Store:
@@ -175,13 +189,29 @@ class Store:
 
     def _put(self, sql: str, params: tuple) -> None:
         conn = self._conn
-        conn.execute("BEGIN IMMEDIATE")
         try:
-            conn.execute(sql, params)
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                conn.execute(sql, params)
+                conn.execute("COMMIT")
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+        except sqlite3.OperationalError as exc:  # disk full, read-only, I/O error
+            raise InputError(f"{self.path}: cannot write the store ({exc})") from None
+
+    def _decoded(self, table: str, key: str, decode):
+        """``decode()`` of a stored row; a corrupt row is a miss (recomputed), with a warning."""
+        try:
+            return decode()
+        except (ValueError, TypeError, EOFError, OSError, KeyError) as exc:
+            logger.warning(
+                "%s: %s row %s... is corrupt (%s); recomputing it", self.path, table, key[:12], exc
+            )
+            self.hits -= 1
+            self.misses += 1
+            return None
 
     def _get(self, sql: str, key: str):
         row = self._conn.execute(sql, (key,)).fetchone()
@@ -224,12 +254,16 @@ class Store:
         )
         if row is None:
             return None
-        return ImageFeatures(
-            keypoints_px=_from_npy(row[3]),
-            descriptors=_from_npy(row[4]),
-            detector=row[0],
-            width_px=int(row[1]),
-            height_px=int(row[2]),
+        return self._decoded(
+            "features",
+            key,
+            lambda: ImageFeatures(
+                keypoints_px=_from_npy(row[3]),
+                descriptors=_from_npy(row[4]),
+                detector=row[0],
+                width_px=int(row[1]),
+                height_px=int(row[2]),
+            ),
         )
 
     # -- matches ----------------------------------------------------------------
@@ -244,7 +278,9 @@ class Store:
     def get_matches(self, key: str) -> np.ndarray | None:
         """The matches stored under ``key``, or None."""
         row = self._get("SELECT matches FROM matches WHERE key = ?", key)
-        return None if row is None else _from_npy(row[0])
+        if row is None:
+            return None
+        return self._decoded("matches", key, lambda: _matches_array(_from_npy(row[0])))
 
     # -- two-view ---------------------------------------------------------------
 
@@ -258,4 +294,6 @@ class Store:
     def get_two_view(self, key: str) -> dict | None:
         """The two-view result stored under ``key``, or None."""
         row = self._get("SELECT payload FROM two_view WHERE key = ?", key)
-        return None if row is None else json.loads(row[0])
+        if row is None:
+            return None
+        return self._decoded("two_view", key, lambda: _payload_dict(json.loads(row[0])))

@@ -300,6 +300,8 @@ def read_measurements(path: str | Path) -> MeasurementRecords:
         raise SchemaError(
             f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
         ) from None
+    except RecursionError:
+        raise SchemaError(f"{path}: JSON nested too deeply to read") from None
     return measurements_from_json(data, str(path))
 
 

@@ -712,4 +712,6 @@ def load_result(path: str | Path) -> YawResult:
         raise SchemaError(
             f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
         ) from None
+    except RecursionError:
+        raise SchemaError(f"{path}: JSON nested too deeply to read") from None
     return result_from_json(data, str(path))

@@ -135,6 +135,8 @@ def load_truth(path: str | Path) -> TruthYaws:
             raise SchemaError(
                 f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
             ) from None
+        except RecursionError:
+            raise SchemaError(f"{path}: JSON nested too deeply to read") from None
     else:
         try:
             # The C loader when PyYAML has it: the pure-Python one needs ~1 ms per camera.

@@ -131,9 +131,20 @@ def run_calibrate(
             f"--out {wd.root} is not empty and not a camnet output folder; "
             "choose another folder or pass --force"
         )
+    if force and wd.foreign_outputs():
+        first = wd.foreign_outputs()[0].relative_to(wd.root)
+        raise InputError(
+            f"--out {wd.root} holds {first}, which camnet did not write; --force would "
+            "overwrite it: move it or choose another folder"
+        )
+    with wd.lock():  # a second run on this folder refuses at once, naming this one
+        return _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, config, force)
+
+
+def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, config, force):
     if force:
-        wd.clear_outputs()
-    wd.root.mkdir(parents=True, exist_ok=True)
+        wd.clear_outputs()  # only what camnet recorded in its manifest
+    wd.record_outputs(*wd.store_paths, wd.measurements_path)
     wd.save_json(
         "inputs",
         {

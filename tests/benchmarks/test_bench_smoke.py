@@ -619,3 +619,68 @@ def test_small_grids_timing_rows():
     ]
     assert all(r["median_ms"] > 0 for r in rows)
     assert [r["ratio"] for r in rows if r["method"] == "minimal-cycles"] == [1.0, 1.0]
+
+
+def _tree_digest(folder: Path) -> dict:
+    import hashlib
+
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_bench_without_out_writes_a_fresh_folder_never_the_committed_results(
+    tmp_path, monkeypatch, capsys
+):
+    """QA: the README's ``camnet bench paper --trials 20`` overwrote benchmarks/results/paper."""
+    from pipeline.cli.main import main
+
+    committed = _common.RESULTS_DIR / "paper"
+    before = _tree_digest(committed)
+    monkeypatch.chdir(tmp_path)
+    argv = [
+        "bench",
+        "paper",
+        "--trials",
+        "1",
+        "--sizes",
+        "3",
+        "--sizes-large-noise",
+        "3",
+        "--methods",
+        "minimal-cycles",
+        "--no-plots",
+        "--no-references",
+    ]
+    assert main(argv) == 0
+    assert main(argv) == 0  # a second run: another fresh folder, the first one kept
+    capsys.readouterr()
+    runs = sorted((tmp_path / "bench-out").iterdir())
+    assert len(runs) == 2 and all(r.name.startswith("paper-2") for r in runs)
+    assert all((r / "summary.csv").is_file() for r in runs)
+    assert _tree_digest(committed) == before
+
+
+def test_every_benchmark_defaults_to_the_fresh_folder():
+    """Every ``camnet bench`` module takes its default from ``_common.default_out_dir``."""
+    import datetime
+
+    from pipeline.cli.bench import BENCHMARKS
+
+    for name, (module, _) in BENCHMARKS.items():
+        src = (Path(_common.__file__).parent / f"{module.split('.')[1]}.py").read_text()
+        assert "_common.default_out_dir(" in src, name
+        assert "RESULTS_DIR" not in src, name
+    t = datetime.datetime(2026, 5, 1, 12, 0, 0, tzinfo=datetime.timezone.utc)
+    out = _common.default_out_dir("scale", now=t)
+    assert out == Path.cwd() / "bench-out" / "scale-20260501T120000Z"
+    assert _common.RESULTS_DIR not in out.parents
+
+
+def test_scale_replot_needs_an_explicit_out(capsys):
+    from pipeline.cli.main import main
+
+    assert main(["bench", "scale", "--replot"]) == 2
+    assert "--replot needs --out" in capsys.readouterr().err

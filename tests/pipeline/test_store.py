@@ -87,7 +87,7 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(InputError, match=r"cannot write .*r\.json: disk full"):  # one line
         atomic_write_text(p, "new")
     assert p.read_text() == "old"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["r.json"]  # no temp left

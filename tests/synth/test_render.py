@@ -335,10 +335,24 @@ def test_dataset_files_determinism_and_conventions(require_gl, tmp_path):
     assert load_layout(out / "layout.yaml").spec == layout.spec
     with pytest.raises(InputError, match=r"folder is not empty; pass --force"):
         render_dataset(layout, out, progress=False)
+    # --force deletes what a render wrote (an image of a camera no longer in the layout,
+    # as an earlier render recorded it), never the user's own photo or notes.
+    from pipeline.stages.workdir import Manifest
+
     (out / "images" / "stale.png").write_bytes(b"x")
+    Manifest(out).record(out / "images" / "stale.png")
+    (out / "images" / "my_photo.jpg").write_bytes(b"the user's photo")
     (out / "notes.txt").write_text("mine")
     render_dataset(layout, out, force=True, progress=False)
     assert not (out / "images" / "stale.png").exists() and (out / "notes.txt").exists()
+    assert (out / "images" / "my_photo.jpg").read_bytes() == b"the user's photo"
+    assert (out / "images" / "cam_00.png").is_file()
+    foreign = tmp_path / "foreign"
+    (foreign / "images").mkdir(parents=True)
+    (foreign / "images" / "cam_01.png").write_bytes(b"the user's")
+    with pytest.raises(InputError, match=r"holds images/cam_01\.png, which camnet did not write"):
+        render_dataset(layout, foreign, force=True, progress=False)
+    assert (foreign / "images" / "cam_01.png").read_bytes() == b"the user's"
 
 
 def test_image_degradations(require_gl, rng):

@@ -262,6 +262,10 @@ class FeaturesConfig(_CheckedSection):
     # Threads detecting features of images in parallel (0: one per CPU); does not change
     # the features (and is not part of their store key).
     workers: int = ranged(0, ge=0, le=MAX_WORKERS)
+    # Two images whose 32 x 24 thumbnails differ by at most this RMS (grey levels) are one
+    # image given to two cameras: both are left out (pipeline/frontend/duplicates.py;
+    # identical files always are). 0: identical files only. Not part of the store key.
+    duplicate_max_rms_grey: float = ranged(2.0, ge=0, le=255)
 
 
 @dataclass(frozen=True)

@@ -155,7 +155,7 @@ def load_image(path: str | Path, *, camera_id: str = "?") -> LoadedImage:
 
 
 #: ``FeaturesConfig`` fields that do not change the features (kept out of their store key).
-_NOT_IN_KEY = ("workers",)
+_NOT_IN_KEY = ("workers", "duplicate_max_rms_grey")
 
 
 def feature_settings(config: FeaturesConfig) -> dict:

@@ -11,6 +11,7 @@ import numpy as np
 
 from pipeline.config import CamnetConfig
 from pipeline.errors import InputError
+from pipeline.frontend.duplicates import find_duplicates, thumbnail
 from pipeline.frontend.features import (
     ImageFeatures,
     detect_features,
@@ -94,6 +95,7 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
     seconds = []
     cpu_seconds = []
     n = len(cams.cameras)
+    thumbs: list = [None] * n  # for the duplicate-image test
     bar = progress(range(n), n, "features")
     with Store(workdir.store_path) as store, ThreadPoolExecutor(workers) as pool:
         loads: deque = deque()
@@ -135,6 +137,7 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
                     logger.warning("%s", entry["reason"])
                     bar.update(1)
                     continue
+                thumbs[i] = thumbnail(img.gray)
                 key = settings_key("features", image=img.sha256, features=feature_settings(fcfg))
                 entry.update(sha256=img.sha256, features_key=key)
                 feats = store.get_features(key)
@@ -152,6 +155,7 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
             for fut in [*loads, *(d[3] for d in detects)]:
                 fut.cancel()
             bar.close()
+    _reject_duplicates(entries, thumbs, fcfg.duplicate_max_rms_grey)
     extra = _unreferenced_images(cams)
     for p in extra:
         logger.warning("image %s has no camera in %s; ignored", p, cams.source)
@@ -188,6 +192,27 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
         cached,
     )
     return report
+
+
+def _reject_duplicates(entries: list[dict], thumbs: list, max_rms_grey: float) -> None:
+    """Leave out both cameras of every identical or near-identical image pair, with a reason."""
+    sha = [e.get("sha256") if e["status"] == "ok" else None for e in entries]
+    for d in find_duplicates(sha, thumbs, max_rms_grey):
+        how = (
+            "the same file content (SHA-256)"
+            if d.kind == "identical"
+            else f"near-identical: RMS difference {d.rms_grey:.2f} grey levels on a 32 x 24 "
+            f"thumbnail <= features.duplicate_max_rms_grey"
+        )
+        for me, other in ((entries[d.a], entries[d.b]), (entries[d.b], entries[d.a])):
+            why = (
+                f"camera {me['id']!r}: image {me['image']} and camera {other['id']!r}'s image "
+                f"{other['image']} are one image ({how}); both cameras left out, since one "
+                "image cannot give two cameras' yaws"
+            )
+            me["reason"] = why if me["status"] == "ok" else f"{me['reason']}; {why}"
+            me["status"] = "rejected"
+            logger.warning("%s", why)
 
 
 def _feature_status(entry: dict, feats: ImageFeatures) -> None:

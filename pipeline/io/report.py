@@ -317,6 +317,17 @@ def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:
     for c in cameras:
         if c["status"] != "estimated":
             notes.append(f"camera {c['id']!r} {c['status']}: {c.get('reason', '')}".rstrip(": "))
+    anchor = cams.anchor
+    if est["components"] and est["components"][0]["anchor"] != cams.anchor:
+        # The named anchor is in no estimated component (e.g. it has no image): the yaws
+        # are relative to the first component's anchor; name that one, and say why.
+        anchor = est["components"][0]["anchor"]
+        named = next(c for c in cameras if c["id"] == cams.anchor)
+        notes.insert(
+            0,
+            f"anchor {cams.anchor!r} (named in {inputs['cameras']}) is {named['status']}, so "
+            f"the yaws are relative to camera {anchor!r} instead",
+        )
     if len(est["components"]) > 1:
         notes.append(
             f"{len(est['components'])} components, each with its own anchor "
@@ -327,7 +338,7 @@ def _build_result(workdir: WorkDir, config: CamnetConfig, gt, gt_path) -> dict:
         "camnet_version": __version__,
         "method": config.so2.method,
         "tree": config.so2.tree,
-        "anchor": cams.anchor,
+        "anchor": anchor,
         "input": str(inputs["cameras"]),
         "cameras": cameras,
         "edges": out_edges,

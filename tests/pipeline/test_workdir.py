@@ -313,3 +313,31 @@ def test_image_symlink_loop_and_corrupt_store_row(tmp_path, capsys, caplog):
     report = json.loads((out / "reports" / "features.json").read_text())
     assert report["computed"] == 1 and report["from_store"] == 4  # the corrupt row recomputed
     assert "is corrupt" in caplog.text
+
+
+# --- the anchor actually used ---------------------------------------------------------
+
+
+def test_an_anchor_without_image_is_replaced_and_the_result_says_so(tmp_path, capsys):
+    """QA: the named anchor had no image, yet result.json still named it."""
+    import yaml
+
+    dataset, run = calibrated_room()
+    ds, out = tmp_path / "dataset", tmp_path / "out"
+    shutil.copytree(dataset, ds)
+    shutil.copytree(run.workdir.root, out)
+    doc = yaml.safe_load((ds / "cameras.yaml").read_text())
+    doc["anchor"] = "cam_03"
+    (ds / "cameras.yaml").write_text(yaml.safe_dump(doc))
+    (ds / "images" / "cam_03.png").unlink()
+    assert main(["calibrate", str(ds), "--out", str(out), "--set", "report.plots=false"]) == 0
+    capsys.readouterr()
+    result = json.loads((out / "result.json").read_text())
+    cams = {c["id"]: c for c in result["cameras"]}
+    assert cams["cam_03"]["status"] == "no_image"
+    assert result["anchor"] == "cam_00" == result["components"][0]["anchor"]
+    assert cams["cam_00"]["yaw_rad"] == 0.0
+    assert result["notes"][0].startswith("anchor 'cam_03' (named in ")
+    assert result["notes"][0].endswith(
+        "is no_image, so the yaws are relative to camera 'cam_00' instead"
+    )

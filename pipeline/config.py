@@ -230,6 +230,10 @@ class MeasurementsConfig(_CheckedSection):
     # variances up to a common scale: sigmas scaled by the a posteriori variance factor of
     # their component, none on a tree) or "inverse_variance" (exact, in rad^-2).
     weight_scale: Literal["relative", "inverse_variance"] = "relative"
+    # Largest ratio of two edge weights in one file: beyond it the least squares cannot
+    # resolve the small weights in float64 and the sigmas lose meaning (a weight of 1e300
+    # beside weights of 1 gave a sigma of 2e135 deg). Refused, naming the edge.
+    max_weight_ratio: float = ranged(1e12, gt=1)
 
 
 # --- front end: features, matching, verify, report (helper "frontend") ------------------

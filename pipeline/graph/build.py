@@ -338,6 +338,14 @@ def build_graph(
             f"{src}: {records.edge_label(i)}: weight = {float(w[i])!r}; weights must be positive "
             f"finite numbers (inverse variances){_more(n, 'edges')}"
         )
+    if len(w) and w.max() > config.max_weight_ratio * w.min():
+        i, j = int(np.argmax(w)), int(np.argmin(w))
+        raise InputError(
+            f"{src}: {records.edge_label(i)}: weight = {float(w[i])!r} is "
+            f"{w[i] / w[j]:.3g} times the weight of {records.edge_label(j)} "
+            f"({float(w[j])!r}); at most measurements.max_weight_ratio = "
+            f"{config.max_weight_ratio:g} apart (weights are inverse variances)"
+        )
     eta = wrap(eta)
 
     # --- merge duplicate and reversed edges -------------------------------------------

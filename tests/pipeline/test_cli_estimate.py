@@ -550,3 +550,26 @@ def test_yaw_sigma_with_inverse_variance_weights(tmp_path):
     r = cmd.run_estimate(m, tmp_path / "r.json", force=True)
     assert [c.yaw_sigma_deg for c in r.cameras] == [None, None, None]
     assert r.components[0].variance_factor is None
+
+
+def test_a_weight_1e300_beside_weights_of_1_is_refused_naming_the_edge(tmp_path, capsys):
+    """QA: such a weight gave a sigma of 2e135 deg without complaint."""
+    import json
+
+    from pipeline.cli.main import main
+
+    m = tmp_path / "m.json"
+    edges = [
+        {"source": "a", "target": "b", "eta_rad": 0.1, "weight": 1e300},
+        {"source": "b", "target": "c", "eta_rad": 0.2},
+        {"source": "c", "target": "a", "eta_rad": -0.3},
+    ]
+    m.write_text(json.dumps({"cameras": ["a", "b", "c"], "edges": edges}))
+    assert main(["estimate", str(m), "--out", str(tmp_path / "r.json")]) == 4
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "edges[0] ('a' -> 'b'): weight = 1e+300 is 1e+300 times the weight of edges[1]" in err
+    assert "measurements.max_weight_ratio = 1e+12" in err
+    edges[0]["weight"] = 1e11  # within the ratio: estimated
+    m.write_text(json.dumps({"cameras": ["a", "b", "c"], "edges": edges}))
+    assert main(["estimate", str(m), "--out", str(tmp_path / "r.json")]) == 0

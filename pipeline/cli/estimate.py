@@ -423,6 +423,7 @@ def build_result(
         residual_max_deg=float(np.rad2deg(np.max(np.abs(finite)))) if finite.size else None,
     )
     all_notes = [str(n) for n in (build_info.notes if build_info else ())]
+    all_notes += estimate.convergence_notes() if hasattr(estimate, "convergence_notes") else []
     if truth:
         k_metrics, k_notes = k_and_theory_metrics(
             graph, estimate, true_rel, noise_sigma_rad, k_hat=k_arr

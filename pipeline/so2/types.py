@@ -142,6 +142,21 @@ class NetworkEstimate:
     infos: tuple
     timing_s: dict
 
+    def convergence_notes(self) -> list[str]:
+        """One note per component whose iterative solver stopped at its iteration cap.
+
+        Such a component's yaws are returned (an iterate, not a failure) but may be off;
+        the note goes into result.json (issue 10: FL at its cap left only a log line).
+        """
+        return [
+            f"component {c}: the {info.solver} solver of {info.method} stopped after "
+            f"{info.iterations} iterations without converging (residual "
+            f"{info.solver_residual:.3g}); its yaws may be off: raise the iteration cap "
+            "(e.g. so2.fl_max_iterations) or use another method"
+            for c, info in enumerate(self.infos)
+            if info is not None and not info.converged
+        ]
+
     @property
     def num_components(self) -> int:
         return int(self.component_anchor.shape[0])

@@ -89,7 +89,13 @@ def _network_to_plain(net, graph: MeasurementGraph) -> dict:
         if comp_edges[c] > 0
     ]
     timing = {k: float(v) for k, v in net.timing_s.items()}
-    return {"cameras": cams, "edges": edges, "components": components, "timing_s": timing}
+    return {
+        "cameras": cams,
+        "edges": edges,
+        "components": components,
+        "timing_s": timing,
+        "solver_notes": net.convergence_notes(),
+    }
 
 
 def _estimate_components(graph: MeasurementGraph, so2_config) -> dict:
@@ -190,7 +196,7 @@ def run_estimate(workdir: WorkDir, config: CamnetConfig) -> dict:
     est = _estimate_components(graph, config.so2)
     est["kept_edges"] = kept
     est["dropped_edges"] = res_dropped
-    est["notes"] = notes
+    est["notes"] = notes + est.pop("solver_notes", [])
     cameras = []
     for i, c in enumerate(cams.cameras):
         e = est["cameras"][i]

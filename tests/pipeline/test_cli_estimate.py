@@ -573,3 +573,23 @@ def test_a_weight_1e300_beside_weights_of_1_is_refused_naming_the_edge(tmp_path,
     edges[0]["weight"] = 1e11  # within the ratio: estimated
     m.write_text(json.dumps({"cameras": ["a", "b", "c"], "edges": edges}))
     assert main(["estimate", str(m), "--out", str(tmp_path / "r.json")]) == 0
+
+
+def test_fl_stopped_by_its_iteration_cap_says_so_in_the_result(tmp_path, capsys):
+    """QA: FL at its cap left only a log line, nothing in result.json."""
+    import json
+    from pathlib import Path
+
+    from pipeline.cli.main import main
+
+    m = Path(__file__).resolve().parents[2] / "configs" / "examples" / "measurements_grid4.json"
+    out = tmp_path / "r.json"
+    argv = ["estimate", str(m), "--out", str(out), "--method", "fl"]
+    assert main([*argv, "--set", "so2.fl_max_iterations=3"]) == 0
+    notes = json.loads(out.read_text())["notes"]
+    capped = [n for n in notes if "without converging" in n]
+    assert len(capped) == 1 and capped[0].startswith("component 0: the ")
+    assert "stopped after 3 iterations" in capped[0] and "so2.fl_max_iterations" in capped[0]
+    assert "without converging" in capsys.readouterr().out  # printed with the notes
+    assert main([*argv, "--force"]) == 0  # the default cap converges: no such note
+    assert not [n for n in json.loads(out.read_text())["notes"] if "without converging" in n]

@@ -341,3 +341,13 @@ def test_an_anchor_without_image_is_replaced_and_the_result_says_so(tmp_path, ca
     assert result["notes"][0].endswith(
         "is no_image, so the yaws are relative to camera 'cam_00' instead"
     )
+
+
+def test_calibrate_with_fl_at_its_cap_says_so_in_result_json(tmp_path, capsys):
+    ds, out = _resumable_copy(tmp_path)
+    argv = ["calibrate", str(ds), "--out", str(out), "--method", "fl"]
+    argv += ["--set", "so2.fl_max_iterations=1", "--set", "report.plots=false"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    notes = json.loads((out / "result.json").read_text())["notes"]
+    assert any(n.startswith("component 0: ") and "after 1 iterations" in n for n in notes)

@@ -196,7 +196,9 @@ def run_features(workdir: WorkDir, config: CamnetConfig) -> dict:
 
 def _reject_duplicates(entries: list[dict], thumbs: list, max_rms_grey: float) -> None:
     """Leave out both cameras of every identical or near-identical image pair, with a reason."""
-    sha = [e.get("sha256") if e["status"] == "ok" else None for e in entries]
+    ok = [e["status"] == "ok" for e in entries]  # no keypoints: already left out, as such
+    sha = [e.get("sha256") if k else None for e, k in zip(entries, ok, strict=True)]
+    thumbs = [t if k else None for t, k in zip(thumbs, ok, strict=True)]
     for d in find_duplicates(sha, thumbs, max_rms_grey):
         how = (
             "the same file content (SHA-256)"

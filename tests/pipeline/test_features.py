@@ -185,6 +185,7 @@ def test_feature_settings_leave_out_only_the_thread_count():
     from pipeline.frontend.features import feature_settings
 
     s = feature_settings(FeaturesConfig(workers=3))
-    assert set(s) == {f.name for f in dataclasses.fields(FeaturesConfig)} - {"workers"}
+    not_in_key = {"workers", "duplicate_max_rms_grey"}  # neither changes the features
+    assert set(s) == {f.name for f in dataclasses.fields(FeaturesConfig)} - not_in_key
     assert s == feature_settings(FeaturesConfig())
     assert s != feature_settings(FeaturesConfig(max_features=10))

@@ -131,7 +131,8 @@ def load_image(path: str | Path, *, camera_id: str = "?") -> LoadedImage:
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"camera {camera_id!r}: image file {path} does not exist")
+        what = "is a broken symlink or a symlink loop" if path.is_symlink() else "does not exist"
+        raise InputError(f"camera {camera_id!r}: image file {path} {what}")
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -154,7 +155,7 @@ def load_image(path: str | Path, *, camera_id: str = "?") -> LoadedImage:
 
 
 #: ``FeaturesConfig`` fields that do not change the features (kept out of their store key).
-_NOT_IN_KEY = ("workers",)
+_NOT_IN_KEY = ("workers", "duplicate_max_rms_grey")
 
 
 def feature_settings(config: FeaturesConfig) -> dict:

@@ -373,6 +373,18 @@ def build_result(
         residual_max_deg=float(np.rad2deg(np.max(np.abs(finite)))) if finite.size else None,
     )
     all_notes = [str(n) for n in (build_info.notes if build_info else ())]
+    all_notes += estimate.convergence_notes()
+    anchor = ids[graph.anchor]
+    if multi and comp[graph.anchor] not in multi:
+        # The named anchor is in no estimated component (e.g. it has no image): the yaws of
+        # the first component are relative to its own anchor; name that one, and say why.
+        anchor = ids[int(anchors[multi[0]])]
+        why = camera_status[graph.anchor] if camera_status is not None else "not connected"
+        all_notes.insert(
+            0,
+            f"anchor {ids[graph.anchor]!r} is {why}, so the yaws are relative to camera "
+            f"{anchor!r} instead",
+        )
     if truth:
         k_metrics: dict = {}
         if np.isfinite(true_rel).all():
@@ -400,7 +412,7 @@ def build_result(
     return YawResult(
         method=config.so2.method,
         tree=config.so2.tree,
-        anchor=ids[graph.anchor],
+        anchor=anchor,
         cameras=tuple(cameras),
         edges=edges,
         dropped_edges=tuple(dropped_edges),

@@ -14,6 +14,7 @@ radians on writing and ignored on reading (the radians are the data).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -43,6 +44,7 @@ __all__ = [
     "compile_record_check",
     "dumps_records",
     "load_result",
+    "os_error_message",
     "result_from_json",
     "result_to_json",
     "validate_records",
@@ -642,15 +644,27 @@ def dumps_records(data: dict) -> str:
     return "{\n" + ",\n".join(parts) + "\n}\n"
 
 
+def os_error_message(exc: OSError, path: str | Path | None = None) -> str:
+    """One line for an OSError: the path it concerns and the system's reason.
+
+    >>> os_error_message(OSError(28, "No space left on device"), "/out/result.json")
+    '/out/result.json: No space left on device'
+    """
+    where = path if path is not None else exc.filename
+    reason = exc.strerror or str(exc)
+    return f"{os.fsdecode(where)}: {reason}" if where is not None else reason
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically: a temporary file in the same folder, flushed
     and fsynced, then ``os.replace``. Readers never see a half-written file; an
-    interrupted write leaves the old file (if any) intact.
+    interrupted write leaves the old file (if any) intact. Missing folders are created.
 
     Raises
     ------
     InputError
-        The folder does not exist or is not writable.
+        On any filesystem error (a file where a folder should be, a read-only mount, a full
+        disk), as one line naming the path.
 
     Examples
     --------
@@ -661,21 +675,22 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     (b'hi', ['a.txt'])
     """
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(f"{path}: folder {folder} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
-        raise InputError(f"{path}: cannot write in {folder} ({exc.strerror})") from None
+        raise InputError(f"cannot write {os_error_message(exc, path)}") from None
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as exc:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {os_error_message(exc, path)}") from None
         raise
     return path
 
@@ -726,4 +741,6 @@ def load_result(path: str | Path) -> YawResult:
         raise SchemaError(
             f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
         ) from None
+    except RecursionError:
+        raise SchemaError(f"{path}: JSON nested too deeply to read") from None
     return result_from_json(data, str(path))

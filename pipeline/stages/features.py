@@ -6,12 +6,12 @@ import logging
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
 from pipeline.config import FeaturesConfig
 from pipeline.errors import InputError
+from pipeline.frontend.duplicates import find_duplicates, thumbnail
 from pipeline.frontend.features import (
     ImageFeatures,
     detect_features,
@@ -19,6 +19,7 @@ from pipeline.frontend.features import (
     load_image,
 )
 from pipeline.frontend.store import Store, settings_key
+from pipeline.io.cameras import resolve_path
 from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import (
@@ -48,14 +49,14 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".p
 
 def _unreferenced_images(camera_set: CameraSet) -> list[str]:
     """Image files in the cameras' image folders that no camera names."""
-    named = {Path(c.image).resolve() for c in camera_set.cameras}
-    folders = {Path(c.image).resolve().parent for c in camera_set.cameras}
+    named = {resolve_path(c.image) for c in camera_set.cameras}
+    folders = {resolve_path(c.image).parent for c in camera_set.cameras}
     extra = []
     for d in sorted(folders):
         if not d.is_dir():
             continue
         for p in sorted(d.iterdir()):
-            if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() not in named:
+            if p.suffix.lower() in IMAGE_SUFFIXES and resolve_path(p) not in named:
                 extra.append(str(p))
     return extra
 
@@ -94,6 +95,7 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
     seconds = []
     cpu_seconds = []
     n = len(cams.cameras)
+    thumbs: list = [None] * n  # for the duplicate-image test
     bar = progress(range(n), n, "features")
     with Store(workdir.store_path) as store, ThreadPoolExecutor(workers) as pool:
         loads: deque = deque()
@@ -135,6 +137,7 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
                     logger.warning("%s", entry["reason"])
                     bar.update(1)
                     continue
+                thumbs[i] = thumbnail(img.gray)
                 key = settings_key("features", image=img.sha256, features=feature_settings(fcfg))
                 entry.update(sha256=img.sha256, features_key=key)
                 feats = store.get_features(key)
@@ -152,6 +155,7 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
             for fut in [*loads, *(d[3] for d in detects)]:
                 fut.cancel()
             bar.close()
+    _reject_duplicates(entries, thumbs, fcfg.duplicate_max_rms_grey)
     extra = _unreferenced_images(cams)
     for p in extra:
         logger.warning("image %s has no camera in %s; ignored", p, cams.source)
@@ -189,6 +193,29 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
         cached,
     )
     return output
+
+
+def _reject_duplicates(entries: list[dict], thumbs: list, max_rms_grey: float) -> None:
+    """Leave out both cameras of every identical or near-identical image pair, with a reason."""
+    ok = [e["status"] == "ok" for e in entries]  # no keypoints: already left out, as such
+    sha = [e.get("sha256") if k else None for e, k in zip(entries, ok, strict=True)]
+    thumbs = [t if k else None for t, k in zip(thumbs, ok, strict=True)]
+    for d in find_duplicates(sha, thumbs, max_rms_grey):
+        how = (
+            "the same file content (SHA-256)"
+            if d.kind == "identical"
+            else f"near-identical: RMS difference {d.rms_grey:.2f} grey levels on a 32 x 24 "
+            f"thumbnail <= features.duplicate_max_rms_grey"
+        )
+        for me, other in ((entries[d.a], entries[d.b]), (entries[d.b], entries[d.a])):
+            why = (
+                f"camera {me['id']!r}: image {me['image']} and camera {other['id']!r}'s image "
+                f"{other['image']} are one image ({how}); both cameras left out, since one "
+                "image cannot give two cameras' yaws"
+            )
+            me["reason"] = why if me["status"] == "ok" else f"{me['reason']}; {why}"
+            me["status"] = "rejected"
+            logger.warning("%s", why)
 
 
 def _feature_status(entry: dict, feats: ImageFeatures) -> None:

@@ -156,10 +156,10 @@ def run_calibrate(
             "overwrite it: move it or choose another folder"
         )
     with wd.lock():  # a second run on this folder refuses at once, naming this one
-        return _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, config, force)
+        return _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, force)
 
 
-def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, config, force):
+def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, force):
     if force:
         wd.clear_outputs()  # only what camnet recorded in its manifest
     wd.root.mkdir(parents=True, exist_ok=True)

@@ -80,8 +80,7 @@ class Faults:
             raise ConfigError(f"stop round {self.stop_round}: rounds start at 1")
         if self.rejoin_round is not None and self.rejoin_round <= self.stop_round:
             raise ConfigError(
-                f"rejoin round {self.rejoin_round} must come after the stop round "
-                f"{self.stop_round}"
+                f"rejoin round {self.rejoin_round} must come after the stop round {self.stop_round}"
             )
         if self.max_rounds < 1:
             raise ConfigError(f"max rounds {self.max_rounds}: give 1 or more")
@@ -340,7 +339,9 @@ def run_dataflow(
     if never.size:
         lost_words = f"{never.size} of {k_msgs} messages never delivered"
         more = describe(never) if describe is not None else ""
-        reason = f"{reason or 'agents waiting for messages never sent'}: {lost_words}" + (f" ({more})" if more else "")
+        reason = f"{reason or 'agents waiting for messages never sent'}: {lost_words}" + (
+            f" ({more})" if more else ""
+        )
     total_sent = int(sent.sum())
     counts = stage_counts(
         last if reason is None else r,

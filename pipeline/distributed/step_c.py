@@ -297,9 +297,7 @@ def run_synchronised(
         r += 1
         g = clock.round + r
         down = clock.down_at(g)
-        awake = (
-            np.ones(n, dtype=bool) if f.activation >= 1 else clock.rng.random(n) < f.activation
-        )
+        awake = np.ones(n, dtype=bool) if f.activation >= 1 else clock.rng.random(n) < f.activation
         if down >= 0:
             awake[down] = False
         owed = dlv + 1 <= np.minimum(it[nbr], target - 1)

@@ -63,8 +63,10 @@ class _Payloads:
     def __init__(self, src: np.ndarray, n_agents: int, dtype=np.float64):
         self.src = src
         self.out_ptr, self.out_ids = _csr(src, n_agents)
-        self.value = np.full(src.shape[0], np.nan) if dtype == np.float64 else np.zeros(
-            src.shape[0], dtype=dtype
+        self.value = (
+            np.full(src.shape[0], np.nan)
+            if dtype == np.float64
+            else np.zeros(src.shape[0], dtype=dtype)
         )
 
     def send(self, agents: np.ndarray, per_agent_value: np.ndarray) -> None:

@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "pipeline.commands.render",
     "pipeline.commands.calibrate",
     "pipeline.commands.estimate",
+    "pipeline.commands.simulate",
     "pipeline.commands.bench",
 )
 

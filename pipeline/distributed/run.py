@@ -31,6 +31,7 @@ from pipeline.cycles import minimal_cycles
 from pipeline.distributed.minimal_cycles import minimal_cycles_k
 from pipeline.distributed.simulator import Clock, Faults, StageCounts, stage_counts
 from pipeline.distributed.step_c import (
+    STEP_C_METHODS,
     StepCProblem,
     iterate,
     run_synchronised,
@@ -165,6 +166,10 @@ def simulate(
     if algorithm not in ALGORITHMS:
         raise ConfigError(
             f"algorithm {algorithm!r} is not one of {', '.join(map(repr, ALGORITHMS))}"
+        )
+    if step_c not in STEP_C_METHODS:
+        raise ConfigError(
+            f"step C method {step_c!r} is not one of {', '.join(map(repr, STEP_C_METHODS))}"
         )
     if not tolerance_rad > 0:
         raise ConfigError(f"tolerance {tolerance_rad} rad: give a positive number")

@@ -1,0 +1,126 @@
+"""Tests of ``camnet simulate`` (pipeline/commands/simulate.py): round trip, schema, errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import cli
+from pipeline.angles import wrap
+from pipeline.commands.estimate import run_estimate
+from pipeline.config import CamnetConfig, SO2Config
+from pipeline.io.measurements import write_measurements
+from pipeline.io.schema import validate
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture
+def grid_file(tmp_path, rng):
+    from synth.measurements import make_measurements, square_grid
+
+    g, _ = make_measurements(square_grid(n=5), rng=rng, eps_bar=0.05, flip_fraction=0.3)
+    path = tmp_path / "m.json"
+    write_measurements(path, g)
+    return path
+
+
+@pytest.mark.parametrize("algorithm", ["tree", "minimal-cycles"])
+def test_round_trip_equals_estimate(tmp_path, grid_file, algorithm, capsys):
+    out = tmp_path / "sim.json"
+    rc = cli.main(["simulate", str(grid_file), "--algorithm", algorithm, "--out", str(out)])
+    assert rc == 0
+    assert "max |yaw - centralised|" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    validate(data, "simulation_result", str(out))
+    est = run_estimate(
+        grid_file,
+        tmp_path / "est.json",
+        config=CamnetConfig(so2=SO2Config(method=algorithm)),
+    )
+    yaw_sim = np.array([c["yaw_rad"] for c in data["cameras"]])
+    yaw_est = np.array([c.yaw_rad for c in est.cameras])
+    assert [c["id"] for c in data["cameras"]] == [c.id for c in est.cameras]
+    assert np.max(np.abs(wrap(yaw_sim - yaw_est))) < 1e-6
+    assert data["cameras"][3]["yaw_deg"] == pytest.approx(np.rad2deg(yaw_sim[3]))
+    sim = data["simulation"]
+    assert sim["rounds"] == sum(s["rounds"] for s in sim["stages"].values())
+    assert sim["messages"] == sum(s["messages"] for s in sim["stages"].values())
+    assert sim["complete"] and sim["reasons"] == []
+
+
+def test_refuses_overwrite_and_bad_input(tmp_path, grid_file, capsys):
+    out = tmp_path / "sim.json"
+    out.write_text("{}")
+    args = ["simulate", str(grid_file), "--algorithm", "tree", "--out", str(out)]
+    assert cli.main(args) == 4
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "exists; use --force" in err
+    assert cli.main([*args, "--force", "--loss", "0.2", "--seed", "3"]) == 0
+    assert json.loads(out.read_text())["simulation"]["faults"]["loss"] == 0.2
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"edges": [{"source": "a", "target": "b"}]}')
+    assert (
+        cli.main(["simulate", str(bad), "--algorithm", "tree", "--out", str(out), "--force"]) == 3
+    )
+    assert capsys.readouterr().err.count("\n") == 1
+    assert cli.main([*args, "--force", "--stop-camera", "zz", "--stop-round", "2"]) == 4
+    assert "--stop-camera 'zz': no such camera" in capsys.readouterr().err
+
+
+def test_incomplete_run_writes_and_says_why(tmp_path, grid_file, capsys):
+    out = tmp_path / "sim.json"
+    rc = cli.main(
+        [
+            "simulate",
+            str(grid_file),
+            "--algorithm",
+            "minimal-cycles",
+            "--out",
+            str(out),
+            "--stop-camera",
+            "6",
+            "--stop-round",
+            "1",
+        ]
+    )
+    assert rc == 6
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'6' stopped at round 1 and never rejoined" in err
+    data = json.loads(out.read_text())
+    validate(data, "simulation_result", str(out))
+    assert data["simulation"]["complete"] is False
+    assert all(c["yaw_rad"] is None for c in data["cameras"])
+
+
+def test_subprocess(tmp_path, grid_file):
+    out = tmp_path / "sim.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "simulate",
+            str(grid_file),
+            "--algorithm",
+            "tree",
+            "--step-c",
+            "jacobi",
+            "--tolerance-rad",
+            "1e-6",
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    sim = json.loads(out.read_text())["simulation"]
+    assert sim["step_c_method"] == "jacobi" and sim["step_c"]["final_error_rad"] <= 1e-6

@@ -1,0 +1,93 @@
+"""Tests of pipeline/distributed/step_c.py: relaxation against the centralised step C."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.config import SO2Config
+from pipeline.distributed.simulator import Clock, Faults
+from pipeline.distributed.step_c import (
+    StepCProblem,
+    iterate,
+    run_synchronised,
+    spectral_bounds,
+)
+from pipeline.graph import laplacian
+from pipeline.so2 import LaplacianSolver, k_tree_algorithm, solve_step_c, tree_spread
+from pipeline.trees import bfs_tree
+
+
+def _setup(rng, n=8):
+    from synth.measurements import make_measurements, square_grid
+
+    g, _ = make_measurements(square_grid(n=n), rng=rng, eps_bar=0.2, flip_fraction=0.4)
+    tree = bfs_tree(g)
+    x0 = tree_spread(g, tree, g.eta_rad)
+    k = k_tree_algorithm(g, x0)
+    x_ref, _, _ = solve_step_c(g, k, LaplacianSolver(g, SO2Config(solver="direct")))
+    return g, StepCProblem.build(g, k), x0, x_ref - x_ref[g.anchor]
+
+
+@pytest.mark.parametrize("method", ["jacobi", "chebyshev"])
+def test_converges_to_the_centralised_solution(rng, method):
+    g, prob, x0, x_ref = _setup(rng)
+    bounds = spectral_bounds(prob, g) if method == "chebyshev" else None
+    res = iterate(prob, x0, x_ref, method=method, tolerance_rad=1e-9, bounds=bounds)
+    assert res.reached and np.max(np.abs(res.x - x_ref)) <= 1e-9
+    assert res.to_tolerance[1e-6] < res.to_tolerance[1e-9] == res.iterations
+    assert res.errors[0] > 1e-3  # the start is not the answer
+
+
+def test_jacobi_rate_is_the_spectral_radius(rng):
+    # Jacobi's error contracts like the largest |1 - lambda| of D^-1 L_red (exact here, dense).
+    g, prob, x0, x_ref = _setup(rng, n=6)
+    keep = np.arange(g.num_cameras) != g.anchor
+    lap = laplacian(g).toarray()[np.ix_(keep, keep)]
+    d = np.diag(lap)
+    ev = np.linalg.eigvalsh(lap / np.sqrt(np.outer(d, d)))
+    rho = max(1 - ev[0], ev[-1] - 1)
+    res = iterate(prob, x0, x_ref, method="jacobi", tolerance_rad=1e-11)
+    e = res.errors
+    k = e.size - 1
+    measured = (e[k] / e[k - 200]) ** (1 / 200)
+    assert measured == pytest.approx(rho, rel=2e-3)
+
+
+def test_chebyshev_is_much_faster_than_jacobi(rng):
+    # Theory: rate 1 - 2 sqrt(lambda_min / lambda_max) against 1 - lambda_min; on a 10 x 10
+    # grid that is ~30x fewer iterations (measured 322 against 9232 to 1e-9).
+    g, prob, x0, x_ref = _setup(rng, n=10)
+    jac = iterate(prob, x0, x_ref, method="jacobi", tolerance_rad=1e-9)
+    che = iterate(
+        prob, x0, x_ref, method="chebyshev", tolerance_rad=1e-9, bounds=spectral_bounds(prob, g)
+    )
+    assert 10 * che.iterations < jac.iterations
+
+
+@pytest.mark.parametrize("method", ["jacobi", "chebyshev"])
+def test_synchronised_run_counts_and_faults(rng, method):
+    g, prob, x0, x_ref = _setup(rng, n=5)
+    bounds = spectral_bounds(prob, g) if method == "chebyshev" else None
+    res = iterate(prob, x0, x_ref, method=method, tolerance_rad=1e-7, bounds=bounds)
+    k = res.iterations
+    # Fault-free: one round and 2M messages per iteration; the same bits as iterate().
+    run = run_synchronised(prob, x0, k, Clock(Faults()), method=method, bounds=bounds)
+    assert run.reason is None
+    assert (run.counts.rounds, run.counts.messages) == (k, k * prob.num_entries)
+    np.testing.assert_array_equal(run.x, res.x)
+    # Loss, sleeping cameras, a camera that stops and rejoins: same iterates, later.
+    faults = Faults(loss=0.3, activation=0.7, stop_camera=7, stop_round=5, rejoin_round=60)
+    slow = run_synchronised(prob, x0, k, Clock(faults), method=method, bounds=bounds)
+    assert slow.reason is None
+    np.testing.assert_array_equal(slow.x, res.x)
+    assert slow.counts.rounds > k + 55 and slow.counts.delivered == k * prob.num_entries
+    assert slow.counts.messages > slow.counts.delivered
+
+
+def test_synchronised_run_says_why_it_stops(rng):
+    g, prob, x0, x_ref = _setup(rng, n=4)
+    faults = Faults(stop_camera=5, stop_round=3)
+    run = run_synchronised(prob, x0, 50, Clock(faults, g.camera_ids), method="jacobi")
+    assert run.reason is not None and "'5' stopped at round 3 and never rejoined" in run.reason
+    assert not run.counts.complete

@@ -56,8 +56,11 @@ def _topology(family: str, size: int, rng):
     return random_geometric(n=size, rng=rng)
 
 
-def measure_graph(family: str, size: int, seed: int, jacobi_max: int) -> tuple[list, list, list]:
-    """K-stage rows, step-C rows and convergence-curve rows of one graph."""
+def measure_graph(
+    family: str, size: int, seed: int, jacobi_max: int, step_c: bool = True
+) -> tuple[list, list, list]:
+    """K-stage rows, step-C rows and convergence-curve rows of one graph (step C only when
+    ``step_c``)."""
     from pipeline.config import SO2Config
     from pipeline.cycles import minimal_cycles
     from pipeline.distributed.minimal_cycles import minimal_cycles_k
@@ -128,6 +131,8 @@ def measure_graph(family: str, size: int, seed: int, jacobi_max: int) -> tuple[l
         row["k_ratio_mc_over_tree"] = round(ratio, 4)
         row["fe_k_ratio_mc_over_tree"] = round(ratio_fe_k, 4)
 
+    if not step_c:
+        return k_rows, [], []
     # Step C: once per graph, with the Minimal cycles K (the tree's when the classes agree).
     k_hat = ks["minimal-cycles"]
     t0 = time.perf_counter()
@@ -237,6 +242,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=5_000,
         help="Jacobi iteration cap (beyond: predicted from the measured rate)",
     )
+    parser.add_argument(
+        "--step-c-max-cameras",
+        type=int,
+        default=10_000,
+        help="run step C only up to this many cameras (Chebyshev needs ~sqrt(N log N) "
+        "rounds of 2M messages: 10^5 cameras took over 15 min on the shared machine)",
+    )
     parser.add_argument("--no-loss", action="store_true", help="skip the lossy runs")
 
 
@@ -261,7 +273,9 @@ def run(args: argparse.Namespace) -> int:
             if n_est > args.max_cameras:
                 continue
             t0 = time.perf_counter()
-            kr, cr, cu = measure_graph(fam, size, args.seed, args.jacobi_max)
+            kr, cr, cu = measure_graph(
+                fam, size, args.seed, args.jacobi_max, n_est <= args.step_c_max_cameras
+            )
             timings[f"{fam}-{size}"] = time.perf_counter() - t0
             k_rows += kr
             c_rows += cr

@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "pipeline.cli.render",
     "pipeline.cli.calibrate",
     "pipeline.cli.estimate",
+    "pipeline.cli.simulate",
     "pipeline.cli.bench",
 )
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["TWO_PI", "q", "wrap"]
+__all__ = ["TWO_PI", "deg_half_open", "q", "wrap"]
 
 TWO_PI = 2.0 * np.pi
 
@@ -61,3 +61,16 @@ def wrap(x):
     # Rounding can give exactly +pi for x just below pi; keep the half-open range.
     w = np.where(w >= np.pi, w - TWO_PI, w)
     return float(w) if w.ndim == 0 else w
+
+
+def deg_half_open(angle_rad: float | None) -> float | None:
+    """Degrees of ``wrap(angle_rad)`` in ``[-180, 180)`` (rounding can turn -pi's image
+    into exactly 180); None stays None. What files for people carry as ``*_deg``.
+
+    >>> deg_half_open(np.pi), deg_half_open(-np.pi / 2), deg_half_open(None)
+    (-180.0, -90.0, None)
+    """
+    if angle_rad is None:
+        return None
+    deg = float(np.degrees(wrap(float(angle_rad))))
+    return -180.0 if deg >= 180.0 else deg

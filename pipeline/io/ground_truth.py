@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from pipeline.errors import InputError
-from pipeline.geometry.angles import wrap
+from pipeline.geometry.angles import deg_half_open, wrap
 from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
 from pipeline.geometry.rotation import rot_z
 from pipeline.io.schema import validate
@@ -160,7 +160,7 @@ def ground_truth_to_mapping(ground_truth: GroundTruth, anchor: str | None = None
     data["cameras"] = [
         {
             "id": c.id,
-            "yaw_deg": _deg_half_open(c.yaw_rad),
+            "yaw_deg": deg_half_open(c.yaw_rad),
             "position_m": [float(v) for v in c.position_m],
             "R_world_from_cam": [[float(v) for v in row] for row in c.R_world_from_cam],
             "tilt_deg": float(math.degrees(c.tilt_rad)),
@@ -173,12 +173,6 @@ def ground_truth_to_mapping(ground_truth: GroundTruth, anchor: str | None = None
         for p in ground_truth.pairs
     ]
     return data
-
-
-def _deg_half_open(angle_rad: float) -> float:
-    """Degrees in [-180, 180) (rounding can turn -pi's image into exactly 180)."""
-    deg = float(math.degrees(wrap(angle_rad)))
-    return -180.0 if deg >= 180.0 else deg
 
 
 def write_ground_truth(

@@ -29,6 +29,7 @@ from typing import Any, Literal
 import jsonschema
 
 from pipeline.errors import InputError, SchemaError
+from pipeline.geometry.angles import deg_half_open
 from pipeline.io.schema import format_error, load_schema, validate
 
 __all__ = [
@@ -61,14 +62,6 @@ CameraStatus = Literal["estimated", "not_connected", "no_image", "no_matches", "
 
 def _deg(x: float | None) -> float | None:
     return None if x is None else math.degrees(x)
-
-
-def _deg_half_open(x_rad: float | None) -> float | None:
-    """Degrees of an angle in [-pi, pi), kept in [-180, 180) despite rounding."""
-    if x_rad is None:
-        return None
-    d = math.degrees(x_rad)
-    return -180.0 if d >= 180.0 else d
 
 
 @dataclass(frozen=True)
@@ -106,7 +99,7 @@ class CameraResult:
     @property
     def yaw_deg(self) -> float | None:
         """``yaw_rad`` in degrees, ``[-180, 180)``."""
-        return _deg_half_open(self.yaw_rad)
+        return deg_half_open(self.yaw_rad)
 
 
 @dataclass(frozen=True)
@@ -482,7 +475,7 @@ def _camera_to_json(c: CameraResult) -> dict:
                 "reason": c.reason,
                 "yaw_sigma_deg": c.yaw_sigma_deg,
                 "true_yaw_rad": c.true_yaw_rad,
-                "true_yaw_deg": _deg_half_open(c.true_yaw_rad),
+                "true_yaw_deg": deg_half_open(c.true_yaw_rad),
                 "yaw_error_anchored_deg": c.yaw_error_anchored_deg,
                 "yaw_error_aligned_deg": c.yaw_error_aligned_deg,
             }
@@ -493,7 +486,7 @@ def _camera_to_json(c: CameraResult) -> dict:
 
 def _edge_to_json(e: EdgeResult) -> dict:
     d = {"source": e.source, "target": e.target, "eta_rad": e.eta_rad}
-    d["eta_deg"] = _deg_half_open(e.eta_rad)
+    d["eta_deg"] = deg_half_open(e.eta_rad)
     d.update(
         _drop_none(
             {
@@ -522,7 +515,7 @@ def _dropped_to_json(e: DroppedEdge) -> dict:
     d = {"source": e.source, "target": e.target, "reason": e.reason}
     d.update(_drop_none({"stage": e.stage, "eta_rad": e.eta_rad}))
     if e.eta_rad is not None:
-        d["eta_deg"] = _deg_half_open(e.eta_rad)
+        d["eta_deg"] = deg_half_open(e.eta_rad)
     return d
 
 

@@ -27,7 +27,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
-def _check_out(out: Path, force: bool) -> None:
+def check_result_path(out: Path, force: bool) -> None:
     if out.suffix.lower() != ".json":
         raise InputError(f"--out {out}: the result is a .json file")
     if out.is_dir():
@@ -95,7 +95,7 @@ def estimate_file(
     t_start = time.perf_counter()
     config = config or CamnetConfig()
     out = Path(out)
-    _check_out(out, force)
+    check_result_path(out, force)
     for flag, path in (("MEASUREMENTS", measurements), ("--ground-truth", ground_truth)):
         if path is not None and Path(path).exists() and out.exists():
             if out.resolve() == Path(path).resolve():

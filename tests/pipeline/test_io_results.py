@@ -143,7 +143,9 @@ def test_yaw_deg_is_half_open():
     assert CameraResult("x", -math.pi, 0).yaw_deg == -180.0
     below_pi = math.nextafter(math.pi, 0.0)
     assert CameraResult("x", below_pi, 0).yaw_deg == 179.99999999999997
-    assert rio._deg_half_open(math.pi) == -180.0  # +pi is outside [-pi, pi): maps to -180
+    from pipeline.geometry.angles import deg_half_open
+
+    assert deg_half_open(math.pi) == -180.0  # +pi is outside [-pi, pi): maps to -180
     assert CameraResult("x", None, 0).yaw_deg is None
 
 

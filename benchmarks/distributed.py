@@ -200,7 +200,8 @@ def measure_graph(
 
 
 def _loss_rows(seed: int) -> list:
-    from pipeline.distributed import Faults, simulate
+    from pipeline.distributed.run import simulate
+    from pipeline.distributed.simulator import Faults
     from synth.graphs import make_measurements, square_grid
 
     rng = _common.trial_rng(seed, 77)

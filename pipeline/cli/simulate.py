@@ -137,7 +137,8 @@ def run_simulate(
         Bad input or flags (before any work); NotConvergedError after writing the file of
         an incomplete run.
     """
-    from pipeline.distributed import Faults, simulate
+    from pipeline.distributed.run import simulate
+    from pipeline.distributed.simulator import Faults
 
     out = Path(out)
     check_result_path(out, force)

@@ -6,8 +6,3 @@
 - :mod:`.step_c`: step C by Jacobi or Chebyshev relaxation between neighbours.
 - :mod:`.run`: :func:`simulate`, one run with the counts of every stage.
 """
-
-from pipeline.distributed.run import ALGORITHMS, SimulationResult, simulate
-from pipeline.distributed.simulator import Faults, StageCounts
-
-__all__ = ["ALGORITHMS", "Faults", "SimulationResult", "StageCounts", "simulate"]

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from pipeline.distributed.simulator import Clock, _csr, _expand, run_dataflow
+from pipeline.distributed.simulator import Clock, csr_index, expand_ranges, run_dataflow
 from pipeline.distributed.tree_algorithm import KStage
 from pipeline.geometry.angles import q
 from pipeline.graph.cycles import CycleBasis
@@ -110,7 +110,7 @@ def minimal_cycles_k(graph: MeasurementGraph, basis: CycleBasis, clock: Clock) -
     dst = np.concatenate([n + row, n + row[dep_nnz], s[ei], t[ei]])
     n_agents = n + c
     value = np.full(src.shape[0], np.nan)
-    out_ptr, out_ids = _csr(src, n_agents)
+    out_ptr, out_ids = csr_index(src, n_agents)
     dep_msg = np.full(nnz, -1, dtype=np.int64)
     dep_msg[dep_nnz] = nnz + np.arange(d)
     k_cycle = np.zeros(c, dtype=np.int64)
@@ -119,12 +119,12 @@ def minimal_cycles_k(graph: MeasurementGraph, basis: CycleBasis, clock: Clock) -
     def on_ready(agents: np.ndarray) -> None:
         cams = agents[agents < n]
         if cams.size:  # the measurements each camera sends (round 0: all cameras)
-            msgs = _expand(out_ptr, out_ids, cams)
+            msgs = expand_ranges(out_ptr, out_ids, cams)
             value[msgs] = eta[cols[msgs]]
         i = agents[agents >= n] - n
         if i.size == 0:
             return
-        j = _expand(R.indptr, nnz_ids, i)
+        j = expand_ranges(R.indptr, nnz_ids, i)
         lengths = R.indptr[i + 1] - R.indptr[i]
         ptr = np.concatenate([[0], np.cumsum(lengths)])
         # r_i eta in R's nonzero order, summed in sequence (as R @ eta is): same bits.
@@ -137,7 +137,7 @@ def minimal_cycles_k(graph: MeasurementGraph, basis: CycleBasis, clock: Clock) -
         acc = np.add.reduceat(sign[j] * k_in.astype(np.int64), ptr[:-1])
         k = np.asarray(b, dtype=np.int64) - acc
         k_cycle[i] = k
-        msgs = _expand(out_ptr, out_ids, agents[agents >= n])
+        msgs = expand_ranges(out_ptr, out_ids, agents[agents >= n])
         value[msgs] = k_cycle[src[msgs] - n]
 
     ready0 = np.zeros(n_agents, dtype=bool)

@@ -38,7 +38,16 @@ import numpy as np
 
 from pipeline.errors import ConfigError
 
-__all__ = ["Clock", "Faults", "StageCounts", "StageRun", "run_dataflow", "stage_counts"]
+__all__ = [
+    "Clock",
+    "Faults",
+    "StageCounts",
+    "StageRun",
+    "csr_index",
+    "expand_ranges",
+    "run_dataflow",
+    "stage_counts",
+]
 
 
 @dataclass(frozen=True)
@@ -220,7 +229,7 @@ class StageRun:
     extra: dict = field(default_factory=dict)
 
 
-def _csr(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def csr_index(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Message ids grouped by ``keys`` (stable): ``ids[ptr[a]:ptr[a+1]]`` have key ``a``."""
     order = np.argsort(keys, kind="stable")
     ptr = np.zeros(n + 1, dtype=np.int64)
@@ -228,7 +237,7 @@ def _csr(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return ptr, order
 
 
-def _expand(ptr: np.ndarray, ids: np.ndarray, agents: np.ndarray) -> np.ndarray:
+def expand_ranges(ptr: np.ndarray, ids: np.ndarray, agents: np.ndarray) -> np.ndarray:
     """The concatenation of ``ids[ptr[a]:ptr[a+1]]`` over ``agents``."""
     lo = ptr[agents]
     ln = ptr[agents + 1] - lo
@@ -274,7 +283,7 @@ def run_dataflow(
     src = np.asarray(src, dtype=np.int64)
     dst = np.asarray(dst, dtype=np.int64)
     k_msgs = src.shape[0]
-    out_ptr, out_ids = _csr(src, n_agents)
+    out_ptr, out_ids = csr_index(src, n_agents)
     ready0 = np.asarray(ready0, dtype=bool)
     need = np.bincount(dst, minlength=n_agents).astype(np.int64)
     need[ready0] = 0  # deliveries to them are terminal
@@ -287,7 +296,7 @@ def run_dataflow(
     first = np.flatnonzero(ready0)
     ready_round[first] = 0
     on_ready(first)
-    pending = _expand(out_ptr, out_ids, first)
+    pending = expand_ranges(out_ptr, out_ids, first)
     r = 0
     last = 0
     n_delivered = 0
@@ -325,7 +334,7 @@ def run_dataflow(
                 waiting[newly] = False
                 ready_round[newly] = r
                 on_ready(newly)
-                pending = np.concatenate([pending, _expand(out_ptr, out_ids, newly)])
+                pending = np.concatenate([pending, expand_ranges(out_ptr, out_ids, newly)])
         if pending.size and clock.down_forever(g):
             stuck = clock.faults.stop_camera
             if np.all((src[pending] == stuck) | (dst[pending] == stuck)):

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.distributed.simulator import Clock, StageRun, _csr, _expand, run_dataflow
+from pipeline.distributed.simulator import Clock, StageRun, csr_index, expand_ranges, run_dataflow
 from pipeline.geometry.angles import q
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.graph.trees import SpanningTree
@@ -62,7 +62,7 @@ class _Payloads:
 
     def __init__(self, src: np.ndarray, n_agents: int, dtype=np.float64):
         self.src = src
-        self.out_ptr, self.out_ids = _csr(src, n_agents)
+        self.out_ptr, self.out_ids = csr_index(src, n_agents)
         self.value = (
             np.full(src.shape[0], np.nan)
             if dtype == np.float64
@@ -71,7 +71,7 @@ class _Payloads:
 
     def send(self, agents: np.ndarray, per_agent_value: np.ndarray) -> None:
         """Agents put their value on all their outgoing messages."""
-        msgs = _expand(self.out_ptr, self.out_ids, agents)
+        msgs = expand_ranges(self.out_ptr, self.out_ids, agents)
         self.value[msgs] = per_agent_value[self.src[msgs]]
 
 

@@ -72,5 +72,8 @@ def deg_half_open(angle_rad: float | None) -> float | None:
     """
     if angle_rad is None:
         return None
-    deg = float(np.degrees(wrap(float(angle_rad))))
+    x = float(angle_rad)
+    if not -np.pi <= x < np.pi:  # wrap only what needs it: wrap(x) moves x near pi by an ulp
+        x = float(wrap(x))
+    deg = float(np.degrees(x))
     return -180.0 if deg >= 180.0 else deg

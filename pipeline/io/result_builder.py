@@ -375,15 +375,16 @@ def build_result(
     all_notes = [str(n) for n in (build_info.notes if build_info else ())]
     all_notes += estimate.convergence_notes()
     anchor = ids[graph.anchor]
-    if multi and comp[graph.anchor] not in multi:
+    if camera_status is not None and multi and comp[graph.anchor] not in multi:
         # The named anchor is in no estimated component (e.g. it has no image): the yaws of
         # the first component are relative to its own anchor; name that one, and say why.
         anchor = ids[int(anchors[multi[0]])]
-        why = camera_status[graph.anchor] if camera_status is not None else "not connected"
+        why = camera_status[graph.anchor]
         all_notes.insert(
             0,
-            f"anchor {ids[graph.anchor]!r} is {why}, so the yaws are relative to camera "
-            f"{anchor!r} instead",
+            f"anchor {ids[graph.anchor]!r}"
+            + (f" (named in {input_path})" if input_path else "")
+            + f" is {why}, so the yaws are relative to camera {anchor!r} instead",
         )
     if truth:
         k_metrics: dict = {}

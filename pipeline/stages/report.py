@@ -104,6 +104,7 @@ def run_report(
     result = dataclasses.replace(
         result, timing_s={**result.timing_s, "report": time.perf_counter() - ts}
     )
+    workdir.record_outputs(workdir.result_path)
     write_result(workdir.result_path, result)
     finish_stage(
         workdir,

@@ -174,15 +174,17 @@ def test_write_is_atomic(tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(os, "replace", broken_replace)
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(InputError, match="cannot write .*r.json: No space left"):
         rio.write_result(p, sample_result())
     assert p.read_text() == "old content"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["r.json"]  # temp file removed
 
 
-def test_write_into_missing_folder(tmp_path):
-    with pytest.raises(InputError, match=r"r.json: folder .*nope does not exist"):
-        rio.write_result(tmp_path / "nope" / "r.json", sample_result())
+def test_write_into_missing_folder_creates_it_but_not_under_a_file(tmp_path):
+    assert rio.write_result(tmp_path / "nope" / "r.json", sample_result()).is_file()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match=r"cannot write .*file/r.json"):
+        rio.write_result(tmp_path / "file" / "r.json", sample_result())
 
 
 def test_load_errors(tmp_path):

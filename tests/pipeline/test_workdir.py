@@ -335,7 +335,9 @@ def test_an_anchor_without_image_is_replaced_and_the_result_says_so(tmp_path, ca
     result = json.loads((out / "result.json").read_text())
     cams = {c["id"]: c for c in result["cameras"]}
     assert cams["cam_03"]["status"] == "no_image"
-    assert result["anchor"] == "cam_00" == result["components"][0]["anchor"]
+    # the estimated cameras' component is anchored at the camera the result names
+    estimated = next(c for c in result["components"] if c["num_edges"] > 0)
+    assert result["anchor"] == "cam_00" == estimated["anchor"]
     assert cams["cam_00"]["yaw_rad"] == 0.0
     assert result["notes"][0].startswith("anchor 'cam_03' (named in ")
     assert result["notes"][0].endswith(

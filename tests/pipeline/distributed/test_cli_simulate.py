@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.cli.estimate import run_estimate
-from pipeline.cli.main import main as cli
+from pipeline.cli import main as cli
 from pipeline.config import CamnetConfig, SO2Config
 from pipeline.geometry.angles import wrap
 from pipeline.io.measurements import write_measurements
 from pipeline.io.schema import validate
+from pipeline.stages.estimate_file import estimate_file as run_estimate
 
 ROOT = Path(__file__).resolve().parents[3]
 

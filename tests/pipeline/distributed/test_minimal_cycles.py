@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.distributed import simulate
 from pipeline.distributed.minimal_cycles import dependency_levels, minimal_cycles_k
+from pipeline.distributed.run import simulate
 from pipeline.distributed.simulator import Clock, Faults
 from pipeline.graph.cycles import minimal_cycles
 from pipeline.graph.trees import bfs_tree

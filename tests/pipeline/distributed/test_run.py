@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from pipeline.config import SO2Config
-from pipeline.distributed import Faults, simulate
+from pipeline.distributed.run import simulate
+from pipeline.distributed.simulator import Faults
 from pipeline.geometry.angles import wrap
 from pipeline.so2.estimate import estimate_yaws
 from tests.pipeline.graph_families import FAMILIES

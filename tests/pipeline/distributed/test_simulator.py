@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.distributed import Faults, simulate
-from pipeline.distributed.simulator import Clock, run_dataflow
+from pipeline.distributed.run import simulate
+from pipeline.distributed.simulator import Clock, Faults, run_dataflow
 from pipeline.errors import ConfigError, DegenerateInputError
 from pipeline.graph.measurement_graph import MeasurementGraph
 from tests.pipeline.distributed import helpers

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.distributed import simulate
+from pipeline.distributed.run import simulate
 from pipeline.distributed.simulator import Clock, Faults
 from pipeline.distributed.tree_algorithm import first_estimate, tree_k
 from pipeline.graph.spread import tree_spread

@@ -694,6 +694,9 @@ def run_colmap_set(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``camnet bench real`` (beside the common ``--out --seed --trials``)."""
+    for action in parser._actions:  # the common --out's help names benchmarks/results
+        if "--out" in action.option_strings:
+            action.help = "output folder (default ./bench-out/real-<UTC timestamp>/)"
     parser.add_argument(
         "--data",
         nargs="+",

@@ -850,6 +850,81 @@ def run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     per_set, cam_rows, cmp_rows, stage_rows, camera_rows = [], [], [], [], []
+    main_cols = [c for c in CAMNET_COLUMNS if c != "worst_edges" and not c.endswith("_s")]
+    time_cols = ["set", *[f"{s}_s" for s in STAGE_NAMES], "estimator_s", "total_s", "cpu_s"]
+    cmp_cols = [c for c in COMPARE_COLUMNS if c != "note"]
+
+    def write_outputs() -> Path | None:
+        """Write every output for the sets done so far (after each set: a long run that
+        is stopped keeps what it finished)."""
+        wall = time.perf_counter() - t_start
+        out.mkdir(parents=True, exist_ok=True)
+        _common.write_csv(out / "camnet.csv", cam_rows, CAMNET_COLUMNS)
+        _common.write_csv(out / "comparison.csv", cmp_rows, COMPARE_COLUMNS)
+        _common.write_csv(out / "stages.csv", stage_rows, STAGE_COLUMNS)
+        _common.write_csv(out / "cameras.csv", camera_rows, CAMERA_COLUMNS)
+        plot = _plot(out / "yaw_errors.png", per_set)
+        md = [
+            "# camnet bench real",
+            "",
+            "Offset-aligned yaw errors in degrees against `truth_yaws.json` (module docstring of "
+            "`benchmarks/real.py`: one offset per component for camnet, one for COLMAP's largest "
+            "reconstruction after levelling it with the cameras' gravity).",
+            "",
+            "## camnet",
+            "",
+            _md_table(cam_rows, main_cols),
+            "",
+            "Worst edges (z = eta error vs truth / stated eta_sigma):",
+            "",
+            *[f"- {r['set']}: {r['worst_edges']}" for r in cam_rows],
+            "",
+            "## Wall time per calibrate stage (s)",
+            "",
+            _md_table(cam_rows, time_cols, ".3g"),
+            "",
+            "## camnet beside COLMAP",
+            "",
+            _md_table(cmp_rows, cmp_cols),
+            "",
+        ]
+        colmap_rows = [r for r in stage_rows if r["stage"].startswith("colmap")]
+        if colmap_rows:
+            md += [
+                "## COLMAP time per phase (s; features and matching serve both mappers)",
+                "",
+                _md_table(colmap_rows, ["set", "stage", "wall_s", "cpu_s"], ".3g"),
+                "",
+            ]
+        md.append(
+            f"Load average (1, 5, 15 min) at the start {[round(x, 2) for x in load_start]}, at the end "
+            f"{[round(x, 2) for x in os.getloadavg()]}; machine and versions in meta.json."
+        )
+        (out / "results.md").write_text("\n".join(md))
+        (out / "results.json").write_text(
+            json.dumps(_common._jsonable({"sets": per_set, "skipped": skipped}), indent=1) + "\n"
+        )
+        _common.write_meta(
+            out,
+            command=["camnet", "bench", "real", *sys.argv[3:]]
+            if sys.argv[1:3] == ["bench", "real"]
+            else sys.argv,
+            seeds={"colmap_random_seed": args.seed},
+            timings_s={"total": wall, **{r["set"]: r["total_s"] for r in cam_rows}},
+            extra={
+                "load_average_start": load_start,
+                "load_average_end": list(os.getloadavg()),
+                "sets_done": [p["name"] for p in per_set],
+                "sets": [str(s) for s in sets],
+                "skipped": skipped,
+                "camnet_overrides": list(args.overrides),
+                "colmap": bool(args.colmap),
+                "colmap_threads": args.colmap_threads,
+                "work": str(work),
+            },
+        )
+        return plot
+
     for set_dir in sets:
         name = set_dir.name
         print(f"bench real: {name}: camnet calibrate ...", flush=True)
@@ -902,63 +977,7 @@ def run(args: argparse.Namespace) -> int:
                     "colmap_global_err_deg": col["global"]["errors_deg"].get(cid) if col else None,
                 }
             )
-    wall = time.perf_counter() - t_start
-
-    out.mkdir(parents=True, exist_ok=True)
-    _common.write_csv(out / "camnet.csv", cam_rows, CAMNET_COLUMNS)
-    _common.write_csv(out / "comparison.csv", cmp_rows, COMPARE_COLUMNS)
-    _common.write_csv(out / "stages.csv", stage_rows, STAGE_COLUMNS)
-    _common.write_csv(out / "cameras.csv", camera_rows, CAMERA_COLUMNS)
-    plot = _plot(out / "yaw_errors.png", per_set)
-    main_cols = [c for c in CAMNET_COLUMNS if c not in ("worst_edges",) and not c.endswith("_s")]
-    time_cols = ["set", *[f"{s}_s" for s in STAGE_NAMES], "estimator_s", "total_s", "cpu_s"]
-    cmp_cols = [c for c in COMPARE_COLUMNS if c != "note"]
-    md = [
-        "# camnet bench real",
-        "",
-        "Offset-aligned yaw errors in degrees against `truth_yaws.json` (module docstring of "
-        "`benchmarks/real.py`: one offset per component for camnet, one for COLMAP's largest "
-        "reconstruction after levelling it with the cameras' gravity).",
-        "",
-        "## camnet",
-        "",
-        _md_table(cam_rows, main_cols),
-        "",
-        "Worst edges (z = eta error vs truth / stated eta_sigma):",
-        "",
-        *[f"- {r['set']}: {r['worst_edges']}" for r in cam_rows],
-        "",
-        "## Wall time per calibrate stage (s)",
-        "",
-        _md_table(cam_rows, time_cols, ".3g"),
-        "",
-        "## camnet beside COLMAP",
-        "",
-        _md_table(cmp_rows, cmp_cols),
-        "",
-    ]
-    (out / "results.md").write_text("\n".join(md))
-    (out / "results.json").write_text(
-        json.dumps(_common._jsonable({"sets": per_set, "skipped": skipped}), indent=1) + "\n"
-    )
-    _common.write_meta(
-        out,
-        command=["camnet", "bench", "real", *sys.argv[3:]]
-        if sys.argv[1:3] == ["bench", "real"]
-        else sys.argv,
-        seeds={"colmap_random_seed": args.seed},
-        timings_s={"total": wall, **{r["set"]: r["total_s"] for r in cam_rows}},
-        extra={
-            "load_average_start": load_start,
-            "load_average_end": list(os.getloadavg()),
-            "sets": [str(s) for s in sets],
-            "skipped": skipped,
-            "camnet_overrides": list(args.overrides),
-            "colmap": bool(args.colmap),
-            "colmap_threads": args.colmap_threads,
-            "work": str(work),
-        },
-    )
+        plot = write_outputs()
     print()
     print(_common.format_table(cam_rows, main_cols))
     print()

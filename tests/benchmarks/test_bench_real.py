@@ -221,8 +221,8 @@ def _smallest_set():
 
 @pytest.mark.slow
 def test_bench_real_smallest_set_end_to_end(tmp_path):
-    """camnet on the smallest shared set (Herz-Jesu-P8, 8 cameras: about 50 s on this
-    machine, most of it SIFT and numba's first compilation), through ``run``."""
+    """camnet on the smallest shared set (Herz-Jesu-P8, 8 cameras: 40-65 s on this
+    machine under load, most of it SIFT), through ``run``."""
     set_dir = _smallest_set()
     out = tmp_path / "out"
     args = argparse.Namespace(

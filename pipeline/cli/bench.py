@@ -33,6 +33,7 @@ BENCHMARKS = {
         "benchmarks.distributed",
         "rounds, messages and time of the Sec. 6 distributed algorithms vs N (simulated)",
     ),
+    "real": ("benchmarks.real", "camnet (and --colmap: COLMAP) on the real photographs"),
 }
 
 

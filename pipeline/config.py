@@ -415,6 +415,14 @@ class TwoViewConfig(_CheckedSection):
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.ransac_min_iterations > self.ransac_max_iterations:
+            raise ConfigError(
+                f"config.two_view.ransac_min_iterations = {self.ransac_min_iterations} is above "
+                f"two_view.ransac_max_iterations = {self.ransac_max_iterations}"
+            )
+
 
 # --- the whole config -------------------------------------------------------------
 

@@ -159,6 +159,15 @@ def main(args: argparse.Namespace) -> int:
     """The ``camnet estimate`` handler (``args`` from :func:`add_parser`'s parser)."""
     if args.max_rows < 0:
         raise ConfigError(f"--max-rows {args.max_rows}: give 0 or more")
+    from pipeline.cli.calibrate import check_path_text
+
+    for value, flag in (
+        (args.measurements, "MEASUREMENTS"),
+        (args.out, "--out"),
+        (args.ground_truth, "--ground-truth"),
+        (args.config, "--config"),
+    ):
+        check_path_text(value, flag)
     config = resolve_config(args.config, args.overrides, method=args.method, tree=args.tree)
     from pipeline.stages.estimate_file import estimate_file
 

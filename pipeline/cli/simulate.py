@@ -217,6 +217,10 @@ def format_report(data: dict, out) -> str:
 
 def main(args: argparse.Namespace) -> int:
     """The ``camnet simulate`` handler."""
+    from pipeline.cli.calibrate import check_path_text
+
+    check_path_text(args.measurements, "MEASUREMENTS")
+    check_path_text(args.out, "--out")
     data = run_simulate(
         args.measurements,
         args.out,

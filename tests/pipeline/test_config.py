@@ -1,5 +1,7 @@
 """Strict config loading (pipeline/config.py): unknown keys, types, overrides."""
 
+import os
+
 import pytest
 
 from pipeline.config import CamnetConfig, apply_overrides, load_config, to_mapping
@@ -183,3 +185,20 @@ def test_qa_overrides_through_the_cli_exit_2_with_one_line(tmp_path, capsys):
 
 def test_sections_still_compare_and_hash_as_plain_dataclasses():
     assert SO2Config() == SO2Config() and hash(VerifyConfig()) == hash(VerifyConfig())
+
+
+def test_related_fields_are_checked_together():
+    with pytest.raises(ConfigError, match=r"ransac_min_iterations = 50 is above .*= 10"):
+        load_config(
+            None, ["two_view.ransac_min_iterations=50", "two_view.ransac_max_iterations=10"]
+        )
+
+
+def test_estimate_and_simulate_refuse_a_non_utf8_path(tmp_path, capsys):
+    from pipeline.cli.main import main
+
+    bad = os.fsdecode(bytes(tmp_path) + b"/m\xff.json")
+    for extra in (["estimate"], ["simulate", "--algorithm", "tree"]):
+        assert main([*extra, bad, "--out", str(tmp_path / "r.json")]) == 4
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "not valid UTF-8" in err[0], err

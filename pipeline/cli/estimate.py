@@ -96,8 +96,8 @@ def resolve_config(
 
 
 def _check_out(out: Path, force: bool) -> None:
-    if out.suffix.lower() != ".json":
-        raise InputError(f"--out {out}: the result is a .json file")
+    if out.suffix.lower() not in (".json", ".npz"):
+        raise InputError(f"--out {out}: the result is a .json file (or .npz, columnar)")
     if out.is_dir():
         raise InputError(f"--out {out}: is a folder; give the result file's path")
     if out.exists() and not force:
@@ -549,7 +549,12 @@ def run_estimate(
         },
     )
     t0 = time.perf_counter()
-    write_result(out, result)
+    if out.suffix.lower() == ".npz":
+        from pipeline.io.columnar import write_result_npz
+
+        write_result_npz(out, result)
+    else:
+        write_result(out, result)
     logger.info("estimate: wrote %s in %.3f s", out, time.perf_counter() - t0)
     logger.info(
         "estimate: %d cameras, %d edges, %d component(s), %s in %.3f s; wrote %s",
@@ -677,10 +682,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "measurements",
         metavar="MEASUREMENTS",
-        help="measurements .json (data_schema/measurements.schema.json) or .csv "
-        "with header source,target,eta_rad[,weight]",
+        help="measurements .json (data_schema/measurements.schema.json), .csv "
+        "with header source,target,eta_rad[,weight], or .npz (data_schema/columnar.md)",
     )
-    p.add_argument("--out", required=True, metavar="RESULT.json", help="result file to write")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="RESULT.json",
+        help="result file to write (.json, or .npz: columnar, data_schema/columnar.md)",
+    )
     p.add_argument(
         "--method",
         choices=METHODS,

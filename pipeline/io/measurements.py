@@ -27,20 +27,18 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
-import math
 from pathlib import Path
 
-import jsonschema
 import numpy as np
 
 from pipeline.config import MeasurementsConfig
 from pipeline.errors import InputError, SchemaError
 from pipeline.graph.build import GraphBuildInfo, MeasurementRecords, build_graph
 from pipeline.graph.measurement_graph import MeasurementGraph
-from pipeline.io.results import atomic_write_text
-from pipeline.io.schema import format_error, load_schema, validate
+from pipeline.io import columnar, json_codec
+from pipeline.io.results import atomic_write_bytes, atomic_write_text
+from pipeline.io.schema import load_schema, validate
 
 __all__ = [
     "CSV_COLUMNS",
@@ -57,73 +55,33 @@ logger = logging.getLogger(__name__)
 
 #: CSV columns: required, one of the angle columns, optional.
 CSV_COLUMNS = ("source", "target", "eta_rad | eta_deg", "weight")
-_EDGE_KEYS = frozenset(("source", "target", "eta_rad", "eta_deg", "weight"))
-_SUFFIXES = (".json", ".csv")
+_SUFFIXES = (".json", ".csv", ".npz")
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _edge_ok(e) -> bool:
-    """Fast structural check of one JSON edge, equivalent to the schema's edge item."""
-    if type(e) is not dict or not e.keys() <= _EDGE_KEYS:
-        return False
-    s, t = e.get("source"), e.get("target")
-    if not (isinstance(s, str) and s and isinstance(t, str) and t):
-        return False
-    if ("eta_rad" in e) == ("eta_deg" in e):
-        return False
-    if not _is_number(e["eta_rad"] if "eta_rad" in e else e["eta_deg"]):
-        return False
-    return "weight" not in e or _is_number(e["weight"])
-
-
-def _edge_error(e, i: int, source: str) -> SchemaError:
-    """The schema's message for a bad edge ``edges[i]`` (one edge validated, not all)."""
-    where = f"{source}: at edges[{i}]"
-    if type(e) is dict and e.keys() <= _EDGE_KEYS:
-        if "eta_rad" in e and "eta_deg" in e:
-            return SchemaError(f"{where}: give eta_rad or eta_deg, not both")
-        if "eta_rad" not in e and "eta_deg" not in e and "source" in e and "target" in e:
-            return SchemaError(
-                f"{where}: no angle: give eta_rad (radians, [-pi, pi]) or eta_deg (degrees)"
-            )
-    item_schema = load_schema("measurements")["properties"]["edges"]["items"]
-    validator = jsonschema.Draft202012Validator(item_schema)
-    error = jsonschema.exceptions.best_match(validator.iter_errors(e))
-    if error is None:  # pragma: no cover - _edge_ok and the schema disagree
-        return SchemaError(f"{where}: not a valid edge")
-    error.path.appendleft(i)
-    error.path.appendleft("edges")
-    return SchemaError(format_error(error, source))
+def _edge_keys() -> frozenset:
+    """The keys an edge may have: the schema's (one source, no copy here)."""
+    return frozenset(load_schema("measurements")["properties"]["edges"]["items"]["properties"])
 
 
 def measurements_from_json(data, source: str = "measurements.json") -> MeasurementRecords:
     """Records from parsed ``measurements.json`` content (validated against the schema).
 
-    The camera list and the edges are checked by a fast structural test equivalent
-    to the schema (a full ``jsonschema`` pass costs ~0.1 ms per item, too slow for
-    10^6 edges); a failing item is validated with the schema itself for the message.
+    The whole content is checked by the schema compiled with ``fastjsonschema``
+    (:func:`pipeline.io.schema.validate` with ``fast=True``; about 5 us per edge); the
+    message of a failing edge comes from ``jsonschema``, except that an edge with both
+    or neither of ``eta_rad``/``eta_deg`` gets a plain sentence.
 
     Raises
     ------
     SchemaError
         Naming the file and the key path (``edges[3].eta_rad``).
     """
-    if isinstance(data, dict) and isinstance(data.get("edges"), list):
-        cams = data.get("cameras")
-        if isinstance(cams, list) and all(type(c) is str and c for c in cams):
-            validate({**data, "edges": [], "cameras": []}, "measurements", source)
-        else:
-            validate({**data, "edges": []}, "measurements", source)
-        edges = data["edges"]
-        for i, e in enumerate(edges):
-            if not _edge_ok(e):
-                raise _edge_error(e, i, source)
-    else:
-        validate(data, "measurements", source)
-        edges = []
+    big = isinstance(data, dict) and len(data.get("edges") or ()) >= 200
+    try:
+        validate(data, "measurements", source, fast=big)
+    except SchemaError as exc:
+        raise _plain_angle_error(data, source) or exc from None
+    edges = data["edges"]
     units = {"eta_deg" if "eta_deg" in e else "eta_rad" for e in edges}
     if len(units) > 1:
         first_deg = next(i for i, e in enumerate(edges) if "eta_deg" in e)
@@ -146,6 +104,24 @@ def measurements_from_json(data, source: str = "measurements.json") -> Measureme
         source_file=source,
         angle_key=key,
     )
+
+
+def _plain_angle_error(data, source: str) -> SchemaError | None:
+    """A sentence for the first edge with both or neither angle key (else None)."""
+    if not (isinstance(data, dict) and isinstance(data.get("edges"), list)):
+        return None
+    keys = _edge_keys()
+    for i, e in enumerate(data["edges"]):
+        if not (type(e) is dict and e.keys() <= keys):
+            return None
+        where = f"{source}: at edges[{i}]"
+        if "eta_rad" in e and "eta_deg" in e:
+            return SchemaError(f"{where}: give eta_rad or eta_deg, not both")
+        if "eta_rad" not in e and "eta_deg" not in e and "source" in e and "target" in e:
+            return SchemaError(
+                f"{where}: no angle: give eta_rad (radians, [-pi, pi]) or eta_deg (degrees)"
+            )
+    return None
 
 
 def _parse_float(text: str, column: str, line: int, source: str) -> float:
@@ -274,33 +250,37 @@ def _check_suffix(path: Path, flag: str = "measurements file") -> str:
 
 
 def read_measurements(path: str | Path) -> MeasurementRecords:
-    """Parse a ``.json`` or ``.csv`` measurements file into unchecked records.
+    """Parse a ``.json``, ``.csv`` or ``.npz`` measurements file into unchecked records.
+
+    ``.npz`` is the columnar form (:mod:`pipeline.io.columnar`,
+    ``data_schema/columnar.md``).
 
     Raises
     ------
     InputError
-        Missing or unreadable file, unknown suffix, bad CSV.
+        Missing or unreadable file, unknown suffix, bad CSV or npz.
     SchemaError
         JSON that is not valid JSON or not valid against the schema.
     """
     path = Path(path)
     suffix = _check_suffix(path)
+    if suffix == ".npz":
+        return columnar.read_measurements_npz(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
+        text = raw.decode("utf-8") if suffix == ".csv" else None
     except FileNotFoundError:
         raise InputError(f"{path}: measurements file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         reason = getattr(exc, "strerror", None) or str(exc)
         raise InputError(f"{path}: cannot read measurements file ({reason})") from None
-    if suffix == ".csv":
+    if text is not None:
         return measurements_from_csv_text(text, str(path))
     try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SchemaError(
-            f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
-        ) from None
-    return measurements_from_json(data, str(path))
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: cannot read measurements file ({exc})") from None
+    return measurements_from_json(json_codec.loads(raw, str(path)), str(path))
 
 
 def load_measurements(
@@ -390,19 +370,25 @@ def measurements_to_csv_text(graph: MeasurementGraph) -> str:
 def write_measurements(
     path: str | Path, graph: MeasurementGraph, *, comment: str | None = None
 ) -> Path:
-    """Write ``graph`` as ``.json`` or ``.csv`` (by suffix), atomically; returns the path.
+    """Write ``graph`` as ``.json``, ``.csv`` or ``.npz`` (by suffix), atomically; returns
+    the path.
 
-    The JSON is validated against the schema before it is written.
+    The JSON is validated against the schema before it is written; it has one edge per
+    line (:func:`pipeline.io.json_codec.dumps_records`).
     """
     path = Path(path)
     suffix = _check_suffix(path)
     if suffix == ".csv":
         atomic_write_text(path, measurements_to_csv_text(graph))
         return path
+    if suffix == ".npz":
+        return columnar.write_measurements_npz(path, graph)
     data = measurements_to_json(graph, comment=comment)
-    for e in data["edges"]:
-        if not (math.isfinite(e["eta_rad"]) and math.isfinite(e["weight"])):
-            raise InputError(f"{path}: refusing to write a non-finite angle or weight: {e}")
+    if not (np.isfinite(graph.eta_rad).all() and np.isfinite(graph.weight).all()):
+        bad = int(np.flatnonzero(~(np.isfinite(graph.eta_rad) & np.isfinite(graph.weight)))[0])
+        raise InputError(
+            f"{path}: refusing to write a non-finite angle or weight: {data['edges'][bad]}"
+        )
     measurements_from_json(data, str(path))
-    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    atomic_write_bytes(path, json_codec.dumps_records(data))
     return path

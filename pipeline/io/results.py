@@ -15,9 +15,7 @@ radians on writing and ignored on reading (the radians are the data).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import numbers
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -25,10 +23,9 @@ from functools import cache
 from pathlib import Path
 from typing import Any, Literal
 
-import jsonschema
-
 from pipeline.errors import InputError, SchemaError
-from pipeline.io.schema import format_error, load_schema, validate
+from pipeline.io import json_codec
+from pipeline.io.schema import validate
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -38,8 +35,8 @@ __all__ = [
     "EdgeResult",
     "ResultMetrics",
     "YawResult",
+    "atomic_write_bytes",
     "atomic_write_text",
-    "compile_record_check",
     "dumps_records",
     "load_result",
     "result_from_json",
@@ -243,219 +240,32 @@ class YawResult:
         return {c.id: c.yaw_rad for c in self.cameras}
 
 
-# --- fast validation of long record lists -------------------------------------------------
-
-_ANNOTATIONS = frozenset(("description", "title", "$schema", "$id", "$comment"))
+# --- validation of long record lists ------------------------------------------------------
 
 
-def _is_number(v) -> bool:
-    tv = type(v)
-    if tv is float or tv is int:
-        return True
-    return isinstance(v, numbers.Number) and not isinstance(v, bool)
+def validate_records(data: Any, name: str, source: str, keys: tuple[str, ...] = ()) -> None:
+    """Validate ``data`` against schema ``name``, fast enough for 10^6 records.
 
-
-def _is_integer(v) -> bool:
-    tv = type(v)
-    if tv is int:
-        return True
-    if tv is float:
-        return v.is_integer()
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-# The type semantics of jsonschema's default type checker (bool is not a number).
-_TYPES = {
-    "object": lambda v: isinstance(v, dict),
-    "array": lambda v: isinstance(v, list),
-    "string": lambda v: isinstance(v, str),
-    "boolean": lambda v: isinstance(v, bool),
-    "null": lambda v: v is None,
-    "number": _is_number,
-    "integer": _is_integer,
-}
-
-
-def _same_json(v, e) -> bool:
-    """JSON equality for enum/const: booleans never equal numbers (``True != 1``)."""
-    if isinstance(v, bool) or isinstance(e, bool):
-        return isinstance(v, bool) and isinstance(e, bool) and v == e
-    return v == e
-
-
-_SUPPORTED = frozenset(
-    (
-        "type",
-        "enum",
-        "const",
-        "minimum",
-        "maximum",
-        "exclusiveMinimum",
-        "minLength",
-        "required",
-        "properties",
-        "additionalProperties",
-        "items",
-    )
-)
-_NUM_TYPES = frozenset((int, float))
-_TYPE_EXPR = {
-    "object": "isinstance({x}, dict)",
-    "array": "isinstance({x}, list)",
-    "string": "isinstance({x}, str)",
-    "boolean": "isinstance({x}, bool)",
-    "null": "{x} is None",
-    "number": "(type({x}) in _NUM or _isnum({x}))",
-    "integer": "(type({x}) is int or _isint({x}))",
-}
-
-
-class _CodeGen:
-    """Generates one Python function per object/array schema node (see below)."""
-
-    def __init__(self):
-        self.lines: list[str] = []
-        self.consts: dict[str, Any] = {}
-        self.count = 0
-
-    def const(self, value) -> str:
-        name = f"_c{len(self.consts)}"
-        self.consts[name] = value
-        return name
-
-    def expr(self, schema: dict, x: str) -> str:
-        """A boolean expression: does the value named ``x`` validate against ``schema``?"""
-        unknown = set(schema) - _ANNOTATIONS - _SUPPORTED
-        if unknown:
-            raise NotImplementedError(f"compile_record_check: keyword(s) {sorted(unknown)}")
-        if {"required", "properties", "additionalProperties", "items"} & set(schema):
-            return f"{self.function(schema)}({x})"
-        parts = []
-        if "type" in schema:
-            names = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
-            parts.append("(" + " or ".join(_TYPE_EXPR[n].format(x=x) for n in names) + ")")
-        if "enum" in schema:
-            values = list(schema["enum"])
-            if all(isinstance(e, str) for e in values):
-                parts.append(f"(isinstance({x}, str) and {x} in {self.const(frozenset(values))})")
-            else:
-                parts.append(f"any(_same({x}, e) for e in {self.const(tuple(values))})")
-        if "const" in schema:
-            parts.append(f"_same({x}, {self.const(schema['const'])})")
-        for key, op in (("minimum", ">="), ("maximum", "<="), ("exclusiveMinimum", ">")):
-            if key in schema:
-                b = self.const(schema[key])
-                parts.append(
-                    f"({x} {op} {b} if type({x}) in _NUM else (not _isnum({x}) or {x} {op} {b}))"
-                )
-        if "minLength" in schema:
-            parts.append(f"(len({x}) >= {schema['minLength']} if isinstance({x}, str) else True)")
-        return " and ".join(parts) if parts else "True"
-
-    def function(self, schema: dict) -> str:
-        name = f"_f{self.count}"
-        self.count += 1
-        body = [f"def {name}(v):"]
-        leaf = {
-            k: v
-            for k, v in schema.items()
-            if k not in ("required", "properties", "additionalProperties", "items")
-        }
-        if set(leaf) - _ANNOTATIONS:
-            body.append(f"    if not ({self.expr(leaf, 'v')}):")
-            body.append("        return False")
-        props = schema.get("properties", {})
-        closed = schema.get("additionalProperties") is False
-        if "additionalProperties" in schema and not closed:
-            raise NotImplementedError("compile_record_check: additionalProperties schema")
-        if schema.get("required") or props or closed:
-            body.append("    if isinstance(v, dict):")
-            for k in schema.get("required", ()):
-                body.append(f"        if {k!r} not in v:")
-                body.append("            return False")
-            if closed:
-                body.append(f"        if not v.keys() <= {self.const(frozenset(props))}:")
-                body.append("            return False")
-            for k, sub in props.items():
-                body.append(f"        x = v.get({k!r}, _MISSING)")
-                body.append(f"        if x is not _MISSING and not ({self.expr(sub, 'x')}):")
-                body.append("            return False")
-        if "items" in schema:
-            item = self.expr(schema["items"], "x")
-            body.append("    if isinstance(v, list):")
-            body.append("        for x in v:")
-            body.append(f"            if not ({item}):")
-            body.append("                return False")
-        body.append("    return True")
-        self.lines += body + [""]
-        return name
-
-
-def compile_record_check(schema: dict):
-    """A fast predicate equivalent to validating against ``schema`` (a subset of 2020-12).
-
-    Supports the keywords the record schemas use (``type``, ``enum``, ``const``,
-    ``minimum``, ``maximum``, ``exclusiveMinimum``, ``minLength``, ``required``,
-    ``properties``, ``additionalProperties: false``, ``items``); any other keyword
-    raises ``NotImplementedError`` instead of being ignored. The schema is turned into
-    Python source (one function per object or array node, leaves inlined) and
-    compiled: ``jsonschema`` needs about 0.5 ms per record here, too slow for 10^6
-    cameras; this needs a few microseconds. A record that fails is re-validated with
-    ``jsonschema`` for the message.
-
-    >>> ok = compile_record_check({"type": "object", "required": ["a"],
-    ...     "additionalProperties": False, "properties": {"a": {"type": "integer",
-    ...     "minimum": 0}}})
-    >>> ok({"a": 1}), ok({"a": -1}), ok({"a": True}), ok({"a": 1, "b": 2}), ok({})
-    (True, False, False, False, False)
-    """
-    gen = _CodeGen()
-    top = gen.function(schema)
-    namespace = {
-        "_NUM": _NUM_TYPES,
-        "_isnum": _is_number,
-        "_isint": _is_integer,
-        "_same": _same_json,
-        "_MISSING": object(),
-        **gen.consts,
-    }
-    exec(compile("\n".join(gen.lines), "<record check>", "exec"), namespace)  # noqa: S102
-    return namespace[top]
-
-
-@cache
-def _record_checks(name: str, keys: tuple[str, ...]) -> dict:
-    schema = load_schema(name)
-    return {k: compile_record_check(schema["properties"][k]["items"]) for k in keys}
-
-
-def validate_records(data: Any, name: str, source: str, keys: tuple[str, ...]) -> None:
-    """Validate ``data`` against schema ``name`` quickly: the top level with the record
-    lists ``keys`` emptied goes through ``jsonschema``, each record through its compiled
-    check (:func:`compile_record_check`); a failing record through ``jsonschema``, for
-    the message (``source: at edges[3].k: ...``).
+    The schema file is the only source: ``fastjsonschema`` compiles it and checks the
+    whole content (about 5 us per record; 0.30 s for the 30 000 records of a 100 x 100
+    grid's result), and ``jsonschema`` words the message of a failure, validating only
+    the failing record (``source: at edges[3].k: ...``); see
+    :func:`pipeline.io.schema.validate`. Below ``_FAST_MIN_RECORDS`` records in the
+    lists ``keys`` ``jsonschema`` alone is faster (no compilation, ~0.05 s).
 
     Raises
     ------
     SchemaError
     """
-    if not isinstance(data, dict) or not all(isinstance(data.get(k, []), list) for k in keys):
-        validate(data, name, source)
-        return
-    validate({**data, **{k: [] for k in keys if k in data}}, name, source)
-    checks = _record_checks(name, keys)
-    for key in keys:
-        ok = checks[key]
-        for i, row in enumerate(data.get(key, [])):
-            if not ok(row):
-                item_schema = load_schema(name)["properties"][key]["items"]
-                validator = jsonschema.Draft202012Validator(item_schema)
-                error = jsonschema.exceptions.best_match(validator.iter_errors(row))
-                if error is None:  # the compiled check was stricter: jsonschema decides
-                    continue
-                error.path.appendleft(i)
-                error.path.appendleft(key)
-                raise SchemaError(format_error(error, source))
+    count = 0
+    if isinstance(data, dict):
+        count = sum(len(v) for k in keys if isinstance(v := data.get(k), list))
+    validate(data, name, source, fast=count >= _FAST_MIN_RECORDS)
+
+
+#: Record count from which the compiled validator pays for its compilation (measured:
+#: jsonschema ~0.5 ms per record, fastjsonschema's compile of the result schema ~50 ms).
+_FAST_MIN_RECORDS = 200
 
 
 _RECORD_KEYS = ("cameras", "edges", "dropped_edges", "components")
@@ -609,42 +419,29 @@ def result_from_json(data: Any, source: str = "result.json") -> YawResult:
     )
 
 
-#: One encoder for every record (``json.dumps`` with options builds a new one per call).
-_ENCODER = json.JSONEncoder(allow_nan=False)
-
-
 def dumps_records(data: dict) -> str:
     """JSON text of a mapping, with each record of a top-level list on one line.
 
     Readable by people and by ``git diff``, and a tenth of the size of ``indent=2``
-    output for 10^6 cameras.
+    output for 10^6 cameras. Encoded by orjson
+    (:func:`pipeline.io.json_codec.dumps_records`, which :func:`write_result` uses
+    directly as bytes); ``ValueError`` on NaN or infinity.
 
     >>> print(dumps_records({"a": 1, "rows": [{"x": 1}, {"x": 2}], "c": {"d": []}}), end="")
     {
      "a": 1,
      "rows": [
-      {"x": 1},
-      {"x": 2}
+      {"x":1},
+      {"x":2}
      ],
-     "c": {"d": []}
+     "c": {"d":[]}
     }
     """
-    encode = _ENCODER.encode
-    parts = []
-    for k, v in data.items():
-        key = json.dumps(k)
-        if isinstance(v, list) and v and all(isinstance(r, dict) for r in v):
-            rows = ",\n".join(["  " + encode(r) for r in v])
-            parts.append(f" {key}: [\n{rows}\n ]")
-        else:
-            parts.append(f" {key}: {encode(v)}")
-    return "{\n" + ",\n".join(parts) + "\n}\n"
+    return json_codec.dumps_records(data).decode("utf-8")
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically: a temporary file in the same folder, then
-    ``os.replace``. Readers never see a half-written file; an interrupted write
-    leaves the old file (if any) intact.
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_write_text`).
 
     Raises
     ------
@@ -660,8 +457,8 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     except OSError as exc:
         raise InputError(f"{path}: cannot write in {folder} ({exc.strerror})") from None
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -669,6 +466,19 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically: a temporary file in the same folder, then
+    ``os.replace``. Readers never see a half-written file; an interrupted write
+    leaves the old file (if any) intact.
+
+    Raises
+    ------
+    InputError
+        The folder does not exist or is not writable.
+    """
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def write_result(path: str | Path, result: YawResult) -> Path:
@@ -683,10 +493,10 @@ def write_result(path: str | Path, result: YawResult) -> Path:
     data = result_to_json(result)
     validate_records(data, "result", str(path), _RECORD_KEYS)
     try:
-        text = dumps_records(data)
+        text = json_codec.dumps_records(data)
     except ValueError as exc:  # NaN or infinity somewhere
         raise SchemaError(f"{path}: result holds a non-finite number ({exc})") from None
-    return atomic_write_text(path, text)
+    return atomic_write_bytes(path, text)
 
 
 def load_result(path: str | Path) -> YawResult:
@@ -701,15 +511,9 @@ def load_result(path: str | Path) -> YawResult:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise InputError(f"{path}: result file not found") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read result file ({exc.strerror})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SchemaError(
-            f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
-        ) from None
-    return result_from_json(data, str(path))
+    return result_from_json(json_codec.loads(raw, str(path)), str(path))

@@ -140,10 +140,15 @@ def test_json_bad_edge_messages(tmp_path, edge, message):
     data = {"edges": [{"source": "a", "target": "b", "eta_rad": 0.0}, edge]}
     with pytest.raises(SchemaError, match=message):
         mio.load_measurements(jwrite(tmp_path, data))
-    # The fast check agrees with the schema itself.
-    assert not mio._edge_ok(edge)
+    # The same message on the fast path (a long file: compiled by fastjsonschema), and
+    # both libraries refuse the edge.
+    long = {"edges": [data["edges"][0]] * 300 + [edge]}
+    with pytest.raises(SchemaError, match=message.replace(r"edges\[1\]", r"edges\[300\]")):
+        mio.load_measurements(jwrite(tmp_path, long))
     with pytest.raises(SchemaError):
         validate(data, "measurements", "m.json")
+    with pytest.raises(SchemaError):
+        validate(data, "measurements", "m.json", fast=True)
 
 
 def test_fast_edge_check_accepts_what_the_schema_accepts():
@@ -152,7 +157,7 @@ def test_fast_edge_check_accepts_what_the_schema_accepts():
         {"source": "a", "target": "b", "eta_deg": -3.5, "weight": 2},
         {"source": "a", "target": "a", "eta_rad": 9.0, "weight": -1},  # values: build_graph
     ]:
-        assert mio._edge_ok(edge)
+        validate({"edges": [edge]}, "measurements", "m.json", fast=True)
         validate({"edges": [edge]}, "measurements", "m.json")
 
 

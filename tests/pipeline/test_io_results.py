@@ -150,8 +150,10 @@ def test_yaw_deg_is_half_open():
 def test_file_is_one_record_per_line(tmp_path):
     p = rio.write_result(tmp_path / "r.json", sample_result())
     lines = p.read_text().splitlines()
-    assert sum(line.startswith('  {"id": "') for line in lines) == 4  # cameras
-    assert json.loads(p.read_text())["anchor"] == "a"
+    data = json.loads(p.read_text())
+    rows = [json.loads(line.rstrip(",")) for line in lines if line.startswith('  {"id":"')]
+    assert rows == data["cameras"] and len(rows) == 4  # one camera record per line
+    assert data["anchor"] == "a"
 
 
 def test_write_refuses_non_finite_and_bad_status(tmp_path):
@@ -250,13 +252,16 @@ _POOL = [
 
 
 @pytest.mark.parametrize("key", ["cameras", "edges", "dropped_edges", "components"])
-def test_compiled_checks_agree_with_jsonschema(key):
+def test_fast_validator_agrees_with_jsonschema(key):
+    """fastjsonschema (the fast path of validate_records) accepts exactly what jsonschema
+    accepts, record by record, over variants of every field of the sample records."""
+    import fastjsonschema
     import jsonschema
 
     from pipeline.io.schema import load_schema
 
     item_schema = load_schema("result")["properties"][key]["items"]
-    ok = rio.compile_record_check(item_schema)
+    fast = fastjsonschema.compile({"$schema": load_schema("result")["$schema"], **item_schema})
     validator = jsonschema.Draft202012Validator(item_schema)
     bases = rio.result_to_json(sample_result())[key]
     variants = []
@@ -271,14 +276,33 @@ def test_compiled_checks_agree_with_jsonschema(key):
     seen = {True: 0, False: 0}
     for v in variants:
         expected = validator.is_valid(v)
-        assert ok(v) == expected, v
+        try:
+            fast(v)
+            got = True
+        except fastjsonschema.JsonSchemaValueException:
+            got = False
+        assert got == expected, v
         seen[expected] += 1
     assert seen[True] > 10 and seen[False] > 50  # both outcomes exercised
 
 
-def test_compile_refuses_unsupported_keywords():
-    with pytest.raises(NotImplementedError, match=r"keyword\(s\) \['oneOf'\]"):
-        rio.compile_record_check({"oneOf": []})
+def test_fast_path_message_names_the_row_of_a_long_list(tmp_path):
+    """Above the fast-path threshold, the message still names file, record and field."""
+    data = rio.result_to_json(sample_result())
+    row = data["edges"][0]
+    data["edges"] = [dict(row) for _ in range(rio._FAST_MIN_RECORDS + 5)]
+    data["edges"][203]["residual_rad"] = "x"
+    with pytest.raises(
+        SchemaError, match=r"r.json: at edges\[203\].residual_rad: 'x' is not of type"
+    ):
+        rio.result_from_json(data, "r.json")
+    data["edges"][203]["residual_rad"] = 0.0
+    data["cameras"][1]["status"] = "lost"
+    with pytest.raises(SchemaError, match=r"r.json: at cameras\[1\].status: 'lost' is not one"):
+        rio.result_from_json(data, "r.json")
+    del data["metrics"]
+    with pytest.raises(SchemaError, match=r"r.json: at \(top level\): 'metrics' is a required"):
+        rio.result_from_json(data, "r.json")
 
 
 def test_bad_record_message_names_the_row(tmp_path):

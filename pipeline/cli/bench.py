@@ -24,6 +24,11 @@ BENCHMARKS = {
         "time and memory per stage on grids and random geometric "
         "graphs up to 10^6 cameras, against one AMG+CG Laplacian solve",
     ),
+    "process": (
+        "benchmarks.process",
+        "the whole camnet estimate process (JSON and npz) on grids up to 10^6 cameras, "
+        "against one AMG+CG Laplacian solve",
+    ),
     "render": ("benchmarks.render", "renderer frames per second and memory"),
     "two-view": ("benchmarks.two_view", "relative-yaw accuracy and time of the two-view routes"),
     "frontend": ("benchmarks.frontend", "front-end yaw accuracy over the shipped layouts"),

@@ -1,0 +1,217 @@
+"""``camnet bench process``: the whole ``camnet estimate`` process against one AMG solve.
+
+For square grids of ``100^2``, ``300^2`` and ``1000^2`` cameras (noise uniform on
+``[-pi/8, pi/8]``, seed 0, :func:`synth.graphs.make_measurements`) the measurements are
+written once as ``.json`` and as ``.npz`` (:mod:`pipeline.io.columnar`); then each form is
+estimated by a fresh ``python -m pipeline estimate IN --out OUT --force --max-rows 0``
+process (JSON in, JSON out; npz in, npz out), ``--repeats`` times, timing the whole
+process: interpreter start, imports (numpy, scipy, numba and its cached functions),
+reading and checking, the estimate, building and writing the result. Its CPU time (user +
+system, from ``RUSAGE_CHILDREN``) and wall time are compared with a reference measured in
+the same run: one AMG smoothed aggregation + CG solve of the same graph's anchored
+Laplacian (:func:`benchmarks.references.laplacian_reference_solve`, the solve only, in
+the parent process, after the graph is built). ``ratio_cpu`` = process CPU / reference
+CPU is the figure to compare on a shared machine; ``ratio_wall`` is stretched by other
+jobs. The result files' own ``timing_s`` (read, estimate, build_result) are kept too.
+
+Outputs in ``--out``: ``process.csv`` (one row per size, form and repeat), ``summary.csv``
+(medians) and ``meta.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import _common
+
+__all__ = ["FORMS", "SIZES", "add_arguments", "run", "run_process_bench"]
+
+logger = logging.getLogger(__name__)
+
+#: Grid sides measured by default.
+SIZES = (100, 300, 1000)
+#: (name, input suffix, output suffix).
+FORMS = (("json", ".json", ".json"), ("npz", ".npz", ".npz"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``camnet bench process`` (after the common ``--out --seed --trials``)."""
+    parser.add_argument(
+        "--sides", default=",".join(map(str, SIZES)), help="grid sides (default 100,300,1000)"
+    )
+    parser.add_argument(
+        "--forms", default="json,npz", help="input/output forms: json, npz (default both)"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="processes per (side, form); median (default 3)"
+    )
+    parser.add_argument(
+        "--max-repeats-1000",
+        type=int,
+        default=1,
+        help="repeats for sides >= 1000 (default 1: each takes minutes of JSON here)",
+    )
+    parser.add_argument(
+        "--timeout-s", type=float, default=900.0, help="budget per process (default 900 s)"
+    )
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _time_process(cmd: list[str], timeout_s: float) -> tuple[float, float, int]:
+    cpu0, t0 = _children_cpu(), time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
+    if proc.returncode != 0:
+        logger.warning("%s failed (%d): %s", " ".join(cmd), proc.returncode, proc.stderr[-500:])
+    return wall, cpu, proc.returncode
+
+
+def _result_timing(path: Path) -> dict:
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["meta"]))["timing_s"]
+    # The timings are near the top of the file: read only the head of a 200 MB result.
+    with path.open("rb") as fh:
+        head = fh.read(1 << 16).decode("utf-8", "replace")
+    line = next(ln for ln in head.splitlines() if ln.startswith(' "timing_s": '))
+    return json.loads(line.split(": ", 1)[1].rstrip(","))
+
+
+def run_process_bench(
+    out_dir: Path,
+    sides=SIZES,
+    forms=("json", "npz"),
+    repeats: int = 3,
+    repeats_large: int = 1,
+    seed: int = 0,
+    timeout_s: float = 900.0,
+) -> tuple[list[dict], list[dict]]:
+    """Measure; return (rows, summary rows). Data files go to ``out_dir/data`` (deleted)."""
+    from benchmarks.references import laplacian_reference_solve
+    from pipeline.io.measurements import write_measurements
+    from synth.graphs import make_measurements, square_grid
+
+    data = out_dir / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    rows, summary = [], []
+    for n in sides:
+        g, truth = make_measurements(
+            square_grid(n=n), rng=np.random.default_rng(seed), eps_bar=np.pi / 8
+        )
+        laplacian_reference_solve(g, truth.k_bar, maxiter=1)  # imports pyamg: not timed
+        cpu0, t0 = time.process_time(), time.perf_counter()
+        ref = laplacian_reference_solve(g, truth.k_bar)
+        ref_wall, ref_cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        logger.info("n=%d: reference AMG solve %.3f s wall, %.3f s CPU", n, ref_wall, ref_cpu)
+        del ref
+        reps = repeats if n < 1000 else repeats_large
+        for form in forms:
+            _, in_suffix, out_suffix = next(f for f in FORMS if f[0] == form)
+            src = data / f"m{n}{in_suffix}"
+            write_measurements(src, g)
+            dst = data / f"r{n}{out_suffix}"
+            cmd = [
+                sys.executable, "-m", "pipeline", "estimate", str(src),
+                "--out", str(dst), "--force", "--max-rows", "0",
+            ]  # fmt: skip
+            walls, cpus = [], []
+            for rep in range(reps):
+                wall, cpu, rc = _time_process(cmd, timeout_s)
+                timing = _result_timing(dst) if rc == 0 else {}
+                row = {
+                    "side": n,
+                    "cameras": n * n,
+                    "edges": g.num_edges,
+                    "form": form,
+                    "repeat": rep,
+                    "returncode": rc,
+                    "wall_s": wall,
+                    "cpu_s": cpu,
+                    "ref_wall_s": ref_wall,
+                    "ref_cpu_s": ref_cpu,
+                    "ratio_wall": wall / ref_wall,
+                    "ratio_cpu": cpu / ref_cpu,
+                    "input_mb": src.stat().st_size / 2**20,
+                    "output_mb": dst.stat().st_size / 2**20 if dst.exists() else None,
+                    **{f"t_{k}": v for k, v in timing.items() if not k.startswith("so2.")},
+                }
+                rows.append(row)
+                print(
+                    f"{n:>5}^2 {form:<4} #{rep}: wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
+                    f"ref cpu {ref_cpu:6.3f} s  ratio_cpu {cpu / ref_cpu:6.1f}  "
+                    f"ratio_wall {wall / ref_wall:6.1f}",
+                    flush=True,
+                )
+                if rc == 0:
+                    walls.append(wall)
+                    cpus.append(cpu)
+            if cpus:
+                summary.append(
+                    {
+                        "side": n,
+                        "form": form,
+                        "runs": len(cpus),
+                        "median_wall_s": statistics.median(walls),
+                        "median_cpu_s": statistics.median(cpus),
+                        "ref_cpu_s": ref_cpu,
+                        "ref_wall_s": ref_wall,
+                        "ratio_cpu": statistics.median(cpus) / ref_cpu,
+                        "ratio_wall": statistics.median(walls) / ref_wall,
+                    }
+                )
+            for p in (src, dst):
+                p.unlink(missing_ok=True)
+    try:
+        data.rmdir()
+    except OSError:
+        pass
+    return rows, summary
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``camnet bench process`` from parsed arguments; prints the table."""
+    out = Path(args.out) if args.out else _common.default_out_dir("process")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows, summary = run_process_bench(
+        out,
+        sides=[int(s) for s in args.sides.split(",")],
+        forms=[f.strip() for f in args.forms.split(",")],
+        repeats=args.repeats,
+        repeats_large=args.max_repeats_1000,
+        seed=args.seed,
+        timeout_s=args.timeout_s,
+    )
+    _common.write_csv(out / "process.csv", rows)
+    _common.write_csv(out / "summary.csv", summary)
+    _common.write_meta(
+        out,
+        command=sys.argv,
+        seeds={"graph": args.seed},
+        timings_s={"total": time.perf_counter() - t0},
+        extra={"load_average": os.getloadavg()},
+    )
+    print("\nside form  runs median_wall_s median_cpu_s ref_cpu_s ratio_cpu ratio_wall")
+    for s in summary:
+        print(
+            f"{s['side']:>4} {s['form']:<5} {s['runs']:>4} {s['median_wall_s']:>13.2f} "
+            f"{s['median_cpu_s']:>12.2f} {s['ref_cpu_s']:>9.3f} {s['ratio_cpu']:>9.1f} "
+            f"{s['ratio_wall']:>10.1f}"
+        )
+    print(f"wrote {out}")
+    return 0

@@ -196,10 +196,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "measurements",
         metavar="MEASUREMENTS",
-        help="measurements .json (data_schema/measurements.schema.json) or .csv "
-        "with header source,target,eta_rad[,weight]",
+        help="measurements .json (data_schema/measurements.schema.json), .csv "
+        "with header source,target,eta_rad[,weight], or .npz (data_schema/columnar.md)",
     )
-    p.add_argument("--out", required=True, metavar="RESULT.json", help="result file to write")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="RESULT.json",
+        help="result file to write (.json, or .npz: columnar, data_schema/columnar.md)",
+    )
     p.add_argument(
         "--method",
         choices=METHODS,

@@ -16,6 +16,7 @@ from pathlib import Path
 from pipeline.config import CamnetConfig
 from pipeline.errors import InputError
 from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.io.columnar import write_result_npz
 from pipeline.io.measurements import load_measurements
 from pipeline.io.result_builder import build_result
 from pipeline.io.results import YawResult, write_result
@@ -27,9 +28,11 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
-def check_result_path(out: Path, force: bool) -> None:
-    if out.suffix.lower() != ".json":
-        raise InputError(f"--out {out}: the result is a .json file")
+def check_result_path(out: Path, force: bool, suffixes: tuple[str, ...] = (".json",)) -> None:
+    """One-line InputError unless ``out`` is a writable result path with one of ``suffixes``."""
+    if out.suffix.lower() not in suffixes:
+        kinds = " or ".join(suffixes)
+        raise InputError(f"--out {out}: the result is a {kinds} file")
     if out.is_dir():
         raise InputError(f"--out {out}: is a folder; give the result file's path")
     if out.exists() and not force:
@@ -95,7 +98,7 @@ def estimate_file(
     t_start = time.perf_counter()
     config = config or CamnetConfig()
     out = Path(out)
-    check_result_path(out, force)
+    check_result_path(out, force, (".json", ".npz"))
     for flag, path in (("MEASUREMENTS", measurements), ("--ground-truth", ground_truth)):
         if path is not None and Path(path).exists() and out.exists():
             if out.resolve() == Path(path).resolve():
@@ -141,7 +144,10 @@ def estimate_file(
         },
     )
     t0 = time.perf_counter()
-    write_result(out, result)
+    if out.suffix.lower() == ".npz":
+        write_result_npz(out, result)
+    else:
+        write_result(out, result)
     logger.info("estimate: wrote %s in %.3f s", out, time.perf_counter() - t0)
     logger.info(
         "estimate: %d cameras, %d edges, %d component(s), %s in %.3f s; wrote %s",

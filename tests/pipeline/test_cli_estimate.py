@@ -249,7 +249,7 @@ def test_existing_out_refused_without_force(tmp_path):
 
 
 def test_out_paths(tmp_path):
-    with pytest.raises(InputError, match=r"--out .*r.txt: the result is a .json file"):
+    with pytest.raises(InputError, match=r"--out .*r.txt: the result is a .json or .npz file"):
         estimate_file(RING, tmp_path / "r.txt")
     (tmp_path / "d.json").mkdir()
     with pytest.raises(InputError, match=r"--out .*d.json: is a folder"):

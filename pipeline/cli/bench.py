@@ -1,4 +1,4 @@
-"""``camnet bench {paper,scale,render,two-view,frontend}``: the benchmarks.
+"""``camnet bench {paper,scale,render,two-view,frontend,outliers}``: the benchmarks.
 
 Each benchmark lives in ``benchmarks/<module>.py`` and offers ``add_arguments(parser)`` and
 ``run(args) -> int``; this command only wires them in. The modules are imported lazily, when
@@ -27,6 +27,10 @@ BENCHMARKS = {
     "render": ("benchmarks.render", "renderer frames per second and memory"),
     "two-view": ("benchmarks.two_view", "relative-yaw accuracy and time of the two-view routes"),
     "frontend": ("benchmarks.frontend", "front-end yaw accuracy over the shipped layouts"),
+    "outliers": (
+        "benchmarks.outliers",
+        "every SO(2) estimator on graphs with outlier edges (pi/8, pi/3)",
+    ),
 }
 
 

@@ -31,7 +31,7 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
         "--method",
         choices=METHODS,
         default=None,
-        help="SO(2) estimator (so2.method; default minimal-cycles)",
+        help="SO(2) estimator (so2.method; default robust)",
     )
     p.add_argument(
         "--solver",

@@ -3,7 +3,7 @@
 ::
 
     camnet estimate MEASUREMENTS(.json|.csv) --out RESULT.json
-        [--method {minimal-cycles,tree,fl,spectral}] [--tree {bfs,comb,max-weight}]
+        [--method {robust,minimal-cycles,tree,fl,spectral}] [--tree {bfs,comb,max-weight}]
         [--anchor ID] [--config YAML] [--set section.key=value ...]
         [--ground-truth TRUTH(.yaml|.json)] [--force] [--max-rows N]
 
@@ -127,6 +127,20 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
     for n in notes:
         if not n.startswith(f"{len(result.components)} connected components"):
             lines.append(f"  note: {n}")
+    so2_dropped = [d for d in result.dropped_edges if d.stage == "so2"]
+    if so2_dropped:
+        lines.append(f"  rejected by the estimator: {len(so2_dropped)} edge(s)")
+        for d in so2_dropped[:5]:
+            lines.append(f"    {d.source} - {d.target}: {d.reason}")
+        if len(so2_dropped) > 5:
+            lines.append(f"    ... {len(so2_dropped) - 5} more (dropped_edges)")
+    certs = [(c.id, c.certificate) for c in result.components if c.certificate]
+    if certs:
+        n_ok = sum(bool(x["guaranteed"]) for _, x in certs)
+        lines.append(f"K class certificate: guaranteed in {n_ok} of {len(certs)} component(s)")
+        for cid, x in certs:
+            if not x["guaranteed"] or len(certs) == 1:
+                lines.append(f"  component {cid}: {x['reason']}")
     m = result.metrics
     if m.residual_rms_deg is not None:
         lines.append(
@@ -194,7 +208,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--method",
         choices=METHODS,
-        help="SO(2) estimator (sets so2.method; default from the config: minimal-cycles)",
+        help="SO(2) estimator (sets so2.method; default from the config: robust)",
     )
     p.add_argument("--tree", choices=TREES, help="spanning tree (sets so2.tree; default bfs)")
     p.add_argument(

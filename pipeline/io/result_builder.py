@@ -35,7 +35,9 @@ from pipeline.so2.types import NetworkEstimate
 
 __all__ = [
     "build_result",
+    "certificates",
     "k_and_theory_metrics",
+    "rejected_edges",
     "truth_errors",
 ]
 
@@ -189,6 +191,90 @@ def k_and_theory_metrics(
     return out, notes
 
 
+# --- the robust estimator's rejections and the K-class certificate ---------------------
+
+
+def rejected_edges(
+    graph: MeasurementGraph, estimate: NetworkEstimate
+) -> tuple[np.ndarray, tuple[DroppedEdge, ...]]:
+    """Edges the estimator rejected (``RobustInfo.rejected_pairs``): mask and records.
+
+    Returns
+    -------
+    mask : (M,) bool
+    dropped : tuple of DroppedEdge
+        ``stage = "so2"``, with the estimator's reason.
+    """
+    index = {
+        (a, b): e
+        for e, (a, b) in enumerate(zip(graph.source.tolist(), graph.target.tolist(), strict=True))
+    }
+    pos = {c: i for i, c in enumerate(graph.camera_ids)}
+    mask = np.zeros(graph.num_edges, dtype=bool)
+    dropped = []
+    for info in estimate.infos:
+        for src, dst, why in getattr(info, "rejected_pairs", ()):
+            e = index[(pos[src], pos[dst])]
+            mask[e] = True
+            dropped.append(
+                DroppedEdge(
+                    source=src, target=dst, reason=why, stage="so2", eta_rad=float(graph.eta_rad[e])
+                )
+            )
+    return mask, tuple(dropped)
+
+
+def certificates(
+    graph: MeasurementGraph,
+    estimate: NetworkEstimate,
+    config: CamnetConfig,
+    k: np.ndarray,
+    rejected: np.ndarray,
+    variance_factor: np.ndarray,
+    weight_scale: str | None = None,
+) -> dict[int, dict]:
+    """:func:`pipeline.so2.certificate.certify_k_class` of every component with edges.
+
+    The noise sigma of an edge is ``sqrt(f / w_e)``: ``f = 1`` for inverse-variance weights,
+    the component's variance factor for relative ones.
+
+    Returns
+    -------
+    dict
+        Component id -> the ``certificate`` object of ``result.json``.
+    """
+    from pipeline.graph.arrays import subgraph
+    from pipeline.so2.certificate import certify_k_class
+
+    cfg = config.so2
+    scale_kind = weight_scale or config.measurements.weight_scale
+    comp = np.asarray(estimate.component, dtype=np.int64)
+    out: dict[int, dict] = {}
+    for c, anchor in enumerate(np.asarray(estimate.component_anchor).tolist()):
+        nodes = np.flatnonzero(comp == c)
+        if nodes.size < 2:
+            continue
+        if nodes.size > cfg.certificate_max_cameras:
+            out[c] = {
+                "guaranteed": False,
+                "reason": f"not computed: {nodes.size} cameras > so2.certificate_max_cameras",
+            }
+            continue
+        sub, _, emap = subgraph(graph, nodes, int(anchor))
+        f = 1.0 if scale_kind == "inverse_variance" else float(variance_factor[c])
+        sigma = np.sqrt(f / np.asarray(sub.weight, dtype=np.float64))
+        cert = certify_k_class(
+            sub,
+            np.asarray(k)[emap],
+            sigma,
+            used=~rejected[emap],
+            noise_sigmas=cfg.certificate_sigmas,
+            exact_max_length=cfg.minimal_exact_max_length,
+        )
+        out[c] = cert.to_json()
+    return out
+
+
 # --- building the result ---------------------------------------------------------------
 
 
@@ -331,6 +417,8 @@ def build_result(
     res = np.asarray(estimate.residual_rad, dtype=np.float64)
     k_arr = _consistent_k(graph, estimate, res)
     k = k_arr.tolist()
+    rejected, so2_dropped = rejected_edges(graph, estimate)
+    certs = certificates(graph, estimate, config, k_arr, rejected, vf, weight_scale)
     edges = tuple(
         EdgeResult(
             source=ids[s],
@@ -354,6 +442,10 @@ def build_result(
     )
     if edge_details is not None:
         edges = tuple(dataclasses.replace(e, **d) for e, d in zip(edges, edge_details, strict=True))
+    if rejected.any():
+        # Edges the robust estimator rejected go to dropped_edges (stage "so2"), not edges.
+        edges = tuple(e for e, rej in zip(edges, rejected.tolist(), strict=True) if not rej)
+        res = np.where(rejected, np.nan, res)
     components = []
     for c in range(num_comp):
         num_cycles = int(edges_per[c] - cams_per[c] + 1) if cams_per[c] > 1 else 0
@@ -365,6 +457,7 @@ def build_result(
                 num_edges=int(edges_per[c]),
                 num_cycles=num_cycles,
                 variance_factor=_opt(vf[c]),
+                certificate=certs.get(c),
             )
         )
     finite = res[np.isfinite(res)]
@@ -403,7 +496,7 @@ def build_result(
         anchor=ids[graph.anchor],
         cameras=tuple(cameras),
         edges=edges,
-        dropped_edges=tuple(dropped_edges),
+        dropped_edges=tuple(dropped_edges) + so2_dropped,
         components=tuple(components),
         metrics=metrics,
         timing_s=timing,

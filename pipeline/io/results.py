@@ -162,6 +162,7 @@ class ComponentSummary:
     num_edges: int
     num_cycles: int | None = None
     variance_factor: float | None = None
+    certificate: dict | None = None  # pipeline.so2.certificate.KCertificate.to_json()
 
 
 @dataclass(frozen=True)
@@ -194,7 +195,7 @@ class YawResult:
 
     Attributes
     ----------
-    method : {"minimal-cycles", "tree", "fl", "spectral"}
+    method : {"robust", "minimal-cycles", "tree", "fl", "spectral"}
     anchor : str
         Anchor (yaw 0) of component 0.
     cameras : tuple of CameraResult

@@ -21,6 +21,7 @@ from pipeline.graph.arrays import (
 )
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.so2.fl import estimate_fl
+from pipeline.so2.robust import estimate_robust
 from pipeline.so2.spectral import estimate_spectral
 from pipeline.so2.step_c import blas_limit
 from pipeline.so2.two_step import two_step
@@ -36,7 +37,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
-METHODS = ("minimal-cycles", "tree", "fl", "spectral")
+METHODS = ("robust", "minimal-cycles", "tree", "fl", "spectral")
 
 
 def _check_connected(graph: MeasurementGraph) -> None:
@@ -57,7 +58,9 @@ def estimate_yaws(
 ) -> tuple[YawEstimate, SO2Info]:
     """Estimate the yaws of a connected measurement graph (anchor yaw = 0).
 
-    Methods (``config.method``): ``"minimal-cycles"`` (Algorithm 2 on the T-minimal cycles),
+    Methods (``config.method``): ``"robust"`` (:mod:`pipeline.so2.robust`, the default:
+    outlier rejection and a joint K decision), ``"minimal-cycles"`` (Algorithm 2 on the
+    T-minimal cycles),
     ``"tree"`` (Algorithm 1), ``"fl"`` and ``"spectral"`` (:mod:`pipeline.so2.fl`, :mod:`pipeline.so2.spectral`).
 
     Parameters
@@ -116,6 +119,8 @@ def _estimate_connected(
 ) -> tuple[YawEstimate, SO2Info]:
     """:func:`estimate_yaws` on a graph already checked and known to be connected."""
     with blas_limit(config):
+        if config.method == "robust":
+            return estimate_robust(graph, config, adj=adj)
         if config.method in ("fl", "spectral"):
             fn = estimate_fl if config.method == "fl" else estimate_spectral
             return fn(graph, config, adj=adj)

@@ -71,6 +71,9 @@ def _estimate_with_residual_check(
 ):
     """Drop, one at a time, the edge the SO(2) fit contradicts most, and re-estimate.
 
+    First the edges the robust estimator rejected (``RobustInfo.rejected_pairs``) are
+    dropped and the network re-estimated without them.
+
     The filter step after the solve (STYLE.md sec. 3, after GLOMAP): while some edge has
     ``|residual| > verify.residual_floor_deg`` and ``|residual| / eta_sigma >
     verify.residual_sigma_factor``, the edge with the largest ratio is dropped (with its
@@ -82,7 +85,8 @@ def _estimate_with_residual_check(
     kept : list of KeptEdge
         The edges that remain.
     dropped : list of DroppedPair
-        Dropped edges (``stage = "residual"``) with their reasons.
+        Dropped edges with their reasons: ``stage = "so2"`` (rejected by the robust
+        estimator) or ``"residual"``.
     notes : list of str
     graph : MeasurementGraph
         The graph of ``kept``.
@@ -100,6 +104,20 @@ def _estimate_with_residual_check(
         net: NetworkEstimate = estimate_network(graph, so2)
         if not kept:
             break
+        rejected = {
+            frozenset(p[:2]): p[2] for info in net.infos for p in getattr(info, "rejected_pairs", ())
+        }
+        if rejected:
+            # The robust estimator's own rejections (pipeline/so2/robust.py): dropped with its
+            # reason (stage "so2"), then the network is re-estimated without them.
+            for k in [k for k in kept if frozenset((k.source, k.target)) in rejected]:
+                kept.remove(k)
+                reason = rejected[frozenset((k.source, k.target))]
+                dropped.append(
+                    DroppedPair(k.source, k.target, k.a, k.b, "so2", reason, eta_rad=k.eta_rad)
+                )
+                logger.debug("estimate: %s-%s: %s", k.source, k.target, reason)
+            continue
         r = np.abs(np.asarray(net.residual_rad, np.float64))
         sig = np.array([k.eta_sigma_rad for k in kept])
         ratio = np.where(r > floor, r / np.maximum(sig, 1e-12), 0.0)

@@ -66,7 +66,9 @@ def parse(argv):
 
 def test_ring_example_with_truth(tmp_path):
     out = tmp_path / "r.json"
-    r = estimate_file(RING, out, ground_truth=RING_TRUTH)
+    # The paper's estimator (its timing keys are checked below); robust: test_robust.py
+    config = load_config(overrides=["so2.method=minimal-cycles"])
+    r = estimate_file(RING, out, ground_truth=RING_TRUTH, config=config)
     validate(json.loads(out.read_text()), "result", str(out))
     assert load_result(out) == r
     assert [c.id for c in r.cameras] == ["north", "east", "south", "west"]
@@ -145,7 +147,7 @@ def test_printed_table_and_summary(tmp_path, rng, capsys):
     assert re.match(r"c00 +0\.000 +0 estimated +0\.000 +0\.000 +-?0\.000$", lines[2])
     assert "... 13 more camera(s) in the result file" in text
     assert (
-        "16 cameras, 24 edges, 1 component(s); method minimal-cycles (tree bfs); anchor 'c00'"
+        "16 cameras, 24 edges, 1 component(s); method robust (tree bfs); anchor 'c00'"
         in text
     )
     assert re.search(r"yaw error vs truth \(16 cameras\): RMS 0\.000 deg anchored", text)

@@ -32,7 +32,7 @@ def test_unknown_key_names_file_path_and_allowed(tmp_path):
 
 
 def test_bad_value_names_choices():
-    with pytest.raises(ConfigError, match=r"so2\.method: 'magic' is not one of 'minimal-cycles'"):
+    with pytest.raises(ConfigError, match=r"so2\.method: 'magic' is not one of 'robust', 'minimal-cycles'"):
         load_config(overrides=["so2.method=magic"])
 
 

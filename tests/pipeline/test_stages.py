@@ -242,7 +242,10 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch
     monkeypatch.setattr(
         so2_estimate, "estimate_network", lambda g, c: calls.append(g) or solve(g, c)
     )
+    # The residual check itself, on the paper's estimator (the robust default rejects this
+    # edge on its own, stage "so2": test_robust_rejections_are_dropped_by_the_stage).
     cfg = CamnetConfig()
+    cfg = dataclasses.replace(cfg, so2=dataclasses.replace(cfg.so2, method="minimal-cycles"))
     left, dropped, notes, graph, net = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)
     assert [(d.source, d.target) for d in dropped] == [("cam_01", "cam_03")]
     assert dropped[0].stage == "residual"
@@ -260,6 +263,40 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch
     kept[4] = dataclasses.replace(kept[4], eta_rad=kept[4].eta_rad - np.radians(0.4))
     left, dropped, _, _, _ = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)
     assert dropped == [] and len(left) == 6
+
+
+def test_robust_rejections_are_dropped_by_the_stage(tmp_path):
+    from pipeline.stages.estimate import _estimate_with_residual_check
+    from pipeline.stages.records import KeptEdge
+
+    cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
+    th = np.radians([0.0, 20.0, 40.0, 60.0])
+    kept = []
+    for a in range(4):
+        for b in range(a + 1, 4):
+            eta = float(wrap(th[a] - th[b] + (np.radians(30.0) if (a, b) == (1, 3) else 0.0)))
+            kept.append(
+                KeptEdge(
+                    source=cs.ids[a],
+                    target=cs.ids[b],
+                    a=a,
+                    b=b,
+                    eta_rad=eta,
+                    eta_sigma_rad=float(np.radians(0.01)),
+                    inliers=100,
+                    inlier_ratio=1.0,
+                    num_matches=100,
+                    residual_tilt_rad=0.0,
+                    cheirality_ratio=1.0,
+                    cycle_checked=True,
+                )
+            )
+    cfg = CamnetConfig()
+    assert cfg.so2.method == "robust"
+    left, dropped, _, graph, net = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)
+    assert [(d.source, d.target, d.stage) for d in dropped] == [("cam_01", "cam_03", "so2")]
+    assert "robust" in dropped[0].reason and len(left) == 5 and graph.num_edges == 5
+    np.testing.assert_allclose(wrap(net.yaw_rad - th), 0.0, atol=1e-9)
 
 
 @pytest.mark.slow

@@ -1,0 +1,159 @@
+"""The robust SO(2) estimator (pipeline/so2/robust.py): exact recovery, outliers found, never
+worse than the Minimal cycles-algorithm on clean data, rejected edges in the result."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.config import CamnetConfig, SO2Config
+from pipeline.geometry.angles import wrap
+from pipeline.so2.estimate import estimate_network, estimate_yaws
+from pipeline.so2.robust import descend_wrapped_cost, estimate_robust, robust_scale, wrapped_cost
+from synth.graphs import make_measurements, square_grid, triangular_lattice
+
+FAST = dict(yaw_std="none")
+
+
+def _with_outliers(graph, theta, rng, fraction, min_error_rad=0.0, interior=False):
+    """Replace a fraction of the edges by uniform angles at least min_error_rad wrong.
+
+    ``interior``: only edges between cameras of degree 4 (on a grid, a wrong edge at a corner
+    camera is not identifiable: rejecting either of its two edges fits the data exactly).
+    """
+    m = graph.num_edges
+    deg = np.bincount(np.r_[graph.source, graph.target], minlength=graph.num_cameras)
+    pool = np.arange(m)
+    if interior:
+        pool = pool[(deg[graph.source] == 4) & (deg[graph.target] == 4)]
+    idx = rng.choice(pool, size=int(round(fraction * m)), replace=False)
+    true = wrap(theta[graph.source[idx]] - theta[graph.target[idx]])
+    err = rng.uniform(min_error_rad, np.pi, idx.size) * rng.choice([-1.0, 1.0], idx.size)
+    eta = graph.eta_rad.copy()
+    eta[idx] = wrap(true + err)
+    mask = np.zeros(m, dtype=bool)
+    mask[idx] = True
+    return dataclasses.replace(graph, eta_rad=eta), mask
+
+
+def _w_al(theta_hat, theta):
+    d = wrap(theta_hat - theta)
+    off = np.arctan2(np.sin(d).mean(), np.cos(d).mean())
+    return float(np.mean(wrap(d - off) ** 2))
+
+
+def test_default_method_is_robust():
+    assert SO2Config().method == "robust"
+    assert CamnetConfig().so2.method == "robust"
+
+
+@pytest.mark.parametrize("topo", [square_grid(n=6), triangular_lattice(n=5)])
+def test_exact_recovery_without_noise(topo):
+    rng = np.random.default_rng(11)
+    graph, truth = make_measurements(topo, rng=rng, eps_bar=0.0, flip_fraction=0.3)
+    est, info = estimate_yaws(graph, SO2Config(method="robust", **FAST))
+    np.testing.assert_allclose(wrap(est.yaw_rad - truth.theta_rad), 0.0, atol=1e-9)
+    assert not info.rejected.any()
+    assert info.rejected_pairs == ()
+
+
+def test_noise_free_outliers_all_found_and_yaws_exact():
+    rng = np.random.default_rng(5)
+    graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=0.0)
+    bad, mask = _with_outliers(graph, truth.theta_rad, rng, 0.05, min_error_rad=0.5, interior=True)
+    est, info = estimate_yaws(bad, SO2Config(method="robust", **FAST))
+    np.testing.assert_array_equal(info.rejected, mask)
+    np.testing.assert_allclose(wrap(est.yaw_rad - truth.theta_rad), 0.0, atol=1e-7)
+    assert len(info.rejected_pairs) == mask.sum()
+    assert all("robust sigmas" in why for _, _, why in info.rejected_pairs)
+
+
+def test_outliers_found_statistically():
+    """10 x 10 grid, pi/8 uniform noise, 10 % of the edges replaced by angles >= 1 rad wrong.
+
+    Measured on these 12 seeds (commit of this test): 36 % of the outliers found, 2.75 inlier
+    edges rejected per draw, mean W_al 0.41 (Minimal cycles 1.65). Tolerances: recall >= 25 %,
+    <= 4 false rejects per draw on average, W_al below 1 / 2.5 of Minimal cycles'. (The
+    recall is what falls short of issue 12: see benchmarks/results/outliers/README.md.)
+    """
+    found = total = false = 0
+    w_r, w_mc = [], []
+    for seed in range(12):
+        rng = np.random.default_rng([7, seed])
+        graph, truth = make_measurements(square_grid(n=10), rng=rng, eps_bar=np.pi / 8)
+        bad, mask = _with_outliers(graph, truth.theta_rad, rng, 0.10, min_error_rad=1.0)
+        est, info = estimate_yaws(bad, SO2Config(method="robust", **FAST))
+        mc, _ = estimate_yaws(bad, SO2Config(method="minimal-cycles", **FAST))
+        found += int(np.sum(info.rejected & mask))
+        false += int(np.sum(info.rejected & ~mask))
+        total += int(mask.sum())
+        w_r.append(_w_al(est.yaw_rad, truth.theta_rad))
+        w_mc.append(_w_al(mc.yaw_rad, truth.theta_rad))
+    assert found / total >= 0.25
+    assert false / 12 <= 4.0
+    assert np.mean(w_r) < np.mean(w_mc) / 2.5
+    assert np.mean(w_r) > 0.0  # noise is present: a zero would mean truth compared to itself
+
+
+def test_never_worse_than_minimal_cycles_on_clean_data():
+    """pi/8 uniform noise, no outliers: the fast path keeps the Minimal cycles estimate (or a
+    lower-V candidate in the same K class); measured identical W on all 20 seeds of the
+    benchmark's 10 x 10 grid. Bound: per seed within 1e-9 rad^2, no edge rejected."""
+    for seed in range(8):
+        rng = np.random.default_rng([3, seed])
+        graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
+        est, info = estimate_yaws(graph, SO2Config(method="robust", **FAST))
+        mc, _ = estimate_yaws(graph, SO2Config(method="minimal-cycles", **FAST))
+        w_r = float(np.mean(wrap(est.yaw_rad - truth.theta_rad) ** 2))
+        w_m = float(np.mean(wrap(mc.yaw_rad - truth.theta_rad) ** 2))
+        assert w_r <= w_m + 1e-9
+        assert not info.rejected.any()
+
+
+def test_descent_never_raises_the_wrapped_cost():
+    rng = np.random.default_rng(2)
+    graph, _ = make_measurements(square_grid(n=6), rng=rng, eps_bar=np.pi / 3)
+    cfg = SO2Config(method="robust")
+    theta0 = rng.uniform(-np.pi, np.pi, graph.num_cameras)
+    theta0[graph.anchor] = 0.0
+    v0 = wrapped_cost(graph, theta0, graph.weight)
+    theta, _, v, _ = descend_wrapped_cost(graph, theta0, graph.weight, cfg)
+    assert v <= v0
+    assert v == pytest.approx(wrapped_cost(graph, theta, graph.weight))
+
+
+def test_robust_scale_matches_normal_sigma():
+    # 20000 normal draws: the MAD and lower-quartile scales are within 3 % of sigma (their
+    # relative standard errors are ~1.1 % and ~1.6 % at this size).
+    u = np.random.default_rng(0).standard_normal(20000) * 0.3
+    assert robust_scale(u) == pytest.approx(0.3, rel=0.03)
+    assert robust_scale(u, quantile=0.25) == pytest.approx(0.3, rel=0.03)
+
+
+def test_rejected_edges_reach_the_result():
+    from pipeline.io.result_builder import build_result
+
+    rng = np.random.default_rng(5)
+    graph, truth = make_measurements(square_grid(n=5), rng=rng, eps_bar=0.0)
+    bad, mask = _with_outliers(graph, truth.theta_rad, rng, 0.1, min_error_rad=1.0, interior=True)
+    net = estimate_network(bad, SO2Config(**FAST))
+    result = build_result(bad, net, CamnetConfig())
+    assert result.method == "robust"
+    assert {d.stage for d in result.dropped_edges} == {"so2"}
+    assert len(result.edges) == bad.num_edges - len(result.dropped_edges)
+    got = {(d.source, d.target) for d in result.dropped_edges}
+    ids = bad.camera_ids
+    want = {(ids[s], ids[t]) for s, t in zip(bad.source[mask], bad.target[mask], strict=True)}
+    # Plumbing: exactly the estimator's rejections are reported, with their ids.
+    assert got == {(a, b) for info in net.infos for a, b, _ in info.rejected_pairs}
+    assert len(got & want) >= 1
+
+
+def test_estimate_robust_direct_call_matches_dispatch():
+    rng = np.random.default_rng(9)
+    graph, _ = make_measurements(square_grid(n=4), rng=rng, eps_bar=np.pi / 8)
+    a, _ = estimate_robust(graph, SO2Config(method="robust", **FAST))
+    b, _ = estimate_yaws(graph, SO2Config(method="robust", **FAST))
+    np.testing.assert_array_equal(a.yaw_rad, b.yaw_rad)

@@ -102,28 +102,22 @@ class SO2Config:
     # BLAS threads inside the solvers (count); 1 avoids multi-threaded BLAS spin-waiting on a
     # busy machine (pyamg's setup ran 7x slower with 2 threads there); None: library default.
     blas_threads: int | None = 1
-    # Robust estimator (pipeline/so2/robust.py). Cycle votes: a basis cycle whose closure exceeds
-    # robust_cycle_sigmas MAD scales votes against its edges (dimensionless).
+    # Robust estimator (pipeline/so2/robust.py). Thresholds in noise sigmas (dimensionless),
+    # the noise scale estimated from the cycle closures. Clean / ambiguous cycles and large
+    # residuals: Bonferroni thresholds Phi^-1(1 - robust_alpha / (2 count)) over the cycles or
+    # edges, at least robust_clean_sigmas / robust_reject_sigmas.
+    robust_alpha: float = 0.01
+    robust_clean_sigmas: float = 3.5
+    robust_reject_sigmas: float = 3.5
+    # Cycle votes: a cycle closing beyond this many sigmas votes against its edges.
     robust_cycle_sigmas: float = 3.0
-    # Geman-McClure loss scale c in units of the robust residual scale (dimensionless).
-    robust_loss_scale: float = 4.0
-    # Edges whose final residual exceeds this many robust scales are rejected (dimensionless).
-    robust_reject_sigmas: float = 5.0
-    # Floor of the robust weights relative to the edge weight (dimensionless, > 0): keeps the
-    # Laplacian connected and the AMG preconditioner of the unweighted one effective.
-    robust_min_weight: float = 1e-3
-    # Weight of a rejected edge in the final descent, relative to its weight (dimensionless).
-    robust_rejected_weight: float = 1e-9
-    # Floor of the robust residual scale (rad): noise-free data would give 0, and rounding
-    # or the rejected edges' floor weight leave residuals of ~1e-9 rad.
+    # Fewer cycles than this: the weights are taken as exact inverse variances (scale 1).
+    robust_min_cycles: int = 8
+    # Floor of the noise scale (rad): noise-free data would give 0.
     robust_min_scale_rad: float = 1e-6
-    # Graduated non-convexity: the loss scale shrinks by robust_gnc_factor per stage
-    # (dimensionless, > 1) with robust_gnc_iterations reweightings each (count).
-    robust_gnc_factor: float = 1.4
-    robust_gnc_iterations: int = 3
-    robust_max_iterations: int = 30  # IRLS (per stage) and descent iterations (count)
-    robust_tol_rad: float = 1e-6  # IRLS stops when no yaw moves by more than this (rad)
-    # The spectral candidate is tried up to this many cameras (count; dense eigensolver).
+    robust_max_rounds: int = 10  # cycle-vote rounds and residual-test rounds (count)
+    robust_descent_max_iterations: int = 50  # step C solves per V descent (count)
+    # The spectral candidate of the joint K decision up to this many cameras (count).
     robust_spectral_max_cameras: int = 2000
     # K-class certificate (pipeline/so2/certificate.py): assumes |eps_e| <= certificate_sigmas
     # sigma_e on every used edge (dimensionless); skipped above certificate_max_cameras.

@@ -1,56 +1,54 @@
-"""A robust SO(2) estimator (``so2.method = "robust"``, the default): outlier edges are
-found and rejected, and the K class is decided jointly over several candidates.
+"""The robust SO(2) estimator (``so2.method = "robust"``, the default): outlier edges are found
+from the cycle closures and rejected, and the K class is decided jointly when it is ambiguous.
 
-Beyond the paper. The two-step estimators (:mod:`pipeline.so2`) take every measurement as
-``eta_e = wrap(theta_s - theta_t + eps_e)`` with ``|eps_e|`` small (Remark 5.1); one wrong
-edge (a mismatched pair, a uniform random angle) corrupts ``q(r eta)`` on every basis cycle
-through it, and step C then spreads the error over the network (``camnet bench outliers``:
-at 5 % outliers a third of the 10 x 10 grids end with ``W_al > 1``). This module:
+Beyond the paper. The two-step estimators take every measurement as ``eta_e = wrap(theta_s -
+theta_t + eps_e)`` with ``|eps_e|`` small (Remark 5.1); one wrong edge (a mismatched pair, a
+uniform random angle) corrupts ``q(r eta)`` on every basis cycle through it, and step C then
+spreads the error over the network. This module:
 
-1. **Cycle votes** (before any K is decided). For each cycle ``h`` of the T-minimal basis
-   (:func:`pipeline.graph.cycles.minimal_cycles`), ``z_h = wrap(r_h eta) / sqrt(sum_{e in h}
-   1 / w_e)`` is the cycle's closure in units of its own noise (``r_h eta = r_h eps -
-   2 pi r_h K_bar``, Sec. 5.2, so ``wrap(r_h eta) = r_h eps`` while ``|r_h eps| < pi``).
-   A cycle with ``|z_h| > robust_cycle_sigmas * s`` (``s`` a MAD scale of the ``z_h``)
-   votes against its edges; an edge's start weight is ``w_e (1 - f_e)^2`` with ``f_e`` the
-   fraction of its basis cycles that vote against it.
-2. **Candidates.** The Minimal cycles-algorithm's K (Algorithm 2) solved with the start
-   weights, and Singer's spectral estimate (:func:`pipeline.baselines.estimate_spectral`)
-   on the start weights (up to ``robust_spectral_max_cameras`` cameras; the dense
-   eigensolver is cheap there, LOBPCG is not at 10^6 cameras).
-3. **Robust step C** from each candidate: iteratively reweighted least squares on the
-   wrapped residuals with the Geman-McClure loss. Each iteration re-derives ``K_e =
-   q(theta_s - theta_t - eta_e)`` from the current estimate (the region of eq. 10 it lies
-   in, so ``r_e = wrap(theta_s - theta_t - eta_e)``), rescales ``u_e = r_e sqrt(w_e) / s``
-   with a MAD scale ``s`` of the current residuals, sets ``omega_e = w_e / (1 +
-   (u_e / c)^2)^2`` (``c = robust_loss_scale``) and solves eq. (16) with the weights
-   ``omega`` and that K.
-4. **Rejection and descent.** Edges with ``|u_e| > robust_reject_sigmas`` are rejected;
-   on the kept edges ``V(theta) = sum_e w_e wrap(theta_s - theta_t - eta_e)^2`` is
-   descended by re-deriving K from theta and solving step C until V stops falling (each
-   step cannot raise V: the new K makes ``V_K(theta) = V(theta)``, step C minimises
-   ``V_K``, and ``V <= V_K`` everywhere).
-   Fast path: when no cycle votes against its edges and the best plain descent (step 5)
-   leaves no residual beyond ``robust_reject_sigmas``, steps 3-4 are skipped.
-5. **Joint decision.** Among the candidates, the one with the lowest truncated cost
-   ``sum_e w_e min(r_e^2, (t s)^2)`` (``t = robust_reject_sigmas``, ``s`` the smallest of
-   the candidates' scales): on the kept edges it is V, and each rejected edge pays a fixed
-   price.
+1. **Closure test** (before any K is decided), on the T-minimal basis
+   (:func:`pipeline.graph.cycles.minimal_cycles`) the Minimal cycles-algorithm builds anyway.
+   ``r_h eta = r_h eps - 2 pi r_h K_bar`` (Sec. 5.2), so the closure ``c_h = wrap(r_h eta)``
+   equals ``r_h eps`` while ``|r_h eps| < pi``; its noise scale is ``s b_h`` with ``b_h =
+   sqrt(sum_{e in h} 1 / w_e)`` and ``s`` the noise of a weight-1 edge, estimated from the
+   closures themselves (:func:`mixture_scale`: EM on clean normal plus uniform outlier
+   closures). With ``t_C`` a Bonferroni threshold over the ``C`` cycles (at least
+   ``robust_clean_sigmas``), a cycle is *bad* when ``|c_h| > t_C s b_h`` and *ambiguous*
+   when ``|c_h| + t_C s b_h >= 2 pi`` (another lift is within the noise: the a posteriori
+   form of Remark 5.1's ``||R||_inf eps_bar < pi``).
+2. **Clean path** (exact, costs one sparse product more than Algorithm 2): no cycle bad or
+   ambiguous, then the Minimal cycles-algorithm's estimate (K of eq. 14 by Algorithm 2, step
+   C) is computed, and if no edge residual exceeds ``t_M s / sqrt(w_e)`` (Bonferroni over the
+   ``M`` edges, at least ``robust_reject_sigmas``) it is returned as it is.
+3. **Outliers: iterated cycle votes.** Bad cycles (``|c_h| > robust_cycle_sigmas s b_h``)
+   vote against their edges; greedily, the edges with the largest share of bad cycles (then
+   the most bad cycles) that explain a bad cycle not yet explained are removed (a set cover
+   of the bad cycles), keeping the rest connected. The T-minimal basis of the kept edges
+   is rebuilt (a removed edge merges its cycles, so an outlier left in them shows again),
+   ``s`` re-estimated from its closures (median), and repeated until no cycle is bad.
+4. **Residual test.** The Minimal cycles-algorithm on the kept edges gives an estimate from
+   clean-looking cycles only; every edge (removed ones included) is then kept when its
+   wrapped residual is within ``t_M s / sqrt(w_e)`` and rejected otherwise (the cycle
+   votes also remove good edges next to outliers: they come back here), and the estimate is
+   recomputed on the new set, until it settles (``robust_max_rounds``).
+5. **Joint K decision** when a cycle of the kept basis is ambiguous (e.g. eps_bar = pi/3):
+   the candidates are the Minimal cycles estimate, Singer's spectral estimate
+   (:func:`pipeline.so2.spectral.estimate_spectral`, up to ``robust_spectral_max_cameras``
+   cameras) and the descent of ``V(theta) = sum_e w_e wrap(theta_s - theta_t - eta_e)^2`` from
+   each (:func:`descend_wrapped_cost`); the one of lowest V on the kept edges is returned.
 
-Every rejected edge is reported with its reason (:class:`RobustInfo.rejected`;
-``camnet estimate`` writes them to ``result.json``'s ``dropped_edges``).
+Every rejected edge is reported with its reason (:class:`RobustInfo.rejected_pairs`;
+``result.json``'s ``dropped_edges``, stage ``so2``).
 
-Scaling. Arrays and sparse matrices throughout; the cycle votes are one sparse product;
-each robust iteration is one step C solve: a fresh factorisation on the direct path (up to
-``direct_max_cameras``) and, on the AMG path, CG preconditioned by the hierarchy of the
-unweighted Laplacian, built once (the weights stay within ``robust_min_weight`` of it).
+Scaling. Arrays and sparse matrices throughout; the closures are one sparse product. Each
+round of step 3 rebuilds the minimal basis of the kept edges (compiled); step C and every
+descent step use one :class:`pipeline.so2.step_c.LaplacianSolver` per kept edge set (one
+factorisation, or one AMG hierarchy with warm-started CG), never one per iteration.
 
 References
 ----------
 D. Borra, E. Lovisari, R. Carli, F. Fagnani, S. Zampieri, "Autonomous Calibration Algorithms
 for Planar Networks of Cameras" (``../shared/paper.txt``; eq. 10, 14-18, Remark 5.1).
-S. Geman, D. E. McClure, "Statistical methods for tomographic image reconstruction", Bull.
-Int. Stat. Inst. 52 (1987) (the loss ``rho(u) = u^2 / (2 (1 + u^2))``).
 A. Singer, "Angular synchronization by eigenvectors and semidefinite programming", Appl.
 Comput. Harmon. Anal. 30 (2011) (the spectral candidate).
 """
@@ -63,21 +61,28 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.special import ndtri
 
 from pipeline.config import SO2Config
 from pipeline.geometry.angles import TWO_PI, q, wrap
-from pipeline.graph.arrays import Adjacency, adjacency, connected_components, laplacian
+from pipeline.graph.arrays import Adjacency, adjacency, connected_components
 from pipeline.graph.cycles import CycleBasis, minimal_cycles
 from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.graph.spread import tree_spread
 from pipeline.graph.trees import spanning_tree
+from pipeline.so2.spectral import estimate_spectral
+from pipeline.so2.step_c import LaplacianSolver, finish_estimate, solve_step_c, yaw_std_rad
+from pipeline.so2.two_step import k_from_cycles
 from pipeline.so2.types import SO2Info, YawEstimate
 
 __all__ = [
     "RobustInfo",
-    "cycle_votes",
+    "bonferroni_sigmas",
+    "cycle_closures",
     "descend_wrapped_cost",
     "estimate_robust",
-    "irls",
+    "mixture_scale",
     "robust_scale",
     "wrapped_cost",
 ]
@@ -90,37 +95,41 @@ _MAD_TO_SIGMA = 1.482602218505602
 
 @dataclass(frozen=True)
 class RobustInfo(SO2Info):
-    """:class:`~pipeline.types.SO2Info` of the robust estimator, plus what it rejected.
+    """:class:`~pipeline.so2.types.SO2Info` of the robust estimator, plus what it rejected.
 
     Attributes
     ----------
     rejected : (M,) bool
-        Edges left out of the final step C.
+        Edges left out of the final estimate.
     rejected_reason : tuple of str
         One reason per rejected edge, in edge order.
     rejected_pairs : tuple of (str, str, str)
         ``(source id, target id, reason)`` of each rejected edge (ids survive the
-        per-component relabelling of :func:`pipeline.so2.estimate_network`).
+        per-component relabelling of :func:`pipeline.so2.estimate.estimate_network`).
     scale_rad : float
-        Robust noise scale ``s`` of a weight-1 edge at the end (rad).
+        Noise scale ``s`` of a weight-1 edge (rad), from the cycle closures.
+    path : {"clean", "outliers", "ambiguous", "outliers+ambiguous"}
+        Which steps of the module docstring ran.
     candidate : str
-        The candidate kept (``"minimal-cycles"`` or ``"spectral"``).
+        The candidate returned (``"minimal-cycles"``, ``"spectral"``, ``"... +descent"``).
     candidate_costs : dict of str to float
-        Truncated cost of every candidate (rad^2).
-    cycle_votes_against : int
-        Basis cycles that voted against their edges.
-    irls_iterations : int
-        Robust iterations of the kept candidate.
+        V of every candidate on the kept edges (rad^2; empty on the clean path).
+    cycles_bad, cycles_ambiguous : int
+        Bad and ambiguous cycles of the first basis (step 1).
+    rounds : int
+        Cycle-vote rounds plus residual-test rounds.
     """
 
     rejected: np.ndarray | None = None
     rejected_reason: tuple = ()
     rejected_pairs: tuple = ()
     scale_rad: float = float("nan")
+    path: str = ""
     candidate: str = ""
     candidate_costs: dict = dataclasses.field(default_factory=dict)
-    cycle_votes_against: int = 0
-    irls_iterations: int = 0
+    cycles_bad: int = 0
+    cycles_ambiguous: int = 0
+    rounds: int = 0
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -133,14 +142,11 @@ def _edge_residual(graph: MeasurementGraph, theta: np.ndarray) -> tuple[np.ndarr
     return k, d - TWO_PI * k
 
 
-def robust_scale(u: np.ndarray, dof_ratio: float = 1.0, quantile: float = 0.5) -> float:
-    """MAD scale ``1.4826 median |u|`` times ``sqrt(dof_ratio)`` (0 for no entries).
+def robust_scale(u: np.ndarray, quantile: float = 0.5) -> float:
+    """Normal-consistent scale of ``u`` from a quantile of ``|u|`` (0 for no entries).
 
-    ``quantile`` other than 0.5: the normal-consistent scale from that quantile of ``|u|``
-    (``quantile(|u|) / Phi^-1((1 + quantile) / 2)``), robust to a larger contaminated share.
-
-    ``dof_ratio = M / (M - N + 1)`` turns least-squares residuals, which are shrunk by the
-    fit (their sum of squares has ``M - N + 1`` degrees of freedom), into the noise scale.
+    ``quantile(|u|) / Phi^-1((1 + quantile) / 2)``: the MAD scale ``1.4826 median |u|`` at
+    0.5; a lower quantile is robust to a larger contaminated share (0.25: up to 75 %).
 
     >>> robust_scale(np.array([-1.0, 0.5, 1.0]))
     1.482602218505602
@@ -149,11 +155,20 @@ def robust_scale(u: np.ndarray, dof_ratio: float = 1.0, quantile: float = 0.5) -
     if u.size == 0:
         return 0.0
     if quantile == 0.5:
-        return float(_MAD_TO_SIGMA * np.median(u) * np.sqrt(dof_ratio))
-    from scipy.special import ndtri
+        return float(_MAD_TO_SIGMA * np.median(u))
+    return float(np.quantile(u, quantile) / ndtri((1.0 + quantile) / 2.0))
 
-    z = float(ndtri((1.0 + quantile) / 2.0))
-    return float(np.quantile(u, quantile) / z * np.sqrt(dof_ratio))
+
+def bonferroni_sigmas(count: int, alpha: float, floor: float) -> float:
+    """``max(floor, Phi^-1(1 - alpha / (2 count)))``: a two-sided normal threshold that ``count``
+    independent clean values all pass with probability about ``1 - alpha``.
+
+    >>> round(bonferroni_sigmas(81, 0.01, 3.0), 3), bonferroni_sigmas(1, 0.5, 3.0)
+    (3.846, 3.0)
+    """
+    if count <= 0:
+        return float(floor)
+    return float(max(floor, ndtri(1.0 - alpha / (2.0 * count))))
 
 
 def wrapped_cost(graph: MeasurementGraph, theta: np.ndarray, weight: np.ndarray) -> float:
@@ -162,237 +177,73 @@ def wrapped_cost(graph: MeasurementGraph, theta: np.ndarray, weight: np.ndarray)
     return float(np.sum(weight * r**2))
 
 
-#: Up to this many cameras step C with changing weights factors a dense Laplacian (LAPACK
-#: Cholesky, ~0.1 ms at 100 cameras); scipy.sparse's per-call costs were 10 ms per solve.
-_DENSE_MAX_CAMERAS = 400
+def cycle_closures(graph: MeasurementGraph, basis: CycleBasis) -> tuple[np.ndarray, np.ndarray]:
+    """``c_h = wrap(r_h eta)`` and ``b_h = sqrt(sum_{e in h} 1 / w_e)`` of every basis cycle.
 
-
-class _StepC:
-    """Eq. (16) with changing weights on one graph: ``L_omega theta = A^T omega (eta + 2 pi K)``.
-
-    The anchor is grounded as in :class:`pipeline.so2.LaplacianSolver` (``L + d e_a e_a^T``,
-    the same solution with ``theta_anchor = 0``). Dense path (up to ``_DENSE_MAX_CAMERAS``):
-    Cholesky of the dense matrix. Sparse direct path: the nonzero pattern of ``L`` is fixed,
-    so ``L.data`` is one sparse product ``P omega``, then SuperLU. AMG path (above
-    ``direct_max_cameras``): CG on the grounded ``L_omega`` preconditioned by the hierarchy of
-    ``L_w`` (built once), which stays a good preconditioner while ``omega / w`` is bounded
-    below (``robust_min_weight``).
-    """
-
-    def __init__(self, graph: MeasurementGraph, config: SO2Config):
-        import scipy.sparse as sp
-
-        from pipeline.so2.step_c import LaplacianSolver
-
-        self.graph = graph
-        self.config = config
-        self._cls = LaplacianSolver
-        n, m = graph.num_cameras, graph.num_edges
-        self.n = n
-        self.s = np.asarray(graph.source, dtype=np.int64)
-        self.t = np.asarray(graph.target, dtype=np.int64)
-        self.a = int(graph.anchor)
-        self.base = None
-        if n <= _DENSE_MAX_CAMERAS:
-            self.kind = "dense"
-            return
-        self.base = LaplacianSolver(graph, config)
-        self.kind = self.base.kind
-        if self.kind == "direct":
-            e = np.arange(m)
-            rows = np.concatenate([self.s, self.t, self.s, self.t])
-            cols = np.concatenate([self.s, self.t, self.t, self.s])
-            coef = np.concatenate([np.ones(2 * m), -np.ones(2 * m)])
-            key = rows * n + cols
-            uniq, pos = np.unique(key, return_inverse=True)
-            # CSC order: by column, then row.
-            ur, uc = uniq // n, uniq % n
-            order = np.lexsort((ur, uc))
-            rank = np.empty_like(order)
-            rank[order] = np.arange(order.size)
-            self._P = sp.csr_matrix(
-                (coef, (rank[pos], np.concatenate([e, e, e, e]))), shape=(uniq.size, m)
-            )
-            self._indices = ur[order].astype(np.int32)
-            self._indptr = np.searchsorted(uc[order], np.arange(n + 1)).astype(np.int32)
-            self._diag_a = int(rank[np.searchsorted(uniq, self.a * n + self.a)])
-
-    def _rhs(self, omega: np.ndarray, k: np.ndarray) -> np.ndarray:
-        y = self.graph.eta_rad + TWO_PI * np.asarray(k, dtype=np.float64)
-        wy = omega * y
-        return np.bincount(self.s, weights=wy, minlength=self.n) - np.bincount(
-            self.t, weights=wy, minlength=self.n
-        )
-
-    def solve(self, omega: np.ndarray, k: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
-        """The anchored minimiser of ``sum_e omega_e (theta_s - theta_t - eta_e - 2 pi k_e)^2``."""
-        import scipy.linalg
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
-
-        rhs = self._rhs(omega, k)
-        n, a = self.n, self.a
-        if n == 1:
-            return np.zeros(1)
-        if self.kind == "dense":
-            lap = np.zeros((n, n))
-            np.add.at(lap, (self.s, self.s), omega)
-            np.add.at(lap, (self.t, self.t), omega)
-            np.add.at(lap, (self.s, self.t), -omega)
-            np.add.at(lap, (self.t, self.s), -omega)
-            lap[a, a] *= 2.0
-            x = scipy.linalg.cho_solve(
-                scipy.linalg.cho_factor(lap, lower=True, check_finite=False),
-                rhs,
-                check_finite=False,
-            )
-        elif self.kind == "direct":
-            data = self._P @ omega
-            data[self._diag_a] *= 2.0
-            mat = sp.csc_matrix((data, self._indices, self._indptr), shape=(n, n))
-            lu = spla.splu(
-                mat,
-                permc_spec="MMD_AT_PLUS_A",
-                diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True},
-            )
-            x = lu.solve(rhs)
-        else:
-            solver = self._cls(self.graph, self.config, laplacian(self.graph, omega))
-            solver._ml = self.base._amg()  # same sparsity, weights within a bounded ratio
-            x, _, _ = solver.solve(rhs, x0=x0)
-        return x - x[a]
-
-
-# --- 1. cycle votes -------------------------------------------------------------------------
-
-
-def cycle_votes(
-    graph: MeasurementGraph, basis: CycleBasis, sigmas: float
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Cycle consistency before K: the fraction of each edge's basis cycles that do not close.
-
-    ``z_h = wrap(r_h eta) / sqrt(sum_{e in h} 1 / w_e)`` (Sec. 5.2: ``wrap(r_h eta) = r_h eps``
-    while ``|r_h eps| < pi``); a cycle is against its edges when ``|z_h| > sigmas * s``,
-    ``s`` the MAD scale of the ``z_h``.
-
-    Returns
-    -------
-    against : (M,) float64
-        Fraction in [0, 1] of the basis cycles through each edge that are against it (0 for
-        edges on no basis cycle).
-    bad_cycle : (C,) bool
-    scale : float
-        ``s`` (rad, for a weight-1 edge).
+    Sec. 5.2: ``r_h eta = r_h eps - 2 pi r_h K_bar``, so ``c_h = r_h eps`` while ``|r_h eps|
+    < pi``, with standard deviation ``sigma b_h`` for edge noise of variance ``sigma^2 / w_e``.
     """
     R = basis.R
     if R.shape[0] == 0:
-        return np.zeros(graph.num_edges), np.zeros(0, dtype=bool), 0.0
-    absR = abs(R).astype(np.float64)
-    closure = wrap(R @ graph.eta_rad)
-    spread = np.sqrt(absR @ (1.0 / graph.weight))
-    z = closure / spread
-    s = robust_scale(z, quantile=0.25)
-    bad = np.abs(z) > sigmas * max(s, 1e-12)
-    count = np.asarray(absR.sum(axis=0)).ravel()
-    n_bad = absR.T @ bad.astype(np.float64)
-    against = np.divide(n_bad, count, out=np.zeros_like(n_bad), where=count > 0)
-    return against, bad, s
+        return np.zeros(0), np.zeros(0)
+    closure = wrap(R @ np.asarray(graph.eta_rad, dtype=np.float64))
+    spread = np.sqrt(abs(R).astype(np.float64) @ (1.0 / np.asarray(graph.weight, np.float64)))
+    return closure, spread
 
 
-# --- 3-4. robust step C and descent -------------------------------------------------------------
+def _edge_subgraph(graph: MeasurementGraph, keep: np.ndarray) -> MeasurementGraph:
+    idx = np.flatnonzero(keep)
+    return MeasurementGraph(
+        graph.camera_ids,
+        graph.source[idx],
+        graph.target[idx],
+        graph.eta_rad[idx],
+        graph.weight[idx],
+        anchor=graph.anchor,
+    )
 
 
-def irls(
-    graph: MeasurementGraph,
-    theta0: np.ndarray,
-    config: SO2Config,
-    step: _StepC | None = None,
-) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """Robust step C by iteratively reweighted least squares (Geman-McClure), module step 3.
+def _reconnect(graph: MeasurementGraph, keep: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Add back, in ``order`` (edge indices), removed edges joining different components of
+    the kept edges, until the kept edges connect the graph again (Kruskal on the removed)."""
+    count, labels = connected_components(_edge_subgraph(graph, keep))
+    if count == 1:
+        return keep
+    keep = keep.copy()
+    parent = np.arange(count)
 
-    The scale is fixed per stage, not re-estimated every iteration: re-estimating it at each
-    reweighting let it shrink onto a tight subset of the inliers (short-tailed uniform noise
-    on the 10 x 10 grid rejected 3-35 good edges of 180 that way). Stage 1 takes the scale
-    ``s0`` of the start's residuals, stage 2 the scale of stage 1's result, each iterated to
-    convergence (GNC-like: a wide loss first, then the right one).
+    def root(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
 
-    Parameters
-    ----------
-    graph : MeasurementGraph
-        Connected; ``weight`` are the base weights ``w``.
-    theta0 : (N,) float64
-        Start (rad), anchored.
-    config : SO2Config
-        ``robust_loss_scale`` (``c``), ``robust_max_iterations``, ``robust_tol_rad``,
-        ``robust_min_weight``, ``robust_min_scale_rad``.
-
-    Returns
-    -------
-    theta : (N,) float64
-        Unwrapped, anchored.
-    u : (M,) float64
-        Normalised residuals ``wrap(A theta - eta) sqrt(w) / s``.
-    scale : float
-        ``s`` (rad for a weight-1 edge).
-    iterations : int
-    """
-    step = _StepC(graph, config) if step is None else step
-    w = graph.weight
-    dof = graph.num_edges - graph.num_cameras + 1
-    ratio = graph.num_edges / dof if dof > 0 else 1.0
-    c = float(config.robust_loss_scale)
-    floor = float(config.robust_min_scale_rad)
-    theta = np.asarray(theta0, dtype=np.float64) - theta0[graph.anchor]
-    sw = np.sqrt(w)
-    total = 0
-
-    def iterate(theta, s, max_it):
-        nonlocal total
-        for _ in range(max_it):
-            total += 1
-            k, r = _edge_residual(graph, theta)
-            u = r * sw / s
-            omega = w * np.maximum(1.0 / (1.0 + (u / c) ** 2) ** 2, config.robust_min_weight)
-            new = step.solve(omega, k, x0=theta)
-            change = float(np.max(np.abs(wrap(new - theta)))) if new.size else 0.0
-            theta = new
-            if change < config.robust_tol_rad:
+    for e in order.tolist():
+        if keep[e]:
+            continue
+        a, b = root(labels[graph.source[e]]), root(labels[graph.target[e]])
+        if a != b:
+            parent[a] = b
+            keep[e] = True
+            count -= 1
+            if count == 1:
                 break
-        return theta
-
-    # Graduated non-convexity: the loss starts wide (c s = the largest residual) and
-    # narrows by robust_gnc_factor per stage to c s_target, s_target from the lower quartile
-    # of the start's residuals (robust to 75 % contamination).
-    _, r = _edge_residual(graph, theta)
-    ur = np.abs(r * sw)
-    s_target = max(robust_scale(ur, ratio, quantile=0.25), floor)
-    s = max(float(ur.max()) / c if ur.size else floor, s_target)
-    while s > s_target:
-        theta = iterate(theta, s, int(config.robust_gnc_iterations))
-        s = max(s / float(config.robust_gnc_factor), s_target)
-    theta = iterate(theta, s_target, int(config.robust_max_iterations))
-    # Final stage at the scale of the converged residuals (median).
-    _, r = _edge_residual(graph, theta)
-    s = max(robust_scale(r * sw, ratio), floor)
-    theta = iterate(theta, s, int(config.robust_max_iterations))
-    _, r = _edge_residual(graph, theta)
-    return theta, r * sw / s, s, total
+    return keep
 
 
 def descend_wrapped_cost(
     graph: MeasurementGraph,
     theta0: np.ndarray,
-    weight: np.ndarray,
-    config: SO2Config,
-    step: _StepC | None = None,
+    solver: LaplacianSolver,
+    max_iterations: int,
 ) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """Descend ``V(theta) = sum_e weight_e wrap(A theta - eta)_e^2`` by re-deriving K.
+    """Descend ``V(theta) = sum_e w_e wrap(A theta - eta)_e^2`` by re-deriving K.
 
     ``K = q(A theta - eta)`` (the region of eq. 10 holding theta), then step C (eq. 16) with
     that K; repeated while V falls by more than a relative ``1e-12``. Monotone: after the
     re-derivation ``V_K(theta) = V(theta)``, step C gives ``V_K(theta') <= V_K(theta)``, and
-    ``V(theta') <= V_K(theta')`` for any K.
+    ``V(theta') <= V_K(theta')`` for any K. The weights are fixed, so ``solver`` (one
+    factorisation or AMG hierarchy of ``graph``) serves every step, warm-started on CG.
 
     Returns
     -------
@@ -403,35 +254,183 @@ def descend_wrapped_cost(
     cost : float
         ``V(theta)``.
     iterations : int
+        Step C solves.
     """
-    step = _StepC(graph, config) if step is None else step
+    w = np.asarray(graph.weight, dtype=np.float64)
     theta = np.asarray(theta0, dtype=np.float64) - theta0[graph.anchor]
     k, r = _edge_residual(graph, theta)
-    cost = float(np.sum(weight * r**2))
+    cost = float(np.sum(w * r**2))
     it = 0
-    for it in range(1, int(config.robust_max_iterations) + 1):  # noqa: B007 (returned)
-        new = step.solve(weight, k, x0=theta)
+    for it in range(1, int(max_iterations) + 1):  # noqa: B007 (returned)
+        new, _, _ = solve_step_c(graph, k, solver, x0=theta)
         k_new, r = _edge_residual(graph, new)
-        new_cost = float(np.sum(weight * r**2))
+        new_cost = float(np.sum(w * r**2))
         if new_cost >= cost * (1.0 - 1e-12):
             if new_cost <= cost:
                 theta = new
             break
         theta, k, cost = new, k_new, new_cost
     k, r = _edge_residual(graph, theta)
-    return theta, k, float(np.sum(weight * r**2)), it
+    return theta, k, float(np.sum(w * r**2)), it
 
 
 # --- the estimator ------------------------------------------------------------------------------
 
 
-def _spectral_start(graph: MeasurementGraph, weight: np.ndarray, config: SO2Config) -> np.ndarray:
-    from pipeline.so2.spectral import estimate_spectral
+@dataclass(frozen=True)
+class _MC:
+    """The Minimal cycles-algorithm on one edge set: basis, K, solver, estimate."""
 
-    g = dataclasses.replace(graph, weight=weight)
-    cfg = dataclasses.replace(config, method="spectral", yaw_std="none")
-    est, _ = estimate_spectral(g, cfg)
-    return est.yaw_rad
+    graph: MeasurementGraph
+    basis: CycleBasis
+    k: np.ndarray
+    solver: LaplacianSolver
+    theta: np.ndarray
+    iterations: int
+    residual: float
+    tree_kind: str
+    timing: dict
+
+
+def _minimal_cycles_estimate(
+    graph: MeasurementGraph,
+    config: SO2Config,
+    adj: Adjacency | None = None,
+    basis: CycleBasis | None = None,
+) -> _MC:
+    """Algorithm 2 (tree, T-minimal cycles, K by eq. 14, step C), as ``two_step`` does."""
+    t0 = time.perf_counter()
+    timing = {}
+    if basis is None:
+        adj = adjacency(graph) if adj is None else adj
+        tree = spanning_tree(graph, config.tree, grid_cols=config.grid_cols, adj=adj)
+        timing["tree"] = time.perf_counter() - t0
+        basis = minimal_cycles(graph, tree, adj, exact_max_length=config.minimal_exact_max_length)
+        timing["cycles"] = time.perf_counter() - t0 - timing["tree"]
+    t1 = time.perf_counter()
+    k = k_from_cycles(graph, basis)
+    t2 = time.perf_counter()
+    solver = LaplacianSolver(graph, config)
+    theta_fe = tree_spread(graph, basis.tree, graph.eta_rad)
+    theta, iters, rel = solve_step_c(graph, k, solver, x0=theta_fe)
+    timing["k"] = t2 - t1
+    timing["step_c"] = time.perf_counter() - t2
+    return _MC(graph, basis, k, solver, theta, iters, rel, basis.tree.kind, timing)
+
+
+def mixture_scale(
+    closure: np.ndarray, spread: np.ndarray, iterations: int = 50
+) -> tuple[float, float]:
+    """Noise scale ``s`` of the closures under a clean-plus-outlier mixture, by EM.
+
+    A clean cycle's closure is ``N(0, (s b_h)^2)``; a cycle through an outlier closes at a
+    uniform angle, density ``1 / (2 pi)``. The fixed point of EM for ``(s, pi_clean)``,
+    started at the lower-quartile scale, is robust to the outlier share: a quantile of
+    ``|c_h / b_h|`` is not, since the uniform closures put mass near 0 too (10 % outlier
+    edges on the 10 x 10 grid, 34 % of its cycles bad: the lower-quartile scale came out
+    1.3-2.2x the true one, EM within the sampling error).
+
+    Returns
+    -------
+    s : float
+        Scale of a weight-1 edge (rad).
+    clean_share : float
+        ``pi_clean``, the fraction of clean cycles.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> c = np.r_[rng.normal(0, 0.2, 800), rng.uniform(-np.pi, np.pi, 400)]
+    >>> s, share = mixture_scale(c, np.ones(c.size))
+    >>> round(s, 2), round(share, 2)
+    (0.2, 0.67)
+    """
+    z = np.asarray(closure, np.float64) / np.asarray(spread, np.float64)
+    if z.size == 0:
+        return 0.0, 1.0
+    s = max(robust_scale(z, 0.25), 1e-12)
+    share = 0.5
+    z2 = z**2
+    for _ in range(iterations):
+        p_in = share * np.exp(-0.5 * z2 / s**2) / (s * spread * np.sqrt(TWO_PI))
+        p_out = (1.0 - share) / TWO_PI
+        resp = p_in / (p_in + p_out)
+        total = float(resp.sum())
+        if total <= 0:
+            break
+        s_new = max(float(np.sqrt(np.sum(resp * z2) / total)), 1e-12)
+        share = min(max(total / z.size, 1e-6), 1.0 - 1e-9)
+        done = abs(s_new - s) <= 1e-6 * s
+        s = s_new
+        if done:
+            break
+    return float(s), float(share)
+
+
+def _scale(closure: np.ndarray, spread: np.ndarray, config: SO2Config) -> float:
+    """``s`` from the closures (module step 1); 1 (weights = inverse variances) with too few."""
+    if closure.size < config.robust_min_cycles:
+        return 1.0
+    return max(mixture_scale(closure, spread)[0], float(config.robust_min_scale_rad))
+
+
+def _cycle_votes(
+    graph: MeasurementGraph,
+    basis: CycleBasis,
+    bad: np.ndarray,
+) -> np.ndarray:
+    """Edges to remove: a greedy cover of the bad cycles (module step 3). Returns a mask."""
+    R = abs(basis.R).astype(np.float64).tocsc()
+    count = np.asarray(R.sum(axis=0)).ravel()
+    Rb = sp.csc_matrix(R.multiply(bad.astype(np.float64)[:, None]))
+    n_bad = np.asarray(Rb.sum(axis=0)).ravel()
+    frac = np.divide(n_bad, count, out=np.zeros_like(n_bad), where=count > 0)
+    cand = np.flatnonzero(n_bad > 0)
+    order = cand[np.lexsort((cand, -n_bad[cand], -frac[cand]))]
+    explained = ~bad.copy()
+    remove = np.zeros(graph.num_edges, dtype=bool)
+    ptr, rows = Rb.indptr, Rb.indices
+    for e in order.tolist():
+        hs = rows[ptr[e] : ptr[e + 1]]
+        if not explained[hs].all():
+            explained[hs] = True
+            remove[e] = True
+    return remove
+
+
+def _residual_test(
+    graph: MeasurementGraph,
+    keep: np.ndarray | None,
+    theta: np.ndarray | None,
+    s: float,
+    t_m: float,
+    config: SO2Config,
+) -> tuple[_MC, np.ndarray, int]:
+    """Module step 4: keep the edges whose residual is within ``t_m s / sqrt(w_e)`` of the
+    Minimal cycles estimate of the kept edges, until the kept set settles.
+
+    Starts from the edge set ``keep`` or from the residuals of the yaws ``theta``.
+    Returns the last estimate, its edge set and the rounds.
+    """
+    sw = np.sqrt(np.asarray(graph.weight, dtype=np.float64))
+
+    def test(th):
+        _, r = _edge_residual(graph, th)
+        u = np.abs(r) * sw / s
+        return _reconnect(graph, u <= t_m, np.argsort(u, kind="stable"))
+
+    if keep is None:
+        keep = test(theta)
+    cur = _minimal_cycles_estimate(_edge_subgraph(graph, keep), config)
+    rounds = 1
+    for _ in range(int(config.robust_max_rounds)):
+        new_keep = test(cur.theta)
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+        cur = _minimal_cycles_estimate(_edge_subgraph(graph, keep), config)
+        rounds += 1
+    return cur, keep, rounds
 
 
 def estimate_robust(
@@ -442,7 +441,7 @@ def estimate_robust(
     Parameters
     ----------
     graph : MeasurementGraph
-        Connected (``pipeline.so2.estimate_network`` calls this per component).
+        Connected (``pipeline.so2.estimate.estimate_network`` calls this per component).
     config : SO2Config, optional
     adj : Adjacency, optional
 
@@ -450,131 +449,129 @@ def estimate_robust(
     -------
     estimate : YawEstimate
         ``k`` and ``residual_rad`` on every edge, rejected ones included (their residual is
-        what the estimate leaves them); ``yaw_std_rad`` from the kept edges' Laplacian.
+        the wrapped one the estimate leaves them); ``yaw_std_rad`` from the kept edges.
     info : RobustInfo
     """
-    from pipeline.so2.step_c import finish_estimate, yaw_std_rad
-    from pipeline.so2.two_step import k_from_cycles
-
     config = SO2Config(method="robust") if config is None else config
     t0 = time.perf_counter()
-    adj = adjacency(graph) if adj is None else adj
-    tree = spanning_tree(graph, config.tree, grid_cols=config.grid_cols, adj=adj)
-    basis = minimal_cycles(graph, tree, adj, exact_max_length=config.minimal_exact_max_length)
-    t_cycles = time.perf_counter()
+    m = graph.num_edges
     w = np.asarray(graph.weight, dtype=np.float64)
-    against, bad_cycle, _ = cycle_votes(graph, basis, config.robust_cycle_sigmas)
-    w0 = w * np.maximum((1.0 - against) ** 2, config.robust_min_weight)
-    step = _StepC(graph, config)
-    t_votes = time.perf_counter()
-
-    starts: dict[str, np.ndarray] = {}
-    k_mc = k_from_cycles(graph, basis)
-    starts["minimal-cycles"] = step.solve(w0, k_mc)
-    voted_out = against >= 1.0
-    if voted_out.any():
-        # Keep the voted-out edges a maximum spanning tree on the vote (1 - f) needs, so the
-        # rest stays connected (a corner camera's two edges share one cycle).
-        from pipeline.graph.trees import max_weight_tree
-
-        g_vote = dataclasses.replace(graph, weight=1.0 - against + 1e-3)
-        voted_out &= ~max_weight_tree(g_vote, adj).edge_mask
-        # Outliers from cycle consistency before K is decided: the Minimal cycles-algorithm
-        # on the edges not voted out by all of their basis cycles (if they stay connected).
-        idx = np.flatnonzero(~voted_out)
-        sub = MeasurementGraph(
-            graph.camera_ids,
-            graph.source[idx],
-            graph.target[idx],
-            graph.eta_rad[idx],
-            graph.weight[idx],
-            anchor=graph.anchor,
-        )
-        if connected_components(sub)[0] == 1:
-            sub_adj = adjacency(sub)
-            sub_tree = spanning_tree(sub, "bfs", adj=sub_adj)
-            sub_basis = minimal_cycles(
-                sub, sub_tree, sub_adj, exact_max_length=config.minimal_exact_max_length
-            )
-            k_v = np.zeros(graph.num_edges, dtype=np.int64)
-            k_v[idx] = k_from_cycles(sub, sub_basis)
-            wv = np.where(voted_out, w * config.robust_rejected_weight, w)
-            starts["minimal-cycles-voted"] = step.solve(wv, k_v)
-    if graph.num_cameras <= config.robust_spectral_max_cameras:
-        starts["spectral"] = _spectral_start(graph, w0, config)
-    t_starts = time.perf_counter()
-
-    # Fast path, no evidence of outliers: descend V from every candidate (the joint K
-    # decision) and keep the lowest V, unless a cycle voted against its edges or the best
-    # descent leaves a residual beyond robust_reject_sigmas robust scales.
-    dof = graph.num_edges - graph.num_cameras + 1
-    ratio = graph.num_edges / dof if dof > 0 else 1.0
-    t_rej = float(config.robust_reject_sigmas)
     sw = np.sqrt(w)
-    plain = {}
-    for name, theta0 in starts.items():
-        theta_d, k_d, v, d_it = descend_wrapped_cost(graph, theta0, w, config, step)
-        plain[name] = (v, theta_d, k_d, d_it)
-    best = min(plain, key=lambda n: plain[n][0])
-    _, r_best = _edge_residual(graph, plain[best][1])
-    s_best = max(robust_scale(r_best * sw, ratio), float(config.robust_min_scale_rad))
-    outliers_seen = bool(bad_cycle.any()) or bool(np.any(np.abs(r_best * sw) > t_rej * s_best))
-    t_irls = time.perf_counter()
-    if not outliers_seen:
-        cost, theta, k_hat, iters = plain[best]
-        keep = np.ones(graph.num_edges, dtype=bool)
-        scale = s_best
-        finals = {n: (f[0],) for n, f in plain.items()}
-    else:
-        runs = {}
-        for name, theta0 in starts.items():
-            # Each start as it is (a voted-out start may already be right: IRLS's wide first
-            # stages could pull it away) and after the robust step C.
-            _, r0 = _edge_residual(graph, theta0)
-            s0 = max(robust_scale(r0 * sw, ratio), float(config.robust_min_scale_rad))
-            runs[name] = (theta0 - theta0[graph.anchor], r0 * sw / s0, s0, 0)
-            runs[name + "+irls"] = irls(graph, theta0, config, step)
-        t_irls = time.perf_counter()
-        finals = {}
-        for name, (theta, u, s, iters) in runs.items():
-            keep = np.abs(u) <= t_rej
-            theta_f = theta
-            # Reject, descend on the kept edges, re-test at the kept edges' scale; until the
-            # kept set settles (the IRLS residuals still carry the outliers' floor weight).
-            for _ in range(3):
-                wk = np.where(keep, w, w * config.robust_rejected_weight)
-                theta_f, k_f, _, d_it = descend_wrapped_cost(graph, theta_f, wk, config, step)
-                iters += d_it
-                _, r = _edge_residual(graph, theta_f)
-                # The kept residuals' own scale, without the M / (M - N + 1) correction:
-                # the test is on residuals, which the fit shrinks alike.
-                s = max(robust_scale(r[keep] * sw[keep]), float(config.robust_min_scale_rad))
-                new_keep = np.abs(r * sw) <= t_rej * s
+    alpha = float(config.robust_alpha)
+
+    # 1. The closure test on the Minimal cycles-algorithm's own basis.
+    mc = _minimal_cycles_estimate(graph, config, adj)
+    timing = dict(mc.timing)
+    t1 = time.perf_counter()
+    closure, spread = cycle_closures(graph, mc.basis)
+    n_cyc = closure.size
+    t_c = bonferroni_sigmas(n_cyc, alpha, config.robust_clean_sigmas)
+    t_m = bonferroni_sigmas(m, alpha, config.robust_reject_sigmas)
+    s = s0 = _scale(closure, spread, config)
+    bad0 = np.abs(closure) > t_c * s * spread
+    amb0 = ~bad0 & (np.abs(closure) + t_c * s * spread >= TWO_PI)
+    _, r = _edge_residual(graph, mc.theta)
+    big = np.abs(r) * sw > t_m * s
+    timing["closure_test"] = time.perf_counter() - t1
+
+    keep = np.ones(m, dtype=bool)
+    cur = mc
+    rounds = 0
+    path = "clean"
+    candidate, costs = "minimal-cycles", {}
+    if bad0.any() or amb0.any() or big.any():
+        t2 = time.perf_counter()
+        path = ""
+        # 3. Iterated cycle votes.
+        t_v = float(config.robust_cycle_sigmas)
+        if bad0.any() or big.any():
+            path = "outliers"
+            basis, g_cur, idx = mc.basis, graph, np.arange(m)
+            s_v = s0
+            for _ in range(int(config.robust_max_rounds)):
+                c_cur, b_cur = cycle_closures(g_cur, basis)
+                bad = np.abs(c_cur) > t_v * s_v * b_cur
+                if not bad.any():
+                    break
+                rounds += 1
+                rm = _cycle_votes(g_cur, basis, bad)
+                new_keep = keep.copy()
+                new_keep[idx[rm]] = False
+                removed_order = idx[rm][::-1]
+                new_keep = _reconnect(graph, new_keep, removed_order)
                 if np.array_equal(new_keep, keep):
                     break
                 keep = new_keep
-            finals[name] = [None, theta_f, k_f, keep, s, iters]
-        s_common = min(f[4] for f in finals.values())
-        for f in finals.values():
-            _, r = _edge_residual(graph, f[1])
-            f[0] = float(np.sum(np.minimum(w * r**2, (t_rej * s_common) ** 2)))
-        best = min(finals, key=lambda n: finals[n][0])
-        cost, theta, k_hat, keep, scale, iters = finals[best]
-    t_final = time.perf_counter()
+                idx = np.flatnonzero(keep)
+                g_cur = _edge_subgraph(graph, keep)
+                g_adj = adjacency(g_cur)
+                basis = minimal_cycles(
+                    g_cur,
+                    spanning_tree(g_cur, "bfs", adj=g_adj),
+                    g_adj,
+                    exact_max_length=config.minimal_exact_max_length,
+                )
+                c_cur, b_cur = cycle_closures(g_cur, basis)
+            # 4. Residual test, from the cycle votes' edges and from the spectral estimate of
+            # all edges; the one of lowest truncated cost is kept.
+            outcomes = {"cycle-votes": _residual_test(graph, keep, None, s, t_m, config)}
+            if graph.num_cameras <= config.robust_spectral_max_cameras:
+                cfg = dataclasses.replace(config, method="spectral", yaw_std="none")
+                th_sp = estimate_spectral(graph, cfg)[0].yaw_rad
+                outcomes["spectral"] = _residual_test(graph, None, th_sp, s, t_m, config)
+            for name, (c_, _, _) in outcomes.items():
+                _, r = _edge_residual(graph, c_.theta)
+                costs[name] = float(np.sum(np.minimum(w * r**2, (t_m * s) ** 2)))
+            best = min(costs, key=costs.get)
+            cur, keep, n_rounds = outcomes[best]
+            rounds += n_rounds
+            candidate = best
+        timing["outliers"] = time.perf_counter() - t2
+        # 5. Joint K decision when the kept basis has an ambiguous cycle.
+        t3 = time.perf_counter()
+        g_cur = cur.graph
+        c_cur, b_cur = cycle_closures(g_cur, cur.basis)
+        if np.any(np.abs(c_cur) + t_c * s * b_cur >= TWO_PI):
+            path = "ambiguous" if not path else path + "+ambiguous"
+            starts = {"minimal-cycles": cur.theta}
+            if g_cur.num_cameras <= config.robust_spectral_max_cameras:
+                cfg = dataclasses.replace(config, method="spectral", yaw_std="none")
+                starts["spectral"] = estimate_spectral(g_cur, cfg)[0].yaw_rad
+            runs = {}
+            for name, th in starts.items():
+                runs[name] = (wrapped_cost(g_cur, th, g_cur.weight), th)
+                th_d, _, v_d, _ = descend_wrapped_cost(
+                    g_cur, th, cur.solver, config.robust_descent_max_iterations
+                )
+                runs[name + "+descent"] = (v_d, th_d)
+            candidate = min(runs, key=lambda n: runs[n][0])
+            costs = {n: float(v[0]) for n, v in runs.items()}
+            theta = runs[candidate][1]
+            k_kept, _ = _edge_residual(g_cur, theta)
+            if candidate != "minimal-cycles":
+                cur = dataclasses.replace(cur, theta=theta, k=k_kept)
+        timing["joint"] = time.perf_counter() - t3
 
-    kept_graph = dataclasses.replace(graph, weight=np.where(keep, w, w * 1e-9))
-    std, _ = yaw_std_rad(kept_graph, config)
-    t_std = time.perf_counter()
-    est, vf = finish_estimate(graph, theta, k_hat, "robust", std)
+    # The estimate on every edge: kept edges with the K of the last step C, rejected ones with
+    # the region of theta (their wrapped residual).
+    t4 = time.perf_counter()
+    theta = cur.theta
+    k_full, _ = _edge_residual(graph, theta)
+    if path == "clean":
+        k_full = np.asarray(mc.k, dtype=np.int64)
+    else:
+        k_full[keep] = cur.k
+    std, _ = yaw_std_rad(cur.graph, config, cur.solver)
+    timing["yaw_std"] = time.perf_counter() - t4
+    est, _ = finish_estimate(graph, theta, k_full, "robust", std)
     dof = int(keep.sum()) - graph.num_cameras + 1
-    r = est.residual_rad
-    if dof > 0 and not keep.all():
-        vf = float(np.sum(w[keep] * r[keep] ** 2) / dof)
+    res = est.residual_rad
+    vf = float(np.sum(w[keep] * res[keep] ** 2) / dof) if dof > 0 else None
     rejected = ~keep
     _, r_wrapped = _edge_residual(graph, theta)
     reasons = tuple(
-        f"robust: residual {np.degrees(abs(x)):.2f} deg = {abs(x) * np.sqrt(we) / scale:.1f} "
-        f"robust sigmas (> so2.robust_reject_sigmas = {t_rej:g})"
+        f"robust: residual {np.degrees(abs(x)):.2f} deg = {abs(x) * np.sqrt(we) / s:.1f} noise "
+        f"sigmas (> {t_m:.2f}: so2.robust_reject_sigmas, Bonferroni over {m} edges)"
         for x, we in zip(r_wrapped[rejected].tolist(), w[rejected].tolist(), strict=True)
     )
     ids = graph.camera_ids
@@ -584,44 +581,41 @@ def estimate_robust(
             graph.source[rejected].tolist(), graph.target[rejected].tolist(), reasons, strict=True
         )
     )
-    t_end = time.perf_counter()
+    timing["total"] = time.perf_counter() - t0
     info = RobustInfo(
         method="robust",
-        tree=tree.kind,
+        tree=mc.tree_kind,
         cycles="minimal",
-        k_hat=k_hat,
-        tree_edge_mask=tree.edge_mask,
-        num_cycles=graph.num_edges - graph.num_cameras + 1,
-        max_cycle_length=basis.max_length,
-        solver=step.kind,
-        iterations=int(iters),
-        converged=True,
-        solver_residual=0.0,
-        variance_factor=vf if dof > 0 else None,
-        timing_s={
-            "cycles": t_cycles - t0,
-            "votes": t_votes - t_cycles,
-            "starts": t_starts - t_votes,
-            "irls": t_irls - t_starts,
-            "descent": t_final - t_irls,
-            "yaw_std": t_std - t_final,
-            "total": t_end - t0,
-        },
+        k_hat=k_full,
+        tree_edge_mask=mc.basis.tree.edge_mask,
+        num_cycles=m - graph.num_cameras + 1,
+        max_cycle_length=cur.basis.max_length,
+        solver=cur.solver.kind,
+        iterations=int(cur.iterations),
+        converged=cur.solver.kind != "amg-cg" or cur.residual <= cur.solver.rtol,
+        solver_residual=float(cur.residual),
+        variance_factor=vf,
+        timing_s=timing,
         rejected=rejected,
         rejected_reason=reasons,
         rejected_pairs=pairs,
-        scale_rad=float(scale),
-        candidate=best,
-        candidate_costs={n: float(f[0]) for n, f in finals.items()},
-        cycle_votes_against=int(bad_cycle.sum()),
-        irls_iterations=int(iters),
+        scale_rad=float(s),
+        path=path,
+        candidate=candidate,
+        candidate_costs=costs,
+        cycles_bad=int(bad0.sum()),
+        cycles_ambiguous=int(amb0.sum()),
+        rounds=rounds,
     )
     logger.debug(
-        "robust: %d cameras, %d edges; %d cycles against; candidate %s; %d rejected",
+        "robust: %d cameras, %d edges; path %s (%d bad, %d ambiguous cycles); candidate %s; "
+        "%d rejected",
         graph.num_cameras,
-        graph.num_edges,
-        info.cycle_votes_against,
-        best,
+        m,
+        path,
+        info.cycles_bad,
+        info.cycles_ambiguous,
+        candidate,
         int(rejected.sum()),
     )
     return est, info

@@ -11,7 +11,15 @@ import pytest
 from pipeline.config import CamnetConfig, SO2Config
 from pipeline.geometry.angles import wrap
 from pipeline.so2.estimate import estimate_network, estimate_yaws
-from pipeline.so2.robust import descend_wrapped_cost, estimate_robust, robust_scale, wrapped_cost
+from pipeline.so2.robust import (
+    bonferroni_sigmas,
+    descend_wrapped_cost,
+    estimate_robust,
+    mixture_scale,
+    robust_scale,
+    wrapped_cost,
+)
+from pipeline.so2.step_c import LaplacianSolver
 from synth.graphs import make_measurements, square_grid, triangular_lattice
 
 FAST = dict(yaw_std="none")
@@ -67,16 +75,17 @@ def test_noise_free_outliers_all_found_and_yaws_exact():
     np.testing.assert_array_equal(info.rejected, mask)
     np.testing.assert_allclose(wrap(est.yaw_rad - truth.theta_rad), 0.0, atol=1e-7)
     assert len(info.rejected_pairs) == mask.sum()
-    assert all("robust sigmas" in why for _, _, why in info.rejected_pairs)
+    assert all("noise sigmas" in why for _, _, why in info.rejected_pairs)
+    assert info.path.startswith("outliers")
 
 
 def test_outliers_found_statistically():
     """10 x 10 grid, pi/8 uniform noise, 10 % of the edges replaced by angles >= 1 rad wrong.
 
-    Measured on these 12 seeds (commit of this test): 36 % of the outliers found, 2.75 inlier
-    edges rejected per draw, mean W_al 0.41 (Minimal cycles 1.65). Tolerances: recall >= 25 %,
-    <= 4 false rejects per draw on average, W_al below 1 / 2.5 of Minimal cycles'. (The
-    recall is what falls short of issue 12: see benchmarks/results/outliers/README.md.)
+    Measured on these 12 seeds (closure EM scale, cycle votes, residual test): 57 % of the
+    outliers found, 4.3 inlier edges rejected per draw, mean W_al 0.33 (Minimal cycles
+    1.65). Tolerances: recall >= 45 %, <= 6 false rejects per draw on average, W_al below
+    1 / 3.5 of Minimal cycles'. (Still short of issue 12: benchmarks/results/outliers/.)
     """
     found = total = false = 0
     w_r, w_mc = [], []
@@ -91,37 +100,65 @@ def test_outliers_found_statistically():
         total += int(mask.sum())
         w_r.append(_w_al(est.yaw_rad, truth.theta_rad))
         w_mc.append(_w_al(mc.yaw_rad, truth.theta_rad))
-    assert found / total >= 0.25
-    assert false / 12 <= 4.0
-    assert np.mean(w_r) < np.mean(w_mc) / 2.5
+    assert found / total >= 0.45
+    assert false / 12 <= 6.0
+    assert np.mean(w_r) < np.mean(w_mc) / 3.5
     assert np.mean(w_r) > 0.0  # noise is present: a zero would mean truth compared to itself
 
 
-def test_never_worse_than_minimal_cycles_on_clean_data():
-    """pi/8 uniform noise, no outliers: the fast path keeps the Minimal cycles estimate (or a
-    lower-V candidate in the same K class); measured identical W on all 20 seeds of the
-    benchmark's 10 x 10 grid. Bound: per seed within 1e-9 rad^2, no edge rejected."""
+def test_clean_data_returns_the_minimal_cycles_estimate():
+    """pi/8 uniform noise, no outliers: the closure test passes and the estimate is the
+    Minimal cycles-algorithm's, bit for bit (the clean path runs the same computation)."""
+    paths = []
     for seed in range(8):
         rng = np.random.default_rng([3, seed])
-        graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
+        graph, _ = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
         est, info = estimate_yaws(graph, SO2Config(method="robust", **FAST))
         mc, _ = estimate_yaws(graph, SO2Config(method="minimal-cycles", **FAST))
-        w_r = float(np.mean(wrap(est.yaw_rad - truth.theta_rad) ** 2))
-        w_m = float(np.mean(wrap(mc.yaw_rad - truth.theta_rad) ** 2))
-        assert w_r <= w_m + 1e-9
+        paths.append(info.path)
+        if info.path == "clean":
+            np.testing.assert_array_equal(est.yaw_rad, mc.yaw_rad)
+            np.testing.assert_array_equal(est.k, mc.k)
         assert not info.rejected.any()
+    # Bonferroni at alpha = 1 %: a false alarm in about 1 % of clean draws.
+    assert paths.count("clean") >= 7
 
 
 def test_descent_never_raises_the_wrapped_cost():
     rng = np.random.default_rng(2)
     graph, _ = make_measurements(square_grid(n=6), rng=rng, eps_bar=np.pi / 3)
-    cfg = SO2Config(method="robust")
+    solver = LaplacianSolver(graph, SO2Config())
     theta0 = rng.uniform(-np.pi, np.pi, graph.num_cameras)
     theta0[graph.anchor] = 0.0
     v0 = wrapped_cost(graph, theta0, graph.weight)
-    theta, _, v, _ = descend_wrapped_cost(graph, theta0, graph.weight, cfg)
-    assert v <= v0
+    theta, _, v, it = descend_wrapped_cost(graph, theta0, solver, 50)
+    assert v < v0 and it >= 1
     assert v == pytest.approx(wrapped_cost(graph, theta, graph.weight))
+
+
+def test_mixture_scale_is_robust_to_uniform_closures():
+    # 3000 clean N(0, 0.2^2) closures and 1500 uniform ones (a third bad): EM recovers s to
+    # 3 % (its relative standard error here is ~1.5 %) and the clean share to 0.03, where
+    # the lower-quartile scale is biased up by more than 15 % (measured 0.235).
+    rng = np.random.default_rng(1)
+    c = np.r_[rng.normal(0.0, 0.2, 3000), rng.uniform(-np.pi, np.pi, 1500)]
+    b = np.ones(c.size)
+    s, share = mixture_scale(c, b)
+    assert s == pytest.approx(0.2, rel=0.03)
+    assert share == pytest.approx(2 / 3, abs=0.03)
+    assert robust_scale(c, quantile=0.25) > 0.2 * 1.15
+    # Spreads: clean closures of 4-edge cycles have sigma 2 s; s is per weight-1 edge.
+    c4 = np.r_[rng.normal(0.0, 0.4, 3000), rng.uniform(-np.pi, np.pi, 1500)]
+    s4, _ = mixture_scale(c4, 2.0 * b)
+    assert s4 == pytest.approx(0.2, rel=0.03)
+
+
+def test_bonferroni_threshold():
+    from scipy.stats import norm
+
+    t = bonferroni_sigmas(1000, 0.01, 3.0)
+    assert 2 * norm.sf(t) * 1000 == pytest.approx(0.01, rel=1e-9)
+    assert bonferroni_sigmas(3, 0.01, 4.0) == 4.0
 
 
 def test_robust_scale_matches_normal_sigma():

@@ -74,6 +74,7 @@ _ALL_CASES = {**CASES, **SMOKE_CASES}
 #: camnet estimators measured here: name -> SO2Config keyword arguments.
 CAMNET_METHODS = {
     "minimal-cycles": {"method": "minimal-cycles"},
+    "robust": {"method": "robust"},
     "tree": {"method": "tree"},
     "spectral": {"method": "spectral"},
     "fl-minimal": {"method": "fl", "fl_cycles": "minimal"},

@@ -150,8 +150,10 @@ class _CheckedSection:
 class SO2Config(_CheckedSection):
     """Options of the SO(2) estimators (paper Sec. 5-6, 8)."""
 
-    # Estimator: Algorithm 2, Algorithm 1, FL (Piovan et al., Sec. 8) or Singer's eigenvector.
-    method: Literal["minimal-cycles", "tree", "fl", "spectral"] = "minimal-cycles"
+    # Estimator: the robust estimator (pipeline/so2/robust.py: outlier rejection and a joint K
+    # decision, beyond the paper), Algorithm 2, Algorithm 1, FL (Piovan et al., Sec. 8) or
+    # Singer's eigenvector.
+    method: Literal["robust", "minimal-cycles", "tree", "fl", "spectral"] = "robust"
     # Spanning tree (Sec. 6): BFS from the anchor, the comb of a row-major grid (Fig. 6),
     # or the maximum-weight tree (weights = edge weights).
     tree: Literal["bfs", "comb", "max-weight"] = "bfs"
@@ -207,6 +209,27 @@ class SO2Config(_CheckedSection):
     # BLAS threads inside the solvers (count); 1 avoids multi-threaded BLAS spin-waiting on a
     # busy machine (pyamg's setup ran 7x slower with 2 threads there); None: library default.
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)
+    # Robust estimator (pipeline/so2/robust.py). Thresholds in noise sigmas (dimensionless),
+    # the noise scale estimated from the cycle closures. Clean / ambiguous cycles and large
+    # residuals: Bonferroni thresholds Phi^-1(1 - robust_alpha / (2 count)) over the cycles or
+    # edges, at least robust_clean_sigmas / robust_reject_sigmas.
+    robust_alpha: float = ranged(0.01, gt=0, lt=1)
+    robust_clean_sigmas: float = ranged(3.5, gt=0)
+    robust_reject_sigmas: float = ranged(3.5, gt=0)
+    # Cycle votes: a cycle closing beyond this many sigmas votes against its edges.
+    robust_cycle_sigmas: float = ranged(3.0, gt=0)
+    # Fewer cycles than this: the weights are taken as exact inverse variances (scale 1).
+    robust_min_cycles: int = ranged(8, ge=0)
+    # Floor of the noise scale (rad): noise-free data would give 0.
+    robust_min_scale_rad: float = ranged(1e-6, gt=0)
+    robust_max_rounds: int = ranged(10, ge=1)  # cycle-vote rounds and residual-test rounds (count)
+    robust_descent_max_iterations: int = ranged(50, ge=1)  # step C solves per V descent (count)
+    # The spectral candidate of the joint K decision up to this many cameras (count).
+    robust_spectral_max_cameras: int = ranged(2000, ge=0)
+    # K-class certificate (pipeline/so2/certificate.py): assumes |eps_e| <= certificate_sigmas
+    # sigma_e on every used edge (dimensionless); skipped above certificate_max_cameras.
+    certificate_sigmas: float = ranged(3.0, gt=0)
+    certificate_max_cameras: int = ranged(200000, ge=0)
 
 
 # --- measurements: validating relative-yaw files (pipeline/graph/build.py) -----------

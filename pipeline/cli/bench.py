@@ -1,4 +1,4 @@
-"""``camnet bench {paper,scale,render,two-view,frontend}``: the benchmarks.
+"""``camnet bench {paper,scale,render,two-view,frontend,outliers}``: the benchmarks.
 
 Each benchmark lives in ``benchmarks/<module>.py`` and offers ``add_arguments(parser)`` and
 ``run(args) -> int``; this command only wires them in. The modules are imported lazily, when
@@ -39,6 +39,10 @@ BENCHMARKS = {
         "rounds, messages and time of the Sec. 6 distributed algorithms vs N (simulated)",
     ),
     "real": ("benchmarks.real", "camnet (and --colmap: COLMAP) on the real photographs"),
+    "outliers": (
+        "benchmarks.outliers",
+        "every SO(2) estimator on graphs with outlier edges (pi/8, pi/3)",
+    ),
 }
 
 

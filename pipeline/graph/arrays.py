@@ -6,6 +6,13 @@ to millions of cameras. :func:`to_networkx` is a view for small inputs (reports,
 
 Conventions (CONVENTIONS.md, paper Sec. 2): the incidence matrix ``A`` (M x N) has
 ``A[e, s(e)] = +1`` and ``A[e, t(e)] = -1``, so ``(A theta)_e = theta_s - theta_t``.
+
+Why compiled loops here and not ``scipy.sparse.csgraph`` (issue 10, measured on this
+machine, loaded, medians of 5, same labels): connected components by union-find over the edge
+arrays took 0.04 / 0.66 / 300 ms on 9 / 10^4 / 10^6 cameras, ``csgraph.connected_components``
+2.5 / 27 / 2,190 ms, most of it building the CSR matrix it needs from the edge arrays.
+The numba start-up cost (about 0.5 s of CPU in a fresh process) is paid anyway by the
+T-minimal cycle search (:mod:`pipeline.graph.cycles`), which has no library equivalent.
 """
 
 from __future__ import annotations

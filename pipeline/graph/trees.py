@@ -15,6 +15,14 @@ The grid of the comb tree. Nodes must be numbered row-major, ``node = row * cols
 (``SO2Config.grid_cols``) or, when that is ``None``, inferred as the smallest neighbour
 ``c > 1`` of node 0 that divides ``N`` and for which every comb edge exists (``N`` itself,
 one row, is tried last). Any extra edges of the graph are allowed; missing comb edges raise.
+
+Why not ``scipy.sparse.csgraph`` (issue 10, measured on this machine under load, medians of
+3): on 10^4 / 10^6 cameras :func:`bfs_tree` took 20 / 4,700 ms and :func:`max_weight_tree`
+73 / 17,300 ms, against 38 / 2,500 ms for ``breadth_first_order`` and 52 / 11,700 ms for
+``minimum_spanning_tree`` alone, which return neither the tree-edge ids nor a rooted order:
+these are what the estimators need, and recovering them costs another pass over the
+edges. The BFS tree (the default) is not slower on a whole estimate; the max-weight tree
+might gain from scipy's MST at 10^6 cameras (not done).
 """
 
 from __future__ import annotations

@@ -1,5 +1,11 @@
 """Singer's spectral synchronisation, a baseline SO(2) estimator (FL is in :mod:`pipeline.so2.fl`).
 
+Own LOBPCG or ``scipy.sparse.linalg.lobpcg`` (issue 10, measured on this machine under load,
+pi/32 noise, the same AMG preconditioner and start, tolerance 1e-13): 10^4 cameras 1.69 s /
+76 iterations (own) against 1.10 s / 82 (scipy); 9 x 10^4 cameras 12.3 s / 186 against
+13.8 s / 191; the same W to four digits. Neither is measurably better here; the own solver is
+kept for the 10^6 runs of ``benchmarks/results/scale`` (the scipy one was not run there).
+
 References
 ----------
 - FL: G. Piovan, I. Shames, B. Fidan, F. Bullo, B. D. O. Anderson, "On frame and orientation

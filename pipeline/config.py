@@ -224,6 +224,17 @@ class VerifyConfig:
     residual_floor_deg: float = 0.1
     # Most edges the residual check may drop (then it stops, with a note).
     max_residual_drops: int = 20
+    # Honest eta sigmas (issue 9; pipeline/verify/error_floor.py): estimate the error floor of
+    # photographs from how the short cycles close, added in quadrature to every edge.
+    error_floor: bool = True
+    # Fewest short cycles for the floor estimate (fewer: error_floor_default_deg is used).
+    error_floor_min_cycles: int = 3
+    error_floor_default_deg: float = 0.0
+    # Drop a pair whose yaw profile puts more than this probability outside the basin of
+    # the estimate (another yaw explains the matches almost as well).
+    ambiguity_max_mass: float = 0.1
+    # Offsets closer than this to the estimate count as its own basin, deg.
+    ambiguity_min_separation_deg: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -298,6 +309,11 @@ class TwoViewConfig:
     gravity_sigma_floor_rad: float = 1e-5
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = 0.05
+    # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust
+    # cost over yaw offsets up to +-ambiguity_range_deg, every ambiguity_step_deg.
+    ambiguity_check: bool = True
+    ambiguity_range_deg: float = 20.0
+    ambiguity_step_deg: float = 0.5
 
 
 # --- the whole config -------------------------------------------------------------

@@ -27,6 +27,7 @@ BENCHMARKS = {
     "render": ("benchmarks.render", "renderer frames per second and memory"),
     "two-view": ("benchmarks.two_view", "relative-yaw accuracy and time of the two-view routes"),
     "frontend": ("benchmarks.frontend", "front-end yaw accuracy over the shipped layouts"),
+    "edge-sigma": ("benchmarks.edge_sigma", "edge z = eta error / sigma and coverage of runs"),
 }
 
 

@@ -78,6 +78,11 @@ def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> di
         R_u_from_v=R.tolist(),
         t_u_from_v=t.tolist(),
     )
+    if yaw.yaw_profile is not None:
+        # The yaw profile (issue 9): verify turns it into an honest eta sigma.
+        prof = yaw.yaw_profile
+        out["yaw_profile_step_rad"] = float(prof.offsets_rad[1] - prof.offsets_rad[0])
+        out["yaw_profile_dchi2"] = [round(float(v), 3) for v in prof.dchi2]
     return out
 
 

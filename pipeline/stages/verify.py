@@ -10,6 +10,7 @@ from pipeline.config import CamnetConfig
 from pipeline.stages.common import finish_stage, load_camera_set, stage_clock
 from pipeline.stages.workdir import WorkDir
 from pipeline.verify.edges import CandidateEdges, verify_edges
+from pipeline.verify.error_floor import final_sigmas, honest_candidates
 
 __all__ = [
     "run_verify",
@@ -49,7 +50,9 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
         gravity_sigma_rad=col("gravity_sigma_rad", 0.0),
         failure=tuple("" if r.get("ok") else (r.get("decision") or "failed") for r in recs),
     )
+    cand, profiles, floor1 = honest_candidates(cand, recs, len(cams.cameras), config.verify)
     res = verify_edges(cand, len(cams.cameras), config.verify)
+    sigma, floor2, amb = final_sigmas(cand, profiles, res.kept, len(cams.cameras), config.verify)
     kept, dropped = [], []
     for r in early:
         dropped.append(
@@ -72,7 +75,9 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
                     "a": r["a"],
                     "b": r["b"],
                     "eta_rad": r["eta_rad"],
-                    "eta_sigma_rad": r["eta_sigma_rad"],
+                    "eta_sigma_rad": float(sigma[i]),
+                    "eta_sigma_two_view_rad": r["eta_sigma_rad"],
+                    "ambiguity_mass": float(amb[i]),
                     "inliers": r["inliers"],
                     "inlier_ratio": r["inlier_ratio"],
                     "num_matches": r["num_matches"],
@@ -84,7 +89,7 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
             )
         else:
             stage = (
-                "two_view"
+                ("ambiguity" if cand.failure[i].startswith("ambiguous") else "two_view")
                 if cand.failure[i]
                 else ("cycle_consistency" if res.reasons[i].startswith("cycle") else "verify")
             )
@@ -115,6 +120,13 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
             "num_cycles": res.num_cycles,
             "cycle_rounds": res.cycle_rounds,
             "num_kept_unchecked_by_cycles": int(sum(not k["cycle_checked"] for k in kept)),
+            "error_floor": {
+                "before_cycle_check_deg": float(np.degrees(floor1.sigma_rad)),
+                "deg": float(np.degrees(floor2.sigma_rad)),
+                "num_cycles": floor2.num_cycles,
+                "median_z2_two_view_sigmas": floor2.median_z2_before,
+                "source": floor2.source,
+            },
             "decisions": [
                 f"{d['source']}-{d['target']} ({d['stage']}): {d['reason']}"
                 for d in dropped

@@ -46,8 +46,13 @@ import numpy as np
 
 from pipeline.config import CamnetConfig, TwoViewConfig
 from pipeline.errors import ConfigError, InputError
-from pipeline.geometry.gravity import align_relative_rotation
+from pipeline.geometry.gravity import (
+    align_relative_rotation,
+    down_from_level_from_cam,
+    level_from_cam_from_down,
+)
 from pipeline.geometry.yaw import yaw_from_upright
+from pipeline.two_view.ambiguity import yaw_profile
 from pipeline.two_view.epipolar import (
     essential_from_pose,
     fundamental_from_essential,
@@ -193,6 +198,37 @@ def _refine_with_reselection(R, t, mask, xh_v, xh_u, K_v, K_u, config: TwoViewCo
             break
         mask = new
     return R, t, mask, total
+
+
+def _profile(route, res, R, t, rms_px, pts_v, pts_u, K_v, K_u, G_v, G_u, config):
+    """The yaw profile of the estimate (:func:`pipeline.two_view.ambiguity.yaw_profile`).
+
+    The profile is of the upright model, so it is taken about the gravity that makes the
+    estimate upright: for the gravity-prior refinement its estimated gravity, for the
+    other routes v's given gravity and u's as ``R_vu`` carries it (with exact gravity
+    both are the given gravity).
+    """
+    if route == "upright" and res.refinement.down_v_est is not None:
+        d_v = res.refinement.down_v_est
+        G_v = level_from_cam_from_down(d_v / np.linalg.norm(d_v))
+    d_u = R @ down_from_level_from_cam(G_v)
+    G_u = level_from_cam_from_down(d_u / np.linalg.norm(d_u))
+    eta_up = yaw_from_upright(G_u @ R @ G_v.T)[0]
+    sigma_px = res.refinement.sigma_px if route == "upright" else rms_px
+    return yaw_profile(
+        pts_v,
+        pts_u,
+        K_v,
+        K_u,
+        G_v,
+        G_u,
+        eta_up,
+        t,
+        sigma_px=max(float(sigma_px), config.min_pixel_sigma_px),
+        threshold_px=config.ransac_threshold_px,
+        range_rad=math.radians(config.ambiguity_range_deg),
+        step_rad=math.radians(config.ambiguity_step_deg),
+    )
 
 
 def estimate_relative_yaw(
@@ -378,12 +414,17 @@ def estimate_relative_yaw(
     )
     if not ok:
         return None, info
+    profile = None
+    if config.ambiguity_check:
+        up = res if route == "upright" else None
+        profile = _profile(route, up, R, t, rms, pts_v, pts_u, K_v, K_u, G_v, G_u, config)
     model = TwoViewYaw(
         R_u_from_v=np.asarray(R, dtype=np.float64),
         t_u_from_v=np.asarray(t, dtype=np.float64).ravel(),
         eta_rad=float(eta),
         residual_tilt_rad=float(tilt),
         eta_sigma_rad=float(math.sqrt(var_eta)) if math.isfinite(var_eta) else math.inf,
+        yaw_profile=profile,
     )
     logger.debug("%s: %d/%d inliers, eta %.5f rad", route, num_inliers, n, eta)
     return model, info

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.two_view.ambiguity import YawProfile
+
 __all__ = [
     "TwoViewInfo",
     "TwoViewYaw",
@@ -38,6 +40,9 @@ class TwoViewYaw:
         Standard deviation of ``eta_rad`` (Gauss-Newton covariance of the Sampson
         refinement plus the given gravity noise), radians; the edge weight is
         ``1 / eta_sigma_rad**2``.
+    yaw_profile : YawProfile or None
+        The robust cost over yaw offsets (competing hypotheses, issue 9;
+        :mod:`pipeline.two_view.ambiguity`); None when ``two_view.ambiguity_check`` is off.
     """
 
     R_u_from_v: np.ndarray
@@ -45,6 +50,7 @@ class TwoViewYaw:
     eta_rad: float
     residual_tilt_rad: float
     eta_sigma_rad: float
+    yaw_profile: YawProfile | None = None
 
 
 @dataclass(frozen=True)

@@ -189,6 +189,11 @@ class MatchingConfig:
     # Prefilter: RANSAC confidence and iteration cap.
     prefilter_confidence: float = 0.999
     prefilter_max_iterations: int = 1000
+    # Prefilter model (issue 9): "gravity" (upright 3-point RANSAC, no refinement:
+    # pipeline/frontend/gravity_prefilter.py) for pairs whose combined gravity sigma is at
+    # most prefilter_gravity_max_sigma_deg, else the fundamental matrix; "fundamental": always F.
+    prefilter_model: Literal["gravity", "fundamental"] = "gravity"
+    prefilter_gravity_max_sigma_deg: float = 2.0
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from pipeline.errors import InputError
 from pipeline.frontend.features import (
     undistort_points,
 )
+from pipeline.frontend.gravity_prefilter import gravity_prefilter_inliers
 from pipeline.frontend.prefilter import prefilter_inliers
 from pipeline.frontend.store import Store, settings_key
 from pipeline.stages.common import (
@@ -97,7 +98,39 @@ def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
         threshold_px=mcfg.prefilter_threshold_px,
         confidence=mcfg.prefilter_confidence,
         max_iterations=mcfg.prefilter_max_iterations,
+        **_gravity_key(cam_v, cam_u, mcfg),
     )
+
+
+def _use_gravity_prefilter(cam_v, cam_u, mcfg) -> bool:
+    sigma = float(np.hypot(cam_v.gravity_sigma_rad, cam_u.gravity_sigma_rad))
+    return mcfg.prefilter_model == "gravity" and sigma <= np.radians(
+        mcfg.prefilter_gravity_max_sigma_deg
+    )
+
+
+def _gravity_key(cam_v, cam_u, mcfg) -> dict:
+    # The fundamental-matrix prefilter keeps its old key (stores stay valid).
+    if not _use_gravity_prefilter(cam_v, cam_u, mcfg):
+        return {}
+    return dict(
+        model="gravity",
+        G_v=cam_v.R_level_from_cam,
+        G_u=cam_u.R_level_from_cam,
+        sigma_v=cam_v.gravity_sigma_rad,
+        sigma_u=cam_u.gravity_sigma_rad,
+    )
+
+
+def _prefilter(pv, pu, cv, cu, mcfg) -> tuple[int, str]:
+    """Inliers of the pair's prefilter and the name of its model."""
+    if not _use_gravity_prefilter(cv, cu, mcfg):
+        return prefilter_inliers(pv, pu, mcfg), "fundamental-matrix"
+    sigma = float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
+    n = gravity_prefilter_inliers(
+        pv, pu, cv.K, cu.K, cv.R_level_from_cam, cu.R_level_from_cam, mcfg, gravity_sigma_rad=sigma
+    )
+    return n, "upright 3-point"
 
 
 def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
@@ -163,7 +196,8 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                 if pre is None:
                     _, pv, pu = matched()
                     ts = time.perf_counter()
-                    pre = {"inliers": prefilter_inliers(pv, pu, mcfg)}
+                    n_pre, model = _prefilter(pv, pu, cv, cu, mcfg)
+                    pre = {"inliers": n_pre, "model": model}
                     store.put_two_view(pkey, pre, time.perf_counter() - ts)
                     prefilter_computed += 1
                 rec["prefilter_inliers"] = pre["inliers"]
@@ -172,7 +206,8 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                         ok=False,
                         stage="prefilter",
                         decision=(
-                            f"prefilter: {pre['inliers']} fundamental-matrix inliers "
+                            f"prefilter: {pre['inliers']} "
+                            f"{pre.get('model', 'fundamental-matrix')} inliers "
                             f"< verify.min_inliers = {min_inliers}"
                         ),
                     )

@@ -124,7 +124,9 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
                 "before_cycle_check_deg": float(np.degrees(floor1.sigma_rad)),
                 "deg": float(np.degrees(floor2.sigma_rad)),
                 "num_cycles": floor2.num_cycles,
-                "median_z2_two_view_sigmas": floor2.median_z2_before,
+                "median_z2_two_view_sigmas": (
+                    floor2.median_z2_before if np.isfinite(floor2.median_z2_before) else None
+                ),
                 "source": floor2.source,
             },
             "decisions": [

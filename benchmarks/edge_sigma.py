@@ -20,7 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["add_arguments", "edge_z", "run", "summarise"]
+__all__ = [
+    "add_arguments",
+    "coverage_by_true_matches",
+    "edge_z",
+    "run",
+    "summarise",
+    "true_match_counts",
+]
 
 
 def _wrap(x):
@@ -130,6 +137,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="truth file per --workdir (default: OUT/ground_truth or the dataset's)",
     )
     parser.add_argument("--show-drops", action="store_true", help="print every drop reason")
+    parser.add_argument(
+        "--true-matches",
+        action="store_true",
+        help="coverage by true matches (the truth must be a rendered ground_truth.yaml)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -141,7 +153,79 @@ def run(args: argparse.Namespace) -> int:
             truth = inputs.get("ground_truth")
         stats.append(edge_z(w, truth))
     print(summarise(stats))
+    if args.true_matches:
+        for i, s in enumerate(stats):
+            truth = (
+                args.truth[i]
+                if i < len(args.truth)
+                else json.loads((Path(s["workdir"]) / "inputs.json").read_text())["ground_truth"]
+            )
+            print(s["workdir"])
+            print(coverage_by_true_matches(s["workdir"], truth))
     if args.show_drops:
         for s in stats:
             print("\n".join(s["drop_reasons"]))
     return 0
+
+
+def true_match_counts(
+    workdir: str | Path, ground_truth_yaml: str | Path, threshold_px: float = 3.0
+):
+    """Per pair: matches consistent with the true relative pose (rendered datasets only).
+
+    The true ``E = [t]_x R`` from ``ground_truth.yaml`` (``R_world_from_cam``, ``position_m``)
+    and the pair's stored matches (undistorted); a match is true when its Sampson error
+    under the true F is below ``threshold_px``. Returns ``{(source, target): count}``.
+    """
+    from pipeline.frontend.features import undistort_points
+    from pipeline.frontend.store import Store
+    from pipeline.io.ground_truth import load_ground_truth
+    from pipeline.stages.common import load_camera_set, load_features
+    from pipeline.stages.workdir import WorkDir
+    from pipeline.two_view.epipolar import homogeneous, sampson_error_px, skew
+
+    wd = WorkDir(Path(workdir))
+    gt = {c.id: c for c in load_ground_truth(ground_truth_yaml).cameras}
+    cams = load_camera_set(wd)
+    out = {}
+    with Store(wd.store_path) as store:
+        _, feats = load_features(wd, store)
+        for p in wd.load_json("pairs")["pairs"]:
+            m = store.get_matches(p["matches_key"]) if p.get("matches_key") else None
+            if m is None or len(m) == 0:
+                out[(p["source"], p["target"])] = 0
+                continue
+            cv, cu = cams.cameras[p["a"]], cams.cameras[p["b"]]
+            gv, gu = gt[p["source"]], gt[p["target"]]
+            R = gu.R_world_from_cam.T @ gv.R_world_from_cam  # R_u_from_v
+            t = gu.R_world_from_cam.T @ (gv.position_m - gu.position_m)
+            F = np.linalg.inv(cu.K).T @ skew(t) @ R @ np.linalg.inv(cv.K)
+            pv = undistort_points(feats[p["a"]].keypoints_px, cv.K, cv.distortion)[m[:, 0]]
+            pu = undistort_points(feats[p["b"]].keypoints_px, cu.K, cu.distortion)[m[:, 1]]
+            r = sampson_error_px(F, homogeneous(pv), homogeneous(pu))
+            out[(p["source"], p["target"])] = int(np.sum(np.abs(r) < threshold_px))
+    return out
+
+
+def coverage_by_true_matches(workdir, ground_truth_yaml, min_true: int = 30) -> str:
+    """Pairs with at least ``min_true`` true matches: how many reached two-view, were kept."""
+    counts = true_match_counts(workdir, ground_truth_yaml)
+    tv = {
+        (r["source"], r["target"]): r
+        for r in json.loads((Path(workdir) / "two_view.json").read_text())["pairs"]
+    }
+    kept = {
+        (k["source"], k["target"])
+        for k in json.loads((Path(workdir) / "edges.json").read_text())["kept"]
+    }
+    good = [p for p, n in counts.items() if n >= min_true]
+    reached = [p for p in good if tv[p].get("stage") == "two_view"]
+    lost = {}
+    for p in good:
+        if p not in kept:
+            st = tv[p].get("stage")
+            lost[st] = lost.get(st, 0) + 1
+    return (
+        f"  pairs with >= {min_true} true matches: {len(good)}; reached two-view {len(reached)}, "
+        f"kept {sum(p in kept for p in good)}; lost by stage {lost}"
+    )

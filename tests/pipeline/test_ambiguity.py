@@ -1,0 +1,117 @@
+"""Tests of pipeline/two_view/ambiguity.py: the yaw profile of a pair (issue 9, item 1)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.config import TwoViewConfig
+from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+from pipeline.geometry.rotation import rot_z
+from pipeline.two_view.ambiguity import yaw_profile
+from pipeline.two_view.route import estimate_relative_yaw
+from pipeline.verify.error_floor import EdgeProfiles, edge_variances
+
+
+def _project(R_world_from_cam, centre_m, X, K):
+    p = (X - centre_m) @ R_world_from_cam
+    return p[:, :2] / p[:, 2:] * K[0, 0] + K[:2, 2]
+
+
+def _wide_pair(rng, n=200, noise_px=0.5):
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    G = level_from_cam_from_tilt_roll(0.0, 0.0)
+    X_v = rng.uniform([-3, -2, 6], [3, 2, 12], (n, 3))
+    R = G.T @ rot_z(0.3) @ G
+    px = lambda X: X[:, :2] / X[:, 2:] * 500 + [320, 240]  # noqa: E731
+    pv = px(X_v) + rng.normal(0, noise_px, (n, 2))
+    pu = px(X_v @ R.T + [0.5, 0.0, 0.1]) + rng.normal(0, noise_px, (n, 2))
+    return pv, pu, K, G
+
+
+def _object_ring_pair(rng, step_deg=7.5, f_px=4000.0, n=300):
+    """Two views of a cylinder (0.3 m radius) from 10 m, 7.5 deg apart on a ring, 9 deg fov.
+
+    Near-affine views of a small depth range: the bas-relief ambiguity of issue 9.
+    """
+    K = np.array([[f_px, 0, 320], [0, f_px, 240], [0, 0, 1.0]])
+    G = level_from_cam_from_tilt_roll(math.radians(3.0), 0.0)
+
+    def cam(yaw):
+        c = np.array([-10.0 * math.cos(yaw), -10.0 * math.sin(yaw), 0.5])
+        return rot_z(yaw) @ G, c
+
+    ang = rng.uniform(-1.2, 1.2, n) + math.pi
+    X = np.c_[0.3 * np.cos(ang), 0.3 * np.sin(ang), rng.uniform(0, 0.6, n)]
+    (Rv, cv), (Ru, cu) = cam(0.0), cam(math.radians(step_deg))
+    pv = _project(Rv, cv, X, K) + rng.normal(0, 0.5, (n, 2))
+    pu = _project(Ru, cu, X, K) + rng.normal(0, 0.5, (n, 2))
+    return pv, pu, K, G, -math.radians(step_deg)
+
+
+def test_profile_is_the_gauss_newton_parabola_near_the_estimate():
+    # A well-conditioned pair: within 3 sigma the profile follows (delta / sigma)^2.
+    # Measured: 0.8 / 3.1 / 6.8 at 0.88, 1.76, 2.63 sigma (squares 0.8, 3.1, 6.9).
+    pv, pu, K, G = _wide_pair(np.random.default_rng(1))
+    model, info = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig())
+    s = model.eta_sigma_rad
+    p = yaw_profile(
+        pv,
+        pu,
+        K,
+        K,
+        G,
+        G,
+        model.eta_rad,
+        model.t_u_from_v,
+        sigma_px=0.5,
+        threshold_px=1.5,
+        range_rad=3 * s,
+        step_rad=s,
+    )
+    assert p.offsets_rad.tolist() == pytest.approx([-3 * s, -2 * s, -s, 0, s, 2 * s, 3 * s])
+    assert p.dchi2[3] == 0.0
+    expected = (p.offsets_rad / s) ** 2
+    # The pixel sigma of the profile (0.5) and the refinement's own estimate differ by a
+    # few per cent; the band allows that and the second-order terms.
+    assert np.all(np.abs(p.dchi2 - expected) <= 0.3 * expected + 0.2)
+
+
+def test_route_attaches_the_profile_and_the_option_turns_it_off():
+    pv, pu, K, G = _wide_pair(np.random.default_rng(2))
+    model, _ = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig())
+    p = model.yaw_profile
+    assert p is not None and p.offsets_rad.size == 2 * 40 + 1
+    assert p.offsets_rad[-1] == pytest.approx(math.radians(20.0))
+    # No second basin: the honest variance (no floor) is the Gauss-Newton one.
+    prof = EdgeProfiles(np.array([model.eta_sigma_rad]), np.array([math.radians(0.5)]), (p.dchi2,))
+    var, mass, _, _ = edge_variances(prof, 0.0, math.radians(1.0))
+    # (Measured: mass 2.6e-5, from the offsets just outside 3 sigma.)
+    assert mass[0] < 1e-3
+    assert math.sqrt(var[0]) == pytest.approx(model.eta_sigma_rad, rel=1e-2)
+    off, _ = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig(ambiguity_check=False))
+    assert off.yaw_profile is None and off.eta_rad == model.eta_rad
+
+
+def test_near_affine_pair_confidently_wrong_is_covered_by_its_profile():
+    # Issue 9's failure, reproduced with exact gravity: the refinement lands about 0 deg
+    # while the truth is -7.5 deg, with a Gauss-Newton sigma of hundredths of a degree.
+    # Measured (seed 0): error 7.75 deg, sigma 0.070 deg (z = 111); the profile explains
+    # the matches better 6.5 deg away (dchi2 -28), the honest sigma is 6.5 deg (z = 1.2)
+    # and the alternative holds nearly all the probability.
+    pv, pu, K, G, eta_true = _object_ring_pair(np.random.default_rng(0))
+    model, info = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig())
+    err = model.eta_rad - eta_true
+    assert abs(err) / model.eta_sigma_rad > 20  # the failure is there
+    p = model.yaw_profile
+    # The truth is inside the profile's range and explains the matches about as well.
+    k = int(np.argmin(np.abs(p.offsets_rad + err)))
+    assert p.dchi2[k] < 4.0
+    prof = EdgeProfiles(
+        np.array([model.eta_sigma_rad]), np.array([p.offsets_rad[1] - p.offsets_rad[0]]), (p.dchi2,)
+    )
+    var, mass, alt, _ = edge_variances(prof, 0.0, math.radians(1.0))
+    assert abs(err) / math.sqrt(var[0]) < 3.0
+    assert mass[0] > 0.1  # dropped as ambiguous by verify's default

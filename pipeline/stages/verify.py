@@ -50,9 +50,11 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
         gravity_sigma_rad=col("gravity_sigma_rad", 0.0),
         failure=tuple("" if r.get("ok") else (r.get("decision") or "failed") for r in recs),
     )
-    cand, profiles, floor1 = honest_candidates(cand, recs, len(cams.cameras), config.verify)
+    cand, profiles = honest_candidates(cand, recs, config.verify)
     res = verify_edges(cand, len(cams.cameras), config.verify)
-    sigma, floor2, amb = final_sigmas(cand, profiles, res.kept, len(cams.cameras), config.verify)
+    sigma, floor2, amb, late = final_sigmas(
+        cand, profiles, res.kept, len(cams.cameras), config.verify
+    )
     kept, dropped = [], []
     for r in early:
         dropped.append(
@@ -66,7 +68,7 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
             }
         )
     for i, r in enumerate(recs):
-        if res.kept[i]:
+        if res.kept[i] and not late[i]:
             w = float(res.worst_cycle_error_rad[i])
             kept.append(
                 {
@@ -88,18 +90,21 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
                 }
             )
         else:
+            reason = res.reasons[i] or late[i]
             stage = (
                 ("ambiguity" if cand.failure[i].startswith("ambiguous") else "two_view")
                 if cand.failure[i]
-                else ("cycle_consistency" if res.reasons[i].startswith("cycle") else "verify")
+                else ("cycle_consistency" if reason.startswith("cycle") else "verify")
             )
+            if late[i].startswith("ambiguous"):
+                stage = "ambiguity"
             d = {
                 "source": r["source"],
                 "target": r["target"],
                 "a": r["a"],
                 "b": r["b"],
                 "stage": stage,
-                "reason": res.reasons[i],
+                "reason": reason,
             }
             if r.get("eta_rad") is not None and np.isfinite(r.get("eta_rad", nan)):
                 d["eta_rad"] = r["eta_rad"]
@@ -121,7 +126,6 @@ def run_verify(workdir: WorkDir, config: CamnetConfig) -> dict:
             "cycle_rounds": res.cycle_rounds,
             "num_kept_unchecked_by_cycles": int(sum(not k["cycle_checked"] for k in kept)),
             "error_floor": {
-                "before_cycle_check_deg": float(np.degrees(floor1.sigma_rad)),
                 "deg": float(np.degrees(floor2.sigma_rad)),
                 "num_cycles": floor2.num_cycles,
                 "median_z2_two_view_sigmas": (

@@ -31,8 +31,19 @@ with one degree of freedom. ``f`` is the smallest value with
 
     median_c z_c^2(f) <= 0.4549 (the median of chi-square with 1 DoF),                (F2)
 
-found by bisection (``v_e`` grows with ``f``); the median keeps a few wrong edges (which
-the cycle check then drops) from setting the floor. One floor for the whole network.
+found by bisection (``v_e`` grows with ``f``), on the cycles of the edges the cycle check
+kept (before it, wrong edges spoil most cycles of a dense graph); the median keeps the
+few left from setting the floor. One floor for the whole network.
+
+Order in the verify stage: (F1) without floor and the ambiguity drop
+(:func:`honest_candidates`), the local and cycle checks
+(:func:`pipeline.verify.edges.verify_edges`), then the floor and the final sigmas, with
+the ambiguity and sigma checks again (:func:`final_sigmas`).
+
+Deviation (not identifiable here): errors common to all edges of one camera (its
+intrinsics, its gravity) shift that camera's measurements alike; every cycle through it
+still closes, so no floor estimated from cycles sees them. On the real sets they were
+most of what the truth shows (issue 9 report).
 """
 
 from __future__ import annotations
@@ -45,7 +56,7 @@ import numpy as np
 
 from pipeline.config import VerifyConfig
 from pipeline.geometry.angles import wrap
-from pipeline.verify.edges import CandidateEdges, short_cycles, verify_edges
+from pipeline.verify.edges import CandidateEdges, short_cycles
 
 __all__ = [
     "CHI2_1_MEDIAN",
@@ -267,15 +278,26 @@ def _floor(cand: CandidateEdges, profiles, active, num_nodes: int, config: Verif
     )
 
 
-def honest_candidates(
-    cand: CandidateEdges, records: list[dict], num_nodes: int, config: VerifyConfig
-) -> tuple[CandidateEdges, EdgeProfiles, ErrorFloor]:
-    """The candidates with honest sigmas (F1) and ambiguous pairs marked failed.
+def _ambiguity_reason(mass, alt, alt_d, config: VerifyConfig) -> str:
+    return (
+        f"ambiguous: a yaw {math.degrees(alt):+.2f} deg away explains the matches "
+        f"almost as well (cost {alt_d:.1f} sigma_px^2 above the estimate's; "
+        f"{mass:.2f} of the probability outside its basin > "
+        f"verify.ambiguity_max_mass = {config.ambiguity_max_mass})"
+    )
 
-    The floor (F2) is estimated on the cycles of the edges that pass the local checks
-    other than the sigma bound; edges whose alternative mass exceeds
-    ``config.ambiguity_max_mass`` get the failure ``"ambiguous: ..."`` (dropped by
-    :func:`pipeline.verify.edges.verify_edges` with that reason).
+
+def honest_candidates(
+    cand: CandidateEdges, records: list[dict], config: VerifyConfig
+) -> tuple[CandidateEdges, EdgeProfiles]:
+    """The candidates with the sigmas of (F1) without floor, ambiguous pairs marked failed.
+
+    Before the cycle check the floor is not known (wrong edges spoil most cycles of a
+    dense graph: on a 12-camera object ring the median misclosure of its short cycles was
+    23 deg), so the profile is taken untempered; edges whose alternative mass already
+    exceeds ``config.ambiguity_max_mass`` get the failure ``"ambiguous: ..."`` (dropped by
+    :func:`pipeline.verify.edges.verify_edges` with that reason). A floor only raises the
+    mass (``tau < 1``), so no edge dropped here would be kept with it.
 
     Parameters
     ----------
@@ -284,29 +306,17 @@ def honest_candidates(
     records : list of dict
         The two-view records of the same edges (``yaw_profile_step_rad``,
         ``yaw_profile_dchi2`` where the profile was computed).
-    num_nodes : int
     config : VerifyConfig
     """
     profiles = _profiles_from_records(records, cand.eta_sigma_rad)
-    local = verify_edges(
-        dataclasses.replace(cand, eta_sigma_rad=np.full(cand.num_edges, 1e-9)),
-        num_nodes,
-        dataclasses.replace(config, cycle_check=False),
-    ).kept
-    floor = _floor(cand, profiles, local, num_nodes, config)
     sep = math.radians(config.ambiguity_min_separation_deg)
-    var, mass, alt, alt_d = edge_variances(profiles, floor.sigma_rad, sep)
+    var, mass, alt, alt_d = edge_variances(profiles, 0.0, sep)
     failure = list(cand.failure)
     for e in range(cand.num_edges):
         if not failure[e] and mass[e] > config.ambiguity_max_mass:
-            failure[e] = (
-                f"ambiguous: a yaw {math.degrees(alt[e]):+.2f} deg away explains the matches "
-                f"almost as well (cost {alt_d[e]:.1f} sigma_px^2 above the estimate's; "
-                f"{mass[e]:.2f} of the probability outside its basin > "
-                f"verify.ambiguity_max_mass = {config.ambiguity_max_mass})"
-            )
+            failure[e] = _ambiguity_reason(mass[e], alt[e], alt_d[e], config)
     honest = dataclasses.replace(cand, eta_sigma_rad=np.sqrt(var), failure=tuple(failure))
-    return honest, profiles, floor
+    return honest, profiles
 
 
 def final_sigmas(
@@ -315,14 +325,27 @@ def final_sigmas(
     kept: np.ndarray,
     num_nodes: int,
     config: VerifyConfig,
-) -> tuple[np.ndarray, ErrorFloor, np.ndarray]:
-    """(F1) with the floor re-estimated on the cycles of the ``kept`` edges.
+) -> tuple[np.ndarray, ErrorFloor, np.ndarray, tuple[str, ...]]:
+    """(F1) with the floor (F2) estimated on the short cycles of the ``kept`` edges.
 
-    Returns ``(sigma_rad, floor, alt_mass)``, arrays of shape (M,). The cycle check ran
-    with the first floor, estimated before it removed the wrong edges; the median of
-    (F2) is robust to them, so the two differ little.
+    Returns ``(sigma_rad, floor, alt_mass, reasons)``, per edge: ``reasons`` is non-empty
+    for a kept edge that the tempered profile makes ambiguous or whose sigma now exceeds
+    ``config.max_eta_sigma_deg`` (dropped after the cycle check, with that reason).
     """
     floor = _floor(cand, profiles, kept, num_nodes, config)
     sep = math.radians(config.ambiguity_min_separation_deg)
-    var, mass, _, _ = edge_variances(profiles, floor.sigma_rad, sep)
-    return np.sqrt(var), floor, mass
+    var, mass, alt, alt_d = edge_variances(profiles, floor.sigma_rad, sep)
+    sigma = np.sqrt(var)
+    reasons = []
+    for e in range(cand.num_edges):
+        r = ""
+        if kept[e] and mass[e] > config.ambiguity_max_mass:
+            r = _ambiguity_reason(mass[e], alt[e], alt_d[e], config)
+        elif kept[e] and not np.degrees(sigma[e]) <= config.max_eta_sigma_deg:
+            r = (
+                f"eta sigma {np.degrees(sigma[e]):.3g} deg with the error floor "
+                f"{np.degrees(floor.sigma_rad):.3g} deg > verify.max_eta_sigma_deg = "
+                f"{config.max_eta_sigma_deg}"
+            )
+        reasons.append(r)
+    return sigma, floor, mass, tuple(reasons)

@@ -150,8 +150,7 @@ def test_ambiguous_pair_is_dropped_with_its_reason():
     recs = [
         {"yaw_profile_step_rad": step, "yaw_profile_dchi2": d.tolist()} for d in (d_amb, d_ok, d_ok)
     ]
-    honest, _, floor = honest_candidates(cand, recs, 3, VerifyConfig())
-    assert floor.num_cycles == 1
+    honest, _ = honest_candidates(cand, recs, VerifyConfig())
     assert honest.failure[0].startswith("ambiguous: a yaw +4.00 deg away")
     assert honest.failure[1:] == ("", "")
     assert honest.eta_sigma_rad[1] == pytest.approx(1e-3, rel=1e-6)

@@ -319,6 +319,8 @@ class TwoViewConfig:
     ambiguity_check: bool = True
     ambiguity_range_deg: float = 20.0
     ambiguity_step_deg: float = 0.5
+    # ... on at most this many matches (an even subsample; its costs scaled to all).
+    ambiguity_max_points: int = 500
 
 
 # --- the whole config -------------------------------------------------------------

@@ -17,6 +17,7 @@ rest.
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -28,7 +29,7 @@ from pipeline.two_view.epipolar import (
     sampson_error_batch_px,
     sampson_error_px,
 )
-from pipeline.two_view.ransac import ransac
+from pipeline.two_view.ransac import ransac, ransac_iterations
 from pipeline.two_view.upright import upright_3pt, upright_3pt_batch, upright_essential
 
 __all__ = ["gravity_prefilter_inliers"]
@@ -47,6 +48,7 @@ def gravity_prefilter_inliers(
     *,
     gravity_sigma_rad: float = 0.0,
     seed: int = 0,
+    min_inliers: int | None = None,
 ) -> int:
     """Inliers of the best upright 3-point hypothesis (quick RANSAC, no refinement).
 
@@ -64,6 +66,11 @@ def gravity_prefilter_inliers(
         ``f_px * sigma`` so that gravity error does not turn inliers into outliers.
     seed : int
         Seed of the sampler (deterministic).
+    min_inliers : int, optional
+        The count the caller needs. RANSAC then stops after the samples that find a clean
+        one with ``prefilter_confidence`` if the pair has that many inliers,
+        ``log(1 - p) / log(1 - (min_inliers / N)^3)``: a pair of 49 matches needs 27 for
+        30 inliers, not 1000. The count returned may then fall short of the best model's.
 
     Returns
     -------
@@ -127,6 +134,11 @@ def gravity_prefilter_inliers(
         Rz = rot_z(eta)
         return any(in_front_mask(Rz, s, b_v[idx], b_u[idx], noise_rad).all() for s in (t, -t))
 
+    cap = mcfg.prefilter_max_iterations
+    if min_inliers is not None:
+        w = min(min_inliers / n, 1.0)
+        need = ransac_iterations(w, 3, mcfg.prefilter_confidence) if w < 1.0 else 0.0
+        cap = int(min(cap, max(math.ceil(need), 20)))
     res = ransac(
         n,
         3,
@@ -137,8 +149,8 @@ def gravity_prefilter_inliers(
         batch_residuals=batch_residuals,
         threshold=thr,
         confidence=mcfg.prefilter_confidence,
-        max_iterations=mcfg.prefilter_max_iterations,
-        min_iterations=min(20, mcfg.prefilter_max_iterations),
+        max_iterations=cap,
+        min_iterations=min(20, cap),
         rng=np.random.default_rng(seed),
         accept=sample_in_front,
     )

@@ -87,7 +87,7 @@ def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> di
     return out
 
 
-def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
+def _prefilter_key(match_key: str, cam_v, cam_u, mcfg, min_inliers: int) -> str:
     return settings_key(
         "prefilter",
         matches=match_key,
@@ -98,7 +98,7 @@ def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
         threshold_px=mcfg.prefilter_threshold_px,
         confidence=mcfg.prefilter_confidence,
         max_iterations=mcfg.prefilter_max_iterations,
-        **_gravity_key(cam_v, cam_u, mcfg),
+        **_gravity_key(cam_v, cam_u, mcfg, min_inliers),
     )
 
 
@@ -109,12 +109,13 @@ def _use_gravity_prefilter(cam_v, cam_u, mcfg) -> bool:
     )
 
 
-def _gravity_key(cam_v, cam_u, mcfg) -> dict:
+def _gravity_key(cam_v, cam_u, mcfg, min_inliers: int) -> dict:
     # The fundamental-matrix prefilter keeps its old key (stores stay valid).
     if not _use_gravity_prefilter(cam_v, cam_u, mcfg):
         return {}
     return dict(
         model="gravity",
+        min_inliers=min_inliers,
         G_v=cam_v.R_level_from_cam,
         G_u=cam_u.R_level_from_cam,
         sigma_v=cam_v.gravity_sigma_rad,
@@ -122,13 +123,21 @@ def _gravity_key(cam_v, cam_u, mcfg) -> dict:
     )
 
 
-def _prefilter(pv, pu, cv, cu, mcfg) -> tuple[int, str]:
+def _prefilter(pv, pu, cv, cu, mcfg, min_inliers: int) -> tuple[int, str]:
     """Inliers of the pair's prefilter and the name of its model."""
     if not _use_gravity_prefilter(cv, cu, mcfg):
         return prefilter_inliers(pv, pu, mcfg), "fundamental-matrix"
     sigma = float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
     n = gravity_prefilter_inliers(
-        pv, pu, cv.K, cu.K, cv.R_level_from_cam, cu.R_level_from_cam, mcfg, gravity_sigma_rad=sigma
+        pv,
+        pu,
+        cv.K,
+        cu.K,
+        cv.R_level_from_cam,
+        cu.R_level_from_cam,
+        mcfg,
+        gravity_sigma_rad=sigma,
+        min_inliers=min_inliers,
     )
     return n, "upright 3-point"
 
@@ -191,12 +200,12 @@ def run_two_view(workdir: WorkDir, config: CamnetConfig) -> dict:
                 return m, pts(a)[m[:, 0]], pts(b)[m[:, 1]]
 
             if mcfg.prefilter_threshold_px > 0:
-                pkey = _prefilter_key(p["matches_key"], cv, cu, mcfg)
+                pkey = _prefilter_key(p["matches_key"], cv, cu, mcfg, min_inliers)
                 pre = store.get_two_view(pkey)
                 if pre is None:
                     _, pv, pu = matched()
                     ts = time.perf_counter()
-                    n_pre, model = _prefilter(pv, pu, cv, cu, mcfg)
+                    n_pre, model = _prefilter(pv, pu, cv, cu, mcfg, min_inliers)
                     pre = {"inliers": n_pre, "model": model}
                     store.put_two_view(pkey, pre, time.perf_counter() - ts)
                     prefilter_computed += 1

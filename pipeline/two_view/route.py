@@ -39,6 +39,7 @@ refinement (``test_eight_point_eta_sigma_is_calibrated``).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -215,9 +216,12 @@ def _profile(route, res, R, t, rms_px, pts_v, pts_u, K_v, K_u, G_v, G_u, config)
     G_u = level_from_cam_from_down(d_u / np.linalg.norm(d_u))
     eta_up = yaw_from_upright(G_u @ R @ G_v.T)[0]
     sigma_px = res.refinement.sigma_px if route == "upright" else rms_px
-    return yaw_profile(
-        pts_v,
-        pts_u,
+    n = len(pts_v)
+    # An even subsample bounds the cost; the costs are sums over matches, so scale them.
+    keep = np.linspace(0, n - 1, min(n, config.ambiguity_max_points)).round().astype(int)
+    prof = yaw_profile(
+        pts_v[keep],
+        pts_u[keep],
         K_v,
         K_u,
         G_v,
@@ -229,6 +233,7 @@ def _profile(route, res, R, t, rms_px, pts_v, pts_u, K_v, K_u, G_v, G_u, config)
         range_rad=math.radians(config.ambiguity_range_deg),
         step_rad=math.radians(config.ambiguity_step_deg),
     )
+    return dataclasses.replace(prof, dchi2=prof.dchi2 * (n / keep.size))
 
 
 def estimate_relative_yaw(

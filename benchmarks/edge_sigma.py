@@ -64,8 +64,27 @@ def edge_z(workdir: str | Path, truth_path: str | Path) -> dict:
         if d["stage"] not in ("matching", "prefilter")
     ]
     report = json.loads((workdir / "reports" / "verify.json").read_text())
+    # The part of the errors a per-camera offset explains (err_e = d_s - d_t: a camera's
+    # intrinsics or gravity error shifts all its measurements alike) closes every cycle,
+    # so no cycle-based floor can see it; z of the rest (weighted least squares, the
+    # cycle-space part of the errors) says how well the sigmas cover what cycles see.
+    ids = sorted({k["source"] for k in edges["kept"]} | {k["target"] for k in edges["kept"]})
+    ix = {c: i for i, c in enumerate(ids)}
+    z_cycle = math.nan
+    per_camera_rms = math.nan
+    if ids and len(edges["kept"]) >= len(ids):
+        A = np.zeros((len(edges["kept"]), len(ids)))
+        for r, k in enumerate(edges["kept"]):
+            A[r, ix[k["source"]]], A[r, ix[k["target"]]] = 1.0, -1.0
+        w = 1.0 / a[:, 1]
+        d = np.linalg.lstsq(A * w[:, None], a[:, 0] * w, rcond=None)[0]
+        res = (a[:, 0] - A @ d) * w
+        z_cycle = float(np.sqrt(np.sum(res**2) / (len(res) - len(ids) + 1)))
+        per_camera_rms = float(np.degrees(np.sqrt(np.mean((A @ d) ** 2))))
     return {
         "workdir": str(workdir),
+        "z_cycle_space": z_cycle,
+        "per_camera_part_rms_deg": per_camera_rms,
         "err_rad": a[:, 0],
         "sigma_rad": a[:, 1],
         "sigma_two_view_rad": a[:, 2],
@@ -111,6 +130,10 @@ def summarise(stats: list[dict]) -> str:
         lines.append(f"  kept, two-view sigma: {_zstats(s['err_rad'], s['sigma_two_view_rad'])}")
         lines.append(
             f"  all with a yaw, two-view sigma: {_zstats(s['all_err_rad'], s['all_sigma_rad'])}"
+        )
+        lines.append(
+            f"  RMS z of the cycle-space part (per-camera offsets removed): "
+            f"{s['z_cycle_space']:.2f}; RMS of the per-camera part {s['per_camera_part_rms_deg']:.4f} deg"
         )
         err = np.degrees(np.abs(s["err_rad"]))
         if err.size:

@@ -327,6 +327,11 @@ class MatchingConfig(_CheckedSection):
     # Prefilter: RANSAC confidence and iteration cap.
     prefilter_confidence: float = ranged(0.999, gt=0, lt=1)
     prefilter_max_iterations: int = ranged(1000, ge=1)
+    # Prefilter model (issue 9): "gravity" (upright 3-point RANSAC, no refinement:
+    # pipeline/frontend/gravity_prefilter.py) for pairs whose combined gravity sigma is at
+    # most prefilter_gravity_max_sigma_deg, else the fundamental matrix; "fundamental": always F.
+    prefilter_model: Literal["gravity", "fundamental"] = "gravity"
+    prefilter_gravity_max_sigma_deg: float = ranged(2.0, ge=0, le=45)
 
 
 @dataclass(frozen=True)
@@ -362,6 +367,17 @@ class VerifyConfig(_CheckedSection):
     residual_floor_deg: float = ranged(0.1, ge=0)
     # Most edges the residual check may drop (then it stops, with a note).
     max_residual_drops: int = ranged(20, ge=0)
+    # Honest eta sigmas (issue 9; pipeline/verify/error_floor.py): estimate the error floor of
+    # photographs from how the short cycles close, added in quadrature to every edge.
+    error_floor: bool = True
+    # Fewest short cycles for the floor estimate (fewer: error_floor_default_deg is used).
+    error_floor_min_cycles: int = ranged(3, ge=1)
+    error_floor_default_deg: float = ranged(0.0, ge=0, le=90)
+    # Drop a pair whose yaw profile puts more than this probability outside the basin of
+    # the estimate (another yaw explains the matches almost as well).
+    ambiguity_max_mass: float = ranged(0.1, ge=0, le=1)
+    # Offsets closer than this to the estimate count as its own basin, deg.
+    ambiguity_min_separation_deg: float = ranged(1.0, ge=0, le=180)
 
 
 @dataclass(frozen=True)
@@ -437,6 +453,13 @@ class TwoViewConfig(_CheckedSection):
     gravity_sigma_floor_rad: float = ranged(1e-5, gt=0)
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
+    # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust
+    # cost over yaw offsets up to +-ambiguity_range_deg, every ambiguity_step_deg.
+    ambiguity_check: bool = True
+    ambiguity_range_deg: float = ranged(20.0, gt=0, le=180)
+    ambiguity_step_deg: float = ranged(0.5, gt=0, le=90)
+    # ... on at most this many matches (an even subsample; its costs scaled to all).
+    ambiguity_max_points: int = ranged(500, ge=8)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -43,6 +43,7 @@ BENCHMARKS = {
         "benchmarks.outliers",
         "every SO(2) estimator on graphs with outlier edges (pi/8, pi/3)",
     ),
+    "edge-sigma": ("benchmarks.edge_sigma", "edge z = eta error / sigma and coverage of runs"),
 }
 
 

@@ -130,6 +130,8 @@ def _geometry_to_json(p: PairGeometry) -> dict:
         d["R_u_from_v"] = [list(r) for r in p.R_u_from_v]
     if p.t_u_from_v is not None:
         d["t_u_from_v"] = list(p.t_u_from_v)
+    if p.yaw_profile_dchi2 is not None:
+        d["yaw_profile_dchi2"] = list(p.yaw_profile_dchi2)
     return d
 
 
@@ -139,6 +141,8 @@ def _geometry_from_json(d: dict) -> PairGeometry:
         d["R_u_from_v"] = tuple(tuple(float(x) for x in r) for r in d["R_u_from_v"])
     if d.get("t_u_from_v") is not None:
         d["t_u_from_v"] = tuple(float(x) for x in d["t_u_from_v"])
+    if d.get("yaw_profile_dchi2") is not None:
+        d["yaw_profile_dchi2"] = tuple(float(x) for x in d["yaw_profile_dchi2"])
     return PairGeometry(**d)
 
 

@@ -137,6 +137,10 @@ class PairGeometry:
     t_u_from_v: tuple[float, ...] | None = None
     seconds: float | None = None
     gravity_sigma_rad: float | None = None
+    # The cost profile over yaw offsets (pipeline/two_view/ambiguity.py): grid step and the
+    # robust cost increase at each offset (chi^2 units), read by verify's honest sigmas.
+    yaw_profile_step_rad: float | None = None
+    yaw_profile_dchi2: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -164,6 +168,10 @@ class KeptEdge:
     cheirality_ratio: float
     cycle_checked: bool
     worst_cycle_error_rad: float | None = None
+    # The two-view sigma before the ambiguity spread and the error floor (eta_sigma_rad
+    # is the final one), and the profile's probability outside the estimate's basin.
+    eta_sigma_two_view_rad: float | None = None
+    ambiguity_mass: float | None = None
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from pipeline.errors import InputError
 from pipeline.frontend.features import (
     undistort_points,
 )
+from pipeline.frontend.gravity_prefilter import gravity_prefilter_inliers
 from pipeline.frontend.prefilter import prefilter_inliers
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.work_files import save_work_file
@@ -80,10 +81,15 @@ def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> di
         R_u_from_v=R.tolist(),
         t_u_from_v=t.tolist(),
     )
+    if yaw.yaw_profile is not None:
+        # The yaw profile (issue 9): verify turns it into an honest eta sigma.
+        prof = yaw.yaw_profile
+        out["yaw_profile_step_rad"] = float(prof.offsets_rad[1] - prof.offsets_rad[0])
+        out["yaw_profile_dchi2"] = [round(float(v), 3) for v in prof.dchi2]
     return out
 
 
-def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
+def _prefilter_key(match_key: str, cam_v, cam_u, mcfg, min_inliers: int) -> str:
     return settings_key(
         "prefilter",
         matches=match_key,
@@ -94,7 +100,48 @@ def _prefilter_key(match_key: str, cam_v, cam_u, mcfg) -> str:
         threshold_px=mcfg.prefilter_threshold_px,
         confidence=mcfg.prefilter_confidence,
         max_iterations=mcfg.prefilter_max_iterations,
+        **_gravity_key(cam_v, cam_u, mcfg, min_inliers),
     )
+
+
+def _use_gravity_prefilter(cam_v, cam_u, mcfg) -> bool:
+    sigma = float(np.hypot(cam_v.gravity_sigma_rad, cam_u.gravity_sigma_rad))
+    return mcfg.prefilter_model == "gravity" and sigma <= np.radians(
+        mcfg.prefilter_gravity_max_sigma_deg
+    )
+
+
+def _gravity_key(cam_v, cam_u, mcfg, min_inliers: int) -> dict:
+    # The fundamental-matrix prefilter keeps its old key (stores stay valid).
+    if not _use_gravity_prefilter(cam_v, cam_u, mcfg):
+        return {}
+    return dict(
+        model="gravity",
+        min_inliers=min_inliers,
+        G_v=cam_v.R_level_from_cam,
+        G_u=cam_u.R_level_from_cam,
+        sigma_v=cam_v.gravity_sigma_rad,
+        sigma_u=cam_u.gravity_sigma_rad,
+    )
+
+
+def _prefilter(pv, pu, cv, cu, mcfg, min_inliers: int) -> tuple[int, str]:
+    """Inliers of the pair's prefilter and the name of its model."""
+    if not _use_gravity_prefilter(cv, cu, mcfg):
+        return prefilter_inliers(pv, pu, mcfg), "fundamental-matrix"
+    sigma = float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
+    n = gravity_prefilter_inliers(
+        pv,
+        pu,
+        cv.K,
+        cu.K,
+        cv.R_level_from_cam,
+        cu.R_level_from_cam,
+        mcfg,
+        gravity_sigma_rad=sigma,
+        min_inliers=min_inliers,
+    )
+    return n, "upright 3-point"
 
 
 def run_two_view(
@@ -163,12 +210,13 @@ def run_two_view(
                 return m, pts(a)[m[:, 0]], pts(b)[m[:, 1]]
 
             if mcfg.prefilter_threshold_px > 0:
-                pkey = _prefilter_key(p.matches_key, cv, cu, mcfg)
+                pkey = _prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
                 pre = store.get_two_view(pkey)
                 if pre is None:
                     _, pv, pu = matched()
                     ts = time.perf_counter()
-                    pre = {"inliers": prefilter_inliers(pv, pu, mcfg)}
+                    n_pre, model = _prefilter(pv, pu, cv, cu, mcfg, min_inliers)
+                    pre = {"inliers": n_pre, "model": model}
                     store.put_two_view(pkey, pre, time.perf_counter() - ts)
                     prefilter_computed += 1
                 rec["prefilter_inliers"] = pre["inliers"]
@@ -177,7 +225,8 @@ def run_two_view(
                         ok=False,
                         stage="prefilter",
                         decision=(
-                            f"prefilter: {pre['inliers']} fundamental-matrix inliers "
+                            f"prefilter: {pre['inliers']} "
+                            f"{pre.get('model', 'fundamental-matrix')} inliers "
                             f"< verify.min_inliers = {min_inliers}"
                         ),
                     )
@@ -252,4 +301,6 @@ def _pair_geometry(rec: dict) -> PairGeometry:
         rec["R_u_from_v"] = tuple(tuple(float(x) for x in r) for r in rec["R_u_from_v"])
     if rec.get("t_u_from_v") is not None:
         rec["t_u_from_v"] = tuple(float(x) for x in rec["t_u_from_v"])
+    if rec.get("yaw_profile_dchi2") is not None:
+        rec["yaw_profile_dchi2"] = tuple(float(x) for x in rec["yaw_profile_dchi2"])
     return PairGeometry(**rec)

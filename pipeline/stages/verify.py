@@ -13,6 +13,7 @@ from pipeline.stages.common import finish_stage, stage_clock
 from pipeline.stages.records import DroppedPair, EdgesOutput, KeptEdge, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
 from pipeline.verify.edges import CandidateEdges, verify_edges
+from pipeline.verify.error_floor import final_sigmas, honest_candidates
 
 __all__ = [
     "run_verify",
@@ -54,12 +55,15 @@ def run_verify(
         gravity_sigma_rad=col("gravity_sigma_rad", 0.0),
         failure=tuple("" if r.ok else (r.decision or "failed") for r in recs),
     )
+    two_view_sigma = cand.eta_sigma_rad
+    cand, profiles = honest_candidates(cand, recs, config)
     res = verify_edges(cand, len(cams.cameras), config)
+    sigma, floor2, amb, late = final_sigmas(cand, profiles, res.kept, len(cams.cameras), config)
     kept, dropped = [], []
     for r in early:
         dropped.append(DroppedPair(r.source, r.target, r.a, r.b, r.stage, r.decision))
     for i, r in enumerate(recs):
-        if res.kept[i]:
+        if res.kept[i] and not late[i]:
             w = float(res.worst_cycle_error_rad[i])
             kept.append(
                 KeptEdge(
@@ -68,7 +72,7 @@ def run_verify(
                     a=r.a,
                     b=r.b,
                     eta_rad=r.eta_rad,
-                    eta_sigma_rad=r.eta_sigma_rad,
+                    eta_sigma_rad=float(sigma[i]),
                     inliers=r.inliers,
                     inlier_ratio=r.inlier_ratio,
                     num_matches=r.num_matches,
@@ -76,17 +80,22 @@ def run_verify(
                     cheirality_ratio=r.cheirality_ratio,
                     cycle_checked=bool(res.cycle_checked[i]),
                     worst_cycle_error_rad=None if np.isnan(w) else w,
+                    eta_sigma_two_view_rad=float(two_view_sigma[i]),
+                    ambiguity_mass=float(amb[i]),
                 )
             )
         else:
+            reason = res.reasons[i] or late[i]
             stage = (
-                "two_view"
+                ("ambiguity" if cand.failure[i].startswith("ambiguous") else "two_view")
                 if cand.failure[i]
-                else ("cycle_consistency" if res.reasons[i].startswith("cycle") else "verify")
+                else ("cycle_consistency" if reason.startswith("cycle") else "verify")
             )
+            if late[i].startswith("ambiguous"):
+                stage = "ambiguity"
             eta = r.eta_rad if r.eta_rad is not None and np.isfinite(r.eta_rad) else None
             dropped.append(
-                DroppedPair(r.source, r.target, r.a, r.b, stage, res.reasons[i], eta_rad=eta)
+                DroppedPair(r.source, r.target, r.a, r.b, stage, reason, eta_rad=eta)
             )
     output = EdgesOutput(tuple(kept), tuple(dropped), res.num_cycles)
     save_work_file(workdir, output)
@@ -105,6 +114,14 @@ def run_verify(
             "num_cycles": res.num_cycles,
             "cycle_rounds": res.cycle_rounds,
             "num_kept_unchecked_by_cycles": int(sum(not k.cycle_checked for k in kept)),
+            "error_floor": {
+                "deg": float(np.degrees(floor2.sigma_rad)),
+                "num_cycles": floor2.num_cycles,
+                "median_z2_two_view_sigmas": (
+                    floor2.median_z2_before if np.isfinite(floor2.median_z2_before) else None
+                ),
+                "source": floor2.source,
+            },
             "decisions": [
                 f"{d.source}-{d.target} ({d.stage}): {d.reason}"
                 for d in dropped

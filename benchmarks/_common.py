@@ -13,8 +13,8 @@ Public API (small on purpose; other benchmark modules may use it):
 - :func:`plot_lines` -- line plot of several labelled series (matplotlib, Agg backend).
 - :func:`run_case` -- call ``"module:function"(**kwargs)`` in a fresh Python subprocess with a
   wall-time budget; returns its JSON result, wall time and peak resident memory
-  (``getrusage(RUSAGE_SELF).ru_maxrss`` of the child, which sees native allocations that
-  ``tracemalloc`` misses).
+  (the child's ``VmHWM``, or ``getrusage(RUSAGE_SELF).ru_maxrss`` where there is no
+  ``/proc``; both see native allocations that ``tracemalloc`` misses).
 - :func:`trial_rng` -- the generator of one trial, seeded from ``(seed, *keys)``.
 - :func:`default_out_dir` -- a fresh ``./bench-out/<name>-<UTC timestamp>/`` of the current
   directory: a run without ``--out`` never writes into the committed ``benchmarks/results/``
@@ -436,6 +436,15 @@ class CaseResult:
 
 
 def _maxrss_bytes() -> int:
+    # Linux keeps ru_maxrss across fork + execve, so a child of a large process (a long
+    # pytest run) would report its parent's peak; VmHWM is the peak of this process's own
+    # address space, which starts afresh at execve.
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024  # kB
+    except OSError:
+        pass
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return int(rss) if sys.platform == "darwin" else int(rss) * 1024  # Linux reports KiB
 

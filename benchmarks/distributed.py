@@ -260,10 +260,7 @@ def _fmt_table(rows, cols) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark; print the tables; write the outputs."""
     t_start = time.perf_counter()
-    if args.out is None:
-        out = Path("bench-out") / f"distributed-{time.strftime('%Y%m%d-%H%M%S')}"
-    else:
-        out = Path(args.out)
+    out = _common.default_out_dir("distributed") if args.out is None else Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     families = [f.strip() for f in args.families.split(",") if f.strip()]
     k_rows, c_rows, curves = [], [], []

@@ -381,11 +381,7 @@ def run(args: argparse.Namespace) -> int:
     unknown = [m for m in methods if m not in CAMNET_METHODS and m not in refs.REFERENCE_SOLVERS]
     if unknown:
         raise SystemExit(f"bench outliers: unknown method(s) {', '.join(unknown)}")
-    out = (
-        Path(args.out)
-        if args.out
-        else Path.cwd() / "bench-out" / ("outliers-" + time.strftime("%Y%m%d-%H%M%S"))
-    )
+    out = Path(args.out) if args.out else _common.default_out_dir("outliers")
     res = run_outliers(
         out_dir=out,
         methods=methods,

@@ -821,9 +821,8 @@ def _compare_rows(name: str, cam: dict, col: dict | None) -> list[dict]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark (``camnet bench real``); returns the exit code."""
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    default_root = Path.cwd() / "bench-out" / f"real-{stamp}"
-    out = Path(args.out) if getattr(args, "out", None) else default_root
+    out = Path(args.out) if getattr(args, "out", None) else _common.default_out_dir("real")
+    default_root = out
     work = Path(args.work) if getattr(args, "work", None) else default_root / "work"
     load_start = list(os.getloadavg())
     skipped: list[str] = []

@@ -19,9 +19,9 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 def test_help_lists_every_command():
     proc = _run("--help")
     assert proc.returncode == 0, proc.stderr
-    for name in ("demo", "render", "calibrate", "estimate", "bench"):
+    for name in ("demo", "render", "calibrate", "estimate", "simulate", "bench"):
         assert name in proc.stdout
-    assert len(COMMAND_MODULES) == 5
+    assert len(COMMAND_MODULES) == 6
 
 
 def test_no_command_prints_help_and_fails(capsys):

@@ -671,6 +671,9 @@ def test_every_benchmark_defaults_to_the_fresh_folder():
 
     for name, (module, _) in BENCHMARKS.items():
         src = (Path(_common.__file__).parent / f"{module.split('.')[1]}.py").read_text()
+        if name == "edge-sigma":  # reads calibrate folders and prints: writes no file
+            assert "open(" not in src and "write_text(" not in src and "savefig(" not in src
+            continue
         assert "_common.default_out_dir(" in src, name
         assert "RESULTS_DIR" not in src, name
     t = datetime.datetime(2026, 5, 1, 12, 0, 0, tzinfo=datetime.timezone.utc)

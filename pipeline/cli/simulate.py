@@ -3,7 +3,9 @@
 ::
 
     camnet simulate MEASUREMENTS(.json|.csv) --algorithm {tree,minimal-cycles} --out R.json
-        [--tree {bfs,comb,max-weight}] [--step-c {jacobi,chebyshev}] [--tolerance-rad T]
+        [--tree {bfs,comb,max-weight}] [--step-c {chebyshev,jacobi,gauss-seidel}]
+        [--stop {local,oracle}] [--stop-update-rad U] [--stop-window W] [--tolerance-rad T]
+        [--chebyshev-bounds {arpack,local}] [--update-probability Q]
         [--loss P] [--activation A] [--stop-camera ID --stop-round R [--rejoin-round R]]
         [--seed S] [--anchor ID] [--max-iterations K] [--max-rounds R] [--force]
 
@@ -11,8 +13,12 @@ Input as for ``camnet estimate`` (the same reader). The result
 (``data_schema/simulation_result.schema.json``) has ``cameras[]`` with ``id``, ``yaw_rad`` and
 ``yaw_deg`` as ``camnet estimate`` writes them, ``edges[]`` with the K each edge's cameras
 hold, and a ``simulation`` object: rounds, messages and values in total and per stage
-(first estimate, K, step C), step C's convergence, and, when the run could not give the
-centralised answer, the reasons. An incomplete run still writes its file and then exits with
+(first estimate, K, Chebyshev's bounds when computed by messages, step C), step C's
+convergence, and, when the run could not give the centralised answer, the reasons. Step C
+stops by the distributed rule by default (``--stop local``: every camera's own update below
+``U`` rad for ``W`` consecutive iterations, flooded as a "done" flag; the error it stopped at
+is measured against the centralised solution and reported); ``--stop oracle`` stops at ``T``
+rad from the centralised solution instead. An incomplete run still writes its file and then exits with
 a one-line error (exit code 6).
 """
 
@@ -74,6 +80,7 @@ def result_to_json(graph: MeasurementGraph, result, input_path: str | None = Non
         "algorithm": info["algorithm"],
         "tree": info["tree"],
         "step_c_method": info["step_c_method"],
+        "stop": info["stop"],
         "tolerance_rad": info["tolerance_rad"],
         "complete": bool(result.complete),
         "reasons": list(result.reasons),
@@ -113,6 +120,11 @@ def run_simulate(
     tree: str = "bfs",
     step_c: str = "chebyshev",
     tolerance_rad: float = 1e-9,
+    stop: str = "local",
+    stop_update_rad: float = 1e-11,
+    stop_window: int = 10,
+    chebyshev_bounds: str = "arpack",
+    update_probability: float = 0.5,
     loss: float = 0.0,
     activation: float = 1.0,
     stop_camera: str | None = None,
@@ -175,6 +187,11 @@ def run_simulate(
         tolerance_rad=tolerance_rad,
         faults=faults,
         max_iterations=max_iterations,
+        stop=stop,
+        stop_update_rad=stop_update_rad,
+        stop_window=stop_window,
+        chebyshev_bounds=chebyshev_bounds,
+        update_probability=update_probability,
     )
     data = result_to_json(graph, result, str(measurements))
     validate(data, "simulation_result", str(out))
@@ -193,8 +210,12 @@ def format_report(data: dict, out) -> str:
     sim = data["simulation"]
     lines = [
         f"{sim['algorithm']} on {sim['num_cameras']} cameras, {sim['num_edges']} edges "
-        f"(tree {sim['tree']}, depth {sim['tree_depth']}); step C {sim['step_c_method']} "
-        f"to {sim['tolerance_rad']:g} rad",
+        f"(tree {sim['tree']}, depth {sim['tree_depth']}); step C {sim['step_c_method']}, "
+        + (
+            f"stopped by the oracle at {sim['tolerance_rad']:g} rad"
+            if sim.get("stop") == "oracle"
+            else "stopped by the distributed rule"
+        ),
         f"{'stage':<16} {'rounds':>8} {'messages':>12} {'max/agent':>10} {'mean/agent':>10}",
     ]
     for name, st in sim["stages"].items():
@@ -207,7 +228,8 @@ def format_report(data: dict, out) -> str:
     if sc:
         lines.append(
             f"step C iterations to 1e-6 rad: {sc['iterations_to_1e-6_rad']}, to 1e-9 rad: "
-            f"{sc['iterations_to_1e-9_rad']}"
+            f"{sc['iterations_to_1e-9_rad']} (oracle figures); stopped at "
+            f"{sc['iterations']}, error {sc['final_error_rad']:.2e} rad"
         )
     if "max_abs_diff_to_centralised_rad" in sim:
         lines.append(f"max |yaw - centralised| = {sim['max_abs_diff_to_centralised_rad']:.2e} rad")
@@ -224,6 +246,11 @@ def main(args: argparse.Namespace) -> int:
         tree=args.tree,
         step_c=args.step_c,
         tolerance_rad=args.tolerance_rad,
+        stop=args.stop,
+        stop_update_rad=args.stop_update_rad,
+        stop_window=args.stop_window,
+        chebyshev_bounds=args.chebyshev_bounds,
+        update_probability=args.update_probability,
         loss=args.loss,
         activation=args.activation,
         stop_camera=args.stop_camera,
@@ -252,13 +279,53 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--algorithm", required=True, choices=("tree", "minimal-cycles"))
     p.add_argument("--out", required=True, metavar="R.json", help="result file to write")
     p.add_argument("--tree", default="bfs", choices=("bfs", "comb", "max-weight"))
-    p.add_argument("--step-c", default="chebyshev", choices=("jacobi", "chebyshev"))
+    p.add_argument(
+        "--step-c",
+        default="chebyshev",
+        choices=("chebyshev", "jacobi", "gauss-seidel"),
+        help="step C relaxation: synchronised Chebyshev or Jacobi, or asynchronous randomised "
+        "Gauss-Seidel (stale values, no synchroniser; default chebyshev)",
+    )
+    p.add_argument(
+        "--stop",
+        default="local",
+        choices=("local", "oracle"),
+        help="step C stop: the distributed rule (default) or the oracle (--tolerance-rad)",
+    )
+    p.add_argument(
+        "--stop-update-rad",
+        type=float,
+        default=1e-11,
+        metavar="U",
+        help="distributed rule: an update is small below U rad (default 1e-11)",
+    )
+    p.add_argument(
+        "--stop-window",
+        type=int,
+        default=10,
+        metavar="W",
+        help="distributed rule: consecutive small updates of every camera (default 10)",
+    )
     p.add_argument(
         "--tolerance-rad",
         type=float,
         default=1e-9,
         metavar="T",
-        help="step C stops within T rad of the centralised solution (default 1e-9)",
+        help="--stop oracle: step C stops within T rad of the centralised solution (default 1e-9)",
+    )
+    p.add_argument(
+        "--chebyshev-bounds",
+        default="arpack",
+        choices=("arpack", "local"),
+        help="Chebyshev's spectral bounds: computed centrally (default) or by messages over "
+        "the tree (a loose bound, more iterations)",
+    )
+    p.add_argument(
+        "--update-probability",
+        type=float,
+        default=0.5,
+        metavar="Q",
+        help="gauss-seidel: probability an awake camera updates in a round (default 0.5)",
     )
     p.add_argument("--loss", type=float, default=0.0, metavar="P", help="message loss probability")
     p.add_argument(

@@ -9,7 +9,15 @@
    K stage does not depend on it; the stages still run one after the other.
 2. ``k``: Algorithm 1, step B (:mod:`.tree_algorithm`) or Algorithm 2, steps A-B
    (:mod:`.minimal_cycles`).
-3. ``step_c``: relaxation to the tolerance (:mod:`.step_c`), then eq. (18)'s wrap.
+3. ``bounds`` (Chebyshev with ``chebyshev_bounds="local"`` only): the spectral bounds by
+   messages over the tree (:mod:`.bounds`).
+4. ``step_c``: relaxation (:mod:`.step_c`, or :mod:`.async_step_c` for ``"gauss-seidel"``)
+   until the distributed stop rule ends it (``stop="local"``, the default) or to the oracle
+   tolerance (``stop="oracle"``), then eq. (18)'s wrap.
+
+The stop rule needs a diameter bound known to every camera: twice the spanning tree's depth
+(every camera is within ``h`` tree hops of the anchor), a property of the tree the algorithms
+are given.
 
 Spanning tree and T-minimal cycles are the algorithms' inputs (Algorithm 1 line 1, Algorithm
 2 lines 2-3): they are built centrally with the same functions as ``camnet estimate``
@@ -26,11 +34,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import SO2Config
+from pipeline.distributed.async_step_c import run_async
+from pipeline.distributed.bounds import local_bounds
 from pipeline.distributed.minimal_cycles import minimal_cycles_k
 from pipeline.distributed.simulator import Clock, Faults, StageCounts, stage_counts
 from pipeline.distributed.step_c import (
     STEP_C_METHODS,
     StepCProblem,
+    StopRule,
     iterate,
     run_synchronised,
     spectral_bounds,
@@ -49,7 +60,9 @@ __all__ = ["ALGORITHMS", "SimulationResult", "simulate"]
 logger = logging.getLogger(__name__)
 
 ALGORITHMS = ("tree", "minimal-cycles")
-STAGES = ("first_estimate", "k", "step_c")
+STAGES = ("first_estimate", "k", "bounds", "step_c")
+STOPS = ("local", "oracle")
+BOUNDS = ("arpack", "local")
 
 
 @dataclass(frozen=True)
@@ -118,6 +131,11 @@ def simulate(
     faults: Faults | None = None,
     max_iterations: int = 200_000,
     minimal_exact_max_length: int = SO2Config.minimal_exact_max_length,
+    stop: str = "local",
+    stop_update_rad: float = 1e-11,
+    stop_window: int = 10,
+    chebyshev_bounds: str = "arpack",
+    update_probability: float = 0.5,
 ) -> SimulationResult:
     """Run a distributed algorithm of Sec. 6 on ``graph`` and count its communication.
 
@@ -130,15 +148,23 @@ def simulate(
         Spanning tree rooted at the anchor (as ``so2.tree``).
     grid_cols : int, optional
         Columns of the row-major grid for ``tree="comb"``.
-    step_c : {"jacobi", "chebyshev"}
+    step_c : {"jacobi", "chebyshev", "gauss-seidel"}
     tolerance_rad : float
-        Step C stops at ``max_v |theta_v - theta_v^*| <= tolerance_rad`` against the
-        centralised solution ``theta^*`` (rad); iterations to 1e-6 and 1e-9 rad are reported
-        whatever the tolerance.
+        ``stop="oracle"``: step C stops at ``max_v |theta_v - theta_v^*| <= tolerance_rad``
+        against the centralised solution ``theta^*`` (rad). Iterations to 1e-6 and 1e-9 rad
+        (oracle figures of the plain iteration) are reported whatever the stop.
     faults : Faults, optional
         Loss, activation, a stopped camera, the seed.
     max_iterations : int
-        Step C iteration cap.
+        Step C iteration (round, for gauss-seidel) cap.
+    stop : {"local", "oracle"}
+        The distributed stop rule (:class:`.step_c.StopRule`) or the oracle.
+    stop_update_rad, stop_window : float, int
+        The rule's update tolerance (rad) and window (consecutive small updates).
+    chebyshev_bounds : {"arpack", "local"}
+        Chebyshev's spectral bounds: central and exact, or by messages (:mod:`.bounds`).
+    update_probability : float
+        Gauss-Seidel: probability that an awake camera updates in a round.
 
     Returns
     -------
@@ -173,6 +199,14 @@ def simulate(
         )
     if not tolerance_rad > 0:
         raise ConfigError(f"tolerance {tolerance_rad} rad: give a positive number")
+    if stop not in STOPS:
+        raise ConfigError(f"stop {stop!r} is not one of {', '.join(map(repr, STOPS))}")
+    if chebyshev_bounds not in BOUNDS:
+        raise ConfigError(
+            f"Chebyshev bounds {chebyshev_bounds!r} are not one of {', '.join(map(repr, BOUNDS))}"
+        )
+    if not 0.0 < update_probability <= 1.0:
+        raise ConfigError(f"update probability {update_probability}: give a probability in (0, 1]")
     faults = Faults() if faults is None else faults
     check_graph(graph)
     n, m = graph.num_cameras, graph.num_edges
@@ -194,6 +228,7 @@ def simulate(
         "algorithm": algorithm,
         "tree": sp_tree.kind,
         "step_c_method": step_c,
+        "stop": stop,
         "tolerance_rad": float(tolerance_rad),
         "num_cameras": int(n),
         "num_edges": int(m),
@@ -266,10 +301,81 @@ def simulate(
     x_ref, _, _ = solve_step_c(graph, k_hat, central, x0=theta_fe)
     x_ref = x_ref - x_ref[graph.anchor]
     timing["centralised_step_c"] = time.perf_counter() - t0
+    rule = None
+    if stop == "local":
+        rule = StopRule(
+            update_tol_rad=stop_update_rad,
+            window=stop_window,
+            diameter_bound=2 * int(np.max(sp_tree.depth)),
+        )
+    conv: dict = {"stop": stop}
+    if rule is not None:
+        conv.update(
+            {
+                "stop_update_rad": float(rule.update_tol_rad),
+                "stop_window": int(rule.window),
+                "diameter_bound": int(rule.diameter_bound),
+            }
+        )
     t0 = time.perf_counter()
-    bounds = spectral_bounds(problem, graph) if step_c == "chebyshev" else None
+    bounds = None
+    if step_c == "chebyshev" and chebyshev_bounds == "arpack":
+        bounds = spectral_bounds(problem, graph)
+    elif step_c == "chebyshev":
+        lb = local_bounds(graph, sp_tree, problem.d, clock)
+        stages["bounds"] = lb.counts
+        if lb.reason:
+            reasons.append(f"bounds: {lb.reason}")
+            return done(nan_n, k_hat, theta_fe)
+        bounds = lb.bounds
+    timing["bounds"] = time.perf_counter() - t0
     if bounds is not None:
+        conv["bounds_kind"] = chebyshev_bounds
         info["spectral_bounds"] = [float(bounds[0]), float(bounds[1])]
+    t0 = time.perf_counter()
+    if step_c == "gauss-seidel":
+        arun = run_async(
+            problem,
+            adj.eid,
+            theta_fe,
+            x_ref,
+            clock,
+            update_probability=update_probability,
+            stop=rule,
+            tolerance_rad=tolerance_rad,
+            max_rounds=max_iterations,
+        )
+        timing["step_c_simulate"] = time.perf_counter() - t0
+        stages["step_c"] = arun.counts
+        x = arun.x
+        conv.update(
+            {
+                "iterations": int(arun.counts.rounds),
+                "reached_tolerance": bool(arun.reached),
+                "final_error_rad": float(np.max(np.abs(x - x_ref))),
+                "iterations_to_1e-6_rad": arun.to_tolerance.get(1e-6),
+                "iterations_to_1e-9_rad": arun.to_tolerance.get(1e-9),
+                "messages_per_iteration": int(problem.num_entries),
+                "update_probability": float(update_probability),
+                "updates": int(arun.updates),
+                "curve": _curve(arun.errors),
+            }
+        )
+        if rule is not None and arun.first_done is not None:
+            conv["first_done_iteration"] = int(arun.first_done)
+        if arun.reason:
+            reasons.append(f"step C: {arun.reason}")
+        elif not arun.reached:
+            reasons.append(
+                f"step C (gauss-seidel) did not reach {tolerance_rad:g} rad in "
+                f"{arun.counts.rounds} rounds (error {conv['final_error_rad']:.3g} rad)"
+            )
+        info["step_c"] = conv
+        if reasons:
+            return done(x, k_hat, theta_fe)
+        yaw = wrap(x - x[graph.anchor])
+        info["max_abs_diff_to_centralised_rad"] = float(np.max(np.abs(wrap(yaw - wrap(x_ref)))))
+        return done(x, k_hat, theta_fe, yaw)
     res = iterate(
         problem,
         theta_fe,
@@ -278,26 +384,38 @@ def simulate(
         tolerance_rad=tolerance_rad,
         max_iterations=max_iterations,
         bounds=bounds,
+        stop=rule,
     )
     timing["step_c_iterate"] = time.perf_counter() - t0
-    conv = {
-        "iterations": int(res.iterations),
-        "reached_tolerance": bool(res.reached),
-        "final_error_rad": float(res.errors[res.iterations]),
-        "iterations_to_1e-6_rad": res.to_tolerance.get(1e-6),
-        "iterations_to_1e-9_rad": res.to_tolerance.get(1e-9),
-        "messages_per_iteration": int(problem.num_entries),
-        "curve": _curve(res.errors),
-    }
+    conv.update(
+        {
+            "iterations": int(res.iterations),
+            "reached_tolerance": bool(res.reached),
+            "final_error_rad": float(np.max(np.abs(res.x - x_ref))),
+            "iterations_to_1e-6_rad": res.to_tolerance.get(1e-6),
+            "iterations_to_1e-9_rad": res.to_tolerance.get(1e-9),
+            "messages_per_iteration": int(problem.num_entries),
+            "curve": _curve(res.errors),
+        }
+    )
+    if rule is not None and res.first_done is not None:
+        conv["first_done_iteration"] = int(res.first_done)
     if not res.reached:
+        what = (
+            "every camera did not stop"
+            if rule is not None
+            else f"did not reach {tolerance_rad:g} rad"
+        )
         reasons.append(
-            f"step C ({step_c}) did not reach {tolerance_rad:g} rad in {res.iterations} "
-            f"iterations (error {conv['final_error_rad']:.3g} rad)"
+            f"step C ({step_c}) {what} in {res.iterations} iterations (error "
+            f"{conv['final_error_rad']:.3g} rad)"
         )
     t0 = time.perf_counter()
+    send_last = rule is not None
+    target = res.stop_iteration if rule is not None else res.iterations
     if faults.any:
         run_c = run_synchronised(
-            problem, theta_fe, res.iterations, clock, method=step_c, bounds=bounds
+            problem, theta_fe, target, clock, method=step_c, bounds=bounds, send_last=send_last
         )
         stages["step_c"] = run_c.counts
         x = run_c.x
@@ -306,14 +424,21 @@ def simulate(
         else:
             conv["matches_fault_free_iterates"] = bool(np.array_equal(x, res.x))
     else:
-        # Fault-free: the synchronised run's counts in closed form (tested against it):
-        # one round and one message per adjacency entry per iteration.
+        # Fault-free: the synchronised run's counts in closed form (tested against it): one
+        # round per iteration, one message per adjacency entry per iteration (the stop rule:
+        # each camera also sends its last value, with the done flag: one more round).
         deg = np.diff(problem.ptr)
+        if rule is None:
+            per = res.iterations * deg
+            rounds_c = res.iterations
+        else:
+            per = (np.maximum(res.stop_iteration, 0) + 1) * deg
+            rounds_c = res.iterations + 1
         stages["step_c"] = stage_counts(
-            res.iterations, res.iterations * deg, res.iterations * problem.num_entries, 0
+            rounds_c, per, int(per.sum()), 0, values_per_message=2 if send_last else 1
         )
         x = res.x
-        clock.round += res.iterations
+        clock.round += rounds_c
     timing["step_c_simulate"] = time.perf_counter() - t0
     info["step_c"] = conv
     if reasons:

@@ -151,7 +151,7 @@ class StageCounts:
     messages : int
         Transmissions, re-sends included (count).
     values : int
-        Numbers carried by those transmissions (each carries one here).
+        Numbers carried by those transmissions (one each, two in step C with the stop rule).
     delivered : int
         Messages delivered (each once).
     lost : int
@@ -188,7 +188,12 @@ class StageCounts:
 
 
 def stage_counts(
-    rounds: int, sent_per_agent: np.ndarray, delivered: int, lost: int, complete: bool = True
+    rounds: int,
+    sent_per_agent: np.ndarray,
+    delivered: int,
+    lost: int,
+    complete: bool = True,
+    values_per_message: int = 1,
 ) -> StageCounts:
     """:class:`StageCounts` from per-agent transmission counts."""
     sent = np.asarray(sent_per_agent, dtype=np.int64)
@@ -197,7 +202,7 @@ def stage_counts(
     return StageCounts(
         rounds=int(rounds),
         messages=total,
-        values=total,
+        values=total * int(values_per_message),
         delivered=int(delivered),
         lost=int(lost),
         max_per_agent=float(active.max()) if active.size else 0.0,
@@ -220,6 +225,8 @@ class StageRun:
         Stage round at whose end each agent became ready (0: at the start), -1 if never.
     reason : str or None
         Why the stage did not complete.
+    extra : dict
+        ``sent_per_agent``: (n_agents,) int64 transmissions of each agent.
     """
 
     counts: StageCounts
@@ -359,4 +366,4 @@ def run_dataflow(
         total_sent - n_delivered,
         complete=reason is None,
     )
-    return StageRun(counts, delivered_round, ready_round, reason)
+    return StageRun(counts, delivered_round, ready_round, reason, {"sent_per_agent": sent})

@@ -23,12 +23,19 @@ def test_path_counts(rng):
     # Path 0-1-2-3 anchored at 0: one message per child, one round per hop; no cycle, no K
     # message; step C has nothing to do (on a tree theta_FE is the least-squares solution).
     g, theta = helpers.path(rng, n=4)
-    res = simulate(g, algorithm="tree")
+    res = simulate(g, algorithm="tree", stop="oracle")
     assert _counts(res, "first_estimate") == (3, 3, 3, 1)
     assert _counts(res, "k") == (0, 0, 0, 0)
     assert res.stages["step_c"].messages == 0 and res.stages["step_c"].rounds == 0
     assert res.complete
     np.testing.assert_allclose(np.cos(res.yaw_rad - theta), 1.0, atol=1e-12)
+    # The distributed rule has to find that out: every update is 0, so every streak counter
+    # is k after iteration k and all cameras declare done at window + diameter bound
+    # (10 + 2 * depth 3 = 16); they send iterations 0..16: 17 rounds of 2M = 6 messages.
+    ruled = simulate(g, algorithm="tree")
+    assert (ruled.stages["step_c"].rounds, ruled.stages["step_c"].messages) == (17, 102)
+    assert ruled.stages["step_c"].values == 204  # value and counter in each message
+    np.testing.assert_array_equal(ruled.yaw_rad, res.yaw_rad)
 
 
 def test_triangle_counts(rng):

@@ -11,11 +11,22 @@ Per graph, on the simulator (:mod:`pipeline.distributed`), fault-free:
   Minimal cycles: Algorithm 2), with their rounds, messages, messages per agent, and the
   K stage's ratio minimal-cycles / tree (the paper's Sec. 6.2 remark: "requires a greater
   amount of communication");
-- step C from the first estimate, by Chebyshev (to 1e-9 rad of the centralised solution) and
-  by Jacobi (capped at ``--jacobi-max`` iterations; beyond, the iterations to 1e-6 / 1e-9 are
-  *predicted* from its measured asymptotic rate and marked so). Step C runs once per graph
-  (the same system for both algorithms when their K classes agree, checked).
-- one lossy run (loss 0.1 and 0.3, 400-camera grid) of each algorithm against its fault-free run.
+- step C from the first estimate (once per graph: the same system for both algorithms when
+  their K classes agree, checked), by four solvers: Chebyshev with ARPACK bounds (central,
+  not counted), Chebyshev with the bounds computed by messages (:mod:`pipeline.distributed.
+  bounds`, its stage counted; capped at ``--cheb-local-max`` iterations), Jacobi and the
+  asynchronous randomised Gauss-Seidel (update probability 0.5; both capped at
+  ``--jacobi-max``). Rounds and messages to 1e-6 / 1e-9 rad are *oracle* figures (first
+  round within the tolerance of the centralised solution); past a cap they are *predicted*
+  from the error at the cap and a theoretical rate, and marked so: Jacobi's spectral radius
+  ``max(1 - lambda_min, lambda_max - 1)``, Gauss-Seidel's expected slow-mode rate
+  ``1 - q lambda_min`` (in expectation a round is Jacobi damped by ``q``), Chebyshev's
+  ``(sqrt(k) - 1) / (sqrt(k) + 1)``, ``k = b / a`` (``lambda_min`` by ARPACK). Next to them, the distributed
+  stop rule (update 1e-11 rad, window 10, diameter bound 2 x tree depth): the rounds and
+  messages at which every camera stopped and the error it stopped at (measured).
+- whole runs: first estimate + K + step C (Chebyshev, distributed stop), per algorithm.
+- one lossy run (loss 0.1 and 0.3, 400-camera grid) of each algorithm against its fault-free
+  run, and the asynchronous Gauss-Seidel with loss and random activation.
 
 The reference of the same run is the centralised step C (sparse LU, ``pipeline.so2``): every
 time is also given as a ratio to it.
@@ -38,6 +49,8 @@ from benchmarks import _common
 
 __all__ = ["DEFAULT_SIZES", "add_arguments", "main", "measure_graph", "run"]
 
+METHODS = ("chebyshev", "chebyshev-local-bounds", "jacobi", "gauss-seidel")
+
 #: family -> sizes (grid/lattice side, or camera count for rgg).
 DEFAULT_SIZES = {
     "grid": (10, 32, 100, 316),
@@ -57,7 +70,13 @@ def _topology(family: str, size: int, rng):
 
 
 def measure_graph(
-    family: str, size: int, seed: int, jacobi_max: int, step_c: bool = True
+    family: str,
+    size: int,
+    seed: int,
+    jacobi_max: int,
+    step_c: bool = True,
+    cheb_max: int = 400_000,
+    cheb_local_max: int = 5_000,
 ) -> tuple[list, list, list]:
     """K-stage rows, step-C rows and convergence-curve rows of one graph (step C only when
     ``step_c``)."""
@@ -134,6 +153,10 @@ def measure_graph(
     if not step_c:
         return k_rows, [], []
     # Step C: once per graph, with the Minimal cycles K (the tree's when the classes agree).
+    from pipeline.distributed.async_step_c import run_async
+    from pipeline.distributed.bounds import local_bounds
+    from pipeline.distributed.step_c import StopRule
+
     k_hat = ks["minimal-cycles"]
     t0 = time.perf_counter()
     central = LaplacianSolver(g, SO2Config(solver="direct"))
@@ -143,47 +166,115 @@ def measure_graph(
     x_ref_tree, _, _ = solve_step_c(g, ks["tree"], central, x0=theta_fe)
     same_system = bool(np.max(np.abs(x_ref_tree - x_ref_tree[g.anchor] - x_ref)) < 1e-8)
     prob = StepCProblem.build(g, k_hat)
+    rule = StopRule(diameter_bound=2 * int(tree.depth.max()))
+    t0 = time.perf_counter()
+    arpack = spectral_bounds(prob, g)
+    t_arpack = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lb = local_bounds(g, tree, prob.d, Clock(Faults()))
+    t_local = time.perf_counter() - t0
+    # Jacobi's asymptotic rate is the spectral radius of D^-1 A on the grounded system.
+    rho_jacobi = max(1 - arpack[0] / 0.999, min(arpack[1] / 1.001, 2.0) - 1)
     c_rows, curves = [], []
-    for method in ("chebyshev", "jacobi"):
+    per_iteration = prob.num_entries
+    plans = (
+        ("chebyshev", "chebyshev", arpack, cheb_max),
+        ("chebyshev-local-bounds", "chebyshev", lb.bounds, cheb_local_max),
+        ("jacobi", "jacobi", None, jacobi_max),
+        ("gauss-seidel", "gauss-seidel", None, jacobi_max),
+    )
+    for label, method, bounds, cap in plans:
         t0 = time.perf_counter()
-        bounds = spectral_bounds(prob, g) if method == "chebyshev" else None
-        cap = 400_000 if method == "chebyshev" else jacobi_max
-        res = iterate(
-            prob,
-            theta_fe,
-            x_ref,
-            method=method,
-            tolerance_rad=1e-9,
-            max_iterations=cap,
-            bounds=bounds,
-        )
+        row = {**base, "method": label, "same_system_both_algorithms": same_system}
+        if method == "gauss-seidel":
+            arun = run_async(
+                prob, adj.eid, theta_fe, x_ref, Clock(Faults(seed=seed)), max_rounds=cap
+            )
+            e, cum = arun.errors, arun.messages
+            stop_res = None
+            if arun.to_tolerance[1e-9] is not None:
+                stop_res = run_async(
+                    prob,
+                    adj.eid,
+                    theta_fe,
+                    x_ref,
+                    Clock(Faults(seed=seed)),
+                    stop=rule,
+                    max_rounds=4 * cap,
+                )
+        else:
+            res = iterate(
+                prob,
+                theta_fe,
+                x_ref,
+                method=method,
+                max_iterations=cap,
+                bounds=bounds,
+                stop=rule,
+            )
+            e = res.errors
+            cum = np.arange(e.size, dtype=np.int64) * per_iteration
         t_c = time.perf_counter() - t0
-        e = res.errors
-        row = {
-            **base,
-            "method": method,
-            "same_system_both_algorithms": same_system,
-            "initial_error_rad": float(e[0]),
-            "lambda_min": None if bounds is None else bounds[0] / 0.999,
-            "iterations_done": e.size - 1,
-            "time_s": round(t_c, 3),
-            "reference_time_s": round(t_ref, 4),
-            "ratio_to_reference": round(t_c / t_ref, 1),
-        }
         k_last = e.size - 1
         span = min(200, k_last // 2)
         rate = (e[k_last] / e[k_last - span]) ** (1 / span) if span > 0 and e[k_last] > 0 else None
-        row["asymptotic_rate"] = rate
+        lam = arpack[0] / 0.999
+        if method == "jacobi":
+            rate_pred = rho_jacobi
+        elif method == "gauss-seidel":
+            # In expectation a round is damped Jacobi with factor q = 0.5: slow mode 1 - q lam.
+            rate_pred = 1 - 0.5 * lam
+        else:
+            # Chebyshev on [a, b]: (sqrt(k) - 1) / (sqrt(k) + 1), k = b / a (a <= lam here).
+            kappa = bounds[1] / bounds[0]
+            rate_pred = (np.sqrt(kappa) - 1) / (np.sqrt(kappa) + 1)
+        row.update(
+            {
+                "initial_error_rad": float(e[0]),
+                "lambda_min": None if bounds is None else float(bounds[0]),
+                "lambda_max": None if bounds is None else float(bounds[1]),
+                "iterations_done": k_last,
+                "asymptotic_rate": rate,
+                "prediction_rate": rate_pred,
+            }
+        )
         for tol, key in ((1e-6, "1e-6"), (1e-9, "1e-9")):
-            it = res.to_tolerance[tol]
+            hit = np.flatnonzero(e <= tol)
+            it = int(hit[0]) if hit.size else None
             predicted = False
-            if it is None and rate is not None and 0 < rate < 1:
-                it = int(k_last + np.ceil(np.log(tol / e[k_last]) / np.log(rate)))
+            msgs = None if it is None else int(cum[it])
+            if it is None and rate_pred is not None and 0 < rate_pred < 1 and e[k_last] > 0:
+                extra = int(np.ceil(np.log(tol / e[k_last]) / np.log(rate_pred)))
+                it = k_last + extra
+                tail = max(1, min(200, k_last))
+                per_round = (cum[k_last] - cum[k_last - tail]) / tail
+                msgs = int(cum[k_last] + extra * per_round)
                 predicted = True
-            row[f"iterations_to_{key}"] = it
             row[f"rounds_to_{key}"] = it  # one round per iteration (fault-free)
-            row[f"messages_to_{key}"] = None if it is None else it * prob.num_entries
+            row[f"messages_to_{key}"] = msgs
             row[f"predicted_{key}"] = predicted
+        # The distributed stop rule (fault-free): rounds, messages, error it stopped at.
+        if method == "gauss-seidel":
+            ok = stop_res is not None and stop_res.reason is None
+            row["rule_rounds"] = stop_res.counts.rounds if ok else None
+            row["rule_messages"] = stop_res.counts.messages if ok else None
+            row["rule_error_rad"] = float(np.max(np.abs(stop_res.x - x_ref))) if ok else None
+        else:
+            ok = res.reached
+            deg = np.diff(prob.ptr)
+            row["rule_rounds"] = res.iterations + 1 if ok else None
+            row["rule_messages"] = int(((res.stop_iteration + 1) * deg).sum()) if ok else None
+            row["rule_error_rad"] = res.error_at_stop_rad if ok else None
+        if label == "chebyshev-local-bounds":
+            row["bounds_rounds"] = lb.counts.rounds
+            row["bounds_messages"] = lb.counts.messages
+            row["bounds_time_s"] = round(t_local, 3)
+        elif label == "chebyshev":
+            row["bounds_time_s"] = round(t_arpack, 3)  # central ARPACK, not counted
+        row["time_s"] = round(t_c, 3)
+        row["ms_per_round"] = round(1e3 * t_c / max(k_last, 1), 3)
+        row["reference_time_s"] = round(t_ref, 4)
+        row["ratio_to_reference"] = round(t_c / t_ref, 1)
         c_rows.append(row)
         idx = np.unique(np.round(np.geomspace(1, max(k_last, 1), 60)).astype(int))
         for i in np.concatenate([[0], idx[idx <= k_last]]):
@@ -191,17 +282,26 @@ def measure_graph(
                 {
                     "family": family,
                     "N": n,
-                    "method": method,
+                    "method": label,
                     "iteration": int(i),
                     "error_rad": float(e[i]),
                 }
             )
+    # Whole runs: first estimate + K + step C (Chebyshev, ARPACK bounds, distributed stop).
+    che = c_rows[0]
+    for row in k_rows:
+        row["step_c_rounds"] = che["rule_rounds"]
+        row["step_c_messages"] = che["rule_messages"]
+        if che["rule_rounds"] is not None:
+            row["total_rounds"] = row["fe_rounds"] + row["k_rounds"] + che["rule_rounds"]
+            row["total_messages"] = row["fe_messages"] + row["k_messages"] + che["rule_messages"]
     return k_rows, c_rows, curves
 
 
 def _loss_rows(seed: int) -> list:
     from pipeline.distributed.run import simulate
     from pipeline.distributed.simulator import Faults
+    from pipeline.geometry.angles import wrap
     from synth.graphs import make_measurements, square_grid
 
     rng = _common.trial_rng(seed, 77)
@@ -224,8 +324,34 @@ def _loss_rows(seed: int) -> list:
                         "messages": res.stages[st].messages,
                         "messages_lossless": base.stages[st].messages,
                         "same_yaws_bitwise": bool(np.array_equal(res.yaw_rad, base.yaw_rad)),
+                        "max_diff_to_lossless_rad": float(
+                            np.max(np.abs(wrap(res.yaw_rad - base.yaw_rad)))
+                        ),
                     }
                 )
+    # The asynchronous solver: loss and random activation change its iterates, not the limit.
+    base = simulate(g, algorithm="minimal-cycles", step_c="gauss-seidel")
+    for loss, act in ((0.1, 1.0), (0.3, 0.7)):
+        res = simulate(
+            g,
+            algorithm="minimal-cycles",
+            step_c="gauss-seidel",
+            faults=Faults(loss=loss, activation=act, seed=seed),
+        )
+        st, b0 = res.stages["step_c"], base.stages["step_c"]
+        rows.append(
+            {
+                "algorithm": f"minimal-cycles gauss-seidel activation {act}",
+                "loss": loss,
+                "stage": "step_c",
+                "rounds": st.rounds,
+                "rounds_lossless": b0.rounds,
+                "messages": st.messages,
+                "messages_lossless": b0.messages,
+                "same_yaws_bitwise": bool(np.array_equal(res.yaw_rad, base.yaw_rad)),
+                "max_diff_to_lossless_rad": float(np.max(np.abs(wrap(res.yaw_rad - base.yaw_rad)))),
+            }
+        )
     return rows
 
 
@@ -240,15 +366,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jacobi-max",
         type=int,
-        default=5_000,
-        help="Jacobi iteration cap (beyond: predicted from the measured rate)",
+        default=2_000,
+        help="Jacobi and Gauss-Seidel round cap (beyond: predicted)",
     )
     parser.add_argument(
         "--step-c-max-cameras",
         type=int,
-        default=10_000,
-        help="run step C only up to this many cameras (Chebyshev needs ~sqrt(N log N) "
-        "rounds of 2M messages: 10^5 cameras took over 15 min on the shared machine)",
+        default=1_000_000,
+        help="run step C only up to this many cameras (default: every size)",
+    )
+    parser.add_argument(
+        "--cheb-local-max",
+        type=int,
+        default=5_000,
+        help="iteration cap of Chebyshev with the bounds by messages (beyond: predicted)",
     )
     parser.add_argument("--no-loss", action="store_true", help="skip the lossy runs")
 
@@ -275,7 +406,12 @@ def run(args: argparse.Namespace) -> int:
                 continue
             t0 = time.perf_counter()
             kr, cr, cu = measure_graph(
-                fam, size, args.seed, args.jacobi_max, n_est <= args.step_c_max_cameras
+                fam,
+                size,
+                args.seed,
+                args.jacobi_max,
+                n_est <= args.step_c_max_cameras,
+                cheb_local_max=args.cheb_local_max,
             )
             timings[f"{fam}-{size}"] = time.perf_counter() - t0
             k_rows += kr
@@ -305,26 +441,47 @@ def run(args: argparse.Namespace) -> int:
         "fe_k_ratio_mc_over_tree",
         "k_time_s",
     )
+    t_cols = (
+        "family",
+        "N",
+        "algorithm",
+        "fe_rounds",
+        "k_rounds",
+        "step_c_rounds",
+        "total_rounds",
+        "fe_messages",
+        "k_messages",
+        "step_c_messages",
+        "total_messages",
+    )
     c_cols = (
         "family",
         "N",
         "method",
-        "iterations_to_1e-6",
+        "rounds_to_1e-6",
         "predicted_1e-6",
-        "iterations_to_1e-9",
+        "messages_to_1e-6",
+        "rounds_to_1e-9",
         "predicted_1e-9",
         "messages_to_1e-9",
+        "rule_rounds",
+        "rule_messages",
+        "rule_error_rad",
         "asymptotic_rate",
         "time_s",
+        "ms_per_round",
         "ratio_to_reference",
-        "same_system_both_algorithms",
     )
     text = [
         "K stage (fault-free; ratio = Minimal cycles / Tree messages):",
         _fmt_table(k_rows, k_cols),
         "",
-        "Step C from the first estimate (one round and 2M messages per iteration):",
+        "Step C from the first estimate (oracle figures to 1e-6 / 1e-9 rad, predicted past "
+        "the caps where marked; rule_*: the distributed stop rule):",
         _fmt_table(c_rows, c_cols),
+        "",
+        "Whole runs (first estimate + K + step C by Chebyshev with the distributed stop):",
+        _fmt_table(k_rows, t_cols),
     ]
     if loss_rows:
         text += ["", "Loss on the 20 x 20 grid:", _fmt_table(loss_rows, tuple(loss_rows[0]))]
@@ -375,25 +532,25 @@ def run(args: argparse.Namespace) -> int:
     )
     series = []
     for fam in families:
-        for method in ("chebyshev", "jacobi"):
+        for method in METHODS:
             rs = [
                 r
                 for r in c_rows
-                if r["family"] == fam and r["method"] == method and r["iterations_to_1e-9"]
+                if r["family"] == fam and r["method"] == method and r["rounds_to_1e-9"]
             ]
             if rs:
                 series.append(
                     {
                         "label": f"{fam} {method} (to 1e-9)",
                         "x": [r["N"] for r in rs],
-                        "y": [r["iterations_to_1e-9"] for r in rs],
+                        "y": [r["rounds_to_1e-9"] for r in rs],
                     }
                 )
     _common.plot_lines(
         out / "step_c.png",
         series,
         xlabel="cameras N",
-        ylabel="rounds to 1e-9 rad (Jacobi beyond the cap: predicted)",
+        ylabel="rounds to 1e-9 rad (beyond the caps: predicted)",
         title="Step C rounds",
         logx=True,
         logy=True,
@@ -403,7 +560,7 @@ def run(args: argparse.Namespace) -> int:
     for r in curves:
         big[r["family"]] = max(big.get(r["family"], 0), r["N"])
     for fam, n in big.items():
-        for method in ("chebyshev", "jacobi"):
+        for method in METHODS:
             rs = [r for r in curves if r["family"] == fam and r["N"] == n and r["method"] == method]
             series.append(
                 {
@@ -427,7 +584,12 @@ def run(args: argparse.Namespace) -> int:
         command=sys.argv,
         seeds={"seed": args.seed},
         timings_s=timings,
-        extra={"families": families, "sizes": DEFAULT_SIZES, "jacobi_max": args.jacobi_max},
+        extra={
+            "families": families,
+            "sizes": DEFAULT_SIZES,
+            "jacobi_max": args.jacobi_max,
+            "cheb_local_max": args.cheb_local_max,
+        },
     )
     print(f"wrote {out} in {timings['total']:.0f} s")
     return 0

@@ -30,10 +30,21 @@ def grid_file(tmp_path, rng):
     return path
 
 
-@pytest.mark.parametrize("algorithm", ["tree", "minimal-cycles"])
-def test_round_trip_equals_estimate(tmp_path, grid_file, algorithm, capsys):
+@pytest.mark.parametrize(
+    "algorithm, extra",
+    [
+        ("tree", []),
+        ("minimal-cycles", []),
+        ("tree", ["--step-c", "gauss-seidel"]),
+        ("minimal-cycles", ["--step-c", "jacobi"]),
+        ("minimal-cycles", ["--chebyshev-bounds", "local", "--loss", "0.2"]),
+        ("tree", ["--stop", "oracle"]),
+    ],
+)
+def test_round_trip_equals_estimate(tmp_path, grid_file, algorithm, extra, capsys):
+    # The defaults (and each solver, stop and bound option) give camnet estimate's yaws.
     out = tmp_path / "sim.json"
-    rc = cli.main(["simulate", str(grid_file), "--algorithm", algorithm, "--out", str(out)])
+    rc = cli.main(["simulate", str(grid_file), "--algorithm", algorithm, "--out", str(out), *extra])
     assert rc == 0
     assert "max |yaw - centralised|" in capsys.readouterr().out
     data = json.loads(out.read_text())
@@ -52,6 +63,9 @@ def test_round_trip_equals_estimate(tmp_path, grid_file, algorithm, capsys):
     assert sim["rounds"] == sum(s["rounds"] for s in sim["stages"].values())
     assert sim["messages"] == sum(s["messages"] for s in sim["stages"].values())
     assert sim["complete"] and sim["reasons"] == []
+    assert sim["stop"] == ("oracle" if "oracle" in extra else "local")
+    assert ("bounds" in sim["stages"]) == ("local" in extra)
+    assert sim["step_c"]["final_error_rad"] < 1e-6
 
 
 def test_refuses_overwrite_and_bad_input(tmp_path, grid_file, capsys):
@@ -71,6 +85,13 @@ def test_refuses_overwrite_and_bad_input(tmp_path, grid_file, capsys):
     assert capsys.readouterr().err.count("\n") == 1
     assert cli.main([*args, "--force", "--stop-camera", "zz", "--stop-round", "2"]) == 4
     assert "--stop-camera 'zz': no such camera" in capsys.readouterr().err
+    assert (
+        cli.main([*args, "--force", "--step-c", "gauss-seidel", "--update-probability", "0"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "update probability 0.0" in err
+    assert cli.main([*args, "--force", "--stop-window", "0"]) == 2
+    assert "stop window 0" in capsys.readouterr().err
 
 
 def test_incomplete_run_writes_and_says_why(tmp_path, grid_file, capsys):

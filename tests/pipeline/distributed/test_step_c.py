@@ -93,3 +93,41 @@ def test_synchronised_run_says_why_it_stops(rng):
     run = run_synchronised(prob, x0, 50, Clock(faults, g.camera_ids), method="jacobi")
     assert run.reason is not None and "'5' stopped at round 3 and never rejoined" in run.reason
     assert not run.counts.complete
+
+
+@pytest.mark.parametrize("method", ["jacobi", "chebyshev"])
+def test_stop_rule(rng, method):
+    from pipeline.distributed.step_c import StopRule
+
+    g, prob, x0, x_ref = _setup(rng, n=6)
+    bounds = spectral_bounds(prob, g) if method == "chebyshev" else None
+    rule = StopRule(update_tol_rad=1e-12, window=10, diameter_bound=10)
+    res = iterate(prob, x0, x_ref, method=method, bounds=bounds, stop=rule)
+    plain = iterate(prob, x0, x_ref, method=method, bounds=bounds, tolerance_rad=1e-9)
+    assert res.reached and res.first_done is not None
+    k = res.stop_iteration
+    # Done floods one hop per iteration: every camera stops within the diameter bound.
+    assert k.min() == res.first_done and k.max() - k.min() <= rule.diameter_bound
+    assert res.first_done >= rule.threshold
+    # The rule is not the oracle, but with 1e-12 rad updates it stops within 1e-9 rad.
+    assert res.error_at_stop_rad == pytest.approx(np.max(np.abs(res.x - x_ref)))
+    assert res.error_at_stop_rad <= 1e-9
+    # The oracle figures are the plain iteration's, whatever the stop.
+    assert res.to_tolerance == plain.to_tolerance
+    np.testing.assert_array_equal(res.errors[: plain.errors.size], plain.errors)
+    # Fault-free replay: rounds = last stop + 1, each camera sends iterations 0..k_v.
+    deg = np.diff(prob.ptr)
+    run = run_synchronised(
+        prob, x0, k, Clock(Faults()), method=method, bounds=bounds, send_last=True
+    )
+    assert (run.counts.rounds, run.counts.messages) == (k.max() + 1, int(((k + 1) * deg).sum()))
+    assert run.counts.values == 2 * run.counts.messages
+    np.testing.assert_array_equal(run.x, res.x)
+    # With faults: the same values bit for bit, later.
+    faults = Faults(loss=0.3, activation=0.7, stop_camera=7, stop_round=5, rejoin_round=60)
+    slow = run_synchronised(
+        prob, x0, k, Clock(faults), method=method, bounds=bounds, send_last=True
+    )
+    assert slow.reason is None
+    np.testing.assert_array_equal(slow.x, res.x)
+    assert slow.counts.rounds > run.counts.rounds + 55

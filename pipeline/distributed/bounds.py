@@ -22,8 +22,8 @@ Three passes over the spanning tree, by :func:`.simulator.run_dataflow` (faults 
 3. down: the anchor computes ``a`` and floods it down the tree.
 
 ``3 (N - 1)`` messages, ``3 h`` rounds without faults. The bound is loose (``a`` about
-``lambda_min / 5 .. / 60`` on the benchmark graphs up to 10^4 cameras), and Chebyshev's iterations grow like
-``sqrt(b / a)``: ``camnet bench distributed`` measures that cost.
+``lambda_min / 5 .. / 60`` on the benchmark graphs up to 10^4 cameras), and Chebyshev's
+iterations grow like ``sqrt(b / a)``: ``camnet bench distributed`` measures that cost.
 """
 
 from __future__ import annotations

@@ -229,3 +229,30 @@ def test_object_ring_two_view_sigmas_cover_their_errors(require_gl, object_ring_
     s = summarize_z(edges)
     assert s.count >= 20
     assert s.count_abs_z_gt_5 == 0 and s.std_z < 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_object_ring_kept_edges_have_honest_sigmas(require_gl, object_ring_small):
+    """Issue 9 item 1 on the ring with exact truth: the verified edges' final sigmas (the
+    yaw-profile spread and the error floor, pipeline/verify/error_floor.py) cover their errors.
+
+    Measured on the first 8 cameras: 16 kept edges, std of z 1.06, max |z| 2.97 (the
+    ambiguous pairs are dropped with stage ``ambiguity``); the two-view sigmas alone give
+    std of z 48.8 (the xfail test above).
+    """
+    import json
+
+    from pipeline.geometry.angles import wrap
+
+    truth = {c.id: c.yaw_rad for c in object_ring_small.ground_truth.cameras}
+    edges = json.loads((object_ring_small.out_dir / "edges.json").read_text())
+    z = np.array(
+        [
+            wrap(k["eta_rad"] - (truth[k["source"]] - truth[k["target"]])) / k["eta_sigma_rad"]
+            for k in edges["kept"]
+        ]
+    )
+    assert z.size >= 12
+    assert 0.8 <= z.std() <= 1.25 and np.abs(z).max() < 5.0, (z.std(), np.abs(z).max())
+    assert any(d["stage"] == "ambiguity" for d in edges["dropped"])

@@ -37,6 +37,7 @@ __all__ = [
     "MatchingConfig",
     "MeasurementsConfig",
     "Range",
+    "RefineConfig",
     "ReportConfig",
     "SO2Config",
     "TwoViewConfig",
@@ -351,6 +352,31 @@ class ReportConfig(_CheckedSection):
     plot_dpi: int = ranged(110, ge=MIN_PLOT_DPI, le=MAX_PLOT_DPI)
 
 
+@dataclass(frozen=True)
+class RefineConfig(_CheckedSection):
+    """Multi-view refinement after the SO(2) estimate (pipeline/refine/, stage refine)."""
+
+    # "ba": tracks, known-rotation positions, gravity-constrained bundle adjustment; "none": skip.
+    method: Literal["ba", "none"] = "ba"
+    # Sampson distance under the pair's two-view pose for a match to enter the tracks (px).
+    inlier_threshold_px: float = ranged(2.0, gt=0)
+    # Tracks whose rays (two-step rotations) span less than this are not used (deg).
+    min_triangulation_angle_deg: float = ranged(1.0, ge=0, lt=90)
+    # Observations with a larger reprojection error are dropped as outliers (px).
+    max_reprojection_px: float = ranged(4.0, gt=0)
+    huber_px: float = ranged(1.0, ge=0)  # Huber threshold of the robust loss (px; 0: squares)
+    pixel_sigma_px: float = ranged(1.0, gt=0)  # pixel noise assumed by the gravity prior (px)
+    max_iterations: int = ranged(50, ge=1)  # Levenberg-Marquardt iterations (count)
+    min_tracks: int = ranged(20, ge=1)  # fewer usable tracks in a component: rejected (count)
+    # A camera with fewer observations keeps its two-step yaw (count).
+    min_camera_observations: int = ranged(20, ge=0)
+    # A refined yaw further than this from the two-step one: refinement rejected (deg).
+    max_yaw_change_deg: float = ranged(5.0, gt=0, le=180)
+    # Half-width of the ground layer, as a fraction of the camera height (dimensionless).
+    ground_tolerance: float = ranged(0.01, gt=0, lt=1)
+    colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
+
+
 # --- two_view: two-view geometry and yaw measurements (pipeline/two_view/route.py) ------------
 
 
@@ -430,6 +456,7 @@ class CamnetConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     report: ReportConfig = field(default_factory=ReportConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
 
 #: Section name of each config dataclass (for messages).

@@ -91,6 +91,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     add_common_options(p)
     p.add_argument("--out", metavar="OUT", required=True, help="output folder")
+    p.add_argument(
+        "--refine",
+        choices=("ba", "none"),
+        default=None,
+        help="multi-view refinement after the SO(2) estimate (refine.method; default ba: "
+        "gravity-constrained bundle adjustment, positions, COLMAP export; none: keep the "
+        "two-step yaws)",
+    )
     p.set_defaults(func=run_calibrate_command)
     return p
 
@@ -102,6 +110,8 @@ def build_config(args: argparse.Namespace) -> CamnetConfig:
         overrides.append(f"so2.method={args.method}")
     if getattr(args, "solver", None):
         overrides.append(f"two_view.route={args.solver}")
+    if getattr(args, "refine", None):
+        overrides.append(f"refine.method={args.refine}")
     return load_config(getattr(args, "config", None), overrides)
 
 

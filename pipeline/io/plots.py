@@ -2,9 +2,10 @@
 
 - ``map``: top-down view (world x right, y up; CONVENTIONS.md "World frame") of the
   cameras with their estimated headings (arrows at yaw, CCW from +x) and, with ground
-  truth, the true headings. Without truth, camera positions are unknown to camnet:
-  the cameras are then placed by a spring layout of the measurement graph and the
-  plot says so.
+  truth, the true headings. The cameras stand at the positions the multi-view
+  refinement estimated (stage refine, in the anchor's frame) when it placed every
+  camera, else at the true positions, else at a spring layout of the measurement
+  graph, and the plot says which.
 - ``graph``: the measurement graph at the same positions, edges coloured by the
   absolute residual of the SO(2) fit (deg), dropped pairs that reached two-view
   geometry dashed grey.
@@ -32,9 +33,16 @@ from pipeline.stages.workdir import WorkDir  # noqa: E402
 __all__ = ["camera_positions", "write_plots"]
 
 
-def camera_positions(result: dict, gt) -> tuple[dict[str, np.ndarray], bool]:
-    """Top-down (x, y) position of each camera, and whether they are true positions."""
+def camera_positions(result: dict, gt) -> tuple[dict[str, np.ndarray], bool | str]:
+    """Top-down (x, y) position of each camera, and where they come from.
+
+    The second value is ``"estimated"`` for the refinement's ``position_m`` (when every
+    camera was placed), True for true positions, False for the schematic graph layout.
+    """
     ids = [c["id"] for c in result["cameras"]]
+    if ids and all(c.get("position_m") is not None for c in result["cameras"]):
+        est = {c["id"]: np.asarray(c["position_m"][:2], float) for c in result["cameras"]}
+        return est, "estimated"
     known = gt.position_m_by_id if gt is not None else None
     if known is not None and all(i in known for i in ids):
         return {i: np.asarray(known[i][:2], float) for i in ids}, True
@@ -61,6 +69,7 @@ def _scale(pos: dict) -> float:
 def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> list[Path]:
     """Write ``OUT/plots/{map,graph,errors}.png``; return their paths."""
     pos, true_pos = camera_positions(result, gt)
+    estimated_pos = true_pos == "estimated"
     cams = result["cameras"]
     L = _scale(pos)
     paths = []
@@ -69,8 +78,12 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
     fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=config.plot_dpi)
     for c in cams:
         p = pos[c["id"]]
-        if gt is not None and c["id"] in gt.ids:
+        t = None
+        if estimated_pos:
+            t = c.get("true_yaw_rad")  # the estimate's frame: relative to the anchor
+        elif gt is not None and c["id"] in gt.ids:
             t = gt.yaw_rad(c["id"])
+        if t is not None:
             ax.annotate(
                 "",
                 xy=p + L * np.array([math.cos(t), math.sin(t)]),
@@ -79,7 +92,12 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
             )
         if c["status"] == "estimated" and c["yaw_rad"] is not None:
             y = c["yaw_rad"]
-            if gt is not None and c["id"] in gt.ids and "yaw_error_aligned_deg" in c:
+            if (
+                not estimated_pos
+                and gt is not None
+                and c["id"] in gt.ids
+                and "yaw_error_aligned_deg" in c
+            ):
                 # Draw the estimate in the truth's frame: remove the aligned error only
                 # (the result's true_yaw_rad is relative to the anchor: use the truth's).
                 y = gt.yaw_rad(c["id"]) + math.radians(c["yaw_error_aligned_deg"])
@@ -98,11 +116,14 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
     title = "estimated headings (blue)"
     if gt is not None:
         title += ", true (grey; estimate offset-aligned)"
-    if not true_pos:
-        title += "\npositions schematic (graph layout): camnet does not estimate positions"
+    unit = "m" if (true_pos is True or result.get("positions_metric")) else "arbitrary units"
+    if estimated_pos:
+        title += f"\nestimated positions ({unit}; the anchor's frame, truth anchored)"
+    elif not true_pos:
+        title += "\npositions schematic (graph layout): no estimated positions"
     ax.set_title(title, fontsize=9)
-    ax.set_xlabel("x (m)" if true_pos else "")
-    ax.set_ylabel("y (m)" if true_pos else "")
+    ax.set_xlabel(f"x ({unit})" if true_pos else "")
+    ax.set_ylabel(f"y ({unit})" if true_pos else "")
     fig.tight_layout()
     paths.append(workdir.save_plot("map", _png(fig)))
 

@@ -214,7 +214,9 @@ def report_md(result: dict, gt, plots: list[str]) -> str:
             ]
         r += [c.get("reason", "")]
         rows.append(r)
-    lines += [_md_table(head, rows), "", "## Edges used", ""]
+    lines += [_md_table(head, rows), ""]
+    lines += _positions_md(result)
+    lines += ["## Edges used", ""]
     eta_err = _edge_eta_errors_deg(result, gt.yaw_rad_by_id) if truth else None
     head = [
         "source",
@@ -286,6 +288,56 @@ def report_md(result: dict, gt, plots: list[str]) -> str:
         lines += ["## Plots", ""] + [f"![{Path(p).stem}](plots/{Path(p).name})" for p in plots]
         lines += [""]
     return "\n".join(lines)
+
+
+def _positions_md(result: dict) -> list[str]:
+    """The Positions section (multi-view refinement), or nothing without positions."""
+    cams = result["cameras"]
+    if not any(c.get("position_m") is not None for c in cams):
+        return []
+    unit = "m" if result.get("positions_metric") else "arbitrary units"
+    rows = [
+        [
+            f"`{c['id']}`",
+            *(_fmt(v, 3) for v in (c.get("position_m") or [None] * 3)),
+            _fmt(c.get("yaw_two_step_deg"), 4),
+            _fmt(c.get("yaw_deg"), 4),
+            "yes" if c.get("yaw_refined") else "no",
+            _fmt(c.get("num_observations")),
+        ]
+        for c in cams
+    ]
+    head = ["camera", "x", "y", "z", "yaw two-step (deg)", "yaw refined (deg)", "refined", "obs"]
+    lines = [
+        "## Positions",
+        "",
+        f"Camera centres from the multi-view refinement ({unit}; x along the anchor's "
+        "heading, x = y = 0 below the anchor, z = 0 the fitted ground; CONVENTIONS.md).",
+        "",
+        _md_table(head, rows),
+        "",
+    ]
+    m = result["metrics"]
+    if m.get("yaw_rms_aligned_two_step_deg") is not None:
+        lines += [
+            f"Offset-aligned yaw error RMS / max: two-step "
+            f"{_fmt(m['yaw_rms_aligned_two_step_deg'], 4)} / "
+            f"{_fmt(m.get('yaw_max_aligned_two_step_deg'), 4)} deg, refined "
+            f"{_fmt(m.get('yaw_rms_aligned_deg'), 4)} / {_fmt(m.get('yaw_max_aligned_deg'), 4)} deg.",
+            "",
+        ]
+    for comp in (result.get("refinement") or {}).get("components", []):
+        if not comp["accepted"]:
+            lines += [f"Refinement of component {comp['id']} rejected: {comp['reason']}.", ""]
+        else:
+            lines += [
+                f"Component {comp['id']}: reprojection RMS "
+                f"{_fmt(comp.get('reprojection_rms_two_step_px'), 3)} px with the two-step "
+                f"yaws, {_fmt(comp.get('reprojection_rms_refined_px'), 3)} px refined "
+                f"({comp['num_observations']} observations of {comp['num_points']} points).",
+                "",
+            ]
+    return lines
 
 
 def write_report(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> list[str]:

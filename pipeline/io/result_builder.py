@@ -32,6 +32,7 @@ from pipeline.io.results import (
     YawResult,
 )
 from pipeline.so2.types import NetworkEstimate
+from pipeline.stages.records import RefineOutput
 
 __all__ = [
     "build_result",
@@ -242,6 +243,7 @@ def build_result(
     dropped_edges: typing.Sequence[DroppedEdge] = (),
     variance_factor: typing.Sequence[float | None] | None = None,
     weight_scale: str | None = None,
+    refinement: RefineOutput | None = None,
 ) -> YawResult:
     """The :class:`~pipeline.io.results.YawResult` of an estimate (what is written).
 
@@ -289,8 +291,23 @@ def build_result(
     edges_per = np.bincount(edge_comp, minlength=num_comp)
 
     truth = truth_rad_by_id is not None
+    ref = refinement if refinement is not None and refinement.method != "none" else None
+    cam_est = estimate  # what the cameras report: the refined yaws when refined
+    if ref is not None:
+        yaw_ref = np.array(
+            [np.nan if c.yaw_rad is None else c.yaw_rad for c in ref.cameras], np.float64
+        )
+        cam_est = dataclasses.replace(estimate, yaw_rad=yaw_ref)
     if truth:
-        true_rel, err, aligned, truth_metrics = truth_errors(graph, estimate, truth_rad_by_id)
+        true_rel, err, aligned, truth_metrics = truth_errors(graph, cam_est, truth_rad_by_id)
+        if ref is not None:
+            m2 = truth_errors(graph, estimate, truth_rad_by_id)[3]
+            truth_metrics = dataclasses.replace(
+                truth_metrics,
+                yaw_rms_anchored_two_step_deg=m2.yaw_rms_anchored_deg,
+                yaw_rms_aligned_two_step_deg=m2.yaw_rms_aligned_deg,
+                yaw_max_aligned_two_step_deg=m2.yaw_max_aligned_deg,
+            )
     # Per-component variance factors (infos: one per component with >= 2 cameras).
     multi = [c for c in range(num_comp) if cams_per[c] > 1]
     vf = np.full(num_comp, np.nan)
@@ -307,8 +324,14 @@ def build_result(
             # Deviation: weights are inverse variances only up to a common scale here,
             # so the sigmas get the a posteriori unit-weight variance (NaN on a tree).
             std = std * np.sqrt(vf[comp])
+    if ref is not None:
+        # The bundle adjustment's covariance replaces step C's where the yaw was refined.
+        std = np.full(graph.num_cameras, np.nan) if std is None else std.copy()
+        for v, rc in enumerate(ref.cameras):
+            if rc.yaw_refined and rc.yaw_sigma_rad is not None:
+                std[v] = rc.yaw_sigma_rad
     cameras = []
-    yaw = estimate.yaw_rad.tolist()
+    yaw = cam_est.yaw_rad.tolist()
     for v in range(graph.num_cameras):
         status = estimate.status[v] if camera_status is None else camera_status[v]
         est_ok = status == "estimated"
@@ -326,6 +349,7 @@ def build_result(
                 true_yaw_rad=_opt(true_rel[v]) if truth else None,
                 yaw_error_anchored_deg=_opt(np.rad2deg(err[v])) if truth else None,
                 yaw_error_aligned_deg=_opt(np.rad2deg(aligned[v])) if truth else None,
+                **(_refined_camera_fields(ref, v) if ref is not None else {}),
             )
         )
     res = np.asarray(estimate.residual_rad, dtype=np.float64)
@@ -424,4 +448,25 @@ def build_result(
         input=input_path,
         ground_truth=ground_truth_path,
         camnet_version=__version__,
+        positions_metric=None if refinement is None else bool(refinement.positions_metric),
+        refinement=None if refinement is None else _refinement_summary(refinement),
     )
+
+
+def _refined_camera_fields(ref: RefineOutput, v: int) -> dict:
+    c = ref.cameras[v]
+    return {
+        "yaw_two_step_rad": c.yaw_two_step_rad,
+        "yaw_refined": c.yaw_refined,
+        "position_m": c.position_m,
+        "num_observations": c.num_observations,
+    }
+
+
+def _refinement_summary(ref: RefineOutput) -> dict:
+    """``result.json``'s ``refinement``: ``refine.json`` without its cameras and key."""
+    from pipeline.io.work_files import refine_to_json
+
+    data = refine_to_json(ref)
+    del data["cameras"], data["key"]
+    return data

@@ -84,6 +84,14 @@ class CameraResult:
         Ground truth relative to the component anchor's true yaw, ``[-pi, pi)``.
     yaw_error_anchored_deg, yaw_error_aligned_deg : float or None
         ``wrap(yaw - true_yaw)`` in degrees, anchored / after the best offset.
+    yaw_two_step_rad : float or None
+        The SO(2) two-step yaw when a multi-view refinement ran (``yaw_rad`` is then the
+        refined yaw where ``yaw_refined``).
+    yaw_refined : bool or None
+    position_m : (3,) tuple of float or None
+        Optical centre in the result's world frame (CONVENTIONS.md "Positions").
+    num_observations : int or None
+        Track observations of the camera in the bundle adjustment.
     """
 
     id: str
@@ -95,6 +103,10 @@ class CameraResult:
     true_yaw_rad: float | None = None
     yaw_error_anchored_deg: float | None = None
     yaw_error_aligned_deg: float | None = None
+    yaw_two_step_rad: float | None = None
+    yaw_refined: bool | None = None
+    position_m: tuple[float, float, float] | None = None
+    num_observations: int | None = None
 
     @property
     def yaw_deg(self) -> float | None:
@@ -181,6 +193,9 @@ class ResultMetrics:
     yaw_rms_aligned_deg: float | None = None
     yaw_max_aligned_deg: float | None = None
     num_compared: int | None = None
+    yaw_rms_anchored_two_step_deg: float | None = None
+    yaw_rms_aligned_two_step_deg: float | None = None
+    yaw_max_aligned_two_step_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -208,6 +223,10 @@ class YawResult:
         Measurements file or dataset folder.
     ground_truth : str or None
     camnet_version : str or None
+    positions_metric : bool or None
+        Whether ``position_m`` is in metres (None: no refinement ran).
+    refinement : dict or None
+        What the multi-view refinement did (``refine.json`` without its cameras).
     """
 
     method: str
@@ -224,6 +243,8 @@ class YawResult:
     input: str | None = None
     ground_truth: str | None = None
     camnet_version: str | None = None
+    positions_metric: bool | None = None
+    refinement: dict[str, Any] | None = None
 
     def camera(self, camera_id: str) -> CameraResult:
         """The camera ``camera_id``; KeyError naming a few known ids."""
@@ -478,6 +499,11 @@ def _camera_to_json(c: CameraResult) -> dict:
                 "true_yaw_deg": deg_half_open(c.true_yaw_rad),
                 "yaw_error_anchored_deg": c.yaw_error_anchored_deg,
                 "yaw_error_aligned_deg": c.yaw_error_aligned_deg,
+                "yaw_two_step_rad": c.yaw_two_step_rad,
+                "yaw_two_step_deg": deg_half_open(c.yaw_two_step_rad),
+                "yaw_refined": c.yaw_refined,
+                "position_m": None if c.position_m is None else list(c.position_m),
+                "num_observations": c.num_observations,
             }
         )
     )
@@ -540,6 +566,9 @@ def result_to_json(result: YawResult) -> dict:
     data["edges"] = [_edge_to_json(e) for e in result.edges]
     data["dropped_edges"] = [_dropped_to_json(e) for e in result.dropped_edges]
     data["config"] = result.config
+    data.update(
+        _drop_none({"positions_metric": result.positions_metric, "refinement": result.refinement})
+    )
     return data
 
 
@@ -559,6 +588,7 @@ def _check_degrees(data: dict, source: str) -> None:
     pairs = (
         ("cameras", "yaw_rad", "yaw_deg"),
         ("cameras", "true_yaw_rad", "true_yaw_deg"),
+        ("cameras", "yaw_two_step_rad", "yaw_two_step_deg"),
         ("edges", "eta_rad", "eta_deg"),
         ("edges", "residual_rad", "residual_deg"),
     )
@@ -590,7 +620,7 @@ def result_from_json(data: Any, source: str = "result.json") -> YawResult:
     return YawResult(
         method=data["method"],
         anchor=data["anchor"],
-        cameras=tuple(_pick(CameraResult, c) for c in data["cameras"]),
+        cameras=tuple(_camera_from_json(c) for c in data["cameras"]),
         edges=tuple(_pick(EdgeResult, e) for e in data["edges"]),
         dropped_edges=tuple(_pick(DroppedEdge, e) for e in data.get("dropped_edges", [])),
         components=tuple(_pick(ComponentSummary, c) for c in data.get("components", [])),
@@ -602,7 +632,16 @@ def result_from_json(data: Any, source: str = "result.json") -> YawResult:
         input=data.get("input"),
         ground_truth=data.get("ground_truth"),
         camnet_version=data.get("camnet_version"),
+        positions_metric=data.get("positions_metric"),
+        refinement=data.get("refinement"),
     )
+
+
+def _camera_from_json(c: dict) -> CameraResult:
+    cam = _pick(CameraResult, c)
+    if cam.position_m is not None:
+        cam = dataclasses.replace(cam, position_m=tuple(float(x) for x in cam.position_m))
+    return cam
 
 
 #: One encoder for every record (``json.dumps`` with options builds a new one per call).

@@ -31,6 +31,11 @@ from pipeline.stages.records import (
     MatchedPair,
     PairGeometry,
     PairsOutput,
+    RefinedCamera,
+    RefinedComponent,
+    RefineGround,
+    RefineOutput,
+    RefineTracks,
     RunInputs,
     TwoViewOutput,
 )
@@ -48,6 +53,8 @@ __all__ = [
     "load_work_file",
     "pairs_from_json",
     "pairs_to_json",
+    "refine_from_json",
+    "refine_to_json",
     "save_work_file",
     "two_view_from_json",
     "two_view_to_json",
@@ -62,6 +69,7 @@ _RECORD_KEYS = {
     "two_view": ("pairs",),
     "edges": ("kept", "dropped"),
     "estimate": ("cameras", "edges"),
+    "refine": ("cameras",),
 }
 
 
@@ -267,6 +275,67 @@ def estimate_from_json(data: Any, source: str = "estimate.json") -> EstimateOutp
     )
 
 
+# --- refine.json ------------------------------------------------------------------------
+
+
+def refine_to_json(ref: RefineOutput) -> dict:
+    cams = []
+    for c in ref.cameras:
+        d = dataclasses.asdict(c)
+        d["position_m"] = None if c.position_m is None else list(c.position_m)
+        cams.append(d)
+    comps = []
+    for c in ref.components:
+        d = dataclasses.asdict(c)
+        d["notes"] = list(c.notes)
+        comps.append(d)
+    return {
+        "method": ref.method,
+        "positions_metric": ref.positions_metric,
+        "reason": ref.reason,
+        "key": ref.key,
+        "colmap": ref.colmap,
+        "tracks": None if ref.tracks is None else dataclasses.asdict(ref.tracks),
+        "cameras": cams,
+        "components": comps,
+    }
+
+
+def refine_from_json(data: Any, source: str = "refine.json") -> RefineOutput:
+    _check(data, "refine", source)
+    cams = tuple(
+        RefinedCamera(
+            **{
+                **c,
+                "position_m": None
+                if c["position_m"] is None
+                else tuple(float(x) for x in c["position_m"]),
+            }
+        )
+        for c in data["cameras"]
+    )
+    comps = tuple(
+        RefinedComponent(
+            **{
+                **c,
+                "notes": tuple(c["notes"]),
+                "ground": None if c["ground"] is None else RefineGround(**c["ground"]),
+            }
+        )
+        for c in data["components"]
+    )
+    return RefineOutput(
+        method=data["method"],
+        positions_metric=data["positions_metric"],
+        cameras=cams,
+        components=comps,
+        tracks=None if data["tracks"] is None else RefineTracks(**data["tracks"]),
+        colmap=data["colmap"],
+        reason=data["reason"],
+        key=data["key"],
+    )
+
+
 # --- the files ------------------------------------------------------------------------
 
 #: Work-folder file name -> (record type, to_json, from_json, schema name).
@@ -277,6 +346,7 @@ WORK_FILES = {
     "two_view": (TwoViewOutput, two_view_to_json, two_view_from_json),
     "edges": (EdgesOutput, edges_to_json, edges_from_json),
     "estimate": (EstimateOutput, estimate_to_json, estimate_from_json),
+    "refine": (RefineOutput, refine_to_json, refine_from_json),
 }
 _NAME_OF = {cls: name for name, (cls, _, _) in WORK_FILES.items()}
 

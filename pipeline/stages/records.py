@@ -15,6 +15,7 @@ record                     work-folder file       produced by
 :class:`TwoViewOutput`     ``two_view.json``      ``run_two_view``
 :class:`EdgesOutput`       ``edges.json``         ``run_verify``
 :class:`EstimateOutput`    ``estimate.json``      ``run_estimate``
+:class:`RefineOutput`      ``refine.json``        ``run_refine``
 ``YawResult``              ``result.json``        ``run_report`` (``pipeline/io/results.py``)
 =========================  =====================  ==========================================
 
@@ -39,6 +40,11 @@ __all__ = [
     "MatchedPair",
     "PairGeometry",
     "PairsOutput",
+    "RefineGround",
+    "RefineOutput",
+    "RefineTracks",
+    "RefinedCamera",
+    "RefinedComponent",
     "RunInputs",
     "TwoViewOutput",
 ]
@@ -220,3 +226,102 @@ class EstimateOutput:
     camera_status: tuple[str, ...]
     camera_reason: tuple[str, ...]
     notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class RefinedCamera:
+    """One camera after stage ``refine``.
+
+    ``yaw_two_step_rad`` is the SO(2) estimate; ``yaw_rad`` the refined yaw where
+    ``yaw_refined``, else the two-step one; ``yaw_sigma_rad`` from the bundle
+    adjustment's covariance where refined, else step C's. ``position_m`` is the optical
+    centre in the result's world frame (CONVENTIONS.md "Positions"; metres when the
+    output's ``positions_metric``), None when not placed. ``reason`` says why the
+    two-step yaw was kept.
+    """
+
+    id: str
+    yaw_two_step_rad: float | None
+    yaw_rad: float | None
+    yaw_sigma_rad: float | None
+    yaw_refined: bool
+    position_m: tuple[float, float, float] | None
+    num_observations: int
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class RefineGround:
+    """The ground plane fit of a component (``pipeline.refine.ground.GroundFit``)."""
+
+    num_points: int
+    scale_m_per_unit: float | None
+    height_rel_rms: float | None
+    height_rel_max: float | None
+    num_heights: int
+
+
+@dataclass(frozen=True)
+class RefinedComponent:
+    """What the refinement of one connected component did, and why it was rejected.
+
+    Costs are robust reprojection costs in px^2 with the two-step yaws held and refined;
+    RMS figures are over the kept observations, px.
+    """
+
+    id: int
+    anchor: str
+    accepted: bool
+    reason: str
+    num_tracks: int
+    num_points: int
+    num_observations: int
+    cost_two_step_px2: float | None
+    cost_refined_px2: float | None
+    reprojection_rms_two_step_px: float | None
+    reprojection_rms_refined_px: float | None
+    iterations: int
+    positions_metric: bool
+    notes: tuple[str, ...] = ()
+    ground: RefineGround | None = None
+
+
+@dataclass(frozen=True)
+class RefineTracks:
+    """Track counts: inlier matches in, tracks and observations out, tracks dropped."""
+
+    num_inlier_matches: int
+    num_tracks: int
+    num_observations: int
+    num_dropped_inconsistent: int
+
+
+@dataclass(frozen=True)
+class RefineOutput:
+    """Stage ``refine``: refined yaws, positions, per component what was decided.
+
+    Attributes
+    ----------
+    method : {"ba", "none"}
+    positions_metric : bool
+        Every accepted component has metric positions (from ``height_m``).
+    cameras : tuple of RefinedCamera
+        One per camera of the cameras file, in order.
+    components : tuple of RefinedComponent
+    tracks : RefineTracks or None
+    colmap : str or None
+        The COLMAP text model's folder (largest refined component).
+    reason : str
+        Why nothing was refined (``method = none``).
+    key : str or None
+        Key of the inputs; a rerun with the same key keeps the file.
+    """
+
+    method: str
+    positions_metric: bool
+    cameras: tuple[RefinedCamera, ...]
+    components: tuple[RefinedComponent, ...] = ()
+    tracks: RefineTracks | None = None
+    colmap: str | None = None
+    reason: str = ""
+    key: str | None = None

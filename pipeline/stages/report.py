@@ -12,7 +12,13 @@ from pipeline.io.report import Truth, write_report
 from pipeline.io.result_builder import build_result
 from pipeline.io.results import DroppedEdge, YawResult, result_to_json, write_result
 from pipeline.stages.common import finish_stage, stage_clock
-from pipeline.stages.records import EdgesOutput, EstimateOutput, FeaturesOutput, RunInputs
+from pipeline.stages.records import (
+    EdgesOutput,
+    EstimateOutput,
+    FeaturesOutput,
+    RefineOutput,
+    RunInputs,
+)
 from pipeline.stages.workdir import WorkDir
 
 __all__ = [
@@ -34,6 +40,7 @@ def run_report(
     edges: EdgesOutput,
     estimate: EstimateOutput,
     *,
+    refine: RefineOutput | None = None,
     truth: Truth | None,
     run_config: CamnetConfig,
     timing_s: dict[str, float] | None = None,
@@ -46,6 +53,8 @@ def run_report(
     config : ReportConfig
     inputs, features, edges, estimate
         The records of the run (``pipeline.stages.records``).
+    refine : RefineOutput, optional
+        The multi-view refinement: refined yaws, positions (``build_result``).
     truth : Truth or None
         The ground truth, read once by ``run_calibrate``.
     run_config : CamnetConfig
@@ -98,6 +107,7 @@ def run_report(
         dropped_edges=dropped,
         variance_factor=estimate.variance_factor,
         weight_scale="inverse_variance",  # the weights are 1 / sigma^2 of the two-view stage
+        refinement=refine,
     )
     data = result_to_json(result)
     plots = write_report(workdir, data, truth, config)

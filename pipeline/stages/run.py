@@ -2,7 +2,7 @@
 
 Stages, in order (``pipeline.stages.workdir.STAGES``)::
 
-    features -> matching -> two_view -> verify -> estimate -> report
+    features -> matching -> two_view -> verify -> estimate -> refine -> report
 
 ``run_calibrate`` reads and validates the inputs once (the cameras file is parsed here
 and the ``CameraSet`` passed on; the ground truth too), records them in
@@ -29,7 +29,7 @@ A stage is a function in its own module ``pipeline/stages/<stage>.py``::
 - a later stage takes that record as an argument; a test or a rerun of one stage loads
   it with ``load_work_file(workdir, "<file>")``.
 
-To add a stage ``refine`` after ``estimate``: (1) a frozen ``RefineOutput`` in
+To add a stage (``refine`` after ``estimate`` was added this way): (1) a frozen ``RefineOutput`` in
 ``records.py``; (2) ``refine_to_json`` / ``refine_from_json`` in ``pipeline/io/work_files.py``
 and an entry in its ``WORK_FILES``; (3) ``data_schema/work_refine.schema.json`` and an
 example in ``data_schema/examples/``; (4) ``"refine"`` in ``workdir.STAGES`` and the
@@ -58,6 +58,7 @@ from pipeline.stages.estimate import run_estimate
 from pipeline.stages.features import run_features
 from pipeline.stages.matching import run_matching
 from pipeline.stages.records import RunInputs
+from pipeline.stages.refine import run_refine
 from pipeline.stages.report import run_report
 from pipeline.stages.two_view import run_two_view
 from pipeline.stages.verify import run_verify
@@ -200,6 +201,8 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
             verify=config.verify,
             route=config.two_view.route,
         )
+    with clock("refine"):
+        refine = run_refine(wd, config.refine, cam_set, features, pairs, two_view, estimate)
     with clock("report"):
         result = run_report(
             wd,
@@ -208,6 +211,7 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
             features,
             edges,
             estimate,
+            refine=refine,
             truth=truth,
             run_config=config,
             timing_s=dict(clock.timing_s),
@@ -261,6 +265,16 @@ def run_stage(workdir: WorkDir, stage: str, config: CamnetConfig):
             verify=config.verify,
             route=config.two_view.route,
         )
+    if stage == "refine":
+        return run_refine(
+            workdir,
+            config.refine,
+            cam_set,
+            rec("features"),
+            rec("pairs"),
+            rec("two_view"),
+            rec("estimate"),
+        )
     if stage == "report":
         truth = load_truth_file(inputs.ground_truth) if inputs.ground_truth else None
         return run_report(
@@ -270,6 +284,7 @@ def run_stage(workdir: WorkDir, stage: str, config: CamnetConfig):
             rec("features"),
             rec("edges"),
             rec("estimate"),
+            refine=rec("refine") if workdir.json_exists("refine") else None,
             truth=truth,
             run_config=config,
         )

@@ -13,6 +13,8 @@ they call the paired ``load_*`` / ``save_*`` / ``*_exists`` methods here. Layout
       edges.json         verified edges and dropped edges with their reasons
       estimate.json      per-camera yaw, sigma, component, status (SO(2) estimator)
       measurements.json  the verified measurement graph (input of ``camnet estimate``)
+      refine.json        per camera the refined yaw, sigma, position (multi-view refinement)
+      colmap/*.txt       COLMAP text model of the refined cameras and points
       result.json        the result (data_schema/result.schema.json)
       report.md          tables per camera and per edge, errors vs truth when known
       plots/*.png        top-down map, measurement graph, error per camera
@@ -50,6 +52,7 @@ from pipeline.errors import InputError
 from pipeline.io.results import atomic_write_bytes, atomic_write_text, os_error_message
 
 __all__ = [
+    "COLMAP_FILES",
     "LOCK_NAME",
     "MANIFEST_NAME",
     "STAGES",
@@ -59,7 +62,7 @@ __all__ = [
 ]
 
 #: Stage names in run order; each has ``OUT/reports/<name>.json``.
-STAGES = ("features", "matching", "two_view", "verify", "estimate", "report")
+STAGES = ("features", "matching", "two_view", "verify", "estimate", "refine", "report")
 
 
 #: The lock file of a folder camnet writes into (held with ``flock`` for a whole run).
@@ -386,6 +389,16 @@ class WorkDir:
         """Write ``OUT/plots/<name>.png`` atomically."""
         return self._write(self.plot_path(name), png)
 
+    @property
+    def colmap_dir(self) -> Path:
+        return self.root / "colmap"
+
+    def save_colmap_text(self, name: str, text: str) -> Path:
+        """Write ``OUT/colmap/<name>`` (``cameras.txt``, ``images.txt``, ``points3D.txt``)."""
+        if name not in COLMAP_FILES:
+            raise ValueError(f"unknown COLMAP file {name!r}; known: {', '.join(COLMAP_FILES)}")
+        return self._write(self.colmap_dir / name, text)
+
     # -- clearing ---------------------------------------------------------------
 
     @property
@@ -404,6 +417,7 @@ class WorkDir:
             *self.store_paths,
             *(self.stage_report_path(s) for s in STAGES),
             *(self.plot_path(n) for n in _PLOT_NAMES),
+            *(self.colmap_dir / n for n in COLMAP_FILES),
         )
 
     def record_outputs(self, *paths: Path) -> None:
@@ -453,7 +467,10 @@ _PRODUCED_BY = {
     "two_view": "two_view",
     "edges": "verify",
     "estimate": "estimate",
+    "refine": "refine",
 }
 _JSON_FILES = tuple(_PRODUCED_BY)
 #: Names of the plots ``pipeline.io.plots`` writes (``OUT/plots/<name>.png``).
 _PLOT_NAMES = ("map", "graph", "errors")
+#: The files of the COLMAP text model (``OUT/colmap/``, ``pipeline.io.colmap``).
+COLMAP_FILES = ("cameras.txt", "images.txt", "points3D.txt")

@@ -24,6 +24,11 @@ from pipeline.stages.records import (
     MatchedPair,
     PairGeometry,
     PairsOutput,
+    RefinedCamera,
+    RefinedComponent,
+    RefineGround,
+    RefineOutput,
+    RefineTracks,
     RunInputs,
     TwoViewOutput,
 )
@@ -116,6 +121,28 @@ RECORDS = {
         ),
     ),  # fmt: skip
     "edges": EdgesOutput((KEPT, KEPT2), (DROP,), 3),
+    "refine": RefineOutput(
+        method="ba",
+        positions_metric=True,
+        cameras=(
+            RefinedCamera("a", 0.0, 0.0, 0.0, False, (0.0, 0.0, 3.0), 40, "anchor: yaw held"),
+            RefinedCamera("b", -0.25, -0.2501, 1e-4, True, (1.5, -2.0, 2.9), 38),
+            RefinedCamera("d", None, None, None, False, None, 0, "not estimated"),
+        ),
+        components=(
+            RefinedComponent(
+                0, "a", True, "", 30, 29, 78, 120.5, 60.25, 0.9, 0.6, 7, True, ("a note",),
+                RefineGround(25, 1.01, 2e-4, 3e-4, 2),
+            ),
+            RefinedComponent(
+                1, "c", False, "5 tracks < refine.min_tracks = 20", 5, 0, 0,
+                None, None, None, None, 0, False,
+            ),
+        ),
+        tracks=RefineTracks(200, 35, 80, 1),
+        colmap="/out/colmap",
+        key="k" * 64,
+    ),
 }
 
 
@@ -185,7 +212,10 @@ def test_a_real_runs_work_files_validate_and_round_trip():
     # No residual drop in the room: the estimate used every verified edge.
     assert est.kept == kept and est.graph.num_edges == len(kept)
     result = run.result
-    assert [c["yaw_rad"] for c in result["cameras"]] == [
+    # The result's yaws are the refined ones, beside the two-step yaws of the estimate.
+    ref = wf.load_work_file(wd, "refine")
+    assert [c["yaw_rad"] for c in result["cameras"]] == [c.yaw_rad for c in ref.cameras]
+    assert [c.get("yaw_two_step_rad") for c in result["cameras"]] == [
         None if np.isnan(y) else float(y) for y in est.network.yaw_rad
     ]
 

@@ -1,0 +1,462 @@
+"""Gravity-constrained bundle adjustment: yaw, position and points (4 parameters a camera).
+
+Model (CONVENTIONS.md "Poses"): camera ``i`` has ``R_world_from_cam = Rz(yaw_i) Rx(a_i)
+Ry(b_i) G_i`` with ``G_i`` its given gravity alignment (``R_level_from_cam``) and
+``(a_i, b_i)`` a small correction of gravity about the level frame's x and y axes, which
+is estimated only for cameras whose ``gravity_sigma_rad > 0`` and then carries the prior
+residual ``(a, b) * pixel_sigma_px / gravity_sigma_rad`` (the prior in pixel units, so
+that the prior and the reprojection residuals share one scale). A point ``X_j`` seen by
+camera ``i`` projects to ``p = R_i^T (X_j - c_i)``, ``u = fx p_x / p_z + cx``,
+``v = fy p_y / p_z + cy`` (OpenCV pixels, on undistorted keypoints); the residual is
+``(u, v) - observed``, pixels.
+
+Gauge (5 degrees of freedom: translation 3, rotation about z 1, scale 1; tilt is fixed by
+gravity): the anchor's yaw and position are held at their starting values, and one
+coordinate (``BundleGauge.scale_axis``) of one other camera (``scale_camera``) is held
+too, which fixes the scale. The yaws of the other cameras are then yaws relative to the
+anchor's, as the two-step estimate's are.
+
+Solver: a Levenberg-Marquardt of its own that eliminates the points exactly (Schur
+complement over the 3 x 3 point blocks, then a dense solve of the 4N-6N camera system),
+on the analytic Jacobian (``jacobian``, checked against central differences in the
+tests). Chosen because the same decomposition gives the camera covariance
+(``yaw_sigma_rad``) and the step is exact (no iterative inner solver). Measured: on
+grid_5x5 (25 cameras, 27k observations) it converges in 10 iterations; the stage takes
+31 s CPU on a heavily loaded machine (``benchmarks/results/refine``). Not measured (no
+time): ``scipy.optimize.least_squares`` with ``jac_sparsity``/``tr_solver="lsmr"``, and
+pyceres, which is not installed. The robust loss is Huber on
+each observation's 2-pixel residual norm (iteratively reweighted inside LM).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.refine.schur import ReducedCameraSystem
+
+__all__ = [
+    "BundleGauge",
+    "BundleOptions",
+    "BundleProblem",
+    "BundleResult",
+    "BundleState",
+    "jacobian",
+    "residuals",
+    "scatter_add",
+    "solve_bundle",
+    "world_from_cam",
+]
+
+#: Parameters per camera in the full vector: yaw, c_x, c_y, c_z, gravity a, gravity b.
+CAM_PARAMS = 6
+
+
+def scatter_add(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """``out[index[k]] += values[k]`` for (n, ...) values, by ``np.bincount`` per entry.
+
+    Much faster than ``numpy.add.at`` for many small blocks.
+
+    >>> scatter_add(np.array([0, 2, 0]), np.array([[1.0], [2.0], [3.0]]), 3).tolist()
+    [[4.0], [0.0], [2.0]]
+    """
+    values = np.asarray(values, float)
+    tail = values.shape[1:]
+    flat = values.reshape(len(values), -1)
+    out = np.empty((size, flat.shape[1]))
+    for k in range(flat.shape[1]):
+        out[:, k] = np.bincount(index, weights=flat[:, k], minlength=size)
+    return out.reshape((size, *tail))
+
+
+@dataclass(frozen=True)
+class BundleProblem:
+    """What is observed: intrinsics, gravity, and pixel observations of points.
+
+    Attributes
+    ----------
+    K : (N, 3, 3) float64
+        Camera matrices (the undistorted pinhole model).
+    G : (N, 3, 3) float64
+        ``R_level_from_cam`` of each camera (given gravity).
+    gravity_sigma_rad : (N,) float64
+        Gravity uncertainty per camera; 0 keeps the gravity fixed.
+    obs_camera, obs_point : (n,) int64
+        Camera and point of each observation.
+    obs_px : (n, 2) float64
+        Observed undistorted pixel ``(u, v)``.
+    """
+
+    K: np.ndarray
+    G: np.ndarray
+    gravity_sigma_rad: np.ndarray
+    obs_camera: np.ndarray
+    obs_point: np.ndarray
+    obs_px: np.ndarray
+
+    @property
+    def num_cameras(self) -> int:
+        return int(len(self.K))
+
+
+@dataclass(frozen=True)
+class BundleState:
+    """Parameters of the bundle adjustment.
+
+    Attributes
+    ----------
+    yaw_rad : (N,) float64
+    position : (N, 3) float64
+        Camera centres ``c_i`` (world, gauge units).
+    gravity_rad : (N, 2) float64
+        Gravity corrections ``(a, b)`` (rotations about level x and y).
+    points : (M, 3) float64
+        World points.
+    """
+
+    yaw_rad: np.ndarray
+    position: np.ndarray
+    gravity_rad: np.ndarray
+    points: np.ndarray
+
+
+@dataclass(frozen=True)
+class BundleGauge:
+    """Which parameters are held fixed (module docstring, "Gauge").
+
+    Attributes
+    ----------
+    anchor : int
+        Camera whose yaw and position are fixed.
+    scale_camera : int
+        Camera one of whose position coordinates is fixed (the scale); -1: none (only
+        for tests of a fixed-scale problem).
+    scale_axis : int
+        0, 1 or 2: which coordinate of ``scale_camera``.
+    fixed_yaw : tuple of int
+        Further cameras whose yaw is held (too few observations to refine it).
+    """
+
+    anchor: int
+    scale_camera: int
+    scale_axis: int
+    fixed_yaw: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class BundleOptions:
+    """Options of ``solve_bundle``.
+
+    Attributes
+    ----------
+    huber_px : float
+        Huber threshold on an observation's residual norm, pixels (<= 0: plain squares).
+    pixel_sigma_px : float
+        Pixel noise assumed by the gravity prior, pixels.
+    max_iterations : int
+    tolerance : float
+        Stop when the relative cost decrease and the relative step are below this.
+    cost_tolerance : float
+        Stop when the relative cost decrease alone is below this.
+    """
+
+    huber_px: float = 1.0
+    pixel_sigma_px: float = 1.0
+    max_iterations: int = 50
+    tolerance: float = 1e-10
+    cost_tolerance: float = 1e-8
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """What ``solve_bundle`` returns.
+
+    Attributes
+    ----------
+    state : BundleState
+    initial_cost, cost : float
+        Robust cost ``sum rho(|r_o|^2) / 2`` (+ the prior) at the start and the end, px^2.
+    iterations : int
+    converged : bool
+    yaw_sigma_rad : (N,) float64
+        Standard deviation of each yaw from the Gauss-Newton covariance at the solution
+        (points marginalised, gauge fixed: 0 for the anchor and held yaws), scaled by the
+        residual variance per degree of freedom.
+    message : str
+    """
+
+    state: BundleState
+    initial_cost: float
+    cost: float
+    iterations: int
+    converged: bool
+    yaw_sigma_rad: np.ndarray
+    message: str
+
+
+def _rz(t):
+    c, s = np.cos(t), np.sin(t)
+    z, o = np.zeros_like(t), np.ones_like(t)
+    return np.stack(
+        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
+    )
+
+
+def _rx(t):
+    c, s = np.cos(t), np.sin(t)
+    z, o = np.zeros_like(t), np.ones_like(t)
+    return np.stack(
+        [np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2
+    )
+
+
+def _ry(t):
+    c, s = np.cos(t), np.sin(t)
+    z, o = np.zeros_like(t), np.ones_like(t)
+    return np.stack(
+        [np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2
+    )
+
+
+def world_from_cam(yaw_rad: np.ndarray, gravity_rad: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``R_world_from_cam = Rz(yaw) Rx(a) Ry(b) G`` per camera, (N, 3, 3).
+
+    Examples
+    --------
+    >>> G = np.array([[[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]])  # level, looking along +x
+    >>> R = world_from_cam(np.array([np.pi / 2]), np.zeros((1, 2)), G)
+    >>> np.round(R[0] @ [0, 0, 1], 12).tolist()  # the optical axis then looks along +y
+    [0.0, 1.0, 0.0]
+    """
+    return _rz(yaw_rad) @ _rx(gravity_rad[:, 0]) @ _ry(gravity_rad[:, 1]) @ G
+
+
+def _project(problem: BundleProblem, state: BundleState):
+    ci, pj = problem.obs_camera, problem.obs_point
+    Rz, Rx, Ry = _rz(state.yaw_rad), _rx(state.gravity_rad[:, 0]), _ry(state.gravity_rad[:, 1])
+    d = state.points[pj] - state.position[ci]
+    w = np.einsum("nji,nj->ni", Rz[ci], d)  # Rz^T d, level frame before gravity correction
+    m = np.einsum("nji,nj->ni", Rx[ci], w)  # Rx^T w
+    lvl = np.einsum("nji,nj->ni", Ry[ci], m)  # Ry^T m: the level frame of the camera
+    p = np.einsum("nji,nj->ni", problem.G[ci], lvl)  # G^T lvl: optical frame
+    return p, (Rz, Rx, Ry, w, m, lvl)
+
+
+def residuals(problem: BundleProblem, state: BundleState) -> np.ndarray:
+    """Reprojection residuals ``projected - observed``, (n, 2) px."""
+    p, _ = _project(problem, state)
+    K = problem.K[problem.obs_camera]
+    u = K[:, 0, 0] * p[:, 0] / p[:, 2] + K[:, 0, 2]
+    v = K[:, 1, 1] * p[:, 1] / p[:, 2] + K[:, 1, 2]
+    return np.stack([u, v], -1) - problem.obs_px
+
+
+def jacobian(problem: BundleProblem, state: BundleState) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic Jacobian blocks of ``residuals``.
+
+    Returns
+    -------
+    J_cam : (n, 2, 6) float64
+        Derivatives by the observing camera's ``(yaw, c_x, c_y, c_z, a, b)``.
+    J_point : (n, 2, 3) float64
+        Derivatives by the observed point's ``(X, Y, Z)``.
+    """
+    ci = problem.obs_camera
+    p, (Rz, Rx, Ry, w, m, lvl) = _project(problem, state)
+    K = problem.K[ci]
+    fx, fy = K[:, 0, 0], K[:, 1, 1]
+    iz = 1.0 / p[:, 2]
+    n = len(ci)
+    Jp = np.zeros((n, 2, 3))
+    Jp[:, 0, 0] = fx * iz
+    Jp[:, 0, 2] = -fx * p[:, 0] * iz**2
+    Jp[:, 1, 1] = fy * iz
+    Jp[:, 1, 2] = -fy * p[:, 1] * iz**2
+    Gt = np.swapaxes(problem.G[ci], 1, 2)
+    Rt = np.swapaxes(Rz[ci] @ Rx[ci] @ Ry[ci] @ problem.G[ci], 1, 2)  # R_cam_from_world
+    A = Jp @ Rt  # d r / d X
+    Ryt, Rxt = np.swapaxes(Ry[ci], 1, 2), np.swapaxes(Rx[ci], 1, 2)
+    # d w / d yaw = -e_z x w;  d m / d a = -e_x x m;  d lvl / d b = -e_y x lvl.
+    dw = np.stack([w[:, 1], -w[:, 0], np.zeros(n)], -1)
+    dm = np.stack([np.zeros(n), m[:, 2], -m[:, 1]], -1)
+    dl = np.stack([-lvl[:, 2], np.zeros(n), lvl[:, 0]], -1)
+    GtRyt = Gt @ Ryt
+    d_yaw = np.einsum("nij,nj->ni", GtRyt @ Rxt, dw)
+    d_a = np.einsum("nij,nj->ni", GtRyt, dm)
+    d_b = np.einsum("nij,nj->ni", Gt, dl)
+    J_cam = np.zeros((n, 2, CAM_PARAMS))
+    J_cam[:, :, 0] = np.einsum("nij,nj->ni", Jp, d_yaw)
+    J_cam[:, :, 1:4] = -A
+    J_cam[:, :, 4] = np.einsum("nij,nj->ni", Jp, d_a)
+    J_cam[:, :, 5] = np.einsum("nij,nj->ni", Jp, d_b)
+    return J_cam, A
+
+
+def _free_camera_mask(problem: BundleProblem, gauge: BundleGauge) -> np.ndarray:
+    free = np.ones((problem.num_cameras, CAM_PARAMS), bool)
+    free[:, 4:] = (np.asarray(problem.gravity_sigma_rad) > 0)[:, None]
+    free[np.bincount(problem.obs_camera, minlength=problem.num_cameras) == 0] = False
+    free[gauge.anchor, :4] = False
+    for i in gauge.fixed_yaw:
+        free[i, 0] = False
+    if gauge.scale_camera >= 0:
+        free[gauge.scale_camera, 1 + gauge.scale_axis] = False
+    return free
+
+
+def _robust_weights(r: np.ndarray, huber_px: float) -> tuple[np.ndarray, float]:
+    """Huber IRLS weight per observation and the robust cost ``sum rho / 2``."""
+    s2 = np.sum(r**2, axis=1)
+    if huber_px <= 0:
+        return np.ones(len(r)), 0.5 * float(np.sum(s2))
+    nrm = np.sqrt(s2)
+    inl = nrm <= huber_px
+    w = np.where(inl, 1.0, huber_px / np.maximum(nrm, 1e-300))
+    rho = np.where(inl, s2, 2.0 * huber_px * nrm - huber_px**2)
+    return w, 0.5 * float(np.sum(rho))
+
+
+def _prior(problem, state, options):
+    sig = np.asarray(problem.gravity_sigma_rad, float)
+    k = np.where(sig > 0, options.pixel_sigma_px / np.where(sig > 0, sig, 1.0), 0.0)
+    return k, 0.5 * float(np.sum((k[:, None] * state.gravity_rad) ** 2))
+
+
+def _cost(problem, state, options) -> float:
+    _, c = _robust_weights(residuals(problem, state), options.huber_px)
+    return c + _prior(problem, state, options)[1]
+
+
+def _normal_equations(problem, state, options, free):
+    """Camera Schur system of the reweighted Gauss-Newton step (points eliminated)."""
+    r = residuals(problem, state)
+    w, _ = _robust_weights(r, options.huber_px)
+    Jc, Jx = jacobian(problem, state)
+    N, M = problem.num_cameras, len(state.points)
+    ci, pj = problem.obs_camera, problem.obs_point
+    Wr = w[:, None] * r
+    JcT = np.swapaxes(Jc, 1, 2) * w[:, None, None]
+    Hcc_o = JcT @ Jc  # (n, 6, 6)
+    Hcp_o = JcT @ Jx  # (n, 6, 3)
+    Hpp = scatter_add(pj, (np.swapaxes(Jx, 1, 2) * w[:, None, None]) @ Jx, M)
+    gc_o = np.einsum("nki,nk->ni", Jc, Wr)
+    gp = scatter_add(pj, np.einsum("nki,nk->ni", Jx, Wr), M)
+    Hcc = scatter_add(ci, Hcc_o, N)
+    gc = scatter_add(ci, gc_o, N)
+    k, _ = _prior(problem, state, options)
+    Hcc[:, 4, 4] += k**2
+    Hcc[:, 5, 5] += k**2
+    gc[:, 4:] += (k**2)[:, None] * state.gravity_rad
+    return Hcc, Hcp_o, Hpp, gc, gp
+
+
+def _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs):
+    """Solve the damped system; return camera and point steps (and S, for covariance).
+
+    Levenberg-Marquardt damping multiplies the diagonals of both blocks by ``1 + lam``;
+    the points are eliminated exactly (``pipeline.refine.schur``).
+    """
+    N = problem.num_cameras
+    ci, pj = problem.obs_camera, problem.obs_point
+    eye3 = np.eye(3)
+    Hpp_d = Hpp + lam * (np.einsum("mii->mi", Hpp)[:, :, None] * eye3 + 1e-12 * eye3)
+    Hpp_inv = np.linalg.inv(Hpp_d)
+    diag = Hcc.copy()
+    diag[:, np.arange(CAM_PARAMS), np.arange(CAM_PARAMS)] *= 1.0 + lam
+    B = Hcp_o @ Hpp_inv[pj]  # Hcp Hpp^-1, (n, 6, 3)
+    rhs = (-gc + scatter_add(ci, np.einsum("nij,nj->ni", B, gp[pj]), N)).reshape(-1)
+    S = rcs.matrix(diag, Hcp_o, Hpp_inv)
+    dc6 = rcs.solve(S, rhs, free.reshape(-1)).reshape(N, CAM_PARAMS)
+    # dp = -Hpp^-1 (gp + Hpc dc)
+    t = gp + scatter_add(pj, np.einsum("nji,nj->ni", Hcp_o, dc6[ci]), len(Hpp))
+    dp = -np.einsum("mij,mj->mi", Hpp_inv, t)
+    return dc6, dp, S
+
+
+def _apply(state: BundleState, dc6, dp) -> BundleState:
+    return BundleState(
+        yaw_rad=state.yaw_rad + dc6[:, 0],
+        position=state.position + dc6[:, 1:4],
+        gravity_rad=state.gravity_rad + dc6[:, 4:],
+        points=state.points + dp,
+    )
+
+
+def solve_bundle(
+    problem: BundleProblem,
+    state: BundleState,
+    gauge: BundleGauge,
+    options: BundleOptions = BundleOptions(),
+) -> BundleResult:
+    """Levenberg-Marquardt on the robust reprojection cost (module docstring).
+
+    Parameters
+    ----------
+    problem : BundleProblem
+    state : BundleState
+        Start; its anchor yaw/position and the ``scale_camera`` coordinate are kept.
+    gauge : BundleGauge
+    options : BundleOptions
+
+    Returns
+    -------
+    BundleResult
+    """
+    free = _free_camera_mask(problem, gauge)
+    rcs = ReducedCameraSystem(
+        problem.obs_camera, problem.obs_point, problem.num_cameras, len(state.points), CAM_PARAMS, 3
+    )
+    cost0 = cost = _cost(problem, state, options)
+    lam = 1e-4
+    it = 0
+    converged = False
+    message = "maximum iterations reached"
+    while it < options.max_iterations:
+        it += 1
+        Hcc, Hcp_o, Hpp, gc, gp = _normal_equations(problem, state, options, free)
+        accepted = False
+        for _ in range(12):
+            dc6, dp, _ = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs)
+            trial = _apply(state, dc6, dp)
+            c_new = _cost(problem, trial, options)
+            if np.isfinite(c_new) and c_new <= cost:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            converged = True
+            message = "no decreasing step (at a minimum to rounding)"
+            break
+        step = max(np.max(np.abs(dc6)), np.max(np.abs(dp), initial=0.0))
+        scale = max(np.max(np.abs(state.position)), np.max(np.abs(state.points), initial=0.0), 1.0)
+        dec = (cost - c_new) / max(cost, 1e-300)
+        state, cost = trial, c_new
+        lam = max(lam / 10.0, 1e-12)
+        if dec < options.tolerance and step < options.tolerance * scale + 1e-12:
+            converged = True
+            message = "converged"
+            break
+        if dec < options.cost_tolerance:
+            converged = True
+            message = "converged (cost)"
+            break
+    sigma = _yaw_sigma(problem, state, options, free, rcs)
+    return BundleResult(state, cost0, cost, it, converged, sigma, message)
+
+
+def _yaw_sigma(problem, state, options, free, rcs) -> np.ndarray:
+    Hcc, Hcp_o, Hpp, gc, gp = _normal_equations(problem, state, options, free)
+    _, _, S = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, 0.0, rcs)
+    out = np.zeros(problem.num_cameras)
+    fr = free.reshape(-1)
+    yaw_idx = np.flatnonzero(fr & (np.arange(fr.size) % CAM_PARAMS == 0))
+    if yaw_idx.size == 0:
+        return out
+    r = residuals(problem, state)
+    w, _ = _robust_weights(r, options.huber_px)
+    dof = max(2 * len(r) - int(free.sum()) - 3 * len(state.points), 1)
+    s2 = float(np.sum(w[:, None] * r**2)) / dof
+    d = np.clip(rcs.inverse_diagonal(S, fr, yaw_idx), 0.0, None)
+    out[yaw_idx // CAM_PARAMS] = np.sqrt(s2 * d)
+    return out

@@ -1,0 +1,124 @@
+"""The reduced camera system of a bundle problem, sparse (points eliminated exactly).
+
+A Gauss-Newton system over cameras ``c`` (``b_c`` parameters each) and points ``p``
+(``b_p`` each) whose point block is block-diagonal,
+
+    [ U    W ] [dc]   [g_c]
+    [ W^T  V ] [dp] = [g_p],     V = blockdiag(V_j),
+
+is solved by the Schur complement ``S = U - W V^-1 W^T`` (Triggs et al., *Bundle
+Adjustment - A Modern Synthesis*, 2000, Sec. 6.1; the "reduced camera system"):
+``S dc = g_c - W V^-1 g_p``, then ``dp = V^-1 (g_p - W^T dc)``. Here ``W`` is a
+``scipy.sparse`` BSR matrix with one ``b_c x b_p`` block per observation (a camera sees
+a point at most once), so building ``S`` is two sparse products in compiled code and
+its memory grows with the camera pairs that share points, not with ``N^2``. The system
+is solved densely (Cholesky) up to ``dense_max`` free parameters, else by a sparse LU
+(SuperLU).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = ["ReducedCameraSystem"]
+
+
+class ReducedCameraSystem:
+    """The structure of ``W`` for fixed observations, reused across iterations.
+
+    Parameters
+    ----------
+    obs_camera, obs_point : (n,) int
+        Camera and point of each observation (no camera-point pair twice).
+    num_cameras, num_points : int
+    camera_block, point_block : int
+        Parameters per camera (``b_c``) and per point (``b_p``).
+    dense_max : int
+        Largest number of free camera parameters solved densely.
+
+    Examples
+    --------
+    One camera parameter, one point parameter, two observations of one point: the
+    reduced system of ``U = 2 I``, ``W = [1, 1]^T``, ``V = 2`` is ``2 I - 0.5``.
+
+    >>> rcs = ReducedCameraSystem(np.array([0, 1]), np.array([0, 0]), 2, 1, 1, 1)
+    >>> S = rcs.matrix(np.full((2, 1, 1), 2.0), np.ones((2, 1, 1)), np.full((1, 1, 1), 0.5))
+    >>> S.toarray().tolist()
+    [[1.5, -0.5], [-0.5, 1.5]]
+    """
+
+    def __init__(
+        self,
+        obs_camera: np.ndarray,
+        obs_point: np.ndarray,
+        num_cameras: int,
+        num_points: int,
+        camera_block: int,
+        point_block: int,
+        dense_max: int = 2000,
+    ):
+        ci = np.asarray(obs_camera, np.int64)
+        pj = np.asarray(obs_point, np.int64)
+        self.order = np.argsort(ci, kind="stable")
+        self.indices = pj[self.order]
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ci, minlength=num_cameras))])
+        self.N, self.M = int(num_cameras), int(num_points)
+        self.bc, self.bp = int(camera_block), int(point_block)
+        self.dense_max = int(dense_max)
+
+    def W(self, H_cp_obs: np.ndarray) -> sp.bsr_matrix:
+        """``W`` (``N b_c x M b_p``) from one ``(b_c, b_p)`` block per observation."""
+        return sp.bsr_matrix(
+            (np.ascontiguousarray(H_cp_obs[self.order]), self.indices, self.indptr),
+            shape=(self.N * self.bc, self.M * self.bp),
+        )
+
+    def _blockdiag(self, blocks: np.ndarray, n: int, b: int) -> sp.bsr_matrix:
+        return sp.bsr_matrix(
+            (np.ascontiguousarray(blocks), np.arange(n), np.arange(n + 1)), shape=(n * b, n * b)
+        )
+
+    def matrix(self, U: np.ndarray, H_cp_obs: np.ndarray, V_inv: np.ndarray) -> sp.csr_matrix:
+        """``S = U - W V^-1 W^T`` (CSR), ``U`` (N, b_c, b_c), ``V_inv`` (M, b_p, b_p)."""
+        W = self.W(H_cp_obs).tocsr()
+        WV = W @ self._blockdiag(V_inv, self.M, self.bp).tocsr()
+        return (self._blockdiag(U, self.N, self.bc).tocsr() - WV @ W.T).tocsr()
+
+    def solve(self, S: sp.csr_matrix, rhs: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """``S_ff x_f = rhs_f`` over the free parameters (``free``: (N b_c,) bool); 0 elsewhere."""
+        x = np.zeros(len(rhs))
+        idx = np.flatnonzero(free)
+        if idx.size == 0:
+            return x
+        Sf = S[idx][:, idx]
+        if idx.size <= self.dense_max:
+            A = Sf.toarray()
+            try:
+                x[idx] = scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), rhs[idx])
+            except (np.linalg.LinAlgError, ValueError):
+                x[idx] = np.linalg.lstsq(A, rhs[idx], rcond=None)[0]
+            return x
+        x[idx] = spla.splu(Sf.tocsc()).solve(rhs[idx])
+        return x
+
+    def inverse_diagonal(self, S: sp.csr_matrix, free: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """Diagonal of ``S_ff^-1`` at the free parameters ``which`` (indices into N b_c)."""
+        idx = np.flatnonzero(free)
+        pos = np.searchsorted(idx, which)
+        Sf = S[idx][:, idx]
+        if idx.size <= self.dense_max:
+            A = Sf.toarray()
+            try:
+                cf = scipy.linalg.cho_factor(A)
+                E = np.zeros((idx.size, len(pos)))
+                E[pos, np.arange(len(pos))] = 1.0
+                return np.einsum("ij,ij->j", E, scipy.linalg.cho_solve(cf, E))
+            except (np.linalg.LinAlgError, ValueError):
+                return np.diag(np.linalg.pinv(A))[pos]
+        lu = spla.splu(Sf.tocsc())
+        E = np.zeros((idx.size, len(pos)))
+        E[pos, np.arange(len(pos))] = 1.0
+        return np.einsum("ij,ij->j", E, lu.solve(E))

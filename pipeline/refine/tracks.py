@@ -1,0 +1,125 @@
+"""Feature tracks across three and more views from the verified pair inliers.
+
+A track is a connected component of the graph whose nodes are ``(image, keypoint)`` and
+whose edges are the inlier matches of the verified pairs (union-find, here
+``scipy.sparse.csgraph.connected_components``). A component that holds two keypoints of
+the same image is contradictory (some match in it is wrong) and is dropped whole, as
+COLMAP's correspondence graph drops such tracks before triangulation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+__all__ = ["PairMatches", "Tracks", "build_tracks"]
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """The inlier matches of one verified pair.
+
+    Attributes
+    ----------
+    camera_a, camera_b : int
+        Camera indices (0..N-1).
+    keypoints_a, keypoints_b : (K,) int
+        Keypoint indices into each camera's keypoint array; row k is one match.
+    """
+
+    camera_a: int
+    camera_b: int
+    keypoints_a: np.ndarray
+    keypoints_b: np.ndarray
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Observations grouped into tracks (one 3D point each).
+
+    Attributes
+    ----------
+    camera : (n,) int64
+        Camera of each observation.
+    keypoint : (n,) int64
+        Keypoint index (into that camera's keypoints) of each observation.
+    track : (n,) int64
+        Track of each observation, 0..num_tracks-1; observations sorted by track.
+    num_tracks : int
+    num_dropped_inconsistent : int
+        Tracks dropped because they held two keypoints of one image.
+    """
+
+    camera: np.ndarray
+    keypoint: np.ndarray
+    track: np.ndarray
+    num_tracks: int
+    num_dropped_inconsistent: int
+
+    @property
+    def num_observations(self) -> int:
+        return int(len(self.camera))
+
+    def track_lengths(self) -> np.ndarray:
+        """Observations per track, (num_tracks,) int64."""
+        return np.bincount(self.track, minlength=self.num_tracks)
+
+
+def build_tracks(pairs: list[PairMatches], num_keypoints: np.ndarray) -> Tracks:
+    """Union-find over ``(image, keypoint)`` of the matches of ``pairs``.
+
+    Parameters
+    ----------
+    pairs : list of PairMatches
+    num_keypoints : (N,) int
+        Keypoints per camera (node ids are ``offset[camera] + keypoint``).
+
+    Returns
+    -------
+    Tracks
+        Tracks of 2 or more observations, each from distinct cameras.
+
+    Examples
+    --------
+    >>> p = [PairMatches(0, 1, np.array([0, 1]), np.array([5, 6])),
+    ...      PairMatches(1, 2, np.array([5]), np.array([2]))]
+    >>> t = build_tracks(p, np.array([2, 7, 3]))
+    >>> t.num_tracks, t.track_lengths().tolist(), t.camera.tolist()
+    (2, [3, 2], [0, 1, 2, 0, 1])
+    """
+    num_keypoints = np.asarray(num_keypoints, np.int64)
+    offset = np.concatenate([[0], np.cumsum(num_keypoints)])
+    n_nodes = int(offset[-1])
+    if not pairs or n_nodes == 0:
+        e = np.zeros(0, np.int64)
+        return Tracks(e, e, e, 0, 0)
+    ia = np.concatenate([offset[p.camera_a] + np.asarray(p.keypoints_a, np.int64) for p in pairs])
+    ib = np.concatenate([offset[p.camera_b] + np.asarray(p.keypoints_b, np.int64) for p in pairs])
+    adj = sp.coo_matrix((np.ones(len(ia), np.int8), (ia, ib)), shape=(n_nodes, n_nodes)).tocsr()
+    _, label = connected_components(adj, directed=False)
+    used = np.zeros(n_nodes, bool)
+    used[ia] = True
+    used[ib] = True
+    nodes = np.flatnonzero(used)
+    cam = np.searchsorted(offset, nodes, side="right") - 1
+    kp = nodes - offset[cam]
+    lab = label[nodes]
+    # Contradictory components: a camera appears twice.
+    order = np.lexsort((cam, lab))
+    lab_s, cam_s = lab[order], cam[order]
+    dup = (lab_s[1:] == lab_s[:-1]) & (cam_s[1:] == cam_s[:-1])
+    bad = np.unique(lab_s[1:][dup])
+    keep = ~np.isin(lab, bad)
+    lab, cam, kp = lab[keep], cam[keep], kp[keep]
+    uniq, track = np.unique(lab, return_inverse=True)
+    order = np.lexsort((cam, track))
+    return Tracks(
+        camera=cam[order].astype(np.int64),
+        keypoint=kp[order].astype(np.int64),
+        track=track[order].astype(np.int64),
+        num_tracks=int(len(uniq)),
+        num_dropped_inconsistent=int(len(bad)),
+    )

@@ -1,0 +1,356 @@
+"""Stage ``refine``: multi-view refinement of the SO(2) estimate (``pipeline.refine``).
+
+Reads the edges the estimate kept (``EstimateOutput.kept``), their matches (store) and
+two-view poses (``TwoViewOutput``); the inliers of each pair are the matches within
+``refine.inlier_threshold_px`` Sampson distance of its pose. Per component of the
+estimate, ``pipeline.refine.network.refine_component`` builds tracks, places the cameras
+and runs the gravity-constrained bundle adjustment. Writes ``OUT/refine.json``
+(:class:`~pipeline.stages.records.RefineOutput`: per camera the two-step and refined
+yaw, sigma, position; per component what was decided), ``OUT/colmap/`` (COLMAP text
+model of the largest refined component) and ``OUT/reports/refine.json``. Resumable:
+``refine.json`` carries the key of its inputs, and a rerun with the same key keeps it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from pipeline.config import RefineConfig, to_mapping
+from pipeline.errors import InputError
+from pipeline.frontend.features import undistort_points
+from pipeline.frontend.store import Store, settings_key
+from pipeline.io.colmap import colmap_text_files
+from pipeline.io.work_files import load_work_file, save_work_file
+from pipeline.refine.bundle import world_from_cam
+from pipeline.refine.network import RefineOptions, refine_component
+from pipeline.refine.tracks import PairMatches, build_tracks
+from pipeline.scene.cameras import CameraSet
+from pipeline.stages.common import finish_stage, load_features, stage_clock
+from pipeline.stages.records import (
+    EstimateOutput,
+    FeaturesOutput,
+    PairsOutput,
+    RefinedCamera,
+    RefinedComponent,
+    RefineGround,
+    RefineOutput,
+    RefineTracks,
+    TwoViewOutput,
+)
+from pipeline.stages.workdir import WorkDir
+from pipeline.two_view.epipolar import (
+    essential_from_pose,
+    fundamental_from_essential,
+    homogeneous,
+    sampson_error_px,
+)
+
+__all__ = ["refine_options", "run_refine"]
+
+logger = logging.getLogger(__name__)
+
+#: Bumped when the refinement's code changes what it computes (part of the stage key).
+_CODE_VERSION = 2
+
+
+def refine_options(config: RefineConfig) -> RefineOptions:
+    """The thresholds of ``refine_component`` from the config section."""
+    return RefineOptions(
+        min_triangulation_angle_deg=config.min_triangulation_angle_deg,
+        max_reprojection_px=config.max_reprojection_px,
+        huber_px=config.huber_px,
+        pixel_sigma_px=config.pixel_sigma_px,
+        max_iterations=config.max_iterations,
+        min_tracks=config.min_tracks,
+        min_camera_observations=config.min_camera_observations,
+        max_yaw_change_deg=config.max_yaw_change_deg,
+        ground_tolerance=config.ground_tolerance,
+    )
+
+
+def _f(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def _two_step_only(estimate: EstimateOutput, reason: str) -> RefineOutput:
+    net = estimate.network
+    std = net.yaw_std_rad
+    cams = tuple(
+        RefinedCamera(
+            id=cid,
+            yaw_two_step_rad=_f(net.yaw_rad[i]),
+            yaw_rad=_f(net.yaw_rad[i]),
+            yaw_sigma_rad=None if std is None else _f(std[i]),
+            yaw_refined=False,
+            position_m=None,
+            num_observations=0,
+            reason=reason,
+        )
+        for i, cid in enumerate(estimate.graph.camera_ids)
+    )
+    return RefineOutput(method="none", positions_metric=False, cameras=cams, reason=reason)
+
+
+def run_refine(
+    workdir: WorkDir,
+    config: RefineConfig,
+    cams: CameraSet,
+    features: FeaturesOutput,
+    pairs: PairsOutput,
+    two_view: TwoViewOutput,
+    estimate: EstimateOutput,
+) -> RefineOutput:
+    """Stage 6: tracks, known-rotation positions, gravity-constrained bundle adjustment.
+
+    Parameters
+    ----------
+    workdir : WorkDir
+    config : RefineConfig
+    cams : CameraSet
+    features, pairs, two_view, estimate
+        The records of the earlier stages: keypoints (store keys), matches (store
+        keys), two-view poses, and the SO(2) estimate with the edges it kept.
+
+    Returns
+    -------
+    RefineOutput
+        Also written to ``OUT/refine.json``.
+    """
+    t0 = stage_clock()
+    if config.method == "none":
+        out = _two_step_only(estimate, "refine.method = none: two-step yaw kept")
+        save_work_file(workdir, out)
+        finish_stage(workdir, "refine", t0, {"method": "none", "decisions": ["skipped"]})
+        return out
+    tv = {(p.a, p.b): p for p in two_view.pairs}
+    mk = {(p.a, p.b): p.matches_key for p in pairs.pairs}
+    kept = estimate.kept
+    net = estimate.network
+    key = settings_key(
+        "refine",
+        code=_CODE_VERSION,
+        refine=to_mapping(config),
+        features=[f.features_key for f in features.cameras],
+        edges=[(k.a, k.b, mk[(k.a, k.b)]) for k in kept],
+        poses=[[*tv[(k.a, k.b)].R_u_from_v, tv[(k.a, k.b)].t_u_from_v] for k in kept],
+        yaws=[_f(y) for y in net.yaw_rad],
+        K=[c.K for c in cams.cameras],
+        G=[c.R_level_from_cam for c in cams.cameras],
+        gravity_sigma=[c.gravity_sigma_rad for c in cams.cameras],
+        height=[c.height_m for c in cams.cameras],
+    )
+    if workdir.json_exists("refine"):
+        old = load_work_file(workdir, "refine")
+        if old.key == key:
+            logger.info("refine: inputs unchanged, kept %s", workdir.path("refine"))
+            finish_stage(
+                workdir,
+                "refine",
+                t0,
+                {"method": config.method, "from_store": True, "decisions": []},
+            )
+            return old
+    N = len(cams.cameras)
+    with Store(workdir.store_path) as store:
+        feats = load_features(features, store)
+        undist: dict[int, np.ndarray] = {}
+
+        def pts(i):
+            if i not in undist:
+                c = cams.cameras[i]
+                undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
+            return undist[i]
+
+        pm = []
+        n_inl = 0
+        for k in kept:
+            a, b = k.a, k.b
+            m = store.get_matches(mk[(a, b)])
+            if m is None:
+                raise InputError(
+                    f"matches of pair {k.source}-{k.target} are missing from "
+                    f"{store.path}: rerun or use --force"
+                )
+            rec = tv[(a, b)]
+            E = essential_from_pose(np.array(rec.R_u_from_v), np.array(rec.t_u_from_v))
+            F = fundamental_from_essential(E, cams.cameras[a].K, cams.cameras[b].K)
+            e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
+            inl = np.abs(e) <= config.inlier_threshold_px
+            n_inl += int(inl.sum())
+            pm.append(PairMatches(a, b, m[inl, 0], m[inl, 1]))
+    num_kp = np.array([0 if f is None else len(f.keypoints_px) for f in feats])
+    tracks = build_tracks(pm, num_kp)
+    obs_px = np.zeros((tracks.num_observations, 2))
+    for i in np.unique(tracks.camera):
+        s = tracks.camera == i
+        obs_px[s] = pts(int(i))[tracks.keypoint[s]]
+    raw_kp = [None if f is None else f.keypoints_px for f in feats]
+    K = np.stack([c.K for c in cams.cameras])
+    G = np.stack([c.R_level_from_cam for c in cams.cameras])
+    gsig = np.array([c.gravity_sigma_rad for c in cams.cameras])
+    hm = np.array([np.nan if c.height_m is None else c.height_m for c in cams.cameras])
+    yaw_ts = np.asarray(net.yaw_rad, np.float64)
+    estimated = np.array([s == "estimated" for s in estimate.camera_status])
+    comp_of = np.where(estimated, np.asarray(net.component), -1)
+    yaw = yaw_ts.copy()
+    std = net.yaw_std_rad
+    sig = np.full(N, np.nan) if std is None else np.asarray(std, np.float64).copy()
+    refined = np.zeros(N, bool)
+    pos = np.full((N, 3), np.nan)
+    n_obs = np.zeros(N, np.int64)
+    comps, decisions, best = [], [], None
+    opts = refine_options(config)
+    metric_all = True
+    for c_id in range(net.num_components):
+        members = comp_of == c_id
+        if members.sum() < 2:
+            continue
+        anchor = int(net.component_anchor[c_id])
+        anchor_id = cams.ids[anchor]
+        r = refine_component(
+            K, G, gsig, hm, yaw_ts, members, anchor,
+            tracks.camera, tracks.track, tracks.keypoint, obs_px, opts,
+        )  # fmt: skip
+        ground = None
+        if r.ground is not None:
+            g = r.ground
+            ground = RefineGround(
+                num_points=int(g.num_ground_points),
+                scale_m_per_unit=_f(g.scale),
+                height_rel_rms=_f(g.height_rel_rms),
+                height_rel_max=_f(g.height_rel_max),
+                num_heights=int(g.num_heights),
+            )
+        comps.append(
+            RefinedComponent(
+                id=c_id,
+                anchor=anchor_id,
+                accepted=bool(r.accepted),
+                reason=r.reason,
+                num_tracks=int(r.num_tracks),
+                num_points=int(r.num_points),
+                num_observations=int(len(r.obs_camera)),
+                cost_two_step_px2=_f(r.cost_two_step),
+                cost_refined_px2=_f(r.cost_refined),
+                reprojection_rms_two_step_px=_f(r.rms_two_step_px),
+                reprojection_rms_refined_px=_f(r.rms_refined_px),
+                iterations=int(r.iterations),
+                positions_metric=bool(r.metric),
+                notes=tuple(r.notes),
+                ground=ground,
+            )
+        )
+        if not r.accepted:
+            decisions.append(
+                f"component {c_id} (anchor {anchor_id}): refinement rejected: {r.reason}; "
+                "two-step yaws kept"
+            )
+            metric_all = False
+            continue
+        decisions += [f"component {c_id}: {n}" for n in r.notes]
+        metric_all &= r.metric
+        yaw[members] = r.yaw_rad[members]
+        sig[r.yaw_refined] = r.yaw_sigma_rad[r.yaw_refined]
+        sig[anchor] = 0.0
+        refined |= r.yaw_refined
+        pos[members] = r.position_m[members]
+        n_obs += np.where(members, r.num_observations, 0)
+        if best is None or members.sum() > best[0].sum():
+            best = (members, r)
+    out_cams = []
+    for i, cid in enumerate(cams.ids):
+        ok = bool(estimated[i]) and np.isfinite(yaw[i])
+        reason = ""
+        if not estimated[i]:
+            reason = "not estimated by the SO(2) stage"
+        elif not refined[i]:
+            reason = (
+                "anchor: yaw held"
+                if i in set(net.component_anchor.tolist())
+                else "two-step yaw kept (rejected component or too few observations)"
+            )
+        out_cams.append(
+            RefinedCamera(
+                id=cid,
+                yaw_two_step_rad=_f(yaw_ts[i]) if estimated[i] else None,
+                yaw_rad=float(math.remainder(yaw[i], 2 * math.pi)) if ok else None,
+                yaw_sigma_rad=_f(sig[i]) if ok else None,
+                yaw_refined=bool(refined[i]),
+                position_m=tuple(float(x) for x in pos[i]) if np.all(np.isfinite(pos[i])) else None,
+                num_observations=int(n_obs[i]),
+                reason=reason,
+            )
+        )
+    colmap = None
+    if config.colmap_export and best is not None:
+        _export_colmap(workdir, cams, best, raw_kp)
+        colmap = str(workdir.colmap_dir)
+    out = RefineOutput(
+        method=config.method,
+        positions_metric=bool(metric_all and best is not None),
+        cameras=tuple(out_cams),
+        components=tuple(comps),
+        tracks=RefineTracks(
+            num_inlier_matches=n_inl,
+            num_tracks=int(tracks.num_tracks),
+            num_observations=int(tracks.num_observations),
+            num_dropped_inconsistent=int(tracks.num_dropped_inconsistent),
+        ),
+        colmap=colmap,
+        key=key,
+    )
+    save_work_file(workdir, out)
+    n_ref = int(refined.sum())
+    finish_stage(
+        workdir,
+        "refine",
+        t0,
+        {
+            "method": config.method,
+            "num_refined": n_ref,
+            "num_tracks": int(tracks.num_tracks),
+            "components": [
+                {
+                    "id": c.id,
+                    "accepted": c.accepted,
+                    "iterations": c.iterations,
+                    "reprojection_rms_refined_px": c.reprojection_rms_refined_px,
+                }
+                for c in comps
+            ],
+            "decisions": decisions,
+        },
+    )
+    logger.info(
+        "refine: %d cameras refined from %d tracks; %s",
+        n_ref,
+        tracks.num_tracks,
+        "; ".join(decisions) if decisions else "no rejection",
+    )
+    return out
+
+
+def _export_colmap(workdir: WorkDir, cams: CameraSet, best, raw_kp) -> None:
+    """``OUT/colmap/*.txt`` of the largest refined component (through the work folder)."""
+    members, r = best
+    idx = np.flatnonzero(members & np.all(np.isfinite(r.position_m), axis=1))
+    new = -np.ones(len(members), np.int64)
+    new[idx] = np.arange(len(idx))
+    keep = new[r.obs_camera] >= 0
+    G = np.stack([c.R_level_from_cam for c in cams.cameras])
+    R = world_from_cam(np.nan_to_num(r.yaw_rad), r.gravity_rad, G)
+    files = colmap_text_files(
+        [cams.cameras[i] for i in idx],
+        R[idx],
+        r.position_m[idx],
+        [raw_kp[i] for i in idx],
+        r.points_m,
+        new[r.obs_camera[keep]],
+        r.obs_point[keep],
+        r.obs_keypoint[keep],
+    )
+    for name, text in files.items():
+        workdir.save_colmap_text(name, text)

@@ -1,0 +1,121 @@
+"""Tests of pipeline/refine/bundle.py, after PoseLib's solver tests: zero residual at the
+truth, the analytic Jacobian against central differences, convergence from a perturbed
+start, and the gauge (anchor yaw and position, one coordinate of a second camera) held."""
+
+import numpy as np
+import pytest
+
+from pipeline.refine.bundle import (
+    BundleGauge,
+    BundleOptions,
+    BundleState,
+    jacobian,
+    residuals,
+    solve_bundle,
+    world_from_cam,
+)
+from tests.pipeline.refine.synthetic import scene
+
+
+def _perturbed(truth, rng, gauge):
+    N = len(truth.yaw_rad)
+    yaw = truth.yaw_rad + rng.normal(0, 0.01, N)
+    pos = truth.position + rng.normal(0, 0.05, (N, 3))
+    yaw[gauge.anchor] = truth.yaw_rad[gauge.anchor]
+    pos[gauge.anchor] = truth.position[gauge.anchor]
+    pos[gauge.scale_camera, gauge.scale_axis] = truth.position[gauge.scale_camera, gauge.scale_axis]
+    return BundleState(
+        yaw, pos, truth.gravity_rad.copy(), truth.points + rng.normal(0, 0.05, truth.points.shape)
+    )
+
+
+def test_convention_yaw_turns_the_optical_axis_counter_clockwise():
+    G = np.array([[[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]])
+    R = world_from_cam(np.array([0.3]), np.zeros((1, 2)), G)
+    axis = R[0] @ [0.0, 0.0, 1.0]
+    assert np.allclose(axis, [np.cos(0.3), np.sin(0.3), 0.0], atol=1e-15)
+
+
+def test_zero_residual_at_the_truth():
+    problem, truth, _ = scene(seed=0)
+    assert np.abs(residuals(problem, truth)).max() < 1e-9
+
+
+@pytest.mark.parametrize("gravity", [0.0, 0.02])
+def test_analytic_jacobian_matches_central_differences(gravity):
+    problem, truth, _ = scene(seed=1)
+    st = BundleState(truth.yaw_rad, truth.position, truth.gravity_rad + gravity, truth.points)
+    Jc, Jx = jacobian(problem, st)
+    h = 1e-6
+    for cam in (0, 4):
+        sel = problem.obs_camera == cam
+        for k in range(6):
+
+            def moved(step, k=k, cam=cam):
+                y, c, g = st.yaw_rad.copy(), st.position.copy(), st.gravity_rad.copy()
+                if k == 0:
+                    y[cam] += step
+                elif k < 4:
+                    c[cam, k - 1] += step
+                else:
+                    g[cam, k - 4] += step
+                return residuals(problem, BundleState(y, c, g, st.points))
+
+            fd = (moved(h) - moved(-h)) / (2 * h)
+            # central differences are exact to ~1e-7 px here (h^2 * third derivative)
+            assert np.abs(fd[sel] - Jc[sel, :, k]).max() < 1e-5 * max(1.0, np.abs(fd[sel]).max())
+    j = problem.obs_point[0]
+    sel = problem.obs_point == j
+    for k in range(3):
+        X = st.points.copy()
+        X[j, k] += h
+        rp = residuals(problem, BundleState(st.yaw_rad, st.position, st.gravity_rad, X))
+        X[j, k] -= 2 * h
+        rm = residuals(problem, BundleState(st.yaw_rad, st.position, st.gravity_rad, X))
+        fd = (rp - rm) / (2 * h)
+        assert np.abs(fd[sel] - Jx[sel, :, k]).max() < 1e-5 * max(1.0, np.abs(fd[sel]).max())
+
+
+def test_converges_from_a_perturbed_start_and_holds_the_gauge():
+    problem, truth, _ = scene(seed=2)
+    gauge = BundleGauge(anchor=0, scale_camera=8, scale_axis=0)
+    start = _perturbed(truth, np.random.default_rng(3), gauge)
+    res = solve_bundle(problem, start, gauge, BundleOptions(huber_px=0.0))
+    assert res.converged
+    assert res.initial_cost > 1e3 and res.cost < 1e-12
+    # exact recovery without noise: the gauge fixes everything, so the truth is the solution
+    assert np.abs(res.state.yaw_rad - truth.yaw_rad).max() < 1e-9
+    assert np.abs(res.state.position - truth.position).max() < 1e-8
+    # the gauge parameters never moved
+    assert res.state.yaw_rad[0] == start.yaw_rad[0]
+    assert np.array_equal(res.state.position[0], start.position[0])
+    assert res.state.position[8, 0] == start.position[8, 0]
+    assert res.yaw_sigma_rad[0] == 0.0
+
+
+@pytest.mark.slow
+def test_yaw_sigma_matches_the_scatter_under_pixel_noise():
+    # 1 px noise; the covariance's yaw sigma against the RMS error over 12 scenes: a
+    # first-order estimate from 12 samples, so a factor-2 band (the sample RMS alone
+    # scatters by ~20 % at 12 samples).
+    errs, sig = [], []
+    for seed in range(12):
+        problem, truth, _ = scene(seed=100 + seed, noise_px=1.0, n_points=250)
+        gauge = BundleGauge(0, 8, 0)
+        res = solve_bundle(problem, truth, gauge, BundleOptions(huber_px=0.0))
+        errs.append(res.state.yaw_rad[4] - truth.yaw_rad[4])
+        sig.append(res.yaw_sigma_rad[4])
+    ratio = np.sqrt(np.mean(np.square(errs))) / np.mean(sig)
+    assert 0.5 < ratio < 2.0
+
+
+def test_gravity_is_refined_under_its_prior():
+    problem, truth, _ = scene(seed=4, gravity_sigma_rad=np.radians(0.5))
+    # the truth has gravity corrections 0; start the gravity 0.3 deg off: the data pull it back
+    gauge = BundleGauge(0, 8, 0)
+    st = BundleState(
+        truth.yaw_rad, truth.position, truth.gravity_rad + np.radians(0.3), truth.points
+    )
+    res = solve_bundle(problem, st, gauge, BundleOptions(huber_px=0.0))
+    assert np.abs(res.state.gravity_rad).max() < np.radians(0.01)
+    assert np.abs(res.state.yaw_rad - truth.yaw_rad).max() < np.radians(0.01)

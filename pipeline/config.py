@@ -366,7 +366,7 @@ class RefineConfig(_CheckedSection):
     max_reprojection_px: float = ranged(4.0, gt=0)
     huber_px: float = ranged(1.0, ge=0)  # Huber threshold of the robust loss (px; 0: squares)
     pixel_sigma_px: float = ranged(1.0, gt=0)  # pixel noise assumed by the gravity prior (px)
-    max_iterations: int = ranged(50, ge=1)  # Levenberg-Marquardt iterations (count)
+    max_iterations: int = ranged(15, ge=1)  # Levenberg-Marquardt iterations (count)
     min_tracks: int = ranged(20, ge=1)  # fewer usable tracks in a component: rejected (count)
     # A camera with fewer observations keeps its two-step yaw (count).
     min_camera_observations: int = ranged(20, ge=0)
@@ -374,6 +374,15 @@ class RefineConfig(_CheckedSection):
     max_yaw_change_deg: float = ranged(5.0, gt=0, le=180)
     # Half-width of the ground layer, as a fraction of the camera height (dimensionless).
     ground_tolerance: float = ranged(0.01, gt=0, lt=1)
+    # Levenberg-Marquardt iterations of the screening adjustments: with the two-step yaws
+    # held (outliers, the two-step figures) and the first full one before the second
+    # outlier pass (count).
+    screening_iterations: int = ranged(5, ge=1)
+    # After a first full adjustment, adjust again with Huber at this many robust sigmas of
+    # the residuals (median of the norms / sqrt(2 ln 2)), if tighter than huber_px (0: one
+    # adjustment at huber_px) (dimensionless).
+    final_huber_sigmas: float = ranged(1.5, ge=0)
+    blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
 
 

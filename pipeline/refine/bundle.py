@@ -30,6 +30,7 @@ each observation's 2-pixel residual norm (iteratively reweighted inside LM).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,10 +45,13 @@ __all__ = [
     "BundleState",
     "jacobian",
     "residuals",
+    "robust_cost",
     "scatter_add",
     "solve_bundle",
     "world_from_cam",
 ]
+
+logger = logging.getLogger(__name__)
 
 #: Parameters per camera in the full vector: yaw, c_x, c_y, c_z, gravity a, gravity b.
 CAM_PARAMS = 6
@@ -233,68 +237,78 @@ def world_from_cam(yaw_rad: np.ndarray, gravity_rad: np.ndarray, G: np.ndarray) 
 
 
 def _project(problem: BundleProblem, state: BundleState):
+    """Optical-frame point ``p = R_cam_from_world (X - c)`` per observation, and ``d = X - c``."""
     ci, pj = problem.obs_camera, problem.obs_point
-    Rz, Rx, Ry = _rz(state.yaw_rad), _rx(state.gravity_rad[:, 0]), _ry(state.gravity_rad[:, 1])
+    R = world_from_cam(state.yaw_rad, state.gravity_rad, problem.G)  # (N, 3, 3), per camera
     d = state.points[pj] - state.position[ci]
-    w = np.einsum("nji,nj->ni", Rz[ci], d)  # Rz^T d, level frame before gravity correction
-    m = np.einsum("nji,nj->ni", Rx[ci], w)  # Rx^T w
-    lvl = np.einsum("nji,nj->ni", Ry[ci], m)  # Ry^T m: the level frame of the camera
-    p = np.einsum("nji,nj->ni", problem.G[ci], lvl)  # G^T lvl: optical frame
-    return p, (Rz, Rx, Ry, w, m, lvl)
+    p = np.einsum("nji,nj->ni", R[ci], d)
+    return p, d, R
 
 
 def residuals(problem: BundleProblem, state: BundleState) -> np.ndarray:
     """Reprojection residuals ``projected - observed``, (n, 2) px."""
-    p, _ = _project(problem, state)
+    p, _, _ = _project(problem, state)
     K = problem.K[problem.obs_camera]
     u = K[:, 0, 0] * p[:, 0] / p[:, 2] + K[:, 0, 2]
     v = K[:, 1, 1] * p[:, 1] / p[:, 2] + K[:, 1, 2]
     return np.stack([u, v], -1) - problem.obs_px
 
 
-def jacobian(problem: BundleProblem, state: BundleState) -> tuple[np.ndarray, np.ndarray]:
+def jacobian(
+    problem: BundleProblem, state: BundleState, *, with_gravity: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Analytic Jacobian blocks of ``residuals``.
+
+    With ``M = R_cam_from_world``, ``p = M (X - c)`` and ``Rz^T`` commuting with the
+    generator of z rotations, ``dp/dyaw = M (d_y, -d_x, 0)`` (``d = X - c``); the
+    gravity corrections enter between ``Rz`` and ``G`` (module docstring).
 
     Returns
     -------
-    J_cam : (n, 2, 6) float64
+    J_cam : (n, 2, 6) float64, or (n, 2, 4) without ``with_gravity``
         Derivatives by the observing camera's ``(yaw, c_x, c_y, c_z, a, b)``.
     J_point : (n, 2, 3) float64
         Derivatives by the observed point's ``(X, Y, Z)``.
     """
     ci = problem.obs_camera
-    p, (Rz, Rx, Ry, w, m, lvl) = _project(problem, state)
+    p, d, R = _project(problem, state)
     K = problem.K[ci]
-    fx, fy = K[:, 0, 0], K[:, 1, 1]
     iz = 1.0 / p[:, 2]
-    n = len(ci)
-    Jp = np.zeros((n, 2, 3))
-    Jp[:, 0, 0] = fx * iz
-    Jp[:, 0, 2] = -fx * p[:, 0] * iz**2
-    Jp[:, 1, 1] = fy * iz
-    Jp[:, 1, 2] = -fy * p[:, 1] * iz**2
-    Gt = np.swapaxes(problem.G[ci], 1, 2)
-    Rt = np.swapaxes(Rz[ci] @ Rx[ci] @ Ry[ci] @ problem.G[ci], 1, 2)  # R_cam_from_world
-    A = Jp @ Rt  # d r / d X
-    Ryt, Rxt = np.swapaxes(Ry[ci], 1, 2), np.swapaxes(Rx[ci], 1, 2)
-    # d w / d yaw = -e_z x w;  d m / d a = -e_x x m;  d lvl / d b = -e_y x lvl.
-    dw = np.stack([w[:, 1], -w[:, 0], np.zeros(n)], -1)
-    dm = np.stack([np.zeros(n), m[:, 2], -m[:, 1]], -1)
-    dl = np.stack([-lvl[:, 2], np.zeros(n), lvl[:, 0]], -1)
-    GtRyt = Gt @ Ryt
-    d_yaw = np.einsum("nij,nj->ni", GtRyt @ Rxt, dw)
-    d_a = np.einsum("nij,nj->ni", GtRyt, dm)
-    d_b = np.einsum("nij,nj->ni", Gt, dl)
-    J_cam = np.zeros((n, 2, CAM_PARAMS))
-    J_cam[:, :, 0] = np.einsum("nij,nj->ni", Jp, d_yaw)
+    M = np.swapaxes(R, 1, 2)[ci]  # R_cam_from_world per observation, (n, 3, 3)
+    # d r / d X = Jp M with Jp the pinhole derivative, row by row.
+    A = np.empty((len(ci), 2, 3))
+    A[:, 0] = (K[:, 0, 0] * iz)[:, None] * (M[:, 0] - (p[:, 0] * iz)[:, None] * M[:, 2])
+    A[:, 1] = (K[:, 1, 1] * iz)[:, None] * (M[:, 1] - (p[:, 1] * iz)[:, None] * M[:, 2])
+    J_cam = np.empty((len(ci), 2, CAM_PARAMS if with_gravity else 4))
+    J_cam[:, :, 0] = A[:, :, 0] * d[:, 1, None] - A[:, :, 1] * d[:, 0, None]
     J_cam[:, :, 1:4] = -A
-    J_cam[:, :, 4] = np.einsum("nij,nj->ni", Jp, d_a)
-    J_cam[:, :, 5] = np.einsum("nij,nj->ni", Jp, d_b)
+    if with_gravity:
+        # p = G^T Ry^T Rx^T w with w = Rz^T d: d/da of Rx^T is -[e_x]x, of Ry^T -[e_y]x.
+        Rz, Rx = _rz(state.yaw_rad)[ci], _rx(state.gravity_rad[:, 0])[ci]
+        Ry = _ry(state.gravity_rad[:, 1])[ci]
+        w = np.einsum("nji,nj->ni", Rz, d)
+        m = np.einsum("nji,nj->ni", Rx, w)
+        lvl = np.einsum("nji,nj->ni", Ry, m)
+        z = np.zeros(len(ci))
+        dm = np.stack([z, m[:, 2], -m[:, 1]], -1)
+        dl = np.stack([-lvl[:, 2], z, lvl[:, 0]], -1)
+        Gt = np.swapaxes(problem.G[ci], 1, 2)
+        d_a = np.einsum("nij,njk,nk->ni", Gt, np.swapaxes(Ry, 1, 2), dm)
+        d_b = np.einsum("nij,nj->ni", Gt, dl)
+        # A = Jp M, so Jp v = A M^T v for any v in the optical frame.
+        J_cam[:, :, 4] = np.einsum("nij,nkj,nk->ni", A, M, d_a)
+        J_cam[:, :, 5] = np.einsum("nij,nkj,nk->ni", A, M, d_b)
     return J_cam, A
 
 
+def _camera_params(problem: BundleProblem) -> int:
+    """Parameters per camera in the solve: 6 when some gravity is refined, else 4."""
+    return CAM_PARAMS if np.any(np.asarray(problem.gravity_sigma_rad) > 0) else 4
+
+
 def _free_camera_mask(problem: BundleProblem, gauge: BundleGauge) -> np.ndarray:
-    free = np.ones((problem.num_cameras, CAM_PARAMS), bool)
+    """Free parameters, (N, 4) or (N, 6) bool (``_camera_params``)."""
+    free = np.ones((problem.num_cameras, _camera_params(problem)), bool)
     free[:, 4:] = (np.asarray(problem.gravity_sigma_rad) > 0)[:, None]
     free[np.bincount(problem.obs_camera, minlength=problem.num_cameras) == 0] = False
     free[gauge.anchor, :4] = False
@@ -323,6 +337,11 @@ def _prior(problem, state, options):
     return k, 0.5 * float(np.sum((k[:, None] * state.gravity_rad) ** 2))
 
 
+def robust_cost(problem: BundleProblem, state: BundleState, options: BundleOptions) -> float:
+    """The cost ``solve_bundle`` minimises: ``sum rho(|r_o|^2) / 2`` plus the gravity prior, px^2."""
+    return _cost(problem, state, options)
+
+
 def _cost(problem, state, options) -> float:
     _, c = _robust_weights(residuals(problem, state), options.huber_px)
     return c + _prior(problem, state, options)[1]
@@ -332,22 +351,24 @@ def _normal_equations(problem, state, options, free):
     """Camera Schur system of the reweighted Gauss-Newton step (points eliminated)."""
     r = residuals(problem, state)
     w, _ = _robust_weights(r, options.huber_px)
-    Jc, Jx = jacobian(problem, state)
+    nc = free.shape[1]
+    Jc, Jx = jacobian(problem, state, with_gravity=nc == CAM_PARAMS)
     N, M = problem.num_cameras, len(state.points)
     ci, pj = problem.obs_camera, problem.obs_point
     Wr = w[:, None] * r
     JcT = np.swapaxes(Jc, 1, 2) * w[:, None, None]
-    Hcc_o = JcT @ Jc  # (n, 6, 6)
-    Hcp_o = JcT @ Jx  # (n, 6, 3)
+    Hcc_o = JcT @ Jc  # (n, nc, nc)
+    Hcp_o = JcT @ Jx  # (n, nc, 3)
     Hpp = scatter_add(pj, (np.swapaxes(Jx, 1, 2) * w[:, None, None]) @ Jx, M)
     gc_o = np.einsum("nki,nk->ni", Jc, Wr)
     gp = scatter_add(pj, np.einsum("nki,nk->ni", Jx, Wr), M)
     Hcc = scatter_add(ci, Hcc_o, N)
     gc = scatter_add(ci, gc_o, N)
-    k, _ = _prior(problem, state, options)
-    Hcc[:, 4, 4] += k**2
-    Hcc[:, 5, 5] += k**2
-    gc[:, 4:] += (k**2)[:, None] * state.gravity_rad
+    if nc == CAM_PARAMS:
+        k, _ = _prior(problem, state, options)
+        Hcc[:, 4, 4] += k**2
+        Hcc[:, 5, 5] += k**2
+        gc[:, 4:] += (k**2)[:, None] * state.gravity_rad
     return Hcc, Hcp_o, Hpp, gc, gp
 
 
@@ -362,14 +383,17 @@ def _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs):
     eye3 = np.eye(3)
     Hpp_d = Hpp + lam * (np.einsum("mii->mi", Hpp)[:, :, None] * eye3 + 1e-12 * eye3)
     Hpp_inv = np.linalg.inv(Hpp_d)
+    nc = free.shape[1]
     diag = Hcc.copy()
-    diag[:, np.arange(CAM_PARAMS), np.arange(CAM_PARAMS)] *= 1.0 + lam
-    B = Hcp_o @ Hpp_inv[pj]  # Hcp Hpp^-1, (n, 6, 3)
+    diag[:, np.arange(nc), np.arange(nc)] *= 1.0 + lam
+    B = Hcp_o @ Hpp_inv[pj]  # Hcp Hpp^-1, (n, nc, 3)
     rhs = (-gc + scatter_add(ci, np.einsum("nij,nj->ni", B, gp[pj]), N)).reshape(-1)
-    S = rcs.matrix(diag, Hcp_o, Hpp_inv)
-    dc6 = rcs.solve(S, rhs, free.reshape(-1)).reshape(N, CAM_PARAMS)
+    S = rcs.matrix_from_products(diag, B, Hcp_o)
+    dc = rcs.solve(S, rhs, free.reshape(-1)).reshape(N, nc)
+    dc6 = np.zeros((N, CAM_PARAMS))
+    dc6[:, :nc] = dc
     # dp = -Hpp^-1 (gp + Hpc dc)
-    t = gp + scatter_add(pj, np.einsum("nji,nj->ni", Hcp_o, dc6[ci]), len(Hpp))
+    t = gp + scatter_add(pj, np.einsum("nji,nj->ni", Hcp_o, dc[ci]), len(Hpp))
     dp = -np.einsum("mij,mj->mi", Hpp_inv, t)
     return dc6, dp, S
 
@@ -388,6 +412,8 @@ def solve_bundle(
     state: BundleState,
     gauge: BundleGauge,
     options: BundleOptions = BundleOptions(),
+    *,
+    compute_sigma: bool = True,
 ) -> BundleResult:
     """Levenberg-Marquardt on the robust reprojection cost (module docstring).
 
@@ -398,6 +424,8 @@ def solve_bundle(
         Start; its anchor yaw/position and the ``scale_camera`` coordinate are kept.
     gauge : BundleGauge
     options : BundleOptions
+    compute_sigma : bool
+        Compute ``yaw_sigma_rad`` (zeros otherwise: one Schur factorisation less).
 
     Returns
     -------
@@ -405,7 +433,12 @@ def solve_bundle(
     """
     free = _free_camera_mask(problem, gauge)
     rcs = ReducedCameraSystem(
-        problem.obs_camera, problem.obs_point, problem.num_cameras, len(state.points), CAM_PARAMS, 3
+        problem.obs_camera,
+        problem.obs_point,
+        problem.num_cameras,
+        len(state.points),
+        free.shape[1],
+        3,
     )
     cost0 = cost = _cost(problem, state, options)
     lam = 1e-4
@@ -441,7 +474,11 @@ def solve_bundle(
             converged = True
             message = "converged (cost)"
             break
-    sigma = _yaw_sigma(problem, state, options, free, rcs)
+    logger.debug("bundle: %d iterations, cost %.6g -> %.6g px^2 (%s)", it, cost0, cost, message)
+    if compute_sigma:
+        sigma = _yaw_sigma(problem, state, options, free, rcs)
+    else:
+        sigma = np.zeros(problem.num_cameras)
     return BundleResult(state, cost0, cost, it, converged, sigma, message)
 
 
@@ -450,7 +487,8 @@ def _yaw_sigma(problem, state, options, free, rcs) -> np.ndarray:
     _, _, S = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, 0.0, rcs)
     out = np.zeros(problem.num_cameras)
     fr = free.reshape(-1)
-    yaw_idx = np.flatnonzero(fr & (np.arange(fr.size) % CAM_PARAMS == 0))
+    nc = free.shape[1]
+    yaw_idx = np.flatnonzero(fr & (np.arange(fr.size) % nc == 0))
     if yaw_idx.size == 0:
         return out
     r = residuals(problem, state)
@@ -458,5 +496,5 @@ def _yaw_sigma(problem, state, options, free, rcs) -> np.ndarray:
     dof = max(2 * len(r) - int(free.sum()) - 3 * len(state.points), 1)
     s2 = float(np.sum(w[:, None] * r**2)) / dof
     d = np.clip(rcs.inverse_diagonal(S, fr, yaw_idx), 0.0, None)
-    out[yaw_idx // CAM_PARAMS] = np.sqrt(s2 * d)
+    out[yaw_idx // nc] = np.sqrt(s2 * d)
     return out

@@ -17,6 +17,7 @@ observations keeps its two-step yaw (held in the adjustment) and says so.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,7 @@ from pipeline.refine.bundle import (
     BundleProblem,
     BundleState,
     residuals,
+    robust_cost,
     solve_bundle,
     world_from_cam,
 )
@@ -44,11 +46,13 @@ class RefineOptions:
     max_reprojection_px: float = 4.0
     huber_px: float = 1.0
     pixel_sigma_px: float = 1.0
-    max_iterations: int = 50
+    max_iterations: int = 15
     min_tracks: int = 20
     min_camera_observations: int = 20
     max_yaw_change_deg: float = 5.0
     ground_tolerance: float = 0.01
+    screening_iterations: int = 5
+    final_huber_sigmas: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -259,7 +263,11 @@ def refine_component(
     outside = tuple(int(i) for i in np.flatnonzero(~members))
     state = BundleState(yaw0.copy(), c.copy(), np.zeros((N, 2)), X.copy())
     held = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(range(N)))
-    r_fixed = solve_bundle(problem, state, held, bopt)
+    # The fixed-yaw adjustment only screens outliers and gives the two-step figures: a few
+    # iterations (it converges slowly, linearly, in its Huber tail: 46 iterations for the
+    # last 1.3 % of the cost on grid_5x5).
+    bfix = dataclasses.replace(bopt, max_iterations=options.screening_iterations)
+    r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
     # Outliers under the two-step rotations, then the fixed-yaw cost on what remains.
     res = np.linalg.norm(residuals(problem, r_fixed.state), axis=1)
     keep = res <= options.max_reprojection_px
@@ -268,17 +276,44 @@ def refine_component(
         problem = BundleProblem(K, G, problem.gravity_sigma_rad, oc, op, opx)
         st = r_fixed.state
         state = BundleState(st.yaw_rad, st.position, st.gravity_rad, st.points[uniq])
-        r_fixed = solve_bundle(problem, state, held, bopt)
-    n_obs = np.bincount(oc, minlength=N)
-    gauge = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
-    r_full = solve_bundle(problem, r_fixed.state, gauge, bopt)
+        r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
     rms_fixed = float(np.sqrt(np.mean(np.sum(residuals(problem, r_fixed.state) ** 2, 1))))
+    gauge = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
+    k_hub = options.final_huber_sigmas
+    # Before the tighter second adjustment the full one only has to place the cameras well
+    # enough to measure the residuals' scale: a few iterations (with its Huber tail it
+    # converges linearly: 50 iterations for the last 1 % of the cost on Herz-Jesu-P8).
+    r_full = solve_bundle(
+        problem, r_fixed.state, gauge, bfix if k_hub > 0 else bopt, compute_sigma=k_hub <= 0
+    )
+    cost_fixed = r_fixed.cost
+    if k_hub > 0:
+        # A tighter robust loss at the refined poses, on the residuals' own scale: the norm
+        # of a 2D Gaussian residual is Rayleigh, median = sigma sqrt(2 ln 2); Huber at
+        # k_hub sigma (never looser than refine.huber_px). Measured on grid_5x5,
+        # Herz-Jesu-P8, fountain-P11 and squirrel36: it helps or holds on all four, while
+        # dropping the observations beyond 3-6 sigma instead hurt squirrel36
+        # (benchmarks/results/refine/README.md).
+        res = np.linalg.norm(residuals(problem, r_full.state), axis=1)
+        sigma_px = float(np.median(res)) / np.sqrt(2.0 * np.log(2.0))
+        if options.huber_px > 0:
+            hub = min(options.huber_px, k_hub * sigma_px)
+        else:
+            hub = k_hub * sigma_px
+        bopt = dataclasses.replace(bopt, huber_px=hub)
+        cost_fixed = robust_cost(problem, r_fixed.state, bopt)  # same loss, comparable
+        r_full = solve_bundle(problem, r_full.state, gauge, bopt)
+        notes.append(
+            f"final adjustment with Huber at {hub:.3f} px ({k_hub:g} x the residuals' "
+            f"robust sigma {sigma_px:.3f} px)"
+        )
+    n_obs = np.bincount(oc, minlength=N)
     rms_full = float(np.sqrt(np.mean(np.sum(residuals(problem, r_full.state) ** 2, 1))))
     common = dict(
         num_observations=n_obs,
         num_tracks=int(good_t.sum()),
         num_points=int(len(r_full.state.points)),
-        cost_two_step=float(r_fixed.cost),
+        cost_two_step=float(cost_fixed),
         cost_refined=float(r_full.cost),
         rms_two_step_px=rms_fixed,
         rms_refined_px=rms_full,
@@ -293,10 +328,10 @@ def refine_component(
             f"refine.max_yaw_change_deg = {options.max_yaw_change_deg}",
             **common,
         )
-    if not r_full.cost < r_fixed.cost:
+    if not r_full.cost < cost_fixed:
         return reject(
             f"refined cost {r_full.cost:.6g} px^2 not lower than with the two-step yaws "
-            f"held ({r_fixed.cost:.6g})",
+            f"held ({cost_fixed:.6g})",
             **common,
         )
     if not r_full.converged:

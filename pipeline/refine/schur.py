@@ -87,6 +87,17 @@ class ReducedCameraSystem:
         WV = W @ self._blockdiag(V_inv, self.M, self.bp).tocsr()
         return (self._blockdiag(U, self.N, self.bc).tocsr() - WV @ W.T).tocsr()
 
+    def matrix_from_products(
+        self, U: np.ndarray, B_obs: np.ndarray, H_cp_obs: np.ndarray
+    ) -> sp.csr_matrix:
+        """``S = U - B W^T`` with ``B`` the blocks ``W_o V_j^-1`` already formed: one
+        sparse product instead of two (the Gauss-Newton step needs ``B`` for its
+        right-hand side anyway)."""
+        Bm = self.W(B_obs).tocsr()
+        return (
+            self._blockdiag(U, self.N, self.bc).tocsr() - Bm @ self.W(H_cp_obs).tocsr().T
+        ).tocsr()
+
     def solve(self, S: sp.csr_matrix, rhs: np.ndarray, free: np.ndarray) -> np.ndarray:
         """``S_ff x_f = rhs_f`` over the free parameters (``free``: (N b_c,) bool); 0 elsewhere."""
         x = np.zeros(len(rhs))

@@ -13,10 +13,12 @@ model of the largest refined component) and ``OUT/reports/refine.json``. Resumab
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipeline.config import RefineConfig, to_mapping
 from pipeline.errors import InputError
@@ -53,7 +55,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 2
+_CODE_VERSION = 3
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -68,6 +70,8 @@ def refine_options(config: RefineConfig) -> RefineOptions:
         min_camera_observations=config.min_camera_observations,
         max_yaw_change_deg=config.max_yaw_change_deg,
         ground_tolerance=config.ground_tolerance,
+        screening_iterations=config.screening_iterations,
+        final_huber_sigmas=config.final_huber_sigmas,
     )
 
 
@@ -204,16 +208,26 @@ def run_refine(
     comps, decisions, best = [], [], None
     opts = refine_options(config)
     metric_all = True
-    for c_id in range(net.num_components):
+    # BLAS threads capped: the solves are small, and spare threads only spin on a shared
+    # machine (their CPU time counted against the stage).
+    blas = (
+        threadpool_limits(limits=config.blas_threads, user_api="blas")
+        if config.blas_threads is not None
+        else contextlib.nullcontext()
+    )
+    with blas:
+        results = [
+            (c_id, refine_component(
+                K, G, gsig, hm, yaw_ts, comp_of == c_id, int(net.component_anchor[c_id]),
+                tracks.camera, tracks.track, tracks.keypoint, obs_px, opts,
+            ))
+            for c_id in range(net.num_components)
+            if np.count_nonzero(comp_of == c_id) >= 2
+        ]  # fmt: skip
+    for c_id, r in results:
         members = comp_of == c_id
-        if members.sum() < 2:
-            continue
         anchor = int(net.component_anchor[c_id])
         anchor_id = cams.ids[anchor]
-        r = refine_component(
-            K, G, gsig, hm, yaw_ts, members, anchor,
-            tracks.camera, tracks.track, tracks.keypoint, obs_px, opts,
-        )  # fmt: skip
         ground = None
         if r.ground is not None:
             g = r.ground

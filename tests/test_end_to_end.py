@@ -55,3 +55,20 @@ def test_grid_3x3_end_to_end(tmp_path, require_gl):
     for e in res["edges"]:
         true_eta = gt.yaw_rad(e["source"]) - gt.yaw_rad(e["target"])
         assert abs(np.degrees(wrap(e["eta_rad"] - true_eta))) < 0.5
+    # The multi-view refinement ran and placed every camera: metric positions (the layout
+    # gives height_m) that match the rendered centres after a rigid alignment about z to
+    # 2 cm (measured: grid_5x5 positions agree to 2 mm RMS, benchmarks/results/refine).
+    assert res["refinement"]["components"][0]["accepted"], res["refinement"]
+    assert res["positions_metric"] is True
+    pos = np.array([c["position_m"] for c in res["cameras"]])
+    true_pos = np.array([gt[c["id"]].position_m for c in res["cameras"]])
+    a = gt.yaw_rad(res["anchor"])  # the result's frame: x along the anchor's heading
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    p_world = pos @ Rz.T
+    t = (true_pos - p_world).mean(0)
+    assert np.abs(p_world + t - true_pos).max() < 0.02
+    assert sorted(p.name for p in (tmp_path / "out" / "colmap").iterdir()) == [
+        "cameras.txt",
+        "images.txt",
+        "points3D.txt",
+    ]

@@ -29,6 +29,10 @@ BENCHMARKS = {
     "render": ("benchmarks.render", "renderer frames per second and memory"),
     "two-view": ("benchmarks.two_view", "relative-yaw accuracy and time of the two-view routes"),
     "frontend": ("benchmarks.frontend", "front-end yaw accuracy over the shipped layouts"),
+    "refine": (
+        "benchmarks.refine",
+        "the bundle adjustment's own Schur LM against scipy least_squares (sparse Jacobian)",
+    ),
     "distributed": (
         "benchmarks.distributed",
         "rounds, messages and time of the Sec. 6 distributed algorithms vs N (simulated)",

@@ -17,15 +17,19 @@ too, which fixes the scale. The yaws of the other cameras are then yaws relative
 anchor's, as the two-step estimate's are.
 
 Solver: a Levenberg-Marquardt of its own that eliminates the points exactly (Schur
-complement over the 3 x 3 point blocks, then a dense solve of the 4N-6N camera system),
-on the analytic Jacobian (``jacobian``, checked against central differences in the
-tests). Chosen because the same decomposition gives the camera covariance
-(``yaw_sigma_rad``) and the step is exact (no iterative inner solver). Measured: on
-grid_5x5 (25 cameras, 27k observations) it converges in 10 iterations; the stage takes
-31 s CPU on a heavily loaded machine (``benchmarks/results/refine``). Not measured (no
-time): ``scipy.optimize.least_squares`` with ``jac_sparsity``/``tr_solver="lsmr"``, and
-pyceres, which is not installed. The robust loss is Huber on
-each observation's 2-pixel residual norm (iteratively reweighted inside LM).
+complement over the 3 x 3 point blocks: the sparse reduced camera system of
+``pipeline.refine.schur``, 4 parameters a camera, 6 where gravity is refined), on the
+analytic Jacobian (``jacobian``, checked against central differences in the tests); the
+robust loss is Huber on each observation's 2-pixel residual norm (iteratively reweighted
+inside LM). Chosen over ``scipy.optimize.least_squares`` by measurement (``camnet bench
+refine``, benchmarks/results/refine/): on a synthetic 5 x 5 grid (28 598 observations,
+0.5 px noise, 2 % outliers, the same start, gauge, Huber loss and analytic sparse
+Jacobian) this solver took 12.9 s CPU to a yaw RMS of 0.0050 deg, scipy's ``trf`` with
+``tr_solver="lsmr"`` 27.3 s for 200 evaluations (its cap) to 0.0063 deg, and with its
+default tolerances stopped after 30 evaluations at 0.16 deg (2.5 s): the exact point
+elimination gives exact steps where LSMR's inner iterations are inexact, and the same
+factorisation gives the camera covariance (``yaw_sigma_rad``). pyceres is not installed
+here and was not measured.
 """
 
 from __future__ import annotations

@@ -3,16 +3,19 @@
 Order (issue 9): tracks (``tracks``) -> with every rotation fixed at
 ``Rz(two-step yaw) G``, positions and points from the linear known-rotation problem
 (``known_rotation``) -> observations behind a camera or off by more than
-``max_reprojection_px`` dropped -> bundle adjustment with the yaws held (the two-step
-solution's own cost) -> the gravity-constrained bundle adjustment over yaw, position,
-points (and gravity where ``gravity_sigma_rad > 0``) from there (``bundle``) ->
-outliers dropped, adjusted again -> the ground plane and the metric scale (``ground``).
+``max_reprojection_px`` dropped -> a few iterations of bundle adjustment with the yaws
+held (``screening_iterations``; the two-step figures) -> outliers dropped -> the
+gravity-constrained bundle adjustment over yaw, position, points (and gravity where
+``gravity_sigma_rad > 0``) from there (``bundle``), first a few iterations at
+``huber_px``, then to convergence with Huber at ``final_huber_sigmas`` robust sigmas of
+the residuals -> the ground plane and the metric scale (``ground``).
 
 The refinement never makes the result worse: it is rejected, and the two-step yaws
 kept, when there are too few tracks, when the adjustment does not converge or moves a
 yaw by more than ``max_yaw_change_deg``, or when its cost is not lower than the cost
-with the two-step yaws held. A camera with fewer than ``min_camera_observations``
-observations keeps its two-step yaw (held in the adjustment) and says so.
+with the two-step yaws held (under the same loss). A camera with fewer than
+``min_camera_observations`` observations keeps its two-step yaw (held in the
+adjustment) and says so.
 """
 
 from __future__ import annotations

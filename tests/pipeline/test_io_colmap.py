@@ -9,7 +9,7 @@ import pytest
 from pipeline.io.colmap import camera_model, colmap_text_files, write_colmap_text
 from pipeline.refine.bundle import world_from_cam
 from pipeline.scene.cameras import Camera, CameraIntrinsics
-from tests.pipeline.refine.synthetic import scene
+from synth.bundle_scene import scene
 
 
 def _cameras(problem, dist=()):

@@ -14,7 +14,7 @@ from pipeline.refine.bundle import (
     solve_bundle,
     world_from_cam,
 )
-from tests.pipeline.refine.synthetic import scene
+from synth.bundle_scene import scene
 
 
 def _perturbed(truth, rng, gauge):

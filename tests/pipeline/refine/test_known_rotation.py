@@ -4,7 +4,7 @@ import numpy as np
 
 from pipeline.refine.bundle import world_from_cam
 from pipeline.refine.known_rotation import solve_known_rotation
-from tests.pipeline.refine.synthetic import scene
+from synth.bundle_scene import scene
 
 
 def test_exact_recovery_up_to_scale_with_the_anchor_at_the_origin():

@@ -1,4 +1,5 @@
-"""A small synthetic multi-view scene for the refine tests (cameras on a grid, looking down)."""
+"""A synthetic multi-view scene for the bundle adjustment (tests/pipeline/refine, bench
+refine): cameras on a grid looking down, points on and above the ground."""
 
 from __future__ import annotations
 
@@ -10,10 +11,13 @@ from pipeline.refine.bundle import BundleProblem, BundleState, world_from_cam
 __all__ = ["scene"]
 
 
-def scene(seed=0, n_side=3, n_points=300, noise_px=0.0, gravity_sigma_rad=0.0):
+def scene(
+    seed=0, n_side=3, n_points=300, noise_px=0.0, gravity_sigma_rad=0.0, outlier_fraction=0.0
+):
     """Cameras on an ``n_side`` square grid 3 m apart, 3 m up, tilted 35 deg, and points.
 
     Returns ``(problem, truth_state, K)``; only points seen in >= 2 cameras are kept.
+    ``noise_px``: Gaussian pixel noise; ``outlier_fraction``: observations moved 5-20 px.
     """
     rng = np.random.default_rng(seed)
     N = n_side * n_side
@@ -56,6 +60,9 @@ def scene(seed=0, n_side=3, n_points=300, noise_px=0.0, gravity_sigma_rad=0.0):
     new[keep_pt] = np.arange(keep_pt.sum())
     cams, pts, uv = cams[keep], new[pts[keep]], uv[keep]
     uv = uv + noise_px * rng.standard_normal(uv.shape)
+    bad = rng.random(len(uv)) < outlier_fraction  # gross outliers: 5-20 px off
+    ang = rng.uniform(0, 2 * np.pi, bad.sum())
+    uv[bad] += rng.uniform(5, 20, bad.sum())[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
     problem = BundleProblem(
         K=Ks,
         G=G,

@@ -13,6 +13,7 @@ names, so ``--solver five-point`` equals ``--set two_view.route=five-point``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
 import typing
@@ -91,6 +92,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     add_common_options(p)
     p.add_argument("--out", metavar="OUT", required=True, help="output folder")
+    p.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        default="local",
+        help="where the feature, matching and two-view tasks run: local threads (default) "
+        "or a Dask cluster (needs the 'distributed' extra)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="with --executor dask: a running scheduler (tcp://HOST:8786); default: a "
+        "LocalCluster of one single-threaded worker process per CPU, started for the run",
+    )
     p.set_defaults(func=run_calibrate_command)
     return p
 
@@ -152,6 +167,7 @@ def check_path_text(path: str | os.PathLike | None, flag: str) -> None:
 
 def run_calibrate_command(args: argparse.Namespace) -> int:
     """Handler of ``camnet calibrate``: validate, run every stage, print the summary."""
+    from pipeline.frontend.executor import open_executor
     from pipeline.stages.run import run_calibrate
 
     for value, flag in (
@@ -166,13 +182,16 @@ def run_calibrate_command(args: argparse.Namespace) -> int:
         check_path_text(Path(args.dataset).resolve(), "DATASET_DIR")
     config = build_config(args)
     t0 = time.perf_counter()
-    run = run_calibrate(
-        args.dataset,
-        args.out,
-        config,
-        cameras=args.cameras,
-        ground_truth=args.ground_truth,
-        force=args.force,
-    )
+    executor = open_executor(getattr(args, "executor", "local"), getattr(args, "scheduler", None))
+    with executor or contextlib.nullcontext():  # a cluster started here is closed here
+        run = run_calibrate(
+            args.dataset,
+            args.out,
+            config,
+            cameras=args.cameras,
+            ground_truth=args.ground_truth,
+            force=args.force,
+            executor=executor,
+        )
     print(format_summary(run.result, Path(args.out), time.perf_counter() - t0))
     return 0

@@ -12,6 +12,7 @@ import numpy as np
 from pipeline.config import FeaturesConfig
 from pipeline.errors import InputError
 from pipeline.frontend.duplicates import find_duplicates, thumbnail
+from pipeline.frontend.executor import Executor, LocalExecutor
 from pipeline.frontend.features import (
     ImageFeatures,
     detect_features,
@@ -75,15 +76,23 @@ def _load(cam):
         return exc
 
 
-def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> FeaturesOutput:
+def run_features(
+    workdir: WorkDir,
+    config: FeaturesConfig,
+    cams: CameraSet,
+    *,
+    executor: Executor | None = None,
+) -> FeaturesOutput:
     """Stage 1: read each camera's image, check it, detect (or load) its features.
 
     A camera whose image is missing, unreadable or corrupt gets status ``no_image``;
     one whose image size differs from its intrinsics gets ``rejected``; both carry a
     reason naming the camera and the file, and the run carries on with the rest.
     Images in the cameras' folders that no camera names are listed with a warning.
-    Images are decoded and their features detected in ``features.workers`` threads
-    (OpenCV releases the GIL); the store is written from this thread.
+    Images are decoded in ``features.workers`` threads (OpenCV releases the GIL) and
+    their features detected by ``executor`` (default: a ``LocalExecutor`` of
+    ``features.workers`` threads; ``pipeline.frontend.executor``); the store is written
+    from this thread.
 
     Writes ``OUT/features.json`` and ``OUT/reports/features.json``; returns the record.
     """
@@ -97,23 +106,14 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
     n = len(cams.cameras)
     thumbs: list = [None] * n  # for the duplicate-image test
     bar = progress(range(n), n, "features")
+    executor = executor or LocalExecutor(workers)
     with Store(workdir.store_path) as store, ThreadPoolExecutor(workers) as pool:
         loads: deque = deque()
-        detects: deque = deque()  # (entry, key, sha256, future) in camera order
+        todo: list = []  # (entry, key, sha256) of the i-th detection task
 
-        def store_done(block: bool) -> None:
-            nonlocal computed
-            while detects and (block or detects[0][3].done() or len(detects) > workers):
-                entry, key, sha, fut = detects.popleft()
-                feats, dt, dc = fut.result()
-                store.put_features(key, sha, feats, dt)
-                seconds.append(dt)
-                cpu_seconds.append(dc)
-                computed += 1
-                _feature_status(entry, feats)
-                bar.update(1)
-
-        try:
+        def detections():
+            """Load each image in order (threads), check it; yield what the store lacks."""
+            nonlocal cached
             for i, cam in enumerate(cams.cameras):
                 while len(loads) < workers and i + len(loads) < n:
                     loads.append(pool.submit(_load, cams.cameras[i + len(loads)]))
@@ -142,17 +142,24 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
                 entry.update(sha256=img.sha256, features_key=key)
                 feats = store.get_features(key)
                 if feats is None:
-                    detects.append(
-                        (entry, key, img.sha256, pool.submit(_timed_detect, img.gray, fcfg))
-                    )
+                    todo.append((entry, key, img.sha256))
+                    yield img.gray, fcfg  # the image travels once, to the task's worker
                 else:
                     cached += 1
                     _feature_status(entry, feats)
                     bar.update(1)
-                store_done(block=False)
-            store_done(block=True)
+
+        try:
+            for j, (feats, dt, dc) in executor.map_unordered(_timed_detect, detections()):
+                entry, key, sha = todo[j]
+                store.put_features(key, sha, feats, dt)
+                seconds.append(dt)
+                cpu_seconds.append(dc)
+                computed += 1
+                _feature_status(entry, feats)
+                bar.update(1)
         finally:
-            for fut in [*loads, *(d[3] for d in detects)]:
+            for fut in loads:
                 fut.cancel()
             bar.close()
     _reject_duplicates(entries, thumbs, fcfg.duplicate_max_rms_grey)
@@ -175,6 +182,7 @@ def run_features(workdir: WorkDir, config: FeaturesConfig, cams: CameraSet) -> F
             "from_store": cached,
             "detector": fcfg.detector,
             "workers": workers,
+            "executor": executor.describe(),
             "seconds_per_image": float(np.mean(seconds)) if seconds else None,
             "cpu_seconds_per_image": float(np.mean(cpu_seconds)) if cpu_seconds else None,
             "keypoints_median": float(

@@ -8,7 +8,9 @@ import time
 import numpy as np
 
 from pipeline.config import MatchingConfig
-from pipeline.frontend.matching import match_pairs, match_settings, select_pairs
+from pipeline.frontend.executor import Executor, LocalExecutor
+from pipeline.frontend.features import ImageFeatures
+from pipeline.frontend.matching import match_descriptors, match_settings, select_pairs
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.work_files import save_work_file
 from pipeline.stages.common import finish_stage, load_features, progress, stage_clock, worker_count
@@ -26,11 +28,25 @@ logger = logging.getLogger(__name__)
 # --- stage 2: matching ----------------------------------------------------------
 
 
-def run_matching(workdir: WorkDir, config: MatchingConfig, features: FeaturesOutput) -> PairsOutput:
+def _match_task(fa: ImageFeatures, fb: ImageFeatures, config: MatchingConfig):
+    """One pair's matches (``match_descriptors``), with its wall and CPU time (a task)."""
+    t0, c0 = time.perf_counter(), time.thread_time()
+    m = match_descriptors(fa.descriptors, fb.descriptors, fa.detector, config)
+    return m, time.perf_counter() - t0, time.thread_time() - c0
+
+
+def run_matching(
+    workdir: WorkDir,
+    config: MatchingConfig,
+    features: FeaturesOutput,
+    *,
+    executor: Executor | None = None,
+) -> PairsOutput:
     """Stage 2: select candidate pairs and match them (ratio test, mutual check).
 
-    Pairs missing from the store are matched in ``matching.workers`` threads
-    (``pipeline.frontend.matching.match_pairs``) and stored in pair order as they finish. The
+    Pairs missing from the store are matched by ``executor`` (default: a ``LocalExecutor``
+    of ``matching.workers`` threads), one task per pair, each camera's features shared
+    once (``Executor.shared``), and stored as they finish. The
     matches' store key holds both feature keys and ``match_settings`` (ratio, mutual,
     matcher, code version), so a changed matcher setting recomputes.
 
@@ -62,12 +78,18 @@ def run_matching(workdir: WorkDir, config: MatchingConfig, features: FeaturesOut
         todo = [p for p, c in enumerate(counts) if c is None]
         cached = len(keys) - len(todo)
         seconds, cpu_seconds = [], []
-        results = match_pairs(feats, sel.pairs[todo], mcfg)
-        for p, (m, dt, dc) in zip(todo, progress(results, len(todo), "matching"), strict=True):
-            store.put_matches(keys[p], m, dt)
-            counts[p] = len(m)
-            seconds.append(dt)
-            cpu_seconds.append(dc)
+        executor = executor or LocalExecutor(worker_count(mcfg.workers))
+        used = sorted({int(c) for p in todo for c in sel.pairs[p]})
+        with executor.shared([feats[c] for c in used]) as handles:
+            handle = dict(zip(used, handles, strict=True))
+            tasks = ((handle[int(a)], handle[int(b)], mcfg) for a, b in sel.pairs[todo])
+            results = executor.map_unordered(_match_task, tasks)
+            for j, (m, dt, dc) in progress(results, len(todo), "matching"):
+                p = todo[j]
+                store.put_matches(keys[p], m, dt)
+                counts[p] = len(m)
+                seconds.append(dt)
+                cpu_seconds.append(dc)
         computed = len(todo)
         pairs = []
         for p, (a, b) in enumerate(sel.pairs):
@@ -95,6 +117,7 @@ def run_matching(workdir: WorkDir, config: MatchingConfig, features: FeaturesOut
             "pair_selection": sel.method,
             "matcher": mcfg.matcher,
             "workers": worker_count(mcfg.workers),
+            "executor": executor.describe(),
             "num_pairs": len(pairs),
             "num_pairs_with_min_matches": enough,
             "computed": computed,

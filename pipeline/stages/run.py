@@ -50,6 +50,7 @@ from pathlib import Path
 from pipeline import __version__
 from pipeline.config import CamnetConfig
 from pipeline.errors import DegenerateInputError, InputError
+from pipeline.frontend.executor import Executor
 from pipeline.io.cameras import load_cameras
 from pipeline.io.report import load_truth_file
 from pipeline.io.results import result_to_json
@@ -100,6 +101,7 @@ def run_calibrate(
     cameras: str | Path | None = None,
     ground_truth: str | Path | None = None,
     force: bool = False,
+    executor: Executor | None = None,
 ) -> CalibrationRun:
     """Validate the inputs, then run every stage on the work folder ``out``.
 
@@ -118,6 +120,9 @@ def run_calibrate(
         True yaws for the report (default ``dataset_dir/ground_truth.yaml`` if present).
     force : bool
         Recompute everything.
+    executor : Executor, optional
+        Runs the features, matching and two-view tasks
+        (``pipeline.frontend.executor``); default: each stage's local threads.
 
     Raises
     ------
@@ -156,10 +161,12 @@ def run_calibrate(
             "overwrite it: move it or choose another folder"
         )
     with wd.lock():  # a second run on this folder refuses at once, naming this one
-        return _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, force)
+        return _run_locked(
+            wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, force, executor
+        )
 
 
-def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, force):
+def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, force, executor):
     if force:
         wd.clear_outputs()  # only what camnet recorded in its manifest
     wd.root.mkdir(parents=True, exist_ok=True)
@@ -175,9 +182,9 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
     wd.save_config(config)
     clock = _StageClock()
     with clock("features"):
-        features = run_features(wd, config.features, cam_set)
+        features = run_features(wd, config.features, cam_set, executor=executor)
     with clock("matching"):
-        pairs = run_matching(wd, config.matching, features)
+        pairs = run_matching(wd, config.matching, features, executor=executor)
     with clock("two_view"):
         two_view = run_two_view(
             wd,
@@ -187,6 +194,7 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
             pairs,
             matching=config.matching,
             min_inliers=config.verify.min_inliers,
+            executor=executor,
         )
     with clock("verify"):
         edges = run_verify(wd, config.verify, cam_set, two_view)

@@ -9,6 +9,7 @@ import numpy as np
 
 from pipeline.config import MatchingConfig, TwoViewConfig, to_mapping
 from pipeline.errors import InputError
+from pipeline.frontend.executor import Executor, LocalExecutor
 from pipeline.frontend.features import (
     undistort_points,
 )
@@ -106,6 +107,7 @@ def run_two_view(
     *,
     matching: MatchingConfig,
     min_inliers: int,
+    executor: Executor | None = None,
 ) -> TwoViewOutput:
     """Stage 3: relative yaw of every pair with enough matches (``pipeline.two_view.route``).
 
@@ -113,10 +115,10 @@ def run_two_view(
     ``(a, b)`` is the edge ``(s, t) = (v, u) = (a, b)``: ``eta = theta_a - theta_b``.
     Besides its own section it reads ``matching`` (``min_matches`` and the prefilter
     settings) and ``min_inliers`` (``verify.min_inliers``, the prefilter's bar).
+    What the store lacks is computed first by ``executor`` (default: inline, one pair at
+    a time), one task per pair (``_pair_task``), and stored as it comes back.
     Writes ``OUT/two_view.json`` and ``OUT/reports/two_view.json``; returns the record.
     """
-    from pipeline.two_view.route import estimate_relative_yaw
-
     t0 = stage_clock()
     mcfg = matching
     min_matches = mcfg.min_matches
@@ -133,6 +135,9 @@ def run_two_view(
                 c = cams.cameras[i]
                 undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
             return undist[i]
+
+        executor = executor or LocalExecutor(1)
+        remote = _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inliers)
 
         for p in progress(pairs.pairs, len(pairs.pairs), "two-view"):
             a, b = p.a, p.b
@@ -168,7 +173,7 @@ def run_two_view(
                 if pre is None:
                     _, pv, pu = matched()
                     ts = time.perf_counter()
-                    pre = {"inliers": prefilter_inliers(pv, pu, mcfg)}
+                    pre = _prefilter_row(pv, pu, mcfg)
                     store.put_two_view(pkey, pre, time.perf_counter() - ts)
                     prefilter_computed += 1
                 rec["prefilter_inliers"] = pre["inliers"]
@@ -186,21 +191,8 @@ def run_two_view(
             payload = store.get_two_view(key)
             if payload is None:
                 m, pv, pu = matched()
-                ts = time.perf_counter()
-                yaw, info = estimate_relative_yaw(
-                    pv,
-                    pu,
-                    cv.K,
-                    cu.K,
-                    cv.R_level_from_cam,
-                    cu.R_level_from_cam,
-                    config,
-                    gravity_sigma_v_rad=cv.gravity_sigma_rad,
-                    gravity_sigma_u_rad=cu.gravity_sigma_rad,
-                )
-                payload = _two_view_payload(yaw, info, pv, pu, cv.K, cu.K, len(m))
-                dt = time.perf_counter() - ts
-                payload["seconds"] = dt
+                payload = _two_view_row(pv, pu, cv, cu, config, len(m))
+                dt = payload["seconds"]
                 store.put_two_view(key, payload, dt)
                 seconds.append(dt)
                 computed += 1
@@ -210,6 +202,10 @@ def run_two_view(
             rec.setdefault(
                 "gravity_sigma_rad", float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
             )
+    # The pairs the executor computed were read back from the store above: count them.
+    prefilter_computed += remote["prefilter"]
+    computed, cached = computed + len(remote["seconds"]), cached - len(remote["seconds"])
+    seconds += remote["seconds"]
     output = TwoViewOutput(config.route, tuple(_pair_geometry(r) for r in records))
     save_work_file(workdir, output)
     n_ok = sum(bool(r.get("ok")) for r in records)
@@ -227,6 +223,7 @@ def run_two_view(
             "computed": computed,
             "from_store": cached,
             "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
+            "executor": executor.describe(),
             "decisions": [
                 f"{r['source']}-{r['target']}: {r['decision']}"
                 for r in records
@@ -243,6 +240,90 @@ def run_two_view(
         cached,
     )
     return output
+
+
+def _prefilter_row(pv: np.ndarray, pu: np.ndarray, mcfg: MatchingConfig) -> dict:
+    """The stored prefilter result of one pair."""
+    return {"inliers": prefilter_inliers(pv, pu, mcfg)}
+
+
+def _two_view_row(pv, pu, cv, cu, config: TwoViewConfig, num_matches: int) -> dict:
+    """The stored two-view result of one pair (``estimate_relative_yaw``), timed."""
+    from pipeline.two_view.route import estimate_relative_yaw
+
+    ts = time.perf_counter()
+    yaw, info = estimate_relative_yaw(
+        pv,
+        pu,
+        cv.K,
+        cu.K,
+        cv.R_level_from_cam,
+        cu.R_level_from_cam,
+        config,
+        gravity_sigma_v_rad=cv.gravity_sigma_rad,
+        gravity_sigma_u_rad=cu.gravity_sigma_rad,
+    )
+    payload = _two_view_payload(yaw, info, pv, pu, cv.K, cu.K, num_matches)
+    payload["seconds"] = time.perf_counter() - ts
+    return payload
+
+
+def _pair_task(pv, pu, cv, cu, config, mcfg, min_inliers: int, need_prefilter: bool):
+    """One pair's missing rows (a task): ``(prefilter row or None, its s, two-view row or None)``.
+
+    The two-view row is left out when the prefilter (computed here) drops the pair.
+    """
+    pre = pre_s = None
+    if need_prefilter:
+        ts = time.perf_counter()
+        pre = _prefilter_row(pv, pu, mcfg)
+        pre_s = time.perf_counter() - ts
+        if pre["inliers"] < min_inliers:
+            return pre, pre_s, None
+    return pre, pre_s, _two_view_row(pv, pu, cv, cu, config, len(pv))
+
+
+def _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inliers) -> dict:
+    """Compute (with ``executor``) and store the prefilter and two-view rows the store lacks.
+
+    Picks the pairs the loop of ``run_two_view`` would compute, with the same keys; the loop
+    then reads them back (and computes itself whatever this missed). Each task carries the
+    pair's matched points only (two ``(K, 2)`` float64 arrays).
+    """
+    jobs = []  # (prefilter key or None, two-view key)
+    done = {"prefilter": 0, "seconds": []}
+
+    def tasks():
+        for p in pairs.pairs:
+            if p.num_matches < mcfg.min_matches:
+                continue
+            cv, cu = cams.cameras[p.a], cams.cameras[p.b]
+            pkey = pre = None
+            if mcfg.prefilter_threshold_px > 0:
+                pkey = _prefilter_key(p.matches_key, cv, cu, mcfg)
+                pre = store.get_two_view(pkey)
+                if pre is not None and pre["inliers"] < min_inliers:
+                    continue
+            key = _two_view_key(p.matches_key, cv, cu, config)
+            need_pre = pkey is not None and pre is None
+            if not need_pre and store.get_two_view(key) is not None:
+                continue
+            m = store.get_matches(p.matches_key)
+            if m is None:
+                continue  # the loop names the missing matches
+            jobs.append((pkey if need_pre else None, key))
+            pv, pu = pts(p.a)[m[:, 0]], pts(p.b)[m[:, 1]]
+            yield pv, pu, cv, cu, config, mcfg, min_inliers, need_pre
+
+    for j, (pre, pre_s, payload) in executor.map_unordered(_pair_task, tasks()):
+        pkey, key = jobs[j]
+        if pre is not None:
+            store.put_two_view(pkey, pre, pre_s)
+            done["prefilter"] += 1
+        if payload is not None:
+            store.put_two_view(key, payload, payload["seconds"])
+            done["seconds"].append(payload["seconds"])
+    return done
 
 
 def _pair_geometry(rec: dict) -> PairGeometry:

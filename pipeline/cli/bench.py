@@ -34,6 +34,10 @@ BENCHMARKS = {
         "rounds, messages and time of the Sec. 6 distributed algorithms vs N (simulated)",
     ),
     "real": ("benchmarks.real", "camnet (and --colmap: COLMAP) on the real photographs"),
+    "dask": (
+        "benchmarks.dask_executor",
+        "the front end on local threads vs a two-worker Dask cluster; 10^4-camera estimate",
+    ),
 }
 
 

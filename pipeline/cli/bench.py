@@ -48,6 +48,10 @@ BENCHMARKS = {
         "every SO(2) estimator on graphs with outlier edges (pi/8, pi/3)",
     ),
     "edge-sigma": ("benchmarks.edge_sigma", "edge z = eta error / sigma and coverage of runs"),
+    "dask": (
+        "benchmarks.dask_executor",
+        "the front end on local threads vs a two-worker Dask cluster; 10^4-camera estimate",
+    ),
 }
 
 

@@ -227,6 +227,8 @@ def test_match_settings_name_every_setting_that_changes_matches():
         "prefilter_threshold_px",
         "prefilter_confidence",
         "prefilter_max_iterations",
+        "prefilter_model",
+        "prefilter_gravity_max_sigma_deg",
     }
     fields = {f.name for f in dataclasses.fields(MatchingConfig)}
     assert fields == (set(s) - {"version"}) | elsewhere

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli.main import main
+from pipeline.config import SO2Config
 from pipeline.errors import InputError
 from pipeline.stages.workdir import (
     LOCK_NAME,
@@ -119,7 +120,8 @@ def test_two_calibrate_processes_on_one_folder_never_mix_their_answers(tmp_path)
     assert "calibrate" in second.stderr.split("pid", 1)[1] and second.stdout == ""
     assert first.returncode == 0, err1
     result = json.loads((out / "result.json").read_text())
-    assert result["method"] == "minimal-cycles"  # the first run's answer, not the second's
+    # the first run's answer (the default method), not the second's (tree)
+    assert result["method"] == SO2Config().method != "tree"
     printed = {ln.split()[0]: ln.split()[2] for ln in out1.splitlines()[1:7]}
     for cam in result["cameras"]:
         assert float(printed[cam["id"]]) == pytest.approx(cam["yaw_deg"], abs=6e-3)

@@ -234,6 +234,7 @@ def run(args: argparse.Namespace) -> int:
             ]
         feat_mb = float(np.mean(sizes)) / 1e6
         pairs = dask.workdir.load_stage_report("matching")["num_pairs"]
+        selection = local.workdir.load_stage_report("matching")["pair_selection"]
         reps = {s: dask.workdir.load_stage_report(s) for s in ("matching", "verify", "estimate")}
         serial_100 = reps["matching"]["selection_s"] + reps["verify"]["wall_s"]
         serial_100 += reps["estimate"]["wall_s"]
@@ -261,9 +262,7 @@ def run(args: argparse.Namespace) -> int:
         )
         est_rows.append({"cameras": n_big, "workers": workers, **e, "serial_s": serial})
 
-    print(
-        f"{n} cameras, {pairs} pairs ({local.workdir.load_stage_report('matching')['pair_selection']})"
-    )
+    print(f"{n} cameras, {pairs} pairs ({selection})")
     print(_common.format_table(rows, list(rows[0]), ".4g"))
     print(
         f"\nwall: local {timings['local_s']:.1f} s, dask {timings['dask_s']:.1f} s "
@@ -291,6 +290,7 @@ def run(args: argparse.Namespace) -> int:
             "cameras": n,
             "pairs": pairs,
             "pairs_per_camera": pairs / n,
+            "pair_selection": selection,
             "retrieval_top_k": config.matching.retrieval_top_k,
             "max_yaw_diff_rad": max_diff,
             "noop_task_s": {"local_2_threads": noop_local, "dask": noop_dask},

@@ -334,6 +334,21 @@ class DaskExecutor(Executor):
         real = [self._futures[a.slot] if isinstance(a, Shared) else a for a in args]
         return self._client.submit(_call, fn, *real, pure=False)
 
+    def _submit_many(self, fn, jobs: list) -> list:
+        """Futures of ``fn(*args)`` for ``(i, args)`` in ``jobs``: one graph per call."""
+        if not jobs:
+            return []
+        if len({len(args) for _, args in jobs}) != 1:
+            return [self._submit(fn, args) for _, args in jobs]
+        cols = zip(
+            *(
+                [self._futures[a.slot] if isinstance(a, Shared) else a for a in args]
+                for _, args in jobs
+            ),
+            strict=True,
+        )
+        return self._client.map(_call, [fn] * len(jobs), *cols, pure=False)
+
     def _reshare_lost(self, args) -> None:
         mine = [a.slot for a in args if isinstance(a, Shared)]
         lost = [s for s in mine if self._futures[s].status != "finished"]
@@ -349,37 +364,55 @@ class DaskExecutor(Executor):
         ac = self._distributed.as_completed()
         pending: dict = {}  # future -> (i, args, resubmits)
         it = enumerate(items)
-        window = 4 * self.slots
+        window = 8 * self.slots
         exhausted = False
+
+        def resubmit(fut) -> None:
+            # Its shared inputs died with a worker (Dask reruns lost tasks itself).
+            i, args, n = pending.pop(fut)
+            if n >= _MAX_RESUBMITS:
+                fut.result()  # raises the CancelledError
+            self._reshare_lost(args)
+            self.resubmitted += 1
+            again = self._submit(fn, args)
+            pending[again] = (i, args, n + 1)
+            ac.add(again)
+
         try:
             while True:
-                while not exhausted and len(pending) < window:
+                new = []
+                while not exhausted and len(pending) + len(new) < window:
                     try:
-                        i, args = next(it)
+                        new.append(next(it))
                     except StopIteration:
                         exhausted = True
-                        break
-                    fut = self._submit(fn, args)
+                for fut, (i, args) in zip(self._submit_many(fn, new), new, strict=True):
                     pending[fut] = (i, args, 0)
                     ac.add(fut)
                 if not pending:
                     return
-                fut = next(ac)
-                i, args, n = pending.pop(fut)
+                # One gather per batch of finished tasks: a result() per task would cost a
+                # round trip to the client's event loop each.
+                batch = ac.next_batch(block=True)
+                for fut in batch:
+                    if fut.status == "error":
+                        fut.result()  # the task's own exception is raised here
+                done = [f for f in batch if f.status == "finished"]
+                for fut in batch:
+                    if fut.status != "finished":
+                        resubmit(fut)
                 try:
-                    result = fut.result()  # the task's own exception is raised here
-                except CancelledError:
-                    # Its shared inputs died with a worker (Dask reruns lost tasks itself).
-                    if n >= _MAX_RESUBMITS:
-                        raise
-                    self._reshare_lost(args)
-                    self.resubmitted += 1
-                    again = self._submit(fn, args)
-                    pending[again] = (i, args, n + 1)
-                    ac.add(again)
+                    results = self._client.gather(done) if done else []
+                except CancelledError:  # lost between the status check and the gather
+                    results = None
+                if results is None:
+                    for fut in done:
+                        resubmit(fut)
                     continue
-                fut.release()
-                yield i, result
+                for fut, result in zip(done, results, strict=True):
+                    i = pending.pop(fut)[0]
+                    fut.release()
+                    yield i, result
         finally:
             for fut in pending:
                 fut.cancel()

@@ -203,8 +203,7 @@ def run(args: argparse.Namespace) -> int:
         fetched = {}
         for w, log in logs.items():
             keys = [k for t in log[before[w] :] for k in t]
-            nbytes = sum(v for t in log[before[w] :] for v in t.values())
-            fetched[w] = {"keys": len(keys), "distinct": len(set(keys)), "mb": nbytes / 1e6}
+            fetched[w] = {"keys": len(keys), "distinct": len(set(keys))}
 
         ya = {c["id"]: c["yaw_rad"] for c in local.result["cameras"]}
         yb = {c["id"]: c["yaw_rad"] for c in dask.result["cameras"]}
@@ -274,7 +273,10 @@ def run(args: argparse.Namespace) -> int:
         f"{1e3 * noop_dask:.3f} ms; store transaction {1e3 * put_s:.3f} ms; image load "
         f"{1e3 * load_s:.2f} ms"
     )
-    print(f"features fetched by each worker in the run (keys, distinct, MB): {fetched}")
+    print(
+        f"features fetched by each worker in the run (keys, distinct): {fetched}; "
+        f"{feat_mb:.2f} MB of features per camera"
+    )
     print(f"max |yaw local - yaw dask| = {max_diff:.3g} rad over {len(ya)} cameras")
     print("\npaper estimate, 10,000 cameras (retrieval top-k, pairs per camera as measured):")
     print(_common.format_table(est_rows, list(est_rows[0]), ".4g"))

@@ -203,8 +203,7 @@ def run(args: argparse.Namespace) -> int:
         fetched = {}
         for w, log in logs.items():
             keys = [k for t in log[before[w] :] for k in t]
-            nbytes = sum(v for t in log[before[w] :] for v in t.values())
-            fetched[w] = {"keys": len(keys), "distinct": len(set(keys)), "mb": nbytes / 1e6}
+            fetched[w] = {"keys": len(keys), "distinct": len(set(keys))}
 
         ya = {c["id"]: c["yaw_rad"] for c in local.result["cameras"]}
         yb = {c["id"]: c["yaw_rad"] for c in dask.result["cameras"]}
@@ -234,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
             ]
         feat_mb = float(np.mean(sizes)) / 1e6
         pairs = dask.workdir.load_stage_report("matching")["num_pairs"]
+        selection = local.workdir.load_stage_report("matching")["pair_selection"]
         reps = {s: dask.workdir.load_stage_report(s) for s in ("matching", "verify", "estimate")}
         serial_100 = reps["matching"]["selection_s"] + reps["verify"]["wall_s"]
         serial_100 += reps["estimate"]["wall_s"]
@@ -261,9 +261,7 @@ def run(args: argparse.Namespace) -> int:
         )
         est_rows.append({"cameras": n_big, "workers": workers, **e, "serial_s": serial})
 
-    print(
-        f"{n} cameras, {pairs} pairs ({local.workdir.load_stage_report('matching')['pair_selection']})"
-    )
+    print(f"{n} cameras, {pairs} pairs ({selection})")
     print(_common.format_table(rows, list(rows[0]), ".4g"))
     print(
         f"\nwall: local {timings['local_s']:.1f} s, dask {timings['dask_s']:.1f} s "
@@ -275,7 +273,10 @@ def run(args: argparse.Namespace) -> int:
         f"{1e3 * noop_dask:.3f} ms; store transaction {1e3 * put_s:.3f} ms; image load "
         f"{1e3 * load_s:.2f} ms"
     )
-    print(f"features fetched by each worker in the run (keys, distinct, MB): {fetched}")
+    print(
+        f"features fetched by each worker in the run (keys, distinct): {fetched}; "
+        f"{feat_mb:.2f} MB of features per camera"
+    )
     print(f"max |yaw local - yaw dask| = {max_diff:.3g} rad over {len(ya)} cameras")
     print("\npaper estimate, 10,000 cameras (retrieval top-k, pairs per camera as measured):")
     print(_common.format_table(est_rows, list(est_rows[0]), ".4g"))
@@ -291,6 +292,7 @@ def run(args: argparse.Namespace) -> int:
             "cameras": n,
             "pairs": pairs,
             "pairs_per_camera": pairs / n,
+            "pair_selection": selection,
             "retrieval_top_k": config.matching.retrieval_top_k,
             "max_yaw_diff_rad": max_diff,
             "noop_task_s": {"local_2_threads": noop_local, "dask": noop_dask},

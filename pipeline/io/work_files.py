@@ -171,6 +171,7 @@ def edges_to_json(edges: EdgesOutput) -> dict:
         "kept": [dataclasses.asdict(k) for k in edges.kept],
         "dropped": [_record(d) for d in edges.dropped],
         "num_cycles": edges.num_cycles,
+        "error_floor_rad": edges.error_floor_rad,
     }
 
 
@@ -180,6 +181,7 @@ def edges_from_json(data: Any, source: str = "edges.json") -> EdgesOutput:
         kept=tuple(_make(KeptEdge, k) for k in data["kept"]),
         dropped=tuple(_make(DroppedPair, d) for d in data["dropped"]),
         num_cycles=data["num_cycles"],
+        error_floor_rad=float(data.get("error_floor_rad", 0.0)),
     )
 
 

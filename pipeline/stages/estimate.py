@@ -49,25 +49,48 @@ def inverse_variance_weights(eta_sigma_rad: np.ndarray) -> np.ndarray:
     return 1.0 / np.maximum(np.asarray(eta_sigma_rad, np.float64), 1e-9) ** 2
 
 
+def _weight_sigmas(kept: typing.Sequence[KeptEdge], error_floor_rad: float) -> np.ndarray:
+    """``sqrt(eta_sigma^2 - floor^2)``, never below the edge's two-view sigma (rounding)."""
+    final = np.array([k.eta_sigma_rad for k in kept], np.float64)
+    two_view = np.array(
+        [
+            k.eta_sigma_rad if k.eta_sigma_two_view_rad is None else k.eta_sigma_two_view_rad
+            for k in kept
+        ],
+        np.float64,
+    )
+    return np.sqrt(
+        np.maximum(final**2 - float(error_floor_rad) ** 2, np.minimum(two_view, final) ** 2)
+    )
+
+
 def measurement_graph_from_edges(
-    camera_set: CameraSet, kept: typing.Sequence[KeptEdge]
+    camera_set: CameraSet, kept: typing.Sequence[KeptEdge], error_floor_rad: float = 0.0
 ) -> MeasurementGraph:
     """The verified edges as a ``MeasurementGraph`` over all cameras.
 
-    Weights are :func:`inverse_variance_weights` of the edges' ``eta_sigma_rad``.
+    Weights are :func:`inverse_variance_weights` of the edges' ``eta_sigma_rad`` with the
+    verify stage's common ``error_floor_rad`` taken back out: the floor keeps the stated
+    sigmas honest, but as a weight it flattens the strong edges into the weak ones
+    (measured on the rendered grid_3x3: offset-aligned RMS 0.027 deg with it in the
+    weights, 0.0073 deg without; the real sets' yaws hardly change either way).
     """
     return MeasurementGraph(
         camera_ids=camera_set.ids,
         source=np.array([k.a for k in kept], np.int32),
         target=np.array([k.b for k in kept], np.int32),
         eta_rad=np.array([k.eta_rad for k in kept], np.float64),
-        weight=inverse_variance_weights(np.array([k.eta_sigma_rad for k in kept], np.float64)),
+        weight=inverse_variance_weights(_weight_sigmas(kept, error_floor_rad)),
         anchor=camera_set.anchor_index,
     )
 
 
 def _estimate_with_residual_check(
-    cams: CameraSet, kept: typing.Sequence[KeptEdge], so2: SO2Config, vcfg: VerifyConfig
+    cams: CameraSet,
+    kept: typing.Sequence[KeptEdge],
+    so2: SO2Config,
+    vcfg: VerifyConfig,
+    error_floor_rad: float = 0.0,
 ):
     """Drop, one at a time, the edge the SO(2) fit contradicts most, and re-estimate.
 
@@ -100,12 +123,14 @@ def _estimate_with_residual_check(
     notes: list[str] = []
     floor = np.radians(vcfg.residual_floor_deg)
     while True:
-        graph = measurement_graph_from_edges(cams, kept)
+        graph = measurement_graph_from_edges(cams, kept, error_floor_rad)
         net: NetworkEstimate = estimate_network(graph, so2)
         if not kept:
             break
         rejected = {
-            frozenset(p[:2]): p[2] for info in net.infos for p in getattr(info, "rejected_pairs", ())
+            frozenset(p[:2]): p[2]
+            for info in net.infos
+            for p in getattr(info, "rejected_pairs", ())
         }
         if rejected:
             # The robust estimator's own rejections (pipeline/so2/robust.py): dropped with its
@@ -173,7 +198,7 @@ def run_estimate(
     """
     t0 = stage_clock()
     kept, res_dropped, notes, graph, net = _estimate_with_residual_check(
-        cams, edges.kept, config, verify
+        cams, edges.kept, config, verify, edges.error_floor_rad
     )
     write_measurements(
         workdir.measurements_path,

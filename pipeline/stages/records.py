@@ -200,6 +200,8 @@ class EdgesOutput:
     kept: tuple[KeptEdge, ...]
     dropped: tuple[DroppedPair, ...]
     num_cycles: int
+    # The error floor (rad) that verify added in quadrature to every kept edge's sigma.
+    error_floor_rad: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -97,7 +97,7 @@ def run_verify(
             dropped.append(
                 DroppedPair(r.source, r.target, r.a, r.b, stage, reason, eta_rad=eta)
             )
-    output = EdgesOutput(tuple(kept), tuple(dropped), res.num_cycles)
+    output = EdgesOutput(tuple(kept), tuple(dropped), res.num_cycles, float(floor2.sigma_rad))
     save_work_file(workdir, output)
     by_stage: dict[str, int] = {}
     for d in dropped:

@@ -30,7 +30,12 @@ from pipeline.two_view.epipolar import (
     sampson_error_px,
 )
 from pipeline.two_view.ransac import ransac, ransac_iterations
-from pipeline.two_view.upright import upright_3pt, upright_3pt_batch, upright_essential
+from pipeline.two_view.upright import (
+    upright_3pt,
+    upright_3pt_batch,
+    upright_essential,
+    upright_fundamentals,
+)
 
 __all__ = ["gravity_prefilter_inliers"]
 
@@ -119,15 +124,7 @@ def gravity_prefilter_inliers(
         return list(zip(eta.tolist(), t, strict=True)), rows
 
     def batch_residuals(models):
-        eta = np.array([m[0] for m in models])
-        t = np.array([m[1] for m in models])
-        c_, s_ = np.cos(eta), np.sin(eta)
-        Rz = np.zeros((eta.size, 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
-        T = np.zeros((eta.size, 3, 3))
-        T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-        T[:, 1, 0], T[:, 2, 0], T[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
-        return sampson_error_batch_px(A @ T @ Rz @ B, xh_v, xh_u)
+        return sampson_error_batch_px(upright_fundamentals(models, A, B), xh_v, xh_u)
 
     def sample_in_front(model, idx):
         eta, t = model

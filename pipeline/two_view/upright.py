@@ -96,6 +96,7 @@ __all__ = [
     "upright_3pt",
     "upright_3pt_batch",
     "upright_essential",
+    "upright_fundamentals",
     "upright_residuals_and_jacobian",
 ]
 
@@ -275,6 +276,23 @@ def upright_3pt_batch(
 
 
 # --- models and their residuals ---------------------------------------------------------
+
+
+def upright_fundamentals(models, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A [t]_x Rz(eta) B`` for every upright model ``(eta, t)``: (B, 3, 3) float64.
+
+    With ``A = K_u^-T G_u^T`` and ``B = G_v K_v^-1`` these are the fundamental matrices of
+    the upright hypotheses (what RANSAC scores in a batch).
+    """
+    eta = np.array([m[0] for m in models], np.float64)
+    t = np.array([m[1] for m in models], np.float64).reshape(-1, 3)
+    c_, s_ = np.cos(eta), np.sin(eta)
+    Rz = np.zeros((eta.size, 3, 3))
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
+    T = np.zeros((eta.size, 3, 3))
+    T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    T[:, 1, 0], T[:, 2, 0], T[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    return A @ T @ Rz @ B
 
 
 def upright_essential(eta: float, t_L: np.ndarray, G_v: np.ndarray, G_u: np.ndarray):
@@ -639,16 +657,7 @@ def estimate_upright(
         return list(zip(eta.tolist(), t, strict=True)), rows
 
     def batch_residuals(models):
-        eta = np.array([m[0] for m in models])
-        t = np.array([m[1] for m in models])
-        c_, s_ = np.cos(eta), np.sin(eta)
-        Rz = np.zeros((eta.size, 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c_, -s_, s_, c_, 1.0
-        T = np.zeros((eta.size, 3, 3))
-        T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-        T[:, 1, 0], T[:, 2, 0], T[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
-        F = A_v @ T @ Rz @ B_v
-        return sampson_error_batch_px(F, xh_v, xh_u)
+        return sampson_error_batch_px(upright_fundamentals(models, A_v, B_v), xh_v, xh_u)
 
     res = ransac(
         n,

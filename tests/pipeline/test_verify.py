@@ -299,3 +299,44 @@ def test_terminates_when_every_suspect_has_more_good_cycles_than_bad():
     assert dropped and dropped <= square and len(dropped) <= 2
     assert res.cycle_rounds <= 2
     assert np.nanmax(res.worst_cycle_error_rad[res.kept]) <= np.radians(0.5)
+
+
+def test_short_cycles_match_networkx_on_random_graphs(rng):
+    # Reference: every simple cycle of <= 4 edges (networkx), and per edge the length of
+    # a shortest cycle through it (shortest path between its ends with the edge removed).
+    import networkx as nx
+
+    for _ in range(40):
+        n = int(rng.integers(4, 25))
+        g = nx.gnp_random_graph(n, rng.uniform(0.1, 0.5), seed=int(rng.integers(1 << 30)))
+        if g.number_of_edges() == 0:
+            continue
+        ends = np.array(g.edges())
+        flip = rng.random(len(ends)) < 0.5
+        ends[flip] = ends[flip][:, ::-1]
+        index = {frozenset(map(int, st)): e for e, st in enumerate(ends)}
+        max_len = int(rng.integers(4, 8))
+        found = short_cycles(n, ends[:, 0], ends[:, 1], np.ones(len(ends), bool), max_len)
+        keys = [frozenset(c[0].tolist()) for c in found]
+        assert len(keys) == len(set(keys))
+        expected = {
+            frozenset(index[frozenset((a, b))] for a, b in zip(c, c[1:] + c[:1], strict=True))
+            for c in nx.simple_cycles(g, length_bound=4)
+        }
+        assert {k for k in keys if len(k) <= 4} == expected
+        for edges, signs in found:
+            # The signed edges chain head to tail: each step leaves where the last arrived.
+            heads = np.where(signs > 0, ends[edges, 1], ends[edges, 0])
+            tails = np.where(signs > 0, ends[edges, 0], ends[edges, 1])
+            assert np.array_equal(tails, np.roll(heads, 1))
+        shortest = {
+            e: min((len(k) for k in keys if e in k), default=None) for e in range(len(ends))
+        }
+        for e, (s, t) in enumerate(ends):
+            h = g.copy()
+            h.remove_edge(int(s), int(t))
+            try:
+                length = nx.shortest_path_length(h, int(s), int(t)) + 1
+            except nx.NetworkXNoPath:
+                length = None
+            assert shortest[e] == (length if length is not None and length <= max_len else None)

@@ -81,7 +81,31 @@ def option(default, description: str, **limits):
 
 
 @dataclass(frozen=True)
-class SceneOptions:
+class LightingOptions:
+    """The sun, the ambient light and the sky: the part both scene kinds share."""
+
+    sun_elevation_deg: float = option(55.0, "Sun elevation above the horizon, degrees.")
+    sun_azimuth_deg: float = option(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
+    sun_intensity: float = option(
+        1.7,
+        "Sun (directional light) irradiance; a face lit at angle a gets "
+        "ambient + sun_intensity cos(a) / pi.",
+        minimum=0,
+    )
+    ambient: float = option(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
+    sky_rgb: tuple[float, float, float] = option(
+        (0.70, 0.78, 0.88), "Background (sky) colour, RGB in [0, 1]."
+    )
+
+    def sun_direction(self) -> np.ndarray:
+        """Unit vector from the scene towards the sun, world frame."""
+        el = math.radians(self.sun_elevation_deg)
+        az = math.radians(self.sun_azimuth_deg)
+        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+@dataclass(frozen=True)
+class SceneOptions(LightingOptions):
     """Procedural scene (``synth/scene.py``); lengths in metres."""
 
     ground_margin_m: float = option(
@@ -164,18 +188,6 @@ class SceneOptions:
         "baked: Lambert shading of the sun plus ambient light, computed per face and "
         "rendered unlit (fast, exact for a directional light without shadows); lit: "
         "pyrender's PBR lighting (about half the frame rate); flat: texture colours only.",
-    )
-    sun_elevation_deg: float = option(55.0, "Sun elevation above the horizon, degrees.")
-    sun_azimuth_deg: float = option(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
-    sun_intensity: float = option(
-        1.7,
-        "Sun (directional light) irradiance; a face lit at angle a gets "
-        "ambient + sun_intensity cos(a) / pi.",
-        minimum=0,
-    )
-    ambient: float = option(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
-    sky_rgb: tuple[float, float, float] = option(
-        (0.70, 0.78, 0.88), "Background (sky) colour, RGB in [0, 1]."
     )
 
 

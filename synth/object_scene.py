@@ -33,7 +33,7 @@ import numpy as np
 import trimesh
 
 from pipeline.errors import ConfigError
-from synth.layout import STREAM_SCENE, option, stream_rng
+from synth.layout import STREAM_SCENE, LightingOptions, option, stream_rng
 from synth.scene import TexturedMesh, random_texture
 
 __all__ = [
@@ -59,7 +59,7 @@ _MAX_TEXTURE_PX = 4096
 
 
 @dataclass(frozen=True)
-class ObjectSceneOptions:
+class ObjectSceneOptions(LightingOptions):
     """One compact textured object on a plain ground (``synth/object_scene.py``)."""
 
     type: Literal["object"] = option("object", "Scene kind: object (this one).")
@@ -122,18 +122,6 @@ class ObjectSceneOptions:
         "baked: Lambert shading of the sun plus ambient light, computed per vertex and "
         "rendered unlit; lit: pyrender's PBR lighting; flat: texture colours only.",
     )
-    sun_elevation_deg: float = option(55.0, "Sun elevation above the horizon, degrees.")
-    sun_azimuth_deg: float = option(30.0, "Sun azimuth, degrees (0 along +x, CCW from above).")
-    sun_intensity: float = option(
-        1.7,
-        "Sun (directional light) irradiance; a face lit at angle a gets "
-        "ambient + sun_intensity cos(a) / pi.",
-        minimum=0,
-    )
-    ambient: float = option(0.45, "Ambient light level in [0, 1].", minimum=0, maximum=1)
-    sky_rgb: tuple[float, float, float] = option(
-        (0.70, 0.78, 0.88), "Background (sky) colour, RGB in [0, 1]."
-    )
 
 
 @dataclass(frozen=True)
@@ -158,9 +146,7 @@ class ObjectScene:
 
     def sun_direction(self) -> np.ndarray:
         """Unit vector from the scene towards the sun, world frame."""
-        el = math.radians(self.options.sun_elevation_deg)
-        az = math.radians(self.options.sun_azimuth_deg)
-        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        return self.options.sun_direction()
 
 
 def check_object_scene_options(opts: ObjectSceneOptions, where: str) -> ObjectSceneOptions:

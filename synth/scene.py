@@ -131,9 +131,7 @@ class SynthScene:
 
     def sun_direction(self) -> np.ndarray:
         """Unit vector from the scene towards the sun, world frame."""
-        el = math.radians(self.options.sun_elevation_deg)
-        az = math.radians(self.options.sun_azimuth_deg)
-        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        return self.options.sun_direction()
 
 
 def _value_noise(shape_hw, cells_hw, rng, channels=3) -> np.ndarray:

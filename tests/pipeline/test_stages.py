@@ -206,25 +206,20 @@ def test_cheirality_ratio_signs():
     assert cheirality_ratio(R, t, xv[:0], xu[:0]) == 0.0
 
 
-def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch):
-    import dataclasses
-
-    import pipeline.so2.estimate as so2_estimate
-    from pipeline.stages.estimate import _estimate_with_residual_check
+def _all_pair_edges(ids, yaws_rad, error_13_rad: float) -> list:
+    """Verified edges between every pair of cameras, exact but for pair (1, 3)."""
     from pipeline.stages.records import KeptEdge
 
-    cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
-    th = np.radians([0.0, 20.0, 40.0, 60.0])
     kept = []
-    for a in range(4):
-        for b in range(a + 1, 4):
-            eta = float(wrap(th[a] - th[b]))
-            if (a, b) == (1, 3):
-                eta += np.radians(0.4)  # under the 0.5 deg cycle tolerance
+    for a in range(len(ids)):
+        for b in range(a + 1, len(ids)):
+            eta = float(
+                wrap(yaws_rad[a] - yaws_rad[b] + (error_13_rad if (a, b) == (1, 3) else 0.0))
+            )
             kept.append(
                 KeptEdge(
-                    source=cs.ids[a],
-                    target=cs.ids[b],
+                    source=ids[a],
+                    target=ids[b],
                     a=a,
                     b=b,
                     eta_rad=eta,
@@ -237,6 +232,18 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch
                     cycle_checked=True,
                 )
             )
+    return kept
+
+
+def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch):
+    import dataclasses
+
+    import pipeline.so2.estimate as so2_estimate
+    from pipeline.stages.estimate import _estimate_with_residual_check
+
+    cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
+    th = np.radians([0.0, 20.0, 40.0, 60.0])
+    kept = _all_pair_edges(cs.ids, th, np.radians(0.4))  # under the 0.5 deg cycle tolerance
     calls = []
     solve = so2_estimate.estimate_network
     monkeypatch.setattr(
@@ -267,30 +274,10 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch
 
 def test_robust_rejections_are_dropped_by_the_stage(tmp_path):
     from pipeline.stages.estimate import _estimate_with_residual_check
-    from pipeline.stages.records import KeptEdge
 
     cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
     th = np.radians([0.0, 20.0, 40.0, 60.0])
-    kept = []
-    for a in range(4):
-        for b in range(a + 1, 4):
-            eta = float(wrap(th[a] - th[b] + (np.radians(30.0) if (a, b) == (1, 3) else 0.0)))
-            kept.append(
-                KeptEdge(
-                    source=cs.ids[a],
-                    target=cs.ids[b],
-                    a=a,
-                    b=b,
-                    eta_rad=eta,
-                    eta_sigma_rad=float(np.radians(0.01)),
-                    inliers=100,
-                    inlier_ratio=1.0,
-                    num_matches=100,
-                    residual_tilt_rad=0.0,
-                    cheirality_ratio=1.0,
-                    cycle_checked=True,
-                )
-            )
+    kept = _all_pair_edges(cs.ids, th, np.radians(30.0))
     cfg = CamnetConfig()
     assert cfg.so2.method == "robust"
     left, dropped, _, graph, net = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)

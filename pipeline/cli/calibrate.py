@@ -19,6 +19,7 @@ import time
 import typing
 from pathlib import Path
 
+from pipeline.cli.options import add_config_options
 from pipeline.config import CamnetConfig, SO2Config, TwoViewConfig, load_config
 from pipeline.errors import InputError
 
@@ -48,19 +49,10 @@ def add_common_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="two-view route (two_view.route; default upright, the gravity-aware one)",
     )
-    p.add_argument(
-        "--config",
-        metavar="YAML",
-        default=None,
-        help="config file overriding the defaults (pipeline/config.py)",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override one config value (repeatable)",
+    add_config_options(
+        p,
+        config_help="config file overriding the defaults (pipeline/config.py)",
+        set_help="override one config value (repeatable)",
     )
     p.add_argument(
         "--force", action="store_true", help="recompute everything (clears OUT's store and outputs)"

@@ -28,6 +28,7 @@ import sys
 import typing
 from pathlib import Path
 
+from pipeline.cli.options import add_config_options
 from pipeline.config import CamnetConfig, SO2Config, load_config
 from pipeline.errors import ConfigError
 from pipeline.io.results import YawResult
@@ -228,14 +229,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--anchor", metavar="ID", help="anchor camera (default the file's, else the first)"
     )
-    p.add_argument("--config", metavar="YAML", help="config file (data_schema/config.schema.json)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a config value, e.g. --set so2.method=tree (repeatable)",
+    add_config_options(
+        p,
+        config_help="config file (data_schema/config.schema.json)",
+        set_help="override a config value, e.g. --set so2.method=tree (repeatable)",
     )
     p.add_argument(
         "--ground-truth",

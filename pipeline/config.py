@@ -176,8 +176,9 @@ class SO2Config(_CheckedSection):
     fl_kappa_scale: float = ranged(1.0, gt=0)  # dimensionless; FL is stable for scale < 2
     fl_tol_rad: float = ranged(1e-12, gt=0)  # stop when max |wrap(R psi)| <= this (rad)
     fl_max_iterations: int = ranged(20000, ge=1)
-    # Spectral: dense eigh up to spectral_dense_max_cameras, else LOBPCG (AMG-preconditioned).
-    spectral_solver: Literal["auto", "dense", "lobpcg"] = "auto"
+    # Spectral: dense eigh up to spectral_dense_max_cameras, else LOBPCG (AMG-preconditioned);
+    # "scipy-lobpcg": scipy.sparse.linalg.lobpcg with the same preconditioner and start.
+    spectral_solver: Literal["auto", "dense", "lobpcg", "scipy-lobpcg"] = "auto"
     # Leading eigenvector of D^-1/2 H D^-1/2 (True) or of Singer's H as is (False).
     spectral_normalized: bool = True
     spectral_dense_max_cameras: int = ranged(2000, ge=0)  # cameras (count)

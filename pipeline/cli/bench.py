@@ -31,6 +31,10 @@ BENCHMARKS = {
         "the whole camnet estimate process (JSON and npz) on grids up to 10^6 cameras, "
         "against one AMG+CG Laplacian solve",
     ),
+    "lobpcg": (
+        "benchmarks.lobpcg",
+        "the spectral baseline's own LOBPCG against scipy's (same matrix, preconditioner)",
+    ),
     "render": ("benchmarks.render", "renderer frames per second and memory"),
     "two-view": ("benchmarks.two_view", "relative-yaw accuracy and time of the two-view routes"),
     "frontend": ("benchmarks.frontend", "front-end yaw accuracy over the shipped layouts"),

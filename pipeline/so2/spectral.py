@@ -98,7 +98,7 @@ class LeadingEigenpair:
         largest eigenvalues for the dense solver), descending: ``eigenvalue - ritz_values[1]``
         is the gap that sets the eigenvector's conditioning.
     solver : str
-        ``"dense"`` or ``"lobpcg"``.
+        ``"dense"``, ``"lobpcg"`` or ``"scipy-lobpcg"``.
     gauge : str
         ``"none"`` or ``"minimal-cycles"`` (the basis LOBPCG worked in).
     iterations : int
@@ -403,6 +403,39 @@ def _lobpcg_largest(
     return theta, X, it, rel
 
 
+def _scipy_lobpcg(
+    A: sp.csr_matrix, X: np.ndarray, precondition, tol: float, max_iterations: int
+) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """:func:`scipy.sparse.linalg.lobpcg` with the signature of :func:`_lobpcg_largest`.
+
+    scipy stops on the absolute residual norm of every column; the normalised matrix has
+    ``lambda`` near 1, so ``tol`` means nearly the same there (the relative residual is
+    recomputed by the caller either way).
+    """
+    from scipy.sparse.linalg import LinearOperator, lobpcg
+
+    n = A.shape[0]
+    M = LinearOperator(
+        (n, n),
+        matvec=lambda r: precondition(np.asarray(r).reshape(-1, 1))[:, 0],
+        matmat=precondition,
+        dtype=np.complex128,
+    )
+    vals, vecs, history = lobpcg(
+        A,
+        np.asarray(X, np.complex128),
+        M=M,
+        tol=tol,
+        maxiter=max_iterations,
+        largest=True,
+        retResidualNormsHistory=True,
+    )
+    order = np.argsort(-np.real(vals))
+    vecs = vecs[:, order]
+    rel = float(np.linalg.norm(A @ vecs[:, 0] - np.real(vals[order[0]]) * vecs[:, 0]))
+    return np.real(vals[order]), vecs, len(history) - 1, rel
+
+
 def leading_eigenpair(
     graph: MeasurementGraph, config: SO2Config | None = None, *, adj: Adjacency | None = None
 ) -> LeadingEigenpair:
@@ -461,17 +494,17 @@ def _leading_eigenpair(
     kind = config.spectral_solver
     if kind == "auto":
         kind = "dense" if n <= config.spectral_dense_max_cameras else "lobpcg"
-    if kind not in ("dense", "lobpcg"):
+    if kind not in ("dense", "lobpcg", "scipy-lobpcg"):
         raise ConfigError(
             f"so2.spectral_solver: {config.spectral_solver!r} is not one of "
-            "'auto', 'dense', 'lobpcg'"
+            "'auto', 'dense', 'lobpcg', 'scipy-lobpcg'"
         )
     if config.spectral_gauge not in ("none", "minimal-cycles"):
         raise ConfigError(
             f"so2.spectral_gauge: {config.spectral_gauge!r} is not one of 'none', 'minimal-cycles'"
         )
     k = int(config.spectral_block_size)  # ranges: checked when the config is built
-    if kind == "lobpcg" and n < 4 * k:
+    if kind != "dense" and n < 4 * k:
         kind = "dense"  # LOBPCG's 3k-column basis needs more cameras than that
     w = np.asarray(graph.weight, dtype=np.float64)
     deg = np.bincount(graph.source, weights=w, minlength=n) + np.bincount(
@@ -480,7 +513,7 @@ def _leading_eigenpair(
     scale = 1.0 / np.sqrt(deg) if config.spectral_normalized else np.ones(n)
     gauge = None
     gauge_kind = "none"
-    if kind == "lobpcg" and config.spectral_gauge == "minimal-cycles":
+    if kind != "dense" and config.spectral_gauge == "minimal-cycles":
         first, _ = two_step(
             graph, dataclasses.replace(config, method="minimal-cycles", yaw_std="none"), adj
         )
@@ -543,6 +576,8 @@ def _leading_eigenpair(
             rs = np.random.default_rng(config.spectral_seed)
             X[:, 1:] = rs.standard_normal((n, k - 1)) + 1j * rs.standard_normal((n, k - 1))
         solve = _lobpcg_single if k == 1 else _lobpcg_largest
+        if kind == "scipy-lobpcg":
+            solve = _scipy_lobpcg
         ritz, V, iters, _ = solve(
             H, X, precondition, config.spectral_tol, config.spectral_max_iterations
         )

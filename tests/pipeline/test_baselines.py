@@ -44,7 +44,12 @@ def test_noise_free_recovery(rng, family):
         est, info = estimate_fl(graph, SO2Config(method="fl", fl_cycles=cycles, **FAST))
         assert np.abs(wrap(est.yaw_rad - truth.theta_rad)).max() < 1e-9
         assert info.converged and (est.k == truth.k_bar).all()
-    for solver, gauge in (("dense", "none"), ("lobpcg", "none"), ("lobpcg", "minimal-cycles")):
+    for solver, gauge in (
+        ("dense", "none"),
+        ("lobpcg", "none"),
+        ("lobpcg", "minimal-cycles"),
+        ("scipy-lobpcg", "none"),
+    ):
         cfg = SO2Config(method="spectral", spectral_solver=solver, spectral_gauge=gauge, **FAST)
         est, info = estimate_spectral(graph, cfg)
         assert np.abs(wrap(est.yaw_rad - truth.theta_rad)).max() < 1e-7, solver
@@ -296,3 +301,17 @@ def test_spectral_bad_solver():
     ):
         with pytest.raises(ConfigError, match=match):
             estimate_spectral(g, SO2Config(method="spectral", **{key: value}))
+
+
+def test_scipy_lobpcg_equals_own_lobpcg(rng):
+    # The library solver (benchmark: camnet bench lobpcg) finds the same eigenpair as the
+    # own one from the same start and preconditioner: W, yaws and eigenvalue agree.
+    graph, _ = make_measurements(square_grid(n=30), rng=rng, eps_bar=np.pi / 8)
+    own_cfg = SO2Config(method="spectral", spectral_solver="lobpcg", **FAST)
+    lib_cfg = dataclasses.replace(own_cfg, spectral_solver="scipy-lobpcg")
+    own, lib = leading_eigenpair(graph, own_cfg), leading_eigenpair(graph, lib_cfg)
+    assert own.solver == "lobpcg" and lib.solver == "scipy-lobpcg"
+    assert lib.converged and lib.eigenvalue == pytest.approx(own.eigenvalue, abs=1e-12)
+    a, _ = estimate_spectral(graph, own_cfg)
+    b, _ = estimate_spectral(graph, lib_cfg)
+    assert np.abs(wrap(a.yaw_rad - b.yaw_rad)).max() < 1e-7

@@ -11,9 +11,12 @@ measurements.
 Figures per (topology, eps_bar, p, method): mean W (eq. 3, anchored) and W_al (the mean
 squared wrapped error after the best common offset, the circular mean of the differences),
 each with its standard error, the trials with ``W_al > 1``, the median time per trial, and
-for the robust estimator the outliers found (recall) and inlier edges rejected. References
+for the robust estimator the outliers found (``outlier_recall``; ``recall_detectable``: among
+the outliers outside the inlier noise's support ``[-eps_bar, eps_bar]``, the others being
+draws an inlier could have given) and inlier edges rejected. References
 (``benchmarks/references.py``): GTSAM Shonan2 and pycolmap's gravity rotation averaging,
-where installed (``--references``).
+where installed (left out by ``--no-references``), and ``oracle`` (:func:`oracle_estimate`:
+the known outlier mask and a start at the truth; a floor, not a method).
 
 Outputs: ``trials.csv`` (one row per trial and method), ``summary.csv``, ``summary.txt``
 (the table and the issue's targets checked), ``meta.json``, in ``--out`` (default
@@ -38,8 +41,10 @@ from pipeline.geometry.angles import wrap
 
 __all__ = [
     "CAMNET_METHODS",
+    "ORACLE",
     "add_arguments",
     "draw_problem",
+    "oracle_estimate",
     "run",
     "run_outliers",
     "w_aligned",
@@ -51,6 +56,8 @@ CAMNET_METHODS = ("robust", "minimal-cycles", "tree", "fl", "spectral")
 TOPOLOGIES = {"grid": 1, "triangular": 2, "rgg": 3}
 NOISES = {"pi8": math.pi / 8, "pi3": math.pi / 3}
 DEFAULT_PS = (0.0, 0.05, 0.1, 0.2, 0.3)
+#: The known-mask reference (:func:`oracle_estimate`).
+ORACLE = "oracle"
 
 
 def draw_problem(topology: str, size: int, eps_bar_rad: float, p: float, rng):
@@ -91,6 +98,37 @@ def w_aligned(theta_hat: np.ndarray, theta_bar: np.ndarray) -> tuple[float, floa
     return float(np.mean(d**2)), float(np.mean(wrap(d - off) ** 2))
 
 
+def oracle_estimate(graph, theta_bar: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The ``oracle`` reference (not a method): what a perfect outlier detector and a perfect
+    K decision leave.
+
+    The true inlier edges (``~mask``), completed by outlier edges in edge order where the
+    inliers do not connect the graph (a part joined only by outliers cannot be placed from
+    the data: any estimator puts it where an outlier says), then the descent of ``V`` on those
+    edges (:func:`pipeline.so2.robust.descend_wrapped_cost`) from the true yaws: the local
+    minimum of the wrapped least-squares cost in the truth's basin.
+    """
+    from pipeline.config import SO2Config
+    from pipeline.graph.measurement_graph import MeasurementGraph
+    from pipeline.so2.robust import descend_wrapped_cost, reconnect_edges
+    from pipeline.so2.step_c import LaplacianSolver
+
+    keep = reconnect_edges(graph, ~mask, np.arange(graph.num_edges))
+    idx = np.flatnonzero(keep)
+    sub = MeasurementGraph(
+        graph.camera_ids,
+        graph.source[idx],
+        graph.target[idx],
+        graph.eta_rad[idx],
+        graph.weight[idx],
+        anchor=graph.anchor,
+    )
+    cfg = SO2Config(yaw_std="none")
+    theta0 = np.asarray(theta_bar, dtype=np.float64)
+    theta, _, _, _ = descend_wrapped_cost(sub, theta0, LaplacianSolver(sub, cfg), 200)
+    return theta
+
+
 def _camnet_runner(method: str) -> Callable:
     from pipeline.config import SO2Config
     from pipeline.so2.estimate import estimate_yaws
@@ -113,6 +151,8 @@ def _reference_runner(name: str) -> Callable:
 
 
 def _runner(method: str) -> Callable:
+    if method == ORACLE:
+        return None
     return _camnet_runner(method) if method in CAMNET_METHODS else _reference_runner(method)
 
 
@@ -155,11 +195,20 @@ def run_outliers(
                         trial,
                     )
                     graph, theta_bar, mask = draw_problem(topo, size, NOISES[noise], p, rng)
+                    # Outliers outside the inlier noise's support [-eps_bar, eps_bar]: the
+                    # others are draws an inlier could have given (no test can find them).
+                    err = np.abs(
+                        wrap(graph.eta_rad - theta_bar[graph.source] + theta_bar[graph.target])
+                    )
+                    detectable = mask & (err > NOISES[noise])
                     for m in methods:
                         t0 = time.perf_counter()
                         status = "ok"
                         try:
-                            theta, rejected = runners[m](graph)
+                            if m == ORACLE:
+                                theta, rejected = oracle_estimate(graph, theta_bar, mask), None
+                            else:
+                                theta, rejected = runners[m](graph)
                         except Exception as exc:  # a reference library may raise
                             status = f"failed: {type(exc).__name__}: {exc}"[:200]
                             theta, rejected = None, None
@@ -177,13 +226,16 @@ def run_outliers(
                             "time_s": dt,
                             "W": None,
                             "W_al": None,
+                            "outliers_detectable": int(detectable.sum()),
                             "found": None,
+                            "found_detectable": None,
                             "false_rejects": None,
                         }
                         if theta is not None:
                             row["W"], row["W_al"] = w_aligned(theta, theta_bar)
                         if rejected is not None:
                             row["found"] = int(np.sum(rejected & mask))
+                            row["found_detectable"] = int(np.sum(rejected & detectable))
                             row["false_rejects"] = int(np.sum(rejected & ~mask))
                         rows.append(row)
                 logger.info(
@@ -238,6 +290,10 @@ def _summarise(rows: list[dict], methods: Sequence[str]) -> list[dict]:
         if ok and ok[0]["found"] is not None:
             out_n = sum(r["outliers"] for r in ok)
             row["outlier_recall"] = (sum(r["found"] for r in ok) / out_n) if out_n else None
+            det_n = sum(r["outliers_detectable"] for r in ok)
+            row["recall_detectable"] = (
+                (sum(r["found_detectable"] for r in ok) / det_n) if det_n else None
+            )
             row["false_rejects_mean"] = float(np.mean([r["false_rejects"] for r in ok]))
         out.append(row)
     return out
@@ -303,6 +359,7 @@ def _table(summary: list[dict]) -> str:
         "W_al_gt1",
         "time_median_s",
         "outlier_recall",
+        "recall_detectable",
         "false_rejects_mean",
     ]
     return _common.format_table(summary, cols)
@@ -339,8 +396,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--methods",
         default=None,
-        help="comma-separated methods (default: every camnet method plus the installed "
-        "references shonan2, pycolmap-gravity)",
+        help="comma-separated methods (default: every camnet method, oracle, and the "
+        "installed references shonan2, pycolmap-gravity)",
     )
     parser.add_argument(
         "--topologies",
@@ -373,12 +430,16 @@ def run(args: argparse.Namespace) -> int:
     if args.methods:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     else:
-        methods = list(CAMNET_METHODS)
+        methods = [*CAMNET_METHODS, ORACLE]
         if not args.no_references:
             methods += [
                 m for m in ("shonan2", "pycolmap-gravity") if m in refs.available_references()
             ]
-    unknown = [m for m in methods if m not in CAMNET_METHODS and m not in refs.REFERENCE_SOLVERS]
+    unknown = [
+        m
+        for m in methods
+        if m not in CAMNET_METHODS and m not in refs.REFERENCE_SOLVERS and m != ORACLE
+    ]
     if unknown:
         raise SystemExit(f"bench outliers: unknown method(s) {', '.join(unknown)}")
     out = Path(args.out) if args.out else _common.default_out_dir("outliers")

@@ -224,6 +224,12 @@ class SO2Config(_CheckedSection):
     # Floor of the noise scale (rad): noise-free data would give 0.
     robust_min_scale_rad: float = ranged(1e-6, gt=0)
     robust_max_rounds: int = ranged(10, ge=1)  # cycle-vote rounds and residual-test rounds (count)
+    # Robust step C (outlier path only): truncated least squares at this many sigmas (an edge
+    # beyond it is rejected), by IRLS with K re-derived per step, plain and by graduated
+    # non-convexity (threshold shrunk by robust_gnc_factor per level from "every edge in").
+    robust_tls_sigmas: float = ranged(2.5, gt=0)
+    robust_gnc_factor: float = ranged(1.4, gt=1)
+    robust_tls_max_iterations: int = ranged(30, ge=1)  # step C solves per TLS level (count)
     robust_descent_max_iterations: int = ranged(50, ge=1)  # step C solves per V descent (count)
     # The spectral candidate of the joint K decision up to this many cameras (count).
     robust_spectral_max_cameras: int = ranged(2000, ge=0)

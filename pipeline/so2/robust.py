@@ -30,20 +30,60 @@ spreads the error over the network. This module:
    clean-looking cycles only; every edge (removed ones included) is then kept when its
    wrapped residual is within ``t_M s / sqrt(w_e)`` and rejected otherwise (the cycle
    votes also remove good edges next to outliers: they come back here), and the estimate is
-   recomputed on the new set, until it settles (``robust_max_rounds``).
-5. **Joint K decision** when a cycle of the kept basis is ambiguous (e.g. eps_bar = pi/3):
-   the candidates are the Minimal cycles estimate, Singer's spectral estimate
-   (:func:`pipeline.so2.spectral.estimate_spectral`, up to ``robust_spectral_max_cameras``
-   cameras) and the descent of ``V(theta) = sum_e w_e wrap(theta_s - theta_t - eta_e)^2`` from
-   each (:func:`descend_wrapped_cost`); the one of lowest V on the kept edges is returned.
+   recomputed on the new set, until it settles (``robust_max_rounds``). Run from the cycle
+   votes' edges and from the residuals of Singer's spectral estimate of all edges
+   (:func:`pipeline.so2.spectral.estimate_spectral`, up to ``robust_spectral_max_cameras``).
+5. **Robust step C** (:func:`tls_descent`): the truncated least-squares cost
+   ``sum_e min(u_e^2, c^2)``, ``u_e = wrap(A theta - eta)_e sqrt(w_e) / s``, ``c =
+   robust_tls_sigmas`` (2.5), descended by IRLS re-deriving K per edge from the current
+   estimate, plain and by graduated non-convexity (``c`` shrunk from pi sigmas, where every
+   edge is in, by ``robust_gnc_factor`` per level). Starts: the two outcomes of step 4, the
+   spectral estimate, and the residual test at ``c`` from each of these three (six starts,
+   twelve descents). The lowest truncated cost wins; clusters of cameras joined to the rest
+   mostly through outliers are then rotated as a whole where that lowers the cost
+   (:func:`cluster_moves`), and the final estimate is step C on the edges within ``c``.
+6. **Joint K decision** when a cycle of the kept basis is ambiguous (e.g. eps_bar = pi/3):
+   the candidates are the estimate so far (the Minimal cycles estimate without outliers),
+   the spectral estimate of the kept edges, and the descent of ``V(theta) = sum_e w_e
+   wrap(theta_s - theta_t - eta_e)^2`` from each (:func:`descend_wrapped_cost`); the one of
+   lowest V on the kept edges is returned.
 
 Every rejected edge is reported with its reason (:class:`RobustInfo.rejected_pairs`;
-``result.json``'s ``dropped_edges``, stage ``so2``).
+``result.json``'s ``dropped_edges``, stage ``so2``): the residual in degrees and noise
+sigmas, and the threshold it exceeds (``robust_tls_sigmas`` on the outlier path).
+
+Why these steps (``camnet bench outliers``, benchmarks/results/outliers/: 10 x 10 grid,
+triangular lattice and 100-camera random geometric graph, uniform noise pi/8, a fraction p of
+the edges replaced by uniform angles, 20 draws each):
+
+- The clean path (steps 1-2) keeps the paper's estimator bit for bit where it is exact, at
+  1.3-1.7x its time on 100 cameras and 1.02x its CPU time on the 1000 x 1000 grid.
+- Step 5 was chosen over the earlier version (steps 3-4 and the lowest truncated cost at
+  ``t_M``) on the same draws: mean W_al at p = 0.1 grid 0.243 -> 0.153, triangular 0.068
+  -> 0.048, random graph 0.418 -> 0.418; at p = 0.2: 1.23 -> 1.07, 0.282 -> 0.199, 1.10 ->
+  0.97. ``c = 2.5`` against 2.0: lower on the grid and the lattice, mixed on the random
+  graphs (10 draws each); the residual-test starts at ``c`` lowered p = 0.2 further on the grid and
+  the random graphs. The spectral estimate reweighted by the robust weights, camera-wise
+  moves, and a greedy growth by consensus of placed neighbours were measured as starts and
+  dropped: no better, or worse on the grid.
+- What is left is mostly not the search: a reference that knows which edges are outliers
+  and starts from the truth (``oracle`` in the benchmark) gives W_al 0.072 / 0.061 / 0.54 at
+  p = 0.2 (2.1-8x the clean runs: parts of the network attached only through outliers
+  cannot be placed, and corners of degree 2 with one outlier are a coin toss), so the
+  issue's "within 2x of clean at p = 0.2" is out of reach for any estimator on these graphs.
+  Where the estimate is still wrong and the oracle is not, the truncated cost of the wrong
+  solution is often lower than that of the truth's basin (the wrong one fits the outliers
+  that cut a cluster off): a cost-based choice cannot tell them apart.
+- At pi/3 the anchored W is dominated by draws whose V-optimal solution (the descent of V
+  from the truth gives the same) puts the anchor corner camera 1-2 rad off; the K decision
+  is not what limits it.
 
 Scaling. Arrays and sparse matrices throughout; the closures are one sparse product. Each
 round of step 3 rebuilds the minimal basis of the kept edges (compiled); step C and every
 descent step use one :class:`pipeline.so2.step_c.LaplacianSolver` per kept edge set (one
-factorisation, or one AMG hierarchy with warm-started CG), never one per iteration.
+factorisation, or one AMG hierarchy with warm-started CG), never one per iteration; step 5
+builds a new one only when the set of edges within ``c`` changes. The spectral starts and
+the cluster moves (networkx bridges) run up to ``robust_spectral_max_cameras`` cameras.
 
 References
 ----------
@@ -79,11 +119,15 @@ from pipeline.so2.types import SO2Info, YawEstimate
 __all__ = [
     "RobustInfo",
     "bonferroni_sigmas",
+    "cluster_moves",
     "cycle_closures",
     "descend_wrapped_cost",
     "estimate_robust",
     "mixture_scale",
+    "reconnect_edges",
     "robust_scale",
+    "tls_cost",
+    "tls_descent",
     "wrapped_cost",
 ]
 
@@ -111,9 +155,11 @@ class RobustInfo(SO2Info):
     path : {"clean", "outliers", "ambiguous", "outliers+ambiguous"}
         Which steps of the module docstring ran.
     candidate : str
-        The candidate returned (``"minimal-cycles"``, ``"spectral"``, ``"... +descent"``).
+        The candidate returned (``"minimal-cycles"``; step 5: ``"<start>+tls"``,
+        ``"<start>+gnc"``, ``"... +cluster moves"``; step 6: ``"spectral"``, ``"... +descent"``).
     candidate_costs : dict of str to float
-        V of every candidate on the kept edges (rad^2; empty on the clean path).
+        Step 6: V of every candidate on the kept edges (rad^2); otherwise step 5's truncated
+        costs (dimensionless); empty on the clean path.
     cycles_bad, cycles_ambiguous : int
         Bad and ambiguous cycles of the first basis (step 1).
     rounds : int
@@ -203,7 +249,7 @@ def _edge_subgraph(graph: MeasurementGraph, keep: np.ndarray) -> MeasurementGrap
     )
 
 
-def _reconnect(graph: MeasurementGraph, keep: np.ndarray, order: np.ndarray) -> np.ndarray:
+def reconnect_edges(graph: MeasurementGraph, keep: np.ndarray, order: np.ndarray) -> np.ndarray:
     """Add back, in ``order`` (edge indices), removed edges joining different components of
     the kept edges, until the kept edges connect the graph again (Kruskal on the removed)."""
     count, labels = connected_components(_edge_subgraph(graph, keep))
@@ -272,6 +318,145 @@ def descend_wrapped_cost(
         theta, k, cost = new, k_new, new_cost
     k, r = _edge_residual(graph, theta)
     return theta, k, float(np.sum(w * r**2)), it
+
+
+def tls_cost(graph: MeasurementGraph, theta: np.ndarray, s: float, c: float) -> float:
+    """Truncated least squares ``sum_e min(u_e^2, c^2)``, ``u_e = wrap(A theta - eta)_e
+    sqrt(w_e) / s`` (residuals in noise sigmas)."""
+    _, r = _edge_residual(graph, theta)
+    u = r * np.sqrt(np.asarray(graph.weight, dtype=np.float64)) / s
+    return float(np.sum(np.minimum(u * u, c * c)))
+
+
+def tls_descent(
+    graph: MeasurementGraph,
+    theta0: np.ndarray,
+    s: float,
+    c: float,
+    config: SO2Config,
+    c_start: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Robust step C: descend the truncated least-squares cost :func:`tls_cost` from ``theta0``.
+
+    IRLS with the truncated loss: the inliers ``S = {e: |u_e| <= c}`` and ``K = q(A theta -
+    eta)`` (the region of eq. 10 holding theta) are re-derived from the current estimate, then
+    step C (eq. 16) on ``S`` with that K; ``S`` is completed by the removed edges of smallest
+    ``|u|`` that reconnect the graph (step C needs a connected graph). Without reconnection
+    each step is monotone (``cost(theta) = V_{S,K}(theta) + |S^c| c^2``, step C minimises
+    ``V_{S,K}``, and the truncation and re-derivation can only lower it again); a level stops
+    when the cost no longer falls (relative ``1e-12``) or after ``robust_tls_max_iterations``.
+
+    ``c_start`` (graduated non-convexity): levels ``c_start, c_start / f, ...`` down to ``c``
+    (``f = robust_gnc_factor``), each started from the last; with ``c_start`` at ``pi``
+    sigmas every edge is in and the first level is the descent of V (:func:`descend_wrapped_cost`).
+    A factorisation or AMG hierarchy is built only when ``S`` changes.
+
+    Returns
+    -------
+    theta : (N,) float64
+        Unwrapped, anchored.
+    keep : (M,) bool
+        ``S`` of the last step.
+    cost : float
+        :func:`tls_cost` at ``c``.
+    solves : int
+        Step C solves.
+    """
+    sw = np.sqrt(np.asarray(graph.weight, dtype=np.float64))
+    theta = np.asarray(theta0, dtype=np.float64) - theta0[graph.anchor]
+    levels = [float(c)]
+    if c_start is not None and c_start > c:
+        levels = []
+        lev = float(c_start)
+        while lev > c:
+            levels.append(lev)
+            lev /= float(config.robust_gnc_factor)
+        levels.append(float(c))
+    keep, sub, solver = None, None, None
+    solves = 0
+    for lev in levels:
+        cost = tls_cost(graph, theta, s, lev)
+        for _ in range(int(config.robust_tls_max_iterations)):
+            k, r = _edge_residual(graph, theta)
+            u = np.abs(r) * sw / s
+            new_keep = reconnect_edges(graph, u <= lev, np.argsort(u, kind="stable"))
+            if keep is None or not np.array_equal(new_keep, keep):
+                keep = new_keep
+                sub = _edge_subgraph(graph, keep)
+                solver = LaplacianSolver(sub, config)
+            new, _, _ = solve_step_c(sub, k[keep], solver, x0=theta)
+            solves += 1
+            new_cost = tls_cost(graph, new, s, lev)
+            if new_cost >= cost * (1.0 - 1e-12):
+                if new_cost <= cost:
+                    theta = new
+                break
+            theta, cost = new, new_cost
+    _, r = _edge_residual(graph, theta)
+    keep = reconnect_edges(
+        graph, np.abs(r) * sw / s <= c, np.argsort(np.abs(r) * sw, kind="stable")
+    )
+    return theta, keep, tls_cost(graph, theta, s, c), solves
+
+
+def cluster_moves(
+    graph: MeasurementGraph, theta: np.ndarray, s: float, c: float
+) -> tuple[np.ndarray, int]:
+    """Rotate whole clusters of cameras where that lowers :func:`tls_cost` (a global move).
+
+    A part of the network joined to the rest mostly through outliers settles, under any
+    local descent, at the rotation those outliers give (on the 100-camera random geometric
+    graphs at 10 % outliers, clusters of 12-30 cameras behind 3-12 edges). The clusters are
+    the components of the inlier graph (``|u_e| <= c``) once its bridges are removed (an
+    outlier taken as an inlier is often the one edge holding a wrong cluster); each one but
+    the largest is rotated by the offset, among those that make one of its crossing edges
+    exact, of lowest truncated cost over the crossing edges, if that is below the current one.
+
+    Returns
+    -------
+    theta : (N,) float64
+    moved : int
+        Clusters rotated.
+    """
+    import networkx as nx
+
+    n = graph.num_cameras
+    sw = np.sqrt(np.asarray(graph.weight, dtype=np.float64)) / s
+    _, r = _edge_residual(graph, theta)
+    inl = np.abs(r) * sw <= c
+    a = np.minimum(graph.source, graph.target)[inl].tolist()
+    b = np.maximum(graph.source, graph.target)[inl].tolist()
+    pairs: dict = {}
+    for x, y in zip(a, b, strict=True):
+        pairs[(x, y)] = pairs.get((x, y), 0) + 1
+    g = nx.Graph()
+    g.add_nodes_from(range(n))
+    g.add_edges_from(pairs)
+    cut = [e for e in nx.bridges(g) if pairs.get((min(e), max(e)), 0) == 1]
+    g.remove_edges_from(cut)
+    comps = sorted(nx.connected_components(g), key=len)
+    theta = np.asarray(theta, dtype=np.float64).copy()
+    moved = 0
+    for comp in comps[:-1]:
+        ins = np.zeros(n, dtype=bool)
+        ins[list(comp)] = True
+        if ins[graph.anchor]:
+            ins = ~ins  # rotate the rest instead: the anchor stays
+        cross = np.flatnonzero(ins[graph.source] ^ ins[graph.target])
+        if cross.size == 0:
+            continue
+        _, r = _edge_residual(graph, theta)
+        rc, wc = r[cross], sw[cross]
+        sg = np.where(ins[graph.source[cross]], 1.0, -1.0)
+        delta = wrap(-rc * sg)
+        u = wrap(rc[None, :] + sg[None, :] * delta[:, None]) * wc[None, :]
+        vals = np.minimum(u * u, c * c).sum(axis=1)
+        now = float(np.minimum((rc * wc) ** 2, c * c).sum())
+        j = int(np.argmin(vals))
+        if vals[j] < now * (1.0 - 1e-9) - 1e-12:
+            theta[ins] += delta[j]
+            moved += 1
+    return theta - theta[graph.anchor], moved
 
 
 # --- the estimator ------------------------------------------------------------------------------
@@ -417,7 +602,7 @@ def _residual_test(
     def test(th):
         _, r = _edge_residual(graph, th)
         u = np.abs(r) * sw / s
-        return _reconnect(graph, u <= t_m, np.argsort(u, kind="stable"))
+        return reconnect_edges(graph, u <= t_m, np.argsort(u, kind="stable"))
 
     if keep is None:
         keep = test(theta)
@@ -475,6 +660,7 @@ def estimate_robust(
     timing["closure_test"] = time.perf_counter() - t1
 
     keep = np.ones(m, dtype=bool)
+    t_rej, rej_name = t_m, f"so2.robust_reject_sigmas, Bonferroni over {m} edges"
     cur = mc
     rounds = 0
     path = "clean"
@@ -498,7 +684,7 @@ def estimate_robust(
                 new_keep = keep.copy()
                 new_keep[idx[rm]] = False
                 removed_order = idx[rm][::-1]
-                new_keep = _reconnect(graph, new_keep, removed_order)
+                new_keep = reconnect_edges(graph, new_keep, removed_order)
                 if np.array_equal(new_keep, keep):
                     break
                 keep = new_keep
@@ -515,19 +701,50 @@ def estimate_robust(
             # 4. Residual test, from the cycle votes' edges and from the spectral estimate of
             # all edges; the one of lowest truncated cost is kept.
             outcomes = {"cycle-votes": _residual_test(graph, keep, None, s, t_m, config)}
+            starts = {"cycle-votes": outcomes["cycle-votes"][0].theta}
             if graph.num_cameras <= config.robust_spectral_max_cameras:
                 cfg = dataclasses.replace(config, method="spectral", yaw_std="none")
                 th_sp = estimate_spectral(graph, cfg)[0].yaw_rad
                 outcomes["spectral"] = _residual_test(graph, None, th_sp, s, t_m, config)
-            for name, (c_, _, _) in outcomes.items():
-                _, r = _edge_residual(graph, c_.theta)
-                costs[name] = float(np.sum(np.minimum(w * r**2, (t_m * s) ** 2)))
-            best = min(costs, key=costs.get)
-            cur, keep, n_rounds = outcomes[best]
-            rounds += n_rounds
-            candidate = best
-        timing["outliers"] = time.perf_counter() - t2
-        # 5. Joint K decision when the kept basis has an ambiguous cycle.
+                starts["spectral-test"] = outcomes["spectral"][0].theta
+                starts["spectral"] = th_sp
+            rounds += sum(n for _, _, n in outcomes.values())
+            timing["outliers"] = time.perf_counter() - t2
+            # 5. Robust step C: truncated least squares from each outcome, plain and by GNC
+            # from "every edge in"; the lowest truncated cost is kept.
+            t5 = time.perf_counter()
+            c_tls = float(config.robust_tls_sigmas)
+            c_gnc = np.pi * float(np.sqrt(w.max())) / s
+            runs = {}
+            for name, th in list(starts.items()):
+                th_c = _residual_test(graph, None, th, s, c_tls, config)[0].theta
+                starts[name + "+test"] = th_c
+            for name, th in starts.items():
+                runs[name + "+tls"] = tls_descent(graph, th, s, c_tls, config)
+                runs[name + "+gnc"] = tls_descent(graph, th, s, c_tls, config, c_gnc)
+            costs = {name: float(v[2]) for name, v in runs.items()}
+            candidate = min(costs, key=costs.get)
+            theta_t, keep, best_cost, _ = runs[candidate]
+            if graph.num_cameras <= config.robust_spectral_max_cameras:
+                for _ in range(int(config.robust_max_rounds)):
+                    th_m, moved = cluster_moves(graph, theta_t, s, c_tls)
+                    if not moved:
+                        break
+                    th_m, keep_m, cost_m, _ = tls_descent(graph, th_m, s, c_tls, config)
+                    if cost_m >= best_cost * (1.0 - 1e-12):
+                        break
+                    theta_t, keep, best_cost = th_m, keep_m, cost_m
+                    candidate = candidate.split(" ")[0] + " +cluster moves"
+                    costs[candidate] = best_cost
+            # Step C on the kept edges with the K of the TLS estimate (its fixed point), the
+            # kept edges' minimal basis for step 6 and the yaw standard deviations.
+            cur = _minimal_cycles_estimate(_edge_subgraph(graph, keep), config)
+            k_kept, _ = _edge_residual(cur.graph, theta_t)
+            theta_k, iters, rel = solve_step_c(cur.graph, k_kept, cur.solver, x0=theta_t)
+            cur = dataclasses.replace(cur, theta=theta_k, k=k_kept, iterations=iters, residual=rel)
+            t_rej, rej_name = c_tls, "so2.robust_tls_sigmas, truncated least squares"
+            timing["tls"] = time.perf_counter() - t5
+        # 6. Joint K decision when the kept basis has an ambiguous cycle.
         t3 = time.perf_counter()
         g_cur = cur.graph
         c_cur, b_cur = cycle_closures(g_cur, cur.basis)
@@ -571,7 +788,7 @@ def estimate_robust(
     _, r_wrapped = _edge_residual(graph, theta)
     reasons = tuple(
         f"robust: residual {np.degrees(abs(x)):.2f} deg = {abs(x) * np.sqrt(we) / s:.1f} noise "
-        f"sigmas (> {t_m:.2f}: so2.robust_reject_sigmas, Bonferroni over {m} edges)"
+        f"sigmas (> {t_rej:.2f}: {rej_name})"
         for x, we in zip(r_wrapped[rejected].tolist(), w[rejected].tolist(), strict=True)
     )
     ids = graph.camera_ids

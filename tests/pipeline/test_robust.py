@@ -13,10 +13,13 @@ from pipeline.geometry.angles import wrap
 from pipeline.so2.estimate import estimate_network, estimate_yaws
 from pipeline.so2.robust import (
     bonferroni_sigmas,
+    cluster_moves,
     descend_wrapped_cost,
     estimate_robust,
     mixture_scale,
     robust_scale,
+    tls_cost,
+    tls_descent,
     wrapped_cost,
 )
 from pipeline.so2.step_c import LaplacianSolver
@@ -82,10 +85,11 @@ def test_noise_free_outliers_all_found_and_yaws_exact():
 def test_outliers_found_statistically():
     """10 x 10 grid, pi/8 uniform noise, 10 % of the edges replaced by angles >= 1 rad wrong.
 
-    Measured on these 12 seeds (closure EM scale, cycle votes, residual test): 57 % of the
-    outliers found, 4.3 inlier edges rejected per draw, mean W_al 0.33 (Minimal cycles
-    1.65). Tolerances: recall >= 45 %, <= 6 false rejects per draw on average, W_al below
-    1 / 3.5 of Minimal cycles'. (Still short of issue 12: benchmarks/results/outliers/.)
+    Measured on these 12 seeds (closure EM scale, cycle votes, residual test, truncated least
+    squares at 2.5 sigmas): 61 % of the outliers found, 5.6 inlier edges rejected per draw,
+    mean W_al 0.34 (Minimal cycles 1.65; the version without step 5: 57 %, 4.3, 0.33).
+    Tolerances: recall >= 45 %, <= 7 false rejects per draw on average, W_al below 1 / 3.5
+    of Minimal cycles'. (Still short of issue 12: benchmarks/results/outliers/.)
     """
     found = total = false = 0
     w_r, w_mc = [], []
@@ -101,7 +105,7 @@ def test_outliers_found_statistically():
         w_r.append(_w_al(est.yaw_rad, truth.theta_rad))
         w_mc.append(_w_al(mc.yaw_rad, truth.theta_rad))
     assert found / total >= 0.45
-    assert false / 12 <= 6.0
+    assert false / 12 <= 7.0
     assert np.mean(w_r) < np.mean(w_mc) / 3.5
     assert np.mean(w_r) > 0.0  # noise is present: a zero would mean truth compared to itself
 
@@ -194,3 +198,78 @@ def test_estimate_robust_direct_call_matches_dispatch():
     a, _ = estimate_robust(graph, SO2Config(method="robust", **FAST))
     b, _ = estimate_yaws(graph, SO2Config(method="robust", **FAST))
     np.testing.assert_array_equal(a.yaw_rad, b.yaw_rad)
+
+
+@pytest.mark.parametrize("gnc", [False, True])
+def test_tls_descent_noise_free_recovers_the_truth_and_its_inliers(gnc):
+    # Noise-free 8 x 8 grid, 10 % interior outliers >= 0.5 rad wrong, started 0.3 rad off
+    # per camera: the truncated least squares (scale 0.05 rad, c = 2.5: 0.125 rad) lands on
+    # the truth exactly and keeps exactly the inliers; its cost is then 2.5^2 per outlier.
+    # GNC from 8 sigmas (0.4 rad, levels 8, 5.7, 4.1, 2.9, 2.5). (From pi / s, where every
+    # edge is in, this draw ends in another basin: the first level is the descent of V with
+    # the outliers in; the estimator keeps GNC as one start among others for that reason.)
+    rng = np.random.default_rng(4)
+    graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=0.0)
+    bad, mask = _with_outliers(graph, truth.theta_rad, rng, 0.1, min_error_rad=0.5, interior=True)
+    theta0 = truth.theta_rad + rng.uniform(-0.3, 0.3, bad.num_cameras)
+    cfg = SO2Config(**FAST)
+    c_start = 8.0 if gnc else None
+    theta, keep, cost, solves = tls_descent(bad, theta0, 0.05, 2.5, cfg, c_start)
+    np.testing.assert_allclose(wrap(theta - truth.theta_rad), 0.0, atol=1e-9)
+    np.testing.assert_array_equal(keep, ~mask)
+    assert cost == pytest.approx(2.5**2 * mask.sum(), rel=1e-9)
+    assert cost == pytest.approx(tls_cost(bad, theta, 0.05, 2.5))
+    assert cost < tls_cost(bad, theta0, 0.05, 2.5)
+    assert solves >= (5 if gnc else 1)
+
+
+def test_cluster_moves_rotate_a_cut_off_block_back():
+    # Noise-free 6 x 6 grid; the 3 x 3 corner block away from the anchor rotated by 2 rad: its
+    # 6 crossing edges are 2 rad off (outside c), so the block is its own inlier cluster, and
+    # the rotation that makes a crossing edge exact makes all six exact.
+    rng = np.random.default_rng(8)
+    graph, truth = make_measurements(square_grid(n=6), rng=rng, eps_bar=0.0)
+    ij = np.arange(36)
+    block = (ij // 6 >= 3) & (ij % 6 >= 3)
+    assert not block[graph.anchor]
+    theta0 = truth.theta_rad + 2.0 * block
+    theta, moved = cluster_moves(graph, theta0, 0.05, 2.5)
+    assert moved == 1
+    np.testing.assert_allclose(wrap(theta - truth.theta_rad), 0.0, atol=1e-12)
+    # Nothing to move at the truth.
+    again, moved = cluster_moves(graph, truth.theta_rad, 0.05, 2.5)
+    assert moved == 0
+    np.testing.assert_array_equal(again, truth.theta_rad - truth.theta_rad[graph.anchor])
+
+
+def test_outlier_path_rejections_carry_the_tls_threshold():
+    rng = np.random.default_rng(21)
+    graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
+    bad, mask = _with_outliers(graph, truth.theta_rad, rng, 0.1, min_error_rad=1.5, interior=True)
+    est, info = estimate_yaws(bad, SO2Config(method="robust", **FAST))
+    assert info.path.startswith("outliers")
+    assert info.rejected.sum() == len(info.rejected_pairs) >= 1
+    assert all("so2.robust_tls_sigmas" in why for _, _, why in info.rejected_pairs)
+    # Every rejected edge is beyond the threshold it names; every kept one within it (edges
+    # kept only to connect the graph aside: none here, the outliers are interior).
+    u = np.abs(est.residual_rad) * np.sqrt(bad.weight) / info.scale_rad
+    assert np.all(u[info.rejected] > 2.5) and np.all(u[~info.rejected] <= 2.5 + 1e-9)
+
+
+def test_certificate_of_the_outlier_path_holds():
+    # pi/8 noise, 10 % interior outliers >= 1.5 rad wrong, 8 x 8 grid: on the edges the robust
+    # estimate keeps, its K agrees with the rounding of every certified cycle (no "wrong_k").
+    # The guarantee itself assumes |eps_e| <= 3 sigma_e on the kept edges: here outliers that
+    # step 5 keeps break it (kept-outlier counts 2-11 on these seeds; the closure scale is off
+    # by 0.55-1.75x at 49 cycles, 40-55 % of them bad), so it is not asserted.
+    from pipeline.so2.certificate import certify_k_class
+
+    for seed in range(6):
+        rng = np.random.default_rng([13, seed])
+        graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
+        bad, _ = _with_outliers(graph, truth.theta_rad, rng, 0.1, min_error_rad=1.5, interior=True)
+        est, info = estimate_yaws(bad, SO2Config(method="robust", **FAST))
+        sigma = info.scale_rad / np.sqrt(bad.weight)
+        cert = certify_k_class(bad, est.k, sigma, used=~info.rejected, noise_sigmas=3.0)
+        assert cert.num_wrong_k == 0
+        assert cert.num_cycles == int((~info.rejected).sum()) - bad.num_cameras + 1

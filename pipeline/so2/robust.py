@@ -57,26 +57,27 @@ triangular lattice and 100-camera random geometric graph, uniform noise pi/8, a 
 the edges replaced by uniform angles, 20 draws each):
 
 - The clean path (steps 1-2) keeps the paper's estimator bit for bit where it is exact, at
-  1.3-1.7x its time on 100 cameras and 1.02x its CPU time on the 1000 x 1000 grid.
+  1.5-1.6x its time on 100 cameras and 1.02x its CPU time on the 1000 x 1000 grid.
 - Step 5 was chosen over the earlier version (steps 3-4 and the lowest truncated cost at
   ``t_M``) on the same draws: mean W_al at p = 0.1 grid 0.243 -> 0.153, triangular 0.068
   -> 0.048, random graph 0.418 -> 0.418; at p = 0.2: 1.23 -> 1.07, 0.282 -> 0.199, 1.10 ->
   0.97. ``c = 2.5`` against 2.0: lower on the grid and the lattice, mixed on the random
-  graphs (10 draws each); the residual-test starts at ``c`` lowered p = 0.2 further on the grid and
-  the random graphs. The spectral estimate reweighted by the robust weights, camera-wise
+  graphs (10 draws each); the residual-test starts at ``c`` lowered p = 0.2 further on the
+  grid and the random graphs. The spectral estimate reweighted by the robust weights, camera-wise
   moves, and a greedy growth by consensus of placed neighbours were measured as starts and
   dropped: no better, or worse on the grid.
-- What is left is mostly not the search: a reference that knows which edges are outliers
-  and starts from the truth (``oracle`` in the benchmark) gives W_al 0.072 / 0.061 / 0.54 at
-  p = 0.2 (2.1-8x the clean runs: parts of the network attached only through outliers
-  cannot be placed, and corners of degree 2 with one outlier are a coin toss), so the
-  issue's "within 2x of clean at p = 0.2" is out of reach for any estimator on these graphs.
-  Where the estimate is still wrong and the oracle is not, the truncated cost of the wrong
-  solution is often lower than that of the truth's basin (the wrong one fits the outliers
-  that cut a cluster off): a cost-based choice cannot tell them apart.
-- At pi/3 the anchored W is dominated by draws whose V-optimal solution (the descent of V
-  from the truth gives the same) puts the anchor corner camera 1-2 rad off; the K decision
-  is not what limits it.
+- The p = 0.2 target ("within 2x of clean") is out of reach for any estimator on these
+  graphs: a reference that knows which edges are outliers and starts from the truth
+  (``oracle`` in the benchmark) gives W_al 0.077 / 0.050 / 0.54 there, 2.0-8.2x the clean
+  runs (parts of the network attached only through outliers cannot be placed; a corner of
+  degree 2 with one outlier is a coin toss). The gap from this estimator to the oracle is
+  still large (grid 1.07); in about half of the wrong draws examined (grid p = 0.2, random
+  graphs p = 0.1) the truth's basin has the higher truncated cost (the wrong solution fits
+  the outliers that cut a cluster off: no cost-based choice can pick the truth), in the
+  others no start reached the truth's basin.
+- At pi/3 the anchored W is dominated by draws whose V-optimal solution puts the anchor
+  corner camera 1-2 rad off the rest; the K decision is not what limits it (the oracle's V
+  descent from the truth: grid W 1.048, this estimator 1.057).
 
 Scaling. Arrays and sparse matrices throughout; the closures are one sparse product. Each
 round of step 3 rebuilds the minimal basis of the kept edges (compiled); step C and every

@@ -217,6 +217,8 @@ class SO2Config(_CheckedSection):
     robust_alpha: float = ranged(0.01, gt=0, lt=1)
     robust_clean_sigmas: float = ranged(3.5, gt=0)
     robust_reject_sigmas: float = ranged(3.5, gt=0)
+    # The clean path also needs the closures' EM clean-cycle share at least this (fraction).
+    robust_clean_share: float = ranged(0.9, gt=0, le=1)
     # Cycle votes: a cycle closing beyond this many sigmas votes against its edges.
     robust_cycle_sigmas: float = ranged(3.0, gt=0)
     # Fewer cycles than this: the weights are taken as exact inverse variances (scale 1).

@@ -19,7 +19,9 @@ spreads the error over the network. This module:
 2. **Clean path** (exact, costs one sparse product more than Algorithm 2): no cycle bad or
    ambiguous, then the Minimal cycles-algorithm's estimate (K of eq. 14 by Algorithm 2, step
    C) is computed, and if no edge residual exceeds ``t_M s / sqrt(w_e)`` (Bonferroni over the
-   ``M`` edges, at least ``robust_reject_sigmas``) it is returned as it is.
+   ``M`` edges, at least ``robust_reject_sigmas``) it is returned as it is. Also required:
+   EM's clean-cycle share at least ``robust_clean_share`` where clean closures stay inside
+   ``+-pi`` (``t_C s median(b_h) < pi``): EM can widen ``s`` until no outlier cycle is bad.
 3. **Outliers: iterated cycle votes.** Bad cycles (``|c_h| > robust_cycle_sigmas s b_h``)
    vote against their edges; greedily, the edges with the largest share of bad cycles (then
    the most bad cycles) that explain a bad cycle not yet explained are removed (a set cover
@@ -553,11 +555,13 @@ def mixture_scale(
     return float(s), float(share)
 
 
-def _scale(closure: np.ndarray, spread: np.ndarray, config: SO2Config) -> float:
-    """``s`` from the closures (module step 1); 1 (weights = inverse variances) with too few."""
+def _scale(closure: np.ndarray, spread: np.ndarray, config: SO2Config) -> tuple[float, float]:
+    """``(s, clean share)`` from the closures (module step 1); ``(1, 1)`` (weights = inverse
+    variances) with too few."""
     if closure.size < config.robust_min_cycles:
-        return 1.0
-    return max(mixture_scale(closure, spread)[0], float(config.robust_min_scale_rad))
+        return 1.0, 1.0
+    scale, share = mixture_scale(closure, spread)
+    return max(scale, float(config.robust_min_scale_rad)), share
 
 
 def _cycle_votes(
@@ -653,9 +657,17 @@ def estimate_robust(
     n_cyc = closure.size
     t_c = bonferroni_sigmas(n_cyc, alpha, config.robust_clean_sigmas)
     t_m = bonferroni_sigmas(m, alpha, config.robust_reject_sigmas)
-    s = s0 = _scale(closure, spread, config)
+    s, share0 = _scale(closure, spread, config)
+    s0 = s
+
     bad0 = np.abs(closure) > t_c * s * spread
     amb0 = ~bad0 & (np.abs(closure) + t_c * s * spread >= TWO_PI)
+    # EM finds outlier cycles the scale hides: it can widen s until no closure is bad (8 x 8
+    # grid, 11 outliers >= 1.5 rad: s 1.75x the true one, clean share 0.60). Only where clean
+    # closures stay well inside +-pi: at pi/3 noise they wrap and look partly uniform.
+    low_share = share0 < float(config.robust_clean_share) and (
+        n_cyc > 0 and t_c * s * float(np.median(spread)) < np.pi
+    )
     _, r = _edge_residual(graph, mc.theta)
     big = np.abs(r) * sw > t_m * s
     timing["closure_test"] = time.perf_counter() - t1
@@ -666,12 +678,12 @@ def estimate_robust(
     rounds = 0
     path = "clean"
     candidate, costs = "minimal-cycles", {}
-    if bad0.any() or amb0.any() or big.any():
+    if bad0.any() or amb0.any() or big.any() or low_share:
         t2 = time.perf_counter()
         path = ""
         # 3. Iterated cycle votes.
         t_v = float(config.robust_cycle_sigmas)
-        if bad0.any() or big.any():
+        if bad0.any() or big.any() or low_share:
             path = "outliers"
             basis, g_cur, idx = mc.basis, graph, np.arange(m)
             s_v = s0

@@ -273,3 +273,21 @@ def test_certificate_of_the_outlier_path_holds():
         cert = certify_k_class(bad, est.k, sigma, used=~info.rejected, noise_sigmas=3.0)
         assert cert.num_wrong_k == 0
         assert cert.num_cycles == int((~info.rejected).sum()) - bad.num_cameras + 1
+
+
+def test_low_clean_share_leaves_the_clean_path():
+    # 8 x 8 grid, pi/8, 11 interior outliers >= 1.5 rad: EM on the 49 closures fits s = 0.40
+    # (true 0.227) with a clean share of 0.60, and at that s no closure is bad and no residual
+    # large. The share sends it down the outlier path (measured W_al 0.23; the clean path
+    # returned the Minimal cycles estimate, 0.84).
+    rng = np.random.default_rng([13, 1])
+    graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
+    bad, mask = _with_outliers(graph, truth.theta_rad, rng, 0.1, min_error_rad=1.5, interior=True)
+    est, info = estimate_yaws(bad, SO2Config(method="robust", **FAST))
+    mc, _ = estimate_yaws(bad, SO2Config(method="minimal-cycles", **FAST))
+    assert info.cycles_bad == 0 and info.path.startswith("outliers")
+    assert _w_al(est.yaw_rad, truth.theta_rad) < 0.5 * _w_al(mc.yaw_rad, truth.theta_rad)
+    # With the share test off (0 < share always) the clean path is taken.
+    off = SO2Config(method="robust", robust_clean_share=1e-9, **FAST)
+    _, info_off = estimate_yaws(bad, off)
+    assert info_off.path == "clean"

@@ -59,7 +59,8 @@ triangular lattice and 100-camera random geometric graph, uniform noise pi/8, a 
 the edges replaced by uniform angles, 20 draws each):
 
 - The clean path (steps 1-2) keeps the paper's estimator bit for bit where it is exact, at
-  1.5-1.6x its time on 100 cameras and 1.02x its CPU time on the 1000 x 1000 grid.
+  1.3-1.4x its time on 100 cameras (best of 7 calls; a fixed 2.5-4 ms of Python) and 1.02x
+  its CPU time on the 1000 x 1000 grid.
 - Step 5 was chosen over the earlier version (steps 3-4 and the lowest truncated cost at
   ``t_M``) on the same draws: mean W_al at p = 0.1 grid 0.243 -> 0.153, triangular 0.068
   -> 0.048, random graph 0.418 -> 0.418; at p = 0.2: 1.23 -> 1.07, 0.282 -> 0.199, 1.10 ->
@@ -79,7 +80,7 @@ the edges replaced by uniform angles, 20 draws each):
   others no start reached the truth's basin.
 - At pi/3 the anchored W is dominated by draws whose V-optimal solution puts the anchor
   corner camera 1-2 rad off the rest; the K decision is not what limits it (the oracle's V
-  descent from the truth: grid W 1.048, this estimator 1.057).
+  descent from the truth: grid W 1.048, this estimator 1.060).
 
 Scaling. Arrays and sparse matrices throughout; the closures are one sparse product. Each
 round of step 3 rebuilds the minimal basis of the kept edges (compiled); step C and every

@@ -218,6 +218,8 @@ class SO2Config(_CheckedSection):
     robust_alpha: float = ranged(0.01, gt=0, lt=1)
     robust_clean_sigmas: float = ranged(3.5, gt=0)
     robust_reject_sigmas: float = ranged(3.5, gt=0)
+    # The clean path also needs the closures' EM clean-cycle share at least this (fraction).
+    robust_clean_share: float = ranged(0.9, gt=0, le=1)
     # Cycle votes: a cycle closing beyond this many sigmas votes against its edges.
     robust_cycle_sigmas: float = ranged(3.0, gt=0)
     # Fewer cycles than this: the weights are taken as exact inverse variances (scale 1).
@@ -225,6 +227,12 @@ class SO2Config(_CheckedSection):
     # Floor of the noise scale (rad): noise-free data would give 0.
     robust_min_scale_rad: float = ranged(1e-6, gt=0)
     robust_max_rounds: int = ranged(10, ge=1)  # cycle-vote rounds and residual-test rounds (count)
+    # Robust step C (outlier path only): truncated least squares at this many sigmas (an edge
+    # beyond it is rejected), by IRLS with K re-derived per step, plain and by graduated
+    # non-convexity (threshold shrunk by robust_gnc_factor per level from "every edge in").
+    robust_tls_sigmas: float = ranged(2.5, gt=0)
+    robust_gnc_factor: float = ranged(1.4, gt=1)
+    robust_tls_max_iterations: int = ranged(30, ge=1)  # step C solves per TLS level (count)
     robust_descent_max_iterations: int = ranged(50, ge=1)  # step C solves per V descent (count)
     # The spectral candidate of the joint K decision up to this many cameras (count).
     robust_spectral_max_cameras: int = ranged(2000, ge=0)

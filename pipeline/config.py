@@ -421,6 +421,10 @@ class RefineConfig(_CheckedSection):
     # the residuals (median of the norms / sqrt(2 ln 2)), if tighter than huber_px (0: one
     # adjustment at huber_px) (dimensionless).
     final_huber_sigmas: float = ranged(1.5, ge=0)
+    # The final adjustment is kept only when it moves the yaws beyond the noise of the
+    # first one: chi-square of the change in its covariance above the 1 - alpha quantile
+    # (pipeline.refine.network.final_pass_test) (probability).
+    final_pass_alpha: float = ranged(0.01, gt=0, lt=1)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
 

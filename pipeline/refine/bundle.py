@@ -192,6 +192,10 @@ class BundleResult:
         (points marginalised, gauge fixed: 0 for the anchor and held yaws), scaled by the
         residual variance per degree of freedom.
     message : str
+    yaw_covariance_rad2 : (N, N) float64
+        The full yaw block of that covariance (positions, gravity and points
+        marginalised; rows and columns of the anchor and held yaws 0); zeros when not
+        computed. ``yaw_sigma_rad`` is the square root of its diagonal.
     """
 
     state: BundleState
@@ -201,6 +205,7 @@ class BundleResult:
     converged: bool
     yaw_sigma_rad: np.ndarray
     message: str
+    yaw_covariance_rad2: np.ndarray | None = None
 
 
 def _rz(t):
@@ -479,17 +484,17 @@ def solve_bundle(
             message = "converged (cost)"
             break
     logger.debug("bundle: %d iterations, cost %.6g -> %.6g px^2 (%s)", it, cost0, cost, message)
-    if compute_sigma:
-        sigma = _yaw_sigma(problem, state, options, free, rcs)
-    else:
-        sigma = np.zeros(problem.num_cameras)
-    return BundleResult(state, cost0, cost, it, converged, sigma, message)
+    N = problem.num_cameras
+    cov = _yaw_covariance(problem, state, options, free, rcs) if compute_sigma else np.zeros((N, N))
+    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return BundleResult(state, cost0, cost, it, converged, sigma, message, cov)
 
 
-def _yaw_sigma(problem, state, options, free, rcs) -> np.ndarray:
+def _yaw_covariance(problem, state, options, free, rcs) -> np.ndarray:
     Hcc, Hcp_o, Hpp, gc, gp = _normal_equations(problem, state, options, free)
     _, _, S = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, 0.0, rcs)
-    out = np.zeros(problem.num_cameras)
+    N = problem.num_cameras
+    out = np.zeros((N, N))
     fr = free.reshape(-1)
     nc = free.shape[1]
     yaw_idx = np.flatnonzero(fr & (np.arange(fr.size) % nc == 0))
@@ -499,6 +504,6 @@ def _yaw_sigma(problem, state, options, free, rcs) -> np.ndarray:
     w, _ = _robust_weights(r, options.huber_px)
     dof = max(2 * len(r) - int(free.sum()) - 3 * len(state.points), 1)
     s2 = float(np.sum(w[:, None] * r**2)) / dof
-    d = np.clip(rcs.inverse_diagonal(S, fr, yaw_idx), 0.0, None)
-    out[yaw_idx // nc] = np.sqrt(s2 * d)
+    cam = yaw_idx // nc
+    out[np.ix_(cam, cam)] = s2 * rcs.inverse_block(S, fr, yaw_idx)
     return out

@@ -6,14 +6,29 @@ Order (issue 9): tracks (``tracks``) -> with every rotation fixed at
 ``max_reprojection_px`` dropped -> a few iterations of bundle adjustment with the yaws
 held (``screening_iterations``; the two-step figures) -> outliers dropped -> the
 gravity-constrained bundle adjustment over yaw, position, points (and gravity where
-``gravity_sigma_rad > 0``) from there (``bundle``), first a few iterations at
-``huber_px``, then to convergence with Huber at ``final_huber_sigmas`` robust sigmas of
-the residuals -> the ground plane and the metric scale (``ground``).
+``gravity_sigma_rad > 0``) from there (``bundle``) at ``huber_px``, with its covariance
+-> a final adjustment with Huber at ``final_huber_sigmas`` robust sigmas of the
+residuals, kept only when it moves the yaws beyond the first solution's noise
+(``final_pass_test``) -> the ground plane and the metric scale (``ground``).
+
+Why the final pass is tested (measured, benchmarks/results/refine/README.md): on each
+measured set the residuals are heavier-tailed than Gaussian (grid_3x3, grid_5x5,
+Herz-Jesu: RMS 0.25-0.31 px per axis, 2.0-2.6x the robust sigma), so a tighter Huber
+should be more efficient; but on all
+five measured sets (grid_3x3, grid_5x5, Herz-Jesu-P8, fountain-P11, squirrel36) it moved
+the yaws by a chi-square of only 4.5-5.7 in the first solution's covariance (7-35
+free yaws), i.e. within that solution's own noise, and the truth went either way by less
+than the stated sigmas (grid_3x3 0.0055 -> 0.014 deg against stated yaw sigmas of
+0.007-0.021 deg; Herz-Jesu 0.0086 -> 0.0063). A change the data cannot tell from noise
+is not made: the first (near least-squares) solution stays unless the test rejects it.
 
 The refinement never makes the result worse: it is rejected, and the two-step yaws
 kept, when there are too few tracks, when the adjustment does not converge or moves a
-yaw by more than ``max_yaw_change_deg``, or when its cost is not lower than the cost
-with the two-step yaws held (under the same loss). A camera with fewer than
+yaw by more than ``max_yaw_change_deg``, when its cost is not lower than the cost with
+the two-step yaws held (under the same loss), or, given the two-step yaws' sigmas, when
+the refined yaws are not better determined than those (RMS of the stated sigmas over the
+refined cameras: two estimates of the same yaws from the same matches, the one its own
+covariance says is more precise is kept). A camera with fewer than
 ``min_camera_observations`` observations keeps its two-step yaw (held in the
 adjustment) and says so.
 """
@@ -38,7 +53,13 @@ from pipeline.refine.bundle import (
 from pipeline.refine.ground import GroundFit, fit_ground
 from pipeline.refine.known_rotation import solve_known_rotation
 
-__all__ = ["ComponentRefinement", "RefineOptions", "refine_component"]
+__all__ = [
+    "ComponentRefinement",
+    "FinalPassTest",
+    "RefineOptions",
+    "final_pass_test",
+    "refine_component",
+]
 
 
 @dataclass(frozen=True)
@@ -56,6 +77,78 @@ class RefineOptions:
     ground_tolerance: float = 0.01
     screening_iterations: int = 5
     final_huber_sigmas: float = 1.5
+    final_pass_alpha: float = 0.01
+
+
+@dataclass(frozen=True)
+class FinalPassTest:
+    """The test that keeps the tighter final adjustment (``final_pass_test``).
+
+    Attributes
+    ----------
+    chi2 : float
+        ``d^T C^-1 d`` of the yaw change ``d`` in the covariance ``C`` of the first
+        solution (its free yaws).
+    dof : int
+        Free yaws (the rank of ``C`` used).
+    bound : float
+        The ``1 - alpha`` quantile of chi-square with ``dof`` degrees of freedom.
+    significant : bool
+        ``chi2 > bound``: the final pass is kept.
+    """
+
+    chi2: float
+    dof: int
+    bound: float
+    significant: bool
+
+
+def final_pass_test(
+    d_yaw_rad: np.ndarray, covariance_rad2: np.ndarray, alpha: float
+) -> FinalPassTest:
+    """Is the change of the yaws by the tighter robust pass beyond the noise?
+
+    A Hausman-type specification test (Hausman, *Specification Tests in Econometrics*,
+    Econometrica 1978): under the model of the first adjustment (independent Gaussian
+    pixel errors, no outliers left) its near-least-squares solution at ``huber_px`` is
+    efficient and the tighter-Huber one consistent but less efficient, so the two differ
+    only by noise whose covariance, ``C_tight - C_first``, is at most ``C_first`` while
+    the tight pass keeps at least half the efficiency (Huber at 1.5 sigma keeps about
+    95 % for Gaussian errors in 2D, by simulation). ``d^T C_first^-1 d`` beyond the chi-square quantile is then
+    evidence against the model (heavy tails, outliers the first loss still weighs) and
+    the robust solution is the one to keep; below it the data give no reason to trade the
+    first solution's efficiency for robustness, and it stays. Taking ``C_first`` for the
+    difference's covariance makes the test conservative: it keeps the final pass less
+    often than a test at its exact covariance would.
+
+    Parameters
+    ----------
+    d_yaw_rad : (N,) float
+        Tight minus first yaws.
+    covariance_rad2 : (N, N) float
+        Yaw covariance of the first solution (0 rows/columns for held yaws).
+    alpha : float
+        Significance level.
+
+    Examples
+    --------
+    >>> C = np.diag([0.0, 1e-8, 1e-8])
+    >>> final_pass_test(np.array([0.0, 1e-4, 0.0]), C, 0.01).significant  # 1 sigma
+    False
+    >>> final_pass_test(np.array([0.0, 5e-4, 5e-4]), C, 0.01).significant  # 5 sigma each
+    True
+    """
+    from scipy.stats import chi2 as chi2_dist
+
+    free = np.diag(covariance_rad2) > 0
+    dof = int(free.sum())
+    if dof == 0:
+        return FinalPassTest(0.0, 0, 0.0, False)
+    d = np.asarray(d_yaw_rad, float)[free]
+    C = np.asarray(covariance_rad2, float)[np.ix_(free, free)]
+    t = float(d @ np.linalg.lstsq(C, d, rcond=None)[0])
+    bound = float(chi2_dist.ppf(1.0 - alpha, dof))
+    return FinalPassTest(t, dof, bound, bool(t > bound))
 
 
 @dataclass(frozen=True)
@@ -93,6 +186,8 @@ class ComponentRefinement:
     gravity_rad : (N, 2) float64
         Gravity corrections (``pipeline.refine.bundle``; 0 where gravity is exact).
     notes : tuple of str
+    final_pass : FinalPassTest or None
+        The test of the tighter final adjustment (None: it did not run).
     """
 
     accepted: bool
@@ -117,6 +212,7 @@ class ComponentRefinement:
     obs_keypoint: np.ndarray
     gravity_rad: np.ndarray
     notes: tuple[str, ...] = ()
+    final_pass: FinalPassTest | None = None
 
 
 def _reindex(keep, obs_cam, obs_pt, obs_kp, obs_px):
@@ -142,6 +238,7 @@ def refine_component(
     obs_keypoint: np.ndarray,
     obs_px: np.ndarray,
     options: RefineOptions = RefineOptions(),
+    yaw_two_step_sigma_rad: np.ndarray | None = None,
 ) -> ComponentRefinement:
     """Refine the yaws of one component and place its cameras (module docstring).
 
@@ -162,6 +259,9 @@ def refine_component(
     obs_px : (n, 2) float
         Undistorted pixel of each observation.
     options : RefineOptions
+    yaw_two_step_sigma_rad : (N,) float, optional
+        Stated sigma of the two-step yaws (anchored, as the refined ones). Given, the
+        refinement is kept only when its yaws are better determined (module docstring).
     """
     N = len(K)
     yaw0 = np.where(members, np.nan_to_num(yaw_two_step_rad), 0.0)
@@ -282,34 +382,46 @@ def refine_component(
         r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
     rms_fixed = float(np.sqrt(np.mean(np.sum(residuals(problem, r_fixed.state) ** 2, 1))))
     gauge = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
-    k_hub = options.final_huber_sigmas
-    # Before the tighter second adjustment the full one only has to place the cameras well
-    # enough to measure the residuals' scale: a few iterations (with its Huber tail it
-    # converges linearly: 50 iterations for the last 1 % of the cost on Herz-Jesu-P8).
-    r_full = solve_bundle(
-        problem, r_fixed.state, gauge, bfix if k_hub > 0 else bopt, compute_sigma=k_hub <= 0
-    )
+    # The full adjustment at huber_px, to convergence (or max_iterations), with its
+    # covariance: the solution the final pass has to improve on, and the scale of the test.
+    r_full = solve_bundle(problem, r_fixed.state, gauge, bopt)
     cost_fixed = r_fixed.cost
+    k_hub = options.final_huber_sigmas
+    sigma_px = float("nan")
+    test = None
     if k_hub > 0:
         # A tighter robust loss at the refined poses, on the residuals' own scale: the norm
         # of a 2D Gaussian residual is Rayleigh, median = sigma sqrt(2 ln 2); Huber at
-        # k_hub sigma (never looser than refine.huber_px). Measured on grid_5x5,
-        # Herz-Jesu-P8, fountain-P11 and squirrel36: it helps or holds on all four, while
-        # dropping the observations beyond 3-6 sigma instead hurt squirrel36
-        # (benchmarks/results/refine/README.md).
+        # k_hub sigma (never looser than refine.huber_px).
         res = np.linalg.norm(residuals(problem, r_full.state), axis=1)
         sigma_px = float(np.median(res)) / np.sqrt(2.0 * np.log(2.0))
+        hub = k_hub * sigma_px
         if options.huber_px > 0:
-            hub = min(options.huber_px, k_hub * sigma_px)
-        else:
-            hub = k_hub * sigma_px
-        bopt = dataclasses.replace(bopt, huber_px=hub)
-        cost_fixed = robust_cost(problem, r_fixed.state, bopt)  # same loss, comparable
-        r_full = solve_bundle(problem, r_full.state, gauge, bopt)
-        notes.append(
-            f"final adjustment with Huber at {hub:.3f} px ({k_hub:g} x the residuals' "
-            f"robust sigma {sigma_px:.3f} px)"
+            hub = min(options.huber_px, hub)
+    if k_hub > 0 and (options.huber_px <= 0 or hub < options.huber_px):
+        bt = dataclasses.replace(bopt, huber_px=hub)
+        r_tight = solve_bundle(problem, r_full.state, gauge, bt)
+        test = final_pass_test(
+            r_tight.state.yaw_rad - r_full.state.yaw_rad,
+            r_full.yaw_covariance_rad2,
+            options.final_pass_alpha,
         )
+        what = (
+            f"final adjustment with Huber at {hub:.3f} px ({k_hub:g} x the residuals' "
+            f"robust sigma {sigma_px:.3f} px) {{}}: it moved the yaws by "
+            f"chi2 = {test.chi2:.3g} on {test.dof} dof in the covariance at huber_px, "
+            f"{{}} the {1 - options.final_pass_alpha:g} quantile {test.bound:.3g}"
+        )
+        if test.significant:
+            r_full = r_tight
+            bopt = bt
+            cost_fixed = robust_cost(problem, r_fixed.state, bopt)  # same loss, comparable
+            notes.append(what.format("kept", ">"))
+        else:
+            notes.append(
+                what.format("not kept", "<=")
+                + f" (no evidence against the huber_px = {options.huber_px:g} px solution)"
+            )
     n_obs = np.bincount(oc, minlength=N)
     rms_full = float(np.sqrt(np.mean(np.sum(residuals(problem, r_full.state) ** 2, 1))))
     common = dict(
@@ -337,6 +449,24 @@ def refine_component(
             f"held ({cost_fixed:.6g})",
             **common,
         )
+    refined = members & (n_obs > 0)
+    refined[list(gauge.fixed_yaw)] = False
+    refined[anchor] = False
+    if yaw_two_step_sigma_rad is not None and np.any(refined):
+        # Two estimates of the same yaws from the same matches: keep the one its own
+        # covariance says is better determined (mean variance over the refined cameras).
+        v_ts = float(np.mean(np.asarray(yaw_two_step_sigma_rad, float)[refined] ** 2))
+        v_ref = float(np.mean(r_full.yaw_sigma_rad[refined] ** 2))
+        if np.isfinite(v_ts) and not v_ref < v_ts:
+            return reject(
+                f"refined yaws not better determined than the two-step ones: RMS sigma "
+                f"{np.degrees(np.sqrt(v_ref)):.4g} deg >= {np.degrees(np.sqrt(v_ts)):.4g} deg",
+                **common,
+            )
+        notes.append(
+            f"RMS yaw sigma {np.degrees(np.sqrt(v_ref)):.4g} deg refined, "
+            f"{np.degrees(np.sqrt(v_ts)):.4g} deg two-step"
+        )
     if not r_full.converged:
         notes.append(f"bundle adjustment stopped after {r_full.iterations} iterations")
     # Positions: the anchor's frame, ground z = 0, metric from the heights.
@@ -361,9 +491,6 @@ def refine_component(
     pos = (pos - origin) * scale
     pts = (pts - origin) * scale
     pos[~seen] = np.nan
-    refined = members & (n_obs > 0)
-    refined[list(gauge.fixed_yaw)] = False
-    refined[anchor] = False
     sig = np.where(refined, r_full.yaw_sigma_rad, np.nan)
     sig[anchor] = 0.0
     for i in few:
@@ -386,5 +513,6 @@ def refine_component(
         obs_keypoint=ok_,
         gravity_rad=st.gravity_rad,
         notes=tuple(notes),
+        final_pass=test,
         **common,
     )

@@ -117,19 +117,27 @@ class ReducedCameraSystem:
 
     def inverse_diagonal(self, S: sp.csr_matrix, free: np.ndarray, which: np.ndarray) -> np.ndarray:
         """Diagonal of ``S_ff^-1`` at the free parameters ``which`` (indices into N b_c)."""
+        return np.diag(self.inverse_block(S, free, which)).copy()
+
+    def inverse_block(self, S: sp.csr_matrix, free: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """The block ``(S_ff^-1)[which, which]`` (``which``: free indices into N b_c).
+
+        With ``S`` the Gauss-Newton information of the cameras (points marginalised),
+        this is the covariance of the parameters ``which`` up to the residual variance,
+        the other cameras' parameters marginalised too.
+        """
         idx = np.flatnonzero(free)
         pos = np.searchsorted(idx, which)
         Sf = S[idx][:, idx]
+        E = np.zeros((idx.size, len(pos)))
+        E[pos, np.arange(len(pos))] = 1.0
         if idx.size <= self.dense_max:
             A = Sf.toarray()
             try:
-                cf = scipy.linalg.cho_factor(A)
-                E = np.zeros((idx.size, len(pos)))
-                E[pos, np.arange(len(pos))] = 1.0
-                return np.einsum("ij,ij->j", E, scipy.linalg.cho_solve(cf, E))
+                X = scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), E)
             except (np.linalg.LinAlgError, ValueError):
-                return np.diag(np.linalg.pinv(A))[pos]
-        lu = spla.splu(Sf.tocsc())
-        E = np.zeros((idx.size, len(pos)))
-        E[pos, np.arange(len(pos))] = 1.0
-        return np.einsum("ij,ij->j", E, lu.solve(E))
+                X = np.linalg.pinv(A) @ E
+        else:
+            X = spla.splu(Sf.tocsc()).solve(E)
+        B = X[pos]
+        return 0.5 * (B + B.T)

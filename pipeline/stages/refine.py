@@ -55,7 +55,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 3
+_CODE_VERSION = 4
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -72,6 +72,7 @@ def refine_options(config: RefineConfig) -> RefineOptions:
         ground_tolerance=config.ground_tolerance,
         screening_iterations=config.screening_iterations,
         final_huber_sigmas=config.final_huber_sigmas,
+        final_pass_alpha=config.final_pass_alpha,
     )
 
 
@@ -220,6 +221,7 @@ def run_refine(
             (c_id, refine_component(
                 K, G, gsig, hm, yaw_ts, comp_of == c_id, int(net.component_anchor[c_id]),
                 tracks.camera, tracks.track, tracks.keypoint, obs_px, opts,
+                None if std is None else np.asarray(std, np.float64),
             ))
             for c_id in range(net.num_components)
             if np.count_nonzero(comp_of == c_id) >= 2

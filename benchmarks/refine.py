@@ -164,7 +164,8 @@ def rerun_refine(workdirs, overrides=()) -> list[dict]:
         comp = out.components[0] if out.components else None
         rows.append(
             {
-                "data": wd.root.name,
+                # bench real's work folders are <set>/camnet: name them by the set
+                "data": wd.root.parent.name if wd.root.name == "camnet" else wd.root.name,
                 "rms_refined_deg": m.get("yaw_rms_aligned_deg"),
                 "max_refined_deg": m.get("yaw_max_aligned_deg"),
                 "rms_two_step_deg": m.get("yaw_rms_aligned_two_step_deg"),

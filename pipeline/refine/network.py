@@ -16,7 +16,7 @@ measured set the residuals are heavier-tailed than Gaussian (grid_3x3, grid_5x5,
 Herz-Jesu: RMS 0.25-0.31 px per axis, 2.0-2.6x the robust sigma), so a tighter Huber
 should be more efficient; but on all
 five measured sets (grid_3x3, grid_5x5, Herz-Jesu-P8, fountain-P11, squirrel36) it moved
-the yaws by a chi-square of only 4.5-5.7 in the first solution's covariance (7-35
+the yaws by a chi-square of only 4.5-12.4 in the first solution's covariance (7-35
 free yaws), i.e. within that solution's own noise, and the truth went either way by less
 than the stated sigmas (grid_3x3 0.0055 -> 0.014 deg against stated yaw sigmas of
 0.007-0.021 deg; Herz-Jesu 0.0086 -> 0.0063). A change the data cannot tell from noise

@@ -11,16 +11,17 @@ gravity-constrained bundle adjustment over yaw, position, points (and gravity wh
 residuals, kept only when it moves the yaws beyond the first solution's noise
 (``final_pass_test``) -> the ground plane and the metric scale (``ground``).
 
-Why the final pass is tested (measured, benchmarks/results/refine/README.md): on each
-measured set the residuals are heavier-tailed than Gaussian (grid_3x3, grid_5x5,
-Herz-Jesu: RMS 0.25-0.31 px per axis, 2.0-2.6x the robust sigma), so a tighter Huber
-should be more efficient; but on all
-five measured sets (grid_3x3, grid_5x5, Herz-Jesu-P8, fountain-P11, squirrel36) it moved
-the yaws by a chi-square of only 4.5-12.4 in the first solution's covariance (7-35
-free yaws), i.e. within that solution's own noise, and the truth went either way by less
-than the stated sigmas (grid_3x3 0.0055 -> 0.014 deg against stated yaw sigmas of
-0.007-0.021 deg; Herz-Jesu 0.0086 -> 0.0063). A change the data cannot tell from noise
-is not made: the first (near least-squares) solution stays unless the test rejects it.
+Why the final pass is tested (measured, benchmarks/results/refine/README.md): the
+residuals are heavier-tailed than Gaussian (grid_3x3, grid_5x5, Herz-Jesu: RMS 0.25-0.31
+px per axis, 2.0-2.6x the robust sigma), so a tighter Huber should be more efficient; but
+on all six measured sets (grid_3x3, grid_5x5, paper_grid_10, Herz-Jesu-P8, fountain-P11,
+squirrel36) it moved the yaws by a chi-square per free yaw of only 0.16-0.64 in the first
+solution's covariance, within that solution's own noise, and the truth went either way
+(grid_3x3 0.0055 -> 0.014 deg RMS, worse than the two-step 0.0073, against stated yaw
+sigmas of 0.007-0.021 deg; Herz-Jesu 0.0086 -> 0.0063; paper_grid_10 0.019 -> 0.013). A
+change the data cannot tell from noise is not made: the first (near least-squares)
+solution stays unless the test rejects it. ``final_pass_alpha`` near 1 keeps the pass
+always.
 
 The refinement never makes the result worse: it is rejected, and the two-step yaws
 kept, when there are too few tracks, when the adjustment does not converge or moves a

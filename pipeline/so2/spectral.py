@@ -1,10 +1,14 @@
 """Singer's spectral synchronisation, a baseline SO(2) estimator (FL is in :mod:`pipeline.so2.fl`).
 
-Own LOBPCG or ``scipy.sparse.linalg.lobpcg`` (issue 10, measured on this machine under load,
-pi/32 noise, the same AMG preconditioner and start, tolerance 1e-13): 10^4 cameras 1.69 s /
-76 iterations (own) against 1.10 s / 82 (scipy); 9 x 10^4 cameras 12.3 s / 186 against
-13.8 s / 191; the same W to four digits. Neither is measurably better here; the own solver is
-kept for the 10^6 runs of ``benchmarks/results/scale`` (the scipy one was not run there).
+Own LOBPCG, not ``scipy.sparse.linalg.lobpcg`` (issue 10: scipy's unless the own one is
+measurably better). ``camnet bench lobpcg`` runs both (``so2.spectral_solver`` = ``lobpcg``
+/ ``scipy-lobpcg``) on the same matrix, AMG preconditioner, start and tolerance, pi/8 noise
+(``benchmarks/results/lobpcg/``, median CPU of the whole spectral estimate): 10^4 cameras
+0.51 s / 57 iterations (own) against 0.61 s / 58 (scipy), 10^5 8.1 s / 144 against
+16.7 s / 240, 10^6 84 s / 158 against 137 s / 190 (stopping at relative residual
+1.01e-13, just above the tolerance). scipy needs more iterations at 10^5
+and costs more per step at 10^6 (its block Rayleigh-Ritz; see :func:`_lobpcg_largest`), so
+the own solver stays; scipy's remains selectable.
 
 References
 ----------

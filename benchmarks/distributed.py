@@ -1,9 +1,9 @@
 """``camnet bench distributed``: rounds, messages and time of the Sec. 6 algorithms vs N.
 
 Families: square grids, triangular lattices and random geometric graphs (mean degree 6),
-from 10^2 to 10^5 cameras (``--sizes``), noise ``eps`` uniform on ``[-0.05, 0.05]`` rad (both
-bases then get the K class right on grids and lattices), 30 % of edges reversed, BFS tree from
-camera 0.
+from 10^2 to 10^5 cameras (``DEFAULT_SIZES``; those above ``--max-cameras`` are skipped),
+noise ``eps`` uniform on ``[-0.05, 0.05]`` rad (both bases then get the K class right on grids
+and lattices), 30 % of edges reversed, BFS tree from camera 0.
 
 Per graph, on the simulator (:mod:`pipeline.distributed`), fault-free:
 
@@ -21,9 +21,10 @@ Per graph, on the simulator (:mod:`pipeline.distributed`), fault-free:
   from the error at the cap and a theoretical rate, and marked so: Jacobi's spectral radius
   ``max(1 - lambda_min, lambda_max - 1)``, Gauss-Seidel's expected slow-mode rate
   ``1 - q lambda_min`` (in expectation a round is Jacobi damped by ``q``), Chebyshev's
-  ``(sqrt(k) - 1) / (sqrt(k) + 1)``, ``k = b / a`` (``lambda_min`` by ARPACK). Next to them, the distributed
-  stop rule (update 1e-11 rad, window 10, diameter bound 2 x tree depth): the rounds and
-  messages at which every camera stopped and the error it stopped at (measured).
+  ``(sqrt(k) - 1) / (sqrt(k) + 1)``, ``k = b / a`` (``lambda_min`` by ARPACK). Next to them,
+  the distributed stop rule (update 1e-11 rad, window 10, diameter bound 2 x tree depth):
+  the rounds and messages at which every camera stopped and the error it stopped at
+  (measured).
 - whole runs: first estimate + K + step C (Chebyshev, distributed stop), per algorithm.
 - one lossy run (loss 0.1 and 0.3, 400-camera grid) of each algorithm against its fault-free
   run, and the asynchronous Gauss-Seidel with loss and random activation.
@@ -32,13 +33,18 @@ The reference of the same run is the centralised step C (sparse LU, ``pipeline.s
 time is also given as a ratio to it.
 
 Outputs: ``distributed.csv`` (K stages), ``step_c.csv``, ``loss.csv``, ``curves.csv``,
-``messages.png``, ``rounds.png``, ``step_c.png``, ``curves.png``, ``summary.txt``,
-``meta.json``. Without ``--out`` they go to ``./bench-out/distributed-<timestamp>/``.
+``messages.png``, ``rounds.png``, ``step_c.png``, ``curves.png``, ``time.png``,
+``summary.txt``, ``meta.json``. Without ``--out`` they go to ``./bench-out/distributed-<timestamp>/``.
+``--merge DIR [DIR ...]`` measures nothing: it joins earlier runs' tables (a later folder's
+graphs replace an earlier one's), then prints and plots them, so that one family's 10^5 run,
+made alone, completes a run of every family to 10^4.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import json
 import sys
 import time
 from pathlib import Path
@@ -47,7 +53,16 @@ import numpy as np
 
 from benchmarks import _common
 
-__all__ = ["DEFAULT_SIZES", "add_arguments", "main", "measure_graph", "run"]
+__all__ = [
+    "DEFAULT_SIZES",
+    "add_arguments",
+    "main",
+    "measure_graph",
+    "merge_runs",
+    "run",
+    "summary_text",
+    "write_outputs",
+]
 
 METHODS = ("chebyshev", "chebyshev-local-bounds", "jacobi", "gauss-seidel")
 
@@ -382,15 +397,298 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="iteration cap of Chebyshev with the bounds by messages (beyond: predicted)",
     )
     parser.add_argument("--no-loss", action="store_true", help="skip the lossy runs")
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="instead: join the tables of these earlier runs into --out (a later folder's "
+        "graphs replace an earlier one's of the same family and N), print and plot them",
+    )
 
 
-def _fmt_table(rows, cols) -> str:
-    return _common.format_table([{c: r.get(c) for c in cols} for r in rows], cols)
+#: Columns of the summary's tables.
+K_COLS = (
+    "family",
+    "N",
+    "M",
+    "algorithm",
+    "tree_depth",
+    "dependency_chain",
+    "fe_rounds",
+    "fe_messages",
+    "k_rounds",
+    "k_messages",
+    "k_max_per_agent",
+    "k_mean_per_agent",
+    "k_ratio_mc_over_tree",
+    "fe_k_ratio_mc_over_tree",
+    "k_time_s",
+)
+TOTAL_COLS = (
+    "family",
+    "N",
+    "algorithm",
+    "fe_rounds",
+    "k_rounds",
+    "step_c_rounds",
+    "total_rounds",
+    "fe_messages",
+    "k_messages",
+    "step_c_messages",
+    "total_messages",
+)
+C_COLS = (
+    "family",
+    "N",
+    "method",
+    "rounds_to_1e-6",
+    "predicted_1e-6",
+    "messages_to_1e-6",
+    "rounds_to_1e-9",
+    "predicted_1e-9",
+    "messages_to_1e-9",
+    "rule_rounds",
+    "rule_messages",
+    "rule_error_rad",
+    "asymptotic_rate",
+    "time_s",
+    "ms_per_round",
+    "ratio_to_reference",
+)
+#: The output tables (``loss.csv`` only when the lossy runs ran).
+CSVS = ("distributed.csv", "step_c.csv", "curves.csv", "loss.csv")
+
+
+def summary_text(k_rows: list, c_rows: list, loss_rows: list) -> str:
+    """The printed summary: one titled table per section, a blank line between them."""
+    sections = [
+        ("K stage (fault-free; ratio = Minimal cycles / Tree messages):", k_rows, K_COLS),
+        (
+            "Step C from the first estimate (oracle figures to 1e-6 / 1e-9 rad, predicted past "
+            "the caps where marked; rule_*: the distributed stop rule):",
+            c_rows,
+            C_COLS,
+        ),
+        (
+            "Whole runs (first estimate + K + step C by Chebyshev with the distributed stop):",
+            k_rows,
+            TOTAL_COLS,
+        ),
+    ]
+    if loss_rows:
+        sections.append(("Loss on the 20 x 20 grid:", loss_rows, tuple(loss_rows[0])))
+    blocks = [
+        title + "\n" + _common.format_table([{c: r.get(c) for c in cols} for r in rows], cols)
+        for title, rows, cols in sections
+    ]
+    return "\n\n".join(blocks) + "\n"
+
+
+def _series_vs_n(rows, families, kind_key, kinds, y, label) -> list:
+    """One line per (family, kind) of ``y(row)`` against N."""
+    series = []
+    for fam in families:
+        for kind in kinds:
+            rs = [r for r in rows if r["family"] == fam and r[kind_key] == kind]
+            if rs:
+                series.append(
+                    {
+                        "label": label.format(fam=fam, kind=kind),
+                        "x": [r["N"] for r in rs],
+                        "y": [y(r) for r in rs],
+                    }
+                )
+    return series
+
+
+def _plot_vs_n(path, series, **plot_kw) -> None:
+    _common.plot_lines(path, series, xlabel="cameras N", logx=True, logy=True, **plot_kw)
+
+
+def write_outputs(
+    out: Path,
+    families: list,
+    k_rows: list,
+    c_rows: list,
+    curves: list,
+    loss_rows: list,
+    plots: bool = True,
+) -> str:
+    """Write the CSVs, ``summary.txt`` and (``plots``) the plots of measured rows; return the
+    summary."""
+    _common.write_csv(out / "distributed.csv", k_rows)
+    _common.write_csv(out / "step_c.csv", c_rows)
+    _common.write_csv(out / "curves.csv", curves)
+    if loss_rows:
+        _common.write_csv(out / "loss.csv", loss_rows)
+    summary = summary_text(k_rows, c_rows, loss_rows)
+    (out / "summary.txt").write_text(summary)
+    if not plots:
+        return summary
+    algorithms = ("tree", "minimal-cycles")
+    _plot_vs_n(
+        out / "messages.png",
+        _series_vs_n(
+            k_rows, families, "algorithm", algorithms, lambda r: r["k_messages"], "{fam} {kind}"
+        ),
+        ylabel="K-stage messages",
+        title="K stage messages (fault-free)",
+    )
+    _plot_vs_n(
+        out / "rounds.png",
+        _series_vs_n(
+            k_rows,
+            families,
+            "algorithm",
+            algorithms,
+            lambda r: r["fe_rounds"] + r["k_rounds"],
+            "{fam} {kind}",
+        ),
+        ylabel="rounds (first estimate + K)",
+        title="Rounds before step C",
+    )
+    _plot_vs_n(
+        out / "step_c.png",
+        _series_vs_n(
+            [r for r in c_rows if r["rounds_to_1e-9"]],
+            families,
+            "method",
+            METHODS,
+            lambda r: r["rounds_to_1e-9"],
+            "{fam} {kind} (to 1e-9)",
+        ),
+        ylabel="rounds to 1e-9 rad (beyond the caps: predicted)",
+        title="Step C rounds",
+    )
+    # Simulation time: the K stages, step C per solver (to its cap or stop), and the
+    # centralised step C of the same run (the reference).
+    timed = _series_vs_n(
+        k_rows, families, "algorithm", algorithms, lambda r: r["k_time_s"], "{fam} K {kind}"
+    )
+    timed += _series_vs_n(
+        c_rows, families, "method", ("chebyshev",), lambda r: r["time_s"], "{fam} step C {kind}"
+    )
+    timed += _series_vs_n(
+        c_rows,
+        families,
+        "method",
+        ("chebyshev",),
+        lambda r: r["reference_time_s"],
+        "{fam} centralised step C (reference)",
+    )
+    _plot_vs_n(
+        out / "time.png",
+        timed,
+        ylabel="wall time (s)",
+        title="Simulation time (step C: Chebyshev, ARPACK bounds, to the stop rule)",
+    )
+    series = []
+    big = {}
+    for r in curves:
+        big[r["family"]] = max(big.get(r["family"], 0), r["N"])
+    for fam, n in big.items():
+        for method in METHODS:
+            rs = [r for r in curves if r["family"] == fam and r["N"] == n and r["method"] == method]
+            series.append(
+                {
+                    "label": f"{fam} N={n} {method}",
+                    "x": [max(r["iteration"], 1) for r in rs],
+                    "y": [max(r["error_rad"], 1e-16) for r in rs],
+                }
+            )
+    _common.plot_lines(
+        out / "curves.png",
+        series,
+        xlabel="iteration (= round)",
+        ylabel="max |theta - theta*| (rad)",
+        title="Step C convergence",
+        logx=True,
+        logy=True,
+    )
+    return summary
+
+
+def _read_rows(path: Path) -> list:
+    """Rows of a CSV this benchmark wrote, integer columns back as int (as measured)."""
+    with open(path, newline="") as fh:
+        raw = list(csv.DictReader(fh))
+    cols = raw[0].keys() if raw else ()
+    ints = [
+        c
+        for c in cols
+        if any(r[c] != "" for r in raw)
+        and all(r[c] == "" or r[c].lstrip("-").isdigit() for r in raw)
+    ]
+    return _common.read_csv(path, int_columns=ints)
+
+
+def merge_runs(sources) -> tuple:
+    """Families, K rows, step-C rows, curve rows and loss rows of several earlier runs.
+
+    A graph (family, N) of a later folder replaces an earlier folder's in every table, so
+    one family's run up to 10^5 cameras updates a fuller run that stopped at 10^4. Families
+    keep their first order, graphs go by N. The loss rows are the last folder's that has them.
+    Every folder must have the same seed and caps (the predicted figures depend on the caps).
+
+    Returns
+    -------
+    tuple
+        ``(families, k_rows, c_rows, curves, loss_rows, sources, settings)``: ``sources`` one
+        dict per folder (its command, time and commit), ``settings`` the common
+        ``(seeds, jacobi_max, cheb_local_max)``.
+
+    Raises
+    ------
+    ConfigError
+        A folder without the CSVs of this benchmark, or another seed or cap.
+    """
+    from pipeline.errors import ConfigError
+
+    by_graph: dict = {}
+    loss_rows: list = []
+    sources_meta = []
+    settings = None
+    for src in map(Path, sources):
+        missing = [name for name in CSVS[:3] if not (src / name).is_file()]
+        if missing:
+            raise ConfigError(f"--merge {src}: no {missing[0]} (not a bench distributed folder)")
+        meta_path = src / "meta.json"
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        these = (meta.get("seeds"), meta.get("jacobi_max"), meta.get("cheb_local_max"))
+        if settings is not None and these != settings:
+            raise ConfigError(
+                f"--merge {src}: seed / --jacobi-max / --cheb-local-max {these}, not {settings} "
+                "as in the first folder"
+            )
+        settings = these if settings is None else settings
+        sources_meta.append(
+            {
+                "folder": str(src),
+                "command": meta.get("command"),
+                "utc": meta.get("machine", {}).get("utc"),
+                "git": meta.get("machine", {}).get("git"),
+            }
+        )
+        tables = [_read_rows(src / name) for name in CSVS[:3]]
+        graphs = dict.fromkeys((r["family"], r["N"]) for r in tables[0])
+        for key in graphs:
+            by_graph[key] = [[r for r in rows if (r["family"], r["N"]) == key] for rows in tables]
+        if (src / "loss.csv").is_file():
+            loss_rows = _read_rows(src / "loss.csv")
+    families = list(dict.fromkeys(fam for fam, _ in by_graph))
+    order = sorted(by_graph, key=lambda key: (families.index(key[0]), key[1]))
+    k_rows = [r for key in order for r in by_graph[key][0]]
+    c_rows = [r for key in order for r in by_graph[key][1]]
+    curves = [r for key in order for r in by_graph[key][2]]
+    return families, k_rows, c_rows, curves, loss_rows, sources_meta, settings
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark; print the tables; write the outputs."""
     t_start = time.perf_counter()
+    if args.merge:
+        return _run_merge(args, t_start)
     out = _common.default_out_dir("distributed") if args.out is None else Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     families = [f.strip() for f in args.families.split(",") if f.strip()]
@@ -416,165 +714,8 @@ def run(args: argparse.Namespace) -> int:
             curves += cu
             print(f"{fam} N={kr[0]['N']}: {timings[f'{fam}-{size}']:.1f} s", flush=True)
     loss_rows = [] if args.no_loss else _loss_rows(args.seed)
-    _common.write_csv(out / "distributed.csv", k_rows)
-    _common.write_csv(out / "step_c.csv", c_rows)
-    _common.write_csv(out / "curves.csv", curves)
-    if loss_rows:
-        _common.write_csv(out / "loss.csv", loss_rows)
-    k_cols = (
-        "family",
-        "N",
-        "M",
-        "algorithm",
-        "tree_depth",
-        "dependency_chain",
-        "fe_rounds",
-        "fe_messages",
-        "k_rounds",
-        "k_messages",
-        "k_max_per_agent",
-        "k_mean_per_agent",
-        "k_ratio_mc_over_tree",
-        "fe_k_ratio_mc_over_tree",
-        "k_time_s",
-    )
-    t_cols = (
-        "family",
-        "N",
-        "algorithm",
-        "fe_rounds",
-        "k_rounds",
-        "step_c_rounds",
-        "total_rounds",
-        "fe_messages",
-        "k_messages",
-        "step_c_messages",
-        "total_messages",
-    )
-    c_cols = (
-        "family",
-        "N",
-        "method",
-        "rounds_to_1e-6",
-        "predicted_1e-6",
-        "messages_to_1e-6",
-        "rounds_to_1e-9",
-        "predicted_1e-9",
-        "messages_to_1e-9",
-        "rule_rounds",
-        "rule_messages",
-        "rule_error_rad",
-        "asymptotic_rate",
-        "time_s",
-        "ms_per_round",
-        "ratio_to_reference",
-    )
-    text = [
-        "K stage (fault-free; ratio = Minimal cycles / Tree messages):",
-        _fmt_table(k_rows, k_cols),
-        "",
-        "Step C from the first estimate (oracle figures to 1e-6 / 1e-9 rad, predicted past "
-        "the caps where marked; rule_*: the distributed stop rule):",
-        _fmt_table(c_rows, c_cols),
-        "",
-        "Whole runs (first estimate + K + step C by Chebyshev with the distributed stop):",
-        _fmt_table(k_rows, t_cols),
-    ]
-    if loss_rows:
-        text += ["", "Loss on the 20 x 20 grid:", _fmt_table(loss_rows, tuple(loss_rows[0]))]
-    summary = "\n".join(text) + "\n"
+    summary = write_outputs(out, families, k_rows, c_rows, curves, loss_rows)
     sys.stdout.write(summary)
-    (out / "summary.txt").write_text(summary)
-    series = []
-    for fam in families:
-        for alg in ("tree", "minimal-cycles"):
-            rs = [r for r in k_rows if r["family"] == fam and r["algorithm"] == alg]
-            if rs:
-                series.append(
-                    {
-                        "label": f"{fam} {alg}",
-                        "x": [r["N"] for r in rs],
-                        "y": [r["k_messages"] for r in rs],
-                    }
-                )
-    _common.plot_lines(
-        out / "messages.png",
-        series,
-        xlabel="cameras N",
-        ylabel="K-stage messages",
-        title="K stage messages (fault-free)",
-        logx=True,
-        logy=True,
-    )
-    series = []
-    for fam in families:
-        for alg in ("tree", "minimal-cycles"):
-            rs = [r for r in k_rows if r["family"] == fam and r["algorithm"] == alg]
-            if rs:
-                series.append(
-                    {
-                        "label": f"{fam} {alg}",
-                        "x": [r["N"] for r in rs],
-                        "y": [r["fe_rounds"] + r["k_rounds"] for r in rs],
-                    }
-                )
-    _common.plot_lines(
-        out / "rounds.png",
-        series,
-        xlabel="cameras N",
-        ylabel="rounds (first estimate + K)",
-        title="Rounds before step C",
-        logx=True,
-        logy=True,
-    )
-    series = []
-    for fam in families:
-        for method in METHODS:
-            rs = [
-                r
-                for r in c_rows
-                if r["family"] == fam and r["method"] == method and r["rounds_to_1e-9"]
-            ]
-            if rs:
-                series.append(
-                    {
-                        "label": f"{fam} {method} (to 1e-9)",
-                        "x": [r["N"] for r in rs],
-                        "y": [r["rounds_to_1e-9"] for r in rs],
-                    }
-                )
-    _common.plot_lines(
-        out / "step_c.png",
-        series,
-        xlabel="cameras N",
-        ylabel="rounds to 1e-9 rad (beyond the caps: predicted)",
-        title="Step C rounds",
-        logx=True,
-        logy=True,
-    )
-    series = []
-    big = {}
-    for r in curves:
-        big[r["family"]] = max(big.get(r["family"], 0), r["N"])
-    for fam, n in big.items():
-        for method in METHODS:
-            rs = [r for r in curves if r["family"] == fam and r["N"] == n and r["method"] == method]
-            series.append(
-                {
-                    "label": f"{fam} N={n} {method}",
-                    "x": [max(r["iteration"], 1) for r in rs],
-                    "y": [max(r["error_rad"], 1e-16) for r in rs],
-                }
-            )
-    _common.plot_lines(
-        out / "curves.png",
-        series,
-        xlabel="iteration (= round)",
-        ylabel="max |theta - theta*| (rad)",
-        title="Step C convergence",
-        logx=True,
-        logy=True,
-    )
     timings["total"] = time.perf_counter() - t_start
     _common.write_meta(
         out,
@@ -589,6 +730,34 @@ def run(args: argparse.Namespace) -> int:
         },
     )
     print(f"wrote {out} in {timings['total']:.0f} s")
+    return 0
+
+
+def _run_merge(args: argparse.Namespace, t_start: float) -> int:
+    """``--merge``: the tables and plots of earlier runs together, in ``--out``."""
+    from pipeline.errors import ConfigError
+
+    if args.out is None:
+        raise ConfigError("--merge needs --out (the folder to write)")
+    out = Path(args.out)
+    families, k_rows, c_rows, curves, loss_rows, sources, settings = merge_runs(args.merge)
+    out.mkdir(parents=True, exist_ok=True)
+    sys.stdout.write(write_outputs(out, families, k_rows, c_rows, curves, loss_rows))
+    seeds, jacobi_max, cheb_local_max = settings
+    _common.write_meta(
+        out,
+        command=sys.argv,
+        seeds=seeds,
+        timings_s={"total": time.perf_counter() - t_start},
+        extra={
+            "families": families,
+            "sizes": DEFAULT_SIZES,
+            "jacobi_max": jacobi_max,
+            "cheb_local_max": cheb_local_max,
+            "merged_from": sources,
+        },
+    )
+    print(f"wrote {out}")
     return 0
 
 

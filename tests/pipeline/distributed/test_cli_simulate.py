@@ -68,6 +68,34 @@ def test_round_trip_equals_estimate(tmp_path, grid_file, algorithm, extra, capsy
     assert sim["step_c"]["final_error_rad"] < 1e-6
 
 
+@pytest.mark.parametrize("family", ["triangular", "rgg", "grid-holes"])
+@pytest.mark.parametrize("loss", ["0", "0.3"])
+def test_equals_estimate_method_on_graph_families(tmp_path, rng, family, loss, capsys):
+    # Issue 11: on several graph families, with and without loss, the file camnet simulate
+    # writes has the yaws of camnet estimate --method of the same algorithm (small noise:
+    # every basis gets the K class right), to 1e-6 rad; both near the truth.
+    from synth.graphs import make_measurements
+    from tests.pipeline.graph_families import FAMILIES
+
+    g, truth = make_measurements(FAMILIES[family](rng), rng=rng, eps_bar=0.02, flip_fraction=0.3)
+    path = tmp_path / "m.json"
+    write_measurements(path, g)
+    for algorithm in ("tree", "minimal-cycles"):
+        sim_out, est_out = tmp_path / f"sim-{algorithm}.json", tmp_path / f"est-{algorithm}.json"
+        args = ["--out", str(sim_out), "--loss", loss, "--seed", "2"]
+        assert cli.main(["simulate", str(path), "--algorithm", algorithm, *args]) == 0
+        assert cli.main(["estimate", str(path), "--method", algorithm, "--out", str(est_out)]) == 0
+        sim, est = json.loads(sim_out.read_text()), json.loads(est_out.read_text())
+        assert [c["id"] for c in sim["cameras"]] == [c["id"] for c in est["cameras"]]
+        yaw_sim = np.array([c["yaw_rad"] for c in sim["cameras"]])
+        yaw_est = np.array([c["yaw_rad"] for c in est["cameras"]])
+        assert np.max(np.abs(wrap(yaw_sim - yaw_est))) < 1e-6
+        assert np.max(np.abs(wrap(yaw_sim - truth.theta_rad))) < 0.2
+        lost = sum(st["lost"] for st in sim["simulation"]["stages"].values())
+        assert (lost > 0) == (loss != "0")
+    capsys.readouterr()
+
+
 def test_refuses_overwrite_and_bad_input(tmp_path, grid_file, capsys):
     out = tmp_path / "sim.json"
     out.write_text("{}")

@@ -48,6 +48,8 @@ def test_faults_give_the_same_answer(rng, algorithm):
     ):
         res = simulate(g, algorithm=algorithm, tolerance_rad=1e-9, faults=faults)
         assert res.complete, res.reasons
+        # Issue 11: "still the centralised answer to 1e-9 rad" (the stop rule's own error).
+        assert res.info["max_abs_diff_to_centralised_rad"] < 1e-9
         np.testing.assert_array_equal(res.yaw_rad, base.yaw_rad)
         np.testing.assert_array_equal(res.k_hat, base.k_hat)
         assert res.info["step_c"]["matches_fault_free_iterates"]

@@ -227,8 +227,9 @@ def format_report(data: dict, out) -> str:
     sc = sim.get("step_c")
     if sc:
         lines.append(
-            f"step C iterations to 1e-6 rad: {sc['iterations_to_1e-6_rad']}, to 1e-9 rad: "
-            f"{sc['iterations_to_1e-9_rad']} (oracle figures); stopped at "
+            f"step C iterations (messages) to 1e-6 rad: {sc['iterations_to_1e-6_rad']} "
+            f"({sc['messages_to_1e-6_rad']}), to 1e-9 rad: {sc['iterations_to_1e-9_rad']} "
+            f"({sc['messages_to_1e-9_rad']}) (oracle figures); stopped at "
             f"{sc['iterations']}, error {sc['final_error_rad']:.2e} rad"
         )
     if "max_abs_diff_to_centralised_rad" in sim:

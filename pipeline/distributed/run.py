@@ -120,6 +120,15 @@ def _curve(errors: np.ndarray, points: int = 120) -> list:
     return [[int(i), float(errors[i])] for i in idx]
 
 
+def _messages_at(cumulative: np.ndarray, round_: int | None) -> int | None:
+    """Transmissions up to round ``round_`` (None when the tolerance was not reached)."""
+    return None if round_ is None else int(cumulative[round_])
+
+
+def _times(iterations: int | None, per_iteration: int) -> int | None:
+    return None if iterations is None else int(iterations) * int(per_iteration)
+
+
 def simulate(
     graph: MeasurementGraph,
     *,
@@ -355,6 +364,8 @@ def simulate(
                 "final_error_rad": float(np.max(np.abs(x - x_ref))),
                 "iterations_to_1e-6_rad": arun.to_tolerance.get(1e-6),
                 "iterations_to_1e-9_rad": arun.to_tolerance.get(1e-9),
+                "messages_to_1e-6_rad": _messages_at(arun.messages, arun.to_tolerance.get(1e-6)),
+                "messages_to_1e-9_rad": _messages_at(arun.messages, arun.to_tolerance.get(1e-9)),
                 "messages_per_iteration": int(problem.num_entries),
                 "update_probability": float(update_probability),
                 "updates": int(arun.updates),
@@ -394,6 +405,9 @@ def simulate(
             "final_error_rad": float(np.max(np.abs(res.x - x_ref))),
             "iterations_to_1e-6_rad": res.to_tolerance.get(1e-6),
             "iterations_to_1e-9_rad": res.to_tolerance.get(1e-9),
+            # Synchronous: one message per adjacency entry per iteration (fault-free count).
+            "messages_to_1e-6_rad": _times(res.to_tolerance.get(1e-6), problem.num_entries),
+            "messages_to_1e-9_rad": _times(res.to_tolerance.get(1e-9), problem.num_entries),
             "messages_per_iteration": int(problem.num_entries),
             "curve": _curve(res.errors),
         }

@@ -66,6 +66,14 @@ def test_round_trip_equals_estimate(tmp_path, grid_file, algorithm, extra, capsy
     assert sim["stop"] == ("oracle" if "oracle" in extra else "local")
     assert ("bounds" in sim["stages"]) == ("local" in extra)
     assert sim["step_c"]["final_error_rad"] < 1e-6
+    sc = sim["step_c"]
+    if "gauss-seidel" in extra:  # the run's own transmissions: fewer than all-updates rounds
+        assert (
+            0 < sc["messages_to_1e-9_rad"] < sc["iterations_to_1e-9_rad"] * 2 * len(data["edges"])
+        )
+    else:  # synchronous: one message per adjacency entry (2M) per iteration
+        assert sc["messages_to_1e-9_rad"] == sc["iterations_to_1e-9_rad"] * 2 * len(data["edges"])
+    assert sc["messages_to_1e-6_rad"] < sc["messages_to_1e-9_rad"]
 
 
 @pytest.mark.parametrize("family", ["triangular", "rgg", "grid-holes"])

@@ -21,7 +21,9 @@ Per graph, on the simulator (:mod:`pipeline.distributed`), fault-free:
   from the error at the cap and a theoretical rate, and marked so: Jacobi's spectral radius
   ``max(1 - lambda_min, lambda_max - 1)``, Gauss-Seidel's expected slow-mode rate
   ``1 - q lambda_min`` (in expectation a round is Jacobi damped by ``q``), Chebyshev's
-  ``(sqrt(k) - 1) / (sqrt(k) + 1)``, ``k = b / a`` (``lambda_min`` by ARPACK). Next to them,
+  ``(sqrt(k) - 1) / (sqrt(k) + 1)``, ``k = b / a`` (``lambda_min`` by ARPACK). Where the
+  error stops decreasing above a tolerance (the double-precision floor, ``error_floor_rad``;
+  1.09e-9 rad on the 10^5 triangular lattice), that tolerance has no figure. Next to them,
   the distributed stop rule (update 1e-11 rad, window 10, diameter bound 2 x tree depth):
   the rounds and messages at which every camera stopped and the error it stopped at
   (measured).
@@ -229,6 +231,8 @@ def measure_graph(
             )
             e = res.errors
             cum = np.arange(e.size, dtype=np.int64) * per_iteration
+        # At the floating-point floor the error stops decreasing: no count, no prediction.
+        floor = method != "gauss-seidel" and res.stalled
         t_c = time.perf_counter() - t0
         k_last = e.size - 1
         span = min(200, k_last // 2)
@@ -258,7 +262,13 @@ def measure_graph(
             it = int(hit[0]) if hit.size else None
             predicted = False
             msgs = None if it is None else int(cum[it])
-            if it is None and rate_pred is not None and 0 < rate_pred < 1 and e[k_last] > 0:
+            if (
+                it is None
+                and not floor
+                and rate_pred is not None
+                and 0 < rate_pred < 1
+                and e[k_last] > 0
+            ):
                 extra = int(np.ceil(np.log(tol / e[k_last]) / np.log(rate_pred)))
                 it = k_last + extra
                 tail = max(1, min(200, k_last))
@@ -268,6 +278,7 @@ def measure_graph(
             row[f"rounds_to_{key}"] = it  # one round per iteration (fault-free)
             row[f"messages_to_{key}"] = msgs
             row[f"predicted_{key}"] = predicted
+        row["error_floor_rad"] = float(e.min()) if floor else None
         # The distributed stop rule (fault-free): rounds, messages, error it stopped at.
         if method == "gauss-seidel":
             ok = stop_res is not None and stop_res.reason is None
@@ -448,6 +459,7 @@ C_COLS = (
     "rounds_to_1e-9",
     "predicted_1e-9",
     "messages_to_1e-9",
+    "error_floor_rad",
     "rule_rounds",
     "rule_messages",
     "rule_error_rad",

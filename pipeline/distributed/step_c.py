@@ -84,6 +84,7 @@ __all__ = [
     "iterate",
     "run_synchronised",
     "spectral_bounds",
+    "stalled",
 ]
 
 STEP_C_METHODS = ("jacobi", "chebyshev", "gauss-seidel")
@@ -313,6 +314,12 @@ class IterationResult:
         Stop rule: the first iteration at which a camera declared done.
     error_at_stop_rad : float or None
         Stop rule: ``max_v |x_v - x_v^*|`` of the values the cameras stopped with (rad).
+    stalled : bool
+        The error against ``x_ref`` stopped decreasing before the goal (:func:`stalled`): a
+        floating-point floor (the forward error of the iterate or of the reference in double
+        precision, ~ condition number x 1e-16 rad: 1.09e-9 rad on the 10^5-camera triangular
+        lattice of ``bench distributed``), not slow convergence; the tolerances not met then
+        have no count.
     """
 
     x: np.ndarray
@@ -323,6 +330,29 @@ class IterationResult:
     stop_iteration: np.ndarray | None = None
     first_done: int | None = None
     error_at_stop_rad: float | None = None
+    stalled: bool = False
+
+
+#: :func:`stalled`: checked every this many iterations, over at least twice this window.
+STALL_CHECK_EVERY = 500
+STALL_MIN_WINDOW = 2_000
+#: A window whose best error is above this fraction of the best before it has stalled.
+STALL_FACTOR = 0.999
+
+
+def stalled(errors: list) -> bool:
+    """True when the last half of the curve (at least :data:`STALL_MIN_WINDOW` iterations)
+    has not improved the best error before it by 0.1 %.
+
+    Checked every :data:`STALL_CHECK_EVERY` iterations. A converging iteration improves by far
+    more over such a window (Jacobi at rate 0.99999 per iteration: 2 % over 2000); at the
+    floating-point floor the error only jitters (relative 1e-6).
+    """
+    k = len(errors) - 1
+    if k < 2 * STALL_MIN_WINDOW or k % STALL_CHECK_EVERY:
+        return False
+    split = k - max(STALL_MIN_WINDOW, k // 2)
+    return min(errors[split:]) > STALL_FACTOR * min(errors[:split])
 
 
 def _check_method(method: str, allowed=("jacobi", "chebyshev")) -> None:
@@ -394,6 +424,7 @@ def iterate(
     c_new = np.zeros(n, dtype=np.int64)
     first_done = None
     snap = None
+    floor = False
     args = (problem.ptr, problem.nbr, problem.coef, problem.b)
     goal = min(report_tolerances) if stop is not None else min((tolerance_rad, *report_tolerances))
     x_at = x.copy() if stop is None and errs[0] <= tolerance_rad else None
@@ -413,6 +444,9 @@ def iterate(
         if stop is None:
             if x_at is None and err <= tolerance_rad:
                 x_at, k_at = x.copy(), k
+            if stalled(errs):
+                floor = True
+                break
             continue
         _streak(problem.ptr, problem.nbr, upd <= stop.update_tol_rad, c, done, c_new)
         c, c_new = c_new, c
@@ -440,6 +474,9 @@ def iterate(
                 x, xn = xn, x
                 k += 1
                 errs.append(float(err))
+                if stalled(errs):
+                    floor = True
+                    break
     errors = np.asarray(errs)
     to_tol = {}
     for tol in report_tolerances:
@@ -455,11 +492,12 @@ def iterate(
             stop_it,
             first_done,
             float(np.max(np.abs(x_stop - x_ref))),
+            floor,
         )
     reached = x_at is not None
     if not reached:
         x_at, k_at = x.copy(), k
-    return IterationResult(x_at, int(k_at), reached, errors, to_tol)
+    return IterationResult(x_at, int(k_at), reached, errors, to_tol, stalled=floor)
 
 
 @dataclass(frozen=True)

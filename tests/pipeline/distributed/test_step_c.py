@@ -131,3 +131,37 @@ def test_stop_rule(rng, method):
     assert slow.reason is None
     np.testing.assert_array_equal(slow.x, res.x)
     assert slow.counts.rounds > run.counts.rounds + 55
+
+
+def test_stalled_tells_a_floor_from_slow_convergence():
+    from pipeline.distributed.step_c import STALL_MIN_WINDOW, stalled
+
+    k = np.arange(4 * STALL_MIN_WINDOW + 1)
+    slow = list(0.5 * 0.99999**k)  # Jacobi-slow but converging: 2 % per 2000 iterations
+    assert not any(stalled(slow[: i + 1]) for i in range(0, k.size, 500))
+    floor = list(np.maximum(0.5 * 0.99**k, 1e-9 * (1 + 1e-6 * np.sin(k))))  # jitters at 1e-9
+    hits = [i for i in range(k.size) if stalled(floor[: i + 1])]
+    assert hits and hits[0] == 2 * STALL_MIN_WINDOW  # the first check with a full window
+
+
+@pytest.mark.parametrize("method", ["jacobi", "chebyshev"])
+def test_iterate_stops_at_a_floor_above_the_tolerance(rng, method):
+    # A reference 1e-7 rad off the fixed point at one camera: the error floors at 1e-7, so
+    # 1e-9 is never met; the oracle run and the stop rule's continuation both give up long
+    # before the cap and say so, with no count for 1e-9.
+    from pipeline.distributed.step_c import StopRule
+
+    g, prob, x0, x_ref = _setup(rng, n=6)
+    bad = x_ref.copy()
+    bad[5] += 1e-7
+    bounds = spectral_bounds(prob, g) if method == "chebyshev" else None
+    for stop in (None, StopRule(update_tol_rad=1e-12, window=10, diameter_bound=10)):
+        res = iterate(
+            prob, x0, bad, method=method, bounds=bounds, stop=stop, max_iterations=200_000
+        )
+        assert res.stalled and res.errors.size < 20_000
+        assert res.to_tolerance[1e-9] is None and res.to_tolerance[1e-6] is not None
+        assert res.errors[-1] == pytest.approx(1e-7, rel=1e-3)  # the offset itself
+        assert res.reached == (stop is not None)  # the rule still stops every camera
+    good = iterate(prob, x0, x_ref, method=method, bounds=bounds, tolerance_rad=1e-9)
+    assert good.reached and not good.stalled

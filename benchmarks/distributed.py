@@ -563,7 +563,7 @@ def write_outputs(
     _plot_vs_n(
         out / "step_c.png",
         _series_vs_n(
-            [r for r in c_rows if r["rounds_to_1e-9"]],
+            [r for r in c_rows if r.get("rounds_to_1e-9")],
             families,
             "method",
             METHODS,

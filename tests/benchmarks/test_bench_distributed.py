@@ -88,14 +88,19 @@ def test_merge_reprints_the_runs_and_later_graphs_replace_earlier(small, tmp_pat
     bench.write_outputs(a, ["grid", "triangular"], *rows_a, plots=False)
     # b re-measured the triangular lattice (marked by its K time): its rows win.
     tri_b = [{**r, "k_time_s": 99.0} for r in tri[0]]
-    bench.write_outputs(b, ["triangular"], tri_b, tri[1], tri[2], [], plots=False)
+    # ... and its Jacobi stalled above 1e-9 (a floor: no count, an empty cell in the CSV).
+    tri_c = [
+        {**r, "rounds_to_1e-9": None, "error_floor_rad": 2e-9} if r["method"] == "jacobi" else r
+        for r in tri[1]
+    ]
+    bench.write_outputs(b, ["triangular"], tri_b, tri_c, tri[2], [], plots=False)
     for d, cmd in ((a, "run a"), (b, "run b")):
         (d / "meta.json").write_text(
             json.dumps({"command": cmd, "seeds": {"seed": 0}, "jacobi_max": 3000})
         )
     out = tmp_path / "m"
     assert cli.main(["bench", "distributed", "--merge", str(a), str(b), "--out", str(out)]) == 0
-    expected = bench.summary_text(grid[0] + tri_b, grid[1] + tri[1], [])
+    expected = bench.summary_text(grid[0] + tri_b, grid[1] + tri_c, [])
     assert (out / "summary.txt").read_text() == expected
     assert expected.splitlines()[5].endswith("  99")  # triangular (from b) after the grid
     meta = json.loads((out / "meta.json").read_text())

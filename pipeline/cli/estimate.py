@@ -5,7 +5,7 @@
     camnet estimate MEASUREMENTS(.json|.csv) --out RESULT.json
         [--method {robust,minimal-cycles,tree,fl,spectral}] [--tree {bfs,comb,max-weight}]
         [--anchor ID] [--config YAML] [--set section.key=value ...]
-        [--ground-truth TRUTH(.yaml|.json)] [--force] [--max-rows N]
+        [--ground-truth TRUTH(.yaml|.json)] [--force] [--max-rows N] [--no-edges]
 
 Everything is checked before any work: the config and overrides, the output path
 (an existing ``--out`` is refused without ``--force``), the measurements (schema and
@@ -16,7 +16,8 @@ own names; giving both a flag and a different ``--set`` for one key is an error)
 The estimate covers every connected component, each with its own anchor (the given
 anchor for its component, the first camera of each other one); the result
 (``data_schema/result.schema.json``) is written atomically and a short table and
-summary are printed.
+summary are printed. ``--no-edges`` leaves the per-edge records (k, residuals) out of
+the result (``edges_omitted``: true), for networks where they are most of the file.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from pathlib import Path
 
 from pipeline.config import CamnetConfig, SO2Config, load_config
 from pipeline.errors import ConfigError
-from pipeline.io.results import YawResult
+from pipeline.io.results import YawResult, record_values
 
 __all__ = [
     "add_parser",
@@ -84,7 +85,7 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
 
     At most ``max_rows`` cameras are listed (all of them are in the result file).
     """
-    truth = any(c.true_yaw_rad is not None for c in result.cameras)
+    truth = any(v is not None for v in record_values(result.cameras, "true_yaw_rad"))
     head = f"{'camera':<12} {'yaw_deg':>9} {'comp':>4} {'status':<14}"
     if truth:
         head += f" {'true_deg':>9} {'err_deg':>8} {'err_aligned':>11}"
@@ -101,11 +102,22 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
     hidden = len(result.cameras) - max(max_rows, 0)
     if hidden > 0:
         lines.append(f"... {hidden} more camera(s) in the result file")
-    n_edges = len(result.edges)
-    not_conn = [c.id for c in result.cameras if c.status == "not_connected"]
+    so2_dropped = [d for d in result.dropped_edges if d.stage == "so2"]
+    if result.edges_omitted:
+        n_edges = sum(c.num_edges for c in result.components) - len(so2_dropped)
+        edges_text = f"{n_edges} edges (not written: --no-edges)"
+    else:
+        edges_text = f"{len(result.edges)} edges"
+    status = record_values(result.cameras, "status")
+    not_conn = (
+        [i for i, s in zip(record_values(result.cameras, "id"), status, strict=True)
+         if s == "not_connected"]
+        if "not_connected" in status
+        else []
+    )  # fmt: skip
     lines.append("")
     lines.append(
-        f"{len(result.cameras)} cameras, {n_edges} edges, {len(result.components)} "
+        f"{len(result.cameras)} cameras, {edges_text}, {len(result.components)} "
         f"component(s); method {result.method} (tree {result.tree}); anchor {result.anchor!r}"
     )
     multi = [c for c in result.components if c.num_cameras > 1 and c.id != 0]
@@ -127,7 +139,6 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
     for n in notes:
         if not n.startswith(f"{len(result.components)} connected components"):
             lines.append(f"  note: {n}")
-    so2_dropped = [d for d in result.dropped_edges if d.stage == "so2"]
     if so2_dropped:
         lines.append(f"  rejected by the estimator: {len(so2_dropped)} edge(s)")
         for d in so2_dropped[:5]:
@@ -192,6 +203,7 @@ def main(args: argparse.Namespace) -> int:
         anchor=args.anchor,
         ground_truth=args.ground_truth,
         force=args.force,
+        edges=not args.no_edges,
     )
     sys.stdout.write(format_report(result, args.out, args.max_rows))
     return 0
@@ -244,6 +256,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "ground_truth.yaml) to report errors against",
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    p.add_argument(
+        "--no-edges",
+        action="store_true",
+        help="leave the per-edge records (k, residuals) out of the result "
+        "(edges_omitted: true; the metrics still cover every edge)",
+    )
     p.add_argument(
         "--max-rows",
         type=int,

@@ -36,13 +36,16 @@ from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io import json_codec
 from pipeline.io.results import (
     SCHEMA_VERSION,
+    CameraColumns,
     CameraResult,
     ComponentSummary,
     DroppedEdge,
+    EdgeColumns,
     EdgeResult,
     ResultMetrics,
     YawResult,
     atomic_write_bytes,
+    check_columns,
     result_to_json,
 )
 from pipeline.io.schema import validate
@@ -245,6 +248,17 @@ def write_result_npz(path: str | Path, result: YawResult) -> Path:
     except ValueError as exc:
         raise SchemaError(f"{path}: result holds a non-finite number ({exc})") from None
     cams, edges = result.cameras, result.edges
+    if isinstance(cams, CameraColumns) and isinstance(edges, EdgeColumns):
+        # Column-backed records: the arrays are the archive's (no object per record).
+        check_columns(result, str(path))
+        arrays = {
+            "format": np.array(RESULT_FORMAT),
+            "schema_version": np.array(SCHEMA_VERSION),
+            "meta": np.array(meta_text),
+            **cams.arrays,
+            **edges.arrays,
+        }
+        return _save(path, arrays)
     ids = np.array([c.id for c in cams], dtype=str)
     index = {c: i for i, c in enumerate(ids.tolist())}
     arrays: dict[str, np.ndarray] = {
@@ -363,6 +377,7 @@ def load_result_npz(path: str | Path) -> YawResult:
         input=meta.get("input"),
         ground_truth=meta.get("ground_truth"),
         camnet_version=meta.get("camnet_version"),
+        edges_omitted=meta.get("edges_omitted"),
     )
 
 

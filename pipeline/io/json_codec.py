@@ -98,17 +98,21 @@ def dumps(value: Any) -> bytes:
     return orjson.dumps(value)
 
 
-def dumps_records(data: dict) -> bytes:
+def dumps_records(data: dict, check_finite: bool = True) -> bytes:
     """JSON bytes of a mapping, with each record of a top-level list of dicts on one line.
 
     Readable by people and by ``git diff``, and a tenth of the size of ``indent=2``
     output for 10^6 cameras. Inside a record the text is orjson's compact form (no
     spaces after ``,`` and ``:``).
 
+    ``check_finite=False`` skips the pass over the records for NaN and infinity, for
+    records whose columns were checked already (:func:`pipeline.io.results.check_columns`;
+    orjson would write a NaN as ``null``).
+
     Raises
     ------
     ValueError
-        A NaN or infinite float anywhere in ``data``.
+        A NaN or infinite float anywhere in ``data`` (in the records: when ``check_finite``).
 
     >>> print(dumps_records({"a": 1, "rows": [{"x": 1}, {"x": 2}], "c": {"d": []}}).decode(), end="")
     {
@@ -124,7 +128,7 @@ def dumps_records(data: dict) -> bytes:
     for k, v in data.items():
         key = orjson.dumps(k)
         if isinstance(v, list) and v and all(type(r) is dict for r in v):
-            if not _finite_rows(v):
+            if check_finite and not _finite_rows(v):
                 raise ValueError(f"Out of range float values are not JSON compliant (in {k})")
             rows = b",\n  ".join([orjson.dumps(r) for r in v])
             parts.append(b" " + key + b": [\n  " + rows + b"\n ]")

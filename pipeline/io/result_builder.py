@@ -24,10 +24,10 @@ from pipeline.geometry.angles import wrap
 from pipeline.graph.build import GraphBuildInfo
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io.results import (
-    CameraResult,
+    CameraColumns,
     ComponentSummary,
     DroppedEdge,
-    EdgeResult,
+    EdgeColumns,
     ResultMetrics,
     YawResult,
 )
@@ -36,7 +36,9 @@ from pipeline.stages.records import RefineOutput
 
 __all__ = [
     "build_result",
+    "build_result_columns",
     "certificates",
+    "component_subgraph",
     "k_and_theory_metrics",
     "rejected_edges",
     "truth_errors",
@@ -157,7 +159,6 @@ def k_and_theory_metrics(
     notes : list of str
         Why a figure could not be computed.
     """
-    from pipeline.graph.arrays import subgraph
     from pipeline.so2.metrics import e_k, e_k_aligned, k_bar, k_class_equal
 
     out: dict = {}
@@ -173,7 +174,7 @@ def k_and_theory_metrics(
             nodes = np.flatnonzero(comp == c)
             if nodes.size < 2:
                 continue
-            sub, _, emap = subgraph(graph, nodes, int(anchor))
+            sub, emap = component_subgraph(graph, nodes, int(anchor))
             aligned, _ = e_k_aligned(sub, k_hat[emap], kb[emap])
             sq_sum += aligned * emap.size
             class_ok = class_ok and k_class_equal(sub, k_hat[emap], kb[emap])
@@ -195,6 +196,29 @@ def k_and_theory_metrics(
 # --- the robust estimator's rejections and the K-class certificate ---------------------
 
 
+def component_subgraph(
+    graph: MeasurementGraph, nodes: np.ndarray, anchor: int
+) -> tuple[MeasurementGraph, np.ndarray]:
+    """:func:`pipeline.graph.arrays.subgraph` of a component: ``(sub, edge_map)``.
+
+    A component that is the whole graph (``nodes`` = every camera, in order) is the
+    graph itself with ``anchor``: the same arrays, without the relabelling pass.
+    """
+    if nodes.size == graph.num_cameras and graph.num_cameras and int(nodes[-1]) == nodes.size - 1:
+        sub = dataclasses.replace(
+            graph,
+            source=np.asarray(graph.source, dtype=np.int32),
+            target=np.asarray(graph.target, dtype=np.int32),
+            anchor=int(anchor),
+        )
+        return sub, np.arange(graph.num_edges, dtype=np.int64)
+    from pipeline.graph.arrays import subgraph
+
+    sub, _, emap = subgraph(graph, nodes, anchor)
+    return sub, emap
+
+
+
 def rejected_edges(
     graph: MeasurementGraph, estimate: NetworkEstimate
 ) -> tuple[np.ndarray, tuple[DroppedEdge, ...]]:
@@ -206,6 +230,8 @@ def rejected_edges(
     dropped : tuple of DroppedEdge
         ``stage = "so2"``, with the estimator's reason.
     """
+    if not any(getattr(info, "rejected_pairs", ()) for info in estimate.infos):
+        return np.zeros(graph.num_edges, dtype=bool), ()
     index = {
         (a, b): e
         for e, (a, b) in enumerate(zip(graph.source.tolist(), graph.target.tolist(), strict=True))
@@ -244,7 +270,6 @@ def certificates(
     dict
         Component id -> the ``certificate`` object of ``result.json``.
     """
-    from pipeline.graph.arrays import subgraph
     from pipeline.so2.certificate import certify_k_class
 
     cfg = config.so2
@@ -261,7 +286,7 @@ def certificates(
                 "reason": f"not computed: {nodes.size} cameras > so2.certificate_max_cameras",
             }
             continue
-        sub, _, emap = subgraph(graph, nodes, int(anchor))
+        sub, emap = component_subgraph(graph, nodes, int(anchor))
         f = 1.0 if scale_kind == "inverse_variance" else float(variance_factor[c])
         sigma = np.sqrt(f / np.asarray(sub.weight, dtype=np.float64))
         cert = certify_k_class(
@@ -311,7 +336,7 @@ def _consistent_k(graph: MeasurementGraph, estimate: NetworkEstimate, res: np.nd
     return k
 
 
-def build_result(
+def _build(
     graph: MeasurementGraph,
     estimate: NetworkEstimate,
     config: CamnetConfig,
@@ -325,48 +350,16 @@ def build_result(
     ground_truth_path: str | None = None,
     camera_status: typing.Sequence[str] | None = None,
     camera_reason: typing.Sequence[str] | None = None,
-    edge_details: typing.Sequence[dict] | None = None,
     dropped_edges: typing.Sequence[DroppedEdge] = (),
     variance_factor: typing.Sequence[float | None] | None = None,
     weight_scale: str | None = None,
     refinement: RefineOutput | None = None,
-) -> YawResult:
-    """The :class:`~pipeline.io.results.YawResult` of an estimate (what is written).
+    edges_wanted: bool = True,
+) -> tuple[YawResult, np.ndarray]:
+    """The :class:`~pipeline.io.results.YawResult` of an estimate, records as columns,
+    and the mask of the graph edges the estimator rejected.
 
-    Parameters
-    ----------
-    graph : MeasurementGraph
-    estimate : NetworkEstimate
-        From :func:`pipeline.so2.estimate.estimate_network`.
-    config : CamnetConfig
-        The effective config (written into the result).
-    build_info : GraphBuildInfo, optional
-        Its notes (merged edges, isolated cameras) go into ``notes``.
-    truth_rad_by_id : dict, optional
-        True yaws (rad) by id: adds per-camera truth/errors and the metrics against it.
-    noise_sigma_rad : float, optional
-        Noise standard deviation of the truth, for the theory value E[W].
-    timing_s, notes, input_path, ground_truth_path : optional
-        Stage times (``estimate.timing_s`` is added with an ``so2.`` prefix), extra
-        notes, and the paths recorded in the result.
-    camera_status, camera_reason : sequence of str, optional
-        Per camera, replace ``estimate.status`` and the default reason (the front-end
-        statuses of ``camnet calibrate``: ``no_image``, ``no_matches`` ...).
-    edge_details : sequence of dict, optional
-        Per edge, extra :class:`~pipeline.io.results.EdgeResult` fields (``inliers``,
-        ``inlier_ratio``, ``residual_tilt_deg``, ``eta_sigma_deg``).
-    dropped_edges : sequence of DroppedEdge
-    variance_factor : sequence of float or None, optional
-        Per component; default from ``estimate.infos`` (one per component with >= 2
-        cameras).
-    weight_scale : {"relative", "inverse_variance"}, optional
-        How to read the weights (default ``config.measurements.weight_scale``): relative
-        weights scale the yaw sigmas by the square root of the variance factor.
-
-    Notes
-    -----
-    The errors against truth (:func:`truth_errors`) cover the cameras with a true yaw;
-    e_K and the K class (:func:`k_and_theory_metrics`) need a true yaw for every camera.
+    Parameters and notes: :func:`build_result_columns`.
     """
     ids = graph.camera_ids
     comp = np.asarray(estimate.component, dtype=np.int64)
@@ -416,59 +409,62 @@ def build_result(
         for v, rc in enumerate(ref.cameras):
             if rc.yaw_refined and rc.yaw_sigma_rad is not None:
                 std[v] = rc.yaw_sigma_rad
-    cameras = []
-    yaw = cam_est.yaw_rad.tolist()
-    for v in range(graph.num_cameras):
-        status = estimate.status[v] if camera_status is None else camera_status[v]
-        est_ok = status == "estimated"
-        reason = (camera_reason[v] or None) if camera_reason is not None else None
-        if status == "not_connected" and reason is None:
-            reason = "no measurement edge touches this camera"
-        cameras.append(
-            CameraResult(
-                id=ids[v],
-                yaw_rad=yaw[v] if est_ok else None,
-                component=int(comp[v]),
-                status=status,
-                reason=reason,
-                yaw_sigma_deg=(_opt(np.rad2deg(std[v])) if (std is not None and est_ok) else None),
-                true_yaw_rad=_opt(true_rel[v]) if truth else None,
-                yaw_error_anchored_deg=_opt(np.rad2deg(err[v])) if truth else None,
-                yaw_error_aligned_deg=_opt(np.rad2deg(aligned[v])) if truth else None,
-                **(_refined_camera_fields(ref, v) if ref is not None else {}),
-            )
-        )
+    # The cameras and edges as columns (pipeline.io.results.CameraColumns, EdgeColumns).
+    n = graph.num_cameras
+    status = np.array(estimate.status if camera_status is None else camera_status, dtype=str)
+    if status.shape != (n,):
+        status = status.reshape(n)
+    est_ok = status == "estimated"
+    reason = (
+        np.array([r or "" for r in camera_reason], dtype=str)
+        if camera_reason is not None
+        else np.zeros(n, dtype="<U1")
+    )
+    if n and (status == "not_connected").any():
+        if reason.dtype.itemsize < 4 * len(_NOT_CONNECTED):
+            reason = reason.astype(f"<U{len(_NOT_CONNECTED)}")
+        reason[(status == "not_connected") & (reason == "")] = _NOT_CONNECTED
+    nan = np.full(n, np.nan)
+    ids_arr = np.array(ids, dtype=str) if n else np.zeros(0, dtype="<U1")
+    cam_arrays = {
+        "camera_id": ids_arr,
+        "camera_status": status,
+        "camera_reason": reason,
+        "camera_yaw_rad": np.where(est_ok, np.asarray(cam_est.yaw_rad, np.float64), np.nan),
+        "camera_yaw_sigma_deg": (
+            _finite_or_nan(np.where(est_ok, np.rad2deg(std), np.nan)) if std is not None else nan
+        ),
+        "camera_true_yaw_rad": _finite_or_nan(true_rel) if truth else nan,
+        "camera_yaw_error_anchored_deg": _finite_or_nan(np.rad2deg(err)) if truth else nan,
+        "camera_yaw_error_aligned_deg": _finite_or_nan(np.rad2deg(aligned)) if truth else nan,
+        "camera_component": comp.copy(),
+    }
     res = np.asarray(estimate.residual_rad, dtype=np.float64)
     k_arr = _consistent_k(graph, estimate, res)
-    k = k_arr.tolist()
     rejected, so2_dropped = rejected_edges(graph, estimate)
     certs = certificates(graph, estimate, config, k_arr, rejected, vf, weight_scale)
-    edges = tuple(
-        EdgeResult(
-            source=ids[s],
-            target=ids[t],
-            eta_rad=e,
-            k=int(kk),
-            residual_rad=r,
-            weight=w,
-            component=c,
-        )
-        for s, t, e, kk, r, w, c in zip(
-            graph.source.tolist(),
-            graph.target.tolist(),
-            graph.eta_rad.tolist(),
-            k,
-            res.tolist(),
-            graph.weight.tolist(),
-            edge_comp.tolist(),
-            strict=True,
-        )
-    )
-    if edge_details is not None:
-        edges = tuple(dataclasses.replace(e, **d) for e, d in zip(edges, edge_details, strict=True))
-    if rejected.any():
+    m = graph.num_edges
+    edge_arrays = {
+        "edge_source": np.asarray(graph.source, dtype=np.int64),
+        "edge_target": np.asarray(graph.target, dtype=np.int64),
+        "edge_eta_rad": np.asarray(graph.eta_rad, dtype=np.float64),
+        "edge_residual_rad": res,
+        "edge_weight": np.asarray(graph.weight, dtype=np.float64),
+        "edge_inlier_ratio": np.full(m, np.nan),
+        "edge_residual_tilt_deg": np.full(m, np.nan),
+        "edge_eta_sigma_deg": np.full(m, np.nan),
+        "edge_k": k_arr,
+        "edge_component": edge_comp.astype(np.int64),
+    }
+    if edges_wanted and rejected.any():
         # Edges the robust estimator rejected go to dropped_edges (stage "so2"), not edges.
-        edges = tuple(e for e, rej in zip(edges, rejected.tolist(), strict=True) if not rej)
+        keep = ~rejected
+        edge_arrays = {k: v[keep] for k, v in edge_arrays.items()}
+    if not edges_wanted:
+        edge_arrays = {k: v[:0] for k, v in edge_arrays.items()}
+    cameras = CameraColumns(cam_arrays)
+    edges = EdgeColumns(edge_arrays, ids_arr)
+    if rejected.any():
         res = np.where(rejected, np.nan, res)
     components = []
     for c in range(num_comp):
@@ -527,11 +523,11 @@ def build_result(
     timing = dict(timing_s or {})
     for key, value in estimate.timing_s.items():
         timing[f"so2.{key}"] = float(value)
-    return YawResult(
+    result = YawResult(
         method=config.so2.method,
         tree=config.so2.tree,
         anchor=anchor,
-        cameras=tuple(cameras),
+        cameras=cameras,
         edges=edges,
         dropped_edges=tuple(dropped_edges) + so2_dropped,
         components=tuple(components),
@@ -544,7 +540,98 @@ def build_result(
         camnet_version=__version__,
         positions_metric=None if refinement is None else bool(refinement.positions_metric),
         refinement=None if refinement is None else _refinement_summary(refinement),
+        edges_omitted=None if edges_wanted else True,
     )
+    return result, rejected
+
+
+def build_result(graph: MeasurementGraph, estimate: NetworkEstimate, config: CamnetConfig,
+                 **kwargs) -> YawResult:  # fmt: skip
+    """:func:`build_result_columns` with the cameras and edges as tuples of records.
+
+    What ``camnet calibrate`` writes (parameters as :func:`build_result_columns`, plus
+    ``edge_details``: per graph edge, extra :class:`~pipeline.io.results.EdgeResult`
+    fields ``inliers``, ``inlier_ratio``, ``residual_tilt_deg``, ``eta_sigma_deg``);
+    the refined cameras get their refinement fields (``yaw_two_step_rad``,
+    ``yaw_refined``, ``position_m``, ``num_observations``).
+    """
+    edge_details = kwargs.pop("edge_details", None)
+    result, rejected = _build(graph, estimate, config, **kwargs)
+    cameras = tuple(result.cameras)
+    ref = kwargs.get("refinement")
+    if ref is not None and ref.method != "none":
+        cameras = tuple(
+            dataclasses.replace(c, **_refined_camera_fields(ref, v)) for v, c in enumerate(cameras)
+        )
+    edges = tuple(result.edges)
+    if edge_details is not None:
+        kept = [d for d, rej in zip(edge_details, rejected.tolist(), strict=True) if not rej]
+        edges = tuple(dataclasses.replace(e, **d) for e, d in zip(edges, kept, strict=True))
+    return dataclasses.replace(result, cameras=cameras, edges=edges)
+
+
+def build_result_columns(
+    graph: MeasurementGraph,
+    estimate: NetworkEstimate,
+    config: CamnetConfig,
+    *,
+    edges: bool = True,
+    **kwargs,
+) -> YawResult:
+    """The result with its cameras and edges as columns (no Python object per record).
+
+    ``cameras`` is a :class:`~pipeline.io.results.CameraColumns`, ``edges`` an
+    :class:`~pipeline.io.results.EdgeColumns`; both read as sequences of records, and
+    the writers use the arrays directly. What ``camnet estimate`` writes.
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+    estimate : NetworkEstimate
+        From :func:`pipeline.so2.estimate.estimate_network`.
+    config : CamnetConfig
+        The effective config (written into the result).
+    refinement : RefineOutput, optional
+        The multi-view refinement: the cameras report its yaws and sigmas where refined.
+    build_info : GraphBuildInfo, optional
+        Its notes (merged edges, isolated cameras) go into ``notes``.
+    truth_rad_by_id : dict, optional
+        True yaws (rad) by id: adds per-camera truth/errors and the metrics against it.
+    noise_sigma_rad : float, optional
+        Noise standard deviation of the truth, for the theory value E[W].
+    timing_s, notes, input_path, ground_truth_path : optional
+        Stage times (``estimate.timing_s`` is added with an ``so2.`` prefix), extra
+        notes, and the paths recorded in the result.
+    camera_status, camera_reason : sequence of str, optional
+        Per camera, replace ``estimate.status`` and the default reason (the front-end
+        statuses of ``camnet calibrate``: ``no_image``, ``no_matches`` ...).
+    dropped_edges : sequence of DroppedEdge
+    variance_factor : sequence of float or None, optional
+        Per component; default from ``estimate.infos`` (one per component with >= 2
+        cameras).
+    edges : bool
+        False leaves the per-edge records out (``edges_omitted`` is then True; the
+        components, metrics and notes still cover every edge): ``--no-edges``.
+    weight_scale : {"relative", "inverse_variance"}, optional
+        How to read the weights (default ``config.measurements.weight_scale``): relative
+        weights scale the yaw sigmas by the square root of the variance factor.
+
+    Notes
+    -----
+    The errors against truth (:func:`truth_errors`) cover the cameras with a true yaw;
+    e_K and the K class (:func:`k_and_theory_metrics`) need a true yaw for every camera.
+    """
+    return _build(graph, estimate, config, edges_wanted=edges, **kwargs)[0]
+
+
+def _finite_or_nan(x: np.ndarray) -> np.ndarray:
+    """NaN where ``x`` is not finite (an infinite error or sigma is written as null)."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(np.isfinite(x), x, np.nan)
+
+
+#: The reason of a camera no edge touches.
+_NOT_CONNECTED = "no measurement edge touches this camera"
 
 
 def _refined_camera_fields(ref: RefineOutput, v: int) -> dict:

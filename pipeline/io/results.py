@@ -19,29 +19,37 @@ import dataclasses
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from pipeline.errors import InputError, SchemaError
-from pipeline.geometry.angles import deg_half_open
+from pipeline.geometry.angles import deg_half_open, wrap
 from pipeline.io import json_codec
 from pipeline.io.schema import validate
 
 __all__ = [
+    "CAMERA_STATUSES",
     "SCHEMA_VERSION",
+    "CameraColumns",
     "CameraResult",
     "ComponentSummary",
     "DroppedEdge",
+    "EdgeColumns",
     "EdgeResult",
     "ResultMetrics",
     "YawResult",
     "atomic_write_bytes",
     "atomic_write_text",
+    "check_columns",
     "dumps_records",
     "load_result",
     "os_error_message",
+    "record_values",
     "result_from_json",
     "result_to_json",
     "validate_records",
@@ -54,6 +62,8 @@ SCHEMA_VERSION = 1
 _DEG_TOLERANCE = 1e-6
 
 CameraStatus = Literal["estimated", "not_connected", "no_image", "no_matches", "rejected"]
+#: The values of ``cameras[].status``.
+CAMERA_STATUSES = ("estimated", "not_connected", "no_image", "no_matches", "rejected")
 
 
 def _deg(x: float | None) -> float | None:
@@ -195,6 +205,184 @@ class ResultMetrics:
     yaw_max_aligned_two_step_deg: float | None = None
 
 
+# --- cameras and edges held as columns ----------------------------------------------------
+
+
+def _nan_none(x: np.ndarray) -> list:
+    """Python floats of ``x`` with NaN as None (NaN is "not given" in a column)."""
+    return [None if v != v else v for v in x.tolist()]
+
+
+def _deg_half_open_array(x: np.ndarray) -> np.ndarray:
+    """:func:`~pipeline.geometry.angles.deg_half_open` per element (same floats)."""
+    x = np.asarray(x, dtype=np.float64)
+    outside = ~((x >= -np.pi) & (x < np.pi)) & np.isfinite(x)
+    if outside.any():
+        x = x.copy()
+        x[outside] = wrap(x[outside])
+    deg = np.degrees(x)
+    deg[deg >= 180.0] = -180.0
+    return deg
+
+
+class _Columns(Sequence):
+    """Records of a result held as one NumPy array per field (the ``.npz`` layout).
+
+    A read-only sequence: ``len``, indexing and iteration give the records
+    (:class:`CameraResult` / :class:`EdgeResult`), built on demand, so code written for
+    a tuple of records works unchanged, while the writers
+    (:func:`write_result`, :func:`pipeline.io.columnar.write_result_npz`) use the arrays
+    directly and build no Python object per record. Optional float fields are NaN where
+    not given; optional integer fields have a ``<name>_null`` bool array where some are
+    not given (``data_schema/columnar.md``).
+    """
+
+    __slots__ = ("arrays", "_n")
+    prefix = ""
+
+    def __init__(self, arrays: dict[str, np.ndarray], length: int):
+        self.arrays = arrays
+        self._n = int(length)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self._record(j) for j in range(*i.indices(self._n)))
+        j = int(i) + self._n if int(i) < 0 else int(i)
+        if not 0 <= j < self._n:
+            raise IndexError(i)
+        return self._record(j)
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, Sequence) and not isinstance(other, (str, bytes)):
+            return len(other) == self._n and tuple(self) == tuple(other)
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self._n} records, arrays {sorted(self.arrays)})"
+
+    def values(self, name: str) -> list:
+        """Field ``name`` of every record as Python values (None where not given)."""
+        key = self.prefix + name
+        if key not in self.arrays:
+            return [None] * self._n
+        a = self.arrays[key]
+        if a.dtype.kind == "f":
+            return _nan_none(a)
+        vals = a.tolist()
+        null = self.arrays.get(key + "_null")
+        if null is not None:
+            vals = [None if z else v for v, z in zip(vals, null.tolist(), strict=True)]
+        if a.dtype.kind == "U" and name == "reason":
+            vals = [v or None for v in vals]
+        return vals
+
+    def _value(self, name: str, j: int):
+        key = self.prefix + name
+        a = self.arrays.get(key)
+        if a is None:
+            return None
+        v = a[j].item()
+        if a.dtype.kind == "f":
+            return None if v != v else v
+        null = self.arrays.get(key + "_null")
+        if null is not None and bool(null[j]):
+            return None
+        return v
+
+
+#: Float fields of the camera and edge columns (NaN = not given), in file order.
+_CAMERA_FLOAT_FIELDS = (
+    "yaw_rad",
+    "yaw_sigma_deg",
+    "true_yaw_rad",
+    "yaw_error_anchored_deg",
+    "yaw_error_aligned_deg",
+)
+_EDGE_FLOAT_FIELDS = (
+    "residual_rad",
+    "weight",
+    "inlier_ratio",
+    "residual_tilt_deg",
+    "eta_sigma_deg",
+)
+
+
+class CameraColumns(_Columns):
+    """The cameras of a result as columns (``camera_id``, ``camera_yaw_rad`` ...).
+
+    Arrays (``data_schema/columnar.md``): ``camera_id``, ``camera_status`` and
+    ``camera_reason`` (str, ``""`` = none), the float fields ``camera_yaw_rad``,
+    ``camera_yaw_sigma_deg``, ``camera_true_yaw_rad``, ``camera_yaw_error_anchored_deg``,
+    ``camera_yaw_error_aligned_deg`` (NaN = None) and ``camera_component`` (int64, with
+    ``camera_component_null`` where some are None). The refinement's per-camera
+    fields have no column (a refined result is built as records).
+    """
+
+    __slots__ = ()
+    prefix = "camera_"
+
+    def __init__(self, arrays: dict[str, np.ndarray]):
+        super().__init__(arrays, arrays["camera_id"].shape[0])
+
+    def _record(self, j: int) -> CameraResult:
+        return CameraResult(
+            id=str(self.arrays["camera_id"][j]),
+            status=str(self.arrays["camera_status"][j]),
+            reason=str(self.arrays["camera_reason"][j]) or None,
+            component=self._value("component", j),
+            **{k: self._value(k, j) for k in _CAMERA_FLOAT_FIELDS},
+        )
+
+
+class EdgeColumns(_Columns):
+    """The edges of a result as columns (``edge_source``, ``edge_k`` ...).
+
+    Arrays: ``edge_source``, ``edge_target`` (int64 indices into ``camera_id``, the
+    camera ids given at construction), ``edge_eta_rad``, the float fields
+    ``edge_residual_rad``, ``edge_weight``, ``edge_inlier_ratio``,
+    ``edge_residual_tilt_deg``, ``edge_eta_sigma_deg`` (NaN = None), the integer fields
+    ``edge_k``, ``edge_component``, ``edge_inliers`` (each with ``<name>_null`` where
+    some are None; ``edge_inliers`` absent when none is given).
+    """
+
+    __slots__ = ("camera_id",)
+    prefix = "edge_"
+
+    def __init__(self, arrays: dict[str, np.ndarray], camera_id: np.ndarray):
+        super().__init__(arrays, arrays["edge_source"].shape[0])
+        self.camera_id = camera_id
+
+    def values(self, name: str) -> list:
+        if name in ("source", "target"):
+            ids = self.camera_id
+            return ids[self.arrays[f"edge_{name}"]].tolist() if self._n else []
+        return super().values(name)
+
+    def _record(self, j: int) -> EdgeResult:
+        a = self.arrays
+        return EdgeResult(
+            source=str(self.camera_id[a["edge_source"][j]]),
+            target=str(self.camera_id[a["edge_target"][j]]),
+            eta_rad=float(a["edge_eta_rad"][j]),
+            k=self._value("k", j),
+            component=self._value("component", j),
+            inliers=self._value("inliers", j),
+            **{k: self._value(k, j) for k in _EDGE_FLOAT_FIELDS},
+        )
+
+
+def record_values(records: Sequence, name: str) -> list:
+    """Field ``name`` of every record of ``records`` (a tuple of records or columns)."""
+    if isinstance(records, _Columns):
+        return records.values(name)
+    return [getattr(r, name) for r in records]
+
+
 @dataclass(frozen=True)
 class YawResult:
     """The content of ``result.json``.
@@ -224,6 +412,14 @@ class YawResult:
         Whether ``position_m`` is in metres (None: no refinement ran).
     refinement : dict or None
         What the multi-view refinement did (``refine.json`` without its cameras).
+    edges_omitted : bool or None
+        True when the per-edge records were left out on request
+        (``camnet estimate --no-edges``): ``edges`` is then empty although the estimate
+        used edges; the metrics and components still cover every edge.
+
+    ``cameras`` and ``edges`` are tuples of records, or :class:`CameraColumns` /
+    :class:`EdgeColumns` (the same records held as arrays, what ``camnet estimate``
+    builds so that a 10^6-camera result needs no Python object per record).
     """
 
     method: str
@@ -242,6 +438,7 @@ class YawResult:
     camnet_version: str | None = None
     positions_metric: bool | None = None
     refinement: dict[str, Any] | None = None
+    edges_omitted: bool | None = None
 
     def camera(self, camera_id: str) -> CameraResult:
         """The camera ``camera_id``; KeyError naming a few known ids."""
@@ -355,6 +552,127 @@ def _dropped_to_json(e: DroppedEdge) -> dict:
     return d
 
 
+def _rows(fields: list[tuple[str, list, bool]]) -> list[dict]:
+    """Records from columns: ``(key, values, optional)`` in key order; an optional key is
+    left out of a record where its value is None (as :func:`_drop_none`)."""
+    present = [f for f in fields if not (f[2] and all(v is None for v in f[1]))]
+    keys = [k for k, _, _ in present]
+    rows = [dict(zip(keys, t, strict=True)) for t in zip(*(v for _, v, _ in present), strict=True)]
+    for k, vals, optional in present:
+        if optional and None in vals:
+            for r, v in zip(rows, vals, strict=True):
+                if v is None:
+                    del r[k]
+    return rows
+
+
+def _camera_rows(cols: CameraColumns) -> list[dict]:
+    """:func:`_camera_to_json` of every camera, from the columns (same keys and values)."""
+    a = cols.arrays
+    return _rows(
+        [
+            ("id", cols.values("id"), False),
+            ("yaw_rad", cols.values("yaw_rad"), False),
+            ("yaw_deg", _nan_none(_deg_half_open_array(a["camera_yaw_rad"])), False),
+            ("component", cols.values("component"), False),
+            ("status", cols.values("status"), False),
+            ("reason", cols.values("reason"), True),
+            ("yaw_sigma_deg", cols.values("yaw_sigma_deg"), True),
+            ("true_yaw_rad", cols.values("true_yaw_rad"), True),
+            (
+                "true_yaw_deg",
+                _nan_none(_deg_half_open_array(a["camera_true_yaw_rad"]))
+                if "camera_true_yaw_rad" in a
+                else [None] * len(cols),
+                True,
+            ),
+            ("yaw_error_anchored_deg", cols.values("yaw_error_anchored_deg"), True),
+            ("yaw_error_aligned_deg", cols.values("yaw_error_aligned_deg"), True),
+        ]
+    )
+
+
+def _edge_rows(cols: EdgeColumns) -> list[dict]:
+    """:func:`_edge_to_json` of every edge, from the columns (same keys and values)."""
+    a = cols.arrays
+    res = a.get("edge_residual_rad")
+    return _rows(
+        [
+            ("source", cols.values("source"), False),
+            ("target", cols.values("target"), False),
+            ("eta_rad", a["edge_eta_rad"].tolist(), False),
+            ("eta_deg", _deg_half_open_array(a["edge_eta_rad"]).tolist(), False),
+            ("weight", cols.values("weight"), True),
+            ("component", cols.values("component"), True),
+            ("k", cols.values("k"), False),
+            ("residual_rad", cols.values("residual_rad"), False),
+            (
+                "residual_deg",
+                [None] * len(cols) if res is None else _nan_none(np.degrees(res)),
+                False,
+            ),
+            ("inliers", cols.values("inliers"), True),
+            ("inlier_ratio", cols.values("inlier_ratio"), True),
+            ("residual_tilt_deg", cols.values("residual_tilt_deg"), True),
+            ("eta_sigma_deg", cols.values("eta_sigma_deg"), True),
+        ]
+    )
+
+
+def check_columns(result: YawResult, source: str) -> None:
+    """The checks of the result schema on :class:`CameraColumns` / :class:`EdgeColumns`,
+    one vectorised pass per array (a record-by-record validation of 3 x 10^6 records
+    costs seconds; the columns' dtypes already fix the types).
+
+    Raises
+    ------
+    SchemaError
+        An empty camera id, an unknown status, an infinite number, a non-positive
+        weight, a negative component, a non-finite ``eta_rad``; naming the first record.
+    """
+
+    def fail(where: str, i, what: str):
+        raise SchemaError(f"{source}: at {where}[{int(i)}]: {what}")
+
+    cams, edges = result.cameras, result.edges
+    if isinstance(cams, CameraColumns):
+        a = cams.arrays
+        bad = np.flatnonzero(np.char.str_len(a["camera_id"]) == 0)
+        if bad.size:
+            fail("cameras", bad[0], "id: empty camera id")
+        bad = np.flatnonzero(~np.isin(a["camera_status"], CAMERA_STATUSES))
+        if bad.size:
+            fail("cameras", bad[0], f"status: {str(a['camera_status'][bad[0]])!r} is not one "
+                 f"of {', '.join(CAMERA_STATUSES)}")  # fmt: skip
+        for k in _CAMERA_FLOAT_FIELDS:
+            if f"camera_{k}" in a:
+                bad = np.flatnonzero(np.isinf(a[f"camera_{k}"]))
+                if bad.size:
+                    fail("cameras", bad[0], f"{k}: not a finite number")
+        bad = np.flatnonzero(a["camera_component"] < 0)
+        if bad.size:
+            fail("cameras", bad[0], "component: negative")
+    if isinstance(edges, EdgeColumns):
+        a = edges.arrays
+        bad = np.flatnonzero(~np.isfinite(a["edge_eta_rad"]))
+        if bad.size:
+            fail("edges", bad[0], "eta_rad: not a finite number")
+        for k in _EDGE_FLOAT_FIELDS:
+            if f"edge_{k}" in a:
+                bad = np.flatnonzero(np.isinf(a[f"edge_{k}"]))
+                if bad.size:
+                    fail("edges", bad[0], f"{k}: not a finite number")
+        if "edge_weight" in a:
+            bad = np.flatnonzero(a["edge_weight"] <= 0)
+            if bad.size:
+                fail("edges", bad[0], "weight: not positive")
+        for k in ("component", "inliers"):
+            if f"edge_{k}" in a:
+                bad = np.flatnonzero(a[f"edge_{k}"] < 0)
+                if bad.size:
+                    fail("edges", bad[0], f"{k}: negative")
+
+
 def result_to_json(result: YawResult) -> dict:
     """Plain-data form of ``result`` (what :func:`write_result` writes).
 
@@ -372,8 +690,16 @@ def result_to_json(result: YawResult) -> dict:
     data["metrics"] = _drop_none(dataclasses.asdict(result.metrics))
     data["timing_s"] = {k: float(v) for k, v in result.timing_s.items()}
     data["notes"] = list(result.notes)
-    data["cameras"] = [_camera_to_json(c) for c in result.cameras]
-    data["edges"] = [_edge_to_json(e) for e in result.edges]
+    if isinstance(result.cameras, CameraColumns):
+        data["cameras"] = _camera_rows(result.cameras)
+    else:
+        data["cameras"] = [_camera_to_json(c) for c in result.cameras]
+    if isinstance(result.edges, EdgeColumns):
+        data["edges"] = _edge_rows(result.edges)
+    else:
+        data["edges"] = [_edge_to_json(e) for e in result.edges]
+    if result.edges_omitted:
+        data["edges_omitted"] = True
     data["dropped_edges"] = [_dropped_to_json(e) for e in result.dropped_edges]
     data["config"] = result.config
     data.update(
@@ -444,6 +770,7 @@ def result_from_json(data: Any, source: str = "result.json") -> YawResult:
         camnet_version=data.get("camnet_version"),
         positions_metric=data.get("positions_metric"),
         refinement=data.get("refinement"),
+        edges_omitted=data.get("edges_omitted"),
     )
 
 
@@ -541,9 +868,22 @@ def write_result(path: str | Path, result: YawResult) -> Path:
     """
     path = Path(path)
     data = result_to_json(result)
-    validate_records(data, "result", str(path), _RECORD_KEYS)
+    columns = isinstance(result.cameras, _Columns) or isinstance(result.edges, _Columns)
+    if columns:
+        # Column-backed records: the schema checks everything but the column records,
+        # which get the vectorised checks; their floats are then known to be finite.
+        validate_records(
+            {**data, **{k: [] for k in ("cameras", "edges") if isinstance(
+                getattr(result, k), _Columns)}},
+            "result",
+            str(path),
+            _RECORD_KEYS,
+        )  # fmt: skip
+        check_columns(result, str(path))
+    else:
+        validate_records(data, "result", str(path), _RECORD_KEYS)
     try:
-        text = json_codec.dumps_records(data)
+        text = json_codec.dumps_records(data, check_finite=not columns)
     except ValueError as exc:  # NaN or infinity somewhere
         raise SchemaError(f"{path}: result holds a non-finite number ({exc})") from None
     return atomic_write_bytes(path, text)

@@ -3,7 +3,9 @@
 Read and check everything before any work (the output path, the measurements, the
 ground truth), estimate every component (``pipeline.so2.estimate.estimate_network``),
 build the result with the builder ``camnet calibrate`` uses too
-(``pipeline.io.result_builder.build_result``) and write it atomically.
+(``pipeline.io.result_builder.build_result_columns``: the cameras and edges as
+columns, no Python object per record) and write it atomically. ``edges=False``
+(``--no-edges``) leaves the per-edge records out of the result.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pipeline.errors import InputError
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io.columnar import write_result_npz
 from pipeline.io.measurements import load_measurements
-from pipeline.io.result_builder import build_result
+from pipeline.io.result_builder import build_result_columns
 from pipeline.io.results import YawResult, write_result
 
 __all__ = [
@@ -68,15 +70,17 @@ def estimate_file(
     anchor: str | None = None,
     ground_truth: str | Path | None = None,
     force: bool = False,
+    edges: bool = True,
 ) -> YawResult:
     """Read, check, estimate and write: the whole ``camnet estimate`` (without printing).
 
     Parameters
     ----------
     measurements : path
-        ``.json`` (``data_schema/measurements.schema.json``) or ``.csv``.
+        ``.json`` (``data_schema/measurements.schema.json``), ``.csv`` or ``.npz``.
     out : path
-        The result file (``.json``); refused if it exists, unless ``force``.
+        The result file (``.json``, or ``.npz``: ``data_schema/columnar.md``); refused
+        if it exists, unless ``force``.
     config : CamnetConfig, optional
         Effective config (defaults if None); ``so2`` selects the estimator.
     anchor : str, optional
@@ -84,11 +88,16 @@ def estimate_file(
     ground_truth : path, optional
         True yaws (``truth_yaws`` or ``ground_truth`` schema) for errors and metrics.
     force : bool
+    edges : bool
+        False writes the result without its per-edge records (``edges_omitted``; the
+        metrics and components still cover every edge): ``camnet estimate --no-edges``.
 
     Returns
     -------
     YawResult
-        What was written to ``out``.
+        What was written to ``out``; its cameras and edges are
+        :class:`~pipeline.io.results.CameraColumns` / ``EdgeColumns`` (sequences of
+        records held as arrays).
 
     Raises
     ------
@@ -112,6 +121,11 @@ def estimate_file(
 
         truth = load_truth(ground_truth)
         notes += _check_truth(truth.yaw_rad_by_id, graph, str(ground_truth))
+    if not edges:
+        notes.append(
+            f"the {graph.num_edges} per-edge records (k, residuals) are left out of this "
+            "result on request (camnet estimate --no-edges)"
+        )
     timing = {"read": time.perf_counter() - t0}
 
     t0 = time.perf_counter()  # the import counts: numba and scipy load with so2
@@ -121,10 +135,11 @@ def estimate_file(
     timing["estimate"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    result = build_result(
+    result = build_result_columns(
         graph,
         estimate,
         config,
+        edges=edges,
         build_info=build_info,
         truth_rad_by_id=truth.yaw_rad_by_id if truth else None,
         noise_sigma_rad=truth.noise_sigma_rad if truth else None,

@@ -44,6 +44,7 @@ from pipeline.graph.measurement_graph import MeasurementGraph
 
 __all__ = [
     "GraphBuildInfo",
+    "IdsByIndex",
     "MeasurementNote",
     "MeasurementRecords",
     "build_graph",
@@ -56,6 +57,32 @@ logger = logging.getLogger(__name__)
 _LIST_MAX = 5
 
 
+class IdsByIndex(Sequence):
+    """Edge ends given as indices into a camera list: ``ids[i] = cameras[index[i]]``.
+
+    What a columnar reader (``pipeline/io/columnar.py``) puts in
+    :attr:`MeasurementRecords.source` / ``target``: :func:`build_graph` takes the
+    indices as they are instead of looking up a string per edge (2 x 10^6 lookups on a
+    10^6-camera grid), and messages still name the ids. An index outside the camera list
+    reads as ``"#<index>"`` (:func:`build_graph` refuses it as an unknown camera).
+    """
+
+    __slots__ = ("cameras", "index")
+
+    def __init__(self, cameras: tuple[str, ...], index: np.ndarray):
+        self.cameras = cameras
+        self.index = np.asarray(index).reshape(-1)
+
+    def __len__(self) -> int:
+        return self.index.shape[0]
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self[j] for j in range(*i.indices(len(self))))
+        k = int(self.index[i])
+        return self.cameras[k] if 0 <= k < len(self.cameras) else f"#{k}"
+
+
 @dataclass(frozen=True)
 class MeasurementRecords:
     """Measurement records as parsed from a file, before any check.
@@ -66,8 +93,9 @@ class MeasurementRecords:
         The camera list of the file, in order (node ``i`` of the graph is
         ``cameras[i]``). None when the file has none (CSV): the cameras are then
         taken in order of first appearance in the edges (source before target).
-    source, target : tuple of str, length M
-        Camera ids of each edge's orientation ``(s(e), t(e))``.
+    source, target : tuple of str or IdsByIndex, length M
+        Camera ids of each edge's orientation ``(s(e), t(e))`` (an :class:`IdsByIndex`
+        of ``cameras`` holds them as indices).
     eta_rad : (M,) float64
         ``wrap(theta_s - theta_t + eps)`` in radians (paper eq. 1); may still hold
         NaN or out-of-range values: :func:`build_graph` checks them.
@@ -104,8 +132,9 @@ class MeasurementRecords:
                 f"MeasurementRecords: source, target, eta_rad and weight must have one "
                 f"length, got {m}, {len(self.target)}, {eta.shape[0]}, {weight.shape[0]}"
             )
-        object.__setattr__(self, "source", tuple(self.source))
-        object.__setattr__(self, "target", tuple(self.target))
+        for name in ("source", "target"):
+            if not isinstance(getattr(self, name), IdsByIndex):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         object.__setattr__(self, "eta_rad", eta)
         object.__setattr__(self, "weight", weight)
         if self.cameras is not None:
@@ -198,6 +227,14 @@ def _more(count: int, what: str) -> str:
     return f" ({count - 1} more {what} like it)" if count > 1 else ""
 
 
+def _end_index(ids, cameras: tuple[str, ...], index: dict[str, int]) -> np.ndarray:
+    """Camera index of each edge end (-1 for an unknown id)."""
+    if isinstance(ids, IdsByIndex) and ids.cameras is cameras:
+        idx = ids.index.astype(np.int64)
+        return np.where((idx >= 0) & (idx < len(cameras)), idx, -1)
+    return np.fromiter((index.get(s, -1) for s in ids), np.int64, len(ids))
+
+
 def build_graph(
     records: MeasurementRecords,
     config: MeasurementsConfig | None = None,
@@ -285,8 +322,9 @@ def build_graph(
         )
 
     # --- per-edge checks, in input order ------------------------------------------------
-    s_idx = np.fromiter((index.get(s, -1) for s in records.source), np.int64, m_in)
-    t_idx = np.fromiter((index.get(t, -1) for t in records.target), np.int64, m_in)
+    s_idx, t_idx = _end_index(records.source, cameras, index), _end_index(
+        records.target, cameras, index
+    )
     i, n = _first_bad((s_idx < 0) | (t_idx < 0))
     if n:
         unknown = records.source[i] if s_idx[i] < 0 else records.target[i]

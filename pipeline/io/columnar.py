@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError, SchemaError
-from pipeline.graph.build import MeasurementRecords
+from pipeline.graph.build import IdsByIndex, MeasurementRecords
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io import json_codec
 from pipeline.io.results import (
@@ -183,10 +183,11 @@ def read_measurements_npz(path: str | Path) -> MeasurementRecords:
             )
     if key == "eta_deg":
         eta = np.deg2rad(eta)
+    cameras = tuple(ids)
     return MeasurementRecords(
-        cameras=tuple(ids),
-        source=tuple(cams[src].tolist()),
-        target=tuple(cams[tgt].tolist()),
+        cameras=cameras,
+        source=IdsByIndex(cameras, src),
+        target=IdsByIndex(cameras, tgt),
         eta_rad=eta,
         weight=weight,
         anchor=_scalar_str(a, "anchor", path),

@@ -1,18 +1,28 @@
 """``camnet bench process``: the whole ``camnet estimate`` process against one AMG solve.
 
-For square grids of ``100^2``, ``300^2`` and ``1000^2`` cameras (noise uniform on
-``[-pi/8, pi/8]``, seed 0, :func:`synth.graphs.make_measurements`) the measurements are
-written once as ``.json`` and as ``.npz`` (:mod:`pipeline.io.columnar`); then each form is
-estimated by a fresh ``python -m pipeline estimate IN --out OUT --force --max-rows 0``
-process (JSON in, JSON out; npz in, npz out), ``--repeats`` times, timing the whole
-process: interpreter start, imports (numpy, scipy, numba and its cached functions),
-reading and checking, the estimate, building and writing the result. Its CPU time (user +
-system, from ``RUSAGE_CHILDREN``) and wall time are compared with a reference measured in
-the same run: one AMG smoothed aggregation + CG solve of the same graph's anchored
-Laplacian (:func:`benchmarks.references.laplacian_reference_solve`, the solve only, in
-the parent process, after the graph is built). ``ratio_cpu`` = process CPU / reference
-CPU is the figure to compare on a shared machine; ``ratio_wall`` is stretched by other
-jobs. The result files' own ``timing_s`` (read, estimate, build_result) are kept too.
+For square grids of ``100^2``, ``300^2`` and ``1000^2`` cameras (``--sides``; noise
+uniform on ``[-pi/8, pi/8]``, seed 0, :func:`synth.graphs.make_measurements`) the
+measurements are written once per form, outside the measured processes (the 10^6 grid's
+input takes a while to make); then each form is estimated by a fresh
+``python -m pipeline estimate IN --out OUT --force --max-rows 0`` process, ``--repeats``
+times (``--max-repeats-1000`` for sides >= 1000), timing the whole process: interpreter
+start, imports (numpy, scipy, numba and its cached functions), reading and checking, the
+estimate, building and writing the result. The forms (``--forms``):
+
+* ``json``: JSON in, JSON out;
+* ``npz``: ``.npz`` in, ``.npz`` out (:mod:`pipeline.io.columnar`);
+* ``npz-no-edges``: ``.npz`` in and out with ``--no-edges`` (no per-edge records).
+
+Before any timed process one untimed ``estimate`` of a small grid fills numba's cache
+(``cache=True`` functions compile on the first run of a fresh checkout); its wall and CPU
+are in ``meta.json`` (``warmup``). Each process's CPU time (user + system, from
+``RUSAGE_CHILDREN``) and wall time are compared with a reference measured in the same
+run: one AMG smoothed aggregation + CG solve of the same graph's anchored Laplacian
+(:func:`benchmarks.references.laplacian_reference_solve`, the solve only, in the parent
+process, after the graph is built). ``ratio_cpu`` = process CPU / reference CPU is the
+figure to compare on a shared machine; ``ratio_wall`` is stretched by other jobs (the
+1-minute load average at the start of each process is in ``load_1min``). The result
+files' own ``timing_s`` (read, estimate, build_result, total) are kept too.
 
 Outputs in ``--out``: ``process.csv`` (one row per size, form and repeat), ``summary.csv``
 (medians) and ``meta.json``.
@@ -35,23 +45,38 @@ import numpy as np
 
 from benchmarks import _common
 
-__all__ = ["FORMS", "SIZES", "add_arguments", "run", "run_process_bench"]
+__all__ = ["FORMS", "SIZES", "add_arguments", "run", "run_process_bench", "warm_up"]
 
 logger = logging.getLogger(__name__)
 
 #: Grid sides measured by default.
 SIZES = (100, 300, 1000)
-#: (name, input suffix, output suffix).
-FORMS = (("json", ".json", ".json"), ("npz", ".npz", ".npz"))
+#: (name, input suffix, output suffix, extra estimate arguments).
+FORMS = (
+    ("json", ".json", ".json", ()),
+    ("npz", ".npz", ".npz", ()),
+    ("npz-no-edges", ".npz", ".npz", ("--no-edges",)),
+)
+
+
+def _sides(values: list[str]) -> list[int]:
+    """``--sides 100 300`` or ``--sides 100,300``."""
+    return [int(v) for item in values for v in item.split(",") if v.strip()]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``camnet bench process`` (after the common ``--out --seed --trials``)."""
     parser.add_argument(
-        "--sides", default=",".join(map(str, SIZES)), help="grid sides (default 100,300,1000)"
+        "--sides",
+        nargs="+",
+        default=[",".join(map(str, SIZES))],
+        metavar="SIDE",
+        help="grid sides, e.g. --sides 100 300 1000 (default 100 300 1000)",
     )
     parser.add_argument(
-        "--forms", default="json,npz", help="input/output forms: json, npz (default both)"
+        "--forms",
+        default=",".join(f[0] for f in FORMS),
+        help="input/output forms: json, npz, npz-no-edges (default all three)",
     )
     parser.add_argument(
         "--repeats", type=int, default=3, help="processes per (side, form); median (default 3)"
@@ -60,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-repeats-1000",
         type=int,
         default=1,
-        help="repeats for sides >= 1000 (default 1: each takes minutes of JSON here)",
+        help="repeats for sides >= 1000 (default 1)",
     )
     parser.add_argument(
         "--timeout-s", type=float, default=900.0, help="budget per process (default 900 s)"
@@ -92,10 +117,27 @@ def _result_timing(path: Path) -> dict:
     return json.loads(line.split(": ", 1)[1].rstrip(","))
 
 
+def warm_up(data: Path, timeout_s: float) -> dict:
+    """One untimed-for-the-table ``estimate`` of a 20 x 20 grid: fills numba's cache."""
+    from pipeline.io.measurements import write_measurements
+    from synth.graphs import make_measurements, square_grid
+
+    g, _ = make_measurements(square_grid(n=20), rng=np.random.default_rng(0), eps_bar=np.pi / 8)
+    src, dst = data / "warmup.npz", data / "warmup-result.npz"
+    write_measurements(src, g)
+    cmd = [sys.executable, "-m", "pipeline", "estimate", str(src), "--out", str(dst), "--force",
+           "--max-rows", "0"]  # fmt: skip
+    wall, cpu, rc = _time_process(cmd, timeout_s)
+    for p in (src, dst):
+        p.unlink(missing_ok=True)
+    logger.info("warm-up estimate: %.2f s wall, %.2f s CPU (rc %d)", wall, cpu, rc)
+    return {"wall_s": wall, "cpu_s": cpu, "returncode": rc}
+
+
 def run_process_bench(
     out_dir: Path,
     sides=SIZES,
-    forms=("json", "npz"),
+    forms=("json", "npz", "npz-no-edges"),
     repeats: int = 3,
     repeats_large: int = 1,
     seed: int = 0,
@@ -121,16 +163,20 @@ def run_process_bench(
         del ref
         reps = repeats if n < 1000 else repeats_large
         for form in forms:
-            _, in_suffix, out_suffix = next(f for f in FORMS if f[0] == form)
+            _, in_suffix, out_suffix, extra = next(f for f in FORMS if f[0] == form)
             src = data / f"m{n}{in_suffix}"
-            write_measurements(src, g)
-            dst = data / f"r{n}{out_suffix}"
+            if not src.exists():  # npz and npz-no-edges read the same input
+                t0 = time.perf_counter()
+                write_measurements(src, g)
+                logger.info("n=%d: wrote %s in %.1f s", n, src.name, time.perf_counter() - t0)
+            dst = data / f"r{n}-{form}{out_suffix}"
             cmd = [
                 sys.executable, "-m", "pipeline", "estimate", str(src),
-                "--out", str(dst), "--force", "--max-rows", "0",
+                "--out", str(dst), "--force", "--max-rows", "0", *extra,
             ]  # fmt: skip
             walls, cpus = [], []
             for rep in range(reps):
+                load = os.getloadavg()[0]
                 wall, cpu, rc = _time_process(cmd, timeout_s)
                 timing = _result_timing(dst) if rc == 0 else {}
                 row = {
@@ -140,6 +186,7 @@ def run_process_bench(
                     "form": form,
                     "repeat": rep,
                     "returncode": rc,
+                    "load_1min": load,
                     "wall_s": wall,
                     "cpu_s": cpu,
                     "ref_wall_s": ref_wall,
@@ -152,7 +199,7 @@ def run_process_bench(
                 }
                 rows.append(row)
                 print(
-                    f"{n:>5}^2 {form:<4} #{rep}: wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
+                    f"{n:>5}^2 {form:<12} #{rep}: wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
                     f"ref cpu {ref_cpu:6.3f} s  ratio_cpu {cpu / ref_cpu:6.1f}  "
                     f"ratio_wall {wall / ref_wall:6.1f}",
                     flush=True,
@@ -172,10 +219,15 @@ def run_process_bench(
                         "ref_wall_s": ref_wall,
                         "ratio_cpu": statistics.median(cpus) / ref_cpu,
                         "ratio_wall": statistics.median(walls) / ref_wall,
+                        "median_load_1min": statistics.median(
+                            r["load_1min"] for r in rows if r["side"] == n and r["form"] == form
+                        ),
+                        "output_mb": rows[-1]["output_mb"],
                     }
                 )
-            for p in (src, dst):
-                p.unlink(missing_ok=True)
+            dst.unlink(missing_ok=True)
+        for p in data.glob(f"m{n}.*"):
+            p.unlink(missing_ok=True)
     try:
         data.rmdir()
     except OSError:
@@ -188,9 +240,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else _common.default_out_dir("process")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    data = out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    warm = warm_up(data, args.timeout_s)
     rows, summary = run_process_bench(
         out,
-        sides=[int(s) for s in args.sides.split(",")],
+        sides=_sides(args.sides),
         forms=[f.strip() for f in args.forms.split(",")],
         repeats=args.repeats,
         repeats_large=args.max_repeats_1000,
@@ -204,12 +259,19 @@ def run(args: argparse.Namespace) -> int:
         command=sys.argv,
         seeds={"graph": args.seed},
         timings_s={"total": time.perf_counter() - t0},
-        extra={"load_average": os.getloadavg()},
+        extra={
+            "load_average_end": os.getloadavg(),
+            "load_1min_per_process": {
+                "min": min((r["load_1min"] for r in rows), default=None),
+                "max": max((r["load_1min"] for r in rows), default=None),
+            },
+            "warmup": warm,
+        },
     )
-    print("\nside form  runs median_wall_s median_cpu_s ref_cpu_s ratio_cpu ratio_wall")
+    print("\nside form         runs median_wall_s median_cpu_s ref_cpu_s ratio_cpu ratio_wall")
     for s in summary:
         print(
-            f"{s['side']:>4} {s['form']:<5} {s['runs']:>4} {s['median_wall_s']:>13.2f} "
+            f"{s['side']:>4} {s['form']:<12} {s['runs']:>4} {s['median_wall_s']:>13.2f} "
             f"{s['median_cpu_s']:>12.2f} {s['ref_cpu_s']:>9.3f} {s['ratio_cpu']:>9.1f} "
             f"{s['ratio_wall']:>10.1f}"
         )

@@ -35,7 +35,10 @@ COMMAND_MODULES = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``camnet`` parser; with ``command`` (a known subcommand) only its module is
+    imported and registered (``camnet estimate`` then skips the imports of the front
+    end, the renderer and the benchmarks: ~0.4 s of a process's start)."""
     parser = argparse.ArgumentParser(
         prog="camnet",
         description="Targetless yaw calibration of camera networks "
@@ -52,13 +55,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", title="commands (camnet COMMAND --help for each)"
     )
-    for name in COMMAND_MODULES:
+    names = COMMAND_MODULES
+    if command is not None and f"pipeline.cli.{command}" in COMMAND_MODULES:
+        names = (f"pipeline.cli.{command}",)
+    for name in names:
         importlib.import_module(name).add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # The top-level options take no value: the first other word names the command.
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose + 1, 2)]
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

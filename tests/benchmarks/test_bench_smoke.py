@@ -687,3 +687,21 @@ def test_scale_replot_needs_an_explicit_out(capsys):
 
     assert main(["bench", "scale", "--replot"]) == 2
     assert "--replot needs --out" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # three fresh interpreters: ~15 s
+def test_process_bench_sides_and_forms(tmp_path):
+    """``camnet bench process``: --sides in both spellings; one tiny grid in every form
+    (three fresh ``estimate`` processes), the no-edges result smaller than the full one."""
+    from benchmarks import process
+
+    assert process._sides(["100", "300", "1000"]) == process._sides(["100,300,1000"])
+    assert process._sides(["100,300", "1000"]) == [100, 300, 1000]
+    rows, summary = process.run_process_bench(
+        tmp_path, sides=[6], forms=[f[0] for f in process.FORMS], repeats=1, timeout_s=300
+    )
+    assert [r["returncode"] for r in rows] == [0, 0, 0]
+    by_form = {s["form"]: s for s in summary}
+    assert set(by_form) == {"json", "npz", "npz-no-edges"}
+    assert by_form["npz-no-edges"]["output_mb"] < by_form["npz"]["output_mb"]
+    assert all(s["ratio_cpu"] > 0 and s["median_cpu_s"] > 0 for s in summary)

@@ -596,3 +596,106 @@ def test_fl_stopped_by_its_iteration_cap_says_so_in_the_result(tmp_path, capsys)
     assert "without converging" in capsys.readouterr().out  # printed with the notes
     assert main([*argv, "--force"]) == 0  # the default cap converges: no such note
     assert not [n for n in json.loads(out.read_text())["notes"] if "without converging" in n]
+
+
+# --- columns and --no-edges ------------------------------------------------------------
+
+
+def _load_any(path):
+    from pipeline.io.columnar import load_result_npz
+
+    return load_result_npz(path) if str(path).endswith(".npz") else load_result(path)
+
+
+@pytest.mark.parametrize("suffix", [".json", ".npz"])
+def test_no_edges_result_validates_and_keeps_the_yaws(tmp_path, rng, suffix):
+    m, t, _ = grid_files(tmp_path, rng, n=6, noise_rad=0.3)
+    full = estimate_file(m, tmp_path / f"full{suffix}", ground_truth=t)
+    lean = estimate_file(m, tmp_path / f"lean{suffix}", ground_truth=t, edges=False)
+    a, b = _load_any(tmp_path / f"full{suffix}"), _load_any(tmp_path / f"lean{suffix}")
+    assert len(a.edges) == 60 and b.edges == () and len(lean.edges) == 0
+    assert (a.edges_omitted, b.edges_omitted) == (None, True)
+    # Exactly the same estimate: the yaws (and everything computed from every edge).
+    assert [c.yaw_rad for c in b.cameras] == [c.yaw_rad for c in a.cameras]
+    assert b.cameras == a.cameras == full.cameras
+    assert b.metrics == a.metrics and b.components == a.components
+    assert any("--no-edges" in n for n in b.notes) and not any("--no-edges" in n for n in a.notes)
+    if suffix == ".json":
+        data = json.loads((tmp_path / "lean.json").read_text())
+        validate(data, "result", "lean.json")  # the schema knows edges_omitted
+        assert data["edges_omitted"] is True and data["edges"] == []
+        data["edges_omitted"] = "yes"
+        with pytest.raises(SchemaError, match="edges_omitted"):
+            validate(data, "result", "lean.json")
+    text = cmd.format_report(lean)
+    assert "36 cameras, 60 edges (not written: --no-edges), 1 component(s)" in text
+
+
+def test_no_edges_flag(tmp_path, rng, capsys):
+    m, _, _ = grid_files(tmp_path, rng)
+    args = parse([str(m), "--out", str(tmp_path / "r.json"), "--no-edges"])
+    assert args.no_edges and args.func(args) == 0
+    assert "24 edges (not written: --no-edges)" in capsys.readouterr().out
+    r = load_result(tmp_path / "r.json")
+    assert r.edges == () and r.edges_omitted
+    assert not parse([str(m), "--out", "x.json"]).no_edges
+
+
+def test_column_result_equals_the_record_result(tmp_path, rng):
+    """build_result_columns (what estimate writes) and build_result (what calibrate writes)
+    give the same records and the same result.json, with an isolated camera, truth and a
+    relative-weight variance factor; the JSON text from the columns is the same bytes."""
+    from pipeline.graph.measurement_graph import MeasurementGraph
+    from pipeline.io.result_builder import build_result, build_result_columns
+    from pipeline.io.results import CameraColumns, EdgeColumns, result_to_json, write_result
+    from pipeline.so2.estimate import estimate_network
+
+    n = 5
+    theta = rng.uniform(-np.pi, np.pi, n * n + 1)
+    src, tgt = [], []
+    for v in range(n * n):
+        if v % n + 1 < n:
+            src.append(v), tgt.append(v + 1)
+        if v + n < n * n:
+            src.append(v), tgt.append(v + n)
+    s, t = np.array(src, np.int32), np.array(tgt, np.int32)
+    eta = wrap(theta[s] - theta[t] + rng.uniform(-0.2, 0.2, s.size))
+    ids = tuple(f"c{i}" for i in range(n * n)) + ("alone",)
+    g = MeasurementGraph(ids, s, t, eta, rng.uniform(0.5, 2.0, s.size))
+    config = CamnetConfig()
+    est = estimate_network(g, config.so2)
+    truth = dict(zip(ids, theta.tolist(), strict=True))
+    kw = dict(truth_rad_by_id=truth, noise_sigma_rad=0.1, timing_s={"read": 0.5})
+    cols = build_result_columns(g, est, config, **kw)
+    recs = build_result(g, est, config, **kw)
+    assert isinstance(cols.cameras, CameraColumns) and isinstance(cols.edges, EdgeColumns)
+    assert type(recs.cameras) is tuple and type(recs.edges) is tuple
+    assert cols.cameras == recs.cameras and cols.edges == recs.edges
+    assert tuple(cols.cameras) == recs.cameras and cols.cameras[-1].status == "not_connected"
+    assert cols.cameras[-1].reason == "no measurement edge touches this camera"
+    assert result_to_json(cols) == result_to_json(recs)
+    write_result(tmp_path / "c.json", cols)
+    write_result(tmp_path / "r.json", recs)
+    assert (tmp_path / "c.json").read_bytes() == (tmp_path / "r.json").read_bytes()
+
+
+def test_column_checks_name_the_record(tmp_path, rng):
+    import dataclasses
+
+    from pipeline.io.columnar import write_result_npz
+    from pipeline.io.results import CameraColumns, write_result
+
+    m, _, _ = grid_files(tmp_path, rng)
+    r = estimate_file(m, tmp_path / "r.json")
+    arrays = dict(r.cameras.arrays)
+    arrays["camera_yaw_sigma_deg"] = arrays["camera_yaw_sigma_deg"].copy()
+    arrays["camera_yaw_sigma_deg"][3] = np.inf
+    bad = dataclasses.replace(r, cameras=CameraColumns(arrays))
+    with pytest.raises(SchemaError, match=r"at cameras\[3\]: yaw_sigma_deg: not a finite"):
+        write_result(tmp_path / "bad.json", bad)
+    arrays = dict(r.cameras.arrays, camera_status=r.cameras.arrays["camera_status"].copy())
+    arrays["camera_status"][5] = "lost"
+    bad = dataclasses.replace(r, cameras=CameraColumns(arrays))
+    with pytest.raises(SchemaError, match=r"at cameras\[5\]: status: 'lost' is not one of"):
+        write_result_npz(tmp_path / "bad.npz", bad)
+    assert not (tmp_path / "bad.json").exists() and not (tmp_path / "bad.npz").exists()

@@ -113,3 +113,16 @@ def test_estimate_npz_in_and_out_gives_the_json_yaws(tmp_path):
     assert [c.yaw_rad for c in rz.cameras] == [c.yaw_rad for c in back.cameras] == yj
     assert [c.yaw_rad for c in rj.cameras] == yj
     assert [e.k for e in back.edges] == [e.k for e in rj.edges]
+
+
+def test_npz_edge_ends_are_indices_and_messages_name_the_ids(tmp_path):
+    """The reader hands build_graph the index arrays (graph.build.IdsByIndex), and a bad
+    edge is still named by its camera ids."""
+    from pipeline.graph.build import IdsByIndex
+
+    rec = columnar.read_measurements_npz(_save(tmp_path, **_base()))
+    assert isinstance(rec.source, IdsByIndex) and rec.source.cameras is rec.cameras
+    assert list(rec.source) == ["a", "b"] and list(rec.target) == ["b", "c"]
+    p = _save(tmp_path, **dict(_base(), target=np.array([1, 1])))
+    with pytest.raises(InputError, match=r"edges\[1\] \('b' -> 'b'\): self-loop"):
+        load_measurements(p)

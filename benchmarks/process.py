@@ -17,9 +17,10 @@ Before any timed process one untimed ``estimate`` of a small grid fills numba's 
 (``cache=True`` functions compile on the first run of a fresh checkout); its wall and CPU
 are in ``meta.json`` (``warmup``). Each process's CPU time (user + system, from
 ``RUSAGE_CHILDREN``) and wall time are compared with a reference measured in the same
-run: one AMG smoothed aggregation + CG solve of the same graph's anchored Laplacian
+run: an AMG smoothed aggregation + CG solve of the same graph's anchored Laplacian
 (:func:`benchmarks.references.laplacian_reference_solve`, the solve only, in the parent
-process, after the graph is built). ``ratio_cpu`` = process CPU / reference CPU is the
+process, after the graph is built; the median of ``--ref-repeats`` solves: one solve's
+CPU time varied by 2x between runs on the loaded machine). ``ratio_cpu`` = process CPU / reference CPU is the
 figure to compare on a shared machine; ``ratio_wall`` is stretched by other jobs (the
 1-minute load average at the start of each process is in ``load_1min``). The result
 files' own ``timing_s`` (read, estimate, build_result, total) are kept too.
@@ -88,6 +89,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="repeats for sides >= 1000 (default 1)",
     )
     parser.add_argument(
+        "--ref-repeats",
+        type=int,
+        default=3,
+        help="reference AMG solves per side; the median is the reference (default 3)",
+    )
+    parser.add_argument(
         "--timeout-s", type=float, default=900.0, help="budget per process (default 900 s)"
     )
 
@@ -142,6 +149,7 @@ def run_process_bench(
     repeats_large: int = 1,
     seed: int = 0,
     timeout_s: float = 900.0,
+    ref_repeats: int = 1,
 ) -> tuple[list[dict], list[dict]]:
     """Measure; return (rows, summary rows). Data files go to ``out_dir/data`` (deleted)."""
     from benchmarks.references import laplacian_reference_solve
@@ -156,11 +164,18 @@ def run_process_bench(
             square_grid(n=n), rng=np.random.default_rng(seed), eps_bar=np.pi / 8
         )
         laplacian_reference_solve(g, truth.k_bar, maxiter=1)  # imports pyamg: not timed
-        cpu0, t0 = time.process_time(), time.perf_counter()
-        ref = laplacian_reference_solve(g, truth.k_bar)
-        ref_wall, ref_cpu = time.perf_counter() - t0, time.process_time() - cpu0
-        logger.info("n=%d: reference AMG solve %.3f s wall, %.3f s CPU", n, ref_wall, ref_cpu)
-        del ref
+        ref_walls, ref_cpus = [], []
+        for _ in range(max(ref_repeats, 1)):
+            cpu0, t0 = time.process_time(), time.perf_counter()
+            ref = laplacian_reference_solve(g, truth.k_bar)
+            ref_walls.append(time.perf_counter() - t0)
+            ref_cpus.append(time.process_time() - cpu0)
+            del ref
+        ref_wall, ref_cpu = statistics.median(ref_walls), statistics.median(ref_cpus)
+        logger.info(
+            "n=%d: reference AMG solve (median of %d) %.3f s wall, %.3f s CPU (CPU %s)",
+            n, len(ref_cpus), ref_wall, ref_cpu, ", ".join(f"{c:.2f}" for c in ref_cpus),
+        )  # fmt: skip
         reps = repeats if n < 1000 else repeats_large
         for form in forms:
             _, in_suffix, out_suffix, extra = next(f for f in FORMS if f[0] == form)
@@ -217,6 +232,7 @@ def run_process_bench(
                         "median_cpu_s": statistics.median(cpus),
                         "ref_cpu_s": ref_cpu,
                         "ref_wall_s": ref_wall,
+                        "ref_runs": len(ref_cpus),
                         "ratio_cpu": statistics.median(cpus) / ref_cpu,
                         "ratio_wall": statistics.median(walls) / ref_wall,
                         "median_load_1min": statistics.median(
@@ -251,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
         repeats_large=args.max_repeats_1000,
         seed=args.seed,
         timeout_s=args.timeout_s,
+        ref_repeats=args.ref_repeats,
     )
     _common.write_csv(out / "process.csv", rows)
     _common.write_csv(out / "summary.csv", summary)

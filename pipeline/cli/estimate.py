@@ -2,7 +2,7 @@
 
 ::
 
-    camnet estimate MEASUREMENTS(.json|.csv) --out RESULT.json
+    camnet estimate MEASUREMENTS(.json|.csv|.npz) --out RESULT(.json|.npz)
         [--method {robust,minimal-cycles,tree,fl,spectral}] [--tree {bfs,comb,max-weight}]
         [--anchor ID] [--config YAML] [--set section.key=value ...]
         [--ground-truth TRUTH(.yaml|.json)] [--force] [--max-rows N] [--no-edges]

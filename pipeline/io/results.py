@@ -1,7 +1,8 @@
 """The result file ``result.json`` (``data_schema/result.schema.json``) and its converters.
 
 ``camnet estimate`` and ``camnet calibrate`` both write it. In memory it is a
-:class:`YawResult` of frozen records; :func:`result_to_json` / :func:`result_from_json`
+:class:`YawResult` of frozen records (``camnet estimate``: its cameras and edges held as
+columns, :class:`CameraColumns` / :class:`EdgeColumns`, which read as the same records); :func:`result_to_json` / :func:`result_from_json`
 convert both ways (a round-trip test guards the pair), :func:`write_result` writes it
 atomically (temporary file in the same folder, then rename) after validating it, and
 :func:`load_result` reads and validates it.

@@ -31,18 +31,21 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError, SchemaError
-from pipeline.graph.build import MeasurementRecords
+from pipeline.graph.build import IdsByIndex, MeasurementRecords
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.io import json_codec
 from pipeline.io.results import (
     SCHEMA_VERSION,
+    CameraColumns,
     CameraResult,
     ComponentSummary,
     DroppedEdge,
+    EdgeColumns,
     EdgeResult,
     ResultMetrics,
     YawResult,
     atomic_write_bytes,
+    check_columns,
     result_to_json,
 )
 from pipeline.io.schema import validate
@@ -180,10 +183,11 @@ def read_measurements_npz(path: str | Path) -> MeasurementRecords:
             )
     if key == "eta_deg":
         eta = np.deg2rad(eta)
+    cameras = tuple(ids)
     return MeasurementRecords(
-        cameras=tuple(ids),
-        source=tuple(cams[src].tolist()),
-        target=tuple(cams[tgt].tolist()),
+        cameras=cameras,
+        source=IdsByIndex(cameras, src),
+        target=IdsByIndex(cameras, tgt),
         eta_rad=eta,
         weight=weight,
         anchor=_scalar_str(a, "anchor", path),
@@ -245,6 +249,17 @@ def write_result_npz(path: str | Path, result: YawResult) -> Path:
     except ValueError as exc:
         raise SchemaError(f"{path}: result holds a non-finite number ({exc})") from None
     cams, edges = result.cameras, result.edges
+    if isinstance(cams, CameraColumns) and isinstance(edges, EdgeColumns):
+        # Column-backed records: the arrays are the archive's (no object per record).
+        check_columns(result, str(path))
+        arrays = {
+            "format": np.array(RESULT_FORMAT),
+            "schema_version": np.array(SCHEMA_VERSION),
+            "meta": np.array(meta_text),
+            **cams.arrays,
+            **edges.arrays,
+        }
+        return _save(path, arrays)
     ids = np.array([c.id for c in cams], dtype=str)
     index = {c: i for i, c in enumerate(ids.tolist())}
     arrays: dict[str, np.ndarray] = {
@@ -363,6 +378,7 @@ def load_result_npz(path: str | Path) -> YawResult:
         input=meta.get("input"),
         ground_truth=meta.get("ground_truth"),
         camnet_version=meta.get("camnet_version"),
+        edges_omitted=meta.get("edges_omitted"),
     )
 
 

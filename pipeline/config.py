@@ -239,6 +239,9 @@ class SO2Config(_CheckedSection):
     # K-class certificate (pipeline/so2/certificate.py): assumes |eps_e| <= certificate_sigmas
     # sigma_e on every used edge (dimensionless); skipped above certificate_max_cameras.
     certificate_sigmas: float = ranged(3.0, gt=0)
+    # With relative weights the sigmas come from an estimated noise scale, which can be too
+    # small: the bound takes its upper confidence limit at this level (fraction).
+    certificate_confidence: float = ranged(0.99, gt=0, lt=1)
     certificate_max_cameras: int = ranged(200000, ge=0)
 
 

@@ -149,7 +149,11 @@ def format_report(result: YawResult, out: str | Path | None = None, max_rows: in
     certs = [(c.id, c.certificate) for c in result.components if c.certificate]
     if certs:
         n_ok = sum(bool(x["guaranteed"]) for _, x in certs)
-        lines.append(f"K class certificate: guaranteed in {n_ok} of {len(certs)} component(s)")
+        n_cond = sum(x.get("status") == "conditional" for _, x in certs)
+        cond = f" (conditional on the kept edges in {n_cond})" if n_cond else ""
+        lines.append(
+            f"K class certificate: guaranteed in {n_ok} of {len(certs)} component(s){cond}"
+        )
         for cid, x in certs:
             if not x["guaranteed"] or len(certs) == 1:
                 lines.append(f"  component {cid}: {x['reason']}")

@@ -262,19 +262,23 @@ def certificates(
 ) -> dict[int, dict]:
     """:func:`pipeline.so2.certificate.certify_k_class` of every component with edges.
 
-    The noise sigma of an edge is ``sqrt(f / w_e)``: ``f = 1`` for inverse-variance weights,
-    the component's variance factor for relative ones.
+    The noise sigma of an edge is ``sqrt(f / w_e)``: ``f = 1`` for inverse-variance weights;
+    for relative ones, an upper confidence limit of the component's variance factor or the
+    robust estimator's closure scale, whichever is larger
+    (:func:`pipeline.so2.certificate.noise_sigma_bound`).
 
     Returns
     -------
     dict
         Component id -> the ``certificate`` object of ``result.json``.
     """
-    from pipeline.so2.certificate import certify_k_class
+    from pipeline.so2.certificate import certify_k_class, noise_sigma_bound
 
     cfg = config.so2
     scale_kind = weight_scale or config.measurements.weight_scale
     comp = np.asarray(estimate.component, dtype=np.int64)
+    multi = [c for c in range(len(estimate.component_anchor)) if np.sum(comp == c) > 1]
+    scale = {c: getattr(i, "scale_rad", None) for c, i in zip(multi, estimate.infos, strict=False)}
     out: dict[int, dict] = {}
     for c, anchor in enumerate(np.asarray(estimate.component_anchor).tolist()):
         nodes = np.flatnonzero(comp == c)
@@ -287,15 +291,23 @@ def certificates(
             }
             continue
         sub, emap = component_subgraph(graph, nodes, int(anchor))
-        f = 1.0 if scale_kind == "inverse_variance" else float(variance_factor[c])
-        sigma = np.sqrt(f / np.asarray(sub.weight, dtype=np.float64))
+        used = ~rejected[emap]
+        sigma, source = noise_sigma_bound(
+            sub.weight,
+            exact=scale_kind == "inverse_variance",
+            variance_factor=float(variance_factor[c]),
+            scale_rad=scale.get(c),
+            dof=int(used.sum()) - nodes.size + 1,
+            confidence=cfg.certificate_confidence,
+        )
         cert = certify_k_class(
             sub,
             np.asarray(k)[emap],
             sigma,
-            used=~rejected[emap],
+            used=used,
             noise_sigmas=cfg.certificate_sigmas,
             exact_max_length=cfg.minimal_exact_max_length,
+            sigma_source=source,
         )
         out[c] = cert.to_json()
     return out

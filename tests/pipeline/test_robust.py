@@ -272,6 +272,8 @@ def test_certificate_of_the_outlier_path_holds():
         sigma = info.scale_rad / np.sqrt(bad.weight)
         cert = certify_k_class(bad, est.k, sigma, used=~info.rejected, noise_sigmas=3.0)
         assert cert.num_wrong_k == 0
+        # Edges were rejected, so it is at best conditional on the kept ones.
+        assert not cert.guaranteed and cert.status in ("conditional", "not_guaranteed")
         assert cert.num_cycles == int((~info.rejected).sum()) - bad.num_cameras + 1
 
 

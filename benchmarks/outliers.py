@@ -16,7 +16,12 @@ the outliers outside the inlier noise's support ``[-eps_bar, eps_bar]``, the oth
 draws an inlier could have given) and inlier edges rejected. References
 (``benchmarks/references.py``): GTSAM Shonan2 and pycolmap's gravity rotation averaging,
 where installed (left out by ``--no-references``), and ``oracle`` (:func:`oracle_estimate`:
-the known outlier mask and a start at the truth; a floor, not a method).
+the known outlier mask and a start at the truth; a floor, not a method). For the camnet
+methods, the K-class certificate ``result.json`` would give
+(:func:`pipeline.so2.certificate.certify_estimate`, relative weights): ``cert_guaranteed`` and
+``cert_conditional`` count the trials of each status, ``cert_guaranteed_W_al_max`` is the
+largest W_al among the guaranteed ones (a certificate that says guaranteed on a wrong
+estimate shows here).
 
 Outputs: ``trials.csv`` (one row per trial and method), ``summary.csv``, ``summary.txt``
 (the table and the issue's targets checked), ``meta.json``, in ``--out`` (default
@@ -43,6 +48,7 @@ __all__ = [
     "CAMNET_METHODS",
     "ORACLE",
     "add_arguments",
+    "certificate_status",
     "draw_problem",
     "oracle_estimate",
     "run",
@@ -138,16 +144,34 @@ def _camnet_runner(method: str) -> Callable:
     def solve(graph):
         est, info = estimate_yaws(graph, cfg)
         rejected = getattr(info, "rejected", None)
-        return est.yaw_rad, rejected
+        return est.yaw_rad, rejected, (est.k, info)
 
     return solve
+
+
+def certificate_status(graph, k: np.ndarray, info) -> str:
+    """The status of the K-class certificate ``camnet estimate`` writes for this estimate
+    (relative weights, default settings; :func:`pipeline.so2.certificate.certify_estimate`)."""
+    from pipeline.config import SO2Config
+    from pipeline.so2.certificate import certify_estimate
+
+    rejected = getattr(info, "rejected", None)
+    cert = certify_estimate(
+        graph,
+        k,
+        SO2Config(),
+        used=None if rejected is None else ~rejected,
+        variance_factor=info.variance_factor,
+        scale_rad=getattr(info, "scale_rad", None),
+    )
+    return cert.status
 
 
 def _reference_runner(name: str) -> Callable:
     from benchmarks import references as refs
 
     fn = refs.REFERENCE_SOLVERS[name][0]
-    return lambda graph: (fn(graph), None)
+    return lambda graph: (fn(graph), None, None)
 
 
 def _runner(method: str) -> Callable:
@@ -204,11 +228,12 @@ def run_outliers(
                     for m in methods:
                         t0 = time.perf_counter()
                         status = "ok"
+                        extra = None
                         try:
                             if m == ORACLE:
                                 theta, rejected = oracle_estimate(graph, theta_bar, mask), None
                             else:
-                                theta, rejected = runners[m](graph)
+                                theta, rejected, extra = runners[m](graph)
                         except Exception as exc:  # a reference library may raise
                             status = f"failed: {type(exc).__name__}: {exc}"[:200]
                             theta, rejected = None, None
@@ -230,7 +255,10 @@ def run_outliers(
                             "found": None,
                             "found_detectable": None,
                             "false_rejects": None,
+                            "certificate": None,
                         }
+                        if extra is not None:
+                            row["certificate"] = certificate_status(graph, *extra)
                         if theta is not None:
                             row["W"], row["W_al"] = w_aligned(theta, theta_bar)
                         if rejected is not None:
@@ -295,6 +323,11 @@ def _summarise(rows: list[dict], methods: Sequence[str]) -> list[dict]:
                 (sum(r["found_detectable"] for r in ok) / det_n) if det_n else None
             )
             row["false_rejects_mean"] = float(np.mean([r["false_rejects"] for r in ok]))
+        if ok and ok[0].get("certificate") is not None:
+            g = [r for r in ok if r["certificate"] == "guaranteed"]
+            row["cert_guaranteed"] = len(g)
+            row["cert_conditional"] = sum(r["certificate"] == "conditional" for r in ok)
+            row["cert_guaranteed_W_al_max"] = max(r["W_al"] for r in g) if g else None
         out.append(row)
     return out
 
@@ -325,6 +358,20 @@ def check_targets(summary: list[dict]) -> list[str]:
                     f"{topo}: pi/8 p={p:g} seeds with W_al > 1: {r['W_al_gt1']}: "
                     f"{'PASS' if r['W_al_gt1'] == 0 else 'FAIL'}"
                 )
+        certs = [
+            r
+            for r in summary
+            if r["topology"] == topo and r["method"] == "robust" and "cert_guaranteed" in r
+        ]
+        if certs:
+            n_g = sum(r["cert_guaranteed"] for r in certs)
+            n_c = sum(r["cert_conditional"] for r in certs)
+            worst = [r["cert_guaranteed_W_al_max"] for r in certs if r["cert_guaranteed"]]
+            lines.append(
+                f"{topo}: certificate of the robust default: guaranteed in {n_g}, conditional "
+                f"in {n_c} of {sum(r['trials'] - r['failed'] for r in certs)} trials; largest "
+                f"W_al among the guaranteed {max(worst) if worst else float('nan'):.4f}"
+            )
         r3 = rb("pi3", 0.0)
         if r3 and topo == "grid":
             lines.append(
@@ -361,6 +408,9 @@ def _table(summary: list[dict]) -> str:
         "outlier_recall",
         "recall_detectable",
         "false_rejects_mean",
+        "cert_guaranteed",
+        "cert_conditional",
+        "cert_guaranteed_W_al_max",
     ]
     return _common.format_table(summary, cols)
 

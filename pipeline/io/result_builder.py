@@ -272,7 +272,7 @@ def certificates(
     dict
         Component id -> the ``certificate`` object of ``result.json``.
     """
-    from pipeline.so2.certificate import certify_k_class, noise_sigma_bound
+    from pipeline.so2.certificate import certify_estimate
 
     cfg = config.so2
     scale_kind = weight_scale or config.measurements.weight_scale
@@ -287,27 +287,19 @@ def certificates(
         if nodes.size > cfg.certificate_max_cameras:
             out[c] = {
                 "guaranteed": False,
+                "status": "not_guaranteed",
                 "reason": f"not computed: {nodes.size} cameras > so2.certificate_max_cameras",
             }
             continue
         sub, emap = component_subgraph(graph, nodes, int(anchor))
-        used = ~rejected[emap]
-        sigma, source = noise_sigma_bound(
-            sub.weight,
-            exact=scale_kind == "inverse_variance",
-            variance_factor=float(variance_factor[c]),
-            scale_rad=scale.get(c),
-            dof=int(used.sum()) - nodes.size + 1,
-            confidence=cfg.certificate_confidence,
-        )
-        cert = certify_k_class(
+        cert = certify_estimate(
             sub,
             np.asarray(k)[emap],
-            sigma,
-            used=used,
-            noise_sigmas=cfg.certificate_sigmas,
-            exact_max_length=cfg.minimal_exact_max_length,
-            sigma_source=source,
+            cfg,
+            used=~rejected[emap],
+            exact_weights=scale_kind == "inverse_variance",
+            variance_factor=float(variance_factor[c]),
+            scale_rad=scale.get(c),
         )
         out[c] = cert.to_json()
     return out

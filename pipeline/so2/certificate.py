@@ -67,13 +67,21 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
+from pipeline.config import SO2Config
 from pipeline.geometry.angles import TWO_PI, q, wrap
 from pipeline.graph.arrays import adjacency, connected_components
 from pipeline.graph.cycles import minimal_cycles
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.graph.trees import bfs_tree
 
-__all__ = ["STATUSES", "CycleCheck", "KCertificate", "certify_k_class", "noise_sigma_bound"]
+__all__ = [
+    "STATUSES",
+    "CycleCheck",
+    "KCertificate",
+    "certify_estimate",
+    "certify_k_class",
+    "noise_sigma_bound",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -430,4 +438,52 @@ def certify_k_class(
         assumption=assumption,
         num_rejected=n_rej,
         noise_sigmas=noise_sigmas,
+    )
+
+
+def certify_estimate(
+    graph: MeasurementGraph,
+    k: np.ndarray,
+    config: SO2Config,
+    *,
+    used: np.ndarray | None = None,
+    exact_weights: bool = False,
+    variance_factor: float | None = None,
+    scale_rad: float | None = None,
+) -> KCertificate:
+    """The certificate ``result.json`` gives one connected component: the sigmas of
+    :func:`noise_sigma_bound`, then :func:`certify_k_class` with the ``so2.certificate_*``
+    settings (also what ``camnet bench outliers`` counts).
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+        One connected component.
+    k : (M,) int
+    config : SO2Config
+    used : (M,) bool, optional
+        Edges the estimate kept (default all).
+    exact_weights : bool
+        The weights are inverse variances (``measurements.weight_scale``).
+    variance_factor, scale_rad : float, optional
+        The estimate's a posteriori variance factor and, for the robust estimator, its
+        closure scale (:attr:`pipeline.so2.robust.RobustInfo.scale_rad`).
+    """
+    used = np.ones(graph.num_edges, bool) if used is None else np.asarray(used, dtype=bool)
+    sigma, source = noise_sigma_bound(
+        graph.weight,
+        exact=exact_weights,
+        variance_factor=variance_factor,
+        scale_rad=scale_rad,
+        dof=int(used.sum()) - graph.num_cameras + 1,
+        confidence=config.certificate_confidence,
+    )
+    return certify_k_class(
+        graph,
+        k,
+        sigma,
+        used=used,
+        noise_sigmas=config.certificate_sigmas,
+        exact_max_length=config.minimal_exact_max_length,
+        sigma_source=source,
     )

@@ -78,3 +78,10 @@ def test_run_outliers_rows_and_detectable_recall(tmp_path):
     )
     w, wal = w_aligned(theta_bar, theta_bar)
     assert w == wal == 0.0
+    # The certificate columns: the clean draws take the clean path and are guaranteed; with
+    # 20 % outliers the robust estimate rejects edges, so it is at best conditional.
+    assert summ[(0.0, "robust")]["cert_guaranteed"] == 2
+    assert summ[(0.2, "robust")]["cert_guaranteed"] == 0
+    assert "cert_guaranteed" not in summ[(0.0, "oracle")]
+    statuses = {r["certificate"] for r in rows if r["method"] == "robust" and r["p"] == "0.2"}
+    assert statuses <= {"conditional", "not_guaranteed"}

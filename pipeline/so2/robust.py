@@ -78,6 +78,18 @@ the edges replaced by uniform angles, 20 draws each):
   graphs p = 0.1) the truth's basin has the higher truncated cost (the wrong solution fits
   the outliers that cut a cluster off: no cost-based choice can pick the truth), in the
   others no start reached the truth's basin.
+- The noise scale is not what limits the outlier path. On the benchmark's pi/8 draws (10
+  each), EM on the closures gives 1.00-1.11x the true sigma on average (range 0.64-1.42 on
+  the grid at p = 0.2, 0.86-1.36 elsewhere); scales measured after the robust solve are
+  biased high by the kept outliers and no better at the low end (MAD of the kept edges'
+  residuals with the ``sqrt(M / dof)`` finite-sample factor: mean 1.09-1.26x, minimum 0.63x;
+  the kept edges' variance factor: 1.05-1.27x, minimum 0.66x; MAD or EM of the kept basis's
+  closures: similar). Run with the *true* sigma in place of ``s`` (same draws), mean W_al
+  at p = 0.1 / 0.2: grid 0.151 -> 0.158 / 0.943 -> 1.105, triangular 0.042 -> 0.048 /
+  0.198 -> 0.181, random graphs 0.377 -> 0.326 / 0.724 -> 0.846: no consistent gain, so a
+  better estimate of ``s`` cannot close the gap to the oracle either. What an estimate too
+  small does harm is the certificate (:mod:`pipeline.so2.certificate`, which now takes an
+  upper confidence limit and is only "conditional" where edges were rejected).
 - At pi/3 the anchored W is dominated by draws whose V-optimal solution puts the anchor
   corner camera 1-2 rad off the rest; the K decision is not what limits it (the oracle's V
   descent from the truth: grid W 1.048, this estimator 1.060).

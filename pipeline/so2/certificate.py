@@ -244,7 +244,8 @@ def noise_sigma_bound(
     f = f_hat * factor
     source = (
         f"sigma_e^2 = f / w_e, f = {f:.4g} rad^2: the {100 * confidence:g} % upper confidence "
-        f"limit (x{factor:.3g}, {dof} dof) of {name} ({f_hat:.4g})"
+        f"limit (x{factor:.3g} on f, x{np.sqrt(factor):.3g} on sigma, {dof} dof) of {name} "
+        f"({f_hat:.4g})"
     )
     return np.sqrt(f / w), source
 

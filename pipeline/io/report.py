@@ -80,7 +80,8 @@ def camera_table(result: dict) -> str:
 def _md_table(head: list[str], rows: list[list]) -> str:
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        out.append("| " + " | ".join(str(v).replace("|", "/") for v in r) + " |")
+        # A "|" inside a cell is escaped (Markdown tables; e.g. |eps_e| in a certificate).
+        out.append("| " + " | ".join(str(v).replace("|", "\\|") for v in r) + " |")
     return "\n".join(out)
 
 
@@ -216,6 +217,7 @@ def report_md(result: dict, gt, plots: list[str]) -> str:
         rows.append(r)
     lines += [_md_table(head, rows), ""]
     lines += _positions_md(result)
+    lines += _certificate_md(result)
     lines += ["## Edges used", ""]
     eta_err = _edge_eta_errors_deg(result, gt.yaw_rad_by_id) if truth else None
     head = [
@@ -288,6 +290,58 @@ def report_md(result: dict, gt, plots: list[str]) -> str:
         lines += ["## Plots", ""] + [f"![{Path(p).stem}](plots/{Path(p).name})" for p in plots]
         lines += [""]
     return "\n".join(lines)
+
+
+def _certificate_md(result: dict, max_cycles: int = 10) -> list[str]:
+    """The K class certificate of each component (issue 12): status, why, its assumption,
+    and the cycles that keep it from being guaranteed."""
+    rows, cycles = [], []
+    for comp in result["components"]:
+        cert = comp.get("certificate") or {}
+        rows.append(
+            [
+                comp["id"],
+                f"`{comp['anchor']}`",
+                comp["num_cameras"],
+                cert.get("status", "not computed"),
+                cert.get("reason", ""),
+            ]
+        )
+        for c in cert.get("failing_cycles", []):
+            cycles.append(
+                [
+                    comp["id"],
+                    " -> ".join(f"`{v}`" for v in c["cameras"]),
+                    c["status"],
+                    _fmt(c["closure_deg"], 3),
+                    _fmt(c["bound_deg"], 3),
+                    _fmt(c["margin_deg"], 3),
+                ]
+            )
+    if not rows:
+        return []
+    lines = [
+        "## K class certificate",
+        "",
+        _md_table(["component", "anchor", "cameras", "status", "why"], rows),
+        "",
+    ]
+    assumptions = [
+        f"- component {comp['id']}: {comp['certificate']['assumption']}"
+        for comp in result["components"]
+        if (comp.get("certificate") or {}).get("assumption")
+    ]
+    if assumptions:
+        lines += ["Assumptions:", "", *assumptions, ""]
+    if cycles:
+        head = ["component", "cycle", "status", "closure (deg)", "bound (deg)", "margin (deg)"]
+        lines += [
+            f"Cycles that are not certified ({len(cycles)}; the first {min(len(cycles), max_cycles)}):",
+            "",
+            _md_table(head, cycles[:max_cycles]),
+            "",
+        ]
+    return lines
 
 
 def _positions_md(result: dict) -> list[str]:

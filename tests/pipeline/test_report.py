@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -115,11 +117,15 @@ def test_result_and_report_of_the_room():
         "# camnet calibration report",
         "## Errors against ground truth",
         "## Cameras",
+        "## K class certificate",
         "## Edges used",
         "## Dropped pairs",
         "## Plots",
     ):
         assert heading in md
+    cert = res["components"][0]["certificate"]
+    escaped = cert["reason"].replace("|", "\\|")  # a "|" in a Markdown cell is escaped
+    assert f"| {cert['status']} | {escaped} |" in md
     assert f"{m['yaw_rms_aligned_deg']:.4f}" in md
     assert "Per-edge eta error: median" in md
     assert md.count("| `cam_") >= 6 + len(res["edges"])
@@ -215,3 +221,29 @@ def test_report_with_a_minimal_truth_file(tmp_path):
         run.result["metrics"]["yaw_rms_aligned_deg"], abs=1e-9
     )
     assert wd.plot_path("map").is_file()
+
+
+def test_report_lists_the_cycles_that_are_not_certified():
+    from pipeline.io.report import report_md
+
+    _, run = calibrated_room()
+    res = copy.deepcopy(run.result)
+    cycle = {
+        "cameras": ["cam_00", "cam_01", "cam_02"],
+        "status": "ambiguous",
+        "closure_deg": 170.0,
+        "bound_deg": 12.5,
+        "margin_deg": -2.5,
+    }
+    res["components"][0]["certificate"] = {
+        **res["components"][0]["certificate"],
+        "guaranteed": False,
+        "status": "not_guaranteed",
+        "reason": "1 of 3 basis cycles is ambiguous",
+        "assumption": "|eps_e| <= 3 sigma_e on each of the 3 kept edges",
+        "failing_cycles": [cycle],
+    }
+    md = report_md(res, None, [])
+    assert "| not_guaranteed | 1 of 3 basis cycles is ambiguous |" in md
+    assert "- component 0: |eps_e| <= 3 sigma_e on each of the 3 kept edges" in md
+    assert "| 0 | `cam_00` -> `cam_01` -> `cam_02` | ambiguous | 170.000 | 12.500 | -2.500 |" in md

@@ -22,8 +22,11 @@ Per graph, on the simulator (:mod:`pipeline.distributed`), fault-free:
   ``max(1 - lambda_min, lambda_max - 1)``, Gauss-Seidel's expected slow-mode rate
   ``1 - q lambda_min`` (in expectation a round is Jacobi damped by ``q``), Chebyshev's
   ``(sqrt(k) - 1) / (sqrt(k) + 1)``, ``k = b / a`` (``lambda_min`` by ARPACK). Where the
-  error stops decreasing above a tolerance (the double-precision floor, ``error_floor_rad``;
-  1.09e-9 rad on the 10^5 triangular lattice), that tolerance has no figure. Next to them,
+  error stops decreasing above a tolerance (the double-precision floor, ``error_floor_rad``),
+  that tolerance has no figure. (Against the plain LU solution the 10^5 triangular lattice
+  floored at 1.09e-9 rad: that was the LU's error, 7.6e-10 rad; against the refined
+  reference Chebyshev reaches 1e-9 rad and floors at ~3.4e-10 rad, the distance of the
+  iteration's own fixed point, coefficients rounded to double, from the exact solution.) Next to them,
   the distributed stop rule (update 1e-11 rad, window 10, diameter bound 2 x tree depth):
   the rounds and messages at which every camera stopped and the error it stopped at
   (measured).
@@ -31,8 +34,11 @@ Per graph, on the simulator (:mod:`pipeline.distributed`), fault-free:
 - one lossy run (loss 0.1 and 0.3, 400-camera grid) of each algorithm against its fault-free
   run, and the asynchronous Gauss-Seidel with loss and random activation.
 
-The reference of the same run is the centralised step C (sparse LU, ``pipeline.so2``): every
-time is also given as a ratio to it.
+The reference of the same run is the centralised step C (sparse LU, ``pipeline.so2``, refined
+by :func:`pipeline.distributed.step_c.centralised_solution`: rounds of ``x += solve(b - L x)``
+with the residual in long double; column ``reference`` ``lu+3``, with the LU's error it
+removed, ``reference_lu_correction_rad``): the errors are measured against it and every time
+is also given as a ratio to it (the time includes the refinement).
 
 Outputs: ``distributed.csv`` (K stages), ``step_c.csv``, ``loss.csv``, ``curves.csv``,
 ``messages.png``, ``rounds.png``, ``step_c.png``, ``curves.png``, ``time.png``,
@@ -100,7 +106,12 @@ def measure_graph(
     from pipeline.config import SO2Config
     from pipeline.distributed.minimal_cycles import minimal_cycles_k
     from pipeline.distributed.simulator import Clock, Faults
-    from pipeline.distributed.step_c import StepCProblem, iterate, spectral_bounds
+    from pipeline.distributed.step_c import (
+        StepCProblem,
+        centralised_solution,
+        iterate,
+        spectral_bounds,
+    )
     from pipeline.distributed.tree_algorithm import first_estimate, tree_k
     from pipeline.graph.arrays import adjacency
     from pipeline.graph.cycles import minimal_cycles
@@ -176,10 +187,12 @@ def measure_graph(
 
     k_hat = ks["minimal-cycles"]
     t0 = time.perf_counter()
-    central = LaplacianSolver(g, SO2Config(solver="direct"))
-    x_ref, _, _ = solve_step_c(g, k_hat, central, x0=theta_fe)
-    x_ref = x_ref - x_ref[g.anchor]
+    # The reference: sparse LU refined to long-double residuals (the plain LU solve is
+    # 7.6e-10 rad off on the 10^5 triangular lattice, the old "1.09e-9 rad floor").
+    ref = centralised_solution(g, k_hat, x0=theta_fe)
+    x_ref = ref.x
     t_ref = time.perf_counter() - t0
+    central = LaplacianSolver(g, SO2Config(solver="direct"))
     x_ref_tree, _, _ = solve_step_c(g, ks["tree"], central, x0=theta_fe)
     same_system = bool(np.max(np.abs(x_ref_tree - x_ref_tree[g.anchor] - x_ref)) < 1e-8)
     prob = StepCProblem.build(g, k_hat)
@@ -202,7 +215,14 @@ def measure_graph(
     )
     for label, method, bounds, cap in plans:
         t0 = time.perf_counter()
-        row = {**base, "method": label, "same_system_both_algorithms": same_system}
+        row = {
+            **base,
+            "method": label,
+            "same_system_both_algorithms": same_system,
+            "reference": f"lu+{ref.refinements}",
+            "reference_lu_correction_rad": ref.lu_correction_rad,
+            "reference_residual": ref.residual,
+        }
         if method == "gauss-seidel":
             arun = run_async(
                 prob, adj.eid, theta_fe, x_ref, Clock(Faults(seed=seed)), max_rounds=cap
@@ -460,6 +480,7 @@ C_COLS = (
     "predicted_1e-9",
     "messages_to_1e-9",
     "error_floor_rad",
+    "reference_lu_correction_rad",
     "rule_rounds",
     "rule_messages",
     "rule_error_rad",

@@ -18,8 +18,12 @@ convergence, and, when the run could not give the centralised answer, the reason
 stops by the distributed rule by default (``--stop local``: every camera's own update below
 ``U`` rad for ``W`` consecutive iterations, flooded as a "done" flag; the error it stopped at
 is measured against the centralised solution and reported); ``--stop oracle`` stops at ``T``
-rad from the centralised solution instead. An incomplete run still writes its file and then exits with
-a one-line error (exit code 6).
+rad from the centralised solution instead. The centralised solution is a sparse LU solve refined
+to long-double residuals (:func:`pipeline.distributed.step_c.centralised_solution`). When step
+C stalls at a double-precision floor or stops above ``T``, ``simulation.step_c`` says so and why
+(``stalled``, ``error_floor_rad``, ``within_tolerance``, ``shortfall``) and so does the printed
+report. An incomplete run still writes its file, prints its report and then exits with a
+one-line error (exit code 6).
 """
 
 from __future__ import annotations
@@ -135,8 +139,13 @@ def run_simulate(
     max_iterations: int = 200_000,
     max_rounds: int = 1_000_000,
     force: bool = False,
+    report=None,
 ) -> dict:
     """Read, check, simulate and write: the whole ``camnet simulate``.
+
+    report : file-like, optional
+        Where to write :func:`format_report` once the file is written (before the error of
+        an incomplete run, so that the report says how far step C got and why).
 
     Returns
     -------
@@ -197,6 +206,8 @@ def run_simulate(
     validate(data, "simulation_result", str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(data, indent=1) + "\n")
+    if report is not None:
+        report.write(format_report(data, out))
     if not result.complete:
         raise NotConvergedError(
             f"{out} written, but the run is not the centralised answer: "
@@ -232,6 +243,15 @@ def format_report(data: dict, out) -> str:
             f"({sc['messages_to_1e-9_rad']}) (oracle figures); stopped at "
             f"{sc['iterations']}, error {sc['final_error_rad']:.2e} rad"
         )
+        if sc.get("stalled"):
+            lines.append(f"step C stalled at an error floor of {sc['error_floor_rad']:.2e} rad")
+        if not sc.get("within_tolerance", True):
+            lines.append(
+                f"step C stopped short of the tolerance {sim['tolerance_rad']:g} rad "
+                f"(error {sc['final_error_rad']:.2e} rad)"
+            )
+        if sc.get("shortfall"):
+            lines.append(f"why: {sc['shortfall']}")
     if "max_abs_diff_to_centralised_rad" in sim:
         lines.append(f"max |yaw - centralised| = {sim['max_abs_diff_to_centralised_rad']:.2e} rad")
     lines.append(f"wrote {out}")
@@ -244,7 +264,7 @@ def main(args: argparse.Namespace) -> int:
 
     check_path_text(args.measurements, "MEASUREMENTS")
     check_path_text(args.out, "--out")
-    data = run_simulate(
+    run_simulate(
         args.measurements,
         args.out,
         algorithm=args.algorithm,
@@ -266,8 +286,8 @@ def main(args: argparse.Namespace) -> int:
         max_iterations=args.max_iterations,
         max_rounds=args.max_rounds,
         force=args.force,
+        report=sys.stdout,
     )
-    sys.stdout.write(format_report(data, args.out))
     return 0
 
 

@@ -39,9 +39,11 @@ from pipeline.distributed.bounds import local_bounds
 from pipeline.distributed.minimal_cycles import minimal_cycles_k
 from pipeline.distributed.simulator import Clock, Faults, StageCounts, stage_counts
 from pipeline.distributed.step_c import (
+    STALL_MIN_WINDOW,
     STEP_C_METHODS,
     StepCProblem,
     StopRule,
+    centralised_solution,
     iterate,
     run_synchronised,
     spectral_bounds,
@@ -53,7 +55,6 @@ from pipeline.graph.arrays import adjacency, check_graph, connected_components
 from pipeline.graph.cycles import minimal_cycles
 from pipeline.graph.measurement_graph import MeasurementGraph
 from pipeline.graph.trees import spanning_tree
-from pipeline.so2.step_c import LaplacianSolver, solve_step_c
 
 __all__ = ["ALGORITHMS", "SimulationResult", "simulate"]
 
@@ -127,6 +128,39 @@ def _messages_at(cumulative: np.ndarray, round_: int | None) -> int | None:
 
 def _times(iterations: int | None, per_iteration: int) -> int | None:
     return None if iterations is None else int(iterations) * int(per_iteration)
+
+
+def _shortfall(conv: dict, tolerance_rad: float, rule, stalled_at: float | None) -> dict:
+    """``stalled``, ``error_floor_rad``, ``within_tolerance`` and ``shortfall`` (why the
+    error at the stop is above ``tolerance_rad``, or None) of step C's ``conv``."""
+    err = conv["final_error_rad"]
+    out = {
+        "stalled": stalled_at is not None,
+        "error_floor_rad": stalled_at,
+        "within_tolerance": bool(err <= tolerance_rad),
+        "shortfall": None,
+    }
+    if stalled_at is not None:
+        out["shortfall"] = (
+            f"the error against the centralised solution stopped decreasing at "
+            f"{stalled_at:.3g} rad (under 0.1 % gain over the last {STALL_MIN_WINDOW} or more "
+            f"iterations): the double-precision floor of the iteration (its fixed point, with "
+            f"the per-camera coefficients w/d rounded to double, differs from the centralised "
+            f"solution by rounding amplified by the condition number), not slow convergence"
+        )
+    elif err > tolerance_rad and rule is not None:
+        out["shortfall"] = (
+            f"the distributed rule stopped at {err:.3g} rad, above {tolerance_rad:g} rad: "
+            f"updates below {rule.update_tol_rad:g} rad bound the error only through the "
+            f"contraction rate (error <~ update / (1 - rate)); lower --stop-update-rad or use "
+            f"--stop oracle"
+        )
+    elif err > tolerance_rad:
+        out["shortfall"] = (
+            f"the iteration cap came first: {err:.3g} rad, above {tolerance_rad:g} rad; "
+            f"raise --max-iterations"
+        )
+    return out
 
 
 def simulate(
@@ -306,9 +340,8 @@ def simulate(
 
     t0 = time.perf_counter()
     problem = StepCProblem.build(graph, k_hat)
-    central = LaplacianSolver(graph, SO2Config(solver="direct"))
-    x_ref, _, _ = solve_step_c(graph, k_hat, central, x0=theta_fe)
-    x_ref = x_ref - x_ref[graph.anchor]
+    central = centralised_solution(graph, k_hat, x0=theta_fe)
+    x_ref = central.x
     timing["centralised_step_c"] = time.perf_counter() - t0
     rule = None
     if stop == "local":
@@ -317,7 +350,14 @@ def simulate(
             window=stop_window,
             diameter_bound=2 * int(np.max(sp_tree.depth)),
         )
-    conv: dict = {"stop": stop}
+    conv: dict = {
+        "stop": stop,
+        "reference": {
+            "refinements": central.refinements,
+            "lu_correction_rad": central.lu_correction_rad,
+            "residual": central.residual,
+        },
+    }
     if rule is not None:
         conv.update(
             {
@@ -374,6 +414,7 @@ def simulate(
         )
         if rule is not None and arun.first_done is not None:
             conv["first_done_iteration"] = int(arun.first_done)
+        conv.update(_shortfall(conv, tolerance_rad, rule, stalled_at=None))
         if arun.reason:
             reasons.append(f"step C: {arun.reason}")
         elif not arun.reached:
@@ -414,15 +455,18 @@ def simulate(
     )
     if rule is not None and res.first_done is not None:
         conv["first_done_iteration"] = int(res.first_done)
+    floor = float(np.min(res.errors)) if res.stalled else None
+    conv.update(_shortfall(conv, tolerance_rad, rule, stalled_at=floor))
     if not res.reached:
         what = (
             "every camera did not stop"
             if rule is not None
             else f"did not reach {tolerance_rad:g} rad"
         )
+        why = f": {conv['shortfall']}" if res.stalled else ""
         reasons.append(
             f"step C ({step_c}) {what} in {res.iterations} iterations (error "
-            f"{conv['final_error_rad']:.3g} rad)"
+            f"{conv['final_error_rad']:.3g} rad){why}"
         )
     t0 = time.perf_counter()
     send_last = rule is not None

@@ -52,6 +52,14 @@ within ``D`` iterations of the first. The error at the stop is measured (oracle)
 never used: small updates bound it only through the contraction rate (``error <~ update_tol /
 (1 - rate)``).
 
+Accuracy: the iterates converge to the fixed point of ``J`` as stored, whose ``coef = w / d``
+and ``b`` are rounded to double; their rows then sum to 1 only to rounding, a leak of ~1e-16
+x ``|theta|`` per camera, amplified by the grounded system's condition number. On the
+10^5-camera triangular lattice of ``bench distributed`` (``|theta|`` up to 92 rad unwrapped)
+that fixed point is 3.2e-10 rad from the exact least-squares solution, and Chebyshev reaches
+1.3e-11 rad of it; the plain sparse LU solve is itself 7.6e-10 rad off, so the reference is
+refined (:func:`centralised_solution`).
+
 Faults: the local synchroniser (Jacobi and Chebyshev). A camera computes iteration ``k + 1``
 only when it holds every neighbour's iteration-``k`` value; lost messages are re-sent, stopped
 or sleeping cameras delay their neighbours. The iterates (and so the streak counters and the
@@ -68,18 +76,22 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from pipeline.config import SO2Config
 from pipeline.distributed.simulator import Clock, StageCounts, stage_counts
 from pipeline.errors import ConfigError
 from pipeline.geometry.angles import TWO_PI
 from pipeline.graph.arrays import adjacency, laplacian
 from pipeline.graph.measurement_graph import MeasurementGraph
+from pipeline.so2.step_c import LaplacianSolver, solve_step_c
 
 __all__ = [
     "STEP_C_METHODS",
+    "CentralSolution",
     "IterationResult",
     "StepCProblem",
     "StepCRun",
     "StopRule",
+    "centralised_solution",
     "chebyshev_coefficients",
     "iterate",
     "run_synchronised",
@@ -252,6 +264,105 @@ class StepCProblem:
         return out
 
 
+@dataclass(frozen=True)
+class CentralSolution:
+    """The centralised step C the iterations are measured against (:func:`centralised_solution`).
+
+    Attributes
+    ----------
+    x : (N,) float64
+        ``theta*`` (rad, unwrapped), ``x[anchor] = 0``.
+    lu_correction_rad : float
+        ``max_v |x_v - x_LU,v|``: how far the refined solution moved from the plain sparse LU
+        solve (rad; 7.6e-10 rad on the 10^5-camera triangular lattice of ``bench
+        distributed``, 8.4e-11 rad on its 10^4 one).
+    residual : float
+        ``max_v |(A^T W y - L_w x)_v|`` over the cameras but the anchor after the last round
+        (long double; ~1e-16 x the largest ``|A^T W y|`` entry is rounding).
+    refinements : int
+        Rounds of iterative refinement made.
+    """
+
+    x: np.ndarray
+    lu_correction_rad: float
+    residual: float
+    refinements: int
+
+
+#: :func:`centralised_solution`: rounds of iterative refinement (one already brings the
+#: long-double residual to rounding, 1e-16, on the 10^5-camera lattices; the others check it).
+REFINEMENTS = 3
+
+
+def centralised_solution(
+    graph: MeasurementGraph,
+    k_hat: np.ndarray,
+    x0: np.ndarray | None = None,
+    refinements: int = REFINEMENTS,
+) -> CentralSolution:
+    """Step C solved centrally (eq. 16-18) to the accuracy the distributed iterations reach.
+
+    A sparse LU solve (``so2.solver = "direct"``) alone is only as accurate as ``cond(L_w)
+    x 1e-16``: 7.6e-10 rad off on the 10^5-camera triangular lattice (condition number ~1e7,
+    ``|theta|`` up to 92 rad unwrapped), which the distributed Chebyshev iterate, converging
+    to its own map's fixed point, passes (the "1.09e-9 rad floor" against the LU solution was
+    the LU's error). So it is refined: ``x += solve(b - L_w x)``, the residual summed in long
+    double (``np.longdouble``: 80-bit on x86-64; where it is plain double the refinement
+    still removes the factorisation's error, not the residual's rounding), ``x`` kept in long
+    double, ``refinements`` rounds. The same code path for every graph size.
+
+    Parameters
+    ----------
+    graph : MeasurementGraph
+    k_hat : (M,) int
+    x0 : (N,) float64, optional
+        Warm start (unused by the direct solver).
+    refinements : int
+    """
+    solver = LaplacianSolver(graph, SO2Config(solver="direct"))
+    x_lu, _, _ = solve_step_c(graph, k_hat, solver, x0=x0)
+    x_lu = x_lu - x_lu[graph.anchor]
+    n = graph.num_cameras
+    y = np.asarray(graph.eta_rad, dtype=np.float64) + TWO_PI * np.asarray(k_hat, dtype=np.float64)
+    wy = np.asarray(graph.weight, dtype=np.float64) * y
+    rhs = (
+        np.bincount(graph.source, weights=wy, minlength=n)
+        - np.bincount(graph.target, weights=wy, minlength=n)
+    ).astype(np.longdouble)
+    lap = solver.lap.tocsr()
+    data = lap.data.astype(np.longdouble)
+    rows = np.repeat(np.arange(n), np.diff(lap.indptr))
+    x = x_lu.astype(np.longdouble)
+
+    def residual(x):
+        # The anchor's row is not an equation of the anchored problem (its data's rows sum
+        # to zero only to rounding: the grounded solve absorbs that there).
+        res = rhs - _ld_rowsum(rows, data * x[lap.indices], n)
+        res[graph.anchor] = 0.0
+        return res
+
+    res = residual(x)
+    for _ in range(refinements):
+        dx, _, _ = solver.solve(res.astype(np.float64))
+        x = x + dx.astype(np.longdouble)
+        x = x - x[graph.anchor]
+        res = residual(x)
+    x64 = x.astype(np.float64)
+    return CentralSolution(
+        x64,
+        float(np.max(np.abs(x64 - x_lu))),
+        float(np.max(np.abs(res))) if n else 0.0,
+        int(refinements),
+    )
+
+
+def _ld_rowsum(rows: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
+    """Row sums of long-double ``vals`` (``np.bincount`` would round them to double)."""
+    out = np.zeros(n, dtype=np.longdouble)
+    np.add.at(out, rows, vals)
+    return out
+
+
 def spectral_bounds(problem: StepCProblem, graph: MeasurementGraph) -> tuple[float, float]:
     """``[lambda_min, lambda_max]`` of ``D^-1 L_red`` (anchor row and column removed), with
     0.1 % margins outwards (lambda_max capped at 2, Gershgorin's bound). Central (ARPACK)."""
@@ -316,10 +427,12 @@ class IterationResult:
         Stop rule: ``max_v |x_v - x_v^*|`` of the values the cameras stopped with (rad).
     stalled : bool
         The error against ``x_ref`` stopped decreasing before the goal (:func:`stalled`): a
-        floating-point floor (the forward error of the iterate or of the reference in double
-        precision, ~ condition number x 1e-16 rad: 1.09e-9 rad on the 10^5-camera triangular
-        lattice of ``bench distributed``), not slow convergence; the tolerances not met then
-        have no count.
+        floating-point floor, not slow convergence; the tolerances not met then have no
+        count. Against the refined :func:`centralised_solution` the floor is the distance
+        from the iteration's own fixed point (``J`` with ``coef = w / d`` and ``b`` rounded
+        to double, module notes) to ``theta*``: 3.4e-10 rad on the 10^5-camera triangular
+        lattice of ``bench distributed`` (against a plain LU solution it was 1.09e-9 rad,
+        the LU's own error).
     """
 
     x: np.ndarray

@@ -181,3 +181,40 @@ def test_subprocess(tmp_path, grid_file):
     assert proc.returncode == 0, proc.stderr
     sim = json.loads(out.read_text())["simulation"]
     assert sim["step_c_method"] == "jacobi" and sim["step_c"]["final_error_rad"] <= 1e-6
+
+
+def test_stalled_or_short_step_c_says_so_and_why(tmp_path, grid_file, capsys):
+    # Oracle at 1e-20 rad: below double precision, so the error stalls at a floor (rounding,
+    # ~1e-14 rad on this grid, measured 5e-15..8e-15) long before the cap: incomplete, exit 6,
+    # and the file, the report and the error say stalled, at what error and why.
+    out = tmp_path / "floor.json"
+    args = ["simulate", str(grid_file), "--algorithm", "tree", "--out", str(out)]
+    rc = cli.main([*args, "--stop", "oracle", "--tolerance-rad", "1e-20"])
+    assert rc == 6
+    cap = capsys.readouterr()
+    data = json.loads(out.read_text())
+    validate(data, "simulation_result", str(out))
+    sim, sc = data["simulation"], data["simulation"]["step_c"]
+    assert not sim["complete"] and sc["stalled"] and not sc["within_tolerance"]
+    assert 1e-20 < sc["error_floor_rad"] <= sc["final_error_rad"] < 1e-13
+    assert sc["iterations"] < 10_000  # the stall check, not the 200 000 cap, ended it
+    assert "stopped decreasing" in sc["shortfall"] and sc["shortfall"] in sim["reasons"][0]
+    assert "stalled at an error floor" in cap.out and "why: " in cap.out
+    assert "stopped decreasing" in cap.err and cap.err.count("\n") == 1
+    # The distributed rule with a coarse update tolerance stops short of 1e-9 rad: a complete
+    # run (the rule stopped every camera) whose file and report say so and why.
+    out2 = tmp_path / "short.json"
+    rc = cli.main([*args[:-1], str(out2), "--stop-update-rad", "1e-3"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    sc = json.loads(out2.read_text())["simulation"]["step_c"]
+    assert sc["final_error_rad"] > 1e-9 and not sc["within_tolerance"] and not sc["stalled"]
+    assert sc["error_floor_rad"] is None and "--stop-update-rad" in sc["shortfall"]
+    assert "stopped short of the tolerance 1e-09 rad" in text and "why: " in text
+    # The default run: within the tolerance, nothing to explain; the reference is refined.
+    out3 = tmp_path / "ok.json"
+    assert cli.main([*args[:-1], str(out3)]) == 0
+    assert "why: " not in capsys.readouterr().out
+    sc = json.loads(out3.read_text())["simulation"]["step_c"]
+    assert sc["within_tolerance"] and not sc["stalled"] and sc["shortfall"] is None
+    assert sc["reference"]["refinements"] == 3

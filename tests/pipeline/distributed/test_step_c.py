@@ -165,3 +165,40 @@ def test_iterate_stops_at_a_floor_above_the_tolerance(rng, method):
         assert res.reached == (stop is not None)  # the rule still stops every camera
     good = iterate(prob, x0, x_ref, method=method, bounds=bounds, tolerance_rad=1e-9)
     assert good.reached and not good.stalled
+
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="np.longdouble is plain double")
+def test_centralised_solution_is_the_lu_solve_refined(rng):
+    # One independent refinement step (residual in long double summed here, dense solve)
+    # leaves the refined solution where it is and moves the plain LU solution onto it: the
+    # LU's error is what the refinement removed. Measured on this 1024-camera lattice: LU
+    # correction ~1e-12 rad, the refined solution's step ~1e-15 rad (|theta| ~30 rad).
+    from pipeline.distributed.step_c import centralised_solution
+    from synth.graphs import make_measurements, triangular_lattice
+
+    g, _ = make_measurements(triangular_lattice(n=32), rng=rng, eps_bar=0.05, flip_fraction=0.3)
+    k = k_tree_algorithm(g, tree_spread(g, bfs_tree(g), g.eta_rad))
+    sol = centralised_solution(g, k)
+    x_lu, _, _ = solve_step_c(g, k, LaplacianSolver(g, SO2Config(solver="direct")))
+    x_lu = x_lu - x_lu[g.anchor]
+    lap = laplacian(g).toarray()
+    wy = g.weight * (g.eta_rad + 2 * np.pi * k)
+    n = g.num_cameras
+    rhs = np.bincount(g.source, weights=wy, minlength=n) - np.bincount(
+        g.target, weights=wy, minlength=n
+    )
+    keep = np.arange(n) != g.anchor
+    red = lap[keep][:, keep]
+
+    def step(x):
+        res = rhs.astype(np.longdouble) - lap.astype(np.longdouble) @ x.astype(np.longdouble)
+        dx = np.zeros(n)
+        dx[keep] = np.linalg.solve(red, res[keep].astype(np.float64))
+        return dx
+
+    assert sol.x[g.anchor] == 0.0 and sol.refinements == 3
+    assert sol.lu_correction_rad == np.max(np.abs(sol.x - x_lu)) > 2e-13
+    assert np.max(np.abs(step(sol.x))) < 2e-14
+    assert np.max(np.abs(x_lu + step(x_lu) - sol.x)) < 2e-14
+    assert sol.residual < 1e-15 * np.max(np.abs(rhs))

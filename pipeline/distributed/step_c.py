@@ -58,7 +58,9 @@ x ``|theta|`` per camera, amplified by the grounded system's condition number. O
 10^5-camera triangular lattice of ``bench distributed`` (``|theta|`` up to 92 rad unwrapped)
 that fixed point is 3.2e-10 rad from the exact least-squares solution, and Chebyshev reaches
 1.3e-11 rad of it; the plain sparse LU solve is itself 7.6e-10 rad off, so the reference is
-refined (:func:`centralised_solution`).
+refined (:func:`centralised_solution`). (An update in residual form, ``(c_v + sum_e w_e
+(theta_u - theta_v)) / d_v``, has no leak: 6.6e-13 instead of 3.5e-11 rad on the 10^4
+lattice, measured once; not adopted here.)
 
 Faults: the local synchroniser (Jacobi and Chebyshev). A camera computes iteration ``k + 1``
 only when it holds every neighbour's iteration-``k`` value; lost messages are re-sent, stopped

@@ -48,6 +48,8 @@ def test_step_c_oracle_figures_and_stop_rule(small):
         for method in ("chebyshev", "jacobi"):
             r = by[method]
             assert r["same_system_both_algorithms"]
+            # The reference is the LU solve refined (centralised_solution): small correction.
+            assert r["reference"] == "lu+3" and 0 <= r["reference_lu_correction_rad"] < 1e-12
             assert not r["predicted_1e-6"] and not r["predicted_1e-9"]
             assert r["rounds_to_1e-6"] < r["rounds_to_1e-9"] <= r["iterations_done"]
             # Synchronous: one message per adjacency entry (2M) per round.

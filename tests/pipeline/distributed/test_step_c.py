@@ -167,7 +167,6 @@ def test_iterate_stops_at_a_floor_above_the_tolerance(rng, method):
     assert good.reached and not good.stalled
 
 
-
 @pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="np.longdouble is plain double")
 def test_centralised_solution_is_the_lu_solve_refined(rng):
     # One independent refinement step (residual in long double summed here, dense solve)

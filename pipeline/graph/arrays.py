@@ -220,7 +220,7 @@ def adjacency(graph: MeasurementGraph) -> Adjacency:
     return Adjacency(ptr=ptr, nbr=nbr, eid=eid)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _adjacency_arrays(n, source, target):
     """Counting sort of the 2M edge ends by node, in edge order within each node."""
     m = source.shape[0]
@@ -276,7 +276,7 @@ def connected_components(graph: MeasurementGraph) -> tuple[int, np.ndarray]:
     return int(labels.max()) + 1, labels
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def union_find_root(parent, x):
     """Union-find root of ``x`` with path compression (also used by pipeline.graph.trees)."""
     root = x
@@ -287,7 +287,7 @@ def union_find_root(parent, x):
     return root
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _component_labels(n, source, target):
     """Component labels numbered by first appearance (lowest node index first)."""
     parent = np.arange(n)
@@ -364,7 +364,7 @@ def subgraph(
     return sub, nodes, keep.astype(np.int64)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def bfs_arrays(ptr, nbr, eid, root, edge_allowed):
     n = ptr.shape[0] - 1
     order = np.empty(n, dtype=np.int64)

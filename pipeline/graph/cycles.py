@@ -73,7 +73,7 @@ class CycleBasis:
 # --- fundamental cycles (Sec. 6.0.0.1) ------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _tree_cycle_length(source, target, parent, depth, e):
     a = source[e]
     b = target[e]
@@ -87,7 +87,7 @@ def _tree_cycle_length(source, target, parent, depth, e):
     return ln
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _write_tree_row(source, parent, parent_edge, depth, target, e, cols, vals, nnz):
     """Write the row of ``e`` closed through the tree at ``cols/vals[nnz:]``; return the end.
 
@@ -115,7 +115,7 @@ def _write_tree_row(source, parent, parent_edge, depth, target, e, cols, vals, n
     return nnz
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fundamental_rows(source, target, parent, parent_edge, depth, candidates):
     c = candidates.shape[0]
     lengths = np.empty(c, dtype=np.int64)
@@ -167,7 +167,7 @@ def fundamental_cycles(graph: MeasurementGraph, tree: SpanningTree) -> CycleBasi
 # --- T-minimal cycles (Sec. 6.0.0.2) ---------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _heap_push(heap, size, item):
     if size == heap.shape[0]:
         bigger = np.empty(2 * heap.shape[0] + 16, dtype=np.int64)
@@ -184,7 +184,7 @@ def _heap_push(heap, size, item):
     return heap, size + 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _heap_pop(heap, size):
     top = heap[0]
     size -= 1
@@ -203,7 +203,7 @@ def _heap_pop(heap, size):
     return top, size
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bfs_ball(ptr, nbr, eid, in_h, root, radius, stamp, cur, dist, pred_e, pred_v, queue, goal):
     """BFS in H from ``root`` to depth ``radius``; stops early when ``goal`` is reached.
 
@@ -241,7 +241,7 @@ def _bfs_ball(ptr, nbr, eid, in_h, root, radius, stamp, cur, dist, pred_e, pred_
     return tail, -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _grow(cols, vals, nnz, extra):
     size = 2 * cols.shape[0] + extra
     c2 = np.empty(size, dtype=np.int64)
@@ -251,7 +251,7 @@ def _grow(cols, vals, nnz, extra):
     return c2, v2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _minimal_cycles(n, source, target, ptr, nbr, eid, tree_mask, exact_max, root):
     m = source.shape[0]
     big = np.int64(1) << 40

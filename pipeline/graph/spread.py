@@ -21,7 +21,7 @@ logger = logging.getLogger(__name__)
 # --- Step A: the first estimate along the tree (eq. 20) --------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _spread(order, parent, parent_edge, source, values):
     theta = np.zeros(order.shape[0], dtype=np.float64)
     for i in range(1, order.shape[0]):

@@ -121,7 +121,7 @@ def bfs_tree(graph: MeasurementGraph, adj: Adjacency | None = None) -> SpanningT
     return _rooted("bfs", graph, adj, mask)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _kruskal(n, source, target, order):
     uf = np.arange(n)
     rank = np.zeros(n, dtype=np.int64)

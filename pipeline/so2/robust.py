@@ -490,6 +490,9 @@ def _minimal_cycles_estimate(
     """Algorithm 2 (tree, T-minimal cycles, K by eq. 14, step C), as ``two_step`` does."""
     t0 = time.perf_counter()
     timing = {}
+    # Step C's AMG hierarchy depends on L_w only: built in a thread while K is found.
+    solver = LaplacianSolver(graph, config)
+    solver.prepare_in_background()
     if basis is None:
         adj = adjacency(graph) if adj is None else adj
         tree = spanning_tree(graph, config.tree, grid_cols=config.grid_cols, adj=adj)
@@ -499,7 +502,6 @@ def _minimal_cycles_estimate(
     t1 = time.perf_counter()
     k = k_from_cycles(graph, basis)
     t2 = time.perf_counter()
-    solver = LaplacianSolver(graph, config)
     theta_fe = tree_spread(graph, basis.tree, graph.eta_rad)
     theta, iters, rel = solve_step_c(graph, k, solver, x0=theta_fe)
     timing["k"] = t2 - t1

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 
 import numpy as np
 import scipy.linalg
@@ -56,6 +57,33 @@ class _DenseCholesky:
         return scipy.linalg.cho_solve(self._c, rhs, check_finite=False)
 
 
+#: Held while a hierarchy is built: pyamg draws from NumPy's legacy global generator, which
+#: two hierarchies built at once (two threads) would share.
+_GLOBAL_RNG_LOCK = threading.Lock()
+
+
+class _Background:
+    """``fn()`` run in a daemon thread; :meth:`result` waits and returns it or re-raises."""
+
+    def __init__(self, fn):
+        self._out: list = []
+        self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn):
+        try:
+            self._out.append((True, fn()))
+        except BaseException as exc:  # re-raised in the caller's thread by result()
+            self._out.append((False, exc))
+
+    def result(self):
+        self._thread.join()
+        ok, value = self._out[0]
+        if not ok:
+            raise value
+        return value
+
+
 class LaplacianSolver:
     """Solves ``L_w x = b`` with ``x_anchor = 0`` for one graph (the anchored Green matrix
     ``G`` of eq. 17, applied to right-hand sides ``b`` with zero sum).
@@ -69,6 +97,10 @@ class LaplacianSolver:
     ``_DENSE_CHOLESKY_MAX_CAMERAS`` cameras. ``"amg-cg"``: CG on ``L'`` preconditioned
     by one V-cycle of pyamg smoothed aggregation, warm-started when an initial guess is given.
     The factorisation or hierarchy is built once and reused (step C, yaw standard deviations).
+
+    :meth:`prepare_in_background` builds the AMG hierarchy in a thread while the caller
+    computes ``K`` (the hierarchy depends on ``L_w`` only): the same hierarchy, bit for bit,
+    so the same solution; it only overlaps two phases on a machine with a free core.
     """
 
     def __init__(
@@ -90,6 +122,7 @@ class LaplacianSolver:
         self._grounded = None
         self._lu = None
         self._ml = None
+        self._setup: _Background | None = None
 
     def grounded(self) -> sp.csr_matrix:
         """``L' = L_w + d e_a e_a^T`` (SPD for a connected graph with N >= 2)."""
@@ -115,18 +148,46 @@ class LaplacianSolver:
             )
         return self._lu
 
-    def _amg(self):
-        if self._ml is None:
-            import pyamg
+    def prepare_in_background(self) -> None:
+        """Start building the AMG hierarchy in a thread (``"amg-cg"`` only; else nothing).
 
-            # Point symmetric Gauss-Seidel smoothing (pyamg's default block variant was ~25%
-            # slower on grids at equal iterations). pyamg's setup draws its spectral-radius
-            # start vectors from NumPy's global generator: seed it for a reproducible
-            # hierarchy and restore the caller's state.
+        The compiled cycle-basis and tree code release the GIL, and most of pyamg's setup runs
+        in NumPy and scipy.sparse kernels that release it too: on 10^6 cameras the 5-6 s CPU
+        of the hierarchy overlap the tree, the cycle basis and ``K`` (4-5 s). Only the first
+        use of the hierarchy (:meth:`solve`) waits for it; an error in the thread is raised
+        there.
+        """
+        if self.kind != "amg-cg" or self.n < 2 or self._ml is not None or self._setup is not None:
+            return
+        # Imports in this thread: a package imported by two threads at once can fail
+        # (KeyError from importlib when solve's import of pyamg.krylov met the setup's).
+        import pyamg  # noqa: F401
+        import pyamg.krylov  # noqa: F401
+
+        self.grounded()  # in this thread: the matrix is shared, built once
+        self._setup = _Background(self._build_amg)
+
+    def _amg(self):
+        if self._ml is None and self._setup is not None:
+            setup, self._setup = self._setup, None
+            self._ml = setup.result()
+        if self._ml is None:
+            self._ml = self._build_amg()
+        return self._ml
+
+    def _build_amg(self):
+        """The pyamg smoothed-aggregation hierarchy of :meth:`grounded`."""
+        import pyamg
+
+        # Point symmetric Gauss-Seidel smoothing (pyamg's default block variant was ~25%
+        # slower on grids at equal iterations). pyamg's setup draws its spectral-radius
+        # start vectors from NumPy's global generator: seed it for a reproducible
+        # hierarchy and restore the caller's state.
+        with _GLOBAL_RNG_LOCK:
             state = np.random.get_state()  # noqa: NPY002 (pyamg uses the legacy global)
             np.random.seed(0)  # noqa: NPY002
             try:
-                self._ml = pyamg.smoothed_aggregation_solver(
+                return pyamg.smoothed_aggregation_solver(
                     self.grounded(),
                     symmetry="hermitian",
                     presmoother=("gauss_seidel", {"sweep": "symmetric"}),
@@ -134,7 +195,6 @@ class LaplacianSolver:
                 )
             finally:
                 np.random.set_state(state)  # noqa: NPY002
-        return self._ml
 
     def solve(self, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int, float]:
         """Anchored solution(s) of ``L_w x = rhs``.

@@ -103,7 +103,7 @@ def k_tree_algorithm(graph: MeasurementGraph, theta_fe: np.ndarray) -> np.ndarra
     return q(theta_fe[s] - theta_fe[t] - np.asarray(graph.eta_rad, dtype=np.float64))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _forward_substitution(ptr, cols, vals, new_edge, b, m):
     k_hat = np.zeros(m, dtype=np.int64)
     for i in range(new_edge.shape[0]):
@@ -166,6 +166,9 @@ def two_step(
 ) -> tuple[YawEstimate, SO2Info]:
     """Algorithms 1 and 2 with step C, on a checked connected graph."""
     t_start = time.perf_counter()
+    # Step C's AMG hierarchy depends on L_w only: built in a thread while K is found.
+    solver = LaplacianSolver(graph, config)
+    solver.prepare_in_background()
     adj = adjacency(graph) if adj is None else adj
     tree = spanning_tree(graph, config.tree, grid_cols=config.grid_cols, adj=adj)
     theta_fe = tree_spread(graph, tree, graph.eta_rad)
@@ -180,7 +183,6 @@ def two_step(
         k_hat = k_from_cycles(graph, basis)
         cycles, max_len = "minimal", basis.max_length
     t_k = time.perf_counter()
-    solver = LaplacianSolver(graph, config)
     # K_hat = 0 on the tree, so the tree spread of eta + 2 pi K_hat is theta_fe: a warm start.
     theta, iters, rel = solve_step_c(graph, k_hat, solver, x0=theta_fe)
     t_c = time.perf_counter()

@@ -479,3 +479,38 @@ def test_direct_solver_dense_and_sparse_paths_agree_with_the_green_matrix(n_side
     np.testing.assert_allclose(std, np.sqrt(np.diag(G)), atol=1e-12)
     dense = graph.num_cameras <= so2._DENSE_CHOLESKY_MAX_CAMERAS
     assert isinstance(LaplacianSolver(graph, SO2Config())._factor(), so2._DenseCholesky) == dense
+
+
+def test_amg_hierarchy_built_in_background_gives_the_same_solution(rng):
+    # The background build must be the same hierarchy (pyamg's seeded start vectors), so the
+    # CG iterates, and the solution, are the same bit for bit.
+    graph, _ = make_measurements(square_grid(n=40), rng=rng, eps_bar=np.pi / 8)
+    b = rng.standard_normal(graph.num_cameras)
+    b -= b.mean()
+    x0 = rng.standard_normal(graph.num_cameras)
+    inline = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+    x_a, it_a, rel_a = inline.solve(b, x0=x0)
+    background = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+    background.prepare_in_background()
+    x_b, it_b, rel_b = background.solve(b, x0=x0)
+    assert np.array_equal(x_a, x_b) and it_a == it_b and rel_a == rel_b
+    assert rel_b <= 1e-10 and x_b[graph.anchor] == 0.0
+    # The direct solver has no hierarchy: nothing is started.
+    direct = LaplacianSolver(graph, SO2Config(solver="direct"))
+    direct.prepare_in_background()
+    assert direct._setup is None
+
+
+def test_amg_background_error_is_raised_by_solve(rng, monkeypatch):
+    graph, _ = make_measurements(square_grid(n=20), rng=rng, eps_bar=0.1)
+    solver = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+
+    def broken():
+        raise MemoryError("hierarchy")
+
+    monkeypatch.setattr(solver, "_build_amg", broken)
+    solver.prepare_in_background()
+    b = np.zeros(graph.num_cameras)
+    b[0], b[1] = 1.0, -1.0
+    with pytest.raises(MemoryError, match="hierarchy"):
+        solver.solve(b)

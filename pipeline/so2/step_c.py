@@ -95,7 +95,8 @@ class LaplacianSolver:
     ``"direct"``: sparse LU of ``L'`` (symmetric mode, minimum-degree ordering on
     ``A^T + A``, no pivoting: a Cholesky in effect); a dense Cholesky up to
     ``_DENSE_CHOLESKY_MAX_CAMERAS`` cameras. ``"amg-cg"``: CG on ``L'`` preconditioned
-    by one V-cycle of pyamg smoothed aggregation, warm-started when an initial guess is given.
+    by one V-cycle of pyamg smoothed aggregation (of the diagonally scaled ``L'``:
+    :meth:`_build_amg`), warm-started when an initial guess is given.
     The factorisation or hierarchy is built once and reused (step C, yaw standard deviations).
 
     :meth:`prepare_in_background` builds the AMG hierarchy in a thread while the caller
@@ -176,25 +177,64 @@ class LaplacianSolver:
         return self._ml
 
     def _build_amg(self):
-        """The pyamg smoothed-aggregation hierarchy of :meth:`grounded`."""
+        """The pyamg smoothed-aggregation hierarchy, on the diagonally scaled :meth:`grounded`.
+
+        ``S = D^-1/2 L' D^-1/2`` (``D = diag(L')``, unit diagonal) with near-null vector
+        ``D^1/2 1`` and Richardson prolongation smoothing ``P = (I - omega / rho(S) S) T``:
+        in the unscaled basis that is pyamg's default Jacobi smoothing ``(I - omega / rho(D^-1
+        L') D^-1 L') T`` (same spectrum), and the aggregation (symmetric strength) and the
+        Gauss-Seidel smoothers are invariant under the scaling. What changes: ``rho(S)`` on
+        the finest level is the Gershgorin bound (largest absolute row sum, about 2 on a
+        Laplacian, an upper bound) instead of pyamg's restarted Arnoldi estimate, which was
+        5 of the 6 s CPU of the setup at 10^6 cameras (90 products and a 15-vector Arnoldi
+        basis of 10^6 entries); the coarse levels keep the estimate. Same CG iterations on
+        the 10^6 grid (benchmarks/results/process/profile.md).
+
+        Returns
+        -------
+        (hierarchy, d_inv_sqrt)
+        """
         import pyamg
 
+        mat = self.grounded()
+        d = mat.diagonal()
+        d_inv_sqrt = 1.0 / np.sqrt(d)
+        rows = np.repeat(np.arange(self.n), np.diff(mat.indptr))
+        scaled = sp.csr_array(
+            (mat.data * d_inv_sqrt[rows] * d_inv_sqrt[mat.indices], mat.indices, mat.indptr),
+            shape=mat.shape,
+        )
+        # approximate_spectral_radius returns a matrix's ``rho`` when it has one.
+        scaled.rho = float(np.bincount(rows, weights=np.abs(scaled.data), minlength=self.n).max())
         # Point symmetric Gauss-Seidel smoothing (pyamg's default block variant was ~25%
-        # slower on grids at equal iterations). pyamg's setup draws its spectral-radius
-        # start vectors from NumPy's global generator: seed it for a reproducible
-        # hierarchy and restore the caller's state.
+        # slower on grids at equal iterations). pyamg's setup draws the coarse levels'
+        # spectral-radius start vectors from NumPy's global generator: seed it for a
+        # reproducible hierarchy and restore the caller's state.
         with _GLOBAL_RNG_LOCK:
             state = np.random.get_state()  # noqa: NPY002 (pyamg uses the legacy global)
             np.random.seed(0)  # noqa: NPY002
             try:
-                return pyamg.smoothed_aggregation_solver(
-                    self.grounded(),
+                ml = pyamg.smoothed_aggregation_solver(
+                    scaled,
+                    B=np.sqrt(d)[:, None],
                     symmetry="hermitian",
+                    smooth=("richardson", {"omega": 4.0 / 3.0}),
                     presmoother=("gauss_seidel", {"sweep": "symmetric"}),
                     postsmoother=("gauss_seidel", {"sweep": "symmetric"}),
                 )
             finally:
                 np.random.set_state(state)  # noqa: NPY002
+        return ml, d_inv_sqrt
+
+    def _preconditioner(self) -> spla.LinearOperator:
+        """One V-cycle of :meth:`_build_amg`'s hierarchy, ``D^-1/2 V(D^-1/2 r)``: SPD."""
+        ml, d_inv_sqrt = self._amg()
+        cycle = ml.aspreconditioner(cycle="V")
+
+        def apply(r):
+            return d_inv_sqrt * (cycle @ (d_inv_sqrt * np.ravel(r)))
+
+        return spla.LinearOperator((self.n, self.n), matvec=apply, dtype=np.float64)
 
     def solve(self, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int, float]:
         """Anchored solution(s) of ``L_w x = rhs``.
@@ -236,7 +276,7 @@ class LaplacianSolver:
             from pyamg.krylov import cg
 
             mat = self.grounded()
-            prec = self._amg().aspreconditioner(cycle="V")
+            prec = self._preconditioner()
             for j in range(cols.shape[1]):
                 b = cols[:, j]
                 if not np.any(b):

@@ -514,3 +514,24 @@ def test_amg_background_error_is_raised_by_solve(rng, monkeypatch):
     b[0], b[1] = 1.0, -1.0
     with pytest.raises(MemoryError, match="hierarchy"):
         solver.solve(b)
+
+
+def test_amg_cg_on_weighted_grid_matches_direct_in_few_iterations(rng):
+    # Weights spread over 25x: the diagonally scaled hierarchy (Gershgorin rho on the finest
+    # level) must still give the direct solution, with CG iterations of a good preconditioner
+    # (measured on this 60 x 60 grid, zero start, 1e-10, 4 seeds: 13; pyamg's default Jacobi
+    # smoothing with the Arnoldi rho: 12; no prolongation smoothing: 40-41).
+    graph, _ = make_measurements(square_grid(n=60), rng=rng, eps_bar=np.pi / 8)
+    graph = dataclasses.replace(graph, weight=rng.uniform(0.2, 5.0, graph.num_edges))
+    G, A, w = _green(graph, weighted=True)
+    b = A.T @ (w * rng.normal(size=graph.num_edges))
+    solver = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+    x, iters, rel = solver.solve(b)
+    np.testing.assert_allclose(x, G @ b, atol=1e-8 * np.abs(G @ b).max())
+    assert rel <= 1e-10 and 0 < iters <= 16, iters
+    assert len(solver._amg()[0].levels) >= 2
+    # The preconditioner is symmetric positive definite (CG needs it).
+    prec = solver._preconditioner()
+    r1, r2 = rng.normal(size=(2, graph.num_cameras))
+    assert abs(r1 @ (prec @ r2) - r2 @ (prec @ r1)) < 1e-10 * abs(r1 @ (prec @ r2))
+    assert r1 @ (prec @ r1) > 0

@@ -224,6 +224,15 @@ class LaplacianSolver:
                 )
             finally:
                 np.random.set_state(state)  # noqa: NPY002
+        # pyamg keeps the coarse operators and the transfers as BSR with 1 x 1 blocks; its
+        # Gauss-Seidel and scipy's products run 3-6x slower per entry on those than on CSR
+        # (10^6 grid: 1.6 of the 4.1 s of CG went to the coarse levels' Gauss-Seidel). The
+        # same entries as CSR: the same V-cycle up to rounding.
+        for level in ml.levels[1:]:
+            level.A = level.A.tocsr()
+        for level in ml.levels[:-1]:
+            level.P = level.P.tocsr()
+            level.R = level.R.tocsr()
         return ml, d_inv_sqrt
 
     def _preconditioner(self) -> spla.LinearOperator:

@@ -529,7 +529,11 @@ def test_amg_cg_on_weighted_grid_matches_direct_in_few_iterations(rng):
     x, iters, rel = solver.solve(b)
     np.testing.assert_allclose(x, G @ b, atol=1e-8 * np.abs(G @ b).max())
     assert rel <= 1e-10 and 0 < iters <= 16, iters
-    assert len(solver._amg()[0].levels) >= 2
+    levels = solver._amg()[0].levels
+    assert len(levels) >= 2
+    # Coarse operators and transfers as CSR (pyamg's 1 x 1 BSR was 3-6x slower per entry).
+    assert {lv.A.format for lv in levels} == {"csr"}
+    assert {lv.P.format for lv in levels[:-1]} == {lv.R.format for lv in levels[:-1]} == {"csr"}
     # The preconditioner is symmetric positive definite (CG needs it).
     prec = solver._preconditioner()
     r1, r2 = rng.normal(size=(2, graph.num_cameras))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 
 import numpy as np
 import scipy.linalg
@@ -56,6 +57,33 @@ class _DenseCholesky:
         return scipy.linalg.cho_solve(self._c, rhs, check_finite=False)
 
 
+#: Held while a hierarchy is built: pyamg draws from NumPy's legacy global generator, which
+#: two hierarchies built at once (two threads) would share.
+_GLOBAL_RNG_LOCK = threading.Lock()
+
+
+class _Background:
+    """``fn()`` run in a daemon thread; :meth:`result` waits and returns it or re-raises."""
+
+    def __init__(self, fn):
+        self._out: list = []
+        self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn):
+        try:
+            self._out.append((True, fn()))
+        except BaseException as exc:  # re-raised in the caller's thread by result()
+            self._out.append((False, exc))
+
+    def result(self):
+        self._thread.join()
+        ok, value = self._out[0]
+        if not ok:
+            raise value
+        return value
+
+
 class LaplacianSolver:
     """Solves ``L_w x = b`` with ``x_anchor = 0`` for one graph (the anchored Green matrix
     ``G`` of eq. 17, applied to right-hand sides ``b`` with zero sum).
@@ -67,8 +95,13 @@ class LaplacianSolver:
     ``"direct"``: sparse LU of ``L'`` (symmetric mode, minimum-degree ordering on
     ``A^T + A``, no pivoting: a Cholesky in effect); a dense Cholesky up to
     ``_DENSE_CHOLESKY_MAX_CAMERAS`` cameras. ``"amg-cg"``: CG on ``L'`` preconditioned
-    by one V-cycle of pyamg smoothed aggregation, warm-started when an initial guess is given.
+    by one V-cycle of pyamg smoothed aggregation (of the diagonally scaled ``L'``:
+    :meth:`_build_amg`), warm-started when an initial guess is given.
     The factorisation or hierarchy is built once and reused (step C, yaw standard deviations).
+
+    :meth:`prepare_in_background` builds the AMG hierarchy in a thread while the caller
+    computes ``K`` (the hierarchy depends on ``L_w`` only): the same hierarchy, bit for bit,
+    so the same solution; it only overlaps two phases on a machine with a free core.
     """
 
     def __init__(
@@ -90,6 +123,7 @@ class LaplacianSolver:
         self._grounded = None
         self._lu = None
         self._ml = None
+        self._setup: _Background | None = None
 
     def grounded(self) -> sp.csr_matrix:
         """``L' = L_w + d e_a e_a^T`` (SPD for a connected graph with N >= 2)."""
@@ -115,26 +149,101 @@ class LaplacianSolver:
             )
         return self._lu
 
-    def _amg(self):
-        if self._ml is None:
-            import pyamg
+    def prepare_in_background(self) -> None:
+        """Start building the AMG hierarchy in a thread (``"amg-cg"`` only; else nothing).
 
-            # Point symmetric Gauss-Seidel smoothing (pyamg's default block variant was ~25%
-            # slower on grids at equal iterations). pyamg's setup draws its spectral-radius
-            # start vectors from NumPy's global generator: seed it for a reproducible
-            # hierarchy and restore the caller's state.
+        The compiled cycle-basis and tree code release the GIL, and most of pyamg's setup runs
+        in NumPy and scipy.sparse kernels that release it too: on 10^6 cameras the 5-6 s CPU
+        of the hierarchy overlap the tree, the cycle basis and ``K`` (4-5 s). Only the first
+        use of the hierarchy (:meth:`solve`) waits for it; an error in the thread is raised
+        there.
+        """
+        if self.kind != "amg-cg" or self.n < 2 or self._ml is not None or self._setup is not None:
+            return
+        # Imports in this thread: a package imported by two threads at once can fail
+        # (KeyError from importlib when solve's import of pyamg.krylov met the setup's).
+        import pyamg  # noqa: F401
+        import pyamg.krylov  # noqa: F401
+
+        self.grounded()  # in this thread: the matrix is shared, built once
+        self._setup = _Background(self._build_amg)
+
+    def _amg(self):
+        if self._ml is None and self._setup is not None:
+            setup, self._setup = self._setup, None
+            self._ml = setup.result()
+        if self._ml is None:
+            self._ml = self._build_amg()
+        return self._ml
+
+    def _build_amg(self):
+        """The pyamg smoothed-aggregation hierarchy, on the diagonally scaled :meth:`grounded`.
+
+        ``S = D^-1/2 L' D^-1/2`` (``D = diag(L')``, unit diagonal) with near-null vector
+        ``D^1/2 1`` and Richardson prolongation smoothing ``P = (I - omega / rho(S) S) T``:
+        in the unscaled basis that is pyamg's default Jacobi smoothing ``(I - omega / rho(D^-1
+        L') D^-1 L') T`` (same spectrum), and the aggregation (symmetric strength) and the
+        Gauss-Seidel smoothers are invariant under the scaling. What changes: ``rho(S)`` on
+        the finest level is the Gershgorin bound (largest absolute row sum, about 2 on a
+        Laplacian, an upper bound) instead of pyamg's restarted Arnoldi estimate, which was
+        5 of the 6 s CPU of the setup at 10^6 cameras (90 products and a 15-vector Arnoldi
+        basis of 10^6 entries); the coarse levels keep the estimate. Same CG iterations on
+        the 10^6 grid (benchmarks/results/process/profile.md).
+
+        Returns
+        -------
+        (hierarchy, d_inv_sqrt)
+        """
+        import pyamg
+
+        mat = self.grounded()
+        d = mat.diagonal()
+        d_inv_sqrt = 1.0 / np.sqrt(d)
+        rows = np.repeat(np.arange(self.n), np.diff(mat.indptr))
+        scaled = sp.csr_array(
+            (mat.data * d_inv_sqrt[rows] * d_inv_sqrt[mat.indices], mat.indices, mat.indptr),
+            shape=mat.shape,
+        )
+        # approximate_spectral_radius returns a matrix's ``rho`` when it has one.
+        scaled.rho = float(np.bincount(rows, weights=np.abs(scaled.data), minlength=self.n).max())
+        # Point symmetric Gauss-Seidel smoothing (pyamg's default block variant was ~25%
+        # slower on grids at equal iterations). pyamg's setup draws the coarse levels'
+        # spectral-radius start vectors from NumPy's global generator: seed it for a
+        # reproducible hierarchy and restore the caller's state.
+        with _GLOBAL_RNG_LOCK:
             state = np.random.get_state()  # noqa: NPY002 (pyamg uses the legacy global)
             np.random.seed(0)  # noqa: NPY002
             try:
-                self._ml = pyamg.smoothed_aggregation_solver(
-                    self.grounded(),
+                ml = pyamg.smoothed_aggregation_solver(
+                    scaled,
+                    B=np.sqrt(d)[:, None],
                     symmetry="hermitian",
+                    smooth=("richardson", {"omega": 4.0 / 3.0}),
                     presmoother=("gauss_seidel", {"sweep": "symmetric"}),
                     postsmoother=("gauss_seidel", {"sweep": "symmetric"}),
                 )
             finally:
                 np.random.set_state(state)  # noqa: NPY002
-        return self._ml
+        # pyamg keeps the coarse operators and the transfers as BSR with 1 x 1 blocks; its
+        # Gauss-Seidel and scipy's products run 3-6x slower per entry on those than on CSR
+        # (10^6 grid: 1.6 of the 4.1 s of CG went to the coarse levels' Gauss-Seidel). The
+        # same entries as CSR: the same V-cycle up to rounding.
+        for level in ml.levels[1:]:
+            level.A = level.A.tocsr()
+        for level in ml.levels[:-1]:
+            level.P = level.P.tocsr()
+            level.R = level.R.tocsr()
+        return ml, d_inv_sqrt
+
+    def _preconditioner(self) -> spla.LinearOperator:
+        """One V-cycle of :meth:`_build_amg`'s hierarchy, ``D^-1/2 V(D^-1/2 r)``: SPD."""
+        ml, d_inv_sqrt = self._amg()
+        cycle = ml.aspreconditioner(cycle="V")
+
+        def apply(r):
+            return d_inv_sqrt * (cycle @ (d_inv_sqrt * np.ravel(r)))
+
+        return spla.LinearOperator((self.n, self.n), matvec=apply, dtype=np.float64)
 
     def solve(self, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int, float]:
         """Anchored solution(s) of ``L_w x = rhs``.
@@ -176,7 +285,7 @@ class LaplacianSolver:
             from pyamg.krylov import cg
 
             mat = self.grounded()
-            prec = self._amg().aspreconditioner(cycle="V")
+            prec = self._preconditioner()
             for j in range(cols.shape[1]):
                 b = cols[:, j]
                 if not np.any(b):

@@ -479,3 +479,63 @@ def test_direct_solver_dense_and_sparse_paths_agree_with_the_green_matrix(n_side
     np.testing.assert_allclose(std, np.sqrt(np.diag(G)), atol=1e-12)
     dense = graph.num_cameras <= so2._DENSE_CHOLESKY_MAX_CAMERAS
     assert isinstance(LaplacianSolver(graph, SO2Config())._factor(), so2._DenseCholesky) == dense
+
+
+def test_amg_hierarchy_built_in_background_gives_the_same_solution(rng):
+    # The background build must be the same hierarchy (pyamg's seeded start vectors), so the
+    # CG iterates, and the solution, are the same bit for bit.
+    graph, _ = make_measurements(square_grid(n=40), rng=rng, eps_bar=np.pi / 8)
+    b = rng.standard_normal(graph.num_cameras)
+    b -= b.mean()
+    x0 = rng.standard_normal(graph.num_cameras)
+    inline = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+    x_a, it_a, rel_a = inline.solve(b, x0=x0)
+    background = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+    background.prepare_in_background()
+    x_b, it_b, rel_b = background.solve(b, x0=x0)
+    assert np.array_equal(x_a, x_b) and it_a == it_b and rel_a == rel_b
+    assert rel_b <= 1e-10 and x_b[graph.anchor] == 0.0
+    # The direct solver has no hierarchy: nothing is started.
+    direct = LaplacianSolver(graph, SO2Config(solver="direct"))
+    direct.prepare_in_background()
+    assert direct._setup is None
+
+
+def test_amg_background_error_is_raised_by_solve(rng, monkeypatch):
+    graph, _ = make_measurements(square_grid(n=20), rng=rng, eps_bar=0.1)
+    solver = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+
+    def broken():
+        raise MemoryError("hierarchy")
+
+    monkeypatch.setattr(solver, "_build_amg", broken)
+    solver.prepare_in_background()
+    b = np.zeros(graph.num_cameras)
+    b[0], b[1] = 1.0, -1.0
+    with pytest.raises(MemoryError, match="hierarchy"):
+        solver.solve(b)
+
+
+def test_amg_cg_on_weighted_grid_matches_direct_in_few_iterations(rng):
+    # Weights spread over 25x: the diagonally scaled hierarchy (Gershgorin rho on the finest
+    # level) must still give the direct solution, with CG iterations of a good preconditioner
+    # (measured on this 60 x 60 grid, zero start, 1e-10, 4 seeds: 13; pyamg's default Jacobi
+    # smoothing with the Arnoldi rho: 12; no prolongation smoothing: 40-41).
+    graph, _ = make_measurements(square_grid(n=60), rng=rng, eps_bar=np.pi / 8)
+    graph = dataclasses.replace(graph, weight=rng.uniform(0.2, 5.0, graph.num_edges))
+    G, A, w = _green(graph, weighted=True)
+    b = A.T @ (w * rng.normal(size=graph.num_edges))
+    solver = LaplacianSolver(graph, SO2Config(solver="amg-cg"))
+    x, iters, rel = solver.solve(b)
+    np.testing.assert_allclose(x, G @ b, atol=1e-8 * np.abs(G @ b).max())
+    assert rel <= 1e-10 and 0 < iters <= 16, iters
+    levels = solver._amg()[0].levels
+    assert len(levels) >= 2
+    # Coarse operators and transfers as CSR (pyamg's 1 x 1 BSR was 3-6x slower per entry).
+    assert {lv.A.format for lv in levels} == {"csr"}
+    assert {lv.P.format for lv in levels[:-1]} == {lv.R.format for lv in levels[:-1]} == {"csr"}
+    # The preconditioner is symmetric positive definite (CG needs it).
+    prec = solver._preconditioner()
+    r1, r2 = rng.normal(size=(2, graph.num_cameras))
+    assert abs(r1 @ (prec @ r2) - r2 @ (prec @ r1)) < 1e-10 * abs(r1 @ (prec @ r2))
+    assert r1 @ (prec @ r1) > 0

@@ -437,6 +437,18 @@ class RefineConfig(_CheckedSection):
     # first one: chi-square of the change in its covariance above the 1 - alpha quantile
     # (pipeline.refine.network.final_pass_test) (probability).
     final_pass_alpha: float = ranged(0.01, gt=0, lt=1)
+    # The given gravity in the adjustment: "estimate" refines every camera's gravity with a
+    # prior whose sigma is estimated from the images (variance components; stated
+    # gravity_sigma_deg values are relative weights, cameras stated exact stay fixed when
+    # others are not); "given": the cameras file's sigmas as they are (0: fixed).
+    gravity_prior: Literal["estimate", "given"] = "estimate"
+    # Rounds of that estimate (count) and its start when cameras.yaml states no sigma (deg).
+    gravity_vce_iterations: int = ranged(8, ge=1)
+    gravity_sigma_start_deg: float = ranged(0.5, gt=0, le=10)
+    # The adjustment with the gravity refined is kept only when it moves the yaws beyond
+    # the noise of the one with the given gravity (chi-square test, as final_pass_alpha)
+    # (probability).
+    gravity_test_alpha: float = ranged(0.01, gt=0, lt=1)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
 

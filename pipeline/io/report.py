@@ -350,6 +350,7 @@ def _positions_md(result: dict) -> list[str]:
     if not any(c.get("position_m") is not None for c in cams):
         return []
     unit = "m" if result.get("positions_metric") else "arbitrary units"
+    grav = any(c.get("gravity_change_deg") is not None for c in cams)
     rows = [
         [
             f"`{c['id']}`",
@@ -358,10 +359,12 @@ def _positions_md(result: dict) -> list[str]:
             _fmt(c.get("yaw_deg"), 4),
             "yes" if c.get("yaw_refined") else "no",
             _fmt(c.get("num_observations")),
+            *([_fmt(c.get("gravity_change_deg"), 4)] if grav else []),
         ]
         for c in cams
     ]
     head = ["camera", "x", "y", "z", "yaw two-step (deg)", "yaw refined (deg)", "refined", "obs"]
+    head += ["gravity change (deg)"] if grav else []
     lines = [
         "## Positions",
         "",
@@ -388,7 +391,20 @@ def _positions_md(result: dict) -> list[str]:
                 f"Component {comp['id']}: reprojection RMS "
                 f"{_fmt(comp.get('reprojection_rms_two_step_px'), 3)} px with the two-step "
                 f"yaws, {_fmt(comp.get('reprojection_rms_refined_px'), 3)} px refined "
-                f"({comp['num_observations']} observations of {comp['num_points']} points).",
+                f"({comp['num_observations']} observations of {comp['num_points']} points)."
+                + (
+                    f" Gravity prior sigma estimated from the images: "
+                    f"{_fmt(comp['gravity_sigma_deg'], 4)} deg (redundancy "
+                    f"{_fmt(comp.get('gravity_redundancy'), 3)} of the priors, 2 per camera); "
+                    + (
+                        "the gravity refined under it (column gravity change)."
+                        if comp.get("gravity_refined")
+                        else "the given gravity held (refining it did not move the yaws "
+                        "beyond their noise)."
+                    )
+                    if comp.get("gravity_sigma_deg") is not None
+                    else ""
+                ),
                 "",
             ]
     return lines

@@ -645,6 +645,8 @@ def _refined_camera_fields(ref: RefineOutput, v: int) -> dict:
         "yaw_refined": c.yaw_refined,
         "position_m": c.position_m,
         "num_observations": c.num_observations,
+        "gravity_refined": c.gravity_refined,
+        "gravity_change_deg": c.gravity_change_deg,
     }
 
 

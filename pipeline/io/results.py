@@ -99,6 +99,11 @@ class CameraResult:
         Optical centre in the result's world frame (CONVENTIONS.md "Positions").
     num_observations : int or None
         Track observations of the camera in the bundle adjustment.
+    gravity_refined : (3,) tuple of float or None
+        The gravity the adjustment estimated (unit down vector in the optical frame, as
+        cameras.yaml's ``gravity``; ``refine.gravity_prior``); None where it was held.
+    gravity_change_deg : float or None
+        Angle between the given and the estimated gravity.
     """
 
     id: str
@@ -114,6 +119,8 @@ class CameraResult:
     yaw_refined: bool | None = None
     position_m: tuple[float, float, float] | None = None
     num_observations: int | None = None
+    gravity_refined: tuple[float, float, float] | None = None
+    gravity_change_deg: float | None = None
 
     @property
     def yaw_deg(self) -> float | None:
@@ -512,6 +519,8 @@ def _camera_to_json(c: CameraResult) -> dict:
                 "yaw_refined": c.yaw_refined,
                 "position_m": None if c.position_m is None else list(c.position_m),
                 "num_observations": c.num_observations,
+                "gravity_refined": None if c.gravity_refined is None else list(c.gravity_refined),
+                "gravity_change_deg": c.gravity_change_deg,
             }
         )
     )
@@ -779,6 +788,8 @@ def _camera_from_json(c: dict) -> CameraResult:
     cam = _pick(CameraResult, c)
     if cam.position_m is not None:
         cam = dataclasses.replace(cam, position_m=tuple(float(x) for x in cam.position_m))
+    if cam.gravity_refined is not None:
+        cam = dataclasses.replace(cam, gravity_refined=tuple(float(x) for x in cam.gravity_refined))
     return cam
 
 

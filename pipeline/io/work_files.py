@@ -289,6 +289,7 @@ def refine_to_json(ref: RefineOutput) -> dict:
     for c in ref.cameras:
         d = dataclasses.asdict(c)
         d["position_m"] = None if c.position_m is None else list(c.position_m)
+        d["gravity_refined"] = None if c.gravity_refined is None else list(c.gravity_refined)
         cams.append(d)
     comps = []
     for c in ref.components:
@@ -316,6 +317,9 @@ def refine_from_json(data: Any, source: str = "refine.json") -> RefineOutput:
                 "position_m": None
                 if c["position_m"] is None
                 else tuple(float(x) for x in c["position_m"]),
+                "gravity_refined": None
+                if c.get("gravity_refined") is None
+                else tuple(float(x) for x in c["gravity_refined"]),
             }
         )
         for c in data["cameras"]

@@ -47,6 +47,7 @@ __all__ = [
     "BundleProblem",
     "BundleResult",
     "BundleState",
+    "gravity_posterior_variance",
     "jacobian",
     "residuals",
     "robust_cost",
@@ -506,4 +507,36 @@ def _yaw_covariance(problem, state, options, free, rcs) -> np.ndarray:
     s2 = float(np.sum(w[:, None] * r**2)) / dof
     cam = yaw_idx // nc
     out[np.ix_(cam, cam)] = s2 * rcs.inverse_block(S, fr, yaw_idx)
+    return out
+
+
+def gravity_posterior_variance(
+    problem: BundleProblem,
+    state: BundleState,
+    gauge: BundleGauge,
+    options: BundleOptions = BundleOptions(),
+) -> np.ndarray:
+    """Diagonal of ``H^-1`` at the gravity corrections, (N, 2), rad^2 per px^2.
+
+    ``H`` is the Gauss-Newton matrix of the cost ``solve_bundle`` minimises (Huber weights
+    at ``state``, the gravity prior included; points, positions and yaws marginalised).
+    ``pixel_sigma_px^2`` times it is the posterior variance of each correction when the
+    pixels' noise is ``pixel_sigma_px``; with the prior weight ``k = pixel_sigma_px /
+    gravity_sigma_rad`` the redundancy of that prior observation is ``1 - k^2 H^-1``
+    (``pipeline.refine.network.estimate_gravity_sigma``). 0 where the gravity is fixed.
+    """
+    free = _free_camera_mask(problem, gauge)
+    N = problem.num_cameras
+    out = np.zeros((N, 2))
+    if free.shape[1] != CAM_PARAMS:
+        return out
+    rcs = ReducedCameraSystem(
+        problem.obs_camera, problem.obs_point, N, len(state.points), CAM_PARAMS, 3
+    )
+    Hcc, Hcp_o, Hpp, gc, gp = _normal_equations(problem, state, options, free)
+    _, _, S = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, 0.0, rcs)
+    fr = free.reshape(-1)
+    idx = np.flatnonzero(fr & (np.arange(fr.size) % CAM_PARAMS >= 4))
+    if idx.size:
+        out[idx // CAM_PARAMS, idx % CAM_PARAMS - 4] = rcs.inverse_diagonal(S, fr, idx)
     return out

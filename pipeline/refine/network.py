@@ -4,9 +4,11 @@ Order (issue 9): tracks (``tracks``) -> with every rotation fixed at
 ``Rz(two-step yaw) G``, positions and points from the linear known-rotation problem
 (``known_rotation``) -> observations behind a camera or off by more than
 ``max_reprojection_px`` dropped -> a few iterations of bundle adjustment with the yaws
-held (``screening_iterations``; the two-step figures) -> outliers dropped -> the
-gravity-constrained bundle adjustment over yaw, position, points (and gravity where
-``gravity_sigma_rad > 0``) from there (``bundle``) at ``huber_px``, with its covariance
+held (``screening_iterations``; the two-step figures) -> outliers dropped -> the prior
+sigma of the given gravity estimated from the images (``estimate_gravity_sigma``, with
+``gravity_prior = "estimate"``, the default) -> the gravity-constrained bundle adjustment
+over yaw, position, points and gravity (held where its sigma is 0) from there (``bundle``)
+at ``huber_px``, with its covariance
 -> a final adjustment with Huber at ``final_huber_sigmas`` robust sigmas of the
 residuals, kept only when it moves the yaws beyond the first solution's noise
 (``final_pass_test``) -> the ground plane and the metric scale (``ground``).
@@ -22,6 +24,22 @@ sigmas of 0.007-0.021 deg; Herz-Jesu 0.0086 -> 0.0063; paper_grid_10 0.019 -> 0.
 change the data cannot tell from noise is not made: the first (near least-squares)
 solution stays unless the test rejects it. ``final_pass_alpha`` near 1 keeps the pass
 always.
+
+Why the given gravity is refined, with a sigma from the images (``camnet bench real``
+and the rendered grids, benchmarks/results/refine/README.md): a cameras file that says
+nothing about its gravity's accuracy was taken as exact, and every tilt error then bent
+the yaws. The real sets' gravity comes from their own calibrations (a frame's -z, a
+ring's normal) and is good to 0.01-0.3 deg, not exactly; the estimated sigmas are 0.011
+deg (fountain-P11, Herz-Jesu-P8) and 0.22 deg (squirrel, where COLMAP's own tilts disagree
+with the given ones by 0.35 deg median), and the refined yaw RMS went 0.0243 -> 0.0211
+deg, 0.0086 -> 0.0077 and 0.240 -> 0.210 (max 0.545 -> 0.464). A fixed sigma of 0.1-1 deg
+gave 0.204-0.211 on squirrel but would weaken a gravity that is exact; the estimate goes
+to its floor there (rendered grids; ``test_gravity_sigma_estimate_goes_to_the_floor_when_
+the_gravity_is_exact``). Measured and dropped: one focal-length scale for all cameras.
+On fountain-P11 the truth would want the focal 0.1-0.15 % longer (refined RMS 0.0134 deg at
+x1.001), but the images want it shorter (robust cost 1289.4 px^2 at x0.9995, 1293.4 at
+x1.001): self-calibration would move away from the truth, so the residual yaw-scale
+trend there is not a focal error the images can see.
 
 The refinement never makes the result worse: it is rejected, and the two-step yaws
 kept, when there are too few tracks, when the adjustment does not converge or moves a
@@ -46,6 +64,7 @@ from pipeline.refine.bundle import (
     BundleOptions,
     BundleProblem,
     BundleState,
+    gravity_posterior_variance,
     residuals,
     robust_cost,
     solve_bundle,
@@ -57,7 +76,9 @@ from pipeline.refine.known_rotation import solve_known_rotation
 __all__ = [
     "ComponentRefinement",
     "FinalPassTest",
+    "GravitySigmaEstimate",
     "RefineOptions",
+    "estimate_gravity_sigma",
     "final_pass_test",
     "refine_component",
 ]
@@ -79,6 +100,10 @@ class RefineOptions:
     screening_iterations: int = 5
     final_huber_sigmas: float = 1.5
     final_pass_alpha: float = 0.01
+    gravity_prior: str = "estimate"
+    gravity_vce_iterations: int = 8
+    gravity_sigma_start_deg: float = 0.5
+    gravity_test_alpha: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -189,6 +214,13 @@ class ComponentRefinement:
     notes : tuple of str
     final_pass : FinalPassTest or None
         The test of the tighter final adjustment (None: it did not run).
+    gravity_sigma : GravitySigmaEstimate or None
+        The gravity prior estimated from the data (``refine.gravity_prior = "estimate"``).
+    gravity_refined : bool
+        The solution with the gravity refined under that prior was kept (``gravity_test``
+        significant); False: the given gravity held.
+    gravity_test : FinalPassTest or None
+        Its test against the solution with the given gravity (None: not run).
     """
 
     accepted: bool
@@ -214,6 +246,140 @@ class ComponentRefinement:
     gravity_rad: np.ndarray
     notes: tuple[str, ...] = ()
     final_pass: FinalPassTest | None = None
+    gravity_sigma: GravitySigmaEstimate | None = None
+    gravity_refined: bool = False
+    gravity_test: FinalPassTest | None = None
+
+
+@dataclass(frozen=True)
+class GravitySigmaEstimate:
+    """The variance component of the gravity priors (``estimate_gravity_sigma``).
+
+    Attributes
+    ----------
+    scale : float
+        Estimated factor on the relative gravity sigmas (rad for relative sigma 1: with no
+        sigma given in cameras.yaml, the gravity sigma of every camera).
+    sigma_rad : (N,) float64
+        The resulting prior sigma per camera (0 outside the component).
+    pixel_sigma_px : float
+        The pixel noise the prior was weighed against (robust sigma per axis).
+    redundancy : float
+        Sum of the prior observations' redundancy numbers (of ``2 x cameras``).
+    num_priors : int
+        Prior observations (two per camera).
+    iterations : int
+    converged : bool
+    at_floor : bool
+        The estimate went to ``GRAVITY_SIGMA_FLOOR_RAD``: the images agree with the given
+        gravity to within their own noise.
+    """
+
+    scale: float
+    sigma_rad: np.ndarray
+    pixel_sigma_px: float
+    redundancy: float
+    num_priors: int
+    iterations: int
+    converged: bool
+    at_floor: bool
+
+
+#: Bounds of the estimated gravity sigma (rad): below the floor the gravity is as good as
+#: exact for any pixel noise here; above the cap the images alone set the tilt.
+GRAVITY_SIGMA_FLOOR_RAD = np.radians(1e-3)
+GRAVITY_SIGMA_CAP_RAD = np.radians(10.0)
+
+
+def robust_pixel_sigma(r: np.ndarray) -> float:
+    """Per-axis sigma of 2D residuals from the median norm (Rayleigh: sigma sqrt(2 ln 2))."""
+    return float(np.median(np.linalg.norm(r, axis=1))) / np.sqrt(2.0 * np.log(2.0))
+
+
+def estimate_gravity_sigma(
+    problem: BundleProblem,
+    state: BundleState,
+    gauge: BundleGauge,
+    options: BundleOptions,
+    relative_sigma: np.ndarray,
+    *,
+    start_rad: float,
+    max_iterations: int,
+) -> tuple[GravitySigmaEstimate, BundleState]:
+    """How far to trust the given gravity: its prior sigma estimated from the images.
+
+    Variance-component estimation (Foerstner, "Ein Verfahren zur Schaetzung von Varianz-
+    und Kovarianzkomponenten", Allgemeine Vermessungs-Nachrichten 1979; Koch, *Parameter
+    Estimation and Hypothesis Testing in Linear Models*, Sec. 3.6): two groups of
+    observations, the pixels (noise ``sigma_p``) and the gravity priors ``0 = (a_i, b_i)
+    + e`` (noise ``lambda s_i``, ``s_i`` the relative sigmas). Alternately the adjustment
+    is solved at the current ``lambda`` and ``lambda^2 = sum (delta_i / s_i)^2 / r_g``,
+    with ``delta`` the estimated corrections and ``r_g = sum_i (1 - k_i^2 H^-1_ii)`` the
+    redundancy of the priors (``k_i = sigma_p / (lambda s_i)``, the prior weight in pixel
+    units; ``bundle.gravity_posterior_variance``); ``sigma_p`` is the residuals' robust
+    sigma. At the fixed point the priors' residuals are as large as their share of the
+    redundancy says they should be: the given gravity is believed exactly as far as the
+    images agree with it. ``lambda`` is kept within ``[GRAVITY_SIGMA_FLOOR_RAD,
+    GRAVITY_SIGMA_CAP_RAD]`` (per relative sigma 1).
+
+    Parameters
+    ----------
+    problem : BundleProblem
+        Its ``gravity_sigma_rad`` is replaced.
+    state : BundleState
+        Start (yaws, positions, points; gravity corrections).
+    gauge : BundleGauge
+    options : BundleOptions
+        Its ``max_iterations`` is the Levenberg-Marquardt budget of each round.
+    relative_sigma : (N,) float
+        Relative prior sigma per camera (> 0 where the gravity is estimated).
+    start_rad : float
+        ``lambda`` of the first round.
+    max_iterations : int
+        Rounds.
+
+    Returns
+    -------
+    GravitySigmaEstimate, BundleState
+        The estimate and the adjustment's state at the last round.
+    """
+    rel = np.asarray(relative_sigma, float)
+    on = rel > 0
+    lam = float(np.clip(start_rad, GRAVITY_SIGMA_FLOOR_RAD, GRAVITY_SIGMA_CAP_RAD))
+    converged = False
+    red = 0.0
+    sig_p = robust_pixel_sigma(residuals(problem, state))
+    rounds = 0
+    for _ in range(max_iterations):
+        rounds += 1
+        prob = dataclasses.replace(problem, gravity_sigma_rad=np.where(on, lam * rel, 0.0))
+        bo = dataclasses.replace(options, pixel_sigma_px=sig_p)
+        state = solve_bundle(prob, state, gauge, bo, compute_sigma=False).state
+        h = gravity_posterior_variance(prob, state, gauge, bo)
+        k2 = np.where(on, (sig_p / np.where(on, lam * rel, 1.0)) ** 2, 0.0)
+        free = h > 0
+        red = float(np.sum((1.0 - k2[:, None] * h)[free]))
+        q = float(np.sum(((state.gravity_rad / np.where(on, rel, 1.0)[:, None]) ** 2)[free]))
+        sig_p = robust_pixel_sigma(residuals(prob, state))
+        if red <= 0 or not np.isfinite(q):
+            break
+        new = float(np.clip(np.sqrt(q / red), GRAVITY_SIGMA_FLOOR_RAD, GRAVITY_SIGMA_CAP_RAD))
+        done = abs(np.log(new / lam)) < 0.02
+        lam = new
+        if done:
+            converged = True
+            break
+    est = GravitySigmaEstimate(
+        scale=lam,
+        sigma_rad=np.where(on, lam * rel, 0.0),
+        pixel_sigma_px=sig_p,
+        redundancy=red,
+        num_priors=int(2 * np.count_nonzero(on)),
+        iterations=rounds,
+        converged=converged,
+        at_floor=lam <= GRAVITY_SIGMA_FLOOR_RAD * (1 + 1e-9),
+    )
+    return est, state
 
 
 def _reindex(keep, obs_cam, obs_pt, obs_kp, obs_px):
@@ -383,9 +549,60 @@ def refine_component(
         r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
     rms_fixed = float(np.sqrt(np.mean(np.sum(residuals(problem, r_fixed.state) ** 2, 1))))
     gauge = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
+    start = r_fixed.state
+    g_est = None
+    g_kept = False
+    g_test = None
+    if options.gravity_prior == "estimate":
+        # The given gravity is a measurement too: its sigma from the images (VCE).
+        given = np.where(members, gravity_sigma_rad, 0.0)
+        stated = bool(np.any(given > 0))
+        rel = given if stated else (members & (n_obs > 0)).astype(float)
+        g_est, start = estimate_gravity_sigma(
+            problem,
+            start,
+            gauge,
+            dataclasses.replace(bopt, max_iterations=options.screening_iterations),
+            rel,
+            start_rad=1.0 if stated else np.radians(options.gravity_sigma_start_deg),
+            max_iterations=options.gravity_vce_iterations,
+        )
+        what = (
+            f"x {g_est.scale:.3g} on the stated sigmas"
+            if stated
+            else f"{np.degrees(g_est.scale):.3g} deg"
+        )
+        notes.append(
+            f"gravity prior sigma estimated from the images: {what} (variance components, "
+            f"{g_est.iterations} rounds{'' if g_est.converged else ', not converged'}; "
+            f"redundancy {g_est.redundancy:.1f} of {g_est.num_priors} priors; pixel sigma "
+            f"{g_est.pixel_sigma_px:.3f} px)"
+            + ("; the images agree with the given gravity" if g_est.at_floor else "")
+        )
     # The full adjustment at huber_px, to convergence (or max_iterations), with its
     # covariance: the solution the final pass has to improve on, and the scale of the test.
     r_full = solve_bundle(problem, r_fixed.state, gauge, bopt)
+    if g_est is not None and not g_est.at_floor:
+        p_est = dataclasses.replace(problem, gravity_sigma_rad=g_est.sigma_rad)
+        b_est = dataclasses.replace(bopt, pixel_sigma_px=g_est.pixel_sigma_px)
+        r_est = solve_bundle(p_est, start, gauge, b_est)
+        # Kept only when it moves the yaws beyond the given-gravity solution's noise (the
+        # final pass's test): on rendered images, whose gravity is exact, the tilts absorb
+        # feature-position errors and bend the yaws (module docstring).
+        g_test = final_pass_test(
+            r_est.state.yaw_rad - r_full.state.yaw_rad,
+            r_full.yaw_covariance_rad2,
+            options.gravity_test_alpha,
+        )
+        g_kept = g_test.significant
+        notes.append(
+            f"gravity refined with that prior {'kept' if g_kept else 'not kept'}: it moved "
+            f"the yaws by chi2 = {g_test.chi2:.3g} on {g_test.dof} dof in the covariance "
+            f"with the given gravity, {'>' if g_kept else '<='} the "
+            f"{1 - options.gravity_test_alpha:g} quantile {g_test.bound:.3g}"
+        )
+        if g_kept:
+            problem, bopt, r_full = p_est, b_est, r_est
     cost_fixed = r_fixed.cost
     k_hub = options.final_huber_sigmas
     sigma_px = float("nan")
@@ -515,5 +732,8 @@ def refine_component(
         gravity_rad=st.gravity_rad,
         notes=tuple(notes),
         final_pass=test,
+        gravity_sigma=g_est,
+        gravity_refined=g_kept,
+        gravity_test=g_test,
         **common,
     )

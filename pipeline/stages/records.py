@@ -247,7 +247,9 @@ class RefinedCamera:
     adjustment's covariance where refined, else step C's. ``position_m`` is the optical
     centre in the result's world frame (CONVENTIONS.md "Positions"; metres when the
     output's ``positions_metric``), None when not placed. ``reason`` says why the
-    two-step yaw was kept.
+    two-step yaw was kept. ``gravity_refined`` is the adjusted gravity (unit down vector in
+    the optical frame, as cameras.yaml's ``gravity``) where the adjustment estimated it,
+    ``gravity_change_deg`` its angle to the given one.
     """
 
     id: str
@@ -258,6 +260,8 @@ class RefinedCamera:
     position_m: tuple[float, float, float] | None
     num_observations: int
     reason: str = ""
+    gravity_refined: tuple[float, float, float] | None = None
+    gravity_change_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -276,7 +280,12 @@ class RefinedComponent:
     """What the refinement of one connected component did, and why it was rejected.
 
     Costs are robust reprojection costs in px^2 with the two-step yaws held and refined;
-    RMS figures are over the kept observations, px.
+    RMS figures are over the kept observations, px. ``gravity_prior``: how the given gravity
+    entered the adjustment (``refine.gravity_prior``: "estimate", "given"); with
+    "estimate", ``gravity_sigma_deg`` is the estimated prior sigma (RMS over the cameras)
+    and ``gravity_redundancy`` the priors' share of the redundancy (of 2 per camera);
+    ``gravity_refined``: the solution with the gravity refined under that prior was kept
+    (it moved the yaws beyond the noise of the one with the given gravity).
     """
 
     id: int
@@ -294,6 +303,10 @@ class RefinedComponent:
     positions_metric: bool
     notes: tuple[str, ...] = ()
     ground: RefineGround | None = None
+    gravity_prior: str = "given"
+    gravity_sigma_deg: float | None = None
+    gravity_redundancy: float | None = None
+    gravity_refined: bool = False
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 4
+_CODE_VERSION = 5
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -73,6 +73,10 @@ def refine_options(config: RefineConfig) -> RefineOptions:
         screening_iterations=config.screening_iterations,
         final_huber_sigmas=config.final_huber_sigmas,
         final_pass_alpha=config.final_pass_alpha,
+        gravity_prior=config.gravity_prior,
+        gravity_vce_iterations=config.gravity_vce_iterations,
+        gravity_sigma_start_deg=config.gravity_sigma_start_deg,
+        gravity_test_alpha=config.gravity_test_alpha,
     )
 
 
@@ -205,6 +209,7 @@ def run_refine(
     sig = np.full(N, np.nan) if std is None else np.asarray(std, np.float64).copy()
     refined = np.zeros(N, bool)
     pos = np.full((N, 3), np.nan)
+    down = np.full((N, 3), np.nan)  # refined gravity where the adjustment estimated it
     n_obs = np.zeros(N, np.int64)
     comps, decisions, best = [], [], None
     opts = refine_options(config)
@@ -257,6 +262,14 @@ def run_refine(
                 positions_metric=bool(r.metric),
                 notes=tuple(r.notes),
                 ground=ground,
+                gravity_prior=config.gravity_prior,
+                gravity_sigma_deg=None
+                if r.gravity_sigma is None
+                else _f(np.degrees(np.sqrt(np.mean(r.gravity_sigma.sigma_rad[members] ** 2)))),
+                gravity_redundancy=None
+                if r.gravity_sigma is None
+                else _f(r.gravity_sigma.redundancy),
+                gravity_refined=bool(r.gravity_refined),
             )
         )
         if not r.accepted:
@@ -273,6 +286,9 @@ def run_refine(
         sig[anchor] = 0.0
         refined |= r.yaw_refined
         pos[members] = r.position_m[members]
+        if r.gravity_refined:
+            est = members & (r.gravity_sigma.sigma_rad > 0) & (r.num_observations > 0)
+            down[est] = _refined_down(G[est], r.gravity_rad[est])
         n_obs += np.where(members, r.num_observations, 0)
         if best is None or members.sum() > best[0].sum():
             best = (members, r)
@@ -298,6 +314,14 @@ def run_refine(
                 position_m=tuple(float(x) for x in pos[i]) if np.all(np.isfinite(pos[i])) else None,
                 num_observations=int(n_obs[i]),
                 reason=reason,
+                gravity_refined=tuple(float(x) for x in down[i])
+                if np.all(np.isfinite(down[i]))
+                else None,
+                gravity_change_deg=_f(
+                    np.degrees(np.arccos(np.clip(down[i] @ _given_down(G[i]), -1.0, 1.0)))
+                )
+                if np.all(np.isfinite(down[i]))
+                else None,
             )
         )
     colmap = None
@@ -347,6 +371,17 @@ def run_refine(
         "; ".join(decisions) if decisions else "no rejection",
     )
     return out
+
+
+def _given_down(G: np.ndarray) -> np.ndarray:
+    """The down vector in the optical frame of ``G = R_level_from_cam`` (``G down = -z``)."""
+    return G.T @ np.array([0.0, 0.0, -1.0])
+
+
+def _refined_down(G: np.ndarray, gravity_rad: np.ndarray) -> np.ndarray:
+    """Down vectors, (n, 3), after the adjustment's corrections ``R = Rx(a) Ry(b) G``."""
+    Rg = world_from_cam(np.zeros(len(G)), gravity_rad, G)
+    return np.einsum("nji,j->ni", Rg, np.array([0.0, 0.0, -1.0]))
 
 
 def _export_colmap(workdir: WorkDir, cams: CameraSet, best, raw_kp) -> None:

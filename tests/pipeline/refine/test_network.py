@@ -120,3 +120,92 @@ def test_two_step_yaws_kept_when_they_are_better_determined():
     r = refine_component(*common, np.r_[0.0, np.full(N - 1, 1e-9)])
     assert not r.accepted and "not better determined" in r.reason
     assert np.array_equal(r.yaw_rad, yaw)
+
+
+def _tilted_gravity(G_true, sigma_rad, seed):
+    """Given gravity off the truth by ``(a, b) ~ N(0, sigma)`` about the level x, y axes."""
+    from pipeline.refine.bundle import world_from_cam
+
+    ab = np.random.default_rng(seed).normal(0.0, sigma_rad, (len(G_true), 2))
+    M = world_from_cam(np.zeros(len(G_true)), ab, np.repeat(np.eye(3)[None], len(G_true), 0))
+    return np.einsum("nji,njk->nik", M, G_true), ab
+
+
+def _refine_tilted(seed, sigma_deg, prior, noise_px=0.3):
+    K, G, oc, ot, opx, truth = _inputs(seed=seed, noise_px=noise_px, n_side=4, n_points=800)
+    N = len(K)
+    G_given, ab = _tilted_gravity(G, np.radians(sigma_deg), seed + 100)
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    r = refine_component(
+        K, G_given, np.zeros(N), np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
+        oc, ot, np.arange(len(oc)), opx,
+        RefineOptions(max_iterations=30, gravity_prior=prior, final_huber_sigmas=0),
+    )  # fmt: skip
+    assert r.accepted, r.reason
+    err = r.yaw_rad - yaw_true
+    return r, float(np.degrees(np.sqrt(np.mean(err**2)))), ab
+
+
+def test_gravity_sigma_estimate_recovers_the_given_gravitys_error():
+    # Given gravity off by 0.3 deg per axis (16 cameras, 32 priors): the variance-component
+    # estimate is unbiased to its own spread (about 1 / sqrt(2 * 32) = 13 % per draw).
+    ratios = []
+    for seed in range(4):
+        r, _, _ = _refine_tilted(seed, 0.3, "estimate")
+        g = r.gravity_sigma
+        assert g is not None and g.converged and not g.at_floor
+        assert 0.5 * g.num_priors < g.redundancy <= g.num_priors
+        ratios.append(np.degrees(g.scale) / 0.3)
+    assert 0.5 < min(ratios) and max(ratios) < 2.0, ratios
+    assert 0.8 < np.mean(ratios) < 1.25, ratios
+
+
+def test_estimated_gravity_prior_beats_trusting_a_tilted_gravity():
+    # Trusting a gravity that is 0.3 deg off bends the yaws; estimating its sigma and the
+    # corrections recovers them (the corrections themselves close to the true tilts).
+    worse, better = [], []
+    for seed in range(3):
+        _, e_given, _ = _refine_tilted(seed, 0.3, "given")
+        r, e_est, ab = _refine_tilted(seed, 0.3, "estimate")
+        worse.append(e_given)
+        better.append(e_est)
+        assert r.gravity_refined and r.gravity_test.significant
+        # The common tilt of all cameras is a rotation of the whole scene, held by the priors
+        # alone; relative tilts are set by the images.
+        d = (r.gravity_rad - ab) - (r.gravity_rad - ab).mean(0)
+        assert np.degrees(np.sqrt(np.mean(d**2))) < 0.1
+    assert np.mean(better) < 0.5 * np.mean(worse), (better, worse)
+
+
+def test_gravity_sigma_estimate_goes_to_the_floor_when_the_gravity_is_exact():
+    for seed in range(2):
+        r_est, e_est, _ = _refine_tilted(seed, 0.0, "estimate")
+        _, e_given, _ = _refine_tilted(seed, 0.0, "given")
+        g = r_est.gravity_sigma
+        # Exact gravity: only the pixel noise moves the corrections, and the estimate says so.
+        assert np.degrees(g.scale) < 0.02, np.degrees(g.scale)
+        # ... and the given gravity is held: refining it does not move the yaws beyond noise.
+        assert not r_est.gravity_refined
+        assert np.isclose(e_est, e_given, rtol=1e-6, atol=1e-9), (e_est, e_given)
+
+
+def test_refined_gravity_is_written_in_the_cameras_file_convention():
+    from pipeline.geometry.gravity import level_from_cam_from_down
+    from pipeline.stages.refine import _given_down, _refined_down
+
+    d = np.array([0.1, 0.9, 0.3])
+    d /= np.linalg.norm(d)
+    G = level_from_cam_from_down(d)
+    # No correction: the cameras file's own down vector (unit, optical frame).
+    assert np.allclose(_given_down(G), d)
+    assert np.allclose(_refined_down(G[None], np.zeros((1, 2)))[0], d)
+    # A correction a about the level x axis (forward) tilts down by exactly a, sideways.
+    a = np.radians(0.4)
+    d2 = _refined_down(G[None], np.array([[a, 0.0]]))[0]
+    assert np.isclose(np.linalg.norm(d2), 1.0)
+    assert np.isclose(np.arccos(d2 @ d), a)
+    # ... and is what world_from_cam's R^T maps world down (0, 0, -1) to.
+    from pipeline.refine.bundle import world_from_cam
+
+    R = world_from_cam(np.array([0.7]), np.array([[a, 0.0]]), G[None])[0]
+    assert np.allclose(R.T @ np.array([0.0, 0.0, -1.0]), d2)

@@ -25,18 +25,22 @@ change the data cannot tell from noise is not made: the first (near least-square
 solution stays unless the test rejects it. ``final_pass_alpha`` near 1 keeps the pass
 always.
 
-Why the given gravity is refined, with a sigma from the images (``camnet bench real``
-and the rendered grids, benchmarks/results/refine/README.md): a cameras file that says
-nothing about its gravity's accuracy was taken as exact, and every tilt error then bent
-the yaws. The real sets' gravity comes from their own calibrations (a frame's -z, a
-ring's normal) and is good to 0.01-0.3 deg, not exactly; the estimated sigmas are 0.011
-deg (fountain-P11, Herz-Jesu-P8) and 0.22 deg (squirrel, where COLMAP's own tilts disagree
-with the given ones by 0.35 deg median), and the refined yaw RMS went 0.0243 -> 0.0211
-deg, 0.0086 -> 0.0077 and 0.240 -> 0.210 (max 0.545 -> 0.464). A fixed sigma of 0.1-1 deg
-gave 0.204-0.211 on squirrel but would weaken a gravity that is exact; the estimate goes
-to its floor there (rendered grids; ``test_gravity_sigma_estimate_goes_to_the_floor_when_
-the_gravity_is_exact``). Measured and dropped: one focal-length scale for all cameras.
-On fountain-P11 the truth would want the focal 0.1-0.15 % longer (refined RMS 0.0134 deg at
+Why the given gravity is refined, with a sigma from the images, and tested (real sets
+in ../shared/realdata/ and rendered grids, same front end, refine stage rerun): a cameras
+file that says nothing about its gravity's accuracy was taken as exact, and every tilt
+error then bent the yaws. The real sets' gravity comes from their own calibrations (a
+frame's -z, a ring's normal), good to 0.01-0.3 deg, not exactly. The estimated sigma is
+0.22 deg on squirrel36 (COLMAP's own tilts disagree with the given ones by 0.35 deg
+median) and the refined RMS went 0.240 -> 0.210 deg (max 0.545 -> 0.464; test chi2 1190
+on 35 dof); fountain-P11 0.011 deg, 0.0243 -> 0.0211 (chi2 26.1 > 23.2 on 10 dof). On the
+rendered grids, whose gravity is exact, the estimate is still 0.006-0.015 deg: the tilts
+absorb feature-position errors, and keeping them bent grid_3x3's yaws 0.0055 -> 0.0200 deg
+RMS. The test (the final pass's, against the given-gravity solution's covariance) holds
+the given gravity there (chi2 4.7 on 8 dof; grid_5x5 0.8 on 24) and on Herz-Jesu-P8 (8.7
+on 7: held at 0.0086 deg, where refining it would have given 0.0077). A fixed sigma of
+0.1-1 deg gave 0.204-0.211 on squirrel36 but would weaken a gravity that is exact.
+
+Measured and dropped: one focal-length scale for all cameras. On fountain-P11 the truth would want the focal 0.1-0.15 % longer (refined RMS 0.0134 deg at
 x1.001), but the images want it shorter (robust cost 1289.4 px^2 at x0.9995, 1293.4 at
 x1.001): self-calibration would move away from the truth, so the residual yaw-scale
 trend there is not a focal error the images can see.

@@ -589,12 +589,12 @@ def refine_component(
     if g_est is not None and not g_est.at_floor:
         p_est = dataclasses.replace(problem, gravity_sigma_rad=g_est.sigma_rad)
         b_est = dataclasses.replace(bopt, pixel_sigma_px=g_est.pixel_sigma_px)
-        r_est = solve_bundle(p_est, start, gauge, b_est)
         # Kept only when it moves the yaws beyond the given-gravity solution's noise (the
         # final pass's test): on rendered images, whose gravity is exact, the tilts absorb
-        # feature-position errors and bend the yaws (module docstring).
+        # feature-position errors and bend the yaws (module docstring). The yaws tested are
+        # the estimate's last round (converged in lambda); only a kept one is solved on.
         g_test = final_pass_test(
-            r_est.state.yaw_rad - r_full.state.yaw_rad,
+            start.yaw_rad - r_full.state.yaw_rad,
             r_full.yaw_covariance_rad2,
             options.gravity_test_alpha,
         )
@@ -606,7 +606,8 @@ def refine_component(
             f"{1 - options.gravity_test_alpha:g} quantile {g_test.bound:.3g}"
         )
         if g_kept:
-            problem, bopt, r_full = p_est, b_est, r_est
+            problem, bopt = p_est, b_est
+            r_full = solve_bundle(problem, start, gauge, bopt)
     cost_fixed = r_fixed.cost
     k_hub = options.final_huber_sigmas
     sigma_px = float("nan")

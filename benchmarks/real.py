@@ -12,6 +12,8 @@ default config plus ``--set`` overrides, ``force=True``) and reports:
 - edge z statistics: ``z_e = wrap(eta_e - (theta_s - theta_t)) / eta_sigma_e`` with the
   true yaws, the ``eta_sigma`` the front end stated for the edge (:func:`edge_z_statistics`):
   std, median ``|z|``, how many ``|z| > 5``, the worst 3 edges;
+- ``uncovered_over_1deg``: cameras more than 1 deg off whose stated ``yaw_sigma_deg`` does
+  not cover the error (``|e| > 3 sigma``; issue 9 allows none);
 - the wall (and CPU) time of each stage from ``OUT/reports/<stage>.json``, and the total.
 
 Yaw errors (CONVENTIONS.md, "Errors against ground truth")
@@ -112,7 +114,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: Environment variable naming the real-data folder (a folder of sets, or one set).
 ENV_VAR = "CAMNET_REALDATA"
 #: The calibrate stages, in order (``pipeline.stages.workdir.STAGES``).
-STAGE_NAMES = ("features", "matching", "two_view", "verify", "estimate", "report")
+STAGE_NAMES = ("features", "matching", "two_view", "verify", "estimate", "refine", "report")
 
 CAMNET_COLUMNS = [
     "set",
@@ -127,6 +129,7 @@ CAMNET_COLUMNS = [
     "z_std",
     "z_median_abs",
     "z_over_5",
+    "uncovered_over_1deg",
     "worst_edges",
     *[f"{s}_s" for s in STAGE_NAMES],
     "estimator_s",
@@ -489,6 +492,14 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         two_errs = aligned_yaw_errors_deg(two, truth, comp)
     two_rms, two_max = _rms_max(two_errs)
     z = edge_z_statistics(result["edges"], truth)
+    # Issue 9: no camera more than 1 deg off may be reported with a sigma that does not
+    # cover it (3 sigma).
+    sig = {c["id"]: c.get("yaw_sigma_deg") for c in cams}
+    uncovered = sum(
+        1
+        for k, e in errs.items()
+        if e is not None and abs(e) > 1.0 and not (sig.get(k) and abs(e) <= 3.0 * sig[k])
+    )
     wd = WorkDir(work)
     stages = {}
     for s in STAGE_NAMES:
@@ -510,6 +521,7 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         "z_std": z.z_std,
         "z_median_abs": z.z_median_abs,
         "z_over_5": z.num_abs_over_5,
+        "uncovered_over_1deg": uncovered,
         "worst_edges": z.worst_text(),
         **{f"{s}_s": stages[s]["wall_s"] for s in STAGE_NAMES},
         "estimator_s": stages["estimate"].get("estimator_s"),

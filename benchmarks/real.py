@@ -57,7 +57,10 @@ camnet itself has, the gravity of ``cameras.yaml`` (:func:`colmap_yaws_from_rota
 So both get the same gravity and the same one-offset alignment: nothing is fitted to the
 truth but the single offset that camnet's errors also drop. The angle between
 ``Q R_cam_from_world_v^T d_v`` and the world down, per camera, measures how far COLMAP's
-rotations disagree with the stated gravity (``tilt_disagreement_median_deg``).
+rotations disagree with the stated gravity (``tilt_disagreement_median_deg``). The
+correlation of COLMAP's per-camera errors with camnet's, and the RMS of their difference
+(``error_corr_with_camnet``, ``error_diff_rms_deg``), tell an error both share (in the
+truth, the intrinsics or the gravity both are given) from one of either method.
 
 Outputs in ``--out`` (default ``./bench-out/real-<UTC timestamp>/``, never
 ``benchmarks/results`` unless given): ``results.md`` (the tables), ``camnet.csv`` (one row per
@@ -148,6 +151,8 @@ COMPARE_COLUMNS = [
     "cpu_s",
     "wall_ratio_to_camnet",
     "tilt_disagreement_median_deg",
+    "error_corr_with_camnet",
+    "error_diff_rms_deg",
     "note",
 ]
 STAGE_COLUMNS = ["set", "stage", "wall_s", "cpu_s", "share_of_total"]
@@ -825,10 +830,32 @@ def _compare_rows(name: str, cam: dict, col: dict | None) -> list[dict]:
                 "cpu_s": m["cpu_s"],
                 "wall_ratio_to_camnet": m["wall_s"] / r["total_s"],
                 "tilt_disagreement_median_deg": m.get("tilt_disagreement_median_deg"),
+                **_error_agreement(cam["errors_deg"], m["errors_deg"]),
                 "note": m.get("note", ""),
             }
         )
     return rows
+
+
+def _error_agreement(a: Mapping[str, float | None], b: Mapping[str, float | None]) -> dict:
+    """Correlation and RMS difference of two methods' per-camera aligned errors.
+
+    Errors the two share (correlation near 1, small difference) are in what both are given
+    (the truth, the intrinsics, the gravity), not in either method.
+
+    >>> _error_agreement({"a": 0.1, "b": -0.1, "c": 0.0}, {"a": 0.2, "b": -0.2, "c": 0.0})
+    {'error_corr_with_camnet': 1.0, 'error_diff_rms_deg': 0.08164965809277261}
+    """
+    keys = [k for k in a if a.get(k) is not None and b.get(k) is not None]
+    if len(keys) < 3:
+        return {"error_corr_with_camnet": None, "error_diff_rms_deg": None}
+    x = np.array([a[k] for k in keys], float)
+    y = np.array([b[k] for k in keys], float)
+    corr = float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else None
+    return {
+        "error_corr_with_camnet": None if corr is None else round(corr, 12),
+        "error_diff_rms_deg": float(np.sqrt(np.mean((x - y) ** 2))),
+    }
 
 
 def run(args: argparse.Namespace) -> int:

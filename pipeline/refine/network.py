@@ -262,8 +262,8 @@ class GravitySigmaEstimate:
     Attributes
     ----------
     scale : float
-        Estimated factor on the relative gravity sigmas (rad for relative sigma 1: with no
-        sigma given in cameras.yaml, the gravity sigma of every camera).
+        The estimated gravity sigma of the median camera, rad (the relative sigmas are
+        normalised to median 1; with no sigma given in cameras.yaml every camera's).
     sigma_rad : (N,) float64
         The resulting prior sigma per camera (0 outside the component).
     pixel_sigma_px : float
@@ -324,7 +324,7 @@ def estimate_gravity_sigma(
     sigma. At the fixed point the priors' residuals are as large as their share of the
     redundancy says they should be: the given gravity is believed exactly as far as the
     images agree with it. ``lambda`` is kept within ``[GRAVITY_SIGMA_FLOOR_RAD,
-    GRAVITY_SIGMA_CAP_RAD]`` (per relative sigma 1).
+    GRAVITY_SIGMA_CAP_RAD]`` (the median camera's sigma).
 
     Parameters
     ----------
@@ -336,9 +336,10 @@ def estimate_gravity_sigma(
     options : BundleOptions
         Its ``max_iterations`` is the Levenberg-Marquardt budget of each round.
     relative_sigma : (N,) float
-        Relative prior sigma per camera (> 0 where the gravity is estimated).
+        Relative prior sigma per camera (> 0 where the gravity is estimated; normalised
+        to median 1, so ``lambda`` is the median camera's sigma).
     start_rad : float
-        ``lambda`` of the first round.
+        ``lambda`` of the first round, rad.
     max_iterations : int
         Rounds.
 
@@ -349,6 +350,7 @@ def estimate_gravity_sigma(
     """
     rel = np.asarray(relative_sigma, float)
     on = rel > 0
+    rel = rel / (float(np.median(rel[on])) if np.any(on) else 1.0)  # lambda: the median camera's
     lam = float(np.clip(start_rad, GRAVITY_SIGMA_FLOOR_RAD, GRAVITY_SIGMA_CAP_RAD))
     converged = False
     red = 0.0
@@ -568,13 +570,16 @@ def refine_component(
             gauge,
             dataclasses.replace(bopt, max_iterations=options.screening_iterations),
             rel,
-            start_rad=1.0 if stated else np.radians(options.gravity_sigma_start_deg),
+            start_rad=float(np.median(given[given > 0]))
+            if stated
+            else np.radians(options.gravity_sigma_start_deg),
             max_iterations=options.gravity_vce_iterations,
         )
-        what = (
-            f"x {g_est.scale:.3g} on the stated sigmas"
+        what = f"{np.degrees(g_est.scale):.3g} deg" + (
+            f" for the median camera, x {g_est.scale / np.median(given[given > 0]):.3g} "
+            "the stated sigmas"
             if stated
-            else f"{np.degrees(g_est.scale):.3g} deg"
+            else ""
         )
         notes.append(
             f"gravity prior sigma estimated from the images: {what} (variance components, "

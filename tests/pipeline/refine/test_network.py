@@ -131,13 +131,14 @@ def _tilted_gravity(G_true, sigma_rad, seed):
     return np.einsum("nji,njk->nik", M, G_true), ab
 
 
-def _refine_tilted(seed, sigma_deg, prior, noise_px=0.3):
+def _refine_tilted(seed, sigma_deg, prior, noise_px=0.3, stated_deg=None):
     K, G, oc, ot, opx, truth = _inputs(seed=seed, noise_px=noise_px, n_side=4, n_points=800)
     N = len(K)
     G_given, ab = _tilted_gravity(G, np.radians(sigma_deg), seed + 100)
     yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    stated = np.zeros(N) if stated_deg is None else np.radians(np.asarray(stated_deg, float))
     r = refine_component(
-        K, G_given, np.zeros(N), np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
+        K, G_given, stated, np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
         oc, ot, np.arange(len(oc)), opx,
         RefineOptions(max_iterations=30, gravity_prior=prior, final_huber_sigmas=0),
     )  # fmt: skip
@@ -209,3 +210,17 @@ def test_refined_gravity_is_written_in_the_cameras_file_convention():
 
     R = world_from_cam(np.array([0.7]), np.array([[a, 0.0]]), G[None])[0]
     assert np.allclose(R.T @ np.array([0.0, 0.0, -1.0]), d2)
+
+
+def test_stated_gravity_sigmas_are_relative_weights_of_the_estimate():
+    # cameras.yaml says 0.5 deg for every camera; the tilts are 0.3 deg off: the estimate
+    # is the images' 0.3 deg, not the stated 0.5 (nor clipped at a bound).
+    N = 16
+    ratios = []
+    for seed in range(3):
+        r, e_est, _ = _refine_tilted(seed, 0.3, "estimate", stated_deg=np.full(N, 0.5))
+        g = r.gravity_sigma
+        assert g.converged and not g.at_floor
+        assert np.allclose(g.sigma_rad, g.scale)  # equal stated sigmas: one sigma for all
+        ratios.append(np.degrees(g.scale) / 0.3)
+    assert 0.8 < np.mean(ratios) < 1.25, ratios

@@ -293,3 +293,69 @@ def test_low_clean_share_leaves_the_clean_path():
     off = SO2Config(method="robust", robust_clean_share=1e-9, **FAST)
     _, info_off = estimate_yaws(bad, off)
     assert info_off.path == "clean"
+
+
+def test_min_sum_bp_noise_free_finds_the_truth_to_about_a_bin():
+    # Noise-free 8 x 8 grids, 4 interior outliers >= 1 rad wrong, 64 bins (0.098 rad): BP's
+    # argmin beliefs are the truth to 0.82-1.29 bins on these seeds, not to half a bin: the
+    # discretised problem's optimum is not the rounded truth (its discrete cost is 12-29 %
+    # lower on each). Bound 1.5 bins; the anchor is exact, and the residuals split the edges
+    # into inliers (measured < 0.78 bins) and outliers (> 1.2 rad) exactly.
+    from pipeline.so2.robust import min_sum_bp
+
+    bins = 64
+    delta = 2 * np.pi / bins
+    worst = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        graph, truth = make_measurements(square_grid(n=8), rng=rng, eps_bar=0.0)
+        bad, mask = _with_outliers(
+            graph, truth.theta_rad, rng, 0.035, min_error_rad=1.0, interior=True
+        )
+        assert mask.sum() == 4
+        theta, sweeps = min_sum_bp(bad, 0.05, 2.5, bins, 60, 0.5)
+        assert theta[bad.anchor] == 0.0 and 1 <= sweeps <= 60
+        err = np.abs(wrap(theta - truth.theta_rad))
+        worst.append(err.max() / delta)
+        res = np.abs(wrap(theta[bad.source] - theta[bad.target] - bad.eta_rad))
+        assert np.all(res[~mask] < delta) and np.all(res[mask] > 1.0)
+    assert max(worst) <= 1.5
+    assert min(worst) > 0.25  # the truth is off the bins: a zero would be a comparison to itself
+
+
+def test_bp_start_reaches_the_truths_basin_where_the_other_starts_did_not():
+    # Benchmark draw (camnet bench outliers): random geometric graph of 100 cameras, pi/8,
+    # p = 0.05, trial 19. The six previous starts end at truncated cost 220.49 (W_al 2.80);
+    # the descent from BP's start reaches the truth's basin (the descent from the true yaws),
+    # 216.99, and W_al 0.67 (the truth's basin itself: 0.047; the rest is cameras the kept
+    # edges do not fix).
+    from benchmarks import _common
+    from benchmarks.outliers import NOISES, TOPOLOGIES, draw_problem, w_aligned
+
+    rng = _common.trial_rng(0, TOPOLOGIES["rgg"], int(round(NOISES["pi8"] * 1e6)), 50, 19)
+    graph, truth, _ = draw_problem("rgg", 10, NOISES["pi8"], 0.05, rng)
+    cfg = SO2Config(method="robust", **FAST)
+    est, info = estimate_robust(graph, cfg)
+    old, info_old = estimate_robust(graph, dataclasses.replace(cfg, robust_bp_max_cameras=0))
+    s, c = info.scale_rad, cfg.robust_tls_sigmas
+    assert info_old.scale_rad == s and "bp+tls" not in info_old.candidate_costs
+    assert info.candidate.startswith("bp+tls")
+    at_truth = tls_descent(graph, truth, s, c, cfg)[2]
+    cost, cost_old = tls_cost(graph, est.yaw_rad, s, c), tls_cost(graph, old.yaw_rad, s, c)
+    assert cost == pytest.approx(at_truth, rel=1e-6)
+    assert cost < cost_old - 3.0
+    assert w_aligned(est.yaw_rad, truth)[1] < 1.0 < w_aligned(old.yaw_rad, truth)[1]
+
+
+def test_bp_leaves_the_clean_path_alone():
+    # Clean draws: BP never runs, and the estimate is the Minimal cycles one bit for bit with
+    # BP enabled for any size.
+    cfg = SO2Config(method="robust", robust_bp_max_cameras=10**9, **FAST)
+    for seed in range(4):
+        rng = np.random.default_rng([3, seed])
+        graph, _ = make_measurements(square_grid(n=8), rng=rng, eps_bar=np.pi / 8)
+        est, info = estimate_yaws(graph, cfg)
+        mc, _ = estimate_yaws(graph, SO2Config(method="minimal-cycles", **FAST))
+        assert info.path == "clean" and "bp" not in info.timing_s
+        np.testing.assert_array_equal(est.yaw_rad, mc.yaw_rad)
+        np.testing.assert_array_equal(est.k, mc.k)

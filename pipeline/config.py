@@ -236,13 +236,6 @@ class SO2Config(_CheckedSection):
     robust_descent_max_iterations: int = ranged(50, ge=1)  # step C solves per V descent (count)
     # The spectral candidate of the joint K decision up to this many cameras (count).
     robust_spectral_max_cameras: int = ranged(2000, ge=0)
-    # Step 5's global start: min-sum loopy belief propagation of the truncated cost with each
-    # yaw on robust_bp_bins levels (count), robust_bp_iterations damped sweeps at most
-    # (count; damping: the old message's share), up to robust_bp_max_cameras cameras (count).
-    robust_bp_bins: int = ranged(64, ge=4)
-    robust_bp_iterations: int = ranged(60, ge=1)
-    robust_bp_damping: float = ranged(0.5, ge=0, lt=1)
-    robust_bp_max_cameras: int = ranged(2000, ge=0)
     # K-class certificate (pipeline/so2/certificate.py): assumes |eps_e| <= certificate_sigmas
     # sigma_e on every used edge (dimensionless); skipped above certificate_max_cameras.
     certificate_sigmas: float = ranged(3.0, gt=0)

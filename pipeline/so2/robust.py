@@ -41,9 +41,7 @@ spreads the error over the network. This module:
    estimate, plain and by graduated non-convexity (``c`` shrunk from pi sigmas, where every
    edge is in, by ``robust_gnc_factor`` per level). Starts: the two outcomes of step 4, the
    spectral estimate, and the residual test at ``c`` from each of these three (six starts,
-   twelve descents), and up to ``robust_bp_max_cameras`` cameras a global start: min-sum
-   loopy belief propagation of the same cost on yaws discretised to ``robust_bp_bins``
-   levels (:func:`min_sum_bp`), descended plainly. The lowest truncated cost wins; clusters of cameras joined to the rest
+   twelve descents). The lowest truncated cost wins; clusters of cameras joined to the rest
    mostly through outliers are then rotated as a whole where that lowers the cost
    (:func:`cluster_moves`), and the final estimate is step C on the edges within ``c``.
 6. **Joint K decision** when a cycle of the kept basis is ambiguous (e.g. eps_bar = pi/3):
@@ -71,6 +69,18 @@ the edges replaced by uniform angles, 20 draws each):
   grid and the random graphs. The spectral estimate reweighted by the robust weights, camera-wise
   moves, and a greedy growth by consensus of placed neighbours were measured as starts and
   dropped: no better, or worse on the grid.
+- A global start was measured and dropped (commit 66c17d7, branch ``robustbp``;
+  benchmarks/results/outliers/bp/): min-sum loopy belief propagation of this truncated cost
+  (Felzenszwalb and Huttenlocher, IJCV 2006) with the yaws on 64 bins, then the TLS descent.
+  It is a good search: the truncated cost reached the truth's basin (the descent from the true
+  yaws) or lower in 16-19 of 20 draws per case, against 8-14 without it. But mean W_al rose
+  on the grid at every p (p = 0.05 / 0.1 / 0.2: 0.071 -> 0.089, 0.151 -> 0.212, 1.07 -> 1.22;
+  seeds with W_al > 1 at p = 0.1: 0 -> 1, at 0.2: 6 -> 10), fell on the random graphs at p <=
+  0.1 (0.321 -> 0.205, 0.426 -> 0.341) and rose there at p = 0.2 (0.97 -> 1.07). The truncated
+  cost's minimum is not the truth on those draws (with the true sigma as well): the wrong
+  grid solutions wind by 2 pi around 1-7 unit squares, a twist that costs only truncated edges
+  and lets outliers fit. No variant gained on every graph (32 or 72 bins, BP's table
+  truncated at 3.5 or 5 sigmas): each was worse on the grid or on the random graphs at p = 0.2.
 - The p = 0.2 target ("within 2x of clean") is out of reach for any estimator on these
   graphs: a reference that knows which edges are outliers and starts from the truth
   (``oracle`` in the benchmark) gives W_al 0.077 / 0.050 / 0.54 there, 2.0-8.2x the clean
@@ -79,7 +89,8 @@ the edges replaced by uniform angles, 20 draws each):
   still large (grid 1.07); in about half of the wrong draws examined (grid p = 0.2, random
   graphs p = 0.1) the truth's basin has the higher truncated cost (the wrong solution fits
   the outliers that cut a cluster off: no cost-based choice can pick the truth), in the
-  others no start reached the truth's basin.
+  others no start reached the truth's basin; the global start above reaches it or a lower
+  cost in 16 of the 20 grid p = 0.2 draws, and W_al gets worse.
 - The noise scale is not what limits the outlier path. On the benchmark's pi/8 draws (10
   each), EM on the closures gives 1.00-1.11x the true sigma on average (range 0.64-1.42 on
   the grid at p = 0.2, 0.86-1.36 elsewhere); scales measured after the robust solve are
@@ -109,9 +120,6 @@ D. Borra, E. Lovisari, R. Carli, F. Fagnani, S. Zampieri, "Autonomous Calibratio
 for Planar Networks of Cameras" (``../shared/paper.txt``; eq. 10, 14-18, Remark 5.1).
 A. Singer, "Angular synchronization by eigenvectors and semidefinite programming", Appl.
 Comput. Harmon. Anal. 30 (2011) (the spectral candidate).
-P. F. Felzenszwalb, D. P. Huttenlocher, "Efficient belief propagation for early vision",
-Int. J. Comput. Vis. 70 (2006) (min-sum loopy belief propagation on a pairwise MRF, the
-global start of step 5).
 """
 
 from __future__ import annotations
@@ -121,7 +129,6 @@ import logging
 import time
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import scipy.sparse as sp
 from scipy.special import ndtri
@@ -145,7 +152,6 @@ __all__ = [
     "cycle_closures",
     "descend_wrapped_cost",
     "estimate_robust",
-    "min_sum_bp",
     "mixture_scale",
     "reconnect_edges",
     "robust_scale",
@@ -482,104 +488,6 @@ def cluster_moves(
     return theta - theta[graph.anchor], moved
 
 
-@numba.njit(cache=True, nogil=True)
-def _min_sum_messages(h, offs, table, c2, out):
-    """``out[d, x] = min(min_k h[d, (x + offs[d, k]) % L] + table[d, k], min h[d] + c2)``,
-    normalised to minimum 0 (one min-sum sweep of :func:`min_sum_bp`)."""
-    n_msg, L = h.shape
-    kk = offs.shape[1]
-    for d in range(n_msg):
-        floor = h[d, 0]
-        for y in range(1, L):
-            floor = min(floor, h[d, y])
-        floor += c2
-        low = np.inf
-        for x in range(L):
-            best = floor
-            for k in range(kk):
-                y = x + offs[d, k]
-                if y >= L:
-                    y -= L
-                v = h[d, y] + table[d, k]
-                if v < best:
-                    best = v
-            out[d, x] = best
-            low = min(low, best)
-        for x in range(L):
-            out[d, x] -= low
-
-
-def min_sum_bp(
-    graph: MeasurementGraph,
-    s: float,
-    c: float,
-    bins: int,
-    iterations: int,
-    damping: float,
-) -> tuple[np.ndarray, int]:
-    """A global start for step 5: max-product (min-sum) loopy belief propagation of
-    :func:`tls_cost` with every yaw on ``bins`` levels ``2 pi l / bins``.
-
-    The pairwise MRF of Felzenszwalb and Huttenlocher (2006) on the camera graph: edge
-    potential ``min(u_e^2, c^2)``, ``u_e = wrap(theta_s - theta_t - eta_e) / sigma_e`` on bin
-    differences, with ``sigma_e^2 = s^2 / w_e + delta^2 / 6`` (``delta = 2 pi / bins``).
-    Deviation from :func:`tls_cost`'s scale: ``delta^2 / 6`` is the variance of a difference
-    of two roundings to the bins, without which noise-free data would truncate every edge
-    that the bins cannot fit exactly. The gauge is fixed by a unary potential that holds the
-    anchor at bin 0. Synchronous updates, messages normalised to minimum 0 and damped (``m <-
-    damping m_old + (1 - damping) m_new``), until no message moves by more than ``1e-9`` or
-    after ``iterations`` sweeps; each camera's yaw is the argmin of its belief. An edge's
-    table is ``c^2`` outside the ``2 K + 1`` bin differences nearest ``eta_e``, so a message
-    is the minimum of the window's min-sum and ``min h + c^2``: exact, at ``2 M bins (2 K +
-    1)`` work per sweep.
-
-    Returns
-    -------
-    theta : (N,) float64
-        Bin centres, anchored (``theta[anchor] = 0``).
-    sweeps : int
-        Message sweeps run.
-    """
-    n, m = graph.num_cameras, graph.num_edges
-    L = int(bins)
-    delta = TWO_PI / L
-    w = np.asarray(graph.weight, dtype=np.float64)
-    sigma = np.sqrt(s * s / w + delta * delta / 6.0)
-    # Directed messages: d < M is s(e) -> t(e), d >= M is t(e) -> s(e). The table of d is a
-    # function of D = (sender bin) - (receiver bin), with eta of sign +1 / -1.
-    send = np.r_[graph.source, graph.target].astype(np.int64)
-    recv = np.r_[graph.target, graph.source].astype(np.int64)
-    eta_d = np.r_[graph.eta_rad, -np.asarray(graph.eta_rad)].astype(np.float64)
-    sig_d = np.r_[sigma, sigma]
-    rev = np.r_[np.arange(m, 2 * m), np.arange(m)]
-    half = int(np.ceil(c * float(sigma.max()) / delta + 0.5))
-    if 2 * half + 1 >= L:
-        offs = np.broadcast_to(np.arange(L), (2 * m, L))
-    else:
-        offs = np.rint(eta_d / delta).astype(np.int64)[:, None] + np.arange(-half, half + 1)
-    offs = np.ascontiguousarray(offs % L, dtype=np.int64)  # (2M, 2K + 1)
-    u = wrap(offs * delta - eta_d[:, None]) / sig_d[:, None]
-    table = np.minimum(u * u, c * c)
-    into = sp.csr_matrix((np.ones(2 * m), (recv, np.arange(2 * m))), shape=(n, 2 * m))
-    unary = np.zeros((n, L))
-    unary[graph.anchor, 1:] = np.inf
-    msg = np.zeros((2 * m, L))
-    new = np.empty_like(msg)
-    sweeps = 0
-    for sweeps in range(1, int(iterations) + 1):  # noqa: B007 (returned)
-        incoming = into @ msg  # (N, L)
-        h = unary[send] + incoming[send] - msg[rev]  # (2M, L)
-        _min_sum_messages(h, offs, table, float(c * c), new)
-        new = damping * msg + (1.0 - damping) * new
-        moved = float(np.max(np.abs(new - msg))) if m else 0.0
-        msg, new = new, msg
-        if moved <= 1e-9:
-            break
-    belief = unary + into @ msg
-    theta = np.argmin(belief, axis=1) * delta
-    return theta - theta[graph.anchor], sweeps
-
-
 # --- the estimator ------------------------------------------------------------------------------
 
 
@@ -855,18 +763,6 @@ def estimate_robust(
             for name, th in starts.items():
                 runs[name + "+tls"] = tls_descent(graph, th, s, c_tls, config)
                 runs[name + "+gnc"] = tls_descent(graph, th, s, c_tls, config, c_gnc)
-            if graph.num_cameras <= config.robust_bp_max_cameras:
-                tb = time.perf_counter()
-                th_bp, _ = min_sum_bp(
-                    graph,
-                    s,
-                    c_tls,
-                    config.robust_bp_bins,
-                    config.robust_bp_iterations,
-                    config.robust_bp_damping,
-                )
-                runs["bp+tls"] = tls_descent(graph, th_bp, s, c_tls, config)
-                timing["bp"] = time.perf_counter() - tb
             costs = {name: float(v[2]) for name, v in runs.items()}
             candidate = min(costs, key=costs.get)
             theta_t, keep, best_cost, _ = runs[candidate]

@@ -7,6 +7,7 @@
         [--tls-c 2.0] [--bins 32]
     python benchmarks/results/outliers/bp/diagnose.py compare /tmp/bp/off.json /tmp/bp/on.json
     python benchmarks/results/outliers/bp/diagnose.py true-sigma -
+    python benchmarks/results/outliers/bp/diagnose.py step6 -
 
 Per draw of ``camnet bench outliers`` (pi/8; grid, triangular, rgg; p = 0.05, 0.1, 0.2; 20
 trials; the same seeds): the robust estimate's W_al and truncated cost, and the truncated
@@ -27,11 +28,11 @@ from pipeline.geometry.angles import wrap
 CASES = [(t, p) for t in ("grid", "triangular", "rgg") for p in (0.05, 0.1, 0.2)]
 
 
-def problem(topo, p, trial):
+def problem(topo, p, trial, noise="pi8"):
     rng = _common.trial_rng(
-        0, TOPOLOGIES[topo], int(round(NOISES["pi8"] * 1e6)), int(round(p * 1000)), trial
+        0, TOPOLOGIES[topo], int(round(NOISES[noise] * 1e6)), int(round(p * 1000)), trial
     )
-    return draw_problem(topo, 10, NOISES["pi8"], p, rng)
+    return draw_problem(topo, 10, NOISES[noise], p, rng)
 
 
 def vortices(theta_hat, theta, n=10):
@@ -97,6 +98,46 @@ def true_sigma():
             )
 
 
+def step6():
+    """pi/3: BP of the untruncated wrapped cost V (every edge within c) on the kept edges as
+    one more start of step 6's descent, taken where its V is lower; W and W_al before and
+    after, and BP's time."""
+    import time
+
+    from pipeline.so2.step_c import LaplacianSolver
+
+    cfg = SO2Config(method="robust", yaw_std="none")
+    for topo in ("grid", "triangular", "rgg"):
+        for p in (0.0, 0.1):
+            before, after, seconds, taken = [], [], [], 0
+            for trial in range(20):
+                graph, theta, _ = problem(topo, p, trial, "pi3")
+                est, info = R.estimate_robust(graph, cfg)
+                new = est.yaw_rad
+                if "ambiguous" in info.path:
+                    sub = R._edge_subgraph(graph, ~info.rejected)
+                    s = info.scale_rad
+                    c_all = np.pi * np.sqrt(sub.weight.max()) / s * 1.0001
+                    t0 = time.perf_counter()
+                    start, _ = R.min_sum_bp(sub, s, c_all, 64, 60, 0.5)
+                    th_d, _, v_d, _ = R.descend_wrapped_cost(
+                        sub, start, LaplacianSolver(sub, cfg), 50
+                    )
+                    seconds.append(time.perf_counter() - t0)
+                    if v_d < R.wrapped_cost(sub, est.yaw_rad, sub.weight):
+                        new, taken = th_d, taken + 1
+                before.append(w_aligned(est.yaw_rad, theta))
+                after.append(w_aligned(new, theta))
+            b, a = np.array(before), np.array(after)
+            d = a[:, 1] - b[:, 1]
+            print(
+                f"{topo} pi/3 p {p}: W {b[:, 0].mean():.3f} -> {a[:, 0].mean():.3f}, W_al "
+                f"{b[:, 1].mean():.3f} -> {a[:, 1].mean():.3f} (paired {d.mean():+.3f} +- "
+                f"{d.std(ddof=1) / np.sqrt(d.size):.3f}); taken in {taken} of {len(seconds)} "
+                f"ambiguous draws; BP + descent median {np.median(seconds or [0]):.3f} s"
+            )
+
+
 def compare(a_path, b_path):
     a, b = json.load(open(a_path)), json.load(open(b_path))
     for topo, p in CASES:
@@ -121,7 +162,7 @@ def compare(a_path, b_path):
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=["off", "on", "compare", "true-sigma"])
+    ap.add_argument("mode", choices=["off", "on", "compare", "true-sigma", "step6"])
     ap.add_argument("out")
     ap.add_argument("other", nargs="?")
     ap.add_argument("--bp-c", type=float, default=None)
@@ -132,5 +173,7 @@ if __name__ == "__main__":
         compare(args.out, args.other)
     elif args.mode == "true-sigma":
         true_sigma()
+    elif args.mode == "step6":
+        step6()
     else:
         measure(args)

@@ -81,7 +81,7 @@ the edges replaced by uniform angles, 20 draws each):
   grid solutions wind by 2 pi around 1-7 unit squares, a twist that costs only truncated edges
   and lets outliers fit. No variant gained on every graph (32 or 72 bins, BP's table
   truncated at 3.5 or 5 sigmas): each was worse on the grid or on the random graphs at p = 0.2.
-  As a start of step 6 at pi/3 (BP of V): grid W 1.080 -> 1.074 at p = 0, at 20-30x the
+  As a start of step 6 at pi/3 (BP of V): grid W 1.080 -> 1.074 at p = 0, at about 20x the
   time of the whole estimate.
 - The p = 0.2 target ("within 2x of clean") is out of reach for any estimator on these
   graphs: a reference that knows which edges are outliers and starts from the truth

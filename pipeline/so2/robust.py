@@ -69,6 +69,20 @@ the edges replaced by uniform angles, 20 draws each):
   grid and the random graphs. The spectral estimate reweighted by the robust weights, camera-wise
   moves, and a greedy growth by consensus of placed neighbours were measured as starts and
   dropped: no better, or worse on the grid.
+- A global start was measured and dropped (commit 66c17d7, branch ``robustbp``;
+  benchmarks/results/outliers/bp/): min-sum loopy belief propagation of this truncated cost
+  (Felzenszwalb and Huttenlocher, IJCV 2006) with the yaws on 64 bins, then the TLS descent.
+  It is a good search: the truncated cost reached the truth's basin (the descent from the true
+  yaws) or lower in 16-19 of 20 draws per case, against 8-14 without it. But mean W_al rose
+  on the grid at every p (p = 0.05 / 0.1 / 0.2: 0.071 -> 0.089, 0.151 -> 0.212, 1.07 -> 1.22;
+  seeds with W_al > 1 at p = 0.1: 0 -> 1, at 0.2: 6 -> 10), fell on the random graphs at p <=
+  0.1 (0.321 -> 0.205, 0.426 -> 0.341) and rose there at p = 0.2 (0.97 -> 1.07). The truncated
+  cost's minimum is not the truth on those draws (with the true sigma as well): the wrong
+  grid solutions wind by 2 pi around 1-7 unit squares, a twist that costs only truncated edges
+  and lets outliers fit. No variant gained on every graph (32 or 72 bins, BP's table
+  truncated at 3.5 or 5 sigmas): each was worse on the grid or on the random graphs at p = 0.2.
+  As a start of step 6 at pi/3 (BP of V): grid W 1.080 -> 1.074 at p = 0, at about 20x the
+  time of the whole estimate.
 - The p = 0.2 target ("within 2x of clean") is out of reach for any estimator on these
   graphs: a reference that knows which edges are outliers and starts from the truth
   (``oracle`` in the benchmark) gives W_al 0.077 / 0.050 / 0.54 there, 2.0-8.2x the clean
@@ -77,7 +91,8 @@ the edges replaced by uniform angles, 20 draws each):
   still large (grid 1.07); in about half of the wrong draws examined (grid p = 0.2, random
   graphs p = 0.1) the truth's basin has the higher truncated cost (the wrong solution fits
   the outliers that cut a cluster off: no cost-based choice can pick the truth), in the
-  others no start reached the truth's basin.
+  others no start reached the truth's basin; the global start above reaches it or a lower
+  cost in 16 of the 20 grid p = 0.2 draws, and W_al gets worse.
 - The noise scale is not what limits the outlier path. On the benchmark's pi/8 draws (10
   each), EM on the closures gives 1.00-1.11x the true sigma on average (range 0.64-1.42 on
   the grid at p = 0.2, 0.86-1.36 elsewhere); scales measured after the robust solve are

@@ -421,8 +421,10 @@ class RefineConfig(_CheckedSection):
     min_tracks: int = ranged(20, ge=1)  # fewer usable tracks in a component: rejected (count)
     # A camera with fewer observations keeps its two-step yaw (count).
     min_camera_observations: int = ranged(20, ge=0)
-    # A refined yaw further than this from the two-step one: refinement rejected (deg).
-    max_yaw_change_deg: float = ranged(5.0, gt=0, le=180)
+    # A refined yaw further than this from the two-step one: refinement rejected, a guard
+    # against divergence (deg). Not tighter: on configs/object_ring_48.yaml the adjustment
+    # moves yaws by up to 7.6 deg, from 2.32 to 0.079 deg RMS.
+    max_yaw_change_deg: float = ranged(30.0, gt=0, le=180)
     # Half-width of the ground layer, as a fraction of the camera height (dimensionless).
     ground_tolerance: float = ranged(0.01, gt=0, lt=1)
     # Levenberg-Marquardt iterations of the screening adjustments: with the two-step yaws

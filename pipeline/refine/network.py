@@ -99,7 +99,7 @@ class RefineOptions:
     max_iterations: int = 15
     min_tracks: int = 20
     min_camera_observations: int = 20
-    max_yaw_change_deg: float = 5.0
+    max_yaw_change_deg: float = 30.0
     ground_tolerance: float = 0.01
     screening_iterations: int = 5
     final_huber_sigmas: float = 1.5

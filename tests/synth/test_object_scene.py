@@ -256,3 +256,30 @@ def test_object_ring_kept_edges_have_honest_sigmas(require_gl, object_ring_small
     assert z.size >= 12
     assert 0.8 <= z.std() <= 1.25 and np.abs(z).max() < 5.0, (z.std(), np.abs(z).max())
     assert any(d["stage"] == "ambiguity" for d in edges["dropped"])
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_object_ring_multi_view_refinement_cures_the_ambiguity(require_gl, object_ring_small):
+    """Issue 9 item 6, the cure with exact truth: the tracks tie the views together and the
+    gravity-constrained bundle adjustment recovers the ring that pairs cannot.
+
+    Measured on the first 8 cameras: two-step RMS 1.01 deg aligned (max 1.83), refined
+    0.034 deg (max 0.070); the gravity prior's sigma estimated from the images 0.456 deg
+    for the 0.5 deg the layout's gravity noise has (and cameras.yaml states).
+    """
+    import json
+
+    res = json.loads((object_ring_small.out_dir / "result.json").read_text())
+    m = res["metrics"]
+    (comp,) = res["refinement"]["components"]
+    assert comp["accepted"], comp["reason"]
+    assert m["yaw_rms_aligned_deg"] < 0.1 and m["yaw_max_aligned_deg"] < 0.2, m
+    assert m["yaw_rms_aligned_deg"] < m["yaw_rms_aligned_two_step_deg"]
+    # The gravity really is 0.5 deg off per axis: the estimate finds it, and keeps it.
+    assert comp["gravity_refined"] and 0.3 < comp["gravity_sigma_deg"] < 0.75, comp
+    # Every estimated camera carries its refined gravity and a sigma that covers its error.
+    for c in res["cameras"]:
+        if c.get("yaw_refined"):
+            assert c["gravity_change_deg"] is not None
+            assert abs(c["yaw_error_aligned_deg"]) <= 4 * c["yaw_sigma_deg"] + 0.02, c

@@ -63,6 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry.angles import wrap
 from pipeline.refine.bundle import (
     BundleGauge,
     BundleOptions,
@@ -225,6 +226,9 @@ class ComponentRefinement:
         significant); False: the given gravity held.
     gravity_test : FinalPassTest or None
         Its test against the solution with the given gravity (None: not run).
+    world_from_cam : (N, 3, 3) float64 or None
+        ``R_world_from_cam`` of the refined cameras in the frame of ``position_m``
+        (``conventions_yaw``); None when rejected.
     """
 
     accepted: bool
@@ -253,6 +257,7 @@ class ComponentRefinement:
     gravity_sigma: GravitySigmaEstimate | None = None
     gravity_refined: bool = False
     gravity_test: FinalPassTest | None = None
+    world_from_cam: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -386,6 +391,51 @@ def estimate_gravity_sigma(
         at_floor=lam <= GRAVITY_SIGMA_FLOOR_RAD * (1 + 1e-9),
     )
     return est, state
+
+
+def conventions_yaw(
+    yaw_rad: np.ndarray,
+    gravity_rad: np.ndarray,
+    G: np.ndarray,
+    anchor: int,
+    anchor_yaw_rad: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The yaws of CONVENTIONS.md ("Poses") of the adjusted rotations, anchor kept.
+
+    The adjustment writes ``R = Rz(yaw) Rx(a) Ry(b) G``; once the gravity is corrected
+    (``a, b != 0``) its ``yaw`` is no longer the azimuth of the optical axis, which is what
+    a yaw is (``R = Rz(theta) G'`` with ``G'`` the level frame of the corrected gravity,
+    whose x axis is the optical axis projected on the horizontal): a correction ``a``
+    about the level forward axis turns the axis of a camera pitched by ``p`` by about
+    ``a tan p`` in azimuth (0.35 deg for 0.5 deg at 35 deg down). ``theta = atan2(R[1, 2],
+    R[0, 2])``; the world is then turned about z by ``Q`` so that the anchor keeps
+    ``anchor_yaw_rad`` (its heading is the x axis of the positions). Without corrections
+    ``theta = yaw`` and ``Q = I``.
+
+    Returns
+    -------
+    theta : (N,) float
+        Continuous with ``yaw_rad`` (no wrap jumps).
+    Q : (3, 3) float
+        The turn of the world (apply to positions and points).
+    R : (N, 3, 3) float
+        ``Q R_world_from_cam``.
+
+    Examples
+    --------
+    >>> from pipeline.geometry.gravity import level_from_cam_from_down
+    >>> G = level_from_cam_from_down(np.array([0.0, np.cos(0.6), np.sin(0.6)]))[None]
+    >>> th, Q, R = conventions_yaw(np.array([0.2]), np.zeros((1, 2)), G, 0, 0.2)
+    >>> round(float(th[0]), 12), bool(np.allclose(Q, np.eye(3)))
+    (0.2, True)
+    """
+    R = world_from_cam(yaw_rad, gravity_rad, G)
+    az = np.arctan2(R[:, 1, 2], R[:, 0, 2])
+    phi = float(wrap(az[anchor] - anchor_yaw_rad))
+    c, s = np.cos(-phi), np.sin(-phi)
+    Q = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    theta = yaw_rad + wrap(az - phi - yaw_rad)
+    return theta, Q, np.einsum("ij,njk->nik", Q, R)
 
 
 def _reindex(keep, obs_cam, obs_pt, obs_kp, obs_px):
@@ -662,8 +712,13 @@ def refine_component(
         rms_refined_px=rms_full,
         iterations=int(r_full.iterations),
     )
-    dyaw = np.abs(r_full.state.yaw_rad - yaw0)[members]
     if not np.all(np.isfinite(r_full.state.yaw_rad)) or not np.isfinite(r_full.cost):
+        return reject("bundle adjustment diverged (non-finite cost)", **common)
+    yaw_c, Q, R_out = conventions_yaw(
+        r_full.state.yaw_rad, r_full.state.gravity_rad, G, anchor, yaw0[anchor]
+    )
+    dyaw = np.abs(yaw_c - yaw0)[members]
+    if not np.all(np.isfinite(yaw_c)):
         return reject("bundle adjustment diverged (non-finite cost)", **common)
     if np.max(dyaw) > np.radians(options.max_yaw_change_deg):
         return reject(
@@ -699,8 +754,8 @@ def refine_component(
         notes.append(f"bundle adjustment stopped after {r_full.iterations} iterations")
     # Positions: the anchor's frame, ground z = 0, metric from the heights.
     st = r_full.state
-    pos = st.position.copy()
-    pts = st.points.copy()
+    pos = st.position @ Q.T  # the world turned with the yaws (conventions_yaw)
+    pts = st.points @ Q.T
     seen = members & (n_obs > 0)
     seen[anchor] = True
     hm = np.where(members, height_m, np.nan)
@@ -729,7 +784,7 @@ def refine_component(
     return ComponentRefinement(
         accepted=True,
         reason="",
-        yaw_rad=np.where(members, st.yaw_rad, np.nan),
+        yaw_rad=np.where(members, yaw_c, np.nan),
         yaw_sigma_rad=sig,
         yaw_refined=refined,
         position_m=pos,
@@ -740,6 +795,7 @@ def refine_component(
         obs_point=op,
         obs_keypoint=ok_,
         gravity_rad=st.gravity_rad,
+        world_from_cam=R_out,
         notes=tuple(notes),
         final_pass=test,
         gravity_sigma=g_est,

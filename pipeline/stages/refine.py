@@ -26,7 +26,6 @@ from pipeline.frontend.features import undistort_points
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
-from pipeline.refine.bundle import world_from_cam
 from pipeline.refine.network import RefineOptions, refine_component
 from pipeline.refine.tracks import PairMatches, build_tracks
 from pipeline.scene.cameras import CameraSet
@@ -55,7 +54,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 6
+_CODE_VERSION = 7
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -288,7 +287,7 @@ def run_refine(
         pos[members] = r.position_m[members]
         if r.gravity_refined:
             est = members & (r.gravity_sigma.sigma_rad > 0) & (r.num_observations > 0)
-            down[est] = _refined_down(G[est], r.gravity_rad[est])
+            down[est] = _down_of(r.world_from_cam[est])
         n_obs += np.where(members, r.num_observations, 0)
         if best is None or members.sum() > best[0].sum():
             best = (members, r)
@@ -378,10 +377,9 @@ def _given_down(G: np.ndarray) -> np.ndarray:
     return G.T @ np.array([0.0, 0.0, -1.0])
 
 
-def _refined_down(G: np.ndarray, gravity_rad: np.ndarray) -> np.ndarray:
-    """Down vectors, (n, 3), after the adjustment's corrections ``R = Rx(a) Ry(b) G``."""
-    Rg = world_from_cam(np.zeros(len(G)), gravity_rad, G)
-    return np.einsum("nji,j->ni", Rg, np.array([0.0, 0.0, -1.0]))
+def _down_of(R_world_from_cam: np.ndarray) -> np.ndarray:
+    """Down vectors in the optical frame, (n, 3): ``R^T (0, 0, -1)``."""
+    return -np.asarray(R_world_from_cam)[:, 2, :]
 
 
 def _export_colmap(workdir: WorkDir, cams: CameraSet, best, raw_kp) -> None:
@@ -391,8 +389,7 @@ def _export_colmap(workdir: WorkDir, cams: CameraSet, best, raw_kp) -> None:
     new = -np.ones(len(members), np.int64)
     new[idx] = np.arange(len(idx))
     keep = new[r.obs_camera] >= 0
-    G = np.stack([c.R_level_from_cam for c in cams.cameras])
-    R = world_from_cam(np.nan_to_num(r.yaw_rad), r.gravity_rad, G)
+    R = r.world_from_cam
     files = colmap_text_files(
         [cams.cameras[i] for i in idx],
         R[idx],

@@ -123,18 +123,23 @@ def test_two_step_yaws_kept_when_they_are_better_determined():
 
 
 def _tilted_gravity(G_true, sigma_rad, seed):
-    """Given gravity off the truth by ``(a, b) ~ N(0, sigma)`` about the level x, y axes."""
+    """Given gravity: the true down vectors turned by ``(a, b) ~ N(0, sigma)`` about the
+    level x, y axes, and its level frames as cameras.yaml's down vector gives them."""
+    from pipeline.geometry.gravity import level_from_cam_from_down
     from pipeline.refine.bundle import world_from_cam
 
     ab = np.random.default_rng(seed).normal(0.0, sigma_rad, (len(G_true), 2))
     M = world_from_cam(np.zeros(len(G_true)), ab, np.repeat(np.eye(3)[None], len(G_true), 0))
-    return np.einsum("nji,njk->nik", M, G_true), ab
+    down = np.einsum("nji,njk,k->ni", G_true, M, np.array([0.0, 0.0, -1.0]))
+    G_given = np.stack([level_from_cam_from_down(d / np.linalg.norm(d)) for d in down])
+    true_down = np.einsum("nji,j->ni", G_true, np.array([0.0, 0.0, -1.0]))
+    return G_given, true_down
 
 
 def _refine_tilted(seed, sigma_deg, prior, noise_px=0.3, stated_deg=None):
     K, G, oc, ot, opx, truth = _inputs(seed=seed, noise_px=noise_px, n_side=4, n_points=800)
     N = len(K)
-    G_given, ab = _tilted_gravity(G, np.radians(sigma_deg), seed + 100)
+    G_given, true_down = _tilted_gravity(G, np.radians(sigma_deg), seed + 100)
     yaw_true = truth.yaw_rad - truth.yaw_rad[0]
     stated = np.zeros(N) if stated_deg is None else np.radians(np.asarray(stated_deg, float))
     r = refine_component(
@@ -144,7 +149,7 @@ def _refine_tilted(seed, sigma_deg, prior, noise_px=0.3, stated_deg=None):
     )  # fmt: skip
     assert r.accepted, r.reason
     err = r.yaw_rad - yaw_true
-    return r, float(np.degrees(np.sqrt(np.mean(err**2)))), ab
+    return r, float(np.degrees(np.sqrt(np.mean(err**2)))), (G_given, true_down)
 
 
 def test_gravity_sigma_estimate_recovers_the_given_gravitys_error():
@@ -164,17 +169,25 @@ def test_gravity_sigma_estimate_recovers_the_given_gravitys_error():
 def test_estimated_gravity_prior_beats_trusting_a_tilted_gravity():
     # Trusting a gravity that is 0.3 deg off bends the yaws; estimating its sigma and the
     # corrections recovers them (the corrections themselves close to the true tilts).
+    from pipeline.stages.refine import _down_of
+
     worse, better = [], []
     for seed in range(3):
         _, e_given, _ = _refine_tilted(seed, 0.3, "given")
-        r, e_est, ab = _refine_tilted(seed, 0.3, "estimate")
+        r, e_est, (G_given, true_down) = _refine_tilted(seed, 0.3, "estimate")
         worse.append(e_given)
         better.append(e_est)
         assert r.gravity_refined and r.gravity_test.significant
-        # The common tilt of all cameras is a rotation of the whole scene, held by the priors
-        # alone; relative tilts are set by the images.
-        d = (r.gravity_rad - ab) - (r.gravity_rad - ab).mean(0)
-        assert np.degrees(np.sqrt(np.mean(d**2))) < 0.1
+
+        # The refined down vectors are nearer the truth than the given ones (their common
+        # tilt, a turn of the whole scene, is held by the priors alone).
+        def ang(d, t=true_down):
+            return np.degrees(np.arccos(np.clip(np.sum(d * t, 1), -1, 1)))
+
+        given_down = np.einsum("nji,j->ni", G_given, np.array([0.0, 0.0, -1.0]))
+        a_ref = np.sqrt(np.mean(ang(_down_of(r.world_from_cam)) ** 2))
+        a_giv = np.sqrt(np.mean(ang(given_down) ** 2))
+        assert a_ref < 0.4 * a_giv, (a_ref, a_giv)
     assert np.mean(better) < 0.5 * np.mean(worse), (better, worse)
 
 
@@ -192,24 +205,48 @@ def test_gravity_sigma_estimate_goes_to_the_floor_when_the_gravity_is_exact():
 
 def test_refined_gravity_is_written_in_the_cameras_file_convention():
     from pipeline.geometry.gravity import level_from_cam_from_down
-    from pipeline.stages.refine import _given_down, _refined_down
+    from pipeline.refine.bundle import world_from_cam
+    from pipeline.stages.refine import _down_of, _given_down
 
     d = np.array([0.1, 0.9, 0.3])
     d /= np.linalg.norm(d)
     G = level_from_cam_from_down(d)
     # No correction: the cameras file's own down vector (unit, optical frame).
     assert np.allclose(_given_down(G), d)
-    assert np.allclose(_refined_down(G[None], np.zeros((1, 2)))[0], d)
+    R0 = world_from_cam(np.array([0.7]), np.zeros((1, 2)), G[None])
+    assert np.allclose(_down_of(R0)[0], d)
     # A correction a about the level x axis (forward) tilts down by exactly a, sideways.
     a = np.radians(0.4)
-    d2 = _refined_down(G[None], np.array([[a, 0.0]]))[0]
+    R = world_from_cam(np.array([0.7]), np.array([[a, 0.0]]), G[None])
+    d2 = _down_of(R)[0]
     assert np.isclose(np.linalg.norm(d2), 1.0)
     assert np.isclose(np.arccos(d2 @ d), a)
-    # ... and is what world_from_cam's R^T maps world down (0, 0, -1) to.
-    from pipeline.refine.bundle import world_from_cam
+    assert np.allclose(R[0].T @ np.array([0.0, 0.0, -1.0]), d2)
 
-    R = world_from_cam(np.array([0.7]), np.array([[a, 0.0]]), G[None])[0]
-    assert np.allclose(R.T @ np.array([0.0, 0.0, -1.0]), d2)
+
+def test_refined_yaw_is_the_optical_axis_azimuth_after_a_gravity_correction():
+    from pipeline.geometry.gravity import level_from_cam_from_down
+    from pipeline.refine.bundle import world_from_cam
+    from pipeline.refine.network import conventions_yaw
+
+    # Two cameras pitched 35 deg down; camera 1's gravity corrected by 0.5 deg about its
+    # level forward axis: its adjustment yaw is no longer its heading (about 0.35 deg off).
+    d = np.array([0.0, np.cos(np.radians(35)), np.sin(np.radians(35))])
+    G = np.stack([level_from_cam_from_down(d)] * 2)
+    yaw = np.array([0.0, 0.3])
+    ab = np.array([[0.0, 0.0], [np.radians(0.5), 0.0]])
+    theta, Q, R = conventions_yaw(yaw, ab, G, 0, 0.0)
+    assert np.allclose(Q, np.eye(3)) and theta[0] == 0.0
+    R1 = world_from_cam(yaw, ab, G)[1]
+    # CONVENTIONS.md: R = Rz(theta) G' with G' the level frame of the corrected gravity.
+    G1 = level_from_cam_from_down(R1.T @ np.array([0.0, 0.0, -1.0]))
+    c, s = np.cos(theta[1]), np.sin(theta[1])
+    assert np.allclose(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ G1, R1, atol=1e-12)
+    assert 0.3 < np.degrees(abs(theta[1] - yaw[1])) < 0.4
+    # An anchor with a corrected gravity keeps its yaw: the world turns instead.
+    theta2, Q2, R2 = conventions_yaw(yaw, ab[::-1], G, 0, 0.0)
+    assert theta2[0] == 0.0 and not np.allclose(Q2, np.eye(3))
+    assert np.allclose(R2, np.einsum("ij,njk->nik", Q2, world_from_cam(yaw, ab[::-1], G)))
 
 
 def test_stated_gravity_sigmas_are_relative_weights_of_the_estimate():

@@ -31,14 +31,21 @@ file that says nothing about its gravity's accuracy was taken as exact, and ever
 error then bent the yaws. The real sets' gravity comes from their own calibrations (a
 frame's -z, a ring's normal), good to 0.01-0.3 deg, not exactly. The estimated sigma is
 0.22 deg on squirrel36 (COLMAP's own tilts disagree with the given ones by 0.35 deg
-median) and the refined RMS went 0.240 -> 0.210 deg (max 0.545 -> 0.464; test chi2 1190
-on 35 dof); fountain-P11 0.011 deg, 0.0243 -> 0.0211 (chi2 26.1 > 23.2 on 10 dof). On the
+median) and the refined RMS went 0.240 -> 0.221 deg (max 0.545 -> 0.490; test chi2 1190
+on 35 dof); fountain-P11 0.011 deg, 0.0243 -> 0.0207 (chi2 26.1 > 23.2 on 10 dof). On the
 rendered grids, whose gravity is exact, the estimate is still 0.006-0.015 deg: the tilts
 absorb feature-position errors, and keeping them bent grid_3x3's yaws 0.0055 -> 0.0200 deg
 RMS. The test (the final pass's, against the given-gravity solution's covariance) holds
 the given gravity there (chi2 4.7 on 8 dof; grid_5x5 0.8 on 24) and on Herz-Jesu-P8 (8.7
-on 7: held at 0.0086 deg, where refining it would have given 0.0077). A fixed sigma of
-0.1-1 deg gave 0.204-0.211 on squirrel36 but would weaken a gravity that is exact.
+on 7: held at 0.0086 deg, where refining it would have given 0.0077). With gravity noise
+rendered in (grid_5x5, 0.5 deg, stated in cameras.yaml) the estimate is 0.6 deg and the
+stated-sigma solution is kept: 0.0116 deg RMS against the two-step 0.049 (the first 8
+cameras of configs/object_ring_48.yaml: 0.456 deg estimated for its 0.5, refined 0.034 deg
+against the two-step 1.01; all 48: 0.506 deg, 0.078 against 2.32). A fixed sigma of 0.1-1
+deg gave 0.204-0.211 on squirrel36 (with the adjustment's yaw, before ``conventions_yaw``)
+but would weaken a gravity that is exact. The reported yaws are those of CONVENTIONS.md
+after the correction (``conventions_yaw``): reporting the adjustment's own yaw parameter
+had given 0.3155 deg on that grid.
 
 Measured and dropped: one focal-length scale for all cameras. On fountain-P11 the truth would want the focal 0.1-0.15 % longer (refined RMS 0.0134 deg at
 x1.001), but the images want it shorter (robust cost 1289.4 px^2 at x0.9995, 1293.4 at

@@ -502,6 +502,11 @@ class TwoViewConfig(_CheckedSection):
     gravity_threshold_factor: float = ranged(1.0, ge=0)
     # Smallest gravity sigma (rad) used in the prior when the other camera's is larger.
     gravity_sigma_floor_rad: float = ranged(1e-5, gt=0)
+    # Inexact gravity: eta from the gravity re-estimated with the pose only if the images,
+    # with the focal lengths' scale left free, know the relative tilt to below this many
+    # prior sigmas (kappa, two_view/upright.py eq. U4); else eta from the given gravity,
+    # its variance plus the gravity's share. 0: always the given gravity.
+    tilt_information_ratio_max: float = ranged(1.0, ge=0)
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
     # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust

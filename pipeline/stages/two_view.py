@@ -36,9 +36,15 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
+#: Version of the two-view code behind a stored row; bump when a change alters results.
+#: 2: with inexact gravity, eta from the given gravity when the images cannot tell the tilt.
+_CODE_VERSION = 2
+
+
 def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
     return settings_key(
         "two_view",
+        code=_CODE_VERSION,
         matches=match_key,
         K_v=cam_v.K,
         K_u=cam_u.K,

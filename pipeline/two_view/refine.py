@@ -21,6 +21,7 @@ __all__ = [
     "exp_so3",
     "levenberg_marquardt",
     "pixel_sampson",
+    "pose_focal_residuals_and_jacobian",
     "pose_residuals_and_jacobian",
     "refine_pose",
     "safe_inverse",
@@ -88,6 +89,33 @@ def pose_residuals_and_jacobian(
     return pixel_sampson(E, dE, xh_v_px, xh_u_px, K_v, K_u)
 
 
+def pose_focal_residuals_and_jacobian(
+    R_u_from_v: np.ndarray,
+    t_u_from_v: np.ndarray,
+    log_focal_scale: float,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pose_residuals_and_jacobian` with both focal lengths scaled by ``e^s``, (N,), (N, 6).
+
+    Parameters ``(w, d, s)``. With ``K(s) = K D(s)``, ``D(s) = diag(e^s, e^s, 1)``, the pixel
+    fundamental matrix is ``K_u^-T E' K_v^-1`` with ``E' = D^-1 [t]_x R D^-1``, so
+    ``dE'/ds = -(P E' + E' P)``, ``P = diag(1, 1, 0)``, and the pose derivatives are
+    ``D^-1 dE D^-1``.
+    """
+    R, t = R_u_from_v, t_u_from_v
+    B = tangent_basis(t)
+    T = skew(t)
+    Di = np.diag([math.exp(-log_focal_scale), math.exp(-log_focal_scale), 1.0])
+    P = np.diag([1.0, 1.0, 0.0])
+    E = Di @ T @ R @ Di
+    dE = [Di @ T @ skew(e) @ R @ Di for e in np.eye(3)]
+    dE += [Di @ skew(B[:, 0]) @ R @ Di, Di @ skew(B[:, 1]) @ R @ Di, -(P @ E + E @ P)]
+    return pixel_sampson(E, np.stack(dE), xh_v_px, xh_u_px, K_v, K_u)
+
+
 # --- Levenberg-Marquardt ---------------------------------------------------------------
 
 
@@ -142,7 +170,8 @@ class UprightRefinement:
         ``yaw_from_upright(G_u R G_v^T)`` for the gravity-prior model).
     covariance : (P, P)
         Gauss-Newton covariance of the parameters (upright: ``(eta, d1, d2)``;
-        prior: ``(w, d)``), already scaled by the estimated pixel noise.
+        pose: ``(w, d)``; gravity prior: ``(w, d, b)``), already
+        scaled by the estimated pixel noise.
     sigma_px : float
         Pixel noise estimated from the residuals (``sqrt(rss / (n - P))``).
     residuals_px : (n,)

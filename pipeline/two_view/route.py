@@ -21,7 +21,19 @@ Deviation: for the upright route with inexact gravity (``gravity_sigma_*_rad > 0
 re-estimated jointly with the pose (:func:`pipeline.two_view.upright.refine_pose_gravity_prior`),
 which the images correct in part; ``residual_tilt_rad`` still uses the given G's.
 On the benchmark pairs with 0.5 deg of gravity noise and noise-free pixels this cut
-the std of the eta error from 0.11 deg (given G's) to 0.03 deg.
+the std of the eta error from 0.11 deg (given G's) to 0.03 deg (re-measured: 0.078 to
+0.033 deg over 60 pairs, one pair with a 4.6 deg error left out; the same before and
+after the tilt test below). Only where the images can tell the relative tilt without
+trusting the focal lengths (upright.py, eq. U4): otherwise (near-affine pairs) eta is the
+upright fit with the given gravity, its variance plus the gravity's share through that
+fit. On the squirrel turntable with exact gravity stated as 0.3 deg (``camnet calibrate
+realdata/voxelcarving_squirrel36 --cameras <0.3 deg> --refine none``) the per-edge error
+mean went from -1.47 to -0.24 deg, |z| > 5 from 42 edges to 0, two-step yaw RMS from 5.74
+to 0.76 deg (31 of 36 cameras: the honest sigmas, about 2 deg, exceed
+``verify.max_eta_sigma_deg`` on some edges; with 4 deg, 36 of 36 and 0.46 deg against
+0.45 deg with the gravity stated exact); with the gravity really 0.3 deg off, 5.74 to
+1.31 deg (33 of 36; 1.26 deg and 36 of 36 with 4 deg; stated exact: 1.94 deg).
+Figures and commands: ``benchmarks/results/two-view/near-affine/README.md``.
 
 Its uncertainty ``eta_sigma_rad`` is first order: for the upright route with exact
 gravity ``var(eta)`` is the ``[0, 0]`` entry of ``sigma_px^2 (J^T J)^-1`` of the

@@ -40,6 +40,28 @@ the *estimated* gravity, a pure rotation about z, so the part of the gravity err
 that the images see (the relative tilt) does not reach eta; its variance is read off
 the inverse Gauss-Newton Hessian of the 7 parameters.
 
+That holds only where the images do see the tilt. On a near-affine pair (a small object,
+a narrow field of view, both cameras aimed at it, as on a turntable) the rotation about
+the axis in the image plane is told from perspective alone, and the cue scales with the
+focal length: the only tilt information left rides on that turn, so it is only as good
+as the given focal lengths. The squirrel turntable (``realdata/voxelcarving_squirrel36``,
+exact gravity stated as 0.3 deg) showed it: the five-point pose turns 5 % too far (right
+with 0.95 f), the gravity-prior pose followed it (eta error -1.36 deg mean over 162
+pairs, against -0.22 deg with the gravity taken as exact), and its 7-parameter
+covariance, correct for exact intrinsics, claimed 0.39 deg (z RMS 4.7). Hence the test
+
+    kappa = sqrt(lambda_max(Cov_img(rho)) / (sigma_v^2 + sigma_u^2)) < kappa_max      (U4)
+
+(:func:`tilt_information_ratio`): ``rho`` the relative tilt of the pose against the given
+gravity, ``Cov_img`` its covariance from the images alone with a common focal scale of
+the pair left free. Measured kappa: 2.3-142 on the squirrel pairs (median 11), 12-106 on
+synthetic orbit pairs; 0.04-0.20 on the benchmark pairs at 0.5 deg, 0.18-1.9 at 0.1 deg
+(2 of 150 at or above 1). Below ``two_view.tilt_information_ratio_max`` (1) eta is the
+gravity-prior estimate above; otherwise it is the upright fit with the *given* gravity on
+the gravity-prior inliers, with ``var(eta) = var_fit + sum sigma_k^2 (d eta* / d g_k)^2``
+(:func:`upright_eta_gravity_variance`: the fit re-aligned to a turned gravity, 4.6 rad/rad
+median on the squirrel pairs, not the fixed-pose ``tan(pitch)`` = 0.14).
+
 References
 ----------
 .. [F] F. Fraundorfer, P. Tanskanen, M. Pollefeys, "A minimal case solution to the
@@ -82,6 +104,7 @@ from pipeline.two_view.refine import (
     exp_so3,
     levenberg_marquardt,
     pixel_sampson,
+    pose_focal_residuals_and_jacobian,
     pose_residuals_and_jacobian,
     safe_inverse,
     tangent_basis,
@@ -93,9 +116,11 @@ __all__ = [
     "gravity_prior_residuals_and_jacobian",
     "refine_pose_gravity_prior",
     "refine_upright",
+    "tilt_information_ratio",
     "upright_3pt",
     "upright_3pt_batch",
     "upright_essential",
+    "upright_eta_gravity_variance",
     "upright_fundamentals",
     "upright_residuals_and_jacobian",
 ]
@@ -551,6 +576,81 @@ def eta_gravity_sensitivity(
     return out[0], out[1]
 
 
+def tilt_information_ratio(
+    ref: UprightRefinement,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
+) -> float:
+    """How well the images alone know the relative tilt, over the prior: ``kappa`` (U4).
+
+    The relative tilt of the pose against the given gravity is
+    ``rho = P_u^T (R_vu d_v - d_u)`` (2-vector; 0 for an upright pose). Its covariance from
+    the images alone is ``D Cov(w) D^T``, ``D = -P_u^T [R_vu d_v]_x``, with ``Cov(w)`` the
+    rotation block of ``sigma_px^2 (J^T J)^-1`` over the 5 pose parameters *and* a common
+    focal-length log-scale ``s`` (:func:`pipeline.two_view.refine.pose_focal_residuals_and_jacobian`),
+    so that no tilt information that needs exact focal lengths is counted. The prior's is
+    ``(sigma_v^2 + sigma_u^2) I``. Returns ``sqrt(lambda_max(D Cov(w) D^T) / (sigma_v^2 +
+    sigma_u^2))``: below 1 the images know the tilt better than the prior in every direction.
+    """
+    R, t = ref.R_u_from_v, ref.t_u_from_v
+    _, J = pose_focal_residuals_and_jacobian(R, t, 0.0, xh_v_px, xh_u_px, K_v, K_u)
+    cov = ref.sigma_px**2 * safe_inverse(J.T @ J)
+    if not np.all(np.isfinite(cov)):
+        return math.inf
+    d_v, d_u = down_from_level_from_cam(G_v), down_from_level_from_cam(G_u)
+    D = tangent_basis(d_u).T @ (-skew(R @ d_v))
+    lam = float(np.linalg.eigvalsh(D @ cov[:3, :3] @ D.T)[-1])
+    return math.sqrt(max(lam, 0.0) / (sigma_v_rad**2 + sigma_u_rad**2))
+
+
+def upright_eta_gravity_variance(
+    ref: UprightRefinement,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
+    step_rad: float = 1e-6,
+) -> float:
+    """Variance of the upright fit's eta from the gravity errors, rad^2 (first order).
+
+    The upright optimum ``theta* = (eta, t_L)`` of :func:`refine_upright` moves with the
+    gravity ``g`` as ``d theta* / d g = -(J^T J)^-1 J^T J_g`` (implicit function theorem,
+    Gauss-Newton), ``J_g`` the residuals' derivatives along two orthogonal turns of each
+    down vector (central differences). Unlike :func:`eta_gravity_sensitivity` (the pose
+    held fixed), the fit re-aligns the pose with the wrong gravity: on a near-affine pair
+    it reads a relative tilt error as a turn about the vertical, 30 times the fixed-pose
+    figure on the squirrel turntable pairs (median 4.6 rad/rad against 0.14).
+    """
+    eta, t_L = ref.eta_rad, G_u @ ref.t_u_from_v
+    _, J = upright_residuals_and_jacobian(eta, t_L, xh_v_px, xh_u_px, K_v, K_u, G_v, G_u)
+    cols, sig = [], []
+    for which, G, s in ((0, G_v, sigma_v_rad), (1, G_u, sigma_u_rad)):
+        d = down_from_level_from_cam(G)
+        for b in tangent_basis(d).T:
+            r2 = []
+            for sgn in (1.0, -1.0):
+                dd = d + sgn * step_rad * b
+                Gp = level_from_cam_from_down(dd / np.linalg.norm(dd))
+                Gv, Gu = (Gp, G_u) if which == 0 else (G_v, Gp)
+                r2.append(
+                    upright_residuals_and_jacobian(eta, t_L, xh_v_px, xh_u_px, K_v, K_u, Gv, Gu)[0]
+                )
+            cols.append((r2[0] - r2[1]) / (2.0 * step_rad))
+            sig.append(s)
+    dtheta = -safe_inverse(J.T @ J) @ (J.T @ np.column_stack(cols))  # (3, 4)
+    return float(np.sum((dtheta[0] * np.asarray(sig)) ** 2))
+
+
 # --- the route --------------------------------------------------------------------------
 
 
@@ -587,6 +687,8 @@ class UprightResult:
     ransac_iterations: int
     score: float
     eta_variance_rad2: float
+    #: Inexact gravity: kappa of :func:`tilt_information_ratio` (NaN with exact gravity).
+    tilt_information_ratio: float = math.nan
 
 
 def estimate_upright(
@@ -712,6 +814,8 @@ def estimate_upright(
             break
         mask = new_mask
     var_eta = float(ref.covariance[0, 0])
+    kappa = math.nan
+    seed_ref = ref
     if not exact:
         # A zero sigma next to a non-zero one: floor it (a near-hard prior).
         sv = max(gravity_sigma_v_rad, config.gravity_sigma_floor_rad)
@@ -777,6 +881,26 @@ def estimate_upright(
                 break
             mask = new_mask
         var_eta = eta_variance_of_prior_state(ref)
+        xm_v, xm_u = xh_v[mask], xh_u[mask]
+        kappa = tilt_information_ratio(ref, xm_v, xm_u, K_v, K_u, G_v, G_u, sv, su)
+        if not kappa < config.tilt_information_ratio_max and mask.sum() >= 3:
+            # The images cannot tell the relative tilt without trusting the focal lengths
+            # (U4): eta from the given gravity on these inliers, plus the gravity's share.
+            up = refine_upright(
+                seed_ref.eta_rad,
+                G_u @ seed_ref.t_u_from_v,
+                xm_v,
+                xm_u,
+                K_v,
+                K_u,
+                G_v,
+                G_u,
+                max_iterations=config.refine_max_iterations,
+                tolerance=config.refine_tolerance,
+                min_sigma_px=config.min_pixel_sigma_px,
+            )
+            var_g = upright_eta_gravity_variance(up, xm_v, xm_u, K_v, K_u, G_v, G_u, sv, su)
+            ref, var_eta = up, float(up.covariance[0, 0]) + var_g
     t = _orient_translation(ref.R_u_from_v, ref.t_u_from_v, x_v, x_u, mask)
     ref = dataclasses.replace(ref, t_u_from_v=t)
-    return UprightResult(ref, mask, res.iterations, res.score, var_eta)
+    return UprightResult(ref, mask, res.iterations, res.score, var_eta, kappa)

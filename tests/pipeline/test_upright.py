@@ -8,7 +8,11 @@ import numpy as np
 import pytest
 
 from pipeline.geometry.angles import wrap
-from pipeline.geometry.gravity import down_from_level_from_cam, level_from_cam_from_tilt_roll
+from pipeline.geometry.gravity import (
+    down_from_level_from_cam,
+    level_from_cam_from_down,
+    level_from_cam_from_tilt_roll,
+)
 from pipeline.geometry.rotation import rot_z
 from pipeline.two_view.epipolar import (
     fundamental_from_essential,
@@ -19,12 +23,14 @@ from pipeline.two_view.epipolar import (
 from pipeline.two_view.refine import (
     deleted_residuals_px,
     exp_so3,
+    pose_focal_residuals_and_jacobian,
     pose_residuals_and_jacobian,
     refine_pose,
     tangent_basis,
 )
 from pipeline.two_view.upright import (
     _retract_prior_state,
+    estimate_upright,
     eta_gravity_sensitivity,
     eta_variance_of_prior_state,
     gravity_prior_residuals_and_jacobian,
@@ -33,9 +39,10 @@ from pipeline.two_view.upright import (
     upright_3pt,
     upright_3pt_batch,
     upright_essential,
+    upright_eta_gravity_variance,
     upright_residuals_and_jacobian,
 )
-from tests.pipeline.two_view_data import make_pair
+from tests.pipeline.two_view_data import make_pair, random_pair
 
 
 def _rotation_gap_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
@@ -399,3 +406,232 @@ def test_upright_batch_residuals_are_the_public_sampson_batch(rng):
         p.eta_true_rad, t_L, xh_v, xh_u, p.K_v, p.K_u, p.G_v, p.G_u
     )
     assert np.abs(r).max() < 1e-9
+
+
+# --- near-affine pairs: the tilt the images cannot tell (U4) -------------------------
+
+
+def _orbit_pair(rng, *, gravity_sigma_rad, focal_error=0.0, d_yaw_deg=10.0):
+    """A turntable-like pair: a small object (depth +-1 m at 10 m) seen by a narrow camera.
+
+    400 x 700 px at f = 1680 px (13 x 23 deg, the squirrel object's share of its 42 deg
+    frame), both cameras 7.5 deg down and aimed at the object, ``d_yaw_deg`` apart on its
+    orbit, 0.5 px noise, 10 % outliers. ``focal_error``: the relative error of the focal
+    length handed to the estimator (the squirrel set's images disagree with its K by
+    about -5 %: the five-point yaw is 5 % too large there and right with 0.95 f).
+    Returns ``(pair, K)`` with K the camera matrix the estimator is given.
+    """
+    yaw_v = rng.uniform(-np.pi, np.pi)
+    yaw_u = yaw_v - math.radians(d_yaw_deg)
+    tilt = math.radians(7.5)
+
+    def fwd(y):
+        return np.array(
+            [math.cos(tilt) * math.cos(y), math.cos(tilt) * math.sin(y), -math.sin(tilt)]
+        )
+
+    base = 10.0 * (fwd(yaw_v) - fwd(yaw_u))  # u on v's orbit about the object centre
+    p = make_pair(
+        rng,
+        yaw_v_rad=yaw_v,
+        yaw_u_rad=yaw_u,
+        tilt_v_rad=tilt,
+        roll_v_rad=math.radians(rng.uniform(-1, 1)),
+        tilt_u_rad=tilt,
+        roll_u_rad=math.radians(rng.uniform(-1, 1)),
+        baseline_m=base,
+        depth_m=(9.0, 11.0),
+        num_points=300,
+        pixel_noise_px=0.5,
+        outlier_ratio=0.1,
+        gravity_sigma_rad=gravity_sigma_rad,
+        width_px=400,
+        height_px=700,
+        f_px=1680.0,
+    )
+    K = p.K_v.copy()
+    K[0, 0] *= 1.0 + focal_error
+    K[1, 1] *= 1.0 + focal_error
+    return p, K
+
+
+def _route_eta(p, K, G_v, G_u, sigma_rad):
+    from pipeline.config import TwoViewConfig
+    from pipeline.two_view.route import estimate_relative_yaw
+
+    m, info = estimate_relative_yaw(
+        p.pts_v_px,
+        p.pts_u_px,
+        K,
+        K,
+        G_v,
+        G_u,
+        TwoViewConfig(),
+        gravity_sigma_v_rad=sigma_rad,
+        gravity_sigma_u_rad=sigma_rad,
+    )
+    assert info.ok
+    return wrap(m.eta_rad - p.eta_true_rad), m.eta_sigma_rad
+
+
+def test_pose_focal_triad(rng):
+    p = _exact(rng)
+    xv, xu = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+    # At s = 0 the residuals and pose columns are those of the 5-DoF model.
+    r5, J5 = pose_residuals_and_jacobian(p.R_u_from_v, p.t_u_from_v, xv, xu, p.K_v, p.K_u)
+    r6, J6 = pose_focal_residuals_and_jacobian(
+        p.R_u_from_v, p.t_u_from_v, 0.0, xv, xu, p.K_v, p.K_u
+    )
+    np.testing.assert_allclose(r6, r5, atol=1e-12)
+    np.testing.assert_allclose(J6[:, :5], J5, rtol=1e-9, atol=1e-9)
+    assert np.abs(r6).max() < 1e-9  # zero at the truth
+    # Jacobian against finite differences away from the truth, s != 0.
+    state = (exp_so3([0.002, -0.001, 0.003]) @ p.R_u_from_v, p.t_u_from_v, 0.03)
+    B = tangent_basis(state[1])
+
+    def retract(s, d):
+        t = s[1] + B @ d[3:5]
+        return (exp_so3(d[:3]) @ s[0], t / np.linalg.norm(t), s[2] + d[5])
+
+    def fn(s):
+        return pose_focal_residuals_and_jacobian(s[0], s[1], s[2], xv, xu, p.K_v, p.K_u)[0]
+
+    _, J = pose_focal_residuals_and_jacobian(*state, xv, xu, p.K_v, p.K_u)
+    np.testing.assert_allclose(J, _fd_jacobian(fn, state, retract, 6), rtol=1e-5, atol=1e-6)
+    # A focal scale moves the points off their epipolar lines (it is not a gauge).
+    assert np.abs(fn((p.R_u_from_v, p.t_u_from_v, 0.05))).max() > 0.1
+
+
+def test_upright_eta_gravity_variance_is_the_refit_sensitivity(rng):
+    """The implicit derivative matches re-fitting the upright pose with turned gravity."""
+    p, K = _orbit_pair(rng, gravity_sigma_rad=0.0)
+    keep = p.is_inlier
+    xv, xu = homogeneous(p.pts_v_px[keep]), homogeneous(p.pts_u_px[keep])
+    kw = dict(max_iterations=50, tolerance=1e-15)
+    ref = refine_upright(p.eta_true_rad, p.G_u @ p.t_u_from_v, xv, xu, K, K, p.G_v, p.G_u, **kw)
+    s = math.radians(0.3)
+    var = upright_eta_gravity_variance(ref, xv, xu, K, K, p.G_v, p.G_u, s, s)
+    h = 1e-5
+    g2 = 0.0
+    for which in (0, 1):
+        d = down_from_level_from_cam(p.G_v if which == 0 else p.G_u)
+        for b in tangent_basis(d).T:
+            etas = []
+            for sgn in (1, -1):
+                Gp = level_from_cam_from_down((d + sgn * h * b) / np.linalg.norm(d + sgn * h * b))
+                Gv, Gu = (Gp, p.G_u) if which == 0 else (p.G_v, Gp)
+                etas.append(
+                    refine_upright(
+                        ref.eta_rad, Gu @ ref.t_u_from_v, xv, xu, K, K, Gv, Gu, **kw
+                    ).eta_rad
+                )
+            g2 += (wrap(etas[0] - etas[1]) / (2 * h)) ** 2
+    assert var == pytest.approx(s**2 * g2, rel=0.02)
+    # Near-affine: far above the fixed-pose figure sigma^2 (g_v + g_u) ~ (sigma tan 7.5 deg)^2.
+    gv, gu = eta_gravity_sensitivity(ref.R_u_from_v, p.G_v, p.G_u)
+    assert var > 100 * s**2 * (gv + gu)
+
+
+def test_tilt_information_ratio_separates_near_affine_from_deep_pairs(rng):
+    """kappa (U4): above 1 for the orbit pair, below 1 for the benchmark's deep scenes."""
+    from pipeline.config import TwoViewConfig
+
+    s = math.radians(0.3)
+    cfg = TwoViewConfig()
+    near, deep = [], []
+    for _ in range(4):
+        p, K = _orbit_pair(rng, gravity_sigma_rad=s)
+        res = estimate_upright(
+            p.pts_v_px,
+            p.pts_u_px,
+            K,
+            K,
+            p.G_v,
+            p.G_u,
+            cfg,
+            gravity_sigma_v_rad=s,
+            gravity_sigma_u_rad=s,
+            rng=rng,
+        )
+        near.append(res.tilt_information_ratio)
+        s5 = math.radians(0.5)
+        q = random_pair(rng, gravity_sigma_rad=s5, pixel_noise_px=0.5)
+        res = estimate_upright(
+            q.pts_v_px,
+            q.pts_u_px,
+            q.K_v,
+            q.K_u,
+            q.G_v,
+            q.G_u,
+            cfg,
+            gravity_sigma_v_rad=s5,
+            gravity_sigma_u_rad=s5,
+            rng=rng,
+        )
+        deep.append(res.tilt_information_ratio)
+    # Measured: orbit pairs 12-106 (20 pairs); benchmark pairs at 0.5 px and 0.5 deg median
+    # 0.05, max 0.20 of 150 (0.52 at one draw here); at 0.1 deg, a prior 5 times tighter,
+    # 2 of 150 reach 1.
+    assert min(near) > 3.0
+    assert 0.0 < max(deep) < 1.0
+
+
+def test_stated_gravity_sigma_is_no_worse_than_exact_on_near_affine_pairs(rng):
+    """Regression: the squirrel turntable with ``gravity_sigma_deg: 0.3`` and exact gravity.
+
+    The focal length handed over is 5 % off, as the squirrel set's images imply. Before
+    U4 the gravity re-estimated with the pose followed the images' tilt, which rests on
+    the focal length: -0.50 deg mean error at 10 deg apart (z 2.9) against -0.25 deg for
+    the given gravity (5-pair means; on the real set -1.4 against -0.2 deg).
+    """
+    s = math.radians(0.3)
+    e_exact, e_stated, z = [], [], []
+    for _ in range(5):
+        p, K = _orbit_pair(rng, gravity_sigma_rad=0.0, focal_error=-0.05)
+        e0, _ = _route_eta(p, K, p.G_v, p.G_u, 0.0)
+        e1, sd1 = _route_eta(p, K, p.G_v, p.G_u, s)
+        e_exact.append(e0)
+        e_stated.append(e1)
+        z.append(e1 / sd1)
+    rms = lambda e: math.degrees(math.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert rms(e_stated) < rms(e_exact) + 0.05
+    assert rms(e_stated) > 0.1  # the focal error still shows (not compared with itself)
+    assert max(np.abs(z)) < 3.0
+
+
+def test_stated_gravity_sigma_covers_the_error_on_near_affine_pairs(rng):
+    """Gravity really 0.3 deg off: eta_sigma covers the error, the error no worse than exact.
+
+    Measured on 20 pairs: given gravity treated as exact 1.5 deg RMS with a 0.16 deg sigma
+    (z RMS 9); stated, 1.4 deg RMS, z RMS 0.74.
+    """
+    s = math.radians(0.3)
+    e_exact, e_stated, z = [], [], []
+    for _ in range(8):
+        p, K = _orbit_pair(rng, gravity_sigma_rad=s, focal_error=-0.05)
+        e0, _ = _route_eta(p, K, p.G_v, p.G_u, 0.0)
+        e1, sd1 = _route_eta(p, K, p.G_v, p.G_u, s)
+        e_exact.append(e0)
+        e_stated.append(e1)
+        z.append(e1 / sd1)
+    z_rms = math.sqrt(np.mean(np.square(z)))
+    assert 0.2 < z_rms < 2.0
+    assert np.sqrt(np.mean(np.square(e_stated))) < 1.2 * np.sqrt(np.mean(np.square(e_exact)))
+
+
+def test_gravity_prior_gain_on_the_benchmark_pairs(rng):
+    """The images correct the gravity where they can (route docstring): kappa < 1 there."""
+    s = math.radians(0.5)
+    e_exact, e_stated, z = [], [], []
+    for _ in range(12):
+        p = random_pair(rng, gravity_sigma_rad=s, pixel_noise_px=0.5)
+        e0, _ = _route_eta(p, p.K_v, p.G_v, p.G_u, 0.0)
+        e1, sd1 = _route_eta(p, p.K_v, p.G_v, p.G_u, s)
+        e_exact.append(e0)
+        e_stated.append(e1)
+        z.append(e1 / sd1)
+    rms0 = np.sqrt(np.mean(np.square(e_exact)))
+    rms1 = np.sqrt(np.mean(np.square(e_stated)))
+    # Measured over 60 pairs: 2.4 deg treated as exact, 0.096 deg with the prior.
+    assert 0.005 < rms1 / rms0 < 0.25
+    assert 0.5 < math.sqrt(np.mean(np.square(z))) < 1.8

@@ -52,6 +52,7 @@ __all__ = [
     "default_K",
     "load_rendered_pairs",
     "make_pair",
+    "orbit_pair",
     "perturb_gravity",
     "random_pair",
     "run",
@@ -251,6 +252,54 @@ def random_pair(rng: np.random.Generator, *, gravity_sigma_rad: float, **kwargs)
         gravity_sigma_rad=gravity_sigma_rad,
         **kwargs,
     )
+
+
+def orbit_pair(
+    rng: np.random.Generator,
+    *,
+    gravity_sigma_rad: float,
+    d_yaw_deg: float = 10.0,
+    focal_error: float = 0.0,
+) -> tuple[SyntheticPair, np.ndarray]:
+    """A near-affine, turntable-like pair: a small object seen by a narrow camera.
+
+    The object is +-1 m deep at 10 m; the image 400 x 700 px at f = 1680 px (13 x 23 deg,
+    the squirrel object's share of its 42 deg frame); both cameras 7.5 deg down, roll
+    +-1 deg, aimed at the object and ``d_yaw_deg`` apart on its orbit; 300 matches, 0.5 px
+    noise, 10 % outliers. ``focal_error`` is the relative error of the focal length handed
+    to the estimator (the squirrel set's images disagree with its K by about -5 %: its
+    five-point yaws are 5 % too large, and right with 0.95 f). Returns ``(pair, K)``, K the
+    camera matrix to give the estimator (``pair.K_v`` is the true one).
+    """
+    yaw_v = rng.uniform(-np.pi, np.pi)
+    yaw_u = yaw_v - math.radians(d_yaw_deg)
+    tilt = math.radians(7.5)
+
+    def forward(yaw):
+        return np.array(
+            [math.cos(tilt) * math.cos(yaw), math.cos(tilt) * math.sin(yaw), -math.sin(tilt)]
+        )
+
+    pair = make_pair(
+        rng,
+        yaw_v_rad=yaw_v,
+        yaw_u_rad=yaw_u,
+        tilt_v_rad=tilt,
+        roll_v_rad=math.radians(rng.uniform(-1.0, 1.0)),
+        tilt_u_rad=tilt,
+        roll_u_rad=math.radians(rng.uniform(-1.0, 1.0)),
+        baseline_m=10.0 * (forward(yaw_v) - forward(yaw_u)),  # u on v's orbit
+        depth_m=(9.0, 11.0),
+        num_points=300,
+        pixel_noise_px=0.5,
+        outlier_ratio=0.1,
+        gravity_sigma_rad=gravity_sigma_rad,
+        width_px=400,
+        height_px=700,
+        f_px=1680.0,
+    )
+    K = pair.K_v @ np.diag([1.0 + focal_error, 1.0 + focal_error, 1.0])
+    return pair, K
 
 
 # --- routes ----------------------------------------------------------------------------

@@ -45,8 +45,8 @@ a narrow field of view, both cameras aimed at it, as on a turntable) the rotatio
 the axis in the image plane is told from perspective alone, and the cue scales with the
 focal length: the only tilt information left rides on that turn, so it is only as good
 as the given focal lengths. The squirrel turntable (``realdata/voxelcarving_squirrel36``,
-exact gravity stated as 0.3 deg) showed it: the five-point pose turns 5 % too far (right
-with 0.95 f), the gravity-prior pose followed it (eta error -1.36 deg mean over 162
+exact gravity stated as 0.3 deg) showed it: the five-point pose turns 5 % too far (about
+right with 0.95 f), the gravity-prior pose followed it (eta error -1.36 deg mean over 162
 pairs, against -0.22 deg with the gravity taken as exact), and its 7-parameter
 covariance, correct for exact intrinsics, claimed 0.39 deg (z RMS 4.7). Hence the test
 

@@ -42,7 +42,7 @@ from pipeline.two_view.upright import (
     upright_eta_gravity_variance,
     upright_residuals_and_jacobian,
 )
-from tests.pipeline.two_view_data import make_pair, random_pair
+from tests.pipeline.two_view_data import make_pair, orbit_pair, random_pair
 
 
 def _rotation_gap_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
@@ -411,50 +411,6 @@ def test_upright_batch_residuals_are_the_public_sampson_batch(rng):
 # --- near-affine pairs: the tilt the images cannot tell (U4) -------------------------
 
 
-def _orbit_pair(rng, *, gravity_sigma_rad, focal_error=0.0, d_yaw_deg=10.0):
-    """A turntable-like pair: a small object (depth +-1 m at 10 m) seen by a narrow camera.
-
-    400 x 700 px at f = 1680 px (13 x 23 deg, the squirrel object's share of its 42 deg
-    frame), both cameras 7.5 deg down and aimed at the object, ``d_yaw_deg`` apart on its
-    orbit, 0.5 px noise, 10 % outliers. ``focal_error``: the relative error of the focal
-    length handed to the estimator (the squirrel set's images disagree with its K by
-    about -5 %: the five-point yaw is 5 % too large there and right with 0.95 f).
-    Returns ``(pair, K)`` with K the camera matrix the estimator is given.
-    """
-    yaw_v = rng.uniform(-np.pi, np.pi)
-    yaw_u = yaw_v - math.radians(d_yaw_deg)
-    tilt = math.radians(7.5)
-
-    def fwd(y):
-        return np.array(
-            [math.cos(tilt) * math.cos(y), math.cos(tilt) * math.sin(y), -math.sin(tilt)]
-        )
-
-    base = 10.0 * (fwd(yaw_v) - fwd(yaw_u))  # u on v's orbit about the object centre
-    p = make_pair(
-        rng,
-        yaw_v_rad=yaw_v,
-        yaw_u_rad=yaw_u,
-        tilt_v_rad=tilt,
-        roll_v_rad=math.radians(rng.uniform(-1, 1)),
-        tilt_u_rad=tilt,
-        roll_u_rad=math.radians(rng.uniform(-1, 1)),
-        baseline_m=base,
-        depth_m=(9.0, 11.0),
-        num_points=300,
-        pixel_noise_px=0.5,
-        outlier_ratio=0.1,
-        gravity_sigma_rad=gravity_sigma_rad,
-        width_px=400,
-        height_px=700,
-        f_px=1680.0,
-    )
-    K = p.K_v.copy()
-    K[0, 0] *= 1.0 + focal_error
-    K[1, 1] *= 1.0 + focal_error
-    return p, K
-
-
 def _route_eta(p, K, G_v, G_u, sigma_rad):
     from pipeline.config import TwoViewConfig
     from pipeline.two_view.route import estimate_relative_yaw
@@ -504,7 +460,7 @@ def test_pose_focal_triad(rng):
 
 def test_upright_eta_gravity_variance_is_the_refit_sensitivity(rng):
     """The implicit derivative matches re-fitting the upright pose with turned gravity."""
-    p, K = _orbit_pair(rng, gravity_sigma_rad=0.0)
+    p, K = orbit_pair(rng, gravity_sigma_rad=0.0)
     keep = p.is_inlier
     xv, xu = homogeneous(p.pts_v_px[keep]), homogeneous(p.pts_u_px[keep])
     kw = dict(max_iterations=50, tolerance=1e-15)
@@ -540,7 +496,7 @@ def test_tilt_information_ratio_separates_near_affine_from_deep_pairs(rng):
     cfg = TwoViewConfig()
     near, deep = [], []
     for _ in range(4):
-        p, K = _orbit_pair(rng, gravity_sigma_rad=s)
+        p, K = orbit_pair(rng, gravity_sigma_rad=s)
         res = estimate_upright(
             p.pts_v_px,
             p.pts_u_px,
@@ -581,13 +537,14 @@ def test_stated_gravity_sigma_is_no_worse_than_exact_on_near_affine_pairs(rng):
 
     The focal length handed over is 5 % off, as the squirrel set's images imply. Before
     U4 the gravity re-estimated with the pose followed the images' tilt, which rests on
-    the focal length: -0.50 deg mean error at 10 deg apart (z 2.9) against -0.25 deg for
-    the given gravity (5-pair means; on the real set -1.4 against -0.2 deg).
+    the focal length: -0.47 deg mean error at 10 deg apart (z RMS 2.9) against -0.26 deg
+    for the given gravity (20 pairs, benchmarks/results/two-view/near-affine; on the real
+    set -1.36 against -0.22 deg).
     """
     s = math.radians(0.3)
     e_exact, e_stated, z = [], [], []
     for _ in range(5):
-        p, K = _orbit_pair(rng, gravity_sigma_rad=0.0, focal_error=-0.05)
+        p, K = orbit_pair(rng, gravity_sigma_rad=0.0, focal_error=-0.05)
         e0, _ = _route_eta(p, K, p.G_v, p.G_u, 0.0)
         e1, sd1 = _route_eta(p, K, p.G_v, p.G_u, s)
         e_exact.append(e0)
@@ -602,13 +559,14 @@ def test_stated_gravity_sigma_is_no_worse_than_exact_on_near_affine_pairs(rng):
 def test_stated_gravity_sigma_covers_the_error_on_near_affine_pairs(rng):
     """Gravity really 0.3 deg off: eta_sigma covers the error, the error no worse than exact.
 
-    Measured on 20 pairs: given gravity treated as exact 1.5 deg RMS with a 0.16 deg sigma
-    (z RMS 9); stated, 1.4 deg RMS, z RMS 0.74.
+    Measured on 20 pairs (benchmarks/results/two-view/near-affine): given gravity treated
+    as exact 2.0 deg RMS, z RMS 11; stated 2.0 deg RMS, z RMS 1.1. Before U4: 0.54 deg RMS
+    but all of it bias (mean -0.53 deg), z RMS 3.1.
     """
     s = math.radians(0.3)
     e_exact, e_stated, z = [], [], []
     for _ in range(8):
-        p, K = _orbit_pair(rng, gravity_sigma_rad=s, focal_error=-0.05)
+        p, K = orbit_pair(rng, gravity_sigma_rad=s, focal_error=-0.05)
         e0, _ = _route_eta(p, K, p.G_v, p.G_u, 0.0)
         e1, sd1 = _route_eta(p, K, p.G_v, p.G_u, s)
         e_exact.append(e0)

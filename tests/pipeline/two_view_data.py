@@ -6,6 +6,20 @@ draw pairs the same way; this module re-exports it for the tests.
 
 from __future__ import annotations
 
-from benchmarks.two_view import SyntheticPair, default_K, make_pair, perturb_gravity, random_pair
+from benchmarks.two_view import (
+    SyntheticPair,
+    default_K,
+    make_pair,
+    orbit_pair,
+    perturb_gravity,
+    random_pair,
+)
 
-__all__ = ["SyntheticPair", "default_K", "make_pair", "perturb_gravity", "random_pair"]
+__all__ = [
+    "SyntheticPair",
+    "default_K",
+    "make_pair",
+    "orbit_pair",
+    "perturb_gravity",
+    "random_pair",
+]

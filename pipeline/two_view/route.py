@@ -19,7 +19,8 @@ measurement of the edge (s, t) = (v, u) is the yaw of the gravity-aligned
 Deviation: for the upright route with inexact gravity (``gravity_sigma_*_rad > 0``)
 ``eta_rad`` is not the alignment with the *given* ``G_v``, ``G_u`` but with the gravity
 re-estimated jointly with the pose (:func:`pipeline.two_view.upright.refine_pose_gravity_prior`),
-which the images correct in part; ``residual_tilt_rad`` still uses the given G's.
+which the images correct in part; ``residual_tilt_rad`` still uses the given G's (and
+is 0 where U4 below keeps the given gravity: the pose is then upright).
 On the benchmark pairs with 0.5 deg of gravity noise and noise-free pixels this cut
 the std of the eta error from 0.11 deg (given G's) to 0.03 deg (re-measured: 0.078 to
 0.033 deg over 60 pairs, one pair with a 4.6 deg error left out; the same before and
@@ -38,7 +39,9 @@ Figures and commands: ``benchmarks/results/two-view/near-affine/README.md``.
 Its uncertainty ``eta_sigma_rad`` is first order: for the upright route with exact
 gravity ``var(eta)`` is the ``[0, 0]`` entry of ``sigma_px^2 (J^T J)^-1`` of the
 refinement, with inexact gravity ``g^T H^-1 g`` over the 7 parameters of the
-gravity-prior refinement (pose and gravity; ``g = d eta / d params``); for the other
+gravity-prior refinement (pose and gravity; ``g = d eta / d params``), or where U4 keeps
+the given gravity that ``[0, 0]`` entry plus the gravity's share through the upright fit
+(:func:`pipeline.two_view.upright.upright_eta_gravity_variance`); for the other
 routes the 5-DoF Sampson Jacobian is evaluated at the estimate on its inliers and
 ``var(eta) = j^T Cov(w) j`` with ``j`` the row of ``G_u`` along up, plus the given
 gravity noise through the extraction (``sigma^2 tan^2(pitch)`` per camera,

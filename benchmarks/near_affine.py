@@ -35,7 +35,8 @@ import numpy as np
 __all__ = ["VARIANTS", "measure_pairs", "real_pairs", "run", "summarise", "synthetic_pairs"]
 
 #: Variant -> (state the sigma?, tilt_information_ratio_max or None for the default).
-VARIANTS = {"exact": (False, None), "stated": (True, None), "prior-only": (True, 1e9)}
+# "stated": the U4 tilt test on (two_view.tilt_information_ratio_max = 1; off by default).
+VARIANTS = {"exact": (False, None), "stated": (True, 1.0), "prior-only": (True, 1e9)}
 
 _SUMMARY = ("set", "variant", "pairs", "mean_deg", "rms_deg", "median_abs_deg", "z_rms", "z_gt5")
 

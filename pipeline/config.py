@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -519,8 +520,13 @@ class TwoViewConfig(_CheckedSection):
     # Inexact gravity: eta from the gravity re-estimated with the pose only if the images,
     # with the focal lengths' scale left free, know the relative tilt to below this many
     # prior sigmas (kappa, two_view/upright.py eq. U4); else eta from the given gravity,
-    # its variance plus the gravity's share. 0: always the given gravity.
-    tilt_information_ratio_max: float = ranged(1.0, ge=0)
+    # its variance plus the gravity's share. 0: always the given gravity. Off by default
+    # (1e6): on configs/object_ring_48.yaml's first 8 cameras (8 deg field of view, gravity
+    # 0.5 deg off and stated so, focal 2 % off) a ratio of 1 gave 8 kept edges and a
+    # refined RMS of 15.8 deg against 0.019 deg off; on squirrel36 with its gravity stated
+    # 0.3 deg it gave a two-step RMS of 0.76 deg against 5.74 (the refinement estimates the
+    # gravity's sigma itself: refine.gravity_prior).
+    tilt_information_ratio_max: float = ranged(1e6, ge=0)
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
     # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust
@@ -566,6 +572,10 @@ _SECTION_NAMES = {
 # --- machinery ---------------------------------------------------------------------
 
 
+#: A number in exponent form without a dot (``1e9``, ``-2E-3``), which YAML 1.1 reads as text.
+_YAML11_EXPONENT = re.compile(r"[-+]?[0-9]+[eE][-+]?[0-9]+")
+
+
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     """Check ``value`` against the annotation ``tp``; return it in canonical form."""
     origin = typing.get_origin(tp)
@@ -607,6 +617,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _YAML11_EXPONENT.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e9 (no dot) as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)

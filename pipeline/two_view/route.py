@@ -24,8 +24,9 @@ is 0 where U4 below keeps the given gravity: the pose is then upright).
 On the benchmark pairs with 0.5 deg of gravity noise and noise-free pixels this cut
 the std of the eta error from 0.11 deg (given G's) to 0.03 deg (re-measured: 0.078 to
 0.033 deg over 60 pairs, one pair with a 4.6 deg error left out; the same before and
-after the tilt test below). Only where the images can tell the relative tilt without
-trusting the focal lengths (upright.py, eq. U4): otherwise (near-affine pairs) eta is the
+after the tilt test below). With ``two_view.tilt_information_ratio_max`` at 1 (off by
+default: pipeline/config.py says why), only where the images can tell the relative tilt
+without trusting the focal lengths (upright.py, eq. U4): otherwise (near-affine pairs) eta is the
 upright fit with the given gravity, its variance plus the gravity's share through that
 fit. On the squirrel turntable with exact gravity stated as 0.3 deg (``camnet calibrate
 realdata/voxelcarving_squirrel36 --cameras <0.3 deg> --refine none``) the per-edge error

@@ -56,7 +56,7 @@ covariance, correct for exact intrinsics, claimed 0.39 deg (z RMS 4.7). Hence th
 gravity, ``Cov_img`` its covariance from the images alone with a common focal scale of
 the pair left free. Measured kappa: 2.3-142 on the squirrel pairs (median 11), 12-106 on
 synthetic orbit pairs; 0.04-0.20 on the benchmark pairs at 0.5 deg, 0.18-1.9 at 0.1 deg
-(2 of 150 at or above 1). Below ``two_view.tilt_information_ratio_max`` (1) eta is the
+(2 of 150 at or above 1). Below ``two_view.tilt_information_ratio_max`` (1 when on; off by default, see the config) eta is the
 gravity-prior estimate above; otherwise it is the upright fit with the *given* gravity on
 the gravity-prior inliers, with ``var(eta) = var_fit + sum sigma_k^2 (d eta* / d g_k)^2``
 (:func:`upright_eta_gravity_variance`: the fit re-aligned to a turned gravity, 4.6 rad/rad

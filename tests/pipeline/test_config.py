@@ -202,3 +202,16 @@ def test_estimate_and_simulate_refuse_a_non_utf8_path(tmp_path, capsys):
         assert main([*extra, bad, "--out", str(tmp_path / "r.json")]) == 4
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "not valid UTF-8" in err[0], err
+
+
+def test_exponent_without_a_dot_is_a_number_in_set_and_in_files(tmp_path):
+    # YAML 1.1 (PyYAML) reads 1e9 as a string; a float setting takes it as the number.
+    from pipeline.config import load_config
+
+    cfg = load_config(None, ["two_view.tilt_information_ratio_max=1e9"])
+    assert cfg.two_view.tilt_information_ratio_max == 1e9
+    f = tmp_path / "c.yaml"
+    f.write_text("refine:\n  final_pass_alpha: 5e-3\n")
+    assert load_config(f).refine.final_pass_alpha == 0.005
+    with pytest.raises(ConfigError, match="expected a number"):
+        load_config(None, ["refine.final_pass_alpha=1e9x"])

@@ -411,7 +411,8 @@ def test_upright_batch_residuals_are_the_public_sampson_batch(rng):
 # --- near-affine pairs: the tilt the images cannot tell (U4) -------------------------
 
 
-def _route_eta(p, K, G_v, G_u, sigma_rad):
+def _route_eta(p, K, G_v, G_u, sigma_rad, ratio=1.0):
+    # ratio: two_view.tilt_information_ratio_max; 1 turns the U4 test on (off by default).
     from pipeline.config import TwoViewConfig
     from pipeline.two_view.route import estimate_relative_yaw
 
@@ -422,7 +423,7 @@ def _route_eta(p, K, G_v, G_u, sigma_rad):
         K,
         G_v,
         G_u,
-        TwoViewConfig(),
+        TwoViewConfig(tilt_information_ratio_max=ratio),
         gravity_sigma_v_rad=sigma_rad,
         gravity_sigma_u_rad=sigma_rad,
     )
@@ -493,7 +494,7 @@ def test_tilt_information_ratio_separates_near_affine_from_deep_pairs(rng):
     from pipeline.config import TwoViewConfig
 
     s = math.radians(0.3)
-    cfg = TwoViewConfig()
+    cfg = TwoViewConfig(tilt_information_ratio_max=1.0)
     near, deep = [], []
     for _ in range(4):
         p, K = orbit_pair(rng, gravity_sigma_rad=s)

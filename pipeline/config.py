@@ -452,6 +452,18 @@ class RefineConfig(_CheckedSection):
     # the noise of the one with the given gravity (chi-square test, as final_pass_alpha)
     # (probability).
     gravity_test_alpha: float = ranged(0.01, gt=0, lt=1)
+    # The focal lengths in the adjustment: "estimate" scales every camera's fx, fy by one
+    # factor from the images (self-calibration), "fixed" keeps cameras.yaml's. The scaled
+    # solution is kept only when it moves the yaws beyond the noise of the given one.
+    focal: Literal["estimate", "fixed"] = "estimate"
+    # Largest change of that scale (fraction) and the test's level (probability).
+    focal_max_change: float = ranged(0.2, gt=0, lt=0.9)
+    # A smaller change is not applied, significant or not: on photographs the images' own
+    # systematic errors pull the scale by 0.05-0.15 % (fountain-P11 x0.99943, Herz-Jesu-P8
+    # x0.99847, the latter "significant" and 0.0086 -> 0.0097 deg RMS against the truth);
+    # squirrel36's intrinsics are 6.3 % off (x0.937, 0.221 -> 0.171 deg) (fraction).
+    focal_min_change: float = ranged(0.01, ge=0, lt=0.9)
+    focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
 

@@ -404,6 +404,12 @@ def _positions_md(result: dict) -> list[str]:
                     )
                     if comp.get("gravity_sigma_deg") is not None
                     else ""
+                )
+                + (
+                    f" Focal lengths x {_fmt(comp['focal_scale'], 5)} from the images: "
+                    + ("kept." if comp.get("focal_refined") else "not kept (within the noise).")
+                    if comp.get("focal_scale") is not None
+                    else ""
                 ),
                 "",
             ]

@@ -4,7 +4,9 @@ Order (issue 9): tracks (``tracks``) -> with every rotation fixed at
 ``Rz(two-step yaw) G``, positions and points from the linear known-rotation problem
 (``known_rotation``) -> observations behind a camera or off by more than
 ``max_reprojection_px`` dropped -> a few iterations of bundle adjustment with the yaws
-held (``screening_iterations``; the two-step figures) -> outliers dropped -> the prior
+held (``screening_iterations``; the two-step figures) -> outliers dropped -> the full adjustment with the
+given intrinsics and gravity -> one scale on the focal lengths from the images
+(``estimate_focal_scale``, ``focal = "estimate"``, kept when tested significant) -> the prior
 sigma of the given gravity estimated from the images (``estimate_gravity_sigma``, with
 ``gravity_prior = "estimate"``, the default) -> the gravity-constrained bundle adjustment
 over yaw, position, points and gravity (held where its sigma is 0) from there (``bundle``)
@@ -47,10 +49,16 @@ but would weaken a gravity that is exact. The reported yaws are those of CONVENT
 after the correction (``conventions_yaw``): reporting the adjustment's own yaw parameter
 had given 0.3155 deg on that grid.
 
-Measured and dropped: one focal-length scale for all cameras. On fountain-P11 the truth would want the focal 0.1-0.15 % longer (refined RMS 0.0134 deg at
-x1.001), but the images want it shorter (robust cost 1289.4 px^2 at x0.9995, 1293.4 at
-x1.001): self-calibration would move away from the truth, so the residual yaw-scale
-trend there is not a focal error the images can see.
+One focal-length scale for all cameras (``estimate_focal_scale``, ``refine.focal``), before
+the gravity: squirrel36's images want its focal lengths x0.937 (robust cost 4441 -> 4016
+px^2; the two-view stage finds the same 5-6 % on its pairs), and with it the refined RMS
+went 0.221 -> 0.171 deg (max 0.490 -> 0.366): the second harmonic of its error around the
+turntable, shared with COLMAP's (which holds the intrinsics fixed too), was that. On
+fountain-P11 (x0.99943) and Herz-Jesu-P8 (x0.99847) the pull is the images' own systematic
+error: the truth would want fountain's focal 0.1-0.15 % *longer* (0.0134 deg RMS at
+x1.001), and Herz-Jesu's "significant" change (chi2 28.1 on 7 dof) made it 0.0086 ->
+0.0097; a change below ``focal_min_change`` (1 %) is therefore not applied. Rendered grids
+(exact intrinsics): x1.0013 and x1.0000, not kept.
 
 The refinement never makes the result worse: it is rejected, and the two-step yaws
 kept, when there are too few tracks, when the adjustment does not converge or moves a
@@ -88,8 +96,10 @@ from pipeline.refine.known_rotation import solve_known_rotation
 __all__ = [
     "ComponentRefinement",
     "FinalPassTest",
+    "FocalScaleEstimate",
     "GravitySigmaEstimate",
     "RefineOptions",
+    "estimate_focal_scale",
     "estimate_gravity_sigma",
     "final_pass_test",
     "refine_component",
@@ -116,6 +126,10 @@ class RefineOptions:
     gravity_vce_iterations: int = 8
     gravity_sigma_start_deg: float = 0.5
     gravity_test_alpha: float = 0.01
+    focal: str = "estimate"
+    focal_max_change: float = 0.2
+    focal_min_change: float = 0.01
+    focal_test_alpha: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -236,6 +250,9 @@ class ComponentRefinement:
     world_from_cam : (N, 3, 3) float64 or None
         ``R_world_from_cam`` of the refined cameras in the frame of ``position_m``
         (``conventions_yaw``); None when rejected.
+    focal : FocalScaleEstimate or None
+        The focal-length scale estimated (``refine.focal = "estimate"``); applied to the
+        refined solution when ``focal.kept``.
     """
 
     accepted: bool
@@ -265,6 +282,109 @@ class ComponentRefinement:
     gravity_refined: bool = False
     gravity_test: FinalPassTest | None = None
     world_from_cam: np.ndarray | None = None
+    focal: FocalScaleEstimate | None = None
+
+
+@dataclass(frozen=True)
+class FocalScaleEstimate:
+    """One scale on every camera's focal lengths, from the images (``estimate_focal_scale``).
+
+    Attributes
+    ----------
+    scale : float
+        ``fx, fy`` times this minimise the robust reprojection cost (principal points and
+        distortion as given).
+    cost_given, cost : float
+        That cost with the given focal lengths and at ``scale``, px^2 (the same
+        observations and Levenberg-Marquardt budget).
+    iterations : int
+    at_bound : bool
+        ``scale`` at ``1 +- focal_max_change``.
+    kept : bool
+        The solution at ``scale`` was kept (``test`` significant).
+    test : FinalPassTest or None
+    """
+
+    scale: float
+    cost_given: float
+    cost: float
+    iterations: int
+    at_bound: bool
+    kept: bool = False
+    test: FinalPassTest | None = None
+
+
+def _scaled_focal(K: np.ndarray, scale: float) -> np.ndarray:
+    out = np.array(K, float, copy=True)
+    out[:, 0, 0] *= scale
+    out[:, 1, 1] *= scale
+    return out
+
+
+def estimate_focal_scale(
+    problem: BundleProblem,
+    state: BundleState,
+    gauge: BundleGauge,
+    options: BundleOptions,
+    *,
+    max_change: float,
+    max_steps: int = 8,
+    step: float = 0.01,
+) -> tuple[FocalScaleEstimate, BundleState]:
+    """Self-calibration of one focal-length scale ``s`` (``fx, fy -> s fx, s fy``).
+
+    Newton steps on ``log s`` with the curvature of the robust cost from central
+    differences (``+-step``), each cost the adjustment's own after ``options.max_iterations``
+    Levenberg-Marquardt iterations warm-started from the best state so far; a step that
+    does not lower the cost is halved. The cost is a function of ``s`` alone once the
+    yaws, positions, gravity and points are adjusted to it, so this is the adjustment with
+    ``s`` as one more parameter, eliminated by a line search instead of a row of the
+    reduced camera system. ``s`` stays within ``1 +- max_change``.
+
+    Returns
+    -------
+    FocalScaleEstimate, BundleState
+        The estimate and the adjusted state at ``scale``.
+    """
+    lo, hi = np.log1p(-max_change), np.log1p(max_change)
+
+    def cost_at(ls: float, st: BundleState) -> tuple[float, BundleState]:
+        prob = dataclasses.replace(problem, K=_scaled_focal(problem.K, float(np.exp(ls))))
+        r = solve_bundle(prob, st, gauge, options, compute_sigma=False)
+        return float(r.cost), r.state
+
+    ls = 0.0
+    c0, st0 = cost_at(0.0, state)
+    c_given = c0
+    h = step
+    steps = 0
+    for _ in range(max_steps):
+        steps += 1
+        cm, _ = cost_at(ls - h, st0)
+        cp, _ = cost_at(ls + h, st0)
+        slope, curv = (cp - cm) / (2 * h), (cp - 2 * c0 + cm) / h**2
+        d = -slope / curv if curv > 0 else -np.sign(slope) * 3 * h
+        d = float(np.clip(d, -5 * h, 5 * h))
+        new = float(np.clip(ls + d, lo, hi))
+        while abs(new - ls) > 1e-6:
+            c_new, st_new = cost_at(new, st0)
+            if c_new < c0:
+                ls, c0, st0 = new, c_new, st_new
+                break
+            new = ls + 0.5 * (new - ls)
+        else:
+            break
+        if abs(d) < 1e-4:
+            break
+        h = float(np.clip(abs(d), 1e-3, step))
+    est = FocalScaleEstimate(
+        scale=float(np.exp(ls)),
+        cost_given=c_given,
+        cost=c0,
+        iterations=steps,
+        at_bound=bool(ls <= lo + 1e-9 or ls >= hi - 1e-9),
+    )
+    return est, st0
 
 
 @dataclass(frozen=True)
@@ -612,7 +732,44 @@ def refine_component(
         r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
     rms_fixed = float(np.sqrt(np.mean(np.sum(residuals(problem, r_fixed.state) ** 2, 1))))
     gauge = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
-    start = r_fixed.state
+    # The full adjustment at huber_px, to convergence (or max_iterations), with its
+    # covariance: the solution the final pass has to improve on, and the scale of the test.
+    r_full = solve_bundle(problem, r_fixed.state, gauge, bopt)
+    f_est = None
+    if options.focal == "estimate":
+        # One scale on every focal length, from the images; kept only when it moves the
+        # yaws beyond the noise of the given intrinsics' solution (module docstring).
+        f_est, f_state = estimate_focal_scale(
+            problem,
+            r_full.state,
+            gauge,
+            dataclasses.replace(bopt, max_iterations=options.screening_iterations),
+            max_change=options.focal_max_change,
+        )
+        f_test = final_pass_test(
+            f_state.yaw_rad - r_full.state.yaw_rad,
+            r_full.yaw_covariance_rad2,
+            options.focal_test_alpha,
+        )
+        big = abs(f_est.scale - 1.0) >= options.focal_min_change
+        f_est = dataclasses.replace(f_est, kept=f_test.significant and big, test=f_test)
+        notes.append(
+            f"focal lengths x {f_est.scale:.5g} from the images ({f_est.iterations} steps, "
+            f"robust cost {f_est.cost_given:.6g} -> {f_est.cost:.6g} px^2) "
+            f"{'kept' if f_est.kept else 'not kept'}: it moved the yaws by chi2 = "
+            f"{f_test.chi2:.3g} on {f_test.dof} dof in the covariance with the given "
+            f"intrinsics, {'>' if f_test.significant else '<='} the "
+            f"{1 - options.focal_test_alpha:g} quantile {f_test.bound:.3g}"
+            + (
+                ""
+                if big
+                else f"; a change below refine.focal_min_change = {options.focal_min_change:g}"
+            )
+        )
+        if f_est.kept:
+            problem = dataclasses.replace(problem, K=_scaled_focal(problem.K, f_est.scale))
+            r_full = solve_bundle(problem, f_state, gauge, bopt)
+    start = r_full.state
     g_est = None
     g_kept = False
     g_test = None
@@ -645,9 +802,6 @@ def refine_component(
             f"{g_est.pixel_sigma_px:.3f} px)"
             + ("; the images agree with the given gravity" if g_est.at_floor else "")
         )
-    # The full adjustment at huber_px, to convergence (or max_iterations), with its
-    # covariance: the solution the final pass has to improve on, and the scale of the test.
-    r_full = solve_bundle(problem, r_fixed.state, gauge, bopt)
     if g_est is not None and not g_est.at_floor:
         p_est = dataclasses.replace(problem, gravity_sigma_rad=g_est.sigma_rad)
         b_est = dataclasses.replace(bopt, pixel_sigma_px=g_est.pixel_sigma_px)
@@ -803,6 +957,7 @@ def refine_component(
         obs_keypoint=ok_,
         gravity_rad=st.gravity_rad,
         world_from_cam=R_out,
+        focal=f_est,
         notes=tuple(notes),
         final_pass=test,
         gravity_sigma=g_est,

@@ -286,6 +286,8 @@ class RefinedComponent:
     and ``gravity_redundancy`` the priors' share of the redundancy (of 2 per camera);
     ``gravity_refined``: the solution with the gravity refined under that prior was kept
     (it moved the yaws beyond the noise of the one with the given gravity).
+    ``focal_scale``: with ``refine.focal = "estimate"``, the scale on every focal length
+    the images prefer; ``focal_refined``: the solution at it was kept (same test).
     """
 
     id: int
@@ -307,6 +309,8 @@ class RefinedComponent:
     gravity_sigma_deg: float | None = None
     gravity_redundancy: float | None = None
     gravity_refined: bool = False
+    focal_scale: float | None = None
+    focal_refined: bool = False
 
 
 @dataclass(frozen=True)

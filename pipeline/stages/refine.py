@@ -14,6 +14,7 @@ model of the largest refined component) and ``OUT/reports/refine.json``. Resumab
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 
@@ -54,7 +55,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 7
+_CODE_VERSION = 9
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -76,6 +77,10 @@ def refine_options(config: RefineConfig) -> RefineOptions:
         gravity_vce_iterations=config.gravity_vce_iterations,
         gravity_sigma_start_deg=config.gravity_sigma_start_deg,
         gravity_test_alpha=config.gravity_test_alpha,
+        focal=config.focal,
+        focal_max_change=config.focal_max_change,
+        focal_min_change=config.focal_min_change,
+        focal_test_alpha=config.focal_test_alpha,
     )
 
 
@@ -269,6 +274,8 @@ def run_refine(
                 if r.gravity_sigma is None
                 else _f(r.gravity_sigma.redundancy),
                 gravity_refined=bool(r.gravity_refined),
+                focal_scale=None if r.focal is None else _f(r.focal.scale),
+                focal_refined=bool(r.focal is not None and r.focal.kept),
             )
         )
         if not r.accepted:
@@ -377,6 +384,16 @@ def _given_down(G: np.ndarray) -> np.ndarray:
     return G.T @ np.array([0.0, 0.0, -1.0])
 
 
+def _with_focal_scale(cam, scale: float):
+    """The camera with its focal lengths scaled (the refinement's self-calibration)."""
+    if scale == 1.0:
+        return cam
+    k = cam.intrinsics
+    return dataclasses.replace(
+        cam, intrinsics=dataclasses.replace(k, fx=k.fx * scale, fy=k.fy * scale)
+    )
+
+
 def _down_of(R_world_from_cam: np.ndarray) -> np.ndarray:
     """Down vectors in the optical frame, (n, 3): ``R^T (0, 0, -1)``."""
     return -np.asarray(R_world_from_cam)[:, 2, :]
@@ -390,8 +407,9 @@ def _export_colmap(workdir: WorkDir, cams: CameraSet, best, raw_kp) -> None:
     new[idx] = np.arange(len(idx))
     keep = new[r.obs_camera] >= 0
     R = r.world_from_cam
+    s = r.focal.scale if r.focal is not None and r.focal.kept else 1.0
     files = colmap_text_files(
-        [cams.cameras[i] for i in idx],
+        [_with_focal_scale(cams.cameras[i], s) for i in idx],
         R[idx],
         r.position_m[idx],
         [raw_kp[i] for i in idx],

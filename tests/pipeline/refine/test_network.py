@@ -261,3 +261,38 @@ def test_stated_gravity_sigmas_are_relative_weights_of_the_estimate():
         assert np.allclose(g.sigma_rad, g.scale)  # equal stated sigmas: one sigma for all
         ratios.append(np.degrees(g.scale) / 0.3)
     assert 0.8 < np.mean(ratios) < 1.25, ratios
+
+
+def _refine_focal(seed, focal_error, focal="estimate"):
+    K, G, oc, ot, opx, truth = _inputs(seed=seed, noise_px=0.3, n_side=4, n_points=800)
+    N = len(K)
+    Kg = K.copy()
+    Kg[:, 0, 0] *= 1 + focal_error
+    Kg[:, 1, 1] *= 1 + focal_error
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    r = refine_component(
+        Kg, G, np.zeros(N), np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
+        oc, ot, np.arange(len(oc)), opx,
+        RefineOptions(max_iterations=30, focal=focal, final_huber_sigmas=0),
+    )  # fmt: skip
+    assert r.accepted, r.reason
+    return r, float(np.degrees(np.sqrt(np.mean((r.yaw_rad - yaw_true) ** 2))))
+
+
+def test_focal_scale_is_recovered_and_kept_when_the_intrinsics_are_off():
+    for seed in range(2):
+        r, e_est = _refine_focal(seed, 0.05)
+        _, e_fixed = _refine_focal(seed, 0.05, focal="fixed")
+        f = r.focal
+        # The images want fx / 1.05: recovered to a fraction of the 5 % error, and kept.
+        assert abs(f.scale * 1.05 - 1.0) < 0.005, f.scale
+        assert f.kept and f.test.significant and f.cost < f.cost_given
+        assert e_est < 0.5 * e_fixed, (e_est, e_fixed)
+
+
+def test_focal_scale_is_not_applied_when_the_intrinsics_are_right():
+    for seed in range(2):
+        r, e_est = _refine_focal(seed, 0.0)
+        _, e_fixed = _refine_focal(seed, 0.0, focal="fixed")
+        assert abs(r.focal.scale - 1.0) < 0.005 and not r.focal.kept
+        assert np.isclose(e_est, e_fixed, rtol=1e-6, atol=1e-9)

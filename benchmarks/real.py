@@ -36,7 +36,10 @@ geometric verification, then two mappers on the same database:
   ``gravity`` is the camera's down vector of ``cameras.yaml`` (COLMAP's camera frame is the
   OpenCV optical frame, like ours, so the vector is passed as it is),
   ``rotation_averaging.use_gravity = True`` and the intrinsics fixed in its bundle
-  adjustments. Its final bundle adjustment does not hold gravity.
+  adjustments. Its final bundle adjustment does not hold gravity;
+- both again with the focal length refined in their bundle adjustments
+  (``colmap-incremental-focal``, ``colmap-global-focal``; principal point and distortion
+  held), the freedom camnet's ``refine.focal`` has.
 
 Of each mapper's reconstructions the one with the most registered images is scored;
 cameras not in it count as not registered. COLMAP's world frame is arbitrary (any rotation,
@@ -164,6 +167,8 @@ CAMERA_COLUMNS = [
     "camnet_two_step_err_deg",
     "colmap_incremental_err_deg",
     "colmap_global_err_deg",
+    "colmap_incremental_focal_err_deg",
+    "colmap_global_focal_err_deg",
 ]
 
 
@@ -597,6 +602,17 @@ def _score_reconstructions(recs: dict, name_to_cam: dict, truth: dict) -> dict:
     }
 
 
+#: COLMAP's mapper runs on one database: label -> (mapper, focal length refined). The
+#: intrinsics are held in the first two, as camnet's were before it estimated a focal
+#: scale (``refine.focal``); the "-focal" runs give COLMAP the same freedom.
+COLMAP_MAPPERS = {
+    "colmap-incremental": ("incremental", False),
+    "colmap-global": ("global", False),
+    "colmap-incremental-focal": ("incremental", True),
+    "colmap-global-focal": ("global", True),
+}
+
+
 def run_colmap_set(
     set_dir: str | Path, work: str | Path, *, threads: int = -1, seed: int = 0
 ) -> dict:
@@ -672,34 +688,33 @@ def run_colmap_set(
     clock("matching", t)
 
     out: dict = {"timings": timings}
-    t = (time.perf_counter(), time.process_time())
-    inc = pycolmap.IncrementalPipelineOptions()
-    inc.ba_refine_focal_length = False
-    inc.ba_refine_principal_point = False
-    inc.ba_refine_extra_params = False
-    inc.num_threads = threads
-    inc.random_seed = seed
-    (work / "incremental").mkdir(exist_ok=True)
-    recs = pycolmap.incremental_mapping(db_path, root, work / "incremental", options=inc)
-    clock("incremental", t)
-    out["incremental"] = _score_reconstructions(recs, name_to_cam, truth)
-
-    t = (time.perf_counter(), time.process_time())
-    glo = pycolmap.GlobalPipelineOptions()
-    glo.num_threads = threads
-    glo.random_seed = seed
-    glo.mapper.rotation_averaging.use_gravity = True
-    ba = glo.mapper.bundle_adjustment
-    ba.refine_focal_length = False
-    ba.refine_principal_point = False
-    ba.refine_extra_params = False
-    (work / "global").mkdir(exist_ok=True)
-    recs = pycolmap.global_mapping(db_path, root, work / "global", options=glo)
-    clock("global", t)
-    out["global"] = _score_reconstructions(recs, name_to_cam, truth)
+    for mapper, focal in COLMAP_MAPPERS.values():
+        name = mapper + ("-focal" if focal else "")
+        t = (time.perf_counter(), time.process_time())
+        (work / name).mkdir(exist_ok=True)
+        if mapper == "incremental":
+            inc = pycolmap.IncrementalPipelineOptions()
+            inc.ba_refine_focal_length = focal
+            inc.ba_refine_principal_point = False
+            inc.ba_refine_extra_params = False
+            inc.num_threads = threads
+            inc.random_seed = seed
+            recs = pycolmap.incremental_mapping(db_path, root, work / name, options=inc)
+        else:
+            glo = pycolmap.GlobalPipelineOptions()
+            glo.num_threads = threads
+            glo.random_seed = seed
+            glo.mapper.rotation_averaging.use_gravity = True
+            ba = glo.mapper.bundle_adjustment
+            ba.refine_focal_length = focal
+            ba.refine_principal_point = False
+            ba.refine_extra_params = False
+            recs = pycolmap.global_mapping(db_path, root, work / name, options=glo)
+        clock(name, t)
+        out[name] = _score_reconstructions(recs, name_to_cam, truth)
 
     front = {k: timings["features"][k] + timings["matching"][k] for k in ("wall_s", "cpu_s")}
-    for mapper in ("incremental", "global"):
+    for mapper in out.keys() - {"timings"}:
         out[mapper]["wall_s"] = front["wall_s"] + timings[mapper]["wall_s"]
         out[mapper]["cpu_s"] = front["cpu_s"] + timings[mapper]["cpu_s"]
     out["num_cameras"] = len(cams.cameras)
@@ -773,8 +788,15 @@ def _plot(path: Path, per_set: list[dict]) -> Path | None:
         if s["camnet"]["two_step_errors_deg"]:
             series.append(("camnet two-step", s["camnet"]["two_step_errors_deg"], "^:"))
         if s.get("colmap"):
-            series.append(("COLMAP incremental", s["colmap"]["incremental"]["errors_deg"], "s--"))
-            series.append(("COLMAP global (GLOMAP)", s["colmap"]["global"]["errors_deg"], "d--"))
+            col = s["colmap"]
+            for key, label, style in (
+                ("incremental", "COLMAP incremental", "s--"),
+                ("global", "COLMAP global (GLOMAP)", "d--"),
+                ("incremental-focal", "COLMAP incremental, focal refined", "s:"),
+                ("global-focal", "COLMAP global, focal refined", "d:"),
+            ):
+                if key in col:
+                    series.append((label, col[key]["errors_deg"], style))
         for label, errs, style in series:
             y = [errs.get(i, np.nan) for i in ids]
             ax.plot(x, y, style, markersize=4, label=label)
@@ -812,8 +834,11 @@ def _compare_rows(name: str, cam: dict, col: dict | None) -> list[dict]:
     ]
     if col is None:
         return rows
-    for mapper, label in (("incremental", "colmap-incremental"), ("global", "colmap-global")):
-        m = col[mapper]
+    for label, (mapper, focal) in COLMAP_MAPPERS.items():
+        key = mapper + ("-focal" if focal else "")
+        if key not in col:  # results of a run before the focal variants
+            continue
+        m = col[key]
         rms, mx = _rms_max(m["errors_deg"])
         rows.append(
             {
@@ -989,7 +1014,7 @@ def run(args: argparse.Namespace) -> int:
                 }
             )
         if col is not None:
-            for mapper in ("features", "matching", "incremental", "global"):
+            for mapper in col["timings"]:
                 st = col["timings"][mapper]
                 stage_rows.append(
                     {
@@ -1009,10 +1034,12 @@ def run(args: argparse.Namespace) -> int:
                     else None,
                     "camnet_err_deg": cam["errors_deg"].get(cid),
                     "camnet_two_step_err_deg": cam["two_step_errors_deg"].get(cid),
-                    "colmap_incremental_err_deg": col["incremental"]["errors_deg"].get(cid)
-                    if col
-                    else None,
-                    "colmap_global_err_deg": col["global"]["errors_deg"].get(cid) if col else None,
+                    **{
+                        f"colmap_{key.replace('-', '_')}_err_deg": col[key]["errors_deg"].get(cid)
+                        if col and key in col
+                        else None
+                        for key in ("incremental", "global", "incremental-focal", "global-focal")
+                    },
                 }
             )
         plot = write_outputs()

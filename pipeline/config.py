@@ -463,6 +463,10 @@ class RefineConfig(_CheckedSection):
     # x0.99847, the latter "significant" and 0.0086 -> 0.0097 deg RMS against the truth);
     # squirrel36's intrinsics are 6.3 % off (x0.937, 0.221 -> 0.171 deg) (fraction).
     focal_min_change: float = ranged(0.01, ge=0, lt=0.9)
+    # Cameras the SO(2) stage left out (no verified edge) are resected into the largest
+    # refined component from their matches to its points, and the component is refined
+    # again with them (pipeline/refine/resection.py).
+    register_cameras: bool = True
     focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt

@@ -397,7 +397,7 @@ def _positions_md(result: dict) -> list[str]:
                     f"{_fmt(comp['gravity_sigma_deg'], 4)} deg (redundancy "
                     f"{_fmt(comp.get('gravity_redundancy'), 3)} of the priors, 2 per camera); "
                     + (
-                        "the gravity refined under it (column gravity change)."
+                        "the gravity refined in the adjustment (column gravity change)."
                         if comp.get("gravity_refined")
                         else "the given gravity held (refining it did not move the yaws "
                         "beyond their noise)."

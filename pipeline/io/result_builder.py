@@ -218,7 +218,6 @@ def component_subgraph(
     return sub, emap
 
 
-
 def rejected_edges(
     graph: MeasurementGraph, estimate: NetworkEstimate
 ) -> tuple[np.ndarray, tuple[DroppedEdge, ...]]:
@@ -376,11 +375,25 @@ def _build(
     truth = truth_rad_by_id is not None
     ref = refinement if refinement is not None and refinement.method != "none" else None
     cam_est = estimate  # what the cameras report: the refined yaws when refined
+    registered = np.zeros(len(ids), bool)
     if ref is not None:
         yaw_ref = np.array(
             [np.nan if c.yaw_rad is None else c.yaw_rad for c in ref.cameras], np.float64
         )
-        cam_est = dataclasses.replace(estimate, yaw_rad=yaw_ref)
+        # Cameras the refinement resected into a component (pipeline/refine/resection.py):
+        # estimated there, by the refinement alone.
+        registered = np.array([c.registered_component is not None for c in ref.cameras], bool)
+        cam_status = tuple(estimate.status)
+        if registered.any():
+            comp = comp.copy()
+            comp[registered] = [
+                c.registered_component for c in ref.cameras if c.registered_component is not None
+            ]
+            cam_status = tuple(
+                "estimated" if g else s for g, s in zip(registered, cam_status, strict=True)
+            )
+        cam_est = dataclasses.replace(estimate, yaw_rad=yaw_ref, component=comp, status=cam_status)
+        cams_per = np.bincount(comp, minlength=num_comp)
     if truth:
         true_rel, err, aligned, truth_metrics = truth_errors(graph, cam_est, truth_rad_by_id)
         if ref is not None:
@@ -418,12 +431,18 @@ def _build(
     status = np.array(estimate.status if camera_status is None else camera_status, dtype=str)
     if status.shape != (n,):
         status = status.reshape(n)
-    est_ok = status == "estimated"
     reason = (
         np.array([r or "" for r in camera_reason], dtype=str)
         if camera_reason is not None
         else np.zeros(n, dtype="<U1")
     )
+    if registered.any():
+        status = status.astype(f"<U{max(status.dtype.itemsize // 4, 9)}")
+        status[registered] = "estimated"
+        why = [ref.cameras[v].reason for v in np.flatnonzero(registered)]
+        reason = reason.astype(f"<U{max(reason.dtype.itemsize // 4, *map(len, why))}")
+        reason[registered] = why
+    est_ok = status == "estimated"
     if n and (status == "not_connected").any():
         if reason.dtype.itemsize < 4 * len(_NOT_CONNECTED):
             reason = reason.astype(f"<U{len(_NOT_CONNECTED)}")
@@ -471,8 +490,12 @@ def _build(
     if rejected.any():
         res = np.where(rejected, np.nan, res)
     components = []
+    graph_cams = np.bincount(np.asarray(estimate.component, np.int64), minlength=num_comp)
     for c in range(num_comp):
-        num_cycles = int(edges_per[c] - cams_per[c] + 1) if cams_per[c] > 1 else 0
+        if cams_per[c] == 0:
+            continue  # its one camera was registered into another component by the refinement
+        n_graph = graph_cams[c]  # the cycles are those of the measurement graph
+        num_cycles = int(edges_per[c] - n_graph + 1) if n_graph > 1 else 0
         components.append(
             ComponentSummary(
                 id=c,

@@ -243,8 +243,9 @@ class ComponentRefinement:
     gravity_sigma : GravitySigmaEstimate or None
         The gravity prior estimated from the data (``refine.gravity_prior = "estimate"``).
     gravity_refined : bool
-        The solution with the gravity refined under that prior was kept (``gravity_test``
-        significant); False: the given gravity held.
+        The kept solution has the gravity refined: under the estimated prior
+        (``gravity_test`` significant), or under the stated sigmas of cameras.yaml;
+        False: the given gravity held.
     gravity_test : FinalPassTest or None
         Its test against the solution with the given gravity (None: not run).
     world_from_cam : (N, 3, 3) float64 or None
@@ -909,7 +910,11 @@ def refine_component(
             )
         notes.append(
             f"RMS yaw sigma {np.degrees(np.sqrt(v_ref)):.4g} deg refined, "
-            f"{np.degrees(np.sqrt(v_ts)):.4g} deg two-step"
+            + (
+                f"{np.degrees(np.sqrt(v_ts)):.4g} deg two-step"
+                if np.isfinite(v_ts)
+                else "none before for some cameras (registered by the refinement)"
+            )
         )
     if not r_full.converged:
         notes.append(f"bundle adjustment stopped after {r_full.iterations} iterations")
@@ -961,7 +966,7 @@ def refine_component(
         notes=tuple(notes),
         final_pass=test,
         gravity_sigma=g_est,
-        gravity_refined=g_kept,
+        gravity_refined=bool(np.any(problem.gravity_sigma_rad[members] > 0)),
         gravity_test=g_test,
         **common,
     )

@@ -249,7 +249,8 @@ class RefinedCamera:
     output's ``positions_metric``), None when not placed. ``reason`` says why the
     two-step yaw was kept. ``gravity_refined`` is the adjusted gravity (unit down vector in
     the optical frame, as cameras.yaml's ``gravity``) where the adjustment estimated it,
-    ``gravity_change_deg`` its angle to the given one.
+    ``gravity_change_deg`` its angle to the given one. ``registered_component``: the
+    component a camera the SO(2) stage left out was resected into (None otherwise).
     """
 
     id: str
@@ -262,6 +263,7 @@ class RefinedCamera:
     reason: str = ""
     gravity_refined: tuple[float, float, float] | None = None
     gravity_change_deg: float | None = None
+    registered_component: int | None = None
 
 
 @dataclass(frozen=True)
@@ -284,8 +286,8 @@ class RefinedComponent:
     entered the adjustment (``refine.gravity_prior``: "estimate", "given"); with
     "estimate", ``gravity_sigma_deg`` is the estimated prior sigma (RMS over the cameras)
     and ``gravity_redundancy`` the priors' share of the redundancy (of 2 per camera);
-    ``gravity_refined``: the solution with the gravity refined under that prior was kept
-    (it moved the yaws beyond the noise of the one with the given gravity).
+    ``gravity_refined``: the kept solution refines the gravity (under that prior, kept when
+    it moved the yaws beyond the noise of the given-gravity one, or under stated sigmas).
     ``focal_scale``: with ``refine.focal = "estimate"``, the scale on every focal length
     the images prefer; ``focal_refined``: the solution at it was kept (same test).
     """

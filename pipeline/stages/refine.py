@@ -28,6 +28,7 @@ from pipeline.frontend.store import Store, settings_key
 from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.network import RefineOptions, refine_component
+from pipeline.refine.resection import resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks
 from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import finish_stage, load_features, stage_clock
@@ -55,7 +56,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 9
+_CODE_VERSION = 11
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -235,6 +236,37 @@ def run_refine(
             for c_id in range(net.num_components)
             if np.count_nonzero(comp_of == c_id) >= 2
         ]  # fmt: skip
+        registered = np.zeros(N, bool)
+        reg_notes: dict[int, list[str]] = {}
+        accepted = [(c_id, r) for c_id, r in results if r.accepted]
+        if config.register_cameras and accepted and not estimated.all():
+            # The largest refined component takes the cameras the SO(2) stage left out.
+            c_big, r_big = max(accepted, key=lambda cr: np.count_nonzero(comp_of == cr[0]))
+            with Store(workdir.store_path) as store:
+                new_pm, res, notes = _resect_left_out(
+                    store, mk, pts, num_kp, K, G, comp_of == c_big, ~estimated, r_big, opts,
+                    cams.ids,
+                )  # fmt: skip
+            reg_notes[c_big] = notes
+            if res:
+                r2, members2 = _refine_with_registered(
+                    K, G, gsig, hm, comp_of == c_big, int(net.component_anchor[c_big]),
+                    r_big, res, pm + new_pm, num_kp, pts, opts,
+                )  # fmt: skip
+                if r2.accepted:
+                    registered = members2 & ~(comp_of == c_big)
+                    comp_of = np.where(registered, c_big, comp_of)
+                    results = [(c, r2 if c == c_big else r) for c, r in results]
+                    reg_notes[c_big].append(
+                        f"registered {int(registered.sum())} camera(s) the SO(2) stage left "
+                        f"out ({', '.join(cams.ids[i] for i in np.flatnonzero(registered))}) "
+                        "and refined the component with them"
+                    )
+                else:
+                    reg_notes[c_big].append(
+                        f"refinement with the registered cameras rejected ({r2.reason}); "
+                        "the component's refinement without them kept"
+                    )
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -264,7 +296,7 @@ def run_refine(
                 reprojection_rms_refined_px=_f(r.rms_refined_px),
                 iterations=int(r.iterations),
                 positions_metric=bool(r.metric),
-                notes=tuple(r.notes),
+                notes=tuple(r.notes) + tuple(reg_notes.get(c_id, ())),
                 ground=ground,
                 gravity_prior=config.gravity_prior,
                 gravity_sigma_deg=None
@@ -285,7 +317,7 @@ def run_refine(
             )
             metric_all = False
             continue
-        decisions += [f"component {c_id}: {n}" for n in r.notes]
+        decisions += [f"component {c_id}: {n}" for n in (*r.notes, *reg_notes.get(c_id, ()))]
         metric_all &= r.metric
         yaw[members] = r.yaw_rad[members]
         sig[r.yaw_refined] = r.yaw_sigma_rad[r.yaw_refined]
@@ -293,16 +325,21 @@ def run_refine(
         refined |= r.yaw_refined
         pos[members] = r.position_m[members]
         if r.gravity_refined:
-            est = members & (r.gravity_sigma.sigma_rad > 0) & (r.num_observations > 0)
+            est = members & (r.num_observations > 0) & np.any(r.gravity_rad != 0, axis=1)
             down[est] = _down_of(r.world_from_cam[est])
         n_obs += np.where(members, r.num_observations, 0)
         if best is None or members.sum() > best[0].sum():
             best = (members, r)
     out_cams = []
     for i, cid in enumerate(cams.ids):
-        ok = bool(estimated[i]) and np.isfinite(yaw[i])
+        ok = bool(estimated[i] or registered[i]) and np.isfinite(yaw[i])
         reason = ""
-        if not estimated[i]:
+        if registered[i]:
+            reason = (
+                f"registered by the refinement: not estimated by the SO(2) stage, resected "
+                f"into component {int(comp_of[i])} from its matches to the component's points"
+            )
+        elif not estimated[i]:
             reason = "not estimated by the SO(2) stage"
         elif not refined[i]:
             reason = (
@@ -320,6 +357,7 @@ def run_refine(
                 position_m=tuple(float(x) for x in pos[i]) if np.all(np.isfinite(pos[i])) else None,
                 num_observations=int(n_obs[i]),
                 reason=reason,
+                registered_component=int(comp_of[i]) if registered[i] else None,
                 gravity_refined=tuple(float(x) for x in down[i])
                 if np.all(np.isfinite(down[i]))
                 else None,
@@ -382,6 +420,98 @@ def run_refine(
 def _given_down(G: np.ndarray) -> np.ndarray:
     """The down vector in the optical frame of ``G = R_level_from_cam`` (``G down = -z``)."""
     return G.T @ np.array([0.0, 0.0, -1.0])
+
+
+def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None):
+    """Cameras of ``candidates`` resected into the refined component ``r``.
+
+    Each candidate's stored matches to the component's cameras tie its keypoints to the
+    component's points (a keypoint seen with two different points is left out); the pose
+    with the gravity known comes from :func:`pipeline.refine.resection.resect_known_gravity`
+    at ``max_reprojection_px``. Returns the matches of the inliers (for the tracks), the
+    resections by camera, and a note per camera that was tried and refused.
+    """
+    pmap = {}
+    for m in np.flatnonzero(members):
+        a = np.full(int(num_kp[m]), -1, np.int64)
+        s = r.obs_camera == m
+        a[r.obs_keypoint[s]] = r.obs_point[s]
+        pmap[int(m)] = a
+    new_pm, res, notes = [], {}, []
+    for c in np.flatnonzero(candidates & (num_kp > 0)):
+        c = int(c)
+        name = f"camera {ids[c]!r}" if ids is not None else f"camera {c}"
+        rows = []
+        for m, a in pmap.items():
+            key = mk.get((min(c, m), max(c, m)))
+            mt = None if key is None else store.get_matches(key)
+            if mt is None or len(mt) == 0:
+                continue
+            kc, km = (mt[:, 0], mt[:, 1]) if c < m else (mt[:, 1], mt[:, 0])
+            p = a[km]
+            ok = p >= 0
+            rows.append(np.column_stack([kc[ok], p[ok], np.full(ok.sum(), m), km[ok]]))
+        if not rows:
+            continue
+        rows = np.concatenate(rows).astype(np.int64)
+        uq = np.unique(rows[:, :2], axis=0)
+        once = np.bincount(uq[:, 0], minlength=int(num_kp[c]))[uq[:, 0]] == 1
+        uq = uq[once]
+        if len(uq) < opts.min_camera_observations:
+            if len(rows) >= opts.min_camera_observations:
+                notes.append(
+                    f"{name}: {len(rows)} matches to the component's points, but only "
+                    f"{len(uq)} of its keypoints match one point alone: not registered"
+                )
+            continue
+        rays = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
+        rays = rays @ G[c].T
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        f = 0.5 * (K[c, 0, 0] + K[c, 1, 1])
+        rz = resect_known_gravity(
+            rays,
+            r.points_m[uq[:, 1]],
+            threshold_rad=opts.max_reprojection_px / f,
+            min_inliers=opts.min_camera_observations,
+            seed=c,
+        )
+        if rz is None:
+            notes.append(
+                f"{name}: {len(uq)} matches to the component's points, no pose with "
+                f">= {opts.min_camera_observations} of them agreeing and no other yaw close "
+                "behind: not registered"
+            )
+            continue
+        good = {(int(k), int(p)) for k, p in uq[rz.inliers]}
+        keep = np.array([(int(k), int(p)) in good for k, p in rows[:, :2]], bool)
+        for m in np.unique(rows[keep, 2]):
+            s = keep & (rows[:, 2] == m)
+            new_pm.append(PairMatches(c, int(m), rows[s, 0], rows[s, 3]))
+        res[c] = rz
+    return new_pm, res, notes
+
+
+def _refine_with_registered(K, G, gsig, hm, members, anchor, r, res, pm, num_kp, pts, opts):
+    """The component refined again with the resected cameras (their poses as the start)."""
+    tracks = build_tracks(pm, num_kp)
+    obs_px = np.zeros((tracks.num_observations, 2))
+    for i in np.unique(tracks.camera):
+        s = tracks.camera == i
+        obs_px[s] = pts(int(i))[tracks.keypoint[s]]
+    members2 = members.copy()
+    start = np.where(members, r.yaw_rad, np.nan)
+    for c, rz in res.items():
+        members2[c] = True
+        start[c] = rz.yaw_rad
+    # The first refinement is what the second has to be better determined than; the
+    # registered cameras had no yaw before.
+    sig = np.where(members & r.yaw_refined, r.yaw_sigma_rad, np.inf)
+    sig[anchor] = 0.0
+    r2 = refine_component(
+        K, G, gsig, hm, start, members2, anchor,
+        tracks.camera, tracks.track, tracks.keypoint, obs_px, opts, sig,
+    )  # fmt: skip
+    return r2, members2
 
 
 def _with_focal_scale(cam, scale: float):

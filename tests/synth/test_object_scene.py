@@ -276,7 +276,8 @@ def test_object_ring_multi_view_refinement_cures_the_ambiguity(require_gl, objec
     assert comp["accepted"], comp["reason"]
     assert m["yaw_rms_aligned_deg"] < 0.1 and m["yaw_max_aligned_deg"] < 0.2, m
     assert m["yaw_rms_aligned_deg"] < m["yaw_rms_aligned_two_step_deg"]
-    # The gravity really is 0.5 deg off per axis: the estimate finds it, and keeps it.
+    # The gravity really is 0.5 deg off per axis (and stated so): the estimate finds it,
+    # and the adjustment refines it.
     assert comp["gravity_refined"] and 0.3 < comp["gravity_sigma_deg"] < 0.75, comp
     # Every estimated camera carries its refined gravity and a sigma that covers its error.
     for c in res["cameras"]:

@@ -1,0 +1,192 @@
+"""Register a camera into a refined component from its matches to the component's points.
+
+A camera the SO(2) stage could not place (no verified edge, or a component of its own) may
+still see many of the points a refined component has triangulated: its matches to that
+component's cameras tie its keypoints to those points (2D-3D correspondences). With the
+gravity known, its pose has four unknowns, the yaw ``theta`` and the centre ``t``:
+``X_j - t`` is parallel to ``Rz(theta) l_j`` with ``l_j = G K^-1 (u_j, v_j, 1)`` the
+keypoint's ray in the camera's level frame (CONVENTIONS.md "Poses"). For a fixed
+``theta`` the centre is linear: the point closest to the rays through the ``X_j``,
+
+    sum_j (I - w_j w_j^T) t = sum_j (I - w_j w_j^T) X_j,    w_j = Rz(theta) l_j,      (R1)
+
+so two correspondences fix ``t(theta)`` and ``theta`` is searched on a grid
+(``yaw_step_deg``). RANSAC over pairs of correspondences (all grid yaws at once) finds
+the largest set whose rays pass within ``threshold_rad`` of their points, in front of
+the camera; ``t`` is then (R1) on that set and ``theta`` refined on a finer grid around
+the best. The registration is refused when too few correspondences agree or when a yaw
+more than ``ambiguity_separation_deg`` away explains almost as many
+(``ambiguity_ratio``): then the images do not tell where the camera looks.
+
+The refinement adds the registered cameras and their observations to the component and
+adjusts everything again (``pipeline.stages.refine``), so the pose here only has to be in
+the right basin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Resection", "resect_known_gravity"]
+
+
+@dataclass(frozen=True)
+class Resection:
+    """A registered pose (``resect_known_gravity``).
+
+    Attributes
+    ----------
+    yaw_rad : float
+        ``theta``: ``R_world_from_cam = Rz(theta) G``.
+    centre : (3,) float64
+        ``t``, in the points' frame.
+    inliers : (n,) bool
+        Correspondences within the threshold, in front of the camera.
+    num_inliers : int
+    runner_up : int
+        Most inliers at a yaw ``ambiguity_separation_deg`` or more away.
+    """
+
+    yaw_rad: float
+    centre: np.ndarray
+    inliers: np.ndarray
+    num_inliers: int
+    runner_up: int
+
+
+def _rz(theta: np.ndarray) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    z, o = np.zeros_like(theta), np.ones_like(theta)
+    return np.stack(
+        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
+    )
+
+
+def _centres(W: np.ndarray, X: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """(R1) for every leading index: ``W`` (..., n, 3) unit rays, ``X`` (n, 3) points."""
+    P = np.eye(3) - W[..., :, None] * W[..., None, :]  # (..., n, 3, 3)
+    if weight is not None:
+        P = P * weight[..., None, None]
+    A = P.sum(-3)
+    b = np.einsum("...nij,nj->...i", P, X)
+    A = A + 1e-12 * np.eye(3)
+    return np.linalg.solve(A, b[..., None])[..., 0]
+
+
+def _inliers(W: np.ndarray, X: np.ndarray, t: np.ndarray, threshold_rad: float) -> np.ndarray:
+    """Rays ``W`` (..., n, 3) within ``threshold_rad`` of ``X - t`` and in front."""
+    D = X - t[..., None, :]
+    nd = np.linalg.norm(D, axis=-1)
+    cos = np.einsum("...ni,...ni->...n", W, D) / np.maximum(nd, 1e-300)
+    return cos >= np.cos(threshold_rad)
+
+
+def resect_known_gravity(
+    rays_level: np.ndarray,
+    points: np.ndarray,
+    *,
+    threshold_rad: float,
+    min_inliers: int,
+    yaw_step_deg: float = 1.0,
+    samples: int = 96,
+    ambiguity_separation_deg: float = 10.0,
+    ambiguity_ratio: float = 0.7,
+    seed: int = 0,
+    score_max: int = 1500,
+) -> Resection | None:
+    """The yaw and centre of a camera of known gravity from 2D-3D correspondences.
+
+    Parameters
+    ----------
+    rays_level : (n, 3) float
+        Unit rays of the keypoints in the camera's level frame (``G K^-1 x``).
+    points : (n, 3) float
+        Their points, world frame (z up).
+    threshold_rad : float
+        Largest angle between a ray and its point's direction for an inlier.
+    min_inliers : int
+        Fewer agreeing correspondences: None.
+    yaw_step_deg, samples : float, int
+        The yaw grid and the RANSAC samples (pairs of correspondences).
+    ambiguity_separation_deg, ambiguity_ratio : float
+        None when a yaw this far from the best has at least this share of its inliers.
+    seed : int
+    score_max : int
+        RANSAC scores on a random subset of at most this many correspondences.
+
+    Returns
+    -------
+    Resection or None
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-1, 1, (40, 3)) + [5.0, 0.0, 0.0]
+    >>> t, th = np.array([0.0, 0.5, 1.0]), 0.3
+    >>> L = np.einsum("ji,nj->ni", _rz(np.array(th)), X - t)  # Rz(th)^T (X - t)
+    >>> L /= np.linalg.norm(L, axis=1, keepdims=True)
+    >>> r = resect_known_gravity(L, X, threshold_rad=1e-3, min_inliers=10)
+    >>> round(r.yaw_rad, 6), np.round(r.centre, 6).tolist(), r.num_inliers
+    (0.3, [0.0, 0.5, 1.0], 40)
+    """
+    L = np.asarray(rays_level, float)
+    X = np.asarray(points, float)
+    n = len(L)
+    if n < max(min_inliers, 2):
+        return None
+    rng = np.random.default_rng(seed)
+    thetas = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
+    W = np.einsum("tij,nj->tni", _rz(thetas), L)  # (T, n, 3)
+    pairs = np.stack([rng.choice(n, 2, replace=False) for _ in range(samples)])  # (S, 2)
+    Wp = W[:, pairs]  # (T, S, 2, 3)
+    P = np.eye(3) - Wp[..., :, None] * Wp[..., None, :]  # (T, S, 2, 3, 3)
+    A = P.sum(-3) + 1e-12 * np.eye(3)
+    b = np.einsum("tsnij,snj->tsi", P, X[pairs])
+    tc = np.linalg.solve(A, b[..., None])[..., 0]  # (T, S, 3)
+    # Scored on at most score_max correspondences; (T, m) per sample keeps memory small.
+    sub = rng.choice(n, score_max, replace=False) if n > score_max else np.arange(n)
+    count = np.zeros((len(thetas), samples), np.int64)
+    for s in range(samples):
+        count[:, s] = _inliers(W[:, sub], X[sub], tc[:, s], threshold_rad).sum(-1)
+    best_per_theta = count.max(1)
+    ti = int(np.argmax(best_per_theta))
+    si = int(np.argmax(count[ti]))
+    inl = _inliers(W[ti], X, tc[ti, si], threshold_rad)
+    # Refine: the centre on the inliers, then the yaw on a finer grid around the best.
+    theta = float(thetas[ti])
+    for step in (yaw_step_deg / 10.0, yaw_step_deg / 100.0):
+        fine = theta + np.radians(np.arange(-10, 11) * step)
+        Wf = np.einsum("tij,nj->tni", _rz(fine), L)
+        tf = _centres(Wf, X, inl[None].astype(float).repeat(len(fine), 0))
+        D = X - tf[:, None, :]
+        D /= np.linalg.norm(D, axis=-1, keepdims=True)
+        cost = np.sum((1.0 - np.einsum("tni,tni->tn", Wf, D)) * inl, axis=1)
+        k = int(np.argmin(cost))
+        theta = float(fine[k])
+        inl = _inliers(Wf[k], X, tf[k], threshold_rad)
+    from scipy.optimize import minimize_scalar
+
+    wgt = inl.astype(float)
+
+    def cost(th):
+        w = np.einsum("ij,nj->ni", _rz(np.array(th)), L)
+        d = X - _centres(w, X, wgt)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return float(np.sum((1.0 - np.einsum("ni,ni->n", w, d)) * wgt))
+
+    h = np.radians(yaw_step_deg / 100.0)
+    theta = float(
+        minimize_scalar(cost, bounds=(theta - h, theta + h), method="bounded",
+                        options={"xatol": 1e-10}).x
+    )  # fmt: skip
+    w = np.einsum("ij,nj->ni", _rz(np.array(theta)), L)
+    t = _centres(w, X, wgt)
+    inl = _inliers(w, X, t, threshold_rad)
+    num = int(inl.sum())
+    far = np.abs(np.angle(np.exp(1j * (thetas - theta)))) >= np.radians(ambiguity_separation_deg)
+    runner = int(best_per_theta[far].max()) if far.any() else 0
+    if num < min_inliers or runner >= ambiguity_ratio * num:
+        return None
+    return Resection(float(np.angle(np.exp(1j * theta))), t, inl, num, runner)

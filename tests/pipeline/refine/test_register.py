@@ -1,0 +1,112 @@
+"""Tests of the refinement's registration of cameras the SO(2) stage left out
+(pipeline/stages/refine.py ``_resect_left_out`` and ``_refine_with_registered``)."""
+
+import numpy as np
+
+from pipeline.refine.network import RefineOptions, refine_component
+from pipeline.refine.tracks import PairMatches, build_tracks
+from pipeline.stages.refine import _refine_with_registered, _resect_left_out
+from synth.bundle_scene import scene
+
+
+class _Store:
+    def __init__(self, matches):
+        self.matches = matches
+
+    def get_matches(self, key):
+        return self.matches.get(key)
+
+
+def _network(seed, left_out):
+    problem, truth, K1 = scene(seed=seed, noise_px=0.3, n_side=3, n_points=600)
+    N = len(truth.yaw_rad)
+    K = np.repeat(K1[None], N, 0)
+    # Keypoints: each camera's observations in order; matches: pairs seeing one point.
+    kp_of = {}
+    pts = []
+    for i in range(N):
+        s = np.flatnonzero(problem.obs_camera == i)
+        pts.append(problem.obs_px[s])
+        kp_of[i] = dict(zip(problem.obs_point[s].tolist(), range(len(s)), strict=True))
+    matches, mk, pm = {}, {}, []
+    for a in range(N):
+        for b in range(a + 1, N):
+            common = sorted(set(kp_of[a]) & set(kp_of[b]))
+            if len(common) < 10:
+                continue
+            m = np.array([[kp_of[a][p], kp_of[b][p]] for p in common], np.int64)
+            matches[f"{a}-{b}"] = m
+            mk[(a, b)] = f"{a}-{b}"
+            if left_out not in (a, b):
+                pm.append(PairMatches(a, b, m[:, 0], m[:, 1]))
+    num_kp = np.array([len(p) for p in pts])
+    return problem, truth, K, pts, matches, mk, pm, num_kp
+
+
+def test_a_left_out_camera_is_registered_with_its_true_yaw():
+    c = 4  # the middle camera of the 3 x 3 grid: the SO(2) stage "left it out"
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, c)
+    N = len(K)
+    G, yaw_true = problem.G, truth.yaw_rad - truth.yaw_rad[0]
+    members = np.ones(N, bool)
+    members[c] = False
+    tracks = build_tracks(pm, num_kp)
+    obs_px = np.concatenate([pts[i][tracks.keypoint[tracks.camera == i]] for i in range(N)])
+    order = np.concatenate([np.flatnonzero(tracks.camera == i) for i in range(N)])
+    px = np.zeros((tracks.num_observations, 2))
+    px[order] = obs_px
+    opts = RefineOptions(max_iterations=30)
+    start = np.where(members, yaw_true, np.nan)
+    r = refine_component(
+        K, G, np.zeros(N), np.full(N, np.nan), start, members, 0,
+        tracks.camera, tracks.track, tracks.keypoint, px, opts,
+    )  # fmt: skip
+    assert r.accepted, r.reason
+
+    def upts(i):
+        return pts[i]
+
+    cand = ~members
+    new_pm, res, notes = _resect_left_out(
+        _Store(matches), mk, upts, num_kp, K, G, members, cand, r, opts
+    )
+    assert set(res) == {c} and not notes
+    # The resected pose alone is in the truth's basin (0.3 px noise: hundredths of a deg).
+    assert np.degrees(abs(np.angle(np.exp(1j * (res[c].yaw_rad - yaw_true[c]))))) < 0.1
+    r2, members2 = _refine_with_registered(
+        K, G, np.zeros(N), np.full(N, np.nan), members, 0, r, res, pm + new_pm, num_kp, upts,
+        opts,
+    )  # fmt: skip
+    assert r2.accepted, r2.reason
+    assert members2.all() and r2.yaw_refined[c]
+    err = np.degrees(np.angle(np.exp(1j * (r2.yaw_rad - yaw_true))))
+    assert np.abs(err).max() < 0.05, err
+    assert r2.yaw_sigma_rad[c] > 0 and abs(err[c]) < 5 * np.degrees(r2.yaw_sigma_rad[c]) + 0.005
+
+
+def test_a_camera_without_matches_to_the_points_is_not_registered():
+    c = 4
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(6, c)
+    N = len(K)
+    members = np.ones(N, bool)
+    members[c] = False
+    tracks = build_tracks(pm, num_kp)
+    px = np.zeros((tracks.num_observations, 2))
+    for i in range(N):
+        s = tracks.camera == i
+        px[s] = pts[i][tracks.keypoint[s]]
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    r = refine_component(
+        K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
+        members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
+    )  # fmt: skip
+    # Its matches scrambled: keypoints paired with the wrong points, no pose agrees.
+    rng = np.random.default_rng(0)
+    bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) if "4" in k.split("-") else m
+           for k, m in matches.items()}  # fmt: skip
+    new_pm, res, notes = _resect_left_out(
+        _Store(bad), mk, lambda i: pts[i], num_kp, K, problem.G, members, ~members, r,
+        RefineOptions(),
+    )  # fmt: skip
+    assert not res and not new_pm
+    assert len(notes) == 1 and "not registered" in notes[0], notes

@@ -40,6 +40,7 @@ from pipeline.config import FeaturesConfig, to_mapping
 from pipeline.errors import ConfigError, InputError
 
 __all__ = [
+    "FEATURES_CODE_VERSION",
     "ImageFeatures",
     "LoadedImage",
     "descriptor_norm",
@@ -51,6 +52,10 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+#: Part of the features' store key: bumped when what a stored row holds changes (2: the
+#: keypoint sizes added), so rows written before miss and are recomputed, never misread.
+FEATURES_CODE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,11 @@ class ImageFeatures:
         ``"sift"``, ``"orb"`` or ``"akaze"``; decides the descriptor distance.
     width_px, height_px : int
         Size of the image the keypoints come from.
+    sizes_px : (N,) float64
+        OpenCV ``KeyPoint.size`` of each keypoint: the diameter of its neighbourhood in
+        the recorded image, px, proportional to the scale it was detected at (SIFT: its
+        octave and layer; ORB: its pyramid level; AKAZE: its nonlinear scale). NaN
+        where unknown; not given: all NaN.
     """
 
     keypoints_px: np.ndarray
@@ -94,6 +104,7 @@ class ImageFeatures:
     detector: str
     width_px: int
     height_px: int
+    sizes_px: np.ndarray | None = None
 
     def __post_init__(self):
         k = np.asarray(self.keypoints_px)
@@ -102,6 +113,12 @@ class ImageFeatures:
             raise ValueError(f"keypoints_px must have shape (N, 2), got {k.shape}")
         if d.ndim != 2 or d.shape[0] != k.shape[0]:
             raise ValueError(f"descriptors must have shape ({k.shape[0]}, D), got {d.shape}")
+        if self.sizes_px is None:
+            object.__setattr__(self, "sizes_px", np.full(k.shape[0], np.nan))
+        s = np.asarray(self.sizes_px, dtype=np.float64)
+        if s.shape != (k.shape[0],):
+            raise ValueError(f"sizes_px must have shape ({k.shape[0]},), got {s.shape}")
+        object.__setattr__(self, "sizes_px", s)
 
     @property
     def num_keypoints(self) -> int:
@@ -211,8 +228,9 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
     -------
     ImageFeatures
         Keypoints sorted by decreasing response, at most ``config.max_features``
-        (when positive). For SIFT with ``root_sift`` the descriptors are RootSIFT [2]_:
-        L1-normalised, then square-rooted, so that L2 distance compares Hellinger kernels.
+        (when positive), with their sizes (``KeyPoint.size``). For SIFT with
+        ``root_sift`` the descriptors are RootSIFT [2]_: L1-normalised, then
+        square-rooted, so that L2 distance compares Hellinger kernels.
 
     Examples
     --------
@@ -221,6 +239,8 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
     >>> f = detect_features(img, FeaturesConfig(max_features=50))
     >>> f.keypoints_px.shape[1], f.descriptors.shape[1], f.num_keypoints <= 50
     (2, 128, True)
+    >>> bool(np.all(f.sizes_px > 0))
+    True
     """
     gray = np.asarray(gray)
     if gray.ndim != 2 or gray.dtype != np.uint8:
@@ -231,17 +251,20 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
     dim = {"sift": 128, "orb": 32, "akaze": 61}[config.detector]
     dtype = np.float32 if config.detector == "sift" else np.uint8
     if desc is None or len(kps) == 0:
-        return ImageFeatures(np.zeros((0, 2)), np.zeros((0, dim), dtype), config.detector, w, h)
+        return ImageFeatures(
+            np.zeros((0, 2)), np.zeros((0, dim), dtype), config.detector, w, h, np.zeros(0)
+        )
     response = np.array([k.response for k in kps])
     order = np.argsort(-response, kind="stable")
     if config.max_features > 0:
         order = order[: config.max_features]
     pts = np.array([kps[i].pt for i in order], dtype=np.float64).reshape(-1, 2)
+    sizes = np.array([kps[i].size for i in order], dtype=np.float64)
     desc = np.ascontiguousarray(desc[order])
     if config.detector == "sift" and config.root_sift:
         desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
         desc = np.sqrt(desc).astype(np.float32)
-    return ImageFeatures(pts, desc.astype(dtype, copy=False), config.detector, w, h)
+    return ImageFeatures(pts, desc.astype(dtype, copy=False), config.detector, w, h, sizes)
 
 
 def undistort_points(

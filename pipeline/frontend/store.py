@@ -4,8 +4,9 @@ One file (``OUT/camnet.sqlite``) holds three tables: ``features`` (per image),
 ``matches`` (per image pair) and ``two_view`` (per pair and geometry setting). Every
 row is keyed by a SHA-256 of what determines it:
 
-- features: the image file's content hash and the ``features`` config section
-  (``pipeline.frontend.features.feature_settings``: all of it but the thread count);
+- features: the image file's content hash, the ``features`` config section
+  (``pipeline.frontend.features.feature_settings``: all of it but the thread count) and
+  ``FEATURES_CODE_VERSION``;
 - matches: the two feature keys (in order) and ``pipeline.frontend.matching.match_settings``
   (ratio, mutual check, matcher and the matching code's version; the other ``matching``
   settings choose or filter pairs and do not change a pair's matches);
@@ -22,6 +23,14 @@ the last commits may be lost, never the database's consistency, and a rerun reco
 them. (``FULL`` would fsync every row: 7.5 ms each here, seconds per run.)
 
 Arrays are stored as ``.npy`` bytes (dtype and shape preserved exactly).
+
+Keypoint sizes (``ImageFeatures.sizes_px``, column ``sizes``) came with
+``FEATURES_CODE_VERSION`` 2. A store written before has no such column: it is added
+when the store is opened (``ALTER TABLE``, NULL in the old rows). The old rows are keyed
+under version 1 and are never read by the new keys, so their images' features are
+recomputed (with sizes) on the next run; a row without sizes under a current key
+(written by an older program into a newer store) is a miss too, recomputed, never read
+with unknown sizes.
 """
 
 from __future__ import annotations
@@ -55,7 +64,8 @@ CREATE TABLE IF NOT EXISTS features (
     height_px INTEGER NOT NULL,
     keypoints BLOB NOT NULL,
     descriptors BLOB NOT NULL,
-    seconds REAL NOT NULL
+    seconds REAL NOT NULL,
+    sizes BLOB
 );
 CREATE TABLE IF NOT EXISTS matches (
     key TEXT PRIMARY KEY,
@@ -157,6 +167,7 @@ class Store:
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=NORMAL")
             self._conn.executescript(_SCHEMA)
+            self._add_sizes_column()
             check = self._conn.execute("PRAGMA quick_check").fetchone()[0]
         except sqlite3.DatabaseError as exc:
             raise InputError(
@@ -169,6 +180,12 @@ class Store:
             )
         self.hits = 0
         self.misses = 0
+
+    def _add_sizes_column(self) -> None:
+        """Give a store written before the keypoint sizes their column (module docstring)."""
+        cols = [r[1] for r in self._conn.execute("PRAGMA table_info(features)")]
+        if "sizes" not in cols:
+            self._conn.execute("ALTER TABLE features ADD COLUMN sizes BLOB")
 
     # -- lifecycle --------------------------------------------------------------
 
@@ -232,7 +249,9 @@ class Store:
     def put_features(self, key: str, image_sha256: str, f: ImageFeatures, seconds: float):
         """Store the features of one image (one transaction)."""
         self._put(
-            "INSERT OR REPLACE INTO features VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT OR REPLACE INTO features (key, image_sha256, detector, width_px, "
+            "height_px, keypoints, descriptors, seconds, sizes) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (
                 key,
                 image_sha256,
@@ -242,17 +261,25 @@ class Store:
                 _to_npy(np.asarray(f.keypoints_px, np.float64)),
                 _to_npy(np.asarray(f.descriptors)),
                 float(seconds),
+                _to_npy(np.asarray(f.sizes_px, np.float64)),
             ),
         )
 
     def get_features(self, key: str) -> ImageFeatures | None:
-        """The features stored under ``key``, or None."""
+        """The features stored under ``key``, or None (also for a row without sizes)."""
         row = self._get(
-            "SELECT detector, width_px, height_px, keypoints, descriptors "
+            "SELECT detector, width_px, height_px, keypoints, descriptors, sizes "
             "FROM features WHERE key = ?",
             key,
         )
         if row is None:
+            return None
+        if row[5] is None:
+            logger.info(
+                "%s: features row %s... has no keypoint sizes; recomputing it", self.path, key[:12]
+            )
+            self.hits -= 1
+            self.misses += 1
             return None
         return self._decoded(
             "features",
@@ -263,6 +290,7 @@ class Store:
                 detector=row[0],
                 width_px=int(row[1]),
                 height_px=int(row[2]),
+                sizes_px=_from_npy(row[5]),
             ),
         )
 

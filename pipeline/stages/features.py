@@ -14,6 +14,7 @@ from pipeline.errors import InputError
 from pipeline.frontend.duplicates import find_duplicates, thumbnail
 from pipeline.frontend.executor import Executor, LocalExecutor
 from pipeline.frontend.features import (
+    FEATURES_CODE_VERSION,
     ImageFeatures,
     detect_features,
     feature_settings,
@@ -138,7 +139,12 @@ def run_features(
                     bar.update(1)
                     continue
                 thumbs[i] = thumbnail(img.gray)
-                key = settings_key("features", image=img.sha256, features=feature_settings(fcfg))
+                key = settings_key(
+                    "features",
+                    image=img.sha256,
+                    features=feature_settings(fcfg),
+                    code=FEATURES_CODE_VERSION,
+                )
                 entry.update(sha256=img.sha256, features_key=key)
                 feats = store.get_features(key)
                 if feats is None:

@@ -87,9 +87,47 @@ def test_max_features_caps_strongest_first(room_image):
     assert g.num_keypoints > f.num_keypoints
 
 
+def test_keypoint_sizes_grow_with_the_blob_scale():
+    # KeyPoint.size is proportional to the detection scale: Gaussian blobs of sigma 1.5,
+    # 3 and 6 px give sizes in one ratio to sigma (measured 1.72, 1.76, 1.77).
+    c = np.array([100.3, 60.7])
+    ratios = []
+    for sigma in (1.5, 3.0, 6.0):
+        f = detect_features(blobs([c], shape=(160, 220), sigma_px=sigma), FeaturesConfig())
+        i = np.argmin(np.linalg.norm(f.keypoints_px - c, axis=1))
+        ratios.append(f.sizes_px[i] / sigma)
+    assert 1.4 < min(ratios) and max(ratios) < 2.2, ratios
+    assert max(ratios) / min(ratios) < 1.1, ratios
+
+
+@pytest.mark.parametrize("detector", ["sift", "orb", "akaze"])
+def test_sizes_are_opencvs_in_keypoint_order(room_image, detector):
+    from pipeline.frontend.features import make_detector
+
+    cfg = FeaturesConfig(detector=detector)
+    f = detect_features(room_image, cfg)
+    assert f.sizes_px.shape == (f.num_keypoints,) and f.sizes_px.dtype == np.float64
+    assert np.all(np.isfinite(f.sizes_px) & (f.sizes_px > 0))
+    kps, _ = make_detector(cfg).detectAndCompute(room_image, None)
+    sizes_at: dict = {}  # ORB may put keypoints of two pyramid levels at one position
+    for kp in kps:
+        sizes_at.setdefault(kp.pt, []).append(np.float32(kp.size))
+    for pt, size in zip(f.keypoints_px[:50], f.sizes_px[:50], strict=True):
+        assert np.float32(size) in sizes_at[tuple(pt)]
+    assert len(np.unique(f.sizes_px)) > 3  # several scales, not one constant
+
+
+def test_features_without_sizes_hold_nan_and_bad_sizes_are_refused():
+    f = ImageFeatures(np.zeros((3, 2)), np.zeros((3, 8), np.uint8), "orb", 4, 4)
+    assert f.sizes_px.shape == (3,) and np.isnan(f.sizes_px).all()
+    with pytest.raises(ValueError, match=r"sizes_px must have shape \(3,\)"):
+        ImageFeatures(np.zeros((3, 2)), np.zeros((3, 8), np.uint8), "orb", 4, 4, np.ones(2))
+
+
 def test_blank_image_gives_no_features():
     f = detect_features(np.full((60, 80), 128, np.uint8), FeaturesConfig())
     assert f.num_keypoints == 0 and f.descriptors.shape == (0, 128)
+    assert f.sizes_px.shape == (0,)
 
 
 def test_bad_inputs():

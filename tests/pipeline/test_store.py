@@ -31,7 +31,7 @@ def feats(n: int, detector: str = "sift") -> ImageFeatures:
         d = rng.random((n, 128)).astype(np.float32)
     else:
         d = rng.integers(0, 256, (n, 32), dtype=np.uint8)
-    return ImageFeatures(rng.random((n, 2)) * 100, d, detector, 100, 80)
+    return ImageFeatures(rng.random((n, 2)) * 100, d, detector, 100, 80, rng.uniform(2, 40, n))
 
 
 def test_round_trips_keep_dtype_and_values(tmp_path):
@@ -44,6 +44,8 @@ def test_round_trips_keep_dtype_and_values(tmp_path):
             assert g.descriptors.dtype == f.descriptors.dtype
             np.testing.assert_array_equal(g.descriptors, f.descriptors)
             np.testing.assert_array_equal(g.keypoints_px, f.keypoints_px)
+            assert g.sizes_px.dtype == np.float64
+            np.testing.assert_array_equal(g.sizes_px, f.sizes_px)
         m = np.array([[0, 3], [2, 1]], np.int32)
         s.put_matches("m", m, 0.2)
         np.testing.assert_array_equal(s.get_matches("m"), m)
@@ -70,6 +72,56 @@ def test_settings_key_depends_on_every_setting():
     # Arrays (K, G) key by value.
     assert settings_key("t", K=np.eye(3)) == settings_key("t", K=np.eye(3).tolist())
     assert settings_key("t", K=np.eye(3)) != settings_key("t", K=np.eye(3) * (1 + 1e-12))
+
+
+#: The features table as stores before FEATURES_CODE_VERSION 2 wrote it (no sizes).
+_OLD_FEATURES_TABLE = """
+CREATE TABLE features (
+    key TEXT PRIMARY KEY, image_sha256 TEXT NOT NULL, detector TEXT NOT NULL,
+    width_px INTEGER NOT NULL, height_px INTEGER NOT NULL, keypoints BLOB NOT NULL,
+    descriptors BLOB NOT NULL, seconds REAL NOT NULL
+);
+"""
+
+
+def test_a_store_without_sizes_is_migrated_and_its_rows_recomputed(tmp_path):
+    from pipeline.frontend.store import _to_npy
+
+    p = tmp_path / "camnet.sqlite"
+    con = sqlite3.connect(p)
+    con.executescript(_OLD_FEATURES_TABLE)
+    f = feats(5)
+    row = ("old", "abc", "sift", 100, 80, _to_npy(f.keypoints_px), _to_npy(f.descriptors), 0.1)
+    con.execute("INSERT INTO features VALUES (?, ?, ?, ?, ?, ?, ?, ?)", row)
+    con.commit()
+    con.close()
+    with Store(p) as s:
+        # The old row is kept but never read: a miss, so its features are recomputed.
+        assert s.count("features") == 1
+        assert s.get_features("old") is None and (s.hits, s.misses) == (0, 1)
+        s.put_features("old", "abc", f, 0.2)  # the recomputation replaces it, with sizes
+        g = s.get_features("old")
+        np.testing.assert_array_equal(g.sizes_px, f.sizes_px)
+        assert s.count("features") == 1
+
+
+def test_features_key_carries_the_code_version(tmp_path, room):
+    from pipeline.frontend.features import FEATURES_CODE_VERSION, feature_settings
+
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+    cam = wd.load_json("features")["cameras"][0]
+    settings = feature_settings(FeaturesConfig())
+    assert FEATURES_CODE_VERSION == 2
+    assert cam["features_key"] == settings_key(
+        "features", image=cam["sha256"], features=settings, code=FEATURES_CODE_VERSION
+    )
+    # What the stage keyed before the sizes (no code version): a different key, so a
+    # store written then misses and is recomputed.
+    assert cam["features_key"] != settings_key("features", image=cam["sha256"], features=settings)
+    with Store(wd.store_path) as s:
+        f = s.get_features(cam["features_key"])
+    assert np.all(np.isfinite(f.sizes_px) & (f.sizes_px > 0))
 
 
 def test_corrupt_store_is_refused_with_advice(tmp_path):

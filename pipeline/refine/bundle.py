@@ -10,6 +10,44 @@ camera ``i`` projects to ``p = R_i^T (X_j - c_i)``, ``u = fx p_x / p_z + cx``,
 ``v = fy p_y / p_z + cy`` (OpenCV pixels, on undistorted keypoints); the residual is
 ``(u, v) - observed``, pixels.
 
+Per-observation noise (``BundleProblem.obs_sigma``): observation ``o`` may carry a sigma
+factor ``s_o`` (its pixel noise relative to the others', e.g. from its keypoint's scale,
+``pipeline.refine.network``). The solver then works on the whitened residuals ``r_o /
+s_o`` (``whitened_residuals``; ``jacobian`` is theirs): the Huber threshold, the cost,
+the gravity prior's ``pixel_sigma_px`` and the covariance's residual variance are all in
+whitened units, pixels of an observation with ``s_o = 1``. ``residuals`` stays in true
+pixels. Without it every ``s_o`` is 1 and the two coincide.
+
+Keypoint scale as that sigma (``refine.observation_sigma = "scale"``: ``s_o = (size_o /
+median size)^p``, ``size`` the OpenCV ``KeyPoint.size``), measured on the same front-end
+output (features, matches, two-view, estimate from the store; the refine stage alone
+rerun; benchmarks/results/refine/observation_sigma.md has the commands and the tables):
+the residuals do grow with the size, roughly as a floor plus a proportional part (robust
+sigma per size decile at the uniform solution: grid_5x5 0.10 px at size 1.9 px, 0.32 at
+10.4; fountain-P11 0.066 -> 0.29; Herz-Jesu 0.072 -> 0.40; squirrel36 a floor of 0.30 px
+up to size 7, 0.56 at 17.9). Offset-aligned yaw RMS / max (deg), the refine stage's CPU
+seconds and the refined solution's reprojection RMS (true px), one run each:
+
+    set            uniform           scale, p = 0.5    scale, p = 1      CPU s         RMS px
+    grid_5x5       0.0067 / 0.0171   0.0048 / 0.0121   0.0041 / 0.0084   6.3 6.5 6.6   .40 .42 .48
+    grid_3x3       0.0055 / 0.0109   0.0042 / 0.0072   0.0040 / 0.0053   2.3 2.5 2.2   .35 .38 .43
+    fountain-P11   0.0211 / 0.0359   0.0222 / 0.0373   0.0226 / 0.0379   6.9 9.2 7.6   .34 .34 .35
+    Herz-Jesu-P8   0.0086 / 0.0130   0.0072 / 0.0094   0.0080 / 0.0140   3.1 4.3 4.4   .44 .43 .44
+    squirrel36     0.2100 / 0.4640   0.2189 / 0.4964   0.2251 / 0.5048   6.3 5.7 7.2   .70 .71 .72
+
+No rule is better or equal on every set, so the default stays ``"uniform"``: the weights
+win clearly where the pixel noise is the error (the rendered grids, whose truth is exact;
+the synthetic test in tests/pipeline/refine/test_bundle.py, noise proportional to a known
+scale: 0.016 against 0.037 deg) and lose on fountain-P11 and squirrel36, whose errors are
+systematic (fountain's 0.021 deg is 5 of its stated 0.0045 deg sigmas). Every change is
+within the uniform solution's own noise (diagonal chi2 of the yaw change 1.0-15.9 on 7-35
+free yaws). With the gravity held (``gravity_prior = "given"``) squirrel36 gains too
+(0.2402 -> 0.2243 at p = 1) and fountain still loses (0.0244 -> 0.0260); a floor (``s =
+max(size, median)``, ``hypot(size, median)``) or a floor and slope fitted to the uniform
+solution's residuals each lose on fountain and squirrel36 as well. ``p = 0.5`` is the
+option's default: of the two, better on all three real sets, and squirrel36's max stays
+below 0.5 deg.
+
 Gauge (5 degrees of freedom: translation 3, rotation about z 1, scale 1; tilt is fixed by
 gravity): the anchor's yaw and position are held at their starting values, and one
 coordinate (``BundleGauge.scale_axis``) of one other camera (``scale_camera``) is held
@@ -53,6 +91,7 @@ __all__ = [
     "robust_cost",
     "scatter_add",
     "solve_bundle",
+    "whitened_residuals",
     "world_from_cam",
 ]
 
@@ -95,6 +134,9 @@ class BundleProblem:
         Camera and point of each observation.
     obs_px : (n, 2) float64
         Observed undistorted pixel ``(u, v)``.
+    obs_sigma : (n,) float64 or None
+        Sigma factor of each observation (> 0): its residual is whitened to ``r / s_o``
+        (module docstring, "Per-observation noise"). None: 1 for all.
     """
 
     K: np.ndarray
@@ -103,6 +145,18 @@ class BundleProblem:
     obs_camera: np.ndarray
     obs_point: np.ndarray
     obs_px: np.ndarray
+    obs_sigma: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.obs_sigma is not None:
+            s = np.asarray(self.obs_sigma, dtype=np.float64)
+            if s.shape != (len(self.obs_camera),):
+                raise ValueError(
+                    f"obs_sigma must have shape ({len(self.obs_camera)},), got {s.shape}"
+                )
+            if not np.all(np.isfinite(s) & (s > 0)):
+                raise ValueError("obs_sigma must be finite and > 0 for every observation")
+            object.__setattr__(self, "obs_sigma", s)
 
     @property
     def num_cameras(self) -> int:
@@ -185,7 +239,8 @@ class BundleResult:
     ----------
     state : BundleState
     initial_cost, cost : float
-        Robust cost ``sum rho(|r_o|^2) / 2`` (+ the prior) at the start and the end, px^2.
+        Robust cost ``sum rho(|r_o / s_o|^2) / 2`` (+ the prior) at the start and the end,
+        px^2 (whitened: module docstring).
     iterations : int
     converged : bool
     yaw_sigma_rad : (N,) float64
@@ -264,10 +319,16 @@ def residuals(problem: BundleProblem, state: BundleState) -> np.ndarray:
     return np.stack([u, v], -1) - problem.obs_px
 
 
+def whitened_residuals(problem: BundleProblem, state: BundleState) -> np.ndarray:
+    """``residuals / obs_sigma``, (n, 2): what the solver minimises (module docstring)."""
+    r = residuals(problem, state)
+    return r if problem.obs_sigma is None else r / problem.obs_sigma[:, None]
+
+
 def jacobian(
     problem: BundleProblem, state: BundleState, *, with_gravity: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Analytic Jacobian blocks of ``residuals``.
+    """Analytic Jacobian blocks of ``whitened_residuals`` (of ``residuals`` without sigmas).
 
     With ``M = R_cam_from_world``, ``p = M (X - c)`` and ``Rz^T`` commuting with the
     generator of z rotations, ``dp/dyaw = M (d_y, -d_x, 0)`` (``d = X - c``); the
@@ -308,6 +369,10 @@ def jacobian(
         # A = Jp M, so Jp v = A M^T v for any v in the optical frame.
         J_cam[:, :, 4] = np.einsum("nij,nkj,nk->ni", A, M, d_a)
         J_cam[:, :, 5] = np.einsum("nij,nkj,nk->ni", A, M, d_b)
+    if problem.obs_sigma is not None:
+        inv = (1.0 / problem.obs_sigma)[:, None, None]
+        J_cam *= inv
+        A *= inv
     return J_cam, A
 
 
@@ -348,18 +413,19 @@ def _prior(problem, state, options):
 
 
 def robust_cost(problem: BundleProblem, state: BundleState, options: BundleOptions) -> float:
-    """The cost ``solve_bundle`` minimises: ``sum rho(|r_o|^2) / 2`` plus the gravity prior, px^2."""
+    """The cost ``solve_bundle`` minimises: ``sum rho(|r_o / s_o|^2) / 2`` plus the gravity
+    prior, px^2 (whitened)."""
     return _cost(problem, state, options)
 
 
 def _cost(problem, state, options) -> float:
-    _, c = _robust_weights(residuals(problem, state), options.huber_px)
+    _, c = _robust_weights(whitened_residuals(problem, state), options.huber_px)
     return c + _prior(problem, state, options)[1]
 
 
 def _normal_equations(problem, state, options, free):
     """Camera Schur system of the reweighted Gauss-Newton step (points eliminated)."""
-    r = residuals(problem, state)
+    r = whitened_residuals(problem, state)
     w, _ = _robust_weights(r, options.huber_px)
     nc = free.shape[1]
     Jc, Jx = jacobian(problem, state, with_gravity=nc == CAM_PARAMS)
@@ -501,7 +567,7 @@ def _yaw_covariance(problem, state, options, free, rcs) -> np.ndarray:
     yaw_idx = np.flatnonzero(fr & (np.arange(fr.size) % nc == 0))
     if yaw_idx.size == 0:
         return out
-    r = residuals(problem, state)
+    r = whitened_residuals(problem, state)
     w, _ = _robust_weights(r, options.huber_px)
     dof = max(2 * len(r) - int(free.sum()) - 3 * len(state.points), 1)
     s2 = float(np.sum(w[:, None] * r**2)) / dof

@@ -88,6 +88,7 @@ from pipeline.refine.bundle import (
     residuals,
     robust_cost,
     solve_bundle,
+    whitened_residuals,
     world_from_cam,
 )
 from pipeline.refine.ground import GroundFit, fit_ground
@@ -487,7 +488,7 @@ def estimate_gravity_sigma(
     lam = float(np.clip(start_rad, GRAVITY_SIGMA_FLOOR_RAD, GRAVITY_SIGMA_CAP_RAD))
     converged = False
     red = 0.0
-    sig_p = robust_pixel_sigma(residuals(problem, state))
+    sig_p = robust_pixel_sigma(whitened_residuals(problem, state))
     rounds = 0
     for _ in range(max_iterations):
         rounds += 1
@@ -499,7 +500,7 @@ def estimate_gravity_sigma(
         free = h > 0
         red = float(np.sum((1.0 - k2[:, None] * h)[free]))
         q = float(np.sum(((state.gravity_rad / np.where(on, rel, 1.0)[:, None]) ** 2)[free]))
-        sig_p = robust_pixel_sigma(residuals(prob, state))
+        sig_p = robust_pixel_sigma(whitened_residuals(prob, state))
         if red <= 0 or not np.isfinite(q):
             break
         new = float(np.clip(np.sqrt(q / red), GRAVITY_SIGMA_FLOOR_RAD, GRAVITY_SIGMA_CAP_RAD))
@@ -566,14 +567,20 @@ def conventions_yaw(
     return theta, Q, np.einsum("ij,njk->nik", Q, R)
 
 
-def _reindex(keep, obs_cam, obs_pt, obs_kp, obs_px):
-    """Keep observations ``keep``; drop points left with fewer than 2; compact indices."""
+def _reindex(keep, obs_cam, obs_pt, obs_kp, obs_px, obs_sig):
+    """Keep observations ``keep``; drop points left with fewer than 2; compact indices.
+
+    ``obs_sig`` (sigma factors) may be None.
+    """
+    sig = np.ones(len(obs_cam)) if obs_sig is None else obs_sig
     obs_cam, obs_pt, obs_kp, obs_px = obs_cam[keep], obs_pt[keep], obs_kp[keep], obs_px[keep]
+    sig = sig[keep]
     cnt = np.bincount(obs_pt)
     ok = cnt[obs_pt] >= 2
     obs_cam, obs_pt, obs_kp, obs_px = obs_cam[ok], obs_pt[ok], obs_kp[ok], obs_px[ok]
+    sig = None if obs_sig is None else sig[ok]
     uniq, new = np.unique(obs_pt, return_inverse=True)
-    return obs_cam, new.astype(np.int64), obs_kp, obs_px, uniq
+    return obs_cam, new.astype(np.int64), obs_kp, obs_px, sig, uniq
 
 
 def refine_component(
@@ -590,6 +597,7 @@ def refine_component(
     obs_px: np.ndarray,
     options: RefineOptions = RefineOptions(),
     yaw_two_step_sigma_rad: np.ndarray | None = None,
+    obs_sigma: np.ndarray | None = None,
 ) -> ComponentRefinement:
     """Refine the yaws of one component and place its cameras (module docstring).
 
@@ -613,6 +621,14 @@ def refine_component(
     yaw_two_step_sigma_rad : (N,) float, optional
         Stated sigma of the two-step yaws (anchored, as the refined ones). Given, the
         refinement is kept only when its yaws are better determined (module docstring).
+    obs_sigma : (n,) float, optional
+        Relative pixel noise of each observation (e.g. its keypoint's size to a power,
+        ``pipeline.stages.refine``). Divided by its median over the component's
+        observations, it whitens the adjustment's residuals (``bundle``, "Per-observation
+        noise"): Huber, cost, covariance and the gravity prior in pixels of the median
+        observation; the reprojection RMS figures stay in true pixels. None, or a factor
+        that is not finite and positive for every observation of the component: equal
+        weights (with a note).
     """
     N = len(K)
     yaw0 = np.where(members, np.nan_to_num(yaw_two_step_rad), 0.0)
@@ -620,6 +636,20 @@ def refine_component(
     m = members[obs_camera]
     oc, ot, ok_, opx = obs_camera[m], obs_track[m], obs_keypoint[m], obs_px[m]
     empty = np.zeros(0, np.int64)
+    osg = None
+    weigh_notes = []
+    if obs_sigma is not None:
+        osg = np.asarray(obs_sigma, np.float64)[m]
+        if osg.size and np.all(np.isfinite(osg) & (osg > 0)):
+            osg = osg / np.median(osg)
+            lo, hi = np.percentile(osg, [5, 95])
+            weigh_notes.append(
+                f"observations weighted by their sigma factors (median 1, 5-95 % {lo:.2f}-"
+                f"{hi:.2f}): Huber, cost and covariance in px at the median observation"
+            )
+        else:
+            weigh_notes.append("observation sigmas unknown or not positive: equal weights")
+            osg = None
 
     def reject(reason, **kw):
         base = dict(
@@ -669,7 +699,7 @@ def refine_component(
             f"{int(good_t.sum())} tracks with a triangulation angle >= "
             f"{options.min_triangulation_angle_deg} deg < refine.min_tracks = {options.min_tracks}"
         )
-    oc, op, ok_, opx, _ = _reindex(keep, oc, tinv.astype(np.int64), ok_, opx)
+    oc, op, ok_, opx, osg, _ = _reindex(keep, oc, tinv.astype(np.int64), ok_, opx, osg)
     focal = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
     for _round in range(2):
         rays = np.einsum(
@@ -679,7 +709,7 @@ def refine_component(
             R, rays, oc, op, int(op.max()) + 1, anchor, focal_px=focal, scale_px=2.0
         )
         keep = (sol.depth > 0) & (sol.residual_px <= options.max_reprojection_px)
-        oc, op, ok_, opx, uniq = _reindex(keep, oc, op, ok_, opx)
+        oc, op, ok_, opx, osg, uniq = _reindex(keep, oc, op, ok_, opx, osg)
         X = sol.points[uniq]
         if len(uniq) < options.min_tracks:
             return reject(
@@ -693,7 +723,7 @@ def refine_component(
         for i in np.flatnonzero(members)
         if n_obs[i] < options.min_camera_observations and i != anchor
     ]
-    notes = []
+    notes = weigh_notes
     # Gauge: anchor yaw and position; one coordinate of the camera farthest from the anchor.
     dist = np.where(members & (n_obs > 0), np.linalg.norm(c - c[anchor], axis=1), -1.0)
     dist[anchor] = -1.0
@@ -708,6 +738,7 @@ def refine_component(
         obs_camera=oc,
         obs_point=op,
         obs_px=opx,
+        obs_sigma=osg,
     )
     bopt = BundleOptions(
         huber_px=options.huber_px,
@@ -722,12 +753,13 @@ def refine_component(
     # last 1.3 % of the cost on grid_5x5).
     bfix = dataclasses.replace(bopt, max_iterations=options.screening_iterations)
     r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
-    # Outliers under the two-step rotations, then the fixed-yaw cost on what remains.
+    # Outliers under the two-step rotations, then the fixed-yaw cost on what remains. In
+    # true px: the same observations are kept whatever the observation sigmas.
     res = np.linalg.norm(residuals(problem, r_fixed.state), axis=1)
     keep = res <= options.max_reprojection_px
     if not np.all(keep):
-        oc, op, ok_, opx, uniq = _reindex(keep, oc, op, ok_, opx)
-        problem = BundleProblem(K, G, problem.gravity_sigma_rad, oc, op, opx)
+        oc, op, ok_, opx, osg, uniq = _reindex(keep, oc, op, ok_, opx, osg)
+        problem = BundleProblem(K, G, problem.gravity_sigma_rad, oc, op, opx, osg)
         st = r_fixed.state
         state = BundleState(st.yaw_rad, st.position, st.gravity_rad, st.points[uniq])
         r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
@@ -833,7 +865,7 @@ def refine_component(
         # A tighter robust loss at the refined poses, on the residuals' own scale: the norm
         # of a 2D Gaussian residual is Rayleigh, median = sigma sqrt(2 ln 2); Huber at
         # k_hub sigma (never looser than refine.huber_px).
-        res = np.linalg.norm(residuals(problem, r_full.state), axis=1)
+        res = np.linalg.norm(whitened_residuals(problem, r_full.state), axis=1)
         sigma_px = float(np.median(res)) / np.sqrt(2.0 * np.log(2.0))
         hub = k_hub * sigma_px
         if options.huber_px > 0:

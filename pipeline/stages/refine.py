@@ -4,7 +4,9 @@ Reads the edges the estimate kept (``EstimateOutput.kept``), their matches (stor
 two-view poses (``TwoViewOutput``); the inliers of each pair are the matches within
 ``refine.inlier_threshold_px`` Sampson distance of its pose. Per component of the
 estimate, ``pipeline.refine.network.refine_component`` builds tracks, places the cameras
-and runs the gravity-constrained bundle adjustment. Writes ``OUT/refine.json``
+and runs the gravity-constrained bundle adjustment, each observation weighted by its
+keypoint's size when ``refine.observation_sigma = "scale"`` (``sizes_px`` of the
+features; ``pipeline.refine.bundle``, "Per-observation noise"). Writes ``OUT/refine.json``
 (:class:`~pipeline.stages.records.RefineOutput`: per camera the two-step and refined
 yaw, sigma, position; per component what was decided), ``OUT/colmap/`` (COLMAP text
 model of the largest refined component) and ``OUT/reports/refine.json``. Resumable:
@@ -56,7 +58,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 11
+_CODE_VERSION = 12
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -202,6 +204,7 @@ def run_refine(
         s = tracks.camera == i
         obs_px[s] = pts(int(i))[tracks.keypoint[s]]
     raw_kp = [None if f is None else f.keypoints_px for f in feats]
+    obs_sigma = _observation_sigma(tracks, feats, config)
     K = np.stack([c.K for c in cams.cameras])
     G = np.stack([c.R_level_from_cam for c in cams.cameras])
     gsig = np.array([c.gravity_sigma_rad for c in cams.cameras])
@@ -231,7 +234,7 @@ def run_refine(
             (c_id, refine_component(
                 K, G, gsig, hm, yaw_ts, comp_of == c_id, int(net.component_anchor[c_id]),
                 tracks.camera, tracks.track, tracks.keypoint, obs_px, opts,
-                None if std is None else np.asarray(std, np.float64),
+                None if std is None else np.asarray(std, np.float64), obs_sigma,
             ))
             for c_id in range(net.num_components)
             if np.count_nonzero(comp_of == c_id) >= 2
@@ -252,6 +255,7 @@ def run_refine(
                 r2, members2 = _refine_with_registered(
                     K, G, gsig, hm, comp_of == c_big, int(net.component_anchor[c_big]),
                     r_big, res, pm + new_pm, num_kp, pts, opts,
+                    lambda t: _observation_sigma(t, feats, config),
                 )  # fmt: skip
                 if r2.accepted:
                     registered = members2 & ~(comp_of == c_big)
@@ -394,6 +398,7 @@ def run_refine(
         t0,
         {
             "method": config.method,
+            "observation_sigma": config.observation_sigma,
             "num_refined": n_ref,
             "num_tracks": int(tracks.num_tracks),
             "components": [
@@ -491,8 +496,29 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
     return new_pm, res, notes
 
 
-def _refine_with_registered(K, G, gsig, hm, members, anchor, r, res, pm, num_kp, pts, opts):
-    """The component refined again with the resected cameras (their poses as the start)."""
+def _observation_sigma(tracks, feats, config: RefineConfig) -> np.ndarray | None:
+    """Sigma factor of each track observation: its keypoint's size to the power (``"scale"``).
+
+    None for ``"uniform"``. ``refine_component`` divides by the median (px at the median
+    keypoint).
+    """
+    if config.observation_sigma != "scale":
+        return None
+    size = np.zeros(tracks.num_observations)
+    for i in np.unique(tracks.camera):
+        s = tracks.camera == i
+        size[s] = feats[int(i)].sizes_px[tracks.keypoint[s]]
+    return size**config.observation_sigma_power
+
+
+def _refine_with_registered(
+    K, G, gsig, hm, members, anchor, r, res, pm, num_kp, pts, opts, sigma_of=None
+):
+    """The component refined again with the resected cameras (their poses as the start).
+
+    ``sigma_of(tracks)``: the observations' sigma factors (``_observation_sigma``; None:
+    equal weights).
+    """
     tracks = build_tracks(pm, num_kp)
     obs_px = np.zeros((tracks.num_observations, 2))
     for i in np.unique(tracks.camera):
@@ -510,6 +536,7 @@ def _refine_with_registered(K, G, gsig, hm, members, anchor, r, res, pm, num_kp,
     r2 = refine_component(
         K, G, gsig, hm, start, members2, anchor,
         tracks.camera, tracks.track, tracks.keypoint, obs_px, opts, sig,
+        None if sigma_of is None else sigma_of(tracks),
     )  # fmt: skip
     return r2, members2
 

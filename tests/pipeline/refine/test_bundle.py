@@ -1,6 +1,9 @@
 """Tests of pipeline/refine/bundle.py, after PoseLib's solver tests: zero residual at the
 truth, the analytic Jacobian against central differences, convergence from a perturbed
-start, and the gauge (anchor yaw and position, one coordinate of a second camera) held."""
+start, and the gauge (anchor yaw and position, one coordinate of a second camera) held;
+and the per-observation sigmas (whitened residuals)."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -8,10 +11,12 @@ import pytest
 from pipeline.refine.bundle import (
     BundleGauge,
     BundleOptions,
+    BundleProblem,
     BundleState,
     jacobian,
     residuals,
     solve_bundle,
+    whitened_residuals,
     world_from_cam,
 )
 from synth.bundle_scene import scene
@@ -41,9 +46,14 @@ def test_zero_residual_at_the_truth():
     assert np.abs(residuals(problem, truth)).max() < 1e-9
 
 
+@pytest.mark.parametrize("sigmas", [False, True])
 @pytest.mark.parametrize("gravity", [0.0, 0.02])
-def test_analytic_jacobian_matches_central_differences(gravity):
+def test_analytic_jacobian_matches_central_differences(gravity, sigmas):
     problem, truth, _ = scene(seed=1)
+    if sigmas:  # unequal per-observation sigmas: the Jacobian of the whitened residuals
+        s = np.random.default_rng(5).uniform(0.3, 6.0, len(problem.obs_camera))
+        problem = dataclasses.replace(problem, obs_sigma=s)
+    residuals = whitened_residuals
     st = BundleState(truth.yaw_rad, truth.position, truth.gravity_rad + gravity, truth.points)
     Jc, Jx = jacobian(problem, st)
     h = 1e-6
@@ -74,6 +84,22 @@ def test_analytic_jacobian_matches_central_differences(gravity):
         rm = residuals(problem, BundleState(st.yaw_rad, st.position, st.gravity_rad, X))
         fd = (rp - rm) / (2 * h)
         assert np.abs(fd[sel] - Jx[sel, :, k]).max() < 1e-5 * max(1.0, np.abs(fd[sel]).max())
+    if sigmas:  # and it is the plain Jacobian divided by each observation's sigma
+        plain = dataclasses.replace(problem, obs_sigma=None)
+        Jc0, Jx0 = jacobian(plain, st)
+        np.testing.assert_allclose(Jc * problem.obs_sigma[:, None, None], Jc0, rtol=1e-12)
+        np.testing.assert_allclose(Jx * problem.obs_sigma[:, None, None], Jx0, rtol=1e-12)
+        assert np.abs(Jc - Jc0).max() > 1.0
+
+
+def test_obs_sigma_is_checked():
+    problem, _, _ = scene(seed=0)
+    n = len(problem.obs_camera)
+    with pytest.raises(ValueError, match=rf"obs_sigma must have shape \({n},\)"):
+        dataclasses.replace(problem, obs_sigma=np.ones(n - 1))
+    with pytest.raises(ValueError, match="finite and > 0"):
+        dataclasses.replace(problem, obs_sigma=np.r_[0.0, np.ones(n - 1)])
+    assert isinstance(dataclasses.replace(problem, obs_sigma=np.ones(n)), BundleProblem)
 
 
 def test_converges_from_a_perturbed_start_and_holds_the_gauge():
@@ -119,3 +145,43 @@ def test_gravity_is_refined_under_its_prior():
     res = solve_bundle(problem, st, gauge, BundleOptions(huber_px=0.0))
     assert np.abs(res.state.gravity_rad).max() < np.radians(0.01)
     assert np.abs(res.state.yaw_rad - truth.yaw_rad).max() < np.radians(0.01)
+
+
+def _scale_noise_scene(seed, sigma0_px=0.15):
+    """The scene with noise proportional to a known per-observation scale, SIFT-like:
+    octaves 1, 2, 4, 8 (halving counts), a log-uniform spread within each."""
+    problem, truth, _ = scene(seed=seed, n_points=300)
+    rng = np.random.default_rng(1000 + seed)
+    n = len(problem.obs_camera)
+    octave = rng.choice(4, n, p=[0.53, 0.27, 0.13, 0.07])
+    scale = 2.0 ** (octave + rng.random(n))
+    noisy = problem.obs_px + sigma0_px * scale[:, None] * rng.standard_normal((n, 2))
+    return dataclasses.replace(problem, obs_px=noisy), truth, scale
+
+
+def test_scale_weighting_beats_uniform_and_its_sigma_is_calibrated():
+    """Noise sigma0 * scale_o: weighing by 1 / scale^2 is the Gauss-Markov estimator, so its
+    yaw error is lower than the uniform one's (summed over seeds, and in most seeds), and
+    its covariance (scaled by the whitened residuals' variance) states that error: the
+    std of z = error / sigma over 8 seeds x 8 free yaws is near 1 (sd of a 64-sample std
+    about 0.09; 0.7-1.4 allowed)."""
+    gauge = BundleGauge(0, 8, 0)
+    opt = BundleOptions(huber_px=0.0)
+    e_uni, e_sc, z, wins = [], [], [], 0
+    for seed in range(8):
+        problem, truth, scale = _scale_noise_scene(200 + seed)
+        uni = solve_bundle(problem, truth, gauge, opt)
+        sc = solve_bundle(dataclasses.replace(problem, obs_sigma=scale), truth, gauge, opt)
+        assert uni.converged and sc.converged
+        free = np.arange(1, len(truth.yaw_rad))
+        du = uni.state.yaw_rad[free] - truth.yaw_rad[free]
+        ds = sc.state.yaw_rad[free] - truth.yaw_rad[free]
+        e_uni.append(np.mean(du**2))
+        e_sc.append(np.mean(ds**2))
+        wins += e_sc[-1] < e_uni[-1]
+        z.extend(ds / sc.yaw_sigma_rad[free])
+    rms_uni, rms_sc = np.sqrt(np.mean(e_uni)), np.sqrt(np.mean(e_sc))
+    assert rms_sc < 0.8 * rms_uni, (rms_sc, rms_uni)
+    assert wins >= 6, wins
+    assert 0.7 < np.std(z) < 1.4, np.std(z)
+    assert np.all(np.isfinite(z))

@@ -296,3 +296,35 @@ def test_focal_scale_is_not_applied_when_the_intrinsics_are_right():
         _, e_fixed = _refine_focal(seed, 0.0, focal="fixed")
         assert abs(r.focal.scale - 1.0) < 0.005 and not r.focal.kept
         assert np.isclose(e_est, e_fixed, rtol=1e-6, atol=1e-9)
+
+
+def test_observation_sigmas_weigh_the_adjustment_and_rms_stays_in_true_px():
+    """Noise proportional to a per-observation scale: the weighted refinement is nearer
+    the truth than the uniform one, both report the reprojection RMS in true pixels (the
+    weighted one's is not the whitened one's), and unknown sigmas fall back to uniform."""
+    K, G, oc, ot, opx, truth = _inputs(seed=21)
+    N = len(K)
+    rng = np.random.default_rng(22)
+    scale = 2.0 ** (rng.choice(4, len(oc), p=[0.53, 0.27, 0.13, 0.07]) + rng.random(len(oc)))
+    opx = opx + 0.15 * scale[:, None] * rng.standard_normal(opx.shape)
+    yaw = truth.yaw_rad - truth.yaw_rad[0]
+    common = (K, G, np.zeros(N), np.full(N, np.nan), yaw, np.ones(N, bool), 0,
+              oc, ot, np.arange(len(oc)), opx, RefineOptions(max_iterations=30), None)  # fmt: skip
+    uni = refine_component(*common)
+    sc = refine_component(*common, 3.0 * scale)  # any common factor: divided by the median
+    assert uni.accepted and sc.accepted, (uni.reason, sc.reason)
+    assert any("weighted by their sigma factors" in n for n in sc.notes), sc.notes
+    err_u = np.sqrt(np.mean((uni.yaw_rad - yaw) ** 2))
+    err_s = np.sqrt(np.mean((sc.yaw_rad - yaw) ** 2))
+    assert err_s < 0.8 * err_u, (err_s, err_u)
+    # True px: the noise's RMS per observation is 0.15 sqrt(2 E[scale^2]) (0.84 px here;
+    # the largest are dropped at max_reprojection_px); the whitened residuals' would be
+    # 0.15 sqrt(2) median(scale) = 0.40, below the band.
+    true_rms = 0.15 * np.sqrt(2 * np.mean(scale**2))
+    for r in (uni, sc):
+        assert 0.6 * true_rms < r.rms_refined_px < 1.1 * true_rms, (r.rms_refined_px, true_rms)
+    bad = scale.copy()
+    bad[3] = np.nan
+    nan = refine_component(*common, bad)
+    assert any("equal weights" in n for n in nan.notes), nan.notes
+    assert np.array_equal(nan.yaw_rad, uni.yaw_rad)

@@ -26,14 +26,14 @@ the residuals do grow with the size, roughly as a floor plus a proportional part
 sigma per size decile at the uniform solution: grid_5x5 0.10 px at size 1.9 px, 0.32 at
 10.4; fountain-P11 0.066 -> 0.29; Herz-Jesu 0.072 -> 0.40; squirrel36 a floor of 0.30 px
 up to size 7, 0.56 at 17.9). Offset-aligned yaw RMS / max (deg), the refine stage's CPU
-seconds and the refined solution's reprojection RMS (true px), one run each:
+seconds (median of 3 runs, 2 for scale) and the refined solution's reprojection RMS (true px):
 
     set            uniform           scale, p = 0.5    scale, p = 1      CPU s         RMS px
-    grid_5x5       0.0067 / 0.0171   0.0048 / 0.0121   0.0041 / 0.0084   6.3 6.5 6.6   .40 .42 .48
-    grid_3x3       0.0055 / 0.0109   0.0042 / 0.0072   0.0040 / 0.0053   2.3 2.5 2.2   .35 .38 .43
-    fountain-P11   0.0211 / 0.0359   0.0222 / 0.0373   0.0226 / 0.0379   6.9 9.2 7.6   .34 .34 .35
-    Herz-Jesu-P8   0.0086 / 0.0130   0.0072 / 0.0094   0.0080 / 0.0140   3.1 4.3 4.4   .44 .43 .44
-    squirrel36     0.2100 / 0.4640   0.2189 / 0.4964   0.2251 / 0.5048   6.3 5.7 7.2   .70 .71 .72
+    grid_5x5       0.0067 / 0.0171   0.0048 / 0.0121   0.0041 / 0.0084   6.5 8.2 7.2   .40 .42 .48
+    grid_3x3       0.0055 / 0.0109   0.0042 / 0.0072   0.0040 / 0.0053   2.3 2.5 2.4   .35 .38 .43
+    fountain-P11   0.0211 / 0.0359   0.0222 / 0.0373   0.0226 / 0.0379   6.9 9.2 8.4   .34 .34 .35
+    Herz-Jesu-P8   0.0086 / 0.0130   0.0072 / 0.0094   0.0080 / 0.0140   3.2 4.0 4.8   .44 .43 .44
+    squirrel36     0.2100 / 0.4640   0.2189 / 0.4964   0.2251 / 0.5048   6.3 6.7 6.7   .70 .71 .72
 
 No rule is better or equal on every set, so the default stays ``"uniform"``: the weights
 win clearly where the pixel noise is the error (the rendered grids, whose truth is exact;

@@ -21,12 +21,16 @@ pixels. Without it every ``s_o`` is 1 and the two coincide.
 Keypoint scale as that sigma (``refine.observation_sigma = "scale"``: ``s_o = (size_o /
 median size)^p``, ``size`` the OpenCV ``KeyPoint.size``), measured on the same front-end
 output (features, matches, two-view, estimate from the store; the refine stage alone
-rerun; benchmarks/results/refine/observation_sigma.md has the commands and the tables):
-the residuals do grow with the size, roughly as a floor plus a proportional part (robust
-sigma per size decile at the uniform solution: grid_5x5 0.10 px at size 1.9 px, 0.32 at
-10.4; fountain-P11 0.066 -> 0.29; Herz-Jesu 0.072 -> 0.40; squirrel36 a floor of 0.30 px
-up to size 7, 0.56 at 17.9). Offset-aligned yaw RMS / max (deg), the refine stage's CPU
-seconds (median of 3 runs, 2 for scale) and the refined solution's reprojection RMS (true px):
+rerun: ``camnet calibrate DATA --out OUT --set refine.observation_sigma=scale --set
+refine.observation_sigma_power=P`` after a first calibrate into OUT, and ``python -m
+benchmarks.refine_sigma OUT ...``; benchmarks/results/refine/observation_sigma.md has the
+commands and all tables): the residuals do grow with the size, as a floor plus a
+proportional part (robust sigma per size decile at the uniform solution: grid_5x5 0.10 px
+at size 1.9 px, 0.32 at 10.4; fountain-P11 0.066 -> 0.29; Herz-Jesu 0.072 -> 0.40;
+squirrel36 a floor of 0.30 px up to size 7, 0.56 at 17.9; fitted as ``sigma^2 = a^2 + (b
+size)^2``, the slope ``b`` is 0.023-0.025 on every set, the floor ``a`` 0.04-0.28 px).
+Offset-aligned yaw RMS / max (deg), the refine stage's CPU seconds (median of 3 runs, 2
+for scale) and the refined solution's reprojection RMS (true px):
 
     set            uniform           scale, p = 0.5    scale, p = 1      CPU s         RMS px
     grid_5x5       0.0067 / 0.0171   0.0048 / 0.0121   0.0041 / 0.0084   6.5 8.2 7.2   .40 .42 .48

@@ -29,15 +29,19 @@ proportional part (robust sigma per size decile at the uniform solution: grid_5x
 at size 1.9 px, 0.32 at 10.4; fountain-P11 0.066 -> 0.29; Herz-Jesu 0.072 -> 0.40;
 squirrel36 a floor of 0.30 px up to size 7, 0.56 at 17.9; fitted as ``sigma^2 = a^2 + (b
 size)^2``, the slope ``b`` is 0.023-0.025 on every set, the floor ``a`` 0.04-0.28 px).
-Offset-aligned yaw RMS / max (deg), the refine stage's CPU seconds (median of 3 runs, 2
-for scale) and the refined solution's reprojection RMS (true px):
+Offset-aligned yaw RMS / max (deg), the refine stage's CPU seconds and the refined
+solution's reprojection RMS (true px), on main 686cd41 (focal self-calibration, camera
+registration; one run each):
 
-    set            uniform           scale, p = 0.5    scale, p = 1      CPU s         RMS px
-    grid_5x5       0.0067 / 0.0171   0.0048 / 0.0121   0.0041 / 0.0084   6.5 8.2 7.2   .40 .42 .48
-    grid_3x3       0.0055 / 0.0109   0.0042 / 0.0072   0.0040 / 0.0053   2.3 2.5 2.4   .35 .38 .43
-    fountain-P11   0.0211 / 0.0359   0.0222 / 0.0373   0.0226 / 0.0379   6.9 9.2 8.4   .34 .34 .35
-    Herz-Jesu-P8   0.0086 / 0.0130   0.0072 / 0.0094   0.0080 / 0.0140   3.2 4.0 4.8   .44 .43 .44
-    squirrel36     0.2100 / 0.4640   0.2189 / 0.4964   0.2251 / 0.5048   6.3 6.7 6.7   .70 .71 .72
+    set          uniform          scale, p = 0.5   scale, p = 1     CPU s          RMS px
+    grid_5x5     0.0067 / 0.0171  0.0048 / 0.0121  0.0041 / 0.0084  8.0 10.6 10.5  .40 .42 .48
+    grid_3x3     0.0055 / 0.0109  0.0042 / 0.0072  0.0040 / 0.0053  3.5 3.1 2.6    .35 .38 .43
+    fountain-P11 0.0207 / 0.0352  0.0219 / 0.0367  0.0223 / 0.0375  11.8 10.6 9.5  .34 .34 .35
+    Herz-Jesu-P8 0.0086 / 0.0130  0.0072 / 0.0094  0.0078 / 0.0124  5.2 4.7 6.5    .44 .43 .44
+    squirrel36   0.1712 / 0.3664  0.1742 / 0.3755  0.1741 / 0.3723  11.8 13.2 12.9 .68 .69 .70
+
+(On the earlier base f5a53ef, without the focal scale, the same pattern: fountain 0.0211 ->
+0.0222 / 0.0226, squirrel36 0.2100 -> 0.2189 / 0.2251, the others as above.)
 
 No rule is better or equal on every set, so the default stays ``"uniform"``: the weights
 win clearly where the pixel noise is the error (the rendered grids, whose truth is exact;
@@ -45,12 +49,12 @@ the synthetic test in tests/pipeline/refine/test_bundle.py, noise proportional t
 scale: 0.016 against 0.037 deg) and lose on fountain-P11 and squirrel36, whose errors are
 systematic (fountain's 0.021 deg is 5 of its stated 0.0045 deg sigmas). Every change is
 within the uniform solution's own noise (diagonal chi2 of the yaw change 1.0-15.9 on 7-35
-free yaws). With the gravity held (``gravity_prior = "given"``) squirrel36 gains too
-(0.2402 -> 0.2243 at p = 1) and fountain still loses (0.0244 -> 0.0260); a floor (``s =
-max(size, median)``, ``hypot(size, median)``) or a floor and slope fitted to the uniform
-solution's residuals each lose on fountain and squirrel36 as well. ``p = 0.5`` is the
-option's default: of the two, better on all three real sets, and squirrel36's max stays
-below 0.5 deg.
+free yaws; earlier base). With the gravity held (``gravity_prior = "given"``) squirrel36
+gains too (0.2402 -> 0.2243 at p = 1) and fountain still loses (0.0244 -> 0.0260); a
+floor (``s = max(size, median)``, ``hypot(size, median)``) or a floor and slope fitted to
+the uniform solution's residuals each lose on fountain and squirrel36 as well (earlier
+base). ``p = 0.5`` is the option's default: of the two, better or equal on all three real
+sets.
 
 Gauge (5 degrees of freedom: translation 3, rotation about z 1, scale 1; tilt is fixed by
 gravity): the anchor's yaw and position are held at their starting values, and one

@@ -420,9 +420,10 @@ class RefineConfig(_CheckedSection):
     # its keypoint's size (OpenCV KeyPoint.size) to the power observation_sigma_power,
     # residuals whitened to px at the median keypoint (localisation error grows with the
     # detection scale: Lowe 2004; ORB-SLAM's per-level sigma); "uniform": equal for all.
-    # Uniform by default: "scale" is better on the rendered grids and Herz-Jesu-P8 but
-    # worse on fountain-P11 and squirrel36 (measured: pipeline/refine/bundle.py).
-    observation_sigma: Literal["scale", "uniform"] = "uniform"
+    # "scale" by default: the residuals grow with the size on every measured set; it is
+    # better on the rendered grids and Herz-Jesu-P8 and within noise worse on fountain-P11
+    # and squirrel36, whose errors are systematic (pipeline/refine/bundle.py).
+    observation_sigma: Literal["scale", "uniform"] = "scale"
     observation_sigma_power: float = ranged(0.5, gt=0, le=2)  # (dimensionless)
     huber_px: float = ranged(1.0, ge=0)  # Huber threshold of the robust loss (px; 0: squares)
     pixel_sigma_px: float = ranged(1.0, gt=0)  # pixel noise assumed by the gravity prior (px)

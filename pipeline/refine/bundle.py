@@ -43,8 +43,10 @@ registration; one run each):
 (On the earlier base f5a53ef, without the focal scale, the same pattern: fountain 0.0211 ->
 0.0222 / 0.0226, squirrel36 0.2100 -> 0.2189 / 0.2251, the others as above.)
 
-No rule is better or equal on every set, so the default stays ``"uniform"``: the weights
-win clearly where the pixel noise is the error (the rendered grids, whose truth is exact;
+No rule is better or equal on every set. The default is ``"scale"`` with ``p = 0.5``: the
+noise model (residual sigma growing with the size, the same slope on every set) holds
+everywhere, so the weighted solution is the efficient one; the weights win clearly where
+the pixel noise is the error (the rendered grids, whose truth is exact;
 the synthetic test in tests/pipeline/refine/test_bundle.py, noise proportional to a known
 scale: 0.016 against 0.037 deg) and lose on fountain-P11 and squirrel36, whose errors are
 systematic (fountain's 0.021 deg is 5 of its stated 0.0045 deg sigmas). Every change is
@@ -53,8 +55,10 @@ free yaws; earlier base). With the gravity held (``gravity_prior = "given"``) sq
 gains too (0.2402 -> 0.2243 at p = 1) and fountain still loses (0.0244 -> 0.0260); a
 floor (``s = max(size, median)``, ``hypot(size, median)``) or a floor and slope fitted to
 the uniform solution's residuals each lose on fountain and squirrel36 as well (earlier
-base). ``p = 0.5`` is the option's default: of the two, better or equal on all three real
-sets.
+base). ``p = 0.5``: of the two, better or equal on all three real sets. Those losses are
+where the error is not the pixels' (fountain-P11's and squirrel36's errors correlate 0.986
+and 0.975 with COLMAP's, camnet bench real), and within noise; the gains on the grids
+(-28 %, -24 %) and Herz-Jesu-P8 (-16 %) are where it is.
 
 Gauge (5 degrees of freedom: translation 3, rotation about z 1, scale 1; tilt is fixed by
 gravity): the anchor's yaw and position are held at their starting values, and one

@@ -165,7 +165,8 @@ def edge_variances(
         # has variance 2 / (tau c); exact for a quadratic basin).
         c = np.full(d.size, np.inf)
         c[1:-1] = (d[:-2] - 2.0 * d[1:-1] + d[2:]) / step**2
-        basin = np.where(c > 0, np.sqrt(4 * math.pi / (tau * np.maximum(c, 1e-300))), np.inf)
+        with np.errstate(over="ignore", divide="ignore"):  # a flat basin: width inf, as meant
+            basin = np.where(c > 0, np.sqrt(4 * math.pi / (tau * np.maximum(c, 1e-300))), np.inf)
         width = np.minimum(step, basin)
         mi = np.where(outside, np.exp(np.minimum(logl, 50.0)), 0.0) * width
         mi /= math.sqrt(2 * math.pi * v0)

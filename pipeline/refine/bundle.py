@@ -97,6 +97,7 @@ __all__ = [
     "BundleProblem",
     "BundleResult",
     "BundleState",
+    "focal_scale_gradient",
     "gravity_posterior_variance",
     "jacobian",
     "residuals",
@@ -618,3 +619,26 @@ def gravity_posterior_variance(
     if idx.size:
         out[idx // CAM_PARAMS, idx % CAM_PARAMS - 4] = rcs.inverse_diagonal(S, fr, idx)
     return out
+
+
+def focal_scale_gradient(
+    problem: BundleProblem, state: BundleState, options: BundleOptions = BundleOptions()
+) -> float:
+    """``d cost / d log s`` of the robust cost when every focal length is scaled by ``s``.
+
+    At ``s = 1`` (the problem's ``K``): ``u = s fx x / z + cx`` gives ``du / d log s = u -
+    cx`` (and ``v - cy``), so the derivative is ``sum_o w_o r_o . (p_o - c_o) / sigma_o^2``
+    with the Huber IRLS weights ``w_o`` of the whitened residuals (``rho'`` of the cost
+    ``solve_bundle`` minimises; the gravity prior does not depend on ``s``). At a state
+    adjusted for ``K`` this is also the derivative of the adjusted cost (the envelope
+    theorem): what ``pipeline.refine.network.estimate_focal_scale`` searches a zero of.
+    """
+    r = residuals(problem, state)
+    proj = r + problem.obs_px
+    K = problem.K[problem.obs_camera]
+    J = proj - np.stack([K[:, 0, 2], K[:, 1, 2]], -1)
+    if problem.obs_sigma is not None:
+        r = r / problem.obs_sigma[:, None]
+        J = J / problem.obs_sigma[:, None]
+    w, _ = _robust_weights(r, options.huber_px)
+    return float(np.sum(w[:, None] * r * J))

@@ -84,6 +84,7 @@ from pipeline.refine.bundle import (
     BundleOptions,
     BundleProblem,
     BundleState,
+    focal_scale_gradient,
     gravity_posterior_variance,
     residuals,
     robust_cost,
@@ -332,16 +333,18 @@ def estimate_focal_scale(
     max_change: float,
     max_steps: int = 8,
     step: float = 0.01,
+    tolerance: float = 5e-4,
 ) -> tuple[FocalScaleEstimate, BundleState]:
     """Self-calibration of one focal-length scale ``s`` (``fx, fy -> s fx, s fy``).
 
-    Newton steps on ``log s`` with the curvature of the robust cost from central
-    differences (``+-step``), each cost the adjustment's own after ``options.max_iterations``
-    Levenberg-Marquardt iterations warm-started from the best state so far; a step that
-    does not lower the cost is halved. The cost is a function of ``s`` alone once the
-    yaws, positions, gravity and points are adjusted to it, so this is the adjustment with
-    ``s`` as one more parameter, eliminated by a line search instead of a row of the
-    reduced camera system. ``s`` stays within ``1 +- max_change``.
+    The adjusted cost ``c(log s)`` (yaws, positions, gravity and points adjusted to each
+    ``s``: ``options.max_iterations`` Levenberg-Marquardt iterations warm-started from the
+    previous state) has the derivative ``bundle.focal_scale_gradient`` at the adjusted state
+    (envelope theorem), so a secant search for its zero needs one adjustment per step; a
+    step that does not lower the cost is halved. This is the adjustment with ``s`` as one
+    more parameter, eliminated by a line search instead of a row of the reduced camera
+    system. ``s`` stays within ``1 +- max_change``; the search stops when a step is below
+    ``tolerance`` (in ``log s``).
 
     Returns
     -------
@@ -350,35 +353,34 @@ def estimate_focal_scale(
     """
     lo, hi = np.log1p(-max_change), np.log1p(max_change)
 
-    def cost_at(ls: float, st: BundleState) -> tuple[float, BundleState]:
+    def at(ls: float, st: BundleState) -> tuple[float, float, BundleState]:
         prob = dataclasses.replace(problem, K=_scaled_focal(problem.K, float(np.exp(ls))))
         r = solve_bundle(prob, st, gauge, options, compute_sigma=False)
-        return float(r.cost), r.state
+        return float(r.cost), focal_scale_gradient(prob, r.state, options), r.state
 
-    ls = 0.0
-    c0, st0 = cost_at(0.0, state)
+    ls, (c0, g0, st0) = 0.0, at(0.0, state)
     c_given = c0
-    h = step
+    prev = None  # (log s, gradient) of the step before
     steps = 0
     for _ in range(max_steps):
         steps += 1
-        cm, _ = cost_at(ls - h, st0)
-        cp, _ = cost_at(ls + h, st0)
-        slope, curv = (cp - cm) / (2 * h), (cp - 2 * c0 + cm) / h**2
-        d = -slope / curv if curv > 0 else -np.sign(slope) * 3 * h
-        d = float(np.clip(d, -5 * h, 5 * h))
+        if prev is not None and g0 != prev[1]:
+            d = -g0 * (ls - prev[0]) / (g0 - prev[1])
+        else:
+            d = -np.sign(g0) * step
+        d = float(np.clip(d, -10 * step, 10 * step))
         new = float(np.clip(ls + d, lo, hi))
-        while abs(new - ls) > 1e-6:
-            c_new, st_new = cost_at(new, st0)
-            if c_new < c0:
-                ls, c0, st0 = new, c_new, st_new
+        moved = False
+        while abs(new - ls) >= tolerance:
+            c1, g1, st1 = at(new, st0)
+            if c1 < c0:
+                prev = (ls, g0)
+                ls, c0, g0, st0 = new, c1, g1, st1
+                moved = True
                 break
             new = ls + 0.5 * (new - ls)
-        else:
+        if not moved or abs(d) < tolerance:
             break
-        if abs(d) < 1e-4:
-            break
-        h = float(np.clip(abs(d), 1e-3, step))
     est = FocalScaleEstimate(
         scale=float(np.exp(ls)),
         cost_given=c_given,

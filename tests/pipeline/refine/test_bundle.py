@@ -185,3 +185,30 @@ def test_scale_weighting_beats_uniform_and_its_sigma_is_calibrated():
     assert wins >= 6, wins
     assert 0.7 < np.std(z) < 1.4, np.std(z)
     assert np.all(np.isfinite(z))
+
+
+def test_focal_scale_gradient_matches_central_differences():
+    import dataclasses
+
+    from pipeline.refine.bundle import BundleOptions, focal_scale_gradient, robust_cost
+
+    problem, truth, _ = scene(seed=3, noise_px=0.5, n_side=3, n_points=200)
+    rng = np.random.default_rng(1)
+    sig = rng.uniform(0.5, 2.0, len(problem.obs_camera))
+    problem = dataclasses.replace(problem, obs_sigma=sig)
+    opts = BundleOptions(huber_px=1.0)
+    st = dataclasses.replace(
+        truth, points=truth.points + 0.01 * rng.standard_normal(truth.points.shape)
+    )
+
+    def cost(ls):
+        K = problem.K.copy()
+        K[:, 0, 0] *= np.exp(ls)
+        K[:, 1, 1] *= np.exp(ls)
+        return robust_cost(dataclasses.replace(problem, K=K), st, opts)
+
+    h = 1e-6
+    fd = (cost(h) - cost(-h)) / (2 * h)
+    g = focal_scale_gradient(problem, st, opts)
+    assert g == pytest.approx(fd, rel=1e-5)
+    assert abs(g) > 1.0  # not a trivially zero gradient

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["geodesic_angle_rad", "rot_x", "rot_y", "rot_z"]
+__all__ = ["geodesic_angle_rad", "rot_x", "rot_y", "rot_z", "rot_z_many"]
 
 
 def rot_x(angle_rad: float) -> np.ndarray:
@@ -23,6 +23,20 @@ def rot_z(angle_rad: float) -> np.ndarray:
     """Rotation by ``angle_rad`` about +z (counter-clockwise seen from above), (3, 3)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_z_many(angle_rad: np.ndarray) -> np.ndarray:
+    """``rot_z`` of every angle of an array, shape ``(*angle_rad.shape, 3, 3)``.
+
+    >>> bool(np.allclose(rot_z_many(np.array([0.3, -1.0]))[1], rot_z(-1.0)))
+    True
+    """
+    t = np.asarray(angle_rad, dtype=np.float64)
+    c, s = np.cos(t), np.sin(t)
+    z, o = np.zeros_like(t), np.ones_like(t)
+    return np.stack(
+        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
+    )
 
 
 def geodesic_angle_rad(R: np.ndarray) -> float:

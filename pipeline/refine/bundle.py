@@ -89,6 +89,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry.rotation import rot_z_many
 from pipeline.refine.schur import ReducedCameraSystem
 
 __all__ = [
@@ -277,14 +278,6 @@ class BundleResult:
     yaw_covariance_rad2: np.ndarray | None = None
 
 
-def _rz(t):
-    c, s = np.cos(t), np.sin(t)
-    z, o = np.zeros_like(t), np.ones_like(t)
-    return np.stack(
-        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
-    )
-
-
 def _rx(t):
     c, s = np.cos(t), np.sin(t)
     z, o = np.zeros_like(t), np.ones_like(t)
@@ -311,7 +304,7 @@ def world_from_cam(yaw_rad: np.ndarray, gravity_rad: np.ndarray, G: np.ndarray) 
     >>> np.round(R[0] @ [0, 0, 1], 12).tolist()  # the optical axis then looks along +y
     [0.0, 1.0, 0.0]
     """
-    return _rz(yaw_rad) @ _rx(gravity_rad[:, 0]) @ _ry(gravity_rad[:, 1]) @ G
+    return rot_z_many(yaw_rad) @ _rx(gravity_rad[:, 0]) @ _ry(gravity_rad[:, 1]) @ G
 
 
 def _project(problem: BundleProblem, state: BundleState):
@@ -368,7 +361,7 @@ def jacobian(
     J_cam[:, :, 1:4] = -A
     if with_gravity:
         # p = G^T Ry^T Rx^T w with w = Rz^T d: d/da of Rx^T is -[e_x]x, of Ry^T -[e_y]x.
-        Rz, Rx = _rz(state.yaw_rad)[ci], _rx(state.gravity_rad[:, 0])[ci]
+        Rz, Rx = rot_z_many(state.yaw_rad)[ci], _rx(state.gravity_rad[:, 0])[ci]
         Ry = _ry(state.gravity_rad[:, 1])[ci]
         w = np.einsum("nji,nj->ni", Rz, d)
         m = np.einsum("nji,nj->ni", Rx, w)

@@ -79,6 +79,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.geometry.angles import wrap
+from pipeline.geometry.rotation import rot_z
 from pipeline.refine.bundle import (
     BundleGauge,
     BundleOptions,
@@ -563,8 +564,7 @@ def conventions_yaw(
     R = world_from_cam(yaw_rad, gravity_rad, G)
     az = np.arctan2(R[:, 1, 2], R[:, 0, 2])
     phi = float(wrap(az[anchor] - anchor_yaw_rad))
-    c, s = np.cos(-phi), np.sin(-phi)
-    Q = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    Q = rot_z(-phi)
     theta = yaw_rad + wrap(az - phi - yaw_rad)
     return theta, Q, np.einsum("ij,njk->nik", Q, R)
 

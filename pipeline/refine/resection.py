@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry.rotation import rot_z_many
+
 __all__ = ["Resection", "resect_known_gravity"]
 
 
@@ -54,14 +56,6 @@ class Resection:
     inliers: np.ndarray
     num_inliers: int
     runner_up: int
-
-
-def _rz(theta: np.ndarray) -> np.ndarray:
-    c, s = np.cos(theta), np.sin(theta)
-    z, o = np.zeros_like(theta), np.ones_like(theta)
-    return np.stack(
-        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
-    )
 
 
 def _centres(W: np.ndarray, X: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
@@ -125,7 +119,7 @@ def resect_known_gravity(
     >>> rng = np.random.default_rng(0)
     >>> X = rng.uniform(-1, 1, (40, 3)) + [5.0, 0.0, 0.0]
     >>> t, th = np.array([0.0, 0.5, 1.0]), 0.3
-    >>> L = np.einsum("ji,nj->ni", _rz(np.array(th)), X - t)  # Rz(th)^T (X - t)
+    >>> L = np.einsum("ji,nj->ni", rot_z_many(np.array(th)), X - t)  # Rz(th)^T (X - t)
     >>> L /= np.linalg.norm(L, axis=1, keepdims=True)
     >>> r = resect_known_gravity(L, X, threshold_rad=1e-3, min_inliers=10)
     >>> round(r.yaw_rad, 6), np.round(r.centre, 6).tolist(), r.num_inliers
@@ -138,7 +132,7 @@ def resect_known_gravity(
         return None
     rng = np.random.default_rng(seed)
     thetas = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
-    W = np.einsum("tij,nj->tni", _rz(thetas), L)  # (T, n, 3)
+    W = np.einsum("tij,nj->tni", rot_z_many(thetas), L)  # (T, n, 3)
     pairs = np.stack([rng.choice(n, 2, replace=False) for _ in range(samples)])  # (S, 2)
     Wp = W[:, pairs]  # (T, S, 2, 3)
     P = np.eye(3) - Wp[..., :, None] * Wp[..., None, :]  # (T, S, 2, 3, 3)
@@ -158,7 +152,7 @@ def resect_known_gravity(
     theta = float(thetas[ti])
     for step in (yaw_step_deg / 10.0, yaw_step_deg / 100.0):
         fine = theta + np.radians(np.arange(-10, 11) * step)
-        Wf = np.einsum("tij,nj->tni", _rz(fine), L)
+        Wf = np.einsum("tij,nj->tni", rot_z_many(fine), L)
         tf = _centres(Wf, X, inl[None].astype(float).repeat(len(fine), 0))
         D = X - tf[:, None, :]
         D /= np.linalg.norm(D, axis=-1, keepdims=True)
@@ -171,7 +165,7 @@ def resect_known_gravity(
     wgt = inl.astype(float)
 
     def cost(th):
-        w = np.einsum("ij,nj->ni", _rz(np.array(th)), L)
+        w = np.einsum("ij,nj->ni", rot_z_many(np.array(th)), L)
         d = X - _centres(w, X, wgt)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         return float(np.sum((1.0 - np.einsum("ni,ni->n", w, d)) * wgt))
@@ -181,7 +175,7 @@ def resect_known_gravity(
         minimize_scalar(cost, bounds=(theta - h, theta + h), method="bounded",
                         options={"xatol": 1e-10}).x
     )  # fmt: skip
-    w = np.einsum("ij,nj->ni", _rz(np.array(theta)), L)
+    w = np.einsum("ij,nj->ni", rot_z_many(np.array(theta)), L)
     t = _centres(w, X, wgt)
     inl = _inliers(w, X, t, threshold_rad)
     num = int(inl.sum())

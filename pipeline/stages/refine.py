@@ -487,8 +487,10 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
                 "behind: not registered"
             )
             continue
-        good = {(int(k), int(p)) for k, p in uq[rz.inliers]}
-        keep = np.array([(int(k), int(p)) in good for k, p in rows[:, :2]], bool)
+        # Rows (any camera of the component) whose (keypoint, point) is an inlier.
+        code = rows[:, 0] * (len(r.points_m) + 1) + rows[:, 1]
+        good = uq[rz.inliers]
+        keep = np.isin(code, good[:, 0] * (len(r.points_m) + 1) + good[:, 1])
         for m in np.unique(rows[keep, 2]):
             s = keep & (rows[:, 2] == m)
             new_pm.append(PairMatches(c, int(m), rows[s, 0], rows[s, 3]))

@@ -84,7 +84,7 @@ def test_a_left_out_camera_is_registered_with_its_true_yaw():
     assert r2.yaw_sigma_rad[c] > 0 and abs(err[c]) < 5 * np.degrees(r2.yaw_sigma_rad[c]) + 0.005
 
 
-def test_a_camera_without_matches_to_the_points_is_not_registered():
+def test_a_camera_whose_matches_disagree_on_the_points_is_not_registered():
     c = 4
     problem, truth, K, pts, matches, mk, pm, num_kp = _network(6, c)
     N = len(K)

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from pipeline.refine.resection import _rz, resect_known_gravity
+from pipeline.geometry.rotation import rot_z_many
+from pipeline.refine.resection import resect_known_gravity
 
 
 def _scene(rng, n=300, theta=-2.4, t=(1.0, -2.0, 3.0), noise_rad=0.0, outliers=0.0):
@@ -12,7 +13,7 @@ def _scene(rng, n=300, theta=-2.4, t=(1.0, -2.0, 3.0), noise_rad=0.0, outliers=0
     az = theta + rng.uniform(-0.35, 0.35, n)
     r = rng.uniform(5, 15, n)
     X = t + np.column_stack([r * np.cos(az), r * np.sin(az), rng.uniform(-3, 0, n)])
-    L = np.einsum("ji,nj->ni", _rz(np.array(theta)), X - t)
+    L = np.einsum("ji,nj->ni", rot_z_many(np.array(theta)), X - t)
     L /= np.linalg.norm(L, axis=1, keepdims=True)
     L += noise_rad * rng.standard_normal(L.shape)
     bad = rng.random(n) < outliers
@@ -55,6 +56,6 @@ def test_refused_when_another_yaw_explains_the_matches_as_well():
     n = 80
     X = np.column_stack([np.full(n, 8.0), np.zeros(n), rng.uniform(-2, 2, n)])
     t = np.zeros(3)
-    L = np.einsum("ji,nj->ni", _rz(np.array(0.0)), X - t)
+    L = np.einsum("ji,nj->ni", rot_z_many(np.array(0.0)), X - t)
     L /= np.linalg.norm(L, axis=1, keepdims=True)
     assert resect_known_gravity(L, X, threshold_rad=np.radians(0.1), min_inliers=20) is None

@@ -703,12 +703,18 @@ def refine_component(
         )
     oc, op, ok_, opx, osg, _ = _reindex(keep, oc, tinv.astype(np.int64), ok_, opx, osg)
     focal = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    # The camera held in the adjustment: the anchor, unless it has no observations (then
+    # the yaws are relative to the best-observed camera, whose two-step yaw ties them to
+    # the anchor, and its two-step sigma is added to theirs).
+    hold = anchor
     for _round in range(2):
+        if not np.any(oc == hold):
+            hold = int(np.argmax(np.bincount(oc, minlength=N)))
         rays = np.einsum(
             "nij,nj->ni", np.linalg.inv(K)[oc], np.column_stack([opx, np.ones(len(opx))])
         )
         sol = solve_known_rotation(
-            R, rays, oc, op, int(op.max()) + 1, anchor, focal_px=focal, scale_px=2.0
+            R, rays, oc, op, int(op.max()) + 1, hold, focal_px=focal, scale_px=2.0
         )
         keep = (sol.depth > 0) & (sol.residual_px <= options.max_reprojection_px)
         oc, op, ok_, opx, osg, uniq = _reindex(keep, oc, op, ok_, opx, osg)
@@ -720,19 +726,35 @@ def refine_component(
             )
     c = sol.position
     n_obs = np.bincount(oc, minlength=N)
+    if n_obs[hold] == 0:
+        return reject("no observations left at the camera held in the adjustment")
+    hold_var = 0.0
+    notes = weigh_notes
+    if hold != anchor:
+        ts = (
+            np.full(N, np.nan)
+            if yaw_two_step_sigma_rad is None
+            else np.asarray(yaw_two_step_sigma_rad, float)
+        )
+        hold_var = float(ts[hold] ** 2) if np.isfinite(ts[hold]) else 0.0
+        notes.append(
+            f"the anchor has no observations: yaws adjusted relative to camera {hold} at its "
+            f"two-step yaw, and its two-step sigma {np.degrees(np.sqrt(hold_var)):.3g} deg "
+            "added to theirs"
+        )
     few = [
         int(i)
         for i in np.flatnonzero(members)
-        if n_obs[i] < options.min_camera_observations and i != anchor
+        if n_obs[i] < options.min_camera_observations and i not in (anchor, hold)
     ]
-    notes = weigh_notes
-    # Gauge: anchor yaw and position; one coordinate of the camera farthest from the anchor.
-    dist = np.where(members & (n_obs > 0), np.linalg.norm(c - c[anchor], axis=1), -1.0)
-    dist[anchor] = -1.0
+    # Gauge: the held camera's yaw and position; one coordinate of the camera farthest
+    # from it.
+    dist = np.where(members & (n_obs > 0), np.linalg.norm(c - c[hold], axis=1), -1.0)
+    dist[hold] = -1.0
     sc = int(np.argmax(dist))
     if dist[sc] <= 0:
         return reject("no camera with observations apart from the anchor")
-    axis = int(np.argmax(np.abs(c[sc] - c[anchor])))
+    axis = int(np.argmax(np.abs(c[sc] - c[hold])))
     problem = BundleProblem(
         K=K,
         G=G,
@@ -749,7 +771,7 @@ def refine_component(
     )
     outside = tuple(int(i) for i in np.flatnonzero(~members))
     state = BundleState(yaw0.copy(), c.copy(), np.zeros((N, 2)), X.copy())
-    held = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(range(N)))
+    held = BundleGauge(hold, sc, axis, fixed_yaw=tuple(range(N)))
     # The fixed-yaw adjustment only screens outliers and gives the two-step figures: a few
     # iterations (it converges slowly, linearly, in its Huber tail: 46 iterations for the
     # last 1.3 % of the cost on grid_5x5).
@@ -766,7 +788,7 @@ def refine_component(
         state = BundleState(st.yaw_rad, st.position, st.gravity_rad, st.points[uniq])
         r_fixed = solve_bundle(problem, state, held, bfix, compute_sigma=False)
     rms_fixed = float(np.sqrt(np.mean(np.sum(residuals(problem, r_fixed.state) ** 2, 1))))
-    gauge = BundleGauge(anchor, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
+    gauge = BundleGauge(hold, sc, axis, fixed_yaw=tuple(sorted(set(few) | set(outside))))
     # The full adjustment at huber_px, to convergence (or max_iterations), with its
     # covariance: the solution the final pass has to improve on, and the scale of the test.
     r_full = solve_bundle(problem, r_fixed.state, gauge, bopt)
@@ -911,7 +933,7 @@ def refine_component(
     if not np.all(np.isfinite(r_full.state.yaw_rad)) or not np.isfinite(r_full.cost):
         return reject("bundle adjustment diverged (non-finite cost)", **common)
     yaw_c, Q, R_out = conventions_yaw(
-        r_full.state.yaw_rad, r_full.state.gravity_rad, G, anchor, yaw0[anchor]
+        r_full.state.yaw_rad, r_full.state.gravity_rad, G, hold, yaw0[hold]
     )
     dyaw = np.abs(yaw_c - yaw0)[members]
     if not np.all(np.isfinite(yaw_c)):
@@ -931,11 +953,13 @@ def refine_component(
     refined = members & (n_obs > 0)
     refined[list(gauge.fixed_yaw)] = False
     refined[anchor] = False
+    refined[hold] = False
+    yaw_sigma = np.sqrt(r_full.yaw_sigma_rad**2 + hold_var)
     if yaw_two_step_sigma_rad is not None and np.any(refined):
         # Two estimates of the same yaws from the same matches: keep the one its own
         # covariance says is better determined (mean variance over the refined cameras).
         v_ts = float(np.mean(np.asarray(yaw_two_step_sigma_rad, float)[refined] ** 2))
-        v_ref = float(np.mean(r_full.yaw_sigma_rad[refined] ** 2))
+        v_ref = float(np.mean(yaw_sigma[refined] ** 2))
         if np.isfinite(v_ts) and not v_ref < v_ts:
             return reject(
                 f"refined yaws not better determined than the two-step ones: RMS sigma "
@@ -952,29 +976,29 @@ def refine_component(
         )
     if not r_full.converged:
         notes.append(f"bundle adjustment stopped after {r_full.iterations} iterations")
-    # Positions: the anchor's frame, ground z = 0, metric from the heights.
+    # Positions: the anchor's frame (the held camera's), ground z = 0, metric from heights.
     st = r_full.state
     pos = st.position @ Q.T  # the world turned with the yaws (conventions_yaw)
     pts = st.points @ Q.T
     seen = members & (n_obs > 0)
-    seen[anchor] = True
+    seen[hold] = True
     hm = np.where(members, height_m, np.nan)
     ground = fit_ground(pos[seen, 2], pts[:, 2], hm[seen], tolerance=options.ground_tolerance)
-    origin = np.array([pos[anchor, 0], pos[anchor, 1], pos[anchor, 2]])
+    origin = np.array([pos[hold, 0], pos[hold, 1], pos[hold, 2]])
     scale, metric = 1.0, False
     if ground is not None:
         origin[2] = ground.z_ground
         if ground.scale is not None:
             scale, metric = ground.scale, True
         else:
-            scale = 1.0 / max(pos[anchor, 2] - ground.z_ground, 1e-12)
+            scale = 1.0 / max(pos[hold, 2] - ground.z_ground, 1e-12)
             notes.append("no camera height known: positions in units of the anchor's height")
     else:
         notes.append("no ground plane found below the cameras: z = 0 at the anchor")
     pos = (pos - origin) * scale
     pts = (pts - origin) * scale
     pos[~seen] = np.nan
-    sig = np.where(refined, r_full.yaw_sigma_rad, np.nan)
+    sig = np.where(refined, yaw_sigma, np.nan)
     sig[anchor] = 0.0
     for i in few:
         notes.append(

@@ -58,7 +58,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 14
+_CODE_VERSION = 15
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:

@@ -328,3 +328,37 @@ def test_observation_sigmas_weigh_the_adjustment_and_rms_stays_in_true_px():
     nan = refine_component(*common, bad)
     assert any("equal weights" in n for n in nan.notes), nan.notes
     assert np.array_equal(nan.yaw_rad, uni.yaw_rad)
+
+
+def test_an_anchor_without_observations_holds_another_camera_and_widens_the_sigmas():
+    # The anchor's observations are gone (its tracks failed): the yaws are adjusted relative
+    # to the best-observed camera at its two-step yaw, whose two-step sigma is added.
+    K, G, oc, ot, opx, truth = _inputs(seed=12, noise_px=0.5)
+    N = len(K)
+    yaw = truth.yaw_rad - truth.yaw_rad[0]
+    keep = oc != 0
+    best = int(np.argmax(np.bincount(oc[keep], minlength=N)))
+    # Two-step sigmas: 0.5 deg, 0.05 at the best-observed camera (e.g. the anchor's neighbour).
+    ts_sigma = np.r_[0.0, np.full(N - 1, np.radians(0.5))]
+    ts_sigma[best] = np.radians(0.05)
+    rng = np.random.default_rng(3)
+    two_step = yaw + np.r_[0.0, rng.normal(0, np.radians(0.05), N - 1)]
+    common = (K, G, np.zeros(N), np.full(N, np.nan), two_step, np.ones(N, bool), 0,
+              oc[keep], ot[keep], np.arange(keep.sum()), opx[keep], RefineOptions())  # fmt: skip
+    r = refine_component(*common, ts_sigma)
+    assert r.accepted, r.reason
+    note = next(n for n in r.notes if "the anchor has no observations" in n)
+    hold = int(note.split("camera ")[1].split()[0])
+    assert hold == best
+    assert r.num_observations[0] == 0 and not r.yaw_refined[0] and not r.yaw_refined[hold]
+    assert r.yaw_rad[0] == 0.0 and r.yaw_rad[hold] == two_step[hold]
+    others = r.yaw_refined
+    assert others.sum() == N - 2
+    # Every sigma at least the held camera's two-step one, and finite (the unobserved anchor
+    # left the yaws' common turn free: sigmas of 1e-23 deg before this was handled).
+    assert np.all(r.yaw_sigma_rad[others] >= ts_sigma[hold])
+    assert np.all(r.yaw_sigma_rad[others] < 2 * ts_sigma[hold])
+    # Relative to the held camera the errors are within the adjustment's own sigmas.
+    rel = (r.yaw_rad - r.yaw_rad[hold]) - (yaw - yaw[hold])
+    own = np.sqrt(np.clip(r.yaw_sigma_rad[others] ** 2 - ts_sigma[hold] ** 2, 0, None))
+    assert np.all(np.abs(rel[others]) < 4 * own)

@@ -476,6 +476,12 @@ class RefineConfig(_CheckedSection):
     # refined component from their matches to its points, and the component is refined
     # again with them (pipeline/refine/resection.py).
     register_cameras: bool = True
+    # The other components too: each one whose resected cameras agree on one yaw offset
+    # (within merge_tolerance_deg) joins the largest with all its cameras, and the union is
+    # refined (pipeline/stages/refine.py, "Merging components"); up to merge_rounds rounds.
+    merge_components: bool = True
+    merge_tolerance_deg: float = ranged(2.0, gt=0, le=30)
+    merge_rounds: int = ranged(2, ge=1, le=10)
     focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt

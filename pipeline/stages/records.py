@@ -250,7 +250,9 @@ class RefinedCamera:
     two-step yaw was kept. ``gravity_refined`` is the adjusted gravity (unit down vector in
     the optical frame, as cameras.yaml's ``gravity``) where the adjustment estimated it,
     ``gravity_change_deg`` its angle to the given one. ``registered_component``: the
-    component a camera the SO(2) stage left out was resected into (None otherwise).
+    component the refinement moved the camera into: a camera the SO(2) stage left out,
+    resected, or one of a merged component (None otherwise; ``yaw_two_step_rad`` stays
+    in the frame of the camera's own SO(2) component).
     """
 
     id: str

@@ -11,6 +11,13 @@ features; ``pipeline.refine.bundle``, "Per-observation noise"). Writes ``OUT/ref
 yaw, sigma, position; per component what was decided), ``OUT/colmap/`` (COLMAP text
 model of the largest refined component) and ``OUT/reports/refine.json``. Resumable:
 ``refine.json`` carries the key of its inputs, and a rerun with the same key keeps it.
+
+Growing the largest component (``refine.register_cameras``, ``refine.merge_components``):
+the cameras outside it are resected against its points from their stored matches, the
+pairs the earlier stages dropped included (``pipeline.refine.resection``). A camera the
+SO(2) stage left out joins alone; another component joins whole when its resected
+cameras agree on one yaw offset, and the union is refined again (``_grow_largest``). Its
+cameras then report the largest component's frame, with ``registered_component`` set.
 """
 
 from __future__ import annotations
@@ -242,35 +249,27 @@ def run_refine(
         registered = np.zeros(N, bool)
         reg_notes: dict[int, list[str]] = {}
         accepted = [(c_id, r) for c_id, r in results if r.accepted]
-        if config.register_cameras and accepted and not estimated.all():
-            # The largest refined component takes the cameras the SO(2) stage left out.
+        if config.register_cameras and accepted:
+            # The largest refined component takes the cameras the SO(2) stage left out, and
+            # (refine.merge_components) the other components.
             c_big, r_big = max(accepted, key=lambda cr: np.count_nonzero(comp_of == cr[0]))
+            yaw_own = yaw_ts.copy()  # each camera's yaw in its own component's frame
+            for c_id, r in accepted:
+                m = comp_of == c_id
+                yaw_own[m] = r.yaw_rad[m]
             with Store(workdir.store_path) as store:
-                new_pm, res, notes = _resect_left_out(
-                    store, mk, pts, num_kp, K, G, comp_of == c_big, ~estimated, r_big, opts,
-                    cams.ids,
+                grown = _grow_largest(
+                    store, mk, pts, num_kp, K, G, gsig, hm, comp_of, estimated, c_big,
+                    int(net.component_anchor[c_big]), r_big, yaw_own, pm, opts, config,
+                    cams.ids, lambda t: _observation_sigma(t, feats, config),
                 )  # fmt: skip
-            reg_notes[c_big] = notes
-            if res:
-                r2, members2 = _refine_with_registered(
-                    K, G, gsig, hm, comp_of == c_big, int(net.component_anchor[c_big]),
-                    r_big, res, pm + new_pm, num_kp, pts, opts,
-                    lambda t: _observation_sigma(t, feats, config),
-                )  # fmt: skip
-                if r2.accepted:
-                    registered = members2 & ~(comp_of == c_big)
-                    comp_of = np.where(registered, c_big, comp_of)
-                    results = [(c, r2 if c == c_big else r) for c, r in results]
-                    reg_notes[c_big].append(
-                        f"registered {int(registered.sum())} camera(s) the SO(2) stage left "
-                        f"out ({', '.join(cams.ids[i] for i in np.flatnonzero(registered))}) "
-                        "and refined the component with them"
-                    )
-                else:
-                    reg_notes[c_big].append(
-                        f"refinement with the registered cameras rejected ({r2.reason}); "
-                        "the component's refinement without them kept"
-                    )
+            r_big, joined, merged, reg_notes[c_big] = grown
+            if joined.any():
+                registered = joined
+                comp_of = np.where(joined, c_big, comp_of)
+                results = [
+                    (c, r_big if c == c_big else r) for c, r in results if c not in merged
+                ]
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -338,7 +337,13 @@ def run_refine(
     for i, cid in enumerate(cams.ids):
         ok = bool(estimated[i] or registered[i]) and np.isfinite(yaw[i])
         reason = ""
-        if registered[i]:
+        if registered[i] and estimated[i]:
+            reason = (
+                f"merged by the refinement: its SO(2) component {int(net.component[i])} "
+                f"joined component {int(comp_of[i])} (resected from its cameras' matches to "
+                "that component's points); yaw_two_step_rad is in its own component's frame"
+            )
+        elif registered[i]:
             reason = (
                 f"registered by the refinement: not estimated by the SO(2) stage, resected "
                 f"into component {int(comp_of[i])} from its matches to the component's points"
@@ -434,7 +439,7 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
     component's points (a keypoint seen with two different points is left out); the pose
     with the gravity known comes from :func:`pipeline.refine.resection.resect_known_gravity`
     at ``max_reprojection_px``. Returns the matches of the inliers (for the tracks), the
-    resections by camera, and a note per camera that was tried and refused.
+    resections by camera, and ``(note, camera)`` per camera tried and refused.
     """
     pmap = {}
     for m in np.flatnonzero(members):
@@ -464,10 +469,10 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
         uq = uq[once]
         if len(uq) < opts.min_camera_observations:
             if len(rows) >= opts.min_camera_observations:
-                notes.append(
+                notes.append((
                     f"{name}: {len(rows)} matches to the component's points, but only "
-                    f"{len(uq)} of its keypoints match one point alone: not registered"
-                )
+                    f"{len(uq)} of its keypoints match one point alone: not registered", c
+                ))  # fmt: skip
             continue
         rays = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
         rays = rays @ G[c].T
@@ -481,11 +486,11 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
             seed=c,
         )
         if rz is None:
-            notes.append(
+            notes.append((
                 f"{name}: {len(uq)} matches to the component's points, no pose with "
                 f">= {opts.min_camera_observations} of them agreeing and no other yaw close "
-                "behind: not registered"
-            )
+                "behind: not registered", c
+            ))  # fmt: skip
             continue
         # Rows (any camera of the component) whose (keypoint, point) is an inlier.
         code = rows[:, 0] * (len(r.points_m) + 1) + rows[:, 1]
@@ -496,6 +501,125 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
             new_pm.append(PairMatches(c, int(m), rows[s, 0], rows[s, 3]))
         res[c] = rz
     return new_pm, res, notes
+
+
+def _wrap(a):
+    return np.angle(np.exp(1j * np.asarray(a, float)))
+
+
+def _grow_largest(
+    store, mk, pts, num_kp, K, G, gsig, hm, comp_of, estimated, c_big, anchor, r_big,
+    yaw_own, pm, opts, config, ids, sigma_of,
+):  # fmt: skip
+    """The largest refined component grown by resection (module docstring, "Growing the
+    largest component").
+
+    Each round resects the cameras outside the component against its points
+    (``_resect_left_out``). A camera the SO(2) stage left out joins alone, at its resected
+    yaw. A camera of another component is a vote for that component's yaw offset ``psi``
+    (resected yaw minus its yaw in its own component's frame, ``yaw_own``); when it has two
+    votes or more (or one with twice ``refine.min_camera_observations`` inliers: one
+    resection on few matches may be a repeated texture) and every vote is within
+    ``refine.merge_tolerance_deg`` of their circular mean, all of its cameras join at
+    ``yaw_own + psi``, so its own tracks come along. The grown
+    component is refined again (``_refine_with_registered``) and kept when that is
+    accepted and no merged component was bent: its cameras' yaw changes from the start,
+    their mean removed, within the tolerance. Up to ``refine.merge_rounds`` rounds (a
+    component merged in one round brings points the next can resect against).
+
+    Returns ``(r_big, joined, merged, notes)``: the component's refinement, the cameras
+    that joined it, the ids of the components merged, and what was done and refused.
+    """
+    N = len(K)
+    big = comp_of == c_big
+    joined = np.zeros(N, bool)
+    merged: list[int] = []
+    notes: list[str] = []
+    extra: list = []
+    refused: dict[int, str] = {}
+    tol = np.radians(config.merge_tolerance_deg)
+    rounds = config.merge_rounds if config.merge_components else 1
+    for _ in range(rounds):
+        cand = ~big & (num_kp > 0)
+        if not config.merge_components:
+            cand &= ~estimated
+        if not cand.any():
+            break
+        new_pm, res, rnotes = _resect_left_out(
+            store, mk, pts, num_kp, K, G, big, cand, r_big, opts, ids
+        )
+        refused.update({c: n for n, c in rnotes if not estimated[c]})  # the last round's
+        start: dict[int, float] = {c: rz.yaw_rad for c, rz in res.items() if not estimated[c]}
+        new_comps = []
+        for b in sorted({int(comp_of[c]) for c in res if estimated[c]}):
+            voters = [c for c in res if estimated[c] and comp_of[c] == b]
+            off = _wrap([res[c].yaw_rad - yaw_own[c] for c in voters])
+            psi = float(np.angle(np.mean(np.exp(1j * off))))
+            dev = np.abs(_wrap(off - psi))
+            members_b = np.flatnonzero(comp_of == b)
+            strong = max(res[c].num_inliers for c in voters) >= 2 * opts.min_camera_observations
+            if len(voters) < 2 and not strong:
+                notes.append(
+                    f"component {b} not merged: one camera resected, with "
+                    f"{res[voters[0]].num_inliers} agreeing matches (a component joins on two "
+                    f"or on one with >= 2 x refine.min_camera_observations)"
+                )
+                continue
+            if dev.max() > tol:
+                notes.append(
+                    f"component {b} not merged: its {len(voters)} resected camera(s) disagree "
+                    f"on its yaw offset by up to {np.degrees(dev.max()):.2f} deg > "
+                    f"refine.merge_tolerance_deg = {config.merge_tolerance_deg:g}"
+                )
+                continue
+            for m in members_b:
+                start[int(m)] = float(yaw_own[m] + psi)
+            new_comps.append((b, members_b, len(voters), float(np.degrees(dev.max()))))
+        if not start:
+            break
+        sel = [p for p in new_pm if p.camera_a in start]
+        r2, members2 = _refine_with_registered(
+            K, G, gsig, hm, big, anchor, r_big, start, pm + extra + sel, num_kp, pts, opts,
+            sigma_of,
+        )  # fmt: skip
+        if not r2.accepted:
+            notes.append(
+                f"refinement with {len(start)} more camera(s) rejected ({r2.reason}); the "
+                "component without them kept"
+            )
+            break
+        bent = []
+        for b, members_b, _, _ in new_comps:
+            d = _wrap(r2.yaw_rad[members_b] - np.array([start[int(m)] for m in members_b]))
+            d = _wrap(d - np.angle(np.mean(np.exp(1j * d))))
+            if np.abs(d).max() > tol:
+                bent.append(f"{b} ({np.degrees(np.abs(d).max()):.2f} deg)")
+        if bent:
+            notes.append(
+                f"merge refused: the joint refinement bent component(s) {', '.join(bent)} "
+                f"beyond refine.merge_tolerance_deg = {config.merge_tolerance_deg:g}"
+            )
+            break
+        added = members2 & ~big
+        left_out = [int(c) for c in np.flatnonzero(added & ~estimated)]
+        if left_out:
+            notes.append(
+                f"registered {len(left_out)} camera(s) the SO(2) stage left out "
+                f"({', '.join(ids[i] for i in left_out)}) and refined the component with them"
+            )
+        for b, members_b, nv, dmax in new_comps:
+            notes.append(
+                f"merged component {b} ({len(members_b)} camera(s)) and refined the union: "
+                f"{nv} of its cameras, resected against this component's points, agree on "
+                f"its yaw offset within {dmax:.2f} deg"
+            )
+            merged.append(b)
+        joined |= added
+        big = members2
+        r_big = r2
+        extra += sel
+    notes += [n for c, n in sorted(refused.items()) if not joined[c]]
+    return r_big, joined, merged, notes
 
 
 def _observation_sigma(tracks, feats, config: RefineConfig) -> np.ndarray | None:
@@ -516,7 +640,7 @@ def _observation_sigma(tracks, feats, config: RefineConfig) -> np.ndarray | None
 def _refine_with_registered(
     K, G, gsig, hm, members, anchor, r, res, pm, num_kp, pts, opts, sigma_of=None
 ):
-    """The component refined again with the resected cameras (their poses as the start).
+    """The component refined again with more cameras (``res``: camera -> start yaw).
 
     ``sigma_of(tracks)``: the observations' sigma factors (``_observation_sigma``; None:
     equal weights).
@@ -528,9 +652,9 @@ def _refine_with_registered(
         obs_px[s] = pts(int(i))[tracks.keypoint[s]]
     members2 = members.copy()
     start = np.where(members, r.yaw_rad, np.nan)
-    for c, rz in res.items():
+    for c, y in res.items():
         members2[c] = True
-        start[c] = rz.yaw_rad
+        start[c] = y
     # The first refinement is what the second has to be better determined than; the
     # registered cameras had no yaw before.
     sig = np.where(members & r.yaw_refined, r.yaw_sigma_rad, np.inf)

@@ -5,7 +5,8 @@ import numpy as np
 
 from pipeline.refine.network import RefineOptions, refine_component
 from pipeline.refine.tracks import PairMatches, build_tracks
-from pipeline.stages.refine import _refine_with_registered, _resect_left_out
+from pipeline.config import RefineConfig
+from pipeline.stages.refine import _grow_largest, _refine_with_registered, _resect_left_out
 from synth.bundle_scene import scene
 
 
@@ -74,8 +75,8 @@ def test_a_left_out_camera_is_registered_with_its_true_yaw():
     # The resected pose alone is in the truth's basin (0.3 px noise: hundredths of a deg).
     assert np.degrees(abs(np.angle(np.exp(1j * (res[c].yaw_rad - yaw_true[c]))))) < 0.1
     r2, members2 = _refine_with_registered(
-        K, G, np.zeros(N), np.full(N, np.nan), members, 0, r, res, pm + new_pm, num_kp, upts,
-        opts,
+        K, G, np.zeros(N), np.full(N, np.nan), members, 0, r, {c: res[c].yaw_rad},
+        pm + new_pm, num_kp, upts, opts,
     )  # fmt: skip
     assert r2.accepted, r2.reason
     assert members2.all() and r2.yaw_refined[c]
@@ -109,4 +110,72 @@ def test_a_camera_whose_matches_disagree_on_the_points_is_not_registered():
         RefineOptions(),
     )  # fmt: skip
     assert not res and not new_pm
-    assert len(notes) == 1 and "not registered" in notes[0], notes
+    assert len(notes) == 1 and "not registered" in notes[0][0] and notes[0][1] == c, notes
+
+
+def _two_components(seed, scramble_cross=False):
+    """The 3 x 3 grid as two SO(2) components, rows 0-1 (anchor 0) and row 2 (anchor 6):
+    no verified pair between them, but the store holds the matches across."""
+    problem, truth, K, pts, matches, mk, _, num_kp = _network(seed, left_out=-1)
+    N = len(K)
+    comp = np.array([0] * 6 + [1] * 3)
+    pm = [
+        PairMatches(a, b, m[:, 0], m[:, 1])
+        for (a, b), key in mk.items()
+        if comp[a] == comp[b]
+        for m in [matches[key]]
+    ]
+    if scramble_cross:
+        rng = np.random.default_rng(1)
+        matches = {
+            k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]])
+            if comp[int(k.split("-")[0])] != comp[int(k.split("-")[1])]
+            else m
+            for k, m in matches.items()
+        }
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    # Each component's yaws in its own frame: row 2 relative to camera 6.
+    yaw_own = np.where(comp == 0, yaw_true, truth.yaw_rad - truth.yaw_rad[6])
+    tracks = build_tracks([p for p in pm if comp[p.camera_a] == 0], num_kp)
+    px = np.zeros((tracks.num_observations, 2))
+    for i in range(N):
+        s = tracks.camera == i
+        px[s] = pts[i][tracks.keypoint[s]]
+    members = comp == 0
+    r = refine_component(
+        K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
+        members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
+    )  # fmt: skip
+    assert r.accepted, r.reason
+    return problem, K, pts, matches, mk, pm, num_kp, comp, yaw_own, yaw_true, r
+
+
+def _grow(seed, scramble_cross=False, **config):
+    problem, K, pts, matches, mk, pm, num_kp, comp, yaw_own, yaw_true, r = _two_components(
+        seed, scramble_cross
+    )
+    N = len(K)
+    out = _grow_largest(
+        _Store(matches), mk, lambda i: pts[i], num_kp, K, problem.G, np.zeros(N),
+        np.full(N, np.nan), comp, np.ones(N, bool), 0, 0, r, yaw_own, pm, RefineOptions(),
+        RefineConfig(**config), [f"cam_{i}" for i in range(N)], None,
+    )  # fmt: skip
+    return out, yaw_true
+
+
+def test_a_second_component_is_merged_into_the_first_with_its_true_yaws():
+    (r2, joined, merged, notes), yaw_true = _grow(5)
+    assert merged == [1] and joined.tolist() == [False] * 6 + [True] * 3, notes
+    assert any("merged component 1 (3 camera(s))" in n for n in notes), notes
+    assert r2.accepted and r2.yaw_refined[6:].all()
+    # Row 2 now in camera 0's frame: the offset of its own frame (yaw_true[6]) is gone.
+    err = np.degrees(np.angle(np.exp(1j * (r2.yaw_rad - yaw_true))))
+    assert np.abs(err).max() < 0.05, err
+    assert np.all(np.abs(err[6:]) < 5 * np.degrees(r2.yaw_sigma_rad[6:]) + 0.005)
+
+
+def test_a_component_whose_cross_matches_are_wrong_is_not_merged():
+    (r2, joined, merged, notes), _ = _grow(5, scramble_cross=True)
+    assert merged == [] and not joined.any()
+    (_, joined, merged, _), _ = _grow(5, merge_components=False)
+    assert merged == [] and not joined.any()

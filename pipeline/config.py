@@ -481,7 +481,14 @@ class RefineConfig(_CheckedSection):
     # refined (pipeline/stages/refine.py, "Merging components"); up to merge_rounds rounds.
     merge_components: bool = True
     merge_tolerance_deg: float = ranged(2.0, gt=0, le=30)
-    merge_rounds: int = ranged(2, ge=1, le=10)
+    merge_rounds: int = ranged(12, ge=1, le=100)
+    # In each round, the stored matches of the grown component's pairs that gave no
+    # verified inliers are checked against the refined poses (inlier_threshold_px Sampson)
+    # and kept as tracks when guided_min_matches pass (pipeline/stages/refine.py). Off: it
+    # did not pay where measured (configs/grid_10x10.yaml: 8 matches of 1 pair, the same
+    # yaws, the refine stage 7 s longer; a low-texture 48-view object ring: no change).
+    guided_matching: bool = False
+    guided_min_matches: int = ranged(8, ge=2)
     focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt

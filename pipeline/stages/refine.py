@@ -65,7 +65,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 15
+_CODE_VERSION = 19
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -264,12 +264,9 @@ def run_refine(
                     cams.ids, lambda t: _observation_sigma(t, feats, config),
                 )  # fmt: skip
             r_big, joined, merged, reg_notes[c_big] = grown
-            if joined.any():
-                registered = joined
-                comp_of = np.where(joined, c_big, comp_of)
-                results = [
-                    (c, r_big if c == c_big else r) for c, r in results if c not in merged
-                ]
+            registered = joined
+            comp_of = np.where(joined, c_big, comp_of)
+            results = [(c, r_big if c == c_big else r) for c, r in results if c not in merged]
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -507,6 +504,41 @@ def _wrap(a):
     return np.angle(np.exp(1j * np.asarray(a, float)))
 
 
+def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches):
+    """Stored matches of member pairs that gave no verified inliers, checked against the
+    refined poses: those within ``threshold_px`` Sampson distance of the epipolar geometry
+    that ``r`` (a component's refinement) gives the pair. Pairs in ``have`` are skipped,
+    and a pair keeps its matches only when ``min_matches`` pass. The tracks they add give
+    the next resection points the first pass never triangulated (guided matching on the
+    matches the pair's own two-view geometry could not verify).
+    """
+    R, C = r.world_from_cam, r.position_m
+    if R is None:
+        return []
+    out = []
+    idx = [int(i) for i in np.flatnonzero(members) if np.all(np.isfinite(C[i]))]
+    for ia, a in enumerate(idx):
+        for b in idx[ia + 1 :]:
+            key = mk.get((a, b))
+            if key is None or (a, b) in have:
+                continue
+            m = store.get_matches(key)
+            if m is None or len(m) < min_matches:
+                continue
+            # x_b = R_b^T R_a x_a + R_b^T (c_a - c_b): camera b is u, a is v (epipolar.py).
+            t = R[b].T @ (C[a] - C[b])
+            nt = np.linalg.norm(t)
+            if not nt > 0:
+                continue
+            E = essential_from_pose(R[b].T @ R[a], t / nt)
+            F = fundamental_from_essential(E, K[a], K[b])
+            e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
+            inl = np.abs(e) <= threshold_px
+            if inl.sum() >= min_matches:
+                out.append(PairMatches(a, b, m[inl, 0], m[inl, 1]))
+    return out
+
+
 def _grow_largest(
     store, mk, pts, num_kp, K, G, gsig, hm, comp_of, estimated, c_big, anchor, r_big,
     yaw_own, pm, opts, config, ids, sigma_of,
@@ -575,12 +607,20 @@ def _grow_largest(
             for m in members_b:
                 start[int(m)] = float(yaw_own[m] + psi)
             new_comps.append((b, members_b, len(voters), float(np.degrees(dev.max()))))
-        if not start:
+        guided = []
+        if config.guided_matching:
+            have = {(p.camera_a, p.camera_b) for p in pm + extra}
+            have |= {(p.camera_b, p.camera_a) for p in pm + extra}
+            guided = _guided_pairs(
+                store, mk, pts, K, r_big, big, have, config.inlier_threshold_px,
+                config.guided_min_matches,
+            )  # fmt: skip
+        if not start and not guided:
             break
         sel = [p for p in new_pm if p.camera_a in start]
         r2, members2 = _refine_with_registered(
-            K, G, gsig, hm, big, anchor, r_big, start, pm + extra + sel, num_kp, pts, opts,
-            sigma_of,
+            K, G, gsig, hm, big, anchor, r_big, start, pm + extra + guided + sel, num_kp, pts,
+            opts, sigma_of,
         )  # fmt: skip
         if not r2.accepted:
             notes.append(
@@ -614,10 +654,16 @@ def _grow_largest(
                 f"its yaw offset within {dmax:.2f} deg"
             )
             merged.append(b)
+        if guided:
+            notes.append(
+                f"guided matching: {sum(len(p.keypoints_a) for p in guided)} stored matches "
+                f"of {len(guided)} pair(s) without verified inliers agree with the refined "
+                f"poses (Sampson <= {config.inlier_threshold_px:g} px) and joined the tracks"
+            )
         joined |= added
         big = members2
         r_big = r2
-        extra += sel
+        extra += sel + guided
     notes += [n for c, n in sorted(refused.items()) if not joined[c]]
     return r_big, joined, merged, notes
 

@@ -179,3 +179,20 @@ def test_a_component_whose_cross_matches_are_wrong_is_not_merged():
     assert merged == [] and not joined.any()
     (_, joined, merged, _), _ = _grow(5, merge_components=False)
     assert merged == [] and not joined.any()
+
+
+def test_guided_pairs_keep_the_stored_matches_that_agree_with_the_refined_poses():
+    from pipeline.stages.refine import _guided_pairs
+
+    problem, K, pts, matches, mk, pm, num_kp, comp, yaw_own, yaw_true, r = _two_components(5)
+    members = comp == 0
+    have = {(p.camera_a, p.camera_b) for p in pm if p.camera_a != 0}  # pairs of camera 0: none
+    out = _guided_pairs(_Store(matches), mk, lambda i: pts[i], K, r, members, have, 2.0, 8)
+    pairs = {(p.camera_a, p.camera_b) for p in out}
+    assert pairs == {(a, b) for (a, b) in mk if a == 0 and members[b]}
+    for p in out:  # every true match of the pair is kept (0.3 px noise)
+        assert len(p.keypoints_a) == len(matches[mk[(p.camera_a, p.camera_b)]])
+    # Scrambled matches disagree with the poses: none kept.
+    rng = np.random.default_rng(2)
+    bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) for k, m in matches.items()}
+    assert _guided_pairs(_Store(bad), mk, lambda i: pts[i], K, r, members, have, 2.0, 8) == []

@@ -476,6 +476,9 @@ class RefineConfig(_CheckedSection):
     # refined component from their matches to its points, and the component is refined
     # again with them (pipeline/refine/resection.py).
     register_cameras: bool = True
+    # Agreeing 2D-3D correspondences a resected camera needs (pipeline/refine/resection.py;
+    # its yaw is then adjusted with the others only if it has min_camera_observations).
+    register_min_inliers: int = ranged(20, ge=4)
     # The other components too: each one whose resected cameras agree on one yaw offset
     # (within merge_tolerance_deg) joins the largest with all its cameras, and the union is
     # refined (pipeline/stages/refine.py, "Merging components"); up to merge_rounds rounds.

@@ -14,9 +14,14 @@ so two correspondences fix ``t(theta)`` and ``theta`` is searched on a grid
 (``yaw_step_deg``). RANSAC over pairs of correspondences (all grid yaws at once) finds
 the largest set whose rays pass within ``threshold_rad`` of their points, in front of
 the camera; ``t`` is then (R1) on that set and ``theta`` refined on a finer grid around
-the best. The registration is refused when too few correspondences agree or when a yaw
-more than ``ambiguity_separation_deg`` away explains almost as many
-(``ambiguity_ratio``): then the images do not tell where the camera looks.
+the best. The registration is refused when too few correspondences agree, or when the
+best pose at a yaw more than ``ambiguity_separation_deg`` away, polished the same way,
+explains all the correspondences almost as well (truncated angular cost within
+``ambiguity_dchi2`` noise variances): then the images do not tell where the camera
+looks. Counting inliers alone is not enough to tell: a narrow field of view on a small
+object (a textureless 48-view ring at 14 deg, the object 0.6 m across at 5.5 m) gives a
+yaw 10-25 deg away with 65-100 % of the best's inliers, while the polished poses' costs
+still separate (the counts refused 6 of 7 cameras there, 3 of them right).
 
 The refinement adds the registered cameras and their observations to the component and
 adjusts everything again (``pipeline.stages.refine``), so the pose here only has to be in
@@ -48,7 +53,9 @@ class Resection:
         Correspondences within the threshold, in front of the camera.
     num_inliers : int
     runner_up : int
-        Most inliers at a yaw ``ambiguity_separation_deg`` or more away.
+        Inliers of the best pose at a yaw ``ambiguity_separation_deg`` or more away.
+    ambiguity_dchi2 : float
+        How much worse that pose explains the correspondences (module docstring).
     """
 
     yaw_rad: float
@@ -56,6 +63,7 @@ class Resection:
     inliers: np.ndarray
     num_inliers: int
     runner_up: int
+    ambiguity_dchi2: float = float("inf")
 
 
 def _centres(W: np.ndarray, X: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
@@ -77,6 +85,47 @@ def _inliers(W: np.ndarray, X: np.ndarray, t: np.ndarray, threshold_rad: float) 
     return cos >= np.cos(threshold_rad)
 
 
+def _angles(L: np.ndarray, X: np.ndarray, theta: float, t: np.ndarray) -> np.ndarray:
+    """Angle between each ray ``Rz(theta) l_j`` and its point's direction ``X_j - t``, rad."""
+    w = np.einsum("ij,nj->ni", rot_z_many(np.array(theta)), L)
+    d = X - t
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    return np.arccos(np.clip(np.einsum("ni,ni->n", w, d), -1.0, 1.0))
+
+
+def _polish(L, X, theta, inl, yaw_step_deg, threshold_rad):
+    """The centre (R1) on the inliers, the yaw on finer grids around ``theta``, then a
+    bounded 1-D minimisation; returns ``(theta, t, inliers)``."""
+    from scipy.optimize import minimize_scalar
+
+    for step in (yaw_step_deg / 10.0, yaw_step_deg / 100.0):
+        fine = theta + np.radians(np.arange(-10, 11) * step)
+        Wf = np.einsum("tij,nj->tni", rot_z_many(fine), L)
+        tf = _centres(Wf, X, inl[None].astype(float).repeat(len(fine), 0))
+        D = X - tf[:, None, :]
+        D /= np.linalg.norm(D, axis=-1, keepdims=True)
+        cost = np.sum((1.0 - np.einsum("tni,tni->tn", Wf, D)) * inl, axis=1)
+        k = int(np.argmin(cost))
+        theta = float(fine[k])
+        inl = _inliers(Wf[k], X, tf[k], threshold_rad)
+    wgt = inl.astype(float)
+
+    def cost(th):
+        w = np.einsum("ij,nj->ni", rot_z_many(np.array(th)), L)
+        d = X - _centres(w, X, wgt)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return float(np.sum((1.0 - np.einsum("ni,ni->n", w, d)) * wgt))
+
+    h = np.radians(yaw_step_deg / 100.0)
+    theta = float(
+        minimize_scalar(cost, bounds=(theta - h, theta + h), method="bounded",
+                        options={"xatol": 1e-10}).x
+    )  # fmt: skip
+    w = np.einsum("ij,nj->ni", rot_z_many(np.array(theta)), L)
+    t = _centres(w, X, wgt)
+    return theta, t, _inliers(w, X, t, threshold_rad)
+
+
 def resect_known_gravity(
     rays_level: np.ndarray,
     points: np.ndarray,
@@ -86,7 +135,7 @@ def resect_known_gravity(
     yaw_step_deg: float = 1.0,
     samples: int = 96,
     ambiguity_separation_deg: float = 10.0,
-    ambiguity_ratio: float = 0.7,
+    ambiguity_dchi2: float = 25.0,
     seed: int = 0,
     score_max: int = 1500,
 ) -> Resection | None:
@@ -104,8 +153,11 @@ def resect_known_gravity(
         Fewer agreeing correspondences: None.
     yaw_step_deg, samples : float, int
         The yaw grid and the RANSAC samples (pairs of correspondences).
-    ambiguity_separation_deg, ambiguity_ratio : float
-        None when a yaw this far from the best has at least this share of its inliers.
+    ambiguity_separation_deg, ambiguity_dchi2 : float
+        None when the best pose at a yaw this far from the best explains all the
+        correspondences almost as well: its truncated cost ``sum min(angle^2, thr^2)``
+        exceeds the best's by less than this many angular noise variances (estimated
+        from the best's inliers).
     seed : int
     score_max : int
         RANSAC scores on a random subset of at most this many correspondences.
@@ -148,39 +200,27 @@ def resect_known_gravity(
     ti = int(np.argmax(best_per_theta))
     si = int(np.argmax(count[ti]))
     inl = _inliers(W[ti], X, tc[ti, si], threshold_rad)
-    # Refine: the centre on the inliers, then the yaw on a finer grid around the best.
-    theta = float(thetas[ti])
-    for step in (yaw_step_deg / 10.0, yaw_step_deg / 100.0):
-        fine = theta + np.radians(np.arange(-10, 11) * step)
-        Wf = np.einsum("tij,nj->tni", rot_z_many(fine), L)
-        tf = _centres(Wf, X, inl[None].astype(float).repeat(len(fine), 0))
-        D = X - tf[:, None, :]
-        D /= np.linalg.norm(D, axis=-1, keepdims=True)
-        cost = np.sum((1.0 - np.einsum("tni,tni->tn", Wf, D)) * inl, axis=1)
-        k = int(np.argmin(cost))
-        theta = float(fine[k])
-        inl = _inliers(Wf[k], X, tf[k], threshold_rad)
-    from scipy.optimize import minimize_scalar
-
-    wgt = inl.astype(float)
-
-    def cost(th):
-        w = np.einsum("ij,nj->ni", rot_z_many(np.array(th)), L)
-        d = X - _centres(w, X, wgt)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return float(np.sum((1.0 - np.einsum("ni,ni->n", w, d)) * wgt))
-
-    h = np.radians(yaw_step_deg / 100.0)
-    theta = float(
-        minimize_scalar(cost, bounds=(theta - h, theta + h), method="bounded",
-                        options={"xatol": 1e-10}).x
-    )  # fmt: skip
-    w = np.einsum("ij,nj->ni", rot_z_many(np.array(theta)), L)
-    t = _centres(w, X, wgt)
-    inl = _inliers(w, X, t, threshold_rad)
+    theta, t, inl = _polish(L, X, float(thetas[ti]), inl, yaw_step_deg, threshold_rad)
     num = int(inl.sum())
-    far = np.abs(np.angle(np.exp(1j * (thetas - theta)))) >= np.radians(ambiguity_separation_deg)
-    runner = int(best_per_theta[far].max()) if far.any() else 0
-    if num < min_inliers or runner >= ambiguity_ratio * num:
+    if num < min_inliers:
         return None
-    return Resection(float(np.angle(np.exp(1j * theta))), t, inl, num, runner)
+    # The best pose a yaw ambiguity_separation_deg or more away, polished the same way,
+    # against the best on the truncated cost of all correspondences.
+    far = np.abs(np.angle(np.exp(1j * (thetas - theta)))) >= np.radians(ambiguity_separation_deg)
+    runner, dchi2 = 0, float("inf")
+    if far.any():
+        t2i, s2i = np.unravel_index(np.argmax(np.where(far[:, None], count, -1)), count.shape)
+        inl2 = _inliers(W[t2i], X, tc[t2i, s2i], threshold_rad)
+        if inl2.sum() >= 2:
+            th2, c2, inl2 = _polish(L, X, float(thetas[t2i]), inl2, yaw_step_deg, threshold_rad)
+            runner = int(inl2.sum())
+            a1 = _angles(L, X, theta, t)
+            a2 = _angles(L, X, th2, c2)
+            thr2 = threshold_rad**2
+            # Angular noise from the best's inliers (2-D residual: median |r|^2 = 2 ln 2
+            # sigma^2), floored at a tenth of the threshold.
+            s2 = max(float(np.median(a1[inl] ** 2)) / (2 * np.log(2)), 0.01 * thr2)
+            dchi2 = float(np.sum(np.minimum(a2**2, thr2)) - np.sum(np.minimum(a1**2, thr2))) / s2
+    if dchi2 < ambiguity_dchi2:
+        return None
+    return Resection(float(np.angle(np.exp(1j * theta))), t, inl, num, runner, dchi2)

@@ -65,7 +65,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 19
+_CODE_VERSION = 22
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -429,7 +429,9 @@ def _given_down(G: np.ndarray) -> np.ndarray:
     return G.T @ np.array([0.0, 0.0, -1.0])
 
 
-def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None):
+def _resect_left_out(
+    store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None, min_inliers=None
+):
     """Cameras of ``candidates`` resected into the refined component ``r``.
 
     Each candidate's stored matches to the component's cameras tie its keypoints to the
@@ -437,7 +439,10 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
     with the gravity known comes from :func:`pipeline.refine.resection.resect_known_gravity`
     at ``max_reprojection_px``. Returns the matches of the inliers (for the tracks), the
     resections by camera, and ``(note, camera)`` per camera tried and refused.
+    ``min_inliers``: agreeing correspondences a pose needs (default
+    ``opts.min_camera_observations``).
     """
+    need = opts.min_camera_observations if min_inliers is None else int(min_inliers)
     pmap = {}
     for m in np.flatnonzero(members):
         a = np.full(int(num_kp[m]), -1, np.int64)
@@ -461,14 +466,18 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
         if not rows:
             continue
         rows = np.concatenate(rows).astype(np.int64)
-        uq = np.unique(rows[:, :2], axis=0)
-        once = np.bincount(uq[:, 0], minlength=int(num_kp[c]))[uq[:, 0]] == 1
-        uq = uq[once]
-        if len(uq) < opts.min_camera_observations:
-            if len(rows) >= opts.min_camera_observations:
+        uq, votes = np.unique(rows[:, :2], axis=0, return_counts=True)
+        # A keypoint matched to several points (one physical point as two tracks, e.g.
+        # SIFT's second keypoint at a location with another orientation; or a wrong
+        # match): the point most of its matches agree on.
+        order = np.lexsort((-votes, uq[:, 0]))
+        uq = uq[order]
+        uq = uq[np.r_[True, uq[1:, 0] != uq[:-1, 0]]]
+        if len(uq) < need:
+            if len(rows) >= need:
                 notes.append((
                     f"{name}: {len(rows)} matches to the component's points, but only "
-                    f"{len(uq)} of its keypoints match one point alone: not registered", c
+                    f"{len(uq)} distinct keypoints: not registered", c
                 ))  # fmt: skip
             continue
         rays = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
@@ -479,14 +488,14 @@ def _resect_left_out(store, mk, pts, num_kp, K, G, members, candidates, r, opts,
             rays,
             r.points_m[uq[:, 1]],
             threshold_rad=opts.max_reprojection_px / f,
-            min_inliers=opts.min_camera_observations,
+            min_inliers=need,
             seed=c,
         )
         if rz is None:
             notes.append((
                 f"{name}: {len(uq)} matches to the component's points, no pose with "
-                f">= {opts.min_camera_observations} of them agreeing and no other yaw close "
-                "behind: not registered", c
+                f">= {need} of them agreeing and no other yaw close behind: not "
+                "registered", c
             ))  # fmt: skip
             continue
         # Rows (any camera of the component) whose (keypoint, point) is an inlier.
@@ -550,7 +559,7 @@ def _grow_largest(
     (``_resect_left_out``). A camera the SO(2) stage left out joins alone, at its resected
     yaw. A camera of another component is a vote for that component's yaw offset ``psi``
     (resected yaw minus its yaw in its own component's frame, ``yaw_own``); when it has two
-    votes or more (or one with twice ``refine.min_camera_observations`` inliers: one
+    votes or more (or one with twice ``refine.register_min_inliers`` inliers: one
     resection on few matches may be a repeated texture) and every vote is within
     ``refine.merge_tolerance_deg`` of their circular mean, all of its cameras join at
     ``yaw_own + psi``, so its own tracks come along. The grown
@@ -578,8 +587,9 @@ def _grow_largest(
         if not cand.any():
             break
         new_pm, res, rnotes = _resect_left_out(
-            store, mk, pts, num_kp, K, G, big, cand, r_big, opts, ids
-        )
+            store, mk, pts, num_kp, K, G, big, cand, r_big, opts, ids,
+            config.register_min_inliers,
+        )  # fmt: skip
         refused.update({c: n for n, c in rnotes if not estimated[c]})  # the last round's
         start: dict[int, float] = {c: rz.yaw_rad for c, rz in res.items() if not estimated[c]}
         new_comps = []
@@ -589,12 +599,12 @@ def _grow_largest(
             psi = float(np.angle(np.mean(np.exp(1j * off))))
             dev = np.abs(_wrap(off - psi))
             members_b = np.flatnonzero(comp_of == b)
-            strong = max(res[c].num_inliers for c in voters) >= 2 * opts.min_camera_observations
+            strong = max(res[c].num_inliers for c in voters) >= 2 * config.register_min_inliers
             if len(voters) < 2 and not strong:
                 notes.append(
                     f"component {b} not merged: one camera resected, with "
                     f"{res[voters[0]].num_inliers} agreeing matches (a component joins on two "
-                    f"or on one with >= 2 x refine.min_camera_observations)"
+                    f"or on one with >= 2 x refine.register_min_inliers)"
                 )
                 continue
             if dev.max() > tol:
@@ -622,6 +632,25 @@ def _grow_largest(
             K, G, gsig, hm, big, anchor, r_big, start, pm + extra + guided + sel, num_kp, pts,
             opts, sigma_of,
         )  # fmt: skip
+        weak = [c for c in start if not estimated[c] and r2.accepted and not r2.yaw_refined[c]]
+        if weak:
+            # A resected camera left with too few observations to adjust would be held at
+            # its resected yaw, and bend the others: refined again without it.
+            for c in weak:
+                del start[c]
+                refused[c] = (
+                    f"camera {ids[c]!r}: resected, but {int(r2.num_observations[c])} "
+                    f"observations after the adjustment's outlier screening < "
+                    f"refine.min_camera_observations = {opts.min_camera_observations}: "
+                    "not registered"
+                )
+            if not start and not guided:
+                break
+            sel = [p for p in new_pm if p.camera_a in start]
+            r2, members2 = _refine_with_registered(
+                K, G, gsig, hm, big, anchor, r_big, start, pm + extra + guided + sel, num_kp,
+                pts, opts, sigma_of,
+            )  # fmt: skip
         if not r2.accepted:
             notes.append(
                 f"refinement with {len(start)} more camera(s) rejected ({r2.reason}); the "

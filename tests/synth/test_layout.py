@@ -39,6 +39,7 @@ EXPECTED_COUNTS = {
     "paper_grid_6": 36,
     "paper_grid_10": 100,
     "object_ring_48": 48,
+    "object_ring_lowtex_48": 48,
 }
 
 

@@ -196,3 +196,35 @@ def test_guided_pairs_keep_the_stored_matches_that_agree_with_the_refined_poses(
     rng = np.random.default_rng(2)
     bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) for k, m in matches.items()}
     assert _guided_pairs(_Store(bad), mk, lambda i: pts[i], K, r, members, have, 2.0, 8) == []
+
+
+def test_a_resected_camera_too_weakly_observed_to_adjust_is_not_registered():
+    # Camera 4 resects (its matches are right), but with refine.min_camera_observations
+    # above its observations its yaw could not be adjusted: held at the resected yaw it
+    # would bend the others, so it stays out, with the reason.
+    c = 4
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, c)
+    N = len(K)
+    members = np.arange(N) != c
+    tracks = build_tracks(pm, num_kp)
+    px = np.zeros((tracks.num_observations, 2))
+    for i in range(N):
+        s = tracks.camera == i
+        px[s] = pts[i][tracks.keypoint[s]]
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    r = refine_component(
+        K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
+        members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
+    )  # fmt: skip
+    n_c = int(np.sum(np.concatenate([m for k, m in matches.items() if str(c) in k.split("-")])
+                     [:, 0] >= 0))  # fmt: skip
+    opts = RefineOptions(min_camera_observations=n_c + 1)
+    comp = np.where(members, 0, 1)
+    estimated = members.copy()
+    r2, joined, merged, notes = _grow_largest(
+        _Store(matches), mk, lambda i: pts[i], num_kp, K, problem.G, np.zeros(N),
+        np.full(N, np.nan), comp, estimated, 0, 0, r, np.where(members, yaw_true, 0.0), pm,
+        opts, RefineConfig(), [f"cam_{i}" for i in range(N)], None,
+    )  # fmt: skip
+    assert not joined.any() and merged == []
+    assert any("cam_4" in n and "after the adjustment" in n for n in notes), notes

@@ -21,7 +21,8 @@ explains all the correspondences almost as well (truncated angular cost within
 looks. Counting inliers alone is not enough to tell: a narrow field of view on a small
 object (a textureless 48-view ring at 14 deg, the object 0.6 m across at 5.5 m) gives a
 yaw 10-25 deg away with 65-100 % of the best's inliers, while the polished poses' costs
-still separate (the counts refused 6 of 7 cameras there, 3 of them right).
+still separate (the counts refused all 7 cameras the SO(2) stage left out there, 3 of
+them with a best yaw within 1 deg of the truth; configs/object_ring_lowtex_48.yaml).
 
 The refinement adds the registered cameras and their observations to the component and
 adjusts everything again (``pipeline.stages.refine``), so the pose here only has to be in

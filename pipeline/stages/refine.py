@@ -65,7 +65,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 22
+_CODE_VERSION = 23
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -578,6 +578,7 @@ def _grow_largest(
     notes: list[str] = []
     extra: list = []
     refused: dict[int, str] = {}
+    comp_notes: dict[int, str] = {}  # the last round's reason a component did not merge
     tol = np.radians(config.merge_tolerance_deg)
     rounds = config.merge_rounds if config.merge_components else 1
     for _ in range(rounds):
@@ -601,14 +602,14 @@ def _grow_largest(
             members_b = np.flatnonzero(comp_of == b)
             strong = max(res[c].num_inliers for c in voters) >= 2 * config.register_min_inliers
             if len(voters) < 2 and not strong:
-                notes.append(
+                comp_notes[b] = (
                     f"component {b} not merged: one camera resected, with "
                     f"{res[voters[0]].num_inliers} agreeing matches (a component joins on two "
                     f"or on one with >= 2 x refine.register_min_inliers)"
                 )
                 continue
             if dev.max() > tol:
-                notes.append(
+                comp_notes[b] = (
                     f"component {b} not merged: its {len(voters)} resected camera(s) disagree "
                     f"on its yaw offset by up to {np.degrees(dev.max()):.2f} deg > "
                     f"refine.merge_tolerance_deg = {config.merge_tolerance_deg:g}"
@@ -693,6 +694,7 @@ def _grow_largest(
         big = members2
         r_big = r2
         extra += sel + guided
+    notes += [n for b, n in sorted(comp_notes.items()) if b not in merged]
     notes += [n for c, n in sorted(refused.items()) if not joined[c]]
     return r_big, joined, merged, notes
 

@@ -458,6 +458,20 @@ def _two_step_by_id(result: dict) -> dict[str, float | None] | None:
     return None
 
 
+def _two_step_components(workdir, comp: dict) -> dict:
+    """Each camera's SO(2) component (``OUT/estimate.json``): the two-step yaws are in its
+    frame even where the refinement moved the camera into another component (a merge)."""
+    from pipeline.io.work_files import load_work_file
+
+    if not workdir.json_exists("estimate"):
+        return comp
+    net = load_work_file(workdir, "estimate").network
+    ids = list(comp)
+    if len(ids) != len(net.component):
+        return comp
+    return {k: int(c) for k, c in zip(ids, net.component, strict=True)}
+
+
 def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[str] = ()) -> dict:
     """``camnet calibrate`` on one set, in-process, and its figures against the truth.
 
@@ -499,7 +513,7 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
     two_errs = {}
     if two is not None:
         two = {k: (v if est.get(k) is not None else None) for k, v in two.items()}
-        two_errs = aligned_yaw_errors_deg(two, truth, comp)
+        two_errs = aligned_yaw_errors_deg(two, truth, _two_step_components(run.workdir, comp))
     two_rms, two_max = _rms_max(two_errs)
     z = edge_z_statistics(result["edges"], truth)
     # Issue 9: no camera more than 1 deg off may be reported with a sigma that does not

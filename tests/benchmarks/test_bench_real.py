@@ -263,3 +263,27 @@ def test_bench_real_smallest_set_end_to_end(tmp_path):
         assert (out / name).is_file(), name
     meta = json.loads((out / "meta.json").read_text())
     assert len(meta["load_average_start"]) == 3 and meta["colmap"] is False
+
+
+def test_two_step_yaws_are_aligned_in_their_own_so2_component(monkeypatch):
+    # A camera the refinement merged into component 0 keeps its two-step yaw in the frame
+    # of its SO(2) component 1: that is the component its two-step error is aligned in.
+    class _Net:
+        component = np.array([0, 0, 1])
+
+    class _Est:
+        network = _Net()
+
+    class _WD:
+        def json_exists(self, name):
+            return name == "estimate"
+
+    monkeypatch.setattr("pipeline.io.work_files.load_work_file", lambda wd, name: _Est())
+    comp = {"a": 0, "b": 0, "c": 0}  # the result's components, after the merge
+    assert real._two_step_components(_WD(), comp) == {"a": 0, "b": 0, "c": 1}
+
+    class _NoEstimate(_WD):
+        def json_exists(self, name):
+            return False
+
+    assert real._two_step_components(_NoEstimate(), comp) == comp

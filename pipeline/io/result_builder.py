@@ -426,6 +426,10 @@ def _build(
         for v, rc in enumerate(ref.cameras):
             if rc.yaw_refined and rc.yaw_sigma_rad is not None:
                 std[v] = rc.yaw_sigma_rad
+            elif rc.registered_component is not None:
+                # Moved into another component but not adjusted there: its two-step sigma
+                # is relative to its own component's anchor, so none is known here.
+                std[v] = np.nan
     # The cameras and edges as columns (pipeline.io.results.CameraColumns, EdgeColumns).
     n = graph.num_cameras
     status = np.array(estimate.status if camera_status is None else camera_status, dtype=str)

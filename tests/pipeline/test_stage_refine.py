@@ -74,3 +74,49 @@ def test_uniform_passes_no_sigma(front_end, monkeypatch):
     assert args[13] is None
     notes = front_end.load_json("refine")["components"][0]["notes"]
     assert not any("sigma factors" in n for n in notes)
+
+
+def test_a_merged_camera_reports_the_refined_sigma_or_none():
+    # Two SO(2) components (c0-c1-c2 and c3-c4); the refinement merged the second into the
+    # first and adjusted c3 there, not c4: c3 reports its refined sigma, c4 none (its
+    # two-step sigma is relative to c3, the anchor of the component it came from).
+    from pipeline.config import CamnetConfig
+    from pipeline.graph.measurement_graph import MeasurementGraph
+    from pipeline.io.result_builder import build_result
+    from pipeline.so2.estimate import estimate_network
+    from pipeline.stages.records import RefinedCamera, RefineOutput, RefineTracks
+
+    ids = ("c0", "c1", "c2", "c3", "c4", "c5")
+    # Each component a triangle, so its two-step sigmas are finite.
+    s, t = np.array([0, 1, 0, 3, 4, 3], np.int32), np.array([1, 2, 2, 4, 5, 5], np.int32)
+    eta = np.array([0.1, 0.2, 0.31, 0.3, 0.2, 0.51])
+    g = MeasurementGraph(ids, s, t, eta, np.ones(6))
+    config = CamnetConfig()
+    est = estimate_network(g, config.so2)
+    assert est.num_components == 2
+    res0 = build_result(g, est, config)
+    assert {c.id: c for c in res0.cameras}["c4"].yaw_sigma_deg > 0
+
+    def cam(i, refined, sigma, moved):
+        return RefinedCamera(
+            id=ids[i], yaw_two_step_rad=float(est.yaw_rad[i]), yaw_rad=0.1 * i,
+            yaw_sigma_rad=sigma, yaw_refined=refined, position_m=None, num_observations=30,
+            registered_component=0 if moved else None,
+        )  # fmt: skip
+
+    ref = RefineOutput(
+        method="ba",
+        positions_metric=False,
+        cameras=(cam(0, False, 0.0, False), cam(1, True, 1e-3, False), cam(2, True, 2e-3, False),
+                 cam(3, True, 3e-3, True), cam(4, False, None, True),
+                 cam(5, True, 4e-3, True)),  # fmt: skip
+        components=(),
+        tracks=RefineTracks(0, 0, 0, 0),
+        colmap=None,
+        key="k",
+    )
+    res = build_result(g, est, config, refinement=ref)
+    by = {c.id: c for c in res.cameras}
+    assert by["c3"].component == 0 and by["c4"].component == 0
+    assert by["c3"].yaw_sigma_deg == pytest.approx(np.degrees(3e-3))
+    assert by["c4"].yaw_sigma_deg is None and by["c4"].status == "estimated"

@@ -68,7 +68,8 @@ class KnownRotationSolution:
 
 
 def _pair_baselines(d, ci, pj, N, min_shared):
-    """Unit baseline ``c_k - c_i`` of every camera pair sharing ``min_shared`` tracks.
+    """Unit baseline ``c_k - c_i`` of camera pairs sharing ``min_shared`` tracks (pairs of
+    observations at most 3 apart in a track's order; every neighbouring pair).
 
     With the rotations known, the rays of one point in cameras ``i`` and ``k`` and the
     baseline are coplanar: ``(d_i x d_k) . (c_k - c_i) = 0`` (the epipolar constraint,
@@ -83,8 +84,11 @@ def _pair_baselines(d, ci, pj, N, min_shared):
     start = np.flatnonzero(np.r_[True, pj_s[1:] != pj_s[:-1]])
     length = np.diff(np.r_[start, len(pj_s)])
     rows_i, rows_k = [], []
-    for a in range(int(length.max(initial=0))):
-        for b in range(a + 1, int(length.max(initial=0))):
+    # Observations up to 3 apart in each track (sorted by camera): linear in the track
+    # length, and enough to tie every camera of a track to its neighbours.
+    lmax = int(length.max(initial=0))
+    for a in range(lmax):
+        for b in range(a + 1, min(a + 4, lmax)):
             t = start[length > b]
             rows_i.append(t + a)
             rows_k.append(t + b)

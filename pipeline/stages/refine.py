@@ -65,7 +65,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 23
+_CODE_VERSION = 24
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:

@@ -65,7 +65,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 24
+_CODE_VERSION = 25
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -582,6 +582,16 @@ def _grow_largest(
     tol = np.radians(config.merge_tolerance_deg)
     rounds = config.merge_rounds if config.merge_components else 1
     for _ in range(rounds):
+        # What the images said about the focal scale and the gravity stays said: a
+        # self-calibration the last refinement did not keep is not searched again
+        # ("given" gravity holds it only where no sigma is stated).
+        opts = dataclasses.replace(
+            opts,
+            focal=opts.focal if r_big.focal is not None and r_big.focal.kept else "given",
+            gravity_prior="given"
+            if not r_big.gravity_refined and not np.any(gsig > 0)
+            else opts.gravity_prior,
+        )
         cand = ~big & (num_kp > 0)
         if not config.merge_components:
             cand &= ~estimated

@@ -3,9 +3,9 @@
 
 import numpy as np
 
+from pipeline.config import RefineConfig
 from pipeline.refine.network import RefineOptions, refine_component
 from pipeline.refine.tracks import PairMatches, build_tracks
-from pipeline.config import RefineConfig
 from pipeline.stages.refine import _grow_largest, _refine_with_registered, _resect_left_out
 from synth.bundle_scene import scene
 
@@ -42,6 +42,24 @@ def _network(seed, left_out):
                 pm.append(PairMatches(a, b, m[:, 0], m[:, 1]))
     num_kp = np.array([len(p) for p in pts])
     return problem, truth, K, pts, matches, mk, pm, num_kp
+
+
+def _refined_without(seed, c):
+    """The network of ``_network`` refined without camera ``c`` (the one left out)."""
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(seed, c)
+    N = len(K)
+    members = np.arange(N) != c
+    tracks = build_tracks(pm, num_kp)
+    px = np.zeros((tracks.num_observations, 2))
+    for i in range(N):
+        s = tracks.camera == i
+        px[s] = pts[i][tracks.keypoint[s]]
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    r = refine_component(
+        K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
+        members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
+    )  # fmt: skip
+    return problem, K, pts, matches, mk, pm, num_kp, members, r
 
 
 def test_a_left_out_camera_is_registered_with_its_true_yaw():
@@ -87,20 +105,7 @@ def test_a_left_out_camera_is_registered_with_its_true_yaw():
 
 def test_a_camera_whose_matches_disagree_on_the_points_is_not_registered():
     c = 4
-    problem, truth, K, pts, matches, mk, pm, num_kp = _network(6, c)
-    N = len(K)
-    members = np.ones(N, bool)
-    members[c] = False
-    tracks = build_tracks(pm, num_kp)
-    px = np.zeros((tracks.num_observations, 2))
-    for i in range(N):
-        s = tracks.camera == i
-        px[s] = pts[i][tracks.keypoint[s]]
-    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
-    r = refine_component(
-        K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
-        members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
-    )  # fmt: skip
+    problem, K, pts, matches, mk, pm, num_kp, members, r = _refined_without(6, c)
     # Its matches scrambled: keypoints paired with the wrong points, no pose agrees.
     rng = np.random.default_rng(0)
     bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) if "4" in k.split("-") else m
@@ -203,19 +208,8 @@ def test_a_resected_camera_too_weakly_observed_to_adjust_is_not_registered():
     # above its observations its yaw could not be adjusted: held at the resected yaw it
     # would bend the others, so it stays out, with the reason.
     c = 4
-    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, c)
+    problem, K, pts, matches, mk, pm, num_kp, members, r = _refined_without(5, c)
     N = len(K)
-    members = np.arange(N) != c
-    tracks = build_tracks(pm, num_kp)
-    px = np.zeros((tracks.num_observations, 2))
-    for i in range(N):
-        s = tracks.camera == i
-        px[s] = pts[i][tracks.keypoint[s]]
-    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
-    r = refine_component(
-        K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
-        members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
-    )  # fmt: skip
     n_c = int(np.sum(np.concatenate([m for k, m in matches.items() if str(c) in k.split("-")])
                      [:, 0] >= 0))  # fmt: skip
     opts = RefineOptions(min_camera_observations=n_c + 1)
@@ -223,7 +217,7 @@ def test_a_resected_camera_too_weakly_observed_to_adjust_is_not_registered():
     estimated = members.copy()
     r2, joined, merged, notes = _grow_largest(
         _Store(matches), mk, lambda i: pts[i], num_kp, K, problem.G, np.zeros(N),
-        np.full(N, np.nan), comp, estimated, 0, 0, r, np.where(members, yaw_true, 0.0), pm,
+        np.full(N, np.nan), comp, estimated, 0, 0, r, np.where(members, r.yaw_rad, 0.0), pm,
         opts, RefineConfig(), [f"cam_{i}" for i in range(N)], None,
     )  # fmt: skip
     assert not joined.any() and merged == []

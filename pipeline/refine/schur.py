@@ -13,7 +13,8 @@ Adjustment - A Modern Synthesis*, 2000, Sec. 6.1; the "reduced camera system"):
 a point at most once), so building ``S`` is two sparse products in compiled code and
 its memory grows with the camera pairs that share points, not with ``N^2``. The system
 is solved densely (Cholesky) up to ``dense_max`` free parameters, else by a sparse LU
-(SuperLU).
+(SuperLU). For small enough systems ``matrix_from_products`` also builds ``S`` dense, by
+one dense matrix product.
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ class ReducedCameraSystem:
         Parameters per camera (``b_c``) and per point (``b_p``).
     dense_max : int
         Largest number of free camera parameters solved densely.
+    dense_entries : int
+        Largest ``N b_c x M b_p`` for which ``matrix_from_products`` lays ``W`` out dense
+        (80 MB at the default).
 
     Examples
     --------
@@ -59,6 +63,7 @@ class ReducedCameraSystem:
         camera_block: int,
         point_block: int,
         dense_max: int = 2000,
+        dense_entries: int = 10_000_000,
     ):
         ci = np.asarray(obs_camera, np.int64)
         pj = np.asarray(obs_point, np.int64)
@@ -68,6 +73,10 @@ class ReducedCameraSystem:
         self.N, self.M = int(num_cameras), int(num_points)
         self.bc, self.bp = int(camera_block), int(point_block)
         self.dense_max = int(dense_max)
+        self._obs_camera, self._obs_point = ci, pj
+        self.dense_entries = int(dense_entries)
+        self._flat = None
+        self._dense = None
 
     def W(self, H_cp_obs: np.ndarray) -> sp.bsr_matrix:
         """``W`` (``N b_c x M b_p``) from one ``(b_c, b_p)`` block per observation."""
@@ -89,20 +98,61 @@ class ReducedCameraSystem:
 
     def matrix_from_products(
         self, U: np.ndarray, B_obs: np.ndarray, H_cp_obs: np.ndarray
-    ) -> sp.csr_matrix:
+    ) -> sp.csr_matrix | np.ndarray:
         """``S = U - B W^T`` with ``B`` the blocks ``W_o V_j^-1`` already formed: one
         sparse product instead of two (the Gauss-Newton step needs ``B`` for its
-        right-hand side anyway)."""
-        Bm = self.W(B_obs).tocsr()
-        return (
-            self._blockdiag(U, self.N, self.bc).tocsr() - Bm @ self.W(H_cp_obs).tocsr().T
-        ).tocsr()
+        right-hand side anyway).
 
-    def solve(self, S: sp.csr_matrix, rhs: np.ndarray, free: np.ndarray) -> np.ndarray:
+        When ``S`` has at most ``dense_max`` rows, ``B`` at most ``dense_entries``
+        entries and the dense product costs fewer than 25 times the sparse one's flops,
+        ``B`` and ``W`` are laid out dense and ``S`` is one matrix product (an
+        ``ndarray``; ``solve`` and ``inverse_block`` take either): 3.5x faster than the
+        sparse product on fountain-P11 (11 cameras, 25 000 observations, long tracks);
+        on configs/grid_10x10.yaml (52 cameras, short tracks) it was 3x slower, hence the
+        cost test.
+        """
+        n, m = self.N * self.bc, self.M * self.bp
+        if self._dense is None:
+            # Flops of the dense product against those of the sparse one (a b_c x b_c
+            # block per pair of observations of a point), at the measured ~25x lower cost
+            # per flop of the dense product (BLAS against scipy's sparse kernels).
+            pairs = float(np.sum(np.bincount(self._obs_point, minlength=self.M) ** 2.0))
+            sparse_flops = pairs * self.bc * self.bc * self.bp
+            self._dense = (
+                n <= self.dense_max
+                and n * m <= self.dense_entries
+                and n * n * m < 25.0 * sparse_flops
+            )
+        if not self._dense:
+            Bm = self.W(B_obs).tocsr()
+            return (
+                self._blockdiag(U, self.N, self.bc).tocsr() - Bm @ self.W(H_cp_obs).tocsr().T
+            ).tocsr()
+        if self._flat is None:
+            rows = self._obs_camera[:, None, None] * self.bc + np.arange(self.bc)[:, None]
+            cols = self._obs_point[:, None, None] * self.bp + np.arange(self.bp)[None, :]
+            self._flat = (rows * m + cols).ravel()
+        Bd = np.zeros(n * m)
+        Wd = np.zeros(n * m)
+        Bd[self._flat] = B_obs.ravel()
+        Wd[self._flat] = H_cp_obs.ravel()
+        S = -(Bd.reshape(n, m) @ Wd.reshape(n, m).T)
+        for i in range(self.N):
+            S[i * self.bc : (i + 1) * self.bc, i * self.bc : (i + 1) * self.bc] += U[i]
+        return S
+
+    def solve(self, S: sp.csr_matrix | np.ndarray, rhs: np.ndarray, free: np.ndarray) -> np.ndarray:
         """``S_ff x_f = rhs_f`` over the free parameters (``free``: (N b_c,) bool); 0 elsewhere."""
         x = np.zeros(len(rhs))
         idx = np.flatnonzero(free)
         if idx.size == 0:
+            return x
+        if isinstance(S, np.ndarray):
+            A = S[np.ix_(idx, idx)]
+            try:
+                x[idx] = scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), rhs[idx])
+            except (np.linalg.LinAlgError, ValueError):
+                x[idx] = np.linalg.lstsq(A, rhs[idx], rcond=None)[0]
             return x
         Sf = S[idx][:, idx]
         if idx.size <= self.dense_max:
@@ -128,11 +178,12 @@ class ReducedCameraSystem:
         """
         idx = np.flatnonzero(free)
         pos = np.searchsorted(idx, which)
-        Sf = S[idx][:, idx]
         E = np.zeros((idx.size, len(pos)))
         E[pos, np.arange(len(pos))] = 1.0
-        if idx.size <= self.dense_max:
-            A = Sf.toarray()
+        dense = isinstance(S, np.ndarray)
+        Sf = S[np.ix_(idx, idx)] if dense else S[idx][:, idx]
+        if dense or idx.size <= self.dense_max:
+            A = Sf if dense else Sf.toarray()
             try:
                 X = scipy.linalg.cho_solve(scipy.linalg.cho_factor(A), E)
             except (np.linalg.LinAlgError, ValueError):

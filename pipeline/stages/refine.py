@@ -65,7 +65,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 25
+_CODE_VERSION = 27
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:

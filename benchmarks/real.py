@@ -135,6 +135,8 @@ CAMNET_COLUMNS = [
     "z_std",
     "z_median_abs",
     "z_over_5",
+    "z_std_floor",
+    "z_over_5_floor",
     "uncovered_over_1deg",
     "worst_edges",
     *[f"{s}_s" for s in STAGE_NAMES],
@@ -355,6 +357,29 @@ def edge_z_statistics(
     )
 
 
+def with_edge_floor(result: Mapping) -> list[dict]:
+    """The result's edges with each sigma raised by its component's refinement floor,
+    ``sqrt(sigma^2 + floor^2)`` (``refinement.components[].edge_sigma_floor_deg``,
+    pipeline/refine/edge_floor.py); edges of components without one as they are.
+
+    >>> r = {"edges": [{"component": 0, "eta_sigma_deg": 0.03}],
+    ...      "refinement": {"components": [{"id": 0, "edge_sigma_floor_deg": 0.04}]}}
+    >>> round(with_edge_floor(r)[0]["eta_sigma_deg"], 6)
+    0.05
+    """
+    comps = (result.get("refinement") or {}).get("components") or []
+    floor = {c["id"]: c.get("edge_sigma_floor_deg") for c in comps}
+    out = []
+    for e in result["edges"]:
+        f = floor.get(e.get("component"))
+        e = dict(e)
+        if f and e.get("eta_sigma_deg") is not None:
+            e["eta_sigma_deg"] = math.hypot(e["eta_sigma_deg"], f)
+            e.pop("eta_sigma_rad", None)
+        out.append(e)
+    return out
+
+
 # --- COLMAP rotations to camnet yaws --------------------------------------------------------
 
 
@@ -516,6 +541,7 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         two_errs = aligned_yaw_errors_deg(two, truth, _two_step_components(run.workdir, comp))
     two_rms, two_max = _rms_max(two_errs)
     z = edge_z_statistics(result["edges"], truth)
+    zf = edge_z_statistics(with_edge_floor(result), truth)
     # Issue 9: no camera more than 1 deg off may be reported with a sigma that does not
     # cover it (3 sigma).
     sig = {c["id"]: c.get("yaw_sigma_deg") for c in cams}
@@ -545,6 +571,8 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         "z_std": z.z_std,
         "z_median_abs": z.z_median_abs,
         "z_over_5": z.num_abs_over_5,
+        "z_std_floor": zf.z_std,
+        "z_over_5_floor": zf.num_abs_over_5,
         "uncovered_over_1deg": uncovered,
         "worst_edges": z.worst_text(),
         **{f"{s}_s": stages[s]["wall_s"] for s in STAGE_NAMES},

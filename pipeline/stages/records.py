@@ -292,6 +292,9 @@ class RefinedComponent:
     it moved the yaws beyond the noise of the given-gravity one, or under stated sigmas).
     ``focal_scale``: with ``refine.focal = "estimate"``, the scale on every focal length
     the images prefer; ``focal_refined``: the solution at it was kept (same test).
+    ``edge_sigma_floor_deg``: the error floor of the component's kept edges against its
+    refined yaws (``pipeline.refine.edge_floor``, eq. F1; None when too few edges tie
+    refined cameras), over ``edge_floor_edges`` edges.
     """
 
     id: int
@@ -315,6 +318,8 @@ class RefinedComponent:
     gravity_refined: bool = False
     focal_scale: float | None = None
     focal_refined: bool = False
+    edge_sigma_floor_deg: float | None = None
+    edge_floor_edges: int = 0
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from pipeline.frontend.features import undistort_points
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
+from pipeline.refine.edge_floor import edge_sigma_floor
 from pipeline.refine.network import RefineOptions, refine_component
 from pipeline.refine.resection import resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks
@@ -65,7 +66,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 27
+_CODE_VERSION = 29
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -271,6 +272,7 @@ def run_refine(
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
         anchor_id = cams.ids[anchor]
+        floor, n_floor = _edge_floor(kept, r, members, anchor) if r.accepted else (None, 0)
         ground = None
         if r.ground is not None:
             g = r.ground
@@ -296,7 +298,17 @@ def run_refine(
                 reprojection_rms_refined_px=_f(r.rms_refined_px),
                 iterations=int(r.iterations),
                 positions_metric=bool(r.metric),
-                notes=tuple(r.notes) + tuple(reg_notes.get(c_id, ())),
+                notes=tuple(r.notes)
+                + tuple(reg_notes.get(c_id, ()))
+                + (
+                    ()
+                    if floor is None
+                    else (
+                        f"error floor of the {n_floor} kept edges against the refined yaws: "
+                        f"{np.degrees(floor):.3g} deg (pipeline/refine/edge_floor.py; the "
+                        "edge sigmas the data support are hypot(eta_sigma, floor))",
+                    )
+                ),
                 ground=ground,
                 gravity_prior=config.gravity_prior,
                 gravity_sigma_deg=None
@@ -308,6 +320,8 @@ def run_refine(
                 gravity_refined=bool(r.gravity_refined),
                 focal_scale=None if r.focal is None else _f(r.focal.scale),
                 focal_refined=bool(r.focal is not None and r.focal.kept),
+                edge_sigma_floor_deg=None if floor is None else _f(np.degrees(floor)),
+                edge_floor_edges=int(n_floor),
             )
         )
         if not r.accepted:
@@ -422,6 +436,23 @@ def run_refine(
         "; ".join(decisions) if decisions else "no rejection",
     )
     return out
+
+
+def _edge_floor(kept, r, members, anchor) -> tuple[float | None, int]:
+    """The error floor (rad) of the kept edges between refined cameras of a component
+    against their refined yaws (``pipeline.refine.edge_floor``), and the edges used."""
+    ok = r.yaw_refined.copy()
+    ok[anchor] = True
+    sig = np.where(r.yaw_refined, r.yaw_sigma_rad, 0.0)
+    e = [k for k in kept if members[k.a] and members[k.b] and ok[k.a] and ok[k.b]]
+    if not e:
+        return None, 0
+    a = np.array([k.a for k in e])
+    b = np.array([k.b for k in e])
+    eta = np.array([k.eta_rad for k in e])
+    s_e = np.array([k.eta_sigma_rad for k in e])
+    res = np.angle(np.exp(1j * (eta - (r.yaw_rad[a] - r.yaw_rad[b]))))
+    return edge_sigma_floor(res, s_e**2 + sig[a] ** 2 + sig[b] ** 2), len(e)
 
 
 def _given_down(G: np.ndarray) -> np.ndarray:

@@ -287,3 +287,25 @@ def test_two_step_yaws_are_aligned_in_their_own_so2_component(monkeypatch):
             return False
 
     assert real._two_step_components(_NoEstimate(), comp) == comp
+
+
+def test_edge_sigmas_raised_by_their_components_floor():
+    result = {
+        "edges": [
+            {"component": 0, "eta_sigma_deg": 0.03, "eta_sigma_rad": math.radians(0.03)},
+            {"component": 1, "eta_sigma_deg": 0.03},
+            {"component": 2, "eta_sigma_deg": None},
+        ],
+        "refinement": {
+            "components": [
+                {"id": 0, "edge_sigma_floor_deg": 0.04},
+                {"id": 1, "edge_sigma_floor_deg": None},
+                {"id": 2, "edge_sigma_floor_deg": 0.04},
+            ]
+        },
+    }
+    out = real.with_edge_floor(result)
+    assert out[0]["eta_sigma_deg"] == pytest.approx(0.05) and "eta_sigma_rad" not in out[0]
+    assert out[1] == result["edges"][1] and out[2]["eta_sigma_deg"] is None
+    assert result["edges"][0]["eta_sigma_deg"] == 0.03  # the result itself untouched
+    assert real.with_edge_floor({"edges": result["edges"]}) == result["edges"]

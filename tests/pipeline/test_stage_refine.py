@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -120,3 +122,33 @@ def test_a_merged_camera_reports_the_refined_sigma_or_none():
     assert by["c3"].component == 0 and by["c4"].component == 0
     assert by["c3"].yaw_sigma_deg == pytest.approx(np.degrees(3e-3))
     assert by["c4"].yaw_sigma_deg is None and by["c4"].status == "estimated"
+
+
+def test_edge_floor_of_a_component_against_its_refined_yaws():
+    # Ten cameras, every pair an edge; the edges' errors 0.05 deg, stated 0.01: the floor
+    # is what the stated sigma misses, from the edges between refined cameras only.
+    import types
+
+    from pipeline.stages.records import KeptEdge
+
+    rng = np.random.default_rng(4)
+    n = 10
+    yaw = rng.uniform(-1, 1, n)
+    kept = []
+    for a in range(n):
+        for b in range(a + 1, n):
+            eta = yaw[a] - yaw[b] + np.radians(rng.normal(0.0, 0.05))
+            kept.append(KeptEdge(f"c{a}", f"c{b}", a, b, float(eta), np.radians(0.01),
+                                 50, 0.5, 100, 0.0, 1.0, True))  # fmt: skip
+    refined = np.ones(n, bool)
+    refined[0] = False  # the anchor
+    refined[9] = False  # not adjusted: its edges are not used
+    r = types.SimpleNamespace(
+        yaw_rad=yaw, yaw_sigma_rad=np.full(n, np.radians(1e-4)), yaw_refined=refined
+    )
+    floor, used = stage_refine._edge_floor(kept, r, np.ones(n, bool), 0)
+    assert used == 36  # the pairs among cameras 0-8
+    assert 0.035 < np.degrees(floor) < 0.065
+    # Errors as stated: no floor.
+    ok = [dataclasses.replace(k, eta_rad=float(yaw[k.a] - yaw[k.b])) for k in kept]
+    assert stage_refine._edge_floor(ok, r, np.ones(n, bool), 0)[0] == 0.0

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry.angles import wrap
 from pipeline.geometry.rotation import rot_z_many
 
 __all__ = ["Resection", "resect_known_gravity"]
@@ -207,7 +208,7 @@ def resect_known_gravity(
         return None
     # The best pose a yaw ambiguity_separation_deg or more away, polished the same way,
     # against the best on the truncated cost of all correspondences.
-    far = np.abs(np.angle(np.exp(1j * (thetas - theta)))) >= np.radians(ambiguity_separation_deg)
+    far = np.abs(wrap(thetas - theta)) >= np.radians(ambiguity_separation_deg)
     runner, dchi2 = 0, float("inf")
     if far.any():
         t2i, s2i = np.unravel_index(np.argmax(np.where(far[:, None], count, -1)), count.shape)
@@ -224,4 +225,4 @@ def resect_known_gravity(
             dchi2 = float(np.sum(np.minimum(a2**2, thr2)) - np.sum(np.minimum(a1**2, thr2))) / s2
     if dchi2 < ambiguity_dchi2:
         return None
-    return Resection(float(np.angle(np.exp(1j * theta))), t, inl, num, runner, dchi2)
+    return Resection(float(wrap(theta)), t, inl, num, runner, dchi2)

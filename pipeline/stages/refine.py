@@ -34,6 +34,7 @@ from pipeline.config import RefineConfig, to_mapping
 from pipeline.errors import InputError
 from pipeline.frontend.features import undistort_points
 from pipeline.frontend.store import Store, settings_key
+from pipeline.geometry.angles import wrap
 from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.edge_floor import edge_sigma_floor
@@ -451,7 +452,7 @@ def _edge_floor(kept, r, members, anchor) -> tuple[float | None, int]:
     b = np.array([k.b for k in e])
     eta = np.array([k.eta_rad for k in e])
     s_e = np.array([k.eta_sigma_rad for k in e])
-    res = np.angle(np.exp(1j * (eta - (r.yaw_rad[a] - r.yaw_rad[b]))))
+    res = wrap(eta - (r.yaw_rad[a] - r.yaw_rad[b]))
     return edge_sigma_floor(res, s_e**2 + sig[a] ** 2 + sig[b] ** 2), len(e)
 
 
@@ -538,10 +539,6 @@ def _resect_left_out(
             new_pm.append(PairMatches(c, int(m), rows[s, 0], rows[s, 3]))
         res[c] = rz
     return new_pm, res, notes
-
-
-def _wrap(a):
-    return np.angle(np.exp(1j * np.asarray(a, float)))
 
 
 def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches):
@@ -637,9 +634,9 @@ def _grow_largest(
         new_comps = []
         for b in sorted({int(comp_of[c]) for c in res if estimated[c]}):
             voters = [c for c in res if estimated[c] and comp_of[c] == b]
-            off = _wrap([res[c].yaw_rad - yaw_own[c] for c in voters])
+            off = wrap([res[c].yaw_rad - yaw_own[c] for c in voters])
             psi = float(np.angle(np.mean(np.exp(1j * off))))
-            dev = np.abs(_wrap(off - psi))
+            dev = np.abs(wrap(off - psi))
             members_b = np.flatnonzero(comp_of == b)
             strong = max(res[c].num_inliers for c in voters) >= 2 * config.register_min_inliers
             if len(voters) < 2 and not strong:
@@ -701,8 +698,8 @@ def _grow_largest(
             break
         bent = []
         for b, members_b, _, _ in new_comps:
-            d = _wrap(r2.yaw_rad[members_b] - np.array([start[int(m)] for m in members_b]))
-            d = _wrap(d - np.angle(np.mean(np.exp(1j * d))))
+            d = wrap(r2.yaw_rad[members_b] - np.array([start[int(m)] for m in members_b]))
+            d = wrap(d - np.angle(np.mean(np.exp(1j * d))))
             if np.abs(d).max() > tol:
                 bent.append(f"{b} ({np.degrees(np.abs(d).max()):.2f} deg)")
         if bent:

@@ -809,7 +809,11 @@ def refine_component(
             options.focal_test_alpha,
         )
         big = abs(f_est.scale - 1.0) >= options.focal_min_change
-        f_est = dataclasses.replace(f_est, kept=f_test.significant and big, test=f_test)
+        # A scale at the search's bound is no minimum of the cost but a direction it falls
+        # along (object_ring_48 with 0.01-contrast SIFT: x 1.2, yaws 0.06 -> 2.4 deg RMS).
+        f_est = dataclasses.replace(
+            f_est, kept=f_test.significant and big and not f_est.at_bound, test=f_test
+        )
         notes.append(
             f"focal lengths x {f_est.scale:.5g} from the images ({f_est.iterations} steps, "
             f"robust cost {f_est.cost_given:.6g} -> {f_est.cost:.6g} px^2) "
@@ -821,6 +825,12 @@ def refine_component(
                 ""
                 if big
                 else f"; a change below refine.focal_min_change = {options.focal_min_change:g}"
+            )
+            + (
+                f"; at the bound 1 +- refine.focal_max_change = {options.focal_max_change:g}"
+                ", no minimum: not kept"
+                if f_est.at_bound
+                else ""
             )
         )
         if f_est.kept:

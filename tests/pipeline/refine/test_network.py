@@ -263,7 +263,7 @@ def test_stated_gravity_sigmas_are_relative_weights_of_the_estimate():
     assert 0.8 < np.mean(ratios) < 1.25, ratios
 
 
-def _refine_focal(seed, focal_error, focal="estimate"):
+def _refine_focal(seed, focal_error, focal="estimate", max_change=0.2):
     K, G, oc, ot, opx, truth = _inputs(seed=seed, noise_px=0.3, n_side=4, n_points=800)
     N = len(K)
     Kg = K.copy()
@@ -273,7 +273,9 @@ def _refine_focal(seed, focal_error, focal="estimate"):
     r = refine_component(
         Kg, G, np.zeros(N), np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
         oc, ot, np.arange(len(oc)), opx,
-        RefineOptions(max_iterations=30, focal=focal, final_huber_sigmas=0),
+        RefineOptions(
+            max_iterations=30, focal=focal, final_huber_sigmas=0, focal_max_change=max_change
+        ),
     )  # fmt: skip
     assert r.accepted, r.reason
     return r, float(np.degrees(np.sqrt(np.mean((r.yaw_rad - yaw_true) ** 2))))
@@ -288,6 +290,17 @@ def test_focal_scale_is_recovered_and_kept_when_the_intrinsics_are_off():
         assert abs(f.scale * 1.05 - 1.0) < 0.005, f.scale
         assert f.kept and f.test.significant and f.cost < f.cost_given
         assert e_est < 0.5 * e_fixed, (e_est, e_fixed)
+
+
+def test_focal_scale_at_the_search_bound_is_not_kept():
+    # The images want fx / 1.05 but the search stops at 1 - 0.03: no minimum there, and
+    # a significant move of the yaws does not make it one.
+    r, e_est = _refine_focal(0, 0.05, max_change=0.03)
+    _, e_fixed = _refine_focal(0, 0.05, focal="fixed")
+    assert r.focal.at_bound and np.isclose(r.focal.scale, 0.97)
+    assert r.focal.test.significant and not r.focal.kept
+    assert any("at the bound" in n for n in r.notes), r.notes
+    assert np.isclose(e_est, e_fixed, rtol=1e-6, atol=1e-9)
 
 
 def test_focal_scale_is_not_applied_when_the_intrinsics_are_right():

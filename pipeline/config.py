@@ -286,6 +286,12 @@ class FeaturesConfig(_CheckedSection):
     max_features: int = ranged(4000, ge=0)
     # SIFT: contrast threshold (OpenCV default 0.04; lower finds more on smooth renders).
     sift_contrast_threshold: float = ranged(0.02, ge=0)
+    # SIFT on low texture: an image with fewer keypoints than this is detected again at
+    # sift_min_contrast_threshold and keeps its strongest this many (0: never). Textureless
+    # objects give 70-140 keypoints at 0.02 and rings of them fall apart (configs/README.md).
+    sift_min_features: int = ranged(500, ge=0)
+    # SIFT: the lowest contrast threshold of that second detection.
+    sift_min_contrast_threshold: float = ranged(0.005, ge=0)
     # SIFT: edge threshold (OpenCV default 10).
     sift_edge_threshold: float = ranged(10.0, gt=0)
     # SIFT: Gaussian sigma of the first octave, px (OpenCV default 1.6).

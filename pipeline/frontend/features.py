@@ -189,12 +189,19 @@ def feature_settings(config: FeaturesConfig) -> dict:
     return {k: v for k, v in to_mapping(config).items() if k not in _NOT_IN_KEY}
 
 
-def make_detector(config: FeaturesConfig):
+def make_detector(config: FeaturesConfig, *, low_texture: bool = False):
+    """The OpenCV detector; ``low_texture``: SIFT's second pass (``sift_min_features``)."""
     n = max(int(config.max_features), 0)
     if config.detector == "sift":
+        if low_texture:
+            n = min(n, config.sift_min_features) if n else config.sift_min_features
         return cv2.SIFT_create(
             nfeatures=n,
-            contrastThreshold=config.sift_contrast_threshold,
+            contrastThreshold=(
+                config.sift_min_contrast_threshold
+                if low_texture
+                else config.sift_contrast_threshold
+            ),
             edgeThreshold=config.sift_edge_threshold,
             sigma=config.sift_sigma_px,
             enable_precise_upscale=config.sift_precise_upscale,
@@ -228,7 +235,10 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
     -------
     ImageFeatures
         Keypoints sorted by decreasing response, at most ``config.max_features``
-        (when positive), with their sizes (``KeyPoint.size``). For SIFT with
+        (when positive), with their sizes (``KeyPoint.size``). A SIFT image with fewer
+        than ``config.sift_min_features`` keypoints is detected again at
+        ``config.sift_min_contrast_threshold`` and keeps its strongest
+        ``sift_min_features`` (textureless objects). For SIFT with
         ``root_sift`` the descriptors are RootSIFT [2]_: L1-normalised, then
         square-rooted, so that L2 distance compares Hellinger kernels.
 
@@ -245,8 +255,15 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
     gray = np.asarray(gray)
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError(f"gray must be a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
-    det = make_detector(config)
-    kps, desc = det.detectAndCompute(gray, None)
+    kps, desc = make_detector(config).detectAndCompute(gray, None)
+    if (
+        config.detector == "sift"
+        and len(kps) < config.sift_min_features
+        and config.sift_min_contrast_threshold < config.sift_contrast_threshold
+    ):
+        # Low texture: the strongest sift_min_features at the lower threshold, a superset
+        # of the first pass's keypoints (SIFT's response is its contrast).
+        kps, desc = make_detector(config, low_texture=True).detectAndCompute(gray, None)
     h, w = gray.shape
     dim = {"sift": 128, "orb": 32, "akaze": 61}[config.detector]
     dtype = np.float32 if config.detector == "sift" else np.uint8

@@ -227,3 +227,26 @@ def test_feature_settings_leave_out_only_the_thread_count():
     assert set(s) == {f.name for f in dataclasses.fields(FeaturesConfig)} - not_in_key
     assert s == feature_settings(FeaturesConfig())
     assert s != feature_settings(FeaturesConfig(max_features=10))
+
+
+def test_low_texture_images_are_detected_again_at_the_lower_threshold(room_image):
+    # An image starved of keypoints at sift_contrast_threshold gets the strongest
+    # sift_min_features at sift_min_contrast_threshold: the first pass's keypoints and more.
+    faint = (room_image.astype(np.float64) * 0.3 + 110).astype(np.uint8)
+    once = detect_features(faint, FeaturesConfig(sift_min_features=0))
+    cfg = FeaturesConfig(sift_min_features=400)
+    again = detect_features(faint, cfg)
+    assert 20 < once.num_keypoints < 200
+    assert again.num_keypoints == 400
+    d = np.linalg.norm(once.keypoints_px[:, None] - again.keypoints_px[None], axis=2)
+    assert np.mean(d.min(axis=1) < 0.05) > 0.9
+    # An image with enough keypoints is detected once, as before.
+    rich = detect_features(room_image, FeaturesConfig(sift_min_features=0))
+    same = detect_features(room_image, FeaturesConfig(sift_min_features=400))
+    assert rich.num_keypoints > 400
+    np.testing.assert_array_equal(rich.keypoints_px, same.keypoints_px)
+    # Off when the lower threshold is not lower.
+    off = detect_features(
+        faint, FeaturesConfig(sift_min_features=400, sift_min_contrast_threshold=0.02)
+    )
+    np.testing.assert_array_equal(off.keypoints_px, once.keypoints_px)

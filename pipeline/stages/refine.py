@@ -67,7 +67,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 29
+_CODE_VERSION = 31
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -250,6 +250,7 @@ def run_refine(
         ]  # fmt: skip
         registered = np.zeros(N, bool)
         reg_notes: dict[int, list[str]] = {}
+        pm_of: dict[int, list] = {}  # a grown component's pair matches (default: pm)
         accepted = [(c_id, r) for c_id, r in results if r.accepted]
         if config.register_cameras and accepted:
             # The largest refined component takes the cameras the SO(2) stage left out, and
@@ -265,10 +266,22 @@ def run_refine(
                     int(net.component_anchor[c_big]), r_big, yaw_own, pm, opts, config,
                     cams.ids, lambda t: _observation_sigma(t, feats, config),
                 )  # fmt: skip
-            r_big, joined, merged, reg_notes[c_big] = grown
+            r_big, joined, merged, reg_notes[c_big], pm_of[c_big] = grown
             registered = joined
             comp_of = np.where(joined, c_big, comp_of)
             results = [(c, r_big if c == c_big else r) for c, r in results if c not in merged]
+        if config.reseat_cameras:
+            with Store(workdir.store_path) as store:
+                for j, (c_id, r) in enumerate(results):
+                    if not r.accepted:
+                        continue
+                    r, more = _reseat(
+                        store, mk, pts, num_kp, K, G, gsig, hm, comp_of == c_id,
+                        int(net.component_anchor[c_id]), r, pm_of.get(c_id, pm), opts,
+                        config, cams.ids, lambda t: _observation_sigma(t, feats, config),
+                    )  # fmt: skip
+                    results[j] = (c_id, r)
+                    reg_notes.setdefault(c_id, []).extend(more)
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -462,8 +475,9 @@ def _given_down(G: np.ndarray) -> np.ndarray:
 
 
 def _resect_left_out(
-    store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None, min_inliers=None
-):
+    store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None, min_inliers=None,
+    min_other_views=0, only_disagreeing=False,
+):  # fmt: skip
     """Cameras of ``candidates`` resected into the refined component ``r``.
 
     Each candidate's stored matches to the component's cameras tie its keypoints to the
@@ -472,9 +486,17 @@ def _resect_left_out(
     at ``max_reprojection_px``. Returns the matches of the inliers (for the tracks), the
     resections by camera, and ``(note, camera)`` per camera tried and refused.
     ``min_inliers``: agreeing correspondences a pose needs (default
-    ``opts.min_camera_observations``).
+    ``opts.min_camera_observations``). ``min_other_views``: only points that at least this
+    many cameras other than the candidate observe (a member camera resected against the
+    points its own pose did not place: ``_reseat``). ``only_disagreeing``: candidates with
+    a pose in ``r`` are resected only where the fraction of their correspondences that
+    pose explains is an outlier low among the candidates' (``_disagreeing``; a resection
+    costs about 2 s, the check a millisecond).
     """
     need = opts.min_camera_observations if min_inliers is None else int(min_inliers)
+    if min_other_views:
+        pc = np.unique(np.column_stack([r.obs_point, r.obs_camera]), axis=0)
+        views = np.bincount(pc[:, 0], minlength=len(r.points_m))
     pmap = {}
     for m in np.flatnonzero(members):
         a = np.full(int(num_kp[m]), -1, np.int64)
@@ -482,6 +504,7 @@ def _resect_left_out(
         a[r.obs_keypoint[s]] = r.obs_point[s]
         pmap[int(m)] = a
     new_pm, res, notes = [], {}, []
+    found = {}  # camera -> (its matches to points, the distinct (keypoint, point) pairs)
     for c in np.flatnonzero(candidates & (num_kp > 0)):
         c = int(c)
         name = f"camera {ids[c]!r}" if ids is not None else f"camera {c}"
@@ -498,6 +521,12 @@ def _resect_left_out(
         if not rows:
             continue
         rows = np.concatenate(rows).astype(np.int64)
+        if min_other_views:
+            own = np.zeros(len(r.points_m), np.int64)
+            own[pc[pc[:, 1] == c, 0]] = 1
+            rows = rows[views[rows[:, 1]] - own[rows[:, 1]] >= min_other_views]
+            if len(rows) == 0:
+                continue
         uq, votes = np.unique(rows[:, :2], axis=0, return_counts=True)
         # A keypoint matched to several points (one physical point as two tracks, e.g.
         # SIFT's second keypoint at a location with another orientation; or a wrong
@@ -512,6 +541,11 @@ def _resect_left_out(
                     f"{len(uq)} distinct keypoints: not registered", c
                 ))  # fmt: skip
             continue
+        found[c] = (rows, uq)
+    if only_disagreeing:
+        found = {c: found[c] for c in _disagreeing(found, pts, K, r, opts)}
+    for c, (rows, uq) in found.items():
+        name = f"camera {ids[c]!r}" if ids is not None else f"camera {c}"
         rays = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
         rays = rays @ G[c].T
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
@@ -539,6 +573,33 @@ def _resect_left_out(
             new_pm.append(PairMatches(c, int(m), rows[s, 0], rows[s, 3]))
         res[c] = rz
     return new_pm, res, notes
+
+
+def _disagreeing(found, pts, K, r, opts) -> list[int]:
+    """The cameras of ``found`` whose correspondences their refined pose explains unusually
+    rarely: a fraction within ``max_reprojection_px`` below the median by more than
+    3 robust sigmas (and 0.05). object_ring_48 with more keypoints: 0.68 at a camera 7 deg
+    off, 0.95-0.97 at the others; stored matches of pairs that failed verification make the
+    fractions lower but alike (0.56-0.9 on grid_5x5, none flagged)."""
+    frac = {}
+    for c, (_, uq) in found.items():
+        if not np.all(np.isfinite(r.position_m[c])) or r.world_from_cam is None:
+            continue
+        # At the refined rotation: with the gravity refined the given one may be off by
+        # more than the threshold, which the refined centre absorbs.
+        w = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
+        w = w @ r.world_from_cam[c].T
+        d = r.points_m[uq[:, 1]] - r.position_m[c]
+        n = np.linalg.norm(w, axis=1) * np.linalg.norm(d, axis=1)
+        cos = np.sum(w * d, 1) / np.maximum(n, 1e-12)
+        f = 0.5 * (K[c, 0, 0] + K[c, 1, 1])
+        frac[c] = float(np.mean(cos >= np.cos(opts.max_reprojection_px / f)))
+    if len(frac) < 3:
+        return list(frac)
+    v = np.array(list(frac.values()))
+    med = float(np.median(v))
+    bound = med - max(3.0 * 1.4826 * float(np.median(np.abs(v - med))), 0.05)
+    return [c for c, x in frac.items() if x < bound]
 
 
 def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches):
@@ -596,8 +657,9 @@ def _grow_largest(
     their mean removed, within the tolerance. Up to ``refine.merge_rounds`` rounds (a
     component merged in one round brings points the next can resect against).
 
-    Returns ``(r_big, joined, merged, notes)``: the component's refinement, the cameras
-    that joined it, the ids of the components merged, and what was done and refused.
+    Returns ``(r_big, joined, merged, notes, pm)``: the component's refinement, the
+    cameras that joined it, the ids of the components merged, what was done and refused,
+    and the pair matches its tracks were built from.
     """
     N = len(K)
     big = comp_of == c_big
@@ -734,7 +796,74 @@ def _grow_largest(
         extra += sel + guided
     notes += [n for b, n in sorted(comp_notes.items()) if b not in merged]
     notes += [n for c, n in sorted(refused.items()) if not joined[c]]
-    return r_big, joined, merged, notes
+    return r_big, joined, merged, notes, pm + extra
+
+
+def _reseat(
+    store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config, ids,
+    sigma_of,
+):  # fmt: skip
+    """Refined cameras in a wrong basin, moved to where the other cameras' points put them.
+
+    A camera tied to its component by a pair or two whose two-view yaw was wrong (the
+    near-affine ambiguity of narrow views on a small object) starts the adjustment in a
+    basin of its own: its tracks were triangulated by its own wrong pose, so they agree
+    with it, and its stated sigma describes that basin (object_ring_48 with more SIFT
+    keypoints: a camera 7.3 deg off, sigma 0.09 deg). Each refined camera is resected
+    (``_resect_left_out``) from its stored matches to points that two or more other cameras
+    observe; where that yaw is unambiguous and more than ``refine.merge_tolerance_deg``
+    (and 5 sigma) from the refined one, the component is refined again with those cameras
+    started at their resected yaws. The new solution is kept when it is accepted, its
+    reprojection RMS is not worse, and the moved cameras' yaws stay within the tolerance
+    of their resections. Returns ``(r, notes)``.
+    """
+    tol = np.radians(config.merge_tolerance_deg)
+    cand = members & r.yaw_refined
+    cand[anchor] = False
+    # The self-calibrations the refinement did not keep are not searched again.
+    opts = dataclasses.replace(
+        opts,
+        focal=opts.focal if r.focal is not None and r.focal.kept else "given",
+        gravity_prior="given"
+        if not r.gravity_refined and not np.any(gsig > 0)
+        else opts.gravity_prior,
+    )
+    _, res, _ = _resect_left_out(
+        store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,
+        config.register_min_inliers, min_other_views=2, only_disagreeing=True,
+    )  # fmt: skip
+    far = {
+        c: rz
+        for c, rz in res.items()
+        if abs(wrap(rz.yaw_rad - r.yaw_rad[c])) > max(tol, 5.0 * r.yaw_sigma_rad[c])
+    }
+    if not far:
+        return r, []
+    what = ", ".join(
+        f"{ids[c]} ({np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.2f} deg, "
+        f"{rz.num_inliers} points)"
+        for c, rz in sorted(far.items())
+    )
+    r2, _ = _refine_with_registered(
+        K, G, gsig, hm, members, anchor, r, {c: rz.yaw_rad for c, rz in far.items()}, pm,
+        num_kp, pts, opts, sigma_of,
+    )  # fmt: skip
+    if not r2.accepted:
+        return r, [f"resected off their refined yaws: {what}; moved there, the refinement "
+                   f"was rejected ({r2.reason}): kept where they were"]  # fmt: skip
+    moved = max(abs(wrap(r2.yaw_rad[c] - rz.yaw_rad)) for c, rz in far.items())
+    if moved > tol or not r2.rms_refined_px <= 1.01 * r.rms_refined_px:
+        return r, [
+            f"resected off their refined yaws: {what}; moved there, the refinement gave "
+            f"reprojection RMS {r2.rms_refined_px:.3g} px (was {r.rms_refined_px:.3g}) and "
+            f"left them up to {np.degrees(moved):.2f} deg from the resection: kept where "
+            "they were"
+        ]
+    return r2, [
+        f"camera(s) in a wrong basin moved: {what} from their resection against points two "
+        f"or more other cameras observe; refined again (reprojection RMS "
+        f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px)"
+    ]
 
 
 def _observation_sigma(tracks, feats, config: RefineConfig) -> np.ndarray | None:
@@ -773,6 +902,7 @@ def _refine_with_registered(
     # The first refinement is what the second has to be better determined than; the
     # registered cameras had no yaw before.
     sig = np.where(members & r.yaw_refined, r.yaw_sigma_rad, np.inf)
+    sig[list(res)] = np.inf  # moved cameras (_reseat): their old sigma described a wrong yaw
     sig[anchor] = 0.0
     r2 = refine_component(
         K, G, gsig, hm, start, members2, anchor,

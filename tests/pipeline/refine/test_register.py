@@ -1,12 +1,21 @@
 """Tests of the refinement's registration of cameras the SO(2) stage left out
-(pipeline/stages/refine.py ``_resect_left_out`` and ``_refine_with_registered``)."""
+(pipeline/stages/refine.py ``_resect_left_out`` and ``_refine_with_registered``) and of its
+re-seating of cameras in a wrong basin (``_reseat``)."""
+
+import dataclasses
 
 import numpy as np
 
 from pipeline.config import RefineConfig
+from pipeline.geometry.rotation import rot_z_many
 from pipeline.refine.network import RefineOptions, refine_component
 from pipeline.refine.tracks import PairMatches, build_tracks
-from pipeline.stages.refine import _grow_largest, _refine_with_registered, _resect_left_out
+from pipeline.stages.refine import (
+    _grow_largest,
+    _refine_with_registered,
+    _reseat,
+    _resect_left_out,
+)
 from synth.bundle_scene import scene
 
 
@@ -169,7 +178,7 @@ def _grow(seed, scramble_cross=False, **config):
 
 
 def test_a_second_component_is_merged_into_the_first_with_its_true_yaws():
-    (r2, joined, merged, notes), yaw_true = _grow(5)
+    (r2, joined, merged, notes, _), yaw_true = _grow(5)
     assert merged == [1] and joined.tolist() == [False] * 6 + [True] * 3, notes
     assert any("merged component 1 (3 camera(s))" in n for n in notes), notes
     assert r2.accepted and r2.yaw_refined[6:].all()
@@ -180,9 +189,9 @@ def test_a_second_component_is_merged_into_the_first_with_its_true_yaws():
 
 
 def test_a_component_whose_cross_matches_are_wrong_is_not_merged():
-    (r2, joined, merged, notes), _ = _grow(5, scramble_cross=True)
+    (r2, joined, merged, notes, _), _ = _grow(5, scramble_cross=True)
     assert merged == [] and not joined.any()
-    (_, joined, merged, _), _ = _grow(5, merge_components=False)
+    (_, joined, merged, _, _), _ = _grow(5, merge_components=False)
     assert merged == [] and not joined.any()
 
 
@@ -215,10 +224,54 @@ def test_a_resected_camera_too_weakly_observed_to_adjust_is_not_registered():
     opts = RefineOptions(min_camera_observations=n_c + 1)
     comp = np.where(members, 0, 1)
     estimated = members.copy()
-    r2, joined, merged, notes = _grow_largest(
+    r2, joined, merged, notes, _ = _grow_largest(
         _Store(matches), mk, lambda i: pts[i], num_kp, K, problem.G, np.zeros(N),
         np.full(N, np.nan), comp, estimated, 0, 0, r, np.where(members, r.yaw_rad, 0.0), pm,
         opts, RefineConfig(), [f"cam_{i}" for i in range(N)], None,
     )  # fmt: skip
     assert not joined.any() and merged == []
     assert any("cam_4" in n and "after the adjustment" in n for n in notes), notes
+
+
+def _reseat_grid(r, seed=5):
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(seed, left_out=-1)
+    N = len(K)
+    return _reseat(
+        _Store(matches), mk, lambda i: pts[i], num_kp, K, problem.G, np.zeros(N),
+        np.full(N, np.nan), np.ones(N, bool), 0, r, pm, RefineOptions(), RefineConfig(),
+        [f"cam_{i}" for i in range(N)], None,
+    )  # fmt: skip
+
+
+def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, left_out=-1)
+    N = len(K)
+    tracks = build_tracks(pm, num_kp)
+    px = np.zeros((tracks.num_observations, 2))
+    for i in range(N):
+        s = tracks.camera == i
+        px[s] = pts[i][tracks.keypoint[s]]
+    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
+    members = np.ones(N, bool)
+    r = refine_component(
+        K, problem.G, np.zeros(N), np.full(N, np.nan), yaw_true, members, 0,
+        tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
+    )  # fmt: skip
+    assert r.accepted, r.reason
+    # A right solution: nobody moves, nothing said.
+    same, notes = _reseat_grid(r)
+    assert same is r and notes == []
+    # Camera 4's yaw 8 deg off with a tight sigma, as a wrong basin leaves it: its
+    # resection against the points the others place finds it, and the refinement from
+    # there is kept.
+    turn = np.where(np.arange(N) == 4, 0.14, 0.0)
+    bad = dataclasses.replace(
+        r,
+        yaw_rad=r.yaw_rad + turn,
+        world_from_cam=np.einsum("nij,njk->nik", rot_z_many(turn), r.world_from_cam),
+    )
+    r2, notes = _reseat_grid(bad)
+    assert r2 is not bad and len(notes) == 1, notes
+    assert "wrong basin moved: cam_4 (-8.0" in notes[0], notes
+    err = np.degrees(np.angle(np.exp(1j * (r2.yaw_rad - yaw_true))))
+    assert np.abs(err).max() < 0.05, err

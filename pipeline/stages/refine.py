@@ -518,15 +518,13 @@ def _resect_left_out(
             p = a[km]
             ok = p >= 0
             rows.append(np.column_stack([kc[ok], p[ok], np.full(ok.sum(), m), km[ok]]))
-        if not rows:
-            continue
-        rows = np.concatenate(rows).astype(np.int64)
+        rows = np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 4), np.int64)
         if min_other_views:
             own = np.zeros(len(r.points_m), np.int64)
             own[pc[pc[:, 1] == c, 0]] = 1
             rows = rows[views[rows[:, 1]] - own[rows[:, 1]] >= min_other_views]
-            if len(rows) == 0:
-                continue
+        if len(rows) == 0:  # matches, but none to a keypoint of the component's points
+            continue
         uq, votes = np.unique(rows[:, :2], axis=0, return_counts=True)
         # A keypoint matched to several points (one physical point as two tracks, e.g.
         # SIFT's second keypoint at a location with another orientation; or a wrong

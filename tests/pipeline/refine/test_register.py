@@ -127,6 +127,28 @@ def test_a_camera_whose_matches_disagree_on_the_points_is_not_registered():
     assert len(notes) == 1 and "not registered" in notes[0][0] and notes[0][1] == c, notes
 
 
+def test_a_camera_whose_matches_reach_no_point_is_skipped():
+    # Its stored matches all go to a keypoint in no track of the component (they once
+    # crashed the resection with an empty correspondence set).
+    c = 4
+    problem, K, pts, matches, mk, pm, num_kp, members, r = _refined_without(6, c)
+    num_kp = num_kp + 1  # one more keypoint per camera, untracked
+    off = {}
+    for key, m in matches.items():
+        a, b = map(int, key.split("-"))
+        m = m.copy()
+        if a == c:
+            m[:, 1] = num_kp[b] - 1
+        elif b == c:
+            m[:, 0] = num_kp[a] - 1
+        off[key] = m
+    new_pm, res, notes = _resect_left_out(
+        _Store(off), mk, lambda i: pts[i], num_kp, K, problem.G, members, ~members, r,
+        RefineOptions(),
+    )  # fmt: skip
+    assert not res and not new_pm and not notes
+
+
 def _two_components(seed, scramble_cross=False):
     """The 3 x 3 grid as two SO(2) components, rows 0-1 (anchor 0) and row 2 (anchor 6):
     no verified pair between them, but the store holds the matches across."""

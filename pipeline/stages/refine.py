@@ -494,6 +494,8 @@ def _resect_left_out(
     costs about 2 s, the check a millisecond).
     """
     need = opts.min_camera_observations if min_inliers is None else int(min_inliers)
+    # The component's points are where its focal scale put them (refine.focal).
+    K = _focal_of(K, r)
     if min_other_views:
         pc = np.unique(np.column_stack([r.obs_point, r.obs_camera]), axis=0)
         views = np.bincount(pc[:, 0], minlength=len(r.points_m))
@@ -540,8 +542,12 @@ def _resect_left_out(
                 ))  # fmt: skip
             continue
         found[c] = (rows, uq)
+    fast = {}
     if only_disagreeing:
         found = {c: found[c] for c in _disagreeing(found, pts, K, r, opts)}
+        # A check of a pose, not a search from nothing: a quarter of the samples and
+        # scores (2.9 -> 0.4 s a camera on fountain-P11).
+        fast = {"samples": 48, "score_max": 400}
     for c, (rows, uq) in found.items():
         name = f"camera {ids[c]!r}" if ids is not None else f"camera {c}"
         rays = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
@@ -554,6 +560,7 @@ def _resect_left_out(
             threshold_rad=opts.max_reprojection_px / f,
             min_inliers=need,
             seed=c,
+            **fast,
         )
         if rz is None:
             notes.append((
@@ -576,9 +583,10 @@ def _resect_left_out(
 def _disagreeing(found, pts, K, r, opts) -> list[int]:
     """The cameras of ``found`` whose correspondences their refined pose explains unusually
     rarely: a fraction within ``max_reprojection_px`` below the median by more than
-    3 robust sigmas (and 0.05). object_ring_48 with more keypoints: 0.68 at a camera 7 deg
-    off, 0.95-0.97 at the others; stored matches of pairs that failed verification make the
-    fractions lower but alike (0.56-0.9 on grid_5x5, none flagged)."""
+    3 robust sigmas (and 0.1). object_ring_48 with more keypoints: 0.68 at a camera 7 deg
+    off, 0.95-0.97 at the others; fountain-P11 0.83-0.96 (one flagged, not moved);
+    stored matches of pairs that failed verification make the fractions lower but alike
+    (0.56-0.9 on grid_5x5, none flagged)."""
     frac = {}
     for c, (_, uq) in found.items():
         if not np.all(np.isfinite(r.position_m[c])) or r.world_from_cam is None:
@@ -596,8 +604,18 @@ def _disagreeing(found, pts, K, r, opts) -> list[int]:
         return list(frac)
     v = np.array(list(frac.values()))
     med = float(np.median(v))
-    bound = med - max(3.0 * 1.4826 * float(np.median(np.abs(v - med))), 0.05)
+    bound = med - max(3.0 * 1.4826 * float(np.median(np.abs(v - med))), 0.1)
     return [c for c, x in frac.items() if x < bound]
+
+
+def _focal_of(K: np.ndarray, r) -> np.ndarray:
+    """``K`` with the focal scale the refinement ``r`` kept (``refine.focal``)."""
+    if r.focal is None or not r.focal.kept:
+        return K
+    out = np.array(K, float, copy=True)
+    out[:, 0, 0] *= r.focal.scale
+    out[:, 1, 1] *= r.focal.scale
+    return out
 
 
 def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches):

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.geometry.rotation import rot_z
-from pipeline.two_view.epipolar import normalized_from_pixel, triangulation_depths
+from pipeline.geometry.rotation import rot_z_many
+from pipeline.two_view.epipolar import normalized_from_pixel
 
 __all__ = ["YawProfile", "yaw_profile"]
 
@@ -58,50 +58,60 @@ class YawProfile:
     sigma_px: float
 
 
-def _cross(a, b):
-    """``a x b`` over the last axis (numpy.cross is slow on small arrays)."""
-    return np.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        axis=-1,
-    )
+def _skew(t: np.ndarray) -> np.ndarray:
+    """``[t]_x`` of each row of ``t`` (B, 3) -> (B, 3, 3)."""
+    S = np.zeros(t.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -t[..., 2], t[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = t[..., 2], -t[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -t[..., 1], t[..., 0]
+    return S
 
 
 def _sampson2(t, w, a, b_u, P2, Q2):
-    """Squared pixel Sampson errors (n,) of the upright model with level translation t.
+    """Squared pixel Sampson errors (B, n) of the upright model at B yaws, translations t.
 
+    ``t`` (B, 3), ``w, a`` (B, n, 3), ``b_u`` (n, 3), ``P2`` (2, 3), ``Q2`` (B, 2, 3).
     Numerator ``b_u^T [t]_x a = t . w``; denominator the first two rows of
-    ``F x_v = P (t x a)`` and ``F^T x_u = Q (b_u x t)``.
+    ``F x_v = P (t x a)`` and ``F^T x_u = Q (b_u x t)``, as rows ``-a [t]_x P^T`` and
+    ``b_u [t]_x Q^T`` (a 3 x 2 product per yaw instead of n cross products).
     """
-    num = w @ t
-    tt = np.broadcast_to(t, a.shape)
-    fx = _cross(tt, a) @ P2.T
-    fu = _cross(b_u, tt) @ Q2.T
-    den = np.einsum("ni,ni->n", fx, fx) + np.einsum("ni,ni->n", fu, fu)
+    num = (w @ t[:, :, None])[..., 0]
+    S = _skew(t)
+    fx = a @ -(S @ P2.T)
+    fu = b_u @ (S @ Q2.transpose(0, 2, 1))
+    den = (fx * fx).sum(-1) + (fu * fu).sum(-1)
     return num**2 / np.maximum(den, 1e-300), den
 
 
 def _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations):
-    """IRLS on (A1) at one yaw from the start t0: returns (t, squared errors)."""
-    t = t0 / np.linalg.norm(t0)
+    """IRLS on (A1) at B yaws at once from the starts t0 (B, 3): (t (B, 3), r2 (B, n)).
+
+    Each yaw stops at its first step that does not lower its cost, or with fewer than
+    3 inliers, and keeps its best (the same as one yaw at a time).
+    """
+    t = t0 / np.linalg.norm(t0, axis=1, keepdims=True)
     r2, den = _sampson2(t, w, a, b_u, P2, Q2)
-    best = (float(np.minimum(r2, thr2).sum()), t, r2)
+    best_c = np.minimum(r2, thr2).sum(1)
+    best_t, best_r2 = t.copy(), r2.copy()
+    active = np.ones(len(t), bool)
     for _ in range(iterations):
         inl = r2 < thr2
-        if inl.sum() < 3:
+        active &= inl.sum(1) >= 3
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
             break
-        wi = w[inl]
-        M = (wi / np.maximum(den[inl], 1e-300)[:, None]).T @ wi
-        t = np.linalg.eigh(M)[1][:, 0]
-        r2, den = _sampson2(t, w, a, b_u, P2, Q2)
-        c = float(np.minimum(r2, thr2).sum())
-        if c >= best[0] * (1.0 - 1e-9):
-            break
-        best = (c, t, r2)
-    return best[1], best[2]
+        wt = np.where(inl[idx], 1.0 / np.maximum(den[idx], 1e-300), 0.0)
+        wi = w[idx]
+        M = (wi * wt[..., None]).transpose(0, 2, 1) @ wi
+        tn = np.linalg.eigh(M)[1][..., 0]
+        r2n, denn = _sampson2(tn, w[idx], a[idx], b_u, P2, Q2[idx])
+        c = np.minimum(r2n, thr2).sum(1)
+        better = c < best_c[idx] * (1.0 - 1e-9)
+        up = idx[better]
+        best_c[up], best_t[up], best_r2[up] = c[better], tn[better], r2n[better]
+        r2[up], den[up] = r2n[better], denn[better]
+        active[idx[~better]] = False
+    return best_t, best_r2
 
 
 def yaw_profile(
@@ -149,6 +159,7 @@ def yaw_profile(
     A well-conditioned pair: every offset of 3 deg or more costs more than 25 sigma^2.
 
     >>> from pipeline.geometry.gravity import level_from_cam_from_tilt_roll
+    >>> from pipeline.geometry.rotation import rot_z
     >>> rng = np.random.default_rng(1)
     >>> K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     >>> G = level_from_cam_from_tilt_roll(0.0, 0.0)
@@ -173,33 +184,44 @@ def yaw_profile(
     t_hat_L = G_u @ (np.asarray(t_u_from_v, float) / np.linalg.norm(t_u_from_v))
     costs = np.empty(offsets.size)
     start_t = {half: t_hat_L}
+    vv = (b_v * b_v).sum(1)  # |a|^2 = |b_v|^2 at every yaw
+    uu = (b_u * b_u).sum(1)
+    cos_noise = np.cos(noise_rad)
 
-    def cost_at(k: int) -> float:
-        Rz = rot_z(eta_hat_rad + offsets[k])
-        a = b_v @ Rz.T
-        w = _cross(a, b_u)
-        t, r2 = _fit_translation(start_t[k], w, a, b_u, P2, (Q_v.T @ Rz.T)[:2], thr2, iterations)
+    def costs_at(ks: list[int]) -> None:
+        Rz = rot_z_many(eta_hat_rad + offsets[ks])  # (B, 3, 3)
+        a = b_v @ Rz.transpose(0, 2, 1)  # Rz b_v, (B, n, 3)
+        w = np.cross(a, b_u)
+        Q2 = (Q_v.T @ Rz.transpose(0, 2, 1))[:, :2]  # (Q_v^T Rz^T)[:2]
+        t, r2 = _fit_translation(
+            np.stack([start_t[k] for k in ks]), w, a, b_u, P2, Q2, thr2, iterations
+        )
         inl = r2 < thr2
         # Cheirality: a match behind a camera (for the better sign of t) is an outlier.
-        # Midpoint depths are linear in t, so -t flips both signs.
-        lv, lu = triangulation_depths(Rz, t, b_v, b_u)
-        cos_par = np.einsum("ni,ni->n", a, b_u) / (
-            np.linalg.norm(a, axis=1) * np.linalg.norm(b_u, axis=1)
-        )
-        flat = np.arccos(np.clip(cos_par, -1.0, 1.0)) < noise_rad
-        front = max(
-            (((lv > 0) & (lu > 0)) | flat, ((lv < 0) & (lu < 0)) | flat),
-            key=lambda m: int(m[inl].sum()),
-        )
-        # The next fit outwards starts here.
-        start_t[k + (1 if k > half else -1)] = t
-        if k == half:
-            start_t[k + 1] = t
-        return float(np.where(front & inl, r2, thr2).sum())
+        # Midpoint depths (epipolar.triangulation_depths) are linear in t, so -t flips
+        # both signs; near-parallel rays (within the noise) count as in front.
+        ab = (a * b_u).sum(-1)
+        at = (a @ t[:, :, None])[..., 0]
+        bt = (b_u @ t.T).T
+        det = vv * uu - ab * ab
+        det = np.where(np.abs(det) < 1e-15, np.nan, det)
+        lv = (-at * uu + ab * bt) / det
+        lu = (vv * bt - ab * at) / det
+        flat = ab / np.sqrt(vv * uu) > cos_noise
+        plus = ((lv > 0) & (lu > 0)) | flat
+        minus = ((lv < 0) & (lu < 0)) | flat
+        front = np.where(((plus & inl).sum(1) >= (minus & inl).sum(1))[:, None], plus, minus)
+        for j, k in enumerate(ks):
+            # The next fit outwards starts here.
+            start_t[k + (1 if k > half else -1)] = t[j]
+            if k == half:
+                start_t[k + 1] = t[j]
+            costs[k] = float(np.where(front[j] & inl[j], r2[j], thr2).sum())
 
-    # Outwards from the estimate, so that each fit can start from its inner neighbour.
-    order = [half] + [half + s * j for j in range(1, half + 1) for s in (-1, 1)]
-    for k in order:
-        costs[k] = cost_at(k)
+    # Outwards from the estimate, so that each fit can start from its inner neighbour;
+    # the two sides at once.
+    costs_at([half])
+    for j in range(1, half + 1):
+        costs_at([half - j, half + j])
     s2 = max(float(sigma_px), 1e-6) ** 2
     return YawProfile(offsets, (costs - costs[half]) / s2, float(sigma_px))

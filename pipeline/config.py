@@ -491,11 +491,13 @@ class RefineConfig(_CheckedSection):
     merge_components: bool = True
     merge_tolerance_deg: float = ranged(2.0, gt=0, le=30)
     merge_rounds: int = ranged(12, ge=1, le=100)
-    # A refined camera whose pose explains its matches to the points other cameras place
-    # unusually rarely is resected against them; one more than merge_tolerance_deg off (a
-    # wrong two-view yaw it inherited) is moved there and the component refined again,
-    # kept when that is no worse (pipeline/stages/refine.py, _reseat).
+    # Each refined camera is resected (within 15 deg of its yaw) against the points other
+    # cameras place; where that is more than merge_tolerance_deg off (a wrong two-view
+    # yaw it inherited), the component is refined again from there and kept when that is
+    # no worse (pipeline/stages/refine.py, _reseat).
     reseat_cameras: bool = True
+    # Rounds of that check, until nothing moves.
+    reseat_rounds: int = ranged(3, ge=1, le=20)
     # In each round, the stored matches of the grown component's pairs that gave no
     # verified inliers are checked against the refined poses (inlier_threshold_px Sampson)
     # and kept as tracks when guided_min_matches pass (pipeline/stages/refine.py). Off: it

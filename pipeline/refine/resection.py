@@ -140,6 +140,7 @@ def resect_known_gravity(
     ambiguity_dchi2: float = 25.0,
     seed: int = 0,
     score_max: int = 1500,
+    yaw_window: tuple[float, float] | None = None,
 ) -> Resection | None:
     """The yaw and centre of a camera of known gravity from 2D-3D correspondences.
 
@@ -163,6 +164,9 @@ def resect_known_gravity(
     seed : int
     score_max : int
         RANSAC scores on a random subset of at most this many correspondences.
+    yaw_window : (centre_rad, half_width_rad), optional
+        Search only these yaws (a check of a pose, not a search from nothing); the
+        ambiguity test then looks for a runner-up inside the window too.
 
     Returns
     -------
@@ -185,7 +189,11 @@ def resect_known_gravity(
     if n < max(min_inliers, 2):
         return None
     rng = np.random.default_rng(seed)
-    thetas = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
+    if yaw_window is None:
+        thetas = np.radians(np.arange(0.0, 360.0, yaw_step_deg))
+    else:
+        k = int(np.ceil(np.degrees(yaw_window[1]) / yaw_step_deg))
+        thetas = yaw_window[0] + np.radians(np.arange(-k, k + 1) * yaw_step_deg)
     W = np.einsum("tij,nj->tni", rot_z_many(thetas), L)  # (T, n, 3)
     pairs = np.stack([rng.choice(n, 2, replace=False) for _ in range(samples)])  # (S, 2)
     Wp = W[:, pairs]  # (T, S, 2, 3)

@@ -67,7 +67,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 31
+_CODE_VERSION = 32
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -476,7 +476,7 @@ def _given_down(G: np.ndarray) -> np.ndarray:
 
 def _resect_left_out(
     store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None, min_inliers=None,
-    min_other_views=0, only_disagreeing=False,
+    min_other_views=0, check_window_rad=None,
 ):  # fmt: skip
     """Cameras of ``candidates`` resected into the refined component ``r``.
 
@@ -488,10 +488,9 @@ def _resect_left_out(
     ``min_inliers``: agreeing correspondences a pose needs (default
     ``opts.min_camera_observations``). ``min_other_views``: only points that at least this
     many cameras other than the candidate observe (a member camera resected against the
-    points its own pose did not place: ``_reseat``). ``only_disagreeing``: candidates with
-    a pose in ``r`` are resected only where the fraction of their correspondences that
-    pose explains is an outlier low among the candidates' (``_disagreeing``; a resection
-    costs about 2 s, the check a millisecond).
+    points its own pose did not place: ``_reseat``). ``check_window_rad``: candidates
+    with a yaw in ``r`` are resected only within this many rad of it, with fewer RANSAC
+    samples (a check of the pose: about 0.05 s a camera, against 2 s for a search).
     """
     need = opts.min_camera_observations if min_inliers is None else int(min_inliers)
     # The component's points are where its focal scale put them (refine.focal).
@@ -543,11 +542,11 @@ def _resect_left_out(
             continue
         found[c] = (rows, uq)
     fast = {}
-    if only_disagreeing:
-        found = {c: found[c] for c in _disagreeing(found, pts, K, r, opts)}
-        # A check of a pose, not a search from nothing: a quarter of the samples and
-        # scores (2.9 -> 0.4 s a camera on fountain-P11).
-        fast = {"samples": 48, "score_max": 400}
+    if check_window_rad is not None:
+        # A check of a pose, not a search from nothing: yaws within the window of the
+        # refined one, a quarter of the samples and scores (2.9 -> 0.05 s a camera on
+        # fountain-P11).
+        fast = {"samples": 32, "score_max": 400}
     for c, (rows, uq) in found.items():
         name = f"camera {ids[c]!r}" if ids is not None else f"camera {c}"
         rays = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
@@ -560,6 +559,7 @@ def _resect_left_out(
             threshold_rad=opts.max_reprojection_px / f,
             min_inliers=need,
             seed=c,
+            yaw_window=None if check_window_rad is None else (r.yaw_rad[c], check_window_rad),
             **fast,
         )
         if rz is None:
@@ -578,34 +578,6 @@ def _resect_left_out(
             new_pm.append(PairMatches(c, int(m), rows[s, 0], rows[s, 3]))
         res[c] = rz
     return new_pm, res, notes
-
-
-def _disagreeing(found, pts, K, r, opts) -> list[int]:
-    """The cameras of ``found`` whose correspondences their refined pose explains unusually
-    rarely: a fraction within ``max_reprojection_px`` below the median by more than
-    3 robust sigmas (and 0.1). object_ring_48 with more keypoints: 0.68 at a camera 7 deg
-    off, 0.95-0.97 at the others; fountain-P11 0.83-0.96 (one flagged, not moved);
-    stored matches of pairs that failed verification make the fractions lower but alike
-    (0.56-0.9 on grid_5x5, none flagged)."""
-    frac = {}
-    for c, (_, uq) in found.items():
-        if not np.all(np.isfinite(r.position_m[c])) or r.world_from_cam is None:
-            continue
-        # At the refined rotation: with the gravity refined the given one may be off by
-        # more than the threshold, which the refined centre absorbs.
-        w = np.column_stack([pts(c)[uq[:, 0]], np.ones(len(uq))]) @ np.linalg.inv(K[c]).T
-        w = w @ r.world_from_cam[c].T
-        d = r.points_m[uq[:, 1]] - r.position_m[c]
-        n = np.linalg.norm(w, axis=1) * np.linalg.norm(d, axis=1)
-        cos = np.sum(w * d, 1) / np.maximum(n, 1e-12)
-        f = 0.5 * (K[c, 0, 0] + K[c, 1, 1])
-        frac[c] = float(np.mean(cos >= np.cos(opts.max_reprojection_px / f)))
-    if len(frac) < 3:
-        return list(frac)
-    v = np.array(list(frac.values()))
-    med = float(np.median(v))
-    bound = med - max(3.0 * 1.4826 * float(np.median(np.abs(v - med))), 0.1)
-    return [c for c, x in frac.items() if x < bound]
 
 
 def _focal_of(K: np.ndarray, r) -> np.ndarray:
@@ -819,6 +791,25 @@ def _reseat(
     store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config, ids,
     sigma_of,
 ):  # fmt: skip
+    """``_reseat_once`` until nothing moves, up to ``refine.reseat_rounds`` times (a moved
+    camera brings points that may show the next one its basin). Returns ``(r, notes)``."""
+    notes: list[str] = []
+    for _ in range(config.reseat_rounds):
+        r2, more = _reseat_once(
+            store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config,
+            ids, sigma_of,
+        )  # fmt: skip
+        notes += more
+        if r2 is r:
+            break
+        r = r2
+    return r, notes
+
+
+def _reseat_once(
+    store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config, ids,
+    sigma_of,
+):  # fmt: skip
     """Refined cameras in a wrong basin, moved to where the other cameras' points put them.
 
     A camera tied to its component by a pair or two whose two-view yaw was wrong (the
@@ -826,12 +817,14 @@ def _reseat(
     basin of its own: its tracks were triangulated by its own wrong pose, so they agree
     with it, and its stated sigma describes that basin (object_ring_48 with more SIFT
     keypoints: a camera 7.3 deg off, sigma 0.09 deg). Each refined camera is resected
-    (``_resect_left_out``) from its stored matches to points that two or more other cameras
-    observe; where that yaw is unambiguous and more than ``refine.merge_tolerance_deg``
+    (``_resect_left_out``, yaws within 15 deg of its refined one) from its stored matches
+    to points that two or more other cameras observe; where that yaw is unambiguous (no
+    other yaw in the window explains them almost as well) and more than
+    ``refine.merge_tolerance_deg``
     (and 5 sigma) from the refined one, the component is refined again with those cameras
-    started at their resected yaws. The new solution is kept when it is accepted, its
-    reprojection RMS is not worse, and the moved cameras' yaws stay within the tolerance
-    of their resections. Returns ``(r, notes)``.
+    started at their resected yaws. The new solution, of the same objective from another
+    start, is kept when it is accepted and its reprojection RMS is not worse on at least
+    99 % of the observations. Returns ``(r, notes)``.
     """
     tol = np.radians(config.merge_tolerance_deg)
     cand = members & r.yaw_refined
@@ -846,7 +839,7 @@ def _reseat(
     )
     _, res, _ = _resect_left_out(
         store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,
-        config.register_min_inliers, min_other_views=2, only_disagreeing=True,
+        config.register_min_inliers, min_other_views=2, check_window_rad=np.radians(15.0),
     )  # fmt: skip
     far = {
         c: rz
@@ -867,18 +860,26 @@ def _reseat(
     if not r2.accepted:
         return r, [f"resected off their refined yaws: {what}; moved there, the refinement "
                    f"was rejected ({r2.reason}): kept where they were"]  # fmt: skip
-    moved = max(abs(wrap(r2.yaw_rad[c] - rz.yaw_rad)) for c, rz in far.items())
-    if moved > tol or not r2.rms_refined_px <= 1.01 * r.rms_refined_px:
+    # The same objective from another start: kept when it is no worse there, on (almost)
+    # as many observations; a camera may go back to where it was.
+    n1, n2 = int(r.num_observations.sum()), int(r2.num_observations.sum())
+    if not (r2.rms_refined_px <= r.rms_refined_px and n2 >= 0.99 * n1):
         return r, [
             f"resected off their refined yaws: {what}; moved there, the refinement gave "
-            f"reprojection RMS {r2.rms_refined_px:.3g} px (was {r.rms_refined_px:.3g}) and "
-            f"left them up to {np.degrees(moved):.2f} deg from the resection: kept where "
-            "they were"
+            f"reprojection RMS {r2.rms_refined_px:.3g} px on {n2} observations (was "
+            f"{r.rms_refined_px:.3g} on {n1}): kept where they were"
         ]
+    back = [
+        ids[c]
+        for c, rz in far.items()
+        if abs(wrap(r2.yaw_rad[c] - rz.yaw_rad)) > 0.5 * abs(wrap(rz.yaw_rad - r.yaw_rad[c]))
+    ]
     return r2, [
         f"camera(s) in a wrong basin moved: {what} from their resection against points two "
         f"or more other cameras observe; refined again (reprojection RMS "
-        f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px)"
+        f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px"
+        + (f"; {', '.join(back)} went back towards their old yaws" if back else "")
+        + ")"
     ]
 
 

@@ -376,6 +376,7 @@ def _build(
     ref = refinement if refinement is not None and refinement.method != "none" else None
     cam_est = estimate  # what the cameras report: the refined yaws when refined
     registered = np.zeros(len(ids), bool)
+    rejected = np.zeros(len(ids), bool)
     if ref is not None:
         yaw_ref = np.array(
             [np.nan if c.yaw_rad is None else c.yaw_rad for c in ref.cameras], np.float64
@@ -383,7 +384,11 @@ def _build(
         # Cameras the refinement resected into a component (pipeline/refine/resection.py):
         # estimated there, by the refinement alone.
         registered = np.array([c.registered_component is not None for c in ref.cameras], bool)
-        cam_status = tuple(estimate.status)
+        # Estimated by the SO(2) stage, but the refinement found the yaw unsupported.
+        rejected = np.array([c.rejected for c in ref.cameras], bool)
+        cam_status = tuple(
+            "rejected" if x else s for x, s in zip(rejected, estimate.status, strict=True)
+        )
         if registered.any():
             comp = comp.copy()
             comp[registered] = [
@@ -446,6 +451,12 @@ def _build(
         why = [ref.cameras[v].reason for v in np.flatnonzero(registered)]
         reason = reason.astype(f"<U{max(reason.dtype.itemsize // 4, *map(len, why))}")
         reason[registered] = why
+    if rejected.any():
+        status = status.astype(f"<U{max(status.dtype.itemsize // 4, 9)}")
+        status[rejected] = "rejected"
+        why = [ref.cameras[v].reason for v in np.flatnonzero(rejected)]
+        reason = reason.astype(f"<U{max(reason.dtype.itemsize // 4, *map(len, why))}")
+        reason[rejected] = why
     est_ok = status == "estimated"
     if n and (status == "not_connected").any():
         if reason.dtype.itemsize < 4 * len(_NOT_CONNECTED):

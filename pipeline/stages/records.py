@@ -252,7 +252,9 @@ class RefinedCamera:
     ``gravity_change_deg`` its angle to the given one. ``registered_component``: the
     component the refinement moved the camera into: a camera the SO(2) stage left out,
     resected, or one of a merged component (None otherwise; ``yaw_two_step_rad`` stays
-    in the frame of the camera's own SO(2) component).
+    in the frame of the camera's own SO(2) component). ``rejected``: the SO(2) stage
+    estimated the camera but the refinement found its yaw unsupported (``yaw_rad`` None,
+    ``reason`` says why; the result reports it as ``rejected``).
     """
 
     id: str
@@ -266,6 +268,7 @@ class RefinedCamera:
     gravity_refined: tuple[float, float, float] | None = None
     gravity_change_deg: float | None = None
     registered_component: int | None = None
+    rejected: bool = False
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 32
+_CODE_VERSION = 33
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -179,6 +179,7 @@ def run_refine(
             )
             return old
     N = len(cams.cameras)
+    rejected: dict[int, str] = {}  # camera -> why the refinement rejected its yaw
     with Store(workdir.store_path) as store:
         feats = load_features(features, store)
         undist: dict[int, np.ndarray] = {}
@@ -275,13 +276,20 @@ def run_refine(
                 for j, (c_id, r) in enumerate(results):
                     if not r.accepted:
                         continue
-                    r, more = _reseat(
+                    r, more, contra = _reseat(
                         store, mk, pts, num_kp, K, G, gsig, hm, comp_of == c_id,
                         int(net.component_anchor[c_id]), r, pm_of.get(c_id, pm), opts,
                         config, cams.ids, lambda t: _observation_sigma(t, feats, config),
                     )  # fmt: skip
                     results[j] = (c_id, r)
                     reg_notes.setdefault(c_id, []).extend(more)
+                    for c, n in contra.items():
+                        rejected[c] = (
+                            f"rejected by the refinement: its {n} matches to points two or "
+                            "more other cameras place agree with no yaw within 15 deg of its "
+                            "refined one, or as well with another (pipeline/stages/refine.py "
+                            "_reseat): its yaw is not supported by the images"
+                        )
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -381,6 +389,10 @@ def run_refine(
                 if i in set(net.component_anchor.tolist())
                 else "two-step yaw kept (rejected component or too few observations)"
             )
+        if i in rejected:
+            ok, reason = False, rejected[i]
+            refined[i] = False
+            pos[i] = np.nan
         out_cams.append(
             RefinedCamera(
                 id=cid,
@@ -392,6 +404,7 @@ def run_refine(
                 num_observations=int(n_obs[i]),
                 reason=reason,
                 registered_component=int(comp_of[i]) if registered[i] else None,
+                rejected=i in rejected,
                 gravity_refined=tuple(float(x) for x in down[i])
                 if np.all(np.isfinite(down[i]))
                 else None,
@@ -402,6 +415,15 @@ def run_refine(
                 else None,
             )
         )
+    if rejected:
+        decisions.append(
+            f"{len(rejected)} camera(s) rejected, their yaws not supported by the images: "
+            + ", ".join(cams.ids[i] for i in sorted(rejected))
+        )
+        if best is not None:
+            gone = np.zeros(N, bool)
+            gone[list(rejected)] = True
+            best = (best[0] & ~gone, best[1])
     colmap = None
     if config.colmap_export and best is not None:
         _export_colmap(workdir, cams, best, raw_kp)
@@ -476,7 +498,7 @@ def _given_down(G: np.ndarray) -> np.ndarray:
 
 def _resect_left_out(
     store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None, min_inliers=None,
-    min_other_views=0, check_window_rad=None,
+    min_other_views=0, check_window_rad=None, tried=None,
 ):  # fmt: skip
     """Cameras of ``candidates`` resected into the refined component ``r``.
 
@@ -491,6 +513,7 @@ def _resect_left_out(
     points its own pose did not place: ``_reseat``). ``check_window_rad``: candidates
     with a yaw in ``r`` are resected only within this many rad of it, with fewer RANSAC
     samples (a check of the pose: about 0.05 s a camera, against 2 s for a search).
+    ``tried``: filled with the number of correspondences of each camera resected.
     """
     need = opts.min_camera_observations if min_inliers is None else int(min_inliers)
     # The component's points are where its focal scale put them (refine.focal).
@@ -541,6 +564,8 @@ def _resect_left_out(
                 ))  # fmt: skip
             continue
         found[c] = (rows, uq)
+        if tried is not None:
+            tried[c] = len(uq)
     fast = {}
     if check_window_rad is not None:
         # A check of a pose, not a search from nothing: yaws within the window of the
@@ -792,10 +817,12 @@ def _reseat(
     sigma_of,
 ):  # fmt: skip
     """``_reseat_once`` until nothing moves, up to ``refine.reseat_rounds`` times (a moved
-    camera brings points that may show the next one its basin). Returns ``(r, notes)``."""
+    camera brings points that may show the next one its basin). Returns ``(r, notes,
+    contradicted)``: the last check's cameras that no yaw near their own explains
+    (``_reseat_once``)."""
     notes: list[str] = []
     for _ in range(config.reseat_rounds):
-        r2, more = _reseat_once(
+        r2, more, contradicted = _reseat_once(
             store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config,
             ids, sigma_of,
         )  # fmt: skip
@@ -803,7 +830,7 @@ def _reseat(
         if r2 is r:
             break
         r = r2
-    return r, notes
+    return r, notes, contradicted
 
 
 def _reseat_once(
@@ -824,7 +851,10 @@ def _reseat_once(
     (and 5 sigma) from the refined one, the component is refined again with those cameras
     started at their resected yaws. The new solution, of the same objective from another
     start, is kept when it is accepted and its reprojection RMS is not worse on at least
-    99 % of the observations. Returns ``(r, notes)``.
+    99 % of the observations. Returns ``(r, notes, contradicted)``: the cameras (and
+    their correspondences) with ``2 x refine.register_min_inliers`` correspondences or
+    more that no yaw in the window explains, or two explain alike (unchecked, ``{}``,
+    after a move).
     """
     tol = np.radians(config.merge_tolerance_deg)
     cand = members & r.yaw_refined
@@ -837,17 +867,26 @@ def _reseat_once(
         if not r.gravity_refined and not np.any(gsig > 0)
         else opts.gravity_prior,
     )
+    tried: dict[int, int] = {}
     _, res, _ = _resect_left_out(
         store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,
         config.register_min_inliers, min_other_views=2, check_window_rad=np.radians(15.0),
+        tried=tried,
     )  # fmt: skip
+    # Many correspondences, and no yaw near the refined one that they agree on, or another
+    # one they agree on almost as well: the images do not support the camera's yaw (the
+    # low-texture ring at 0.5 deg gravity noise: one camera, 148 correspondences, 14 deg
+    # off with a sigma of 0.42 deg; no camera of the shared sets or rendered layouts).
+    contradicted = {
+        c: n for c, n in tried.items() if c not in res and n >= 2 * config.register_min_inliers
+    }
     far = {
         c: rz
         for c, rz in res.items()
         if abs(wrap(rz.yaw_rad - r.yaw_rad[c])) > max(tol, 5.0 * r.yaw_sigma_rad[c])
     }
     if not far:
-        return r, []
+        return r, [], contradicted
     what = ", ".join(
         f"{ids[c]} ({np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.2f} deg, "
         f"{rz.num_inliers} points)"
@@ -859,7 +898,7 @@ def _reseat_once(
     )  # fmt: skip
     if not r2.accepted:
         return r, [f"resected off their refined yaws: {what}; moved there, the refinement "
-                   f"was rejected ({r2.reason}): kept where they were"]  # fmt: skip
+                   f"was rejected ({r2.reason}): kept where they were"], contradicted  # fmt: skip
     # The same objective from another start: kept when it is no worse there, on (almost)
     # as many observations; a camera may go back to where it was.
     n1, n2 = int(r.num_observations.sum()), int(r2.num_observations.sum())
@@ -868,7 +907,7 @@ def _reseat_once(
             f"resected off their refined yaws: {what}; moved there, the refinement gave "
             f"reprojection RMS {r2.rms_refined_px:.3g} px on {n2} observations (was "
             f"{r.rms_refined_px:.3g} on {n1}): kept where they were"
-        ]
+        ], contradicted
     back = [
         ids[c]
         for c, rz in far.items()
@@ -880,7 +919,7 @@ def _reseat_once(
         f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px"
         + (f"; {', '.join(back)} went back towards their old yaws" if back else "")
         + ")"
-    ]
+    ], {}
 
 
 def _observation_sigma(tracks, feats, config: RefineConfig) -> np.ndarray | None:

@@ -124,6 +124,39 @@ def test_a_merged_camera_reports_the_refined_sigma_or_none():
     assert by["c4"].yaw_sigma_deg is None and by["c4"].status == "estimated"
 
 
+def test_a_camera_the_refinement_rejected_is_reported_rejected_with_its_reason():
+    from pipeline.config import CamnetConfig
+    from pipeline.graph.measurement_graph import MeasurementGraph
+    from pipeline.io.result_builder import build_result
+    from pipeline.so2.estimate import estimate_network
+    from pipeline.stages.records import RefinedCamera, RefineOutput, RefineTracks
+
+    ids = ("c0", "c1", "c2", "c3")
+    s, t = np.array([0, 1, 0, 2], np.int32), np.array([1, 2, 2, 3], np.int32)
+    g = MeasurementGraph(ids, s, t, np.array([0.1, 0.2, 0.3, 0.4]), np.ones(4))
+    config = CamnetConfig()
+    est = estimate_network(g, config.so2)
+    why = "rejected by the refinement: its yaw is not supported by the images"
+    cams = tuple(
+        RefinedCamera(
+            id=ids[i], yaw_two_step_rad=float(est.yaw_rad[i]),
+            yaw_rad=None if i == 3 else float(est.yaw_rad[i]),
+            yaw_sigma_rad=None if i == 3 else 1e-3, yaw_refined=i in (1, 2),
+            position_m=None, num_observations=30, reason=why if i == 3 else "",
+            rejected=i == 3,
+        )
+        for i in range(4)
+    )  # fmt: skip
+    ref = RefineOutput("ba", False, cams, (), RefineTracks(0, 0, 0, 0), None, "k")
+    truth = {i: float(-y) for i, y in zip(ids, est.yaw_rad, strict=True)}
+    res = build_result(g, est, config, refinement=ref, truth_rad_by_id=truth)
+    by = {c.id: c for c in res.cameras}
+    assert by["c3"].status == "rejected" and by["c3"].reason == why
+    assert by["c3"].yaw_rad is None and by["c3"].yaw_sigma_deg is None
+    assert [by[i].status for i in ids[:3]] == ["estimated"] * 3
+    assert res.metrics.num_compared == 3  # errors over the estimated cameras only
+
+
 def test_edge_floor_of_a_component_against_its_refined_yaws():
     # Ten cameras, every pair an edge; the edges' errors 0.05 deg, stated 0.01: the floor
     # is what the stated sigma misses, from the edges between refined cameras only.

@@ -255,8 +255,9 @@ def test_a_resected_camera_too_weakly_observed_to_adjust_is_not_registered():
     assert any("cam_4" in n and "after the adjustment" in n for n in notes), notes
 
 
-def _reseat_grid(r, seed=5):
-    problem, truth, K, pts, matches, mk, pm, num_kp = _network(seed, left_out=-1)
+def _reseat_grid(r, seed=5, matches=None):
+    problem, truth, K, pts, stored, mk, pm, num_kp = _network(seed, left_out=-1)
+    matches = stored if matches is None else matches
     N = len(K)
     return _reseat(
         _Store(matches), mk, lambda i: pts[i], num_kp, K, problem.G, np.zeros(N),
@@ -281,8 +282,8 @@ def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
     )  # fmt: skip
     assert r.accepted, r.reason
     # A right solution: nobody moves, nothing said.
-    same, notes = _reseat_grid(r)
-    assert same is r and notes == []
+    same, notes, contradicted = _reseat_grid(r)
+    assert same is r and notes == [] and contradicted == {}
     # Camera 4's yaw 8 deg off with a tight sigma, as a wrong basin leaves it: its
     # resection against the points the others place finds it, and the refinement from
     # there is kept.
@@ -292,8 +293,32 @@ def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
         yaw_rad=r.yaw_rad + turn,
         world_from_cam=np.einsum("nij,njk->nik", rot_z_many(turn), r.world_from_cam),
     )
-    r2, notes = _reseat_grid(bad)
+    r2, notes, _ = _reseat_grid(bad)
     assert r2 is not bad and len(notes) == 1, notes
     assert "wrong basin moved: cam_4 (-8.0" in notes[0], notes
     err = np.degrees(np.angle(np.exp(1j * (r2.yaw_rad - yaw_true))))
     assert np.abs(err).max() < 0.05, err
+
+
+def test_a_camera_whose_matches_to_the_others_points_fit_no_yaw_is_contradicted():
+    # Camera 4's tracks are right (its refined pose too), but the stored matches that tie
+    # its keypoints to the points the others place are scrambled: no yaw near its own
+    # explains them, and it is returned with its number of correspondences.
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, left_out=-1)
+    N = len(K)
+    tracks = build_tracks(pm, num_kp)
+    px = np.zeros((tracks.num_observations, 2))
+    for i in range(N):
+        s = tracks.camera == i
+        px[s] = pts[i][tracks.keypoint[s]]
+    r = refine_component(
+        K, problem.G, np.zeros(N), np.full(N, np.nan), truth.yaw_rad - truth.yaw_rad[0],
+        np.ones(N, bool), 0, tracks.camera, tracks.track, tracks.keypoint, px,
+        RefineOptions(),
+    )  # fmt: skip
+    rng = np.random.default_rng(3)
+    bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) if "4" in k.split("-") else m
+           for k, m in matches.items()}  # fmt: skip
+    same, notes, contradicted = _reseat_grid(r, matches=bad)
+    assert same is r and notes == []
+    assert list(contradicted) == [4] and contradicted[4] >= 40, contradicted

@@ -1,6 +1,7 @@
 """``camnet bench real``: camnet (and, with ``--colmap``, COLMAP) on real photographs.
 
-For every image set with a ``truth_yaws.json`` (default: every set in the shared real-data
+For every image set with a ``truth_yaws.json`` or a render's ``ground_truth.yaml``
+(:func:`truth_file`; default: every set in the shared real-data
 folder, ``$CAMNET_REALDATA`` or ``<repo>/../shared/realdata``; see :func:`find_realdata`),
 the benchmark runs ``camnet calibrate`` in-process (``pipeline.stages.run.run_calibrate``, the
 default config plus ``--set`` overrides, ``force=True``) and reports:
@@ -205,8 +206,19 @@ def find_realdata(env: Mapping[str, str] | None = None) -> tuple[Path | None, st
     return None, f"no real-data folder: {ENV_VAR} is unset and none of {', '.join(tried[:3])}"
 
 
+def truth_file(set_dir: str | Path) -> Path | None:
+    """The set's truth: ``truth_yaws.json``, else a render's ``ground_truth.yaml``, or None.
+
+    So that ``camnet render LAYOUT --out D`` then ``camnet bench real --data D`` works.
+    """
+    for name in ("truth_yaws.json", "ground_truth.yaml"):
+        if (Path(set_dir) / name).is_file():
+            return Path(set_dir) / name
+    return None
+
+
 def find_sets(dirs: Iterable[str | Path]) -> tuple[list[Path], list[str]]:
-    """Image sets among ``dirs``: each a set (has ``truth_yaws.json``) or a folder of sets.
+    """Image sets among ``dirs``: each a set (has a truth: ``truth_file``) or a folder of sets.
 
     Returns
     -------
@@ -218,18 +230,18 @@ def find_sets(dirs: Iterable[str | Path]) -> tuple[list[Path], list[str]]:
     sets: list[Path] = []
     skipped: list[str] = []
     for d in map(Path, dirs):
-        if (d / "truth_yaws.json").is_file():
+        if truth_file(d) is not None:
             sets.append(d)
         elif d.is_dir():
             found = False
             for sub in sorted(p for p in d.iterdir() if p.is_dir()):
-                if (sub / "truth_yaws.json").is_file():
+                if truth_file(sub) is not None:
                     sets.append(sub)
                     found = True
                 else:
-                    skipped.append(f"{sub}: no truth_yaws.json")
+                    skipped.append(f"{sub}: no truth_yaws.json or ground_truth.yaml")
             if not found:
-                skipped.append(f"{d}: no set with a truth_yaws.json in it")
+                skipped.append(f"{d}: no set with a truth_yaws.json or ground_truth.yaml in it")
         else:
             skipped.append(f"{d}: not a folder")
     return sets, skipped
@@ -503,7 +515,8 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
     Parameters
     ----------
     set_dir : path
-        Folder with ``cameras.yaml``, the images and ``truth_yaws.json``.
+        Folder with ``cameras.yaml``, the images and ``truth_yaws.json`` (or a render's
+        ``ground_truth.yaml``).
     work : path
         The calibration's output folder (recomputed: ``force=True``).
     overrides : sequence of str
@@ -521,7 +534,7 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
     from pipeline.stages.workdir import WorkDir
 
     set_dir = Path(set_dir)
-    truth_path = set_dir / "truth_yaws.json"
+    truth_path = truth_file(set_dir)
     truth = load_truth_yaws(truth_path)
     config = load_config(None, list(overrides))
     t0, c0 = time.perf_counter(), time.process_time()
@@ -675,7 +688,7 @@ def run_colmap_set(
 
     set_dir, work = Path(set_dir), Path(work)
     cams = load_cameras(set_dir / "cameras.yaml")
-    truth = load_truth_yaws(set_dir / "truth_yaws.json")
+    truth = load_truth_yaws(truth_file(set_dir))
     root = Path(os.path.commonpath([str(Path(c.image).resolve().parent) for c in cams.cameras]))
     name_to_cam = {Path(c.image).resolve().relative_to(root).as_posix(): c for c in cams.cameras}
     work.mkdir(parents=True, exist_ok=True)
@@ -943,7 +956,7 @@ def run(args: argparse.Namespace) -> int:
     for s in skipped:
         print(f"bench real: skipped {s}")
     if not sets:
-        print("bench real: no image set with a truth_yaws.json; nothing to do")
+        print("bench real: no image set with a truth_yaws.json or ground_truth.yaml; nothing to do")
         return 0
     if args.colmap:
         try:

@@ -183,8 +183,18 @@ def test_find_sets_and_realdata(tmp_path):
     good.mkdir(parents=True)
     (good / "truth_yaws.json").write_text("{}")
     (tmp_path / "sets" / "no_truth").mkdir()
-    sets, skipped = find_sets([tmp_path / "sets", good, tmp_path / "absent"])
-    assert sets == [good, good]
+    render = tmp_path / "sets" / "s2"  # a render: its ground_truth.yaml is the truth
+    render.mkdir()
+    (render / "ground_truth.yaml").write_text("{}")
+    both = tmp_path / "both"  # the minimal file wins
+    both.mkdir()
+    (both / "truth_yaws.json").write_text("{}")
+    (both / "ground_truth.yaml").write_text("{}")
+    sets, skipped = find_sets([tmp_path / "sets", good, tmp_path / "absent", both])
+    assert sets == [good, render, good, both]
+    assert real.truth_file(render).name == "ground_truth.yaml"
+    assert real.truth_file(both).name == "truth_yaws.json"
+    assert real.truth_file(tmp_path / "sets" / "no_truth") is None
     assert any("no_truth: no truth_yaws.json" in s for s in skipped)
     assert any("absent: not a folder" in s for s in skipped)
     path, why = find_realdata({real.ENV_VAR: str(tmp_path / "absent")})

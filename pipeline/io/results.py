@@ -84,6 +84,8 @@ class CameraResult:
     component : int or None
         Index into :attr:`YawResult.components`.
     status : {"estimated", "not_connected", "no_image", "no_matches", "rejected"}
+        ``rejected``: left out by the image front end, or by the refinement when the
+        points the other cameras place contradict the camera's yaw (``reason`` says).
     reason : str or None
     yaw_sigma_deg : float or None
         Standard deviation of the yaw from step C, degrees.

@@ -395,7 +395,8 @@ def _build(
                 c.registered_component for c in ref.cameras if c.registered_component is not None
             ]
             cam_status = tuple(
-                "estimated" if g else s for g, s in zip(registered, cam_status, strict=True)
+                "estimated" if g and not x else s
+                for g, x, s in zip(registered, rejected, cam_status, strict=True)
             )
         cam_est = dataclasses.replace(estimate, yaw_rad=yaw_ref, component=comp, status=cam_status)
         cams_per = np.bincount(comp, minlength=num_comp)
@@ -445,6 +446,7 @@ def _build(
         if camera_reason is not None
         else np.zeros(n, dtype="<U1")
     )
+    registered &= ~rejected  # a registered camera the reseat check then rejected
     if registered.any():
         status = status.astype(f"<U{max(status.dtype.itemsize // 4, 9)}")
         status[registered] = "estimated"

@@ -67,7 +67,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 33
+_CODE_VERSION = 34
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -899,6 +899,16 @@ def _reseat_once(
     if not r2.accepted:
         return r, [f"resected off their refined yaws: {what}; moved there, the refinement "
                    f"was rejected ({r2.reason}): kept where they were"], contradicted  # fmt: skip
+    lost = [
+        ids[c]
+        for c in np.flatnonzero(members)
+        if np.isfinite(r.yaw_rad[c]) and not np.isfinite(r2.yaw_rad[c])
+    ]
+    if lost:
+        return r, [
+            f"resected off their refined yaws: {what}; moved there, the refinement left "
+            f"{', '.join(lost)} without a yaw: kept where they were"
+        ], contradicted
     # The same objective from another start: kept when it is no worse there, on (almost)
     # as many observations; a camera may go back to where it was.
     n1, n2 = int(r.num_observations.sum()), int(r2.num_observations.sum())

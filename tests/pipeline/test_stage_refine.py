@@ -125,6 +125,8 @@ def test_a_merged_camera_reports_the_refined_sigma_or_none():
 
 
 def test_a_camera_the_refinement_rejected_is_reported_rejected_with_its_reason():
+    # c3 was also registered into component 0 before it was rejected: rejected wins (it
+    # once came out "estimated" with no yaw, and the result's truth RMS NaN).
     from pipeline.config import CamnetConfig
     from pipeline.graph.measurement_graph import MeasurementGraph
     from pipeline.io.result_builder import build_result
@@ -143,7 +145,7 @@ def test_a_camera_the_refinement_rejected_is_reported_rejected_with_its_reason()
             yaw_rad=None if i == 3 else float(est.yaw_rad[i]),
             yaw_sigma_rad=None if i == 3 else 1e-3, yaw_refined=i in (1, 2),
             position_m=None, num_observations=30, reason=why if i == 3 else "",
-            rejected=i == 3,
+            rejected=i == 3, registered_component=0 if i == 3 else None,
         )
         for i in range(4)
     )  # fmt: skip

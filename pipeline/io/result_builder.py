@@ -447,18 +447,14 @@ def _build(
         else np.zeros(n, dtype="<U1")
     )
     registered &= ~rejected  # a registered camera the reseat check then rejected
-    if registered.any():
-        status = status.astype(f"<U{max(status.dtype.itemsize // 4, 9)}")
-        status[registered] = "estimated"
-        why = [ref.cameras[v].reason for v in np.flatnonzero(registered)]
-        reason = reason.astype(f"<U{max(reason.dtype.itemsize // 4, *map(len, why))}")
-        reason[registered] = why
-    if rejected.any():
-        status = status.astype(f"<U{max(status.dtype.itemsize // 4, 9)}")
-        status[rejected] = "rejected"
-        why = [ref.cameras[v].reason for v in np.flatnonzero(rejected)]
-        reason = reason.astype(f"<U{max(reason.dtype.itemsize // 4, *map(len, why))}")
-        reason[rejected] = why
+    # The refinement's word on these cameras: status and its reason.
+    for mask, value in ((registered, "estimated"), (rejected, "rejected")):
+        if mask.any():
+            status = status.astype(f"<U{max(status.dtype.itemsize // 4, 9)}")
+            status[mask] = value
+            why = [ref.cameras[v].reason for v in np.flatnonzero(mask)]
+            reason = reason.astype(f"<U{max(reason.dtype.itemsize // 4, *map(len, why))}")
+            reason[mask] = why
     est_ok = status == "estimated"
     if n and (status == "not_connected").any():
         if reason.dtype.itemsize < 4 * len(_NOT_CONNECTED):

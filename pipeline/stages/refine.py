@@ -605,6 +605,19 @@ def _resect_left_out(
     return new_pm, res, notes
 
 
+def _kept_self_calibration(opts: RefineOptions, r, gsig: np.ndarray) -> RefineOptions:
+    """``opts`` for refining ``r``'s component again: what the images said about the focal
+    scale and the gravity stays said, so a self-calibration ``r`` did not keep is not
+    searched again ("given" gravity holds it only where no sigma is stated)."""
+    return dataclasses.replace(
+        opts,
+        focal=opts.focal if r.focal is not None and r.focal.kept else "given",
+        gravity_prior="given"
+        if not r.gravity_refined and not np.any(gsig > 0)
+        else opts.gravity_prior,
+    )
+
+
 def _focal_of(K: np.ndarray, r) -> np.ndarray:
     """``K`` with the focal scale the refinement ``r`` kept (``refine.focal``)."""
     if r.focal is None or not r.focal.kept:
@@ -685,16 +698,7 @@ def _grow_largest(
     tol = np.radians(config.merge_tolerance_deg)
     rounds = config.merge_rounds if config.merge_components else 1
     for _ in range(rounds):
-        # What the images said about the focal scale and the gravity stays said: a
-        # self-calibration the last refinement did not keep is not searched again
-        # ("given" gravity holds it only where no sigma is stated).
-        opts = dataclasses.replace(
-            opts,
-            focal=opts.focal if r_big.focal is not None and r_big.focal.kept else "given",
-            gravity_prior="given"
-            if not r_big.gravity_refined and not np.any(gsig > 0)
-            else opts.gravity_prior,
-        )
+        opts = _kept_self_calibration(opts, r_big, gsig)
         cand = ~big & (num_kp > 0)
         if not config.merge_components:
             cand &= ~estimated
@@ -859,14 +863,7 @@ def _reseat_once(
     tol = np.radians(config.merge_tolerance_deg)
     cand = members & r.yaw_refined
     cand[anchor] = False
-    # The self-calibrations the refinement did not keep are not searched again.
-    opts = dataclasses.replace(
-        opts,
-        focal=opts.focal if r.focal is not None and r.focal.kept else "given",
-        gravity_prior="given"
-        if not r.gravity_refined and not np.any(gsig > 0)
-        else opts.gravity_prior,
-    )
+    opts = _kept_self_calibration(opts, r, gsig)
     tried: dict[int, int] = {}
     _, res, _ = _resect_left_out(
         store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,

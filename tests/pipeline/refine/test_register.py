@@ -266,8 +266,9 @@ def _reseat_grid(r, seed=5, matches=None):
     )  # fmt: skip
 
 
-def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
-    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, left_out=-1)
+def _refined_grid(seed=5):
+    """The whole 3 x 3 grid of ``_network`` refined from the true yaws."""
+    problem, truth, K, pts, matches, mk, pm, num_kp = _network(seed, left_out=-1)
     N = len(K)
     tracks = build_tracks(pm, num_kp)
     px = np.zeros((tracks.num_observations, 2))
@@ -275,12 +276,17 @@ def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
         s = tracks.camera == i
         px[s] = pts[i][tracks.keypoint[s]]
     yaw_true = truth.yaw_rad - truth.yaw_rad[0]
-    members = np.ones(N, bool)
     r = refine_component(
-        K, problem.G, np.zeros(N), np.full(N, np.nan), yaw_true, members, 0,
+        K, problem.G, np.zeros(N), np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
         tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
     )  # fmt: skip
     assert r.accepted, r.reason
+    return r, yaw_true, matches
+
+
+def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
+    r, yaw_true, _ = _refined_grid()
+    N = len(yaw_true)
     # A right solution: nobody moves, nothing said.
     same, notes, contradicted = _reseat_grid(r)
     assert same is r and notes == [] and contradicted == {}
@@ -304,18 +310,7 @@ def test_a_camera_whose_matches_to_the_others_points_fit_no_yaw_is_contradicted(
     # Camera 4's tracks are right (its refined pose too), but the stored matches that tie
     # its keypoints to the points the others place are scrambled: no yaw near its own
     # explains them, and it is returned with its number of correspondences.
-    problem, truth, K, pts, matches, mk, pm, num_kp = _network(5, left_out=-1)
-    N = len(K)
-    tracks = build_tracks(pm, num_kp)
-    px = np.zeros((tracks.num_observations, 2))
-    for i in range(N):
-        s = tracks.camera == i
-        px[s] = pts[i][tracks.keypoint[s]]
-    r = refine_component(
-        K, problem.G, np.zeros(N), np.full(N, np.nan), truth.yaw_rad - truth.yaw_rad[0],
-        np.ones(N, bool), 0, tracks.camera, tracks.track, tracks.keypoint, px,
-        RefineOptions(),
-    )  # fmt: skip
+    r, _, matches = _refined_grid()
     rng = np.random.default_rng(3)
     bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) if "4" in k.split("-") else m
            for k, m in matches.items()}  # fmt: skip

@@ -4,4 +4,6 @@ import sys
 
 from pipeline.cli.main import main
 
-sys.exit(main())
+# Guarded: the two-view stage's worker processes import this module as __mp_main__.
+if __name__ == "__main__":
+    sys.exit(main())

@@ -370,8 +370,13 @@ class VerifyConfig(_CheckedSection):
     max_residual_tilt_deg: float = ranged(2.0, ge=0, le=180)
     # ... raised to this many combined gravity sigmas of the pair when gravity is inexact.
     residual_tilt_sigma_factor: float = ranged(5.0, ge=0)
-    # Largest standard deviation of eta an edge may have, deg.
-    max_eta_sigma_deg: float = ranged(2.0, gt=0)
+    # Largest standard deviation of eta an edge may have, deg. Wide: with inexact gravity a
+    # narrow-view pair's sigma is bounded below by the given gravity's fit (two_view/
+    # upright.py U5), 7-13 deg on configs/object_ring_48.yaml for errors up to 8 deg; such
+    # edges still tie the cameras for the SO(2) estimate, at low weight. Measured there
+    # with 0.5 deg of gravity error, refined RMS 0.057 deg at 20 (0.078 at 10, all of the
+    # first 8 cameras' edges but 6 dropped); the real sets' edges are the same at 2 and 20.
+    max_eta_sigma_deg: float = ranged(20.0, gt=0)
     # Check that short cycles close near a multiple of 2 pi (required: see issue 5 traps).
     cycle_check: bool = True
     # Longest cycle (in edges) searched through each edge.
@@ -519,6 +524,11 @@ class TwoViewConfig(_CheckedSection):
 
     # Route: gravity-aware upright solver (default), OpenCV five-point, or eight-point (eq. 8).
     route: Literal["upright", "five-point", "eight-point"] = "upright"
+    # Processes estimating pairs in parallel (0: one per CPU), used when at least
+    # parallel_min_pairs pairs are to be computed (starting them costs about a second);
+    # does not change the results (and is not part of their store key).
+    workers: int = ranged(0, ge=0, le=MAX_WORKERS)
+    parallel_min_pairs: int = ranged(48, ge=1)
     # RANSAC inlier threshold on the Sampson error, in pixels.
     ransac_threshold_px: float = ranged(1.5, gt=0)
     # RANSAC confidence of having drawn one all-inlier sample.
@@ -567,8 +577,12 @@ class TwoViewConfig(_CheckedSection):
     refine_tolerance: float = ranged(1e-10, ge=0, lt=1)
     # Gravity noise (rad) below which gravity is treated as exact (upright model only).
     exact_gravity_sigma_rad: float = ranged(1e-9, ge=0)
-    # Inlier threshold inflation with inexact gravity: threshold += this * f_px * sigma_rad.
-    gravity_threshold_factor: float = ranged(1.0, ge=0)
+    # Inlier threshold inflation of the upright RANSAC with inexact gravity: threshold +=
+    # this * f_px * sigma_rad. Off (0) by default: at narrow fields of view f * sigma is tens
+    # of pixels (34 px on configs/object_ring_lowtex_48.yaml at 0.5 deg), nearly every
+    # match fits any model, and RANSAC picks the no-turn solution; the gravity-prior
+    # refinement after it re-selects the inliers among all matches anyway.
+    gravity_threshold_factor: float = ranged(0.0, ge=0)
     # Smallest gravity sigma (rad) used in the prior when the other camera's is larger.
     gravity_sigma_floor_rad: float = ranged(1e-5, gt=0)
     # Inexact gravity: eta from the gravity re-estimated with the pose only if the images,
@@ -581,6 +595,9 @@ class TwoViewConfig(_CheckedSection):
     # 0.3 deg it gave a two-step RMS of 0.76 deg against 5.74 (the refinement estimates the
     # gravity's sigma itself: refine.gravity_prior).
     tilt_information_ratio_max: float = ranged(1e6, ge=0)
+    # Inexact gravity, eta from the gravity-prior estimate: its variance is at least that
+    # of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5).
+    prior_sigma_from_given_fit: bool = True
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
     # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust

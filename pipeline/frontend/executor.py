@@ -10,7 +10,8 @@ resumes exactly as with local threads, whatever ran the tasks.
 
 :class:`LocalExecutor`
     ``workers`` threads of this process (OpenCV and the compiled matcher release the
-    GIL), one item at a time when ``workers == 1``: what camnet always did.
+    GIL), one item at a time when ``workers == 1``; or ``workers`` processes for tasks
+    that hold the GIL (the two-view stage).
 :class:`DaskExecutor`
     A ``dask.distributed`` client: of a running cluster (``dask scheduler`` and one
     ``dask worker ADDRESS`` per machine), or of a ``LocalCluster`` of worker processes
@@ -39,10 +40,17 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
+import multiprocessing
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, CancelledError, ThreadPoolExecutor, wait
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    CancelledError,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+    wait,
+)
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,18 +134,33 @@ def _one_blas_thread() -> None:
 
 
 class LocalExecutor(Executor):
-    """``workers`` threads of this process; inline (no thread) when ``workers == 1``.
+    """``workers`` threads (or processes) of this machine; inline when ``workers == 1``.
 
     Parameters
     ----------
     workers : int
-        Threads, >= 1 (a stage passes ``worker_count(config.workers)``).
+        Threads or processes, >= 1 (a stage passes ``worker_count(config.workers)``).
+    processes : bool
+        Worker processes instead of threads, for tasks that hold the GIL (the two-view
+        geometry: many small numpy operations). They are started by a fork server (a
+        clean process: no fork of the driver's threads), one BLAS thread each; ``fn`` and
+        the items must pickle.
     """
 
-    def __init__(self, workers: int = 1):
+    def __init__(self, workers: int = 1, *, processes: bool = False):
         if int(workers) < 1:
             raise ValueError(f"LocalExecutor: workers must be >= 1, got {workers}")
         self.slots = int(workers)
+        self.processes = bool(processes)
+
+    def _pool(self):
+        if self.processes:
+            ctx = multiprocessing.get_context("forkserver")
+            # No import of the caller's __main__ in the server: a script without a
+            # ``__name__ == "__main__"`` guard would run again there.
+            ctx.set_forkserver_preload([])
+            return ProcessPoolExecutor(self.slots, mp_context=ctx, initializer=_one_blas_thread)
+        return ThreadPoolExecutor(self.slots, thread_name_prefix="camnet-task")
 
     def map_unordered(self, fn, items):
         # Process-wide BLAS limit for the whole map: per task it would race between threads.
@@ -146,7 +169,7 @@ class LocalExecutor(Executor):
                 for i, args in enumerate(items):
                     yield i, fn(*args)
                 return
-            pool = ThreadPoolExecutor(self.slots, thread_name_prefix="camnet-task")
+            pool = self._pool()
             pending: dict = {}
             it = enumerate(items)
             try:
@@ -172,7 +195,7 @@ class LocalExecutor(Executor):
         yield list(values)
 
     def describe(self) -> dict:
-        return {"executor": "local", "threads": self.slots}
+        return {"executor": "local", ("processes" if self.processes else "threads"): self.slots}
 
 
 def _call(fn: Callable, *args):

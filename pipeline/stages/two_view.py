@@ -23,6 +23,7 @@ from pipeline.stages.common import (
     load_features,
     progress,
     stage_clock,
+    worker_count,
 )
 from pipeline.stages.records import FeaturesOutput, PairGeometry, PairsOutput, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
@@ -38,7 +39,11 @@ logger = logging.getLogger(__name__)
 
 #: Version of the two-view code behind a stored row; bump when a change alters results.
 #: 2: with inexact gravity, eta from the given gravity when the images cannot tell the tilt.
-_CODE_VERSION = 2
+#: 3: inexact gravity: plain RANSAC threshold, the prior's eta sigma at least the given fit's.
+_CODE_VERSION = 3
+
+#: TwoViewConfig fields that do not change a pair's result (left out of its store key).
+_NOT_KEYED = ("workers", "parallel_min_pairs")
 
 
 def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
@@ -54,7 +59,7 @@ def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
         G_u=cam_u.R_level_from_cam,
         sigma_v=cam_v.gravity_sigma_rad,
         sigma_u=cam_u.gravity_sigma_rad,
-        two_view=to_mapping(two_view_cfg),
+        two_view={k: v for k, v in to_mapping(two_view_cfg).items() if k not in _NOT_KEYED},
     )
 
 
@@ -189,7 +194,12 @@ def run_two_view(
                 undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
             return undist[i]
 
-        executor = executor or LocalExecutor(1)
+        own = executor is None
+        if own:
+            n = _count_missing(store, cams, pairs, config, mcfg, min_inliers)
+            workers = worker_count(config.workers)
+            par = workers > 1 and n >= config.parallel_min_pairs
+            executor = LocalExecutor(workers if par else 1, processes=par)
         remote = _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inliers)
 
         for p in progress(pairs.pairs, len(pairs.pairs), "two-view"):
@@ -340,6 +350,34 @@ def _pair_task(pv, pu, cv, cu, config, mcfg, min_inliers: int, need_prefilter: b
     return pre, pre_s, _two_view_row(pv, pu, cv, cu, config, len(pv))
 
 
+def _missing(store, cams, pairs, config, mcfg, min_inliers):
+    """``(pair, prefilter key or None, two-view key)`` of each pair with a row to compute.
+
+    The prefilter key is given where the prefilter row is missing (it is computed first);
+    pairs the stored prefilter drops, or whose two-view row is stored, are left out.
+    """
+    for p in pairs.pairs:
+        if p.num_matches < mcfg.min_matches:
+            continue
+        cv, cu = cams.cameras[p.a], cams.cameras[p.b]
+        pkey = pre = None
+        if mcfg.prefilter_threshold_px > 0:
+            pkey = _prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
+            pre = store.get_two_view(pkey)
+            if pre is not None and pre["inliers"] < min_inliers:
+                continue
+        key = _two_view_key(p.matches_key, cv, cu, config)
+        need_pre = pkey is not None and pre is None
+        if not need_pre and store.get_two_view(key) is not None:
+            continue
+        yield p, (pkey if need_pre else None), key
+
+
+def _count_missing(store, cams, pairs, config, mcfg, min_inliers) -> int:
+    """How many pairs :func:`_compute_missing` would hand to the executor."""
+    return sum(1 for _ in _missing(store, cams, pairs, config, mcfg, min_inliers))
+
+
 def _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inliers) -> dict:
     """Compute (with ``executor``) and store the prefilter and two-view rows the store lacks.
 
@@ -351,26 +389,14 @@ def _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inlier
     done = {"prefilter": 0, "seconds": []}
 
     def tasks():
-        for p in pairs.pairs:
-            if p.num_matches < mcfg.min_matches:
-                continue
-            cv, cu = cams.cameras[p.a], cams.cameras[p.b]
-            pkey = pre = None
-            if mcfg.prefilter_threshold_px > 0:
-                pkey = _prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
-                pre = store.get_two_view(pkey)
-                if pre is not None and pre["inliers"] < min_inliers:
-                    continue
-            key = _two_view_key(p.matches_key, cv, cu, config)
-            need_pre = pkey is not None and pre is None
-            if not need_pre and store.get_two_view(key) is not None:
-                continue
+        for p, pkey, key in _missing(store, cams, pairs, config, mcfg, min_inliers):
             m = store.get_matches(p.matches_key)
             if m is None:
                 continue  # the loop names the missing matches
-            jobs.append((pkey if need_pre else None, key))
+            jobs.append((pkey, key))
             pv, pu = pts(p.a)[m[:, 0]], pts(p.b)[m[:, 1]]
-            yield pv, pu, cv, cu, config, mcfg, min_inliers, need_pre
+            cv, cu = cams.cameras[p.a], cams.cameras[p.b]
+            yield pv, pu, cv, cu, config, mcfg, min_inliers, pkey is not None
 
     for j, (pre, pre_s, payload) in executor.map_unordered(_pair_task, tasks()):
         pkey, key = jobs[j]

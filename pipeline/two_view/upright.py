@@ -62,6 +62,29 @@ the gravity-prior inliers, with ``var(eta) = var_fit + sum sigma_k^2 (d eta* / d
 (:func:`upright_eta_gravity_variance`: the fit re-aligned to a turned gravity, 4.6 rad/rad
 median on the squirrel pairs, not the fixed-pose ``tan(pitch)`` = 0.14).
 
+Where eta stays the gravity-prior estimate, its variance is raised to at least that of
+the given-gravity fit on the same inliers (``two_view.prior_sigma_from_given_fit``):
+
+    var(eta) = max(var_prior, var_fit + sum sigma_k^2 (d eta* / d g_k)^2)            (U5)
+
+The 7-parameter covariance is the curvature of the basin the refinement landed in. On a
+near-affine pair the joint cost is flat, within a few chi-square units, along a curved
+valley in which eta moves 8-17 deg while the gravity moves by its prior sigma (on
+``configs/object_ring_lowtex_48.yaml`` with 0.5 deg of gravity error, stated: the valley's
+far end is the no-turn solution eta = 0 with the translation along the optical axis), and
+the refinement, even started at the truth, ends anywhere in it with a sigma of 0.01-0.4
+deg. Measured on the pairs of up to three ring steps (or all pairs of the grid) with the
+gravity 0.5 deg off and stated, eta error over sigma (std; pairs with ``|z| > 5``):
+low-texture ring 15.2 (13 of 142) with the prior's sigma, 1.04 (1) with (U5); 48-view
+textured ring 19.9 (14 of 144) and 0.40 (0); ``grid_5x5`` 1.53 (3 of 104) and 0.30 (0).
+(U5) is conservative where the images do see the tilt, as on the grid; the adjustment of
+the refine stage then re-weights with the tracks. How much worse the given-gravity fit
+explains the inliers is no test of the basin: the wrong ones fit better than it (chi-square
+20-1200 above them on the rings).
+Nor do two other tests separate the cases: the tilt information ratio (U4) is 0.05-0.11
+on the 48-view ring's wrong pairs and 0.1-4 on the grid's, and a second refinement from
+the given gravity's fit returns to the same basin.
+
 References
 ----------
 .. [F] F. Fraundorfer, P. Tanskanen, M. Pollefeys, "A minimal case solution to the
@@ -883,9 +906,9 @@ def estimate_upright(
         var_eta = eta_variance_of_prior_state(ref)
         xm_v, xm_u = xh_v[mask], xh_u[mask]
         kappa = tilt_information_ratio(ref, xm_v, xm_u, K_v, K_u, G_v, G_u, sv, su)
-        if not kappa < config.tilt_information_ratio_max and mask.sum() >= 3:
-            # The images cannot tell the relative tilt without trusting the focal lengths
-            # (U4): eta from the given gravity on these inliers, plus the gravity's share.
+        use_given = not kappa < config.tilt_information_ratio_max
+        if (use_given or config.prior_sigma_from_given_fit) and mask.sum() >= 3:
+            # eta from the given gravity on these inliers, plus the gravity's share (U4).
             up = refine_upright(
                 seed_ref.eta_rad,
                 G_u @ seed_ref.t_u_from_v,
@@ -900,7 +923,16 @@ def estimate_upright(
                 min_sigma_px=config.min_pixel_sigma_px,
             )
             var_g = upright_eta_gravity_variance(up, xm_v, xm_u, K_v, K_u, G_v, G_u, sv, su)
-            ref, var_eta = up, float(up.covariance[0, 0]) + var_g
+            var_given = float(up.covariance[0, 0]) + var_g
+            if use_given:
+                # The images cannot tell the relative tilt without trusting the focal
+                # lengths: the given gravity's fit is the measurement.
+                ref, var_eta = up, var_given
+            elif not var_eta >= var_given:
+                # The prior's covariance is the curvature of the basin it landed in; on
+                # near-affine pairs the cost is flat along a curved eta-tilt valley, so it
+                # can claim 0.05 deg where eta is off by 8 (U5).
+                var_eta = var_given
     t = _orient_translation(ref.R_u_from_v, ref.t_u_from_v, x_v, x_u, mask)
     ref = dataclasses.replace(ref, t_u_from_v=t)
     return UprightResult(ref, mask, res.iterations, res.score, var_eta, kappa)

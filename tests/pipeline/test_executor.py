@@ -9,6 +9,7 @@ CI installs it (Makefile: ``pip install -e '.[test,distributed]'``).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import signal
 import threading
@@ -86,6 +87,21 @@ def test_local_map_consumes_items_lazily_in_a_window():
 def test_local_map_raises_the_task_error(workers):
     with pytest.raises(ValueError, match="task 3 failed"):
         list(LocalExecutor(workers).map_unordered(boom, [(i,) for i in range(6)]))
+
+
+def worker_pid(_):
+    return os.getpid()
+
+
+def test_local_processes_map_equals_the_inline_map():
+    items = [(i, 1) for i in range(12)]
+    ex = LocalExecutor(2, processes=True)
+    assert dict(ex.map_unordered(square_plus, items)) == {i: i * i + 1 for i in range(12)}
+    pids = {r for _, r in ex.map_unordered(worker_pid, [(i,) for i in range(8)])}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2
+    assert ex.describe() == {"executor": "local", "processes": 2}
+    with pytest.raises(ValueError, match="task 3 failed"):
+        list(ex.map_unordered(boom, [(i,) for i in range(6)]))
 
 
 def test_local_shared_passes_the_values_themselves():
@@ -242,6 +258,22 @@ def test_calibrate_on_dask_gives_the_local_yaws(dask_executor, tmp_path):
         report = run.workdir.load_stage_report(stage)
         assert report["executor"]["executor"] == "dask" and report["computed"] > 0
     assert run.workdir.load_stage_report("matching")["computed"] == 15
+
+
+@pytest.mark.slow  # the room once inline, once with the two-view pairs in 2 processes
+def test_two_view_in_processes_gives_the_inline_pairs(tmp_path):
+    dataset, local = calibrated_room()
+    cfg = dataclasses.replace(
+        NO_PLOTS,
+        two_view=dataclasses.replace(NO_PLOTS.two_view, workers=2, parallel_min_pairs=1),
+    )
+    run = run_calibrate(dataset, tmp_path / "out", cfg)
+    report = run.workdir.load_stage_report("two_view")
+    assert report["executor"] == {"executor": "local", "processes": 2}
+    assert report["computed"] > 0
+    assert _geometry(run.workdir) == _geometry(local.workdir)
+    a, b = _yaws(local.result), _yaws(run.result)
+    assert a.keys() == b.keys() and max(abs(a[k] - b[k]) for k in a) <= 1e-9
 
 
 @pytest.mark.slow

@@ -593,4 +593,40 @@ def test_gravity_prior_gain_on_the_benchmark_pairs(rng):
     rms1 = np.sqrt(np.mean(np.square(e_stated)))
     # Measured over 60 pairs: 2.4 deg treated as exact, 0.096 deg with the prior.
     assert 0.005 < rms1 / rms0 < 0.25
-    assert 0.5 < math.sqrt(np.mean(np.square(z))) < 1.8
+    # The sigma covers the error. It is the given gravity's fit's (U5), not the prior's
+    # own: conservative on these pairs, whose images see the tilt (z RMS 0.096 here).
+    assert max(np.abs(z)) < 1.0
+    assert 0.02 < math.sqrt(np.mean(np.square(z))) < 0.5
+
+
+def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
+    """(U5): the gravity-prior eta's variance is at least the given gravity's fit's.
+
+    The ring pairs' prior covariance claims 0.01-0.4 deg where eta is 8-17 deg off; the
+    given fit's variance, with the gravity's share, covers it. Off, the prior's own sigma
+    is smaller on these pairs.
+    """
+    from pipeline.config import TwoViewConfig
+    from pipeline.two_view.route import estimate_relative_yaw
+
+    s = math.radians(0.5)
+    for _ in range(4):
+        p, K = orbit_pair(rng, gravity_sigma_rad=s, focal_error=0.0)
+        sig = {}
+        for on in (True, False):
+            m, info = estimate_relative_yaw(
+                p.pts_v_px,
+                p.pts_u_px,
+                K,
+                K,
+                p.G_v,
+                p.G_u,
+                TwoViewConfig(prior_sigma_from_given_fit=on),
+                gravity_sigma_v_rad=s,
+                gravity_sigma_u_rad=s,
+            )
+            assert info.ok
+            sig[on] = m.eta_sigma_rad
+        assert sig[True] >= sig[False]
+        # The given fit's sensitivity to the gravity: far above the prior's sigma here.
+        assert sig[True] > 2.0 * sig[False]

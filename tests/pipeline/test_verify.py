@@ -237,8 +237,8 @@ def test_bridge_is_kept_but_not_cycle_checked():
         ),
         ({"tilt": np.radians([3.0, 0.0, 0.0])}, r"^residual tilt 3.000 deg > 2.000 deg$"),
         (
-            {"sigma": np.radians([3.0, 0.1, 0.1])},
-            r"^eta sigma 3 deg outside \(0, verify.max_eta_sigma_deg = 2.0\]$",
+            {"sigma": np.radians([25.0, 0.1, 0.1])},
+            r"^eta sigma 25 deg outside \(0, verify.max_eta_sigma_deg = 20.0\]$",
         ),
         ({"sigma": [np.inf, 1e-3, 1e-3]}, r"^eta sigma inf deg outside"),
     ],

@@ -51,6 +51,7 @@ from concurrent.futures import (
     ThreadPoolExecutor,
     wait,
 )
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -170,8 +171,9 @@ class LocalExecutor(Executor):
                     yield i, fn(*args)
                 return
             pool = self._pool()
-            pending: dict = {}
+            pending: dict = {}  # future -> (index, args)
             it = enumerate(items)
+            broken = False
             try:
                 exhausted = False
                 while True:
@@ -181,14 +183,32 @@ class LocalExecutor(Executor):
                         except StopIteration:
                             exhausted = True
                             break
-                        pending[pool.submit(fn, *args)] = i
+                        pending[pool.submit(fn, *args)] = (i, args)
                     if not pending:
                         return
                     done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in sorted(done, key=pending.get):
-                        yield pending.pop(fut), fut.result()
+                    for fut in sorted(done, key=lambda f: pending[f][0]):
+                        try:
+                            value = fut.result()
+                        except BrokenProcessPool:
+                            broken = True
+                            break
+                        yield pending.pop(fut)[0], value
+                    if broken:
+                        break
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
+            # Worker processes that die at start (a calling script without the
+            # ``__name__ == "__main__"`` guard runs again in each): the rest inline.
+            logger.warning(
+                "worker processes failed to start (a script calling camnet needs an "
+                '`if __name__ == "__main__":` guard); computing the remaining tasks in this '
+                "process"
+            )
+            for i, args in sorted(pending.values(), key=lambda v: v[0]):
+                yield i, fn(*args)
+            for i, args in it:
+                yield i, fn(*args)
 
     @contextlib.contextmanager
     def shared(self, values):

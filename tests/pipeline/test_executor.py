@@ -12,6 +12,8 @@ import contextlib
 import dataclasses
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -102,6 +104,22 @@ def test_local_processes_map_equals_the_inline_map():
     assert ex.describe() == {"executor": "local", "processes": 2}
     with pytest.raises(ValueError, match="task 3 failed"):
         list(ex.map_unordered(boom, [(i,) for i in range(6)]))
+
+
+def test_local_processes_fall_back_inline_for_a_script_without_main_guard(tmp_path):
+    # Each worker process imports the calling script again; without the guard it dies.
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from pipeline.frontend.executor import LocalExecutor\n"
+        "out = dict(LocalExecutor(2, processes=True).map_unordered(pow, [(i, 2) for i in range(7)]))\n"
+        "print(sorted(out.items()))\n"
+    )
+    run = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == str([(i, i * i) for i in range(7)])
+    assert "needs an `if __name__" in run.stderr
 
 
 def test_local_shared_passes_the_values_themselves():

@@ -7,9 +7,11 @@ the images cannot tell the relative tilt without exact focal lengths (kappa of
 plus the gravity's share. Per pair and per way of handing the gravity over:
 
 * ``exact``: the given gravity, stated exact (sigma 0);
-* ``stated``: the given gravity with its sigma (the defaults);
-* ``prior-only``: the same with ``tilt_information_ratio_max = 1e9``, i.e. always the
-  re-estimated gravity: the route as it was before the tilt test, measured in the same run.
+* ``stated``: the given gravity with its sigma (the defaults: the re-estimated gravity's
+  eta, its variance at least the given gravity's fit's, eq. U5);
+* ``U4``: the same with the tilt test on (``tilt_information_ratio_max = 1``);
+* ``prior-only``: the route before U5 (``prior_sigma_from_given_fit`` off, the RANSAC
+  threshold inflated by ``f * sigma`` as it was): the prior's own covariance.
 
 Sets: synthetic orbit pairs (``benchmarks.two_view.orbit_pair``: 10 deg apart, focal length
 5 % off, gravity exact or 0.3 deg off, and 0.3 deg off with the focal length exact), the
@@ -19,6 +21,7 @@ calibrate`` work folders (``--workdir``, truth from ``--truth``: a truth_yaws fi
 the given gravity and with every camera's gravity turned by N(0, sigma^2) per axis.
 
     python -m benchmarks.near_affine --out DIR [--workdir OUT --truth TRUTH_YAWS ...]
+        [--sigma-deg S] [--max-true-deg D]
 
 Writes ``DIR/near_affine.csv`` (one row per pair and variant) and
 ``DIR/near_affine_summary.csv``; prints the summary.
@@ -34,9 +37,20 @@ import numpy as np
 
 __all__ = ["VARIANTS", "measure_pairs", "real_pairs", "run", "summarise", "synthetic_pairs"]
 
-#: Variant -> (state the sigma?, tilt_information_ratio_max or None for the default).
-# "stated": the U4 tilt test on (two_view.tilt_information_ratio_max = 1; off by default).
-VARIANTS = {"exact": (False, None), "stated": (True, 1.0), "prior-only": (True, 1e9)}
+#: Variant -> (state the sigma?, TwoViewConfig overrides).
+VARIANTS = {
+    "exact": (False, {}),
+    "stated": (True, {}),
+    "U4": (True, {"tilt_information_ratio_max": 1.0}),
+    "prior-only": (
+        True,
+        {
+            "tilt_information_ratio_max": 1e9,
+            "prior_sigma_from_given_fit": False,
+            "gravity_threshold_factor": 1.0,
+        },
+    ),
+}
 
 _SUMMARY = ("set", "variant", "pairs", "mean_deg", "rms_deg", "median_abs_deg", "z_rms", "z_gt5")
 
@@ -74,12 +88,21 @@ def _row(name, pv, pu, Kv, Ku, Gv, Gu, eta_true, sigma_rad, pair=""):
 
 
 def real_pairs(
-    workdir: str | Path, truth: str | Path, sigma_deg: float, rng: np.random.Generator
+    workdir: str | Path,
+    truth: str | Path,
+    sigma_deg: float,
+    rng: np.random.Generator,
+    max_true_deg: float | None = None,
 ) -> list[dict]:
-    """The pairs with a two-view yaw of a calibrate folder, given and perturbed gravity."""
+    """The pairs with a two-view yaw of a calibrate folder, given and perturbed gravity.
+
+    ``max_true_deg``: only pairs whose true relative yaw is at most this (a ring's near
+    neighbours; its far pairs hold few true matches and fail under every variant).
+    """
     from benchmarks.two_view import perturb_gravity
     from pipeline.frontend.features import undistort_points
     from pipeline.frontend.store import Store
+    from pipeline.geometry.angles import wrap
     from pipeline.io.cameras import load_cameras
     from pipeline.io.truth_yaws import load_truth_yaws
     from pipeline.stages.workdir import WorkDir
@@ -110,6 +133,8 @@ def real_pairs(
             m = store.get_matches(p["matches_key"])
             cv, cu = cams.cameras[a], cams.cameras[b]
             eta = float(yaw[cv.id] - yaw[cu.id])
+            if max_true_deg is not None and abs(math.degrees(wrap(eta))) > max_true_deg:
+                continue
             pv, pu = pts[a][m[:, 0]], pts[b][m[:, 1]]
             pid = f"{cv.id}-{cu.id}"
             G = (cv.R_level_from_cam, cu.R_level_from_cam)
@@ -129,10 +154,8 @@ def measure_pairs(pairs: list[dict]) -> list[dict]:
 
     rows = []
     for p in pairs:
-        for variant, (stated, kappa_max) in VARIANTS.items():
-            cfg = TwoViewConfig()
-            if kappa_max is not None:
-                cfg = TwoViewConfig(tilt_information_ratio_max=kappa_max)
+        for variant, (stated, overrides) in VARIANTS.items():
+            cfg = TwoViewConfig(**overrides)
             s = p["sigma"] if stated else 0.0
             res = estimate_upright(
                 p["pv"], p["pu"], p["Kv"], p["Ku"], p["Gv"], p["Gu"], cfg,
@@ -185,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     pairs = synthetic_pairs(rng, args.trials, args.sigma_deg)
     for wd, truth in zip(args.workdir, args.truth, strict=True):
-        pairs += real_pairs(wd, truth, args.sigma_deg, rng)
+        pairs += real_pairs(wd, truth, args.sigma_deg, rng, args.max_true_deg)
     rows = measure_pairs(pairs)
     summary = summarise(rows)
     out = Path(args.out)
@@ -204,6 +227,12 @@ def _main(argv=None) -> int:
     parser.add_argument("--sigma-deg", type=float, default=0.3, help="stated gravity sigma")
     parser.add_argument("--workdir", action="append", default=[], metavar="CALIBRATE_OUT")
     parser.add_argument("--truth", action="append", default=[], metavar="TRUTH_YAWS")
+    parser.add_argument(
+        "--max-true-deg",
+        type=float,
+        default=None,
+        help="only the work folders' pairs whose true relative yaw is at most this (deg)",
+    )
     return run(parser.parse_args(argv))
 
 

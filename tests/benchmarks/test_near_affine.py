@@ -37,8 +37,12 @@ def test_measure_pairs_one_orbit_pair(rng):
     rows = {r["variant"]: r for r in measure_pairs([pair])}
     assert set(rows) == set(VARIANTS)
     assert math.isnan(rows["exact"]["kappa"])  # exact gravity: no tilt test
-    assert rows["stated"]["kappa"] > 1.0  # near-affine: the given gravity is used
-    # ... so stated and exact agree to well within the stated sigma, which is larger.
-    assert abs(rows["stated"]["err_deg"] - rows["exact"]["err_deg"]) < 0.1
-    assert rows["stated"]["sigma_deg"] > 3 * rows["exact"]["sigma_deg"]
+    assert rows["U4"]["kappa"] > 1.0  # near-affine: with the tilt test on, the given gravity
+    # ... so U4 and exact agree to well within the stated sigma, which is larger.
+    assert abs(rows["U4"]["err_deg"] - rows["exact"]["err_deg"]) < 0.1
+    assert rows["U4"]["sigma_deg"] > 3 * rows["exact"]["sigma_deg"]
+    # The defaults keep the prior's eta with the given fit's sigma as its floor (U5).
+    assert rows["stated"]["err_deg"] == pytest.approx(rows["prior-only"]["err_deg"], abs=1e-6)
+    assert rows["stated"]["sigma_deg"] >= rows["U4"]["sigma_deg"] - 1e-9
+    assert rows["stated"]["sigma_deg"] > rows["prior-only"]["sigma_deg"]
     assert np.isfinite(rows["prior-only"]["err_deg"])

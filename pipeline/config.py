@@ -601,10 +601,12 @@ class TwoViewConfig(_CheckedSection):
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
     # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust
-    # cost over yaw offsets up to +-ambiguity_range_deg, every ambiguity_step_deg.
+    # cost over yaw offsets up to +-ambiguity_range_deg, every ambiguity_step_deg (1 deg:
+    # at 0.5 the profiles were about half the two-view stage's time, 9.3 against 5.1 s on
+    # configs/object_ring_lowtex_48.yaml, for the same refined yaws on the shared sets).
     ambiguity_check: bool = True
     ambiguity_range_deg: float = ranged(20.0, gt=0, le=180)
-    ambiguity_step_deg: float = ranged(0.5, gt=0, le=90)
+    ambiguity_step_deg: float = ranged(1.0, gt=0, le=90)
     # ... on at most this many matches (an even subsample; its costs scaled to all).
     ambiguity_max_points: int = ranged(500, ge=8)
 

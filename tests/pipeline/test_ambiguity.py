@@ -81,12 +81,15 @@ def test_profile_is_the_gauss_newton_parabola_near_the_estimate():
 
 def test_route_attaches_the_profile_and_the_option_turns_it_off():
     pv, pu, K, G = _wide_pair(np.random.default_rng(2))
-    model, _ = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig())
+    cfg = TwoViewConfig()
+    model, _ = estimate_relative_yaw(pv, pu, K, K, G, G, cfg)
     p = model.yaw_profile
-    assert p is not None and p.offsets_rad.size == 2 * 40 + 1
-    assert p.offsets_rad[-1] == pytest.approx(math.radians(20.0))
+    steps = round(cfg.ambiguity_range_deg / cfg.ambiguity_step_deg)
+    assert p is not None and p.offsets_rad.size == 2 * steps + 1
+    assert p.offsets_rad[-1] == pytest.approx(math.radians(cfg.ambiguity_range_deg))
     # No second basin: the honest variance (no floor) is the Gauss-Newton one.
-    prof = EdgeProfiles(np.array([model.eta_sigma_rad]), np.array([math.radians(0.5)]), (p.dchi2,))
+    step = np.array([math.radians(cfg.ambiguity_step_deg)])
+    prof = EdgeProfiles(np.array([model.eta_sigma_rad]), step, (p.dchi2,))
     var, mass, _, _ = edge_variances(prof, 0.0, math.radians(1.0))
     # (Measured: mass 2.6e-5, from the offsets just outside 3 sigma.)
     assert mass[0] < 1e-3

@@ -198,8 +198,9 @@ class LocalExecutor(Executor):
                         break
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
-            # Worker processes that die at start (a calling script without the
-            # ``__name__ == "__main__"`` guard runs again in each): the rest inline.
+            # Reached only through ``broken`` (the loop returns otherwise): worker processes
+            # that died at start (a calling script without the main guard runs again in
+            # each). The rest runs inline.
             logger.warning(
                 "worker processes failed to start (a script calling camnet needs an "
                 '`if __name__ == "__main__":` guard); computing the remaining tasks in this '

@@ -194,13 +194,12 @@ def run_two_view(
                 undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
             return undist[i]
 
-        own = executor is None
-        if own:
-            n = _count_missing(store, cams, pairs, config, mcfg, min_inliers)
+        todo = list(_missing(store, cams, pairs, config, mcfg, min_inliers))
+        if executor is None:
             workers = worker_count(config.workers)
-            par = workers > 1 and n >= config.parallel_min_pairs
+            par = workers > 1 and len(todo) >= config.parallel_min_pairs
             executor = LocalExecutor(workers if par else 1, processes=par)
-        remote = _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inliers)
+        remote = _compute_missing(executor, store, pts, cams, todo, config, mcfg, min_inliers)
 
         for p in progress(pairs.pairs, len(pairs.pairs), "two-view"):
             a, b = p.a, p.b
@@ -373,23 +372,19 @@ def _missing(store, cams, pairs, config, mcfg, min_inliers):
         yield p, (pkey if need_pre else None), key
 
 
-def _count_missing(store, cams, pairs, config, mcfg, min_inliers) -> int:
-    """How many pairs :func:`_compute_missing` would hand to the executor."""
-    return sum(1 for _ in _missing(store, cams, pairs, config, mcfg, min_inliers))
-
-
-def _compute_missing(executor, store, pts, cams, pairs, config, mcfg, min_inliers) -> dict:
+def _compute_missing(executor, store, pts, cams, todo, config, mcfg, min_inliers) -> dict:
     """Compute (with ``executor``) and store the prefilter and two-view rows the store lacks.
 
-    Picks the pairs the loop of ``run_two_view`` would compute, with the same keys; the loop
-    then reads them back (and computes itself whatever this missed). Each task carries the
-    pair's matched points only (two ``(K, 2)`` float64 arrays).
+    ``todo`` is :func:`_missing`'s list: the pairs the loop of ``run_two_view`` would
+    compute, with the same keys; the loop then reads them back (and computes itself whatever
+    this missed). Each task carries the pair's matched points only (two ``(K, 2)`` float64
+    arrays).
     """
     jobs = []  # (prefilter key or None, two-view key)
     done = {"prefilter": 0, "seconds": []}
 
     def tasks():
-        for p, pkey, key in _missing(store, cams, pairs, config, mcfg, min_inliers):
+        for p, pkey, key in todo:
             m = store.get_matches(p.matches_key)
             if m is None:
                 continue  # the loop names the missing matches

@@ -56,8 +56,14 @@ def _network(seed, left_out):
 def _refined_without(seed, c):
     """The network of ``_network`` refined without camera ``c`` (the one left out)."""
     problem, truth, K, pts, matches, mk, pm, num_kp = _network(seed, c)
+    members = np.arange(len(K)) != c
+    r, _ = _refine_from_truth(problem, truth, K, pts, pm, num_kp, members)
+    return problem, K, pts, matches, mk, pm, num_kp, members, r
+
+
+def _refine_from_truth(problem, truth, K, pts, pm, num_kp, members):
+    """``refine_component`` of the ``members`` from their true yaws (anchor camera 0)."""
     N = len(K)
-    members = np.arange(N) != c
     tracks = build_tracks(pm, num_kp)
     px = np.zeros((tracks.num_observations, 2))
     for i in range(N):
@@ -68,7 +74,7 @@ def _refined_without(seed, c):
         K, problem.G, np.zeros(N), np.full(N, np.nan), np.where(members, yaw_true, np.nan),
         members, 0, tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
     )  # fmt: skip
-    return problem, K, pts, matches, mk, pm, num_kp, members, r
+    return r, yaw_true
 
 
 def test_a_left_out_camera_is_registered_with_its_true_yaw():
@@ -269,17 +275,7 @@ def _reseat_grid(r, seed=5, matches=None):
 def _refined_grid(seed=5):
     """The whole 3 x 3 grid of ``_network`` refined from the true yaws."""
     problem, truth, K, pts, matches, mk, pm, num_kp = _network(seed, left_out=-1)
-    N = len(K)
-    tracks = build_tracks(pm, num_kp)
-    px = np.zeros((tracks.num_observations, 2))
-    for i in range(N):
-        s = tracks.camera == i
-        px[s] = pts[i][tracks.keypoint[s]]
-    yaw_true = truth.yaw_rad - truth.yaw_rad[0]
-    r = refine_component(
-        K, problem.G, np.zeros(N), np.full(N, np.nan), yaw_true, np.ones(N, bool), 0,
-        tracks.camera, tracks.track, tracks.keypoint, px, RefineOptions(),
-    )  # fmt: skip
+    r, yaw_true = _refine_from_truth(problem, truth, K, pts, pm, num_kp, np.ones(len(K), bool))
     assert r.accepted, r.reason
     return r, yaw_true, matches
 

@@ -511,6 +511,12 @@ class RefineConfig(_CheckedSection):
     guided_matching: bool = False
     guided_min_matches: int = ranged(8, ge=2)
     focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
+    # Groups of tracks of the delete-a-group jackknife that scales the refined yaws'
+    # covariance when the tracks move the yaws more than it says (pipeline/refine/
+    # jackknife.py); 0: the bundle adjustment's covariance as it is.
+    sigma_jackknife_groups: int = ranged(8, ge=0, le=64)
+    # Levenberg-Marquardt iterations of each delete-a-group adjustment (warm-started).
+    sigma_jackknife_iterations: int = ranged(5, ge=1, le=100)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
 

@@ -74,6 +74,8 @@ adjustment) and says so.
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,6 +96,7 @@ from pipeline.refine.bundle import (
     world_from_cam,
 )
 from pipeline.refine.ground import GroundFit, fit_ground
+from pipeline.refine.jackknife import TrackJackknife, track_jackknife
 from pipeline.refine.known_rotation import solve_known_rotation
 
 __all__ = [
@@ -105,6 +108,7 @@ __all__ = [
     "estimate_focal_scale",
     "estimate_gravity_sigma",
     "final_pass_test",
+    "jackknife_sigma",
     "refine_component",
 ]
 
@@ -257,6 +261,13 @@ class ComponentRefinement:
     focal : FocalScaleEstimate or None
         The focal-length scale estimated (``refine.focal = "estimate"``); applied to the
         refined solution when ``focal.kept``.
+    jackknife : callable or None
+        ``jackknife(groups)``: the delete-a-group jackknife of the kept adjustment over
+        its tracks (``pipeline.refine.jackknife``; run on demand, by
+        ``jackknife_sigma``). None when rejected.
+    hold_variance_rad2 : float
+        The held camera's two-step variance, added to every refined yaw's (0 when the
+        anchor is held).
     """
 
     accepted: bool
@@ -287,6 +298,8 @@ class ComponentRefinement:
     gravity_test: FinalPassTest | None = None
     world_from_cam: np.ndarray | None = None
     focal: FocalScaleEstimate | None = None
+    jackknife: Callable[[int], TrackJackknife] | None = None
+    hold_variance_rad2: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -1031,6 +1044,8 @@ def refine_component(
         gravity_rad=st.gravity_rad,
         world_from_cam=R_out,
         focal=f_est,
+        jackknife=functools.partial(track_jackknife, problem, r_full.state, gauge, bopt),
+        hold_variance_rad2=hold_var,
         notes=tuple(notes),
         final_pass=test,
         gravity_sigma=g_est,
@@ -1038,3 +1053,34 @@ def refine_component(
         gravity_test=g_test,
         **common,
     )
+
+
+def jackknife_sigma(
+    r: ComponentRefinement, groups: int, iterations: int
+) -> tuple[ComponentRefinement, float | None]:
+    """The refinement with its yaw sigmas raised to what the track jackknife says.
+
+    ``f = sum var_J / sum var_model`` over the refined cameras (``TrackJackknife.factor``;
+    ``var_model`` the adjustment's, without the held camera's two-step variance;
+    ``iterations`` per delete-a-group adjustment). Each refined camera's variance becomes
+    ``max(max(f, 1) var_model_i, var_J_i) + hold_variance_rad2``: the model covariance's
+    shape (which cameras are weaker, along the ring or the chain) at the larger of the two
+    overall sizes, and no less than the camera's own jackknife variance (a camera the
+    tracks move more than the others; its ``G - 1`` degrees of freedom make it noisy, so
+    it only raises). On the low-texture 48-view ring (configs/object_ring_lowtex_48.yaml,
+    4 gravity variants, 8 groups) this took the refined cameras' z = anchored error /
+    sigma from an RMS of 1.42-1.85 (12 of 185 cameras beyond 3 sigma) to 0.77-1.25 (one,
+    at 3.0); on configs/grid_5x5.yaml, whose model holds, f = 1.01. ``f`` is returned (None: not run, rejected or
+    nothing refined); the yaws are unchanged.
+    """
+    if groups < 2 or not r.accepted or r.jackknife is None or not np.any(r.yaw_refined):
+        return r, None
+    var = np.where(r.yaw_refined, r.yaw_sigma_rad**2 - r.hold_variance_rad2, 0.0)
+    jk = r.jackknife(groups, iterations=iterations)
+    f = jk.factor(var, r.yaw_refined)
+    if not np.isfinite(f):
+        return r, None
+    sig = r.yaw_sigma_rad.copy()
+    m = r.yaw_refined
+    sig[m] = np.sqrt(np.maximum(max(f, 1.0) * var[m], jk.variance_rad2[m]) + r.hold_variance_rad2)
+    return dataclasses.replace(r, yaw_sigma_rad=sig), f

@@ -297,7 +297,9 @@ class RefinedComponent:
     the images prefer; ``focal_refined``: the solution at it was kept (same test).
     ``edge_sigma_floor_deg``: the error floor of the component's kept edges against its
     refined yaws (``pipeline.refine.edge_floor``, eq. F1; None when too few edges tie
-    refined cameras), over ``edge_floor_edges`` edges.
+    refined cameras), over ``edge_floor_edges`` edges. ``sigma_jackknife_factor``: the
+    track jackknife's variance over the adjustment's (``pipeline.refine.jackknife``; the
+    refined yaw sigmas are scaled by its square root where it is above 1; None: not run).
     """
 
     id: int
@@ -323,6 +325,7 @@ class RefinedComponent:
     focal_refined: bool = False
     edge_sigma_floor_deg: float | None = None
     edge_floor_edges: int = 0
+    sigma_jackknife_factor: float | None = None
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,12 @@ pairs the earlier stages dropped included (``pipeline.refine.resection``). A cam
 SO(2) stage left out joins alone; another component joins whole when its resected
 cameras agree on one yaw offset, and the union is refined again (``_grow_largest``). Its
 cameras then report the largest component's frame, with ``registered_component`` set.
+
+Yaw sigmas: every decision of the stage (which solution to keep, which camera sits in a
+wrong basin) compares the adjustments' own covariances. The sigmas reported are those of
+the kept solution, scaled up where the delete-a-group jackknife over its tracks says the
+tracks move the yaws more (``refine.sigma_jackknife_groups``,
+``pipeline.refine.jackknife``).
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from pipeline.geometry.angles import wrap
 from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.edge_floor import edge_sigma_floor
-from pipeline.refine.network import RefineOptions, refine_component
+from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_component
 from pipeline.refine.resection import resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks
 from pipeline.scene.cameras import CameraSet
@@ -67,7 +73,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 34
+_CODE_VERSION = 35
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -234,12 +240,14 @@ def run_refine(
     metric_all = True
     # BLAS threads capped: the solves are small, and spare threads only spin on a shared
     # machine (their CPU time counted against the stage).
-    blas = (
-        threadpool_limits(limits=config.blas_threads, user_api="blas")
-        if config.blas_threads is not None
-        else contextlib.nullcontext()
-    )
-    with blas:
+    def blas():
+        return (
+            threadpool_limits(limits=config.blas_threads, user_api="blas")
+            if config.blas_threads is not None
+            else contextlib.nullcontext()
+        )
+
+    with blas():
         results = [
             (c_id, refine_component(
                 K, G, gsig, hm, yaw_ts, comp_of == c_id, int(net.component_anchor[c_id]),
@@ -294,6 +302,19 @@ def run_refine(
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
         anchor_id = cams.ids[anchor]
+        # On the kept solution only: the decisions above compare the adjustments' own
+        # covariances (module docstring, "Yaw sigmas").
+        with blas():
+            r, jk_f = jackknife_sigma(
+                r, config.sigma_jackknife_groups, config.sigma_jackknife_iterations
+            )
+        if jk_f is not None:
+            reg_notes.setdefault(c_id, []).append(
+                f"yaw sigmas x {np.sqrt(max(jk_f, 1.0)):.3g}: the delete-a-group jackknife "
+                f"over {config.sigma_jackknife_groups} groups of tracks gives {jk_f:.3g} x "
+                "the adjustment's summed yaw variance (pipeline/refine/jackknife.py)"
+                + ("" if jk_f > 1 else "; not scaled down")
+            )
         floor, n_floor = _edge_floor(kept, r, members, anchor) if r.accepted else (None, 0)
         ground = None
         if r.ground is not None:
@@ -344,6 +365,7 @@ def run_refine(
                 focal_refined=bool(r.focal is not None and r.focal.kept),
                 edge_sigma_floor_deg=None if floor is None else _f(np.degrees(floor)),
                 edge_floor_edges=int(n_floor),
+                sigma_jackknife_factor=_f(jk_f),
             )
         )
         if not r.accepted:

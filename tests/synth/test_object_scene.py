@@ -280,6 +280,8 @@ def test_object_ring_multi_view_refinement_cures_the_ambiguity(require_gl, objec
     # The gravity really is 0.5 deg off per axis (and stated so): the estimate finds it,
     # and the adjustment refines it.
     assert comp["gravity_refined"] and 0.3 < comp["gravity_sigma_deg"] < 0.75, comp
+    # The reported sigmas went through the track jackknife (refine.sigma_jackknife_groups).
+    assert comp["sigma_jackknife_factor"] is not None and comp["sigma_jackknife_factor"] > 0
     # Every estimated camera carries its refined gravity and a sigma that covers its error.
     for c in res["cameras"]:
         if c.get("yaw_refined"):

@@ -15,6 +15,10 @@ default config plus ``--set`` overrides, ``force=True``) and reports:
   std, median ``|z|``, how many ``|z| > 5``, the worst 3 edges;
 - ``uncovered_over_1deg``: cameras more than 1 deg off whose stated ``yaw_sigma_deg`` does
   not cover the error (``|e| > 3 sigma``; issue 9 allows none);
+- ``camera_z_rms``, ``camera_z_over_3``: over the cameras with a stated ``yaw_sigma_deg >
+  0``, ``z = yaw_error_anchored_deg / yaw_sigma_deg`` (the sigma is the yaw's relative to
+  the component's anchor, as that error is): its RMS, and how many ``|z| > 3``. The truth's
+  own error is in ``z`` too (squirrel36's truth is good to about 0.15 deg);
 - the wall (and CPU) time of each stage from ``OUT/reports/<stage>.json``, and the total.
 
 Yaw errors (CONVENTIONS.md, "Errors against ground truth")
@@ -139,6 +143,8 @@ CAMNET_COLUMNS = [
     "z_std_floor",
     "z_over_5_floor",
     "uncovered_over_1deg",
+    "camera_z_rms",
+    "camera_z_over_3",
     "worst_edges",
     *[f"{s}_s" for s in STAGE_NAMES],
     "estimator_s",
@@ -563,6 +569,13 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         for k, e in errs.items()
         if e is not None and abs(e) > 1.0 and not (sig.get(k) and abs(e) <= 3.0 * sig[k])
     )
+    cz = np.array(
+        [
+            c["yaw_error_anchored_deg"] / c["yaw_sigma_deg"]
+            for c in cams
+            if c.get("yaw_sigma_deg") and c.get("yaw_error_anchored_deg") is not None
+        ]
+    )
     wd = WorkDir(work)
     stages = {}
     for s in STAGE_NAMES:
@@ -587,6 +600,8 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         "z_std_floor": zf.z_std,
         "z_over_5_floor": zf.num_abs_over_5,
         "uncovered_over_1deg": uncovered,
+        "camera_z_rms": float(np.sqrt(np.mean(cz**2))) if cz.size else None,
+        "camera_z_over_3": int(np.sum(np.abs(cz) > 3.0)),
         "worst_edges": z.worst_text(),
         **{f"{s}_s": stages[s]["wall_s"] for s in STAGE_NAMES},
         "estimator_s": stages["estimate"].get("estimator_s"),

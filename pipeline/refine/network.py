@@ -320,6 +320,10 @@ class FocalScaleEstimate:
     kept : bool
         The solution at ``scale`` was kept (``test`` significant).
     test : FinalPassTest or None
+    predicted : bool
+        The search stopped at its first secant prediction, a change below ``settle_below``
+        (``estimate_focal_scale``): ``scale`` is that prediction, ``cost`` the lower of the
+        two costs evaluated.
     """
 
     scale: float
@@ -329,6 +333,7 @@ class FocalScaleEstimate:
     at_bound: bool
     kept: bool = False
     test: FinalPassTest | None = None
+    predicted: bool = False
 
 
 def _scaled_focal(K: np.ndarray, scale: float) -> np.ndarray:
@@ -348,6 +353,7 @@ def estimate_focal_scale(
     max_steps: int = 8,
     step: float = 0.01,
     tolerance: float = 5e-4,
+    settle_below: float = 0.0,
 ) -> tuple[FocalScaleEstimate, BundleState]:
     """Self-calibration of one focal-length scale ``s`` (``fx, fy -> s fx, s fy``).
 
@@ -358,7 +364,11 @@ def estimate_focal_scale(
     step that does not lower the cost is halved. This is the adjustment with ``s`` as one
     more parameter, eliminated by a line search instead of a row of the reduced camera
     system. ``s`` stays within ``1 +- max_change``; the search stops when a step is below
-    ``tolerance`` (in ``log s``).
+    ``tolerance`` (in ``log s``), or, with ``settle_below > 0``, after the first two
+    adjustments (``s = 1`` and ``1 +- step``) when the secant through their gradients has
+    positive curvature and its zero is within ``settle_below`` of ``log s = 0``: a scale
+    that close to 1 is not kept anyway (``refine.focal_min_change``), and the rest of the
+    search cost 4 adjustments more on every set measured.
 
     Returns
     -------
@@ -387,6 +397,18 @@ def estimate_focal_scale(
         moved = False
         while abs(new - ls) >= tolerance:
             c1, g1, st1 = at(new, st0)
+            if settle_below > 0 and prev is None and ls == 0.0 and (g1 - g0) * new > 0:
+                zero = -g0 * new / (g1 - g0)
+                if abs(zero) < settle_below:
+                    est = FocalScaleEstimate(
+                        scale=float(np.exp(zero)),
+                        cost_given=c_given,
+                        cost=min(c0, c1),
+                        iterations=steps,
+                        at_bound=False,
+                        predicted=True,
+                    )
+                    return est, st0
             if c1 < c0:
                 prev = (ls, g0)
                 ls, c0, g0, st0 = new, c1, g1, st1
@@ -815,6 +837,7 @@ def refine_component(
             gauge,
             dataclasses.replace(bopt, max_iterations=options.screening_iterations),
             max_change=options.focal_max_change,
+            settle_below=0.5 * np.log1p(options.focal_min_change),
         )
         f_test = final_pass_test(
             f_state.yaw_rad - r_full.state.yaw_rad,
@@ -828,7 +851,8 @@ def refine_component(
             f_est, kept=f_test.significant and big and not f_est.at_bound, test=f_test
         )
         notes.append(
-            f"focal lengths x {f_est.scale:.5g} from the images ({f_est.iterations} steps, "
+            f"focal lengths x {f_est.scale:.5g} from the images ({f_est.iterations} steps"
+            f"{', the first secant prediction' if f_est.predicted else ''}, "
             f"robust cost {f_est.cost_given:.6g} -> {f_est.cost:.6g} px^2) "
             f"{'kept' if f_est.kept else 'not kept'}: it moved the yaws by chi2 = "
             f"{f_test.chi2:.3g} on {f_test.dof} dof in the covariance with the given "

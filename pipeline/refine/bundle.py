@@ -88,6 +88,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from pipeline.geometry.rotation import rot_z_many
 from pipeline.refine.schur import ReducedCameraSystem
@@ -126,6 +127,14 @@ def scatter_add(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     values = np.asarray(values, float)
     tail = values.shape[1:]
     flat = values.reshape(len(values), -1)
+    if flat.shape[1] > 3:
+        # One sparse product (the transposed one-hot matrix, CSC): 0.8 ms against 4.9 for
+        # 36 bincounts of 30 000 camera blocks (the normal equations' 6 x 6 per camera).
+        n = len(flat)
+        onehot = sp.csr_array(
+            (np.ones(n), np.asarray(index, np.int64), np.arange(n + 1)), shape=(n, size)
+        )
+        return np.asarray(onehot.T @ flat).reshape((size, *tail))
     out = np.empty((size, flat.shape[1]))
     for k in range(flat.shape[1]):
         out[:, k] = np.bincount(index, weights=flat[:, k], minlength=size)
@@ -334,7 +343,15 @@ def whitened_residuals(problem: BundleProblem, state: BundleState) -> np.ndarray
 def jacobian(
     problem: BundleProblem, state: BundleState, *, with_gravity: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Analytic Jacobian blocks of ``whitened_residuals`` (of ``residuals`` without sigmas).
+    """Analytic Jacobian blocks of ``whitened_residuals`` (``_linearize``)."""
+    _, J_cam, J_point = _linearize(problem, state, with_gravity)
+    return J_cam, J_point
+
+
+def _linearize(
+    problem: BundleProblem, state: BundleState, with_gravity: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``whitened_residuals`` and the analytic Jacobian blocks of ``whitened_residuals`` (of ``residuals`` without sigmas).
 
     With ``M = R_cam_from_world``, ``p = M (X - c)`` and ``Rz^T`` commuting with the
     generator of z rotations, ``dp/dyaw = M (d_y, -d_x, 0)`` (``d = X - c``); the
@@ -342,44 +359,50 @@ def jacobian(
 
     Returns
     -------
+    r : (n, 2) float64
+        ``whitened_residuals`` (from the same projection).
     J_cam : (n, 2, 6) float64, or (n, 2, 4) without ``with_gravity``
         Derivatives by the observing camera's ``(yaw, c_x, c_y, c_z, a, b)``.
     J_point : (n, 2, 3) float64
         Derivatives by the observed point's ``(X, Y, Z)``.
     """
     ci = problem.obs_camera
-    p, d, R = _project(problem, state)
-    K = problem.K[ci]
+    # Per camera first, then gathered per observation: Q = Rz Rx, R = Q Ry G.
+    Q = rot_z_many(state.yaw_rad) @ _rx(state.gravity_rad[:, 0])
+    # R_cam_from_world per observation, (n, 3, 3).
+    M = np.swapaxes(Q @ _ry(state.gravity_rad[:, 1]) @ problem.G, 1, 2)[ci]
+    d = state.points[problem.obs_point] - state.position[ci]
+    p = _matvec(M, d)
     iz = 1.0 / p[:, 2]
-    M = np.swapaxes(R, 1, 2)[ci]  # R_cam_from_world per observation, (n, 3, 3)
-    # d r / d X = Jp M with Jp the pinhole derivative, row by row.
-    A = np.empty((len(ci), 2, 3))
-    A[:, 0] = (K[:, 0, 0] * iz)[:, None] * (M[:, 0] - (p[:, 0] * iz)[:, None] * M[:, 2])
-    A[:, 1] = (K[:, 1, 1] * iz)[:, None] * (M[:, 1] - (p[:, 1] * iz)[:, None] * M[:, 2])
+    f = np.stack([problem.K[:, 0, 0], problem.K[:, 1, 1]], -1)[ci]  # (n, 2)
+    # d r / d X = Jp M with Jp the pinhole derivative: row k is f_k / z (M_k - p_k / z M_2).
+    A = (f * iz[:, None])[:, :, None] * (
+        M[:, :2] - (p[:, :2] * iz[:, None])[:, :, None] * M[:, None, 2]
+    )
     J_cam = np.empty((len(ci), 2, CAM_PARAMS if with_gravity else 4))
     J_cam[:, :, 0] = A[:, :, 0] * d[:, 1, None] - A[:, :, 1] * d[:, 0, None]
     J_cam[:, :, 1:4] = -A
     if with_gravity:
-        # p = G^T Ry^T Rx^T w with w = Rz^T d: d/da of Rx^T is -[e_x]x, of Ry^T -[e_y]x.
-        Rz, Rx = rot_z_many(state.yaw_rad)[ci], _rx(state.gravity_rad[:, 0])[ci]
-        Ry = _ry(state.gravity_rad[:, 1])[ci]
-        w = np.einsum("nji,nj->ni", Rz, d)
-        m = np.einsum("nji,nj->ni", Rx, w)
-        lvl = np.einsum("nji,nj->ni", Ry, m)
-        z = np.zeros(len(ci))
-        dm = np.stack([z, m[:, 2], -m[:, 1]], -1)
-        dl = np.stack([-lvl[:, 2], z, lvl[:, 0]], -1)
-        Gt = np.swapaxes(problem.G[ci], 1, 2)
-        d_a = np.einsum("nij,njk,nk->ni", Gt, np.swapaxes(Ry, 1, 2), dm)
-        d_b = np.einsum("nij,nj->ni", Gt, dl)
-        # A = Jp M, so Jp v = A M^T v for any v in the optical frame.
-        J_cam[:, :, 4] = np.einsum("nij,nkj,nk->ni", A, M, d_a)
-        J_cam[:, :, 5] = np.einsum("nij,nkj,nk->ni", A, M, d_b)
+        # p = G^T Ry^T Rx^T Rz^T d: d/da of Rx^T is -[e_x]x, of Ry^T -[e_y]x, so with
+        # m = Q^T d, dp/da = M Q (m x e_x) = M (d x Q e_x) (a rotation keeps cross
+        # products, Q m = d), and dp/db = M Q Ry (l x e_y) = M (d x Q e_y) (l = Ry^T m,
+        # Ry e_y = e_y); as A = Jp M, Jp M v = A v.
+        Qo = Q[ci]
+        J_cam[:, :, 4] = _matvec(A, np.cross(d, Qo[:, :, 0]))
+        J_cam[:, :, 5] = _matvec(A, np.cross(d, Qo[:, :, 1]))
+    c = np.stack([problem.K[:, 0, 2], problem.K[:, 1, 2]], -1)[ci]
+    r = f * p[:, :2] * iz[:, None] + c - problem.obs_px
     if problem.obs_sigma is not None:
         inv = (1.0 / problem.obs_sigma)[:, None, None]
         J_cam *= inv
         A *= inv
-    return J_cam, A
+        r = r * inv[:, :, 0]
+    return r, J_cam, A
+
+
+def _matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``A_n x_n`` for stacks ``(n, r, c)`` and ``(n, c)`` (einsum: 2x matmul's speed here)."""
+    return np.einsum("nij,nj->ni", A, x)
 
 
 def _camera_params(problem: BundleProblem) -> int:
@@ -431,10 +454,9 @@ def _cost(problem, state, options) -> float:
 
 def _normal_equations(problem, state, options, free):
     """Camera Schur system of the reweighted Gauss-Newton step (points eliminated)."""
-    r = whitened_residuals(problem, state)
-    w, _ = _robust_weights(r, options.huber_px)
     nc = free.shape[1]
-    Jc, Jx = jacobian(problem, state, with_gravity=nc == CAM_PARAMS)
+    r, Jc, Jx = _linearize(problem, state, with_gravity=nc == CAM_PARAMS)
+    w, _ = _robust_weights(r, options.huber_px)
     N, M = problem.num_cameras, len(state.points)
     ci, pj = problem.obs_camera, problem.obs_point
     Wr = w[:, None] * r

@@ -156,6 +156,23 @@ def _prefilter(pv, pu, cv, cu, mcfg, min_inliers: int) -> tuple[int, str]:
     return n, "upright 3-point"
 
 
+def _option_warnings(config: TwoViewConfig, cams: CameraSet) -> list[str]:
+    """Settings known to give confidently wrong yaws on the cameras given."""
+    out = []
+    inexact = [c.id for c in cams.cameras if c.gravity_sigma_rad > config.exact_gravity_sigma_rad]
+    if config.route == "upright" and config.gravity_threshold_factor > 0 and inexact:
+        out.append(
+            f"two_view.gravity_threshold_factor = {config.gravity_threshold_factor:g} with "
+            f"inexact gravity ({len(inexact)} cameras, e.g. {inexact[0]!r}): the RANSAC "
+            "threshold grows by f * sigma (34 px at 14 deg field of view and 0.5 deg), "
+            "nearly any match fits any model, and narrow views on a small object come out "
+            "wrong (configs/object_ring_48.yaml at 0.5 deg: two-step yaws 7.6 deg RMS "
+            "against 1.1 at the default 0, which is the setting measured; "
+            "pipeline/config.py)"
+        )
+    return out
+
+
 def run_two_view(
     workdir: WorkDir,
     config: TwoViewConfig,
@@ -180,6 +197,9 @@ def run_two_view(
     t0 = stage_clock()
     mcfg = matching
     min_matches = mcfg.min_matches
+    warnings = _option_warnings(config, cams)
+    for w in warnings:
+        logger.warning("two-view: %s", w)
     prefilter_computed = 0
     records = []
     computed = cached = 0
@@ -287,7 +307,8 @@ def run_two_view(
             "from_store": cached,
             "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
             "executor": executor.describe(),
-            "decisions": [
+            "decisions": warnings
+            + [
                 f"{r['source']}-{r['target']}: {r['decision']}"
                 for r in records
                 if r.get("stage") == "two_view" and not r.get("ok")

@@ -545,3 +545,31 @@ def test_make_pair_ground_points_lie_on_one_plane(rng):
     )
     assert len(rows) == 2 and summary[0]["route"] == "eight-point"
     assert summary[0]["failed"] == 0 and summary[0]["median_deg"] < 0.5
+
+
+def test_the_inflated_ransac_threshold_with_inexact_gravity_is_warned_about(tmp_path):
+    """two_view.gravity_threshold_factor > 0 with stated gravity noise: two-step yaws of
+    configs/object_ring_48.yaml at 7.6 deg RMS against 1.1 at the default (46 deg after
+    the refinement in the fourth session; 0.054 now): the stage says so, naming the option,
+    in its log and its report; silent at the default and with exact gravity."""
+    from pipeline.io.cameras import make_camera
+    from pipeline.scene.cameras import CameraIntrinsics, CameraSet
+    from pipeline.stages.two_view import _option_warnings
+
+    k = CameraIntrinsics(fx=500.0, fy=500.0, cx=319.5, cy=239.5, width=640, height=480)
+
+    def cams(sigma):
+        return CameraSet(
+            cameras=tuple(
+                make_camera(f"c{i}", tmp_path / f"c{i}.png", k, tilt_rad=0.3, roll_rad=0.0,
+                            gravity_sigma_rad=sigma)
+                for i in range(2)
+            ),
+            anchor="c0",
+        )  # fmt: skip
+
+    on = dataclasses.replace(TwoViewConfig(), gravity_threshold_factor=1.0)
+    (w,) = _option_warnings(on, cams(math.radians(0.5)))
+    assert "two_view.gravity_threshold_factor = 1" in w and "'c0'" in w
+    assert _option_warnings(TwoViewConfig(), cams(math.radians(0.5))) == []
+    assert _option_warnings(on, cams(0.0)) == []

@@ -310,10 +310,11 @@ def run_refine(
             )
         if jk_f is not None:
             reg_notes.setdefault(c_id, []).append(
-                f"yaw sigmas x {np.sqrt(max(jk_f, 1.0)):.3g}: the delete-a-group jackknife "
-                f"over {config.sigma_jackknife_groups} groups of tracks gives {jk_f:.3g} x "
-                "the adjustment's summed yaw variance (pipeline/refine/jackknife.py)"
-                + ("" if jk_f > 1 else "; not scaled down")
+                f"yaw sigmas x {np.sqrt(max(jk_f, 1.0)):.3g} or more: the delete-a-group "
+                f"jackknife over {config.sigma_jackknife_groups} groups of tracks gives "
+                f"{jk_f:.3g} x the adjustment's summed yaw variance, and each camera at least "
+                "its own jackknife variance (pipeline/refine/jackknife.py)"
+                + ("" if jk_f > 1 else "; never scaled down")
             )
         floor, n_floor = _edge_floor(kept, r, members, anchor) if r.accepted else (None, 0)
         ground = None

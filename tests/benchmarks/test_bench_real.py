@@ -266,6 +266,16 @@ def test_bench_real_smallest_set_end_to_end(tmp_path):
         assert rms == pytest.approx(result["metrics"]["yaw_rms_aligned_deg"], rel=1e-9)
     assert int(row["edges"]) == len(result["edges"])
     assert float(row["z_std"]) > 0 and row["worst_edges"].count(" z=") == 3
+    # Camera z: anchored error over the stated refined sigma, as result.json has them.
+    cz = [
+        c["yaw_error_anchored_deg"] / c["yaw_sigma_deg"]
+        for c in result["cameras"]
+        if c.get("yaw_sigma_deg") and c.get("yaw_error_anchored_deg") is not None
+    ]
+    assert cz and float(row["camera_z_rms"]) == pytest.approx(
+        math.sqrt(sum(z * z for z in cz) / len(cz)), rel=1e-9
+    )
+    assert int(row["camera_z_over_3"]) == sum(abs(z) > 3 for z in cz)
     for s in real.STAGE_NAMES:
         assert float(row[f"{s}_s"]) >= 0
     assert float(row["total_s"]) >= sum(float(row[f"{s}_s"]) for s in real.STAGE_NAMES) - 0.01

@@ -73,7 +73,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 35
+_CODE_VERSION = 36
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -302,6 +302,12 @@ def run_refine(
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
         anchor_id = cams.ids[anchor]
+        # The edges' floor against the adjustment's own yaw variance: the refined yaws share
+        # the edges' matches, so the edges scatter less around them than their error, and
+        # the smaller variance leaves more of it to the floor. Measured (bench real,
+        # z_std_floor against the jackknifed sigmas'): fountain-P11 1.49 (1.50), Herz-Jesu-P8
+        # 1.23 (1.26), squirrel36 0.91 (0.92), the low-texture ring 1.02-1.11 (1.02-1.13).
+        floor, n_floor = _edge_floor(kept, r, members, anchor) if r.accepted else (None, 0)
         # On the kept solution only: the decisions above compare the adjustments' own
         # covariances (module docstring, "Yaw sigmas").
         with blas():
@@ -316,7 +322,6 @@ def run_refine(
                 "its own jackknife variance (pipeline/refine/jackknife.py)"
                 + ("" if jk_f > 1 else "; never scaled down")
             )
-        floor, n_floor = _edge_floor(kept, r, members, anchor) if r.accepted else (None, 0)
         ground = None
         if r.ground is not None:
             g = r.ground

@@ -410,6 +410,17 @@ def _positions_md(result: dict) -> list[str]:
                     + ("kept." if comp.get("focal_refined") else "not kept (within the noise).")
                     if comp.get("focal_scale") is not None
                     else ""
+                )
+                + (
+                    f" Yaw sigmas: the track jackknife gives "
+                    f"{comp['sigma_jackknife_factor']:.3g} x the adjustment's variance"
+                    + (
+                        ", so they are raised to it."
+                        if comp["sigma_jackknife_factor"] > 1
+                        else "; they are the adjustment's (never lowered)."
+                    )
+                    if comp.get("sigma_jackknife_factor") is not None
+                    else ""
                 ),
                 "",
             ]

@@ -247,3 +247,23 @@ def test_report_lists_the_cycles_that_are_not_certified():
     assert "| not_guaranteed | 1 of 3 basis cycles is ambiguous |" in md
     assert "- component 0: |eps_e| <= 3 sigma_e on each of the 3 kept edges" in md
     assert "| 0 | `cam_00` -> `cam_01` -> `cam_02` | ambiguous | 170.000 | 12.500 | -2.500 |" in md
+
+
+def test_positions_section_states_the_refinements_sigma_decisions():
+    from pipeline.io.report import _positions_md
+
+    comp = {
+        "id": 0, "accepted": True, "reprojection_rms_two_step_px": 0.98,
+        "reprojection_rms_refined_px": 0.96, "num_observations": 8313, "num_points": 2041,
+        "gravity_sigma_deg": 0.07, "gravity_redundancy": 71.5, "gravity_refined": False,
+        "focal_scale": 0.9996, "focal_refined": False, "sigma_jackknife_factor": 1.79,
+    }  # fmt: skip
+    cam = {"id": "c0", "position_m": [0.0, 0.0, 2.0], "yaw_deg": 0.0, "yaw_refined": False}
+    result = {"cameras": [cam], "metrics": {}, "refinement": {"components": [comp]}}
+    text = "\n".join(_positions_md(result))
+    assert "the track jackknife gives 1.79 x the adjustment's variance, so they are raised" in text
+    assert "the given gravity held" in text and "not kept (within the noise)" in text
+    comp["sigma_jackknife_factor"] = 0.97
+    assert "(never lowered)" in "\n".join(_positions_md(result))
+    comp["sigma_jackknife_factor"] = None
+    assert "jackknife" not in "\n".join(_positions_md(result))

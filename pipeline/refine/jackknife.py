@@ -13,9 +13,10 @@ Kott, *The Delete-a-Group Jackknife*, J. Off. Stat. 2001):
 
 with the tracks split at random into ``G`` groups and ``yaw^(g)`` the adjustment without
 group ``g`` (warm-started from the full solution, same gauge). Each camera's variance
-has only ``G - 1`` degrees of freedom, so ``pipeline.refine.network`` uses the ratio of
-the summed jackknife variances to the summed model variances: one factor for the
-component, by which the covariance is scaled when it is above 1.
+has only ``G - 1`` degrees of freedom, so ``pipeline.refine.network.jackknife_sigma``
+scales the model covariance by the ratio of the summed jackknife variances to the
+summed model variances where that is above 1, and uses a camera's own jackknife
+variance only to raise its sigma further.
 """
 
 from __future__ import annotations
@@ -44,20 +45,17 @@ class TrackJackknife:
     ----------
     variance_rad2 : (N,) float64
         Jackknife variance of each camera's yaw (0 where it is held).
-    groups : int
-        Groups of tracks deleted in turn.
     yaw_rad : (G, N) float64
-        The yaws of each delete-a-group adjustment.
+        The yaws of each delete-a-group adjustment (one row per group of tracks).
     """
 
     variance_rad2: np.ndarray
-    groups: int
     yaw_rad: np.ndarray
 
     def factor(self, model_variance_rad2: np.ndarray, cameras: np.ndarray) -> float:
         """``sum var_J / sum var_model`` over ``cameras`` (bool, (N,)); NaN without any.
 
-        >>> jk = TrackJackknife(np.array([0.0, 4.0, 2.0]), 8, np.zeros((8, 3)))
+        >>> jk = TrackJackknife(np.array([0.0, 4.0, 2.0]), np.zeros((8, 3)))
         >>> jk.factor(np.array([0.0, 1.0, 2.0]), np.array([False, True, True]))
         2.0
         """
@@ -84,6 +82,8 @@ def track_jackknife(
         The adjusted problem and its solution (``state``: the start of every re-solve).
     groups : int
         ``G >= 2``.
+    iterations : int, optional
+        Levenberg-Marquardt iterations of each re-solve (default ``options``').
     seed : int
         Of the split of the tracks into groups (the result is reproducible).
 
@@ -102,22 +102,15 @@ def track_jackknife(
         keep_pt = group_of != g
         new_index = np.cumsum(keep_pt) - 1
         keep = keep_pt[problem.obs_point]
-        sub = BundleProblem(
-            K=problem.K,
-            G=problem.G,
-            gravity_sigma_rad=problem.gravity_sigma_rad,
+        sub = dataclasses.replace(
+            problem,
             obs_camera=problem.obs_camera[keep],
             obs_point=new_index[problem.obs_point[keep]],
             obs_px=problem.obs_px[keep],
             obs_sigma=None if problem.obs_sigma is None else problem.obs_sigma[keep],
         )
-        start = BundleState(
-            state.yaw_rad.copy(),
-            state.position.copy(),
-            state.gravity_rad.copy(),
-            state.points[keep_pt],
-        )
+        start = dataclasses.replace(state, points=state.points[keep_pt])
         yaws[g] = solve_bundle(sub, start, gauge, options, compute_sigma=False).state.yaw_rad
     dev = yaws - yaws.mean(axis=0)
     var = (groups - 1) / groups * np.sum(dev**2, axis=0)
-    return TrackJackknife(variance_rad2=var, groups=groups, yaw_rad=yaws)
+    return TrackJackknife(variance_rad2=var, yaw_rad=yaws)

@@ -13,8 +13,8 @@ Adjustment - A Modern Synthesis*, 2000, Sec. 6.1; the "reduced camera system"):
 a point at most once), so building ``S`` is two sparse products in compiled code and
 its memory grows with the camera pairs that share points, not with ``N^2``. The system
 is solved densely (Cholesky) up to ``dense_max`` free parameters, else by a sparse LU
-(SuperLU). For small enough systems ``matrix_from_products`` also builds ``S`` dense, by
-one dense matrix product.
+(SuperLU). Up to ``dense_max`` rows ``matrix_from_products`` builds ``S`` dense instead,
+one small matrix product per pair of cameras that share points (``_CameraPairs``).
 """
 
 from __future__ import annotations
@@ -38,10 +38,13 @@ class ReducedCameraSystem:
     camera_block, point_block : int
         Parameters per camera (``b_c``) and per point (``b_p``).
     dense_max : int
-        Largest number of free camera parameters solved densely.
-    dense_entries : int
-        Largest ``N b_c x M b_p`` for which ``matrix_from_products`` lays ``W`` out dense
-        (80 MB at the default).
+        Largest number of free camera parameters solved densely, and of rows of ``S``
+        that ``matrix_from_products`` builds dense.
+    max_pairs : int
+        Most pairs of observations of one point (camera of the first <= of the second)
+        that ``matrix_from_products`` gathers for the dense build (each holds two
+        ``b_c x b_p`` blocks: 290 MB at the default with 6 x 3); beyond, the sparse
+        product.
 
     Examples
     --------
@@ -63,7 +66,7 @@ class ReducedCameraSystem:
         camera_block: int,
         point_block: int,
         dense_max: int = 2000,
-        dense_entries: int = 10_000_000,
+        max_pairs: int = 1_000_000,
     ):
         ci = np.asarray(obs_camera, np.int64)
         pj = np.asarray(obs_point, np.int64)
@@ -74,9 +77,8 @@ class ReducedCameraSystem:
         self.bc, self.bp = int(camera_block), int(point_block)
         self.dense_max = int(dense_max)
         self._obs_camera, self._obs_point = ci, pj
-        self.dense_entries = int(dense_entries)
-        self._flat = None
-        self._dense = None
+        self.max_pairs = int(max_pairs)
+        self._pairs: _CameraPairs | bool | None = None  # False: the sparse product
 
     def W(self, H_cp_obs: np.ndarray) -> sp.bsr_matrix:
         """``W`` (``N b_c x M b_p``) from one ``(b_c, b_p)`` block per observation."""
@@ -99,47 +101,29 @@ class ReducedCameraSystem:
     def matrix_from_products(
         self, U: np.ndarray, B_obs: np.ndarray, H_cp_obs: np.ndarray
     ) -> sp.csr_matrix | np.ndarray:
-        """``S = U - B W^T`` with ``B`` the blocks ``W_o V_j^-1`` already formed: one
-        sparse product instead of two (the Gauss-Newton step needs ``B`` for its
-        right-hand side anyway).
+        """``S = U - B W^T`` with ``B`` the blocks ``W_o V_j^-1`` already formed (the
+        Gauss-Newton step needs them for its right-hand side anyway).
 
-        When ``S`` has at most ``dense_max`` rows, ``B`` at most ``dense_entries``
-        entries and the dense product costs fewer than 25 times the sparse one's flops,
-        ``B`` and ``W`` are laid out dense and ``S`` is one matrix product (an
-        ``ndarray``; ``solve`` and ``inverse_block`` take either): 3.5x faster than the
-        sparse product on fountain-P11 (11 cameras, 25 000 observations, long tracks);
-        on configs/grid_10x10.yaml (52 cameras, short tracks) it was 3x slower, hence the
-        cost test.
+        ``S`` is symmetric (``V_j`` is). Up to ``dense_max`` rows and ``max_pairs`` pairs
+        it is an ``ndarray`` (``solve`` and ``inverse_block`` take either) built by
+        ``_CameraPairs``: 2.7-4.8x faster than the sparse product on the shared real sets
+        and configs/grid_5x5.yaml, 1.3x faster than the dense product of all of ``B`` and
+        ``W`` that fountain-P11's long tracks used to take. Else one sparse product.
         """
-        n, m = self.N * self.bc, self.M * self.bp
-        if self._dense is None:
-            # Flops of the dense product against those of the sparse one (a b_c x b_c
-            # block per pair of observations of a point), at the measured ~25x lower cost
-            # per flop of the dense product (BLAS against scipy's sparse kernels).
-            pairs = float(np.sum(np.bincount(self._obs_point, minlength=self.M) ** 2.0))
-            sparse_flops = pairs * self.bc * self.bc * self.bp
-            self._dense = (
-                n <= self.dense_max
-                and n * m <= self.dense_entries
-                and n * n * m < 25.0 * sparse_flops
+        if self._pairs is None:
+            dense = (
+                self.N * self.bc <= self.dense_max
+                and _CameraPairs.count(self._obs_point, self.M) <= self.max_pairs
             )
-        if not self._dense:
+            self._pairs = (
+                _CameraPairs(self._obs_camera, self._obs_point, self.N, self.M) if dense else False
+            )
+        if self._pairs is False:
             Bm = self.W(B_obs).tocsr()
             return (
                 self._blockdiag(U, self.N, self.bc).tocsr() - Bm @ self.W(H_cp_obs).tocsr().T
             ).tocsr()
-        if self._flat is None:
-            rows = self._obs_camera[:, None, None] * self.bc + np.arange(self.bc)[:, None]
-            cols = self._obs_point[:, None, None] * self.bp + np.arange(self.bp)[None, :]
-            self._flat = (rows * m + cols).ravel()
-        Bd = np.zeros(n * m)
-        Wd = np.zeros(n * m)
-        Bd[self._flat] = B_obs.ravel()
-        Wd[self._flat] = H_cp_obs.ravel()
-        S = -(Bd.reshape(n, m) @ Wd.reshape(n, m).T)
-        for i in range(self.N):
-            S[i * self.bc : (i + 1) * self.bc, i * self.bc : (i + 1) * self.bc] += U[i]
-        return S
+        return self._pairs.reduced_matrix(U, B_obs, H_cp_obs)
 
     def solve(self, S: sp.csr_matrix | np.ndarray, rhs: np.ndarray, free: np.ndarray) -> np.ndarray:
         """``S_ff x_f = rhs_f`` over the free parameters (``free``: (N b_c,) bool); 0 elsewhere."""
@@ -192,3 +176,61 @@ class ReducedCameraSystem:
             X = spla.splu(Sf.tocsc()).solve(E)
         B = X[pos]
         return 0.5 * (B + B.T)
+
+
+class _CameraPairs:
+    """The observation pairs of ``S``'s blocks, grouped by the pair of cameras.
+
+    Block ``(c, d)`` of ``B W^T`` is ``sum_j B_cj W_dj^T`` over the points ``j`` both
+    cameras see. The pairs ``(o, o')`` of observations of one point with ``camera(o) <=
+    camera(o')`` are sorted by camera pair once; each build gathers the blocks of ``B``
+    at ``o`` and of ``W`` at ``o'`` as two ``b_c x (b_p n)`` matrices, and every camera
+    pair's block is one matrix product of their columns (its lower mirror the transpose).
+    """
+
+    def __init__(self, obs_camera: np.ndarray, obs_point: np.ndarray, N: int, M: int):
+        ci, pj = obs_camera, obs_point
+        self.N = N
+        order = np.argsort(pj, kind="stable")
+        count = np.bincount(pj, minlength=M)
+        # Every observation (in point order) with each observation of its point.
+        k = count[pj[order]]
+        first = np.repeat(order, k)
+        start = np.concatenate([[0], np.cumsum(count)])[:-1]
+        within = np.arange(first.size) - np.repeat(np.cumsum(k) - k, k)
+        second = order[np.repeat(start[pj[order]], k) + within]
+        # Each pair once; a camera sees a point once, so a same-camera pair is an
+        # observation with itself.
+        upper = ci[first] <= ci[second]
+        first, second = first[upper], second[upper]
+        key = ci[first] * N + ci[second]
+        s = np.argsort(key, kind="stable")
+        self.first, self.second, key = first[s], second[s], key[s]
+        pair_key, lo = np.unique(key, return_index=True)
+        hi = np.append(lo[1:], key.size)
+        self.cam_a, self.cam_b = pair_key // N, pair_key % N
+        self.bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))
+
+    @staticmethod
+    def count(obs_point: np.ndarray, M: int) -> int:
+        """Pairs a ``_CameraPairs`` would hold: ``(k^2 + k) / 2`` per point of ``k`` views."""
+        k = np.bincount(obs_point, minlength=M).astype(np.int64)
+        return int(np.sum(k * k + k) // 2)
+
+    def reduced_matrix(self, U: np.ndarray, B_obs: np.ndarray, H_cp_obs: np.ndarray) -> np.ndarray:
+        """Dense ``U - B W^T`` (``ReducedCameraSystem.matrix_from_products``)."""
+        N = self.N
+        bc, bp = B_obs.shape[1:]
+        # (b_c, pairs * b_p): a camera pair's block is the product of two column ranges.
+        Bt = np.take(np.ascontiguousarray(np.swapaxes(B_obs, 0, 1)), self.first, axis=1)
+        Wt = np.take(np.ascontiguousarray(np.swapaxes(H_cp_obs, 0, 1)), self.second, axis=1)
+        Bt, Wt = Bt.reshape(bc, -1), Wt.reshape(bc, -1)
+        blocks = np.empty((len(self.bounds), bc, bc))
+        for g, (lo, hi) in enumerate(self.bounds):
+            np.matmul(Bt[:, bp * lo : bp * hi], Wt[:, bp * lo : bp * hi].T, out=blocks[g])
+        S = np.zeros((N, N, bc, bc))
+        S[self.cam_a, self.cam_b] = -blocks
+        off = self.cam_a != self.cam_b
+        S[self.cam_b[off], self.cam_a[off]] = -np.swapaxes(blocks[off], 1, 2)
+        S[np.arange(N), np.arange(N)] += U
+        return S.transpose(0, 2, 1, 3).reshape(N * bc, N * bc)

@@ -13,6 +13,7 @@ from pipeline.refine.bundle import (
     BundleOptions,
     BundleProblem,
     BundleState,
+    inverse_3x3,
     jacobian,
     residuals,
     solve_bundle,
@@ -212,3 +213,16 @@ def test_focal_scale_gradient_matches_central_differences():
     g = focal_scale_gradient(problem, st, opts)
     assert g == pytest.approx(fd, rel=1e-5)
     assert abs(g) > 1.0  # not a trivially zero gradient
+
+
+def test_inverse_3x3_matches_numpy_and_defers_a_singular_block():
+    rng = np.random.default_rng(7)
+    A = rng.standard_normal((500, 3, 3))
+    A = np.einsum("mij,mkj->mik", A, A) + 1e-3 * np.eye(3)  # normal-equation blocks
+    A[0] = np.diag([1e-6, 1.0, 1e6])  # badly conditioned
+    expected = np.linalg.inv(A)
+    assert np.allclose(inverse_3x3(A), expected, rtol=1e-9, atol=0)
+    assert np.allclose(inverse_3x3(-A[:3]), -expected[:3], rtol=1e-9, atol=0)
+    A[1] = 0.0
+    with pytest.raises(np.linalg.LinAlgError):
+        inverse_3x3(A)

@@ -17,8 +17,17 @@ def _system(seed, n_cam=7, n_pt=60, bc=4, bp=3):
     perm = rng.permutation(len(ci))  # observations in no particular order
     ci, pj = ci[perm], pj[perm]
     U = rng.standard_normal((n_cam, bc, bc))
-    B = rng.standard_normal((len(ci), bc, bp))
     H = rng.standard_normal((len(ci), bc, bp))
+    # B = W V^-1 with V symmetric per point, as the Gauss-Newton step forms it.
+    V = rng.standard_normal((n_pt, bp, bp))
+    V = np.einsum("mij,mkj->mik", V, V) + np.eye(bp)
+    B = np.einsum("nij,njk->nik", H, np.linalg.inv(V)[pj])
+    return ci, pj, n_cam, n_pt, bc, bp, U, B, H, _expected(U, B, H, ci, pj)
+
+
+def _expected(U, B, H, ci, pj):
+    """``U - B W^T`` block by block, by the definition."""
+    n_cam, bc = U.shape[:2]
     S = np.zeros((n_cam * bc, n_cam * bc))
     for i in range(n_cam):
         S[i * bc:(i + 1) * bc, i * bc:(i + 1) * bc] += U[i]
@@ -26,17 +35,36 @@ def _system(seed, n_cam=7, n_pt=60, bc=4, bp=3):
         for o2 in np.flatnonzero(pj == pj[o1]):
             a, b = ci[o1], ci[o2]
             S[a * bc:(a + 1) * bc, b * bc:(b + 1) * bc] -= B[o1] @ H[o2].T
-    return ci, pj, n_cam, n_pt, bc, bp, U, B, H, S
+    return S
 
 
 def test_dense_and_sparse_reduced_systems_are_the_same_matrix():
     ci, pj, n_cam, n_pt, bc, bp, U, B, H, S = _system(1)
     dense = ReducedCameraSystem(ci, pj, n_cam, n_pt, bc, bp)
     sparse = ReducedCameraSystem(ci, pj, n_cam, n_pt, bc, bp, dense_max=n_cam * bc - 1)
+    too_many_pairs = ReducedCameraSystem(ci, pj, n_cam, n_pt, bc, bp, max_pairs=len(ci))
     Sd = dense.matrix_from_products(U, B, H)
     Ss = sparse.matrix_from_products(U, B, H)
+    Sp = too_many_pairs.matrix_from_products(U, B, H)
     assert isinstance(Sd, np.ndarray) and not isinstance(Ss, np.ndarray)
+    assert not isinstance(Sp, np.ndarray)
     assert np.allclose(Sd, S, atol=1e-12) and np.allclose(Ss.toarray(), S, atol=1e-12)
+    assert np.allclose(Sp.toarray(), S, atol=1e-12)
+    # A second build with other blocks reuses the camera pairs of the first.
+    U2, B2, H2 = 2.0 * U, 3.0 * B, -H
+    assert np.allclose(dense.matrix_from_products(U2, B2, H2), _expected(U2, B2, H2, ci, pj))
+
+
+def test_dense_build_of_a_camera_without_shared_points():
+    # Camera 2 sees only a point of its own: its block is U alone, its row zero elsewhere.
+    ci, pj = np.array([0, 1, 2, 0, 1]), np.array([0, 0, 1, 2, 2])
+    rng = np.random.default_rng(4)
+    U = rng.standard_normal((3, 2, 2))
+    H = rng.standard_normal((5, 2, 1))
+    B = H * 0.5
+    S = ReducedCameraSystem(ci, pj, 3, 3, 2, 1).matrix_from_products(U, B, H)
+    assert np.allclose(S, _expected(U, B, H, ci, pj), atol=1e-14)
+    assert np.allclose(S[4:, :4], 0.0)
 
 
 def test_solve_and_inverse_block_agree_dense_and_sparse():

@@ -517,6 +517,9 @@ class RefineConfig(_CheckedSection):
     sigma_jackknife_groups: int = ranged(8, ge=0, le=64)
     # Levenberg-Marquardt iterations of each delete-a-group adjustment (warm-started).
     sigma_jackknife_iterations: int = ranged(5, ge=1, le=100)
+    # Threads re-solving the jackknife's groups in parallel (0: one per CPU); does not
+    # change the results.
+    workers: int = ranged(0, ge=0, le=MAX_WORKERS)
     blas_threads: int | None = ranged(1, ge=1, le=MAX_WORKERS)  # BLAS threads (None: no cap)
     colmap_export: bool = True  # write OUT/colmap/{cameras,images,points3D}.txt
 

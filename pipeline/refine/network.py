@@ -1080,7 +1080,7 @@ def refine_component(
 
 
 def jackknife_sigma(
-    r: ComponentRefinement, groups: int, iterations: int
+    r: ComponentRefinement, groups: int, iterations: int, workers: int = 1
 ) -> tuple[ComponentRefinement, float | None]:
     """The refinement with its yaw sigmas raised to what the track jackknife says.
 
@@ -1095,12 +1095,12 @@ def jackknife_sigma(
     4 gravity variants, 8 groups) this took the refined cameras' z = anchored error /
     sigma from an RMS of 1.42-1.85 (12 of 185 cameras beyond 3 sigma) to 0.77-1.25 (one,
     at 3.0); on configs/grid_5x5.yaml, whose model holds, f = 1.01. ``f`` is returned (None: not run, rejected or
-    nothing refined); the yaws are unchanged.
+    nothing refined); the yaws are unchanged. ``workers``: threads (``track_jackknife``).
     """
     if groups < 2 or not r.accepted or r.jackknife is None or not np.any(r.yaw_refined):
         return r, None
     var = np.where(r.yaw_refined, r.yaw_sigma_rad**2 - r.hold_variance_rad2, 0.0)
-    jk = r.jackknife(groups, iterations=iterations)
+    jk = r.jackknife(groups, iterations=iterations, workers=workers)
     f = jk.factor(var, r.yaw_refined)
     if not np.isfinite(f):
         return r, None

@@ -48,7 +48,7 @@ from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_compo
 from pipeline.refine.resection import resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks
 from pipeline.scene.cameras import CameraSet
-from pipeline.stages.common import finish_stage, load_features, stage_clock
+from pipeline.stages.common import finish_stage, load_features, stage_clock, worker_count
 from pipeline.stages.records import (
     EstimateOutput,
     FeaturesOutput,
@@ -163,7 +163,8 @@ def run_refine(
     key = settings_key(
         "refine",
         code=_CODE_VERSION,
-        refine=to_mapping(config),
+        # Threads do not change the result.
+        refine={k: v for k, v in to_mapping(config).items() if k != "workers"},
         features=[f.features_key for f in features.cameras],
         edges=[(k.a, k.b, mk[(k.a, k.b)]) for k in kept],
         poses=[[*tv[(k.a, k.b)].R_u_from_v, tv[(k.a, k.b)].t_u_from_v] for k in kept],
@@ -312,7 +313,10 @@ def run_refine(
         # covariances (module docstring, "Yaw sigmas").
         with blas():
             r, jk_f = jackknife_sigma(
-                r, config.sigma_jackknife_groups, config.sigma_jackknife_iterations
+                r,
+                config.sigma_jackknife_groups,
+                config.sigma_jackknife_iterations,
+                worker_count(config.workers),
             )
         if jk_f is not None:
             reg_notes.setdefault(c_id, []).append(

@@ -34,7 +34,9 @@ def test_groups_are_checked_and_the_split_is_reproducible():
         track_jackknife(problem, r.state, GAUGE, LSQ, 1)
     a = track_jackknife(problem, r.state, GAUGE, LSQ, 4, iterations=3)
     b = track_jackknife(problem, r.state, GAUGE, LSQ, 4, iterations=3)
+    threads = track_jackknife(problem, r.state, GAUGE, LSQ, 4, iterations=3, workers=3)
     assert a.yaw_rad.shape == (4, 9) and np.array_equal(a.yaw_rad, b.yaw_rad)
+    assert np.array_equal(a.yaw_rad, threads.yaw_rad)  # group order kept, the same solves
     # The held yaw never moves; the others do, by the noise.
     assert a.variance_rad2[0] == 0.0 and np.all(a.variance_rad2[1:] > 0)
     dev = a.yaw_rad - a.yaw_rad.mean(0)

@@ -439,6 +439,12 @@ class RefineConfig(_CheckedSection):
     huber_px: float = ranged(1.0, ge=0)  # Huber threshold of the robust loss (px; 0: squares)
     pixel_sigma_px: float = ranged(1.0, gt=0)  # pixel noise assumed by the gravity prior (px)
     max_iterations: int = ranged(15, ge=1)  # Levenberg-Marquardt iterations (count)
+    # Every adjustment stops early when an undamped step moved the cameras by less than
+    # this many of their own sigmas (chi-square norm in the reduced camera system; the
+    # points keep creeping in the Huber tail, the cameras are done): configs/grid_5x5.yaml
+    # 15 -> 4 iterations, its yaws within 0.006 sigma of 60 iterations' (pipeline/refine/
+    # bundle.py BundleOptions). 0: off (sigma).
+    camera_step_sigmas: float = ranged(0.01, ge=0, le=1)
     min_tracks: int = ranged(20, ge=1)  # fewer usable tracks in a component: rejected (count)
     # A camera with fewer observations keeps its two-step yaw (count).
     min_camera_observations: int = ranged(20, ge=0)

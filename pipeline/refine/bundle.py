@@ -272,6 +272,11 @@ class BundleOptions:
         Stop when the relative cost decrease and the relative step are below this.
     cost_tolerance : float
         Stop when the relative cost decrease alone is below this.
+    camera_step_sigmas : float
+        Stop when an undamped step (``lam <= 1e-2``) moved the cameras' parameters by less
+        than this in their own covariance: ``dc^T S dc / s^2 < camera_step_sigmas^2``,
+        ``S`` the reduced camera system (points marginalised), ``s^2`` the robust cost
+        per degree of freedom. 0: off.
     """
 
     huber_px: float = 1.0
@@ -279,6 +284,7 @@ class BundleOptions:
     max_iterations: int = 50
     tolerance: float = 1e-10
     cost_tolerance: float = 1e-8
+    camera_step_sigmas: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -572,6 +578,7 @@ def solve_bundle(
         3,
     )
     cost0 = cost = _cost(problem, state, options)
+    dof = max(2 * len(problem.obs_camera) - int(free.sum()) - 3 * len(state.points), 1)
     lam = 1e-4
     it = 0
     converged = False
@@ -581,13 +588,22 @@ def solve_bundle(
         Hcc, Hcp_o, Hpp, gc, gp = _normal_equations(problem, state, options, free)
         accepted = False
         for _ in range(12):
-            dc6, dp, _ = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs)
+            dc6, dp, S = _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs)
             trial = _apply(state, dc6, dp)
             c_new = _cost(problem, trial, options)
             if np.isfinite(c_new) and c_new <= cost:
                 accepted = True
                 break
             lam *= 10.0
+        if accepted and options.camera_step_sigmas > 0 and lam <= 1e-2:
+            dc = dc6[:, : free.shape[1]].reshape(-1)
+            q = float(dc @ (S @ dc))
+            s2 = 2.0 * c_new / dof
+            if q < options.camera_step_sigmas**2 * s2:
+                state, cost = trial, c_new
+                converged = True
+                message = "converged (camera step)"
+                break
         if not accepted:
             converged = True
             message = "no decreasing step (at a minimum to rounding)"

@@ -122,6 +122,7 @@ class RefineOptions:
     huber_px: float = 1.0
     pixel_sigma_px: float = 1.0
     max_iterations: int = 15
+    camera_step_sigmas: float = 0.01
     min_tracks: int = 20
     min_camera_observations: int = 20
     max_yaw_change_deg: float = 30.0
@@ -197,7 +198,8 @@ def final_pass_test(
     >>> final_pass_test(np.array([0.0, 5e-4, 5e-4]), C, 0.01).significant  # 5 sigma each
     True
     """
-    from scipy.stats import chi2 as chi2_dist
+    # scipy.special's inverse survival function, not scipy.stats (0.45 s to import).
+    from scipy.special import chdtri
 
     free = np.diag(covariance_rad2) > 0
     dof = int(free.sum())
@@ -206,7 +208,7 @@ def final_pass_test(
     d = np.asarray(d_yaw_rad, float)[free]
     C = np.asarray(covariance_rad2, float)[np.ix_(free, free)]
     t = float(d @ np.linalg.lstsq(C, d, rcond=None)[0])
-    bound = float(chi2_dist.ppf(1.0 - alpha, dof))
+    bound = float(chdtri(dof, alpha))  # the chi-square 1 - alpha quantile
     return FinalPassTest(t, dof, bound, bool(t > bound))
 
 
@@ -803,6 +805,7 @@ def refine_component(
         huber_px=options.huber_px,
         pixel_sigma_px=options.pixel_sigma_px,
         max_iterations=options.max_iterations,
+        camera_step_sigmas=options.camera_step_sigmas,
     )
     outside = tuple(int(i) for i in np.flatnonzero(~members))
     state = BundleState(yaw0.copy(), c.copy(), np.zeros((N, 2)), X.copy())

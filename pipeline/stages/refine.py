@@ -73,7 +73,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 36
+_CODE_VERSION = 37
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -84,6 +84,7 @@ def refine_options(config: RefineConfig) -> RefineOptions:
         huber_px=config.huber_px,
         pixel_sigma_px=config.pixel_sigma_px,
         max_iterations=config.max_iterations,
+        camera_step_sigmas=config.camera_step_sigmas,
         min_tracks=config.min_tracks,
         min_camera_observations=config.min_camera_observations,
         max_yaw_change_deg=config.max_yaw_change_deg,

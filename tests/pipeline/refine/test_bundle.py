@@ -226,3 +226,20 @@ def test_inverse_3x3_matches_numpy_and_defers_a_singular_block():
     A[1] = 0.0
     with pytest.raises(np.linalg.LinAlgError):
         inverse_3x3(A)
+
+
+def test_camera_step_rule_stops_once_the_cameras_are_done():
+    # Outliers in the Huber tail keep the cost creeping down for tens of iterations after
+    # the cameras have settled; the rule stops there, within a hundredth of a sigma.
+    problem, truth, _ = scene(seed=6, noise_px=0.5, n_points=300, outlier_fraction=0.1)
+    gauge = BundleGauge(0, 8, 0)
+    start = _perturbed(truth, np.random.default_rng(7), gauge)
+    full = solve_bundle(problem, start, gauge, BundleOptions(max_iterations=200))
+    early = solve_bundle(problem, start, gauge, BundleOptions(camera_step_sigmas=0.01))
+    assert early.message == "converged (camera step)", early.message
+    assert early.iterations < full.iterations
+    free = full.yaw_sigma_rad > 0
+    off = np.abs(early.state.yaw_rad - full.state.yaw_rad)[free] / full.yaw_sigma_rad[free]
+    assert off.max() < 0.05, off.max()
+    # Off (the default), the same start runs to the cost rule.
+    assert solve_bundle(problem, start, gauge, BundleOptions()).message != early.message

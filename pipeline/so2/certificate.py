@@ -65,7 +65,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # not scipy.stats: 0.45 s to import
 
 from pipeline.config import SO2Config
 from pipeline.geometry.angles import TWO_PI, q, wrap
@@ -240,7 +240,7 @@ def noise_sigma_bound(
     if not cands or dof <= 0:
         return np.full(w.shape, np.nan), "no estimate of the noise scale (no redundancy)"
     name, f_hat = max(cands, key=lambda c: c[1])
-    factor = dof / float(chi2.ppf(1.0 - confidence, dof))
+    factor = dof / float(chdtri(dof, confidence))  # the 1 - confidence quantile
     f = f_hat * factor
     source = (
         f"sigma_e^2 = f / w_e, f = {f:.4g} rad^2: the {100 * confidence:g} % upper confidence "

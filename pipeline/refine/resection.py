@@ -87,6 +87,35 @@ def _inliers(W: np.ndarray, X: np.ndarray, t: np.ndarray, threshold_rad: float) 
     return cos >= np.cos(threshold_rad)
 
 
+def _inlier_counts(W: np.ndarray, X: np.ndarray, t: np.ndarray, threshold_rad: float) -> np.ndarray:
+    """``_inliers(W[i], X, t[i, s]).sum()`` for every yaw ``i`` and sample ``s``, (T, S).
+
+    ``W`` (T, m, 3) unit rays, ``t`` (T, S, 3) centres. With ``D = X - t``, a ray is an
+    inlier when ``W.D >= cos(thr) |D|``: ``W.D = W.X - W.t`` and ``|D|^2 = |X|^2 - 2 X.t
+    + |t|^2`` are products of the precomputed ``W.X`` and ``|X|^2``, a few samples at a
+    time (the per-sample loop over (T, m, 3) differences cost 0.9 ms a sample).
+    """
+    c0 = np.cos(threshold_rad)
+    WX = np.einsum("tmi,mi->tm", W, X)
+    XX = np.einsum("mi,mi->m", X, X)
+    T, S = t.shape[:2]
+    out = np.empty((T, S), np.int64)
+    chunk = max(1, 2_000_000 // max(T * len(X), 1))
+    for lo in range(0, S, chunk):
+        tt = t[:, lo : lo + chunk]  # (T, s, 3)
+        wd = WX[:, None, :] - tt @ np.swapaxes(W, 1, 2)  # (T, s, m)
+        dd = (tt.reshape(-1, 3) @ (-2.0 * X.T)).reshape(wd.shape)
+        dd += XX
+        dd += np.einsum("tsi,tsi->ts", tt, tt)[..., None]
+        dd = np.maximum(dd, 0.0)
+        if c0 >= 0:  # the squares, no root: both sides are >= 0
+            ok = (wd >= 0.0) & (wd * wd >= (c0 * c0) * dd) & (dd > 0)
+        else:
+            ok = (wd >= c0 * np.sqrt(dd)) & (dd > 0)
+        out[:, lo : lo + chunk] = ok.sum(-1)
+    return out
+
+
 def _angles(L: np.ndarray, X: np.ndarray, theta: float, t: np.ndarray) -> np.ndarray:
     """Angle between each ray ``Rz(theta) l_j`` and its point's direction ``X_j - t``, rad."""
     w = np.einsum("ij,nj->ni", rot_z_many(np.array(theta)), L)
@@ -201,11 +230,9 @@ def resect_known_gravity(
     A = P.sum(-3) + 1e-12 * np.eye(3)
     b = np.einsum("tsnij,snj->tsi", P, X[pairs])
     tc = np.linalg.solve(A, b[..., None])[..., 0]  # (T, S, 3)
-    # Scored on at most score_max correspondences; (T, m) per sample keeps memory small.
+    # Scored on at most score_max correspondences.
     sub = rng.choice(n, score_max, replace=False) if n > score_max else np.arange(n)
-    count = np.zeros((len(thetas), samples), np.int64)
-    for s in range(samples):
-        count[:, s] = _inliers(W[:, sub], X[sub], tc[:, s], threshold_rad).sum(-1)
+    count = _inlier_counts(W[:, sub], X[sub], tc, threshold_rad)
     best_per_theta = count.max(1)
     ti = int(np.argmax(best_per_theta))
     si = int(np.argmax(count[ti]))

@@ -73,7 +73,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 37
+_CODE_VERSION = 38
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -293,12 +293,14 @@ def run_refine(
                     )  # fmt: skip
                     results[j] = (c_id, r)
                     reg_notes.setdefault(c_id, []).extend(more)
-                    for c, n in contra.items():
+                    for c, (n, rz) in contra.items():
                         rejected[c] = (
                             f"rejected by the refinement: its {n} matches to points two or "
                             "more other cameras place agree with no yaw within 15 deg of its "
-                            "refined one, or as well with another (pipeline/stages/refine.py "
-                            "_reseat): its yaw is not supported by the images"
+                            "refined one, or as well with another, and best with a yaw "
+                            f"{np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.1f} deg from it "
+                            f"({rz.num_inliers} of them; pipeline/stages/refine.py _reseat): "
+                            "its yaw is not supported by the images"
                         )
     for c_id, r in results:
         members = comp_of == c_id
@@ -531,7 +533,7 @@ def _given_down(G: np.ndarray) -> np.ndarray:
 
 def _resect_left_out(
     store, mk, pts, num_kp, K, G, members, candidates, r, opts, ids=None, min_inliers=None,
-    min_other_views=0, check_window_rad=None, tried=None,
+    min_other_views=0, check_window_rad=None, tried=None, resect_options=None,
 ):  # fmt: skip
     """Cameras of ``candidates`` resected into the refined component ``r``.
 
@@ -547,6 +549,7 @@ def _resect_left_out(
     with a yaw in ``r`` are resected only within this many rad of it, with fewer RANSAC
     samples (a check of the pose: about 0.05 s a camera, against 2 s for a search).
     ``tried``: filled with the number of correspondences of each camera resected.
+    ``resect_options``: more keyword arguments of ``resect_known_gravity``.
     """
     need = opts.min_camera_observations if min_inliers is None else int(min_inliers)
     # The component's points are where its focal scale put them (refine.focal).
@@ -619,6 +622,7 @@ def _resect_left_out(
             seed=c,
             yaw_window=None if check_window_rad is None else (r.yaw_rad[c], check_window_rad),
             **fast,
+            **(resect_options or {}),
         )
         if rz is None:
             notes.append((
@@ -856,7 +860,8 @@ def _reseat(
     """``_reseat_once`` until nothing moves, up to ``refine.reseat_rounds`` times (a moved
     camera brings points that may show the next one its basin). Returns ``(r, notes,
     contradicted)``: the last check's cameras that no yaw near their own explains
-    (``_reseat_once``)."""
+    (``_reseat_once``) and whose correspondences place them elsewhere
+    (``_confirm_contradicted``), ``camera -> (correspondences, that pose)``."""
     notes: list[str] = []
     for _ in range(config.reseat_rounds):
         r2, more, contradicted = _reseat_once(
@@ -867,7 +872,57 @@ def _reseat(
         if r2 is r:
             break
         r = r2
-    return r, notes, contradicted
+    confirmed, more = _confirm_contradicted(
+        store, mk, pts, num_kp, K, G, members, r, _kept_self_calibration(opts, r, gsig),
+        config, ids, contradicted,
+    )  # fmt: skip
+    return r, notes + more, confirmed
+
+
+def _confirm_contradicted(
+    store, mk, pts, num_kp, K, G, members, r, opts, config, ids, contradicted
+):  # fmt: skip
+    """The cameras of ``contradicted`` whose correspondences agree on another yaw.
+
+    The check of ``_reseat_once`` resects within 15 deg of the refined yaw; a camera it
+    refuses is resected again over the full circle (``resect_known_gravity``, its
+    ambiguity test off). Where the best pose there has ``refine.register_min_inliers``
+    correspondences or more and lies outside the window, the images place the camera
+    elsewhere: returned, ``camera -> (correspondences, that pose)``. Where no pose
+    anywhere has that many, the correspondences are matches that agree with nothing (an
+    edge camera of configs/grid_10x10.yaml matched with all 99 others: 2-5 of 220-296
+    agreeing at best, its two-step yaw 0.005-0.12 deg off): no evidence against the yaw,
+    and the camera stays, with a note.
+    """
+    if not contradicted:
+        return {}, []
+    cand = np.zeros(len(members), bool)
+    cand[list(contradicted)] = True
+    _, full, _ = _resect_left_out(
+        store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,
+        config.register_min_inliers, min_other_views=2,
+        resect_options={"ambiguity_dchi2": -np.inf},
+    )  # fmt: skip
+    window = np.radians(15.0)
+    confirmed, notes = {}, []
+    for c, n in sorted(contradicted.items()):
+        rz = full.get(c)
+        if rz is not None and abs(wrap(rz.yaw_rad - r.yaw_rad[c])) > window:
+            confirmed[c] = (n, rz)
+        else:
+            notes.append(
+                f"{ids[c]}: its {n} matches to points two or more other cameras place agree "
+                "with no yaw within 15 deg of its refined one, nor with one pose anywhere "
+                f"(fewer than refine.register_min_inliers = {config.register_min_inliers} "
+                "at the best): no evidence against its yaw, kept"
+                if rz is None
+                else f"{ids[c]}: its {n} matches to points two or more other cameras place "
+                f"agree best with a yaw {np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.2f} "
+                f"deg from its refined one ({rz.num_inliers} of them; the best 10 deg or "
+                f"more from that: {rz.runner_up}, dchi2 {rz.ambiguity_dchi2:.3g}), within "
+                "the 15 deg checked: kept"
+            )
+    return confirmed, notes
 
 
 def _reseat_once(

@@ -302,14 +302,38 @@ def test_a_camera_in_a_wrong_basin_is_moved_to_its_resected_yaw():
     assert np.abs(err).max() < 0.05, err
 
 
-def test_a_camera_whose_matches_to_the_others_points_fit_no_yaw_is_contradicted():
+def test_a_camera_whose_matches_to_the_others_points_fit_no_yaw_is_kept_with_a_note():
     # Camera 4's tracks are right (its refined pose too), but the stored matches that tie
     # its keypoints to the points the others place are scrambled: no yaw near its own
-    # explains them, and it is returned with its number of correspondences.
+    # explains them, nor any other. Matches that agree with nothing are no evidence
+    # against the yaw (configs/grid_10x10.yaml matched all-pairs: edge cameras 0.005-0.12
+    # deg off were rejected so): it stays, and the note says why.
     r, _, matches = _refined_grid()
     rng = np.random.default_rng(3)
     bad = {k: np.column_stack([rng.permutation(m[:, 0]), m[:, 1]]) if "4" in k.split("-") else m
            for k, m in matches.items()}  # fmt: skip
     same, notes, contradicted = _reseat_grid(r, matches=bad)
-    assert same is r and notes == []
-    assert list(contradicted) == [4] and contradicted[4] >= 40, contradicted
+    assert same is r and contradicted == {}
+    assert len(notes) == 1 and notes[0].startswith("cam_4: its ") and "kept" in notes[0], notes
+    assert "nor with one pose anywhere" in notes[0], notes
+
+
+def test_a_camera_its_matches_place_elsewhere_is_contradicted():
+    # Camera 4's refined yaw 40 deg off (outside the 15 deg the check searches), its
+    # matches right: no yaw near its own explains them, and the full circle finds where
+    # they do put it, the true yaw. Returned with its correspondences and that pose.
+    r, yaw_true, _ = _refined_grid()
+    N = len(yaw_true)
+    turn = np.where(np.arange(N) == 4, np.radians(40.0), 0.0)
+    bad = dataclasses.replace(
+        r,
+        yaw_rad=r.yaw_rad + turn,
+        world_from_cam=np.einsum("nij,njk->nik", rot_z_many(turn), r.world_from_cam),
+    )
+    same, notes, contradicted = _reseat_grid(bad)
+    assert same is bad and notes == [], notes
+    assert list(contradicted) == [4], contradicted
+    n, rz = contradicted[4]
+    assert n >= 40 and rz.num_inliers >= 20
+    err = np.degrees(np.angle(np.exp(1j * (rz.yaw_rad - yaw_true[4]))))
+    assert abs(err) < 0.1, err

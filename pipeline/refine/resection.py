@@ -38,8 +38,12 @@ import numpy as np
 from pipeline.geometry.angles import wrap
 from pipeline.geometry.rotation import rot_z_many
 
-__all__ = ["Resection", "resect_known_gravity"]
+__all__ = ["AMBIGUITY_DCHI2", "Resection", "resect_known_gravity"]
 
+
+#: ``resect_known_gravity``'s default bar: a pose another yaw (10 deg or more away) explains
+#: the correspondences within this many noise variances of is ambiguous.
+AMBIGUITY_DCHI2 = 25.0
 
 @dataclass(frozen=True)
 class Resection:
@@ -166,7 +170,7 @@ def resect_known_gravity(
     yaw_step_deg: float = 1.0,
     samples: int = 96,
     ambiguity_separation_deg: float = 10.0,
-    ambiguity_dchi2: float = 25.0,
+    ambiguity_dchi2: float = AMBIGUITY_DCHI2,
     seed: int = 0,
     score_max: int = 1500,
     yaw_window: tuple[float, float] | None = None,

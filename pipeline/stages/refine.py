@@ -45,7 +45,7 @@ from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.edge_floor import edge_sigma_floor
 from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_component
-from pipeline.refine.resection import resect_known_gravity
+from pipeline.refine.resection import AMBIGUITY_DCHI2, resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks
 from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import finish_stage, load_features, stage_clock, worker_count
@@ -293,14 +293,19 @@ def run_refine(
                     )  # fmt: skip
                     results[j] = (c_id, r)
                     reg_notes.setdefault(c_id, []).extend(more)
-                    for c, (n, rz) in contra.items():
+                    for c, (n, rz, why) in contra.items():
+                        where = (
+                            f"best with a yaw {np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.1f}"
+                            f" deg from it ({rz.num_inliers} of them)"
+                            if why == "elsewhere"
+                            else f"with two yaws 10 deg or more apart alike ({rz.num_inliers} "
+                            f"and {rz.runner_up} of them, dchi2 {rz.ambiguity_dchi2:.3g})"
+                        )
                         rejected[c] = (
                             f"rejected by the refinement: its {n} matches to points two or "
                             "more other cameras place agree with no yaw within 15 deg of its "
-                            "refined one, or as well with another, and best with a yaw "
-                            f"{np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.1f} deg from it "
-                            f"({rz.num_inliers} of them; pipeline/stages/refine.py _reseat): "
-                            "its yaw is not supported by the images"
+                            f"refined one, or as well with another, and {where} (pipeline/"
+                            "stages/refine.py _reseat): its yaw is not supported by the images"
                         )
     for c_id, r in results:
         members = comp_of == c_id
@@ -860,8 +865,8 @@ def _reseat(
     """``_reseat_once`` until nothing moves, up to ``refine.reseat_rounds`` times (a moved
     camera brings points that may show the next one its basin). Returns ``(r, notes,
     contradicted)``: the last check's cameras that no yaw near their own explains
-    (``_reseat_once``) and whose correspondences place them elsewhere
-    (``_confirm_contradicted``), ``camera -> (correspondences, that pose)``."""
+    (``_reseat_once``) and whose correspondences place them elsewhere or cannot tell
+    (``_confirm_contradicted``), ``camera -> (correspondences, that pose, why)``."""
     notes: list[str] = []
     for _ in range(config.reseat_rounds):
         r2, more, contradicted = _reseat_once(
@@ -882,45 +887,54 @@ def _reseat(
 def _confirm_contradicted(
     store, mk, pts, num_kp, K, G, members, r, opts, config, ids, contradicted
 ):  # fmt: skip
-    """The cameras of ``contradicted`` whose correspondences agree on another yaw.
+    """The cameras of ``contradicted`` whose correspondences place them elsewhere, or
+    cannot tell where.
 
-    The check of ``_reseat_once`` resects within 15 deg of the refined yaw; a camera it
-    refuses is resected again over the full circle (``resect_known_gravity``, its
-    ambiguity test off). Where the best pose there has ``refine.register_min_inliers``
-    correspondences or more and lies outside the window, the images place the camera
-    elsewhere: returned, ``camera -> (correspondences, that pose)``. Where no pose
-    anywhere has that many, the correspondences are matches that agree with nothing (an
-    edge camera of configs/grid_10x10.yaml matched with all 99 others: 2-5 of 220-296
-    agreeing at best, its two-step yaw 0.005-0.12 deg off): no evidence against the yaw,
-    and the camera stays, with a note.
+    The check of ``_reseat_once`` resects within 15 deg of the refined yaw with 32 RANSAC
+    samples; a camera it refuses is resected again over the full circle
+    (``resect_known_gravity`` with its ambiguity test off, all samples). Returned,
+    ``camera -> (correspondences, that pose, why)``: ``"elsewhere"`` where the best pose
+    has ``refine.register_min_inliers`` agreeing and lies outside the window;
+    ``"ambiguous"`` where a yaw 10 deg or more from it explains them within
+    ``resection.AMBIGUITY_DCHI2`` noise variances with as many agreeing (the low-texture
+    ring's cam_26 at 0.5 deg gravity noise: 67 against 61, dchi2 -7.5, and 7 deg off under
+    more pairs). Kept, with a note: a camera no pose anywhere has that many agreeing for
+    (matches that agree with nothing: edge cameras of configs/grid_10x10.yaml matched with
+    all 99 others, 2-5 of 220-296 in the check, their two-step yaws 0.005-0.12 deg off),
+    and one whose unambiguous best lies inside the window (the check's samples missed it).
     """
     if not contradicted:
         return {}, []
     cand = np.zeros(len(members), bool)
     cand[list(contradicted)] = True
+    need = config.register_min_inliers
     _, full, _ = _resect_left_out(
-        store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,
-        config.register_min_inliers, min_other_views=2,
+        store, mk, pts, num_kp, K, G, members, cand, r, opts, ids, need, min_other_views=2,
         resect_options={"ambiguity_dchi2": -np.inf},
     )  # fmt: skip
     window = np.radians(15.0)
     confirmed, notes = {}, []
     for c, n in sorted(contradicted.items()):
         rz = full.get(c)
-        if rz is not None and abs(wrap(rz.yaw_rad - r.yaw_rad[c])) > window:
-            confirmed[c] = (n, rz)
-        else:
+        if rz is None:
             notes.append(
                 f"{ids[c]}: its {n} matches to points two or more other cameras place agree "
                 "with no yaw within 15 deg of its refined one, nor with one pose anywhere "
-                f"(fewer than refine.register_min_inliers = {config.register_min_inliers} "
-                "at the best): no evidence against its yaw, kept"
-                if rz is None
-                else f"{ids[c]}: its {n} matches to points two or more other cameras place "
-                f"agree best with a yaw {np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.2f} "
-                f"deg from its refined one ({rz.num_inliers} of them; the best 10 deg or "
-                f"more from that: {rz.runner_up}, dchi2 {rz.ambiguity_dchi2:.3g}), within "
-                "the 15 deg checked: kept"
+                f"(fewer than refine.register_min_inliers = {need} at the best): no "
+                "evidence against its yaw, kept"
+            )
+            continue
+        off = np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c]))
+        if abs(np.radians(off)) > window:
+            confirmed[c] = (n, rz, "elsewhere")
+        elif rz.ambiguity_dchi2 < AMBIGUITY_DCHI2 and rz.runner_up >= need:
+            confirmed[c] = (n, rz, "ambiguous")
+        else:
+            notes.append(
+                f"{ids[c]}: its {n} matches to points two or more other cameras place agree "
+                f"best with a yaw {off:+.2f} deg from its refined one ({rz.num_inliers} of "
+                f"them; the best 10 deg or more from that: {rz.runner_up}, dchi2 "
+                f"{rz.ambiguity_dchi2:.3g}), within the 15 deg checked: kept"
             )
     return confirmed, notes
 

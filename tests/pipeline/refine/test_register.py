@@ -3,8 +3,10 @@
 re-seating of cameras in a wrong basin (``_reseat``)."""
 
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from pipeline.config import RefineConfig
 from pipeline.geometry.rotation import rot_z_many
@@ -333,7 +335,34 @@ def test_a_camera_its_matches_place_elsewhere_is_contradicted():
     same, notes, contradicted = _reseat_grid(bad)
     assert same is bad and notes == [], notes
     assert list(contradicted) == [4], contradicted
-    n, rz = contradicted[4]
-    assert n >= 40 and rz.num_inliers >= 20
+    n, rz, why = contradicted[4]
+    assert why == "elsewhere" and n >= 40 and rz.num_inliers >= 20
     err = np.degrees(np.angle(np.exp(1j * (rz.yaw_rad - yaw_true[4]))))
     assert abs(err) < 0.1, err
+
+
+@pytest.mark.parametrize(
+    ("off_deg", "runner_up", "dchi2", "why"),
+    [
+        (40.0, 10, 100.0, "elsewhere"),  # placed outside the window
+        (1.3, 61, -7.5, "ambiguous"),  # another yaw alike, with as many agreeing
+        (1.3, 5, -7.5, None),  # the other yaw has too few agreeing to count
+        (0.1, 30, 80.0, None),  # unambiguous, inside: the check's samples missed it
+    ],
+)
+def test_the_full_circle_decides_a_refused_camera(monkeypatch, off_deg, runner_up, dchi2, why):
+    import pipeline.stages.refine as stage
+    from pipeline.refine.resection import Resection
+
+    N = 3
+    r = SimpleNamespace(yaw_rad=np.zeros(N))
+    rz = Resection(np.radians(off_deg), np.zeros(3), np.ones(70, bool), 70, runner_up, dchi2)
+    monkeypatch.setattr(stage, "_resect_left_out", lambda *a, **k: ([], {2: rz}, []))
+    confirmed, notes = stage._confirm_contradicted(
+        None, {}, None, None, None, None, np.ones(N, bool), r, RefineOptions(), RefineConfig(),
+        ["a", "b", "c"], {2: 120},
+    )  # fmt: skip
+    if why is None:
+        assert confirmed == {} and len(notes) == 1 and notes[0].endswith("kept"), notes
+    else:
+        assert notes == [] and confirmed == {2: (120, rz, why)}

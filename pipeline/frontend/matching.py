@@ -404,6 +404,22 @@ def bag_of_words(features: list[ImageFeatures | None], config: MatchingConfig) -
     return np.where(norm > 0, tfidf / np.where(norm > 0, norm, 1.0), 0.0)
 
 
+#: Version of ``select_pairs`` in the pair selection's store key.
+SELECTION_CODE_VERSION = 1
+
+
+def selection_settings(config: MatchingConfig) -> dict:
+    """The settings that decide ``select_pairs``' result (with the features): its store key."""
+    return {
+        "code": SELECTION_CODE_VERSION,
+        "all_pairs_max_cameras": config.all_pairs_max_cameras,
+        "retrieval_top_k": config.retrieval_top_k,
+        "vocabulary_size": config.vocabulary_size,
+        "vocabulary_sample": config.vocabulary_sample,
+        "vocabulary_seed": config.vocabulary_seed,
+    }
+
+
 def select_pairs(features: list[ImageFeatures | None], config: MatchingConfig) -> PairSelection:
     """Choose the image pairs to match (all pairs for small networks, else retrieval).
 

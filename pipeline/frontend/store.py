@@ -1,8 +1,9 @@
 """Embedded SQLite store of the front end's expensive results (issue 5, "Store and resumption").
 
-One file (``OUT/camnet.sqlite``) holds three tables: ``features`` (per image),
-``matches`` (per image pair) and ``two_view`` (per pair and geometry setting). Every
-row is keyed by a SHA-256 of what determines it:
+One file (``OUT/camnet.sqlite``) holds four tables: ``features`` (per image),
+``matches`` (per image pair), ``two_view`` (per pair and geometry setting) and
+``pair_selection`` (the matching stage's candidate pairs). Every row is keyed by a
+SHA-256 of what determines it:
 
 - features: the image file's content hash, the ``features`` config section
   (``pipeline.frontend.features.feature_settings``: all of it but the thread count) and
@@ -11,7 +12,10 @@ row is keyed by a SHA-256 of what determines it:
   (ratio, mutual check, matcher and the matching code's version; the other ``matching``
   settings choose or filter pairs and do not change a pair's matches);
 - two-view: the match key, both cameras' intrinsics, distortion, gravity and gravity
-  sigma, and the ``two_view`` config section.
+  sigma, and the ``two_view`` config section;
+- pair selection: every camera's feature key (None without features) and
+  ``pipeline.frontend.matching.selection_settings`` (the retrieval's vocabulary is
+  k-means on the images' descriptors: 1.7 s at 48 cameras, on every resumed run before).
 
 So a changed setting or a changed image misses the store and is recomputed, while an
 unchanged one is read back. Each ``put_*`` is one transaction: a run killed at any point
@@ -75,6 +79,13 @@ CREATE TABLE IF NOT EXISTS matches (
 CREATE TABLE IF NOT EXISTS two_view (
     key TEXT PRIMARY KEY,
     payload TEXT NOT NULL,
+    seconds REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS pair_selection (
+    key TEXT PRIMARY KEY,
+    method TEXT NOT NULL,
+    pairs BLOB NOT NULL,
+    similarity BLOB NOT NULL,
     seconds REAL NOT NULL
 );
 """
@@ -239,9 +250,12 @@ class Store:
         return row
 
     def count(self, table: str) -> int:
-        """Number of rows of ``table`` (``features``, ``matches`` or ``two_view``)."""
-        if table not in ("features", "matches", "two_view"):
-            raise ValueError(f"unknown table {table!r}; known: features, matches, two_view")
+        """Number of rows of ``table`` (``features``, ``matches``, ``two_view`` or
+        ``pair_selection``)."""
+        if table not in ("features", "matches", "two_view", "pair_selection"):
+            raise ValueError(
+                f"unknown table {table!r}; known: features, matches, two_view, pair_selection"
+            )
         return int(self._conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
 
     # -- features ---------------------------------------------------------------
@@ -325,3 +339,34 @@ class Store:
         if row is None:
             return None
         return self._decoded("two_view", key, lambda: _payload_dict(json.loads(row[0])))
+
+    # -- pair selection ---------------------------------------------------------
+
+    def put_pair_selection(
+        self, key: str, method: str, pairs: np.ndarray, similarity: np.ndarray, seconds: float
+    ) -> None:
+        """Store the matching stage's candidate pairs (``frontend.matching.select_pairs``)."""
+        self._put(
+            "INSERT OR REPLACE INTO pair_selection VALUES (?, ?, ?, ?, ?)",
+            (
+                key,
+                str(method),
+                _to_npy(np.asarray(pairs, np.int32).reshape(-1, 2)),
+                _to_npy(np.asarray(similarity, np.float64).reshape(-1)),
+                float(seconds),
+            ),
+        )
+
+    def get_pair_selection(self, key: str) -> tuple[str, np.ndarray, np.ndarray] | None:
+        """``(method, pairs (P, 2) int32, similarity (P,))`` stored under ``key``, or None."""
+        row = self._get("SELECT method, pairs, similarity FROM pair_selection WHERE key = ?", key)
+        if row is None:
+            return None
+
+        def decode():
+            pairs, sim = _matches_array(_from_npy(row[1])), _from_npy(row[2])
+            if sim.shape != (len(pairs),):
+                raise ValueError(f"{len(pairs)} pairs but {sim.shape} similarities")
+            return str(row[0]), pairs, sim
+
+        return self._decoded("pair_selection", key, decode)

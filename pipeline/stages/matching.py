@@ -10,7 +10,13 @@ import numpy as np
 from pipeline.config import MatchingConfig
 from pipeline.frontend.executor import Executor, LocalExecutor
 from pipeline.frontend.features import ImageFeatures
-from pipeline.frontend.matching import match_descriptors, match_settings, select_pairs
+from pipeline.frontend.matching import (
+    PairSelection,
+    match_descriptors,
+    match_settings,
+    select_pairs,
+    selection_settings,
+)
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.work_files import save_work_file
 from pipeline.stages.common import finish_stage, load_features, progress, stage_clock, worker_count
@@ -59,7 +65,22 @@ def run_matching(
         entries = features.cameras
         feats = load_features(features, store)
         ts = time.perf_counter()
-        sel = select_pairs(feats, mcfg)
+        sel_key = settings_key(
+            "pair_selection",
+            features=[
+                e.features_key if f is not None else None
+                for e, f in zip(entries, feats, strict=True)
+            ],
+            selection=selection_settings(mcfg),
+        )
+        stored = store.get_pair_selection(sel_key)
+        if stored is None:
+            sel = select_pairs(feats, mcfg)
+            store.put_pair_selection(
+                sel_key, sel.method, sel.pairs, sel.similarity, time.perf_counter() - ts
+            )
+        else:
+            sel = PairSelection(stored[1], stored[0], stored[2])
         select_s = time.perf_counter() - ts
         keys = [
             settings_key(
@@ -123,6 +144,7 @@ def run_matching(
             "computed": computed,
             "from_store": cached,
             "selection_s": round(select_s, 4),
+            "selection_from_store": stored is not None,
             "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
             "cpu_seconds_per_pair": float(np.mean(cpu_seconds)) if cpu_seconds else None,
             "decisions": [],

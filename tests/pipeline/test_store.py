@@ -301,3 +301,38 @@ def test_matcher_setting_is_in_the_matches_key_and_workers_are_not(tmp_path, roo
             )
     assert [p["num_matches"] for p in pairs] == counts
     assert sum(counts) > 100
+
+
+def test_pair_selection_round_trips(tmp_path):
+    pairs = np.array([[0, 2], [1, 3]], np.int32)
+    sim = np.array([0.25, np.nan])
+    with Store(tmp_path / "s.sqlite") as s:
+        s.put_pair_selection("p", "retrieval", pairs, sim, 0.5)
+        method, got, got_sim = s.get_pair_selection("p")
+        assert method == "retrieval" and got.dtype == np.int32
+        np.testing.assert_array_equal(got, pairs)
+        np.testing.assert_array_equal(got_sim, sim)  # nan where all-pairs has no similarity
+        assert s.get_pair_selection("nope") is None and s.count("pair_selection") == 1
+
+
+def test_a_resumed_matching_stage_reads_its_retrieval_from_the_store(tmp_path, room, monkeypatch):
+    from pipeline.config import MatchingConfig
+    from pipeline.frontend import matching as fm
+
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+    retrieval = CamnetConfig(matching=MatchingConfig(all_pairs_max_cameras=2, retrieval_top_k=2))
+    first = run_matching(wd, retrieval)
+    assert (first["pair_selection"], first["selection_from_store"]) == ("retrieval", False)
+    pairs = wd.load_json("pairs")["pairs"]
+
+    def no_vocabulary(*a, **k):
+        raise AssertionError("the vocabulary was built again")
+
+    monkeypatch.setattr(fm, "bag_of_words", no_vocabulary)
+    again = run_matching(wd, retrieval)
+    assert again["selection_from_store"] and again["computed"] == 0
+    assert wd.load_json("pairs")["pairs"] == pairs
+    # A retrieval setting is in the key: another top-k selects again.
+    with pytest.raises(AssertionError, match="vocabulary was built again"):
+        run_matching(wd, CamnetConfig(matching=MatchingConfig(all_pairs_max_cameras=2)))

@@ -343,7 +343,7 @@ class Store:
     # -- pair selection ---------------------------------------------------------
 
     def put_pair_selection(
-        self, key: str, method: str, pairs: np.ndarray, similarity: np.ndarray, seconds: float
+        self, key: str, pairs: np.ndarray, method: str, similarity: np.ndarray, seconds: float
     ) -> None:
         """Store the matching stage's candidate pairs (``frontend.matching.select_pairs``)."""
         self._put(
@@ -357,8 +357,9 @@ class Store:
             ),
         )
 
-    def get_pair_selection(self, key: str) -> tuple[str, np.ndarray, np.ndarray] | None:
-        """``(method, pairs (P, 2) int32, similarity (P,))`` stored under ``key``, or None."""
+    def get_pair_selection(self, key: str) -> tuple[np.ndarray, str, np.ndarray] | None:
+        """``(pairs (P, 2) int32, method, similarity (P,))`` stored under ``key`` (the
+        fields of ``frontend.matching.PairSelection``, in order), or None."""
         row = self._get("SELECT method, pairs, similarity FROM pair_selection WHERE key = ?", key)
         if row is None:
             return None
@@ -367,6 +368,6 @@ class Store:
             pairs, sim = _matches_array(_from_npy(row[1])), _from_npy(row[2])
             if sim.shape != (len(pairs),):
                 raise ValueError(f"{len(pairs)} pairs but {sim.shape} similarities")
-            return str(row[0]), pairs, sim
+            return pairs, str(row[0]), sim
 
         return self._decoded("pair_selection", key, decode)

@@ -90,7 +90,7 @@ def track_jackknife(
         Of the split of the tracks into groups (the result is reproducible).
     workers : int
         Threads re-solving groups at once (numpy releases the GIL in the large array
-        operations: 1.5x with 2 on configs/grid_5x5.yaml); the result does not depend on
+        operations: 1.3-1.5x with 2 on configs/grid_5x5.yaml); the result does not depend on
         it.
 
     Returns

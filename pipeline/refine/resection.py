@@ -45,6 +45,7 @@ __all__ = ["AMBIGUITY_DCHI2", "Resection", "resect_known_gravity"]
 #: the correspondences within this many noise variances of is ambiguous.
 AMBIGUITY_DCHI2 = 25.0
 
+
 @dataclass(frozen=True)
 class Resection:
     """A registered pose (``resect_known_gravity``).

@@ -106,9 +106,10 @@ class ReducedCameraSystem:
 
         ``S`` is symmetric (``V_j`` is). Up to ``dense_max`` rows and ``max_pairs`` pairs
         it is an ``ndarray`` (``solve`` and ``inverse_block`` take either) built by
-        ``_CameraPairs``: 2.7-4.8x faster than the sparse product on the shared real sets
-        and configs/grid_5x5.yaml, 1.3x faster than the dense product of all of ``B`` and
-        ``W`` that fountain-P11's long tracks used to take. Else one sparse product.
+        ``_CameraPairs``: 2.7-4.8x faster than the sparse product on squirrel36 and
+        configs/grid_5x5.yaml, 1.6x on the low-texture ring, 1.25x faster than the dense
+        product of all of ``B`` and ``W`` that fountain-P11's long tracks used to take.
+        Else one sparse product.
         """
         if self._pairs is None:
             dense = (

@@ -77,10 +77,10 @@ def run_matching(
         if stored is None:
             sel = select_pairs(feats, mcfg)
             store.put_pair_selection(
-                sel_key, sel.method, sel.pairs, sel.similarity, time.perf_counter() - ts
+                sel_key, sel.pairs, sel.method, sel.similarity, time.perf_counter() - ts
             )
         else:
-            sel = PairSelection(stored[1], stored[0], stored[2])
+            sel = PairSelection(*stored)
         select_s = time.perf_counter() - ts
         keys = [
             settings_key(

@@ -74,6 +74,8 @@ logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
 _CODE_VERSION = 38
+#: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
+_CHECK_WINDOW_RAD = float(np.radians(15.0))
 
 
 def refine_options(config: RefineConfig) -> RefineOptions:
@@ -912,7 +914,6 @@ def _confirm_contradicted(
         store, mk, pts, num_kp, K, G, members, cand, r, opts, ids, need, min_other_views=2,
         resect_options={"ambiguity_dchi2": -np.inf},
     )  # fmt: skip
-    window = np.radians(15.0)
     confirmed, notes = {}, []
     for c, n in sorted(contradicted.items()):
         rz = full.get(c)
@@ -924,17 +925,18 @@ def _confirm_contradicted(
                 "evidence against its yaw, kept"
             )
             continue
-        off = np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c]))
-        if abs(np.radians(off)) > window:
+        off = wrap(rz.yaw_rad - r.yaw_rad[c])
+        if abs(off) > _CHECK_WINDOW_RAD:
             confirmed[c] = (n, rz, "elsewhere")
         elif rz.ambiguity_dchi2 < AMBIGUITY_DCHI2 and rz.runner_up >= need:
             confirmed[c] = (n, rz, "ambiguous")
         else:
             notes.append(
                 f"{ids[c]}: its {n} matches to points two or more other cameras place agree "
-                f"best with a yaw {off:+.2f} deg from its refined one ({rz.num_inliers} of "
-                f"them; the best 10 deg or more from that: {rz.runner_up}, dchi2 "
-                f"{rz.ambiguity_dchi2:.3g}), within the 15 deg checked: kept"
+                f"best with a yaw {np.degrees(off):+.2f} deg from its refined one "
+                f"({rz.num_inliers} of them; the best 10 deg or more from that: "
+                f"{rz.runner_up}, dchi2 {rz.ambiguity_dchi2:.3g}), within the 15 deg "
+                "checked: kept"
             )
     return confirmed, notes
 
@@ -969,7 +971,7 @@ def _reseat_once(
     tried: dict[int, int] = {}
     _, res, _ = _resect_left_out(
         store, mk, pts, num_kp, K, G, members, cand, r, opts, ids,
-        config.register_min_inliers, min_other_views=2, check_window_rad=np.radians(15.0),
+        config.register_min_inliers, min_other_views=2, check_window_rad=_CHECK_WINDOW_RAD,
         tried=tried,
     )  # fmt: skip
     # Many correspondences, and no yaw near the refined one that they agree on, or another

@@ -307,8 +307,8 @@ def test_pair_selection_round_trips(tmp_path):
     pairs = np.array([[0, 2], [1, 3]], np.int32)
     sim = np.array([0.25, np.nan])
     with Store(tmp_path / "s.sqlite") as s:
-        s.put_pair_selection("p", "retrieval", pairs, sim, 0.5)
-        method, got, got_sim = s.get_pair_selection("p")
+        s.put_pair_selection("p", pairs, "retrieval", sim, 0.5)
+        got, method, got_sim = s.get_pair_selection("p")
         assert method == "retrieval" and got.dtype == np.int32
         np.testing.assert_array_equal(got, pairs)
         np.testing.assert_array_equal(got_sim, sim)  # nan where all-pairs has no similarity

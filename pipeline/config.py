@@ -338,6 +338,14 @@ class MatchingConfig(_CheckedSection):
     vocabulary_sample: int = ranged(40000, ge=1)
     # Retrieval: seed of the vocabulary's sampling and k-means initialisation.
     vocabulary_seed: int = ranged(0, ge=0)
+    # Retrieval: rounds of pair expansion (pipeline/frontend/pair_expansion.py) after the
+    # first matching, each proposing pairs from the pairs the prefilter passed. 0: off.
+    expansion_rounds: int = ranged(4, ge=0)
+    # Expansion: a camera with fewer overlapping partners is paired with their partners.
+    expansion_min_partners: int = ranged(4, ge=0)
+    # Expansion: a camera outside the largest overlapping piece is paired with this many
+    # of its most similar cameras in the other pieces.
+    expansion_bridge_top_k: int = ranged(5, ge=0)
     # Pairs with fewer matches are not sent to two-view geometry (dropped, reason recorded).
     min_matches: int = ranged(20, ge=0)
     # Prefilter before two-view geometry: a fundamental matrix by OpenCV's USAC/MAGSAC on

@@ -119,11 +119,16 @@ class PairSelection:
         ``"all-pairs"`` or ``"retrieval"`` (bag of words, top-k per image).
     similarity : (P,) float64
         Cosine similarity of the pair's word histograms (``nan`` for all-pairs).
+    image_similarity : (N, N) float64 or None
+        Retrieval: the cosine similarity of every two images (0 for an image without
+        features), from which ``pipeline.frontend.pair_expansion`` ranks bridges; None
+        for all-pairs.
     """
 
     pairs: np.ndarray
     method: str
     similarity: np.ndarray
+    image_similarity: np.ndarray | None = None
 
 
 def match_settings(config: MatchingConfig) -> dict:
@@ -405,7 +410,8 @@ def bag_of_words(features: list[ImageFeatures | None], config: MatchingConfig) -
 
 
 #: Version of ``select_pairs`` in the pair selection's store key.
-SELECTION_CODE_VERSION = 1
+#: 2: the retrieval's (N, N) image similarity stored with the pairs.
+SELECTION_CODE_VERSION = 2
 
 
 def selection_settings(config: MatchingConfig) -> dict:
@@ -448,8 +454,8 @@ def select_pairs(features: list[ImageFeatures | None], config: MatchingConfig) -
         pairs = np.stack([usable[ia], usable[ib]], axis=1).astype(np.int32).reshape(-1, 2)
         return PairSelection(pairs, "all-pairs", np.full(len(pairs), np.nan))
     hist = bag_of_words(features, config)
-    sub = hist[usable]
-    sim = sub @ sub.T
+    image_sim = hist @ hist.T
+    sim = image_sim[np.ix_(usable, usable)]
     np.fill_diagonal(sim, -np.inf)
     k = min(config.retrieval_top_k, len(usable) - 1)
     top = np.argpartition(-sim, kth=k - 1, axis=1)[:, :k]
@@ -459,4 +465,6 @@ def select_pairs(features: list[ImageFeatures | None], config: MatchingConfig) -
     uniq = np.unique(np.stack([lo, hi], axis=1), axis=0)
     pairs = np.stack([usable[uniq[:, 0]], usable[uniq[:, 1]]], axis=1).astype(np.int32)
     logger.debug("retrieval: %d candidate pairs of %d images", len(pairs), len(usable))
-    return PairSelection(pairs, "retrieval", sim[uniq[:, 0], uniq[:, 1]].astype(np.float64))
+    return PairSelection(
+        pairs, "retrieval", sim[uniq[:, 0], uniq[:, 1]].astype(np.float64), image_sim
+    )

@@ -35,6 +35,11 @@ under version 1 and are never read by the new keys, so their images' features ar
 recomputed (with sizes) on the next run; a row without sizes under a current key
 (written by an older program into a newer store) is a miss too, recomputed, never read
 with unknown sizes.
+
+The retrieval's image similarity (column ``image_similarity`` of ``pair_selection``, the
+(N, N) matrix the matching stage's pair expansion ranks bridges by) came with
+``SELECTION_CODE_VERSION`` 2 and is added the same way; older rows, under version 1,
+are never read.
 """
 
 from __future__ import annotations
@@ -86,7 +91,8 @@ CREATE TABLE IF NOT EXISTS pair_selection (
     method TEXT NOT NULL,
     pairs BLOB NOT NULL,
     similarity BLOB NOT NULL,
-    seconds REAL NOT NULL
+    seconds REAL NOT NULL,
+    image_similarity BLOB
 );
 """
 
@@ -178,7 +184,7 @@ class Store:
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=NORMAL")
             self._conn.executescript(_SCHEMA)
-            self._add_sizes_column()
+            self._add_new_columns()
             check = self._conn.execute("PRAGMA quick_check").fetchone()[0]
         except sqlite3.DatabaseError as exc:
             raise InputError(
@@ -192,11 +198,12 @@ class Store:
         self.hits = 0
         self.misses = 0
 
-    def _add_sizes_column(self) -> None:
-        """Give a store written before the keypoint sizes their column (module docstring)."""
-        cols = [r[1] for r in self._conn.execute("PRAGMA table_info(features)")]
-        if "sizes" not in cols:
-            self._conn.execute("ALTER TABLE features ADD COLUMN sizes BLOB")
+    def _add_new_columns(self) -> None:
+        """Give a store written before a column was added that column (module docstring)."""
+        for table, column in (("features", "sizes"), ("pair_selection", "image_similarity")):
+            cols = [r[1] for r in self._conn.execute(f"PRAGMA table_info({table})")]
+            if column not in cols:
+                self._conn.execute(f"ALTER TABLE {table} ADD COLUMN {column} BLOB")
 
     # -- lifecycle --------------------------------------------------------------
 
@@ -343,24 +350,41 @@ class Store:
     # -- pair selection ---------------------------------------------------------
 
     def put_pair_selection(
-        self, key: str, pairs: np.ndarray, method: str, similarity: np.ndarray, seconds: float
+        self,
+        key: str,
+        pairs: np.ndarray,
+        method: str,
+        similarity: np.ndarray,
+        seconds: float,
+        image_similarity: np.ndarray | None = None,
     ) -> None:
         """Store the matching stage's candidate pairs (``frontend.matching.select_pairs``)."""
         self._put(
-            "INSERT OR REPLACE INTO pair_selection VALUES (?, ?, ?, ?, ?)",
+            "INSERT OR REPLACE INTO pair_selection "
+            "(key, method, pairs, similarity, seconds, image_similarity) "
+            "VALUES (?, ?, ?, ?, ?, ?)",
             (
                 key,
                 str(method),
                 _to_npy(np.asarray(pairs, np.int32).reshape(-1, 2)),
                 _to_npy(np.asarray(similarity, np.float64).reshape(-1)),
                 float(seconds),
+                None
+                if image_similarity is None
+                else _to_npy(np.asarray(image_similarity, np.float64)),
             ),
         )
 
-    def get_pair_selection(self, key: str) -> tuple[np.ndarray, str, np.ndarray] | None:
-        """``(pairs (P, 2) int32, method, similarity (P,))`` stored under ``key`` (the
-        fields of ``frontend.matching.PairSelection``, in order), or None."""
-        row = self._get("SELECT method, pairs, similarity FROM pair_selection WHERE key = ?", key)
+    def get_pair_selection(
+        self, key: str
+    ) -> tuple[np.ndarray, str, np.ndarray, np.ndarray | None] | None:
+        """``(pairs (P, 2) int32, method, similarity (P,), image_similarity (N, N) or None)``
+        stored under ``key`` (the fields of ``frontend.matching.PairSelection``, in order),
+        or None."""
+        row = self._get(
+            "SELECT method, pairs, similarity, image_similarity FROM pair_selection WHERE key = ?",
+            key,
+        )
         if row is None:
             return None
 
@@ -368,6 +392,9 @@ class Store:
             pairs, sim = _matches_array(_from_npy(row[1])), _from_npy(row[2])
             if sim.shape != (len(pairs),):
                 raise ValueError(f"{len(pairs)} pairs but {sim.shape} similarities")
-            return pairs, str(row[0]), sim
+            image_sim = None if row[3] is None else _from_npy(row[3])
+            if image_sim is not None and (image_sim.ndim != 2 or len(set(image_sim.shape)) != 1):
+                raise ValueError(f"image similarity of shape {image_sim.shape}, not (N, N)")
+            return pairs, str(row[0]), sim, image_sim
 
         return self._decoded("pair_selection", key, decode)

@@ -99,6 +99,8 @@ class MatchedPair:
     num_matches: int
     matches_key: str
     similarity: float | None = None
+    #: 0: from the pair selection; r > 0: from round r of the pair expansion.
+    selection_round: int = 0
 
 
 @dataclass(frozen=True)

@@ -185,7 +185,14 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
     with clock("features"):
         features = run_features(wd, config.features, cam_set, executor=executor)
     with clock("matching"):
-        pairs = run_matching(wd, config.matching, features, executor=executor)
+        pairs = run_matching(
+            wd,
+            config.matching,
+            features,
+            cam_set,
+            min_inliers=config.verify.min_inliers,
+            executor=executor,
+        )
     with clock("two_view"):
         two_view = run_two_view(
             wd,
@@ -250,7 +257,13 @@ def run_stage(workdir: WorkDir, stage: str, config: CamnetConfig):
     if stage == "features":
         return run_features(workdir, config.features, cam_set)
     if stage == "matching":
-        return run_matching(workdir, config.matching, rec("features"))
+        return run_matching(
+            workdir,
+            config.matching,
+            rec("features"),
+            cam_set,
+            min_inliers=config.verify.min_inliers,
+        )
     if stage == "two_view":
         return run_two_view(
             workdir,

@@ -13,8 +13,6 @@ from pipeline.frontend.executor import Executor, LocalExecutor
 from pipeline.frontend.features import (
     undistort_points,
 )
-from pipeline.frontend.gravity_prefilter import gravity_prefilter_inliers
-from pipeline.frontend.prefilter import prefilter_inliers
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
@@ -25,6 +23,7 @@ from pipeline.stages.common import (
     stage_clock,
     worker_count,
 )
+from pipeline.stages.pair_prefilter import prefilter_key, prefilter_row
 from pipeline.stages.records import FeaturesOutput, PairGeometry, PairsOutput, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
 from pipeline.two_view.cheirality import cheirality_ratio
@@ -99,61 +98,6 @@ def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> di
         out["yaw_profile_step_rad"] = float(prof.offsets_rad[1] - prof.offsets_rad[0])
         out["yaw_profile_dchi2"] = [round(float(v), 3) for v in prof.dchi2]
     return out
-
-
-def _prefilter_key(match_key: str, cam_v, cam_u, mcfg, min_inliers: int) -> str:
-    return settings_key(
-        "prefilter",
-        matches=match_key,
-        K_v=cam_v.K,
-        K_u=cam_u.K,
-        dist_v=list(cam_v.distortion),
-        dist_u=list(cam_u.distortion),
-        threshold_px=mcfg.prefilter_threshold_px,
-        confidence=mcfg.prefilter_confidence,
-        max_iterations=mcfg.prefilter_max_iterations,
-        **_gravity_key(cam_v, cam_u, mcfg, min_inliers),
-    )
-
-
-def _use_gravity_prefilter(cam_v, cam_u, mcfg) -> bool:
-    sigma = float(np.hypot(cam_v.gravity_sigma_rad, cam_u.gravity_sigma_rad))
-    return mcfg.prefilter_model == "gravity" and sigma <= np.radians(
-        mcfg.prefilter_gravity_max_sigma_deg
-    )
-
-
-def _gravity_key(cam_v, cam_u, mcfg, min_inliers: int) -> dict:
-    # The fundamental-matrix prefilter keeps its old key (stores stay valid).
-    if not _use_gravity_prefilter(cam_v, cam_u, mcfg):
-        return {}
-    return dict(
-        model="gravity",
-        min_inliers=min_inliers,
-        G_v=cam_v.R_level_from_cam,
-        G_u=cam_u.R_level_from_cam,
-        sigma_v=cam_v.gravity_sigma_rad,
-        sigma_u=cam_u.gravity_sigma_rad,
-    )
-
-
-def _prefilter(pv, pu, cv, cu, mcfg, min_inliers: int) -> tuple[int, str]:
-    """Inliers of the pair's prefilter and the name of its model."""
-    if not _use_gravity_prefilter(cv, cu, mcfg):
-        return prefilter_inliers(pv, pu, mcfg), "fundamental-matrix"
-    sigma = float(np.hypot(cv.gravity_sigma_rad, cu.gravity_sigma_rad))
-    n = gravity_prefilter_inliers(
-        pv,
-        pu,
-        cv.K,
-        cu.K,
-        cv.R_level_from_cam,
-        cu.R_level_from_cam,
-        mcfg,
-        gravity_sigma_rad=sigma,
-        min_inliers=min_inliers,
-    )
-    return n, "upright 3-point"
 
 
 def _option_warnings(config: TwoViewConfig, cams: CameraSet) -> list[str]:
@@ -250,12 +194,12 @@ def run_two_view(
                 return m, pts(a)[m[:, 0]], pts(b)[m[:, 1]]
 
             if mcfg.prefilter_threshold_px > 0:
-                pkey = _prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
+                pkey = prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
                 pre = store.get_two_view(pkey)
                 if pre is None:
                     _, pv, pu = matched()
                     ts = time.perf_counter()
-                    pre = _prefilter_row(pv, pu, cv, cu, mcfg, min_inliers)
+                    pre = prefilter_row(pv, pu, cv, cu, mcfg, min_inliers)
                     store.put_two_view(pkey, pre, time.perf_counter() - ts)
                     prefilter_computed += 1
                 rec["prefilter_inliers"] = pre["inliers"]
@@ -326,14 +270,6 @@ def run_two_view(
     return output
 
 
-def _prefilter_row(
-    pv: np.ndarray, pu: np.ndarray, cv, cu, mcfg: MatchingConfig, min_inliers: int
-) -> dict:
-    """The stored prefilter result of one pair: its inliers and the model that counted them."""
-    n, model = _prefilter(pv, pu, cv, cu, mcfg, min_inliers)
-    return {"inliers": n, "model": model}
-
-
 def _two_view_row(pv, pu, cv, cu, config: TwoViewConfig, num_matches: int) -> dict:
     """The stored two-view result of one pair (``estimate_relative_yaw``), timed."""
     from pipeline.two_view.route import estimate_relative_yaw
@@ -363,7 +299,7 @@ def _pair_task(pv, pu, cv, cu, config, mcfg, min_inliers: int, need_prefilter: b
     pre = pre_s = None
     if need_prefilter:
         ts = time.perf_counter()
-        pre = _prefilter_row(pv, pu, cv, cu, mcfg, min_inliers)
+        pre = prefilter_row(pv, pu, cv, cu, mcfg, min_inliers)
         pre_s = time.perf_counter() - ts
         if pre["inliers"] < min_inliers:
             return pre, pre_s, None
@@ -382,7 +318,7 @@ def _missing(store, cams, pairs, config, mcfg, min_inliers):
         cv, cu = cams.cameras[p.a], cams.cameras[p.b]
         pkey = pre = None
         if mcfg.prefilter_threshold_px > 0:
-            pkey = _prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
+            pkey = prefilter_key(p.matches_key, cv, cu, mcfg, min_inliers)
             pre = store.get_two_view(pkey)
             if pre is not None and pre["inliers"] < min_inliers:
                 continue

@@ -306,13 +306,34 @@ def test_matcher_setting_is_in_the_matches_key_and_workers_are_not(tmp_path, roo
 def test_pair_selection_round_trips(tmp_path):
     pairs = np.array([[0, 2], [1, 3]], np.int32)
     sim = np.array([0.25, np.nan])
+    image_sim = np.arange(16.0).reshape(4, 4)
     with Store(tmp_path / "s.sqlite") as s:
-        s.put_pair_selection("p", pairs, "retrieval", sim, 0.5)
-        got, method, got_sim = s.get_pair_selection("p")
+        s.put_pair_selection("p", pairs, "retrieval", sim, 0.5, image_sim)
+        got, method, got_sim, got_image = s.get_pair_selection("p")
         assert method == "retrieval" and got.dtype == np.int32
         np.testing.assert_array_equal(got, pairs)
         np.testing.assert_array_equal(got_sim, sim)  # nan where all-pairs has no similarity
-        assert s.get_pair_selection("nope") is None and s.count("pair_selection") == 1
+        np.testing.assert_array_equal(got_image, image_sim)
+        s.put_pair_selection("q", pairs, "all-pairs", sim, 0.5)
+        assert s.get_pair_selection("q")[3] is None
+        assert s.get_pair_selection("nope") is None and s.count("pair_selection") == 2
+
+
+def test_a_store_from_before_the_image_similarity_gains_its_column(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(path)
+    conn.execute(
+        "CREATE TABLE pair_selection (key TEXT PRIMARY KEY, method TEXT NOT NULL, "
+        "pairs BLOB NOT NULL, similarity BLOB NOT NULL, seconds REAL NOT NULL)"
+    )
+    conn.commit()
+    conn.close()
+    pairs = np.array([[0, 1]], np.int32)
+    with Store(path) as s:
+        s.put_pair_selection("p", pairs, "retrieval", np.array([0.5]), 0.1, np.eye(2))
+        np.testing.assert_array_equal(s.get_pair_selection("p")[3], np.eye(2))
 
 
 def test_a_resumed_matching_stage_reads_its_retrieval_from_the_store(tmp_path, room, monkeypatch):
@@ -336,3 +357,43 @@ def test_a_resumed_matching_stage_reads_its_retrieval_from_the_store(tmp_path, r
     # A retrieval setting is in the key: another top-k selects again.
     with pytest.raises(AssertionError, match="vocabulary was built again"):
         run_matching(wd, CamnetConfig(matching=MatchingConfig(all_pairs_max_cameras=2)))
+
+
+def test_the_pair_expansion_adds_the_overlaps_retrieval_missed(tmp_path, room):
+    """Top-1 retrieval on the 5-view room finds the chain of neighbours; the expansion
+    adds the second neighbours (which overlap) and then the third (which do not, so the
+    rounds end), and the two-view stage reads the prefilter rows the expansion stored."""
+    from pipeline.config import MatchingConfig
+
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+
+    def config(rounds):
+        return CamnetConfig(
+            matching=MatchingConfig(
+                all_pairs_max_cameras=2, retrieval_top_k=1, expansion_rounds=rounds
+            )
+        )
+
+    off = run_matching(wd, config(0))
+    chain = [(p["a"], p["b"]) for p in wd.load_json("pairs")["pairs"]]
+    assert off["expansion"] == [] and chain == [(0, 1), (1, 2), (2, 3), (3, 4)]
+    on = run_matching(wd, config(4))
+    pairs = wd.load_json("pairs")["pairs"]
+    rounds = {(p["a"], p["b"]): p["selection_round"] for p in pairs}
+    assert rounds == {
+        **dict.fromkeys(chain, 0),
+        (0, 2): 1,
+        (1, 3): 1,
+        (2, 4): 1,
+        (0, 3): 2,
+        (1, 4): 2,
+    }
+    assert [r["new_pairs"] for r in on["expansion"]] == [3, 2, 0]
+    assert (on["num_pairs_selected"], on["num_pairs"], on["from_store"]) == (4, 9, 4)
+    run_stage(wd, "two_view", config(4))
+    two_view = wd.load_stage_report("two_view")
+    assert two_view["prefilter_computed"] == 0 and two_view["num_pairs_ok"] >= 6
+    # A resumed run repeats the rounds from the store: nothing is matched again.
+    again = run_matching(wd, config(4))
+    assert again["computed"] == 0 and wd.load_json("pairs")["pairs"] == pairs

@@ -291,10 +291,13 @@ def _two_view_row(pv, pu, cv, cu, config: TwoViewConfig, num_matches: int) -> di
     return payload
 
 
-def _pair_task(pv, pu, cv, cu, config, mcfg, min_inliers: int, need_prefilter: bool):
+def _pair_task(
+    pv, pu, cv, cu, config, mcfg, min_inliers: int, need_prefilter: bool, need_two_view: bool
+):
     """One pair's missing rows (a task): ``(prefilter row or None, its s, two-view row or None)``.
 
-    The two-view row is left out when the prefilter (computed here) drops the pair.
+    The two-view row is left out when it is stored or the prefilter (computed here) drops
+    the pair.
     """
     pre = pre_s = None
     if need_prefilter:
@@ -303,14 +306,15 @@ def _pair_task(pv, pu, cv, cu, config, mcfg, min_inliers: int, need_prefilter: b
         pre_s = time.perf_counter() - ts
         if pre["inliers"] < min_inliers:
             return pre, pre_s, None
+    if not need_two_view:
+        return pre, pre_s, None
     return pre, pre_s, _two_view_row(pv, pu, cv, cu, config, len(pv))
 
 
 def _missing(store, cams, pairs, config, mcfg, min_inliers):
-    """``(pair, prefilter key or None, two-view key)`` of each pair with a row to compute.
-
-    The prefilter key is given where the prefilter row is missing (it is computed first);
-    pairs the stored prefilter drops, or whose two-view row is stored, are left out.
+    """``(pair, prefilter key or None, two-view key or None)`` of each pair with a row to
+    compute: a key is given where that row is missing (the prefilter is computed first).
+    Pairs the stored prefilter drops, or with both rows stored, are left out.
     """
     for p in pairs.pairs:
         if p.num_matches < mcfg.min_matches:
@@ -324,9 +328,9 @@ def _missing(store, cams, pairs, config, mcfg, min_inliers):
                 continue
         key = _two_view_key(p.matches_key, cv, cu, config)
         need_pre = pkey is not None and pre is None
-        if not need_pre and store.get_two_view(key) is not None:
-            continue
-        yield p, (pkey if need_pre else None), key
+        need_two_view = store.get_two_view(key) is None
+        if need_pre or need_two_view:
+            yield p, (pkey if need_pre else None), (key if need_two_view else None)
 
 
 def _compute_missing(executor, store, pts, cams, todo, config, mcfg, min_inliers) -> dict:
@@ -348,7 +352,7 @@ def _compute_missing(executor, store, pts, cams, todo, config, mcfg, min_inliers
             jobs.append((pkey, key))
             pv, pu = pts(p.a)[m[:, 0]], pts(p.b)[m[:, 1]]
             cv, cu = cams.cameras[p.a], cams.cameras[p.b]
-            yield pv, pu, cv, cu, config, mcfg, min_inliers, pkey is not None
+            yield pv, pu, cv, cu, config, mcfg, min_inliers, pkey is not None, key is not None
 
     for j, (pre, pre_s, payload) in executor.map_unordered(_pair_task, tasks()):
         pkey, key = jobs[j]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sqlite3
@@ -397,3 +398,22 @@ def test_the_pair_expansion_adds_the_overlaps_retrieval_missed(tmp_path, room):
     # A resumed run repeats the rounds from the store: nothing is matched again.
     again = run_matching(wd, config(4))
     assert again["computed"] == 0 and wd.load_json("pairs")["pairs"] == pairs
+
+
+def test_a_lost_prefilter_row_does_not_recompute_the_stored_two_view_row(tmp_path, room):
+    wd = _workdir(tmp_path, room)
+    run_features(wd, CamnetConfig())
+    run_matching(wd, CamnetConfig())
+    run_stage(wd, "two_view", CamnetConfig())
+    first = wd.load_stage_report("two_view")
+    assert first["computed"] > 0
+    con = sqlite3.connect(wd.store_path)
+    rows = [(k, json.loads(p)) for k, p in con.execute("SELECT key, payload FROM two_view")]
+    prefilter = [k for k, p in rows if "route" not in p]
+    con.executemany("DELETE FROM two_view WHERE key = ?", [(k,) for k in prefilter])
+    con.commit()
+    con.close()
+    run_stage(wd, "two_view", CamnetConfig())
+    again = wd.load_stage_report("two_view")
+    assert again["prefilter_computed"] == len(prefilter) > 0
+    assert (again["computed"], again["from_store"]) == (0, first["computed"])

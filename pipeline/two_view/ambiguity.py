@@ -30,9 +30,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from pipeline.geometry.rotation import rot_z_many
 from pipeline.two_view.epipolar import normalized_from_pixel
 
 __all__ = ["YawProfile", "yaw_profile"]
@@ -58,60 +58,142 @@ class YawProfile:
     sigma_px: float
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    """``[t]_x`` of each row of ``t`` (B, 3) -> (B, 3, 3)."""
-    S = np.zeros(t.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -t[..., 2], t[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = t[..., 2], -t[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -t[..., 1], t[..., 0]
-    return S
+@numba.njit(cache=True, nogil=True)
+def _sampson2_one(t, w, a, b_u, P2, Q2, r2, den):  # pragma: no cover - compiled
+    """Squared pixel Sampson errors ``r2`` (n,) and denominators ``den`` of the upright model
+    at one yaw and translation ``t`` (3,).
 
-
-def _sampson2(t, w, a, b_u, P2, Q2):
-    """Squared pixel Sampson errors (B, n) of the upright model at B yaws, translations t.
-
-    ``t`` (B, 3), ``w, a`` (B, n, 3), ``b_u`` (n, 3), ``P2`` (2, 3), ``Q2`` (B, 2, 3).
-    Numerator ``b_u^T [t]_x a = t . w``; denominator the first two rows of
-    ``F x_v = P (t x a)`` and ``F^T x_u = Q (b_u x t)``, as rows ``-a [t]_x P^T`` and
-    ``b_u [t]_x Q^T`` (a 3 x 2 product per yaw instead of n cross products).
+    ``w, a`` (n, 3) at that yaw, ``b_u`` (n, 3), ``P2`` (2, 3), ``Q2`` (2, 3). Numerator
+    ``b_u^T [t]_x a = t . w``; denominator the first two rows of ``F x_v = P (t x a)`` and
+    ``F^T x_u = Q (b_u x t)``: ``-a [t]_x P^T`` and ``b_u [t]_x Q^T``, each a 3 x 2 product
+    formed once.
     """
-    num = (w @ t[:, :, None])[..., 0]
-    S = _skew(t)
-    fx = a @ -(S @ P2.T)
-    fu = b_u @ (S @ Q2.transpose(0, 2, 1))
-    den = (fx * fx).sum(-1) + (fu * fu).sum(-1)
-    return num**2 / np.maximum(den, 1e-300), den
+    S = np.zeros((3, 3))
+    S[0, 1], S[0, 2] = -t[2], t[1]
+    S[1, 0], S[1, 2] = t[2], -t[0]
+    S[2, 0], S[2, 1] = -t[1], t[0]
+    X = -(S @ P2.T)  # (3, 2)
+    Y = S @ Q2.T
+    for i in range(w.shape[0]):
+        num = w[i, 0] * t[0] + w[i, 1] * t[1] + w[i, 2] * t[2]
+        d = 0.0
+        for k in range(2):
+            fx = a[i, 0] * X[0, k] + a[i, 1] * X[1, k] + a[i, 2] * X[2, k]
+            fu = b_u[i, 0] * Y[0, k] + b_u[i, 1] * Y[1, k] + b_u[i, 2] * Y[2, k]
+            d += fx * fx + fu * fu
+        den[i] = d
+        r2[i] = num * num / max(d, 1e-300)
 
 
-def _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations):
-    """IRLS on (A1) at B yaws at once from the starts t0 (B, 3): (t (B, 3), r2 (B, n)).
+@numba.njit(cache=True, nogil=True)
+def _truncated(r2, thr2):  # pragma: no cover - compiled
+    c = 0.0
+    for v in r2:
+        c += min(v, thr2)
+    return c
 
-    Each yaw stops at its first step that does not lower its cost, or with fewer than
-    3 inliers, and keeps its best (the same as one yaw at a time).
+
+@numba.njit(cache=True, nogil=True)
+def _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations):  # pragma: no cover - compiled
+    """IRLS on (A1) at one yaw from the start ``t0`` (3,): ``(t (3,), r2 (n,))``.
+
+    Stops at the first step that does not lower the cost, or with fewer than 3 inliers,
+    and keeps the best.
     """
-    t = t0 / np.linalg.norm(t0, axis=1, keepdims=True)
-    r2, den = _sampson2(t, w, a, b_u, P2, Q2)
-    best_c = np.minimum(r2, thr2).sum(1)
+    n = w.shape[0]
+    t = t0 / np.sqrt(np.sum(t0 * t0))
+    r2, den = np.empty(n), np.empty(n)
+    _sampson2_one(t, w, a, b_u, P2, Q2, r2, den)
+    best_c = _truncated(r2, thr2)
     best_t, best_r2 = t.copy(), r2.copy()
-    active = np.ones(len(t), bool)
+    r2n, denn = np.empty(n), np.empty(n)
     for _ in range(iterations):
-        inl = r2 < thr2
-        active &= inl.sum(1) >= 3
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
+        M = np.zeros((3, 3))
+        count = 0
+        for i in range(n):
+            if r2[i] < thr2:
+                count += 1
+                wt = 1.0 / max(den[i], 1e-300)
+                for p in range(3):
+                    for q in range(3):
+                        M[p, q] += wt * w[i, p] * w[i, q]
+        if count < 3:
             break
-        wt = np.where(inl[idx], 1.0 / np.maximum(den[idx], 1e-300), 0.0)
-        wi = w[idx]
-        M = (wi * wt[..., None]).transpose(0, 2, 1) @ wi
-        tn = np.linalg.eigh(M)[1][..., 0]
-        r2n, denn = _sampson2(tn, w[idx], a[idx], b_u, P2, Q2[idx])
-        c = np.minimum(r2n, thr2).sum(1)
-        better = c < best_c[idx] * (1.0 - 1e-9)
-        up = idx[better]
-        best_c[up], best_t[up], best_r2[up] = c[better], tn[better], r2n[better]
-        r2[up], den[up] = r2n[better], denn[better]
-        active[idx[~better]] = False
+        tn = np.linalg.eigh(M)[1][:, 0].copy()
+        _sampson2_one(tn, w, a, b_u, P2, Q2, r2n, denn)
+        c = _truncated(r2n, thr2)
+        if not c < best_c * (1.0 - 1e-9):
+            break
+        best_c, best_t, best_r2 = c, tn, r2n.copy()
+        r2[:], den[:] = r2n, denn
     return best_t, best_r2
+
+
+@numba.njit(cache=True, nogil=True)
+def _cost_at(eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise):  # pragma: no cover
+    """Cost (A1) at yaw ``eta`` (its fit from ``t0``) and the fitted translation."""
+    n = b_v.shape[0]
+    c, s = np.cos(eta), np.sin(eta)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    a = b_v @ Rz.T  # Rz b_v
+    w = np.empty((n, 3))
+    for i in range(n):
+        w[i, 0] = a[i, 1] * b_u[i, 2] - a[i, 2] * b_u[i, 1]
+        w[i, 1] = a[i, 2] * b_u[i, 0] - a[i, 0] * b_u[i, 2]
+        w[i, 2] = a[i, 0] * b_u[i, 1] - a[i, 1] * b_u[i, 0]
+    Q2 = (Q_v.T @ Rz.T)[:2].copy()
+    t, r2 = _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations)
+    # Cheirality: a match behind a camera (for the better sign of t) is an outlier.
+    # Midpoint depths (epipolar.triangulation_depths) are linear in t, so -t flips both
+    # signs; near-parallel rays (within the noise) count as in front.
+    plus = np.zeros(n, np.bool_)
+    minus = np.zeros(n, np.bool_)
+    n_plus = n_minus = 0
+    for i in range(n):
+        vv = a[i, 0] ** 2 + a[i, 1] ** 2 + a[i, 2] ** 2
+        uu = b_u[i, 0] ** 2 + b_u[i, 1] ** 2 + b_u[i, 2] ** 2
+        ab = a[i, 0] * b_u[i, 0] + a[i, 1] * b_u[i, 1] + a[i, 2] * b_u[i, 2]
+        at = a[i, 0] * t[0] + a[i, 1] * t[1] + a[i, 2] * t[2]
+        bt = b_u[i, 0] * t[0] + b_u[i, 1] * t[1] + b_u[i, 2] * t[2]
+        det = vv * uu - ab * ab
+        flat = ab / np.sqrt(vv * uu) > cos_noise
+        if abs(det) < 1e-15:
+            p = m = flat
+        else:
+            lv = (-at * uu + ab * bt) / det
+            lu = (vv * bt - ab * at) / det
+            p = (lv > 0 and lu > 0) or flat
+            m = (lv < 0 and lu < 0) or flat
+        plus[i], minus[i] = p, m
+        if r2[i] < thr2:
+            n_plus += p
+            n_minus += m
+    front = plus if n_plus >= n_minus else minus
+    cost = 0.0
+    for i in range(n):
+        cost += r2[i] if (front[i] and r2[i] < thr2) else thr2
+    return cost, t
+
+
+@numba.njit(cache=True, nogil=True)
+def _profile_costs(
+    b_v, b_u, P2, Q_v, eta_hat, offsets, t_hat, thr2, iterations, cos_noise
+):  # pragma: no cover - compiled
+    """(A1) at every offset, outwards from the estimate (index ``half``): each fit starts
+    from its inner neighbour's translation, so a basin is followed, not jumped."""
+    m = offsets.shape[0]
+    half = m // 2
+    costs = np.empty(m)
+    costs[half], t_mid = _cost_at(
+        eta_hat + offsets[half], t_hat, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise
+    )
+    for step in (-1, 1):
+        t = t_mid
+        for k in range(half + step, m if step > 0 else -1, step):
+            costs[k], t = _cost_at(
+                eta_hat + offsets[k], t, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise
+            )
+    return costs
 
 
 def yaw_profile(
@@ -182,46 +264,17 @@ def yaw_profile(
     half = max(int(round(range_rad / step_rad)), 1)
     offsets = np.arange(-half, half + 1) * step_rad
     t_hat_L = G_u @ (np.asarray(t_u_from_v, float) / np.linalg.norm(t_u_from_v))
-    costs = np.empty(offsets.size)
-    start_t = {half: t_hat_L}
-    vv = (b_v * b_v).sum(1)  # |a|^2 = |b_v|^2 at every yaw
-    uu = (b_u * b_u).sum(1)
-    cos_noise = np.cos(noise_rad)
-
-    def costs_at(ks: list[int]) -> None:
-        Rz = rot_z_many(eta_hat_rad + offsets[ks])  # (B, 3, 3)
-        a = b_v @ Rz.transpose(0, 2, 1)  # Rz b_v, (B, n, 3)
-        w = np.cross(a, b_u)
-        Q2 = (Q_v.T @ Rz.transpose(0, 2, 1))[:, :2]  # (Q_v^T Rz^T)[:2]
-        t, r2 = _fit_translation(
-            np.stack([start_t[k] for k in ks]), w, a, b_u, P2, Q2, thr2, iterations
-        )
-        inl = r2 < thr2
-        # Cheirality: a match behind a camera (for the better sign of t) is an outlier.
-        # Midpoint depths (epipolar.triangulation_depths) are linear in t, so -t flips
-        # both signs; near-parallel rays (within the noise) count as in front.
-        ab = (a * b_u).sum(-1)
-        at = (a @ t[:, :, None])[..., 0]
-        bt = (b_u @ t.T).T
-        det = vv * uu - ab * ab
-        det = np.where(np.abs(det) < 1e-15, np.nan, det)
-        lv = (-at * uu + ab * bt) / det
-        lu = (vv * bt - ab * at) / det
-        flat = ab / np.sqrt(vv * uu) > cos_noise
-        plus = ((lv > 0) & (lu > 0)) | flat
-        minus = ((lv < 0) & (lu < 0)) | flat
-        front = np.where(((plus & inl).sum(1) >= (minus & inl).sum(1))[:, None], plus, minus)
-        for j, k in enumerate(ks):
-            # The next fit outwards starts here.
-            start_t[k + (1 if k > half else -1)] = t[j]
-            if k == half:
-                start_t[k + 1] = t[j]
-            costs[k] = float(np.where(front[j] & inl[j], r2[j], thr2).sum())
-
-    # Outwards from the estimate, so that each fit can start from its inner neighbour;
-    # the two sides at once.
-    costs_at([half])
-    for j in range(1, half + 1):
-        costs_at([half - j, half + j])
+    costs = _profile_costs(
+        np.ascontiguousarray(b_v),
+        np.ascontiguousarray(b_u),
+        np.ascontiguousarray(P2),
+        np.ascontiguousarray(Q_v),
+        float(eta_hat_rad),
+        offsets,
+        t_hat_L,
+        thr2,
+        int(iterations),
+        float(np.cos(noise_rad)),
+    )
     s2 = max(float(sigma_px), 1e-6) ** 2
     return YawProfile(offsets, (costs - costs[half]) / s2, float(sigma_px))

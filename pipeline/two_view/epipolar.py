@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import math
 
+import numba
 import numpy as np
 
 __all__ = [
@@ -82,6 +83,33 @@ def sampson_error_px(F: np.ndarray, xh_v_px: np.ndarray, xh_u_px: np.ndarray) ->
     return num / np.sqrt(np.maximum(den, 1e-300))
 
 
+@numba.njit(cache=True, nogil=True)
+def _sampson_jacobian(F, dF, xv, xu, r, J):  # pragma: no cover - compiled
+    """:func:`sampson_error_and_jacobian_px` point by point into ``r`` (N,), ``J`` (N, P)."""
+    for i in range(xv.shape[0]):
+        x0, x1, x2 = xv[i, 0], xv[i, 1], xv[i, 2]
+        u0, u1, u2 = xu[i, 0], xu[i, 1], xu[i, 2]
+        fx0 = F[0, 0] * x0 + F[0, 1] * x1 + F[0, 2] * x2  # F x_v
+        fx1 = F[1, 0] * x0 + F[1, 1] * x1 + F[1, 2] * x2
+        fx2 = F[2, 0] * x0 + F[2, 1] * x1 + F[2, 2] * x2
+        ft0 = F[0, 0] * u0 + F[1, 0] * u1 + F[2, 0] * u2  # F^T x_u
+        ft1 = F[0, 1] * u0 + F[1, 1] * u1 + F[2, 1] * u2
+        num = u0 * fx0 + u1 * fx1 + u2 * fx2
+        den = max(fx0 * fx0 + fx1 * fx1 + ft0 * ft0 + ft1 * ft1, 1e-300)
+        sq = math.sqrt(den)
+        r[i] = num / sq
+        for p in range(dF.shape[0]):
+            D = dF[p]
+            d0 = D[0, 0] * x0 + D[0, 1] * x1 + D[0, 2] * x2
+            d1 = D[1, 0] * x0 + D[1, 1] * x1 + D[1, 2] * x2
+            d2 = D[2, 0] * x0 + D[2, 1] * x1 + D[2, 2] * x2
+            e0 = D[0, 0] * u0 + D[1, 0] * u1 + D[2, 0] * u2
+            e1 = D[0, 1] * u0 + D[1, 1] * u1 + D[2, 1] * u2
+            dnum = u0 * d0 + u1 * d1 + u2 * d2
+            dden = 2.0 * (fx0 * d0 + fx1 * d1 + ft0 * e0 + ft1 * e1)
+            J[i, p] = dnum / sq - 0.5 * num * dden / (den * sq)
+
+
 def sampson_error_and_jacobian_px(
     F: np.ndarray, dF: np.ndarray, xh_v_px: np.ndarray, xh_u_px: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -100,24 +128,20 @@ def sampson_error_and_jacobian_px(
         As :func:`sampson_error_px`.
     J : (N, P) float64
         ``dr / d(param)``: with ``r = n / sqrt(d)``, ``dr = dn / sqrt(d) - n dd / (2 d^1.5)``.
+        Compiled (numba): the two-view refinements call it thousands of times a run on a
+        few hundred points, where numpy's per-call cost dominated.
     """
-    Fx = xh_v_px @ F.T
-    Ftx = xh_u_px @ F
-    num = np.einsum("ni,ni->n", xh_u_px, Fx)
-    den = np.maximum(Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2, 1e-300)
-    dFx = np.matmul(dF, xh_v_px.T).transpose(0, 2, 1)  # (P, N, 3): dF x_v
-    dFtx = np.matmul(xh_u_px, dF)  # (P, N, 3): dF^T x_u
-    dnum = (dFx * xh_u_px).sum(axis=2)
-    dden = 2.0 * (
-        Fx[:, 0] * dFx[:, :, 0]
-        + Fx[:, 1] * dFx[:, :, 1]
-        + Ftx[:, 0] * dFtx[:, :, 0]
-        + Ftx[:, 1] * dFtx[:, :, 1]
+    n = len(xh_v_px)
+    r, J = np.empty(n), np.empty((n, len(dF)))
+    _sampson_jacobian(
+        np.ascontiguousarray(F, dtype=np.float64),
+        np.ascontiguousarray(dF, dtype=np.float64),
+        np.ascontiguousarray(xh_v_px, dtype=np.float64),
+        np.ascontiguousarray(xh_u_px, dtype=np.float64),
+        r,
+        J,
     )
-    sq = np.sqrt(den)
-    r = num / sq
-    J = dnum / sq - 0.5 * num * dden / (den * sq)
-    return r, J.T
+    return r, J
 
 
 # --- route 1: normalised eight-point ------------------------------------------------

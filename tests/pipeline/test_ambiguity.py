@@ -118,3 +118,84 @@ def test_near_affine_pair_confidently_wrong_is_covered_by_its_profile():
     var, mass, alt, _ = edge_variances(prof, 0.0, math.radians(1.0))
     assert abs(err) / math.sqrt(var[0]) < 3.0
     assert mass[0] > 0.1  # dropped as ambiguous by verify's default
+
+
+def _reference_costs(b_v, b_u, P2, Q_v, eta_hat, offsets, t_hat, thr2, iterations, cos_noise):
+    """(A1) at every offset in plain numpy, one yaw at a time: the batched numpy code the
+    compiled kernel (``ambiguity._profile_costs``) replaced, kept as its reference."""
+    from pipeline.geometry.rotation import rot_z
+
+    def sampson2(t, w, a, Q2):
+        S = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        fx, fu = a @ -(S @ P2.T), b_u @ (S @ Q2.T)
+        den = (fx * fx).sum(-1) + (fu * fu).sum(-1)
+        return (w @ t) ** 2 / np.maximum(den, 1e-300), den
+
+    def cost_at(eta, t0):
+        Rz = rot_z(eta)
+        a = b_v @ Rz.T
+        w = np.cross(a, b_u)
+        Q2 = (Q_v.T @ Rz.T)[:2]
+        t = t0 / np.linalg.norm(t0)
+        r2, den = sampson2(t, w, a, Q2)
+        best_c, best_t, best_r2 = np.minimum(r2, thr2).sum(), t, r2
+        for _ in range(iterations):
+            inl = r2 < thr2
+            if inl.sum() < 3:
+                break
+            wt = np.where(inl, 1.0 / np.maximum(den, 1e-300), 0.0)
+            tn = np.linalg.eigh((w * wt[:, None]).T @ w)[1][:, 0]
+            r2n, denn = sampson2(tn, w, a, Q2)
+            c = np.minimum(r2n, thr2).sum()
+            if not c < best_c * (1.0 - 1e-9):
+                break
+            best_c, best_t, best_r2, r2, den = c, tn, r2n, r2n, denn
+        t, r2 = best_t, best_r2
+        inl = r2 < thr2
+        vv, uu = (a * a).sum(1), (b_u * b_u).sum(1)
+        ab, at, bt = (a * b_u).sum(1), a @ t, b_u @ t
+        det = vv * uu - ab * ab
+        det = np.where(np.abs(det) < 1e-15, np.nan, det)
+        lv, lu = (-at * uu + ab * bt) / det, (vv * bt - ab * at) / det
+        flat = ab / np.sqrt(vv * uu) > cos_noise
+        plus = ((lv > 0) & (lu > 0)) | flat
+        minus = ((lv < 0) & (lu < 0)) | flat
+        front = plus if (plus & inl).sum() >= (minus & inl).sum() else minus
+        return float(np.where(front & inl, r2, thr2).sum()), t
+
+    half = len(offsets) // 2
+    costs = np.empty(len(offsets))
+    costs[half], t_mid = cost_at(eta_hat + offsets[half], t_hat)
+    for step in (-1, 1):
+        t = t_mid
+        for k in range(half + step, len(offsets) if step > 0 else -1, step):
+            costs[k], t = cost_at(eta_hat + offsets[k], t)
+    return costs
+
+
+@pytest.mark.parametrize("case", ["wide", "ring", "ring_outliers"])
+def test_compiled_profile_matches_its_numpy_reference(case):
+    from pipeline.two_view import ambiguity
+    from pipeline.two_view.epipolar import normalized_from_pixel
+
+    rng = np.random.default_rng(7)
+    if case == "wide":
+        pv, pu, K, G = _wide_pair(rng)
+        eta, t = 0.3, np.array([0.5, 0.0, 0.1])
+    else:
+        pv, pu, K, G, _ = _object_ring_pair(rng)
+        if case == "ring_outliers":
+            pu[::3] = rng.uniform(0, [640, 480], (len(pu[::3]), 2))
+        model, _ = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig())
+        eta, t = model.eta_rad, np.asarray(model.t_u_from_v)
+    b_v = normalized_from_pixel(pv, K) @ G.T
+    b_u = normalized_from_pixel(pu, K) @ G.T
+    P2 = (np.linalg.inv(K).T @ G.T)[:2]
+    Q_v = G @ np.linalg.inv(K)
+    offsets = np.arange(-20, 21) * math.radians(1.0)
+    args = (b_v, b_u, P2, Q_v, eta + 0.002, offsets, G @ (t / np.linalg.norm(t)), 2.25, 4)
+    cos_noise = math.cos(1.5 / K[0, 0])
+    got = ambiguity._profile_costs(*args, cos_noise)
+    ref = _reference_costs(*args, cos_noise)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+    assert np.ptp(ref) > 1.0  # the profile is not flat: the comparison means something

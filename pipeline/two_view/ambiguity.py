@@ -72,8 +72,13 @@ def _sampson2_one(t, w, a, b_u, P2, Q2, r2, den):  # pragma: no cover - compiled
     S[0, 1], S[0, 2] = -t[2], t[1]
     S[1, 0], S[1, 2] = t[2], -t[0]
     S[2, 0], S[2, 1] = -t[1], t[0]
-    X = -(S @ P2.T)  # (3, 2)
-    Y = S @ Q2.T
+    X = np.zeros((3, 2))  # -S P2^T
+    Y = np.zeros((3, 2))  # S Q2^T
+    for i in range(3):
+        for k in range(2):
+            for j in range(3):
+                X[i, k] -= S[i, j] * P2[k, j]
+                Y[i, k] += S[i, j] * Q2[k, j]
     for i in range(w.shape[0]):
         num = w[i, 0] * t[0] + w[i, 1] * t[1] + w[i, 2] * t[2]
         d = 0.0
@@ -83,6 +88,48 @@ def _sampson2_one(t, w, a, b_u, P2, Q2, r2, den):  # pragma: no cover - compiled
             d += fx * fx + fu * fu
         den[i] = d
         r2[i] = num * num / max(d, 1e-300)
+
+
+@numba.njit(cache=True, nogil=True)
+def _least_eigenvector(M):  # pragma: no cover - compiled
+    """Unit eigenvector of the least eigenvalue of a symmetric 3 x 3 matrix (cyclic Jacobi:
+    machine precision in a few sweeps, and fast to compile, unlike LAPACK's binding)."""
+    A = np.empty((3, 3))
+    V = np.zeros((3, 3))
+    for i in range(3):
+        V[i, i] = 1.0
+        for j in range(3):
+            A[i, j] = M[i, j]
+    for _ in range(50):
+        off = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
+        if off <= 1e-300 or off <= 1e-32 * (A[0, 0] ** 2 + A[1, 1] ** 2 + A[2, 2] ** 2):
+            break
+        for r in range(3):
+            p, q = (0, 1) if r == 0 else ((0, 2) if r == 1 else (1, 2))
+            if A[p, q] == 0.0:
+                continue
+            theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+            tan = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+            c = 1.0 / np.sqrt(tan * tan + 1.0)
+            s = tan * c
+            for k in range(3):  # A <- A J
+                akp, akq = A[k, p], A[k, q]
+                A[k, p], A[k, q] = c * akp - s * akq, s * akp + c * akq
+            for k in range(3):  # A <- J^T A
+                apk, aqk = A[p, k], A[q, k]
+                A[p, k], A[q, k] = c * apk - s * aqk, s * apk + c * aqk
+            for k in range(3):  # V <- V J
+                vkp, vkq = V[k, p], V[k, q]
+                V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    k = 0
+    for j in range(1, 3):
+        if A[j, j] < A[k, k]:
+            k = j
+    norm = np.sqrt(V[0, k] ** 2 + V[1, k] ** 2 + V[2, k] ** 2)
+    v = np.empty(3)
+    for j in range(3):
+        v[j] = V[j, k] / norm
+    return v
 
 
 @numba.njit(cache=True, nogil=True)
@@ -100,15 +147,20 @@ def _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations):  # pragma: no cov
     Stops at the first step that does not lower the cost, or with fewer than 3 inliers,
     and keeps the best.
     """
+    # Loops rather than array expressions here: each of those costs seconds to compile.
     n = w.shape[0]
-    t = t0 / np.sqrt(np.sum(t0 * t0))
+    norm = np.sqrt(t0[0] ** 2 + t0[1] ** 2 + t0[2] ** 2)
+    t = np.empty(3)
+    for k in range(3):
+        t[k] = t0[k] / norm
     r2, den = np.empty(n), np.empty(n)
     _sampson2_one(t, w, a, b_u, P2, Q2, r2, den)
     best_c = _truncated(r2, thr2)
     best_t, best_r2 = t.copy(), r2.copy()
     r2n, denn = np.empty(n), np.empty(n)
+    M = np.empty((3, 3))
     for _ in range(iterations):
-        M = np.zeros((3, 3))
+        M[:] = 0.0
         count = 0
         for i in range(n):
             if r2[i] < thr2:
@@ -119,13 +171,16 @@ def _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations):  # pragma: no cov
                         M[p, q] += wt * w[i, p] * w[i, q]
         if count < 3:
             break
-        tn = np.linalg.eigh(M)[1][:, 0].copy()
+        tn = _least_eigenvector(M)
         _sampson2_one(tn, w, a, b_u, P2, Q2, r2n, denn)
         c = _truncated(r2n, thr2)
         if not c < best_c * (1.0 - 1e-9):
             break
-        best_c, best_t, best_r2 = c, tn, r2n.copy()
-        r2[:], den[:] = r2n, denn
+        best_c = c
+        for k in range(3):
+            best_t[k] = tn[k]
+        for i in range(n):
+            best_r2[i], r2[i], den[i] = r2n[i], r2n[i], denn[i]
     return best_t, best_r2
 
 
@@ -134,20 +189,25 @@ def _cost_at(eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise):  # pragma
     """Cost (A1) at yaw ``eta`` (its fit from ``t0``) and the fitted translation."""
     n = b_v.shape[0]
     c, s = np.cos(eta), np.sin(eta)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    a = b_v @ Rz.T  # Rz b_v
-    w = np.empty((n, 3))
+    a = np.empty((n, 3))  # Rz b_v
+    w = np.empty((n, 3))  # a x b_u
     for i in range(n):
+        a[i, 0] = c * b_v[i, 0] - s * b_v[i, 1]
+        a[i, 1] = s * b_v[i, 0] + c * b_v[i, 1]
+        a[i, 2] = b_v[i, 2]
         w[i, 0] = a[i, 1] * b_u[i, 2] - a[i, 2] * b_u[i, 1]
         w[i, 1] = a[i, 2] * b_u[i, 0] - a[i, 0] * b_u[i, 2]
         w[i, 2] = a[i, 0] * b_u[i, 1] - a[i, 1] * b_u[i, 0]
-    Q2 = (Q_v.T @ Rz.T)[:2].copy()
+    Q2 = np.empty((2, 3))  # rows 0, 1 of Q_v^T Rz^T: Q2[k, j] = sum_m Q_v[m, k] Rz[j, m]
+    for k in range(2):
+        Q2[k, 0] = c * Q_v[0, k] - s * Q_v[1, k]
+        Q2[k, 1] = s * Q_v[0, k] + c * Q_v[1, k]
+        Q2[k, 2] = Q_v[2, k]
     t, r2 = _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations)
     # Cheirality: a match behind a camera (for the better sign of t) is an outlier.
     # Midpoint depths (epipolar.triangulation_depths) are linear in t, so -t flips both
     # signs; near-parallel rays (within the noise) count as in front.
-    plus = np.zeros(n, np.bool_)
-    minus = np.zeros(n, np.bool_)
+    side = np.empty(n, np.int8)  # bit 0: in front for +t, bit 1: for -t
     n_plus = n_minus = 0
     for i in range(n):
         vv = a[i, 0] ** 2 + a[i, 1] ** 2 + a[i, 2] ** 2
@@ -157,21 +217,20 @@ def _cost_at(eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise):  # pragma
         bt = b_u[i, 0] * t[0] + b_u[i, 1] * t[1] + b_u[i, 2] * t[2]
         det = vv * uu - ab * ab
         flat = ab / np.sqrt(vv * uu) > cos_noise
-        if abs(det) < 1e-15:
-            p = m = flat
-        else:
+        p = m = flat
+        if abs(det) >= 1e-15:
             lv = (-at * uu + ab * bt) / det
             lu = (vv * bt - ab * at) / det
             p = (lv > 0 and lu > 0) or flat
             m = (lv < 0 and lu < 0) or flat
-        plus[i], minus[i] = p, m
+        side[i] = (1 if p else 0) + (2 if m else 0)
         if r2[i] < thr2:
-            n_plus += p
-            n_minus += m
-    front = plus if n_plus >= n_minus else minus
+            n_plus += 1 if p else 0
+            n_minus += 1 if m else 0
+    bit = 1 if n_plus >= n_minus else 2
     cost = 0.0
     for i in range(n):
-        cost += r2[i] if (front[i] and r2[i] < thr2) else thr2
+        cost += r2[i] if ((side[i] & bit) and r2[i] < thr2) else thr2
     return cost, t
 
 

@@ -17,10 +17,18 @@ from pipeline.frontend.prefilter import prefilter_inliers
 from pipeline.frontend.store import settings_key
 
 __all__ = [
+    "lens_key_fields",
     "prefilter_key",
     "prefilter_row",
     "prefilter_task",
 ]
+
+
+def lens_key_fields(cam_v, cam_u) -> dict:
+    """The two cameras' intrinsics and distortion, as parts of a pair's store key."""
+    return dict(
+        K_v=cam_v.K, K_u=cam_u.K, dist_v=list(cam_v.distortion), dist_u=list(cam_u.distortion)
+    )
 
 
 def prefilter_key(match_key: str, cam_v, cam_u, mcfg, min_inliers: int) -> str:
@@ -28,10 +36,7 @@ def prefilter_key(match_key: str, cam_v, cam_u, mcfg, min_inliers: int) -> str:
     return settings_key(
         "prefilter",
         matches=match_key,
-        K_v=cam_v.K,
-        K_u=cam_u.K,
-        dist_v=list(cam_v.distortion),
-        dist_u=list(cam_u.distortion),
+        **lens_key_fields(cam_v, cam_u),
         threshold_px=mcfg.prefilter_threshold_px,
         confidence=mcfg.prefilter_confidence,
         max_iterations=mcfg.prefilter_max_iterations,

@@ -23,7 +23,7 @@ from pipeline.stages.common import (
     stage_clock,
     worker_count,
 )
-from pipeline.stages.pair_prefilter import prefilter_key, prefilter_row
+from pipeline.stages.pair_prefilter import lens_key_fields, prefilter_key, prefilter_row
 from pipeline.stages.records import FeaturesOutput, PairGeometry, PairsOutput, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
 from pipeline.two_view.cheirality import cheirality_ratio
@@ -50,10 +50,7 @@ def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
         "two_view",
         code=_CODE_VERSION,
         matches=match_key,
-        K_v=cam_v.K,
-        K_u=cam_u.K,
-        dist_v=list(cam_v.distortion),
-        dist_u=list(cam_u.distortion),
+        **lens_key_fields(cam_v, cam_u),
         G_v=cam_v.R_level_from_cam,
         G_u=cam_u.R_level_from_cam,
         sigma_v=cam_v.gravity_sigma_rad,

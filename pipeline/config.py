@@ -548,10 +548,13 @@ class TwoViewConfig(_CheckedSection):
     # Route: gravity-aware upright solver (default), OpenCV five-point, or eight-point (eq. 8).
     route: Literal["upright", "five-point", "eight-point"] = "upright"
     # Processes estimating pairs in parallel (0: one per CPU), used when at least
-    # parallel_min_pairs pairs are to be computed (starting them costs about a second);
-    # does not change the results (and is not part of their store key).
+    # parallel_min_pairs pairs are to be computed and the first few of them, timed in this
+    # process, predict at least parallel_min_seconds for the rest (starting the processes
+    # costs 1-1.5 s here: 50 pairs of fountain-P11 took 0.9-1.6 s inline, 2.5-2.9 s in
+    # two processes); does not change the results (and is not part of their store key).
     workers: int = ranged(0, ge=0, le=MAX_WORKERS)
     parallel_min_pairs: int = ranged(48, ge=1)
+    parallel_min_seconds: float = ranged(4.0, ge=0)
     # RANSAC inlier threshold on the Sampson error, in pixels.
     ransac_threshold_px: float = ranged(1.5, gt=0)
     # RANSAC confidence of having drawn one all-inlier sample.

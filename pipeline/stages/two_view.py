@@ -42,7 +42,11 @@ logger = logging.getLogger(__name__)
 _CODE_VERSION = 3
 
 #: TwoViewConfig fields that do not change a pair's result (left out of its store key).
-_NOT_KEYED = ("workers", "parallel_min_pairs")
+_NOT_KEYED = ("workers", "parallel_min_pairs", "parallel_min_seconds")
+
+#: Pairs computed in this process first, timed (at most a quarter of them): they predict
+#: the rest's cost.
+_PROBE_PAIRS = 12
 
 
 def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
@@ -131,8 +135,11 @@ def run_two_view(
     ``(a, b)`` is the edge ``(s, t) = (v, u) = (a, b)``: ``eta = theta_a - theta_b``.
     Besides its own section it reads ``matching`` (``min_matches`` and the prefilter
     settings) and ``min_inliers`` (``verify.min_inliers``, the prefilter's bar).
-    What the store lacks is computed first by ``executor`` (default: inline, one pair at
-    a time), one task per pair (``_pair_task``), and stored as it comes back.
+    What the store lacks is computed first by ``executor``, one task per pair
+    (``_pair_task``), and stored as it comes back. Without one, the first pairs are
+    computed in this process and timed; the rest go to ``two_view.workers`` processes
+    when they are ``parallel_min_pairs`` or more and predicted to take
+    ``parallel_min_seconds`` or more inline, else stay here.
     Writes ``OUT/two_view.json`` and ``OUT/reports/two_view.json``; returns the record.
     """
     t0 = stage_clock()
@@ -156,11 +163,28 @@ def run_two_view(
             return undist[i]
 
         todo = list(_missing(store, cams, pairs, config, mcfg, min_inliers))
+        estimate_s = None
+        args = (config, mcfg, min_inliers)
         if executor is None:
             workers = worker_count(config.workers)
-            par = workers > 1 and len(todo) >= config.parallel_min_pairs
+            probe = todo
+            if workers > 1 and len(todo) >= config.parallel_min_pairs:
+                probe = todo[: max(2, min(_PROBE_PAIRS, len(todo) // 4))]
+            # The first pair untimed: it loads the compiled kernels.
+            inline = LocalExecutor(1)
+            remote = _compute_missing(inline, store, pts, cams, probe[:1], *args)
+            ts = time.perf_counter()
+            timed = _compute_missing(inline, store, pts, cams, probe[1:], *args)
+            per_pair = (time.perf_counter() - ts) / max(len(probe) - 1, 1)
+            remote = {k: remote[k] + timed[k] for k in remote}
+            rest = todo[len(probe) :]
+            estimate_s = per_pair * len(rest)
+            par = bool(rest) and estimate_s >= config.parallel_min_seconds
             executor = LocalExecutor(workers if par else 1, processes=par)
-        remote = _compute_missing(executor, store, pts, cams, todo, config, mcfg, min_inliers)
+            more = _compute_missing(executor, store, pts, cams, rest, *args)
+            remote = {k: remote[k] + more[k] for k in remote}
+        else:
+            remote = _compute_missing(executor, store, pts, cams, todo, *args)
 
         for p in progress(pairs.pairs, len(pairs.pairs), "two-view"):
             a, b = p.a, p.b
@@ -248,6 +272,8 @@ def run_two_view(
             "from_store": cached,
             "seconds_per_pair": float(np.mean(seconds)) if seconds else None,
             "executor": executor.describe(),
+            # Local: the inline seconds the first pairs predicted for the others.
+            "parallel_estimate_s": None if estimate_s is None else round(estimate_s, 3),
             "decisions": warnings
             + [
                 f"{r['source']}-{r['target']}: {r['decision']}"

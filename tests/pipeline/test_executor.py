@@ -283,7 +283,9 @@ def test_two_view_in_processes_gives_the_inline_pairs(tmp_path):
     dataset, local = calibrated_room()
     cfg = dataclasses.replace(
         NO_PLOTS,
-        two_view=dataclasses.replace(NO_PLOTS.two_view, workers=2, parallel_min_pairs=1),
+        two_view=dataclasses.replace(
+            NO_PLOTS.two_view, workers=2, parallel_min_pairs=1, parallel_min_seconds=0
+        ),
     )
     run = run_calibrate(dataset, tmp_path / "out", cfg)
     report = run.workdir.load_stage_report("two_view")
@@ -292,6 +294,19 @@ def test_two_view_in_processes_gives_the_inline_pairs(tmp_path):
     assert _geometry(run.workdir) == _geometry(local.workdir)
     a, b = _yaws(local.result), _yaws(run.result)
     assert a.keys() == b.keys() and max(abs(a[k] - b[k]) for k in a) <= 1e-9
+
+
+@pytest.mark.slow  # the room again, its pairs predicted cheap: they stay in this process
+def test_two_view_stays_inline_when_its_first_pairs_predict_little_work(tmp_path):
+    dataset, local = calibrated_room()
+    cfg = dataclasses.replace(
+        NO_PLOTS, two_view=dataclasses.replace(NO_PLOTS.two_view, workers=2, parallel_min_pairs=1)
+    )
+    run = run_calibrate(dataset, tmp_path / "out", cfg)
+    report = run.workdir.load_stage_report("two_view")
+    assert report["executor"] == {"executor": "local", "threads": 1}
+    assert 0 < report["parallel_estimate_s"] < cfg.two_view.parallel_min_seconds
+    assert _geometry(run.workdir) == _geometry(local.workdir)
 
 
 @pytest.mark.slow

@@ -337,34 +337,42 @@ def verify_edges(edges: CandidateEdges, num_nodes: int, config: VerifyConfig) ->
     eta = np.where(np.isfinite(edges.eta_rad), edges.eta_rad, 0.0)
     while True:
         cycles = short_cycles(num_nodes, edges.source, edges.target, kept, config.max_cycle_length)
-        total = np.zeros(m, np.int64)
-        bad = np.zeros(m, np.int64)
-        bad_error = np.zeros(m)
+        # Every cycle at once: rows of edge indices and signs, padded with sign 0.
+        length = np.array([len(c[0]) for c in cycles], np.int64)
+        pad = np.arange(int(length.max()) if len(cycles) else 0) < length[:, None]
+        cyc_e = np.zeros(pad.shape, np.int64)
+        cyc_r = np.zeros(pad.shape)
+        if len(cycles):
+            cyc_e[pad] = np.concatenate([c[0] for c in cycles])
+            cyc_r[pad] = np.concatenate([c[1] for c in cycles])
+        closure = wrap((cyc_r * eta[cyc_e]).sum(axis=1))  # cycle_closure_rad of each
+        err = np.abs(closure)
+        limit = np.maximum(
+            tol_rad, config.cycle_sigma_factor * np.sqrt((sigma2[cyc_e] * pad).sum(axis=1))
+        )
+        on = cyc_e[pad]  # (edge, cycle) incidences, cycle by cycle
+        of = np.repeat(np.arange(len(cycles)), length)
+        total = np.bincount(on, minlength=m)
         worst = np.full(m, np.nan)
-        # Per edge: the signed closure errors r_e * wrap(r . eta) of its bad cycles, and
-        # the cycle limits. If edge e alone is off by d, each of its cycles shows d.
-        signed: dict[int, list[tuple[float, float]]] = {}
-        for cyc_edges, cyc_signs in cycles:
-            closure = cycle_closure_rad(cyc_edges, cyc_signs, eta)
-            err = abs(closure)
-            limit = max(tol_rad, config.cycle_sigma_factor * np.sqrt(sigma2[cyc_edges].sum()))
-            total[cyc_edges] += 1
-            worst[cyc_edges] = np.fmax(worst[cyc_edges], err)
-            if err > limit:
-                bad[cyc_edges] += 1
-                bad_error[cyc_edges] += err
-                for e, r in zip(cyc_edges.tolist(), cyc_signs.tolist(), strict=True):
-                    signed.setdefault(e, []).append((r * closure, limit))
+        np.fmax.at(worst, on, err[of])
+        is_bad = (err > limit)[of]
+        bad = np.bincount(on[is_bad], minlength=m)
+        bad_error = np.bincount(on[is_bad], weights=err[of][is_bad], minlength=m)
         if not bad.any():
             break
         # explained[e]: the most bad cycles through e that one correction of eta_e would
-        # close (their signed errors agree); minus its consistent cycles, which speak for it.
+        # close (their signed errors r_e * wrap(r . eta) agree: if edge e alone is off by
+        # d, each of its cycles shows d); minus its consistent cycles, which speak for it.
         explained = np.zeros(m)
-        for e, vals in signed.items():
-            d = np.array([v for v, _ in vals])
-            lim = np.array([w for _, w in vals])
+        e_bad = on[is_bad]
+        d_all = cyc_r[pad][is_bad] * closure[of[is_bad]]
+        lim_all = limit[of[is_bad]]
+        order = np.argsort(e_bad, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(e_bad[order]) != 0])
+        for seg in np.split(order, starts[1:]):
+            d, lim = d_all[seg], lim_all[seg]
             agree = np.abs(wrap(d[:, None] - d[None, :])) <= lim[:, None] + lim[None, :]
-            explained[e] = agree.sum(axis=1).max()
+            explained[e_bad[seg[0]]] = agree.sum(axis=1).max()
         # Only edges on an inconsistent cycle are candidates (others, and dropped edges,
         # could otherwise outrank edges whose consistent cycles outnumber their bad ones).
         score = np.where(bad > 0, explained - (total - bad), -np.inf)

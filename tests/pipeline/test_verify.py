@@ -340,3 +340,24 @@ def test_short_cycles_match_networkx_on_random_graphs(rng):
             except nx.NetworkXNoPath:
                 length = None
             assert shortest[e] == (length if length is not None and length <= max_len else None)
+
+
+def test_worst_cycle_errors_are_the_closures_of_each_edges_cycles(rng):
+    """The verify loop closes every cycle at once: its worst error per edge is the largest
+    ``|cycle_closure_rad|`` of the edge's short cycles, cycle by cycle."""
+    n = 12
+    pairs = sorted({tuple(sorted(rng.choice(n, 2, replace=False).tolist())) for _ in range(40)})
+    s, t = np.array(pairs).T
+    th = rng.uniform(-np.pi, np.pi, n)
+    eta = wrap(th[s] - th[t] + rng.normal(0, 0.002, len(s)))
+    m = len(s)
+    one = np.ones(m)
+    edges = CandidateEdges(
+        s, t, eta, one * 1e-3, one.astype(int) * 100, one, one * 0, one, one * 0, ("",) * m
+    )
+    r = verify_edges(edges, n, VerifyConfig())
+    assert r.kept.all() and r.num_cycles > 20
+    worst = np.full(m, np.nan)
+    for cyc_e, cyc_r in short_cycles(n, s, t, np.ones(m, bool), VerifyConfig().max_cycle_length):
+        worst[cyc_e] = np.fmax(worst[cyc_e], abs(cycle_closure_rad(cyc_e, cyc_r, eta)))
+    np.testing.assert_array_equal(r.worst_cycle_error_rad, worst)

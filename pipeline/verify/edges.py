@@ -171,6 +171,8 @@ def short_cycles(
     target: np.ndarray,
     active: np.ndarray,
     max_cycle_length: int,
+    *,
+    small: dict | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Triangles, quadrilaterals and, per edge, a shortest cycle through it.
 
@@ -194,6 +196,11 @@ def short_cycles(
         Edges to use.
     max_cycle_length : int
         Longest cycle searched (in edges), >= 3.
+    small : dict, optional
+        :func:`small_cycles` of a superset of ``active`` (with no two edges between the
+        same cameras): this set's triangles and quadrilaterals are those of its cycles
+        whose edges are all active, so they are filtered, not searched again (the verify
+        loop, which drops edges round by round).
 
     Returns
     -------
@@ -211,6 +218,28 @@ def short_cycles(
     """
     if max_cycle_length < 3:
         raise ValueError(f"verify.max_cycle_length must be >= 3, got {max_cycle_length}")
+    graph = _graph(num_nodes, source, target, active)
+    if small is None:
+        found = _small_cycles(graph, source, max_cycle_length)
+    else:
+        found = {k: c for k, c in small.items() if active[c[0]].all()}
+    if max_cycle_length > 4:
+        # A shortest cycle through each edge on no triangle or quadrilateral (networkx's
+        # breadth-first search from both ends, the edge itself removed from view).
+        on_short = set().union(*found) if found else set()
+        for s, t, e in graph.edges(data="index"):
+            if e in on_short:
+                continue
+            try:
+                path = nx.bidirectional_shortest_path(nx.restricted_view(graph, [], [(s, t)]), t, s)
+            except nx.NetworkXNoPath:
+                continue
+            if len(path) <= max_cycle_length:
+                _add_cycle(found, graph, source, path)  # t -> ... -> s, closed by s -> t
+    return list(found.values())
+
+
+def _graph(num_nodes: int, source, target, active) -> nx.Graph:
     graph = nx.Graph()
     graph.add_nodes_from(range(num_nodes))
     for e in np.flatnonzero(active):
@@ -218,8 +247,21 @@ def short_cycles(
         # A second edge between the same nodes (should not happen) keeps the first.
         if not graph.has_edge(s, t):
             graph.add_edge(s, t, index=int(e))
-    found: dict[frozenset, tuple[np.ndarray, np.ndarray]] = {}
+    return graph
 
+
+def _add_cycle(found: dict, graph: nx.Graph, source, nodes: list[int]) -> None:
+    steps = list(zip(nodes, nodes[1:] + nodes[:1], strict=True))
+    edges = [graph.edges[a, b]["index"] for a, b in steps]
+    key = frozenset(edges)
+    if key not in found:
+        signs = [1 if int(source[e]) == a else -1 for e, (a, _) in zip(edges, steps, strict=True)]
+        found[key] = (np.array(edges, np.int64), np.array(signs, np.int64))
+
+
+def _small_cycles(graph: nx.Graph, source, max_cycle_length: int) -> dict:
+    """Triangles and (``max_cycle_length >= 4``) quadrilaterals of ``graph``, by edge set."""
+    found: dict[frozenset, tuple[np.ndarray, np.ndarray]] = {}
     # Plain dicts for the triangle and quadrilateral loops (networkx's views cost 2x there).
     adjacent = {a: {b: d["index"] for b, d in nbrs.items()} for a, nbrs in graph.adj.items()}
 
@@ -244,20 +286,19 @@ def short_cycles(
                     for b in adjacent[a].keys() & adjacent[s].keys():
                         if b != t:
                             add([s, t, a, b])
-    if max_cycle_length > 4:
-        # A shortest cycle through each edge on no triangle or quadrilateral (networkx's
-        # breadth-first search from both ends, the edge itself removed from view).
-        on_short = set().union(*found) if found else set()
-        for s, t, e in graph.edges(data="index"):
-            if e in on_short:
-                continue
-            try:
-                path = nx.bidirectional_shortest_path(nx.restricted_view(graph, [], [(s, t)]), t, s)
-            except nx.NetworkXNoPath:
-                continue
-            if len(path) <= max_cycle_length:
-                add(path)  # t -> ... -> s, closed by the edge s -> t
-    return list(found.values())
+    return found
+
+
+def small_cycles(
+    num_nodes: int, source: np.ndarray, target: np.ndarray, active: np.ndarray, max_len: int
+) -> dict | None:
+    """The triangles and quadrilaterals of the active edges, for :func:`short_cycles`'
+    ``small``; None when two active edges join the same cameras (a subset could then use
+    the other one)."""
+    pairs = {frozenset((int(source[e]), int(target[e]))) for e in np.flatnonzero(active)}
+    if len(pairs) < int(np.count_nonzero(active)):
+        return None
+    return _small_cycles(_graph(num_nodes, source, target, active), source, max_len)
 
 
 def _local_reason(edges: CandidateEdges, e: int, config: VerifyConfig) -> str:
@@ -335,8 +376,11 @@ def verify_edges(edges: CandidateEdges, num_nodes: int, config: VerifyConfig) ->
     tol_rad = np.radians(config.cycle_tolerance_deg)
     sigma2 = np.where(np.isfinite(edges.eta_sigma_rad), edges.eta_sigma_rad, 0.0) ** 2
     eta = np.where(np.isfinite(edges.eta_rad), edges.eta_rad, 0.0)
+    small = small_cycles(num_nodes, edges.source, edges.target, kept, config.max_cycle_length)
     while True:
-        cycles = short_cycles(num_nodes, edges.source, edges.target, kept, config.max_cycle_length)
+        cycles = short_cycles(
+            num_nodes, edges.source, edges.target, kept, config.max_cycle_length, small=small
+        )
         # Every cycle at once: rows of edge indices and signs, padded with sign 0.
         length = np.array([len(c[0]) for c in cycles], np.int64)
         pad = np.arange(int(length.max()) if len(cycles) else 0) < length[:, None]

@@ -361,3 +361,33 @@ def test_worst_cycle_errors_are_the_closures_of_each_edges_cycles(rng):
     for cyc_e, cyc_r in short_cycles(n, s, t, np.ones(m, bool), VerifyConfig().max_cycle_length):
         worst[cyc_e] = np.fmax(worst[cyc_e], abs(cycle_closure_rad(cyc_e, cyc_r, eta)))
     np.testing.assert_array_equal(r.worst_cycle_error_rad, worst)
+
+
+def test_short_cycles_of_a_subset_from_its_supersets_small_cycles(rng):
+    """The verify loop's shortcut: a subset's triangles and quadrilaterals filtered from
+    the full set's (``small``) are the ones a fresh search finds, and so is the rest."""
+    import networkx as nx
+
+    from pipeline.verify.edges import small_cycles
+
+    for _ in range(30):
+        n = int(rng.integers(5, 25))
+        g = nx.gnp_random_graph(n, rng.uniform(0.15, 0.5), seed=int(rng.integers(1 << 30)))
+        if g.number_of_edges() < 3:
+            continue
+        ends = np.array(g.edges())
+        full = np.ones(len(ends), bool)
+        max_len = int(rng.integers(3, 8))
+        small = small_cycles(n, ends[:, 0], ends[:, 1], full, max_len)
+        for _ in range(3):
+            sub = full & (rng.random(len(ends)) < 0.8)
+            fresh = short_cycles(n, ends[:, 0], ends[:, 1], sub, max_len)
+            fast = short_cycles(n, ends[:, 0], ends[:, 1], sub, max_len, small=small)
+
+            def edge_sets(cycles):
+                return sorted(sorted(c[0].tolist()) for c in cycles)
+
+            assert edge_sets(fast) == edge_sets(fresh)
+    # Two edges between the same cameras: no shortcut (a subset may use the other one).
+    s, t = np.array([0, 1, 2, 0]), np.array([1, 2, 0, 1])
+    assert small_cycles(3, s, t, np.ones(4, bool), 6) is None

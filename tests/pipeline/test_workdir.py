@@ -84,8 +84,15 @@ def test_two_calibrate_processes_on_one_folder_never_mix_their_answers(tmp_path)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "pipeline", "calibrate", str(dataset), "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # Two-view pairs in worker processes (their start takes a second or so): the first run
+    # still holds the folder when the second one, started later, asks for it.
+    slow = [
+        "two_view.workers=2",
+        "two_view.parallel_min_pairs=1",
+        "two_view.parallel_min_seconds=0",
+    ]
     first = subprocess.Popen(
-        [*cmd, "--set", "report.plots=false"],
+        [*cmd, "--set", "report.plots=false", *(a for s in slow for a in ("--set", s))],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,

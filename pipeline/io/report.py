@@ -263,11 +263,19 @@ def report_md(result: dict, gt, plots: list[str]) -> str:
     other = [d for d in drop if d.get("stage") not in early]
     lines += ["## Dropped pairs", ""]
     if few:
-        n_pre = sum(d.get("stage") == "prefilter" for d in few)
+        pre = [d for d in few if d.get("stage") == "prefilter"]
+        # The prefilter's model is in each reason (pipeline/stages/pair_prefilter.py).
+        n_up = sum("upright 3-point" in (d.get("reason") or "") for d in pre)
+        models = ", ".join(
+            f"{n} {name}"
+            for n, name in ((n_up, "upright 3-point"), (len(pre) - n_up, "fundamental-matrix"))
+            if n
+        )
         lines += [
-            f"{len(few)} pair(s) never reached two-view geometry: {len(few) - n_pre} with too "
-            f"few matches, {n_pre} with too few fundamental-matrix inliers (listed in "
-            "result.json, `dropped_edges`, stages `matching` and `prefilter`).",
+            f"{len(few)} pair(s) never reached two-view geometry: {len(few) - len(pre)} with "
+            f"too few matches, {len(pre)} with too few prefilter inliers"
+            + (f" ({models})" if models else "")
+            + " (listed in result.json, `dropped_edges`, stages `matching` and `prefilter`).",
             "",
         ]
     if other:

@@ -267,3 +267,25 @@ def test_positions_section_states_the_refinements_sigma_decisions():
     assert "(never lowered)" in "\n".join(_positions_md(result))
     comp["sigma_jackknife_factor"] = None
     assert "jackknife" not in "\n".join(_positions_md(result))
+
+
+def test_report_names_the_prefilter_model_of_the_pairs_it_dropped():
+    from pipeline.io.report import report_md
+
+    _, run = calibrated_room()
+    res = copy.deepcopy(run.result)
+
+    def drop(reason, stage):
+        return {"source": "cam_00", "target": "cam_04", "reason": reason, "stage": stage}
+
+    res["dropped_edges"] = [
+        drop("prefilter: 11 upright 3-point inliers < verify.min_inliers = 30", "prefilter"),
+        drop("prefilter: 12 upright 3-point inliers < verify.min_inliers = 30", "prefilter"),
+        drop("prefilter: 9 fundamental-matrix inliers < verify.min_inliers = 30", "prefilter"),
+        drop("14 matches < matching.min_matches = 20", "matching"),
+    ]
+    md = report_md(res, None, [])
+    assert (
+        "4 pair(s) never reached two-view geometry: 1 with too few matches, 3 with too few "
+        "prefilter inliers (2 upright 3-point, 1 fundamental-matrix)"
+    ) in md

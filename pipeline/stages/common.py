@@ -8,12 +8,11 @@ import logging
 import os
 import time
 
+import numpy as np
 from tqdm import tqdm
 
 from pipeline.errors import InputError
-from pipeline.frontend.features import (
-    ImageFeatures,
-)
+from pipeline.frontend.features import ImageFeatures, undistort_points
 from pipeline.frontend.store import Store
 from pipeline.stages.records import FeaturesOutput
 from pipeline.stages.workdir import WorkDir
@@ -23,6 +22,7 @@ __all__ = [
     "load_features",
     "progress",
     "stage_clock",
+    "undistorted_keypoints",
     "worker_count",
 ]
 
@@ -68,3 +68,16 @@ def load_features(features: FeaturesOutput, store: Store) -> list[ImageFeatures 
             )
         feats.append(f)
     return feats
+
+
+def undistorted_keypoints(cams, feats: list[ImageFeatures | None]):
+    """``pts(i)``: camera i's keypoints undistorted with its model, computed once each."""
+    cache: dict[int, np.ndarray] = {}
+
+    def pts(i: int) -> np.ndarray:
+        if i not in cache:
+            c = cams.cameras[i]
+            cache[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
+        return cache[i]
+
+    return pts

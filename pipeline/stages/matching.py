@@ -9,7 +9,7 @@ import numpy as np
 
 from pipeline.config import MatchingConfig
 from pipeline.frontend.executor import Executor, LocalExecutor
-from pipeline.frontend.features import ImageFeatures, undistort_points
+from pipeline.frontend.features import ImageFeatures
 from pipeline.frontend.matching import (
     PairSelection,
     match_descriptors,
@@ -21,7 +21,14 @@ from pipeline.frontend.pair_expansion import expand_pairs, settle_overlaps
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
-from pipeline.stages.common import finish_stage, load_features, progress, stage_clock, worker_count
+from pipeline.stages.common import (
+    finish_stage,
+    load_features,
+    progress,
+    stage_clock,
+    undistorted_keypoints,
+    worker_count,
+)
 from pipeline.stages.pair_prefilter import prefilter_key, prefilter_task
 from pipeline.stages.records import FeaturesOutput, MatchedPair, PairsOutput
 from pipeline.stages.workdir import WorkDir
@@ -93,15 +100,9 @@ class _Prefilter:
 
     def __init__(self, store, executor, cams, feats, matcher, mcfg, min_inliers):
         self.store, self.executor, self.cams = store, executor, cams
-        self.feats, self.matcher, self.mcfg, self.min_inliers = feats, matcher, mcfg, min_inliers
+        self.matcher, self.mcfg, self.min_inliers = matcher, mcfg, min_inliers
         self.computed = 0
-        self._undist: dict[int, np.ndarray] = {}
-
-    def _pts(self, i: int) -> np.ndarray:
-        if i not in self._undist:
-            c = self.cams.cameras[i]
-            self._undist[i] = undistort_points(self.feats[i].keypoints_px, c.K, c.distortion)
-        return self._undist[i]
+        self._pts = undistorted_keypoints(cams, feats)
 
     def overlaps(self, pairs: list[tuple[int, int]]) -> dict[tuple[int, int], bool]:
         """``{pair: inliers >= min_inliers}`` of each pair."""

@@ -38,7 +38,6 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.config import RefineConfig, to_mapping
 from pipeline.errors import InputError
-from pipeline.frontend.features import undistort_points
 from pipeline.frontend.store import Store, settings_key
 from pipeline.geometry.angles import wrap
 from pipeline.io.colmap import colmap_text_files
@@ -48,7 +47,13 @@ from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_compo
 from pipeline.refine.resection import AMBIGUITY_DCHI2, resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks
 from pipeline.scene.cameras import CameraSet
-from pipeline.stages.common import finish_stage, load_features, stage_clock, worker_count
+from pipeline.stages.common import (
+    finish_stage,
+    load_features,
+    stage_clock,
+    undistorted_keypoints,
+    worker_count,
+)
 from pipeline.stages.records import (
     EstimateOutput,
     FeaturesOutput,
@@ -192,13 +197,7 @@ def run_refine(
     rejected: dict[int, str] = {}  # camera -> why the refinement rejected its yaw
     with Store(workdir.store_path) as store:
         feats = load_features(features, store)
-        undist: dict[int, np.ndarray] = {}
-
-        def pts(i):
-            if i not in undist:
-                c = cams.cameras[i]
-                undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
-            return undist[i]
+        pts = undistorted_keypoints(cams, feats)
 
         pm = []
         n_inl = 0

@@ -10,9 +10,6 @@ import numpy as np
 from pipeline.config import MatchingConfig, TwoViewConfig, to_mapping
 from pipeline.errors import InputError
 from pipeline.frontend.executor import Executor, LocalExecutor
-from pipeline.frontend.features import (
-    undistort_points,
-)
 from pipeline.frontend.store import Store, settings_key
 from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
@@ -21,6 +18,7 @@ from pipeline.stages.common import (
     load_features,
     progress,
     stage_clock,
+    undistorted_keypoints,
     worker_count,
 )
 from pipeline.stages.pair_prefilter import lens_key_fields, prefilter_key, prefilter_row
@@ -154,36 +152,14 @@ def run_two_view(
     seconds = []
     with Store(workdir.store_path) as store:
         feats = load_features(features, store)
-        undist: dict[int, np.ndarray] = {}
-
-        def pts(i: int) -> np.ndarray:
-            if i not in undist:
-                c = cams.cameras[i]
-                undist[i] = undistort_points(feats[i].keypoints_px, c.K, c.distortion)
-            return undist[i]
+        pts = undistorted_keypoints(cams, feats)
 
         todo = list(_missing(store, cams, pairs, config, mcfg, min_inliers))
-        estimate_s = None
         args = (config, mcfg, min_inliers)
         if executor is None:
-            workers = worker_count(config.workers)
-            probe = todo
-            if workers > 1 and len(todo) >= config.parallel_min_pairs:
-                probe = todo[: max(2, min(_PROBE_PAIRS, len(todo) // 4))]
-            # The first pair untimed: it loads the compiled kernels.
-            inline = LocalExecutor(1)
-            remote = _compute_missing(inline, store, pts, cams, probe[:1], *args)
-            ts = time.perf_counter()
-            timed = _compute_missing(inline, store, pts, cams, probe[1:], *args)
-            per_pair = (time.perf_counter() - ts) / max(len(probe) - 1, 1)
-            remote = {k: remote[k] + timed[k] for k in remote}
-            rest = todo[len(probe) :]
-            estimate_s = per_pair * len(rest)
-            par = bool(rest) and estimate_s >= config.parallel_min_seconds
-            executor = LocalExecutor(workers if par else 1, processes=par)
-            more = _compute_missing(executor, store, pts, cams, rest, *args)
-            remote = {k: remote[k] + more[k] for k in remote}
+            executor, remote, estimate_s = _compute_locally(store, pts, cams, todo, *args)
         else:
+            estimate_s = None
             remote = _compute_missing(executor, store, pts, cams, todo, *args)
 
         for p in progress(pairs.pairs, len(pairs.pairs), "two-view"):
@@ -354,6 +330,32 @@ def _missing(store, cams, pairs, config, mcfg, min_inliers):
         need_two_view = store.get_two_view(key) is None
         if need_pre or need_two_view:
             yield p, (pkey if need_pre else None), (key if need_two_view else None)
+
+
+def _compute_locally(store, pts, cams, todo, config, mcfg, min_inliers):
+    """``todo`` on this machine: the first pairs here, timed; the rest in
+    ``two_view.workers`` processes when they are predicted to take
+    ``parallel_min_seconds`` or more, else here too.
+
+    Returns ``(executor of the rest, _compute_missing's counts, predicted seconds)``.
+    """
+    args = (config, mcfg, min_inliers)
+    workers = worker_count(config.workers)
+    probe = todo
+    if workers > 1 and len(todo) >= config.parallel_min_pairs:
+        probe = todo[: max(2, min(_PROBE_PAIRS, len(todo) // 4))]
+    # The first pair untimed: it loads the compiled kernels.
+    inline = LocalExecutor(1)
+    done = _compute_missing(inline, store, pts, cams, probe[:1], *args)
+    ts = time.perf_counter()
+    timed = _compute_missing(inline, store, pts, cams, probe[1:], *args)
+    per_pair = (time.perf_counter() - ts) / max(len(probe) - 1, 1)
+    rest = todo[len(probe) :]
+    estimate_s = per_pair * len(rest)
+    par = bool(rest) and estimate_s >= config.parallel_min_seconds
+    executor = LocalExecutor(workers if par else 1, processes=par)
+    more = _compute_missing(executor, store, pts, cams, rest, *args)
+    return executor, {k: done[k] + timed[k] + more[k] for k in done}, estimate_s
 
 
 def _compute_missing(executor, store, pts, cams, todo, config, mcfg, min_inliers) -> dict:

@@ -120,6 +120,7 @@ from pipeline.two_view.epipolar import (
     skew,
     triangulation_depths,
 )
+from pipeline.two_view.gravity_prior_lm import gravity_prior_lm, gravity_prior_normal_equations
 from pipeline.two_view.ransac import ransac
 from pipeline.two_view.refine import (
     UprightRefinement,
@@ -515,27 +516,15 @@ def refine_pose_gravity_prior(
         r0, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
         weights = 1.0 / (1.0 + (r0 / cauchy_scale_px) ** 2)
     total_it = 0
-
-    def make_fn(sig_px, weights):
-        sw = np.sqrt(weights)[:, None]
-
-        def fn(s):
-            r, J = pose_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u)
-            rg, Jg = gravity_prior_residuals_and_jacobian(
-                s[0], s[2], d_v, d_u, sigma_v_rad, sigma_u_rad
-            )
-            Jp = np.hstack([J, np.zeros((J.shape[0], 2))]) * sw / sig_px
-            return np.concatenate([r * sw[:, 0] / sig_px, rg]), np.vstack([Jp, Jg])
-
-        return fn
-
+    # Compiled (pipeline.two_view.gravity_prior_lm): the residuals of
+    # pose_residuals_and_jacobian, scaled by sqrt(w) / sigma_px, and of
+    # gravity_prior_residuals_and_jacobian, with _retract_prior_state.
+    common = (xh_v_px, xh_u_px, K_v, K_u, d_v, d_u, sigma_v_rad, sigma_u_rad)
     for _ in range(rounds):
-        fn = make_fn(sig_px, weights)
-        state, _, _, it = levenberg_marquardt(
-            state, fn, _retract_prior_state, max_iterations, tolerance
+        state, r_px, it = gravity_prior_lm(
+            state, *common, np.sqrt(weights) / sig_px, max_iterations, tolerance
         )
         total_it += it
-        r_px, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
         if cauchy_scale_px is not None:
             weights = 1.0 / (1.0 + (r_px / cauchy_scale_px) ** 2)
             continue
@@ -545,11 +534,9 @@ def refine_pose_gravity_prior(
         sig_px = new_sig
         if converged:
             break
-    fn = make_fn(sig_px, weights)
-    r, J = fn(state)
-    cov = safe_inverse(J.T @ J)
+    _, H, _, r_px = gravity_prior_normal_equations(state, *common, np.sqrt(weights) / sig_px)
+    cov = safe_inverse(H)
     R, t, dv = state
-    r_px, _ = pose_residuals_and_jacobian(R, t, xh_v_px, xh_u_px, K_v, K_u)
     return UprightRefinement(
         R, t, float(_eta_of_state(R, dv)), cov, sig_px, r_px, total_it, down_v_est=dv
     )

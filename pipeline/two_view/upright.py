@@ -108,7 +108,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.geometry.angles import wrap
-from pipeline.geometry.gravity import down_from_level_from_cam, level_from_cam_from_down
+from pipeline.geometry.gravity import (
+    MIN_AXIS_ELEVATION_GAP_DEG,
+    down_from_level_from_cam,
+    level_from_cam_from_down,
+)
 from pipeline.geometry.rotation import rot_z
 from pipeline.geometry.yaw import yaw_from_upright
 from pipeline.two_view.epipolar import (
@@ -444,7 +448,34 @@ def refine_upright(
 
 
 def _eta_of_state(R: np.ndarray, down_v_est: np.ndarray) -> float:
-    """Yaw between the level frames of the estimated gravity: ``d_v'`` and ``R d_v'``."""
+    """Yaw between the level frames of the estimated gravity: ``d_v'`` and ``R d_v'``.
+
+    ``yaw_from_upright(G_u R G_v^T)`` with ``G = level_from_cam_from_down`` of each, from
+    the forward and left rows alone (eta_variance_of_prior_state calls it 14 times a
+    refinement); the checked functions where an axis is near the vertical.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    rows = []
+    for d in (down_v_est, R @ down_v_est):
+        ux, uy, uz = (-float(v) for v in d / np.linalg.norm(d))  # up
+        fx, fy, fz = -uz * ux, -uz * uy, 1.0 - uz * uz  # e_z minus its part along up
+        n = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if n < _MIN_FORWARD_NORM:
+            return _eta_of_state_checked(R, down_v_est)
+        fx, fy, fz = fx / n, fy / n, fz / n
+        rows.append(((fx, fy, fz), (uy * fz - uz * fy, uz * fx - ux * fz, ux * fy - uy * fx)))
+    (fv, lv), (fu, lu) = rows
+    Rf, Rl = R @ fv, R @ lv
+    m00, m01 = float(np.dot(fu, Rf)), float(np.dot(fu, Rl))
+    m10, m11 = float(np.dot(lu, Rf)), float(np.dot(lu, Rl))
+    return wrap(math.atan2(m10 - m01, m00 + m11))
+
+
+_MIN_FORWARD_NORM = math.sin(math.radians(MIN_AXIS_ELEVATION_GAP_DEG))
+
+
+def _eta_of_state_checked(R: np.ndarray, down_v_est: np.ndarray) -> float:
+    """:func:`_eta_of_state` through the checked gravity functions (the reference)."""
     Gv = level_from_cam_from_down(down_v_est / np.linalg.norm(down_v_est))
     a = R @ down_v_est
     Gu = level_from_cam_from_down(a / np.linalg.norm(a))

@@ -630,3 +630,19 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
         assert sig[True] >= sig[False]
         # The given fit's sensitivity to the gravity: far above the prior's sigma here.
         assert sig[True] > 2.0 * sig[False]
+
+
+def test_eta_of_state_is_the_checked_gravity_path(rng):
+    """The lean eta of the gravity-prior state against level_from_cam_from_down."""
+    from pipeline.two_view.upright import _eta_of_state, _eta_of_state_checked
+
+    for _ in range(200):
+        R = exp_so3(rng.normal(scale=1.0, size=3))
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        if abs(d[2]) > 0.99 or abs((R @ d)[2]) > 0.99:
+            continue  # an axis within 8 deg of the vertical: both raise
+        assert abs(wrap(_eta_of_state(R, d) - _eta_of_state_checked(R, d))) < 1e-13
+    # Near the vertical the lean path defers to the checked one, which refuses.
+    with pytest.raises(Exception, match="vertical"):
+        _eta_of_state(np.eye(3), np.array([0.0, 0.0, 1.0]))

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.geometry.angles import wrap
-from pipeline.geometry.rotation import rot_z_many
+from pipeline.geometry.rotation import rot_z, rot_z_many
 
 __all__ = ["AMBIGUITY_DCHI2", "Resection", "resect_known_gravity"]
 
@@ -74,12 +74,19 @@ class Resection:
 
 
 def _centres(W: np.ndarray, X: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
-    """(R1) for every leading index: ``W`` (..., n, 3) unit rays, ``X`` (n, 3) points."""
-    P = np.eye(3) - W[..., :, None] * W[..., None, :]  # (..., n, 3, 3)
-    if weight is not None:
-        P = P * weight[..., None, None]
-    A = P.sum(-3)
-    b = np.einsum("...nij,nj->...i", P, X)
+    """(R1) for every leading index: ``W`` (..., n, 3) unit rays, ``X`` (n, 3) points.
+
+    ``sum_j (I - w_j w_j^T) = (sum_j 1) I - sum_j w_j w_j^T`` and likewise the right-hand
+    side, without the (..., n, 3, 3) projectors.
+    """
+    if weight is None:
+        weight = np.ones(W.shape[:-1])
+    Ww = W * weight[..., None]
+    A = np.sum(weight, axis=-1)[..., None, None] * np.eye(3) - np.einsum(
+        "...ni,...nj->...ij", Ww, W
+    )
+    wx = np.einsum("...ni,ni->...n", Ww, X)  # weight_j (w_j . X_j)
+    b = np.einsum("...n,ni->...i", weight, X) - np.einsum("...n,...ni->...i", wx, W)
     A = A + 1e-12 * np.eye(3)
     return np.linalg.solve(A, b[..., None])[..., 0]
 
@@ -146,11 +153,17 @@ def _polish(L, X, theta, inl, yaw_step_deg, threshold_rad):
         inl = _inliers(Wf[k], X, tf[k], threshold_rad)
     wgt = inl.astype(float)
 
+    wsum, wX = float(wgt.sum()), wgt @ X
+
     def cost(th):
-        w = np.einsum("ij,nj->ni", rot_z_many(np.array(th)), L)
-        d = X - _centres(w, X, wgt)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return float(np.sum((1.0 - np.einsum("ni,ni->n", w, d)) * wgt))
+        # (R1) as in _centres, its sums over the fixed weights taken once.
+        w = L @ rot_z(th).T
+        ww = w * wgt[:, None]
+        A = (wsum + 1e-12) * np.eye(3) - ww.T @ w
+        t = np.linalg.solve(A, wX - np.einsum("ni,ni->n", ww, X) @ w)
+        d = X - t
+        cos = np.einsum("ni,ni->n", w, d) / np.sqrt(np.einsum("ni,ni->n", d, d))
+        return float(np.sum((1.0 - cos) * wgt))
 
     h = np.radians(yaw_step_deg / 100.0)
     theta = float(

@@ -59,3 +59,19 @@ def test_refused_when_another_yaw_explains_the_matches_as_well():
     L = np.einsum("ji,nj->ni", rot_z_many(np.array(0.0)), X - t)
     L /= np.linalg.norm(L, axis=1, keepdims=True)
     assert resect_known_gravity(L, X, threshold_rad=np.radians(0.1), min_inliers=20) is None
+
+
+def test_centres_solve_r1_for_every_leading_index(rng):
+    """(R1): ``sum_j w_j (I - r_j r_j^T) t = sum_j w_j (I - r_j r_j^T) X_j``, the projectors
+    summed explicitly here, for stacks of rays with and without weights."""
+    from pipeline.refine.resection import _centres
+
+    for shape in [(40,), (21, 40), (3, 5, 12)]:
+        W = rng.normal(size=(*shape, 3))
+        W /= np.linalg.norm(W, axis=-1, keepdims=True)
+        X = rng.normal(size=(shape[-1], 3))
+        for weight in (None, rng.uniform(0.0, 1.0, shape)):
+            wt = np.ones(shape) if weight is None else weight
+            P = (np.eye(3) - W[..., :, None] * W[..., None, :]) * wt[..., None, None]
+            t = np.linalg.solve(P.sum(-3), np.einsum("...nij,nj->...i", P, X)[..., None])[..., 0]
+            np.testing.assert_allclose(_centres(W, X, weight), t, atol=1e-12)

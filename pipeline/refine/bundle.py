@@ -91,6 +91,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from pipeline.geometry.rotation import rot_z_many
+from pipeline.refine.bundle_kernels import accumulate_normal_equations, robust_reprojection_cost
 from pipeline.refine.schur import ReducedCameraSystem
 
 __all__ = [
@@ -481,26 +482,29 @@ def robust_cost(problem: BundleProblem, state: BundleState, options: BundleOptio
 
 
 def _cost(problem, state, options) -> float:
-    _, c = _robust_weights(whitened_residuals(problem, state), options.huber_px)
+    M, _ = _rotations(problem, state)
+    c = robust_reprojection_cost(problem, state, M, options.huber_px)
     return c + _prior(problem, state, options)[1]
 
 
+def _rotations(problem, state):
+    """``R_cam_from_world`` and ``Q = Rz Rx`` per camera, (N, 3, 3) each (``_linearize``)."""
+    Q = rot_z_many(state.yaw_rad) @ _rx(state.gravity_rad[:, 0])
+    M = np.swapaxes(Q @ _ry(state.gravity_rad[:, 1]) @ problem.G, 1, 2)
+    return M, Q
+
+
 def _normal_equations(problem, state, options, free):
-    """Camera Schur system of the reweighted Gauss-Newton step (points eliminated)."""
+    """Camera Schur system of the reweighted Gauss-Newton step (points eliminated).
+
+    Accumulated by ``pipeline.refine.bundle_kernels`` from the residuals and Jacobian of
+    ``_linearize`` and the weights of ``_robust_weights``; the gravity prior added here.
+    """
     nc = free.shape[1]
-    r, Jc, Jx = _linearize(problem, state, with_gravity=nc == CAM_PARAMS)
-    w, _ = _robust_weights(r, options.huber_px)
-    N, M = problem.num_cameras, len(state.points)
-    ci, pj = problem.obs_camera, problem.obs_point
-    Wr = w[:, None] * r
-    JcT = np.swapaxes(Jc, 1, 2) * w[:, None, None]
-    Hcc_o = JcT @ Jc  # (n, nc, nc)
-    Hcp_o = JcT @ Jx  # (n, nc, 3)
-    Hpp = scatter_add(pj, (np.swapaxes(Jx, 1, 2) * w[:, None, None]) @ Jx, M)
-    gc_o = np.einsum("nki,nk->ni", Jc, Wr)
-    gp = scatter_add(pj, np.einsum("nki,nk->ni", Jx, Wr), M)
-    Hcc = scatter_add(ci, Hcc_o, N)
-    gc = scatter_add(ci, gc_o, N)
+    M, Q = _rotations(problem, state)
+    Hcc, Hcp_o, Hpp, gc, gp = accumulate_normal_equations(
+        problem, state, M, Q, options.huber_px, nc
+    )
     if nc == CAM_PARAMS:
         k, _ = _prior(problem, state, options)
         Hcc[:, 4, 4] += k**2

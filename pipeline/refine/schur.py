@@ -14,11 +14,12 @@ a point at most once), so building ``S`` is two sparse products in compiled code
 its memory grows with the camera pairs that share points, not with ``N^2``. The system
 is solved densely (Cholesky) up to ``dense_max`` free parameters, else by a sparse LU
 (SuperLU). Up to ``dense_max`` rows ``matrix_from_products`` builds ``S`` dense instead,
-one small matrix product per pair of cameras that share points (``_CameraPairs``).
+from the pairs of observations of each point (``_CameraPairs``).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
@@ -184,9 +185,9 @@ class _CameraPairs:
 
     Block ``(c, d)`` of ``B W^T`` is ``sum_j B_cj W_dj^T`` over the points ``j`` both
     cameras see. The pairs ``(o, o')`` of observations of one point with ``camera(o) <=
-    camera(o')`` are sorted by camera pair once; each build gathers the blocks of ``B``
-    at ``o`` and of ``W`` at ``o'`` as two ``b_c x (b_p n)`` matrices, and every camera
-    pair's block is one matrix product of their columns (its lower mirror the transpose).
+    camera(o')`` are sorted by camera pair once; each build subtracts ``B_o W_o'^T`` of
+    every pair from its camera pair's block in one compiled loop
+    (``_subtract_pair_products``), and mirrors the upper blocks (transposed) below.
     """
 
     def __init__(self, obs_camera: np.ndarray, obs_point: np.ndarray, N: int, M: int):
@@ -207,10 +208,10 @@ class _CameraPairs:
         key = ci[first] * N + ci[second]
         s = np.argsort(key, kind="stable")
         self.first, self.second, key = first[s], second[s], key[s]
-        pair_key, lo = np.unique(key, return_index=True)
-        hi = np.append(lo[1:], key.size)
+        pair_key = np.unique(key)
         self.cam_a, self.cam_b = pair_key // N, pair_key % N
-        self.bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))
+        # The cameras of each observation pair (a <= b).
+        self.pair_cam_a, self.pair_cam_b = ci[self.first], ci[self.second]
 
     @staticmethod
     def count(obs_point: np.ndarray, M: int) -> int:
@@ -221,17 +222,36 @@ class _CameraPairs:
     def reduced_matrix(self, U: np.ndarray, B_obs: np.ndarray, H_cp_obs: np.ndarray) -> np.ndarray:
         """Dense ``U - B W^T`` (``ReducedCameraSystem.matrix_from_products``)."""
         N = self.N
-        bc, bp = B_obs.shape[1:]
-        # (b_c, pairs * b_p): a camera pair's block is the product of two column ranges.
-        Bt = np.take(np.ascontiguousarray(np.swapaxes(B_obs, 0, 1)), self.first, axis=1)
-        Wt = np.take(np.ascontiguousarray(np.swapaxes(H_cp_obs, 0, 1)), self.second, axis=1)
-        Bt, Wt = Bt.reshape(bc, -1), Wt.reshape(bc, -1)
-        blocks = np.empty((len(self.bounds), bc, bc))
-        for g, (lo, hi) in enumerate(self.bounds):
-            np.matmul(Bt[:, bp * lo : bp * hi], Wt[:, bp * lo : bp * hi].T, out=blocks[g])
+        bc = B_obs.shape[1]
         S = np.zeros((N, N, bc, bc))
-        S[self.cam_a, self.cam_b] = -blocks
+        _subtract_pair_products(
+            np.ascontiguousarray(B_obs, dtype=np.float64),
+            np.ascontiguousarray(H_cp_obs, dtype=np.float64),
+            self.first,
+            self.second,
+            self.pair_cam_a,
+            self.pair_cam_b,
+            S,
+        )
         off = self.cam_a != self.cam_b
-        S[self.cam_b[off], self.cam_a[off]] = -np.swapaxes(blocks[off], 1, 2)
+        S[self.cam_b[off], self.cam_a[off]] = np.swapaxes(S[self.cam_a[off], self.cam_b[off]], 1, 2)
         S[np.arange(N), np.arange(N)] += U
         return S.transpose(0, 2, 1, 3).reshape(N * bc, N * bc)
+
+
+@numba.njit(cache=True, nogil=True)
+def _subtract_pair_products(B, W, first, second, cam_a, cam_b, S):  # pragma: no cover - compiled
+    """``S[a, b] -= B[o] W[o']^T`` for every observation pair ``(o, o')`` of a point.
+
+    Compiled: numpy's version gathered both blocks of every pair (``np.take``, 50-60 %
+    of its time) and looped over the camera pairs in Python.
+    """
+    bc, bp = B.shape[1], B.shape[2]
+    for p in range(first.shape[0]):
+        o, q, a, b = first[p], second[p], cam_a[p], cam_b[p]
+        for i in range(bc):
+            for j in range(bc):
+                s = 0.0
+                for k in range(bp):
+                    s += B[o, i, k] * W[q, j, k]
+                S[a, b, i, j] -= s

@@ -326,3 +326,50 @@ def gravity_prior_lm(
     r_px = np.empty(len(model[0]))
     R, t, dv, it = _lm(R, t, dv, model, int(max_iterations), float(tolerance), r_px)
     return (R, t, dv), r_px, int(it)
+
+
+@numba.njit(cache=True, nogil=True)
+def _upright_sampson(eta, t, xv, xu, Kvi, KuiT, Gv, Gu, r, J):  # pragma: no cover - compiled
+    """Pixel Sampson errors of the upright model (U1) and their Jacobian into ``r``, ``J``
+    (N, 3): ``upright.upright_residuals_and_jacobian``, parameters ``(d eta, d1, d2)``."""
+    c, s = math.cos(eta), math.sin(eta)
+    Rz = np.zeros((3, 3))
+    dRz = np.zeros((3, 3))
+    Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1], Rz[2, 2] = c, -s, s, c, 1.0
+    dRz[0, 0], dRz[0, 1], dRz[1, 0], dRz[1, 1] = -s, -c, c, -s
+    B = np.empty((3, 2))
+    _basis(t, B)
+    GuT = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            GuT[i, j] = Gu[j, i]
+    S, M, M2 = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    F = np.empty((3, 3))
+    dF = np.empty((3, 3, 3))
+    e = np.empty(3)
+    # E = G_u^T [t]_x Rz G_v; dE: [t]_x dRz, [B_0]_x Rz, [B_1]_x Rz in its place.
+    for p in range(4):
+        for i in range(3):
+            e[i] = t[i] if p < 2 else B[i, p - 2]
+        _skew(e, S)
+        _mm(GuT, S, M)
+        _mm(M, dRz if p == 1 else Rz, M2)
+        _mm(M2, Gv, M)
+        _mm(KuiT, M, M2)
+        _mm(M2, Kvi, F if p == 0 else dF[p - 1])
+    _sampson_jacobian(F, dF, xv, xu, r, J)
+
+
+def upright_sampson(eta, t_L, xh_v_px, xh_u_px, Kv_inv, Ku_inv_T, G_v, G_u):
+    """``(r, J)``, (N,), (N, 3), of :func:`_upright_sampson` (inverses of K given)."""
+    f = np.float64
+    xv = np.ascontiguousarray(xh_v_px, dtype=f)
+    n = len(xv)
+    r, J = np.empty(n), np.empty((n, 3))
+    _upright_sampson(
+        float(eta), np.ascontiguousarray(t_L, dtype=f), xv,
+        np.ascontiguousarray(xh_u_px, dtype=f), np.ascontiguousarray(Kv_inv, dtype=f),
+        np.ascontiguousarray(Ku_inv_T, dtype=f), np.ascontiguousarray(G_v, dtype=f),
+        np.ascontiguousarray(G_u, dtype=f), r, J,
+    )  # fmt: skip
+    return r, J

@@ -124,14 +124,17 @@ from pipeline.two_view.epipolar import (
     skew,
     triangulation_depths,
 )
-from pipeline.two_view.gravity_prior_lm import gravity_prior_lm, gravity_prior_normal_equations
+from pipeline.two_view.gravity_prior_lm import (
+    gravity_prior_lm,
+    gravity_prior_normal_equations,
+    upright_sampson,
+)
 from pipeline.two_view.ransac import ransac
 from pipeline.two_view.refine import (
     UprightRefinement,
     deleted_residuals_px,
     exp_so3,
     levenberg_marquardt,
-    pixel_sampson,
     pose_focal_residuals_and_jacobian,
     pose_residuals_and_jacobian,
     safe_inverse,
@@ -170,11 +173,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
-
-
-def _drot_z(eta: float) -> np.ndarray:
-    c, s = math.cos(eta), math.sin(eta)
-    return np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
 
 
 # --- the minimal solver -----------------------------------------------------------------
@@ -368,17 +366,8 @@ def upright_residuals_and_jacobian(
     Parameters are ``(d eta, d1, d2)`` with ``t_L <- normalize(t_L + B (d1, d2))``,
     ``B = tangent_basis(t_L)``.
     """
-    Rz = rot_z(eta)
-    B = tangent_basis(t_L)
-    E = G_u.T @ skew(t_L) @ Rz @ G_v
-    dE = np.stack(
-        [
-            G_u.T @ skew(t_L) @ _drot_z(eta) @ G_v,
-            G_u.T @ skew(B[:, 0]) @ Rz @ G_v,
-            G_u.T @ skew(B[:, 1]) @ Rz @ G_v,
-        ]
-    )
-    return pixel_sampson(E, dE, xh_v_px, xh_u_px, K_v, K_u)
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+    return upright_sampson(eta, t_L, xh_v_px, xh_u_px, Kv_inv, Ku_inv_T, G_v, G_u)
 
 
 def gravity_prior_residuals_and_jacobian(
@@ -430,8 +419,10 @@ def refine_upright(
     ``min_sigma_px``): its ``[0, 0]`` entry is ``var(eta)`` in rad^2.
     """
 
-    def fn(s):
-        return upright_residuals_and_jacobian(s[0], s[1], xh_v_px, xh_u_px, K_v, K_u, G_v, G_u)
+    Kv_inv, Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+
+    def fn(s):  # upright_residuals_and_jacobian, the inverses of K taken once
+        return upright_sampson(s[0], s[1], xh_v_px, xh_u_px, Kv_inv, Ku_inv_T, G_v, G_u)
 
     def retract(s, d):
         B = tangent_basis(s[1])

@@ -119,3 +119,30 @@ def test_solve_matches_numpy_and_reports_a_singular_matrix(rng):
     assert _solve(M, b, x)
     np.testing.assert_allclose(M @ x, b, atol=1e-12)
     assert not _solve(np.zeros((7, 7)), b, x)
+
+
+def test_upright_sampson_is_the_numpy_upright_model(rng):
+    """upright_residuals_and_jacobian (compiled) against E = G_u^T [t_L]_x Rz(eta) G_v and its
+    derivatives through pixel_sampson."""
+    from pipeline.geometry.rotation import rot_z
+    from pipeline.two_view.epipolar import skew
+    from pipeline.two_view.refine import pixel_sampson, tangent_basis
+    from pipeline.two_view.upright import upright_residuals_and_jacobian
+
+    for _ in range(5):
+        p, xv, xu, *_ = _problem(rng, 0.2)
+        eta = float(rng.uniform(-3, 3))
+        t = rng.normal(size=3)
+        t /= np.linalg.norm(t)
+        c, s = np.cos(eta), np.sin(eta)
+        dRz = np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+        B = tangent_basis(t)
+        Gv, Gu = p.G_v, p.G_u
+        E = Gu.T @ skew(t) @ rot_z(eta) @ Gv
+        dE = np.stack(
+            [Gu.T @ skew(t) @ dRz @ Gv] + [Gu.T @ skew(B[:, k]) @ rot_z(eta) @ Gv for k in range(2)]
+        )
+        r_ref, J_ref = pixel_sampson(E, dE, xv, xu, p.K_v, p.K_u)
+        r, J = upright_residuals_and_jacobian(eta, t, xv, xu, p.K_v, p.K_u, Gv, Gu)
+        np.testing.assert_allclose(r, r_ref, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(J, J_ref, rtol=1e-9, atol=1e-9 * np.abs(J_ref).max())

@@ -124,11 +124,6 @@ from pipeline.two_view.epipolar import (
     skew,
     triangulation_depths,
 )
-from pipeline.two_view.gravity_prior_lm import (
-    gravity_prior_lm,
-    gravity_prior_normal_equations,
-    upright_sampson,
-)
 from pipeline.two_view.ransac import ransac
 from pipeline.two_view.refine import (
     UprightRefinement,
@@ -139,6 +134,11 @@ from pipeline.two_view.refine import (
     pose_residuals_and_jacobian,
     safe_inverse,
     tangent_basis,
+)
+from pipeline.two_view.refine_kernels import (
+    gravity_prior_lm,
+    gravity_prior_normal_equations,
+    upright_sampson,
 )
 
 __all__ = [
@@ -538,7 +538,7 @@ def refine_pose_gravity_prior(
         r0, _ = pose_residuals_and_jacobian(state[0], state[1], xh_v_px, xh_u_px, K_v, K_u)
         weights = 1.0 / (1.0 + (r0 / cauchy_scale_px) ** 2)
     total_it = 0
-    # Compiled (pipeline.two_view.gravity_prior_lm): the residuals of
+    # Compiled (pipeline.two_view.refine_kernels): the residuals of
     # pose_residuals_and_jacobian, scaled by sqrt(w) / sigma_px, and of
     # gravity_prior_residuals_and_jacobian, with _retract_prior_state.
     common = (xh_v_px, xh_u_px, K_v, K_u, d_v, d_u, sigma_v_rad, sigma_u_rad)

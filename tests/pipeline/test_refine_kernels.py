@@ -1,6 +1,6 @@
-"""Tests of pipeline/two_view/gravity_prior_lm.py: the compiled gravity-prior LM against
-its numpy reference (pose_residuals_and_jacobian, gravity_prior_residuals_and_jacobian,
-_retract_prior_state, levenberg_marquardt)."""
+"""Tests of pipeline/two_view/refine_kernels.py: the compiled gravity-prior LM against its
+numpy reference (pose_residuals_and_jacobian, gravity_prior_residuals_and_jacobian,
+_retract_prior_state, levenberg_marquardt), and the compiled upright model."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ import pytest
 
 from pipeline.geometry.gravity import down_from_level_from_cam
 from pipeline.two_view.epipolar import homogeneous
-from pipeline.two_view.gravity_prior_lm import (
+from pipeline.two_view.refine import exp_so3, levenberg_marquardt, pose_residuals_and_jacobian
+from pipeline.two_view.refine_kernels import (
     _retract,
     _solve,
     gravity_prior_lm,
     gravity_prior_normal_equations,
 )
-from pipeline.two_view.refine import exp_so3, levenberg_marquardt, pose_residuals_and_jacobian
 from pipeline.two_view.upright import _retract_prior_state, gravity_prior_residuals_and_jacobian
 from tests.pipeline.two_view_data import make_pair
 

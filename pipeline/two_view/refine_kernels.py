@@ -1,16 +1,20 @@
-"""Compiled Levenberg-Marquardt of the gravity-prior model (U3) of :mod:`pipeline.two_view.upright`.
+"""Compiled inner loops of the two-view refinements of :mod:`pipeline.two_view.upright`.
 
-:func:`pipeline.two_view.upright.refine_pose_gravity_prior` minimises the whitened pixel
-Sampson errors of ``E = [t]_x R`` plus the gravity priors (U3) over ``(R, t, d_v')``
-(7 DoF). Written as numpy calls on 3 x 3 matrices, one function evaluation cost about
-0.2 ms of call overhead on a few hundred matches, and a pair needs some 80 of them, so
-that the refinement took most of a pair's time with the gravity stated. Here the normal
-equations ``H = J^T J``, ``g = J^T r`` are accumulated point by point and the whole
-damping loop runs compiled. It is the loop of
-:func:`pipeline.two_view.refine.levenberg_marquardt` with the residuals and Jacobian of
-:func:`pipeline.two_view.refine.pose_residuals_and_jacobian` and
-:func:`pipeline.two_view.upright.gravity_prior_residuals_and_jacobian` and the retraction
-``_retract_prior_state``, which stay the reference (tests compare the two).
+Written as numpy calls on 3 x 3 matrices, one evaluation of a refinement's residuals and
+Jacobian cost about 0.2 ms of call overhead on a few hundred matches, and a pair needs
+tens of them, so that the refinements took most of a pair's time.
+
+- The gravity-prior model (U3): :func:`pipeline.two_view.upright.refine_pose_gravity_prior`
+  minimises the whitened pixel Sampson errors of ``E = [t]_x R`` plus the gravity priors
+  over ``(R, t, d_v')`` (7 DoF). Here the normal equations ``H = J^T J``, ``g = J^T r``
+  are accumulated point by point and the whole damping loop runs compiled
+  (:func:`gravity_prior_lm`). It is the loop of
+  :func:`pipeline.two_view.refine.levenberg_marquardt` with the residuals and Jacobian of
+  :func:`pipeline.two_view.refine.pose_residuals_and_jacobian` and
+  :func:`pipeline.two_view.upright.gravity_prior_residuals_and_jacobian` and the
+  retraction ``_retract_prior_state``, which stay the reference (tests compare the two).
+- The upright model (U1): its residuals and Jacobian in one call (:func:`upright_sampson`),
+  for :func:`pipeline.two_view.upright.refine_upright`'s numpy loop.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 
 from pipeline.two_view.epipolar import _sampson_jacobian
 
-__all__ = ["gravity_prior_lm", "gravity_prior_normal_equations"]
+__all__ = ["gravity_prior_lm", "gravity_prior_normal_equations", "upright_sampson"]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -24,8 +24,10 @@ import matplotlib
 matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.transforms as mtransforms  # noqa: E402
 import networkx as nx  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 
 from pipeline.config import ReportConfig  # noqa: E402
 from pipeline.stages.workdir import WorkDir  # noqa: E402
@@ -66,6 +68,27 @@ def _scale(pos: dict) -> float:
     return 0.12 * (span if span > 0 else 1.0)
 
 
+def _arrows(ax, pos: dict, yaw: dict, length: float, *, color: str, width: float) -> None:
+    """Arrows of ``length`` from each camera's position along its yaw (one artist)."""
+    if not yaw:
+        return
+    at = np.array([pos[i] for i in yaw])
+    y = np.array(list(yaw.values()))
+    ax.quiver(
+        at[:, 0], at[:, 1], length * np.cos(y), length * np.sin(y), angles="xy",
+        scale_units="xy", scale=1.0, color=color, width=0.0025 * width, headwidth=4,
+        headlength=5, headaxislength=4.5, zorder=2,
+    )  # fmt: skip
+
+
+def _labels(ax, cams: list, pos: dict) -> None:
+    """Each camera's id below right of its position, 7 pt."""
+    off = mtransforms.offset_copy(ax.transData, fig=ax.figure, x=4, y=-10, units="points")
+    for c in cams:
+        p = pos[c["id"]]
+        ax.text(p[0], p[1], c["id"], fontsize=7, transform=off)
+
+
 def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> list[Path]:
     """Write ``OUT/plots/{map,graph,errors}.png``; return their paths."""
     pos, true_pos = camera_positions(result, gt)
@@ -74,22 +97,19 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
     L = _scale(pos)
     paths = []
 
-    # --- map ---
+    # --- map --- (arrows, markers and labels each one artist: per-camera artists made the
+    # plots most of the report stage's time on 48-100 cameras)
     fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=config.plot_dpi)
+    true_yaw, est_yaw, est_at, rejected_at = {}, {}, [], []
     for c in cams:
-        p = pos[c["id"]]
-        t = None
         if estimated_pos:
             t = c.get("true_yaw_rad")  # the estimate's frame: relative to the anchor
         elif gt is not None and c["id"] in gt.ids:
             t = gt.yaw_rad(c["id"])
+        else:
+            t = None
         if t is not None:
-            ax.annotate(
-                "",
-                xy=p + L * np.array([math.cos(t), math.sin(t)]),
-                xytext=p,
-                arrowprops={"arrowstyle": "-|>", "color": "0.6", "lw": 2.5},
-            )
+            true_yaw[c["id"]] = t
         if c["status"] == "estimated" and c["yaw_rad"] is not None:
             y = c["yaw_rad"]
             if (
@@ -101,16 +121,17 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
                 # Draw the estimate in the truth's frame: remove the aligned error only
                 # (the result's true_yaw_rad is relative to the anchor: use the truth's).
                 y = gt.yaw_rad(c["id"]) + math.radians(c["yaw_error_aligned_deg"])
-            ax.annotate(
-                "",
-                xy=p + L * np.array([math.cos(y), math.sin(y)]),
-                xytext=p,
-                arrowprops={"arrowstyle": "-|>", "color": "C0", "lw": 1.2},
-            )
-            ax.plot(*p, "o", color="C0", ms=4)
+            est_yaw[c["id"]] = y
+            est_at.append(pos[c["id"]])
         else:
-            ax.plot(*p, "x", color="C3", ms=7)
-        ax.annotate(c["id"], p, textcoords="offset points", xytext=(4, -10), fontsize=7)
+            rejected_at.append(pos[c["id"]])
+    _arrows(ax, pos, true_yaw, L, color="0.6", width=2.5)
+    _arrows(ax, pos, est_yaw, L, color="C0", width=1.2)
+    if est_at:
+        ax.plot(*np.array(est_at).T, "o", color="C0", ms=4, ls="none")
+    if rejected_at:
+        ax.plot(*np.array(rejected_at).T, "x", color="C3", ms=7, ls="none")
+    _labels(ax, cams, pos)
     ax.set_aspect("equal")
     ax.margins(0.15)
     title = "estimated headings (blue)"
@@ -129,22 +150,30 @@ def write_plots(workdir: WorkDir, result: dict, gt, config: ReportConfig) -> lis
 
     # --- graph ---
     fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=config.plot_dpi)
-    for d in result["dropped_edges"]:
-        if d.get("stage") in ("verify", "cycle_consistency", "two_view", "residual"):
-            a, b = pos[d["source"]], pos[d["target"]]
-            ax.plot([a[0], b[0]], [a[1], b[1]], "--", color="0.75", lw=0.8, zorder=1)
+    dropped = [
+        (pos[d["source"]], pos[d["target"]])
+        for d in result["dropped_edges"]
+        if d.get("stage") in ("verify", "cycle_consistency", "two_view", "residual")
+    ]
+    if dropped:
+        ax.add_collection(
+            LineCollection(dropped, colors="0.75", linestyles="--", linewidths=0.8, zorder=1)
+        )
     res = [
         abs(e["residual_deg"]) if e["residual_deg"] is not None else 0.0 for e in result["edges"]
     ]
     vmax = max(max(res, default=0.0), 1e-3)
     cmap = plt.get_cmap("viridis")
-    for e, r in zip(result["edges"], res, strict=True):
-        a, b = pos[e["source"]], pos[e["target"]]
-        ax.plot([a[0], b[0]], [a[1], b[1]], color=cmap(r / vmax), lw=1.8, zorder=2)
-    for c in cams:
-        p = pos[c["id"]]
-        ax.plot(*p, "o", color="k" if c["status"] == "estimated" else "C3", ms=4, zorder=3)
-        ax.annotate(c["id"], p, textcoords="offset points", xytext=(4, -10), fontsize=7)
+    if result["edges"]:
+        segments = [(pos[e["source"]], pos[e["target"]]) for e in result["edges"]]
+        colors = cmap(np.asarray(res) / vmax)
+        ax.add_collection(LineCollection(segments, colors=colors, linewidths=1.8, zorder=2))
+    for ok, color in ((True, "k"), (False, "C3")):
+        at = [pos[c["id"]] for c in cams if (c["status"] == "estimated") == ok]
+        if at:
+            ax.plot(*np.array(at).T, "o", color=color, ms=4, ls="none", zorder=3)
+    _labels(ax, cams, pos)
+    ax.autoscale_view()
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0.0, vmax))
     fig.colorbar(sm, ax=ax, label="|residual| (deg)")
     ax.set_aspect("equal")

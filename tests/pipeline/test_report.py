@@ -289,3 +289,35 @@ def test_report_names_the_prefilter_model_of_the_pairs_it_dropped():
         "4 pair(s) never reached two-view geometry: 1 with too few matches, 3 with too few "
         "prefilter inliers (2 upright 3-point, 1 fundamental-matrix)"
     ) in md
+
+
+def test_plots_are_written_with_every_camera_drawn(tmp_path):
+    """The three PNGs, with an estimated and a rejected camera, edges and dropped pairs
+    (each drawn as one artist per kind, pipeline/io/plots.py)."""
+    import matplotlib.image as mpimg
+
+    from pipeline.config import ReportConfig
+    from pipeline.io.plots import write_plots
+    from pipeline.stages.workdir import WorkDir
+
+    cams = [
+        {"id": "a", "status": "estimated", "yaw_rad": 0.0, "position_m": [0.0, 0.0, 1.0],
+         "true_yaw_rad": 0.1, "yaw_error_aligned_deg": -0.2, "yaw_sigma_deg": 0.1},
+        {"id": "b", "status": "estimated", "yaw_rad": 1.0, "position_m": [2.0, 0.0, 1.0],
+         "true_yaw_rad": 1.1, "yaw_error_aligned_deg": 0.3, "yaw_sigma_deg": 0.2},
+        {"id": "c", "status": "rejected", "yaw_rad": None, "position_m": [1.0, 2.0, 1.0]},
+    ]  # fmt: skip
+    result = {
+        "cameras": cams,
+        "edges": [{"source": "a", "target": "b", "residual_deg": 0.5}],
+        "dropped_edges": [{"source": "a", "target": "c", "stage": "verify"}],
+        "positions_metric": True,
+    }
+    paths = write_plots(WorkDir(tmp_path), result, None, ReportConfig())
+    assert sorted(p.name for p in paths) == ["errors.png", "graph.png", "map.png"]
+    for p in paths:
+        img = mpimg.imread(p)
+        assert img.shape[0] > 200 and img.shape[1] > 200
+        # Something besides the white background and black axes was drawn (colour).
+        rgb = img[..., :3]
+        assert np.any(np.ptp(rgb, axis=-1) > 0.2), p.name

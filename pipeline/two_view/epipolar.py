@@ -26,6 +26,7 @@ __all__ = [
     "sampson_error_and_jacobian_px",
     "sampson_error_batch_px",
     "sampson_error_px",
+    "sampson_jacobian_into",
     "skew",
     "triangulation_depths",
 ]
@@ -84,7 +85,7 @@ def sampson_error_px(F: np.ndarray, xh_v_px: np.ndarray, xh_u_px: np.ndarray) ->
 
 
 @numba.njit(cache=True, nogil=True)
-def _sampson_jacobian(F, dF, xv, xu, r, J):  # pragma: no cover - compiled
+def sampson_jacobian_into(F, dF, xv, xu, r, J):  # pragma: no cover - compiled
     """:func:`sampson_error_and_jacobian_px` point by point into ``r`` (N,), ``J`` (N, P)."""
     for i in range(xv.shape[0]):
         x0, x1, x2 = xv[i, 0], xv[i, 1], xv[i, 2]
@@ -133,7 +134,7 @@ def sampson_error_and_jacobian_px(
     """
     n = len(xh_v_px)
     r, J = np.empty(n), np.empty((n, len(dF)))
-    _sampson_jacobian(
+    sampson_jacobian_into(
         np.ascontiguousarray(F, dtype=np.float64),
         np.ascontiguousarray(dF, dtype=np.float64),
         np.ascontiguousarray(xh_v_px, dtype=np.float64),

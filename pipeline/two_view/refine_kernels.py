@@ -24,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-from pipeline.two_view.epipolar import _sampson_jacobian
+from pipeline.two_view.epipolar import sampson_jacobian_into
 
 __all__ = ["gravity_prior_lm", "gravity_prior_normal_equations", "upright_sampson"]
 
@@ -99,7 +99,7 @@ def _system(R, t, dv, model, r_px, J, H, g):  # pragma: no cover - compiled
     for p in range(5):
         _mm(KuiT, dE[p], M2)
         _mm(M2, Kvi, dF[p])
-    _sampson_jacobian(F, dF, xv, xu, r_px, J)
+    sampson_jacobian_into(F, dF, xv, xu, r_px, J)
     for a in range(7):
         g[a] = 0.0
         for b in range(7):
@@ -361,7 +361,7 @@ def _upright_sampson(eta, t, xv, xu, Kvi, KuiT, Gv, Gu, r, J):  # pragma: no cov
         _mm(M2, Gv, M)
         _mm(KuiT, M, M2)
         _mm(M2, Kvi, F if p == 0 else dF[p - 1])
-    _sampson_jacobian(F, dF, xv, xu, r, J)
+    sampson_jacobian_into(F, dF, xv, xu, r, J)
 
 
 def upright_sampson(eta, t_L, xh_v_px, xh_u_px, Kv_inv, Ku_inv_T, G_v, G_u):

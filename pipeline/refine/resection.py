@@ -63,6 +63,8 @@ class Resection:
         Inliers of the best pose at a yaw ``ambiguity_separation_deg`` or more away.
     ambiguity_dchi2 : float
         How much worse that pose explains the correspondences (module docstring).
+    runner_up_yaw_rad : float
+        That pose's yaw (NaN when there is none).
     """
 
     yaw_rad: float
@@ -71,6 +73,7 @@ class Resection:
     num_inliers: int
     runner_up: int
     ambiguity_dchi2: float = float("inf")
+    runner_up_yaw_rad: float = float("nan")
 
 
 def _centres(W: np.ndarray, X: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
@@ -262,13 +265,13 @@ def resect_known_gravity(
     # The best pose a yaw ambiguity_separation_deg or more away, polished the same way,
     # against the best on the truncated cost of all correspondences.
     far = np.abs(wrap(thetas - theta)) >= np.radians(ambiguity_separation_deg)
-    runner, dchi2 = 0, float("inf")
+    runner, dchi2, yaw2 = 0, float("inf"), float("nan")
     if far.any():
         t2i, s2i = np.unravel_index(np.argmax(np.where(far[:, None], count, -1)), count.shape)
         inl2 = _inliers(W[t2i], X, tc[t2i, s2i], threshold_rad)
         if inl2.sum() >= 2:
             th2, c2, inl2 = _polish(L, X, float(thetas[t2i]), inl2, yaw_step_deg, threshold_rad)
-            runner = int(inl2.sum())
+            runner, yaw2 = int(inl2.sum()), float(wrap(th2))
             a1 = _angles(L, X, theta, t)
             a2 = _angles(L, X, th2, c2)
             thr2 = threshold_rad**2
@@ -278,4 +281,4 @@ def resect_known_gravity(
             dchi2 = float(np.sum(np.minimum(a2**2, thr2)) - np.sum(np.minimum(a1**2, thr2))) / s2
     if dchi2 < ambiguity_dchi2:
         return None
-    return Resection(float(wrap(theta)), t, inl, num, runner, dchi2)
+    return Resection(float(wrap(theta)), t, inl, num, runner, dchi2, yaw2)

@@ -882,7 +882,83 @@ def _reseat(
         store, mk, pts, num_kp, K, G, members, r, _kept_self_calibration(opts, r, gsig),
         config, ids, contradicted,
     )  # fmt: skip
-    return r, notes + more, confirmed
+    notes += more
+    for c in [c for c, (_, _, why) in sorted(confirmed.items()) if why == "ambiguous"]:
+        r, settled, note = _settle_ambiguous(
+            K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids,
+            c, confirmed[c][1],
+        )  # fmt: skip
+        notes.append(note)
+        if settled:
+            del confirmed[c]
+    return r, notes, confirmed
+
+
+def _settle_ambiguous(
+    K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids, c, rz
+):  # fmt: skip
+    """Camera ``c``'s two yaws that its correspondences explain alike, told apart by the
+    whole adjustment. Returns ``(r, settled, note)``.
+
+    The check's correspondences are those to points two or more other cameras place: a
+    few dozen where the adjustment has the camera's every track. Where the best pose
+    agrees with the refined yaw (within ``refine.merge_tolerance_deg``), the component is
+    refined again twice, ``c`` started at the best pose's yaw and at the runner-up's
+    (``rz.runner_up_yaw_rad``). Each solution's cost is truncated as the check's is: ``n
+    rms^2`` over its observations plus ``refine.max_reprojection_px^2`` for each one the
+    other kept and it dropped. Settled when the best's is lower by ``AMBIGUITY_DCHI2`` or
+    more noise variances (``rms^2`` of the better): ``r`` kept, or the solution from the
+    best where it is no worse than ``r`` (as ``_reseat_once`` takes one). Otherwise (the
+    best elsewhere, the runner-up's as good or better, a refinement rejected or a camera
+    lost) unsettled: the camera is rejected as before. The low-texture ring's cam_26 at
+    0.5 deg gravity noise: 82 against 67 correspondences, dchi2 4.9, the best 0.6 deg from
+    the refined yaw; refined from the best 0.9548 px on 8379 observations, from the
+    runner-up (9 deg away) 0.9613 on 8359, dchi2 446: kept, 0.13 deg from the truth. Under
+    top-20 retrieval its refined yaw is 7 deg off and the best pose elsewhere: rejected.
+    """
+    y2 = rz.runner_up_yaw_rad
+    off = abs(wrap(rz.yaw_rad - r.yaw_rad[c]))
+    what = (
+        f"{ids[c]}: its correspondences explain two yaws alike ({rz.num_inliers} and "
+        f"{rz.runner_up} agreeing, dchi2 {rz.ambiguity_dchi2:.3g})"
+    )
+    if off > np.radians(config.merge_tolerance_deg):
+        return r, False, (
+            f"{what}, the best {np.degrees(off):.2f} deg from its refined yaw: not settled"
+        )  # fmt: skip
+    if not np.isfinite(y2):
+        return r, False, f"{what}; no runner-up pose to refine from: not settled"
+    what += "; refined again from each"
+    sols = []
+    for y in (rz.yaw_rad, y2):
+        s, _ = _refine_with_registered(
+            K, G, gsig, hm, members, anchor, r, {c: y}, pm, num_kp, pts,
+            _kept_self_calibration(opts, r, gsig), sigma_of,
+        )  # fmt: skip
+        lost = s.accepted and any(
+            np.isfinite(r.yaw_rad[i]) and not np.isfinite(s.yaw_rad[i])
+            for i in np.flatnonzero(members)
+        )
+        if not s.accepted or lost:
+            why = "was rejected" if not s.accepted else "left a camera without a yaw"
+            note = f"{what}: the refinement from {np.degrees(y):.2f} deg {why}, not settled"
+            return r, False, note
+        sols.append(s)
+    best, other = sols
+    n = [int(s.num_observations.sum()) for s in sols]
+    tau2 = opts.max_reprojection_px**2  # an observation one kept and the other dropped
+    cost = [k * s.rms_refined_px**2 + (max(n) - k) * tau2 for k, s in zip(n, sols, strict=True)]
+    dchi2 = (cost[1] - cost[0]) / best.rms_refined_px**2
+    fit = (
+        f"from its best {best.rms_refined_px:.4g} px on {n[0]} observations, from the other "
+        f"({np.degrees(wrap(y2 - rz.yaw_rad)):+.2f} deg) {other.rms_refined_px:.4g} on {n[1]}"
+    )
+    if dchi2 < AMBIGUITY_DCHI2:
+        return r, False, f"{what}: {fit}, dchi2 {dchi2:.3g}: not settled"
+    n1 = int(r.num_observations.sum())
+    if best.rms_refined_px <= r.rms_refined_px and n[0] >= 0.99 * n1:
+        return best, True, f"{what}: {fit}, dchi2 {dchi2:.3g}: the refinement from its best kept"
+    return r, True, f"{what}: {fit}, dchi2 {dchi2:.3g}: its refined yaw kept"
 
 
 def _confirm_contradicted(

@@ -366,3 +366,78 @@ def test_the_full_circle_decides_a_refused_camera(monkeypatch, off_deg, runner_u
         assert confirmed == {} and len(notes) == 1 and notes[0].endswith("kept"), notes
     else:
         assert notes == [] and confirmed == {2: (120, rz, why)}
+
+
+@pytest.mark.parametrize(
+    ("best_deg", "fits", "settled", "which", "ends"),
+    [
+        # the best pose's yaw from the refined one; (rms, observations) from the best's
+        # start, from the runner-up's
+        (0.6, ((0.95, 8379), (0.96, 8359)), True, "best", "the refinement from its best kept"),
+        (0.6, ((0.97, 8379), (0.96, 8359)), True, "r", "its refined yaw kept"),  # > r's rms
+        (0.6, ((0.96, 8359), (0.95, 8379)), False, "r", "not settled"),  # the other better
+        (0.6, ((0.960, 8379), (0.961, 8379)), False, "r", "not settled"),  # dchi2 about 17
+        (0.6, ((0.95, 8379), None), False, "r", "was rejected, not settled"),
+        (7.0, ((0.95, 8379), (0.96, 8359)), False, "r", "from its refined yaw: not settled"),
+    ],
+)
+def test_the_whole_adjustment_settles_an_ambiguous_camera(
+    monkeypatch, best_deg, fits, settled, which, ends
+):
+    """Two refinements, from the best pose and from the runner-up; the truncated cost (a
+    dropped observation costs max_reprojection_px^2) decides by AMBIGUITY_DCHI2, and only
+    where the best pose agrees with the refined yaw."""
+    import pipeline.stages.refine as stage
+    from pipeline.refine.resection import Resection
+
+    N = 3
+
+    def sol(fit):
+        if fit is None:
+            return SimpleNamespace(accepted=False, yaw_rad=np.zeros(N))
+        rms, n = fit
+        obs = np.array([n - 200, 100, 100])
+        return SimpleNamespace(
+            accepted=True, yaw_rad=np.zeros(N), rms_refined_px=rms, num_observations=obs
+        )
+
+    sols = [sol(f) for f in fits]
+    starts = []
+
+    def refine_with_registered(*args, **kwargs):
+        starts.append(dict(args[7]))
+        return sols[len(starts) - 1], None
+
+    monkeypatch.setattr(stage, "_refine_with_registered", refine_with_registered)
+    monkeypatch.setattr(stage, "_kept_self_calibration", lambda opts, r, gsig: opts)
+    r = SimpleNamespace(
+        yaw_rad=np.zeros(N), rms_refined_px=0.96, num_observations=np.array([8178, 100, 100])
+    )
+    y = np.radians(best_deg)
+    rz = Resection(y, np.zeros(3), np.ones(82, bool), 82, 67, 4.9, y - np.radians(9.0))
+    out, ok, note = stage._settle_ambiguous(
+        None, None, None, None, np.ones(N, bool), 0, r, [], None, None, RefineOptions(),
+        RefineConfig(), None, ["a", "b", "c"], 2, rz,
+    )  # fmt: skip
+    assert ok is settled and note.endswith(ends), note
+    assert out is {"best": sols[0], "other": sols[-1], "r": r}[which]
+    if best_deg < RefineConfig().merge_tolerance_deg:
+        assert starts[0] == {2: y} and (fits[1] is None or starts[1] == {2: rz.runner_up_yaw_rad})
+    else:
+        assert starts == []  # no refinement where the best lies elsewhere
+
+
+def test_a_resection_names_its_runner_up_yaw():
+    # Two clusters of correspondences 30 deg apart: the best and the runner-up poses.
+    rng = np.random.default_rng(3)
+    from pipeline.geometry.rotation import rot_z_many
+    from pipeline.refine.resection import resect_known_gravity
+
+    X = rng.uniform(-1, 1, (60, 3)) + [6.0, 0.0, 0.0]
+    L = np.einsum("ji,nj->ni", rot_z_many(np.array(0.2)), X)
+    L[40:] = np.einsum("ji,nj->ni", rot_z_many(np.array(0.2 + np.radians(30))), X[40:])
+    L /= np.linalg.norm(L, axis=1, keepdims=True)
+    rz = resect_known_gravity(L, X, threshold_rad=1e-3, min_inliers=10, ambiguity_dchi2=-np.inf)
+    assert abs(rz.yaw_rad - 0.2) < 1e-6
+    assert rz.runner_up >= 2 and np.isfinite(rz.runner_up_yaw_rad)
+    assert abs(np.degrees(rz.runner_up_yaw_rad - rz.yaw_rad)) >= 10.0

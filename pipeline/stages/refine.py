@@ -78,7 +78,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 39
+_CODE_VERSION = 40
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -901,36 +901,33 @@ def _settle_ambiguous(
     whole adjustment. Returns ``(r, settled, note)``.
 
     The check's correspondences are those to points two or more other cameras place: a
-    few dozen where the adjustment has the camera's every track. Where the best pose
-    agrees with the refined yaw (within ``refine.merge_tolerance_deg``), the component is
-    refined again twice, ``c`` started at the best pose's yaw and at the runner-up's
-    (``rz.runner_up_yaw_rad``). Each solution's cost is truncated as the check's is: ``n
-    rms^2`` over its observations plus ``refine.max_reprojection_px^2`` for each one the
-    other kept and it dropped. Settled when the best's is lower by ``AMBIGUITY_DCHI2`` or
-    more noise variances (``rms^2`` of the better): ``r`` kept, or the solution from the
-    best where it is no worse than ``r`` (as ``_reseat_once`` takes one). Otherwise (the
-    best elsewhere, the runner-up's as good or better, a refinement rejected or a camera
-    lost) unsettled: the camera is rejected as before. The low-texture ring's cam_26 at
-    0.5 deg gravity noise: 82 against 67 correspondences, dchi2 4.9, the best 0.6 deg from
-    the refined yaw; refined from the best 0.9548 px on 8379 observations, from the
-    runner-up (9 deg away) 0.9613 on 8359, dchi2 446: kept, 0.13 deg from the truth. Under
-    top-20 retrieval its refined yaw is 7 deg off and the best pose elsewhere: rejected.
+    few dozen where the adjustment has the camera's every track. The component is refined
+    again three times, ``c`` started at its refined yaw, at the best pose's and at the
+    runner-up's (``rz.runner_up_yaw_rad``), its old sigma dropped. Each solution's cost,
+    and ``r``'s, is truncated as the check's is: ``n rms^2`` over its observations plus
+    ``refine.max_reprojection_px^2`` for each observation the one with the most kept and
+    it dropped. The cheapest settles it when it is cheaper by ``AMBIGUITY_DCHI2`` or more
+    noise variances (its ``rms^2``) than every solution whose yaw for ``c`` lies more than
+    ``refine.merge_tolerance_deg`` from its own (another basin); it is returned (``r`` when
+    that is the cheapest). Otherwise, or where a refinement was rejected or lost a
+    camera, unsettled: the camera is rejected as before. The low-texture ring's cam_26 at
+    0.5 deg gravity noise, 82 against 67 correspondences (dchi2 4.9): from the best 0.9548
+    px on 8379 observations, from the runner-up (9 deg away) 0.9613 on 8359, dchi2 446,
+    0.13 deg from the truth. Under top-20 retrieval its refined yaw was 7.4 deg off: from
+    its own yaw the adjustment went to -165.8 deg (0.9815 px on 7890), from the best to
+    -166.4 (0.9714 on 7908), from the runner-up to -173.4 (0.9799 on 7905): the best's,
+    1.1 deg from the truth, cheaper than the runner-up's by 187 and than ``r``'s by 350.
     """
-    y2 = rz.runner_up_yaw_rad
-    off = abs(wrap(rz.yaw_rad - r.yaw_rad[c]))
     what = (
         f"{ids[c]}: its correspondences explain two yaws alike ({rz.num_inliers} and "
         f"{rz.runner_up} agreeing, dchi2 {rz.ambiguity_dchi2:.3g})"
     )
-    if off > np.radians(config.merge_tolerance_deg):
-        return r, False, (
-            f"{what}, the best {np.degrees(off):.2f} deg from its refined yaw: not settled"
-        )  # fmt: skip
-    if not np.isfinite(y2):
+    if not np.isfinite(rz.runner_up_yaw_rad):
         return r, False, f"{what}; no runner-up pose to refine from: not settled"
-    what += "; refined again from each"
-    sols = []
-    for y in (rz.yaw_rad, y2):
+    what += "; refined again from its yaw, the best's and the runner-up's"
+    starts = (r.yaw_rad[c], rz.yaw_rad, rz.runner_up_yaw_rad)
+    sols = [r]
+    for y in starts:
         s, _ = _refine_with_registered(
             K, G, gsig, hm, members, anchor, r, {c: y}, pm, num_kp, pts,
             _kept_self_calibration(opts, r, gsig), sigma_of,
@@ -944,21 +941,28 @@ def _settle_ambiguous(
             note = f"{what}: the refinement from {np.degrees(y):.2f} deg {why}, not settled"
             return r, False, note
         sols.append(s)
-    best, other = sols
     n = [int(s.num_observations.sum()) for s in sols]
-    tau2 = opts.max_reprojection_px**2  # an observation one kept and the other dropped
-    cost = [k * s.rms_refined_px**2 + (max(n) - k) * tau2 for k, s in zip(n, sols, strict=True)]
-    dchi2 = (cost[1] - cost[0]) / best.rms_refined_px**2
-    fit = (
-        f"from its best {best.rms_refined_px:.4g} px on {n[0]} observations, from the other "
-        f"({np.degrees(wrap(y2 - rz.yaw_rad)):+.2f} deg) {other.rms_refined_px:.4g} on {n[1]}"
+    tau2 = opts.max_reprojection_px**2  # an observation the most kept and this one dropped
+    cost = np.array(
+        [k * s.rms_refined_px**2 + (max(n) - k) * tau2 for k, s in zip(n, sols, strict=True)]
     )
+    w = int(np.argmin(cost))
+    yaw = np.array([s.yaw_rad[c] for s in sols])
+    other = np.abs(wrap(yaw - yaw[w])) > np.radians(config.merge_tolerance_deg)
+    fit = "; ".join(
+        f"{label} {np.degrees(wrap(y)):.2f} deg, {s.rms_refined_px:.4g} px on {k}"
+        for label, y, s, k in zip(("refined", "from its yaw", "from the best", "from the runner-up"),
+                                   yaw, sols, n, strict=True)
+    )  # fmt: skip
+    if not other.any():
+        return r, False, f"{what} ({fit}): one basin, not settled"
+    s2 = sols[w].rms_refined_px**2
+    dchi2 = float(np.min(cost[other]) - cost[w]) / s2
     if dchi2 < AMBIGUITY_DCHI2:
-        return r, False, f"{what}: {fit}, dchi2 {dchi2:.3g}: not settled"
-    n1 = int(r.num_observations.sum())
-    if best.rms_refined_px <= r.rms_refined_px and n[0] >= 0.99 * n1:
-        return best, True, f"{what}: {fit}, dchi2 {dchi2:.3g}: the refinement from its best kept"
-    return r, True, f"{what}: {fit}, dchi2 {dchi2:.3g}: its refined yaw kept"
+        return r, False, f"{what} ({fit}): dchi2 {dchi2:.3g} to another basin, not settled"
+    kept = ("its refined solution", "the solution from its yaw", "the solution from the best",
+            "the solution from the runner-up")[w]  # fmt: skip
+    return sols[w], True, f"{what} ({fit}): dchi2 {dchi2:.3g} to another basin, {kept} kept"
 
 
 def _confirm_contradicted(

@@ -368,25 +368,30 @@ def test_the_full_circle_decides_a_refused_camera(monkeypatch, off_deg, runner_u
         assert notes == [] and confirmed == {2: (120, rz, why)}
 
 
+_R = (0.0, 0.960, 8378)  # the refined solution: cam c's yaw (deg), rms (px), observations
+
+
 @pytest.mark.parametrize(
-    ("best_deg", "fits", "settled", "which", "ends"),
+    ("fits", "settled", "which", "ends"),
     [
-        # the best pose's yaw from the refined one; (rms, observations) from the best's
-        # start, from the runner-up's
-        (0.6, ((0.95, 8379), (0.96, 8359)), True, "best", "the refinement from its best kept"),
-        (0.6, ((0.97, 8379), (0.96, 8359)), True, "r", "its refined yaw kept"),  # > r's rms
-        (0.6, ((0.96, 8359), (0.95, 8379)), False, "r", "not settled"),  # the other better
-        (0.6, ((0.960, 8379), (0.961, 8379)), False, "r", "not settled"),  # dchi2 about 17
-        (0.6, ((0.95, 8379), None), False, "r", "was rejected, not settled"),
-        (7.0, ((0.95, 8379), (0.96, 8359)), False, "r", "from its refined yaw: not settled"),
+        # (yaw of c, rms, observations) from its own yaw, from the best's, the runner-up's
+        (((0.5, 0.957, 8380), (0.6, 0.955, 8379), (-9.0, 0.961, 8359)), True, 2,
+         "the solution from the best kept"),
+        (((0.5, 0.970, 8380), (0.6, 0.970, 8379), (-9.0, 0.990, 8359)), True, 0,
+         "its refined solution kept"),
+        (((-8.0, 0.962, 8370), (-8.5, 0.961, 8372), (-9.0, 0.950, 8380)), True, 3,
+         "the solution from the runner-up kept"),  # a camera the adjustment moves
+        (((0.5, 0.9601, 8378), (0.6, 0.9600, 8378), (-9.0, 0.9610, 8378)), False, 0,
+         "to another basin, not settled"),  # dchi2 about 17
+        (((0.5, 0.957, 8380), (0.6, 0.955, 8379), (1.0, 0.961, 8359)), False, 0,
+         "one basin, not settled"),
+        (((0.5, 0.957, 8380), None, None), False, 0, "was rejected, not settled"),
     ],
-)
-def test_the_whole_adjustment_settles_an_ambiguous_camera(
-    monkeypatch, best_deg, fits, settled, which, ends
-):
-    """Two refinements, from the best pose and from the runner-up; the truncated cost (a
-    dropped observation costs max_reprojection_px^2) decides by AMBIGUITY_DCHI2, and only
-    where the best pose agrees with the refined yaw."""
+)  # fmt: skip
+def test_the_whole_adjustment_settles_an_ambiguous_camera(monkeypatch, fits, settled, which, ends):
+    """Three refinements (from the camera's own yaw, the best pose's, the runner-up's) and
+    the refined solution; the truncated costs (a dropped observation costs
+    max_reprojection_px^2) decide across basins by AMBIGUITY_DCHI2."""
     import pipeline.stages.refine as stage
     from pipeline.refine.resection import Resection
 
@@ -395,12 +400,13 @@ def test_the_whole_adjustment_settles_an_ambiguous_camera(
     def sol(fit):
         if fit is None:
             return SimpleNamespace(accepted=False, yaw_rad=np.zeros(N))
-        rms, n = fit
-        obs = np.array([n - 200, 100, 100])
+        y, rms, n = fit
         return SimpleNamespace(
-            accepted=True, yaw_rad=np.zeros(N), rms_refined_px=rms, num_observations=obs
-        )
+            accepted=True, yaw_rad=np.array([0.0, 0.0, np.radians(y)]), rms_refined_px=rms,
+            num_observations=np.array([n - 200, 100, 100]),
+        )  # fmt: skip
 
+    r = sol(_R)
     sols = [sol(f) for f in fits]
     starts = []
 
@@ -410,21 +416,15 @@ def test_the_whole_adjustment_settles_an_ambiguous_camera(
 
     monkeypatch.setattr(stage, "_refine_with_registered", refine_with_registered)
     monkeypatch.setattr(stage, "_kept_self_calibration", lambda opts, r, gsig: opts)
-    r = SimpleNamespace(
-        yaw_rad=np.zeros(N), rms_refined_px=0.96, num_observations=np.array([8178, 100, 100])
-    )
-    y = np.radians(best_deg)
-    rz = Resection(y, np.zeros(3), np.ones(82, bool), 82, 67, 4.9, y - np.radians(9.0))
+    y1, y2 = np.radians(0.6), np.radians(-9.0)
+    rz = Resection(y1, np.zeros(3), np.ones(82, bool), 82, 67, 4.9, y2)
     out, ok, note = stage._settle_ambiguous(
         None, None, None, None, np.ones(N, bool), 0, r, [], None, None, RefineOptions(),
         RefineConfig(), None, ["a", "b", "c"], 2, rz,
     )  # fmt: skip
     assert ok is settled and note.endswith(ends), note
-    assert out is {"best": sols[0], "other": sols[-1], "r": r}[which]
-    if best_deg < RefineConfig().merge_tolerance_deg:
-        assert starts[0] == {2: y} and (fits[1] is None or starts[1] == {2: rz.runner_up_yaw_rad})
-    else:
-        assert starts == []  # no refinement where the best lies elsewhere
+    assert out is ([r, *sols][which] if settled else r)
+    assert starts[: len(starts)] == [{2: 0.0}, {2: y1}, {2: y2}][: len(starts)]
 
 
 def test_a_resection_names_its_runner_up_yaw():

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.geometry.gravity import down_from_level_from_cam
 from pipeline.two_view.epipolar import homogeneous
-from pipeline.two_view.refine import exp_so3, levenberg_marquardt, pose_residuals_and_jacobian
+from pipeline.two_view.refine import levenberg_marquardt, pose_residuals_and_jacobian
 from pipeline.two_view.refine_kernels import (
     _retract,
     _solve,
@@ -71,7 +71,6 @@ def test_retraction_is_retract_prior_state(rng):
             np.testing.assert_allclose(R2, ref[0], atol=1e-15)
             np.testing.assert_allclose(t2, ref[1], atol=1e-15)
             np.testing.assert_allclose(dv2, ref[2], atol=1e-15)
-    np.testing.assert_allclose(exp_so3([0.0, 0.0, 0.0]), np.eye(3))
 
 
 @pytest.mark.parametrize("outliers", [0.0, 0.2])

@@ -424,7 +424,9 @@ def test_the_whole_adjustment_settles_an_ambiguous_camera(monkeypatch, fits, set
     )  # fmt: skip
     assert ok is settled and note.endswith(ends), note
     assert out is ([r, *sols][which] if settled else r)
-    assert starts[: len(starts)] == [{2: 0.0}, {2: y1}, {2: y2}][: len(starts)]
+    # From its yaw, the best's, the runner-up's, stopping at a rejected refinement.
+    ran = next((i + 1 for i, f in enumerate(fits) if f is None), 3)
+    assert starts == [{2: 0.0}, {2: y1}, {2: y2}][:ran]
 
 
 def test_a_resection_names_its_runner_up_yaw():

@@ -37,6 +37,7 @@ import numpy as np
 
 from pipeline.geometry.angles import wrap
 from pipeline.geometry.rotation import rot_z, rot_z_many
+from pipeline.refine.resection_kernels import polish_costs
 
 __all__ = ["AMBIGUITY_DCHI2", "Resection", "resect_known_gravity"]
 
@@ -141,36 +142,21 @@ def _angles(L: np.ndarray, X: np.ndarray, theta: float, t: np.ndarray) -> np.nda
 
 def _polish(L, X, theta, inl, yaw_step_deg, threshold_rad):
     """The centre (R1) on the inliers, the yaw on finer grids around ``theta``, then a
-    bounded 1-D minimisation; returns ``(theta, t, inliers)``."""
+    bounded 1-D minimisation; returns ``(theta, t, inliers)``. The costs are compiled
+    (``resection_kernels.polish_costs``)."""
     from scipy.optimize import minimize_scalar
 
     for step in (yaw_step_deg / 10.0, yaw_step_deg / 100.0):
         fine = theta + np.radians(np.arange(-10, 11) * step)
-        Wf = np.einsum("tij,nj->tni", rot_z_many(fine), L)
-        tf = _centres(Wf, X, inl[None].astype(float).repeat(len(fine), 0))
-        D = X - tf[:, None, :]
-        D /= np.linalg.norm(D, axis=-1, keepdims=True)
-        cost = np.sum((1.0 - np.einsum("tni,tni->tn", Wf, D)) * inl, axis=1)
+        cost, tf = polish_costs(L, X, inl.astype(float), fine)
         k = int(np.argmin(cost))
         theta = float(fine[k])
-        inl = _inliers(Wf[k], X, tf[k], threshold_rad)
+        inl = _inliers(L @ rot_z(theta).T, X, tf[k], threshold_rad)
     wgt = inl.astype(float)
-
-    wsum, wX = float(wgt.sum()), wgt @ X
-
-    def cost(th):
-        # (R1) as in _centres, its sums over the fixed weights taken once.
-        w = L @ rot_z(th).T
-        ww = w * wgt[:, None]
-        A = (wsum + 1e-12) * np.eye(3) - ww.T @ w
-        t = np.linalg.solve(A, wX - np.einsum("ni,ni->n", ww, X) @ w)
-        d = X - t
-        cos = np.einsum("ni,ni->n", w, d) / np.sqrt(np.einsum("ni,ni->n", d, d))
-        return float(np.sum((1.0 - cos) * wgt))
-
     h = np.radians(yaw_step_deg / 100.0)
     theta = float(
-        minimize_scalar(cost, bounds=(theta - h, theta + h), method="bounded",
+        minimize_scalar(lambda th: float(polish_costs(L, X, wgt, np.array([th]))[0][0]),
+                        bounds=(theta - h, theta + h), method="bounded",
                         options={"xatol": 1e-10}).x
     )  # fmt: skip
     w = np.einsum("ij,nj->ni", rot_z_many(np.array(theta)), L)

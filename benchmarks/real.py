@@ -68,7 +68,12 @@ truth but the single offset that camnet's errors also drop. The angle between
 rotations disagree with the stated gravity (``tilt_disagreement_median_deg``). The
 correlation of COLMAP's per-camera errors with camnet's, and the RMS of their difference
 (``error_corr_with_camnet``, ``error_diff_rms_deg``), tell an error both share (in the
-truth, the intrinsics or the gravity both are given) from one of either method.
+truth, the intrinsics or the gravity both are given) from one of either method. For the
+same reason each COLMAP row has ``edge_z_std_floor``: camnet's edges, their sigmas raised by
+the floor (``z_std_floor``), against that reconstruction's yaws instead of the truth's
+(:func:`edge_z_against_yaws`). COLMAP's features, matches and adjustment are its own, so
+where that is near 1 and ``z_std_floor`` is not, the edges' excess error is in the truth
+(fountain-P11: 1.49 against the truth, 0.96-0.98 against COLMAP's two mappers).
 
 Outputs in ``--out`` (default ``./bench-out/real-<UTC timestamp>/``, never
 ``benchmarks/results`` unless given): ``results.md`` (the tables), ``camnet.csv`` (one row per
@@ -111,6 +116,7 @@ __all__ = [
     "add_arguments",
     "aligned_yaw_errors_deg",
     "colmap_yaws_from_rotations",
+    "edge_z_against_yaws",
     "edge_z_statistics",
     "find_realdata",
     "find_sets",
@@ -165,6 +171,7 @@ COMPARE_COLUMNS = [
     "tilt_disagreement_median_deg",
     "error_corr_with_camnet",
     "error_diff_rms_deg",
+    "edge_z_std_floor",
     "note",
 ]
 STAGE_COLUMNS = ["set", "stage", "wall_s", "cpu_s", "share_of_total"]
@@ -401,6 +408,26 @@ def with_edge_floor(result: Mapping) -> list[dict]:
 # --- COLMAP rotations to camnet yaws --------------------------------------------------------
 
 
+def edge_z_against_yaws(
+    edges: Sequence[Mapping], truth_rad: Mapping[str, float], errors_deg: Mapping
+) -> float | None:
+    """``z_std`` of ``edges`` against another method's yaws: ``truth + aligned error``.
+
+    The one offset of the alignment cancels in every edge's difference.
+
+    >>> e = [{"source": "a", "target": "b", "eta_rad": 0.02, "eta_sigma_rad": 0.01}]
+    >>> round(edge_z_against_yaws(e, {"a": 0.0, "b": 0.0}, {"a": 1.0, "b": 1.0 - 1.1459156}), 6)
+    0.0
+    """
+    yaws = {
+        k: truth_rad[k] + math.radians(v)
+        for k, v in errors_deg.items()
+        if v is not None and k in truth_rad
+    }
+    z = edge_z_statistics(edges, yaws)
+    return z.z_std if z.num_edges else None
+
+
 @dataclass(frozen=True)
 class ColmapYaws:
     """Yaws of cameras posed by COLMAP, in a z-up world made from their gravity.
@@ -615,6 +642,10 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
         "stages": stages,
         "truth_rad": truth,
         "ids": ids,
+        "edges_floor": [
+            {k: e.get(k) for k in ("source", "target", "eta_rad", "eta_sigma_rad", "eta_sigma_deg")}
+            for e in with_edge_floor(result)
+        ],
         "camnet_metrics": result.get("metrics", {}),
         "edge_z": {
             "num_edges": z.num_edges,
@@ -926,6 +957,9 @@ def _compare_rows(name: str, cam: dict, col: dict | None) -> list[dict]:
                 "wall_ratio_to_camnet": m["wall_s"] / r["total_s"],
                 "tilt_disagreement_median_deg": m.get("tilt_disagreement_median_deg"),
                 **_error_agreement(cam["errors_deg"], m["errors_deg"]),
+                "edge_z_std_floor": edge_z_against_yaws(
+                    cam.get("edges_floor", ()), cam["truth_rad"], m["errors_deg"]
+                ),
                 "note": m.get("note", ""),
             }
         )

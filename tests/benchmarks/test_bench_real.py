@@ -329,3 +329,36 @@ def test_edge_sigmas_raised_by_their_components_floor():
     assert out[1] == result["edges"][1] and out[2]["eta_sigma_deg"] is None
     assert result["edges"][0]["eta_sigma_deg"] == 0.03  # the result itself untouched
     assert real.with_edge_floor({"edges": result["edges"]}) == result["edges"]
+
+
+def test_compare_rows_edge_z_against_each_colmap_reconstruction():
+    truth = {"a": 0.0, "b": 0.5, "c": -0.4}
+    # Edges exact against yaws truth + (0.01, 0.03, 0.0) deg, sigma 0.01 deg each.
+    off = {"a": 0.01, "b": 0.03, "c": 0.0}
+    edges = [
+        {"source": s, "target": t, "eta_sigma_deg": 0.01,
+         "eta_rad": truth[s] - truth[t] + math.radians(off[s] - off[t])}
+        for s, t in (("a", "b"), ("b", "c"), ("a", "c"))
+    ]  # fmt: skip
+    cam = {
+        "row": {"cameras_estimated": 3, "cameras_total": 3, "yaw_rms_deg": 0.02,
+                "yaw_max_deg": 0.03, "total_s": 1.0, "cpu_s": 1.0},
+        "errors_deg": {"a": 0.0, "b": 0.0, "c": 0.0},
+        "truth_rad": truth,
+        "edges_floor": edges,
+    }  # fmt: skip
+    same = {k: v + 5.0 for k, v in off.items()}  # its own offset: cancels
+    other = {"a": 0.0, "b": 0.0, "c": 0.0}  # the truth's yaws: edges off by 2, 3, 1 sigma
+    col = {
+        "num_cameras": 3,
+        "incremental": {"registered": 3, "errors_deg": same, "wall_s": 2.0, "cpu_s": 2.0},
+        "global": {"registered": 3, "errors_deg": other, "wall_s": 2.0, "cpu_s": 2.0},
+    }
+    rows = {r["method"]: r for r in real._compare_rows("s", cam, col)}
+    assert "edge_z_std_floor" not in rows["camnet"]
+    assert rows["colmap-incremental"]["edge_z_std_floor"] == pytest.approx(0.0, abs=1e-9)
+    assert rows["colmap-global"]["edge_z_std_floor"] == pytest.approx(math.sqrt(14 / 3))
+    assert "edge_z_std_floor" in real.COMPARE_COLUMNS
+    # A results.json of a run before the column: no edges, no figure.
+    del cam["edges_floor"]
+    assert real._compare_rows("s", cam, col)[1]["edge_z_std_floor"] is None

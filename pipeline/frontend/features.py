@@ -189,6 +189,10 @@ def feature_settings(config: FeaturesConfig) -> dict:
     return {k: v for k, v in to_mapping(config).items() if k not in _NOT_IN_KEY}
 
 
+#: OpenCV SIFT's layers per octave (``nOctaveLayers``, its default; make_detector keeps it).
+_SIFT_OCTAVE_LAYERS = 3
+
+
 def make_detector(config: FeaturesConfig, *, low_texture: bool = False):
     """The OpenCV detector; ``low_texture``: SIFT's second pass (``sift_min_features``)."""
     n = max(int(config.max_features), 0)
@@ -221,7 +225,42 @@ def make_detector(config: FeaturesConfig, *, low_texture: bool = False):
     )
 
 
-def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
+def _low_texture_pass_applies(config: FeaturesConfig) -> bool:
+    return (
+        config.detector == "sift"
+        and config.sift_min_features > 0
+        and config.sift_min_contrast_threshold < config.sift_contrast_threshold
+    )
+
+
+def _sift_passes(gray: np.ndarray, config: FeaturesConfig, low_texture_first: bool):
+    """SIFT's keypoints and descriptors, the second pass where the first finds fewer than
+    ``sift_min_features``; with ``low_texture_first`` that pass runs first, and the first
+    only when the answer still depends on it (the same result either way).
+
+    The contrast threshold enters OpenCV's detection twice only: as a candidate prefilter
+    and as the final ``response >= contrastThreshold / nOctaveLayers`` test. Every keypoint
+    of the first pass is therefore one of the second pass's (before its cap), with the same
+    response. If fewer than ``sift_min_features`` of the second pass's strongest reach the
+    first pass's response, the first pass finds fewer too, and the second pass is the
+    result: a low-texture set pays one detection an image instead of two.
+    """
+    if not low_texture_first:
+        kps, desc = make_detector(config).detectAndCompute(gray, None)
+        if len(kps) < config.sift_min_features:
+            kps, desc = make_detector(config, low_texture=True).detectAndCompute(gray, None)
+        return kps, desc
+    low = make_detector(config, low_texture=True).detectAndCompute(gray, None)
+    bar = config.sift_contrast_threshold / _SIFT_OCTAVE_LAYERS
+    if sum(k.response >= bar for k in low[0]) < config.sift_min_features:
+        return low
+    kps, desc = make_detector(config).detectAndCompute(gray, None)
+    return (kps, desc) if len(kps) >= config.sift_min_features else low
+
+
+def detect_features(
+    gray: np.ndarray, config: FeaturesConfig, *, low_texture_first: bool = False
+) -> ImageFeatures:
     """Detect keypoints and compute descriptors on a grey image.
 
     Parameters
@@ -230,6 +269,9 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
         Grey image.
     config : FeaturesConfig
         Detector choice and its parameters.
+    low_texture_first : bool
+        SIFT: try the low-texture pass first (the images before this one needed it); the
+        result is the same, only its cost differs (``_sift_passes``).
 
     Returns
     -------
@@ -255,15 +297,12 @@ def detect_features(gray: np.ndarray, config: FeaturesConfig) -> ImageFeatures:
     gray = np.asarray(gray)
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError(f"gray must be a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
-    kps, desc = make_detector(config).detectAndCompute(gray, None)
-    if (
-        config.detector == "sift"
-        and len(kps) < config.sift_min_features
-        and config.sift_min_contrast_threshold < config.sift_contrast_threshold
-    ):
+    if _low_texture_pass_applies(config):
         # Low texture: the strongest sift_min_features at the lower threshold, a superset
         # of the first pass's keypoints (SIFT's response is its contrast).
-        kps, desc = make_detector(config, low_texture=True).detectAndCompute(gray, None)
+        kps, desc = _sift_passes(gray, config, low_texture_first)
+    else:
+        kps, desc = make_detector(config).detectAndCompute(gray, None)
     h, w = gray.shape
     dim = {"sift": 128, "orb": 32, "akaze": 61}[config.detector]
     dtype = np.float32 if config.detector == "sift" else np.uint8

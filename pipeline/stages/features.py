@@ -63,9 +63,11 @@ def _unreferenced_images(camera_set: CameraSet) -> list[str]:
     return extra
 
 
-def _timed_detect(gray: np.ndarray, fcfg) -> tuple[ImageFeatures, float, float]:
+def _timed_detect(
+    gray: np.ndarray, fcfg, low_first: bool = False
+) -> tuple[ImageFeatures, float, float]:
     t0, c0 = time.perf_counter(), time.thread_time()
-    f = detect_features(gray, fcfg)
+    f = detect_features(gray, fcfg, low_texture_first=low_first)
     return f, time.perf_counter() - t0, time.thread_time() - c0
 
 
@@ -111,6 +113,7 @@ def run_features(
     with Store(workdir.store_path) as store, ThreadPoolExecutor(workers) as pool:
         loads: deque = deque()
         todo: list = []  # (entry, key, sha256) of the i-th detection task
+        few = [0, 0]  # detected images with at most sift_min_features keypoints, and all
 
         def detections():
             """Load each image in order (threads), check it; yield what the store lacks."""
@@ -149,7 +152,11 @@ def run_features(
                 feats = store.get_features(key)
                 if feats is None:
                     todo.append((entry, key, img.sha256))
-                    yield img.gray, fcfg  # the image travels once, to the task's worker
+                    # SIFT's low-texture pass first once three in four of four or more
+                    # images so far needed it (detect_features: the same features, one
+                    # detection instead of two; a rich image then costs one more).
+                    low_first = few[1] >= 4 and 4 * few[0] >= 3 * few[1]
+                    yield img.gray, fcfg, low_first  # the image travels once, to its worker
                 else:
                     cached += 1
                     _feature_status(entry, feats)
@@ -159,6 +166,8 @@ def run_features(
             for j, (feats, dt, dc) in executor.map_unordered(_timed_detect, detections()):
                 entry, key, sha = todo[j]
                 store.put_features(key, sha, feats, dt)
+                few[0] += feats.num_keypoints <= fcfg.sift_min_features
+                few[1] += 1
                 seconds.append(dt)
                 cpu_seconds.append(dc)
                 computed += 1

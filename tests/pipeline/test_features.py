@@ -250,3 +250,34 @@ def test_low_texture_images_are_detected_again_at_the_lower_threshold(room_image
         faint, FeaturesConfig(sift_min_features=400, sift_min_contrast_threshold=0.02)
     )
     np.testing.assert_array_equal(off.keypoints_px, once.keypoints_px)
+
+
+@pytest.mark.parametrize("contrast", [0.3, 0.45, 1.0])
+def test_low_texture_pass_first_gives_the_same_features_in_fewer_detections(
+    room_image, monkeypatch, contrast
+):
+    # The images of a low-texture set mostly need SIFT's second pass; run first, it
+    # replaces both passes where the first's answer cannot matter (features.py _sift_passes).
+    import pipeline.frontend.features as F
+
+    img = (room_image.astype(np.float64) * contrast + 128 * (1 - contrast)).astype(np.uint8)
+    cfg = FeaturesConfig(sift_min_features=400)
+    calls = []
+    make = F.make_detector
+
+    def counted(config, *, low_texture=False):
+        calls.append(low_texture)
+        return make(config, low_texture=low_texture)
+
+    monkeypatch.setattr(F, "make_detector", counted)
+    a = detect_features(img, cfg)
+    first_only = calls == [False]
+    calls.clear()
+    b = detect_features(img, cfg, low_texture_first=True)
+    np.testing.assert_array_equal(a.keypoints_px, b.keypoints_px)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    np.testing.assert_array_equal(a.sizes_px, b.sizes_px)
+    if first_only:  # rich enough: the low pass tried, then the first as before
+        assert a.num_keypoints > 400 and calls == [True, False]
+    else:  # starved: one detection instead of two (OpenCV keeps ties at the cap)
+        assert 400 <= a.num_keypoints <= 402 and calls == [True]

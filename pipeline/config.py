@@ -525,6 +525,19 @@ class RefineConfig(_CheckedSection):
     guided_matching: bool = False
     guided_min_matches: int = ranged(8, ge=2)
     focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
+    # Covisible pairs (pipeline/stages/refine.py): the pairs of each accepted component that
+    # were never matched (retrieval left them out) but whose cameras share at least
+    # covisible_min_points of its points (through other cameras' tracks) are matched after
+    # the other steps; the matches within inlier_threshold_px (Sampson) of the refined
+    # epipolar geometry that join or extend tracks without making one contradictory are
+    # added, and the component is refined again, when they come to covisible_min_fraction
+    # of its observations or more. Measured (ninth session, refine stage rerun):
+    # object_ring_48 0.0574 -> 0.0475 deg with gravity stated, 0.0614 -> 0.0630 without;
+    # the low-texture ring 0.257 -> 0.281, 0.391 -> 0.314, 0.345 -> 0.291, 0.431 -> 0.297
+    # deg; the refine stage 0.5-5 s longer. Sets matched all-pairs have none.
+    covisible_pairs: bool = True
+    covisible_min_points: int = ranged(15, ge=1)  # points two cameras share (count)
+    covisible_min_fraction: float = ranged(0.02, ge=0, le=1)  # of the observations
     # Groups of tracks of the delete-a-group jackknife that scales the refined yaws'
     # covariance when the tracks move the yaws more than it says (pipeline/refine/
     # jackknife.py); 0: the bundle adjustment's covariance as it is.

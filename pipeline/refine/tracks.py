@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-__all__ = ["PairMatches", "Tracks", "build_tracks"]
+__all__ = ["PairMatches", "Tracks", "build_tracks", "consistent_additions"]
 
 
 @dataclass(frozen=True)
@@ -123,3 +123,74 @@ def build_tracks(pairs: list[PairMatches], num_keypoints: np.ndarray) -> Tracks:
         num_tracks=int(len(uniq)),
         num_dropped_inconsistent=int(len(bad)),
     )
+
+
+def consistent_additions(
+    pairs: list[PairMatches], more: list[PairMatches], num_keypoints: np.ndarray
+) -> list[PairMatches]:
+    """The matches of ``more`` that ``build_tracks(pairs + kept)`` takes without dropping a
+    track: each, in order, is kept unless it joins two tracks that hold one camera (or a
+    track with a camera it already holds), or touches a track ``pairs`` alone makes
+    contradictory. Two tracks of different cameras are merged; a match within one track is
+    left out (it adds nothing).
+
+    Examples
+    --------
+    >>> p = [PairMatches(0, 1, np.array([0]), np.array([0])),
+    ...      PairMatches(2, 3, np.array([0]), np.array([0]))]
+    >>> m = [PairMatches(1, 2, np.array([0, 1]), np.array([0, 0]))]  # joins; then conflicts
+    >>> kept = consistent_additions(p, m, [2, 2, 2, 2])
+    >>> [(q.camera_a, q.camera_b, q.keypoints_a.tolist(), q.keypoints_b.tolist()) for q in kept]
+    [(1, 2, [0], [0])]
+    """
+    num_keypoints = np.asarray(num_keypoints, np.int64)
+    offset = np.concatenate([[0], np.cumsum(num_keypoints)])
+    n_nodes = int(offset[-1])
+    parent = np.arange(n_nodes)
+
+    def find(x: int) -> int:
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    t = build_tracks(pairs, num_keypoints)
+    mask: dict[int, int] = {}  # root -> bit set of its cameras
+    first = np.r_[0, np.flatnonzero(np.diff(t.track)) + 1] if t.num_observations else []
+    last = [*first[1:], t.num_observations] if t.num_observations else []
+    nodes = offset[t.camera] + t.keypoint
+    for s, e in zip(first, last, strict=True):
+        root = int(nodes[s])
+        parent[nodes[s:e]] = root
+        mask[root] = sum(1 << int(c) for c in t.camera[s:e])
+    # Keypoints in a contradictory track of ``pairs``: never touched.
+    blocked = np.zeros(n_nodes, bool)
+    for p in pairs:
+        blocked[offset[p.camera_a] + np.asarray(p.keypoints_a, np.int64)] = True
+        blocked[offset[p.camera_b] + np.asarray(p.keypoints_b, np.int64)] = True
+    blocked[nodes] = False
+    out = []
+    for p in more:
+        ka, kb = np.asarray(p.keypoints_a, np.int64), np.asarray(p.keypoints_b, np.int64)
+        keep = np.zeros(len(ka), bool)
+        for k, (u, v) in enumerate(
+            zip(offset[p.camera_a] + ka, offset[p.camera_b] + kb, strict=True)
+        ):
+            if blocked[u] or blocked[v]:
+                continue
+            ru, rv = find(int(u)), find(int(v))
+            if ru == rv:
+                continue
+            mu = mask.get(ru, 1 << p.camera_a)
+            mv = mask.get(rv, 1 << p.camera_b)
+            if mu & mv:
+                continue
+            parent[rv] = ru
+            mask[ru] = mu | mv
+            mask.pop(rv, None)
+            keep[k] = True
+        if keep.any():
+            out.append(PairMatches(p.camera_a, p.camera_b, ka[keep], kb[keep]))
+    return out

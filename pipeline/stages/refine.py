@@ -19,6 +19,19 @@ SO(2) stage left out joins alone; another component joins whole when its resecte
 cameras agree on one yaw offset, and the union is refined again (``_grow_largest``). Its
 cameras then report the largest component's frame, with ``registered_component`` set.
 
+Covisible pairs (``refine.covisible_pairs``): where retrieval chose the pairs, two cameras
+whose pair was never matched may still observe many of a component's points, their tracks
+meeting through other cameras: the wide-baseline pairs of a ring that image similarity
+ranks low, and that tie its geometry most (object_ring_48: 271 pairs matched, 486 more
+share 15 points or more). They are matched after the other steps and their matches
+checked against the refined epipolar geometry; those that join two tracks of different
+cameras, or extend one to a camera it lacks, are added
+(``pipeline.refine.tracks.consistent_additions``: the others are in one track already or
+would make one contradictory, which ``build_tracks`` drops whole) and the component is
+refined again with them (``_match_covisible``), kept when accepted and no camera is lost.
+COLMAP matches every pair and merges its tracks; this is the part of that the refined
+geometry says is worth it.
+
 Yaw sigmas: every decision of the stage (which solution to keep, which camera sits in a
 wrong basin) compares the adjustments' own covariances. The sigmas reported are those of
 the kept solution, scaled up where the delete-a-group jackknife over its tracks says the
@@ -32,12 +45,14 @@ import contextlib
 import dataclasses
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline.config import RefineConfig, to_mapping
+from pipeline.config import MatchingConfig, RefineConfig, to_mapping
 from pipeline.errors import InputError
+from pipeline.frontend.matching import match_descriptors, match_settings
 from pipeline.frontend.store import Store, settings_key
 from pipeline.geometry.angles import wrap
 from pipeline.io.colmap import colmap_text_files
@@ -45,7 +60,7 @@ from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.edge_floor import edge_sigma_floor
 from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_component
 from pipeline.refine.resection import AMBIGUITY_DCHI2, resect_known_gravity
-from pipeline.refine.tracks import PairMatches, build_tracks
+from pipeline.refine.tracks import PairMatches, build_tracks, consistent_additions
 from pipeline.scene.cameras import CameraSet
 from pipeline.stages.common import (
     finish_stage,
@@ -78,7 +93,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 40
+_CODE_VERSION = 41
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -141,6 +156,7 @@ def run_refine(
     pairs: PairsOutput,
     two_view: TwoViewOutput,
     estimate: EstimateOutput,
+    matching: MatchingConfig | None = None,
 ) -> RefineOutput:
     """Stage 6: tracks, known-rotation positions, gravity-constrained bundle adjustment.
 
@@ -152,6 +168,9 @@ def run_refine(
     features, pairs, two_view, estimate
         The records of the earlier stages: keypoints (store keys), matches (store
         keys), two-view poses, and the SO(2) estimate with the edges it kept.
+    matching : MatchingConfig, optional
+        How the covisible pairs are matched (``refine.covisible_pairs``; default: the
+        defaults).
 
     Returns
     -------
@@ -159,6 +178,7 @@ def run_refine(
         Also written to ``OUT/refine.json``.
     """
     t0 = stage_clock()
+    matching = MatchingConfig() if matching is None else matching
     if config.method == "none":
         out = _two_step_only(estimate, "refine.method = none: two-step yaw kept")
         save_work_file(workdir, out)
@@ -181,6 +201,7 @@ def run_refine(
         G=[c.R_level_from_cam for c in cams.cameras],
         gravity_sigma=[c.gravity_sigma_rad for c in cams.cameras],
         height=[c.height_m for c in cams.cameras],
+        matching=match_settings(matching) if config.covisible_pairs else None,
     )
     if workdir.json_exists("refine"):
         old = load_work_file(workdir, "refine")
@@ -308,6 +329,19 @@ def run_refine(
                             f"refined one, or as well with another, and {where} (pipeline/"
                             "stages/refine.py _reseat): its yaw is not supported by the images"
                         )
+    if config.covisible_pairs:
+        with blas():
+            for j, (c_id, r) in enumerate(results):
+                if not r.accepted:
+                    continue
+                r, note = _match_covisible(
+                    K, G, gsig, hm, comp_of == c_id, int(net.component_anchor[c_id]), r,
+                    pm_of.get(c_id, pm), mk, num_kp, pts, feats, set(rejected), opts, config,
+                    matching, lambda t: _observation_sigma(t, feats, config),
+                )  # fmt: skip
+                results[j] = (c_id, r)
+                if note:
+                    reg_notes.setdefault(c_id, []).append(note)
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -514,6 +548,87 @@ def run_refine(
     )
     return out
 
+
+def _match_covisible(
+    K, G, gsig, hm, members, anchor, r, pm, mk, num_kp, pts, feats, rejected, opts, config,
+    mcfg, sigma_of,
+):  # fmt: skip
+    """The component's pairs that were never matched but whose cameras observe
+    ``refine.covisible_min_points`` or more points in common (their tracks meet through
+    other cameras), matched now and checked against the refined geometry; the component
+    refined again with the matches that join tracks or extend them (module docstring,
+    "Covisible pairs"). Returns ``(r, note)``: the new refinement when it is accepted and
+    keeps every camera, else ``r``; no note where no pair qualifies."""
+    R, C = r.world_from_cam, r.position_m
+    if R is None or len(r.points_m) == 0:
+        return r, ""
+    N = len(K)
+    ok = members & np.all(np.isfinite(C), axis=1)
+    ok[list(rejected)] = False
+    inc = np.zeros((N, len(r.points_m)), np.float32)
+    inc[r.obs_camera, r.obs_point] = 1.0
+    shared = inc @ inc.T
+    idx = np.flatnonzero(ok)
+    cand = [
+        (int(a), int(b))
+        for ia, a in enumerate(idx)
+        for b in idx[ia + 1 :]
+        if (a, b) not in mk and shared[a, b] >= config.covisible_min_points
+    ]
+    if not cand:
+        return r, ""
+    Kf = _focal_of(K, r)
+
+    def checked(ab):
+        # Only the epipolar geometry: in near-affine views a refined point's depth is what
+        # a new view corrects, so its projection there is no test (checked against the
+        # points' projections: object_ring_48 0.054 deg against 0.048, the low-texture
+        # ring worse on three of four variants).
+        a, b = ab
+        m = match_descriptors(feats[a].descriptors, feats[b].descriptors, feats[a].detector, mcfg)
+        if len(m) < config.guided_min_matches:
+            return None
+        t = R[b].T @ (C[a] - C[b])  # x_b = R_b^T R_a x_a + R_b^T (c_a - c_b)
+        nt = np.linalg.norm(t)
+        if not nt > 0:
+            return None
+        F = fundamental_from_essential(essential_from_pose(R[b].T @ R[a], t / nt), Kf[a], Kf[b])
+        e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
+        good = np.abs(e) <= config.inlier_threshold_px
+        if good.sum() < config.guided_min_matches:
+            return None
+        return PairMatches(a, b, m[good, 0].astype(np.int64), m[good, 1].astype(np.int64))
+
+    with ThreadPoolExecutor(worker_count(config.workers)) as pool:
+        found = [p for p in pool.map(checked, cand) if p is not None]
+    n_found = sum(len(p.keypoints_a) for p in found)
+    new = consistent_additions(pm, found, num_kp)
+    n_new = sum(len(p.keypoints_a) for p in new)
+    what = (
+        f"covisible pairs: {len(cand)} pairs never matched whose cameras share >= "
+        f"{config.covisible_min_points} points; matched, {n_found} matches of {len(found)} "
+        f"pairs within {config.inlier_threshold_px:g} px (Sampson) of the refined epipolar "
+        f"geometry, {n_new} of them join or extend tracks (the rest are in one track "
+        "already, or would make one contradictory)"
+    )
+    if n_new == 0 or n_new < config.covisible_min_fraction * len(r.obs_camera):
+        return r, (
+            f"{what}: fewer than refine.covisible_min_fraction = "
+            f"{config.covisible_min_fraction:g} of the {len(r.obs_camera)} observations, "
+            "not refined again"
+        )
+    r2, _ = _refine_with_registered(
+        K, G, gsig, hm, members, anchor, r, {}, pm + new, num_kp, pts,
+        _kept_self_calibration(opts, r, gsig), sigma_of,
+    )  # fmt: skip
+    lost = r2.accepted and any(
+        np.isfinite(r.yaw_rad[i]) and not np.isfinite(r2.yaw_rad[i])
+        for i in np.flatnonzero(members)
+    )
+    if not r2.accepted or lost:
+        why = r2.reason if not r2.accepted else "it left a camera without a yaw"
+        return r, f"{what}; the refinement with them rejected ({why}): the one before kept"
+    return r2, f"{what}; the component refined again with them"
 
 def _edge_floor(kept, r, members, anchor) -> tuple[float | None, int]:
     """The error floor (rad) of the kept edges between refined cameras of a component

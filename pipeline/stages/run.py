@@ -217,7 +217,9 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
             route=config.two_view.route,
         )
     with clock("refine"):
-        refine = run_refine(wd, config.refine, cam_set, features, pairs, two_view, estimate)
+        refine = run_refine(
+            wd, config.refine, cam_set, features, pairs, two_view, estimate, config.matching
+        )
     with clock("report"):
         result = run_report(
             wd,
@@ -295,6 +297,7 @@ def run_stage(workdir: WorkDir, stage: str, config: CamnetConfig):
             rec("pairs"),
             rec("two_view"),
             rec("estimate"),
+            config.matching,
         )
     if stage == "report":
         truth = load_truth_file(inputs.ground_truth) if inputs.ground_truth else None

@@ -10,6 +10,7 @@ import pytest
 import pipeline.stages.refine as stage_refine
 from pipeline.config import load_config
 from pipeline.frontend.store import Store
+from pipeline.geometry.angles import wrap
 from pipeline.io.work_files import load_work_file
 from pipeline.stages.common import load_features
 from pipeline.stages.run import run_stage
@@ -187,3 +188,59 @@ def test_edge_floor_of_a_component_against_its_refined_yaws():
     # Errors as stated: no floor.
     ok = [dataclasses.replace(k, eta_rad=float(yaw[k.a] - yaw[k.b])) for k in kept]
     assert stage_refine._edge_floor(ok, r, np.ones(n, bool), 0)[0] == 0.0
+
+
+@pytest.fixture(scope="module")
+def retrieval_front_end(tmp_path_factory):
+    """Eight room cameras whose pairs come from top-2 retrieval (most pairs unmatched)."""
+    d = tmp_path_factory.mktemp("room8")
+    make_room_dataset(d / "room", yaws_deg=[0, 12, 24, 36, 48, 60, 72, 84])
+    wd = WorkDir(d / "out")
+    wd.root.mkdir()
+    wd.save_json(
+        "inputs",
+        {
+            "dataset_dir": str(d / "room"),
+            "cameras": str(d / "room" / "cameras.yaml"),
+            "ground_truth": str(d / "room" / "ground_truth.yaml"),
+            "num_cameras": 8,
+            "camnet_version": "test",
+        },
+    )
+    over = [
+        "matching.all_pairs_max_cameras=0",
+        "matching.retrieval_top_k=2",
+        "matching.expansion_rounds=0",
+    ]
+    cfg = load_config(overrides=over)
+    for stage in STAGES[: STAGES.index("refine")]:
+        run_stage(wd, stage, cfg)
+    return wd, over
+
+
+def test_covisible_pairs_are_matched_and_join_the_tracks(retrieval_front_end, monkeypatch):
+    wd, over = retrieval_front_end
+    matched = {(p["a"], p["b"]) for p in wd.load_json("pairs")["pairs"]}
+    assert len(matched) < 28  # of the 8 cameras' 28 pairs
+    calls = _refine_inputs(wd, monkeypatch, [*over, "refine.covisible_min_fraction=0"])
+    out = wd.load_json("refine")
+    notes = [n for n in out["components"][0]["notes"] if n.startswith("covisible pairs")]
+    assert len(notes) == 1 and notes[0].endswith("the component refined again with them")
+    # The last adjustment has observations of pairs no earlier stage matched.
+    first, last = calls[0], calls[-1]
+    assert len(last[7]) > len(first[7])
+    cams_of_track = {}
+    for c, t in zip(last[7], last[8], strict=True):
+        cams_of_track.setdefault(int(t), set()).add(int(c))
+    linked = {(a, b) for cs in cams_of_track.values() for a in cs for b in cs if a < b}
+    assert linked - matched
+    n_on = len(calls)
+    true = np.radians([0, 12, 24, 36, 48, 60, 72, 84])
+    err_on = np.degrees(wrap(np.array([c["yaw_rad"] for c in out["cameras"]]) - true))
+    # Off: no such pass, one adjustment fewer, and the yaws no closer to the truth.
+    calls_off = _refine_inputs(wd, monkeypatch, [*over, "refine.covisible_pairs=false"])
+    off = wd.load_json("refine")
+    assert not any(n.startswith("covisible pairs") for n in off["components"][0]["notes"])
+    assert len(calls_off) == n_on - 1
+    err_off = np.degrees(wrap(np.array([c["yaw_rad"] for c in off["cameras"]]) - true))
+    assert np.sqrt(np.mean(err_on**2)) <= np.sqrt(np.mean(err_off**2)) + 0.005

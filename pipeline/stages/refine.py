@@ -621,11 +621,7 @@ def _match_covisible(
         K, G, gsig, hm, members, anchor, r, {}, pm + new, num_kp, pts,
         _kept_self_calibration(opts, r, gsig), sigma_of,
     )  # fmt: skip
-    lost = r2.accepted and any(
-        np.isfinite(r.yaw_rad[i]) and not np.isfinite(r2.yaw_rad[i])
-        for i in np.flatnonzero(members)
-    )
-    if not r2.accepted or lost:
+    if not r2.accepted or _lost_a_camera(r, r2, members):
         why = r2.reason if not r2.accepted else "it left a camera without a yaw"
         return r, f"{what}; the refinement with them rejected ({why}): the one before kept"
     return r2, f"{what}; the component refined again with them"
@@ -1009,6 +1005,14 @@ def _reseat(
     return r, notes, confirmed
 
 
+def _lost_a_camera(r, r2, members) -> bool:
+    """A member camera with a yaw in refinement ``r`` has none in ``r2``."""
+    return any(
+        np.isfinite(r.yaw_rad[i]) and not np.isfinite(r2.yaw_rad[i])
+        for i in np.flatnonzero(members)
+    )
+
+
 def _settle_ambiguous(
     K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids, c, rz
 ):  # fmt: skip
@@ -1047,11 +1051,7 @@ def _settle_ambiguous(
             K, G, gsig, hm, members, anchor, r, {c: y}, pm, num_kp, pts,
             _kept_self_calibration(opts, r, gsig), sigma_of,
         )  # fmt: skip
-        lost = s.accepted and any(
-            np.isfinite(r.yaw_rad[i]) and not np.isfinite(s.yaw_rad[i])
-            for i in np.flatnonzero(members)
-        )
-        if not s.accepted or lost:
+        if not s.accepted or _lost_a_camera(r, s, members):
             why = "was rejected" if not s.accepted else "left a camera without a yaw"
             note = f"{what}: the refinement from {np.degrees(y):.2f} deg {why}, not settled"
             return r, False, note

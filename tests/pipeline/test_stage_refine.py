@@ -18,11 +18,9 @@ from pipeline.stages.workdir import STAGES, WorkDir
 from tests.pipeline.frontend_data import make_room_dataset
 
 
-@pytest.fixture(scope="module")
-def front_end(tmp_path_factory):
-    """A room dataset run through the stages before refine (about 2 s)."""
-    d = tmp_path_factory.mktemp("room")
-    make_room_dataset(d / "room", yaws_deg=[0, 25, 50, 75, 100])
+def _room_before_refine(d, yaws_deg, overrides=()):
+    """A room dataset in ``d`` run through the stages before refine."""
+    make_room_dataset(d / "room", yaws_deg=yaws_deg)
     wd = WorkDir(d / "out")
     wd.root.mkdir()
     wd.save_json(
@@ -31,14 +29,20 @@ def front_end(tmp_path_factory):
             "dataset_dir": str(d / "room"),
             "cameras": str(d / "room" / "cameras.yaml"),
             "ground_truth": None,
-            "num_cameras": 5,
+            "num_cameras": len(yaws_deg),
             "camnet_version": "test",
         },
     )
-    cfg = load_config()
+    cfg = load_config(overrides=list(overrides))
     for stage in STAGES[: STAGES.index("refine")]:
         run_stage(wd, stage, cfg)
     return wd
+
+
+@pytest.fixture(scope="module")
+def front_end(tmp_path_factory):
+    """A room dataset run through the stages before refine (about 2 s)."""
+    return _room_before_refine(tmp_path_factory.mktemp("room"), [0, 25, 50, 75, 100])
 
 
 def _refine_inputs(wd, monkeypatch, overrides):
@@ -193,29 +197,13 @@ def test_edge_floor_of_a_component_against_its_refined_yaws():
 @pytest.fixture(scope="module")
 def retrieval_front_end(tmp_path_factory):
     """Eight room cameras whose pairs come from top-2 retrieval (most pairs unmatched)."""
-    d = tmp_path_factory.mktemp("room8")
-    make_room_dataset(d / "room", yaws_deg=[0, 12, 24, 36, 48, 60, 72, 84])
-    wd = WorkDir(d / "out")
-    wd.root.mkdir()
-    wd.save_json(
-        "inputs",
-        {
-            "dataset_dir": str(d / "room"),
-            "cameras": str(d / "room" / "cameras.yaml"),
-            "ground_truth": str(d / "room" / "ground_truth.yaml"),
-            "num_cameras": 8,
-            "camnet_version": "test",
-        },
-    )
     over = [
         "matching.all_pairs_max_cameras=0",
         "matching.retrieval_top_k=2",
         "matching.expansion_rounds=0",
     ]
-    cfg = load_config(overrides=over)
-    for stage in STAGES[: STAGES.index("refine")]:
-        run_stage(wd, stage, cfg)
-    return wd, over
+    yaws = [0, 12, 24, 36, 48, 60, 72, 84]
+    return _room_before_refine(tmp_path_factory.mktemp("room8"), yaws, over), over
 
 
 def test_covisible_pairs_are_matched_and_join_the_tracks(retrieval_front_end, monkeypatch):

@@ -48,6 +48,7 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from pipeline.config import MatchingConfig, RefineConfig, to_mapping
@@ -565,16 +566,17 @@ def _match_covisible(
     N = len(K)
     ok = members & np.all(np.isfinite(C), axis=1)
     ok[list(rejected)] = False
-    inc = np.zeros((N, len(r.points_m)), np.float32)
-    inc[r.obs_camera, r.obs_point] = 1.0
-    shared = inc @ inc.T
-    idx = np.flatnonzero(ok)
-    cand = [
+    # Points two cameras share: the camera-point incidence times its transpose (sparse).
+    obs = np.unique(np.column_stack([r.obs_camera, r.obs_point]), axis=0)
+    inc = sp.csr_matrix(
+        (np.ones(len(obs), np.float32), (obs[:, 0], obs[:, 1])), shape=(N, len(r.points_m))
+    )
+    shared = sp.triu(inc @ inc.T, k=1).tocoo()
+    cand = sorted(
         (int(a), int(b))
-        for ia, a in enumerate(idx)
-        for b in idx[ia + 1 :]
-        if (a, b) not in mk and shared[a, b] >= config.covisible_min_points
-    ]
+        for a, b, n in zip(shared.row, shared.col, shared.data, strict=True)
+        if ok[a] and ok[b] and (a, b) not in mk and n >= config.covisible_min_points
+    )
     if not cand:
         return r, ""
     Kf = _focal_of(K, r)

@@ -590,13 +590,7 @@ def _match_covisible(
         m = match_descriptors(feats[a].descriptors, feats[b].descriptors, feats[a].detector, mcfg)
         if len(m) < config.guided_min_matches:
             return None
-        t = R[b].T @ (C[a] - C[b])  # x_b = R_b^T R_a x_a + R_b^T (c_a - c_b)
-        nt = np.linalg.norm(t)
-        if not nt > 0:
-            return None
-        F = fundamental_from_essential(essential_from_pose(R[b].T @ R[a], t / nt), Kf[a], Kf[b])
-        e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
-        good = np.abs(e) <= config.inlier_threshold_px
+        good = _epipolar_inliers(R, C, Kf, pts, a, b, m, config.inlier_threshold_px)
         if good.sum() < config.guided_min_matches:
             return None
         return PairMatches(a, b, m[good, 0].astype(np.int64), m[good, 1].astype(np.int64))
@@ -627,6 +621,7 @@ def _match_covisible(
         why = r2.reason if not r2.accepted else "it left a camera without a yaw"
         return r, f"{what}; the refinement with them rejected ({why}): the one before kept"
     return r2, f"{what}; the component refined again with them"
+
 
 def _edge_floor(kept, r, members, anchor) -> tuple[float | None, int]:
     """The error floor (rad) of the kept edges between refined cameras of a component
@@ -805,18 +800,23 @@ def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches
             m = store.get_matches(key)
             if m is None or len(m) < min_matches:
                 continue
-            # x_b = R_b^T R_a x_a + R_b^T (c_a - c_b): camera b is u, a is v (epipolar.py).
-            t = R[b].T @ (C[a] - C[b])
-            nt = np.linalg.norm(t)
-            if not nt > 0:
-                continue
-            E = essential_from_pose(R[b].T @ R[a], t / nt)
-            F = fundamental_from_essential(E, K[a], K[b])
-            e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
-            inl = np.abs(e) <= threshold_px
+            inl = _epipolar_inliers(R, C, K, pts, a, b, m, threshold_px)
             if inl.sum() >= min_matches:
                 out.append(PairMatches(a, b, m[inl, 0], m[inl, 1]))
     return out
+
+
+def _epipolar_inliers(R, C, K, pts, a, b, m, threshold_px) -> np.ndarray:
+    """Matches ``m`` of cameras ``a``, ``b`` within ``threshold_px`` Sampson distance of the
+    epipolar geometry of the refined poses ``R`` (world from camera), ``C`` (centres)."""
+    # x_b = R_b^T R_a x_a + R_b^T (c_a - c_b): camera b is u, a is v (epipolar.py).
+    t = R[b].T @ (C[a] - C[b])
+    nt = np.linalg.norm(t)
+    if not nt > 0:
+        return np.zeros(len(m), bool)
+    F = fundamental_from_essential(essential_from_pose(R[b].T @ R[a], t / nt), K[a], K[b])
+    e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
+    return np.abs(e) <= threshold_px
 
 
 def _grow_largest(

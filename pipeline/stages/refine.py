@@ -94,7 +94,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 41
+_CODE_VERSION = 42
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -790,6 +790,7 @@ def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches
     R, C = r.world_from_cam, r.position_m
     if R is None:
         return []
+    Kf = _focal_of(K, r)  # the intrinsics the refined poses were adjusted with
     out = []
     idx = [int(i) for i in np.flatnonzero(members) if np.all(np.isfinite(C[i]))]
     for ia, a in enumerate(idx):
@@ -800,7 +801,7 @@ def _guided_pairs(store, mk, pts, K, r, members, have, threshold_px, min_matches
             m = store.get_matches(key)
             if m is None or len(m) < min_matches:
                 continue
-            inl = _epipolar_inliers(R, C, K, pts, a, b, m, threshold_px)
+            inl = _epipolar_inliers(R, C, Kf, pts, a, b, m, threshold_px)
             if inl.sum() >= min_matches:
                 out.append(PairMatches(a, b, m[inl, 0], m[inl, 1]))
     return out

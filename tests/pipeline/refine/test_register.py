@@ -242,6 +242,41 @@ def test_guided_pairs_keep_the_stored_matches_that_agree_with_the_refined_poses(
     assert _guided_pairs(_Store(bad), mk, lambda i: pts[i], K, r, members, have, 2.0, 8) == []
 
 
+def test_guided_pairs_check_with_the_focal_lengths_the_refinement_kept():
+    # The given focal lengths 10 % short, the refinement's kept scale restoring them: the
+    # epipolar check must use the scaled intrinsics (a 10 % focal error at these views'
+    # parallax moves the epipolar lines by more than the 2 px threshold).
+    from pipeline.refine.network import FocalScaleEstimate
+    from pipeline.stages.refine import _guided_pairs
+
+    problem, K, pts, matches, mk, pm, num_kp, comp, yaw_own, yaw_true, r = _two_components(5)
+    members = comp == 0
+    have = {(p.camera_a, p.camera_b) for p in pm if p.camera_a != 0}
+    K_given = np.array(K, float, copy=True)
+    K_given[:, 0, 0] /= 1.1
+    K_given[:, 1, 1] /= 1.1
+    args = (_Store(matches), mk, lambda i: pts[i])
+    expected = {(a, b) for (a, b) in mk if a == 0 and members[b]}
+    assert {
+        (p.camera_a, p.camera_b) for p in _guided_pairs(*args, K, r, members, have, 2.0, 8)
+    } == expected
+    kept = FocalScaleEstimate(
+        scale=1.1, cost_given=1.0, cost=0.5, iterations=3, at_bound=False, kept=True
+    )
+    scaled = _guided_pairs(
+        *args, K_given, dataclasses.replace(r, focal=kept), members, have, 2.0, 8
+    )
+    assert {(p.camera_a, p.camera_b) for p in scaled} == expected
+    for p in scaled:
+        assert len(p.keypoints_a) == len(matches[mk[(p.camera_a, p.camera_b)]])
+    # Not kept: the given (wrong) focal lengths are used, and most true matches fail.
+    unkept = dataclasses.replace(kept, kept=False)
+    lost = _guided_pairs(
+        *args, K_given, dataclasses.replace(r, focal=unkept), members, have, 2.0, 8
+    )
+    assert sum(len(p.keypoints_a) for p in lost) < 0.6 * sum(len(p.keypoints_a) for p in scaled)
+
+
 def test_a_resected_camera_too_weakly_observed_to_adjust_is_not_registered():
     # Camera 4 resects (its matches are right), but with refine.min_camera_observations
     # above its observations its yaw could not be adjusted: held at the resected yaw it

@@ -525,8 +525,8 @@ class RefineConfig(_CheckedSection):
     guided_matching: bool = False
     guided_min_matches: int = ranged(8, ge=2)
     focal_test_alpha: float = ranged(0.01, gt=0, lt=1)
-    # Covisible pairs (pipeline/stages/refine.py): the pairs of each accepted component that
-    # were never matched (retrieval left them out) but whose cameras share at least
+    # Covisible pairs (pipeline/stages/refine.py): the pairs of each accepted component
+    # without verified inliers (never matched, or dropped upstream) whose cameras share at least
     # covisible_min_points of its points (through other cameras' tracks) are matched after
     # the other steps; the matches within inlier_threshold_px (Sampson) of the refined
     # epipolar geometry that join or extend tracks without making one contradictory are
@@ -534,10 +534,19 @@ class RefineConfig(_CheckedSection):
     # of its observations or more. Measured (ninth session, refine stage rerun):
     # object_ring_48 0.0574 -> 0.0475 deg with gravity stated, 0.0614 -> 0.0630 without;
     # the low-texture ring 0.257 -> 0.281, 0.391 -> 0.314, 0.345 -> 0.291, 0.431 -> 0.297
-    # deg; the refine stage 0.5-5 s longer. Sets matched all-pairs have none.
+    # deg; the refine stage 0.5-5 s longer. Sets matched all-pairs have none. With the
+    # dropped pairs too (tenth session): 0.0498 -> 0.0479 and 0.0599 -> 0.0509; the
+    # low-texture ring 0.291 -> 0.288, 0.281 -> 0.274, 0.314 -> 0.290; the shared real
+    # sets unchanged (their additions under covisible_min_fraction).
     covisible_pairs: bool = True
     covisible_min_points: int = ranged(15, ge=1)  # points two cameras share (count)
     covisible_min_fraction: float = ranged(0.02, ge=0, le=1)  # of the observations
+    # A pair the front end matched but dropped (two-view or verify) comes back only with
+    # this many matches on the refined epipolar geometry (count; verify.min_inliers'
+    # default): on grid_5x5 and grid_10x10 such pairs have 0-29 of 50-90 and took the yaws
+    # from 0.0048 to 0.0053 and 0.0504 to 0.0562 deg when taken at guided_min_matches;
+    # on object_ring_48 without its sigma they have 109-577 of 121-585.
+    covisible_dropped_min_matches: int = ranged(30, ge=2)
     # Groups of tracks of the delete-a-group jackknife that scales the refined yaws'
     # covariance when the tracks move the yaws more than it says (pipeline/refine/
     # jackknife.py); 0: the bundle adjustment's covariance as it is.

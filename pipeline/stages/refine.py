@@ -23,12 +23,16 @@ Covisible pairs (``refine.covisible_pairs``): where retrieval chose the pairs, t
 whose pair was never matched may still observe many of a component's points, their tracks
 meeting through other cameras: the wide-baseline pairs of a ring that image similarity
 ranks low, and that tie its geometry most (object_ring_48: 271 pairs matched, 486 more
-share 15 points or more). They are matched after the other steps and their matches
-checked against the refined epipolar geometry; those that join two tracks of different
-cameras, or extend one to a camera it lacks, are added
-(``pipeline.refine.tracks.consistent_additions``: the others are in one track already or
-would make one contradictory, which ``build_tracks`` drops whole) and the component is
-refined again with them (``_match_covisible``), kept when accepted and no camera is lost.
+share 15 points or more). Pairs that were matched but gave no verified inliers (their
+two-view geometry failed or the verify stage dropped the edge: where gravity is less exact
+than cameras.yaml says, object_ring_48 without its sigma, 119 of 551) are taken too, with
+their stored matches, when ``refine.covisible_dropped_min_matches`` of them agree. All are
+matched after the other steps and their matches checked against the refined epipolar
+geometry; those that join two tracks of different cameras, or extend one to a camera it
+lacks, are added (``pipeline.refine.tracks.consistent_additions``: the others are in one
+track already or would make one contradictory, which ``build_tracks`` drops whole) and the
+component is refined again with them (``_match_covisible``), kept when accepted and no
+camera is lost.
 COLMAP matches every pair and merges its tracks; this is the part of that the refined
 geometry says is worth it.
 
@@ -94,7 +98,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 42
+_CODE_VERSION = 43
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -331,14 +335,15 @@ def run_refine(
                             "stages/refine.py _reseat): its yaw is not supported by the images"
                         )
     if config.covisible_pairs:
-        with blas():
+        with blas(), Store(workdir.store_path) as store:
             for j, (c_id, r) in enumerate(results):
                 if not r.accepted:
                     continue
                 r, note = _match_covisible(
                     K, G, gsig, hm, comp_of == c_id, int(net.component_anchor[c_id]), r,
-                    pm_of.get(c_id, pm), mk, num_kp, pts, feats, set(rejected), opts, config,
-                    matching, lambda t: _observation_sigma(t, feats, config),
+                    pm_of.get(c_id, pm), mk, lambda ab: store.get_matches(mk[ab]), num_kp,
+                    pts, feats, set(rejected), opts, config, matching,
+                    lambda t: _observation_sigma(t, feats, config),
                 )  # fmt: skip
                 results[j] = (c_id, r)
                 if note:
@@ -551,49 +556,36 @@ def run_refine(
 
 
 def _match_covisible(
-    K, G, gsig, hm, members, anchor, r, pm, mk, num_kp, pts, feats, rejected, opts, config,
-    mcfg, sigma_of,
+    K, G, gsig, hm, members, anchor, r, pm, mk, stored, num_kp, pts, feats, rejected, opts,
+    config, mcfg, sigma_of,
 ):  # fmt: skip
-    """The component's pairs that were never matched but whose cameras observe
-    ``refine.covisible_min_points`` or more points in common (their tracks meet through
-    other cameras), matched now and checked against the refined geometry; the component
-    refined again with the matches that join tracks or extend them (module docstring,
-    "Covisible pairs"). Returns ``(r, note)``: the new refinement when it is accepted and
-    keeps every camera, else ``r``; no note where no pair qualifies."""
-    R, C = r.world_from_cam, r.position_m
+    """The component's pairs without verified inliers (never matched, or dropped by the
+    two-view or verify stage) whose cameras observe ``refine.covisible_min_points`` or more
+    points in common (their tracks meet through other cameras), matched now and checked
+    against the refined geometry; the component refined again with the matches that join
+    tracks or extend them (module docstring, "Covisible pairs"). Returns ``(r, note)``: the
+    new refinement when it is accepted and keeps every camera, else ``r``; no note where no
+    pair qualifies."""
+    R = r.world_from_cam
     if R is None or len(r.points_m) == 0:
         return r, ""
-    N = len(K)
-    ok = members & np.all(np.isfinite(C), axis=1)
-    ok[list(rejected)] = False
-    # Points two cameras share: the camera-point incidence times its transpose (sparse).
-    obs = np.unique(np.column_stack([r.obs_camera, r.obs_point]), axis=0)
-    inc = sp.csr_matrix(
-        (np.ones(len(obs), np.float32), (obs[:, 0], obs[:, 1])), shape=(N, len(r.points_m))
-    )
-    shared = sp.triu(inc @ inc.T, k=1).tocoo()
-    cand = sorted(
-        (int(a), int(b))
-        for a, b, n in zip(shared.row, shared.col, shared.data, strict=True)
-        if ok[a] and ok[b] and (a, b) not in mk and n >= config.covisible_min_points
-    )
+    cand = _covisible_candidates(r, members, rejected, pm, len(K), config.covisible_min_points)
     if not cand:
         return r, ""
+    # The matching stage's own matches where it ran (read here: the store is this thread's).
+    known = {ab: stored(ab) for ab in cand if ab in mk}
+    n_dropped = len(known)
+    C = r.position_m
     Kf = _focal_of(K, r)
 
     def checked(ab):
-        # Only the epipolar geometry: in near-affine views a refined point's depth is what
-        # a new view corrects, so its projection there is no test (checked against the
-        # points' projections: object_ring_48 0.054 deg against 0.048, the low-texture
-        # ring worse on three of four variants).
         a, b = ab
-        m = match_descriptors(feats[a].descriptors, feats[b].descriptors, feats[a].detector, mcfg)
-        if len(m) < config.guided_min_matches:
-            return None
-        good = _epipolar_inliers(R, C, Kf, pts, a, b, m, config.inlier_threshold_px)
-        if good.sum() < config.guided_min_matches:
-            return None
-        return PairMatches(a, b, m[good, 0].astype(np.int64), m[good, 1].astype(np.int64))
+        m = known.get(ab)
+        if m is None:
+            m = match_descriptors(
+                feats[a].descriptors, feats[b].descriptors, feats[a].detector, mcfg
+            )
+        return _covisible_matches(m, a, b, ab in known, R, C, Kf, pts, config)
 
     with ThreadPoolExecutor(worker_count(config.workers)) as pool:
         found = [p for p in pool.map(checked, cand) if p is not None]
@@ -601,11 +593,13 @@ def _match_covisible(
     new = consistent_additions(pm, found, num_kp)
     n_new = sum(len(p.keypoints_a) for p in new)
     what = (
-        f"covisible pairs: {len(cand)} pairs never matched whose cameras share >= "
-        f"{config.covisible_min_points} points; matched, {n_found} matches of {len(found)} "
-        f"pairs within {config.inlier_threshold_px:g} px (Sampson) of the refined epipolar "
-        f"geometry, {n_new} of them join or extend tracks (the rest are in one track "
-        "already, or would make one contradictory)"
+        f"covisible pairs: {len(cand)} pairs without verified inliers whose cameras share "
+        f">= {config.covisible_min_points} points ({len(cand) - n_dropped} never matched, "
+        f"{n_dropped} dropped by the two-view or verify stage); matched, {n_found} matches "
+        f"of {len(found)} pairs within {config.inlier_threshold_px:g} px (Sampson) of the "
+        f"refined epipolar geometry (a dropped pair with "
+        f"{config.covisible_dropped_min_matches} or more), {n_new} of them join or extend "
+        "tracks (the rest are in one track already, or would make one contradictory)"
     )
     if n_new == 0 or n_new < config.covisible_min_fraction * len(r.obs_camera):
         return r, (
@@ -621,6 +615,49 @@ def _match_covisible(
         why = r2.reason if not r2.accepted else "it left a camera without a yaw"
         return r, f"{what}; the refinement with them rejected ({why}): the one before kept"
     return r2, f"{what}; the component refined again with them"
+
+
+def _covisible_matches(m, a, b, dropped, R, C, K, pts, config) -> PairMatches | None:
+    """The matches ``m`` of cameras ``a``, ``b`` within ``refine.inlier_threshold_px`` of the
+    refined epipolar geometry, or None when fewer than ``refine.guided_min_matches`` pass
+    (``refine.covisible_dropped_min_matches`` for a pair the front end ``dropped``: it failed
+    once, and comes back only with as many inliers as verify asks of any pair)."""
+    # Only the epipolar geometry: in near-affine views a refined point's depth is what a
+    # new view corrects, so its projection there is no test (checked against the points'
+    # projections: object_ring_48 0.054 deg against 0.048, the low-texture ring worse on
+    # three of four variants).
+    need = config.covisible_dropped_min_matches if dropped else config.guided_min_matches
+    if len(m) < need:
+        return None
+    good = _epipolar_inliers(R, C, K, pts, a, b, m, config.inlier_threshold_px)
+    if good.sum() < need:
+        return None
+    return PairMatches(a, b, m[good, 0].astype(np.int64), m[good, 1].astype(np.int64))
+
+
+def _covisible_candidates(r, members, rejected, pm, n_cameras, min_points) -> list:
+    """Pairs ``(a, b)``, ``a < b``, of the component's placed cameras outside ``rejected``
+    that observe ``min_points`` or more of the refinement ``r``'s points in common and
+    have no verified inliers in ``pm`` (never matched, or their pair dropped upstream)."""
+    ok = members & np.all(np.isfinite(r.position_m), axis=1)
+    ok[list(rejected)] = False
+    have = {
+        (min(p.camera_a, p.camera_b), max(p.camera_a, p.camera_b))
+        for p in pm
+        if len(p.keypoints_a)
+    }
+    # Points two cameras share: the camera-point incidence times its transpose (sparse).
+    obs = np.unique(np.column_stack([r.obs_camera, r.obs_point]), axis=0)
+    inc = sp.csr_matrix(
+        (np.ones(len(obs), np.float32), (obs[:, 0], obs[:, 1])),
+        shape=(n_cameras, len(r.points_m)),
+    )
+    shared = sp.triu(inc @ inc.T, k=1).tocoo()
+    return sorted(
+        (int(a), int(b))
+        for a, b, n in zip(shared.row, shared.col, shared.data, strict=True)
+        if ok[a] and ok[b] and (a, b) not in have and n >= min_points
+    )
 
 
 def _edge_floor(kept, r, members, anchor) -> tuple[float | None, int]:

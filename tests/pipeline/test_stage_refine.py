@@ -232,3 +232,61 @@ def test_covisible_pairs_are_matched_and_join_the_tracks(retrieval_front_end, mo
     assert len(calls_off) == n_on - 1
     err_off = np.degrees(wrap(np.array([c["yaw_rad"] for c in off["cameras"]]) - true))
     assert np.sqrt(np.mean(err_on**2)) <= np.sqrt(np.mean(err_off**2)) + 0.005
+
+
+def test_covisible_candidates_are_the_pairs_without_verified_inliers_that_share_points():
+    # Four cameras; every point seen by cameras 0-3 except camera 3 sees only half of them.
+    # Pair (0, 1) gave inliers; (0, 2) was matched but dropped upstream (no inliers left);
+    # (1, 2) was never matched; camera 3 shares 10 points with each, under the 15 asked.
+    import types
+
+    from pipeline.refine.tracks import PairMatches
+
+    n_pts = 20
+    cam = np.concatenate([np.full(n_pts, c) for c in range(3)] + [np.full(10, 3)])
+    pt = np.concatenate([np.arange(n_pts)] * 3 + [np.arange(10)])
+    r = types.SimpleNamespace(
+        obs_camera=cam, obs_point=pt, points_m=np.zeros((n_pts, 3)), position_m=np.zeros((4, 3))
+    )
+    some = np.arange(5)
+    pm = [PairMatches(1, 0, some, some), PairMatches(0, 2, some[:0], some[:0])]
+    members = np.ones(4, bool)
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 15) == [(0, 2), (1, 2)]
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10) == [
+        (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)
+    ]  # fmt: skip
+    # A rejected camera, a camera outside the component and one not placed take no part.
+    assert stage_refine._covisible_candidates(r, members, {2}, pm, 4, 10) == [(0, 3), (1, 3)]
+    members[3] = False
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10) == [(0, 2), (1, 2)]
+    r.position_m[2] = np.nan
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10) == []
+
+
+def test_a_dropped_pair_comes_back_only_with_as_many_matches_as_verify_asks():
+    # Two cameras 1 m apart, looking along +z; n true matches and as many wrong ones.
+    from pipeline.config import RefineConfig
+
+    rng = np.random.default_rng(7)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    R = np.stack([np.eye(3), np.eye(3)])  # world from camera
+    C = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    config = RefineConfig()
+
+    def pair(n):
+        X = rng.uniform([-2, -2, 5], [2, 2, 9], (n, 3))
+        x = [(X - c) @ K.T for c in C]
+        pts = [np.vstack([xi[:, :2] / xi[:, 2:], rng.uniform(0, 480, (n, 2))]) for xi in x]
+        m = np.column_stack([np.arange(2 * n), np.r_[np.arange(n), n + rng.permutation(n)]])
+        return pts, m
+
+    need = config.covisible_dropped_min_matches
+    for n, dropped, kept in [(need - 5, False, True), (need - 5, True, False), (need, True, True)]:
+        pts, m = pair(n)
+        out = stage_refine._covisible_matches(
+            m, 0, 1, dropped, R, C, np.stack([K, K]), pts.__getitem__, config
+        )
+        assert (out is not None) == kept, (n, dropped)
+        if kept:  # the true matches, and at most a few wrong ones near an epipolar line
+            assert n <= len(out.keypoints_a) <= n + 3
+            assert np.all(out.keypoints_a[:n] == np.arange(n))

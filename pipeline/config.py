@@ -535,7 +535,7 @@ class RefineConfig(_CheckedSection):
     # object_ring_48 0.0574 -> 0.0475 deg with gravity stated, 0.0614 -> 0.0630 without;
     # the low-texture ring 0.257 -> 0.281, 0.391 -> 0.314, 0.345 -> 0.291, 0.431 -> 0.297
     # deg; the refine stage 0.5-5 s longer. Sets matched all-pairs have none. With the
-    # dropped pairs too (tenth session): 0.0498 -> 0.0479 and 0.0599 -> 0.0509; the
+    # dropped pairs too (eleventh session): 0.0498 -> 0.0479 and 0.0599 -> 0.0509; the
     # low-texture ring 0.291 -> 0.288, 0.281 -> 0.274, 0.314 -> 0.290; the shared real
     # sets unchanged (their additions under covisible_min_fraction).
     covisible_pairs: bool = True

@@ -236,10 +236,10 @@ def run_refine(
                     f"{store.path}: rerun or use --force"
                 )
             rec = tv[(a, b)]
-            E = essential_from_pose(np.array(rec.R_u_from_v), np.array(rec.t_u_from_v))
-            F = fundamental_from_essential(E, cams.cameras[a].K, cams.cameras[b].K)
-            e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
-            inl = np.abs(e) <= config.inlier_threshold_px
+            inl = _pose_inliers(
+                np.array(rec.R_u_from_v), np.array(rec.t_u_from_v), cams.cameras[a].K,
+                cams.cameras[b].K, pts(a)[m[:, 0]], pts(b)[m[:, 1]], config.inlier_threshold_px,
+            )  # fmt: skip
             n_inl += int(inl.sum())
             pm.append(PairMatches(a, b, m[inl, 0], m[inl, 1]))
     num_kp = np.array([0 if f is None else len(f.keypoints_px) for f in feats])
@@ -852,9 +852,16 @@ def _epipolar_inliers(R, C, K, pts, a, b, m, threshold_px) -> np.ndarray:
     nt = np.linalg.norm(t)
     if not nt > 0:
         return np.zeros(len(m), bool)
-    F = fundamental_from_essential(essential_from_pose(R[b].T @ R[a], t / nt), K[a], K[b])
-    e = sampson_error_px(F, homogeneous(pts(a)[m[:, 0]]), homogeneous(pts(b)[m[:, 1]]))
-    return np.abs(e) <= threshold_px
+    return _pose_inliers(
+        R[b].T @ R[a], t / nt, K[a], K[b], pts(a)[m[:, 0]], pts(b)[m[:, 1]], threshold_px
+    )
+
+
+def _pose_inliers(R_u_from_v, t_u_from_v, K_v, K_u, x_v, x_u, threshold_px) -> np.ndarray:
+    """Correspondences ``x_v <-> x_u`` (pixels) within ``threshold_px`` Sampson distance
+    of the epipolar geometry of the pose ``(R_u_from_v, t_u_from_v)``."""
+    F = fundamental_from_essential(essential_from_pose(R_u_from_v, t_u_from_v), K_v, K_u)
+    return np.abs(sampson_error_px(F, homogeneous(x_v), homogeneous(x_u))) <= threshold_px
 
 
 def _grow_largest(

@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import ReportConfig
-from pipeline.errors import CamnetError
 from pipeline.geometry.angles import wrap
 from pipeline.stages.workdir import STAGES, WorkDir
 
@@ -117,16 +116,13 @@ def load_truth_file(path: str | Path) -> Truth:
     InputError, SchemaError
         As ``pipeline.io.truth_yaws.load_truth`` (names the file).
     """
-    from pipeline.io.ground_truth import load_ground_truth
     from pipeline.io.truth_yaws import load_truth
 
-    yaws = load_truth(path).yaw_rad_by_id
+    t = load_truth(path)  # the file parsed and checked once, either form
+    yaws = t.yaw_rad_by_id
     positions = None
-    try:
-        gt = load_ground_truth(path)
-        positions = {c.id: np.asarray(c.position_m, float) for c in gt.cameras}
-    except CamnetError:
-        pass  # the minimal form has no positions
+    if t.position_m_by_id is not None:
+        positions = {k: np.asarray(v, float) for k, v in t.position_m_by_id.items()}
     return Truth(dict(yaws), positions)
 
 

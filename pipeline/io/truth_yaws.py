@@ -49,11 +49,15 @@ class TruthYaws:
         Standard deviation of the measurement noise (minimal form's ``noise_sigma_rad``),
         for the theory value E[W]; None when not given.
     source : str
+    position_m_by_id : dict of str to tuple, or None
+        True camera centres (metres, world frame) by id: the full form's ``position_m``;
+        None for the minimal form.
     """
 
     yaw_rad_by_id: dict
     noise_sigma_rad: float | None = None
     source: str = "truth"
+    position_m_by_id: dict | None = None
 
 
 def _is_full_form(data) -> bool:
@@ -147,7 +151,8 @@ def load_truth(path: str | Path) -> TruthYaws:
         from pipeline.io.ground_truth import ground_truth_from_mapping
 
         gt = ground_truth_from_mapping(data, source=path)
-        return TruthYaws(dict(gt.yaw_rad_by_id), None, str(path))
+        where = {c.id: tuple(c.position_m) for c in gt.cameras}
+        return TruthYaws(dict(gt.yaw_rad_by_id), None, str(path), where)
     yaws = truth_yaws_from_mapping(data, str(path))
     sigma = data.get("noise_sigma_rad")
     return TruthYaws(yaws, None if sigma is None else float(sigma), str(path))

@@ -1093,11 +1093,17 @@ def _settle_ambiguous(
     what += "; refined again from its yaw, the best's and the runner-up's"
     starts = (r.yaw_rad[c], rz.yaw_rad, rz.runner_up_yaw_rad)
     sols = [r]
-    for y in starts:
-        s, _ = _refine_with_registered(
+
+    def from_start(y):
+        return _refine_with_registered(
             K, G, gsig, hm, members, anchor, r, {c: y}, pm, num_kp, pts,
             _kept_self_calibration(opts, r, gsig), sigma_of,
-        )  # fmt: skip
+        )[0]  # fmt: skip
+
+    # Three independent refinements: in threads (the adjustment's kernels release the GIL).
+    with ThreadPoolExecutor(min(len(starts), worker_count(config.workers))) as pool:
+        runs = list(pool.map(from_start, starts))
+    for y, s in zip(starts, runs, strict=True):
         if not s.accepted or _lost_a_camera(r, s, members):
             why = "was rejected" if not s.accepted else "left a camera without a yaw"
             note = f"{what}: the refinement from {np.degrees(y):.2f} deg {why}, not settled"

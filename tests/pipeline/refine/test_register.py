@@ -443,15 +443,18 @@ def test_the_whole_adjustment_settles_an_ambiguous_camera(monkeypatch, fits, set
 
     r = sol(_R)
     sols = [sol(f) for f in fits]
+    y1, y2 = np.radians(0.6), np.radians(-9.0)
+    order = [0.0, y1, y2]  # from its yaw, the best's, the runner-up's
     starts = []
 
     def refine_with_registered(*args, **kwargs):
+        # Called from threads, in any order: the solution is the start's.
+        (y,) = args[7].values()
         starts.append(dict(args[7]))
-        return sols[len(starts) - 1], None
+        return sols[order.index(y)], None
 
     monkeypatch.setattr(stage, "_refine_with_registered", refine_with_registered)
     monkeypatch.setattr(stage, "_kept_self_calibration", lambda opts, r, gsig: opts)
-    y1, y2 = np.radians(0.6), np.radians(-9.0)
     rz = Resection(y1, np.zeros(3), np.ones(82, bool), 82, 67, 4.9, y2)
     out, ok, note = stage._settle_ambiguous(
         None, None, None, None, np.ones(N, bool), 0, r, [], None, None, RefineOptions(),
@@ -459,9 +462,8 @@ def test_the_whole_adjustment_settles_an_ambiguous_camera(monkeypatch, fits, set
     )  # fmt: skip
     assert ok is settled and note.endswith(ends), note
     assert out is ([r, *sols][which] if settled else r)
-    # From its yaw, the best's, the runner-up's, stopping at a rejected refinement.
-    ran = next((i + 1 for i, f in enumerate(fits) if f is None), 3)
-    assert starts == [{2: 0.0}, {2: y1}, {2: y2}][:ran]
+    # From its yaw, the best's and the runner-up's, each once.
+    assert sorted(starts, key=lambda d: order.index(d[2])) == [{2: 0.0}, {2: y1}, {2: y2}]
 
 
 def test_a_resection_names_its_runner_up_yaw():

@@ -537,7 +537,11 @@ class RefineConfig(_CheckedSection):
     # deg; the refine stage 0.5-5 s longer. Sets matched all-pairs have none. With the
     # dropped pairs too (eleventh session): 0.0498 -> 0.0479 and 0.0599 -> 0.0509; the
     # low-texture ring 0.291 -> 0.288, 0.281 -> 0.274, 0.314 -> 0.290; the shared real
-    # sets unchanged (their additions under covisible_min_fraction).
+    # sets unchanged (their additions under covisible_min_fraction). A pair matched and
+    # dropped upstream is a candidate whatever its cameras share (twelfth session): on
+    # object_ring_48 at seed 3 the SO(2) estimate dropped all 14 edges across one cut of
+    # the ring, no point was shared across it, and the yaws went 0.197 -> 0.056 deg; the
+    # other 16 stored sets (rings, shared real sets, grids) unchanged.
     covisible_pairs: bool = True
     covisible_min_points: int = ranged(15, ge=1)  # points two cameras share (count)
     covisible_min_fraction: float = ranged(0.02, ge=0, le=1)  # of the observations

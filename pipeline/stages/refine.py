@@ -23,10 +23,12 @@ Covisible pairs (``refine.covisible_pairs``): where retrieval chose the pairs, t
 whose pair was never matched may still observe many of a component's points, their tracks
 meeting through other cameras: the wide-baseline pairs of a ring that image similarity
 ranks low, and that tie its geometry most (object_ring_48: 271 pairs matched, 486 more
-share 15 points or more). Pairs that were matched but gave no verified inliers (their
-two-view geometry failed or the verify stage dropped the edge: where gravity is less exact
-than cameras.yaml says, object_ring_48 without its sigma, 119 of 551) are taken too, with
-their stored matches, when ``refine.covisible_dropped_min_matches`` of them agree. All are
+share 15 points or more). Every pair that was matched but gave no verified inliers (its
+two-view geometry failed, or the verify stage or the SO(2) estimate dropped the edge:
+where gravity is less exact than cameras.yaml says, object_ring_48 without its sigma, 119
+of 551) is taken too, with its stored matches, when ``refine.covisible_dropped_min_matches``
+of them agree, whatever points its cameras share: where the SO(2) estimate dropped every
+edge across a cut of the ring, no track crosses it (``_covisible_candidates``). All are
 matched after the other steps and their matches checked against the refined epipolar
 geometry; those that join two tracks of different cameras, or extend one to a camera it
 lacks, are added (``pipeline.refine.tracks.consistent_additions``: the others are in one
@@ -98,7 +100,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 43
+_CODE_VERSION = 44
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -569,7 +571,9 @@ def _match_covisible(
     R = r.world_from_cam
     if R is None or len(r.points_m) == 0:
         return r, ""
-    cand = _covisible_candidates(r, members, rejected, pm, len(K), config.covisible_min_points)
+    cand = _covisible_candidates(
+        r, members, rejected, pm, len(K), config.covisible_min_points, matched=mk
+    )
     if not cand:
         return r, ""
     # The matching stage's own matches where it ran (read here: the store is this thread's).
@@ -593,9 +597,10 @@ def _match_covisible(
     new = consistent_additions(pm, found, num_kp)
     n_new = sum(len(p.keypoints_a) for p in new)
     what = (
-        f"covisible pairs: {len(cand)} pairs without verified inliers whose cameras share "
-        f">= {config.covisible_min_points} points ({len(cand) - n_dropped} never matched, "
-        f"{n_dropped} dropped by the two-view or verify stage); matched, {n_found} matches "
+        f"covisible pairs: {len(cand)} pairs without verified inliers ("
+        f"{len(cand) - n_dropped} never matched whose cameras share >= "
+        f"{config.covisible_min_points} points, {n_dropped} matched and dropped by the "
+        f"two-view, verify or SO(2) stage); matched, {n_found} matches "
         f"of {len(found)} pairs within {config.inlier_threshold_px:g} px (Sampson) of the "
         f"refined epipolar geometry (a dropped pair with "
         f"{config.covisible_dropped_min_matches} or more), {n_new} of them join or extend "
@@ -635,10 +640,15 @@ def _covisible_matches(m, a, b, dropped, R, C, K, pts, config) -> PairMatches | 
     return PairMatches(a, b, m[good, 0].astype(np.int64), m[good, 1].astype(np.int64))
 
 
-def _covisible_candidates(r, members, rejected, pm, n_cameras, min_points) -> list:
+def _covisible_candidates(r, members, rejected, pm, n_cameras, min_points, matched=()) -> list:
     """Pairs ``(a, b)``, ``a < b``, of the component's placed cameras outside ``rejected``
-    that observe ``min_points`` or more of the refinement ``r``'s points in common and
-    have no verified inliers in ``pm`` (never matched, or their pair dropped upstream)."""
+    without verified inliers in ``pm``: those that observe ``min_points`` or more of the
+    refinement ``r``'s points in common, and every pair of ``matched`` (the matching
+    stage's, ``a < b``; their pair dropped upstream) whatever they share. Where the SO(2)
+    estimate dropped every edge across a cut of a ring, its tracks end there and the pairs
+    across share no point (configs/object_ring_48.yaml at seed 3: 14 edges 8-27 deg off
+    after a wrong two-step solution, none of the 6 cameras either side sharing a point,
+    0.197 deg RMS against 0.056 with them)."""
     ok = members & np.all(np.isfinite(r.position_m), axis=1)
     ok[list(rejected)] = False
     have = {
@@ -653,11 +663,13 @@ def _covisible_candidates(r, members, rejected, pm, n_cameras, min_points) -> li
         shape=(n_cameras, len(r.points_m)),
     )
     shared = sp.triu(inc @ inc.T, k=1).tocoo()
-    return sorted(
+    out = {
         (int(a), int(b))
         for a, b, n in zip(shared.row, shared.col, shared.data, strict=True)
         if ok[a] and ok[b] and (a, b) not in have and n >= min_points
-    )
+    }
+    out |= {(a, b) for a, b in matched if ok[a] and ok[b] and (a, b) not in have}
+    return sorted(out)
 
 
 def _edge_floor(kept, r, members, anchor) -> tuple[float | None, int]:

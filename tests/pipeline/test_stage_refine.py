@@ -237,7 +237,9 @@ def test_covisible_pairs_are_matched_and_join_the_tracks(retrieval_front_end, mo
 def test_covisible_candidates_are_the_pairs_without_verified_inliers_that_share_points():
     # Four cameras; every point seen by cameras 0-3 except camera 3 sees only half of them.
     # Pair (0, 1) gave inliers; (0, 2) was matched but dropped upstream (no inliers left);
-    # (1, 2) was never matched; camera 3 shares 10 points with each, under the 15 asked.
+    # (1, 2) was never matched; camera 3 shares 10 points with each, under the 15 asked,
+    # and (2, 3) was matched but dropped: the pairs across a cut in the tracks, where every
+    # edge across was dropped (configs/object_ring_48.yaml at seed 3), share no point.
     import types
 
     from pipeline.refine.tracks import PairMatches
@@ -255,12 +257,20 @@ def test_covisible_candidates_are_the_pairs_without_verified_inliers_that_share_
     assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10) == [
         (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)
     ]  # fmt: skip
+    # A pair the matching stage matched comes back whatever it shares: (2, 3) shares 10.
+    # (0, 1) has inliers already.
+    matched = [(0, 1), (0, 2), (2, 3)]
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 15, matched) == [
+        (0, 2), (1, 2), (2, 3)
+    ]  # fmt: skip
     # A rejected camera, a camera outside the component and one not placed take no part.
     assert stage_refine._covisible_candidates(r, members, {2}, pm, 4, 10) == [(0, 3), (1, 3)]
     members[3] = False
-    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10) == [(0, 2), (1, 2)]
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10, matched) == [
+        (0, 2), (1, 2)
+    ]  # fmt: skip
     r.position_m[2] = np.nan
-    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10) == []
+    assert stage_refine._covisible_candidates(r, members, set(), pm, 4, 10, matched) == []
 
 
 def test_a_dropped_pair_comes_back_only_with_as_many_matches_as_verify_asks():

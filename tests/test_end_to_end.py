@@ -72,3 +72,31 @@ def test_grid_3x3_end_to_end(tmp_path, require_gl):
         "images.txt",
         "points3D.txt",
     ]
+
+
+@pytest.mark.slow  # renders and calibrates 48 cameras (~30 s)
+def test_object_ring_48_is_tied_across_a_cut_the_so2_estimate_left(tmp_path, require_gl):
+    """configs/object_ring_48.yaml at seed 3: gravity known to 0.5 deg makes the narrow
+    pairs' yaws uncertain by degrees, the two-step estimate comes out 19 deg apart across
+    cam_19|cam_20 and its robust stage drops all 14 edges across that cut, so no track
+    crosses it. Measured (twelfth session): 0.197 deg RMS, max 0.41, cam_20..cam_31 0.4-0.5
+    deg off with sigmas of 0.1 deg, while the matched pairs across the cut were never
+    checked again; with them (``_covisible_candidates``) 0.056 deg, max 0.131, against
+    COLMAP's global mapper at 0.057 on the same images."""
+    from pipeline.cli.render import run_render
+    from pipeline.stages.run import run_calibrate
+
+    run_render(REPO / "configs" / "object_ring_48.yaml", tmp_path / "ds", seed=3, progress=False)
+    res = run_calibrate(tmp_path / "ds", tmp_path / "out", CamnetConfig()).result
+    assert all(c["status"] == "estimated" for c in res["cameras"]), res["notes"]
+    assert len(res["components"]) == 1
+    m = res["metrics"]
+    assert m["num_compared"] == 48
+    assert m["yaw_rms_aligned_deg"] < 0.1 and m["yaw_max_aligned_deg"] < 0.25, m
+    # Every camera's stated sigma covers its anchored error to 4 sigma.
+    z = [
+        c["yaw_error_anchored_deg"] / c["yaw_sigma_deg"]
+        for c in res["cameras"]
+        if c.get("yaw_sigma_deg") and c.get("yaw_error_anchored_deg") is not None
+    ]
+    assert len(z) == 47 and max(map(abs, z)) < 4.0, z

@@ -14,7 +14,8 @@ default config plus ``--set`` overrides, ``force=True``) and reports:
   true yaws, the ``eta_sigma`` the front end stated for the edge (:func:`edge_z_statistics`):
   std, median ``|z|``, how many ``|z| > 5``, the worst 3 edges;
 - ``uncovered_over_1deg``: cameras more than 1 deg off whose stated ``yaw_sigma_deg`` does
-  not cover the error (``|e| > 3 sigma``; issue 9 allows none);
+  not cover the error (``|e| > 3 sigma``; issue 9 allows none), ``e`` the error relative to
+  the component's anchor, as the sigma is (:func:`uncovered_cameras`);
 - ``camera_z_rms``, ``camera_z_over_3``: over the cameras with a stated ``yaw_sigma_deg >
   0``, ``z = yaw_error_anchored_deg / yaw_sigma_deg`` (the sigma is the yaw's relative to
   the component's anchor, as that error is): its RMS, and how many ``|z| > 3``. The truth's
@@ -123,6 +124,7 @@ __all__ = [
     "run",
     "run_camnet_set",
     "run_colmap_set",
+    "uncovered_cameras",
 ]
 
 logger = logging.getLogger(__name__)
@@ -542,6 +544,34 @@ def _two_step_components(workdir, comp: dict) -> dict:
     return {k: int(c) for k, c in zip(ids, net.component, strict=True)}
 
 
+def uncovered_cameras(cams: list[dict], limit_deg: float = 1.0, sigmas: float = 3.0) -> int:
+    """Estimated cameras of a result more than ``limit_deg`` off whose stated sigma does
+    not cover the error (``|e| > sigmas * yaw_sigma_deg``, none stated counting as 0).
+
+    ``e`` is ``yaw_error_anchored_deg``: the sigma is the yaw's relative to its component's
+    anchor (whose own sigma is 0), and so is that error. (The offset-aligned error counted
+    an anchor as uncovered whenever its component's alignment moved it by 1 deg.)
+
+    Examples
+    --------
+    >>> uncovered_cameras([
+    ...     {"yaw_error_anchored_deg": 0.0, "yaw_sigma_deg": 0.0},   # an anchor
+    ...     {"yaw_error_anchored_deg": 2.0, "yaw_sigma_deg": 0.5},   # 4 sigma: counted
+    ...     {"yaw_error_anchored_deg": -2.0, "yaw_sigma_deg": 1.0},  # covered
+    ...     {"yaw_error_anchored_deg": 0.9, "yaw_sigma_deg": 0.01},  # under 1 deg
+    ...     {"yaw_error_anchored_deg": 1.5, "yaw_sigma_deg": None},  # no sigma: counted
+    ...     {"yaw_error_anchored_deg": None, "yaw_sigma_deg": None},  # not estimated
+    ... ])
+    2
+    """
+    n = 0
+    for c in cams:
+        e, s = c.get("yaw_error_anchored_deg"), c.get("yaw_sigma_deg") or 0.0
+        if e is not None and abs(e) > limit_deg and abs(e) > sigmas * s:
+            n += 1
+    return n
+
+
 def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[str] = ()) -> dict:
     """``camnet calibrate`` on one set, in-process, and its figures against the truth.
 
@@ -588,14 +618,7 @@ def run_camnet_set(set_dir: str | Path, work: str | Path, overrides: Sequence[st
     two_rms, two_max = _rms_max(two_errs)
     z = edge_z_statistics(result["edges"], truth)
     zf = edge_z_statistics(with_edge_floor(result), truth)
-    # Issue 9: no camera more than 1 deg off may be reported with a sigma that does not
-    # cover it (3 sigma).
-    sig = {c["id"]: c.get("yaw_sigma_deg") for c in cams}
-    uncovered = sum(
-        1
-        for k, e in errs.items()
-        if e is not None and abs(e) > 1.0 and not (sig.get(k) and abs(e) <= 3.0 * sig[k])
-    )
+    uncovered = uncovered_cameras(cams)
     cz = np.array(
         [
             c["yaw_error_anchored_deg"] / c["yaw_sigma_deg"]

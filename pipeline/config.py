@@ -513,7 +513,12 @@ class RefineConfig(_CheckedSection):
     # Each refined camera is resected (within 15 deg of its yaw) against the points other
     # cameras place; where that is more than merge_tolerance_deg off (a wrong two-view
     # yaw it inherited), the component is refined again from there and kept when that is
-    # no worse (pipeline/stages/refine.py, _reseat).
+    # no worse (pipeline/stages/refine.py, _reseat). Where only the full-circle resection
+    # finds that yaw, the camera and the cameras tied to the rest through it alone are
+    # turned together by it and kept there when the truncated cost is lower by
+    # AMBIGUITY_DCHI2 (_move_block; twelfth session: the low-texture ring at seed 3, 1.98 ->
+    # 0.79 deg, two cameras off by more than 1 deg with sigmas that did not cover them ->
+    # none).
     reseat_cameras: bool = True
     # Rounds of that check, until nothing moves.
     reseat_rounds: int = ranged(3, ge=1, le=20)

@@ -38,6 +38,13 @@ camera is lost.
 COLMAP matches every pair and merges its tracks; this is the part of that the refined
 geometry says is worth it.
 
+Wrong basins (``refine.reseat_cameras``, ``_reseat``): each refined camera is resected
+against the points the other cameras place; one far from where its correspondences put it
+is started there and the component refined again (``_reseat_once``); where only the
+full-circle resection finds that yaw, the camera is turned together with the cameras tied
+to the rest through it alone (``_move_block``), and kept there when the truncated cost
+says so; two yaws alike are settled by three refinements (``_settle_ambiguous``).
+
 Yaw sigmas: every decision of the stage (which solution to keep, which camera sits in a
 wrong basin) compares the adjustments' own covariances. The sigmas reported are those of
 the kept solution, scaled up where the delete-a-group jackknife over its tracks says the
@@ -53,6 +60,7 @@ import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
 
+import networkx as nx
 import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
@@ -100,7 +108,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 44
+_CODE_VERSION = 45
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -1053,6 +1061,17 @@ def _reseat(
         config, ids, contradicted,
     )  # fmt: skip
     notes += more
+    moved: set[int] = set()
+    for c in [c for c, (_, _, why) in sorted(confirmed.items()) if why == "inside"]:
+        rz = confirmed.pop(c)[1]
+        if c in moved:
+            continue
+        r, block, note = _move_block(
+            K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids,
+            c, rz,
+        )  # fmt: skip
+        moved |= block
+        notes.append(note)
     for c in [c for c, (_, _, why) in sorted(confirmed.items()) if why == "ambiguous"]:
         r, settled, note = _settle_ambiguous(
             K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids,
@@ -1062,6 +1081,86 @@ def _reseat(
         if settled:
             del confirmed[c]
     return r, notes, confirmed
+
+
+def _bridged_side(pm, members, anchor, c) -> set[int]:
+    """The cameras that reach ``anchor`` only through one pair of ``c``'s: the largest side
+    with ``c`` of a bridge at ``c`` of the component's graph of pairs with verified inliers
+    (``{c}`` when no bridge at ``c`` cuts it from the anchor)."""
+    g = nx.Graph()
+    g.add_edges_from(
+        (p.camera_a, p.camera_b)
+        for p in pm
+        if len(p.keypoints_a) and members[p.camera_a] and members[p.camera_b]
+    )
+    side = {c}
+    if c not in g or anchor not in g:
+        return side
+    for u, v in nx.bridges(g):
+        if c in (u, v):
+            h = g.copy()
+            h.remove_edge(u, v)
+            part = nx.node_connected_component(h, c)
+            if anchor not in part and len(part) > len(side):
+                side = set(part)
+    return side
+
+
+def _truncated_costs(sols, tau2: float) -> np.ndarray:
+    """``n rms^2`` of each refinement over its observations, plus ``tau2`` for each
+    observation the one with the most kept and it dropped (``_settle_ambiguous``)."""
+    n = np.array([int(s.num_observations.sum()) for s in sols])
+    rms = np.array([s.rms_refined_px for s in sols])
+    return n * rms**2 + (n.max() - n) * tau2
+
+
+def _move_block(
+    K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids, c, rz
+):  # fmt: skip
+    """Camera ``c``'s correspondences to points other cameras place agree, unambiguously,
+    with a yaw inside the check's window but several sigmas from its refined one: the
+    component is refined again with ``c``, and the cameras tied to the rest only through
+    it (``_bridged_side``), started turned by that offset. Kept when it is accepted, keeps
+    every camera and its truncated cost (``_truncated_costs``) is lower than ``r``'s by
+    ``AMBIGUITY_DCHI2`` noise variances or more. Returns ``(r, block, note)``.
+
+    The low-texture ring at seed 3 (benchmarks/results/README.md,
+    ``real_rendered_lowtex_seeds/``): a 7-camera component whose link cam_28-cam_29 is 18
+    deg off in its edge; the refinement held cam_29..cam_33 9-13 deg off with sigmas of
+    1.6-2.2 deg, and cam_29's resection put it 8.8 deg away (27 against 25 agreeing, dchi2
+    60). Turned together by that: 0.70 px on 379 observations against 0.85 on 362 (dchi2
+    707), their errors 0.1-1.8 deg.
+    """
+    block = _bridged_side(pm, members, anchor, c)
+    dy = wrap(rz.yaw_rad - r.yaw_rad[c])
+    what = (
+        f"{ids[c]}: its correspondences agree best with a yaw {np.degrees(dy):+.2f} deg "
+        f"from its refined one ({rz.num_inliers} agreeing, dchi2 {rz.ambiguity_dchi2:.3g} "
+        "to the best 10 deg or more away)"
+        + (
+            f"; turned with the {len(block) - 1} camera(s) tied through it alone ("
+            + ", ".join(ids[b] for b in sorted(block - {c}))
+            + ")"
+            if len(block) > 1
+            else ""
+        )
+    )
+    s2, _ = _refine_with_registered(
+        K, G, gsig, hm, members, anchor, r, {b: r.yaw_rad[b] + dy for b in block}, pm,
+        num_kp, pts, _kept_self_calibration(opts, r, gsig), sigma_of,
+    )  # fmt: skip
+    if not s2.accepted or _lost_a_camera(r, s2, members):
+        why = s2.reason if not s2.accepted else "it left a camera without a yaw"
+        return r, block, f"{what}: the refinement from there rejected ({why}), kept"
+    cost = _truncated_costs([r, s2], opts.max_reprojection_px**2)
+    dchi2 = float(cost[0] - cost[1]) / s2.rms_refined_px**2
+    fit = (
+        f"{r.rms_refined_px:.4g} px on {int(r.num_observations.sum())} observations, from "
+        f"there {s2.rms_refined_px:.4g} px on {int(s2.num_observations.sum())}"
+    )
+    if dchi2 >= AMBIGUITY_DCHI2:
+        return s2, block, f"{what}: refined from there ({fit}, dchi2 {dchi2:.3g}), moved"
+    return r, block, f"{what}: refined from there ({fit}, dchi2 {dchi2:.3g}), kept"
 
 
 def _lost_a_camera(r, r2, members) -> bool:
@@ -1122,10 +1221,7 @@ def _settle_ambiguous(
             return r, False, note
         sols.append(s)
     n = [int(s.num_observations.sum()) for s in sols]
-    tau2 = opts.max_reprojection_px**2  # an observation the most kept and this one dropped
-    cost = np.array(
-        [k * s.rms_refined_px**2 + (max(n) - k) * tau2 for k, s in zip(n, sols, strict=True)]
-    )
+    cost = _truncated_costs(sols, opts.max_reprojection_px**2)
     w = int(np.argmin(cost))
     yaw = np.array([s.yaw_rad[c] for s in sols])
     other = np.abs(wrap(yaw - yaw[w])) > np.radians(config.merge_tolerance_deg)
@@ -1159,7 +1255,9 @@ def _confirm_contradicted(
     ``"ambiguous"`` where a yaw 10 deg or more from it explains them within
     ``resection.AMBIGUITY_DCHI2`` noise variances with as many agreeing (the low-texture
     ring's cam_26 at 0.5 deg gravity noise: 67 against 61, dchi2 -7.5, and 7 deg off under
-    more pairs). Kept, with a note: a camera no pose anywhere has that many agreeing for
+    more pairs); ``"inside"`` where the unambiguous best lies inside the window but more
+    than ``refine.merge_tolerance_deg`` and 3 sigma from the refined yaw (the check's
+    samples missed it; ``_move_block`` tries it). Kept, with a note: a camera no pose anywhere has that many agreeing for
     (matches that agree with nothing: edge cameras of configs/grid_10x10.yaml matched with
     all 99 others, 2-5 of 220-296 in the check, their two-step yaws 0.005-0.12 deg off),
     and one whose unambiguous best lies inside the window (the check's samples missed it).
@@ -1189,6 +1287,8 @@ def _confirm_contradicted(
             confirmed[c] = (n, rz, "elsewhere")
         elif rz.ambiguity_dchi2 < AMBIGUITY_DCHI2 and rz.runner_up >= need:
             confirmed[c] = (n, rz, "ambiguous")
+        elif abs(off) > max(np.radians(config.merge_tolerance_deg), 3.0 * r.yaw_sigma_rad[c]):
+            confirmed[c] = (n, rz, "inside")
         else:
             notes.append(
                 f"{ids[c]}: its {n} matches to points two or more other cameras place agree "

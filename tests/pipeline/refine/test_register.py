@@ -383,6 +383,7 @@ def test_a_camera_its_matches_place_elsewhere_is_contradicted():
         (1.3, 61, -7.5, "ambiguous"),  # another yaw alike, with as many agreeing
         (1.3, 5, -7.5, None),  # the other yaw has too few agreeing to count
         (0.1, 30, 80.0, None),  # unambiguous, inside: the check's samples missed it
+        (8.79, 25, 60.3, "inside"),  # unambiguous, inside, 17 sigma off: _move_block tries it
     ],
 )
 def test_the_full_circle_decides_a_refused_camera(monkeypatch, off_deg, runner_up, dchi2, why):
@@ -390,7 +391,7 @@ def test_the_full_circle_decides_a_refused_camera(monkeypatch, off_deg, runner_u
     from pipeline.refine.resection import Resection
 
     N = 3
-    r = SimpleNamespace(yaw_rad=np.zeros(N))
+    r = SimpleNamespace(yaw_rad=np.zeros(N), yaw_sigma_rad=np.full(N, np.radians(0.5)))
     rz = Resection(np.radians(off_deg), np.zeros(3), np.ones(70, bool), 70, runner_up, dchi2)
     monkeypatch.setattr(stage, "_resect_left_out", lambda *a, **k: ([], {2: rz}, []))
     confirmed, notes = stage._confirm_contradicted(
@@ -480,3 +481,69 @@ def test_a_resection_names_its_runner_up_yaw():
     assert abs(rz.yaw_rad - 0.2) < 1e-6
     assert rz.runner_up >= 2 and np.isfinite(rz.runner_up_yaw_rad)
     assert abs(np.degrees(rz.runner_up_yaw_rad - rz.yaw_rad)) >= 10.0
+
+
+def test_the_cameras_tied_through_one_pair_alone_are_its_bridged_side():
+    import pipeline.stages.refine as stage
+
+    one = np.arange(3)
+    # 0 - 1 - 2, and the triangle 2 - 3 - 4; pair (0, 4) matched but without inliers, and
+    # camera 5 outside the component.
+    pairs = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 2), (1, 5)]
+    pm = [PairMatches(a, b, one, one) for a, b in pairs] + [PairMatches(0, 4, one[:0], one[:0])]
+    members = np.array([True] * 5 + [False])
+    assert stage._bridged_side(pm, members, 0, 2) == {2, 3, 4}
+    assert stage._bridged_side(pm, members, 0, 1) == {1, 2, 3, 4}
+    assert stage._bridged_side(pm, members, 0, 3) == {3}  # no bridge at 3
+    assert stage._bridged_side(pm, members, 4, 2) == {2}  # the anchor's side is never moved
+
+
+@pytest.mark.parametrize(
+    ("fit", "moved", "ends"),
+    [
+        ((0.7006, 379), True, "moved"),  # the low-texture ring at seed 3: dchi2 707
+        ((0.8480, 362), False, "kept"),  # about as good: dchi2 3
+        (None, False, "kept"),  # the refinement from there rejected
+    ],
+)
+def test_a_camera_and_the_cameras_tied_through_it_are_turned_together(monkeypatch, fit, moved, ends):
+    """``_move_block``: the component refined again with the camera and its bridged side
+    started turned by its resection's offset; kept by the truncated costs."""
+    import pipeline.stages.refine as stage
+    from pipeline.refine.resection import Resection
+
+    N = 5
+    one = np.arange(3)
+    pm = [PairMatches(a, b, one, one) for a, b in [(0, 1), (1, 2), (0, 2), (2, 3), (3, 4)]]
+
+    def sol(f, yaw):
+        if f is None:
+            return SimpleNamespace(accepted=False, reason="diverged", yaw_rad=yaw)
+        rms, n = f
+        return SimpleNamespace(
+            accepted=True, yaw_rad=yaw, rms_refined_px=rms,
+            num_observations=np.array([n - 4 * 50, 50, 50, 50, 50]),
+        )  # fmt: skip
+
+    r = sol((0.8491, 362), np.radians([0.0, 10.0, 20.0, 30.0, 40.0]))
+    starts = []
+
+    def refine_with_registered(*args, **kwargs):
+        starts.append(dict(args[7]))
+        return sol(fit, np.radians([0.0, 10.0, 20.0, 38.8, 48.8])), None
+
+    monkeypatch.setattr(stage, "_refine_with_registered", refine_with_registered)
+    monkeypatch.setattr(stage, "_kept_self_calibration", lambda opts, r, gsig: opts)
+    rz = Resection(np.radians(38.79), np.zeros(3), np.ones(27, bool), 27, 25, 60.3, np.nan)
+    out, block, note = stage._move_block(
+        None, None, None, None, np.ones(N, bool), 0, r, pm, None, None, RefineOptions(),
+        RefineConfig(), None, [f"c{i}" for i in range(N)], 3, rz,
+    )  # fmt: skip
+    assert block == {3, 4}
+    # Camera 3 and the camera beyond it started turned by the same 8.79 deg.
+    (start,) = starts
+    assert sorted(start) == [3, 4]
+    assert np.degrees(start[3] - r.yaw_rad[3]) == pytest.approx(8.79)
+    assert np.degrees(start[4] - r.yaw_rad[4]) == pytest.approx(8.79)
+    assert note.endswith(ends), note
+    assert (out is not r) == moved

@@ -1066,10 +1066,14 @@ def _reseat(
         rz = confirmed.pop(c)[1]
         if c in moved:
             continue
-        r, block, note = _move_block(
+        r2, block, note = _move_block(
             K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids,
             c, rz,
         )  # fmt: skip
+        if r2 is not r:  # turned: what the checks said of the block's cameras is stale
+            for b in block:
+                confirmed.pop(b, None)
+        r = r2
         moved |= block
         notes.append(note)
     for c in [c for c, (_, _, why) in sorted(confirmed.items()) if why == "ambiguous"]:

@@ -569,11 +569,12 @@ def _match_covisible(
     K, G, gsig, hm, members, anchor, r, pm, mk, stored, num_kp, pts, feats, rejected, opts,
     config, mcfg, sigma_of,
 ):  # fmt: skip
-    """The component's pairs without verified inliers (never matched, or dropped by the
-    two-view or verify stage) whose cameras observe ``refine.covisible_min_points`` or more
-    points in common (their tracks meet through other cameras), matched now and checked
-    against the refined geometry; the component refined again with the matches that join
-    tracks or extend them (module docstring, "Covisible pairs"). Returns ``(r, note)``: the
+    """The component's pairs without verified inliers (``_covisible_candidates``: never
+    matched but whose cameras observe ``refine.covisible_min_points`` or more points in
+    common, or matched and dropped by the two-view, verify or SO(2) stage), matched now or
+    read from the store and checked against the refined geometry; the component refined
+    again with the matches that join tracks or extend them (module docstring, "Covisible
+    pairs"). Returns ``(r, note)``: the
     new refinement when it is accepted and keeps every camera, else ``r``; no note where no
     pair qualifies."""
     R = r.world_from_cam

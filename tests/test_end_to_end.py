@@ -102,24 +102,36 @@ def test_object_ring_48_is_tied_across_a_cut_the_so2_estimate_left(tmp_path, req
     assert len(z) == 47 and max(map(abs, z)) < 4.0, z
 
 
-@pytest.mark.slow  # renders and calibrates 48 low-texture cameras (~15 s)
-def test_low_texture_ring_reports_no_camera_off_beyond_its_sigma(tmp_path, require_gl):
-    """configs/object_ring_lowtex_48.yaml at seed 3 with gravity 0.5 deg off (stated): COLMAP
-    registers 29 or 35 of its 48 cameras. A 7-camera chain of camnet's (cam_26-cam_33) was
-    held 9-13 deg off with sigmas of 1.6-2.2 deg (1.98 deg RMS, five cameras more than 1 deg
-    off beyond 3 sigma) until ``_move_block`` turned cam_29 with the cameras tied through it
-    alone: 0.787 deg RMS, none uncovered (twelfth session). Issue 9: no camera more than 1
-    deg off may be reported with a sigma that does not cover it."""
+@pytest.mark.slow  # renders and calibrates 48 low-texture cameras (~15 s each)
+@pytest.mark.parametrize(("seed", "rms_max_deg"), [(3, 1.2), (7, 0.65)])
+def test_low_texture_ring_reports_no_camera_off_beyond_its_sigma(
+    tmp_path, require_gl, seed, rms_max_deg
+):
+    """configs/object_ring_lowtex_48.yaml with gravity 0.5 deg off (stated).
+
+    Seed 3: COLMAP registers 29 or 35 of its 48 cameras. A 7-camera chain of camnet's
+    (cam_26-cam_33) was held 9-13 deg off with sigmas of 1.6-2.2 deg (1.98 deg RMS, five
+    cameras more than 1 deg off beyond 3 sigma) until ``_move_block`` turned cam_29 with
+    the cameras tied through it alone: 0.787 deg RMS, none uncovered (twelfth session).
+
+    Seed 7: cam_28 was held 2.9 deg off with a sigma of 0.67 deg (0.715 deg RMS); its
+    resection against the others' points put it 0.4 deg from the truth only once the
+    covisible pairs had tied it to them, and the check did not run again after them. Now
+    it does (``run_refine``), and keeps the move by the truncated cost: 0.515 deg RMS, max
+    1.88 (thirteenth session).
+
+    Issue 9: no camera more than 1 deg off may be reported with a sigma that does not
+    cover it."""
     from benchmarks.real import uncovered_cameras
     from pipeline.cli.render import run_render
     from pipeline.stages.run import run_calibrate
 
     run_render(
-        REPO / "configs" / "object_ring_lowtex_48.yaml", tmp_path / "ds", seed=3,
+        REPO / "configs" / "object_ring_lowtex_48.yaml", tmp_path / "ds", seed=seed,
         overrides=("render.gravity_noise_deg=0.5",), progress=False,
     )  # fmt: skip
     res = run_calibrate(tmp_path / "ds", tmp_path / "out", CamnetConfig()).result
     m = res["metrics"]
     assert m["num_compared"] >= 40, m
     assert uncovered_cameras(res["cameras"]) == 0
-    assert m["yaw_rms_aligned_deg"] < 1.2, m
+    assert m["yaw_rms_aligned_deg"] < rms_max_deg, m

@@ -43,7 +43,9 @@ against the points the other cameras place; one far from where its correspondenc
 is started there and the component refined again (``_reseat_once``); where only the
 full-circle resection finds that yaw, the camera is turned together with the cameras tied
 to the rest through it alone (``_move_block``), and kept there when the truncated cost
-says so; two yaws alike are settled by three refinements (``_settle_ambiguous``).
+says so; two yaws alike are settled by three refinements (``_settle_ambiguous``). The
+first check (``_reseat_once``) runs again after the covisible pairs, whose matches tie a
+camera to points it did not share before.
 
 Yaw sigmas: every decision of the stage (which solution to keep, which camera sits in a
 wrong basin) compares the adjustments' own covariances. The sigmas reported are those of
@@ -108,7 +110,7 @@ __all__ = ["refine_options", "run_refine"]
 logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
-_CODE_VERSION = 45
+_CODE_VERSION = 46
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -330,34 +332,38 @@ def run_refine(
                     )  # fmt: skip
                     results[j] = (c_id, r)
                     reg_notes.setdefault(c_id, []).extend(more)
-                    for c, (n, rz, why) in contra.items():
-                        where = (
-                            f"best with a yaw {np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.1f}"
-                            f" deg from it ({rz.num_inliers} of them)"
-                            if why == "elsewhere"
-                            else f"with two yaws 10 deg or more apart alike ({rz.num_inliers} "
-                            f"and {rz.runner_up} of them, dchi2 {rz.ambiguity_dchi2:.3g})"
-                        )
-                        rejected[c] = (
-                            f"rejected by the refinement: its {n} matches to points two or "
-                            "more other cameras place agree with no yaw within 15 deg of its "
-                            f"refined one, or as well with another, and {where} (pipeline/"
-                            "stages/refine.py _reseat): its yaw is not supported by the images"
-                        )
+                    rejected.update(_rejections(contra, r))
     if config.covisible_pairs:
         with blas(), Store(workdir.store_path) as store:
             for j, (c_id, r) in enumerate(results):
                 if not r.accepted:
                     continue
-                r, note = _match_covisible(
+                r, note, pm_c = _match_covisible(
                     K, G, gsig, hm, comp_of == c_id, int(net.component_anchor[c_id]), r,
                     pm_of.get(c_id, pm), mk, lambda ab: store.get_matches(mk[ab]), num_kp,
                     pts, feats, set(rejected), opts, config, matching,
                     lambda t: _observation_sigma(t, feats, config),
                 )  # fmt: skip
-                results[j] = (c_id, r)
                 if note:
                     reg_notes.setdefault(c_id, []).append(note)
+                if config.reseat_cameras and pm_c is not None:
+                    # The covisible pairs tie cameras to points they did not share before:
+                    # a camera's resection against the others' points says more now (the
+                    # low-texture ring at seed 7: cam_28 2.9 deg off with a sigma of 0.40
+                    # deg, resected 0.4 deg from the truth on 80 points only after them).
+                    for _ in range(config.reseat_rounds):
+                        r2, more, _ = _reseat_once(
+                            store, mk, pts, num_kp, K, G, gsig, hm, comp_of == c_id,
+                            int(net.component_anchor[c_id]), r, pm_c, opts, config, cams.ids,
+                            lambda t: _observation_sigma(t, feats, config),
+                        )  # fmt: skip
+                        reg_notes.setdefault(c_id, []).extend(
+                            f"after the covisible pairs: {n}" for n in more
+                        )
+                        if r2 is r:
+                            break
+                        r = r2
+                results[j] = (c_id, r)
     for c_id, r in results:
         members = comp_of == c_id
         anchor = int(net.component_anchor[c_id])
@@ -565,6 +571,26 @@ def run_refine(
     return out
 
 
+def _rejections(contra, r) -> dict[int, str]:
+    """Why each camera ``_reseat`` confirmed contradicted is rejected, by camera."""
+    out = {}
+    for c, (n, rz, why) in contra.items():
+        where = (
+            f"best with a yaw {np.degrees(wrap(rz.yaw_rad - r.yaw_rad[c])):+.1f}"
+            f" deg from it ({rz.num_inliers} of them)"
+            if why == "elsewhere"
+            else f"with two yaws 10 deg or more apart alike ({rz.num_inliers} "
+            f"and {rz.runner_up} of them, dchi2 {rz.ambiguity_dchi2:.3g})"
+        )
+        out[c] = (
+            f"rejected by the refinement: its {n} matches to points two or "
+            "more other cameras place agree with no yaw within 15 deg of its "
+            f"refined one, or as well with another, and {where} (pipeline/"
+            "stages/refine.py _reseat): its yaw is not supported by the images"
+        )
+    return out
+
+
 def _match_covisible(
     K, G, gsig, hm, members, anchor, r, pm, mk, stored, num_kp, pts, feats, rejected, opts,
     config, mcfg, sigma_of,
@@ -574,17 +600,17 @@ def _match_covisible(
     common, or matched and dropped by the two-view, verify or SO(2) stage), matched now or
     read from the store and checked against the refined geometry; the component refined
     again with the matches that join tracks or extend them (module docstring, "Covisible
-    pairs"). Returns ``(r, note)``: the
-    new refinement when it is accepted and keeps every camera, else ``r``; no note where no
-    pair qualifies."""
+    pairs"). Returns ``(r, note, pm)``: the new refinement when it is accepted and keeps
+    every camera, else ``r``; no note where no pair qualifies; the pair matches the new
+    refinement's tracks came from (None where ``r`` is returned)."""
     R = r.world_from_cam
     if R is None or len(r.points_m) == 0:
-        return r, ""
+        return r, "", None
     cand = _covisible_candidates(
         r, members, rejected, pm, len(K), config.covisible_min_points, matched=mk
     )
     if not cand:
-        return r, ""
+        return r, "", None
     # The matching stage's own matches where it ran (read here: the store is this thread's).
     known = {ab: stored(ab) for ab in cand if ab in mk}
     n_dropped = len(known)
@@ -616,19 +642,20 @@ def _match_covisible(
         "tracks (the rest are in one track already, or would make one contradictory)"
     )
     if n_new == 0 or n_new < config.covisible_min_fraction * len(r.obs_camera):
-        return r, (
+        why = (
             f"{what}: fewer than refine.covisible_min_fraction = "
             f"{config.covisible_min_fraction:g} of the {len(r.obs_camera)} observations, "
             "not refined again"
         )
+        return r, why, None
     r2, _ = _refine_with_registered(
         K, G, gsig, hm, members, anchor, r, {}, pm + new, num_kp, pts,
         _kept_self_calibration(opts, r, gsig), sigma_of,
     )  # fmt: skip
     if not r2.accepted or _lost_a_camera(r, r2, members):
         why = r2.reason if not r2.accepted else "it left a camera without a yaw"
-        return r, f"{what}; the refinement with them rejected ({why}): the one before kept"
-    return r2, f"{what}; the component refined again with them"
+        return r, f"{what}; the refinement with them rejected ({why}): the one before kept", None
+    return r2, f"{what}; the component refined again with them", pm + new
 
 
 def _covisible_matches(m, a, b, dropped, R, C, K, pts, config) -> PairMatches | None:
@@ -1323,7 +1350,10 @@ def _reseat_once(
     (and 5 sigma) from the refined one, the component is refined again with those cameras
     started at their resected yaws. The new solution, of the same objective from another
     start, is kept when it is accepted and its reprojection RMS is not worse on at least
-    99 % of the observations. Returns ``(r, notes, contradicted)``: the cameras (and
+    99 % of the observations, or its truncated cost (``_truncated_costs``) is lower by
+    ``AMBIGUITY_DCHI2`` noise variances or more (the low-texture ring at seed 7: cam_28
+    moved 2.4 deg, 0.967 px on 6265 observations against 0.963 on 6254, dchi2 125).
+    Returns ``(r, notes, contradicted)``: the cameras (and
     their correspondences) with ``2 x refine.register_min_inliers`` correspondences or
     more that no yaw in the window explains, or two explain alike (unchecked, ``{}``,
     after a move).
@@ -1377,7 +1407,9 @@ def _reseat_once(
     # The same objective from another start: kept when it is no worse there, on (almost)
     # as many observations; a camera may go back to where it was.
     n1, n2 = int(r.num_observations.sum()), int(r2.num_observations.sum())
-    if not (r2.rms_refined_px <= r.rms_refined_px and n2 >= 0.99 * n1):
+    cost = _truncated_costs([r, r2], opts.max_reprojection_px**2)
+    cheaper = float(cost[0] - cost[1]) / r2.rms_refined_px**2 >= AMBIGUITY_DCHI2
+    if not (r2.rms_refined_px <= r.rms_refined_px and n2 >= 0.99 * n1) and not cheaper:
         return r, [
             f"resected off their refined yaws: {what}; moved there, the refinement gave "
             f"reprojection RMS {r2.rms_refined_px:.3g} px on {n2} observations (was "
@@ -1391,7 +1423,8 @@ def _reseat_once(
     return r2, [
         f"camera(s) in a wrong basin moved: {what} from their resection against points two "
         f"or more other cameras observe; refined again (reprojection RMS "
-        f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px"
+        f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px on {n1} -> {n2} observations, "
+        f"truncated cost dchi2 {float(cost[0] - cost[1]) / r2.rms_refined_px**2:.3g}"
         + (f"; {', '.join(back)} went back towards their old yaws" if back else "")
         + ")"
     ], {}

@@ -661,11 +661,17 @@ class TwoViewConfig(_CheckedSection):
     # cost over yaw offsets up to +-ambiguity_range_deg, every ambiguity_step_deg (1 deg:
     # at 0.5 the profiles were about half the two-view stage's time, 9.3 against 5.1 s on
     # configs/object_ring_lowtex_48.yaml, for the same refined yaws on the shared sets).
+    # 30 deg: the low-texture ring's cam_34-cam_37 at seed 2 had its true pose 26 deg from
+    # the estimate, and the profile (searched) falling to dchi2 2 at -30 deg.
     ambiguity_check: bool = True
-    ambiguity_range_deg: float = ranged(20.0, gt=0, le=180)
+    ambiguity_range_deg: float = ranged(30.0, gt=0, le=180)
     ambiguity_step_deg: float = ranged(1.0, gt=0, le=90)
     # ... on at most this many matches (an even subsample; its costs scaled to all).
     ambiguity_max_points: int = ranged(500, ge=8)
+    # Two-match translations tried at each offset besides following the path from the
+    # estimate (pipeline/two_view/ambiguity.py, yaw_profile; 0: the path only). 24: a
+    # profile of 500 matches 1.3 -> 3.8 ms (benchmarked in this session's closing note).
+    ambiguity_search_samples: int = ranged(24, ge=0, le=10000)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -20,6 +20,10 @@ in units of the pixel noise (``sigma_px`` from the refinement's inlier residuals
 For fixed ``eta``, (U1) is linear in ``t`` and the Sampson denominator is a quadratic
 form ``t^T D_i t``, so each fit is a few iteratively reweighted smallest-eigenvector
 solves of ``sum_i w_i w_i^T / (t^T D_i t)`` (``w_i = Rz(eta) b_v,i x b_u,i``).
+Each fit starts from its inner neighbour's translation, and also from the best of
+``search_samples`` two-match translations ``w_i x w_j`` where that ends cheaper: with a
+narrow field of view one step of yaw moves the matches by tens of pixels, and a path
+that loses its basin would stay at the truncation over the whole range.
 
 What the profile means for the uncertainty of eta (and when a pair is dropped) is
 decided in :mod:`pipeline.verify.error_floor`, together with the error floor of
@@ -185,12 +189,13 @@ def _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations):  # pragma: no cov
 
 
 @numba.njit(cache=True, nogil=True)
-def _cost_at(eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise):  # pragma: no cover
-    """Cost (A1) at yaw ``eta`` (its fit from ``t0``) and the fitted translation."""
+def _rotated(eta, b_v, b_u, Q_v):  # pragma: no cover - compiled
+    """``a = Rz(eta) b_v``, ``w = a x b_u`` (n, 3) and ``Q2`` (2, 3), rows 0, 1 of
+    ``Q_v^T Rz^T``, at one yaw."""
     n = b_v.shape[0]
     c, s = np.cos(eta), np.sin(eta)
-    a = np.empty((n, 3))  # Rz b_v
-    w = np.empty((n, 3))  # a x b_u
+    a = np.empty((n, 3))
+    w = np.empty((n, 3))
     for i in range(n):
         a[i, 0] = c * b_v[i, 0] - s * b_v[i, 1]
         a[i, 1] = s * b_v[i, 0] + c * b_v[i, 1]
@@ -198,11 +203,78 @@ def _cost_at(eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise):  # pragma
         w[i, 0] = a[i, 1] * b_u[i, 2] - a[i, 2] * b_u[i, 1]
         w[i, 1] = a[i, 2] * b_u[i, 0] - a[i, 0] * b_u[i, 2]
         w[i, 2] = a[i, 0] * b_u[i, 1] - a[i, 1] * b_u[i, 0]
-    Q2 = np.empty((2, 3))  # rows 0, 1 of Q_v^T Rz^T: Q2[k, j] = sum_m Q_v[m, k] Rz[j, m]
+    Q2 = np.empty((2, 3))  # Q2[k, j] = sum_m Q_v[m, k] Rz[j, m]
     for k in range(2):
         Q2[k, 0] = c * Q_v[0, k] - s * Q_v[1, k]
         Q2[k, 1] = s * Q_v[0, k] + c * Q_v[1, k]
         Q2[k, 2] = Q_v[2, k]
+    return a, w, Q2
+
+
+@numba.njit(cache=True, nogil=True)
+def _searched_start(t0, w, a, b_u, P2, Q2, thr2, samples, seed):  # pragma: no cover
+    """The best of ``t0`` and ``samples`` two-match translations ``w_i x w_j`` by the
+    truncated cost (for a known rotation each match is one linear constraint ``w_i . t =
+    0``, so two fix ``t``), scored on an even subsample of at most 100 matches (the IRLS
+    fit from the winner uses them all). Deterministic: the pairs come from an LCG seeded
+    by ``seed``."""
+    every = max(1, w.shape[0] // 100)
+    w, a, b_u = w[::every], a[::every], b_u[::every]
+    n = w.shape[0]
+    r2, den = np.empty(n), np.empty(n)
+    _sampson2_one(t0, w, a, b_u, P2, Q2, r2, den)
+    best_c = _truncated(r2, thr2)
+    best = t0.copy()
+    if n < 2:
+        return best
+    state = np.uint64(seed) * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+    t = np.empty(3)
+    for _ in range(samples):
+        state = state * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+        i = int((state >> np.uint64(33)) % np.uint64(n))
+        state = state * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+        j = int((state >> np.uint64(33)) % np.uint64(n))
+        if i == j:
+            continue
+        t[0] = w[i, 1] * w[j, 2] - w[i, 2] * w[j, 1]
+        t[1] = w[i, 2] * w[j, 0] - w[i, 0] * w[j, 2]
+        t[2] = w[i, 0] * w[j, 1] - w[i, 1] * w[j, 0]
+        norm = np.sqrt(t[0] ** 2 + t[1] ** 2 + t[2] ** 2)
+        if norm < 1e-12:
+            continue
+        for k in range(3):
+            t[k] /= norm
+        _sampson2_one(t, w, a, b_u, P2, Q2, r2, den)
+        c = _truncated(r2, thr2)
+        if c < best_c:
+            best_c = c
+            best[:] = t
+    return best
+
+
+@numba.njit(cache=True, nogil=True)
+def _cost_at(
+    eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise, samples, seed
+):  # pragma: no cover - compiled
+    """Cost (A1) at yaw ``eta`` and the fitted translation: the fit from ``t0``, or from
+    the best of ``samples`` two-match translations where that ends cheaper."""
+    a, w, Q2 = _rotated(eta, b_v, b_u, Q_v)
+    cost, t = _fitted_cost(t0, a, w, b_u, P2, Q2, thr2, iterations, cos_noise)
+    if samples > 0:
+        # Searched from the fit's end, so the search only replaces it with a better start.
+        t1 = _searched_start(t, w, a, b_u, P2, Q2, thr2, samples, seed)
+        if np.any(t1 != t):
+            c1, t1 = _fitted_cost(t1, a, w, b_u, P2, Q2, thr2, iterations, cos_noise)
+            if c1 < cost:
+                return c1, t1
+    return cost, t
+
+
+@numba.njit(cache=True, nogil=True)
+def _fitted_cost(t0, a, w, b_u, P2, Q2, thr2, iterations, cos_noise):  # pragma: no cover
+    """(A1) of the IRLS fit from ``t0`` at one yaw (``_rotated``), cheirality counted:
+    ``(cost, t)``."""
+    n = a.shape[0]
     t, r2 = _fit_translation(t0, w, a, b_u, P2, Q2, thr2, iterations)
     # Cheirality: a match behind a camera (for the better sign of t) is an outlier.
     # Midpoint depths (epipolar.triangulation_depths) are linear in t, so -t flips both
@@ -236,22 +308,24 @@ def _cost_at(eta, t0, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise):  # pragma
 
 @numba.njit(cache=True, nogil=True)
 def _profile_costs(
-    b_v, b_u, P2, Q_v, eta_hat, offsets, t_hat, thr2, iterations, cos_noise
+    b_v, b_u, P2, Q_v, eta_hat, offsets, t_hat, thr2, iterations, cos_noise, samples
 ):  # pragma: no cover - compiled
     """(A1) at every offset, outwards from the estimate (index ``half``): each fit starts
-    from its inner neighbour's translation, so a basin is followed, not jumped."""
+    from its inner neighbour's translation, so a basin is followed, or from the best of
+    ``samples`` two-match translations where that is cheaper (a basin the path lost)."""
     m = offsets.shape[0]
     half = m // 2
     costs = np.empty(m)
     costs[half], t_mid = _cost_at(
-        eta_hat + offsets[half], t_hat, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise
+        eta_hat + offsets[half], t_hat, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise, 0, 0
     )
     for step in (-1, 1):
         t = t_mid
         for k in range(half + step, m if step > 0 else -1, step):
             costs[k], t = _cost_at(
-                eta_hat + offsets[k], t, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise
-            )
+                eta_hat + offsets[k], t, b_v, b_u, P2, Q_v, thr2, iterations, cos_noise,
+                samples, k,
+            )  # fmt: skip
     return costs
 
 
@@ -270,6 +344,7 @@ def yaw_profile(
     range_rad: float,
     step_rad: float,
     iterations: int = 4,
+    search_samples: int = 0,
 ) -> YawProfile:
     """The profile (A1) of the pair's robust cost over yaw offsets in ``[-range, range]``.
 
@@ -290,6 +365,15 @@ def yaw_profile(
         Pixel noise (scale of ``dchi2``) and the truncation of (A1).
     range_rad, step_rad : float
         Grid half-width and spacing of the offsets.
+    iterations : int
+        IRLS steps of each fit.
+    search_samples : int
+        Two-match translations tried at each offset besides the inner neighbour's fit
+        (0: the path only). With a narrow field of view one step of yaw moves the matches
+        by tens of pixels, so a path that loses its basin stays lost: the low-texture
+        ring's cam_34-cam_37 at seed 2, whose matches the true pose 26 deg away explains
+        (42 of 51 within 2 px) as well as the estimate (36), had every offset at the
+        truncation.
 
     Returns
     -------
@@ -334,6 +418,7 @@ def yaw_profile(
         thr2,
         int(iterations),
         float(np.cos(noise_rad)),
+        int(search_samples),
     )
     s2 = max(float(sigma_px), 1e-6) ** 2
     return YawProfile(offsets, (costs - costs[half]) / s2, float(sigma_px))

@@ -250,6 +250,7 @@ def _profile(route, res, R, t, rms_px, pts_v, pts_u, K_v, K_u, G_v, G_u, config)
         threshold_px=config.ransac_threshold_px,
         range_rad=math.radians(config.ambiguity_range_deg),
         step_rad=math.radians(config.ambiguity_step_deg),
+        search_samples=config.ambiguity_search_samples,
     )
     return dataclasses.replace(prof, dchi2=prof.dchi2 * (n / keep.size))
 

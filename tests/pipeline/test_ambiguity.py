@@ -195,7 +195,29 @@ def test_compiled_profile_matches_its_numpy_reference(case):
     offsets = np.arange(-20, 21) * math.radians(1.0)
     args = (b_v, b_u, P2, Q_v, eta + 0.002, offsets, G @ (t / np.linalg.norm(t)), 2.25, 4)
     cos_noise = math.cos(1.5 / K[0, 0])
-    got = ambiguity._profile_costs(*args, cos_noise)
+    got = ambiguity._profile_costs(*args, cos_noise, 0)  # the path only: no search
     ref = _reference_costs(*args, cos_noise)
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
     assert np.ptp(ref) > 1.0  # the profile is not flat: the comparison means something
+
+
+def test_search_finds_the_basin_a_lost_path_never_reaches():
+    # The estimate 12 deg off the truth with a translation that explains nothing there:
+    # one step of yaw (1 deg) moves the matches of these narrow views by 70 px, so the
+    # path from the estimate stays at the truncation over the whole range (the low-texture
+    # ring's cam_34-cam_37 at seed 2: 26 deg off with a sigma of 1.6 deg, every offset of
+    # its profile at the truncation). The two-match translations find the truth's basin.
+    pv, pu, K, G, eta_true = _object_ring_pair(np.random.default_rng(3))
+    eta_hat = eta_true + math.radians(12.0)
+    t_bad = np.array([0.0, 1.0, 0.0])
+    kw = dict(sigma_px=0.5, threshold_px=1.5, range_rad=math.radians(20), step_rad=math.radians(1))
+    lost = yaw_profile(pv, pu, K, K, G, G, eta_hat, t_bad, **kw)
+    found = yaw_profile(pv, pu, K, K, G, G, eta_hat, t_bad, search_samples=24, **kw)
+    at_truth = int(np.argmin(np.abs(lost.offsets_rad + math.radians(12.0))))
+    # Measured: the path only, dchi2 0 everywhere; searched, -2423 1 deg beside the truth
+    # (300 matches, 0.5 px noise: nearly all of them inliers there).
+    assert np.abs(lost.dchi2).max() < 1.0
+    assert found.dchi2[at_truth] < -1000.0
+    assert int(np.argmin(found.dchi2)) in range(at_truth - 2, at_truth + 3)
+    # The search only ever lowers a cost (it replaces a fit when that ends cheaper).
+    assert np.all(found.dchi2 <= lost.dchi2 + 1e-9)

@@ -670,7 +670,8 @@ class TwoViewConfig(_CheckedSection):
     ambiguity_max_points: int = ranged(500, ge=8)
     # Two-match translations tried at each offset besides following the path from the
     # estimate (pipeline/two_view/ambiguity.py, yaw_profile; 0: the path only). 24: a
-    # profile of 500 matches 1.3 -> 3.8 ms (benchmarked in this session's closing note).
+    # profile of 500 matches 1.3 -> 3.8 ms on one core; the low-texture ring's two-view
+    # stage (seed 2, 244 pairs) 2.05-2.42 s with and without, within the machine's noise.
     ambiguity_search_samples: int = ranged(24, ge=0, le=10000)
 
     def __post_init__(self) -> None:

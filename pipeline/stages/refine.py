@@ -1352,7 +1352,7 @@ def _reseat_once(
     start, is kept when it is accepted and its reprojection RMS is not worse on at least
     99 % of the observations, or its truncated cost (``_truncated_costs``) is lower by
     ``AMBIGUITY_DCHI2`` noise variances or more (the low-texture ring at seed 7: cam_28
-    moved 2.4 deg, 0.967 px on 6265 observations against 0.963 on 6254, dchi2 125).
+    moved 2.4 deg, 0.967 px on 6265 observations against 0.963 on 6254, dchi2 132).
     Returns ``(r, notes, contradicted)``: the cameras (and
     their correspondences) with ``2 x refine.register_min_inliers`` correspondences or
     more that no yaw in the window explains, or two explain alike (unchecked, ``{}``,

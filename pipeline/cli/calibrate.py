@@ -141,6 +141,16 @@ def format_summary(result: dict, out: Path, seconds: float) -> str:
             f"anchored RMS {m['yaw_rms_anchored_deg']:.4f} deg, max "
             f"{m['yaw_max_anchored_deg']:.4f} deg"
         )
+    if any(c.get("position_m") is not None for c in cams):
+        lines.append(
+            "positions: camera centres from the refinement, "
+            + (
+                "in metres (scaled by cameras.yaml's height_m)"
+                if result.get("positions_metric")
+                else "in arbitrary units (the scale unknown: report.md says why)"
+            )
+            + ", x along the anchor's heading, z up (CONVENTIONS.md)"
+        )
     for c in cams:
         if c["status"] != "estimated" and c.get("reason"):
             lines.append(f"  {c['id']}: {c['status']}: {c['reason']}")

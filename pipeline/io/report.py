@@ -49,15 +49,24 @@ def _fmt(x, nd: int = 3) -> str:
 def camera_table(result: dict) -> str:
     """A plain-text table of the cameras of a result (what ``camnet calibrate`` prints).
 
-    Columns: id, status, yaw_deg, yaw_sigma_deg, component, and with truth the true yaw
-    and the aligned error, both in degrees.
+    Columns: id, status, yaw_deg, yaw_sigma_deg, component; where the refinement ran the
+    two-step yaw (``two_step_deg``) and the camera centre (``x_m y_m z_m``, or ``x y z``
+    where the scale is unknown: the anchor's yaw frame, CONVENTIONS.md); with truth the
+    true yaw and the aligned error, all angles in degrees.
     """
-    truth = any("true_yaw_deg" in c for c in result["cameras"])
+    cams = result["cameras"]
+    truth = any("true_yaw_deg" in c for c in cams)
+    two_step = any(c.get("yaw_two_step_deg") is not None for c in cams)
+    placed = any(c.get("position_m") is not None for c in cams)
     head = ["camera", "status", "yaw_deg", "sigma_deg", "comp"]
+    if two_step:
+        head += ["two_step_deg"]
+    if placed:
+        head += ["x_m", "y_m", "z_m"] if result.get("positions_metric") else ["x", "y", "z"]
     if truth:
         head += ["true_deg", "err_aligned_deg"]
     rows = []
-    for c in result["cameras"]:
+    for c in cams:
         row = [
             c["id"],
             c["status"],
@@ -65,6 +74,10 @@ def camera_table(result: dict) -> str:
             _fmt(c.get("yaw_sigma_deg"), 4),
             _fmt(c.get("component")),
         ]
+        if two_step:
+            row += [_fmt(c.get("yaw_two_step_deg"))]
+        if placed:
+            row += [_fmt(v, 3) for v in (c.get("position_m") or [None] * 3)]
         if truth:
             row += [_fmt(c.get("true_yaw_deg")), _fmt(c.get("yaw_error_aligned_deg"), 4)]
         rows.append(row)

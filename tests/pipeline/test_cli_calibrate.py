@@ -84,12 +84,14 @@ def test_calibrate_through_the_cli(tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     lines = text.splitlines()
+    # The refinement ran: the two-step yaw beside the refined one (issue 9).
     assert lines[0].split() == [
         "camera",
         "status",
         "yaw_deg",
         "sigma_deg",
         "comp",
+        "two_step_deg",
         "true_deg",
         "err_aligned_deg",
     ]

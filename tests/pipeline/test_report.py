@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,6 +172,33 @@ def test_camera_table_columns():
         ]
     }
     assert camera_table(no_truth).splitlines()[0].split()[-1] == "comp"
+
+
+def test_camera_table_and_summary_give_the_refined_positions():
+    # Issue 9, "Done means": `camnet calibrate` prints the refined table with positions.
+    from pipeline.cli.calibrate import format_summary
+
+    cam = {
+        "id": "a", "status": "estimated", "yaw_deg": 1.5, "yaw_sigma_deg": 0.01,
+        "component": 0, "yaw_two_step_deg": 1.25, "position_m": [1.0, -2.5, 3.125],
+    }  # fmt: skip
+    lost = {"id": "b", "status": "no_image", "yaw_deg": None, "component": None}
+    res = {"cameras": [cam, lost], "positions_metric": True}
+    lines = camera_table(res).splitlines()
+    assert lines[0].split() == [
+        "camera", "status", "yaw_deg", "sigma_deg", "comp", "two_step_deg", "x_m", "y_m", "z_m",
+    ]  # fmt: skip
+    assert lines[1].split() == [
+        "a", "estimated", "1.500", "0.0100", "0", "1.250", "1.000", "-2.500", "3.125",
+    ]  # fmt: skip
+    assert lines[2].split()[-4:] == ["-", "-", "-", "-"]
+    res["positions_metric"] = False  # scale unknown: no unit in the header
+    assert camera_table(res).splitlines()[0].split()[-3:] == ["x", "y", "z"]
+    res.update(edges=[], dropped_edges=[], metrics={})
+    text = format_summary(res, Path("out"), 1.0)
+    assert "positions: camera centres from the refinement, in arbitrary units" in text
+    res["positions_metric"] = True
+    assert "in metres (scaled by cameras.yaml's height_m)" in format_summary(res, Path("out"), 1.0)
 
 
 def test_truth_in_both_forms(tmp_path):

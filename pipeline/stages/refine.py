@@ -279,6 +279,9 @@ def run_refine(
     comps, decisions, best = [], [], None
     opts = refine_options(config)
     metric_all = True
+
+    def sigma_of(t):
+        return _observation_sigma(t, feats, config)
     # BLAS threads capped: the solves are small, and spare threads only spin on a shared
     # machine (their CPU time counted against the stage).
     def blas():
@@ -314,7 +317,7 @@ def run_refine(
                 grown = _grow_largest(
                     store, mk, pts, num_kp, K, G, gsig, hm, comp_of, estimated, c_big,
                     int(net.component_anchor[c_big]), r_big, yaw_own, pm, opts, config,
-                    cams.ids, lambda t: _observation_sigma(t, feats, config),
+                    cams.ids, sigma_of,
                 )  # fmt: skip
             r_big, joined, merged, reg_notes[c_big], pm_of[c_big] = grown
             registered = joined
@@ -328,7 +331,7 @@ def run_refine(
                     r, more, contra = _reseat(
                         store, mk, pts, num_kp, K, G, gsig, hm, comp_of == c_id,
                         int(net.component_anchor[c_id]), r, pm_of.get(c_id, pm), opts,
-                        config, cams.ids, lambda t: _observation_sigma(t, feats, config),
+                        config, cams.ids, sigma_of,
                     )  # fmt: skip
                     results[j] = (c_id, r)
                     reg_notes.setdefault(c_id, []).extend(more)
@@ -342,7 +345,7 @@ def run_refine(
                     K, G, gsig, hm, comp_of == c_id, int(net.component_anchor[c_id]), r,
                     pm_of.get(c_id, pm), mk, lambda ab: store.get_matches(mk[ab]), num_kp,
                     pts, feats, set(rejected), opts, config, matching,
-                    lambda t: _observation_sigma(t, feats, config),
+                    sigma_of,
                 )  # fmt: skip
                 if note:
                     reg_notes.setdefault(c_id, []).append(note)
@@ -351,18 +354,14 @@ def run_refine(
                     # a camera's resection against the others' points says more now (the
                     # low-texture ring at seed 7: cam_28 2.9 deg off with a sigma of 0.40
                     # deg, resected 0.4 deg from the truth on 80 points only after them).
-                    for _ in range(config.reseat_rounds):
-                        r2, more, _ = _reseat_once(
-                            store, mk, pts, num_kp, K, G, gsig, hm, comp_of == c_id,
-                            int(net.component_anchor[c_id]), r, pm_c, opts, config, cams.ids,
-                            lambda t: _observation_sigma(t, feats, config),
-                        )  # fmt: skip
-                        reg_notes.setdefault(c_id, []).extend(
-                            f"after the covisible pairs: {n}" for n in more
-                        )
-                        if r2 is r:
-                            break
-                        r = r2
+                    r, more, _ = _reseat_rounds(
+                        store, mk, pts, num_kp, K, G, gsig, hm, comp_of == c_id,
+                        int(net.component_anchor[c_id]), r, pm_c, opts, config, cams.ids,
+                        sigma_of,
+                    )  # fmt: skip
+                    reg_notes.setdefault(c_id, []).extend(
+                        f"after the covisible pairs: {n}" for n in more
+                    )
                 results[j] = (c_id, r)
     for c_id, r in results:
         members = comp_of == c_id
@@ -1065,15 +1064,13 @@ def _grow_largest(
     return r_big, joined, merged, notes, pm + extra
 
 
-def _reseat(
+def _reseat_rounds(
     store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config, ids,
     sigma_of,
 ):  # fmt: skip
     """``_reseat_once`` until nothing moves, up to ``refine.reseat_rounds`` times (a moved
     camera brings points that may show the next one its basin). Returns ``(r, notes,
-    contradicted)``: the last check's cameras that no yaw near their own explains
-    (``_reseat_once``) and whose correspondences place them elsewhere or cannot tell
-    (``_confirm_contradicted``), ``camera -> (correspondences, that pose, why)``."""
+    contradicted)``, the last check's ``contradicted``."""
     notes: list[str] = []
     for _ in range(config.reseat_rounds):
         r2, more, contradicted = _reseat_once(
@@ -1084,6 +1081,21 @@ def _reseat(
         if r2 is r:
             break
         r = r2
+    return r, notes, contradicted
+
+
+def _reseat(
+    store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config, ids,
+    sigma_of,
+):  # fmt: skip
+    """``_reseat_rounds``, then the cameras its last check found contradicted. Returns
+    ``(r, notes, contradicted)``: those cameras that no yaw near their own explains
+    (``_reseat_once``) and whose correspondences place them elsewhere or cannot tell
+    (``_confirm_contradicted``), ``camera -> (correspondences, that pose, why)``."""
+    r, notes, contradicted = _reseat_rounds(
+        store, mk, pts, num_kp, K, G, gsig, hm, members, anchor, r, pm, opts, config, ids,
+        sigma_of,
+    )  # fmt: skip
     confirmed, more = _confirm_contradicted(
         store, mk, pts, num_kp, K, G, members, r, _kept_self_calibration(opts, r, gsig),
         config, ids, contradicted,
@@ -1146,6 +1158,13 @@ def _truncated_costs(sols, tau2: float) -> np.ndarray:
     return n * rms**2 + (n.max() - n) * tau2
 
 
+def _truncated_dchi2(r, s, tau2: float) -> float:
+    """How much cheaper refinement ``s`` is than ``r`` by ``_truncated_costs``, in noise
+    variances (``s``'s ``rms^2``)."""
+    cost = _truncated_costs([r, s], tau2)
+    return float(cost[0] - cost[1]) / s.rms_refined_px**2
+
+
 def _move_block(
     K, G, gsig, hm, members, anchor, r, pm, num_kp, pts, opts, config, sigma_of, ids, c, rz
 ):  # fmt: skip
@@ -1184,8 +1203,7 @@ def _move_block(
     if not s2.accepted or _lost_a_camera(r, s2, members):
         why = s2.reason if not s2.accepted else "it left a camera without a yaw"
         return r, block, f"{what}: the refinement from there rejected ({why}), kept"
-    cost = _truncated_costs([r, s2], opts.max_reprojection_px**2)
-    dchi2 = float(cost[0] - cost[1]) / s2.rms_refined_px**2
+    dchi2 = _truncated_dchi2(r, s2, opts.max_reprojection_px**2)
     fit = (
         f"{r.rms_refined_px:.4g} px on {int(r.num_observations.sum())} observations, from "
         f"there {s2.rms_refined_px:.4g} px on {int(s2.num_observations.sum())}"
@@ -1289,10 +1307,11 @@ def _confirm_contradicted(
     ring's cam_26 at 0.5 deg gravity noise: 67 against 61, dchi2 -7.5, and 7 deg off under
     more pairs); ``"inside"`` where the unambiguous best lies inside the window but more
     than ``refine.merge_tolerance_deg`` and 3 sigma from the refined yaw (the check's
-    samples missed it; ``_move_block`` tries it). Kept, with a note: a camera no pose anywhere has that many agreeing for
-    (matches that agree with nothing: edge cameras of configs/grid_10x10.yaml matched with
-    all 99 others, 2-5 of 220-296 in the check, their two-step yaws 0.005-0.12 deg off),
-    and one whose unambiguous best lies inside the window (the check's samples missed it).
+    samples missed it; ``_move_block`` tries it). Kept, with a note: a camera no pose
+    anywhere has that many agreeing for (matches that agree with nothing: edge cameras of
+    configs/grid_10x10.yaml matched with all 99 others, 2-5 of 220-296 in the check, their
+    two-step yaws 0.005-0.12 deg off), and one whose unambiguous best lies within that
+    tolerance and 3 sigma of its refined yaw.
     """
     if not contradicted:
         return {}, []
@@ -1407,9 +1426,8 @@ def _reseat_once(
     # The same objective from another start: kept when it is no worse there, on (almost)
     # as many observations; a camera may go back to where it was.
     n1, n2 = int(r.num_observations.sum()), int(r2.num_observations.sum())
-    cost = _truncated_costs([r, r2], opts.max_reprojection_px**2)
-    cheaper = float(cost[0] - cost[1]) / r2.rms_refined_px**2 >= AMBIGUITY_DCHI2
-    if not (r2.rms_refined_px <= r.rms_refined_px and n2 >= 0.99 * n1) and not cheaper:
+    dchi2 = _truncated_dchi2(r, r2, opts.max_reprojection_px**2)
+    if not (r2.rms_refined_px <= r.rms_refined_px and n2 >= 0.99 * n1) and dchi2 < AMBIGUITY_DCHI2:
         return r, [
             f"resected off their refined yaws: {what}; moved there, the refinement gave "
             f"reprojection RMS {r2.rms_refined_px:.3g} px on {n2} observations (was "
@@ -1424,7 +1442,7 @@ def _reseat_once(
         f"camera(s) in a wrong basin moved: {what} from their resection against points two "
         f"or more other cameras observe; refined again (reprojection RMS "
         f"{r.rms_refined_px:.3g} -> {r2.rms_refined_px:.3g} px on {n1} -> {n2} observations, "
-        f"truncated cost dchi2 {float(cost[0] - cost[1]) / r2.rms_refined_px**2:.3g}"
+        f"truncated cost dchi2 {dchi2:.3g}"
         + (f"; {', '.join(back)} went back towards their old yaws" if back else "")
         + ")"
     ], {}

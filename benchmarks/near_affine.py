@@ -8,10 +8,14 @@ plus the gravity's share. Per pair and per way of handing the gravity over:
 
 * ``exact``: the given gravity, stated exact (sigma 0);
 * ``stated``: the given gravity with its sigma (the defaults: the re-estimated gravity's
-  eta, its variance at least the given gravity's fit's, eq. U5);
+  eta, the cheapest of the refinements from yaw starts, eq. U6, with the prior's own
+  variance where the starts ran, at least the given gravity's fit's where they did not,
+  eq. U5);
+* ``U5``: no yaw starts, so the variance always at least the given gravity's fit's (the
+  defaults before the yaw starts);
 * ``U4``: the same with the tilt test on (``tilt_information_ratio_max = 1``);
-* ``prior-only``: the route before U5 (``prior_sigma_from_given_fit`` off, the RANSAC
-  threshold inflated by ``f * sigma`` as it was): the prior's own covariance.
+* ``prior-only``: the route before U5 and U6 (no yaw starts, the RANSAC threshold inflated
+  by ``f * sigma`` as it was): the prior's own covariance.
 
 Sets: synthetic orbit pairs (``benchmarks.two_view.orbit_pair``: 10 deg apart, focal length
 5 % off, gravity exact or 0.3 deg off, and 0.3 deg off with the focal length exact), the
@@ -42,11 +46,13 @@ VARIANTS = {
     "exact": (False, {}),
     "stated": (True, {}),
     "U4": (True, {"tilt_information_ratio_max": 1.0}),
+    "U5": (True, {"gravity_yaw_starts": 0}),
     "prior-only": (
         True,
         {
             "tilt_information_ratio_max": 1e9,
             "prior_sigma_from_given_fit": False,
+            "gravity_yaw_starts": 0,
             "gravity_threshold_factor": 1.0,
         },
     ),

@@ -378,12 +378,13 @@ class VerifyConfig(_CheckedSection):
     max_residual_tilt_deg: float = ranged(2.0, ge=0, le=180)
     # ... raised to this many combined gravity sigmas of the pair when gravity is inexact.
     residual_tilt_sigma_factor: float = ranged(5.0, ge=0)
-    # Largest standard deviation of eta an edge may have, deg. Wide: with inexact gravity a
-    # narrow-view pair's sigma is bounded below by the given gravity's fit (two_view/
-    # upright.py U5), 7-13 deg on configs/object_ring_48.yaml for errors up to 8 deg; such
-    # edges still tie the cameras for the SO(2) estimate, at low weight. Measured there
-    # with 0.5 deg of gravity error, refined RMS 0.057 deg at 20 (0.078 at 10, all of the
-    # first 8 cameras' edges but 6 dropped); the real sets' edges are the same at 2 and 20.
+    # Largest standard deviation of eta an edge may have, deg. Wide: with inexact gravity
+    # and two_view.prior_sigma_from_given_fit on, a narrow-view pair's sigma is bounded
+    # below by the given gravity's fit (two_view/upright.py U5), 7-13 deg on
+    # configs/object_ring_48.yaml for errors up to 8 deg; such edges still tie the cameras
+    # for the SO(2) estimate, at low weight. Measured there with 0.5 deg of gravity error,
+    # refined RMS 0.057 deg at 20 (0.078 at 10, all of the first 8 cameras' edges but 6
+    # dropped); the real sets' edges are the same at 2 and 20.
     max_eta_sigma_deg: float = ranged(20.0, gt=0)
     # Check that short cycles close near a multiple of 2 pi (required: see issue 5 traps).
     cycle_check: bool = True
@@ -652,9 +653,31 @@ class TwoViewConfig(_CheckedSection):
     # 0.3 deg it gave a two-step RMS of 0.76 deg against 5.74 (the refinement estimates the
     # gravity's sigma itself: refine.gravity_prior).
     tilt_information_ratio_max: float = ranged(1e6, ge=0)
-    # Inexact gravity, eta from the gravity-prior estimate: its variance is at least that
-    # of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5).
+    # Inexact gravity, eta from the gravity-prior estimate: raise its variance to at least
+    # that of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5),
+    # except where the yaw starts below searched the pair's basin (U6). There the bound is
+    # conservative: on configs/object_ring_48.yaml (0.5 deg of gravity error, stated) the
+    # kept edges' std of z was 0.26 with it (sigmas 7-13 deg), 1.17 without, none above 5.
+    # Where the starts do not run (few inliers) it stays: the low-texture ring at 0.5 deg,
+    # seed 3, refined 0.79 deg with it, 1.81 without.
     prior_sigma_from_given_fit: bool = True
+    # Inexact gravity: the gravity-prior refinement also runs from starts turned by
+    # +-k * gravity_yaw_start_step_deg about the vertical (k = 1 .. gravity_yaw_starts; 0:
+    # off), and the cheapest by the MAP cost is kept where it beats the first by
+    # gravity_yaw_start_min_dchi2 (two_view/upright.py eq. U6). The given gravity's fit,
+    # RANSAC's seed, can sit 8-24 deg off on narrow views (the eta-tilt valley, U5) and the
+    # refinement stays in that basin: on configs/object_ring_48.yaml with 0.5 deg of gravity
+    # error 14 of 274 kept pairs, every one cheaper by 45-267 from a start 4-16 deg away
+    # (at seeds 2 and 5 one pair each, 9 deg off, by 19 and 24: hence 10, not 25; the
+    # low-texture ring's moves by 7-9 went either way).
+    gravity_yaw_starts: int = ranged(4, ge=0, le=90)
+    gravity_yaw_start_step_deg: float = ranged(4.0, gt=0, le=90)
+    gravity_yaw_start_min_dchi2: float = ranged(10.0, ge=0)
+    # ... on pairs with at least this many inliers. The moved pairs of the low-texture
+    # rings at 0.5 deg (17-85 inliers, seeds 2, 3, 7) went the wrong way in 15 of 26 (seed
+    # 3 refined 0.79 -> 3.49 deg), grid_5x5's (25-70) in 2 of 4; the 48-view ring's
+    # (364-611) in 1 of 15, by 0.4 deg, the others from 8-24 deg off to within 2.7.
+    gravity_yaw_start_min_inliers: int = ranged(150, ge=0)
     # Lower bound of the pixel noise estimated from the inlier residuals, in pixels.
     min_pixel_sigma_px: float = ranged(0.05, gt=0)
     # Competing hypotheses (issue 9; pipeline/two_view/ambiguity.py): profile of the robust

@@ -37,7 +37,8 @@ logger = logging.getLogger(__name__)
 #: Version of the two-view code behind a stored row; bump when a change alters results.
 #: 2: with inexact gravity, eta from the given gravity when the images cannot tell the tilt.
 #: 3: inexact gravity: plain RANSAC threshold, the prior's eta sigma at least the given fit's.
-_CODE_VERSION = 3
+#: 4: inexact gravity: the gravity-prior refinement also from starts turned about the vertical.
+_CODE_VERSION = 4
 
 #: TwoViewConfig fields that do not change a pair's result (left out of its store key).
 _NOT_KEYED = ("workers", "parallel_min_pairs", "parallel_min_seconds")

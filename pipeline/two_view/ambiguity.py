@@ -39,7 +39,7 @@ import numpy as np
 
 from pipeline.two_view.epipolar import normalized_from_pixel
 
-__all__ = ["YawProfile", "yaw_profile"]
+__all__ = ["YawProfile", "translations_at_yaws", "yaw_profile"]
 
 
 @dataclass(frozen=True)
@@ -422,3 +422,43 @@ def yaw_profile(
     )
     s2 = max(float(sigma_px), 1e-6) ** 2
     return YawProfile(offsets, (costs - costs[half]) / s2, float(sigma_px))
+
+
+def translations_at_yaws(
+    pts_v_px: np.ndarray,
+    pts_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    etas_rad: np.ndarray,
+    t_u_from_v: np.ndarray,
+    *,
+    threshold_px: float,
+    iterations: int = 4,
+    search_samples: int = 0,
+) -> np.ndarray:
+    """The translation of the upright model fitted at each of several yaws, as in (A1).
+
+    Each fit starts from ``t_u_from_v`` and from the best of ``search_samples`` two-match
+    translations (:func:`yaw_profile`); returns the unit translations in camera-u
+    coordinates, shape (K, 3): the starts of a refinement at those yaws
+    (:func:`pipeline.two_view.upright.best_of_yaw_starts`).
+    """
+    x_v = normalized_from_pixel(np.asarray(pts_v_px, float), K_v)
+    x_u = normalized_from_pixel(np.asarray(pts_u_px, float), K_u)
+    b_v = np.ascontiguousarray(x_v @ G_v.T)
+    b_u = np.ascontiguousarray(x_u @ G_u.T)
+    P2 = np.ascontiguousarray((np.linalg.inv(K_u).T @ G_u.T)[:2])
+    Q_v = np.ascontiguousarray(G_v @ np.linalg.inv(K_v))
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    cos_noise = float(np.cos(threshold_px / f_mean))
+    t0 = G_u @ (np.asarray(t_u_from_v, float) / np.linalg.norm(t_u_from_v))
+    out = np.empty((len(etas_rad), 3))
+    for k, eta in enumerate(np.asarray(etas_rad, float)):
+        _, t_L = _cost_at(
+            float(eta), t0, b_v, b_u, P2, Q_v, float(threshold_px) ** 2, int(iterations),
+            cos_noise, int(search_samples), k,
+        )  # fmt: skip
+        out[k] = G_u.T @ t_L
+    return out

@@ -62,8 +62,9 @@ the gravity-prior inliers, with ``var(eta) = var_fit + sum sigma_k^2 (d eta* / d
 (:func:`upright_eta_gravity_variance`: the fit re-aligned to a turned gravity, 4.6 rad/rad
 median on the squirrel pairs, not the fixed-pose ``tan(pitch)`` = 0.14).
 
-Where eta stays the gravity-prior estimate, its variance is raised to at least that of
-the given-gravity fit on the same inliers (``two_view.prior_sigma_from_given_fit``):
+Where eta stays the gravity-prior estimate and the yaw starts of U6 below did not search
+its basin, its variance is raised to at least that of the given-gravity fit on the same
+inliers (``two_view.prior_sigma_from_given_fit``):
 
     var(eta) = max(var_prior, var_fit + sum sigma_k^2 (d eta* / d g_k)^2)            (U5)
 
@@ -84,6 +85,28 @@ explains the inliers is no test of the basin: the wrong ones fit better than it 
 Nor do two other tests separate the cases: the tilt information ratio (U4) is 0.05-0.11
 on the 48-view ring's wrong pairs and 0.1-4 on the grid's, and a second refinement from
 the given gravity's fit returns to the same basin.
+
+What does separate them is the joint cost itself, searched over yaw. Its valley's far end
+is where RANSAC (with the given gravity) seeds the refinement, and the refinement stays
+there; started from the upright pose turned by ``k * step`` about the vertical
+(``two_view.gravity_yaw_starts``), with the translation fitted as in (A1) of
+:mod:`pipeline.two_view.ambiguity`, it ends in the true basin, which the MAP cost
+
+    C = (sum_{inliers} r_i^2 + (n - n_in) thr^2) / sigma_px^2 + |r_g|^2              (U6)
+
+(the truncated Sampson cost over all n matches, outliers and matches behind a camera at
+the threshold, plus the priors of U3) prefers. The cheapest start is kept where it beats
+the first by ``two_view.gravity_yaw_start_min_dchi2``. On the 48-view ring with 0.5 deg of
+gravity error (stated) all 14 kept pairs whose eta was 8-24 deg off moved to within 2.5
+deg of the truth, cheaper by 45-267, and the prior's sigmas then covered the errors of the
+274 kept pairs (std of z 1.30 against 14.7, none above 5). The starts run only on pairs
+with at least ``two_view.gravity_yaw_start_min_inliers`` inliers: with tens of matches the
+truncated costs of two basins differ by which few matches fall under the threshold (one
+match is ``(thr / sigma_px)^2``, about 9), and on the low-texture rings the cheaper basin
+was the wrong one in 15 of 26 moves. Where they ran, the basin has been searched and U5's
+bound is not applied: the 48-view ring's kept edges then have a std of z of 1.17 after
+verify (0.26 with U5; 1.12 and 1.29 at seeds 2 and 5), none above 5; where they did not,
+U5 stays.
 
 References
 ----------
@@ -115,6 +138,7 @@ from pipeline.geometry.gravity import (
 )
 from pipeline.geometry.rotation import rot_z
 from pipeline.geometry.yaw import yaw_from_upright
+from pipeline.two_view.ambiguity import translations_at_yaws
 from pipeline.two_view.epipolar import (
     homogeneous,
     in_front_mask,
@@ -723,6 +747,116 @@ class UprightResult:
     tilt_information_ratio: float = math.nan
 
 
+class _GravityPriorFit:
+    """The gravity-prior refinement of one pair from a start pose, and its MAP cost.
+
+    :meth:`refine` is step 3 of :func:`estimate_upright`: a robust pass on all matches,
+    then least squares on the re-selected inliers (Sampson threshold, cheirality, and the
+    deleted residuals of leverage). :meth:`best_of_yaw_starts` runs it from starts turned
+    about the vertical and keeps the cheapest by the MAP cost (U6).
+    """
+
+    def __init__(self, xh_v, xh_u, x_v, x_u, K_v, K_u, G_v, G_u, sv, su, thr, noise_rad):
+        self.xh_v, self.xh_u, self.x_v, self.x_u = xh_v, xh_u, x_v, x_u
+        self.K_v, self.K_u, self.G_v, self.G_u = K_v, K_u, G_v, G_u
+        self.sv, self.su, self.thr, self.noise_rad = sv, su, thr, noise_rad
+        self.Kv_inv, self.Ku_inv_T = np.linalg.inv(K_v), np.linalg.inv(K_u).T
+
+    def _sampson(self, ref):
+        F = self.Ku_inv_T @ skew(ref.t_u_from_v) @ ref.R_u_from_v @ self.Kv_inv
+        return sampson_error_px(F, self.xh_v, self.xh_u)
+
+    def _inliers(self, ref, r):
+        return _select_inliers(
+            ref.R_u_from_v, ref.t_u_from_v, np.abs(r) < self.thr, self.x_v, self.x_u, self.noise_rad
+        )
+
+    def refine(self, R, t, sigma_px, common):
+        """``(ref, mask)`` of the refinement from the pose ``(R, t)``."""
+        xh_v, xh_u, K_v, K_u = self.xh_v, self.xh_u, self.K_v, self.K_u
+        args = (K_v, K_u, self.G_v, self.G_u, self.sv, self.su)
+        # Robust pass on all matches from the start (the upright pose's inliers were
+        # chosen with the given gravity), then least squares on the re-selected inliers.
+        ref = refine_pose_gravity_prior(
+            R, t, xh_v, xh_u, *args, sigma_px=sigma_px, cauchy_scale_px=self.thr, **common
+        )
+        mask = self._inliers(ref, ref.residuals_px)
+        for _ in range(3):
+            if mask.sum() < 8:
+                break
+            ref = refine_pose_gravity_prior(
+                ref.R_u_from_v,
+                ref.t_u_from_v,
+                xh_v[mask],
+                xh_u[mask],
+                *args,
+                sigma_px=ref.sigma_px,
+                **common,
+            )
+            new_mask = self._inliers(ref, self._sampson(ref))
+            r_in, J_in = pose_residuals_and_jacobian(
+                ref.R_u_from_v, ref.t_u_from_v, xh_v[mask], xh_u[mask], K_v, K_u
+            )
+            Jp = np.hstack([J_in, np.zeros((J_in.shape[0], 2))]) / ref.sigma_px
+            leverage = np.einsum("ni,ij,nj->n", Jp, ref.covariance, Jp)
+            new_mask[np.flatnonzero(mask)[deleted_residuals_px(r_in, leverage) >= self.thr]] = False
+            if new_mask.sum() < 8 or np.array_equal(new_mask, mask):
+                break
+            mask = new_mask
+        return ref, mask
+
+    def map_cost(self, ref, sigma_px):
+        """(U6) of a refinement, in units of the pixel noise ``sigma_px``."""
+        r = self._sampson(ref)
+        mask = self._inliers(ref, r)
+        rg, _ = gravity_prior_residuals_and_jacobian(
+            ref.R_u_from_v,
+            ref.down_v_est,
+            down_from_level_from_cam(self.G_v),
+            down_from_level_from_cam(self.G_u),
+            self.sv,
+            self.su,
+        )
+        trunc = float(np.sum(r[mask] ** 2)) + (r.size - int(mask.sum())) * self.thr**2
+        return trunc / sigma_px**2 + float(rg @ rg)
+
+    def best_of_yaw_starts(
+        self, ref, mask, pts_v_px, pts_u_px, common, *, step_rad, starts, min_dchi2, search_samples
+    ):
+        """The refinement from ``eta + k step`` (``k = +-1 .. +-starts``) where one ends
+        cheaper than ``ref`` by ``min_dchi2`` by (U6); else ``(ref, mask)`` unchanged.
+
+        Each start is the upright pose with the given gravity at that yaw, its translation
+        fitted as in (A1) (:func:`pipeline.two_view.ambiguity.translations_at_yaws`).
+        """
+        sigma_px = max(ref.sigma_px, common["min_sigma_px"], 1e-6)
+        best_cost = self.map_cost(ref, sigma_px) - min_dchi2
+        k = np.concatenate([-np.arange(starts, 0, -1), np.arange(1, starts + 1)])
+        etas = ref.eta_rad + k * step_rad
+        ts = translations_at_yaws(
+            pts_v_px,
+            pts_u_px,
+            self.K_v,
+            self.K_u,
+            self.G_v,
+            self.G_u,
+            etas,
+            ref.t_u_from_v,
+            threshold_px=self.thr,
+            search_samples=search_samples,
+        )
+        best = (ref, mask)
+        for eta, t in zip(etas, ts, strict=True):
+            R = self.G_u.T @ rot_z(float(eta)) @ self.G_v
+            cand, cand_mask = self.refine(R, t, ref.sigma_px, common)
+            if cand_mask.sum() < 8:
+                continue
+            cost = self.map_cost(cand, sigma_px)
+            if cost < best_cost:
+                best_cost, best = cost, (cand, cand_mask)
+        return best
+
+
 def estimate_upright(
     pts_v_px: np.ndarray,
     pts_u_px: np.ndarray,
@@ -857,66 +991,32 @@ def estimate_upright(
             tolerance=config.refine_tolerance,
             min_sigma_px=config.min_pixel_sigma_px,
         )
-        # Robust pass on all matches from the upright pose (its inliers were chosen
-        # with the inflated threshold), then least squares on the re-selected inliers.
-        ref = refine_pose_gravity_prior(
-            ref.R_u_from_v,
-            ref.t_u_from_v,
-            xh_v,
-            xh_u,
-            K_v,
-            K_u,
-            G_v,
-            G_u,
-            sv,
-            su,
-            sigma_px=ref.sigma_px,
-            cauchy_scale_px=thr,
-            **common,
+        fit = _GravityPriorFit(xh_v, xh_u, x_v, x_u, K_v, K_u, G_v, G_u, sv, su, thr, noise_rad)
+        ref, mask = fit.refine(ref.R_u_from_v, ref.t_u_from_v, ref.sigma_px, common)
+        # The starts only where enough matches back the pair: with tens of inliers the
+        # truncated costs of two basins differ by which few matches fall under the
+        # threshold, and the cheaper was the wrong one as often as not (U6).
+        searched = (
+            config.gravity_yaw_starts > 0 and mask.sum() >= config.gravity_yaw_start_min_inliers
         )
-        mask = _select_inliers(
-            ref.R_u_from_v, ref.t_u_from_v, np.abs(ref.residuals_px) < thr, x_v, x_u, noise_rad
-        )
-        for _ in range(3):
-            if mask.sum() < 8:
-                break
-            ref = refine_pose_gravity_prior(
-                ref.R_u_from_v,
-                ref.t_u_from_v,
-                xh_v[mask],
-                xh_u[mask],
-                K_v,
-                K_u,
-                G_v,
-                G_u,
-                sv,
-                su,
-                sigma_px=ref.sigma_px,
-                **common,
+        if searched:
+            ref, mask = fit.best_of_yaw_starts(
+                ref,
+                mask,
+                pts_v_px,
+                pts_u_px,
+                common,
+                step_rad=math.radians(config.gravity_yaw_start_step_deg),
+                starts=config.gravity_yaw_starts,
+                min_dchi2=config.gravity_yaw_start_min_dchi2,
+                search_samples=config.ambiguity_search_samples,
             )
-            F = Ku_inv_T @ skew(ref.t_u_from_v) @ ref.R_u_from_v @ Kv_inv
-            new_mask = _select_inliers(
-                ref.R_u_from_v,
-                ref.t_u_from_v,
-                np.abs(sampson_error_px(F, xh_v, xh_u)) < thr,
-                x_v,
-                x_u,
-                noise_rad,
-            )
-            r_in, J_in = pose_residuals_and_jacobian(
-                ref.R_u_from_v, ref.t_u_from_v, xh_v[mask], xh_u[mask], K_v, K_u
-            )
-            Jp = np.hstack([J_in, np.zeros((J_in.shape[0], 2))]) / ref.sigma_px
-            leverage = np.einsum("ni,ij,nj->n", Jp, ref.covariance, Jp)
-            new_mask[np.flatnonzero(mask)[deleted_residuals_px(r_in, leverage) >= thr]] = False
-            if new_mask.sum() < 8 or np.array_equal(new_mask, mask):
-                break
-            mask = new_mask
         var_eta = eta_variance_of_prior_state(ref)
         xm_v, xm_u = xh_v[mask], xh_u[mask]
         kappa = tilt_information_ratio(ref, xm_v, xm_u, K_v, K_u, G_v, G_u, sv, su)
         use_given = not kappa < config.tilt_information_ratio_max
-        if (use_given or config.prior_sigma_from_given_fit) and mask.sum() >= 3:
+        bound = config.prior_sigma_from_given_fit and not searched
+        if (use_given or bound) and mask.sum() >= 3:
             # eta from the given gravity on these inliers, plus the gravity's share (U4).
             up = refine_upright(
                 seed_ref.eta_rad,

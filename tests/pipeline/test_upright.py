@@ -593,10 +593,10 @@ def test_gravity_prior_gain_on_the_benchmark_pairs(rng):
     rms1 = np.sqrt(np.mean(np.square(e_stated)))
     # Measured over 60 pairs: 2.4 deg treated as exact, 0.096 deg with the prior.
     assert 0.005 < rms1 / rms0 < 0.25
-    # The sigma covers the error. It is the given gravity's fit's (U5), not the prior's
-    # own: conservative on these pairs, whose images see the tilt (z RMS 0.096 here).
-    assert max(np.abs(z)) < 1.0
-    assert 0.02 < math.sqrt(np.mean(np.square(z))) < 0.5
+    # The sigma covers the error and no more: the prior's own (z RMS 0.92 here). With the
+    # given gravity's fit's (U5, two_view.prior_sigma_from_given_fit) it was 0.096.
+    assert max(np.abs(z)) < 3.5
+    assert 0.6 < math.sqrt(np.mean(np.square(z))) < 1.5
 
 
 def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
@@ -604,7 +604,8 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
 
     The ring pairs' prior covariance claims 0.01-0.4 deg where eta is 8-17 deg off; the
     given fit's variance, with the gravity's share, covers it. Off, the prior's own sigma
-    is smaller on these pairs.
+    is smaller on these pairs. The bound applies where the yaw starts (U6) did not run:
+    turned off here (these pairs have about 270 inliers, above their minimum).
     """
     from pipeline.config import TwoViewConfig
     from pipeline.two_view.route import estimate_relative_yaw
@@ -621,7 +622,7 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
                 K,
                 p.G_v,
                 p.G_u,
-                TwoViewConfig(prior_sigma_from_given_fit=on),
+                TwoViewConfig(prior_sigma_from_given_fit=on, gravity_yaw_starts=0),
                 gravity_sigma_v_rad=s,
                 gravity_sigma_u_rad=s,
             )
@@ -646,3 +647,59 @@ def test_eta_of_state_is_the_checked_gravity_path(rng):
     # Near the vertical the lean path defers to the checked one, which refuses.
     with pytest.raises(Exception, match="vertical"):
         _eta_of_state(np.eye(3), np.array([0.0, 0.0, 1.0]))
+
+
+def test_yaw_starts_leave_a_wrong_basin_for_the_cheaper_true_one(rng):
+    """(U6): handed a refinement 10 deg off, the starts about the vertical end in the true
+    basin, which the MAP cost prefers by far; with a margin no start can meet, the
+    refinement handed in comes back unchanged."""
+    from benchmarks.two_view import orbit_pair
+    from pipeline.config import TwoViewConfig
+    from pipeline.two_view.ambiguity import translations_at_yaws
+    from pipeline.two_view.epipolar import normalized_from_pixel
+    from pipeline.two_view.upright import _GravityPriorFit, refine_pose_gravity_prior
+
+    cfg = TwoViewConfig()
+    s = math.radians(0.5)
+    thr = cfg.ransac_threshold_px
+    common = dict(max_iterations=30, tolerance=1e-10, min_sigma_px=cfg.min_pixel_sigma_px)
+    for _ in range(3):
+        p, K = orbit_pair(rng, gravity_sigma_rad=s)
+        x_v, x_u = normalized_from_pixel(p.pts_v_px, K), normalized_from_pixel(p.pts_u_px, K)
+        xh_v, xh_u = homogeneous(p.pts_v_px), homogeneous(p.pts_u_px)
+        fit = _GravityPriorFit(xh_v, xh_u, x_v, x_u, K, K, p.G_v, p.G_u, s, s, thr, thr / K[0, 0])
+        R0 = p.G_u.T @ rot_z(p.eta_true_rad) @ p.G_v
+        good, _ = fit.refine(R0, p.t_u_from_v, 0.5, common)
+        assert abs(wrap(good.eta_rad - p.eta_true_rad)) < math.radians(1.0)
+        eta_off = p.eta_true_rad + math.radians(10.0)
+        (t_off,) = translations_at_yaws(
+            p.pts_v_px, p.pts_u_px, K, K, p.G_v, p.G_u, [eta_off], p.t_u_from_v, threshold_px=thr
+        )
+        R_off = p.G_u.T @ rot_z(eta_off) @ p.G_v
+        off_common = dict(common, max_iterations=0)
+        wrong = refine_pose_gravity_prior(
+            R_off,
+            t_off,
+            xh_v,
+            xh_u,
+            K,
+            K,
+            p.G_v,
+            p.G_u,
+            s,
+            s,
+            sigma_px=0.5,
+            cauchy_scale_px=thr,
+            **off_common,
+        )  # the Cauchy pass keeps sigma_px, the costs' unit
+        wrong_mask = np.ones(len(xh_v), bool)
+        assert fit.map_cost(wrong, 0.5) > fit.map_cost(good, 0.5) + 100.0
+        kw = dict(step_rad=math.radians(4.0), starts=4, search_samples=24)
+        best, _ = fit.best_of_yaw_starts(
+            wrong, wrong_mask, p.pts_v_px, p.pts_u_px, common, min_dchi2=25.0, **kw
+        )
+        assert abs(wrap(best.eta_rad - good.eta_rad)) < math.radians(0.2)
+        same, same_mask = fit.best_of_yaw_starts(
+            wrong, wrong_mask, p.pts_v_px, p.pts_u_px, common, min_dchi2=1e12, **kw
+        )
+        assert same is wrong and same_mask is wrong_mask

@@ -823,14 +823,16 @@ class _GravityPriorFit:
     def best_of_yaw_starts(
         self, ref, mask, pts_v_px, pts_u_px, common, *, step_rad, starts, min_dchi2, search_samples
     ):
-        """The refinement from ``eta + k step`` (``k = +-1 .. +-starts``) where one ends
+        """The refinement from ``eta + k step`` (``k = +-1 .. +-starts``) where it ends
         cheaper than ``ref`` by ``min_dchi2`` by (U6); else ``(ref, mask)`` unchanged.
 
         Each start is the upright pose with the given gravity at that yaw, its translation
-        fitted as in (A1) (:func:`pipeline.two_view.ambiguity.translations_at_yaws`).
+        fitted as in (A1) (:func:`pipeline.two_view.ambiguity.translations_at_yaws`). The
+        starts are screened by the cost after the robust pass alone; only the cheapest is
+        refined to the end (:meth:`refine`), which halves the starts' time and moved the
+        same pairs of configs/object_ring_48.yaml.
         """
         sigma_px = max(ref.sigma_px, common["min_sigma_px"], 1e-6)
-        best_cost = self.map_cost(ref, sigma_px) - min_dchi2
         k = np.concatenate([-np.arange(starts, 0, -1), np.arange(1, starts + 1)])
         etas = ref.eta_rad + k * step_rad
         ts = translations_at_yaws(
@@ -845,16 +847,27 @@ class _GravityPriorFit:
             threshold_px=self.thr,
             search_samples=search_samples,
         )
-        best = (ref, mask)
+        args = (self.K_v, self.K_u, self.G_v, self.G_u, self.sv, self.su)
+        screened = None
         for eta, t in zip(etas, ts, strict=True):
             R = self.G_u.T @ rot_z(float(eta)) @ self.G_v
-            cand, cand_mask = self.refine(R, t, ref.sigma_px, common)
-            if cand_mask.sum() < 8:
-                continue
+            cand = refine_pose_gravity_prior(
+                R, t, self.xh_v, self.xh_u, *args, sigma_px=ref.sigma_px,
+                cauchy_scale_px=self.thr, **common,
+            )  # fmt: skip
             cost = self.map_cost(cand, sigma_px)
-            if cost < best_cost:
-                best_cost, best = cost, (cand, cand_mask)
-        return best
+            if screened is None or cost < screened[0]:
+                screened = (cost, cand)
+        if screened is None:
+            return ref, mask
+        cand, cand_mask = self.refine(
+            screened[1].R_u_from_v, screened[1].t_u_from_v, ref.sigma_px, common
+        )
+        if cand_mask.sum() < 8 or not (
+            self.map_cost(cand, sigma_px) < self.map_cost(ref, sigma_px) - min_dchi2
+        ):
+            return ref, mask
+        return cand, cand_mask
 
 
 def estimate_upright(

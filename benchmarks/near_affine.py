@@ -8,11 +8,9 @@ plus the gravity's share. Per pair and per way of handing the gravity over:
 
 * ``exact``: the given gravity, stated exact (sigma 0);
 * ``stated``: the given gravity with its sigma (the defaults: the re-estimated gravity's
-  eta, the cheapest of the refinements from yaw starts, eq. U6, with the prior's own
-  variance where the starts ran, at least the given gravity's fit's where they did not,
-  eq. U5);
-* ``U5``: no yaw starts, so the variance always at least the given gravity's fit's (the
-  defaults before the yaw starts);
+  eta, the cheapest of the refinements from yaw starts, eq. U6, its variance at least the
+  given gravity's fit's, eq. U5);
+* ``no-U5``: the same with the prior's own variance (``prior_sigma_from_given_fit`` off);
 * ``U4``: the same with the tilt test on (``tilt_information_ratio_max = 1``);
 * ``prior-only``: the route before U5 and U6 (no yaw starts, the RANSAC threshold inflated
   by ``f * sigma`` as it was): the prior's own covariance.
@@ -46,7 +44,7 @@ VARIANTS = {
     "exact": (False, {}),
     "stated": (True, {}),
     "U4": (True, {"tilt_information_ratio_max": 1.0}),
-    "U5": (True, {"gravity_yaw_starts": 0}),
+    "no-U5": (True, {"prior_sigma_from_given_fit": False}),
     "prior-only": (
         True,
         {

@@ -654,12 +654,12 @@ class TwoViewConfig(_CheckedSection):
     # gravity's sigma itself: refine.gravity_prior).
     tilt_information_ratio_max: float = ranged(1e6, ge=0)
     # Inexact gravity, eta from the gravity-prior estimate: raise its variance to at least
-    # that of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5),
-    # except where the yaw starts below searched the pair's basin (U6). There the bound is
-    # conservative: on configs/object_ring_48.yaml (0.5 deg of gravity error, stated) the
-    # kept edges' std of z was 0.26 with it (sigmas 7-13 deg), 1.17 without, none above 5.
-    # Where the starts do not run (few inliers) it stays: the low-texture ring at 0.5 deg,
-    # seed 3, refined 0.79 deg with it, 1.81 without.
+    # that of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5).
+    # Conservative where the yaw starts below found the pair's basin: on
+    # configs/object_ring_48.yaml (0.5 deg of gravity error, stated) the kept edges' std of
+    # z is 0.25 with it (sigmas 7-13 deg), 1.17 without, none above 5. But the real sets
+    # with their gravity's sigma stated (0.091 deg) need it: without it squirrel36's std
+    # of z went 1.02 -> 2.24 (25 edges above 5), fountain-P11's 0.95 -> 2.33 (5).
     prior_sigma_from_given_fit: bool = True
     # Inexact gravity: the gravity-prior refinement also runs from starts turned by
     # +-k * gravity_yaw_start_step_deg about the vertical (k = 1 .. gravity_yaw_starts; 0:

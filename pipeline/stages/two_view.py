@@ -38,7 +38,8 @@ logger = logging.getLogger(__name__)
 #: 2: with inexact gravity, eta from the given gravity when the images cannot tell the tilt.
 #: 3: inexact gravity: plain RANSAC threshold, the prior's eta sigma at least the given fit's.
 #: 4: inexact gravity: the gravity-prior refinement also from starts turned about the vertical.
-_CODE_VERSION = 4
+#: 5: the given fit's bound (U5) on every pair again, searched by the starts or not.
+_CODE_VERSION = 5
 
 #: TwoViewConfig fields that do not change a pair's result (left out of its store key).
 _NOT_KEYED = ("workers", "parallel_min_pairs", "parallel_min_seconds")

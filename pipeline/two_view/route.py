@@ -42,7 +42,8 @@ gravity ``var(eta)`` is the ``[0, 0]`` entry of ``sigma_px^2 (J^T J)^-1`` of the
 refinement, with inexact gravity ``g^T H^-1 g`` over the 7 parameters of the
 gravity-prior refinement (pose and gravity; ``g = d eta / d params``; the cheapest of
 the refinements from yaw starts, upright.py eq. U6), raised to the given gravity's fit's
-where those starts did not run (upright.py eq. U5), or where U4 keeps
+(upright.py eq. U5: that covariance describes only the basin the refinement landed in),
+or where U4 keeps
 the given gravity that ``[0, 0]`` entry plus the gravity's share through the upright fit
 (:func:`pipeline.two_view.upright.upright_eta_gravity_variance`); for the other
 routes the 5-DoF Sampson Jacobian is evaluated at the estimate on its inliers and

@@ -62,9 +62,8 @@ the gravity-prior inliers, with ``var(eta) = var_fit + sum sigma_k^2 (d eta* / d
 (:func:`upright_eta_gravity_variance`: the fit re-aligned to a turned gravity, 4.6 rad/rad
 median on the squirrel pairs, not the fixed-pose ``tan(pitch)`` = 0.14).
 
-Where eta stays the gravity-prior estimate and the yaw starts of U6 below did not search
-its basin, its variance is raised to at least that of the given-gravity fit on the same
-inliers (``two_view.prior_sigma_from_given_fit``):
+Where eta stays the gravity-prior estimate, its variance is raised to at least that of
+the given-gravity fit on the same inliers (``two_view.prior_sigma_from_given_fit``):
 
     var(eta) = max(var_prior, var_fit + sum sigma_k^2 (d eta* / d g_k)^2)            (U5)
 
@@ -103,10 +102,13 @@ deg of the truth, cheaper by 45-267, and the prior's sigmas then covered the err
 with at least ``two_view.gravity_yaw_start_min_inliers`` inliers: with tens of matches the
 truncated costs of two basins differ by which few matches fall under the threshold (one
 match is ``(thr / sigma_px)^2``, about 9), and on the low-texture rings the cheaper basin
-was the wrong one in 15 of 26 moves. Where they ran, the basin has been searched and U5's
-bound is not applied: the 48-view ring's kept edges then have a std of z of 1.17 after
-verify (0.26 with U5; 1.12 and 1.29 at seeds 2 and 5), none above 5; where they did not,
-U5 stays.
+was the wrong one in 15 of 26 moves. U5's bound stays on every pair: where the starts ran
+it is conservative on the rendered ring (the kept edges' std of z 0.25 with it, 1.17
+without), but the real sets with a stated gravity sigma need it (squirrel36 at 0.091 deg:
+1.02 with it, 2.24 and 25 edges beyond 5 without), for errors the model does not hold (the
+focal lengths, the lens) that the given fit's sensitivity happens to cover. What the starts
+buy is the eta: the two-step yaws of the ring at seeds 0-3 1.42, 1.71, 1.19, 4.67 -> 1.35,
+1.44, 1.08, 2.51 deg RMS.
 
 References
 ----------
@@ -1028,8 +1030,7 @@ def estimate_upright(
         xm_v, xm_u = xh_v[mask], xh_u[mask]
         kappa = tilt_information_ratio(ref, xm_v, xm_u, K_v, K_u, G_v, G_u, sv, su)
         use_given = not kappa < config.tilt_information_ratio_max
-        bound = config.prior_sigma_from_given_fit and not searched
-        if (use_given or bound) and mask.sum() >= 3:
+        if (use_given or config.prior_sigma_from_given_fit) and mask.sum() >= 3:
             # eta from the given gravity on these inliers, plus the gravity's share (U4).
             up = refine_upright(
                 seed_ref.eta_rad,

@@ -41,8 +41,8 @@ def test_measure_pairs_one_orbit_pair(rng):
     # ... so U4 and exact agree to well within the stated sigma, which is larger.
     assert abs(rows["U4"]["err_deg"] - rows["exact"]["err_deg"]) < 0.1
     assert rows["U4"]["sigma_deg"] > 3 * rows["exact"]["sigma_deg"]
-    # Without the starts the given fit's sigma floors the prior's (U5); with them (this pair
-    # has enough inliers) the prior's own sigma is the pair's.
-    assert rows["U5"]["sigma_deg"] >= rows["U4"]["sigma_deg"] - 1e-9
-    assert rows["U5"]["sigma_deg"] > rows["stated"]["sigma_deg"]
+    # The defaults floor the prior's sigma with the given fit's (U5); the eta is the same.
+    assert rows["stated"]["err_deg"] == pytest.approx(rows["no-U5"]["err_deg"], abs=1e-6)
+    assert rows["stated"]["sigma_deg"] >= rows["U4"]["sigma_deg"] - 1e-9
+    assert rows["stated"]["sigma_deg"] > rows["no-U5"]["sigma_deg"]
     assert np.isfinite(rows["prior-only"]["err_deg"])

@@ -593,10 +593,10 @@ def test_gravity_prior_gain_on_the_benchmark_pairs(rng):
     rms1 = np.sqrt(np.mean(np.square(e_stated)))
     # Measured over 60 pairs: 2.4 deg treated as exact, 0.096 deg with the prior.
     assert 0.005 < rms1 / rms0 < 0.25
-    # The sigma covers the error and no more: the prior's own (z RMS 0.92 here). With the
-    # given gravity's fit's (U5, two_view.prior_sigma_from_given_fit) it was 0.096.
-    assert max(np.abs(z)) < 3.5
-    assert 0.6 < math.sqrt(np.mean(np.square(z))) < 1.5
+    # The sigma covers the error. It is the given gravity's fit's (U5), not the prior's
+    # own: conservative on these pairs, whose images see the tilt (z RMS 0.096 here).
+    assert max(np.abs(z)) < 1.0
+    assert 0.02 < math.sqrt(np.mean(np.square(z))) < 0.5
 
 
 def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
@@ -604,8 +604,7 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
 
     The ring pairs' prior covariance claims 0.01-0.4 deg where eta is 8-17 deg off; the
     given fit's variance, with the gravity's share, covers it. Off, the prior's own sigma
-    is smaller on these pairs. The bound applies where the yaw starts (U6) did not run:
-    turned off here (these pairs have about 270 inliers, above their minimum).
+    is smaller on these pairs.
     """
     from pipeline.config import TwoViewConfig
     from pipeline.two_view.route import estimate_relative_yaw
@@ -622,7 +621,7 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
                 K,
                 p.G_v,
                 p.G_u,
-                TwoViewConfig(prior_sigma_from_given_fit=on, gravity_yaw_starts=0),
+                TwoViewConfig(prior_sigma_from_given_fit=on),
                 gravity_sigma_v_rad=s,
                 gravity_sigma_u_rad=s,
             )

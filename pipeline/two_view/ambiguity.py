@@ -329,6 +329,21 @@ def _profile_costs(
     return costs
 
 
+def _level_inputs(pts_v_px, pts_u_px, K_v, K_u, G_v, G_u, threshold_px):
+    """What the compiled fits of (A1) take: level bearings ``b_v, b_u`` (n, 3), ``P2``
+    (2, 3) and ``Q_v`` (3, 3) of ``F = P [t]_x Rz Q`` with ``Q = G_v K_v^-1``, the squared
+    truncation and the cosine of the noise angle below which rays count as parallel."""
+    x_v = normalized_from_pixel(np.asarray(pts_v_px, float), K_v)
+    x_u = normalized_from_pixel(np.asarray(pts_u_px, float), K_u)
+    b_v = np.ascontiguousarray(x_v @ G_v.T)
+    b_u = np.ascontiguousarray(x_u @ G_u.T)
+    P2 = np.ascontiguousarray((np.linalg.inv(K_u).T @ G_u.T)[:2])
+    Q_v = np.ascontiguousarray(G_v @ np.linalg.inv(K_v))
+    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
+    cos_noise = float(np.cos(threshold_px / f_mean))
+    return b_v, b_u, P2, Q_v, float(threshold_px) ** 2, cos_noise
+
+
 def yaw_profile(
     pts_v_px: np.ndarray,
     pts_u_px: np.ndarray,
@@ -396,30 +411,16 @@ def yaw_profile(
     >>> p.dchi2[p.offsets_rad == 0].tolist(), bool(p.dchi2[np.abs(p.offsets_rad) > 0.05].min() > 25)
     ([0.0], True)
     """
-    x_v = normalized_from_pixel(np.asarray(pts_v_px, float), K_v)
-    x_u = normalized_from_pixel(np.asarray(pts_u_px, float), K_u)
-    b_v, b_u = x_v @ G_v.T, x_u @ G_u.T
-    P2 = (np.linalg.inv(K_u).T @ G_u.T)[:2]  # F = P [t]_x Rz Q, Q = G_v K_v^-1
-    Q_v = G_v @ np.linalg.inv(K_v)
-    thr2 = float(threshold_px) ** 2
-    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
-    noise_rad = threshold_px / f_mean
+    b_v, b_u, P2, Q_v, thr2, cos_noise = _level_inputs(
+        pts_v_px, pts_u_px, K_v, K_u, G_v, G_u, threshold_px
+    )
     half = max(int(round(range_rad / step_rad)), 1)
     offsets = np.arange(-half, half + 1) * step_rad
     t_hat_L = G_u @ (np.asarray(t_u_from_v, float) / np.linalg.norm(t_u_from_v))
     costs = _profile_costs(
-        np.ascontiguousarray(b_v),
-        np.ascontiguousarray(b_u),
-        np.ascontiguousarray(P2),
-        np.ascontiguousarray(Q_v),
-        float(eta_hat_rad),
-        offsets,
-        t_hat_L,
-        thr2,
-        int(iterations),
-        float(np.cos(noise_rad)),
-        int(search_samples),
-    )
+        b_v, b_u, P2, Q_v, float(eta_hat_rad), offsets, t_hat_L, thr2, int(iterations),
+        cos_noise, int(search_samples),
+    )  # fmt: skip
     s2 = max(float(sigma_px), 1e-6) ** 2
     return YawProfile(offsets, (costs - costs[half]) / s2, float(sigma_px))
 
@@ -443,22 +444,17 @@ def translations_at_yaws(
     Each fit starts from ``t_u_from_v`` and from the best of ``search_samples`` two-match
     translations (:func:`yaw_profile`); returns the unit translations in camera-u
     coordinates, shape (K, 3): the starts of a refinement at those yaws
-    (:func:`pipeline.two_view.upright.best_of_yaw_starts`).
+    (:meth:`pipeline.two_view.upright._GravityPriorFit.best_of_yaw_starts`).
     """
-    x_v = normalized_from_pixel(np.asarray(pts_v_px, float), K_v)
-    x_u = normalized_from_pixel(np.asarray(pts_u_px, float), K_u)
-    b_v = np.ascontiguousarray(x_v @ G_v.T)
-    b_u = np.ascontiguousarray(x_u @ G_u.T)
-    P2 = np.ascontiguousarray((np.linalg.inv(K_u).T @ G_u.T)[:2])
-    Q_v = np.ascontiguousarray(G_v @ np.linalg.inv(K_v))
-    f_mean = 0.25 * (K_v[0, 0] + K_v[1, 1] + K_u[0, 0] + K_u[1, 1])
-    cos_noise = float(np.cos(threshold_px / f_mean))
+    b_v, b_u, P2, Q_v, thr2, cos_noise = _level_inputs(
+        pts_v_px, pts_u_px, K_v, K_u, G_v, G_u, threshold_px
+    )
     t0 = G_u @ (np.asarray(t_u_from_v, float) / np.linalg.norm(t_u_from_v))
     out = np.empty((len(etas_rad), 3))
     for k, eta in enumerate(np.asarray(etas_rad, float)):
         _, t_L = _cost_at(
-            float(eta), t0, b_v, b_u, P2, Q_v, float(threshold_px) ** 2, int(iterations),
-            cos_noise, int(search_samples), k,
+            float(eta), t0, b_v, b_u, P2, Q_v, thr2, int(iterations), cos_noise,
+            int(search_samples), k,
         )  # fmt: skip
         out[k] = G_u.T @ t_L
     return out

@@ -756,6 +756,11 @@ class _GravityPriorFit:
     then least squares on the re-selected inliers (Sampson threshold, cheirality, and the
     deleted residuals of leverage). :meth:`best_of_yaw_starts` runs it from starts turned
     about the vertical and keeps the cheapest by the MAP cost (U6).
+
+    Built from what :func:`estimate_upright` holds: all matches in homogeneous pixels
+    (``xh_v, xh_u``) and normalized (``x_v, x_u``), the intrinsics, the *given* gravity's
+    ``G_v, G_u`` and per-axis sigmas ``sv, su`` (rad), the inlier threshold ``thr`` (px) and
+    the noise angle below which rays count as parallel (``noise_rad``).
     """
 
     def __init__(self, xh_v, xh_u, x_v, x_u, K_v, K_u, G_v, G_u, sv, su, thr, noise_rad):
@@ -1011,10 +1016,7 @@ def estimate_upright(
         # The starts only where enough matches back the pair: with tens of inliers the
         # truncated costs of two basins differ by which few matches fall under the
         # threshold, and the cheaper was the wrong one as often as not (U6).
-        searched = (
-            config.gravity_yaw_starts > 0 and mask.sum() >= config.gravity_yaw_start_min_inliers
-        )
-        if searched:
+        if config.gravity_yaw_starts > 0 and mask.sum() >= config.gravity_yaw_start_min_inliers:
             ref, mask = fit.best_of_yaw_starts(
                 ref,
                 mask,

@@ -352,4 +352,5 @@ def _known_camera(cam: CameraPose, image: Path, ro, rng: np.random.Generator):
         down_cam=down,
         gravity_sigma_rad=sigma,
         height_m=float(cam.position_m[2]),
+        focal_sigma_rel=ro.intrinsics_error_pct / 100.0,
     )

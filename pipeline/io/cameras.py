@@ -11,12 +11,13 @@ File layout (``data_schema/cameras.schema.json``)::
         gravity: [0.0, 0.966, 0.259]      # unit down vector, optical frame
         # or instead of gravity:  tilt_deg: 15.0, roll_deg: 0.0
         gravity_sigma_deg: 0.5            # optional, default 0 (exact)
+        focal_sigma_percent: 1.0          # optional, default two_view.focal_sigma_percent
         height_m: 3.0                     # optional
 
 Loading validates the schema first, then the values: every number finite (NaN and
 infinity refused in tilt, roll, gravity sigma, distortion, height and intrinsics), the
 gravity vector (zero, far from unit length, or along the optical axis), the gravity
-sigma (``[0, MAX_GRAVITY_SIGMA_DEG]``), the focal length, duplicate ids, two cameras
+sigma (``[0, MAX_GRAVITY_SIGMA_DEG]``), the focal-length sigma, the focal length, duplicate ids, two cameras
 sharing one image, an unknown anchor. Every error names the file and camera.
 Frames and signs: CONVENTIONS.md ("Camera frame and pixels", "Poses").
 """
@@ -68,12 +69,15 @@ MAX_HFOV_DEG = 170.0
 #: Largest gravity sigma accepted: beyond it the gravity input carries no information.
 MAX_GRAVITY_SIGMA_DEG = 45.0
 
+#: Largest focal-length sigma accepted, percent: beyond it the intrinsics are not known.
+MAX_FOCAL_SIGMA_PERCENT = 50.0
+
 _DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 
 
 def _check_numbers(entry: dict, where: str) -> None:
     """InputError naming the camera and key of the first non-finite or out-of-range number."""
-    for key in ("tilt_deg", "roll_deg", "gravity_sigma_deg", "height_m"):
+    for key in ("tilt_deg", "roll_deg", "gravity_sigma_deg", "focal_sigma_percent", "height_m"):
         v = entry.get(key)
         if v is not None and not math.isfinite(float(v)):
             raise InputError(f"{where}: {key} = {v!r} is not a finite number")
@@ -91,6 +95,12 @@ def _check_numbers(entry: dict, where: str) -> None:
         raise InputError(
             f"{where}: gravity_sigma_deg = {sigma!r} is out of range: expected "
             f"[0, {MAX_GRAVITY_SIGMA_DEG:g}] deg"
+        )
+    f = entry.get("focal_sigma_percent")
+    if f is not None and not 0.0 <= float(f) <= MAX_FOCAL_SIGMA_PERCENT:
+        raise InputError(
+            f"{where}: focal_sigma_percent = {f!r} is out of range: expected "
+            f"[0, {MAX_FOCAL_SIGMA_PERCENT:g}] percent"
         )
     h = entry.get("height_m")
     if h is not None and not float(h) > 0.0:
@@ -120,6 +130,7 @@ def make_camera(
     distortion=(),
     gravity_sigma_rad: float = 0.0,
     height_m: float | None = None,
+    focal_sigma_rel: float | None = None,
 ) -> Camera:
     """Build a checked ``Camera`` from a down vector or from tilt and roll.
 
@@ -137,6 +148,8 @@ def make_camera(
         OpenCV order; empty for none.
     gravity_sigma_rad : float
     height_m : float, optional
+    focal_sigma_rel : float, optional
+        Relative sigma of the focal lengths (0.02: 2 %); None: not stated.
 
     Returns
     -------
@@ -166,6 +179,7 @@ def make_camera(
         R_level_from_cam=G,
         gravity_sigma_rad=float(gravity_sigma_rad),
         height_m=None if height_m is None else float(height_m),
+        focal_sigma_rel=None if focal_sigma_rel is None else float(focal_sigma_rel),
     )
 
 
@@ -312,6 +326,11 @@ def cameras_from_mapping(data, source: str | Path = "cameras.yaml") -> CameraSet
                 distortion=distortion,
                 gravity_sigma_rad=math.radians(sigma_deg),
                 height_m=entry.get("height_m"),
+                focal_sigma_rel=(
+                    None
+                    if entry.get("focal_sigma_percent") is None
+                    else float(entry["focal_sigma_percent"]) / 100.0
+                ),
             )
         except DegenerateInputError as exc:
             raise DegenerateInputError(f"{where}: {exc}") from None
@@ -386,6 +405,8 @@ def cameras_to_mapping(camera_set: CameraSet, base: str | Path) -> dict:
             entry["gravity_sigma_deg"] = math.degrees(c.gravity_sigma_rad)
         if c.height_m is not None:
             entry["height_m"] = float(c.height_m)
+        if c.focal_sigma_rel is not None:
+            entry["focal_sigma_percent"] = 100.0 * float(c.focal_sigma_rel)
         entries.append(entry)
     return {"anchor": camera_set.anchor, "cameras": entries}
 

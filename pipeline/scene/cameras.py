@@ -80,6 +80,9 @@ class Camera:
         plane orthogonal to gravity), radians (0: exact).
     height_m : float or None
         Height of the camera centre above the ground, metres, if known.
+    focal_sigma_rel : float or None
+        Relative standard deviation of the focal lengths (0.02: 2 %), if stated; None:
+        the two-view stage's default (``two_view.focal_sigma_percent``).
     """
 
     id: str
@@ -90,6 +93,7 @@ class Camera:
     R_level_from_cam: np.ndarray
     gravity_sigma_rad: float = 0.0
     height_m: float | None = None
+    focal_sigma_rel: float | None = None
 
     @property
     def G(self) -> np.ndarray:

@@ -173,6 +173,7 @@ def make_room_dataset(
                 roll_rad=roll,
                 distortion=distortion or (),
                 gravity_sigma_rad=math.radians(gravity_sigma_deg),
+                focal_sigma_rel=0.0,  # rendered with the K it states
             )
         )
         truth.append(

@@ -204,6 +204,11 @@ def test_slightly_non_unit_gravity_is_normalised_with_warning(caplog):
             SchemaError,
             r"at cameras\[0\]\.gravity_sigma_deg",
         ),
+        (
+            lambda d: d["cameras"][0].update(focal_sigma_percent=60.0),
+            SchemaError,
+            r"at cameras\[0\]\.focal_sigma_percent: 60\.0 is greater than the maximum of 50",
+        ),
     ],
 )
 def test_bad_cameras_files_are_refused_with_named_camera(tmp_path, mutate, error, match):
@@ -249,6 +254,7 @@ def test_write_load_round_trip_is_exact(tmp_path, rng):
                 distortion=(0.01 * i, 0.0, 0.0, 0.0) if i % 2 else (),
                 gravity_sigma_rad=0.01 * i,
                 height_m=None if i == 3 else 2.5 + i,
+                focal_sigma_rel=None if i == 1 else 0.01 * i,
             )
         )
     cs = CameraSet(cameras=tuple(cams), anchor="c2")
@@ -264,6 +270,10 @@ def test_write_load_round_trip_is_exact(tmp_path, rng):
         assert b.intrinsics == a.intrinsics
         assert b.distortion == a.distortion and b.height_m == a.height_m
         assert b.gravity_sigma_rad == pytest.approx(a.gravity_sigma_rad, abs=1e-15)
+        # Not stated stays not stated (the config's default), 0 stays exact.
+        assert (b.focal_sigma_rel is None) == (a.focal_sigma_rel is None)
+        if a.focal_sigma_rel is not None:
+            assert b.focal_sigma_rel == pytest.approx(a.focal_sigma_rel, abs=1e-15)
         np.testing.assert_allclose(b.down_cam, a.down_cam, rtol=0, atol=1e-15)
         np.testing.assert_allclose(b.G, a.G, rtol=0, atol=1e-12)
 
@@ -303,6 +313,10 @@ NAN = float("nan")
         (
             lambda d: d["cameras"][1].update(gravity_sigma_deg=90.0),
             r"camera 'b'.*gravity_sigma_deg = 90\.0 is out of range: expected \[0, 45\] deg",
+        ),
+        (
+            lambda d: d["cameras"][1].update(focal_sigma_percent=NAN),
+            r"camera 'b'.*focal_sigma_percent = nan is not a finite number",
         ),
         (
             lambda d: d["cameras"][0].update(distortion=[NAN, 0.0, 0.0, 0.0]),

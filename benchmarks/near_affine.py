@@ -9,10 +9,12 @@ plus the gravity's share. Per pair and per way of handing the gravity over:
 * ``exact``: the given gravity, stated exact (sigma 0);
 * ``stated``: the given gravity with its sigma (the defaults: the re-estimated gravity's
   eta, the cheapest of the refinements from yaw starts, eq. U6, its variance at least the
-  given gravity's fit's, eq. U5);
+  given gravity's fit's, eq. U5, where the starts did not run; plus the focal lengths'
+  share at the default ``two_view.focal_sigma_percent``, eq. U7);
 * ``no-U5``: the same with the prior's own variance (``prior_sigma_from_given_fit`` off);
+* ``no-U7``: the defaults without the focal lengths' share (``focal_sigma_percent = 0``);
 * ``U4``: the same with the tilt test on (``tilt_information_ratio_max = 1``);
-* ``prior-only``: the route before U5 and U6 (no yaw starts, the RANSAC threshold inflated
+* ``prior-only``: the route before U5, U6 and U7 (no yaw starts, the RANSAC threshold inflated
   by ``f * sigma`` as it was): the prior's own covariance.
 
 Sets: synthetic orbit pairs (``benchmarks.two_view.orbit_pair``: 10 deg apart, focal length
@@ -45,9 +47,11 @@ VARIANTS = {
     "stated": (True, {}),
     "U4": (True, {"tilt_information_ratio_max": 1.0}),
     "no-U5": (True, {"prior_sigma_from_given_fit": False}),
+    "no-U7": (True, {"focal_sigma_percent": 0.0}),
     "prior-only": (
         True,
         {
+            "focal_sigma_percent": 0.0,
             "tilt_information_ratio_max": 1e9,
             "prior_sigma_from_given_fit": False,
             "gravity_yaw_starts": 0,
@@ -164,6 +168,7 @@ def measure_pairs(pairs: list[dict]) -> list[dict]:
             res = estimate_upright(
                 p["pv"], p["pu"], p["Kv"], p["Ku"], p["Gv"], p["Gu"], cfg,
                 gravity_sigma_v_rad=s, gravity_sigma_u_rad=s,
+                focal_sigma=cfg.focal_sigma_percent / 100.0,
                 rng=np.random.default_rng(cfg.seed),
             )  # fmt: skip
             if res.refinement is None:

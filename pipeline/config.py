@@ -654,13 +654,18 @@ class TwoViewConfig(_CheckedSection):
     # gravity's sigma itself: refine.gravity_prior).
     tilt_information_ratio_max: float = ranged(1e6, ge=0)
     # Inexact gravity, eta from the gravity-prior estimate: raise its variance to at least
-    # that of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5).
-    # Conservative where the yaw starts below found the pair's basin: on
-    # configs/object_ring_48.yaml (0.5 deg of gravity error, stated) the kept edges' std of
-    # z is 0.25 with it (sigmas 7-13 deg), 1.17 without, none above 5. But the real sets
-    # with their gravity's sigma stated (0.091 deg) need it: without it squirrel36's std
-    # of z went 1.02 -> 2.24 (25 edges above 5), fountain-P11's 0.95 -> 2.33 (5).
+    # that of the given gravity's fit plus the gravity's share (two_view/upright.py eq. U5),
+    # on the pairs the yaw starts below did not search (too few inliers). Where they did,
+    # the prior's covariance is the true basin's and the bound was conservative (on
+    # configs/object_ring_48.yaml, 0.5 deg of gravity error, std of z 0.25 with it); what
+    # it covered on photographs is the focal lengths' share (focal_sigma_percent).
     prior_sigma_from_given_fit: bool = True
+    # Relative sigma of the focal lengths, percent, for cameras whose cameras.yaml does not
+    # state focal_sigma_percent: its share of var(eta) (two_view/upright.py eq. U7) is
+    # bounded by what the pair itself knows of the focal length. The shared real sets'
+    # pairs put their calibrations' focal lengths 0.2 % (fountain-P11, Herz-Jesu-P8) and
+    # 5-6 % (squirrel36) off; with 2 % fountain-P11's std of edge z went 2.93 -> 1.50.
+    focal_sigma_percent: float = ranged(2.0, ge=0, le=50)
     # Inexact gravity: the gravity-prior refinement also runs from starts turned by
     # +-k * gravity_yaw_start_step_deg about the vertical (k = 1 .. gravity_yaw_starts; 0:
     # off), and the cheapest by the MAP cost is kept where it beats the first by

@@ -139,6 +139,8 @@ class PairGeometry:
     sampson_rms_px: float | None = None
     eta_rad: float | None = None
     eta_sigma_rad: float | None = None
+    # The focal lengths' share of eta_sigma_rad (two_view/upright.py eq. U7), included in it.
+    eta_sigma_focal_rad: float | None = None
     residual_tilt_rad: float | None = None
     cheirality_ratio: float | None = None
     R_u_from_v: tuple[tuple[float, ...], ...] | None = None

@@ -39,7 +39,8 @@ logger = logging.getLogger(__name__)
 #: 3: inexact gravity: plain RANSAC threshold, the prior's eta sigma at least the given fit's.
 #: 4: inexact gravity: the gravity-prior refinement also from starts turned about the vertical.
 #: 5: the given fit's bound (U5) on every pair again, searched by the starts or not.
-_CODE_VERSION = 5
+#: 6: the focal lengths' share of var(eta) (U7); U5's bound only where the starts did not run.
+_CODE_VERSION = 6
 
 #: TwoViewConfig fields that do not change a pair's result (left out of its store key).
 _NOT_KEYED = ("workers", "parallel_min_pairs", "parallel_min_seconds")
@@ -59,6 +60,8 @@ def _two_view_key(match_key: str, cam_v, cam_u, two_view_cfg) -> str:
         G_u=cam_u.R_level_from_cam,
         sigma_v=cam_v.gravity_sigma_rad,
         sigma_u=cam_u.gravity_sigma_rad,
+        focal_sigma_v=cam_v.focal_sigma_rel,
+        focal_sigma_u=cam_u.focal_sigma_rel,
         two_view={k: v for k, v in to_mapping(two_view_cfg).items() if k not in _NOT_KEYED},
     )
 
@@ -88,6 +91,7 @@ def _two_view_payload(yaw, info, pts_v, pts_u, K_v, K_u, num_matches: int) -> di
     out.update(
         eta_rad=float(yaw.eta_rad),
         eta_sigma_rad=float(yaw.eta_sigma_rad),
+        eta_sigma_focal_rad=float(yaw.eta_sigma_focal_rad),
         residual_tilt_rad=float(yaw.residual_tilt_rad),
         cheirality_ratio=cheirality_ratio(R, t, hv, hu),
         R_u_from_v=R.tolist(),
@@ -116,6 +120,16 @@ def _option_warnings(config: TwoViewConfig, cams: CameraSet) -> list[str]:
             "pipeline/config.py)"
         )
     return out
+
+
+def _focal_sigma_summary(config: TwoViewConfig, cams: CameraSet) -> dict:
+    """Which cameras state ``focal_sigma_percent`` and which take the config's default."""
+    stated = [c.focal_sigma_rel for c in cams.cameras if c.focal_sigma_rel is not None]
+    return {
+        "default_percent": float(config.focal_sigma_percent),
+        "cameras_at_default": len(cams.cameras) - len(stated),
+        "stated_percent_range": [100.0 * min(stated), 100.0 * max(stated)] if stated else None,
+    }
 
 
 def run_two_view(
@@ -252,6 +266,8 @@ def run_two_view(
             "executor": executor.describe(),
             # Local: the inline seconds the first pairs predicted for the others.
             "parallel_estimate_s": None if estimate_s is None else round(estimate_s, 3),
+            # The focal lengths' sigma behind each pair's share of eta_sigma (upright.py U7).
+            "focal_sigma": _focal_sigma_summary(config, cams),
             "decisions": warnings
             + [
                 f"{r['source']}-{r['target']}: {r['decision']}"
@@ -286,6 +302,8 @@ def _two_view_row(pv, pu, cv, cu, config: TwoViewConfig, num_matches: int) -> di
         config,
         gravity_sigma_v_rad=cv.gravity_sigma_rad,
         gravity_sigma_u_rad=cu.gravity_sigma_rad,
+        focal_sigma_v=cv.focal_sigma_rel,
+        focal_sigma_u=cu.focal_sigma_rel,
     )
     payload = _two_view_payload(yaw, info, pv, pu, cv.K, cu.K, num_matches)
     payload["seconds"] = time.perf_counter() - ts

@@ -267,6 +267,8 @@ def estimate_relative_yaw(
     *,
     gravity_sigma_v_rad: float = 0.0,
     gravity_sigma_u_rad: float = 0.0,
+    focal_sigma_v: float | None = None,
+    focal_sigma_u: float | None = None,
 ) -> tuple[TwoViewYaw | None, TwoViewInfo]:
     """Relative pose and yaw measurement ``eta_vu`` of one matched pair of views.
 
@@ -284,6 +286,10 @@ def estimate_relative_yaw(
     gravity_sigma_v_rad, gravity_sigma_u_rad : float, keyword-only
         Per-axis standard deviation of each camera's gravity direction, radians.
         Zero means exact (the upright model is then imposed exactly).
+    focal_sigma_v, focal_sigma_u : float or None, keyword-only
+        Relative standard deviation of each camera's focal lengths (0.02: 2 %); None:
+        ``config.focal_sigma_percent``. The upright route adds their share to ``var(eta)``
+        (:mod:`pipeline.two_view.upright`, eq. U7), for the pair's larger one.
 
     Returns
     -------
@@ -330,6 +336,9 @@ def estimate_relative_yaw(
     G_v, G_u = _check_G("G_v", G_v), _check_G("G_u", G_u)
     sv = _check_sigma("gravity_sigma_v_rad", gravity_sigma_v_rad)
     su = _check_sigma("gravity_sigma_u_rad", gravity_sigma_u_rad)
+    default_focal = config.focal_sigma_percent / 100.0
+    fv = _check_sigma("focal_sigma_v", default_focal if focal_sigma_v is None else focal_sigma_v)
+    fu = _check_sigma("focal_sigma_u", default_focal if focal_sigma_u is None else focal_sigma_u)
     n = pts_v.shape[0]
     need = max(config.min_matches, _MIN_POINTS[route])
     if n < need:
@@ -337,6 +346,7 @@ def estimate_relative_yaw(
     rng = np.random.default_rng(config.seed)
     xh_v, xh_u = homogeneous(pts_v), homogeneous(pts_u)
     refine_iterations = 0
+    var_focal = 0.0  # the focal share (upright route only, upright.py U7)
 
     if route == "upright":
         res = estimate_upright(
@@ -349,6 +359,7 @@ def estimate_relative_yaw(
             config,
             gravity_sigma_v_rad=sv,
             gravity_sigma_u_rad=su,
+            focal_sigma=max(fv, fu),
             rng=rng,
         )
         if res.refinement is None:
@@ -356,6 +367,7 @@ def estimate_relative_yaw(
         R, t = res.refinement.R_u_from_v, res.refinement.t_u_from_v
         mask, iterations, score = res.inlier_mask, res.ransac_iterations, res.score
         var_eta = res.eta_variance_rad2
+        var_focal = res.eta_focal_variance_rad2
         refine_iterations = res.refinement.iterations
     else:
         if route == "five-point":
@@ -450,6 +462,7 @@ def estimate_relative_yaw(
         residual_tilt_rad=float(tilt),
         eta_sigma_rad=float(math.sqrt(var_eta)) if math.isfinite(var_eta) else math.inf,
         yaw_profile=profile,
+        eta_sigma_focal_rad=float(math.sqrt(var_focal)),
     )
     logger.debug("%s: %d/%d inliers, eta %.5f rad", route, num_inliers, n, eta)
     return model, info

@@ -40,6 +40,9 @@ class TwoViewYaw:
         Standard deviation of ``eta_rad`` (Gauss-Newton covariance of the Sampson
         refinement plus the given gravity noise), radians; the edge weight is
         ``1 / eta_sigma_rad**2``.
+    eta_sigma_focal_rad : float
+        The focal lengths' share of ``eta_sigma_rad`` (as a standard deviation; upright
+        route, :mod:`pipeline.two_view.upright` eq. U7), 0 where none was stated or computed.
     yaw_profile : YawProfile or None
         The robust cost over yaw offsets (competing hypotheses, issue 9;
         :mod:`pipeline.two_view.ambiguity`); None when ``two_view.ambiguity_check`` is off.
@@ -51,6 +54,7 @@ class TwoViewYaw:
     residual_tilt_rad: float
     eta_sigma_rad: float
     yaw_profile: YawProfile | None = None
+    eta_sigma_focal_rad: float = 0.0
 
 
 @dataclass(frozen=True)

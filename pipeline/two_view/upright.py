@@ -102,13 +102,33 @@ deg of the truth, cheaper by 45-267, and the prior's sigmas then covered the err
 with at least ``two_view.gravity_yaw_start_min_inliers`` inliers: with tens of matches the
 truncated costs of two basins differ by which few matches fall under the threshold (one
 match is ``(thr / sigma_px)^2``, about 9), and on the low-texture rings the cheaper basin
-was the wrong one in 15 of 26 moves. U5's bound stays on every pair: where the starts ran
-it is conservative on the rendered ring (the kept edges' std of z 0.25 with it, 1.17
-without), but the real sets with a stated gravity sigma need it (squirrel36 at 0.091 deg:
-1.02 with it, 2.24 and 25 edges beyond 5 without), for errors the model does not hold (the
-focal lengths, the lens) that the given fit's sensitivity happens to cover. What the starts
-buy is the eta: the two-step yaws of the ring at seeds 0-3 1.42, 1.71, 1.19, 4.67 -> 1.35,
-1.44, 1.08, 2.51 deg RMS.
+was the wrong one in 15 of 26 moves. U5's bound is applied only where the starts did not
+run: where they did, the prior's covariance is the true basin's, and the bound was
+conservative (the rendered ring's kept edges' std of z 0.25 with it).
+
+What the bound had covered on photographs with a stated gravity sigma (squirrel36 at 0.091
+deg: std of z 1.02 with it, 2.24 and 25 edges beyond 5 without) is an error that neither
+fit models: the given focal lengths. Every fit holds ``K`` fixed; a common error ``e^s`` of
+both focal lengths moves the refitted eta by ``beta s``, ``beta = d eta* / d s`` (the other
+parameters refitted: ``beta = -g^T H_pp^-1 h_ps`` from the information ``H`` over the fit's
+parameters and ``s``, ``g = d eta / d params``). With ``s`` known a priori to ``sigma_f``
+(cameras.yaml's ``focal_sigma_percent``, default ``two_view.focal_sigma_percent``) the
+pair's own data tell ``s`` to ``P = (I_s + 1 / sigma_f^2)^-1``, ``I_s = h_ss - h_sp H_pp^-1
+h_ps``, about ``s_hat = -P (d C / d s)``; eta's error from the focal lengths then has the
+second moment
+
+    var_f(eta) = beta^2 (s_hat^2 + P),                                                (U7)
+
+added to ``var(eta)`` of either fit (:func:`eta_focal_variance_of_upright`,
+:func:`eta_focal_variance_of_prior_state`; for a pair, the larger of its cameras'
+``sigma_f``). A pair that sees its focal length is covered by its own ``s_hat`` and not by
+the prior; one that does not (near-affine) by ``beta^2 sigma_f^2``. Measured on
+near-affine orbit pairs whose focal lengths are off by a Gaussian 5 % (stated): z RMS 2.43
+-> 1.06 with exact gravity, 2.90 -> 1.04 with 0.3 deg stated. The shared real sets' pairs
+put their calibrations' focal lengths 0.2 % (fountain-P11, Herz-Jesu-P8) and 5-6 %
+(squirrel36) off. What the starts buy is the eta: the two-step yaws of the ring at seeds
+0-3 1.42, 1.71, 1.19, 4.67 -> 1.35, 1.44, 1.08, 2.51 deg RMS (1.34, 1.19, 1.22, 1.49 with
+(U7) and the bound only where the starts did not run).
 
 References
 ----------
@@ -590,11 +610,11 @@ def refine_pose_gravity_prior(
     )
 
 
-def eta_variance_of_prior_state(ref: UprightRefinement, step: float = 1e-6) -> float:
-    """``g^T Cov g`` with ``g = d eta / d(w, d, b)`` of :func:`refine_pose_gravity_prior`.
+def _eta_gradient_of_prior_state(ref: UprightRefinement, step: float = 1e-6) -> np.ndarray:
+    """``d eta / d(w, d, b)`` of :func:`refine_pose_gravity_prior`, shape (7,).
 
-    ``g`` by central differences of the closed-form ``eta(R, d_v')`` along the
-    retraction (a cheap function, not a refined quantity).
+    Central differences of the closed-form ``eta(R, d_v')`` along the retraction (a
+    cheap function, not a refined quantity).
     """
     state = (ref.R_u_from_v, ref.t_u_from_v, ref.down_v_est)
     g = np.zeros(7)
@@ -604,7 +624,106 @@ def eta_variance_of_prior_state(ref: UprightRefinement, step: float = 1e-6) -> f
         sp = _retract_prior_state(state, d)
         sm = _retract_prior_state(state, -d)
         g[k] = wrap(_eta_of_state(sp[0], sp[2]) - _eta_of_state(sm[0], sm[2])) / (2 * step)
+    return g
+
+
+def eta_variance_of_prior_state(ref: UprightRefinement, step: float = 1e-6) -> float:
+    """``g^T Cov g`` with ``g = d eta / d(w, d, b)`` of :func:`refine_pose_gravity_prior`."""
+    g = _eta_gradient_of_prior_state(ref, step)
     return float(g @ ref.covariance @ g)
+
+
+def _focal_share(H: np.ndarray, grad: np.ndarray, g: np.ndarray, focal_sigma: float) -> float:
+    """``beta^2 (s_hat^2 + P)`` of (U7), rad^2.
+
+    ``H``, ``grad``: the information and the cost gradient over the fit's parameters and,
+    last, the focal log-scale ``s``; ``g = d eta / d params``.
+    """
+    if not focal_sigma > 0.0:
+        return 0.0
+    Hpp, hps, hss = H[:-1, :-1], H[:-1, -1], float(H[-1, -1])
+    try:
+        a = np.linalg.solve(Hpp, hps)
+    except np.linalg.LinAlgError:
+        return 0.0
+    beta = -float(g @ a)
+    P = 1.0 / (max(hss - float(hps @ a), 0.0) + 1.0 / focal_sigma**2)
+    s_hat = -P * (float(grad[-1]) - float(a @ grad[:-1]))
+    share = beta**2 * (s_hat**2 + P)
+    return share if math.isfinite(share) else 0.0
+
+
+def eta_focal_variance_of_prior_state(
+    ref: UprightRefinement,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    sigma_v_rad: float,
+    sigma_u_rad: float,
+    focal_sigma: float,
+) -> float:
+    """The focal lengths' share of ``var(eta)`` for the gravity-prior fit (U7), rad^2.
+
+    Information over ``(w, d, b, s)``: the inliers' Sampson errors with a common focal
+    log-scale ``s`` (:func:`pipeline.two_view.refine.pose_focal_residuals_and_jacobian`,
+    at the fit's pixel noise) plus the gravity priors (U3).
+    """
+    if not focal_sigma > 0.0:
+        return 0.0
+    R, t = ref.R_u_from_v, ref.t_u_from_v
+    r, J = pose_focal_residuals_and_jacobian(R, t, 0.0, xh_v_px, xh_u_px, K_v, K_u)
+    r, J = r / ref.sigma_px, J / ref.sigma_px
+    rg, Jg = gravity_prior_residuals_and_jacobian(
+        R,
+        ref.down_v_est,
+        down_from_level_from_cam(G_v),
+        down_from_level_from_cam(G_u),
+        sigma_v_rad,
+        sigma_u_rad,
+    )
+    H = np.zeros((8, 8))
+    cols = [0, 1, 2, 3, 4, 7]
+    H[np.ix_(cols, cols)] = J.T @ J
+    H[:7, :7] += Jg.T @ Jg
+    grad = np.zeros(8)
+    grad[cols] = J.T @ r
+    grad[:7] += Jg.T @ rg
+    return _focal_share(H, grad, _eta_gradient_of_prior_state(ref), focal_sigma)
+
+
+def eta_focal_variance_of_upright(
+    ref: UprightRefinement,
+    xh_v_px: np.ndarray,
+    xh_u_px: np.ndarray,
+    K_v: np.ndarray,
+    K_u: np.ndarray,
+    G_v: np.ndarray,
+    G_u: np.ndarray,
+    focal_sigma: float,
+    step: float = 1e-6,
+) -> float:
+    """The focal lengths' share of ``var(eta)`` for the upright fit (U7), rad^2.
+
+    Information over ``(eta, d1, d2, s)`` of :func:`refine_upright`'s Sampson errors, the
+    column of ``s`` (both focal lengths scaled by ``e^s``) by central differences.
+    """
+    if not focal_sigma > 0.0:
+        return 0.0
+    eta, t_L = ref.eta_rad, G_u @ ref.t_u_from_v
+    r, J = upright_residuals_and_jacobian(eta, t_L, xh_v_px, xh_u_px, K_v, K_u, G_v, G_u)
+    r_s = []
+    for sgn in (1.0, -1.0):
+        D = np.diag([math.exp(sgn * step), math.exp(sgn * step), 1.0])
+        r_d, _ = upright_residuals_and_jacobian(
+            eta, t_L, xh_v_px, xh_u_px, K_v @ D, K_u @ D, G_v, G_u
+        )
+        r_s.append(r_d)
+    Ja = np.column_stack([J, (r_s[0] - r_s[1]) / (2.0 * step)]) / ref.sigma_px
+    grad = Ja.T @ (r / ref.sigma_px)
+    return _focal_share(Ja.T @ Ja, grad, np.array([1.0, 0.0, 0.0]), focal_sigma)
 
 
 def eta_gravity_sensitivity(
@@ -747,6 +866,8 @@ class UprightResult:
     eta_variance_rad2: float
     #: Inexact gravity: kappa of :func:`tilt_information_ratio` (NaN with exact gravity).
     tilt_information_ratio: float = math.nan
+    #: The focal lengths' share (U7), included in ``eta_variance_rad2``.
+    eta_focal_variance_rad2: float = 0.0
 
 
 class _GravityPriorFit:
@@ -888,6 +1009,7 @@ def estimate_upright(
     *,
     gravity_sigma_v_rad: float = 0.0,
     gravity_sigma_u_rad: float = 0.0,
+    focal_sigma: float = 0.0,
     rng: np.random.Generator,
 ) -> UprightResult:
     """Route 3: upright 3-point RANSAC, Sampson refinement, gravity prior if inexact.
@@ -1002,6 +1124,7 @@ def estimate_upright(
     var_eta = float(ref.covariance[0, 0])
     kappa = math.nan
     seed_ref = ref
+    starts_ran = False
     if not exact:
         # A zero sigma next to a non-zero one: floor it (a near-hard prior).
         sv = max(gravity_sigma_v_rad, config.gravity_sigma_floor_rad)
@@ -1017,6 +1140,7 @@ def estimate_upright(
         # truncated costs of two basins differ by which few matches fall under the
         # threshold, and the cheaper was the wrong one as often as not (U6).
         if config.gravity_yaw_starts > 0 and mask.sum() >= config.gravity_yaw_start_min_inliers:
+            starts_ran = True
             ref, mask = fit.best_of_yaw_starts(
                 ref,
                 mask,
@@ -1053,11 +1177,24 @@ def estimate_upright(
                 # The images cannot tell the relative tilt without trusting the focal
                 # lengths: the given gravity's fit is the measurement.
                 ref, var_eta = up, var_given
-            elif not var_eta >= var_given:
+            elif not var_eta >= var_given and not starts_ran:
                 # The prior's covariance is the curvature of the basin it landed in; on
                 # near-affine pairs the cost is flat along a curved eta-tilt valley, so it
-                # can claim 0.05 deg where eta is off by 8 (U5).
+                # can claim 0.05 deg where eta is off by 8 (U5). Where the starts searched
+                # the valley (U6) that covariance is the true basin's.
                 var_eta = var_given
+    var_focal = 0.0
+    if focal_sigma > 0.0 and mask.sum() >= 4:
+        if ref.down_v_est is None:
+            var_focal = eta_focal_variance_of_upright(
+                ref, xh_v[mask], xh_u[mask], K_v, K_u, G_v, G_u, focal_sigma
+            )
+        else:
+            var_focal = eta_focal_variance_of_prior_state(
+                ref, xh_v[mask], xh_u[mask], K_v, K_u, G_v, G_u, sv, su, focal_sigma
+            )
     t = _orient_translation(ref.R_u_from_v, ref.t_u_from_v, x_v, x_u, mask)
     ref = dataclasses.replace(ref, t_u_from_v=t)
-    return UprightResult(ref, mask, res.iterations, res.score, var_eta, kappa)
+    return UprightResult(
+        ref, mask, res.iterations, res.score, var_eta + var_focal, kappa, var_focal
+    )

@@ -41,8 +41,13 @@ def test_measure_pairs_one_orbit_pair(rng):
     # ... so U4 and exact agree to well within the stated sigma, which is larger.
     assert abs(rows["U4"]["err_deg"] - rows["exact"]["err_deg"]) < 0.1
     assert rows["U4"]["sigma_deg"] > 3 * rows["exact"]["sigma_deg"]
-    # The defaults floor the prior's sigma with the given fit's (U5); the eta is the same.
+    # The yaw starts searched this pair (U6, 270 inliers), so U5's bound is not applied.
     assert rows["stated"]["err_deg"] == pytest.approx(rows["no-U5"]["err_deg"], abs=1e-6)
-    assert rows["stated"]["sigma_deg"] >= rows["U4"]["sigma_deg"] - 1e-9
-    assert rows["stated"]["sigma_deg"] > rows["no-U5"]["sigma_deg"]
+    assert rows["stated"]["sigma_deg"] == pytest.approx(rows["no-U5"]["sigma_deg"], rel=1e-9)
+    # The focal lengths' share (U7, 2 % by default; they are 5 % off): the same eta, a
+    # larger sigma, which covers the error where the prior's own does not.
+    assert rows["stated"]["err_deg"] == pytest.approx(rows["no-U7"]["err_deg"], abs=1e-6)
+    assert rows["stated"]["sigma_deg"] > 1.2 * rows["no-U7"]["sigma_deg"]
+    z = {v: abs(rows[v]["err_deg"]) / rows[v]["sigma_deg"] for v in ("stated", "no-U7")}
+    assert z["stated"] < 3.0 and z["stated"] < z["no-U7"], z
     assert np.isfinite(rows["prior-only"]["err_deg"])

@@ -55,7 +55,10 @@ def test_profile_is_the_gauss_newton_parabola_near_the_estimate():
     # A well-conditioned pair: within 3 sigma the profile follows (delta / sigma)^2.
     # Measured: 0.8 / 3.1 / 6.8 at 0.88, 1.76, 2.63 sigma (squares 0.8, 3.1, 6.9).
     pv, pu, K, G = _wide_pair(np.random.default_rng(1))
-    model, info = estimate_relative_yaw(pv, pu, K, K, G, G, TwoViewConfig())
+    # The fit's own sigma: no focal share (upright.py U7), which the profile does not see.
+    model, info = estimate_relative_yaw(
+        pv, pu, K, K, G, G, TwoViewConfig(), focal_sigma_v=0.0, focal_sigma_u=0.0
+    )
     s = model.eta_sigma_rad
     p = yaw_profile(
         pv,

@@ -593,14 +593,16 @@ def test_gravity_prior_gain_on_the_benchmark_pairs(rng):
     rms1 = np.sqrt(np.mean(np.square(e_stated)))
     # Measured over 60 pairs: 2.4 deg treated as exact, 0.096 deg with the prior.
     assert 0.005 < rms1 / rms0 < 0.25
-    # The sigma covers the error. It is the given gravity's fit's (U5), not the prior's
-    # own: conservative on these pairs, whose images see the tilt (z RMS 0.096 here).
-    assert max(np.abs(z)) < 1.0
-    assert 0.02 < math.sqrt(np.mean(np.square(z))) < 0.5
+    # The sigma covers the error. The yaw starts searched these pairs (U6), so it is the
+    # prior's own plus the focal share (U7, the default 2 % for these exact focal lengths):
+    # z RMS 0.64, max 1.91 over 40 pairs (with U5's bound it was 0.096, conservative).
+    assert max(np.abs(z)) < 4.0
+    assert 0.3 < math.sqrt(np.mean(np.square(z))) < 1.5
 
 
 def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
-    """(U5): the gravity-prior eta's variance is at least the given gravity's fit's.
+    """(U5): where the yaw starts did not search the pair, the gravity-prior eta's variance
+    is at least the given gravity's fit's; where they did, the prior's own stands.
 
     The ring pairs' prior covariance claims 0.01-0.4 deg where eta is 8-17 deg off; the
     given fit's variance, with the gravity's share, covers it. Off, the prior's own sigma
@@ -613,7 +615,7 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
     for _ in range(4):
         p, K = orbit_pair(rng, gravity_sigma_rad=s, focal_error=0.0)
         sig = {}
-        for on in (True, False):
+        for on, min_inliers in ((True, 10**6), (False, 10**6), ("searched", 150)):
             m, info = estimate_relative_yaw(
                 p.pts_v_px,
                 p.pts_u_px,
@@ -621,15 +623,105 @@ def test_prior_sigma_is_at_least_the_given_fits_on_near_affine_pairs(rng):
                 K,
                 p.G_v,
                 p.G_u,
-                TwoViewConfig(prior_sigma_from_given_fit=on),
+                TwoViewConfig(
+                    prior_sigma_from_given_fit=on is not False,
+                    gravity_yaw_start_min_inliers=min_inliers,
+                ),
                 gravity_sigma_v_rad=s,
                 gravity_sigma_u_rad=s,
+                focal_sigma_v=0.0,
+                focal_sigma_u=0.0,
             )
             assert info.ok
             sig[on] = m.eta_sigma_rad
+        assert info.num_inliers >= 150
         assert sig[True] >= sig[False]
         # The given fit's sensitivity to the gravity: far above the prior's sigma here.
         assert sig[True] > 2.0 * sig[False]
+        # Searched (U6): the bound is not applied.
+        assert sig["searched"] < 0.5 * sig[True]
+
+
+@pytest.mark.parametrize("gravity_sigma_deg", [0.0, 0.3])
+def test_focal_share_covers_a_focal_error(rng, gravity_sigma_deg):
+    """(U7): on near-affine pairs whose given focal lengths are off by a Gaussian 5 %,
+    stated, eta_sigma covers the error; not stated, it does not.
+
+    Measured over 24 pairs: exact gravity z RMS 2.43 (max 6.7) without the share, 1.06
+    (2.65) with it; gravity stated 0.3 deg, 2.90 and 1.04.
+    """
+    from pipeline.config import TwoViewConfig
+    from pipeline.two_view.route import estimate_relative_yaw
+
+    s = math.radians(gravity_sigma_deg)
+    z = {0.0: [], 0.05: []}
+    for _ in range(16):
+        p, K = orbit_pair(rng, gravity_sigma_rad=0.0, focal_error=rng.normal(0.0, 0.05))
+        for f, zs in z.items():
+            m, info = estimate_relative_yaw(
+                p.pts_v_px,
+                p.pts_u_px,
+                K,
+                K,
+                p.G_v,
+                p.G_u,
+                TwoViewConfig(),
+                gravity_sigma_v_rad=s,
+                gravity_sigma_u_rad=s,
+                focal_sigma_v=f,
+                focal_sigma_u=f,
+            )
+            assert info.ok
+            zs.append(wrap(m.eta_rad - p.eta_true_rad) / m.eta_sigma_rad)
+    rms = {f: math.sqrt(np.mean(np.square(v))) for f, v in z.items()}
+    assert 0.6 < rms[0.05] < 1.5 and max(np.abs(z[0.05])) < 4.0, rms
+    assert rms[0.0] > 1.5 * rms[0.05], rms
+
+
+def test_focal_share_is_the_propagated_focal_error(rng):
+    """(U7) against brute force: ``beta`` is the change of the refitted eta per unit
+    focal log-scale (refit with both K scaled), and with an uninformative pair and a
+    zero gradient the share is ``beta^2 sigma_f^2``."""
+    from pipeline.two_view.upright import _focal_share, eta_focal_variance_of_upright
+
+    p, K = orbit_pair(rng, gravity_sigma_rad=0.0, focal_error=0.0)
+    from pipeline.config import TwoViewConfig
+
+    cfg = TwoViewConfig()
+    res = estimate_upright(
+        p.pts_v_px, p.pts_u_px, K, K, p.G_v, p.G_u, cfg, rng=np.random.default_rng(0)
+    )
+    ref, m = res.refinement, res.inlier_mask
+    xv, xu = homogeneous(p.pts_v_px)[m], homogeneous(p.pts_u_px)[m]
+    h = 1e-3
+    etas = []
+    for sgn in (1.0, -1.0):
+        D = np.diag([math.exp(sgn * h), math.exp(sgn * h), 1.0])
+        r = refine_upright(
+            ref.eta_rad,
+            p.G_u @ ref.t_u_from_v,
+            xv,
+            xu,
+            K @ D,
+            K @ D,
+            p.G_v,
+            p.G_u,
+            max_iterations=50,
+            tolerance=1e-12,
+        )
+        etas.append(r.eta_rad)
+    beta_fd = wrap(etas[0] - etas[1]) / (2 * h)
+    # The share at a tiny sigma_f: beta^2 sigma_f^2 (the pair's own information and its
+    # focal estimate negligible against the prior).
+    sf = 1e-5
+    share = eta_focal_variance_of_upright(ref, xv, xu, K, K, p.G_v, p.G_u, sf)
+    assert math.sqrt(share) / sf == pytest.approx(abs(beta_fd), rel=0.05)
+    # The algebra on a toy information matrix: eta = p0, s coupled to p0.
+    H = np.array([[4.0, 1.0], [1.0, 2.0]])
+    share = _focal_share(H, np.zeros(2), np.array([1.0]), 0.1)
+    beta = -1.0 / 4.0
+    assert share == pytest.approx(beta**2 / (2.0 - 0.25 + 100.0))
+    assert _focal_share(H, np.zeros(2), np.array([1.0]), 0.0) == 0.0
 
 
 def test_eta_of_state_is_the_checked_gravity_path(rng):

@@ -217,9 +217,9 @@ def test_object_ring_two_view_sigmas_cover_their_errors(require_gl, object_ring_
     """No |z| above 5, std of z below 2, on the two-view sigmas alone.
 
     Measured on the first 8 cameras (28 two-view pairs) before the given fit's bound
-    (pipeline/two_view/upright.py, U5): std of z 48.8, 10 pairs with |z| > 5 (e.g.
-    cam_02-cam_03, true -5.71 deg, measured +2.95 deg, sigma 0.20 deg, z = 44). With it:
-    errors up to 8 deg, sigmas 7-13 deg (std of z about 0.15: conservative, see below).
+    (pipeline/two_view/upright.py, U5) and the yaw starts (U6): std of z 48.8, 10 pairs
+    with |z| > 5 (e.g. cam_02-cam_03, true -5.71 deg, measured +2.95 deg, sigma 0.20 deg,
+    z = 44). Now: std of z 0.84 (the test below).
     """
     edges = edge_z_scores(object_ring_small.out_dir, object_ring_small.ground_truth)
     s = summarize_z(edges)
@@ -229,18 +229,15 @@ def test_object_ring_two_view_sigmas_cover_their_errors(require_gl, object_ring_
 
 @pytest.mark.slow
 @pytest.mark.render
-@pytest.mark.xfail(
-    strict=True,
-    reason="conservative since the given fit's bound (two_view/upright.py U5): sigmas 7-13 "
-    "deg for errors up to 8 deg, std of z about 0.15, no pair left ambiguous",
-)
 def test_object_ring_kept_edges_have_honest_sigmas(require_gl, object_ring_small):
-    """Issue 9 item 1 on the ring with exact truth: the verified edges' final sigmas (the
-    yaw-profile spread and the error floor, pipeline/verify/error_floor.py) cover their errors.
+    """Issue 9 item 1 on the ring with exact truth: the verified edges' final sigmas cover
+    their errors (gravity 0.5 deg off and focal lengths 2 % off, both stated).
 
-    Measured on the first 8 cameras: 16 kept edges, std of z 1.06, max |z| 2.97 (the
-    ambiguous pairs are dropped with stage ``ambiguity``); the two-view sigmas alone give
-    std of z 48.8 (the xfail test above).
+    Measured on the first 8 cameras: 28 of 28 pairs kept, std of z 0.84, max |z| 2.46. The
+    yaw starts (two_view/upright.py U6) put every pair in its true basin, so U5's bound is
+    not applied and the prior's sigma, with the focal lengths' share (U7), stands; with
+    the bound on every pair it was std 0.15 (sigmas 7-13 deg for errors up to 8 deg), and
+    before it 48.8 (the test above).
     """
     import json
 
@@ -254,9 +251,8 @@ def test_object_ring_kept_edges_have_honest_sigmas(require_gl, object_ring_small
             for k in edges["kept"]
         ]
     )
-    assert z.size >= 12
+    assert z.size >= 24
     assert 0.8 <= z.std() <= 1.25 and np.abs(z).max() < 5.0, (z.std(), np.abs(z).max())
-    assert any(d["stage"] == "ambiguity" for d in edges["dropped"])
 
 
 @pytest.mark.slow
@@ -287,37 +283,3 @@ def test_object_ring_multi_view_refinement_cures_the_ambiguity(require_gl, objec
         if c.get("yaw_refined"):
             assert c["gravity_change_deg"] is not None
             assert abs(c["yaw_error_aligned_deg"]) <= 4 * c["yaw_sigma_deg"] + 0.02, c
-
-
-@pytest.mark.slow
-@pytest.mark.render
-def test_object_ring_edges_without_the_given_fits_bound_are_honest(
-    require_gl, object_ring_small, tmp_path
-):
-    """With ``two_view.prior_sigma_from_given_fit`` off, the prior's own sigmas cover the kept
-    edges' errors on the ring (the test above, with U5's bound on, is conservative; the real
-    sets with a stated gravity sigma are why the bound stays on by default, config.py).
-    Measured on the first 8 cameras: 28 of 28 pairs kept, std of z 0.84, max |z| 2.52
-    (without the yaw starts, U6, as well: 27 kept, 0.91, 2.68; verify drops the one pair
-    left in a wrong basin as ambiguous)."""
-    import dataclasses
-
-    from pipeline.config import CamnetConfig
-    from pipeline.geometry.angles import wrap
-    from pipeline.stages.run import run_calibrate
-
-    cfg = CamnetConfig()
-    cfg = dataclasses.replace(
-        cfg, two_view=dataclasses.replace(cfg.two_view, prior_sigma_from_given_fit=False)
-    )
-    run = run_calibrate(object_ring_small.dataset_dir, tmp_path / "out", cfg)
-    truth = {c.id: c.yaw_rad for c in object_ring_small.ground_truth.cameras}
-    kept = run.workdir.load_json("edges")["kept"]
-    z = np.array(
-        [
-            wrap(k["eta_rad"] - (truth[k["source"]] - truth[k["target"]])) / k["eta_sigma_rad"]
-            for k in kept
-        ]
-    )
-    assert z.size >= 24
-    assert 0.8 <= z.std() <= 1.25 and np.abs(z).max() < 5.0, (z.std(), np.abs(z).max())

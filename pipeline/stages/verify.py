@@ -43,11 +43,17 @@ def run_verify(
         values = (getattr(r, name) for r in recs)
         return np.array([default if v is None else v for v in values], dtype=np.float64)
 
+    # The focal lengths' share (two_view/upright.py U7) is common to a camera's pairs and
+    # all but cancels around a cycle (the Strecha sets' short cycles close to a median z^2
+    # of 0.02-0.05 with it): the checks and the floor of the cycles use the sigma without
+    # it, and the kept edges get it back.
+    focal = col("eta_sigma_focal_rad", 0.0)
+    two_view_sigma = col("eta_sigma_rad")
     cand = CandidateEdges(
         source=np.array([r.a for r in recs], np.int64),
         target=np.array([r.b for r in recs], np.int64),
         eta_rad=col("eta_rad"),
-        eta_sigma_rad=col("eta_sigma_rad"),
+        eta_sigma_rad=np.sqrt(np.maximum(two_view_sigma**2 - focal**2, 0.0)),
         inliers=np.array([r.inliers or 0 for r in recs], np.int64),
         inlier_ratio=col("inlier_ratio", 0.0),
         residual_tilt_rad=col("residual_tilt_rad"),
@@ -55,7 +61,6 @@ def run_verify(
         gravity_sigma_rad=col("gravity_sigma_rad", 0.0),
         failure=tuple("" if r.ok else (r.decision or "failed") for r in recs),
     )
-    two_view_sigma = cand.eta_sigma_rad
     cand, profiles = honest_candidates(cand, recs, config)
     res = verify_edges(cand, len(cams.cameras), config)
     sigma, floor2, amb, late = final_sigmas(cand, profiles, res.kept, len(cams.cameras), config)
@@ -72,7 +77,7 @@ def run_verify(
                     a=r.a,
                     b=r.b,
                     eta_rad=r.eta_rad,
-                    eta_sigma_rad=float(sigma[i]),
+                    eta_sigma_rad=float(np.hypot(sigma[i], focal[i])),
                     inliers=r.inliers,
                     inlier_ratio=r.inlier_ratio,
                     num_matches=r.num_matches,

@@ -122,7 +122,9 @@ second moment
 added to ``var(eta)`` of either fit (:func:`eta_focal_variance_of_upright`,
 :func:`eta_focal_variance_of_prior_state`; for a pair, the larger of its cameras'
 ``sigma_f``). A pair that sees its focal length is covered by its own ``s_hat`` and not by
-the prior; one that does not (near-affine) by ``beta^2 sigma_f^2``. Measured on
+the prior; one that does not (near-affine) by ``beta^2 sigma_f^2``. The share is common to
+a camera's pairs and all but cancels around a cycle, so verify's cycle checks and error
+floor use the sigma without it (``eta_sigma_focal_rad``) and add it back. Measured on
 near-affine orbit pairs whose focal lengths are off by a Gaussian 5 % (stated): z RMS 2.43
 -> 1.06 with exact gravity, 2.90 -> 1.04 with 0.3 deg stated. The shared real sets' pairs
 put their calibrations' focal lengths 0.2 % (fountain-P11, Herz-Jesu-P8) and 5-6 %

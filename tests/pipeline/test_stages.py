@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shutil
@@ -284,6 +285,62 @@ def test_robust_rejections_are_dropped_by_the_stage(tmp_path):
     assert [(d.source, d.target, d.stage) for d in dropped] == [("cam_01", "cam_03", "so2")]
     assert "robust" in dropped[0].reason and len(left) == 5 and graph.num_edges == 5
     np.testing.assert_allclose(wrap(net.yaw_rad - th), 0.0, atol=1e-9)
+
+
+def test_verify_checks_cycles_without_the_focal_share_and_keeps_it(tmp_path):
+    """The focal lengths' share of eta_sigma (two_view/upright.py U7) is common to a
+    camera's pairs and cancels around a cycle: the cycle checks use the sigma without it
+    (a 2 deg error is caught as with 0.05 deg sigmas), the kept edges carry it."""
+    from pipeline.config import VerifyConfig
+    from pipeline.stages.records import PairGeometry, TwoViewOutput
+    from pipeline.stages.verify import run_verify
+    from pipeline.stages.workdir import WorkDir
+
+    cs, _ = make_room_dataset(tmp_path / "ds", yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
+    th = np.radians([0.0, 20.0, 40.0, 60.0])
+    s_fit, s_focal = np.radians(0.05), np.radians(1.0)
+    pairs = []
+    for a in range(4):
+        for b in range(a + 1, 4):
+            eta = wrap(th[a] - th[b]) + (np.radians(2.0) if (a, b) == (1, 3) else 0.0)
+            pairs.append(
+                PairGeometry(
+                    a,
+                    b,
+                    cs.ids[a],
+                    cs.ids[b],
+                    400,
+                    "two_view",
+                    True,
+                    "",
+                    route="upright",
+                    inliers=300,
+                    inlier_ratio=0.75,
+                    eta_rad=float(eta),
+                    eta_sigma_rad=float(np.hypot(s_fit, s_focal)),
+                    eta_sigma_focal_rad=float(s_focal),
+                    residual_tilt_rad=0.0,
+                    cheirality_ratio=1.0,
+                    gravity_sigma_rad=0.0,
+                )  # fmt: skip
+            )
+    edges = run_verify(
+        WorkDir(tmp_path / "out"), VerifyConfig(), cs, TwoViewOutput("upright", tuple(pairs))
+    )
+    dropped = {(d.source, d.target): d.stage for d in edges.dropped}
+    assert dropped == {("cam_01", "cam_03"): "cycle_consistency"}
+    assert len(edges.kept) == 5
+    for k in edges.kept:
+        # The verified sigma (two-view, floor, profile) with the focal share added back.
+        assert k.eta_sigma_rad == pytest.approx(np.hypot(s_fit, s_focal), rel=1e-6)
+        assert k.eta_sigma_two_view_rad == pytest.approx(np.hypot(s_fit, s_focal))
+    # With the share in the cycle tolerance (5 x its sum over a triangle, 8.7 deg) the
+    # wrong edge would pass: the same records with the share folded into the fit's sigma.
+    folded = tuple(dataclasses.replace(p, eta_sigma_focal_rad=0.0) for p in pairs)
+    edges = run_verify(
+        WorkDir(tmp_path / "out2"), VerifyConfig(), cs, TwoViewOutput("upright", folded)
+    )
+    assert len(edges.kept) == 6
 
 
 @pytest.mark.slow

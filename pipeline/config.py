@@ -664,8 +664,8 @@ class TwoViewConfig(_CheckedSection):
     # state focal_sigma_percent, in its share of var(eta) (two_view/upright.py eq. U7); where
     # a pair's images tell the focal length, the share follows them instead. The shared real sets'
     # pairs put their calibrations' focal lengths 0.2 % (fountain-P11, Herz-Jesu-P8) and
-    # 5-6 % (squirrel36) off; with 2 % the std of the kept edges' z went 2.93 -> 0.85 on
-    # fountain-P11, 2.62 -> 1.94 on squirrel36 (exact gravity, stored matches).
+    # 5-6 % (squirrel36) off; with 2 % the std of the kept edges' z went 2.93 -> 0.82 on
+    # fountain-P11, 2.62 -> 1.82 on squirrel36 (exact gravity, stored matches).
     focal_sigma_percent: float = ranged(2.0, ge=0, le=50)
     # Inexact gravity: the gravity-prior refinement also runs from starts turned by
     # +-k * gravity_yaw_start_step_deg about the vertical (k = 1 .. gravity_yaw_starts; 0:

@@ -49,8 +49,9 @@ def inverse_variance_weights(eta_sigma_rad: np.ndarray) -> np.ndarray:
     return 1.0 / np.maximum(np.asarray(eta_sigma_rad, np.float64), 1e-9) ** 2
 
 
-def _weight_sigmas(kept: typing.Sequence[KeptEdge], error_floor_rad: float) -> np.ndarray:
-    """``sqrt(eta_sigma^2 - floor^2)``, never below the edge's two-view sigma (rounding)."""
+def _independent_sigmas(kept: typing.Sequence[KeptEdge]) -> tuple[np.ndarray, np.ndarray]:
+    """The final and the two-view sigma of each edge without its focal share (U7)."""
+    focal2 = np.array([k.eta_sigma_focal_rad or 0.0 for k in kept], np.float64) ** 2
     final = np.array([k.eta_sigma_rad for k in kept], np.float64)
     two_view = np.array(
         [
@@ -59,6 +60,16 @@ def _weight_sigmas(kept: typing.Sequence[KeptEdge], error_floor_rad: float) -> n
         ],
         np.float64,
     )
+    return (
+        np.sqrt(np.maximum(final**2 - focal2, 0.0)),
+        np.sqrt(np.maximum(two_view**2 - focal2, 0.0)),
+    )
+
+
+def _weight_sigmas(kept: typing.Sequence[KeptEdge], error_floor_rad: float) -> np.ndarray:
+    """``sqrt(eta_sigma^2 - floor^2 - focal^2)``, never below the edge's two-view sigma
+    without its focal share (rounding)."""
+    final, two_view = _independent_sigmas(kept)
     return np.sqrt(
         np.maximum(final**2 - float(error_floor_rad) ** 2, np.minimum(two_view, final) ** 2)
     )
@@ -73,7 +84,11 @@ def measurement_graph_from_edges(
     verify stage's common ``error_floor_rad`` taken back out: the floor keeps the stated
     sigmas honest, but as a weight it flattens the strong edges into the weak ones
     (measured on the rendered grid_3x3: offset-aligned RMS 0.027 deg with it in the
-    weights, 0.0073 deg without; the real sets' yaws hardly change either way).
+    weights, 0.0073 deg without; the real sets' yaws hardly change either way). So is each
+    edge's focal share (``eta_sigma_focal_rad``, two_view/upright.py U7): an error common
+    to a camera's edges, not one that independent weights average out (with it in the
+    weights the two-step yaws were 0.0342 -> 0.0361 deg on fountain-P11, 0.457 -> 0.519 on
+    squirrel36).
     """
     return MeasurementGraph(
         camera_ids=camera_set.ids,
@@ -144,7 +159,8 @@ def _estimate_with_residual_check(
                 logger.debug("estimate: %s-%s: %s", k.source, k.target, reason)
             continue
         r = np.abs(np.asarray(net.residual_rad, np.float64))
-        sig = np.array([k.eta_sigma_rad for k in kept])
+        # A residual of the fit is in the cycle space, where the focal share cancels.
+        sig = _independent_sigmas(kept)[0]
         ratio = np.where(r > floor, r / np.maximum(sig, 1e-12), 0.0)
         e = int(np.argmax(ratio))
         if ratio[e] <= vcfg.residual_sigma_factor:

@@ -182,6 +182,9 @@ class KeptEdge:
     # is the final one), and the profile's probability outside the estimate's basin.
     eta_sigma_two_view_rad: float | None = None
     ambiguity_mass: float | None = None
+    # The focal lengths' share (two_view/upright.py U7), included in both sigmas above: it is
+    # common to a camera's edges, so the SO(2) weights and residual checks leave it out.
+    eta_sigma_focal_rad: float | None = None
 
 
 @dataclass(frozen=True)

@@ -87,6 +87,7 @@ def run_verify(
                     worst_cycle_error_rad=None if np.isnan(w) else w,
                     eta_sigma_two_view_rad=float(two_view_sigma[i]),
                     ambiguity_mass=float(amb[i]),
+                    eta_sigma_focal_rad=float(focal[i]),
                 )
             )
         else:

@@ -273,6 +273,32 @@ def test_residual_check_drops_the_edge_the_fit_contradicts(tmp_path, monkeypatch
     assert dropped == [] and len(left) == 6
 
 
+def test_focal_share_is_left_out_of_the_weights_and_the_residual_check(tmp_path):
+    """An edge's focal share (eta_sigma_focal_rad, two_view/upright.py U7) is common to a
+    camera's edges: the SO(2) weight and the residual check use the sigma without it, so a
+    0.4 deg error is dropped as with 0.01 deg sigmas, and the weights are those sigmas'."""
+    from pipeline.stages.estimate import _estimate_with_residual_check, measurement_graph_from_edges
+
+    cs, _ = make_room_dataset(tmp_path, yaws_deg=[0.0, 20.0, 40.0, 60.0], write_images=False)
+    th = np.radians([0.0, 20.0, 40.0, 60.0])
+    s, f = np.radians(0.01), np.radians(2.0)
+    kept = [
+        dataclasses.replace(
+            k,
+            eta_sigma_rad=float(np.hypot(s, f)),
+            eta_sigma_two_view_rad=float(np.hypot(s, f)),
+            eta_sigma_focal_rad=float(f),
+        )  # fmt: skip
+        for k in _all_pair_edges(cs.ids, th, np.radians(0.4))
+    ]
+    graph = measurement_graph_from_edges(cs, kept)
+    np.testing.assert_allclose(graph.weight, 1.0 / s**2, rtol=1e-9)
+    cfg = CamnetConfig()
+    cfg = dataclasses.replace(cfg, so2=dataclasses.replace(cfg.so2, method="minimal-cycles"))
+    _, dropped, _, _, _ = _estimate_with_residual_check(cs, kept, cfg.so2, cfg.verify)
+    assert [(d.source, d.target, d.stage) for d in dropped] == [("cam_01", "cam_03", "residual")]
+
+
 def test_robust_rejections_are_dropped_by_the_stage(tmp_path):
     from pipeline.stages.estimate import _estimate_with_residual_check
 

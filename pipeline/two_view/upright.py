@@ -129,8 +129,8 @@ near-affine orbit pairs whose focal lengths are off by a Gaussian 5 % (stated): 
 -> 1.06 with exact gravity, 2.90 -> 1.04 with 0.3 deg stated. The shared real sets' pairs
 put their calibrations' focal lengths 0.2 % (fountain-P11, Herz-Jesu-P8) and 5-6 %
 (squirrel36) off. What the starts buy is the eta: the two-step yaws of the ring at seeds
-0-3 1.42, 1.71, 1.19, 4.67 -> 1.35, 1.44, 1.08, 2.51 deg RMS (1.34, 1.19, 1.22, 1.49 with
-(U7) and the bound only where the starts did not run).
+0-3 1.42, 1.71, 1.19, 4.67 -> 1.35, 1.44, 1.08, 2.51 deg RMS (1.33, 1.17, 1.21, 1.49 with
+(U7), kept out of the SO(2) weights, and the bound only where the starts did not run).
 
 References
 ----------

@@ -3,8 +3,21 @@
 A track is a connected component of the graph whose nodes are ``(image, keypoint)`` and
 whose edges are the inlier matches of the verified pairs (union-find, here
 ``scipy.sparse.csgraph.connected_components``). A component that holds two keypoints of
-the same image is contradictory (some match in it is wrong) and is dropped whole, as
-COLMAP's correspondence graph drops such tracks before triangulation.
+the same image is contradictory (some match in it is wrong) and is dropped whole.
+
+Splitting such components instead was measured and not kept (sixteenth session, stored
+matches, the refine stage rerun): a greedy union-find, pairs with more matches first,
+joining two parts only where they hold no camera in common (Theia's track builder). It
+kept 15 % more observations on configs/object_ring_48.yaml (30 943 -> 35 450) and 3-4 % on
+the shared real sets, and moved the textured ring at seeds 0-3 0.0509 / 0.0471 / 0.0458 /
+0.0525 -> 0.0527 / 0.0446 / 0.0450 / 0.0461 deg, fountain-P11 0.0219 -> 0.0213, Herz-Jesu-P8
+0.0072 -> 0.0077, squirrel36 0.1748 -> 0.1711; but the low-texture ring at 0.5 deg stated
+0.277 -> 0.315, and at seed 3 0.787 -> 2.26 deg with seven cameras uncovered (a
+seven-camera chain left 10-16 deg off). Splitting only where at most 10 % of a component's
+matches contradict the rest still gave 0.310 and, at seed 4, one uncovered camera. The
+parts carry the wrong matches that made the contradiction; COLMAP's triangulator joins
+tracks only where the merged point reprojects within a threshold, a geometric check this
+split lacks.
 """
 
 from __future__ import annotations

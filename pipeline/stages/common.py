@@ -23,6 +23,7 @@ __all__ = [
     "progress",
     "stage_clock",
     "undistorted_keypoints",
+    "without_focal_share",
     "worker_count",
 ]
 
@@ -81,3 +82,12 @@ def undistorted_keypoints(cams, feats: list[ImageFeatures | None]):
         return cache[i]
 
     return pts
+
+
+def without_focal_share(eta_sigma_rad, focal_rad) -> np.ndarray:
+    """``sqrt(eta_sigma^2 - focal^2)`` (>= 0): an edge's sigma without the focal lengths'
+    share (two_view/upright.py U7), which is common to a camera's edges and all but cancels
+    around a cycle, for the checks and weights that treat edges as independent."""
+    s = np.asarray(eta_sigma_rad, np.float64)
+    f = np.asarray(focal_rad, np.float64)
+    return np.sqrt(np.maximum(s**2 - f**2, 0.0))

@@ -15,7 +15,7 @@ from pipeline.io.measurements import write_measurements
 from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
 from pipeline.so2.types import NetworkEstimate
-from pipeline.stages.common import finish_stage, stage_clock
+from pipeline.stages.common import finish_stage, stage_clock, without_focal_share
 from pipeline.stages.records import (
     DroppedPair,
     EdgesOutput,
@@ -51,7 +51,7 @@ def inverse_variance_weights(eta_sigma_rad: np.ndarray) -> np.ndarray:
 
 def _independent_sigmas(kept: typing.Sequence[KeptEdge]) -> tuple[np.ndarray, np.ndarray]:
     """The final and the two-view sigma of each edge without its focal share (U7)."""
-    focal2 = np.array([k.eta_sigma_focal_rad or 0.0 for k in kept], np.float64) ** 2
+    focal = [k.eta_sigma_focal_rad or 0.0 for k in kept]
     final = np.array([k.eta_sigma_rad for k in kept], np.float64)
     two_view = np.array(
         [
@@ -60,10 +60,7 @@ def _independent_sigmas(kept: typing.Sequence[KeptEdge]) -> tuple[np.ndarray, np
         ],
         np.float64,
     )
-    return (
-        np.sqrt(np.maximum(final**2 - focal2, 0.0)),
-        np.sqrt(np.maximum(two_view**2 - focal2, 0.0)),
-    )
+    return without_focal_share(final, focal), without_focal_share(two_view, focal)
 
 
 def _weight_sigmas(kept: typing.Sequence[KeptEdge], error_floor_rad: float) -> np.ndarray:

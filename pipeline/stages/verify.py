@@ -9,7 +9,7 @@ import numpy as np
 from pipeline.config import VerifyConfig
 from pipeline.io.work_files import save_work_file
 from pipeline.scene.cameras import CameraSet
-from pipeline.stages.common import finish_stage, stage_clock
+from pipeline.stages.common import finish_stage, stage_clock, without_focal_share
 from pipeline.stages.records import DroppedPair, EdgesOutput, KeptEdge, TwoViewOutput
 from pipeline.stages.workdir import WorkDir
 from pipeline.verify.edges import CandidateEdges, verify_edges
@@ -53,7 +53,7 @@ def run_verify(
         source=np.array([r.a for r in recs], np.int64),
         target=np.array([r.b for r in recs], np.int64),
         eta_rad=col("eta_rad"),
-        eta_sigma_rad=np.sqrt(np.maximum(two_view_sigma**2 - focal**2, 0.0)),
+        eta_sigma_rad=without_focal_share(two_view_sigma, focal),
         inliers=np.array([r.inliers or 0 for r in recs], np.int64),
         inlier_ratio=col("inlier_ratio", 0.0),
         residual_tilt_rad=col("residual_tilt_rad"),

@@ -445,6 +445,11 @@ class RefineConfig(_CheckedSection):
     # and squirrel36, whose errors are systematic (pipeline/refine/bundle.py).
     observation_sigma: Literal["scale", "uniform"] = "scale"
     observation_sigma_power: float = ranged(0.5, gt=0, le=2)  # (dimensionless)
+    # Move each track's keypoints to one scene point by aligning the patches of its
+    # matches (pipeline/refine/keypoint_adjustment.py): patches of (2 r + 1)^2 px, r =
+    # keypoint_patch_radius_px (px).
+    keypoint_adjustment: bool = False
+    keypoint_patch_radius_px: int = ranged(7, ge=2, le=20)
     huber_px: float = ranged(1.0, ge=0)  # Huber threshold of the robust loss (px; 0: squares)
     pixel_sigma_px: float = ranged(1.0, gt=0)  # pixel noise assumed by the gravity prior (px)
     max_iterations: int = ranged(15, ge=1)  # Levenberg-Marquardt iterations (count)

@@ -337,12 +337,16 @@ class RefinedComponent:
 
 @dataclass(frozen=True)
 class RefineTracks:
-    """Track counts: inlier matches in, tracks and observations out, tracks dropped."""
+    """Track counts: inlier matches in, tracks and observations out, tracks dropped; with
+    ``refine.keypoint_adjustment``, the matches aligned and the observations' median move
+    (None when off)."""
 
     num_inlier_matches: int
     num_tracks: int
     num_observations: int
     num_dropped_inconsistent: int
+    num_matches_aligned: int | None = None
+    keypoint_median_move_px: float | None = None
 
 
 @dataclass(frozen=True)

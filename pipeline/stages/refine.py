@@ -60,8 +60,10 @@ import contextlib
 import dataclasses
 import logging
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
 import networkx as nx
 import numpy as np
 import scipy.sparse as sp
@@ -69,12 +71,14 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.config import MatchingConfig, RefineConfig, to_mapping
 from pipeline.errors import InputError
+from pipeline.frontend.features import load_image
 from pipeline.frontend.matching import match_descriptors, match_settings
 from pipeline.frontend.store import Store, settings_key
 from pipeline.geometry.angles import wrap
 from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.edge_floor import edge_sigma_floor
+from pipeline.refine.keypoint_adjustment import adjust_track_keypoints
 from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_component
 from pipeline.refine.resection import AMBIGUITY_DCHI2, resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks, consistent_additions
@@ -140,6 +144,36 @@ def refine_options(config: RefineConfig) -> RefineOptions:
         focal_min_change=config.focal_min_change,
         focal_test_alpha=config.focal_test_alpha,
     )
+
+
+def _adjusted_features(cams, feats, tracks, pm, config: RefineConfig):
+    """``feats`` with the tracks' keypoints moved by ``adjust_track_keypoints``, and the
+    ``KeypointAdjustment``."""
+    t0 = time.perf_counter()
+    cache: dict[int, np.ndarray] = {}
+
+    def image(c: int) -> np.ndarray:
+        if c not in cache:
+            g = load_image(cams.cameras[c].image, camera_id=cams.cameras[c].id).gray
+            cache[c] = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
+        return cache[c]
+
+    adj = adjust_track_keypoints(
+        tracks, pm, [None if f is None else f.keypoints_px for f in feats], image,
+        radius=config.keypoint_patch_radius_px,
+    )  # fmt: skip
+    out = list(feats)
+    for c in np.unique(tracks.camera):
+        s = tracks.camera == c
+        kp = feats[c].keypoints_px.copy()
+        kp[tracks.keypoint[s]] += adj.delta_px[s]
+        out[c] = dataclasses.replace(feats[c], keypoints_px=kp)
+    logger.info(
+        "refine: keypoints of %d observations adjusted along %d of %d matches (median move "
+        "%.3f px) in %.1f s", tracks.num_observations, adj.num_aligned, adj.num_edges,
+        adj.median_move_px, time.perf_counter() - t0,
+    )  # fmt: skip
+    return out, adj
 
 
 def _f(x) -> float | None:
@@ -256,6 +290,10 @@ def run_refine(
             pm.append(PairMatches(a, b, m[inl, 0], m[inl, 1]))
     num_kp = np.array([0 if f is None else len(f.keypoints_px) for f in feats])
     tracks = build_tracks(pm, num_kp)
+    adj = None
+    if config.keypoint_adjustment:
+        feats, adj = _adjusted_features(cams, feats, tracks, pm, config)
+        pts = undistorted_keypoints(cams, feats)
     obs_px = np.zeros((tracks.num_observations, 2))
     for i in np.unique(tracks.camera):
         s = tracks.camera == i
@@ -534,6 +572,8 @@ def run_refine(
             num_tracks=int(tracks.num_tracks),
             num_observations=int(tracks.num_observations),
             num_dropped_inconsistent=int(tracks.num_dropped_inconsistent),
+            num_matches_aligned=None if adj is None else adj.num_aligned,
+            keypoint_median_move_px=None if adj is None else adj.median_move_px,
         ),
         colmap=colmap,
         key=key,

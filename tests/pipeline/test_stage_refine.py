@@ -300,3 +300,26 @@ def test_a_dropped_pair_comes_back_only_with_as_many_matches_as_verify_asks():
         if kept:  # the true matches, and at most a few wrong ones near an epipolar line
             assert n <= len(out.keypoints_a) <= n + 3
             assert np.all(out.keypoints_a[:n] == np.arange(n))
+
+
+def test_keypoint_adjustment_moves_the_tracks_observations_and_says_so(front_end, monkeypatch):
+    wd = front_end
+    with Store(wd.store_path) as s:
+        feats = load_features(load_work_file(wd, "features"), s)
+    moves = {}
+    for on in (False, True):
+        args = _refine_inputs(wd, monkeypatch, [f"refine.keypoint_adjustment={str(on).lower()}"])
+        obs_camera, obs_keypoint, obs_px = args[0][7], args[0][9], args[0][10]
+        pairs = zip(obs_camera, obs_keypoint, strict=True)
+        kp = np.array([feats[c].keypoints_px[k] for c, k in pairs])
+        moves[on] = np.linalg.norm(obs_px - kp, axis=1)  # the room has no distortion
+        tracks = wd.load_json("refine")["tracks"]
+        if on:
+            assert tracks["num_matches_aligned"] > 0.5 * tracks["num_inlier_matches"]
+            assert 0.0 < tracks["keypoint_median_move_px"] < 1.0
+        else:
+            assert tracks["num_matches_aligned"] is None
+            assert tracks["keypoint_median_move_px"] is None
+    assert np.all(moves[False] < 1e-9)
+    assert np.mean(moves[True] > 1e-3) > 0.3 and np.all(moves[True] <= 2.0 + 1e-9)
+    assert wd.load_json("refine")["components"][0]["accepted"]

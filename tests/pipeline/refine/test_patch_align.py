@@ -40,13 +40,22 @@ def test_recovers_the_correspondence_from_a_displaced_start(pair):
     assert np.all(r.ncc[r.ok] > 0.95)
 
 
-def test_the_batch_size_does_not_change_the_result(pair):
+def test_each_match_is_aligned_on_its_own(pair):
     ims, xa, xb = pair
     n = len(xa)
-    args = (lambda c: ims[c], np.zeros(n, int), xa, np.ones(n, int), xb + 0.3)
-    one, many = align_patches(*args), align_patches(*args, block=37)
-    np.testing.assert_allclose(one.xy_px, many.xy_px, atol=1e-9)
-    np.testing.assert_array_equal(one.ok, many.ok)
+    start = xb + 0.3
+    one = align_patches(lambda c: ims[c], np.zeros(n, int), xa, np.ones(n, int), start)
+    # Shuffled, and mixed with matches of the reverse direction: the same per match.
+    p = np.random.default_rng(3).permutation(n)
+    cam_a = np.r_[np.zeros(n, int), np.ones(n, int)]
+    mixed = align_patches(
+        lambda c: ims[c], cam_a, np.r_[xa[p], xb], 1 - cam_a, np.r_[start[p], xa - 0.3]
+    )
+    np.testing.assert_allclose(mixed.xy_px[:n], one.xy_px[p], atol=1e-12)
+    np.testing.assert_array_equal(mixed.ok[:n], one.ok[p])
+    back = mixed.ok[n:]
+    assert back.mean() > 0.95  # b -> a lands on a's points
+    assert np.median(np.linalg.norm(mixed.xy_px[n:][back] - xa[back], axis=1)) < 0.03
 
 
 def test_refuses_patches_off_the_image_flat_or_of_another_place(pair):

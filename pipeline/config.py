@@ -447,9 +447,11 @@ class RefineConfig(_CheckedSection):
     observation_sigma_power: float = ranged(0.5, gt=0, le=2)  # (dimensionless)
     # Move each track's keypoints to one scene point by aligning the patches of its
     # matches (pipeline/refine/keypoint_adjustment.py): patches of (2 r + 1)^2 px, r =
-    # keypoint_patch_radius_px (px).
+    # keypoint_patch_radius_px (px); each alignment weighed by its own variance against
+    # the detections' localisation error keypoint_sigma_px (px).
     keypoint_adjustment: bool = False
     keypoint_patch_radius_px: int = ranged(7, ge=2, le=20)
+    keypoint_sigma_px: float = ranged(0.5, gt=0, le=5)
     huber_px: float = ranged(1.0, ge=0)  # Huber threshold of the robust loss (px; 0: squares)
     pixel_sigma_px: float = ranged(1.0, gt=0)  # pixel noise assumed by the gravity prior (px)
     max_iterations: int = ranged(15, ge=1)  # Levenberg-Marquardt iterations (count)

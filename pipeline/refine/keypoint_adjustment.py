@@ -7,10 +7,12 @@ on the observations' corrections d:
 
     d_b - L_ab d_a = c_ab,   c_ab = (aligned position in b) - (keypoint in b)
 
-with L_ab the warp's linear part. One observation per track, the one with the most aligned
-edges, is held (the gauge: the track's scene point is the one under that keypoint), and the
-others follow by sparse least squares (a small ridge keeps observations no accepted edge
-reaches where they are). This is Pixel-Perfect SfM's keypoint adjustment (Lindenberger et
+with L_ab the warp's linear part, weighted by the alignment's own variance, and a prior
+d ~ N(0, keypoint_sigma_px^2) on every observation (the detector's localisation error):
+one sparse least squares. Where the patches are textured the alignments are far more
+precise than the detections and a track's observations become one scene point's images,
+the point where its keypoints put it on average; on a weak patch the correction stays
+small. This is Pixel-Perfect SfM's keypoint adjustment (Lindenberger et
 al., ICCV 2021) with grey patches for its dense features and the linearised cost solved in
 one step. Aligning every observation to one reference view instead (tried in the sixteenth
 session) fails where a track spans 60 deg of views, because a 15 px affine patch no longer
@@ -61,7 +63,7 @@ def adjust_track_keypoints(
     radius: int = 7,
     max_move_px: float = 2.0,
     min_ncc: float = 0.8,
-    ridge: float = 1e-3,
+    keypoint_sigma_px: float = 0.5,
 ) -> KeypointAdjustment:
     """Corrections that make each track's observations one scene point's images.
 
@@ -77,8 +79,9 @@ def adjust_track_keypoints(
         ``image(c)``: camera c's grey image, float32 (``patch_align.align_patches``).
     radius, max_move_px, min_ncc
         Patch size and acceptance of each alignment (``align_patches``).
-    ridge : float
-        Weight (per px^2, against an edge's 1) holding each correction to 0.
+    keypoint_sigma_px : float
+        Localisation error of the detections (px): the prior on each correction, against
+        which each alignment weighs by its own variance (``PatchAlignment.var_px2``).
 
     Returns
     -------
@@ -123,13 +126,9 @@ def adjust_track_keypoints(
     m = len(ea)
     if m == 0:
         return KeypointAdjustment(np.zeros((n_obs, 2)), ne, 0, 0.0)
-    # The gauge: per track, the observation with the most accepted edges is held.
-    deg = np.bincount(ea, minlength=n_obs) + np.bincount(eb, minlength=n_obs)
-    order = np.lexsort((-deg, tracks.track))
-    first = np.r_[True, tracks.track[order][1:] != tracks.track[order][:-1]]
-    held = np.zeros(n_obs, bool)
-    held[order[first]] = True
-    # Rows 2k, 2k+1: d_b - L d_a = c. Unknowns 2 per observation (u, v).
+    # Rows 2k, 2k+1: d_b - L d_a = c, weighted by the alignment's own variance (floored
+    # at (0.01 px)^2: interpolation, not noise, below that). Unknowns 2 per observation.
+    wt = 1.0 / np.maximum(al.var_px2[ok], 1e-4)
     rows = np.repeat(np.arange(2 * m), 3)
     r2 = np.arange(m)
     cols = np.stack(
@@ -141,11 +140,11 @@ def adjust_track_keypoints(
          np.stack([np.ones(m), -L[r2, 1, 0], -L[r2, 1, 1]], 1)], axis=1,
     ).reshape(-1)  # fmt: skip
     A = sp.csr_matrix((vals, (rows, cols)), shape=(2 * m, 2 * n_obs))
-    free = np.repeat(~held, 2)
-    Af = A[:, free]
-    N = (Af.T @ Af + ridge * sp.identity(int(free.sum()))).tocsc()
-    d = np.zeros(2 * n_obs)
-    d[free] = spsolve(N, Af.T @ c.reshape(-1))
+    Wd = sp.diags(np.repeat(wt, 2))
+    # The detections' own error, keypoint_sigma_px, is the prior that holds each track's
+    # scene point where its keypoints put it on average (no observation is held).
+    N = (A.T @ Wd @ A + sp.identity(2 * n_obs) / keypoint_sigma_px**2).tocsc()
+    d = spsolve(N, A.T @ (Wd @ c.reshape(-1)))
     delta = d.reshape(n_obs, 2)
     move = np.linalg.norm(delta, axis=1)
     delta[move > max_move_px] = 0.0

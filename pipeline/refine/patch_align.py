@@ -42,6 +42,9 @@ class PatchAlignment:
     ncc : (n,) float64
         Zero-mean normalised cross-correlation of the aligned patches (NaN where a patch
         left its image).
+    var_px2 : (n,) float64
+        Variance of ``xy_px`` per axis, px^2, from the fit's residuals and curvature
+        (``patch_align_kernels.align_pair``; NaN where not ``ok``).
     ok : (n,) bool
         Converged inside the image, moved at most ``max_move_px``, ``ncc >= min_ncc``, a
         linear part with singular values in [0.5, 2], and a template with texture.
@@ -50,6 +53,7 @@ class PatchAlignment:
     xy_px: np.ndarray
     linear: np.ndarray
     ncc: np.ndarray
+    var_px2: np.ndarray
     ok: np.ndarray
 
 
@@ -125,20 +129,22 @@ def align_patches(
     n = len(xy_a)
     L0 = np.tile(np.eye(2), (n, 1, 1)) if linear0 is None else np.asarray(linear0, np.float64)
     out_xy, out_L, out_ncc = xy_b.copy(), L0.copy(), np.full(n, np.nan)
+    out_var = np.full(n, np.nan)
     order = np.lexsort((cam_b, cam_a))
     ka, kb = cam_a[order], cam_b[order]
     cut = np.flatnonzero((ka[1:] != ka[:-1]) | (kb[1:] != kb[:-1])) + 1
     for i in np.split(order, cut):
         if len(i) == 0:
             continue
-        xy, L, ncc = np.empty((len(i), 2)), np.empty((len(i), 2, 2)), np.empty(len(i))
+        xy, L = np.empty((len(i), 2)), np.empty((len(i), 2, 2))
+        ncc, var = np.empty(len(i)), np.empty(len(i))
         align_pair(
             np.ascontiguousarray(image(int(cam_a[i[0]])), np.float32),
             np.ascontiguousarray(image(int(cam_b[i[0]])), np.float32),
             xy_a[i], xy_b[i], np.ascontiguousarray(L0[i]), int(radius), int(iterations),
-            xy, L, ncc,
+            xy, L, ncc, var,
         )  # fmt: skip
-        out_xy[i], out_L[i], out_ncc[i] = xy, L, ncc
+        out_xy[i], out_L[i], out_ncc[i], out_var[i] = xy, L, ncc, var
     sv = np.linalg.svd(out_L, compute_uv=False)
     move = np.linalg.norm(out_xy - xy_b, axis=1)
     with np.errstate(invalid="ignore"):
@@ -149,4 +155,6 @@ def align_patches(
             & (sv[:, 0] <= 2.0)
             & np.isfinite(out_xy).all(1)
         )
-    return PatchAlignment(np.where(ok[:, None], out_xy, xy_b), out_L, out_ncc, ok)
+    return PatchAlignment(
+        np.where(ok[:, None], out_xy, xy_b), out_L, out_ncc, np.where(ok, out_var, np.nan), ok
+    )

@@ -61,13 +61,16 @@ def _normalise(p, w):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def align_pair(
-    img_a, img_b, xa, xb, L0, radius, iterations, out_xy, out_L, out_ncc
+    img_a, img_b, xa, xb, L0, radius, iterations, out_xy, out_L, out_ncc, out_var
 ):  # pragma: no cover - compiled
     """Align each patch of ``img_a`` around ``xa[k]`` to ``img_b`` from ``xb[k]``, ``L0[k]``.
 
     Writes the template centre's position in ``img_b`` (``out_xy``), the warp's linear
-    part (``out_L``) and the normalised cross-correlation (``out_ncc``; NaN where the
-    patch left an image or the template has no texture: the caller's ``ok``).
+    part (``out_L``), the normalised cross-correlation (``out_ncc``; NaN where the patch
+    left an image or the template has no texture: the caller's ``ok``) and the variance
+    of the position, px^2 per axis (``out_var``): the Gauss-Newton covariance
+    ``s^2 sum(w^2) H^-1`` of the translation, with ``s^2`` the weighted mean squared
+    residual, carried into image b by the warp.
     """
     side = 2 * radius + 1
     P = side * side
@@ -82,8 +85,10 @@ def align_pair(
             dv[p] = i - radius
             w[p] = math.exp(-0.5 * (du[p] ** 2 + dv[p] ** 2) / radius**2)
             ws += w[p]
+    w2 = 0.0
     for p in range(P):
         w[p] /= ws
+        w2 += w[p] ** 2
     T = np.empty(P)
     Tu = np.empty(P)
     Tv = np.empty(P)
@@ -99,6 +104,7 @@ def align_pair(
         out_xy[k, 1] = xb[k, 1]
         out_L[k] = L0[k]
         out_ncc[k] = np.nan
+        out_var[k] = np.nan
         bad = False
         for i in range(side + 2):
             for j in range(side + 2):
@@ -177,3 +183,11 @@ def align_pair(
         out_xy[k, 1] = t[1]
         out_L[k] = L
         out_ncc[k] = 1.0 - 0.5 * ssd
+        # trace(L C L^T) / 2, C = the translation block of H^-1.
+        c00, c01, c11 = Hinv[4, 4], Hinv[4, 5], Hinv[5, 5]
+        tr_ = 0.0
+        for r in range(2):
+            tr_ += L[r, 0] * (L[r, 0] * c00 + L[r, 1] * c01) + L[r, 1] * (
+                L[r, 0] * c01 + L[r, 1] * c11
+            )
+        out_var[k] = ssd * w2 * 0.5 * tr_

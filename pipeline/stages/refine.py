@@ -56,6 +56,7 @@ tracks move the yaws more (``refine.sigma_jackknife_groups``,
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import logging
@@ -115,6 +116,8 @@ logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
 _CODE_VERSION = 46
+#: Grey images the keypoint adjustment keeps decoded (float32, blurred), bytes.
+_IMAGE_CACHE_BYTES = 1 << 30
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -150,17 +153,23 @@ def _adjusted_features(cams, feats, tracks, pm, config: RefineConfig):
     """``feats`` with the tracks' keypoints moved by ``adjust_track_keypoints``, and the
     ``KeypointAdjustment``."""
     t0 = time.perf_counter()
-    cache: dict[int, np.ndarray] = {}
+    cache: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
 
     def image(c: int) -> np.ndarray:
-        if c not in cache:
-            g = load_image(cams.cameras[c].image, camera_id=cams.cameras[c].id).gray
-            cache[c] = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
+        # Least recently used first out, beyond _IMAGE_CACHE_BYTES: a set of large
+        # photographs is read again rather than held whole.
+        if c in cache:
+            cache.move_to_end(c)
+            return cache[c]
+        g = load_image(cams.cameras[c].image, camera_id=cams.cameras[c].id).gray
+        cache[c] = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
+        while len(cache) > 2 and sum(a.nbytes for a in cache.values()) > _IMAGE_CACHE_BYTES:
+            cache.popitem(last=False)
         return cache[c]
 
     adj = adjust_track_keypoints(
         tracks, pm, [None if f is None else f.keypoints_px for f in feats], image,
-        radius=config.keypoint_patch_radius_px,
+        radius=config.keypoint_patch_radius_px, keypoint_sigma_px=config.keypoint_sigma_px,
     )  # fmt: skip
     out = list(feats)
     for c in np.unique(tracks.camera):

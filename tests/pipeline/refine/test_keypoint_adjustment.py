@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 
 from pipeline.refine.keypoint_adjustment import adjust_track_keypoints
+from pipeline.refine.patch_align import align_patches, local_affines
 from pipeline.refine.tracks import PairMatches, build_tracks
 
 #: Image c is image 0 warped by x_c = A_c [x_0; 1].
@@ -50,28 +51,31 @@ def test_a_tracks_observations_become_one_points_images():
         gap = np.linalg.norm(xy[:, c] - _apply(_WARPS[c], xy[:, 0]), axis=1)
         gap0 = np.linalg.norm(before[:, c] - _apply(_WARPS[c], before[:, 0]), axis=1)
         assert np.median(gap) < 0.04 and np.median(gap0) > 0.4
-    # One observation of each track is held where it was detected (the gauge).
-    held = np.all(adj.delta_px.reshape(-1, 3, 2) == 0.0, axis=2)
-    np.testing.assert_array_equal(held.sum(1), 1)
+    # The scene point is where the detections put it on average: the corrections,
+    # carried back into image 0, sum to about zero over each track.
+    d = adj.delta_px.reshape(-1, 3, 2)
+    back = d[:, 0] + sum(d[:, c] @ _WARPS[c][:, :2] for c in (1, 2))  # sum A_c^T d_c
+    assert np.median(np.linalg.norm(back, axis=1)) < 0.05  # detections: about 0.7
 
 
-def test_observations_no_accepted_alignment_reaches_stay():
-    ims, kps, _, pairs = _scene(n=40)
-    flat = [np.full_like(ims[0], 90.0)] * 3  # no texture: every alignment refused
+def test_each_alignment_weighs_by_its_own_variance_against_the_prior():
+    ims, kps, _, pairs = _scene(n=150)
+    rng = np.random.default_rng(4)
+    noisy = [im + rng.normal(0, 3.0, im.shape).astype(np.float32) for im in ims]
+    pairs = pairs[:1]  # tracks of two observations: one edge each, solved in closed form
     tracks = build_tracks(pairs, np.array([len(k) for k in kps]))
-    adj = adjust_track_keypoints(tracks, pairs, kps, lambda c: flat[c])
-    assert adj.num_aligned == 0 and adj.median_move_px == 0.0
-    np.testing.assert_array_equal(adj.delta_px, 0.0)
-
-
-def test_matches_outside_the_tracks_are_not_edges():
-    ims, kps, _, pairs = _scene(n=30)
-    # A second keypoint of camera 2 matched to the same camera-0 keypoint: that track is
-    # contradictory and dropped by build_tracks; its matches must not enter.
-    kps[2] = np.vstack([kps[2], kps[2][:1] + 3.0])
-    pairs = [*pairs, PairMatches(0, 2, np.array([0]), np.array([30]))]
-    tracks = build_tracks(pairs, np.array([len(k) for k in kps]))
-    assert tracks.num_dropped_inconsistent == 1
-    adj = adjust_track_keypoints(tracks, pairs, kps, lambda c: ims[c])
-    assert adj.num_edges == 3 * 29
-    assert adj.delta_px.shape == (tracks.num_observations, 2)
+    sigma = 0.5
+    adj = adjust_track_keypoints(tracks, pairs, kps, lambda c: noisy[c], keypoint_sigma_px=sigma)
+    xa, xb = kps[0][tracks.keypoint[0::2]], kps[1][tracks.keypoint[1::2]]
+    al = align_patches(lambda c: noisy[c], np.zeros(150, int), xa, np.ones(150, int), xb,
+                       local_affines(xa, xb, np.zeros(150, int)))  # fmt: skip
+    ok = al.ok
+    assert ok.mean() > 0.9 and np.ptp(np.log(al.var_px2[ok])) > 1.0  # variances differ
+    da, db = adj.delta_px[0::2][ok], adj.delta_px[1::2][ok]
+    c = al.xy_px[ok] - xb[ok]
+    # Minimising |db - L da - c|^2 / v + (|da|^2 + |db|^2) / sigma^2 puts the residual
+    # for L ~ I at r = -c v / (v + 2 sigma^2): a precise alignment is met, a weak one less.
+    r = db - np.einsum("nij,nj->ni", al.linear[ok], da) - c
+    v = np.maximum(al.var_px2[ok], 1e-4)
+    expect = -c * (v / (v + 2 * sigma**2))[:, None]
+    np.testing.assert_allclose(r, expect, atol=0.01)

@@ -64,6 +64,7 @@ def adjust_track_keypoints(
     max_move_px: float = 2.0,
     min_ncc: float = 0.8,
     keypoint_sigma_px: float = 0.5,
+    workers: int = 1,
 ) -> KeypointAdjustment:
     """Corrections that make each track's observations one scene point's images.
 
@@ -82,6 +83,8 @@ def adjust_track_keypoints(
     keypoint_sigma_px : float
         Localisation error of the detections (px): the prior on each correction, against
         which each alignment weighs by its own variance (``PatchAlignment.var_px2``).
+    workers : int
+        Threads of the alignment (``image`` must then be safe to call from them).
 
     Returns
     -------
@@ -118,7 +121,7 @@ def adjust_track_keypoints(
     L0 = local_affines(xy[ea], xy[eb], grp)
     al = align_patches(
         image, ca, xy[ea], cb, xy[eb], L0, radius=radius, max_move_px=max_move_px,
-        min_ncc=min_ncc,
+        min_ncc=min_ncc, workers=workers,
     )  # fmt: skip
     ok = al.ok
     ea, eb, L = ea[ok], eb[ok], al.linear[ok]

@@ -19,6 +19,7 @@ problem (about 0.45 ms per match called from Python, sixteenth session): too slo
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,7 @@ def align_patches(
     iterations: int = 12,
     max_move_px: float = 2.0,
     min_ncc: float = 0.8,
+    workers: int = 1,
 ) -> PatchAlignment:
     """Align the patch of image ``cam_a`` around ``xy_a`` to image ``cam_b`` near ``xy_b``.
 
@@ -114,7 +116,9 @@ def align_patches(
     radius : int
         Patches of (2 radius + 1)^2 px, Gaussian-weighted with sigma ``radius``.
     iterations : int
-        Most Gauss-Newton steps per patch (each stops when its step is below 1e-4 px).
+        Most Gauss-Newton steps per patch (each stops when its step is below 1e-3 px).
+    workers : int
+        Threads, over the pairs of cameras (the compiled kernel releases the GIL).
     max_move_px, min_ncc : float
         Acceptance (``PatchAlignment.ok``).
 
@@ -133,9 +137,8 @@ def align_patches(
     order = np.lexsort((cam_b, cam_a))
     ka, kb = cam_a[order], cam_b[order]
     cut = np.flatnonzero((ka[1:] != ka[:-1]) | (kb[1:] != kb[:-1])) + 1
-    for i in np.split(order, cut):
-        if len(i) == 0:
-            continue
+
+    def run(i: np.ndarray) -> None:
         xy, L = np.empty((len(i), 2)), np.empty((len(i), 2, 2))
         ncc, var = np.empty(len(i)), np.empty(len(i))
         align_pair(
@@ -145,6 +148,14 @@ def align_patches(
             xy, L, ncc, var,
         )  # fmt: skip
         out_xy[i], out_L[i], out_ncc[i], out_var[i] = xy, L, ncc, var
+
+    groups = [i for i in np.split(order, cut) if len(i)]
+    if workers > 1 and len(groups) > 1:
+        with ThreadPoolExecutor(workers) as ex:
+            list(ex.map(run, groups))
+    else:
+        for i in groups:
+            run(i)
     sv = np.linalg.svd(out_L, compute_uv=False)
     move = np.linalg.norm(out_xy - xy_b, axis=1)
     with np.errstate(invalid="ignore"):

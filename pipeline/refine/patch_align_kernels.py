@@ -171,7 +171,7 @@ def align_pair(
             L[0, 0], L[0, 1], L[1, 0], L[1, 1] = l00, l01, l10, l11
             t[0] -= l00 * dp[4] + l01 * dp[5]
             t[1] -= l10 * dp[4] + l11 * dp[5]
-            if max(abs(dp[4]), abs(dp[5])) < 1e-4:
+            if max(abs(dp[4]), abs(dp[5])) < 1e-3:
                 break
         if bad or not _warped(img_b, L, t, du, dv, Iw):
             continue

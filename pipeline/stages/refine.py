@@ -61,6 +61,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -154,22 +155,27 @@ def _adjusted_features(cams, feats, tracks, pm, config: RefineConfig):
     ``KeypointAdjustment``."""
     t0 = time.perf_counter()
     cache: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+    lock = threading.Lock()
 
     def image(c: int) -> np.ndarray:
         # Least recently used first out, beyond _IMAGE_CACHE_BYTES: a set of large
         # photographs is read again rather than held whole.
-        if c in cache:
-            cache.move_to_end(c)
-            return cache[c]
+        with lock:
+            if c in cache:
+                cache.move_to_end(c)
+                return cache[c]
         g = load_image(cams.cameras[c].image, camera_id=cams.cameras[c].id).gray
-        cache[c] = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
-        while len(cache) > 2 and sum(a.nbytes for a in cache.values()) > _IMAGE_CACHE_BYTES:
-            cache.popitem(last=False)
-        return cache[c]
+        im = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
+        with lock:
+            cache[c] = im
+            while len(cache) > 4 and sum(a.nbytes for a in cache.values()) > _IMAGE_CACHE_BYTES:
+                cache.popitem(last=False)
+        return im
 
     adj = adjust_track_keypoints(
         tracks, pm, [None if f is None else f.keypoints_px for f in feats], image,
         radius=config.keypoint_patch_radius_px, keypoint_sigma_px=config.keypoint_sigma_px,
+        workers=worker_count(config.workers),
     )  # fmt: skip
     out = list(feats)
     for c in np.unique(tracks.camera):

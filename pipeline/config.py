@@ -448,7 +448,13 @@ class RefineConfig(_CheckedSection):
     # Move each track's keypoints to one scene point by aligning the patches of its
     # matches (pipeline/refine/keypoint_adjustment.py): patches of (2 r + 1)^2 px, r =
     # keypoint_patch_radius_px (px); each alignment weighed by its own variance against
-    # the detections' localisation error keypoint_sigma_px (px).
+    # the detections' localisation error keypoint_sigma_px (px). Off by default: it
+    # takes the textured ring's refined yaws 0.0491 -> 0.0384 deg (seeds 0-3; COLMAP
+    # 0.0503) and squirrel36 0.175 -> 0.169, but the Strecha sets 0.0072 -> 0.0079 and
+    # 0.0219 -> 0.0242, and the jackknife, which the keypoints' track-shared errors had
+    # raised, no longer covers the low-texture ring's cameras (seed 6: 2 -> 9 cameras
+    # more than 1 deg off beyond 3 sigma) (benchmarks/results/README.md,
+    # real_keypoint_adjustment/).
     keypoint_adjustment: bool = False
     keypoint_patch_radius_px: int = ranged(7, ge=2, le=20)
     keypoint_sigma_px: float = ranged(0.5, gt=0, le=5)

@@ -17,6 +17,18 @@ al., ICCV 2021) with grey patches for its dense features and the linearised cost
 one step. Aligning every observation to one reference view instead (tried in the sixteenth
 session) fails where a track spans 60 deg of views, because a 15 px affine patch no longer
 matches across that; along the matches, each alignment spans one verified pair.
+
+Measured (seventeenth session, ``refine.keypoint_adjustment = true``, benchmarks/results/
+real_keypoint_adjustment/): the textured 48-view ring's refined yaws 0.0509 / 0.0471 /
+0.0458 / 0.0525 -> 0.0331 / 0.0392 / 0.0400 / 0.0414 deg at seeds 0-3 (COLMAP's global
+mapper 0.0451-0.0572), squirrel36 0.1748 -> 0.1690, the low-texture ring at 0.5 deg
+gravity noise 0.321 / 0.395 / 0.338 / 0.515 -> 0.310 / 0.341 / 0.293 / 0.379 deg at seeds
+2, 5, 6, 7; but Herz-Jesu-P8 0.0072 -> 0.0079 and fountain-P11 0.0219 -> 0.0242 (nearer
+COLMAP's yaws: 0.0053 -> 0.0020 deg RMS apart), and the low-texture ring 0.407 -> 0.417 at
+seed 4 and 0.787 -> 1.02 deg at seed 3. The jackknife's inflation of
+the yaw sigmas (``jackknife.py``), which the detections' track-shared errors had raised,
+falls to about 1 with them gone, while the errors left are not the residuals': at seed 6,
+9 cameras more than 1 deg off lie beyond 3 sigma (2 without). Hence off by default.
 """
 
 from __future__ import annotations

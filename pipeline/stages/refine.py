@@ -56,16 +56,13 @@ tracks move the yaws more (``refine.sigma_jackknife_groups``,
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import dataclasses
 import logging
 import math
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import cv2
 import networkx as nx
 import numpy as np
 import scipy.sparse as sp
@@ -73,7 +70,7 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.config import MatchingConfig, RefineConfig, to_mapping
 from pipeline.errors import InputError
-from pipeline.frontend.features import load_image
+from pipeline.frontend.grey_images import GreyImages
 from pipeline.frontend.matching import match_descriptors, match_settings
 from pipeline.frontend.store import Store, settings_key
 from pipeline.geometry.angles import wrap
@@ -117,8 +114,6 @@ logger = logging.getLogger(__name__)
 
 #: Bumped when the refinement's code changes what it computes (part of the stage key).
 _CODE_VERSION = 46
-#: Grey images the keypoint adjustment keeps decoded (float32, blurred), bytes.
-_IMAGE_CACHE_BYTES = 1 << 30
 #: Half-width of the yaw window in which ``_reseat_once`` checks each refined camera.
 _CHECK_WINDOW_RAD = float(np.radians(15.0))
 
@@ -154,24 +149,7 @@ def _adjusted_features(cams, feats, tracks, pm, config: RefineConfig):
     """``feats`` with the tracks' keypoints moved by ``adjust_track_keypoints``, and the
     ``KeypointAdjustment``."""
     t0 = time.perf_counter()
-    cache: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
-    lock = threading.Lock()
-
-    def image(c: int) -> np.ndarray:
-        # Least recently used first out, beyond _IMAGE_CACHE_BYTES: a set of large
-        # photographs is read again rather than held whole.
-        with lock:
-            if c in cache:
-                cache.move_to_end(c)
-                return cache[c]
-        g = load_image(cams.cameras[c].image, camera_id=cams.cameras[c].id).gray
-        im = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
-        with lock:
-            cache[c] = im
-            while len(cache) > 4 and sum(a.nbytes for a in cache.values()) > _IMAGE_CACHE_BYTES:
-                cache.popitem(last=False)
-        return im
-
+    image = GreyImages(cams, blur_sigma_px=1.0)
     adj = adjust_track_keypoints(
         tracks, pm, [None if f is None else f.keypoints_px for f in feats], image,
         radius=config.keypoint_patch_radius_px, keypoint_sigma_px=config.keypoint_sigma_px,

@@ -1,6 +1,6 @@
 """The cameras' grey images as float32, smoothed, decoded on demand and kept within a budget.
 
-The patch alignment (``patch_align.py``) reads two images per pair of cameras, many times
+The patch alignment (``pipeline/refine/patch_align.py``) reads two images per pair of cameras, many times
 over: a thread-safe least-recently-used cache keeps the decoded images up to
 ``max_bytes`` (a set of large photographs is read again rather than held whole).
 """

@@ -40,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
-from pipeline.frontend.patch_align import align_patches, local_affines
+from pipeline.refine.patch_align import align_patches, local_affines
 from pipeline.refine.tracks import PairMatches, Tracks
 
 __all__ = ["KeypointAdjustment", "adjust_track_keypoints"]

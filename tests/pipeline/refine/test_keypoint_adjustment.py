@@ -5,8 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.frontend.patch_align import align_patches, local_affines
 from pipeline.refine.keypoint_adjustment import adjust_track_keypoints
+from pipeline.refine.patch_align import align_patches, local_affines
 from pipeline.refine.tracks import PairMatches, build_tracks
 
 #: Image c is image 0 warped by x_c = A_c [x_0; 1].

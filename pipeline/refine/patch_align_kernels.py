@@ -1,5 +1,5 @@
 """Compiled inverse compositional affine alignment of one pair's patches
-(:mod:`pipeline.frontend.patch_align`).
+(:mod:`pipeline.refine.patch_align`).
 
 One loop over the matches, each converging on its own (most stop after 3-5 steps): in
 numpy the whole batch ran the slowest patch's steps, about 0.1 ms per match on the

@@ -1,4 +1,4 @@
-"""Batched affine patch alignment (pipeline/frontend/patch_align.py)."""
+"""Batched affine patch alignment (pipeline/refine/patch_align.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.frontend.patch_align import align_patches, local_affines
+from pipeline.refine.patch_align import align_patches, local_affines
 
 
 def _texture(shape=(360, 480), seed=0) -> np.ndarray:

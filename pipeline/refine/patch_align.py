@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.frontend.patch_align_kernels import align_pair
+from pipeline.refine.patch_align_kernels import align_pair
 
 __all__ = ["PatchAlignment", "align_patches", "local_affines"]
 

@@ -570,6 +570,15 @@ class RefineConfig(_CheckedSection):
     # from 0.0048 to 0.0053 and 0.0504 to 0.0562 deg when taken at guided_min_matches;
     # on object_ring_48 without its sigma they have 109-577 of 121-585.
     covisible_dropped_min_matches: int = ranged(30, ge=2)
+    # Add the focal lengths' share to the refined yaws' variances: each camera's focal
+    # sigma (cameras.yaml focal_sigma_percent, else two_view.focal_sigma_percent) carried
+    # through the adjustment (pipeline/refine/network.py focal_share_sigma). Off by
+    # default: with the 2 % taken where cameras.yaml is silent it adds 0.44 / 0.33 deg RMS
+    # to Herz-Jesu-P8's / fountain-P11's yaw sigmas (camera z RMS 1.89 -> 0.03, 10.4 ->
+    # 0.15: their calibrations are far better than 2 %), 0.10 deg to squirrel36's (1.96 ->
+    # 1.45), and only 0.03 deg on the low-texture ring at seed 6, whose uncovered cameras
+    # it leaves uncovered (seventeenth session). State focal_sigma_percent to use it.
+    focal_share: bool = False
     # Groups of tracks of the delete-a-group jackknife that scales the refined yaws'
     # covariance when the tracks move the yaws more than it says (pipeline/refine/
     # jackknife.py); 0: the bundle adjustment's covariance as it is.

@@ -110,6 +110,7 @@ __all__ = [
     "solve_bundle",
     "whitened_residuals",
     "world_from_cam",
+    "yaw_focal_sensitivity",
 ]
 
 logger = logging.getLogger(__name__)
@@ -680,6 +681,55 @@ def gravity_posterior_variance(
     idx = np.flatnonzero(fr & (np.arange(fr.size) % CAM_PARAMS >= 4))
     if idx.size:
         out[idx // CAM_PARAMS, idx % CAM_PARAMS - 4] = rcs.inverse_diagonal(S, fr, idx)
+    return out
+
+
+def yaw_focal_sensitivity(
+    problem: BundleProblem,
+    state: BundleState,
+    gauge: BundleGauge,
+    options: BundleOptions = BundleOptions(),
+) -> np.ndarray:
+    """``D[c, i] = d yaw_c / d log f_i`` at the adjusted ``state``: how camera i's focal
+    length (fx and fy scaled together) turns each camera's adjusted yaw, (N, N).
+
+    By the implicit function theorem the adjusted parameters move by ``-H^-1 J^T W b_i``
+    per unit of ``log f_i``, with ``b_i = (p_o - c_o) / sigma_o`` on camera i's
+    observations (``focal_scale_gradient``'s derivative, one camera at a time), ``H`` the
+    Gauss-Newton matrix of the robust cost and ``W`` its IRLS weights; the points are
+    eliminated as in every step (``_schur_solve``). Held parameters (the gauge) do not
+    move: the yaws are the anchored ones.
+    """
+    free = _free_camera_mask(problem, gauge)
+    N, M, nc = problem.num_cameras, len(state.points), free.shape[1]
+    out = np.zeros((N, N))
+    if not free[:, 0].any():
+        return out
+    rcs = ReducedCameraSystem(problem.obs_camera, problem.obs_point, N, M, nc, 3)
+    Hcc, Hcp_o, Hpp, _, _ = _normal_equations(problem, state, options, free)
+    r, J_cam, J_pt = _linearize(problem, state, with_gravity=nc == CAM_PARAMS)
+    w, _ = _robust_weights(r, options.huber_px)
+    ci, pj = problem.obs_camera, problem.obs_point
+    K = problem.K[ci]
+    b = residuals(problem, state) + problem.obs_px - np.stack([K[:, 0, 2], K[:, 1, 2]], -1)
+    if problem.obs_sigma is not None:
+        b = b / problem.obs_sigma[:, None]
+    wb = w[:, None] * b
+    gc_all = np.einsum("nkj,nk->nj", J_cam[:, :, :nc], wb)  # per observation
+    gp_all = np.einsum("nkj,nk->nj", J_pt, wb)
+    # S once; one right-hand side per camera (_schur_solve's elimination, undamped).
+    eye3 = np.eye(3)
+    Hpp_inv = inverse_3x3(Hpp + 1e-12 * eye3)
+    B = Hcp_o @ Hpp_inv[pj]
+    S = rcs.matrix_from_products(Hcc, B, Hcp_o)
+    fr = free.reshape(-1)
+    for i in np.unique(ci):
+        o = ci == i
+        gc = np.zeros((N, nc))
+        gc[i] = gc_all[o].sum(0)
+        gp = scatter_add(pj[o], gp_all[o], M)
+        rhs = (-gc + scatter_add(ci, np.einsum("nij,nj->ni", B, gp[pj]), N)).reshape(-1)
+        out[:, i] = rcs.solve(S, rhs, fr).reshape(N, nc)[:, 0]
     return out
 
 

@@ -94,6 +94,7 @@ from pipeline.refine.bundle import (
     solve_bundle,
     whitened_residuals,
     world_from_cam,
+    yaw_focal_sensitivity,
 )
 from pipeline.refine.ground import GroundFit, fit_ground
 from pipeline.refine.jackknife import TrackJackknife, track_jackknife
@@ -108,6 +109,7 @@ __all__ = [
     "estimate_focal_scale",
     "estimate_gravity_sigma",
     "final_pass_test",
+    "focal_share_sigma",
     "jackknife_sigma",
     "refine_component",
 ]
@@ -301,6 +303,8 @@ class ComponentRefinement:
     world_from_cam: np.ndarray | None = None
     focal: FocalScaleEstimate | None = None
     jackknife: Callable[[int], TrackJackknife] | None = None
+    #: ``bundle.yaw_focal_sensitivity`` at the kept solution (``focal_share_sigma``).
+    focal_sensitivity: Callable[[], np.ndarray] | None = None
     hold_variance_rad2: float = 0.0
 
 
@@ -1072,6 +1076,9 @@ def refine_component(
         world_from_cam=R_out,
         focal=f_est,
         jackknife=functools.partial(track_jackknife, problem, r_full.state, gauge, bopt),
+        focal_sensitivity=functools.partial(
+            yaw_focal_sensitivity, problem, r_full.state, gauge, bopt
+        ),
         hold_variance_rad2=hold_var,
         notes=tuple(notes),
         final_pass=test,
@@ -1080,6 +1087,30 @@ def refine_component(
         gravity_test=g_test,
         **common,
     )
+
+
+def focal_share_sigma(
+    r: ComponentRefinement, focal_sigma_rel: np.ndarray
+) -> tuple[ComponentRefinement, np.ndarray | None]:
+    """The refinement with the focal lengths' share added to its yaw variances.
+
+    The adjustment holds each camera's focal length at its given value, so neither its
+    covariance nor the jackknife sees a focal error, which turns the yaws of near-affine
+    views (two_view/upright.py eq. U7, per pair) and is common to all of a camera's
+    observations. With ``D = bundle.yaw_focal_sensitivity`` at the kept solution, camera
+    c's yaw gets ``sum_i D[c, i]^2 focal_sigma_rel_i^2`` more variance (anchored, as its
+    sigma). Returns the refinement and that share (None: not added: rejected, nothing
+    refined).
+    """
+    if not r.accepted or r.focal_sensitivity is None or not np.any(r.yaw_refined):
+        return r, None
+    D = r.focal_sensitivity()
+    share = (D**2) @ np.asarray(focal_sigma_rel, np.float64) ** 2
+    share = np.where(r.yaw_refined, share, 0.0)
+    sig = r.yaw_sigma_rad.copy()
+    m = r.yaw_refined
+    sig[m] = np.sqrt(sig[m] ** 2 + share[m])
+    return dataclasses.replace(r, yaw_sigma_rad=sig), share
 
 
 def jackknife_sigma(

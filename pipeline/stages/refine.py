@@ -78,7 +78,12 @@ from pipeline.io.colmap import colmap_text_files
 from pipeline.io.work_files import load_work_file, save_work_file
 from pipeline.refine.edge_floor import edge_sigma_floor
 from pipeline.refine.keypoint_adjustment import adjust_track_keypoints
-from pipeline.refine.network import RefineOptions, jackknife_sigma, refine_component
+from pipeline.refine.network import (
+    RefineOptions,
+    focal_share_sigma,
+    jackknife_sigma,
+    refine_component,
+)
 from pipeline.refine.resection import AMBIGUITY_DCHI2, resect_known_gravity
 from pipeline.refine.tracks import PairMatches, build_tracks, consistent_additions
 from pipeline.scene.cameras import CameraSet
@@ -201,6 +206,7 @@ def run_refine(
     two_view: TwoViewOutput,
     estimate: EstimateOutput,
     matching: MatchingConfig | None = None,
+    focal_sigma_default_rel: float = 0.02,
 ) -> RefineOutput:
     """Stage 6: tracks, known-rotation positions, gravity-constrained bundle adjustment.
 
@@ -215,6 +221,9 @@ def run_refine(
     matching : MatchingConfig, optional
         How the covisible pairs are matched (``refine.covisible_pairs``; default: the
         defaults).
+    focal_sigma_default_rel : float
+        Focal sigma (fraction) of a camera whose cameras.yaml states none
+        (``two_view.focal_sigma_percent`` / 100): ``refine.focal_share``.
 
     Returns
     -------
@@ -245,6 +254,10 @@ def run_refine(
         G=[c.R_level_from_cam for c in cams.cameras],
         gravity_sigma=[c.gravity_sigma_rad for c in cams.cameras],
         height=[c.height_m for c in cams.cameras],
+        focal_sigma=[
+            focal_sigma_default_rel if c.focal_sigma_rel is None else c.focal_sigma_rel
+            for c in cams.cameras
+        ],
         matching=match_settings(matching) if config.covisible_pairs else None,
     )
     if workdir.json_exists("refine"):
@@ -413,6 +426,14 @@ def run_refine(
                 config.sigma_jackknife_iterations,
                 worker_count(config.workers),
             )
+        share = None
+        if config.focal_share:
+            fsig = np.array([
+                focal_sigma_default_rel if c.focal_sigma_rel is None else c.focal_sigma_rel
+                for c in cams.cameras
+            ])  # fmt: skip
+            with blas():
+                r, share = focal_share_sigma(r, fsig)
         if jk_f is not None:
             reg_notes.setdefault(c_id, []).append(
                 f"yaw sigmas x {np.sqrt(max(jk_f, 1.0)):.3g} or more: the delete-a-group "
@@ -420,6 +441,15 @@ def run_refine(
                 f"{jk_f:.3g} x the adjustment's summed yaw variance, and each camera at least "
                 "its own jackknife variance (pipeline/refine/jackknife.py)"
                 + ("" if jk_f > 1 else "; never scaled down")
+            )
+        if share is not None:
+            m = r.yaw_refined
+            reg_notes.setdefault(c_id, []).append(
+                f"yaw sigmas with the focal lengths' share (refine.focal_share): RMS "
+                f"{np.degrees(np.sqrt(np.mean(share[m]))):.3g} deg added in quadrature, "
+                f"largest {np.degrees(np.sqrt(share[m].max())):.3g} deg, from focal sigmas "
+                f"of {100 * np.median(fsig[m]):.3g} % (median; pipeline/refine/network.py "
+                "focal_share_sigma)"
             )
         ground = None
         if r.ground is not None:

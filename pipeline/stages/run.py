@@ -218,8 +218,9 @@ def _run_locked(wd, dataset_dir, cameras, cam_set, ground_truth, truth, config, 
         )
     with clock("refine"):
         refine = run_refine(
-            wd, config.refine, cam_set, features, pairs, two_view, estimate, config.matching
-        )
+            wd, config.refine, cam_set, features, pairs, two_view, estimate, config.matching,
+            focal_sigma_default_rel=config.two_view.focal_sigma_percent / 100.0,
+        )  # fmt: skip
     with clock("report"):
         result = run_report(
             wd,
@@ -298,6 +299,7 @@ def run_stage(workdir: WorkDir, stage: str, config: CamnetConfig):
             rec("two_view"),
             rec("estimate"),
             config.matching,
+            focal_sigma_default_rel=config.two_view.focal_sigma_percent / 100.0,
         )
     if stage == "report":
         truth = load_truth_file(inputs.ground_truth) if inputs.ground_truth else None

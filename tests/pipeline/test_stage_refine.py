@@ -323,3 +323,37 @@ def test_keypoint_adjustment_moves_the_tracks_observations_and_says_so(front_end
     assert np.all(moves[False] < 1e-9)
     assert np.mean(moves[True] > 1e-3) > 0.3 and np.all(moves[True] <= 2.0 + 1e-9)
     assert wd.load_json("refine")["components"][0]["accepted"]
+
+
+def test_focal_share_raises_the_sigmas_and_leaves_the_yaws(tmp_path):
+    import yaml
+
+    # The room states its focal lengths exact (0 %): with 1 % stated they get a share.
+    make_room_dataset(tmp_path / "room", yaws_deg=[0, 25, 50, 75, 100])
+    f = tmp_path / "room" / "cameras.yaml"
+    data = yaml.safe_load(f.read_text())
+    for c in data["cameras"]:
+        c["focal_sigma_percent"] = 1.0
+    f.write_text(yaml.safe_dump(data))
+    wd = WorkDir(tmp_path / "out")
+    wd.root.mkdir()
+    wd.save_json(
+        "inputs",
+        {"dataset_dir": str(tmp_path / "room"), "cameras": str(f), "ground_truth": None,
+         "num_cameras": 5, "camnet_version": "test"},
+    )  # fmt: skip
+    out = {}
+    for on in (False, True):
+        cfg = load_config(overrides=[f"refine.focal_share={str(on).lower()}"])
+        for stage in STAGES[: STAGES.index("refine") + 1]:
+            run_stage(wd, stage, cfg)
+        out[on] = wd.load_json("refine")
+    cams = [{c["id"]: c for c in out[on]["cameras"]} for on in (False, True)]
+    refined = [k for k, c in cams[0].items() if c["yaw_refined"] and c["yaw_sigma_rad"]]
+    assert len(refined) >= 3
+    for k in refined:
+        assert cams[1][k]["yaw_rad"] == cams[0][k]["yaw_rad"]
+        assert cams[1][k]["yaw_sigma_rad"] > 1.05 * cams[0][k]["yaw_sigma_rad"]
+    notes = out[True]["components"][0]["notes"]
+    assert any("focal lengths' share" in n for n in notes)
+    assert not any("focal lengths' share" in n for n in out[False]["components"][0]["notes"])

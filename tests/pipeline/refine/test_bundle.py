@@ -243,3 +243,27 @@ def test_camera_step_rule_stops_once_the_cameras_are_done():
     assert off.max() < 0.05, off.max()
     # Off (the default), the same start runs to the cost rule.
     assert solve_bundle(problem, start, gauge, BundleOptions()).message != early.message
+
+
+def test_yaw_focal_sensitivity_matches_readjusting_with_a_scaled_focal_length():
+    from pipeline.refine.bundle import yaw_focal_sensitivity
+
+    problem, truth, _ = scene(seed=4, noise_px=0.3)
+    gauge = BundleGauge(anchor=0, scale_camera=8, scale_axis=0)
+    opts = BundleOptions(huber_px=0.0, max_iterations=50, camera_step_sigmas=0.0)
+    sol = solve_bundle(problem, truth, gauge, opts).state
+    D = yaw_focal_sensitivity(problem, sol, gauge, opts)
+    assert np.all(D[0] == 0.0)  # the anchor's yaw is held
+    h = 1e-5
+    for i in (0, 3, 7):
+        moved = []
+        for e in (h, -h):
+            K = problem.K.copy()
+            K[i, 0, 0] *= np.exp(e)
+            K[i, 1, 1] *= np.exp(e)
+            r = solve_bundle(dataclasses.replace(problem, K=K), sol, gauge, opts)
+            moved.append(r.state.yaw_rad)
+        fd = (moved[0] - moved[1]) / (2 * h)
+        # Gauss-Newton's H leaves out the residuals' curvature terms: 0.1-0.2 % at 0.3 px.
+        assert np.abs(D[:, i] - fd).max() <= 5e-3 * np.abs(fd).max()
+        assert np.abs(D[:, i]).max() > 1e-3  # a focal length does turn the yaws

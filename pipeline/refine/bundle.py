@@ -514,6 +514,26 @@ def _normal_equations(problem, state, options, free):
     return Hcc, Hcp_o, Hpp, gc, gp
 
 
+def _reduced_camera_matrix(problem, Hcc, Hcp_o, Hpp, lam, rcs):
+    """``S = Hcc - Hcp Hpp^-1 Hpc`` with Levenberg-Marquardt damping ``lam`` on both
+    blocks' diagonals, and ``B = Hcp Hpp^-1`` (per observation) and ``Hpp^-1``."""
+    eye3 = np.eye(3)
+    Hpp_d = Hpp + lam * (np.einsum("mii->mi", Hpp)[:, :, None] * eye3 + 1e-12 * eye3)
+    Hpp_inv = inverse_3x3(Hpp_d)
+    nc = Hcc.shape[1]
+    diag = Hcc.copy()
+    diag[:, np.arange(nc), np.arange(nc)] *= 1.0 + lam
+    B = Hcp_o @ Hpp_inv[problem.obs_point]  # Hcp Hpp^-1, (n, nc, 3)
+    return rcs.matrix_from_products(diag, B, Hcp_o), B, Hpp_inv
+
+
+def _reduced_rhs(problem, B, gc, gp) -> np.ndarray:
+    """Right-hand side ``-gc + Hcp Hpp^-1 gp`` of the reduced camera system, flat."""
+    ci, pj = problem.obs_camera, problem.obs_point
+    N = problem.num_cameras
+    return (-gc + scatter_add(ci, np.einsum("nij,nj->ni", B, gp[pj]), N)).reshape(-1)
+
+
 def _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs):
     """Solve the damped system; return camera and point steps (and S, for covariance).
 
@@ -522,15 +542,9 @@ def _schur_solve(problem, Hcc, Hcp_o, Hpp, gc, gp, free, lam, rcs):
     """
     N = problem.num_cameras
     ci, pj = problem.obs_camera, problem.obs_point
-    eye3 = np.eye(3)
-    Hpp_d = Hpp + lam * (np.einsum("mii->mi", Hpp)[:, :, None] * eye3 + 1e-12 * eye3)
-    Hpp_inv = inverse_3x3(Hpp_d)
     nc = free.shape[1]
-    diag = Hcc.copy()
-    diag[:, np.arange(nc), np.arange(nc)] *= 1.0 + lam
-    B = Hcp_o @ Hpp_inv[pj]  # Hcp Hpp^-1, (n, nc, 3)
-    rhs = (-gc + scatter_add(ci, np.einsum("nij,nj->ni", B, gp[pj]), N)).reshape(-1)
-    S = rcs.matrix_from_products(diag, B, Hcp_o)
+    S, B, Hpp_inv = _reduced_camera_matrix(problem, Hcc, Hcp_o, Hpp, lam, rcs)
+    rhs = _reduced_rhs(problem, B, gc, gp)
     dc = rcs.solve(S, rhs, free.reshape(-1)).reshape(N, nc)
     dc6 = np.zeros((N, CAM_PARAMS))
     dc6[:, :nc] = dc
@@ -717,18 +731,15 @@ def yaw_focal_sensitivity(
     wb = w[:, None] * b
     gc_all = np.einsum("nkj,nk->nj", J_cam[:, :, :nc], wb)  # per observation
     gp_all = np.einsum("nkj,nk->nj", J_pt, wb)
-    # S once; one right-hand side per camera (_schur_solve's elimination, undamped).
-    eye3 = np.eye(3)
-    Hpp_inv = inverse_3x3(Hpp + 1e-12 * eye3)
-    B = Hcp_o @ Hpp_inv[pj]
-    S = rcs.matrix_from_products(Hcc, B, Hcp_o)
+    # S once (undamped); one right-hand side per camera.
+    S, B, _ = _reduced_camera_matrix(problem, Hcc, Hcp_o, Hpp, 0.0, rcs)
     fr = free.reshape(-1)
     for i in np.unique(ci):
         o = ci == i
         gc = np.zeros((N, nc))
         gc[i] = gc_all[o].sum(0)
         gp = scatter_add(pj[o], gp_all[o], M)
-        rhs = (-gc + scatter_add(ci, np.einsum("nij,nj->ni", B, gp[pj]), N)).reshape(-1)
+        rhs = _reduced_rhs(problem, B, gc, gp)
         out[:, i] = rcs.solve(S, rhs, fr).reshape(N, nc)[:, 0]
     return out
 

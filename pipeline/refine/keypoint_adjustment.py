@@ -106,15 +106,12 @@ def adjust_track_keypoints(
     zero = KeypointAdjustment(np.zeros((n_obs, 2)), 0, 0, 0.0)
     if n_obs == 0 or not pairs:
         return zero
-    n_cam = len(keypoints_px)
     sizes = np.array([0 if k is None else len(k) for k in keypoints_px], np.int64)
     offset = np.concatenate([[0], np.cumsum(sizes)])
     obs_of = np.full(int(offset[-1]), -1, np.int64)
     obs_of[offset[tracks.camera] + tracks.keypoint] = np.arange(n_obs)
     ea, eb, grp = [], [], []
     for g, p in enumerate(pairs):
-        if p.camera_a >= n_cam or p.camera_b >= n_cam:
-            continue
         oa = obs_of[offset[p.camera_a] + np.asarray(p.keypoints_a, np.int64)]
         ob = obs_of[offset[p.camera_b] + np.asarray(p.keypoints_b, np.int64)]
         both = (oa >= 0) & (ob >= 0)

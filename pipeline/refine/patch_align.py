@@ -58,6 +58,13 @@ class PatchAlignment:
     ok: np.ndarray
 
 
+def _plausible(L: np.ndarray) -> np.ndarray:
+    """Linear parts with singular values in [0.5, 2] (a match's patch neither halved nor
+    doubled): (n,) bool."""
+    sv = np.linalg.svd(L, compute_uv=False)
+    return (sv[:, 1] >= 0.5) & (sv[:, 0] <= 2.0)
+
+
 def local_affines(
     xy_a: np.ndarray, xy_b: np.ndarray, group: np.ndarray, neighbours: int = 8
 ) -> np.ndarray:
@@ -81,8 +88,7 @@ def local_affines(
         atb = np.einsum("mki,mkj->mij", da, db)
         good = np.linalg.cond(ata) < 1e4
         sol = np.linalg.solve(ata[good], atb[good]).transpose(0, 2, 1)
-        sv = np.linalg.svd(sol, compute_uv=False)
-        fine = (sv[:, 1] > 0.5) & (sv[:, 0] < 2.0) & (np.linalg.det(sol) > 0)
+        fine = _plausible(sol) & (np.linalg.det(sol) > 0)
         A[idx[np.flatnonzero(good)[fine]]] = sol[fine]
     return A
 
@@ -156,14 +162,12 @@ def align_patches(
     else:
         for i in groups:
             run(i)
-    sv = np.linalg.svd(out_L, compute_uv=False)
     move = np.linalg.norm(out_xy - xy_b, axis=1)
     with np.errstate(invalid="ignore"):
         ok = (
             (out_ncc >= min_ncc)
             & (move <= max_move_px)
-            & (sv[:, 1] >= 0.5)
-            & (sv[:, 0] <= 2.0)
+            & _plausible(out_L)
             & np.isfinite(out_xy).all(1)
         )
     return PatchAlignment(

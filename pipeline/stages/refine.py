@@ -241,6 +241,10 @@ def run_refine(
     mk = {(p.a, p.b): p.matches_key for p in pairs.pairs}
     kept = estimate.kept
     net = estimate.network
+    fsig = np.array([
+        focal_sigma_default_rel if c.focal_sigma_rel is None else c.focal_sigma_rel
+        for c in cams.cameras
+    ])  # fmt: skip
     key = settings_key(
         "refine",
         code=_CODE_VERSION,
@@ -254,10 +258,7 @@ def run_refine(
         G=[c.R_level_from_cam for c in cams.cameras],
         gravity_sigma=[c.gravity_sigma_rad for c in cams.cameras],
         height=[c.height_m for c in cams.cameras],
-        focal_sigma=[
-            focal_sigma_default_rel if c.focal_sigma_rel is None else c.focal_sigma_rel
-            for c in cams.cameras
-        ],
+        focal_sigma=fsig.tolist(),
         matching=match_settings(matching) if config.covisible_pairs else None,
     )
     if workdir.json_exists("refine"):
@@ -428,10 +429,6 @@ def run_refine(
             )
         share = None
         if config.focal_share:
-            fsig = np.array([
-                focal_sigma_default_rel if c.focal_sigma_rel is None else c.focal_sigma_rel
-                for c in cams.cameras
-            ])  # fmt: skip
             with blas():
                 r, share = focal_share_sigma(r, fsig)
         if jk_f is not None:

@@ -78,4 +78,6 @@ def test_each_alignment_weighs_by_its_own_variance_against_the_prior():
     r = db - np.einsum("nij,nj->ni", al.linear[ok], da) - c
     v = np.maximum(al.var_px2[ok], 1e-4)
     expect = -c * (v / (v + 2 * sigma**2))[:, None]
-    np.testing.assert_allclose(r, expect, atol=0.01)
+    # The residuals left are up to about 0.02 px; the closed form holds to 0.0015 (L ~ I).
+    assert np.abs(expect).max() > 0.01  # r = 0 (every alignment met exactly) would fail
+    np.testing.assert_allclose(r, expect, atol=0.003)

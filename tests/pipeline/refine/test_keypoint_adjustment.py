@@ -81,3 +81,25 @@ def test_each_alignment_weighs_by_its_own_variance_against_the_prior():
     # The residuals left are up to about 0.02 px; the closed form holds to 0.0015 (L ~ I).
     assert np.abs(expect).max() > 0.01  # r = 0 (every alignment met exactly) would fail
     np.testing.assert_allclose(r, expect, atol=0.003)
+
+
+def test_observations_no_accepted_alignment_reaches_stay():
+    ims, kps, _, pairs = _scene(n=40)
+    flat = [np.full_like(ims[0], 90.0)] * 3  # no texture: every alignment refused
+    tracks = build_tracks(pairs, np.array([len(k) for k in kps]))
+    adj = adjust_track_keypoints(tracks, pairs, kps, lambda c: flat[c])
+    assert adj.num_aligned == 0 and adj.median_move_px == 0.0
+    np.testing.assert_array_equal(adj.delta_px, 0.0)
+
+
+def test_matches_outside_the_tracks_are_not_edges():
+    ims, kps, _, pairs = _scene(n=30)
+    # A second keypoint of camera 2 matched to the same camera-0 keypoint: that track is
+    # contradictory and dropped by build_tracks; its matches must not enter.
+    kps[2] = np.vstack([kps[2], kps[2][:1] + 3.0])
+    pairs = [*pairs, PairMatches(0, 2, np.array([0]), np.array([30]))]
+    tracks = build_tracks(pairs, np.array([len(k) for k in kps]))
+    assert tracks.num_dropped_inconsistent == 1
+    adj = adjust_track_keypoints(tracks, pairs, kps, lambda c: ims[c])
+    assert adj.num_edges == 3 * 29
+    assert adj.delta_px.shape == (tracks.num_observations, 2)
